@@ -2,13 +2,15 @@
 −20 … +20 mm and tilts 0°, 15°, 30°, 45°, Table 1 camera (cropped), 81 perspectives
 (|uv| ≤ 5 px), windows [32, 16, 16] / overlaps [16, 8, 8] on native views (= the paper's
 [64, 32, 32] / [32, 16, 16] on 2× resampled 942×628 views), SNR 4, RANSAC 0.2 microlens.
-The DLFC calibration is fitted by ``lffsi calibrate`` from rendered dot-target images (16 spp,
-sensor noise); the plates are rendered with 8 spp, other keys and Poisson noise.
+The DLFC calibration is fitted by ``lffsi calibrate`` from rendered dot-target images at
+−20 … 20 mm every 5 mm (16 spp, sensor noise); the plates are rendered with 32 spp, other keys,
+Poisson noise (2000 counts peak) and read noise.
 
     python benchmarks/fig4.py [--small]
 
 Prints the std of the depth error (microlenses = 0.154 mm) per tilt beside the paper's
-0.123 / 0.238 / 0.270 / 0.347, the bias near the focal plane (|z0| ≤ 5 mm), for plain / ICGN /
+0.123 / 0.238 / 0.270 / 0.347 (over all points of all depths, bias included, and the mean of the
+per-depth stds), the bias near the focal plane (|z0| ≤ 5 mm), for plain / ICGN /
 ICGN + smoothness-regularised fit (error of the fitted surface at the valid points).
 """
 
@@ -30,7 +32,8 @@ from _common import machine
 PAPER = {0.0: 0.123, 15.0: 0.238, 30.0: 0.270, 45.0: 0.347}
 
 
-def calibrated_dataset(crop, out: Path, *, preset="imperx_b6620", magnification=None, stop=None):
+def calibrated_dataset(crop, out: Path, *, preset="imperx_b6620", magnification=None, stop=None,
+                       depths=(-20.0, -10.0, 0.0, 10.0, 20.0), order=3):
     """A synthetic data set (white, dark, dot targets at −20 … 20 mm) and its calibration."""
     from lffsi_jax.cli.main import main
     from lffsi_jax.synth._config import SynthConfig
@@ -42,16 +45,17 @@ def calibrated_dataset(crop, out: Path, *, preset="imperx_b6620", magnification=
     sensor = {} if stop is None else {"vignetting_stop_distance_mm": stop[0], "vignetting_stop_diameter_mm": stop[1]}
     cfg = SynthConfig.model_validate({
         "camera": cam, "sequence": {"n_frames": 1}, "particles": None, "flow": {"kind": "none"},
-        "surface": {"kind": "none"}, "target": {"depths_mm": [-20.0, -10.0, 0.0, 10.0, 20.0], "samples_per_pixel": 16},
+        "surface": {"kind": "none"}, "target": {"depths_mm": list(depths), "samples_per_pixel": 16},
         "output": {"components": False}, "sensor": sensor})
     with jax.numpy_rank_promotion("allow"):
         write_dataset(cfg, out, progress=False)
     assert main(["calibrate", "--white", str(out / "white.tif"), "--dark", str(out / "dark.tif"), "--target",
-                 str(out / "target.toml"), "--camera", str(out / "camera.toml"), "--out", str(out / "cal.npz")]) == 0
+                 str(out / "target.toml"), "--camera", str(out / "camera.toml"), "--out", str(out / "cal.npz"),
+                 "--order", str(order)]) == 0
     return out
 
 
-def plate_views(cam, grid, uv, z0, tilt, key, rng, *, spp=8, seed=11, counts=2000.0):
+def plate_views(cam, grid, uv, z0, tilt, key, rng, *, spp=32, seed=11, counts=2000.0):
     from lffsi_jax.lightfield import perspective_views
     from lffsi_jax.optics import render_surface
     from lffsi_jax.synth import Plate, SpeckleTexture
@@ -68,12 +72,13 @@ def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0):
     """Depth errors (mm) at the valid points, and the point count, for one method."""
     from lffsi_jax.structure import BundleConfig, fit_smooth_surface, reconstruct
 
-    cfg = BundleConfig(windows=windows, overlaps=overlaps, icgn=method != "plain")
+    cfg = BundleConfig(windows=windows, overlaps=overlaps, icgn=method.startswith("icgn"),
+                       icgn_shape="translation" if "icgn-t" in method else "affine")
     pc = reconstruct(views, uv, cal.dlfc, key, cfg)
     v = np.asarray(pc.valid)
     p = np.asarray(pc.xyz)[v]
     truth = z0 + p[:, 0] * np.tan(np.deg2rad(tilt))
-    if method == "icgn+smooth" and v.sum() >= 3:
+    if method.endswith("+smooth") and v.sum() >= 3:
         xyz = jnp.where(pc.valid[:, None], pc.xyz, jnp.nan)
         hg = fit_smooth_surface(xyz, jnp.where(pc.valid, pc.confidence + 1e-3, 0.0), (12, 12), jnp.asarray(lam))
         z = np.asarray(hg(jnp.asarray(p[:, :2])))
@@ -84,6 +89,7 @@ def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true", help="crop 56×40 lenslets, 5 depths (minutes on 2 cores)")
+    ap.add_argument("--order", type=int, choices=(3, 4), default=3, help="DLFC order (default 3)")
     args = ap.parse_args(argv)
     from lffsi_jax.calib import load_calibration, view_grid
     from lffsi_jax.io.camera_file import load_camera
@@ -91,12 +97,13 @@ def main(argv=None):
     crop = (56, 40) if args.small else (96, 64)
     depths = [-20.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0] if args.small else [float(z) for z in range(-20, 21, 5)]
     tilts = [0.0, 15.0, 30.0, 45.0]
-    methods = ["plain", "icgn", "icgn+smooth"]
+    methods = ["plain", "plain+smooth", "icgn", "icgn+smooth"]
     windows, overlaps = (32, 16, 16), (16, 8, 8)
     print(machine())
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        ds = calibrated_dataset(crop, Path(tmp))
+        ds = calibrated_dataset(crop, Path(tmp), depths=[float(z) for z in range(-20, 21, 5)],
+                                order=args.order)
         cam, cal = load_camera(ds / "camera.toml"), load_calibration(ds / "cal.npz")
         print(f"calibration ({crop[0]}×{crop[1]} lenslets): {time.perf_counter() - t0:.0f} s, "
               f"reprojection RMS {float(cal.report['rms']):.4f} lenslets")
@@ -107,6 +114,7 @@ def main(argv=None):
     for ti, tilt in enumerate(tilts):
         errs = {m: [] for m in methods}
         near = {m: [] for m in methods}
+        per_depth = {m: [] for m in methods}
         counts = {m: 0 for m in methods}
         for di, z0 in enumerate(depths):
             vw = plate_views(cam, cal.grid, uv, z0, tilt, jax.random.key(1000 * ti + di), rng)
@@ -114,6 +122,8 @@ def main(argv=None):
                 e, n = errors(cal, vw, uv, z0, tilt, m, jax.random.key(di), windows, overlaps)
                 errs[m].append(e)
                 counts[m] += n
+                if e.size >= 3:
+                    per_depth[m].append(np.std(e))
                 if abs(z0) <= 5:
                     near[m].append(e)
                 print(f"  tilt {tilt:4.0f}° z0 {z0:+5.0f} mm {m:12s}: {n:3d} points, bias {np.mean(e) / ml:+.3f}, "
@@ -121,11 +131,12 @@ def main(argv=None):
         for m in methods:
             e = np.concatenate(errs[m])
             nb = np.concatenate(near[m]) if near[m] else np.zeros(0)
-            rows.append((tilt, m, np.std(e) / ml, np.mean(nb) / ml if nb.size else np.nan, counts[m]))
+            rows.append((tilt, m, np.std(e) / ml, np.mean(per_depth[m]) / ml if per_depth[m] else np.nan,
+                         np.mean(nb) / ml if nb.size else np.nan, counts[m]))
     print(f"\nFig. 4 (crop {crop[0]}×{crop[1]} lenslets, views {crop[1]}×{crop[0]}, 81 perspectives, depths {depths} mm)")
-    print("tilt  method        std (microlenses)  paper   bias |z0|≤5 mm   points")
-    for tilt, m, s, b, n in rows:
-        print(f"{tilt:4.0f}  {m:12s}  {s:17.3f}  {PAPER[tilt]:.3f}  {b:+14.3f}   {n:6d}")
+    print("tilt  method        std, all points  mean per-depth std  paper   bias |z0|≤5 mm   points  (microlenses)")
+    for tilt, m, s, sd, b, n in rows:
+        print(f"{tilt:4.0f}  {m:12s}  {s:15.3f}  {sd:18.3f}  {PAPER[tilt]:.3f}  {b:+14.3f}   {n:6d}")
     return rows
 
 

@@ -18,6 +18,14 @@ import time
 import numpy as np
 
 
+def _bootstrap_increase(a, b, n=2000, seed=0):
+    """95 % interval of std(b)/std(a) − 1 per component, resampling vectors jointly (paired)."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, a.shape[0], (n, a.shape[0]))
+    r = b[idx].std(axis=1) / a[idx].std(axis=1) - 1
+    return np.percentile(r, [2.5, 97.5], axis=0)
+
+
 def main():
     import jax
     from tomo import machine
@@ -30,8 +38,9 @@ def main():
     args = ap.parse_args()
     if args.small:
         cfg = StudyConfig(lenslets=80, volume=(-5.0, 5.0, -5.0, 5.0, -3.0, 3.0), views_per_side=5,
-                          views_per_block=5, ring_radius=2.5, ring_core=1.0, circulation=1.0, n_frames=12,
-                          pairs=(5,), pod_rule=3, windows=(24, 16), overlaps=(12, 8), plate_z=(4.0, 6.0))
+                          views_per_block=5, pod_views=5, ring_radius=2.5, ring_core=1.0, circulation=1.0,
+                          n_frames=120, plate_period=24, pairs=(50, 60), windows=(24, 16), overlaps=(12, 8),
+                          plate_z=(4.0, 6.0))
     else:
         cfg = StudyConfig()
     print(machine())
@@ -39,24 +48,47 @@ def main():
     t = time.perf_counter()
     res = run_study(cfg, jax.random.key(0))
     wall = time.perf_counter() - t
-    voxel = cfg.voxel
-    print(f"\nstd of the velocity error (mm/frame | voxels | microlenses), {wall:.0f} s total")
-    print(f"{'case':20s} {'u':>24s} {'v':>24s} {'w':>24s}  valid")
-    for case, r in res.items():
-        cells = [f"{m:.4f} | {m / voxel:.3f} | {ml:.3f}" for m, ml in zip(r["std_mm"], r["std_microlens"], strict=True)]
-        print(f"{case:20s} {cells[0]:>24s} {cells[1]:>24s} {cells[2]:>24s}  {r['valid']:.2f}")
-    print(f"true rms velocity (u, v, w): {np.round(res['ideal']['true_rms_mm'], 4)} mm/frame")
-    out = {"machine": machine(), "wall_s": wall, "config": {k: v for k, v in vars(cfg).items()},
-           "results": {c: {k: np.asarray(v).tolist() for k, v in r.items()} for c, r in res.items()}}
+    pitch = float(cfg.camera().object_pitch)
+    cases = [c for c in ("ideal", "without_structure", "with_structure") if c in res]
+    print(f"\nstd of the velocity error, mm/frame | microlenses (1 microlens = {pitch:.3f} mm), {wall:.0f} s total")
+    print("| case | u | v | w | valid | MART Q |\n|---|---|---|---|---|---|")
+    for case in cases:
+        r = res[case]
+        cells = [f"{m:.4f} \\| {ml:.3f}" for m, ml in zip(r["std_mm"], r["std_microlens"], strict=True)]
+        q = f"{r['mart_quality']:.3f}" if "mart_quality" in r else "–"
+        print(f"| {case.replace('_', ' ')} | {' | '.join(cells)} | {r['valid']:.2f} | {q} |")
+    print(f"{res['ideal']['n_vectors']} interior vectors over {len(cfg.pairs)} pairs; "
+          f"true rms velocity (u, v, w): {np.round(res['ideal']['true_rms_mm'], 4)} mm/frame")
+    out = {"machine": machine(), "wall_s": wall, "config": dict(vars(cfg)),
+           "results": {c: {k: np.asarray(v).tolist() for k, v in r.items() if k != "err_mm"}
+                       for c, r in res.items()}}
     if "with_structure" in res and "without_structure" in res:
-        a, b = res["without_structure"]["std_mm"], res["with_structure"]["std_mm"]
+        ea, eb = res["without_structure"]["err_mm"], res["with_structure"]["err_mm"]
+        a, b = ea.std(axis=0), eb.std(axis=0)
         inc = b / a - 1
         tot = np.linalg.norm(b) / np.linalg.norm(a) - 1
-        dml = res["with_structure"]["std_microlens"] - res["without_structure"]["std_microlens"]
-        out["increase"] = {"per_component": inc.tolist(), "total": float(tot), "microlens": dml.tolist()}
-        print(f"increase due to the structure: u {100 * inc[0]:+.1f} %, v {100 * inc[1]:+.1f} %, "
-              f"w {100 * inc[2]:+.1f} %, |std| {100 * tot:+.1f} %  (paper: < 16 %, < 0.3 microlenses; "
-              f"here max {np.max(dml):.3f} microlenses)")
+        lo, hi = _bootstrap_increase(ea, eb)
+        dml = (b - a) / pitch
+        added = (eb - ea).std(axis=0) / pitch
+        w_ok = all(res[c]["std_mm"][2] > max(res[c]["std_mm"][:2]) for c in ("without_structure", "with_structure"))
+        out["increase"] = {"per_component": inc.tolist(), "ci95_low": lo.tolist(), "ci95_high": hi.tolist(),
+                           "total": float(tot), "microlens": dml.tolist(), "added_std_microlens": added.tolist()}
+        print("\n| paper statement (Section 5.2.2) | here |\n|---|---|")
+        print(f"| w error considerably larger than u, v (tomographic cases) | {'yes' if w_ok else 'NO'}: w/max(u, v) = "
+              f"{res['without_structure']['std_mm'][2] / max(res['without_structure']['std_mm'][:2]):.2f} without, "
+              f"{res['with_structure']['std_mm'][2] / max(res['with_structure']['std_mm'][:2]):.2f} with structure |")
+        print("| structure raises the error in u, v, w | " + ", ".join(
+            f"{c} {100 * i:+.1f} % [{100 * lo_:+.1f}, {100 * hi_:+.1f}]" for c, i, lo_, hi_ in zip("uvw", inc, lo, hi,
+                                                                                                   strict=True)) + " |")
+        print(f"| increase < 16 % | {'yes' if np.all(inc < 0.16) else 'NO'}: max {100 * np.max(inc):+.1f} % "
+              f"(|std| {100 * tot:+.1f} %) |")
+        print(f"| increase < 0.3 microlenses | {'yes' if np.all(dml < 0.3) else 'NO'}: max {np.max(dml):+.3f} |")
+        print(f"| (extra) std of with − without field, microlenses | u {added[0]:.3f}, v {added[1]:.3f}, "
+              f"w {added[2]:.3f} |")
+        pod = res["pod"]
+        print(f"POD: {pod['surface_modes']} surface modes (rule {cfg.pod_rule!r}); {pod['distinct_depths']} distinct "
+              f"plate depths; σ_i/σ_1 = {np.round(pod['sigma_head'][:6], 4)}; separated vs structure-free views "
+              f"Q = {pod['view_quality']:.4f}, intensity ratio {pod['intensity_ratio']:.3f}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1, default=float)

@@ -23,6 +23,16 @@ def test_term_counts():
     # C(K+5, 5) monomials in 5 variables up to total order K
     assert [exponents(k).shape[0] for k in (1, 2, 3, 4)] == [6, 21, 56, 126]
     assert np.all(exponents(3).sum(axis=1) <= 3)
+    # depth terms z^j·{1, x, y, u, v} of total degree 4 and 5: 2 × 5 more
+    e = exponents(3, 5)
+    assert e.shape == (66, 5) and np.array_equal(e[:56], exponents(3))
+    assert np.all(e[56:].sum(axis=1) > 3) and np.all(e[56:, 2] >= 3) and np.all(np.delete(e[56:], 2, 1).sum(1) <= 1)
+    assert len({tuple(r) for r in e}) == 66
+    with pytest.raises(ValueError, match="z_order must be 0"):
+        exponents(3, 3)
+    from lffsi_jax.calib import default_z_order
+
+    assert [default_z_order(3, n) for n in (5, 6, 7, 9)] == [0, 0, 5, 5] and default_z_order(4, 9) == 0
 
 
 @given(order=st.sampled_from([3, 4]), seed=st.integers(0, 2**31 - 1))
@@ -52,12 +62,15 @@ def test_fit_ray_model_model_error():
         c64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if isinstance(a, jax.Array) else a, cam)
         st_ = np.asarray(jax.vmap(project, (None, 0, 0))(c64, jnp.asarray(xyz), jnp.asarray(uv)))
     rms = {}
-    for order in (3, 4):
-        _, rep = fit_dlfc(xyz, uv, st_, order=order)
-        rms[order] = rep.rms
+    for order, z_order in ((3, 0), (4, 0), (3, 5)):
+        _, rep = fit_dlfc(xyz, uv, st_, order=order, z_order=z_order)
+        rms[order, z_order] = rep.rms
         assert rep.rms_per_depth.shape == (9,) and rep.rms_per_view.shape == (len(UV),)
-    # the ray model is rational in z (1/(s_o + z), |z|/s_o ≤ 0.08): 3rd order ≈ 0.006, 4th ≈ 2e-4 lenslets
-    assert rms[3] < 0.01 and rms[4] < 1e-3 and rms[4] < rms[3] / 10
+    # the ray model is rational in z (1/(s_o + z), |z|/s_o ≤ 0.08): 3rd order ≈ 0.006, 4th ≈ 2e-4
+    # lenslets; 3rd order + depth terms to z^5 (66 terms) ≈ 1e-5 (measured): the lateral
+    # (x, y, u, v) dependence is nearly linear, the depth dependence is what needs the degree.
+    assert rms[3, 0] < 0.01 and rms[4, 0] < 1e-3 and rms[4, 0] < rms[3, 0] / 10
+    assert rms[3, 5] < 1e-4 and rms[3, 5] < rms[4, 0] / 5
 
 
 def test_one_depth_is_ill_conditioned(rng):
@@ -72,3 +85,31 @@ def test_one_depth_is_ill_conditioned(rng):
 def test_shape_errors():
     with pytest.raises(ValueError, match=r"need xyz \(n, 3\)"):
         fit_dlfc(np.zeros((10, 2)), np.zeros((10, 2)), np.zeros((10, 2)))
+
+
+def test_calibration_file_round_trip_with_depth_terms(rng, tmp_path):
+    from lffsi_jax.calib import load_calibration, save_calibration
+    from lffsi_jax.lightfield import LensletGrid
+
+    xyz, uv = _samples(rng, 800, np.linspace(-20, 20, 7))
+    st_ = np.stack([xyz[:, 0] + 0.01 * xyz[:, 2] ** 4 / 400, xyz[:, 1] - 0.1 * uv[:, 0]], 1)
+    grid = LensletGrid("rectangular", (60, 80), (5, 5), [[10, 0], [0, 10]], n_s=7, n_t=5)
+    for z_order in (5, 0):
+        model, rep = fit_dlfc(xyz, uv, st_, order=3, z_order=z_order)
+        path = save_calibration(tmp_path / f"cal{z_order}.npz", grid=grid, dlfc=model, report=rep,
+                                camera_toml="", inputs={})
+        cal = load_calibration(path)
+        assert (cal.dlfc.order, cal.dlfc.z_order) == (3, z_order)
+        np.testing.assert_array_equal(np.asarray(dlfc_map(cal.dlfc, xyz[:20], uv[:20])),
+                                      np.asarray(dlfc_map(model, xyz[:20], uv[:20])))
+    # a file written before z_order existed (no dlfc/z_order key) reads as z_order = 0
+    old = dict(np.load(tmp_path / "cal0.npz"))
+    del old["dlfc/z_order"]
+    np.savez(tmp_path / "old.npz", **old)
+    assert load_calibration(tmp_path / "old.npz").dlfc.z_order == 0
+    # a z_order key that does not match the coefficients is refused, naming the file
+    bad = dict(np.load(tmp_path / "cal0.npz"))
+    bad["dlfc/z_order"] = np.array(5)
+    np.savez(tmp_path / "bad.npz", **bad)
+    with pytest.raises(ValueError, match=r"bad\.npz: dlfc/exponents or dlfc/coeffs do not match"):
+        load_calibration(tmp_path / "bad.npz")

@@ -124,6 +124,7 @@ def test_cli_end_to_end(dataset, tmp_path, capsys):
     assert "reprojection RMS" in text and "+20.000" in text
     cal = load_calibration(out)
     assert cal.dlfc.order == 3 and float(cal.report["rms"]) < 0.05
+    assert cal.dlfc.z_order == 0  # 5 target depths: too few for the default depth terms (≥ 7)
     assert cal.grid.n_s == 40 and cal.grid.n_t == 28
     assert set(cal.provenance["inputs"]) >= {"white", "dark", "camera", "target", "position[0]"}
     assert len(cal.provenance["inputs"]["white"]["sha256"]) == 64 and "lffsi_jax" in cal.provenance["software"]

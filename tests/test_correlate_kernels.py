@@ -249,3 +249,41 @@ def test_warp_is_jittable_and_exact_at_integers(rng):
     for order in (1, 3, 5):
         out = jax.jit(warp, static_argnums=2)(img, jnp.stack([yy, xx]), order)
         np.testing.assert_allclose(np.asarray(out), np.asarray(img), atol=2e-6)
+
+
+# ---------------------------------------------------------------- window-overlap bias
+@pytest.mark.parametrize("weighting", [None, "blackman"])
+def test_pair_overlap_matches_brute_force(weighting):
+    from lffsi_jax.correlate import pair_overlap, window_weights
+
+    window = (8, 12)
+    w = window_weights(window, weighting)
+    w = np.ones(window) if w is None else w.astype(np.float64)
+    got = pair_overlap(window, weighting)
+    ref = np.zeros(window)
+    for i, j in itertools.product(range(window[0]), range(window[1])):
+        sy, sx = i - window[0] // 2, j - window[1] // 2
+        a = w[max(0, -sy):window[0] - max(0, sy), max(0, -sx):window[1] - max(0, sx)]
+        b = w[max(0, sy):window[0] + min(0, sy), max(0, sx):window[1] + min(0, sx)]
+        ref[i, j] = (a * b).sum() / (w * w).sum()
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-7)  # float32 of an exact sum
+
+
+@pytest.mark.parametrize("weighting", [None, "blackman"])
+def test_unbias_removes_pull_towards_zero(weighting):
+    """Single pass, broad particle images (d = 6 px) in 16-px windows: the window edge (and the
+    taper) pull the peak towards zero by 0.3–0.5 px; dividing the pair overlap out of the fit
+    must remove most of it. ~900 windows, per-window std ≈ 0.2 px → standard error ≈ 0.01 px."""
+    from lffsi_jax.correlate import piv2d
+    from lffsi_jax.correlate._testing import particle_pair
+
+    true = np.array([2.3, -1.7])
+    a, b = particle_pair((256, 256), true, np.random.default_rng(0), diameter=6.0, density=0.02)
+    bias = {}
+    for ub in (False, True):
+        r = piv2d(jnp.asarray(a), jnp.asarray(b), (16,), (8,), weighting=weighting, unbias=ub)
+        d = np.asarray(r.displacement)[2:-2, 2:-2].reshape(-1, 2)
+        bias[ub] = np.abs(d.mean(0) - true)
+    assert np.all(bias[False] > 0.2), bias
+    assert np.all(bias[True] < 0.08), bias
+    assert np.all(bias[True] < 0.25 * bias[False]), bias

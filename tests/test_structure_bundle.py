@@ -84,7 +84,7 @@ def test_bundling_recovers_plate_depth(plates):
         assert abs(err.mean()) < 3.0 * ml and err.std() < 1.5 * ml
 
 
-def test_icgn_improves_or_matches(plates):
+def test_plain_and_icgn_depth_accuracy(plates):
     cam, cal, uv, views = plates
     ml = float(cam.object_pitch)
     plain, icgn = [], []
@@ -93,10 +93,11 @@ def test_icgn_improves_or_matches(plates):
             err, _ = _errors(reconstruct(vw, uv, cal.dlfc, jax.random.key(0), cfg), z0, tilt)
             acc.append(np.sqrt(np.mean(err**2)) / ml)
     print("RMS depth error, microlenses: plain", np.round(plain, 3), "ICGN", np.round(icgn, 3))
-    # ICGN removes the correlation's bias toward zero disparity (measured: 0.2–0.6 against
-    # 1.9–2.7 microlenses): not worse on any plate, and below 1 microlens RMS on each (the
-    # calibration's own ≲ 1 microlens depth error bounds what any disparity method reaches)
-    assert all(i <= p for i, p in zip(icgn, plain, strict=True)) and max(icgn) < 1.0
+    # Without the window-overlap correction of the peak fit the plain method underestimated
+    # every disparity by 2–3 % (RMS 1.9–2.7 microlenses here); with it: 0.26–0.57 (measured),
+    # ICGN 0.33–0.69. Both below 1 microlens RMS on each plate (the calibration's own depth
+    # error, ≲ 0.3 microlens bias per depth for order 3, is part of it).
+    assert max(plain) < 0.8 and max(icgn) < 1.0
 
 
 def test_cli_end_to_end_and_bad_inputs(dataset, plates, tmp_path, capsys):

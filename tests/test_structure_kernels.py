@@ -40,7 +40,7 @@ def test_ransac_recovers_slope_with_outliers(slope, n_out, seed):
     inl = np.asarray(fit.inliers)
     assert not inl[out].any()  # every gross outlier (≥ 0.6 off in each component) rejected
     assert inl.sum() >= 0.9 * (80 - n_out - 5)  # 3σ-noise of 0.03 stays far inside 0.2
-    assert abs(float(fit.fraction) - inl.sum() / 80) < 1e-6
+    assert abs(float(fit.fraction) - inl.sum() / valid.sum()) < 1e-6  # of the usable (valid) views
 
 
 def test_ransac_flags_empty_and_nan():

@@ -1,7 +1,15 @@
 """Calibration: dot-target detection, DLFC polynomial, inverse-DLFC triangulation, camera refinement."""
 
 from lffsi_jax.calib._calfile import Calibration, load_calibration, save_calibration
-from lffsi_jax.calib._dlfc import DLFC, FitReport, IllConditionedFit, dlfc_map, exponents, fit_dlfc
+from lffsi_jax.calib._dlfc import (
+    DLFC,
+    FitReport,
+    IllConditionedFit,
+    default_z_order,
+    dlfc_map,
+    exponents,
+    fit_dlfc,
+)
 from lffsi_jax.calib._pipeline import (
     Correspondences,
     axis_shift,
@@ -25,6 +33,7 @@ __all__ = [
     "Target",
     "Triangulation",
     "axis_shift",
+    "default_z_order",
     "depth_correspondences",
     "detect_dots",
     "dlfc_map",

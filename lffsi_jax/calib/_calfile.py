@@ -2,7 +2,7 @@
 
 Keys: ``format``; ``grid/...`` (the lenslet grid, ``lightfield.grid_to_arrays``, so
 ``lightfield.load_grid(CAL)`` reads it too); ``dlfc/coeffs`` (n_terms, 2), ``dlfc/exponents``
-(n_terms, 5), ``dlfc/center``, ``dlfc/half_range`` (5,), ``dlfc/order``; ``report/depths`` (mm),
+(n_terms, 5), ``dlfc/center``, ``dlfc/half_range`` (5,), ``dlfc/order``, ``dlfc/z_order`` (0 in files written before it existed); ``report/depths`` (mm),
 ``report/rms_per_depth``, ``report/points_per_depth``, ``report/views`` (px),
 ``report/rms_per_view`` (lenslets), ``report/rms``, ``report/condition_number``;
 ``camera_toml`` (text); ``provenance/software``, ``provenance/created`` (ISO 8601 UTC),
@@ -54,7 +54,7 @@ def save_calibration(path: str | Path, *, grid, dlfc: DLFC, report: FitReport, c
         "format": np.array(FORMAT), **grid_to_arrays(grid),
         "dlfc/coeffs": np.asarray(dlfc.coeffs, np.float64), "dlfc/exponents": dlfc.exponents,
         "dlfc/center": np.asarray(dlfc.center, np.float64), "dlfc/half_range": np.asarray(dlfc.half_range, np.float64),
-        "dlfc/order": np.array(dlfc.order),
+        "dlfc/order": np.array(dlfc.order), "dlfc/z_order": np.array(dlfc.z_order),
         "report/depths": report.depths, "report/rms_per_depth": report.rms_per_depth,
         "report/points_per_depth": report.points_per_depth, "report/views": report.views,
         "report/rms_per_view": report.rms_per_view, "report/rms": np.array(report.rms),
@@ -86,12 +86,16 @@ def load_calibration(path: str | Path) -> Calibration:
         if missing:
             raise ValueError(f"{path}: missing key(s) {', '.join(missing)}")
         order = int(z["dlfc/order"])
+        z_order = int(z["dlfc/z_order"]) if "dlfc/z_order" in z else 0  # files before z_order: none
         coeffs = z["dlfc/coeffs"]
-        if not np.array_equal(z["dlfc/exponents"], exponents(order)) or coeffs.shape != (exponents(order).shape[0], 2):
-            raise ValueError(f"{path}: dlfc/exponents or dlfc/coeffs do not match dlfc/order = {order}")
+        exps = exponents(order, z_order)
+        if not np.array_equal(z["dlfc/exponents"], exps) or coeffs.shape != (exps.shape[0], 2):
+            raise ValueError(f"{path}: dlfc/exponents or dlfc/coeffs do not match dlfc/order = {order}, "
+                             f"dlfc/z_order = {z_order}")
         if not (np.all(np.isfinite(coeffs)) and np.all(z["dlfc/half_range"] > 0)):
             raise ValueError(f"{path}: dlfc/coeffs not finite or dlfc/half_range not positive")
-        dlfc = DLFC(jnp.asarray(coeffs), jnp.asarray(z["dlfc/center"]), jnp.asarray(z["dlfc/half_range"]), order)
+        dlfc = DLFC(jnp.asarray(coeffs), jnp.asarray(z["dlfc/center"]), jnp.asarray(z["dlfc/half_range"]), order,
+                    z_order)
         grid = grid_from_arrays(z, source=str(path))
         report = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("report/")}
         prov = {k.split("/", 1)[1]: str(z[k]) for k in z.files if k.startswith("provenance/")}

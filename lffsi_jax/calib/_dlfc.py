@@ -1,7 +1,11 @@
 """Direct Light Field Calibration (Hall et al. 2018): the polynomial (s, t) = P(x, y, z, u, v).
 
 P holds every monomial of the five normalised coordinates up to total order K (K = 3: 56
-terms, K = 4: 126 terms). Each coordinate is mapped to [-1, 1] by the span of the fitting
+terms, K = 4: 126 terms). Optionally (``z_order`` Z > K) it also holds the higher depth
+powers of the constant and linear terms, z^j·m for m ∈ {1, x, y, u, v} up to total degree Z:
+the true mapping depends on depth through 1/(S_o + z), which a cubic in z misses by ±0.2
+microlenses of depth over ±20 mm (Table 1 camera), while K = 3, Z = 5 (66 terms) fits it
+as well as K = 4 without the 60 extra lateral terms that noisy dot data cannot pin down. Each coordinate is mapped to [-1, 1] by the span of the fitting
 data before the basis is formed, which keeps the design matrix well conditioned; the fit is
 linear least squares (SVD, float64). (x, y, z) in mm, (u, v) in pixels from the microimage
 centre, (s, t) continuous lenslet coordinates (perspective-view pixels at native resolution).
@@ -22,13 +26,25 @@ N_VARS = 5
 VARIABLES = ("x", "y", "z", "u", "v")
 
 
-def exponents(order: int) -> np.ndarray:
-    """All exponent tuples (x, y, z, u, v) of total degree ≤ ``order``, graded order; shape (n_terms, 5)."""
+def exponents(order: int, z_order: int = 0) -> np.ndarray:
+    """All exponent tuples (x, y, z, u, v) of total degree ≤ ``order``, graded order, then (if
+    ``z_order`` > ``order``) the depth terms z^j·m, m ∈ {1, x, y, u, v}, of total degree
+    ``order`` < d ≤ ``z_order``; shape (n_terms, 5)."""
     if int(order) < 1:
         raise ValueError(f"DLFC order must be at least 1, got {order}")
+    if int(z_order) not in (0,) and int(z_order) <= int(order):
+        raise ValueError(f"DLFC z_order must be 0 (none) or above order = {order}, got {z_order}")
     rows = [e for d in range(int(order) + 1) for e in itertools.product(range(d + 1), repeat=N_VARS)
             if sum(e) == d]
-    return np.array(sorted(rows, key=lambda e: (sum(e), tuple(-v for v in e))), dtype=np.int32)
+    base = sorted(rows, key=lambda e: (sum(e), tuple(-v for v in e)))
+    extra = []
+    for d in range(int(order) + 1, int(z_order) + 1):
+        extra.append((0, 0, d, 0, 0))
+        for k in (0, 1, 3, 4):  # x, y, u, v
+            e = [0, 0, d - 1, 0, 0]
+            e[k] = 1
+            extra.append(tuple(e))
+    return np.array(base + extra, dtype=np.int32)
 
 
 def powers(q: Float[Array, "... d"], order: int) -> Float[Array, "... d K+1"]:
@@ -43,6 +59,12 @@ def _basis(q: Float[Array, "5"], exps: np.ndarray, order: int) -> Float[Array, "
     return jnp.prod(pw[jnp.arange(N_VARS)[None, :], exps], axis=1)
 
 
+def default_z_order(order: int, n_depths: int) -> int:
+    """Depth-term degree used when none is given: 5 for a cubic DLFC calibrated at ≥ 7 depths
+    (a degree-5 depth dependence needs 6 depths, one more keeps it determined), else 0."""
+    return 5 if int(order) == 3 and int(n_depths) >= 7 else 0
+
+
 class DLFC(eqx.Module):
     """A fitted DLFC polynomial.
 
@@ -50,16 +72,23 @@ class DLFC(eqx.Module):
         coeffs: polynomial coefficients, shape (n_terms, 2) (columns s, t; lenslets).
         center, half_range: normalisation q = (p − center)/half_range of p = (x, y, z, u, v).
         order: total polynomial order K (static).
+        z_order: highest degree of the extra depth terms (0: none; see module doc) (static).
     """
 
     coeffs: Float[Array, "n_terms 2"]
     center: Float[Array, "5"]
     half_range: Float[Array, "5"]
     order: int = eqx.field(static=True)
+    z_order: int = eqx.field(static=True, default=0)
 
     @property
     def exponents(self) -> np.ndarray:
-        return exponents(self.order)
+        return exponents(self.order, self.z_order)
+
+    @property
+    def degree(self) -> int:
+        """Highest total degree of any term."""
+        return max(self.order, self.z_order)
 
     def normalise(self, xyz: Float[Array, "... 3"], uv: Float[Array, "... 2"]) -> Float[Array, "... 5"]:
         p = jnp.concatenate(_split(xyz, uv), axis=-1)
@@ -69,7 +98,7 @@ class DLFC(eqx.Module):
     def __call__(self, xyz: Float[Array, "3"], uv: Float[Array, "2"]) -> Float[Array, "2"]:
         """(s, t) (lenslets) of one world point ``xyz`` (mm) in perspective ``uv`` (px)."""
         q = self.normalise(xyz, uv)
-        return _basis(q, self.exponents, self.order) @ self.coeffs
+        return _basis(q, self.exponents, self.degree) @ self.coeffs
 
 
 def _split(xyz, uv):
@@ -128,7 +157,7 @@ def _fit_kernel(q, st, exps_onehot):
 
 def fit_dlfc(
     xyz: Float[Array, "n 3"], uv: Float[Array, "n 2"], st: Float[Array, "n 2"], *, order: int = 3,
-    max_condition: float = 1e8,
+    z_order: int = 0, max_condition: float = 1e8,
 ) -> tuple[DLFC, FitReport]:
     """Fit the DLFC polynomial to correspondences (x, y, z; u, v) → (s, t).
 
@@ -136,6 +165,7 @@ def fit_dlfc(
         xyz: world points, mm. uv: perspective of each observation, px. st: measured image
             positions, lenslets.
         order: total polynomial order K (the paper: 3 or 4).
+        z_order: extra depth terms up to this degree (0: none; e.g. 5 with K = 3).
         max_condition: largest accepted condition number of the column-scaled design matrix.
 
     Returns:
@@ -148,20 +178,22 @@ def fit_dlfc(
     xyz, uv, st = (np.asarray(a, dtype=np.float64) for a in (xyz, uv, st))
     if xyz.ndim != 2 or xyz.shape[1] != 3 or uv.shape != (xyz.shape[0], 2) or st.shape != (xyz.shape[0], 2):
         raise ValueError(f"need xyz (n, 3), uv (n, 2), st (n, 2); got {xyz.shape}, {uv.shape}, {st.shape}")
-    exps = exponents(order)
+    exps = exponents(order, z_order)
+    degree = max(int(order), int(z_order))
     p = np.concatenate([xyz, uv], axis=1)
     lo, hi = p.min(axis=0), p.max(axis=0)
     for k, name in sorted(enumerate(VARIABLES), key=lambda kv: kv[1] != "z"):  # depth first
         n_distinct = np.unique(np.round(p[:, k], 9)).size
-        if n_distinct <= order:
+        need = degree if name == "z" else order
+        if n_distinct <= need:
             what = "depths (calibration positions)" if name == "z" else f"distinct {name} values"
             raise IllConditionedFit(
-                f"ill-conditioned DLFC fit: {name} takes {n_distinct} distinct value(s); an order-{order} "
-                f"polynomial needs at least {order + 1} {what} (add positions or lower --order)")
+                f"ill-conditioned DLFC fit: {name} takes {n_distinct} distinct value(s); a degree-{need} "
+                f"polynomial needs at least {need + 1} {what} (add positions or lower --order/--z-order)")
     if xyz.shape[0] < exps.shape[0]:
         raise IllConditionedFit(f"ill-conditioned DLFC fit: {xyz.shape[0]} correspondences for {exps.shape[0]} coefficients")
     center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    onehot = (exps[:, :, None] == np.arange(order + 1)[None, None, :]).astype(np.float64)
+    onehot = (exps[:, :, None] == np.arange(degree + 1)[None, None, :]).astype(np.float64)
     with jax.enable_x64(True):
         coef, sv, res = _fit_kernel(jnp.asarray((p - center) / half), jnp.asarray(st), jnp.asarray(onehot))
         coef, sv, res = np.asarray(coef), np.asarray(sv), np.asarray(res)
@@ -169,7 +201,7 @@ def fit_dlfc(
     if not cond < max_condition:
         raise IllConditionedFit(f"ill-conditioned DLFC fit: condition number {cond:.3g} > {max_condition:.3g} "
                                 "(the positions/views do not span x, y, z, u, v; lower --order or add positions)")
-    model = DLFC(jnp.asarray(coef), jnp.asarray(center), jnp.asarray(half), int(order))
+    model = DLFC(jnp.asarray(coef), jnp.asarray(center), jnp.asarray(half), int(order), int(z_order))
     return model, _report(xyz, uv, res, cond)
 
 

@@ -56,7 +56,7 @@ def _view_coeffs(dlfc: DLFC, uv: Float[Array, "k 2"]) -> Float[Array, "m k 2"]:
     """Coefficients of the per-view polynomials in normalised (x, y, z)."""
     _, uv_e, onehot = _reduction(dlfc)
     q = (uv - dlfc.center[None, 3:]) / dlfc.half_range[None, 3:]  # (k, 2)
-    pw = powers(q, dlfc.order)  # (k, 2, K+1)
+    pw = powers(q, dlfc.degree)  # (k, 2, K+1)
     n = pw[:, 0, uv_e[:, 0]] * pw[:, 1, uv_e[:, 1]]  # (k, n_terms)
     return jnp.einsum("jm,kj,jc->mkc", jnp.asarray(onehot, dtype=q.dtype), n, dlfc.coeffs)
 

@@ -21,6 +21,10 @@ def add_parser(sub) -> None:
     p.add_argument("--camera", type=Path, required=True, help="camera.toml")
     p.add_argument("--out", type=Path, required=True, help="calibration file to write (.npz)")
     p.add_argument("--order", type=int, choices=(3, 4), default=3, help="DLFC polynomial order (default 3)")
+    p.add_argument("--z-order", type=int, default=None,
+                   help="extra depth terms z^j·{1,x,y,u,v} up to this degree (> --order; 0: none). Default: "
+                        "5 with order 3 when the target has ≥ 7 depths (removes the ±0.2-microlens depth "
+                        "bias of a cubic in z), else 0")
     p.add_argument("--uv-radius", type=float, default=None,
                    help="use integer perspectives with u²+v² ≤ R² px (default: min(5, 0.4 × microimage pitch))")
 
@@ -30,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from lffsi_jax.calib._calfile import save_calibration
-    from lffsi_jax.calib._dlfc import fit_dlfc
+    from lffsi_jax.calib._dlfc import default_z_order, fit_dlfc
     from lffsi_jax.calib._pipeline import (
         Correspondences,
         axis_shift,
@@ -69,8 +73,11 @@ def run(args: argparse.Namespace) -> int:
                                   dark_dots=target.dark_dots, aspect=aspect, name=str(f))
         corr.append(c)
     c = Correspondences.concat(corr)
+    z_order = args.z_order
+    if z_order is None:
+        z_order = default_z_order(args.order, np.unique(np.round(c.xyz[:, 2], 6)).size)
     try:
-        model, report = fit_dlfc(c.xyz, c.uv, c.st, order=args.order)
+        model, report = fit_dlfc(c.xyz, c.uv, c.st, order=args.order, z_order=z_order)
     except ValueError as err:
         raise ValueError(f"{args.target}: {err}") from None
     inputs = {"white": args.white, "target": args.target, "camera": args.camera,
@@ -80,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
     save_calibration(args.out, grid=grid, dlfc=model, report=report, camera_toml=Path(args.camera).read_text(),
                      inputs=inputs)
     print(f"lenslet grid: {grid.n_s} × {grid.n_t} {grid.kind}, pitch {float(grid.pitch_px):.3f} px; "
-          f"{len(uv)} perspectives (|uv| ≤ {radius:g} px); DLFC order {args.order}, "
+          f"{len(uv)} perspectives (|uv| ≤ {radius:g} px); DLFC order {args.order}"
+          f"{f' + depth terms to {z_order}' if z_order else ''}, "
           f"condition number {report.condition_number:.3g}")
     print("reprojection RMS (lenslets = perspective-view pixels):")
     print("    z_mm    points    rms")

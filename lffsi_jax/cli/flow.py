@@ -5,12 +5,17 @@ PARTICLE_FRAMES holds the particle images (e.g. after POD separation), either
 
 * raw frames: a (multi-page) TIFF or a folder of TIFFs, such as ``lffsi separate``'s
   ``particles.tif``; they are decoded into the perspectives u² + v² ≤ ``--uv-radius``² with the
-  lenslet grid of ``--calibration``; or perspective views:
+  lenslet grid of ``--calibration`` (after ``--dark`` / ``--white``; a hexagonal grid gives views
+  resampled at half pitch along s, which the lines of sight follow); or perspective views:
 * a NetCDF file with variable ``views`` ``(frame, view, t, s)`` and coordinates ``u``, ``v``
   ``(view,)`` (px from the microimage centre);
 * a ``.npy`` file ``(n_frames, n_views, n_t, n_s)``, or a folder of ``.npy`` files, one
   ``(n_views, n_t, n_s)`` per frame (sorted by name); the perspectives are then a square
   ``√n_views × √n_views`` grid with u, v from −``--uv-radius`` to +``--uv-radius`` px.
+
+A static background left in the frames (e.g. a plate in raw frames) is removed by
+``--background min|median`` (per view pixel over all frames), a noise floor by ``--threshold``.
+A volume outside the range the calibration was fitted on is refused.
 
 Writes ``DIR/flow.nc`` (coordinates x, y, z in mm; u, v, w in mm/frame, and in mm/s with
 ``--frame-rate``; vorticity; valid; snr; one entry per consecutive frame pair),
@@ -44,15 +49,27 @@ def add_parser(sub) -> None:
     p.add_argument("--views-per-block", type=int, default=None, help="views per MART update (default √K)")
     p.add_argument("--windows", type=int, nargs="+", default=[64, 48, 32, 32], help="PIV windows per pass, voxels")
     p.add_argument("--overlaps", type=int, nargs="+", default=[32, 24, 16, 16], help="PIV overlaps per pass")
-    p.add_argument("--uv-radius", type=float, default=4.0, help="outermost perspective u, v for .npy input, px")
+    p.add_argument("--uv-radius", type=float, default=4.0,
+                   help="raw frames: perspectives u² + v² ≤ r²; .npy input: outermost u, v; px")
+    p.add_argument("--dark", type=Path, default=None, help="raw frames: dark image subtracted first (TIFF)")
+    p.add_argument("--white", type=Path, default=None, help="raw frames: white image for devignetting (TIFF)")
+    p.add_argument("--background", choices=("none", "min", "median"), default="none",
+                   help="subtract each view pixel's minimum or median over the frames first (removes a static "
+                        "background such as a plate left in raw frames; median needs ≥ 3 frames)")
+    p.add_argument("--threshold", type=float, default=0.0,
+                   help="intensity subtracted from every view pixel before MART (noise floor), view units")
+    p.add_argument("--geometry-tol", type=float, default=0.05,
+                   help="allowed deviation of the per-slice affine line-of-sight model from the calibration, px")
     p.add_argument("--save-volumes", action="store_true", help="also write the MART volumes")
     p.add_argument("--frame-rate", type=float, default=None, help="frame rate, Hz (velocities in mm/s too)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _raw_frames(path: Path, calibration: Path | None, uv_radius: float):
+def _raw_frames(path: Path, calibration: Path | None, uv_radius: float, dark: Path | None = None,
+                white: Path | None = None):
     """Raw particle frames (a TIFF stack or a folder of TIFFs, e.g. `lffsi separate`'s
-    particles.tif) decoded into perspective views with the calibration's lenslet grid."""
+    particles.tif) decoded into perspective views with the calibration's lenslet grid (after
+    subtracting ``dark`` and devignetting by ``white``, when given)."""
     from lffsi_jax.calib import load_calibration, view_grid
     from lffsi_jax.io.stacks import open_stack
     from lffsi_jax.lightfield import perspective_views
@@ -65,20 +82,37 @@ def _raw_frames(path: Path, calibration: Path | None, uv_radius: float):
         raise ValueError(f"{path}: frames are {stack.shape[2]}×{stack.shape[1]} px but the calibration "
                          f"{calibration} is for {grid.image_shape[1]}×{grid.image_shape[0]} px")
     uv = view_grid(uv_radius).astype(np.float32)
+    extra = {name: _image(f, grid.image_shape, name) for name, f in (("dark", dark), ("white", white)) if f is not None}
 
     def read(i):
-        views, _ = perspective_views(np.asarray(stack.read_frames(i, i + 1)[0], np.float32), grid, uv)
+        views, _ = perspective_views(np.asarray(stack.read_frames(i, i + 1)[0], np.float32), grid, uv, **extra)
         return np.asarray(views)
 
     return read, stack.shape[0], tuple(read(0).shape), uv
 
 
-def _load_frames(path: Path, uv_radius: float, calibration: Path | None = None):
+def _image(path: Path, shape, name: str) -> np.ndarray:
+    from lffsi_jax.io.tiff import read_tiff
+
+    if not path.exists():
+        raise FileNotFoundError(f"--{name} {path}: no such file")
+    img = np.asarray(read_tiff(path), np.float32)
+    if img.shape != tuple(shape):
+        raise ValueError(f"--{name} {path}: image is {img.shape[1]}×{img.shape[0]} px but the frames are "
+                         f"{shape[1]}×{shape[0]} px")
+    return img
+
+
+def _load_frames(path: Path, uv_radius: float, calibration: Path | None = None, dark: Path | None = None,
+                 white: Path | None = None):
     """Returns a per-frame reader, the number of frames, (K, n_t, n_s) and the uv list."""
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file or folder")
-    if path.suffix.lower() in (".tif", ".tiff") or (path.is_dir() and any(path.glob("*.tif*"))):
-        read, n, shape, uv = _raw_frames(path, calibration, uv_radius)
+    raw = path.suffix.lower() in (".tif", ".tiff") or (path.is_dir() and any(path.glob("*.tif*")))
+    if not raw and (dark is not None or white is not None):
+        raise ValueError(f"{path}: --dark/--white apply to raw TIFF frames only (these are perspective views)")
+    if raw:
+        read, n, shape, uv = _raw_frames(path, calibration, uv_radius, dark, white)
     elif path.is_dir():
         files = sorted(path.glob("*.npy"))
         if not files:
@@ -131,20 +165,71 @@ def _projector(args, view_shape):
 
         cam = load_camera(args.camera)
         lat = (cam.lattice.n_t, cam.lattice.n_s)
-        if lat != tuple(view_shape):
+        r = _resample(cam.lattice.kind, lat, view_shape)
+        if r is None:
             raise ValueError(f"{args.camera}: the camera has {lat[1]}×{lat[0]} lenslets but the views are "
                              f"{view_shape[1]}×{view_shape[0]}; use the camera the views were decoded with")
         half = 0.45 * float(cam.object_pitch) * np.array([lat[1], lat[0]])
-        return RayProjector(cam), half
+        return RayProjector(cam), half, None, r
     from lffsi_jax.calib import load_calibration
 
     cal = load_calibration(args.calibration)
     dlfc = getattr(cal, "dlfc", cal)
     half = 0.9 * np.asarray(dlfc.half_range[:2], float)
-    return CallableProjector(dlfc, pointwise=True), half
+    lat = (cal.grid.n_t, cal.grid.n_s)
+    r = _resample(cal.grid.kind, lat, view_shape)
+    if r is None:
+        raise ValueError(f"{args.calibration}: the calibration's lenslet grid is {lat[1]}×{lat[0]} ({cal.grid.kind}) "
+                         f"but the views are {view_shape[1]}×{view_shape[0]}; use the calibration of this camera")
+    return CallableProjector(dlfc, pointwise=True), half, dlfc, r
+
+
+def _resample(kind: str, lattice: tuple[int, int], view_shape) -> int | None:
+    """View samples per lenslet along s (1; or 2 for the resampled views of a hexagonal lattice),
+    None when the views do not fit the lattice."""
+    n_t, n_s = (int(v) for v in view_shape)
+    if n_t == lattice[0] and n_s == lattice[1]:
+        return 1
+    if kind == "hexagonal" and n_t == lattice[0] and n_s == 2 * lattice[1]:
+        return 2
+    return None
+
+
+# how far a volume may reach beyond the box of calibration points, as a fraction of its size: the
+# DLFC polynomial extrapolates smoothly a little sideways (fit_geometry then checks the field of
+# view), but not in depth, where a cubic in z diverges quickly outside the target positions
+_LATERAL_MARGIN, _DEPTH_MARGIN = 0.25, 0.05
+
+
+def check_calibrated_range(dlfc, bounds, calibration: Path) -> None:
+    """ValueError naming ``--volume`` and the file when ``bounds`` (x0, x1, y0, y1, z0, z1, mm)
+    leave the range the calibration was fitted on."""
+    c, h = np.asarray(dlfc.center[:3], float), np.asarray(dlfc.half_range[:3], float)
+    b = np.asarray(bounds, float).reshape(3, 2)
+    for k, (name, margin) in enumerate((("x", _LATERAL_MARGIN), ("y", _LATERAL_MARGIN), ("z", _DEPTH_MARGIN))):
+        lo, hi = c[k] - h[k] * (1 + 2 * margin), c[k] + h[k] * (1 + 2 * margin)
+        if b[k, 0] < lo - 1e-9 or b[k, 1] > hi + 1e-9:
+            raise ValueError(
+                f"--volume {name} ∈ [{b[k, 0]:g}, {b[k, 1]:g}] mm is not covered by the calibration {calibration}: "
+                f"it was fitted on {name} ∈ [{c[k] - h[k]:g}, {c[k] + h[k]:g}] mm (usable to [{lo:g}, {hi:g}]); "
+                "shrink --volume or calibrate with target positions spanning it")
 
 
 _atomic = atomic_write
+
+
+def _background(read, n: int, mode: str, path: Path):
+    """Per-view-pixel minimum or median over all ``n`` frames (0 for ``none``)."""
+    if mode == "none":
+        return np.float32(0.0)
+    if mode == "min":
+        bg = np.asarray(read(0), np.float32)
+        for i in range(1, n):
+            bg = np.minimum(bg, np.asarray(read(i), np.float32))
+        return bg
+    if n < 3:
+        raise ValueError(f"{path}: --background median needs at least 3 frames, got {n}")
+    return np.median(np.stack([np.asarray(read(i), np.float32) for i in range(n)]), axis=0)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -158,15 +243,20 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--iterations must be ≥ 1, --relaxation in (0, 2], --voxel > 0")
     if len(args.windows) != len(args.overlaps):
         raise ValueError("--windows and --overlaps need one value per pass each")
-    read, n, (k, nt, ns), uv = _load_frames(args.frames, args.uv_radius, args.calibration)
-    proj, half = _projector(args, (nt, ns))
+    read, n, (k, nt, ns), uv = _load_frames(args.frames, args.uv_radius, args.calibration, args.dark, args.white)
+    proj, half, dlfc, resample = _projector(args, (nt, ns))
     bounds = args.volume or (-half[0], half[0], -half[1], half[1], -0.6 * half.min(), 0.6 * half.min())
+    if dlfc is not None:
+        check_calibrated_range(dlfc, bounds, args.calibration)
     grid = VolumeGrid.from_bounds(bounds, args.voxel)
     if min(grid.shape) < max(args.windows):
         raise ValueError(f"volume {grid.shape[::-1]} voxels (x, y, z) is smaller than the largest PIV window "
                          f"{max(args.windows)}; enlarge --volume, reduce --voxel or --windows")
-    geom = fit_geometry(proj, grid, uv, (nt, ns))
+    geom = fit_geometry(proj, grid, uv, (nt, ns), resample=resample, tol=args.geometry_tol)
     block = args.views_per_block or max(d for d in range(1, round(np.sqrt(k)) + 1) if k % d == 0)
+    if args.threshold < 0:
+        raise ValueError(f"--threshold must be ≥ 0, got {args.threshold}")
+    background = _background(read, n, args.background, args.frames)
 
     def volume_of(i):
         views = np.asarray(read(i), np.float32)
@@ -174,7 +264,11 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"{args.frames}: frame {i} holds NaN or inf values")
         if not views.max() > 0:
             raise ValueError(f"{args.frames}: frame {i} is an empty particle image (all views ≤ 0)")
-        return mart(geom, jnp.asarray(np.maximum(views, 0)), iterations=args.iterations,
+        views = np.maximum(views - background - args.threshold, 0)
+        if not views.max() > 0:
+            raise ValueError(f"{args.frames}: frame {i} is empty after --background {args.background} and "
+                             f"--threshold {args.threshold} (nothing above the background)")
+        return mart(geom, jnp.asarray(views), iterations=args.iterations,
                     relaxation=args.relaxation, views_per_block=block).volume
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -204,9 +298,10 @@ def run(args: argparse.Namespace) -> int:
     coords = {"x": ("x", np.asarray(f0.x), {"units": "mm"}), "y": ("y", np.asarray(f0.y), {"units": "mm"}),
               "z": ("z", np.asarray(f0.z), {"units": "mm"}), "pair": np.arange(n - 1),
               "frame_a": ("pair", np.arange(n - 1))}
-    attrs = {"voxel_mm": args.voxel, "volume_mm": list(map(float, bounds)), "iterations": args.iterations,
-             "relaxation": args.relaxation, "views_per_block": block, "windows": list(args.windows),
-             "overlaps": list(args.overlaps), "geometry_residual_px": float(geom.residual)}
+    attrs = {"background": args.background, "threshold": args.threshold, "voxel_mm": args.voxel,
+             "volume_mm": list(map(float, bounds)), "iterations": args.iterations, "relaxation": args.relaxation, "views_per_block": block, "windows": list(args.windows),
+             "overlaps": list(args.overlaps), "geometry_residual_px": float(geom.residual),
+             "view_resample": resample}
     if args.frame_rate is not None:
         attrs["frame_rate_hz"] = args.frame_rate
     ds = xr.Dataset(data, coords=coords, attrs=attrs)

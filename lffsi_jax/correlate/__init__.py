@@ -9,7 +9,7 @@ from lffsi_jax.correlate._deform import (
     spline_coefficients,
     warp,
 )
-from lffsi_jax.correlate._fft import correlate_windows, window_weights
+from lffsi_jax.correlate._fft import correlate_windows, pair_overlap, window_weights
 from lffsi_jax.correlate._multipass import PIVResult, piv, piv2d, piv3d, piv_stack
 from lffsi_jax.correlate._peak import Peaks, find_peaks
 from lffsi_jax.correlate._validate import normalized_median_test, replace_outliers
@@ -17,7 +17,7 @@ from lffsi_jax.correlate._windows import WindowGrid, extract_at, extract_windows
 
 __all__ = [
     "PIVResult", "Peaks", "WindowGrid", "correlate_windows", "deform_pair", "extract_at",
-    "extract_windows", "find_peaks", "interp_matrix", "normalized_median_test", "piv", "piv2d",
+    "extract_windows", "find_peaks", "interp_matrix", "normalized_median_test", "pair_overlap", "piv", "piv2d",
     "piv3d", "piv_stack", "replace_outliers", "resample", "spline_coefficients", "warp", "window_grid",
     "window_weights",
 ]

@@ -46,6 +46,32 @@ def window_weights(window: tuple[int, ...], weighting: str | None) -> np.ndarray
     return _weights(tuple(int(n) for n in window), weighting)
 
 
+@functools.cache
+def _overlap(window: tuple[int, ...], weighting: str | None) -> np.ndarray:
+    _weights(window, weighting)  # validates ``weighting``
+    out = np.ones((), np.float64)
+    for n in window:
+        # Separable: the 1D weight profile along each axis (``_weights`` is an outer product).
+        prof = np.ones(n) if weighting is None else np.blackman(n + 2)[1:-1]
+        full = np.correlate(prof, prof, mode="full")  # lags -(n-1) … n-1
+        lags = np.arange(n) - n // 2  # the map's shift at each index
+        out = np.multiply.outer(out, full[lags + n - 1] / full[n - 1])
+    return out.astype(np.float32)
+
+
+def pair_overlap(window: tuple[int, ...], weighting: str | None) -> np.ndarray:
+    """Linear (non-circular) autocorrelation of the window weights at every map shift, 1 at zero
+    shift (map convention of ``correlate_windows``).
+
+    The correlation signal of a pattern shifted by ``s`` is this overlap times the pattern's own
+    correlation: particle pairs are lost at the window edge (uniform windows: the factor
+    ``Π (1 − |s_k|/W_k)``) and tapered by a weighting. The factor falls off from the centre, so it
+    pulls a correlation peak towards zero shift; ``find_peaks(overlap=...)`` divides it out of the
+    values it fits (Westerweel 1997), which removes that bias.
+    """
+    return _overlap(tuple(int(n) for n in window), weighting)
+
+
 def _prepare(win: Float[Array, "..."], ndim: int, weights):
     axes = tuple(range(-ndim, 0))
     w = win - jnp.mean(win, axis=axes, keepdims=True)

@@ -25,7 +25,7 @@ from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from lffsi_jax.correlate._deform import deform_pair, interp_matrix, resample, spline_coefficients
-from lffsi_jax.correlate._fft import correlate_windows
+from lffsi_jax.correlate._fft import correlate_windows, pair_overlap
 from lffsi_jax.correlate._peak import Peaks, find_peaks
 from lffsi_jax.correlate._validate import normalized_median_test, replace_outliers
 from lffsi_jax.correlate._windows import WindowGrid, extract_windows, window_grid
@@ -64,10 +64,12 @@ def _unfused(fn, token, *args):
     return lax.cond(token == token, fn, fn, *args)
 
 
-def _peaks_on_grid(a, b, grid: WindowGrid, ndim, weighting, subpixel, window_batch) -> Peaks:
+def _peaks_on_grid(a, b, grid: WindowGrid, ndim, weighting, subpixel, window_batch, exclusion, unbias) -> Peaks:
+    overlap = pair_overlap(grid.window, weighting) if unbias else None
+
     def peaks_of(wa, wb):
         corr = correlate_windows(wa, wb, ndim=ndim, weighting=weighting)
-        return find_peaks(corr, ndim=ndim, subpixel=subpixel)
+        return find_peaks(corr, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
 
     if window_batch is None or window_batch >= grid.n_windows:
         return peaks_of(extract_windows(a, grid), extract_windows(b, grid))
@@ -90,7 +92,7 @@ def _smoother(n: int, smooth: bool) -> np.ndarray:
 
 
 def _one_pass(a, b, src, token, prev, prev_grid, grid, *, order, predictor_order, smooth, symmetric, weighting,
-              subpixel, median_eps, median_threshold, replace_iter, window_batch):
+              subpixel, median_eps, median_threshold, replace_iter, window_batch, exclusion, unbias):
     ndim = a.ndim
     if prev is None:
         pred = jnp.zeros((*grid.counts, ndim), jnp.float32)
@@ -105,7 +107,7 @@ def _one_pass(a, b, src, token, prev, prev_grid, grid, *, order, predictor_order
         da, db = _unfused(lambda ca, cb, d: deform_pair(ca, cb, d, order=order, symmetric=symmetric,
                                                          prefiltered=order > 1),
                           token, *src, resample(prev, to_pixels))
-    pk = _peaks_on_grid(da, db, grid, ndim, weighting, subpixel, window_batch)
+    pk = _peaks_on_grid(da, db, grid, ndim, weighting, subpixel, window_batch, exclusion, unbias)
     disp = pred + pk.shift  # NaN where the peak is invalid
     outlier, _ = normalized_median_test(disp, pk.valid, eps=median_eps, threshold=median_threshold)
     valid = pk.valid & ~outlier
@@ -160,7 +162,8 @@ def _piv(img_a, img_b, grids, token, **kw):
 
 
 _DEFAULTS = dict(order=None, predictor_order=3, smooth=True, symmetric=True, weighting=None, subpixel="gauss3",
-                 median_eps=0.1, median_threshold=2.0, replace_iter=4, window_batch=None)
+                 median_eps=0.1, median_threshold=2.0, replace_iter=4, window_batch=None, exclusion=2,
+                 unbias=True)
 
 
 @eqx.filter_jit
@@ -180,6 +183,8 @@ def piv(
     median_threshold: float = 2.0,
     replace_iter: int = 4,
     window_batch: int | None = None,
+    exclusion: int = 2,
+    unbias: bool = True,
 ) -> PIVResult:
     """Multipass window-deformation PIV of one pair of 2D images or 3D volumes.
 
@@ -200,13 +205,18 @@ def piv(
     median_eps, median_threshold: normalised median test parameters (px, -).
     replace_iter: sweeps of neighbour-median replacement.
     window_batch: windows per chunk (``lax.map``) to bound memory; ``None``: all at once.
+    exclusion: half-width (px) of the main-peak box ignored when searching the second peak
+        (peak-ratio SNR); about the particle/speckle image radius.
+    unbias: divide the window-overlap factor (``pair_overlap``) out of the peak fit, removing
+        the pull towards zero shift of the window edge and weighting (largest for broad
+        peaks: large speckles, blurred images, and in the first, undeformed pass).
     """
     grids = _check(img_a, img_b, tuple(windows), tuple(overlaps), img_a.ndim)
     return _piv(img_a, img_b, grids, img_a.reshape(-1)[0], order=order, predictor_order=predictor_order,
                 smooth=smooth,
                 symmetric=symmetric, weighting=weighting, subpixel=subpixel, median_eps=median_eps,
                 median_threshold=median_threshold, replace_iter=replace_iter,
-                window_batch=window_batch)
+                window_batch=window_batch, exclusion=exclusion, unbias=unbias)
 
 
 def piv2d(img_a: Float[Array, "H W"], img_b: Float[Array, "H W"],

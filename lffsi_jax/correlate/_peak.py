@@ -85,12 +85,15 @@ def _gauss9(nbhd: Float[Array, "*b 9"], fallback: Float[Array, "*b 2"]) -> Float
 
 @eqx.filter_jit
 def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str = "gauss3",
-               exclusion: int = 2) -> Peaks:
+               exclusion: int = 2, overlap: np.ndarray | None = None) -> Peaks:
     """Locate the peak of each correlation map (zero shift at index ``W // 2``, see
     ``correlate_windows``); the last ``ndim`` axes are the map.
 
     ``exclusion``: half-width (px) of the box around the highest peak that is excluded when
     searching the second peak for the peak-ratio SNR.
+    ``overlap``: optional ``window``-shaped map (``correlate.pair_overlap``) divided out of the
+    neighbourhood values before the subpixel fit, which removes the pull of the window edge /
+    weighting towards zero shift; the integer peak and the SNR use the raw map.
     """
     if subpixel not in SUBPIXEL:
         raise ValueError(f"subpixel must be one of {SUBPIXEL}, got {subpixel!r}")
@@ -110,24 +113,42 @@ def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str
     strides = np.cumprod((1, *window[::-1]))[:-1][::-1]  # C-order strides, per axis
     idx = [(imax // int(strides[k])) % window[k] for k in range(ndim)]
 
+    if overlap is not None and tuple(overlap.shape) != window:
+        raise ValueError(f"overlap must have the map shape {window}, got {tuple(overlap.shape)}")
+
+    def fit(idx):
+        """Subpixel offsets around integer peak ``idx`` and the 3-point values per axis."""
+        # Neighbour gather: indices clipped into range (border peaks are flagged, never used).
+        cl = [jnp.clip(idx[k], 1, window[k] - 2) for k in range(ndim)]
+        centre = sum(cl[k] * int(strides[k]) for k in range(ndim))
+
+        def gather(offs):
+            at = centre[..., None] + _row(offs, len(batch))
+            vals = jnp.take_along_axis(flat, at, axis=-1)
+            return vals if overlap is None else vals / jnp.asarray(overlap, jnp.float32).reshape(-1)[at]
+
+        if subpixel == "gauss9":
+            offs = np.array([dy * int(strides[0]) + dx * int(strides[1])
+                             for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+            nbhd = gather(offs)
+            three = [(nbhd[..., 1], nbhd[..., 4], nbhd[..., 7]), (nbhd[..., 3], nbhd[..., 4], nbhd[..., 5])]
+            g3 = jnp.stack([_three_point(*three[k], "gauss3") for k in range(2)], -1)
+            return _gauss9(nbhd, g3), three
+        offs = np.array([[-int(strides[k]), 0, int(strides[k])] for k in range(ndim)]).ravel()
+        nb = gather(offs)
+        three = [(nb[..., 3 * k], nb[..., 3 * k + 1], nb[..., 3 * k + 2]) for k in range(ndim)]
+        return jnp.stack([_three_point(*three[k], subpixel) for k in range(ndim)], -1), three
+
+    frac, three = fit(idx)
+    if overlap is not None:
+        # The raw map's maximum may sit one px short of the corrected one: step to the larger
+        # corrected neighbour and fit again.
+        step = [jnp.where(cp > c0, 1, jnp.where(cm > c0, -1, 0)) for cm, c0, cp in three]
+        idx = [jnp.clip(idx[k] + step[k], 0, window[k] - 1) for k in range(ndim)]
+        frac, _ = fit(idx)
     interior = jnp.ones(batch, bool)
     for k in range(ndim):
         interior = interior & (idx[k] > 0) & (idx[k] < window[k] - 1)
-    # Neighbour gather: indices clipped into range (border peaks are flagged, never used).
-    cl = [jnp.clip(idx[k], 1, window[k] - 2) for k in range(ndim)]
-    centre = sum(cl[k] * int(strides[k]) for k in range(ndim))
-    if subpixel == "gauss9":
-        offs = np.array([dy * int(strides[0]) + dx * int(strides[1])
-                         for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
-        nbhd = jnp.take_along_axis(flat, centre[..., None] + _row(offs, len(batch)), axis=-1)
-        g3 = jnp.stack([_three_point(nbhd[..., 1], nbhd[..., 4], nbhd[..., 7], "gauss3"),
-                        _three_point(nbhd[..., 3], nbhd[..., 4], nbhd[..., 5], "gauss3")], -1)
-        frac = _gauss9(nbhd, g3)
-    else:
-        offs = np.array([[-int(strides[k]), 0, int(strides[k])] for k in range(ndim)]).ravel()
-        nb = jnp.take_along_axis(flat, centre[..., None] + _row(offs, len(batch)), axis=-1)
-        frac = jnp.stack([_three_point(nb[..., 3 * k], nb[..., 3 * k + 1], nb[..., 3 * k + 2], subpixel)
-                          for k in range(ndim)], -1)
     integer = jnp.stack([idx[k] - window[k] // 2 for k in range(ndim)], -1).astype(jnp.float32)
     shift = integer + frac
 

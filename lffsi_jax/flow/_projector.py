@@ -105,14 +105,21 @@ def fit_geometry(
     *,
     tol: float = 0.05,
     max_uncovered: float = 0.05,
+    resample: int = 1,
 ) -> ViewGeometry:
     """Sample ``projector`` over ``grid`` for the perspectives ``uv`` and factor it.
 
-    view_shape: ``(n_t, n_s)`` perspective-view size (lenslets).
-    tol: allowed deviation of the factored map from the projector, px; larger raises.
+    view_shape: ``(n_t, n_s)`` perspective-view size, view pixels.
+    tol: allowed deviation of the factored map from the projector, view px; larger raises.
     max_uncovered: allowed fraction of voxels outside every view; larger raises (the
         calibration / field of view does not cover the requested volume).
+    resample: view samples per lenslet along s: views from ``lightfield.perspective_views(...,
+        resample=r)`` (r = 2 by default for a hexagonal lattice) hold lenslet coordinate
+        ``(s, t)`` at view pixel ``(column, row) = (r·s, t)``; the projector's ``(s, t)`` is
+        scaled accordingly.
     """
+    if int(resample) != resample or resample < 1:
+        raise ValueError(f"resample must be a positive integer (view samples per lenslet along s), got {resample}")
     uv = np.asarray(uv, dtype=np.float32).reshape(-1, 2)
     nz, ny, nx = grid.shape
     n_t, n_s = (int(v) for v in view_shape)
@@ -122,7 +129,7 @@ def fit_geometry(
                           (nz, ij.shape[0], 1))], axis=-1).reshape(-1, 3)
     xyz = grid.index_to_world(jnp.asarray(pts, jnp.float32))
     st = jax.jit(jax.vmap(lambda u: projector(xyz, u)))(jnp.asarray(uv))
-    st = np.asarray(st, dtype=np.float64).reshape(len(uv), nz, ij.shape[0], 2)
+    st = np.asarray(st, dtype=np.float64).reshape(len(uv), nz, ij.shape[0], 2) * np.array([resample, 1.0])
     if not np.all(np.isfinite(st)):
         raise ValueError("the projector returned non-finite (s, t) for part of the volume: the "
                          "calibration does not cover the requested volume")

@@ -30,9 +30,11 @@ class BundleConfig(eqx.Module):
     snr_exclusion: half-width of the main-peak box for the peak ratio, px (≈ speckle radius).
     ransac_threshold: inlier distance from the line through the origin, microlens units (0.2).
     n_hypotheses: RANSAC hypotheses per window. min_inliers: fewest inlier views.
-    min_inlier_fraction: the bundle's final check, inliers / views (0 … 1).
+    min_inlier_fraction: the bundle's final check, RANSAC inliers / views that passed the SNR
+        filter (0 … 1).
     icgn: refine every disparity by IC-GN (``_icgn``) before the RANSAC.
     icgn_iterations: IC-GN iteration cap.
+    icgn_shape: IC-GN subset shape function, ``"affine"`` or ``"translation"``.
     resample_s: view samples per lenslet along s.
     aspect: lattice row spacing / pitch (1 rectangular, √3/2 hexagonal): t is counted in rows,
         so Δt·aspect is the disparity in microlens units, proportional to v like Δs to u.
@@ -50,6 +52,7 @@ class BundleConfig(eqx.Module):
     min_inlier_fraction: float = 0.5
     icgn: bool = False
     icgn_iterations: int = 20
+    icgn_shape: str = "affine"
     resample_s: int = 1
     aspect: float = 1.0
     batch_size: int | None = None
@@ -118,7 +121,8 @@ def _reconstruct(views, ref_idx, others, uv_others, dlfc, key, config: BundleCon
     if config.icgn:
         grid = window_grid(ref.shape, config.windows[-1], config.overlaps[-1])
         px = jnp.stack([dis.disparity[..., 1], dis.disparity[..., 0] * config.resample_s], -1)
-        res = icgn_refine(ref, stack, px, grid, max_iter=config.icgn_iterations, batch_size=config.batch_size)
+        res = icgn_refine(ref, stack, px, grid, max_iter=config.icgn_iterations, shape=config.icgn_shape,
+                          batch_size=config.batch_size)
         d = jnp.stack([res.disp[..., 1] / config.resample_s, res.disp[..., 0]], -1)
         dis = dis._replace(disparity=d, valid=dis.valid & res.converged)
     return bundle_points(dis, uv_others, dlfc, key, config)

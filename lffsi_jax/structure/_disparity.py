@@ -29,6 +29,7 @@ from lffsi_jax.correlate import (
     extract_windows,
     find_peaks,
     interp_matrix,
+    pair_overlap,
     piv_stack,
     resample,
     window_grid,
@@ -55,12 +56,13 @@ class Disparities(NamedTuple):
     counts: tuple
 
 
-def _final_pass(ref, view, disp, grid, *, order, weighting, subpixel, exclusion):
+def _final_pass(ref, view, disp, grid, *, order, weighting, subpixel, exclusion, unbias):
     """Deform ``view`` only, by the predictor ``disp`` (grid, px), and re-correlate."""
     to_px = [interp_matrix(grid.centres(k), np.arange(grid.shape[k]), 3) for k in range(2)]
     a, b = deform_pair(ref, view, resample(disp, to_px), order=order, symmetric=False)
     corr = correlate_windows(extract_windows(a, grid), extract_windows(b, grid), weighting=weighting)
-    pk = find_peaks(corr, subpixel=subpixel, exclusion=exclusion)
+    overlap = pair_overlap(grid.window, weighting) if unbias else None
+    pk = find_peaks(corr, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
     return disp + pk.shift, pk.snr, pk.strength, pk.valid
 
 
@@ -75,6 +77,8 @@ def measure_disparities(
     subpixel: str = "gauss9",
     snr_exclusion: int = 4,
     order: int = 3,
+    unbias: bool = True,
+    final_passes: int = 1,
     batch_size: int | None = None,
 ) -> Disparities:
     """Disparity of every window of ``reference`` in each of ``views`` (see module doc).
@@ -89,19 +93,30 @@ def measure_disparities(
         snr_exclusion: half-width (px) of the box around the main peak excluded when searching
             the second peak; about the speckle radius in view pixels.
         order: B-spline order of the final pass's deformation (1, 3 or 5).
+        unbias: divide the window-overlap factor out of every peak fit (``correlate.piv``).
+        final_passes: reference-fixed passes (each re-deforms by the previous result).
         batch_size: views processed at once (``lax.map``), to bound memory; None: all.
     """
     if views.ndim != 3 or views.shape[1:] != reference.shape:
         raise ValueError(f"views must be (K, *reference.shape) = (K, {reference.shape}), got {views.shape}")
     ref = reference.astype(jnp.float32)
     stack = views.astype(jnp.float32)
-    opts = dict(weighting=weighting, subpixel=subpixel)
+    if final_passes < 1:
+        raise ValueError(f"final_passes must be >= 1, got {final_passes}")
+    opts = dict(weighting=weighting, subpixel=subpixel, exclusion=snr_exclusion, unbias=unbias)
     pred = piv_stack(ref, stack, tuple(windows), tuple(overlaps), batch_size=batch_size, **opts)
     grid = window_grid(ref.shape, windows[-1], overlaps[-1])
     k = stack.shape[0]
-    disp, snr, strength, valid = lax.map(
-        lambda xs: _final_pass(ref, xs[0], xs[1], grid, order=order, exclusion=snr_exclusion, **opts),
-        (stack, pred.displacement), batch_size=k if batch_size is None else batch_size)
+
+    def final(xs):
+        view, d = xs
+        for _ in range(final_passes):
+            d_new, snr, strength, valid = _final_pass(ref, view, d, grid, order=order, **opts)
+            d = jnp.where(valid[..., None], d_new, d)
+        return d_new, snr, strength, valid
+
+    disp, snr, strength, valid = lax.map(final, (stack, pred.displacement),
+                                         batch_size=k if batch_size is None else batch_size)
     n = grid.n_windows
     pos = jnp.asarray(grid.positions().reshape(n, 2), jnp.float32)  # (row, col)
     st = jnp.stack([pos[:, 1] / resample_s, pos[:, 0]], -1)

@@ -111,13 +111,21 @@ def icgn_refine(
     tol: float = 1e-3,
     min_zncc: float = 0.5,
     max_change: float = 0.5,
+    shape: str = "affine",
     batch_size: int | None = None,
 ) -> ICGNResult:
     """Refine the displacement (row, col; px) of each window of ``grid`` (a
     ``correlate.WindowGrid`` on the reference; subset = its window) in each view.
 
     ``init``: starting displacements, e.g. the correlation result (NaN → 0, flagged).
+    ``shape``: the subset's shape function, ``"affine"`` (first order, 6 parameters) or
+    ``"translation"`` (2): for a surface whose disparity varies linearly across the subset the
+    translation at the centre is still unbiased, and 4 fewer parameters mean less noise.
     """
+    if shape not in ("affine", "translation"):
+        raise ValueError(f"shape must be 'affine' or 'translation', got {shape!r}")
+    mask = jnp.asarray([1.0, 1.0, 1.0, 1.0, 1.0, 1.0] if shape == "affine" else [1.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+                       jnp.float32)
     n, k = init.shape[:2]
     if grid.n_windows != n or views.shape[0] != k or views.shape[1:] != reference.shape:
         raise ValueError(f"init must be (n_windows={grid.n_windows}, K={views.shape[0]}, 2) for views "
@@ -135,10 +143,11 @@ def icgn_refine(
     def prepare(f, fr, fc):
         fm = f - jnp.mean(f)
         fn = jnp.sqrt(jnp.sum(fm * fm))
-        jac = jnp.stack([fr, fr * xi[0], fr * xi[1], fc, fc * xi[0], fc * xi[1]], -1).reshape(-1, 6)
+        jac = jnp.stack([fr, fr * xi[0], fr * xi[1], fc, fc * xi[0], fc * xi[1]], -1).reshape(-1, 6) * mask[None, :]
         h = jac.T @ jac
         scale = jnp.maximum(jnp.max(jnp.diagonal(h)), 1e-12)
-        hinv = jnp.linalg.inv(h + 1e-9 * scale * jnp.eye(6, dtype=h.dtype))
+        # Frozen parameters (zero columns) get a unit diagonal, so their update is exactly 0.
+        hinv = jnp.linalg.inv(h + jnp.diag(1e-9 * scale * mask + (1.0 - mask)))
         return fm, fn, jac, hinv
 
     fm, fn, jac, hinv = jax.vmap(prepare)(f_all, gr_all, gc_all)

@@ -25,7 +25,8 @@ class LineFit(NamedTuple):
     """Result of :func:`ransac_slope` (leading batch shape ``*b`` when vmapped).
 
     slope: ``m`` with d ≈ m·b (microlens units per unit of b). inliers: ``(k,)`` bool.
-    n_inliers: number of inliers. fraction: inliers / number of views given (valid or not).
+    n_inliers: number of inliers. fraction: inliers / usable views (``valid``, finite, b ≠ 0):
+    the share of the views that passed the SNR filter which agree with the line.
     rms: RMS 2D residual |d − m b| over the inliers, microlens units. ok: at least
     ``min_inliers`` inliers with a finite slope.
     """
@@ -74,7 +75,6 @@ def ransac_slope(
         raise ValueError(f"need d (k, 2), b (k, 2), valid (k,); got {d.shape}, {b.shape}, {valid.shape}")
     usable = valid & jnp.all(jnp.isfinite(d), -1) & (jnp.sum(b * b, -1) > 0)
     d = jnp.where(usable[:, None], d, 0.0)
-    k = d.shape[0]
     logits = jnp.where(usable, 0.0, -jnp.inf)
     # all views unusable: draw uniformly (the fit is flagged below)
     logits = jnp.where(jnp.any(usable), logits, 0.0)
@@ -99,4 +99,5 @@ def ransac_slope(
     n = jnp.sum(inl).astype(d.dtype)
     rms = jnp.sqrt(jnp.sum(jnp.where(inl, r * r, 0.0)) / jnp.maximum(n, 1.0))
     ok = (n >= min_inliers) & jnp.isfinite(m)
-    return LineFit(m, inl, n, n / k, rms, ok)
+    n_usable = jnp.sum(usable).astype(d.dtype)
+    return LineFit(m, inl, n, n / jnp.maximum(n_usable, 1.0), rms, ok)
