@@ -7,7 +7,8 @@ the plate frames carry a model mismatch the calibration does not know (a vignett
     python benchmarks/fig9.py [--small]
 
 Prints the fitted slope of measured (median of the valid points) vs set depth (paper 0.99)
-and the mean std of the points about their best-fit plane (paper 0.12 mm), plain and ICGN.
+and the mean std of the points about their best-fit plane (paper 0.12 mm; depths with ≥ 5
+points), plain and ICGN.
 """
 
 from __future__ import annotations
@@ -60,13 +61,13 @@ def main(argv=None):
             pc = reconstruct(vw, uv, cal.dlfc, jax.random.key(i), cfg)
             v = np.asarray(pc.valid)
             p = np.asarray(pc.xyz)[v]
-            if v.sum() >= 3:
+            # a plane through ≤ 3 points has no residual: the std about it needs ≥ 5 points
+            if v.sum() >= 5:
                 plane, _ = fit_polynomial(jnp.asarray(p, jnp.float32), jnp.ones(len(p)), 1)
                 stds.append(float(np.std(p[:, 2] - np.asarray(plane(jnp.asarray(p[:, :2], jnp.float32))))))
-                meas.append(float(np.median(p[:, 2])))
             else:
                 stds.append(np.nan)
-                meas.append(np.nan)
+            meas.append(float(np.median(p[:, 2])) if v.sum() >= 1 else np.nan)
             counts.append(int(v.sum()))
             print(f"  {m:5s} set {z:+5.1f} mm: measured {meas[-1]:+7.3f} mm, std {stds[-1]:.3f} mm, "
                   f"{counts[-1]}/{v.size} points", flush=True)
@@ -75,9 +76,9 @@ def main(argv=None):
         res[m] = (slope, icpt, float(np.nanmean(stds)), counts)
     print(f"\nFig. 9 (Phantom-like hexagonal camera M = -0.62, crop {crop[0]}×{crop[1]}, views {crop[1]}×{2 * crop[0]}, "
           f"81 perspectives; microlens = {ml:.3f} mm)")
-    print("method  slope (paper 0.99)  offset mm  mean std mm (paper 0.12)")
-    for m, (s, c, sd, _) in res.items():
-        print(f"{m:6s}  {s:18.4f}  {c:+9.3f}  {sd:10.3f}")
+    print("method  slope (paper 0.99)  offset mm  mean std mm (paper 0.12)  points per depth")
+    for m, (s, c, sd, n) in res.items():
+        print(f"{m:6s}  {s:18.4f}  {c:+9.3f}  {sd:10.3f}  {n}")
     return res
 
 

@@ -107,7 +107,7 @@ def test_flag_tip_frequency_12p5_hz_with_noise(rng):
 
 
 def test_one_period_in_eight_frames_is_12p5_hz():
-    t = np.arange(8) / 100.0  # the default run: 8 frames at 100 Hz of a 12.5 Hz plate
+    t = np.arange(8) / 100.0  # one period of the default run (16 frames at 100 Hz, plate at 12.5 Hz)
     trace = 15 - 3 * np.cos(2 * np.pi * 12.5 * t)
     assert float(dominant_frequency(jnp.asarray(trace, jnp.float32), 0.01)) == pytest.approx(12.5, abs=1e-4)
 

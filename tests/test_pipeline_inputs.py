@@ -99,3 +99,46 @@ def test_float_frames_rejected(data, capsys):
     rc, err = _run(data, capsys)
     assert rc == 1 and "f1.tif" in err and "integer" in err
     _untouched(data)
+
+
+def test_missing_target_image_and_frames_folder(data, capsys):
+    (data / "target_z0.tif").unlink()
+    rc, err = _run(data, capsys)
+    assert rc == 1 and "target_z0.tif" in err
+    _untouched(data)
+    for f in (data / "frames").iterdir():
+        f.unlink()
+    (data / "frames").rmdir()
+    rc, err = _run(data, capsys)
+    assert rc == 1 and "frames" in err and "no such folder" in err
+    _untouched(data)
+
+
+def test_single_frame_is_too_few(data, capsys):
+    for k in (1, 2):
+        (data / "frames" / f"f{k}.tif").unlink()
+    rc, err = _run(data, capsys)
+    assert rc == 1 and "at least 2 raw frames" in err and "found 1" in err
+    _untouched(data)
+
+
+def test_broken_toml_names_the_file(data, capsys):
+    (data / "run.toml").write_text('[flow]\nvoxel_mm = \n')
+    rc, err = _run(data, capsys)
+    assert rc == 1 and "run.toml" in err
+    _untouched(data)
+
+
+def test_truncated_target_image(data, capsys):
+    f = data / "target_z0.tif"
+    f.write_bytes(f.read_bytes()[:300])
+    rc, err = _run(data, capsys)
+    assert rc == 1 and "target_z0.tif" in err
+    _untouched(data)
+
+
+def test_bad_surface_depth_range_names_the_key(data, capsys):
+    (data / "run.toml").write_text('[surface]\nz_range_mm = [20.0, 5.0]\n')
+    rc, err = _run(data, capsys)
+    assert rc == 1 and "surface.z_range_mm" in err and "lower < upper" in err
+    _untouched(data)

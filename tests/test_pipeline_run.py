@@ -171,3 +171,33 @@ def test_kill_and_resume_gives_identical_outputs(tiny, tmp_path):
     before = {p: p.stat().st_mtime_ns for p in (out / "frames").iterdir()}
     run_pipeline(cfg, base, text, out=out, quiet=True)
     assert {p: p.stat().st_mtime_ns for p in before} == before
+
+
+def test_surface_cli_names_one_folder_per_page_of_a_multipage_tiff(tiny, tmp_path, capsys):
+    """``lffsi surface`` on the multi-page ``separation/surface.tif``: one folder ``surface_<page>``
+    per page, each holding exactly what the same page gives as a single-image TIFF."""
+    import tifffile
+
+    from lffsi_jax.cli.main import main
+
+    folder, _ = tiny
+    out = folder / "out"
+    stack = out / "separation" / "surface.tif"
+    pages = tifffile.imread(stack)
+    assert pages.ndim == 3 and pages.shape[0] == 4
+    singles = tmp_path / "singles"
+    singles.mkdir()
+    for k, page in enumerate(pages):
+        tifffile.imwrite(singles / f"surface_{k:05d}.tif", page)
+    opts = ["--calibration", str(out / "calibration.npz"), "--windows", "16", "--snr", "1.5", "--uv-radius", "1.5",
+            "--grid", "4"]  # a coarse fitted surface keeps the test fast
+    assert main(["surface", str(stack), "--out", str(tmp_path / "a"), *opts]) == 0
+    assert main(["surface", str(singles), "--out", str(tmp_path / "b"), *opts]) == 0
+    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert names == [f"surface_{k:05d}" for k in range(4)] == sorted(p.name for p in (tmp_path / "b").iterdir())
+    for name in names:  # same pixels, same RANSAC key (frame index) → identical point clouds
+        assert (tmp_path / "a" / name / "points.csv").read_text() == (tmp_path / "b" / name / "points.csv").read_text()
+    # a page folder and a single-image file of the same name collide: a clear error, exit 1
+    capsys.readouterr()
+    rc = main(["surface", str(stack), str(singles / "surface_00001.tif"), "--out", str(tmp_path / "c"), *opts])
+    assert rc == 1 and "surface_00001" in capsys.readouterr().err and not (tmp_path / "c").exists()

@@ -1,10 +1,13 @@
 """``lffsi surface FRAMES --calibration CAL --out DIR``: surface point clouds by disparity bundling.
 
-Per frame (a TIFF file; FRAMES may name files and/or folders of ``*.tif``/``*.tiff``) it writes
-``DIR/<frame stem>/points.csv`` (``x_mm,y_mm,z_mm,residual,confidence``; valid points only),
+Per frame (FRAMES may name TIFF files and/or folders of ``*.tif``/``*.tiff``) it writes
+``DIR/<frame>/points.csv`` (``x_mm,y_mm,z_mm,residual,confidence``; valid points only),
 ``points.vtp`` (VTK PolyData) and the fitted surface ``surface.vts`` + ``surface.npz``
 (smoothness-regularised height grid with its maximum principal curvature), or a note in
 ``status.txt`` when no point survived (e.g. no texture, or a plate on the focal plane).
+``<frame>`` is the file stem for a single-image TIFF and ``<stem>_<page>`` (page index from 0,
+5 digits, e.g. ``surface_00003``) for each page of a multi-page TIFF such as the ``surface.tif``
+that ``lffsi separate`` writes.
 """
 
 from __future__ import annotations
@@ -31,9 +34,12 @@ def add_parser(sub) -> None:
         "the centre view with every other view (multigrid window deformation), keep disparities with "
         "SNR above --snr, fit a RANSAC line through the origin per window (outliers beyond "
         "--ransac-threshold microlenses), triangulate the inlier bundle with the inverse DLFC and fit a "
-        "smooth surface. Writes DIR/<frame stem>/points.csv, points.vtp, surface.vts, surface.npz.",
+        "smooth surface. Writes DIR/<frame>/points.csv, points.vtp, surface.vts, surface.npz, where <frame> is "
+        "the file stem of a single-image TIFF and <stem>_<page> (page index from 0, 5 digits, e.g. "
+        "surface_00003) for each page of a multi-page TIFF (e.g. the surface.tif of `lffsi separate`).",
     )
-    p.add_argument("frames", type=Path, nargs="+", help="raw frames: TIFF files and/or folders of them")
+    p.add_argument("frames", type=Path, nargs="+",
+                   help="raw frames: TIFF files (single- or multi-page) and/or folders of them")
     p.add_argument("--calibration", type=Path, required=True, help="calibration .npz from `lffsi calibrate`")
     p.add_argument("--out", type=Path, required=True, help="output folder (one sub-folder per frame)")
     p.add_argument("--snr", type=float, default=4.0, help="minimum correlation peak ratio (default 4)")
@@ -57,11 +63,16 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="RANSAC seed")
 
 
-def _frame_files(items: list[Path]) -> list[Path]:
+def _frame_files(items: list[Path]) -> list[tuple[str, Path, int | None]]:
+    """(output folder name, file, page or None) per frame: a single-image TIFF is one frame named by
+    its stem; page i of a multi-page TIFF is ``<stem>_<i:05d>``."""
+    from lffsi_jax.io.stacks import open_stack
+
     files: list[Path] = []
     for item in items:
         if item.is_dir():
-            found = sorted(f for f in item.iterdir() if f.suffix.lower() in (".tif", ".tiff") and f.is_file())
+            found = sorted(f for f in item.iterdir() if f.suffix.lower() in (".tif", ".tiff") and f.is_file()
+                           and not f.name.startswith("."))
             if not found:
                 raise ValueError(f"{item}: folder holds no .tif/.tiff frames")
             files += found
@@ -69,10 +80,29 @@ def _frame_files(items: list[Path]) -> list[Path]:
             files.append(item)
         else:
             raise FileNotFoundError(f"{item}: no such file or folder")
-    stems = [f.stem for f in files]
-    if len(set(stems)) != len(stems):
-        raise ValueError("two frames share a file stem (the output folder name); rename or process them separately")
-    return files
+    frames: list[tuple[str, Path, int | None]] = []
+    for f in files:
+        with open_stack(f) as st:
+            n = st.n_frames
+        frames += [(f.stem, f, None)] if n == 1 else [(f"{f.stem}_{i:05d}", f, i) for i in range(n)]
+    names = [name for name, _, _ in frames]
+    if len(set(names)) != len(names):
+        dup = sorted({x for x in names if names.count(x) > 1})
+        raise ValueError(f"two frames share the output folder name {dup[0]!r} (file stem, or stem_page of a "
+                         "multi-page TIFF); rename or process them separately")
+    return frames
+
+
+def _read_frame(f: Path, page: int | None):
+    import numpy as np
+
+    from lffsi_jax.io.stacks import open_stack
+    from lffsi_jax.io.tiff import read_tiff
+
+    if page is None:
+        return read_tiff(f).astype(np.float32)
+    with open_stack(f) as st:
+        return np.asarray(st.read_frames(page, page + 1)[0], np.float32)
 
 
 def _windows(args, shape):
@@ -123,10 +153,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{args.dark}: shape {dark.shape} differs from the calibration's {cal.grid.image_shape}")
     key = jax.random.key(args.seed)
     config = None
-    for i, f in enumerate(tqdm(files, desc="surface", unit="frame")):
-        raw = read_tiff(f).astype(np.float32)
+    for i, (name, f, page) in enumerate(tqdm(files, desc="surface", unit="frame")):
+        raw = _read_frame(f, page)
         if raw.shape != cal.grid.image_shape:
-            raise ValueError(f"{f}: image shape {raw.shape} differs from the calibration's {cal.grid.image_shape} "
+            where = f if page is None else f"{f} (page {page})"
+            raise ValueError(f"{where}: image shape {raw.shape} differs from the calibration's {cal.grid.image_shape} "
                              f"({args.calibration} was made for another camera or crop)")
         views, _ = perspective_views(raw, cal.grid, uv, dark=dark)
         if config is None:
@@ -139,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
                                   aspect=float(np.sqrt(3) / 2) if hexagonal else 1.0)
         pc = reconstruct(views, uv, cal.dlfc, jax.random.fold_in(key, i), config)
         valid = np.asarray(pc.valid) & (np.asarray(pc.sigma)[:, 2] <= args.max_sigma_z)
-        out = args.out / f.stem
+        out = args.out / name
         out.mkdir(parents=True, exist_ok=True)
         write_points_csv(out / "points.csv", pc.xyz, pc.residual, pc.confidence, valid)
         write_points_vtp(out / "points.vtp", pc.xyz, pc.residual, pc.confidence, valid)
@@ -157,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             status = (f"{n} valid points of {valid.size} windows: no surface fitted (no texture, too little "
                       "disparity (plate on the focal plane), or the wrong calibration)")
-            tqdm.write(f"lffsi surface: {f}: {status}")
+            tqdm.write(f"lffsi surface: {f}{'' if page is None else f' page {page}'}: {status}")
         (out / "status.txt").write_text(status + "\n")
     print(f"wrote {len(files)} frame folder(s) to {args.out}")
     return 0

@@ -7,7 +7,7 @@ import hashlib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from lffsi_jax.io._validation import load_toml, validate
 
@@ -44,6 +44,7 @@ class InputCfg(_Strict):
 
 class CalibrationCfg(_Strict):
     order: Literal[3, 4] = 3  # DLFC polynomial order
+    z_order: int | None = Field(default=None, ge=0)  # extra depth terms (None: `lffsi calibrate`'s default)
     uv_radius: float | None = Field(default=None, ge=1)  # perspectives used for the fit, px
 
 
@@ -67,12 +68,21 @@ class SurfaceCfg(_Strict):
     snr_exclusion: int = Field(default=4, ge=1)  # peak-ratio exclusion half-width, px (≈ speckle radius)
     min_inliers: int = Field(default=8, ge=2)  # fewest RANSAC inlier views of a point
     min_inlier_fraction: float = Field(default=0.5, ge=0, le=1)
+    icgn: bool = False  # refine every disparity by IC-GN (removes the multipass bias; ≈ 3× slower)
+    z_range_mm: tuple[float, float] | None = None  # where the structure can be; points outside are dropped
 
     @model_validator(mode="after")
     def _passes(self):
         if len(self.windows) != len(self.overlaps):
             raise ValueError("windows and overlaps need one value per pass each")
         return self
+
+    @field_validator("z_range_mm")
+    @classmethod
+    def _ordered(cls, v):
+        if v is not None and not v[0] < v[1]:
+            raise ValueError(f"{list(v)} must be [lower, upper] with lower < upper")
+        return v
 
 
 class FlowCfg(_Strict):
@@ -81,6 +91,7 @@ class FlowCfg(_Strict):
     iterations: int = Field(default=8, ge=1)  # Table 2: 8
     relaxation: float = Field(default=0.8, gt=0, le=2)  # Table 2: 0.8
     views_per_block: int = Field(default=1, ge=1)
+    view_blur_lenslets: float = Field(default=0.0, ge=0)  # Gaussian σ on each particle view before MART
     geometry_tol_px: float = Field(default=0.05, gt=0)  # allowed non-affinity of the calibration per slice
     windows: list[int] = [64, 48, 32, 32]  # Table 2: 3D PIV windows per pass, voxels
     overlaps: list[int] = [32, 24, 16, 16]

@@ -33,7 +33,7 @@ def recompose(cfg, out: Path, n: int, frame_rate: float) -> xr.Dataset:
     flows = [F.load_npz(out / "pairs" / f"flow_{k:05d}.npz") for k in range(n - 1)]
     xs, ys = _surface_grid(clouds, cfg.surface.grid_mm)
     h = np.stack([S.grid_heights(c["xyz"], c["valid"], xs, ys) for c in clouds])
-    curv = [S.curvature(hk, cfg.surface.grid_mm, cfg.surface.grid_mm) for hk in h]
+    curv = S.curvature(h, cfg.surface.grid_mm, cfg.surface.grid_mm)
     hv = np.asarray(fsi.surface_velocity(jnp.asarray(h), dt))
     lo, hi, mean = (np.asarray(a) for a in fsi.envelope(jnp.asarray(h)))
     cols = np.where(np.isfinite(h).any(axis=(0, 1)))[0]
@@ -71,8 +71,12 @@ def recompose(cfg, out: Path, n: int, frame_rate: float) -> xr.Dataset:
     data = {
         "surface_height": (("frame", "ys", "xs"), h, {"units": "mm", "long_name": "surface z(x, y)"}),
         "surface_velocity": (("frame", "ys", "xs"), hv, {"units": "mm/s", "long_name": "dz/dt, central differences"}),
-        "mean_curvature": (("frame", "ys", "xs"), np.stack([c[0] for c in curv]), {"units": "1/mm"}),
-        "gaussian_curvature": (("frame", "ys", "xs"), np.stack([c[1] for c in curv]), {"units": "1/mm^2"}),
+        "mean_curvature": (("frame", "ys", "xs"), curv["mean"], {"units": "1/mm"}),
+        "gaussian_curvature": (("frame", "ys", "xs"), curv["gauss"], {"units": "1/mm^2"}),
+        "max_principal_curvature": (("frame", "ys", "xs"), curv["k_max"],
+                                    {"units": "1/mm", "long_name": "principal curvature of larger magnitude"}),
+        "principal_curvature_1": (("frame", "ys", "xs"), curv["k1"], {"units": "1/mm", "long_name": "k1 >= k2"}),
+        "principal_curvature_2": (("frame", "ys", "xs"), curv["k2"], {"units": "1/mm"}),
         "envelope_lower": (("ys", "xs"), lo, {"units": "mm"}),
         "envelope_upper": (("ys", "xs"), hi, {"units": "mm"}),
         "surface_mean": (("ys", "xs"), mean, {"units": "mm"}),
@@ -122,7 +126,7 @@ def write_vtk(ds: xr.Dataset, folder: Path) -> list[Path]:
         poly = pv.PolyData(np.column_stack([gx[ok], gy[ok], h[ok]]).astype(np.float64))
         if ok.sum() >= 3:
             poly = poly.delaunay_2d()
-        for name in ("mean_curvature", "gaussian_curvature", "surface_velocity"):
+        for name in ("mean_curvature", "gaussian_curvature", "max_principal_curvature", "surface_velocity"):
             poly.point_data[name] = ds[name].values[k][ok]
         written.append(F.atomic(folder / f"surface_{k:05d}.vtp", lambda t, poly=poly: poly.save(t)))
     x, y, z = ds.x.values, ds.y.values, ds.z.values

@@ -67,9 +67,10 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int) -> dict:
             e.append(d[np.all(np.isfinite(d), 1)])
         e = np.concatenate(e)
         if e.size:
-            std = e.std(0)
+            std, bias = e.std(0), e.mean(0)
             summary.update({"velocity_vectors": int(e.shape[0]),
                             **{f"{c}_std_mm_per_frame": float(std[i]) for i, c in enumerate("uvw")},
+                            **{f"{c}_bias_mm_per_frame": float(bias[i]) for i, c in enumerate("uvw")},
                             **{f"{c}_std_microlens": float(std[i] / ml) for i, c in enumerate("uvw")},
                             "true_speed_rms_mm_per_frame": float(np.sqrt((true**2).sum(-1).mean()))})
     # POD: separated particle frames against the noise-free particle images
@@ -101,7 +102,8 @@ def summary_lines(s: dict) -> list[str]:
         f"{_f(g('surface_std_microlens'), '.3f')} microlenses ({g('surface_points', 0)} points)  [paper: {PAPER['surface_std_microlens']}]",
         "velocity error std (mm/frame): " + ", ".join(f"{c} {_f(g(f'{c}_std_mm_per_frame'))}" for c in "uvw")
         + " = " + ", ".join(f"{_f(g(f'{c}_std_microlens'), '.3f')}" for c in "uvw") + " microlenses"
-        + f" ({g('velocity_vectors', 0)} vectors)",
+        + f" ({g('velocity_vectors', 0)} vectors); bias " + ", ".join(f"{c} {_f(g(f'{c}_bias_mm_per_frame'))}" for c in "uvw")
+        + f"; true speed RMS {_f(g('true_speed_rms_mm_per_frame'))} mm/frame",
         f"POD ({g('pod_modes')} surface modes): particle images q* {_f(g('pod_q_star'), '.3f')}, "
         f"SSIM {_f(g('pod_ssim'), '.3f')}  [paper: {PAPER['pod']}]",
     ]
@@ -125,7 +127,9 @@ def write_report(path: Path, ds: xr.Dataset, s: dict, figures: list[Path]) -> Pa
             f"| surface depth error std | {_f(g('surface_std_mm'))} mm = {_f(g('surface_std_microlens'), '.3f')} microlenses "
             f"(bias {_f(g('surface_bias_mm'))} mm) | {PAPER['surface_std_microlens']} |",
             *[f"| {c} error std | {_f(g(f'{c}_std_mm_per_frame'))} mm/frame = {_f(g(f'{c}_std_microlens'), '.3f')} "
-              f"microlenses | {PAPER['velocity_std'] if c == 'u' else ''} |" for c in "uvw"],
+              f"microlenses (bias {_f(g(f'{c}_bias_mm_per_frame'))} mm/frame) | {PAPER['velocity_std'] if c == 'u' else ''} |"
+              for c in "uvw"],
+            f"| true speed RMS (for scale) | {_f(g('true_speed_rms_mm_per_frame'))} mm/frame | |",
             f"| POD particle q* / SSIM | {_f(g('pod_q_star'), '.3f')} / {_f(g('pod_ssim'), '.3f')} | {PAPER['pod']} |",
         ]
     else:

@@ -159,7 +159,7 @@ def run_pipeline(cfg: RunConfig, base: Path, config_text: str = "", *, out: str 
     if force or not F.is_done(cal_path, h_cal):
         _log(quiet, "calibrating (lenslet grid + DLFC)")
         S.calibrate(inp.white, inp.dark, inp.target, inp.camera, cal_path, order=cfg.calibration.order,
-                    uv_radius=cfg.calibration.uv_radius, quiet=quiet)
+                    uv_radius=cfg.calibration.uv_radius, quiet=quiet, z_order=cfg.calibration.z_order)
         F.mark_done(cal_path, h_cal)
     cal = load_calibration(cal_path)
     _span("calibrate", t)
@@ -220,7 +220,7 @@ def run_pipeline(cfg: RunConfig, base: Path, config_text: str = "", *, out: str 
             continue
         views, _ = S.views_of(part_stack.read_frames(k, k + 1)[0], cal.grid, uv, white=white)
         vol = S.mart_volume(geom, views, iterations=cfg.flow.iterations, relaxation=cfg.flow.relaxation,
-                            views_per_block=cfg.flow.views_per_block)
+                            views_per_block=cfg.flow.views_per_block, blur=cfg.flow.view_blur_lenslets)
         F.atomic(path, lambda p, vol=vol: np.save(p, vol))
         F.mark_done(path, h_vol)
         _fault("volume", k, hook)

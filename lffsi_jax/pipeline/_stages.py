@@ -12,12 +12,22 @@ import numpy as np
 
 
 def calibrate(white: Path, dark: Path | None, target: Path, camera: Path, out: Path, *, order: int,
-              uv_radius: float | None, quiet: bool) -> str:
-    """Run ``lffsi calibrate`` (its public entry point); returns its printed summary."""
+              uv_radius: float | None, quiet: bool, z_order: int | None = None) -> str:
+    """Run ``lffsi calibrate`` (its public entry point, through its own argument parser so every
+    option it has keeps its default); returns its printed summary."""
     from lffsi_jax.cli import calibrate as cal_cli
 
-    ns = argparse.Namespace(white=white, dark=dark, target=target, camera=camera, out=out, order=order,
-                            uv_radius=uv_radius)
+    parser = argparse.ArgumentParser(prog="lffsi")
+    cal_cli.add_parser(parser.add_subparsers(dest="command"))
+    argv = ["calibrate", "--white", str(white), "--target", str(target), "--camera", str(camera), "--out", str(out),
+            "--order", str(order)]
+    if dark is not None:
+        argv += ["--dark", str(dark)]
+    if uv_radius is not None:
+        argv += ["--uv-radius", str(uv_radius)]
+    if z_order is not None:
+        argv += ["--z-order", str(z_order)]
+    ns = parser.parse_args(argv)
     buf = _io.StringIO()
     with contextlib.redirect_stdout(buf):
         cal_cli.run(ns)
@@ -43,11 +53,16 @@ def reconstruct_surface(views: np.ndarray, st: np.ndarray, uv: np.ndarray, dlfc,
 
     bc = BundleConfig(windows=tuple(cfg.windows), overlaps=tuple(cfg.overlaps), snr_threshold=cfg.snr,
                       snr_exclusion=cfg.snr_exclusion, ransac_threshold=cfg.ransac_threshold,
-                      min_inliers=min(cfg.min_inliers, len(uv) - 1), min_inlier_fraction=cfg.min_inlier_fraction)
+                      min_inliers=min(cfg.min_inliers, len(uv) - 1), min_inlier_fraction=cfg.min_inlier_fraction,
+                      icgn=cfg.icgn)
     pc = reconstruct(jnp.asarray(views), jnp.asarray(uv, jnp.float32), dlfc, key, bc)
-    valid = np.asarray(pc.valid)
-    return {"xyz": np.asarray(pc.xyz, np.float32), "residual": np.asarray(pc.residual, np.float32),
-            "confidence": np.asarray(pc.confidence, np.float32), "valid": valid & np.all(np.isfinite(np.asarray(pc.xyz)), 1)}
+    xyz = np.asarray(pc.xyz, np.float32)
+    valid = np.asarray(pc.valid) & np.all(np.isfinite(xyz), 1)
+    if cfg.z_range_mm is not None:  # e.g. particles left in the separated surface images: depths in the flow volume
+        with np.errstate(invalid="ignore"):
+            valid &= (xyz[:, 2] >= cfg.z_range_mm[0]) & (xyz[:, 2] <= cfg.z_range_mm[1])
+    return {"xyz": xyz, "residual": np.asarray(pc.residual, np.float32),
+            "confidence": np.asarray(pc.confidence, np.float32), "valid": valid}
 
 
 def grid_heights(xyz: np.ndarray, valid: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
@@ -61,15 +76,17 @@ def grid_heights(xyz: np.ndarray, valid: np.ndarray, xs: np.ndarray, ys: np.ndar
     return griddata(p[:, :2], p[:, 2], (gx, gy), method="linear").astype(np.float32)
 
 
-def curvature(h: np.ndarray, dx: float, dy: float) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and Gaussian curvature (1/mm, 1/mm²) of a height map z(y, x) by central differences."""
-    hy, hx = np.gradient(h, dy, dx)
-    hxy, hxx = np.gradient(hx, dy, dx)
-    hyy, _ = np.gradient(hy, dy, dx)
-    g = 1 + hx**2 + hy**2
-    mean = ((1 + hy**2) * hxx - 2 * hx * hy * hxy + (1 + hx**2) * hyy) / (2 * g**1.5)
-    gauss = (hxx * hyy - hxy**2) / g**2
-    return mean.astype(np.float32), gauss.astype(np.float32)
+def curvature(h: np.ndarray, dx: float, dy: float) -> dict[str, np.ndarray]:
+    """Curvatures of height maps z(…, y, x) (mm) by ``structure.height_curvature`` (central
+    differences): ``mean`` H (1/mm), ``gauss`` K (1/mm²), ``k1`` ≥ ``k2`` and ``k_max`` (the
+    principal curvature of larger magnitude, signed), float32; all NaN for grids under 3×3 nodes."""
+    from lffsi_jax.structure import height_curvature
+
+    h = np.asarray(h, np.float32)
+    if h.ndim < 2 or min(h.shape[-2:]) < 3:
+        nan = np.full(h.shape, np.nan, np.float32)
+        return {k: nan.copy() for k in ("mean", "gauss", "k1", "k2", "k_max")}
+    return {k: np.asarray(v, np.float32) for k, v in height_curvature(jnp.asarray(h), float(dx), float(dy)).items()}
 
 
 def flow_geometry(dlfc, uv: np.ndarray, view_shape, bounds, voxel: float, tol: float = 0.05):
@@ -82,10 +99,19 @@ def flow_geometry(dlfc, uv: np.ndarray, view_shape, bounds, voxel: float, tol: f
     return grid, geom
 
 
-def mart_volume(geom, views: np.ndarray, *, iterations: int, relaxation: float, views_per_block: int) -> np.ndarray:
+def mart_volume(geom, views: np.ndarray, *, iterations: int, relaxation: float, views_per_block: int,
+                blur: float = 0.0) -> np.ndarray:
+    """MART volume (nz, ny, nx) of particle views (K, T, S). ``blur`` > 0: Gaussian σ (lenslets)
+    applied to each view first — a point-like particle lights one lenslet per view, while MART's
+    bilinear footprint spreads a voxel over four; the blur makes data and model agree."""
+    from scipy.ndimage import gaussian_filter
+
     from lffsi_jax.flow import mart
 
-    v = jnp.asarray(np.maximum(views, 0), jnp.float32)
+    views = np.maximum(views, 0)
+    if blur > 0:
+        views = gaussian_filter(views, (0, blur, blur), mode="nearest")
+    v = jnp.asarray(views, jnp.float32)
     return np.asarray(mart(geom, v, iterations=iterations, relaxation=relaxation,
                            views_per_block=views_per_block).volume)
 

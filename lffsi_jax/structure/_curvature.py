@@ -16,14 +16,19 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
-def principal_curvatures(fx, fy, fxx, fxy, fyy) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
-    """(κ₁, κ₂), κ₁ ≥ κ₂, from the first and second derivatives of f (any broadcast shape)."""
+def mean_gaussian_curvature(fx, fy, fxx, fxy, fyy) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+    """(H, K): mean and Gaussian curvature from the first and second derivatives of f (any
+    broadcast shape; 1/mm and 1/mm² for mm)."""
     e, f, g = 1 + fx * fx, fx * fy, 1 + fy * fy
     w = jnp.sqrt(1 + fx * fx + fy * fy)
     l_, m, n = fxx / w, fxy / w, fyy / w
     det = e * g - f * f
-    h = (e * n - 2 * f * m + g * l_) / (2 * det)
-    k = (l_ * n - m * m) / det
+    return (e * n - 2 * f * m + g * l_) / (2 * det), (l_ * n - m * m) / det
+
+
+def principal_curvatures(fx, fy, fxx, fxy, fyy) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+    """(κ₁, κ₂), κ₁ ≥ κ₂, from the first and second derivatives of f (any broadcast shape)."""
+    h, k = mean_gaussian_curvature(fx, fy, fxx, fxy, fyy)
     root = jnp.sqrt(jnp.maximum(h * h - k, 0.0))
     return h + root, h - root
 
@@ -34,16 +39,21 @@ def max_principal_curvature(k1, k2) -> Float[Array, "..."]:
 
 
 @eqx.filter_jit
-def height_curvature(z: Float[Array, "ny nx"], dx: float, dy: float) -> dict[str, Float[Array, "ny nx"]]:
+def height_curvature(z: Float[Array, "*batch ny nx"], dx: float, dy: float) -> dict[str, Float[Array, "*batch ny nx"]]:
     """Curvatures of a gridded height field (rows along y, spacing ``dy``; columns along x,
-    spacing ``dx``; mm) by second-order central differences (first-order one-sided on the outer nodes).
+    spacing ``dx``; mm) by second-order central differences (first-order one-sided on the outer
+    nodes). Leading axes (e.g. frames) are batched; NaN nodes (no surface) make their
+    neighbours' curvatures NaN.
 
-    Returns ``k1``, ``k2`` (κ₁ ≥ κ₂), ``k_max`` (larger magnitude), ``mean`` H and ``gauss`` K.
+    Returns ``k1``, ``k2`` (κ₁ ≥ κ₂), ``k_max`` (larger magnitude), ``mean`` H (1/mm) and
+    ``gauss`` K (1/mm²); H and K come straight from the fundamental forms (not from κ₁, κ₂).
     """
-    if z.ndim != 2 or min(z.shape) < 3:
-        raise ValueError(f"z must be a 2D grid of at least 3×3 nodes, got shape {z.shape}")
-    fy, fx = jnp.gradient(z, dy, dx)
-    fxy, fxx = jnp.gradient(fx, dy, dx)
-    fyy = jnp.gradient(fy, dy, axis=0)
-    k1, k2 = principal_curvatures(fx, fy, fxx, fxy, fyy)
-    return {"k1": k1, "k2": k2, "k_max": max_principal_curvature(k1, k2), "mean": 0.5 * (k1 + k2), "gauss": k1 * k2}
+    if z.ndim < 2 or min(z.shape[-2:]) < 3:
+        raise ValueError(f"z must be a (…, ny, nx) grid of at least 3×3 nodes, got shape {z.shape}")
+    fy, fx = jnp.gradient(z, dy, dx, axis=(-2, -1))
+    fxy, fxx = jnp.gradient(fx, dy, dx, axis=(-2, -1))
+    fyy = jnp.gradient(fy, dy, axis=-2)
+    h, k = mean_gaussian_curvature(fx, fy, fxx, fxy, fyy)
+    root = jnp.sqrt(jnp.maximum(h * h - k, 0.0))
+    k1, k2 = h + root, h - root
+    return {"k1": k1, "k2": k2, "k_max": max_principal_curvature(k1, k2), "mean": h, "gauss": k}

@@ -9,15 +9,20 @@ Smooth fit: heights z_ij on a regular (ny, nx) grid over the points' extent mini
 (B_p: bilinear interpolation at point p; the penalty is the discrete thin-plate energy, whose
 null space is planes, so a plane is fitted without bias; A = cell area makes λ independent of
 the grid spacing, in mm² for heights in mm … λ = 0 is a pure bilinear fit). The problem is
-linear; ``optimistix.GaussNewton`` (one step gives the minimiser) with a QR solve of the
-materialised Jacobian, or a matrix-free normal-equations CG solve (lineax) for large grids. Robust rounds: points whose residual
-exceeds ``robust_k`` × 1.4826 × MAD get zero weight and the fit is repeated (``fori_loop``).
+linear. Default (``dense``): the normal equations assembled exactly (bilinear weights
+scattered into BᵀWB, the thin-plate operator's LᵀL from its columns) and solved by Cholesky,
+about the plane fit (a 32×32 grid over 2 k points: ~0.1 s). Matrix-free alternative:
+``optimistix.GaussNewton`` (one step gives the minimiser) with a normal-equations CG solve
+(lineax), for grids too large for an (nodes × nodes) matrix. Robust rounds: points whose
+residual exceeds ``robust_k`` × 1.4826 × MAD get zero weight and the fit is repeated (``fori_loop``).
 """
 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import lineax as lx
 import optimistix as optx
 from jax import lax
@@ -141,9 +146,9 @@ def fit_smooth_surface(
         shape: grid nodes (ny, nx), static; the grid spans the used points' x, y extent.
         lam: smoothness weight λ, mm² (see the module doc); larger is smoother.
         n_robust, robust_k: robust rounds and their MAD multiple.
-        dense: solve the Gauss–Newton step by QR of the materialised Jacobian (robust for any
-            λ; memory (n + 3·nodes) × nodes); False: matrix-free normal-equations CG (large
-            grids; converges poorly for λ ≫ 1 mm²).
+        dense: solve the assembled normal equations by Cholesky (exact for any λ; memory
+            nodes² floats); False: optimistix Gauss–Newton with matrix-free normal-equations
+            CG (large grids; converges poorly for λ ≫ 1 mm²).
         cg_steps, cg_tol: iteration cap and relative/absolute tolerance of the normal-equations
             CG solve (float32: tolerances below ~1e-5 are not reachable).
     """
@@ -177,12 +182,34 @@ def fit_smooth_surface(
         data = jnp.sqrt(w) * (interp(z) - p[:, 2])
         return data, s * zxx, s * zyy, jnp.sqrt(2.0) * s * zxy
 
-    linear = lx.QR() if dense else lx.Normal(lx.CG(rtol=cg_tol, atol=cg_tol, max_steps=cg_steps))
-    solver = optx.GaussNewton(rtol=1e-6, atol=1e-6, linear_solver=linear)
+    n_nodes = ny * nx
+    if dense:
+        corners = jnp.stack([iy * nx + ix, iy * nx + ix + 1, (iy + 1) * nx + ix, (iy + 1) * nx + ix + 1], -1)
+        bil = jnp.stack([(1 - ty) * (1 - tx), (1 - ty) * tx, ty * (1 - tx), ty * tx], -1)  # (n, 4)
 
-    def solve(w):
-        sol = optx.least_squares(residuals, solver, z0, args=w, max_steps=2, throw=False)
-        return sol.value
+        def smooth_rows(zf):
+            _, *pen = residuals(zf.reshape(ny, nx), jnp.zeros_like(w0))
+            return jnp.concatenate([r.reshape(-1) for r in pen])
+
+        cols = jax.vmap(smooth_rows)(jnp.eye(n_nodes, dtype=xyz.dtype))  # column j of L is cols[j]
+        ltl = cols @ cols.T
+        z0f = z0.reshape(-1)
+
+        def solve(w):
+            ww = w[:, None] * bil
+            h = jnp.zeros((n_nodes, n_nodes), xyz.dtype).at[corners[:, :, None], corners[:, None, :]].add(
+                ww[:, :, None] * bil[:, None, :]) + ltl
+            b = jnp.zeros(n_nodes, xyz.dtype).at[corners].add(ww * p[:, 2:3])
+            ridge = 1e-7 * jnp.trace(h) / n_nodes  # keeps an empty fit (no data) finite: z = plane
+            fac = jsl.cho_factor(h + ridge * jnp.eye(n_nodes, dtype=h.dtype))
+            return (z0f + jsl.cho_solve(fac, b - h @ z0f)).reshape(ny, nx)
+    else:
+        linear = lx.Normal(lx.CG(rtol=cg_tol, atol=cg_tol, max_steps=cg_steps))
+        solver = optx.GaussNewton(rtol=1e-6, atol=1e-6, linear_solver=linear)
+
+        def solve(w):
+            sol = optx.least_squares(residuals, solver, z0, args=w, max_steps=2, throw=False)
+            return sol.value
 
     def rnd(_, w):
         r = interp(solve(w)) - p[:, 2]
