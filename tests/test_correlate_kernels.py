@@ -143,6 +143,12 @@ def test_border_peaks_flagged():
     pk = find_peaks(jnp.asarray(maps))
     np.testing.assert_array_equal(np.asarray(pk.valid), [False, False, True])
     assert np.all(np.isnan(np.asarray(pk.shift)[:2])) and np.all(np.asarray(pk.snr)[:2] == 0)
+    # with the overlap correction (which may step the integer peak) a border maximum stays flagged
+    from lffsi_jax.correlate import pair_overlap
+
+    pk = find_peaks(jnp.asarray(maps), overlap=pair_overlap((16, 16), None))
+    np.testing.assert_array_equal(np.asarray(pk.valid), [False, False, True])
+    assert np.all(np.isnan(np.asarray(pk.shift)[:2]))
 
 
 def test_peak_ratio_snr():

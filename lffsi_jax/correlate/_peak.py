@@ -139,6 +139,9 @@ def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str
         three = [(nb[..., 3 * k], nb[..., 3 * k + 1], nb[..., 3 * k + 2]) for k in range(ndim)]
         return jnp.stack([_three_point(*three[k], subpixel) for k in range(ndim)], -1), three
 
+    interior = jnp.ones(batch, bool)
+    for k in range(ndim):  # a raw maximum on the border stays flagged, whatever the step below does
+        interior = interior & (idx[k] > 0) & (idx[k] < window[k] - 1)
     frac, three = fit(idx)
     if overlap is not None:
         # The raw map's maximum may sit one px short of the corrected one: step to the larger
@@ -146,7 +149,6 @@ def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str
         step = [jnp.where(cp > c0, 1, jnp.where(cm > c0, -1, 0)) for cm, c0, cp in three]
         idx = [jnp.clip(idx[k] + step[k], 0, window[k] - 1) for k in range(ndim)]
         frac, _ = fit(idx)
-    interior = jnp.ones(batch, bool)
     for k in range(ndim):
         interior = interior & (idx[k] > 0) & (idx[k] < window[k] - 1)
     integer = jnp.stack([idx[k] - window[k] // 2 for k in range(ndim)], -1).astype(jnp.float32)
