@@ -4,11 +4,11 @@ against views decoded from a rendered raw image, plus adjointness on the resampl
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _helpers import Blob
 
 from lffsi_jax import lightfield as lf
 from lffsi_jax import optics, synth
@@ -22,22 +22,11 @@ IDX = np.array([4, 4, 2])  # voxel (i, j, l) that holds POINT
 GRID = VolumeGrid(POINT - VOXEL * IDX, VOXEL, (5, 9, 9))
 
 
-class _Blob(eqx.Module):
-    """Gaussian spot texture, mm."""
-
-    centre: jax.Array
-    sigma: float
-
-    def __call__(self, xi):
-        d = xi - jnp.reshape(self.centre, (1,) * (xi.ndim - 1) + (2,))
-        return jnp.exp(-0.5 * jnp.sum(d * d, axis=-1) / self.sigma**2)
-
-
 @pytest.fixture(scope="module")
 def decoded():
     white = optics.render_surface(CAM, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(0),
                                   samples_per_pixel=4)
-    raw = optics.render_surface(CAM, synth.Plate(POINT[2], _Blob(jnp.asarray(POINT[:2]), 1.2 * float(CAM.object_pitch))),
+    raw = optics.render_surface(CAM, synth.Plate(POINT[2], Blob(jnp.asarray(POINT[:2]), 1.2 * float(CAM.object_pitch))),
                                 jax.random.key(1), samples_per_pixel=16)
     grid = lf.fit_grid(np.asarray(white))
     views, _ = lf.perspective_views(raw, grid, UV)  # hexagonal: resample = 2 by default

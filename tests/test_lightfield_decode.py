@@ -3,28 +3,17 @@ recovery of a synthesised light field, and the real plenoptomos data."""
 
 from __future__ import annotations
 
-import equinox as eqx
 import imageio.v3 as iio
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _helpers import Blob
 from hypothesis import given
 from hypothesis import strategies as st
 
 from lffsi_jax import lightfield as lf
 from lffsi_jax import optics, synth
-
-
-class _Blob(eqx.Module):
-    """Gaussian spot texture (radiance 1 at the centre), mm."""
-
-    centre: jax.Array
-    sigma: float
-
-    def __call__(self, xi):
-        d = xi - jnp.reshape(self.centre, (1,) * (xi.ndim - 1) + (2,))
-        return jnp.exp(-0.5 * jnp.sum(d * d, axis=-1) / self.sigma**2)
 
 
 @pytest.mark.parametrize("kind", ["rectangular", "hexagonal"])
@@ -35,7 +24,7 @@ def test_view_positions_match_project(kind):
     point = jnp.array([0.07, -0.04, 6.0])
     white = optics.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(0),
                                   samples_per_pixel=4)
-    raw = optics.render_surface(cam, synth.Plate(point[2], _Blob(point[:2], 1.2 * float(cam.object_pitch))),
+    raw = optics.render_surface(cam, synth.Plate(point[2], Blob(point[:2], 1.2 * float(cam.object_pitch))),
                                 jax.random.key(1), samples_per_pixel=16)  # 4 spp leaves ~0.07 lenslet of render noise
     grid = lf.fit_grid(np.asarray(white))
     uv = jnp.array([[0.0, 0.0], [3.0, 0.0], [0.0, -3.0], [-3.0, 3.0], [2.5, 1.5]])

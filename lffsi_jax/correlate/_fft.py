@@ -19,16 +19,23 @@ from jaxtyping import Array, Float
 WEIGHTINGS = (None, "blackman")
 
 
+def _profile(n: int, weighting: str | None) -> np.ndarray:
+    """1D weight profile of one window axis (the weights are outer products of these)."""
+    if weighting is None:
+        return np.ones(n)
+    if weighting != "blackman":
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+    # Symmetric Blackman taper, with the zero end points dropped (every pixel keeps some weight).
+    return np.blackman(n + 2)[1:-1]
+
+
 @functools.cache
 def _weights(window: tuple[int, ...], weighting: str | None) -> np.ndarray | None:
     if weighting is None:
         return None
-    if weighting != "blackman":
-        raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
-    # Symmetric Blackman taper, with the zero end points dropped (every pixel keeps some weight).
     w = np.ones((), np.float64)
     for n in window:
-        w = np.multiply.outer(w, np.blackman(n + 2)[1:-1])
+        w = np.multiply.outer(w, _profile(n, weighting))
     return w.astype(np.float32)
 
 
@@ -48,11 +55,9 @@ def window_weights(window: tuple[int, ...], weighting: str | None) -> np.ndarray
 
 @functools.cache
 def _overlap(window: tuple[int, ...], weighting: str | None) -> np.ndarray:
-    _weights(window, weighting)  # validates ``weighting``
     out = np.ones((), np.float64)
     for n in window:
-        # Separable: the 1D weight profile along each axis (``_weights`` is an outer product).
-        prof = np.ones(n) if weighting is None else np.blackman(n + 2)[1:-1]
+        prof = _profile(n, weighting)
         full = np.correlate(prof, prof, mode="full")  # lags -(n-1) … n-1
         lags = np.arange(n) - n // 2  # the map's shift at each index
         out = np.multiply.outer(out, full[lags + n - 1] / full[n - 1])

@@ -176,11 +176,14 @@ def fit_smooth_surface(
         return ((1 - ty) * ((1 - tx) * z[iy, ix] + tx * z[iy, ix + 1])
                 + ty * ((1 - tx) * z[iy + 1, ix] + tx * z[iy + 1, ix + 1]))
 
-    def residuals(z, w):
+    def penalty(z):
+        """The thin-plate rows L z (linear in z), weighted by √(λ A)."""
         zxx, zyy, zxy = _thin_plate(z, hx, hy)
         s = jnp.sqrt(lam * hx * hy)
-        data = jnp.sqrt(w) * (interp(z) - p[:, 2])
-        return data, s * zxx, s * zyy, jnp.sqrt(2.0) * s * zxy
+        return s * zxx, s * zyy, jnp.sqrt(2.0) * s * zxy
+
+    def residuals(z, w):
+        return jnp.sqrt(w) * (interp(z) - p[:, 2]), *penalty(z)
 
     n_nodes = ny * nx
     if dense:
@@ -188,8 +191,7 @@ def fit_smooth_surface(
         bil = jnp.stack([(1 - ty) * (1 - tx), (1 - ty) * tx, ty * (1 - tx), ty * tx], -1)  # (n, 4)
 
         def smooth_rows(zf):
-            _, *pen = residuals(zf.reshape(ny, nx), jnp.zeros_like(w0))
-            return jnp.concatenate([r.reshape(-1) for r in pen])
+            return jnp.concatenate([r.reshape(-1) for r in penalty(zf.reshape(ny, nx))])
 
         cols = jax.vmap(smooth_rows)(jnp.eye(n_nodes, dtype=xyz.dtype))  # column j of L is cols[j]
         ltl = cols @ cols.T
