@@ -85,6 +85,10 @@ def bench(name: str, config: Path, out: Path) -> list[str]:
     for c in "uvw":
         lines.append(f"| {c} error std / bias | {g(f'{c}_std_mm_per_frame', float('nan')):.4f} / "
                      f"{g(f'{c}_bias_mm_per_frame', float('nan')):+.4f} mm/frame = {g(f'{c}_std_microlens', float('nan')):.3f} microlenses |")
+    for c in "uvw":
+        lines.append(f"| {c} error std, ideal solution ({g('ideal_pairs', 0)} pairs) | "
+                     f"{g(f'ideal_{c}_std_mm_per_frame', float('nan')):.4f} mm/frame = "
+                     f"{g(f'ideal_{c}_std_microlens', float('nan')):.3f} microlenses |")
     lines += [f"| true speed RMS (scale) | {g('true_speed_rms_mm_per_frame', float('nan')):.4f} mm/frame ({g('velocity_vectors', 0)} vectors) |",
               f"| POD particle q* / SSIM ({g('pod_modes')} modes) | {g('pod_q_star', float('nan')):.3f} / {g('pod_ssim', float('nan')):.3f} |", ""]
     return lines
@@ -102,11 +106,11 @@ def main() -> None:
     lines = ["## lffsi run pipeline (benchmarks/pipeline.py)", "", f"machine: {machine()}", ""]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        lines += bench("default case (configs/default_run.toml: 96×64 lenslets, 16 frames, 49 views, 48×32×48 voxels)",
+        lines += bench("default case (configs/default_run.toml: 96×64 lenslets, 16 frames, 49 views, 80×53×80 voxels of 0.15 mm)",
                        ROOT / "configs" / "default_run.toml", tmp / "default")
         if not args.small:
             (tmp / "large").mkdir()
-            lines += bench("larger case (192×128 lenslets, 16 frames, 49 views, 96×64×48 voxels)",
+            lines += bench("larger case (192×128 lenslets, 16 frames, 49 views, 160×107×80 voxels of 0.15 mm)",
                            larger_case(tmp / "large"), tmp / "large" / "out")
     text = "\n".join(lines)
     print(text)

@@ -48,7 +48,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     from lffsi_jax import lightfield as lf
     from lffsi_jax import optics
-    from lffsi_jax.calib import fit_dlfc, view_grid
+    from lffsi_jax.calib import default_z_order, fit_dlfc, view_grid
     from lffsi_jax.structure import BundleConfig, fit_smooth_surface, reconstruct
 
     print(machine())
@@ -61,10 +61,10 @@ def main(argv=None):
     # DLFC from the exact model (timing only)
     g = np.linspace(-0.45, 0.45, 7)
     w, h = cam.lattice.n_s * float(cam.object_pitch), cam.lattice.n_t * float(cam.object_pitch)
-    pts = np.array([(x * w, y * h, z) for z in np.linspace(-20, 20, 5) for x in g for y in g])
+    pts = np.array([(x * w, y * h, z) for z in np.linspace(-20, 20, 9) for x in g for y in g])
     xyz, uvv = np.repeat(pts, len(uv), 0), np.tile(uv, (len(pts), 1))
     st = np.asarray(jax.vmap(optics.project, (None, 0, 0))(cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uvv, jnp.float32)))
-    dlfc = fit_dlfc(xyz, uvv, st, order=3)[0]
+    dlfc = fit_dlfc(xyz, uvv, st, order=3, z_order=default_z_order(3, 9))[0]  # depth terms: 9 depths
 
     with jax.numpy_rank_promotion("allow"):
         centres = cam.microimage_centers()

@@ -17,6 +17,7 @@ from lffsi_jax.correlate import (
     find_peaks,
     interp_matrix,
     normalized_median_test,
+    pair_overlap,
     replace_outliers,
     resample,
     warp,
@@ -293,3 +294,57 @@ def test_unbias_removes_pull_towards_zero(weighting):
     assert np.all(bias[False] > 0.2), bias
     assert np.all(bias[True] < 0.08), bias
     assert np.all(bias[True] < 0.25 * bias[False]), bias
+
+
+# ---------------------------------------------------------------- fast paths (same results)
+def test_tied_maxima_take_the_first_in_c_order(rng):
+    # two equal maxima: the peak is the first in C (row-major) order, as np.argmax, also in 3D
+    for shape, p1, p2 in [((16, 16), (5, 11), (9, 3)), ((8, 8, 8), (2, 5, 6), (5, 2, 1))]:
+        m = (0.05 * rng.random(shape)).astype(np.float32)
+        m[p1] = m[p2] = 1.0
+        pk = find_peaks(jnp.asarray(m), ndim=len(shape))
+        centre = np.array(shape) // 2
+        # neighbours are < 0.05 of the peak: the subpixel offset is far below 0.5 px
+        np.testing.assert_allclose(np.asarray(pk.shift), np.array(p1) - centre, atol=0.3)
+
+
+@pytest.mark.parametrize(("weighting", "subpixel"), [(None, "gauss3"), ("blackman", "gauss9")])
+def test_chunked_grid_matches_whole_grid(rng, monkeypatch, weighting, subpixel):
+    from lffsi_jax.correlate import _gridcorr
+
+    # small chunks (3 windows of 16², 13 × 10 = 130 windows): many chunks and an overlapping last one
+    monkeypatch.setattr(_gridcorr, "_CHUNK", 3 * 16 * 16)
+    a = rng.random((110, 90)).astype(np.float32)
+    b = np.roll(a, (2, -1), (0, 1)) + 0.2 * rng.random((110, 90)).astype(np.float32)
+    g = window_grid(a.shape, 16, 8)
+    ov = pair_overlap(g.window, weighting)
+    ref = find_peaks(correlate_windows(extract_windows(jnp.asarray(a), g), extract_windows(jnp.asarray(b), g),
+                                       weighting=weighting), subpixel=subpixel, overlap=ov)
+    got = _gridcorr.grid_peaks(jnp.asarray(a), jnp.asarray(b), g, weighting=weighting, subpixel=subpixel,
+                               exclusion=2, overlap=ov)
+    np.testing.assert_array_equal(np.asarray(got.valid), np.asarray(ref.valid))
+    # same maps up to float32 rounding (normalisation applied to the peak values only)
+    for f in ("shift", "snr", "strength"):
+        np.testing.assert_allclose(np.asarray(getattr(got, f)), np.asarray(getattr(ref, f)), rtol=1e-4, atol=1e-5)
+
+
+def test_deform_pair_matches_warp_formula(rng):
+    from lffsi_jax.correlate import deform_pair
+
+    a, b = (rng.random((40, 52)).astype(np.float32) for _ in range(2))
+    yy, xx = np.meshgrid(np.arange(40.0), np.arange(52.0), indexing="ij")
+    d = np.stack([1.3 * np.sin(xx / 9), -2.1 * np.cos(yy / 6)], -1).astype(np.float32)
+    grid = np.stack([yy, xx]).astype(np.float32)
+    dd = np.moveaxis(d, -1, 0)
+    for order in (1, 3, 5):
+        da, db = deform_pair(jnp.asarray(a), jnp.asarray(b), jnp.asarray(d), order=order)
+        # independent reference: SciPy map_coordinates at the clamped displaced positions
+        mode = "nearest" if order == 1 else "mirror"
+        hi = np.array([39.0, 51.0])[:, None, None]
+        ra = ndi.map_coordinates(a.astype(np.float64), np.clip(grid - 0.5 * dd, 0, hi), order=order, mode=mode)
+        rb = ndi.map_coordinates(b.astype(np.float64), np.clip(grid + 0.5 * dd, 0, hi), order=order, mode=mode)
+        np.testing.assert_allclose(np.asarray(da), ra, atol=1e-5)  # float32 rounding of O(1) values
+        np.testing.assert_allclose(np.asarray(db), rb, atol=1e-5)
+        _, db1 = deform_pair(jnp.asarray(a), jnp.asarray(b), jnp.asarray(d), order=order, symmetric=False)
+        rb1 = ndi.map_coordinates(b.astype(np.float64), np.clip(grid + dd, 0, hi), order=order, mode=mode)
+        np.testing.assert_allclose(np.asarray(db1), rb1, atol=1e-5)

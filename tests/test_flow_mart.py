@@ -7,10 +7,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.ndimage import gaussian_filter
 
 from lffsi_jax.flow import (
     RayProjector,
     VolumeGrid,
+    blur_views,
     fit_geometry,
     forward_project,
     mart,
@@ -111,3 +113,18 @@ def test_ideal_particle_volume_vs_numpy(rng):
     # float32 vs float64: ~1e-6 relative to blob weights ≤ 2
     np.testing.assert_allclose(got, ref, atol=1e-5)
     np.testing.assert_allclose(got.sum(), val.sum(), rtol=1e-5)  # all particles inside: mass kept
+
+
+@pytest.mark.parametrize("sigma", [0.5, 0.8, 1.6])
+def test_view_blur_matches_scipy_and_feeds_mart(particles, sigma, rng):
+    """``blur_views`` is SciPy's ``gaussian_filter(mode="nearest")`` over (t, s) of every view
+    (float32 sums: 1e-5 relative), and ``mart(view_blur=σ)`` reconstructs the blurred views."""
+    v = rng.random((3, 20, 17)).astype(np.float32)
+    ref = gaussian_filter(v.astype(np.float64), (0, sigma, sigma), mode="nearest")
+    np.testing.assert_allclose(np.asarray(blur_views(jnp.asarray(v), sigma)), ref, rtol=1e-5, atol=1e-6)
+    views = forward_project(GEOM, particles[1])
+    a = mart(GEOM, views, iterations=2, views_per_block=5, view_blur=sigma).volume
+    b = mart(GEOM, blur_views(views, sigma), iterations=2, views_per_block=5).volume
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * float(jnp.max(b)))
+    with pytest.raises(ValueError, match="blur"):
+        blur_views(jnp.asarray(v), 0.0)

@@ -89,6 +89,7 @@ def test_end_to_end_summary_and_figures(tiny):
     # catch a broken stage: depth error within 3 mm of a 6–9 mm plate, |velocity error| < 1 mm/frame
     assert s["surface_points"] > 10 and abs(s["surface_bias_mm"]) < 3 and s["surface_std_mm"] < 3
     assert all(0 <= s[f"{c}_std_mm_per_frame"] < 1.0 for c in "uvw")
+    assert s["ideal_pairs"] == 3 and all(0 <= s[f"ideal_{c}_std_mm_per_frame"] < 1.0 for c in "uvw")
     assert 0 < s["pod_q_star"] <= 1 and -1 <= s["pod_ssim"] <= 1
     pngs = {p.name for p in (folder / "out" / "figures").glob("*.png")}
     assert {"pod_spectrum.png", "depth_error.png", "u_cross_section.png", "time_trace.png"} <= pngs
@@ -167,10 +168,13 @@ def test_kill_and_resume_gives_identical_outputs(tiny, tmp_path):
             assert a[k] == b[k]
         else:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bit-identical (NaN-equal)
-    # a re-run with nothing to do leaves every per-frame file untouched
-    before = {p: p.stat().st_mtime_ns for p in (out / "frames").iterdir()}
-    run_pipeline(cfg, base, text, out=out, quiet=True)
+    # a re-run with nothing to do recomputes nothing: per-frame files and the outputs untouched,
+    # the same summary returned (read back from results.nc)
+    finished = [*(out / "frames").iterdir(), *(out / "vtk").iterdir(), out / "results.nc", out / "report.md"]
+    before = {p: p.stat().st_mtime_ns for p in finished}
+    again = run_pipeline(cfg, base, text, out=out, quiet=True)
     assert {p: p.stat().st_mtime_ns for p in before} == before
+    assert again["summary"] == json.loads(b["attrs"]["accuracy"])
 
 
 def test_surface_cli_names_one_folder_per_page_of_a_multipage_tiff(tiny, tmp_path, capsys):

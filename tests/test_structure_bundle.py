@@ -146,3 +146,18 @@ def test_focal_plane_frame_is_flagged(dataset, plates, tmp_path):
     pts = read_points_csv(out / "focal/points.csv")
     assert len(pts["xyz"]) == 0 or np.all(np.abs(pts["xyz"][:, 2]) < 1.0)
     assert jnp.isfinite(jnp.asarray(pts["xyz"])).all()
+
+
+def test_unbias_option_reaches_the_peak_fit(plates):
+    """``BundleConfig.unbias=False`` turns the window-overlap correction off: the 2–3 % disparity
+    underestimate of the plain multipass correlation returns (RMS 1.9–2.7 microlenses at
+    −10 / +12 mm, measured in session 2), against 0.26–0.57 with it (the default)."""
+    cam, cal, uv, views = plates
+    ml = float(cam.object_pitch)
+    for z0 in (-10.0, 12.0):
+        rms = {}
+        for unbias in (True, False):
+            cfg = BundleConfig(windows=CONFIG.windows, overlaps=CONFIG.overlaps, unbias=unbias)
+            err, _ = _errors(reconstruct(views[(z0, 0.0)], uv, cal.dlfc, jax.random.key(0), cfg), z0, 0.0)
+            rms[unbias] = np.sqrt(np.mean(err**2)) / ml
+        assert rms[True] < 0.8 < 1.2 < rms[False], rms

@@ -58,6 +58,9 @@ def add_parser(sub) -> None:
                         "background such as a plate left in raw frames; median needs ≥ 3 frames)")
     p.add_argument("--threshold", type=float, default=0.0,
                    help="intensity subtracted from every view pixel before MART (noise floor), view units")
+    p.add_argument("--view-blur", type=float, default=0.0, metavar="LENSLETS",
+                   help="Gaussian σ (lenslets) applied to every view before MART (0: none); about 0.8 for "
+                        "views decoded from raw plenoptic frames, whose particles light one lenslet per view")
     p.add_argument("--geometry-tol", type=float, default=0.05,
                    help="allowed deviation of the per-slice affine line-of-sight model from the calibration, px")
     p.add_argument("--save-volumes", action="store_true", help="also write the MART volumes")
@@ -256,6 +259,8 @@ def run(args: argparse.Namespace) -> int:
     block = args.views_per_block or max(d for d in range(1, round(np.sqrt(k)) + 1) if k % d == 0)
     if args.threshold < 0:
         raise ValueError(f"--threshold must be ≥ 0, got {args.threshold}")
+    if args.view_blur < 0:
+        raise ValueError(f"--view-blur must be ≥ 0 lenslets, got {args.view_blur}")
     background = _background(read, n, args.background, args.frames)
 
     def volume_of(i):
@@ -268,8 +273,8 @@ def run(args: argparse.Namespace) -> int:
         if not views.max() > 0:
             raise ValueError(f"{args.frames}: frame {i} is empty after --background {args.background} and "
                              f"--threshold {args.threshold} (nothing above the background)")
-        return mart(geom, jnp.asarray(views), iterations=args.iterations,
-                    relaxation=args.relaxation, views_per_block=block).volume
+        return mart(geom, jnp.asarray(views), iterations=args.iterations, relaxation=args.relaxation,
+                    views_per_block=block, view_blur=args.view_blur).volume
 
     args.out.mkdir(parents=True, exist_ok=True)
     vols, fields = [], []
@@ -298,8 +303,9 @@ def run(args: argparse.Namespace) -> int:
     coords = {"x": ("x", np.asarray(f0.x), {"units": "mm"}), "y": ("y", np.asarray(f0.y), {"units": "mm"}),
               "z": ("z", np.asarray(f0.z), {"units": "mm"}), "pair": np.arange(n - 1),
               "frame_a": ("pair", np.arange(n - 1))}
-    attrs = {"background": args.background, "threshold": args.threshold, "voxel_mm": args.voxel,
-             "volume_mm": list(map(float, bounds)), "iterations": args.iterations, "relaxation": args.relaxation, "views_per_block": block, "windows": list(args.windows),
+    attrs = {"background": args.background, "threshold": args.threshold, "view_blur_lenslets": args.view_blur,
+             "voxel_mm": args.voxel, "volume_mm": list(map(float, bounds)), "iterations": args.iterations,
+             "relaxation": args.relaxation, "views_per_block": block, "windows": list(args.windows),
              "overlaps": list(args.overlaps), "geometry_residual_px": float(geom.residual),
              "view_resample": resample}
     if args.frame_rate is not None:

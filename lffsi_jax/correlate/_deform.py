@@ -5,9 +5,11 @@
   (static numpy constants, linear or Keys cubic, constant extrapolation beyond the grid), i.e.
   one small matrix product per axis instead of a gather per pixel.
 * Images are sampled at the displaced positions by multilinear, cubic or quintic B-spline
-  interpolation (``(order+1)^d`` flat gathers per output pixel; coordinates beyond the
-  border are clamped to it). B-splines need coefficients, obtained once per image by the
-  separable mirror-boundary prefilter (``spline_coefficients``). Interpolating particle
+  interpolation (``(order+1)^d`` flat, unchecked gathers per output pixel from a padded
+  source, ``padded_source``/``sample_padded``; coordinates beyond the border are clamped to
+  it, which keeps every tap inside the pad). B-splines need coefficients, obtained once per
+  image by the separable mirror-boundary prefilter (``spline_coefficients``); padding the
+  image before the prefilter yields the padded coefficients directly. Interpolating particle
   images of d ≈ 2 px shifts them slightly towards whole pixels; in symmetric deformation the
   two images' errors add, biasing the converged displacement by up to ≈ 0.02 px (cubic, the
   same as OpenPIV's SciPy order-3 deformation) or ≈ 0.008 px (quintic).
@@ -18,7 +20,6 @@
 from __future__ import annotations
 
 import functools
-import itertools
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -123,22 +124,7 @@ def spline_coefficients(image: Float[Array, "..."], order: int = 3) -> Float[Arr
     B-spline, truncated where its taps fall below 1e-7 (|k| <= 12 cubic, <= 19 quintic)."""
     if order not in (3, 5):
         raise ValueError(f"spline order must be 3 or 5, got {order!r}")
-    h = _prefilter_taps(order)
-    half = len(h) // 2
-    c = image.astype(jnp.float32)
-    for ax in range(image.ndim):
-        n = c.shape[ax]
-        if n <= half:
-            raise ValueError(f"order-{order} interpolation needs > {half} samples per axis; "
-                             f"axis {ax} has {n}: use order=1")
-        pad = [(0, 0)] * c.ndim
-        pad[ax] = (half, half)
-        p = jnp.pad(c, pad, mode="reflect")
-        out = 0.0
-        for j, hj in enumerate(h):
-            out = out + float(hj) * lax.slice_in_dim(p, j, j + n, axis=ax)
-        c = out
-    return c
+    return _coefficients(image.astype(jnp.float32), order)
 
 
 def _weights(t: Float[Array, "..."], order: int) -> Float[Array, "... taps"]:
@@ -150,6 +136,82 @@ def _weights(t: Float[Array, "..."], order: int) -> Float[Array, "... taps"]:
             w = w * t + float(coef)
         out.append(w)
     return jnp.stack(out, -1)
+
+
+def tap_pad(order: int) -> int:
+    """Border (px) a sampled array needs for interpolation of ``order`` (``padded_source``)."""
+    offs, _ = _tap_polys(order)
+    return int(np.max(np.abs(offs)))
+
+
+def padded_source(image: Float[Array, "..."], order: int, *, prefiltered: bool = False) -> Float[Array, "..."]:
+    """What ``warp`` samples: the image (order 1, edge-padded) or its B-spline coefficients
+    (mirror-padded: the coefficients of the mirrored signal), padded by ``tap_pad(order)``.
+
+    Padding before the prefilter gives the padded coefficients in one go (the filter runs on
+    the padded image, whose mirror extension is the same signal)."""
+    pad = tap_pad(order)
+    img = image.astype(jnp.float32)
+    if order == 1:
+        return jnp.pad(img, pad, mode="edge")
+    if prefiltered:
+        return jnp.pad(img, pad, mode="reflect")
+    return _coefficients(img, order, pad)
+
+
+def _coefficients(c, order: int, extra: int = 0):
+    """Mirror-boundary prefilter of all axes; the result keeps ``extra`` px of mirrored border."""
+    h = _prefilter_taps(order)
+    half = len(h) // 2
+    for ax in range(c.ndim):
+        n = c.shape[ax]
+        if n <= half:
+            raise ValueError(f"order-{order} interpolation needs > {half} samples per axis; "
+                             f"axis {ax} has {n}: use order=1")
+    if extra and min(c.shape) <= half + extra:  # too small to pad first: pad the coefficients
+        return jnp.pad(_coefficients(c, order), extra, mode="reflect")
+    # one reflect pad of every axis; filtering an axis consumes its `half` px of the pad
+    p = jnp.pad(c, half + extra, mode="reflect")
+    for ax in range(c.ndim):
+        n = c.shape[ax] + 2 * extra
+        out = 0.0
+        for j, hj in enumerate(h):
+            out = out + float(hj) * lax.slice_in_dim(p, j, j + n, axis=ax)
+        p = out
+    return p
+
+
+def sample_padded(p: Float[Array, "..."], shape: tuple[int, ...], coords: Float[Array, "d ..."],
+                  order: int) -> Float[Array, "..."]:
+    """``warp`` from ``padded_source(image, order)`` (``shape``: the unpadded image shape)."""
+    ndim = len(shape)
+    offs, _ = _tap_polys(order)
+    pad = tap_pad(order)
+    strides = np.cumprod((1, *p.shape[::-1]))[:-1][::-1]
+    flat = p.reshape(-1)
+    base = 0
+    wts = []
+    for k in range(ndim):
+        # NaN -> 0 and clamping keep every tap inside the padded array (unchecked gathers below)
+        x = jnp.clip(jnp.where(jnp.isnan(coords[k]), 0.0, coords[k]), 0.0, shape[k] - 1.0)
+        f = jnp.floor(x)
+        base = base + (f.astype(jnp.int32) + pad) * int(strides[k])
+        wts.append(_weights(x - f, order))
+    dnums = lax.GatherDimensionNumbers(offset_dims=(), collapsed_slice_dims=(0,), start_index_map=(0,))
+
+    def tap(off):
+        return lax.gather(flat, (base + off)[..., None], dnums, (1,),
+                          mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+
+    def nested(k, off):  # separable sum, innermost axis last: fewer weight products
+        out = 0.0
+        for j, o in enumerate(offs):
+            o_k = off + int(o) * int(strides[k])
+            term = tap(o_k) if k == ndim - 1 else nested(k + 1, o_k)
+            out = out + wts[k][..., j] * term
+        return out
+
+    return nested(0, 0)
 
 
 @eqx.filter_jit
@@ -167,30 +229,8 @@ def warp(image: Float[Array, "..."], coords: Float[Array, "d ..."], order: int =
     ndim = image.ndim
     if coords.shape[0] != ndim:
         raise ValueError(f"coords must have shape ({ndim}, ...) for a {ndim}-D image, got {coords.shape}")
-    offs, _ = _tap_polys(order)
-    pad = int(np.max(np.abs(offs)))
-    if order == 1:
-        p = jnp.pad(image.astype(jnp.float32), pad, mode="edge")
-    else:
-        c = image.astype(jnp.float32) if prefiltered else spline_coefficients(image, order)
-        p = jnp.pad(c, pad, mode="reflect")  # mirrored coefficients = mirrored signal
-    strides = np.cumprod((1, *p.shape[::-1]))[:-1][::-1]
-    flat = p.reshape(-1)
-    base = 0
-    wts = []
-    for k in range(ndim):
-        x = jnp.clip(coords[k], 0.0, image.shape[k] - 1.0)
-        f = jnp.floor(x)
-        base = base + (f.astype(jnp.int32) + pad) * int(strides[k])
-        wts.append(_weights(x - f, order))
-    out = 0.0
-    for combo in itertools.product(range(len(offs)), repeat=ndim):
-        off = sum(int(offs[j]) * int(strides[k]) for k, j in enumerate(combo))
-        w = wts[0][..., combo[0]]
-        for k in range(1, ndim):
-            w = w * wts[k][..., combo[k]]
-        out = out + w * flat[base + off]
-    return out
+    p = padded_source(image, order, prefiltered=prefiltered)
+    return sample_padded(p, image.shape, coords.astype(jnp.float32), order)
 
 
 def pixel_coords(shape: tuple[int, ...]) -> list[np.ndarray]:
@@ -219,11 +259,22 @@ def deform_pair(
     if img_b.shape != img_a.shape or disp.shape != (*img_a.shape, ndim):
         raise ValueError(f"shapes must be a, b: {img_a.shape} and disp: {(*img_a.shape, ndim)}; "
                          f"got {img_b.shape} and {disp.shape}")
-    grid = jnp.stack(jnp.meshgrid(*[jnp.arange(n, dtype=jnp.float32) for n in img_a.shape],
-                                  indexing="ij"), 0)
-    d = jnp.moveaxis(disp, -1, 0)
-    kw = dict(order=order, prefiltered=prefiltered)  # type: ignore[var-annotated]
+    if prefiltered and order > 1:
+        pa, pb = (jnp.pad(x.astype(jnp.float32), tap_pad(order), mode="reflect") for x in (img_a, img_b))
+    else:
+        pa, pb = padded_source(img_a, order), padded_source(img_b, order)
+    return deform_padded(pa, pb, img_a.shape, jnp.moveaxis(disp, -1, 0), order=order, symmetric=symmetric,
+                         keep_a=img_a.astype(jnp.float32) if not (prefiltered and order > 1) else None)
+
+
+def deform_padded(pa, pb, shape: tuple[int, ...], disp, *, order: int, symmetric: bool, keep_a=None):
+    """``deform_pair`` from ``padded_source`` arrays, with the displacement component-first
+    (``(ndim, *shape)``, or a sequence of ``ndim`` arrays of ``shape``); ``keep_a``: the
+    undeformed ``a'`` of the non-symmetric mode (else it is resampled from ``pa`` at the pixels)."""
+    ndim = len(shape)
+    grid = [lax.broadcasted_iota(jnp.float32, shape, k) for k in range(ndim)]
     if symmetric:
-        return warp(img_a, grid - 0.5 * d, **kw), warp(img_b, grid + 0.5 * d, **kw)
-    a = warp(img_a, grid, **kw) if (prefiltered and order > 1) else img_a.astype(jnp.float32)
-    return a, warp(img_b, grid + d, **kw)
+        return (sample_padded(pa, shape, [grid[k] - 0.5 * disp[k] for k in range(ndim)], order),
+                sample_padded(pb, shape, [grid[k] + 0.5 * disp[k] for k in range(ndim)], order))
+    a = keep_a if keep_a is not None else sample_padded(pa, shape, grid, order)
+    return a, sample_padded(pb, shape, [grid[k] + disp[k] for k in range(ndim)], order)

@@ -86,6 +86,31 @@ def _prepare(win: Float[Array, "..."], ndim: int, weights):
     return jnp.fft.rfftn(w, axes=axes), energy
 
 
+def correlate_raw(win_a, win_b, *, ndim: int = 2, weighting: str | None = None):
+    """Unnormalised correlation maps of window pairs and the per-map normalisation factor:
+    ``(corr, scale)`` with ``correlate_windows(...) == corr * scale[..., None, None]``
+    (``scale`` = ``1 / sqrt(sum a'^2 * sum b'^2)``, 0 for textureless windows)."""
+    window = tuple(win_a.shape[-ndim:])
+    weights = window_weights(window, weighting)
+    axes = tuple(range(-ndim, 0))
+    fa, ea = _prepare(win_a.astype(jnp.float32), ndim, weights)
+    fb, eb = _prepare(win_b.astype(jnp.float32), ndim, weights)
+    batch = jnp.broadcast_shapes(fa.shape[:-ndim], fb.shape[:-ndim])
+    fa = jnp.broadcast_to(fa, batch + fa.shape[-ndim:])
+    fb = jnp.broadcast_to(fb, batch + fb.shape[-ndim:])
+    prod = jnp.conj(fa) * fb
+    if all(n % 2 == 0 for n in window):
+        # fftshift folded into the spectrum: a shift by W/2 is a sign (-1)^k per axis.
+        sign = _checkerboard(window)
+        prod = prod * jnp.asarray(sign.reshape((1,) * (prod.ndim - ndim) + sign.shape))
+        corr = jnp.fft.irfftn(prod, s=window, axes=axes)
+    else:
+        corr = jnp.fft.fftshift(jnp.fft.irfftn(prod, s=window, axes=axes), axes=axes)
+    denom = jnp.sqrt(jnp.broadcast_to(ea, batch) * jnp.broadcast_to(eb, batch))
+    scale = jnp.where(denom > 0, 1.0 / jnp.where(denom > 0, denom, 1.0), 0.0)
+    return corr, scale
+
+
 @eqx.filter_jit
 def correlate_windows(
     win_a: Float[Array, "*batch_a *window"],
@@ -109,23 +134,7 @@ def correlate_windows(
     if tuple(win_b.shape[-ndim:]) != window:
         raise ValueError(f"window shapes differ: {window} vs {tuple(win_b.shape[-ndim:])}; "
                          "both stacks must use the same window size")
-    weights = window_weights(window, weighting)
-    axes = tuple(range(-ndim, 0))
-    fa, ea = _prepare(win_a.astype(jnp.float32), ndim, weights)
-    fb, eb = _prepare(win_b.astype(jnp.float32), ndim, weights)
-    batch = jnp.broadcast_shapes(fa.shape[:-ndim], fb.shape[:-ndim])
-    fa = jnp.broadcast_to(fa, batch + fa.shape[-ndim:])
-    fb = jnp.broadcast_to(fb, batch + fb.shape[-ndim:])
-    prod = jnp.conj(fa) * fb
-    if all(n % 2 == 0 for n in window):
-        # fftshift folded into the spectrum: a shift by W/2 is a sign (-1)^k per axis.
-        sign = _checkerboard(window)
-        prod = prod * jnp.asarray(sign.reshape((1,) * (prod.ndim - ndim) + sign.shape))
-        corr = jnp.fft.irfftn(prod, s=window, axes=axes)
-    else:
-        corr = jnp.fft.fftshift(jnp.fft.irfftn(prod, s=window, axes=axes), axes=axes)
+    corr, scale = correlate_raw(win_a, win_b, ndim=ndim, weighting=weighting)
     if normalize:
-        denom = jnp.sqrt(jnp.broadcast_to(ea, batch) * jnp.broadcast_to(eb, batch))
-        scale = jnp.where(denom > 0, 1.0 / jnp.where(denom > 0, denom, 1.0), 0.0)
-        corr = corr * jnp.expand_dims(scale, axes)
+        corr = corr * jnp.expand_dims(scale, tuple(range(-ndim, 0)))
     return corr

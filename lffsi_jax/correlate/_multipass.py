@@ -6,7 +6,8 @@ unrolled at trace time inside one jitted function):
 1. resample the previous pass's validated field to every pixel and to the new window
    centres (separable interpolation matrices);
 2. deform both images by ±half the predictor (or the second image by all of it);
-3. cut all windows (one gather), correlate them (one batched rfftn/irfftn), fit the peaks;
+3. cut all windows, correlate them (batched rfftn/irfftn), fit the peaks; in 2D in cache-sized
+   chunks of windows (``_gridcorr``), which is 1.5-2x faster on CPU than whole-grid arrays;
 4. displacement = predictor at the centre + measured residual;
 5. normalised median test, then replacement of outliers by the median of valid neighbours.
 
@@ -24,8 +25,9 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
-from lffsi_jax.correlate._deform import deform_pair, interp_matrix, resample, spline_coefficients
+from lffsi_jax.correlate._deform import deform_padded, interp_matrix, padded_source, resample
 from lffsi_jax.correlate._fft import correlate_windows, pair_overlap
+from lffsi_jax.correlate._gridcorr import grid_peaks
 from lffsi_jax.correlate._peak import Peaks, find_peaks
 from lffsi_jax.correlate._validate import normalized_median_test, replace_outliers
 from lffsi_jax.correlate._windows import WindowGrid, extract_windows, window_grid
@@ -71,6 +73,9 @@ def _peaks_on_grid(a, b, grid: WindowGrid, ndim, weighting, subpixel, window_bat
         corr = correlate_windows(wa, wb, ndim=ndim, weighting=weighting)
         return find_peaks(corr, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
 
+    if ndim == 2 and window_batch is None:
+        return grid_peaks(a, b, grid, weighting=weighting, subpixel=subpixel, exclusion=exclusion,
+                          overlap=overlap)
     if window_batch is None or window_batch >= grid.n_windows:
         return peaks_of(extract_windows(a, grid), extract_windows(b, grid))
     origins = jnp.asarray(grid.origins())
@@ -91,6 +96,14 @@ def _smoother(n: int, smooth: bool) -> np.ndarray:
     return m.astype(np.float32)
 
 
+def _component_first(field, mats):
+    """The components of ``resample(field, mats)``, as a list (no transposes, no stacking)."""
+    if len(mats) == 2:  # M_y @ f @ M_x^T: two plain matmuls, output already row-major
+        my, mxt = jnp.asarray(mats[0]), jnp.asarray(np.ascontiguousarray(mats[1].T))
+        return [(my @ field[..., c]) @ mxt for c in range(field.shape[-1])]
+    return [resample(field[..., c:c + 1], mats)[..., 0] for c in range(field.shape[-1])]
+
+
 def _one_pass(a, b, src, token, prev, prev_grid, grid, *, order, predictor_order, smooth, symmetric, weighting,
               subpixel, median_eps, median_threshold, replace_iter, window_batch, exclusion, unbias):
     ndim = a.ndim
@@ -104,9 +117,9 @@ def _one_pass(a, b, src, token, prev, prev_grid, grid, *, order, predictor_order
         to_pixels = [interp_matrix(prev_grid.centres(k), np.arange(grid.shape[k]), predictor_order)
                      @ filt[k] for k in range(ndim)]
         pred = resample(prev, to_centres)
-        da, db = _unfused(lambda ca, cb, d: deform_pair(ca, cb, d, order=order, symmetric=symmetric,
-                                                         prefiltered=order > 1),
-                          token, *src, resample(prev, to_pixels))
+        da, db = _unfused(lambda pa, pb, d: deform_padded(pa, pb, a.shape, d, order=order, symmetric=symmetric,
+                                                           keep_a=None if order > 1 else a),
+                          token, *src, _component_first(prev, to_pixels))
     pk = _peaks_on_grid(da, db, grid, ndim, weighting, subpixel, window_batch, exclusion, unbias)
     disp = pred + pk.shift  # NaN where the peak is invalid
     outlier, _ = normalized_median_test(disp, pk.valid, eps=median_eps, threshold=median_threshold)
@@ -150,8 +163,7 @@ def _piv(img_a, img_b, grids, token, **kw):
     b = img_b.astype(jnp.float32)
     orders = _per_pass(kw.pop("order"), len(grids), a.ndim)
     # Deformation samples the original images every pass: spline coefficients once per order.
-    srcs = {o: (spline_coefficients(a, o), spline_coefficients(b, o)) if o > 1 else (a, b)
-            for o in set(orders[1:])}
+    srcs = {o: (padded_source(a, o), padded_source(b, o)) for o in set(orders[1:])}
     prev, prev_grid = None, None
     for i, grid in enumerate(grids):
         prev, pk, valid = _one_pass(a, b, srcs.get(orders[i]), token, prev, prev_grid, grid,
@@ -204,7 +216,8 @@ def piv(
     subpixel: ``"gauss3"``, ``"gauss9"`` (2D) or ``"parabolic"``.
     median_eps, median_threshold: normalised median test parameters (px, -).
     replace_iter: sweeps of neighbour-median replacement.
-    window_batch: windows per chunk (``lax.map``) to bound memory; ``None``: all at once.
+    window_batch: windows per chunk (``lax.map``) to bound memory; ``None``: automatic (2D:
+        chunks of about a million window pixels, kept in cache; 3D: all at once).
     exclusion: half-width (px) of the main-peak box ignored when searching the second peak
         (peak-ratio SNR); about the particle/speckle image radius.
     unbias: divide the window-overlap factor (``pair_overlap``) out of the peak fit, removing

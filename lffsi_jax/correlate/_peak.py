@@ -95,6 +95,13 @@ def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str
     neighbourhood values before the subpixel fit, which removes the pull of the window edge /
     weighting towards zero shift; the integer peak and the SNR use the raw map.
     """
+    return locate_peaks(corr, None, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
+
+
+def locate_peaks(corr, scale, *, ndim: int, subpixel: str, exclusion: int, overlap) -> Peaks:
+    """``find_peaks`` of the maps ``corr * scale`` (``scale``: ``(*b,)`` non-negative factors, or
+    ``None`` for 1), given the unscaled maps: the fits are ratio-invariant, so only the peak
+    values are scaled."""
     if subpixel not in SUBPIXEL:
         raise ValueError(f"subpixel must be one of {SUBPIXEL}, got {subpixel!r}")
     if subpixel == "gauss9" and ndim != 2:
@@ -105,11 +112,22 @@ def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str
     batch = corr.shape[:-ndim]
     size = int(np.prod(window))
     flat = corr.reshape(*batch, size)
-    # argmax as max + first index attaining it: several times faster than XLA's CPU argmax.
-    peak = jnp.max(flat, axis=-1)
-    ar = jnp.arange(size, dtype=jnp.int32).reshape((1,) * len(batch) + (size,))
-    imax = jnp.min(jnp.where(flat == peak[..., None], ar, size), axis=-1)
-    imax = jnp.minimum(imax, size - 1)  # all-NaN map: any index (flagged invalid below)
+    # argmax (first index in C order) in two levels: the maximum of every map row (a plain
+    # reduction over the whole map), then the first row attaining the peak and the first column
+    # of that row (small arrays). Several times faster on CPU than XLA's argmax or a where-min
+    # over the whole map.
+    nx = window[-1]
+    rows = size // nx
+    rowmax = jnp.max(flat.reshape(*batch, rows, nx), axis=-1)
+    peak = jnp.max(rowmax, axis=-1)
+
+    def first(x, target, n):  # first index along the last axis where x == target (n if none)
+        ar = jnp.arange(n, dtype=jnp.int32).reshape((1,) * len(batch) + (n,))
+        return jnp.min(jnp.where(x == target[..., None], ar, n), axis=-1)
+
+    irow = jnp.minimum(first(rowmax, peak, rows), rows - 1)  # all-NaN map: any index (flagged below)
+    row = jnp.take_along_axis(flat, irow[..., None] * nx + _row(np.arange(nx), len(batch)), axis=-1)
+    imax = irow * nx + jnp.minimum(first(row, peak, nx), nx - 1)
     strides = np.cumprod((1, *window[::-1]))[:-1][::-1]  # C-order strides, per axis
     idx = [(imax // int(strides[k])) % window[k] for k in range(ndim)]
 
@@ -163,6 +181,8 @@ def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str
         nk = jnp.abs(coord - idx[k].reshape(*batch, *([1] * ndim))) <= exclusion
         near = nk if near is None else near & nk
     second = jnp.max(jnp.where(near, -jnp.inf, corr), axis=tuple(range(-ndim, 0)))
+    if scale is not None:
+        peak, second = peak * scale, second * scale
 
     valid = interior & (peak > 0) & jnp.all(jnp.isfinite(shift), axis=-1)
     snr = jnp.where(second > 0, peak / jnp.where(second > 0, second, 1.0), jnp.inf)

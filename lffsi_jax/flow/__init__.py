@@ -14,13 +14,13 @@ from lffsi_jax.flow._projector import (
     fit_geometry,
 )
 from lffsi_jax.flow._study import StudyConfig, run_study
-from lffsi_jax.flow._views import chief_ray, particle_views, surface_views
+from lffsi_jax.flow._views import blur_views, chief_ray, particle_views, surface_views
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.flow._vorticity import to_physical, velocity_gradient, vorticity
 
 __all__ = [
     "CallableProjector", "MARTResult", "Projector", "RayProjector", "StudyConfig", "VectorField",
-    "ViewGeometry", "VolumeGrid", "back_project", "chief_ray", "coverage", "field_from_piv", "fit_geometry",
+    "ViewGeometry", "VolumeGrid", "back_project", "blur_views", "chief_ray", "coverage", "field_from_piv", "fit_geometry",
     "forward_project", "mart", "mlos", "particle_views", "particle_volume", "projection_error", "quality",
     "run_study", "surface_views", "to_physical", "uniform_init", "velocity_gradient", "volume_piv", "vorticity",
 ]

@@ -48,8 +48,17 @@ def volume_piv(
     vol_a: Float[Array, "nz ny nx"], vol_b: Float[Array, "nz ny nx"], grid: VolumeGrid,
     windows: tuple = (64, 48, 32, 32), overlaps: tuple = (32, 24, 16, 16), **kw,
 ) -> VectorField:
-    """Multipass window-deformation 3D PIV of two volumes on ``grid`` (paper Table 2 defaults)."""
+    """Multipass window-deformation 3D PIV of two volumes on ``grid`` (paper Table 2 defaults);
+    ``kw`` go to ``correlate.piv3d``.
+
+    The window-overlap correction (``unbias``) is off by default here: light-field MART particles
+    are elongated along z (single-particle depth s.d. 1.6–3.4 mm at 49 views, lateral 0.2 mm),
+    so the correlation peak is flatter in z than the window's overlap factor and dividing by it
+    turns the flat profile into a slope: a pure 0.3 mm x shift read w = +0.24 mm after two passes
+    and +0.49 mm after three (off: −0.001 mm). With compact particles it does not help in 3D
+    either (d = 2.5 voxels, 16³ windows: RMS 0.026–0.032 voxel on vs 0.021–0.025 off)."""
     if vol_a.shape != grid.shape or vol_b.shape != grid.shape:
         raise ValueError(f"volumes {vol_a.shape}, {vol_b.shape} must both have the grid shape {grid.shape}")
+    kw.setdefault("unbias", False)
     res = piv3d(vol_a, vol_b, tuple(windows), tuple(overlaps), **kw)
     return field_from_piv(res, grid)

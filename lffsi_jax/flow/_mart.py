@@ -21,6 +21,7 @@ from jaxtyping import Array, Float
 
 from lffsi_jax.flow._project import back_slices, forward_views
 from lffsi_jax.flow._projector import ViewGeometry
+from lffsi_jax.flow._views import blur_views
 
 
 class MARTResult(eqx.Module):
@@ -89,6 +90,7 @@ def mart(
     init: str | Float[Array, "nz ny nx"] = "mlos",
     eps: float = 1e-6,
     exact_error: bool = False,
+    view_blur: float = 0.0,
 ) -> MARTResult:
     """MART reconstruction of the particle volume from perspective views.
 
@@ -99,12 +101,14 @@ def mart(
     init: ``"mlos"``, ``"uniform"`` or a non-negative start volume.
     eps: regulariser of the ratio, relative to the mean view intensity.
     exact_error: compute ‖A E − I‖/‖I‖ after each iteration (one more projection).
+    view_blur: σ (lenslets) of a Gaussian blur of the views first (``blur_views``; 0: none);
+        ≈ 0.8 for views decoded from raw plenoptic frames.
     """
     _check_views(geom, views)
     k = geom.n_views
     if views_per_block < 1 or k % views_per_block:
         raise ValueError(f"views_per_block={views_per_block} must divide the number of views {k}")
-    views = views.astype(jnp.float32)
+    views = views.astype(jnp.float32) if view_blur == 0 else blur_views(views, view_blur)
     if isinstance(init, str):
         if init not in ("mlos", "uniform"):
             raise ValueError(f"init must be 'mlos', 'uniform' or a volume, got {init!r}")

@@ -1,12 +1,14 @@
-"""Synthetic perspective views for tests and studies, rendered by a route independent of the
-MART projector: particle centres projected with any projector and drawn as Gaussian blobs;
-optionally a textured surface seen along each perspective's chief rays."""
+"""Perspective views: synthetic ones for tests and studies, rendered by a route independent of
+the MART projector (particle centres projected with any projector and drawn as Gaussian blobs;
+a textured surface seen along each perspective's chief rays), and the Gaussian view blur that
+matches decoded plenoptic views to MART's footprint."""
 
 from __future__ import annotations
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jaxtyping import Array, Float
 
 from lffsi_jax.optics import Camera, rtm
@@ -23,6 +25,32 @@ def _blob_image(st, val, view_shape, sigma, radius):
     inside = (ci[..., 0] >= 0) & (ci[..., 0] < ns) & (ci[..., 1] >= 0) & (ci[..., 1] < nt)
     flat = jnp.where(inside, ci[..., 1] * ns + ci[..., 0], nt * ns)
     return jnp.zeros(nt * ns, jnp.float32).at[flat.ravel()].add(w.ravel(), mode="drop").reshape(nt, ns)
+
+
+def _gauss_1d(x, sigma: float, axis: int):
+    """Gaussian of σ px along ``axis``, edge values repeated (SciPy ``mode="nearest"``, truncated
+    at ``int(4σ + 0.5)`` px like ``scipy.ndimage.gaussian_filter``)."""
+    r = int(4.0 * sigma + 0.5)
+    k = jnp.exp(-0.5 * (jnp.arange(-r, r + 1, dtype=jnp.float32) / sigma) ** 2)
+    k = k / jnp.sum(k)
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (r, r)
+    xp = jnp.pad(x, pad, mode="edge")
+    n = x.shape[axis]
+    return sum(k[i] * lax.slice_in_dim(xp, i, i + n, axis=axis) for i in range(2 * r + 1))
+
+
+@eqx.filter_jit
+def blur_views(views: Float[Array, "K n_t n_s"], sigma: float) -> Float[Array, "K n_t n_s"]:
+    """Separable Gaussian blur of σ = ``sigma`` view pixels (lenslets) of every view.
+
+    A decoded plenoptic view is lenslet-quantised: an in-focus particle lights one lenslet per
+    view, while MART's bilinear footprint spreads a voxel over four; σ ≈ 0.8 lenslets makes the
+    data and the model agree (``benchmarks/RESULTS.md``, "lffsi run pipeline")."""
+    if not sigma > 0:
+        raise ValueError(f"view blur σ must be > 0 lenslets, got {sigma}")
+    v = views.astype(jnp.float32)
+    return _gauss_1d(_gauss_1d(v, float(sigma), 1), float(sigma), 2)
 
 
 @eqx.filter_jit

@@ -141,7 +141,9 @@ def write_vtk(ds: xr.Dataset, folder: Path) -> list[Path]:
     return written
 
 
-def recompose_and_write(cfg, config_text: str, out: Path, inp, camera, n: int, checksums: dict, *, quiet: bool) -> dict:
+def recompose_and_write(cfg, config_text: str, out: Path, inp, camera, n: int, checksums: dict, *, quiet: bool,
+                        ideal=None) -> dict:
+    """Recompose, score against the truth (``ideal``: see ``_report.accuracy``) and write every output."""
     from lffsi_jax import __version__
     from lffsi_jax.pipeline._report import accuracy, write_report
 
@@ -149,7 +151,7 @@ def recompose_and_write(cfg, config_text: str, out: Path, inp, camera, n: int, c
     pod = F.load_npz(out / "separation" / "pod.npz")
     ds["pod_sigma"] = (("mode",), pod["sigma"])
     ds["pod_energy"] = (("mode",), pod["energy"])
-    summary = accuracy(ds, inp, out, camera, int(pod["k"]))
+    summary = accuracy(ds, inp, out, camera, int(pod["k"]), ideal=ideal)
     ds.attrs.update({"config": config_text, "software": f"lffsi_jax {__version__}",
                      "input_sha256": json.dumps(checksums, sort_keys=True), "pod_modes": int(pod["k"]),
                      "accuracy": json.dumps(summary, sort_keys=True)})
@@ -162,4 +164,14 @@ def recompose_and_write(cfg, config_text: str, out: Path, inp, camera, n: int, c
 
         figures = run_figures(ds, out / "figures", truth=inp.truth, quiet=quiet)
     write_report(out / "report.md", ds, summary, figures)
+    return {"out": out, "dataset": path, "summary": summary, "figures": figures}
+
+
+def finished_result(out: Path) -> dict:
+    """The result of a run whose outputs are all written (``recompose_and_write``'s return
+    value, read back: the accuracy summary from ``results.nc``)."""
+    path = out / "results.nc"
+    with xr.open_dataset(path, engine="h5netcdf") as ds:
+        summary = json.loads(ds.attrs.get("accuracy", "{}"))
+    figures = sorted((out / "figures").glob("*.png")) if (out / "figures").is_dir() else []
     return {"out": out, "dataset": path, "summary": summary, "figures": figures}

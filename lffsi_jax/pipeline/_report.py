@@ -17,10 +17,15 @@ PAPER = {  # Section 5 of the paper (values quoted in its text)
 }
 
 
-def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int) -> dict:
+def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, ideal_pairs: int = 5) -> dict:
     """Surface depth error (mm, microlenses), velocity error std u/v/w (mm/frame, microlenses)
     and POD q*/SSIM of the particle images, against the truth of a synthetic data set (empty
-    dict for real data)."""
+    dict for real data).
+
+    ideal: ``ideal(pos_a, pos_b) → velocity (nz, ny, nx, 3)`` mm/frame on the run's vector grid,
+    the paper's "ideal solution" (the same PIV on volumes of Gaussian particles at the true
+    positions): its error, over ``ideal_pairs`` evenly spaced pairs, is reported beside the
+    run's (``ideal_{u,v,w}_std_*``) — what the cross-correlation alone leaves."""
     import jax.numpy as jnp
 
     if inp.truth is None or not Path(inp.truth).is_file():
@@ -59,13 +64,13 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int) -> dict:
         pts = jnp.asarray(np.stack([x, y, z], -1), jnp.float32)
         true = np.asarray(ring.velocity(pts.reshape(-1, 3))).reshape(*x.shape, 3)
         fr = float(ds.attrs["frame_rate_hz"])
-        e = []
-        for p in ds.pair.values:
-            est = np.stack([ds[c].values[p] for c in "uvw"], -1) / fr
-            inner = tuple(slice(1, -1) if m >= 4 else slice(None) for m in est.shape[:3])  # drop edge vectors
+        inner = tuple(slice(1, -1) if m >= 4 else slice(None) for m in true.shape[:3])  # drop edge vectors
+
+        def errors(est):
             d = (est - true)[inner].reshape(-1, 3)
-            e.append(d[np.all(np.isfinite(d), 1)])
-        e = np.concatenate(e)
+            return d[np.all(np.isfinite(d), 1)]
+
+        e = np.concatenate([errors(np.stack([ds[c].values[p] for c in "uvw"], -1) / fr) for p in ds.pair.values])
         if e.size:
             std, bias = e.std(0), e.mean(0)
             summary.update({"velocity_vectors": int(e.shape[0]),
@@ -73,6 +78,15 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int) -> dict:
                             **{f"{c}_bias_mm_per_frame": float(bias[i]) for i, c in enumerate("uvw")},
                             **{f"{c}_std_microlens": float(std[i] / ml) for i, c in enumerate("uvw")},
                             "true_speed_rms_mm_per_frame": float(np.sqrt((true**2).sum(-1).mean()))})
+        if ideal is not None and "particle_position" in truth and ds.pair.size:
+            pos = truth.particle_position.values
+            pairs = np.unique(np.linspace(0, ds.pair.size - 1, min(ideal_pairs, ds.pair.size)).round().astype(int))
+            ei = np.concatenate([errors(np.asarray(ideal(pos[p], pos[p + 1]))) for p in pairs])
+            if ei.size:
+                std = ei.std(0)
+                summary.update({"ideal_pairs": int(pairs.size),
+                                **{f"ideal_{c}_std_mm_per_frame": float(std[i]) for i, c in enumerate("uvw")},
+                                **{f"ideal_{c}_std_microlens": float(std[i] / ml) for i, c in enumerate("uvw")}})
     # POD: separated particle frames against the noise-free particle images
     tp = Path(inp.truth).parent / "particles"
     if tp.is_dir():
@@ -104,6 +118,9 @@ def summary_lines(s: dict) -> list[str]:
         + " = " + ", ".join(f"{_f(g(f'{c}_std_microlens'), '.3f')}" for c in "uvw") + " microlenses"
         + f" ({g('velocity_vectors', 0)} vectors); bias " + ", ".join(f"{c} {_f(g(f'{c}_bias_mm_per_frame'))}" for c in "uvw")
         + f"; true speed RMS {_f(g('true_speed_rms_mm_per_frame'))} mm/frame",
+        "ideal solution (the same PIV on volumes of the true particles), error std (mm/frame): "
+        + ", ".join(f"{c} {_f(g(f'ideal_{c}_std_mm_per_frame'))}" for c in "uvw")
+        + "  [paper: flow errors compared with this ideal, Fig. 7a]",
         f"POD ({g('pod_modes')} surface modes): particle images q* {_f(g('pod_q_star'), '.3f')}, "
         f"SSIM {_f(g('pod_ssim'), '.3f')}  [paper: {PAPER['pod']}]",
     ]
@@ -129,6 +146,8 @@ def write_report(path: Path, ds: xr.Dataset, s: dict, figures: list[Path]) -> Pa
             *[f"| {c} error std | {_f(g(f'{c}_std_mm_per_frame'))} mm/frame = {_f(g(f'{c}_std_microlens'), '.3f')} "
               f"microlenses (bias {_f(g(f'{c}_bias_mm_per_frame'))} mm/frame) | {PAPER['velocity_std'] if c == 'u' else ''} |"
               for c in "uvw"],
+            *[f"| {c} error std, ideal solution | {_f(g(f'ideal_{c}_std_mm_per_frame'))} mm/frame = "
+              f"{_f(g(f'ideal_{c}_std_microlens'), '.3f')} microlenses | the paper's reference (Fig. 7a) |" for c in "uvw"],
             f"| true speed RMS (for scale) | {_f(g('true_speed_rms_mm_per_frame'))} mm/frame | |",
             f"| POD particle q* / SSIM | {_f(g('pod_q_star'), '.3f')} / {_f(g('pod_ssim'), '.3f')} | {PAPER['pod']} |",
         ]

@@ -131,7 +131,7 @@ def run_pipeline(cfg: RunConfig, base: Path, config_text: str = "", *, out: str 
     from lffsi_jax.io.camera_file import load_camera
     from lffsi_jax.io.stacks import open_stack
     from lffsi_jax.io.tiff import read_tiff
-    from lffsi_jax.pipeline._outputs import recompose_and_write
+    from lffsi_jax.pipeline._outputs import finished_result, recompose_and_write
 
     out = Path(out if out is not None else cfg.output.dir)
     timings: dict[str, float] = {}
@@ -237,7 +237,13 @@ def run_pipeline(cfg: RunConfig, base: Path, config_text: str = "", *, out: str 
     del jnp
 
     t = time.perf_counter()
-    result = recompose_and_write(cfg, config_text, out, inp, camera, n, checksums, quiet=quiet)
+    h_out = stage_hash("outputs", h_surf, h_vol, cfg.fsi.model_dump(), cfg.output.model_dump(), config_text, checksums)
+    if not force and F.is_done(out / "report.md", h_out):  # everything is done: nothing to recompute
+        result = finished_result(out)
+    else:
+        result = recompose_and_write(cfg, config_text, out, inp, camera, n, checksums, quiet=quiet,
+                                     ideal=lambda pa, pb: S.ideal_flow(pa, pb, grid, cfg.flow.windows, cfg.flow.overlaps))
+        F.mark_done(out / "report.md", h_out)
     _span("recompose_outputs", t)
     result["timings"], result["spans"] = timings, spans
     return result

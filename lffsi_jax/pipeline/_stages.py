@@ -101,19 +101,13 @@ def flow_geometry(dlfc, uv: np.ndarray, view_shape, bounds, voxel: float, tol: f
 
 def mart_volume(geom, views: np.ndarray, *, iterations: int, relaxation: float, views_per_block: int,
                 blur: float = 0.0) -> np.ndarray:
-    """MART volume (nz, ny, nx) of particle views (K, T, S). ``blur`` > 0: Gaussian σ (lenslets)
-    applied to each view first — a point-like particle lights one lenslet per view, while MART's
-    bilinear footprint spreads a voxel over four; the blur makes data and model agree."""
-    from scipy.ndimage import gaussian_filter
-
+    """MART volume (nz, ny, nx) of particle views (K, T, S), negatives clipped; ``blur`` > 0:
+    Gaussian σ (lenslets) applied to each view first (``flow.blur_views``)."""
     from lffsi_jax.flow import mart
 
-    views = np.maximum(views, 0)
-    if blur > 0:
-        views = gaussian_filter(views, (0, blur, blur), mode="nearest")
-    v = jnp.asarray(views, jnp.float32)
+    v = jnp.asarray(np.maximum(views, 0), jnp.float32)
     return np.asarray(mart(geom, v, iterations=iterations, relaxation=relaxation,
-                           views_per_block=views_per_block).volume)
+                           views_per_block=views_per_block, view_blur=float(blur)).volume)
 
 
 def pair_flow(vol_a: np.ndarray, vol_b: np.ndarray, grid, windows, overlaps) -> dict:
@@ -124,3 +118,12 @@ def pair_flow(vol_a: np.ndarray, vol_b: np.ndarray, grid, windows, overlaps) -> 
     return {"x": np.asarray(f.x), "y": np.asarray(f.y), "z": np.asarray(f.z), "velocity": np.asarray(f.velocity),
             "snr": np.asarray(f.snr), "valid": np.asarray(f.valid),
             "vorticity": np.asarray(vorticity(f.velocity, f.spacing))}
+
+
+def ideal_flow(pos_a: np.ndarray, pos_b: np.ndarray, grid, windows, overlaps) -> np.ndarray:
+    """The paper's ideal solution: ``pair_flow`` of volumes of Gaussian particles at the true
+    positions ``(n, 3)`` mm (no reconstruction); velocity ``(nz, ny, nx, 3)`` mm/frame."""
+    from lffsi_jax.flow import particle_volume
+
+    va, vb = (np.asarray(particle_volume(grid, jnp.asarray(p, jnp.float32))) for p in (pos_a, pos_b))
+    return pair_flow(va, vb, grid, windows, overlaps)["velocity"]

@@ -40,6 +40,7 @@ class BundleConfig(eqx.Module):
         so Δt·aspect is the disparity in microlens units, proportional to v like Δs to u.
     batch_size: views per chunk (memory).
     focal_resolution: see ``calib.triangulate`` (σ_z term near the focal plane), lenslets.
+    unbias: divide the window-overlap factor out of the peak fits (``measure_disparities``).
     """
 
     windows: tuple = (32, 16, 16)
@@ -57,6 +58,7 @@ class BundleConfig(eqx.Module):
     aspect: float = 1.0
     batch_size: int | None = None
     focal_resolution: float = 0.5
+    unbias: bool = True
 
 
 def bundle_points(
@@ -117,7 +119,7 @@ def _reconstruct(views, ref_idx, others, uv_others, dlfc, key, config: BundleCon
     stack = views[others]
     dis = measure_disparities(ref, stack, windows=config.windows, overlaps=config.overlaps,
                               resample_s=config.resample_s, snr_exclusion=config.snr_exclusion,
-                              batch_size=config.batch_size)
+                              batch_size=config.batch_size, unbias=config.unbias)
     if config.icgn:
         grid = window_grid(ref.shape, config.windows[-1], config.overlaps[-1])
         px = jnp.stack([dis.disparity[..., 1], dis.disparity[..., 0] * config.resample_s], -1)
