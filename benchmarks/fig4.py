@@ -55,7 +55,7 @@ def calibrated_dataset(crop, out: Path, *, preset="imperx_b6620", magnification=
     return out
 
 
-def plate_views(cam, grid, uv, z0, tilt, key, rng, *, spp=32, seed=11, counts=2000.0):
+def plate_views(cam, grid, uv, z0, tilt, key, rng, *, spp=32, seed=11, counts=2000.0, kernel="gaussian"):
     from lffsi_jax.lightfield import perspective_views
     from lffsi_jax.optics import render_surface
     from lffsi_jax.synth import Plate, SpeckleTexture
@@ -65,7 +65,7 @@ def plate_views(cam, grid, uv, z0, tilt, key, rng, *, spp=32, seed=11, counts=20
     with jax.numpy_rank_promotion("allow"):
         img = counts * render_surface(cam, Plate(z0, tex, tilt_deg=tilt), key, samples_per_pixel=spp)
     raw = rng.poisson(np.asarray(img)).astype(np.float32) + rng.normal(0, 2.0, img.shape).astype(np.float32)
-    return perspective_views(raw, grid, uv)[0]
+    return perspective_views(raw, grid, uv, kernel=kernel)[0]
 
 
 def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0):

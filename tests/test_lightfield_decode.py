@@ -72,6 +72,47 @@ def test_subpixel_views_match_scipy(rng):
     np.testing.assert_allclose(dec.views(), ref, rtol=1e-5, atol=1e-3)
 
 
+def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3):
+    """Independent reference: an explicit loop over views, lenslets and the 7×7 taps (float64)."""
+    out = np.zeros((len(uv), *centers.shape[:2]))
+    h, w = raw.shape
+    for k, (u, v) in enumerate(uv):
+        for t in range(centers.shape[0]):
+            for s_ in range(centers.shape[1]):
+                x, y = centers[t, s_, 0] + u, centers[t, s_, 1] + v
+                x0, y0 = int(np.round(x)), int(np.round(y))
+                num = den = 0.0
+                for j in range(y0 - half, y0 + half + 1):
+                    for i in range(x0 - half, x0 + half + 1):
+                        wgt = np.exp(-0.5 * ((i - x) ** 2 + (j - y) ** 2) / sigma**2)
+                        num += wgt * (raw[j, i] if 0 <= j < h and 0 <= i < w else 0.0)
+                        den += wgt
+                out[k, t, s_] = num / den
+    return out
+
+
+def test_gaussian_views_match_loop_and_are_unbiased(rng):
+    """``kernel="gaussian"``: the normalised σ 0.7 px Gaussian of the 7×7 pixels around centre +
+    (u, v), against an explicit loop; on a linear ramp it returns the ramp at the sample position
+    (truncation bias < 0.002 px here, the point of the kernel: bilinear weights change their
+    footprint with the fractional position, the Gaussian does not)."""
+    raw = rng.uniform(0, 100, (90, 110)).astype(np.float32)
+    grid = lf.LensletGrid("rectangular", raw.shape, (6.3, 5.7), [[10.1, 0.2], [-0.2, 8.7]], n_s=9, n_t=9)
+    uv = rng.uniform(-4, 4, (4, 2)).astype(np.float32)
+    views, _ = lf.perspective_views(raw, grid, uv, kernel="gaussian")
+    ref = _gaussian_views_loop(raw.astype(np.float64), np.asarray(grid.centers, np.float64), uv.astype(np.float64))
+    np.testing.assert_allclose(views, ref, rtol=1e-5, atol=1e-3)  # float32 weights and sums
+    yy, xx = np.mgrid[0:90, 0:110].astype(np.float32)
+    ramp = 3.0 * xx + 2.0 * yy + 1.0
+    views, _ = lf.perspective_views(ramp, grid, uv, kernel="gaussian")
+    pos = np.asarray(grid.centers)[None] + uv[:, None, None, :]
+    inner = np.all((pos >= 4) & (pos <= np.array([110, 90]) - 5), -1)  # all 7×7 taps inside the image
+    np.testing.assert_allclose(np.asarray(views)[inner], (3.0 * pos[..., 0] + 2.0 * pos[..., 1] + 1.0)[inner],
+                               atol=0.01)  # 0.01 / 3 px
+    with pytest.raises(ValueError, match="kernel"):
+        lf.perspective_views(raw, grid, uv, kernel="cubic")
+
+
 def test_shape_errors():
     grid = lf.LensletGrid("rectangular", (50, 50), (5, 5), [[10, 0], [0, 10]], n_s=4, n_t=4)
     with pytest.raises(ValueError, match="raw image shape"):

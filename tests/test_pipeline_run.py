@@ -91,6 +91,7 @@ def test_end_to_end_summary_and_figures(tiny):
     assert all(0 <= s[f"{c}_std_mm_per_frame"] < 1.0 for c in "uvw")
     assert s["ideal_pairs"] == 3 and all(0 <= s[f"ideal_{c}_std_mm_per_frame"] < 1.0 for c in "uvw")
     assert 0 < s["pod_q_star"] <= 1 and -1 <= s["pod_ssim"] <= 1
+    assert 0 < s["pod_q_star_floor"] <= 1 and -1 <= s["pod_ssim_floor"] <= 1
     pngs = {p.name for p in (folder / "out" / "figures").glob("*.png")}
     assert {"pod_spectrum.png", "depth_error.png", "u_cross_section.png", "time_trace.png"} <= pngs
     for p in (folder / "out" / "figures").glob("*.png"):

@@ -68,8 +68,10 @@ def test_icgn_matches_or_beats_correlation(rng):
     ref_j, views_j = jnp.asarray(ref, jnp.float32), jnp.asarray(views, jnp.float32)
     dis = measure_disparities(ref_j, views_j, windows=(32, 16, 16), overlaps=(16, 8, 8))
     g = window_grid(ref.shape, 16, 8)
-    inner = (np.asarray(dis.st)[:, 0] > 8) & (np.asarray(dis.st)[:, 0] < 88) & \
-            (np.asarray(dis.st)[:, 1] > 8) & (np.asarray(dis.st)[:, 1] < 56)  # periodic-shift edges excluded
+    # windows whose match lies inside the view (|shift| ≤ 3 px): the periodic shift wraps content
+    # at the edges, which the correlation's border mask drops and IC-GN does not
+    inner = (np.asarray(dis.st)[:, 0] > 12) & (np.asarray(dis.st)[:, 0] < 84) & \
+            (np.asarray(dis.st)[:, 1] > 12) & (np.asarray(dis.st)[:, 1] < 52)
     truth = shifts[None, :, ::-1]  # (Δs, Δt) = (col, row)
     err_c = np.asarray(dis.disparity)[inner] - truth
     px = jnp.stack([dis.disparity[..., 1], dis.disparity[..., 0]], -1)
@@ -84,6 +86,34 @@ def test_icgn_matches_or_beats_correlation(rng):
     # typical (median) error: IC-GN ≲ 0.006 px on this noise-0.01 speckle, at most the
     # correlation's; the 90th percentile (windows with one or two dots) not worse either
     assert med_i < 0.008 and med_i <= med_c and p90_i <= 1.1 * p90_c
+
+
+def test_border_mask_removes_edge_bias(rng):
+    """Views cut from a larger speckle image shifted by 4.6 px (not periodic): at the border
+    columns part of each reference window's match lies outside the view. With the final-pass
+    border mask those windows are as accurate as interior ones; without it (the deformation
+    repeats the edge pixels) they are biased."""
+    big = _speckle(rng, (64, 128), 120)
+    shift = np.array([0.0, 4.6])  # (row, col) px
+    moved = np.real(np.fft.ifft2(ndimage.fourier_shift(np.fft.fft2(big), shift)))  # moved(x) = big(x - d)
+    ref, view = big[:, 16:112], moved[:, 16:112]
+    ref_j = jnp.asarray(ref + rng.normal(0, 0.01, ref.shape), jnp.float32)
+    view_j = jnp.asarray(view + rng.normal(0, 0.01, view.shape), jnp.float32)[None]
+    errs = {}
+    for mask in (False, True):
+        dis = measure_disparities(ref_j, view_j, windows=(32, 16, 16), overlaps=(16, 8, 8), mask_outside=mask)
+        col = np.asarray(dis.st)[:, 0]
+        e = np.asarray(dis.disparity)[:, 0, 0] - shift[1]
+        ok = np.asarray(dis.valid)[:, 0]
+        errs[mask] = (np.nanmedian(np.abs(e[ok & (col > 85)])), np.nanmedian(np.abs(e[ok & (col > 20) & (col < 76)])))
+    edge_off, inner_off = errs[False]
+    edge_on, inner_on = errs[True]
+    print(f"median |error| px, right-edge / interior windows: mask off {edge_off:.4f} / {inner_off:.4f}, "
+          f"on {edge_on:.4f} / {inner_on:.4f}")
+    # interior windows are unaffected by the mask (every match inside); the edge windows (4.6 of
+    # 16 px outside) go from biased (0.135 px measured) to near interior accuracy (0.033 vs 0.011 px)
+    assert abs(inner_on - inner_off) < 1e-3
+    assert edge_on < 3 * inner_on + 0.01 and edge_on < 0.5 * edge_off
 
 
 def test_smooth_fit_reduces_noise(rng):

@@ -60,6 +60,10 @@ def add_parser(sub) -> None:
                    help="flag points whose depth uncertainty exceeds this, mm (default 1; near the focal plane "
                    "depth is ill-posed)")
     p.add_argument("--dark", type=Path, default=None, help="dark image subtracted from every frame")
+    p.add_argument("--view-kernel", choices=("gaussian", "bilinear"), default="gaussian",
+                   help="how views are sampled from the raw frame: a Gaussian of σ 0.7 px, the same angular "
+                        "footprint in every lenslet (default; Fig. 4 std 0.32 → 0.18 microlenses at 0°), "
+                        "or bilinear interpolation")
     p.add_argument("--seed", type=int, default=0, help="RANSAC seed")
 
 
@@ -159,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
             where = f if page is None else f"{f} (page {page})"
             raise ValueError(f"{where}: image shape {raw.shape} differs from the calibration's {cal.grid.image_shape} "
                              f"({args.calibration} was made for another camera or crop)")
-        views, _ = perspective_views(raw, cal.grid, uv, dark=dark)
+        views, _ = perspective_views(raw, cal.grid, uv, dark=dark, kernel=args.view_kernel)
         if config is None:
             wins, ovl = _windows(args, views.shape[1:])
             hexagonal = cal.grid.kind == "hexagonal"

@@ -2,7 +2,13 @@
 
 The sample of perspective (u, v) at lenslet (s, t) is the raw image interpolated bilinearly at
 ``centers[t, s] + (u, v)`` (px), i.e. the ray through that lenslet's centre and the main-lens
-aperture point ``camera.baseline(uv)``. Everything for all views and lenslets is one gather in
+aperture point ``camera.baseline(uv)``. ``perspective_views(kernel="gaussian")`` takes a
+normalised Gaussian of σ 0.7 px there instead: the microimage pitch is not a whole number of
+pixels (Table 1: 14.03 px), so the fractional part of the centres drifts across the array and
+bilinear weights give every lenslet a slightly different angular footprint (width and skew);
+each view is then the scene under a lenslet-dependent blur, not a shifted copy of the centre
+view, which left a per-window disparity scale error of ≈ 0.5 % at ±20 mm (Fig. 4; see
+``benchmarks/RESULTS.md``). Everything for all views and lenslets is one gather in
 one jitted call, chunked over views with ``lax.map`` to bound memory.
 """
 
@@ -17,7 +23,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from lffsi_jax.lightfield._grid import LensletGrid, row_shift
-from lffsi_jax.lightfield._sample import bilinear
+from lffsi_jax.lightfield._sample import bilinear, gaussian
 
 _WHITE_FLOOR = 0.05  # devignetting: samples darker than this fraction of the white's mean → 0
 
@@ -60,26 +66,27 @@ class LightField(eqx.Module):
         return self.data[iv, iu]
 
 
-def _sample_views(raw, centers, uv, chunk):
-    """(k, n_t, n_s) bilinear samples of ``raw`` at centers + uv, ``chunk`` views at a time."""
+def _sample_views(raw, centers, uv, chunk, sigma=0.0):
+    """(k, n_t, n_s) samples of ``raw`` at centers + uv (bilinear, or Gaussian of ``sigma`` px
+    when ``sigma`` > 0), ``chunk`` views at a time."""
     k = uv.shape[0]
     n_chunks = -(-k // chunk)
     pad = jnp.concatenate([uv, jnp.zeros((n_chunks * chunk - k, 2), uv.dtype)]).reshape(n_chunks, chunk, 2)
 
     def one_chunk(uvc):
         pts = centers[None] + uvc[:, None, None, :]
-        return bilinear(raw, pts)
+        return gaussian(raw, pts, sigma) if sigma > 0 else bilinear(raw, pts)
 
     out = jax.lax.map(one_chunk, pad)
     return out.reshape(n_chunks * chunk, *centers.shape[:2])[:k]
 
 
-@partial(jax.jit, static_argnames=("chunk",))
-def _decode_kernel(raw, dark, white, centers, uv, chunk):
+@partial(jax.jit, static_argnames=("chunk", "sigma"))
+def _decode_kernel(raw, dark, white, centers, uv, chunk, sigma=0.0):
     img = raw.astype(jnp.float32) - dark
-    vals = _sample_views(img, centers, uv, chunk)
+    vals = _sample_views(img, centers, uv, chunk, sigma)
     if white is not None:
-        wv = _sample_views(white, centers, uv, chunk)
+        wv = _sample_views(white, centers, uv, chunk, sigma)
         ref = jnp.mean(wv)
         vals = jnp.where(wv > _WHITE_FLOOR * ref, vals * ref / jnp.maximum(wv, 1e-12), 0.0)
     return vals
@@ -100,6 +107,9 @@ def _prepare(raw, grid: LensletGrid, dark, white):
             raise ValueError(f"white image shape {w.shape} differs from the raw image's {raw.shape}")
         w = jnp.maximum(w - d, 0.0)
     return raw, d, w
+
+
+KERNELS = {"bilinear": 0.0, "gaussian": 0.7}  # view-sampling kernels and their σ, px
 
 
 def _chunk_for(grid, k):
@@ -163,9 +173,9 @@ def resample_rows(views: Float[Array, "k n_t n_s"], kind: str, resample: int):
     return out, jnp.stack([ss, tt], axis=-1)
 
 
-@partial(jax.jit, static_argnames=("kind", "resample", "chunk"))
-def _views_kernel(raw, dark, white, centers, uv, *, kind, resample, chunk):
-    vals = _decode_kernel(raw, dark, white, centers, uv, chunk)
+@partial(jax.jit, static_argnames=("kind", "resample", "chunk", "sigma"))
+def _views_kernel(raw, dark, white, centers, uv, *, kind, resample, chunk, sigma=0.0):
+    vals = _decode_kernel(raw, dark, white, centers, uv, chunk, sigma)
     if kind == "rectangular" and resample == 1:
         t, s = jnp.meshgrid(jnp.arange(centers.shape[0], dtype=jnp.float32),
                             jnp.arange(centers.shape[1], dtype=jnp.float32), indexing="ij")
@@ -181,6 +191,7 @@ def perspective_views(
     resample: int | None = None,
     dark: Float[Array, "H W"] | None = None,
     white: Float[Array, "H W"] | None = None,
+    kernel: str = "bilinear",
 ) -> tuple[Float[Array, "k T S"], Float[Array, "T S 2"]]:
     """Perspective views P_{u,v}[t, s] for arbitrary (sub-pixel) angular coordinates.
 
@@ -191,6 +202,10 @@ def perspective_views(
         resample: output samples per lenslet along s (default 1 for rectangular, 2 for
             hexagonal lattices, as the paper's 942×628 views).
         dark: dark image subtracted first. white: devignetting white image (see ``decode``).
+        kernel: ``"bilinear"`` interpolation at centre + (u, v), or ``"gaussian"``: a normalised
+            Gaussian of σ = 0.7 px over the 7×7 pixels around it, the same angular footprint in
+            every lenslet (module docstring; for disparity measurement: Fig. 4 pooled std at 0°
+            0.32 → 0.18 microlenses).
 
     Returns:
         ``views`` (k, T, S) with T = n_t, S = resample·n_s, and ``st`` (T, S, 2): view pixel
@@ -207,9 +222,11 @@ def perspective_views(
         resample = 2 if grid.kind == "hexagonal" else 1
     if int(resample) < 1:
         raise ValueError(f"resample must be a positive integer, got {resample}")
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {tuple(KERNELS)}, got {kernel!r}")
     raw, d, w = _prepare(raw, grid, dark, white)
     return _views_kernel(raw, d, w, grid.centers, uv, kind=grid.kind, resample=int(resample),
-                         chunk=_chunk_for(grid, uv.shape[0]))
+                         chunk=_chunk_for(grid, uv.shape[0]), sigma=KERNELS[kernel])
 
 
 def views_numpy_reference(raw: np.ndarray, centers: np.ndarray, uv: np.ndarray) -> np.ndarray:

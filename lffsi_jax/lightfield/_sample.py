@@ -1,4 +1,4 @@
-"""Image kernels for decoding: bilinear sampling at sub-pixel positions, 3×3 median."""
+"""Image kernels for decoding: bilinear and Gaussian sampling at sub-pixel positions, 3×3 median."""
 
 from __future__ import annotations
 
@@ -25,6 +25,31 @@ def bilinear(image: Float[Array, "H W"], px: Float[Array, "... 2"]) -> Float[Arr
     top = v00 + fx * (v01 - v00)
     bot = v10 + fx * (v11 - v10)
     return top + fy * (bot - top)
+
+
+def gaussian(image: Float[Array, "H W"], px: Float[Array, "... 2"], sigma: float, half: int = 3) -> Float[Array, "..."]:
+    """Normalised Gaussian-weighted mean (σ = ``sigma`` px) of the ``(2·half + 1)²`` pixels around
+    the nearest pixel to each position ``px`` (column, row); out-of-image taps count as 0.
+
+    Unlike bilinear weights, whose spread and skew change with the fractional part of the
+    position, the footprint is the same Gaussian (centred on the position) for every sample, up
+    to truncation (``half`` = 3, σ ≤ 0.85 px: the nearer tail is cut at ≥ 3σ)."""
+    h, w = image.shape
+    pad = jnp.pad(image, half + 1)
+    x = jnp.clip(px[..., 0], -1.0, w)
+    y = jnp.clip(px[..., 1], -1.0, h)
+    x0, y0 = jnp.round(x), jnp.round(y)
+    offs = jnp.arange(-half, half + 1, dtype=jnp.float32).reshape((1,) * x.ndim + (2 * half + 1,))
+    wx = jnp.exp(-0.5 * ((x0[..., None] + offs - x[..., None]) / sigma) ** 2)  # (..., n)
+    wy = jnp.exp(-0.5 * ((y0[..., None] + offs - y[..., None]) / sigma) ** 2)
+    stride = w + 2 * (half + 1)
+    base = (y0.astype(jnp.int32) + half + 1) * stride + x0.astype(jnp.int32) + half + 1
+    flat = pad.reshape(-1)
+    acc = jnp.zeros(x.shape, image.dtype)
+    for j in range(2 * half + 1):
+        row = sum(wx[..., i] * flat[base + (j - half) * stride + (i - half)] for i in range(2 * half + 1))
+        acc = acc + wy[..., j] * row
+    return acc / (jnp.sum(wx, -1) * jnp.sum(wy, -1))
 
 
 def _sort2(a, b):

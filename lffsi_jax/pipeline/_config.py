@@ -70,6 +70,7 @@ class SurfaceCfg(_Strict):
     min_inlier_fraction: float = Field(default=0.5, ge=0, le=1)
     icgn: bool = False  # refine every disparity by IC-GN (removes the multipass bias; ≈ 3× slower)
     z_range_mm: tuple[float, float] | None = None  # where the structure can be; points outside are dropped
+    view_kernel: Literal["gaussian", "bilinear"] = "gaussian"  # view sampling (lightfield.perspective_views)
 
     @model_validator(mode="after")
     def _passes(self):

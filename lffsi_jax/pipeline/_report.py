@@ -87,17 +87,29 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
                 summary.update({"ideal_pairs": int(pairs.size),
                                 **{f"ideal_{c}_std_mm_per_frame": float(std[i]) for i, c in enumerate("uvw")},
                                 **{f"ideal_{c}_std_microlens": float(std[i] / ml) for i, c in enumerate("uvw")}})
-    # POD: separated particle frames against the noise-free particle images
-    tp = Path(inp.truth).parent / "particles"
+    # POD: separated particle frames against the noise-free particle images; the "floor" is the
+    # same score of the particle image plus the frame's own sensor noise (raw − particles −
+    # surface − dark level), the best any separation of these frames can reach
+    tp, ts = Path(inp.truth).parent / "particles", Path(inp.truth).parent / "surface"
     if tp.is_dir():
         est = open_stack(out / "separation" / "particles.tif")
-        q, s = [], []
+        from lffsi_jax.pipeline._run import frame_files
+
+        raws = frame_files(Path(inp.frames))
+        dark = float(read_tiff(inp.dark).mean()) if inp.dark is not None else 0.0
+        score = lambda t, e: (float(q_star(jnp.asarray(t), jnp.asarray(e))),  # noqa: E731
+                              float(ssim(jnp.asarray(t), jnp.asarray(e), data_range=float(t.max()) or 1.0)))
+        sep, floor = [], []
         for k in range(est.n_frames):
             t = read_tiff(tp / f"frame_{k:05d}.tif").astype(np.float32)
-            e_k = est.read_frames(k, k + 1)[0].astype(np.float32)
-            q.append(float(q_star(jnp.asarray(t), jnp.asarray(e_k))))
-            s.append(float(ssim(jnp.asarray(t), jnp.asarray(e_k), data_range=float(t.max()) or 1.0)))
-        summary.update({"pod_q_star": float(np.mean(q)), "pod_ssim": float(np.mean(s))})
+            sep.append(score(t, est.read_frames(k, k + 1)[0].astype(np.float32)))
+            if ts.is_dir() and len(raws) == est.n_frames:
+                noise = read_tiff(raws[k]).astype(np.float32) - t - read_tiff(ts / f"frame_{k:05d}.tif") - dark
+                floor.append(score(t, t + noise))
+        summary.update({"pod_q_star": float(np.mean([a for a, _ in sep])), "pod_ssim": float(np.mean([b for _, b in sep]))})
+        if floor:
+            summary.update({"pod_q_star_floor": float(np.mean([a for a, _ in floor])),
+                            "pod_ssim_floor": float(np.mean([b for _, b in floor]))})
     truth.close()
     return summary
 
@@ -122,7 +134,8 @@ def summary_lines(s: dict) -> list[str]:
         + ", ".join(f"{c} {_f(g(f'ideal_{c}_std_mm_per_frame'))}" for c in "uvw")
         + "  [paper: flow errors compared with this ideal, Fig. 7a]",
         f"POD ({g('pod_modes')} surface modes): particle images q* {_f(g('pod_q_star'), '.3f')}, "
-        f"SSIM {_f(g('pod_ssim'), '.3f')}  [paper: {PAPER['pod']}]",
+        f"SSIM {_f(g('pod_ssim'), '.3f')} (noise floor {_f(g('pod_q_star_floor'), '.3f')} / "
+        f"{_f(g('pod_ssim_floor'), '.3f')})  [paper: {PAPER['pod']}]",
     ]
 
 
@@ -150,6 +163,8 @@ def write_report(path: Path, ds: xr.Dataset, s: dict, figures: list[Path]) -> Pa
               f"{_f(g(f'ideal_{c}_std_microlens'), '.3f')} microlenses | the paper's reference (Fig. 7a) |" for c in "uvw"],
             f"| true speed RMS (for scale) | {_f(g('true_speed_rms_mm_per_frame'))} mm/frame | |",
             f"| POD particle q* / SSIM | {_f(g('pod_q_star'), '.3f')} / {_f(g('pod_ssim'), '.3f')} | {PAPER['pod']} |",
+            f"| same, noise floor (particle image + the frame's sensor noise) | {_f(g('pod_q_star_floor'), '.3f')} / "
+            f"{_f(g('pod_ssim_floor'), '.3f')} | |",
         ]
     else:
         lines.append("| (real data: no truth) | | |")

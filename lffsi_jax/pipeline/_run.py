@@ -193,7 +193,8 @@ def run_pipeline(cfg: RunConfig, base: Path, config_text: str = "", *, out: str 
         path = out / "frames" / f"surface_{k:05d}.npz"
         if not force and F.is_done(path, h_surf):
             continue
-        views, st = S.views_of(surf_stack.read_frames(k, k + 1)[0], cal.grid, uv, dark=dark, white=white)
+        views, st = S.views_of(surf_stack.read_frames(k, k + 1)[0], cal.grid, uv, dark=dark, white=white,
+                               kernel=cfg.surface.view_kernel)
         pts = S.reconstruct_surface(views, st, uv, cal.dlfc, cfg.surface, jax.random.fold_in(jax.random.key(cfg.seed), k))
         F.save_npz(path, **pts)
         F.mark_done(path, h_surf)

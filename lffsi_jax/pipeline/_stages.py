@@ -36,13 +36,15 @@ def calibrate(white: Path, dark: Path | None, target: Path, camera: Path, out: P
     return buf.getvalue()
 
 
-def views_of(raw: np.ndarray, grid, uv: np.ndarray, *, dark=None, white=None):
-    """Perspective views (K, T, S) and their (s, t) lenslet coordinates (T, S, 2)."""
+def views_of(raw: np.ndarray, grid, uv: np.ndarray, *, dark=None, white=None, kernel: str = "bilinear"):
+    """Perspective views (K, T, S) and their (s, t) lenslet coordinates (T, S, 2), sampled by
+    ``kernel`` (``lightfield.perspective_views``)."""
     from lffsi_jax.lightfield import perspective_views
 
     d = None if dark is None else jnp.asarray(dark, jnp.float32)
     w = None if white is None else jnp.asarray(white, jnp.float32)
-    v, st = perspective_views(jnp.asarray(raw, jnp.float32), grid, jnp.asarray(uv, jnp.float32), dark=d, white=w)
+    v, st = perspective_views(jnp.asarray(raw, jnp.float32), grid, jnp.asarray(uv, jnp.float32), dark=d, white=w,
+                              kernel=kernel)
     return np.asarray(v), np.asarray(st)
 
 

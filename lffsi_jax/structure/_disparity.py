@@ -10,6 +10,12 @@
    also measures the peak-ratio SNR with an exclusion box matched to the speckle size
    (``snr_exclusion``; the 2-px box of the PIV passes lies on the flank of a 5–9 px speckle's
    correlation peak, which caps the ratio near 2).
+3. Border masking in that pass: near the view border the match of a reference window lies
+   partly outside the view (disparities reach ±5 lenslets at |uv| = 5 on 16-px windows); the
+   deformation clamps those samples to the edge, and the repeated edge pixels bias the peak
+   towards the predictor by a share that grows with the disparity, i.e. with |uv| — a
+   per-window *scale* error of the bundle (Fig. 4 at +20 mm, all windows: per-window slope std
+   0.0058 → 0.0044, the interior windows' level). Those pixels are removed from both windows.
 
 Units: view pixels (array order row, col) inside, microlens units (s, t) outside.
 """
@@ -56,14 +62,40 @@ class Disparities(NamedTuple):
     counts: tuple
 
 
-def _final_pass(ref, view, disp, grid, *, order, weighting, subpixel, exclusion, unbias):
-    """Deform ``view`` only, by the predictor ``disp`` (grid, px), and re-correlate."""
+def _fill_outside(win, inside):
+    """Masked pixels of each window set to the mean of its inside pixels: after the
+    correlation's own mean subtraction they are exactly 0, i.e. they drop out of the map."""
+    axes = (-2, -1)
+    n = jnp.sum(inside, axis=axes, keepdims=True)
+    mean = jnp.sum(jnp.where(inside, win, 0.0), axis=axes, keepdims=True) / jnp.maximum(n, 1.0)
+    return jnp.where(inside, win, mean)
+
+
+def _final_pass(ref, view, disp, grid, *, order, weighting, subpixel, exclusion, unbias, mask_outside,
+                min_inside):
+    """Deform ``view`` only, by the predictor ``disp`` (grid, px), and re-correlate.
+
+    mask_outside: pixels whose deformed sample lies outside ``view`` (the border is clamped,
+    so they repeat the edge) are removed from both windows of the pair (``_fill_outside``);
+    windows with less than ``min_inside`` of their pixels inside are flagged invalid.
+    """
     to_px = [interp_matrix(grid.centres(k), np.arange(grid.shape[k]), 3) for k in range(2)]
-    a, b = deform_pair(ref, view, resample(disp, to_px), order=order, symmetric=False)
-    corr = correlate_windows(extract_windows(a, grid), extract_windows(b, grid), weighting=weighting)
+    d_px = resample(disp, to_px)
+    a, b = deform_pair(ref, view, d_px, order=order, symmetric=False)
+    wa, wb = extract_windows(a, grid), extract_windows(b, grid)
+    inside_frac = jnp.ones(grid.counts, jnp.float32)
+    if mask_outside:
+        inside = jnp.ones(ref.shape, bool)
+        for k in range(2):
+            x = lax.broadcasted_iota(jnp.float32, ref.shape, k) + d_px[..., k]
+            inside = inside & (x >= 0.0) & (x <= ref.shape[k] - 1.0)
+        win_in = extract_windows(inside.astype(jnp.float32), grid) > 0.5
+        wa, wb = _fill_outside(wa, win_in), _fill_outside(wb, win_in)
+        inside_frac = jnp.mean(win_in, axis=(-2, -1))
+    corr = correlate_windows(wa, wb, weighting=weighting)
     overlap = pair_overlap(grid.window, weighting) if unbias else None
     pk = find_peaks(corr, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
-    return disp + pk.shift, pk.snr, pk.strength, pk.valid
+    return disp + pk.shift, pk.snr, pk.strength, pk.valid & (inside_frac >= min_inside)
 
 
 def measure_disparities(
@@ -79,6 +111,8 @@ def measure_disparities(
     order: int = 3,
     unbias: bool = True,
     final_passes: int = 1,
+    mask_outside: bool = True,
+    min_inside: float = 0.5,
     batch_size: int | None = None,
 ) -> Disparities:
     """Disparity of every window of ``reference`` in each of ``views`` (see module doc).
@@ -95,6 +129,9 @@ def measure_disparities(
         order: B-spline order of the final pass's deformation (1, 3 or 5).
         unbias: divide the window-overlap factor out of every peak fit (``correlate.piv``).
         final_passes: reference-fixed passes (each re-deforms by the previous result).
+        mask_outside: in the final pass, drop from both windows the pixels whose match lies
+            outside the view (see module doc, 3.); min_inside: the smallest share of a
+            window's pixels that must remain, else its disparity is flagged invalid.
         batch_size: views processed at once (``lax.map``), to bound memory; None: all.
     """
     if views.ndim != 3 or views.shape[1:] != reference.shape:
@@ -111,7 +148,8 @@ def measure_disparities(
     def final(xs):
         view, d = xs
         for _ in range(final_passes):
-            d_new, snr, strength, valid = _final_pass(ref, view, d, grid, order=order, **opts)
+            d_new, snr, strength, valid = _final_pass(ref, view, d, grid, order=order, mask_outside=mask_outside,
+                                                      min_inside=min_inside, **opts)
             d = jnp.where(valid[..., None], d_new, d)
         return d_new, snr, strength, valid
 
