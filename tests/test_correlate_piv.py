@@ -107,8 +107,8 @@ def test_3d_integer_shift_recovered_exactly(rng):
     rolled = np.roll(vol, shift, axis=(0, 1, 2))
     # one window = the whole (periodic) volume: circular correlation of an exact copy, so the
     # peak sits on the shift with symmetric neighbours and the subpixel offset is exactly 0
-    # (periodic data lose no pairs at the window edge, so the overlap correction is off here)
-    res = piv3d(jnp.asarray(vol), jnp.asarray(rolled), (32,), (0,), unbias=False)
+    # (periodic data lose no pairs at the window edge; the overlap correction is off in 3D)
+    res = piv3d(jnp.asarray(vol), jnp.asarray(rolled), (32,), (0,))
     np.testing.assert_allclose(np.asarray(res.displacement).reshape(3), shift, atol=1e-5)
     assert bool(np.asarray(res.valid).all()) and float(res.strength.reshape(())) > 0.999
 
@@ -120,8 +120,8 @@ def test_3d_multipass_particles(rng):
     err = np.asarray(res.displacement).reshape(-1, 3) - shift
     print(f"3D multipass: bias {err.mean(0)}, rms {np.sqrt(np.mean(err**2)):.4f} voxel")
     # 16³ windows with ~80 particles: random error of a few hundredths of a voxel. Measured
-    # (seeds 0–2): bias ≤ 0.036, RMS 0.026–0.032 voxel with the overlap correction (default),
-    # ≤ 0.022 / 0.021–0.025 without it: for small particle images it does not help in 3D.
+    # (seeds 0–2): bias ≤ 0.022, RMS 0.021–0.025 voxel without the overlap correction (the 3D
+    # default), ≤ 0.036 / 0.026–0.032 with it: for small particle images it does not help in 3D.
     assert np.all(np.abs(err.mean(0)) < 0.045) and np.sqrt(np.mean(err**2)) < 0.06
 
 

@@ -28,7 +28,7 @@ def _elongated(p):
 def test_lateral_shift_of_elongated_particles_reads_no_depth_motion(positions, shift):
     """A pure lateral shift must not read as depth motion. With the overlap correction the flat
     z profile of the correlation peak turned into a slope: w = +0.24 mm after two passes
-    (``unbias=True``); the volume default (off) reads |w| < 0.01 mm."""
+    (``unbias=True``); the 3D default (off) reads |w| < 0.01 mm."""
     d = np.asarray(shift, np.float32)
     f = volume_piv(jnp.asarray(_elongated(positions)), jnp.asarray(_elongated(positions + d)), GRID, (24, 16), (12, 12))
     v = np.asarray(f.velocity)[1:-1, 1:-1, 1:-1].reshape(-1, 3)

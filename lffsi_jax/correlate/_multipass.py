@@ -243,9 +243,18 @@ def piv2d(img_a: Float[Array, "H W"], img_b: Float[Array, "H W"],
 def piv3d(vol_a: Float[Array, "D H W"], vol_b: Float[Array, "D H W"],
           windows: tuple = (64, 48, 32, 32), overlaps: tuple = (32, 24, 16, 16), **kw) -> PIVResult:
     """3D multipass PIV of two volumes (see ``piv``); defaults 64→48→32→32 voxels, 50 %
-    overlap, displacements in voxels, axis order ``(z, y, x)``."""
+    overlap, displacements in voxels, axis order ``(z, y, x)``.
+
+    The window-overlap correction is off by default in 3D (``unbias=False``; pass True to have
+    it): plenoptic/tomographic particles are elongated along z (light-field MART: depth s.d.
+    1.6–3.4 mm for 0.2 mm across at 49 views), their correlation peak is flatter along z than
+    the overlap factor, and dividing by it makes the peak walk outwards about a voxel per pass
+    (a pure 0.3 mm x shift read w = +0.24 mm after two passes, +0.49 after three; off:
+    −0.001 mm). For compact particles it does not help in 3D either (d = 2.5 voxels, 16³
+    windows: RMS 0.026–0.032 voxel on, 0.021–0.025 off)."""
     if vol_a.ndim != 3:
         raise ValueError(f"piv3d takes 3-D volumes, got shape {vol_a.shape}; use piv2d for images")
+    kw.setdefault("unbias", False)
     return piv(vol_a, vol_b, tuple(windows), tuple(overlaps), **kw)
 
 

@@ -49,16 +49,9 @@ def volume_piv(
     windows: tuple = (64, 48, 32, 32), overlaps: tuple = (32, 24, 16, 16), **kw,
 ) -> VectorField:
     """Multipass window-deformation 3D PIV of two volumes on ``grid`` (paper Table 2 defaults);
-    ``kw`` go to ``correlate.piv3d``.
-
-    The window-overlap correction (``unbias``) is off by default here: light-field MART particles
-    are elongated along z (single-particle depth s.d. 1.6–3.4 mm at 49 views, lateral 0.2 mm),
-    so the correlation peak is flatter in z than the window's overlap factor and dividing by it
-    turns the flat profile into a slope: a pure 0.3 mm x shift read w = +0.24 mm after two passes
-    and +0.49 mm after three (off: −0.001 mm). With compact particles it does not help in 3D
-    either (d = 2.5 voxels, 16³ windows: RMS 0.026–0.032 voxel on vs 0.021–0.025 off)."""
+    ``kw`` go to ``correlate.piv3d`` (whose window-overlap correction is off by default: MART
+    particles of a plenoptic camera are elongated along z, see there)."""
     if vol_a.shape != grid.shape or vol_b.shape != grid.shape:
         raise ValueError(f"volumes {vol_a.shape}, {vol_b.shape} must both have the grid shape {grid.shape}")
-    kw.setdefault("unbias", False)
     res = piv3d(vol_a, vol_b, tuple(windows), tuple(overlaps), **kw)
     return field_from_piv(res, grid)
