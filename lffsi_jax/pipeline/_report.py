@@ -97,8 +97,11 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
 
         raws = frame_files(Path(inp.frames))
         dark = float(read_tiff(inp.dark).mean()) if inp.dark is not None else 0.0
-        score = lambda t, e: (float(q_star(jnp.asarray(t), jnp.asarray(e))),  # noqa: E731
-                              float(ssim(jnp.asarray(t), jnp.asarray(e), data_range=float(t.max()) or 1.0)))
+
+        def score(t, e):  # (q*, SSIM) of an estimate e against the truth t
+            return (float(q_star(jnp.asarray(t), jnp.asarray(e))),
+                    float(ssim(jnp.asarray(t), jnp.asarray(e), data_range=float(t.max()) or 1.0)))
+
         sep, floor = [], []
         for k in range(est.n_frames):
             t = read_tiff(tp / f"frame_{k:05d}.tif").astype(np.float32)

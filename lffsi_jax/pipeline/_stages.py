@@ -123,9 +123,9 @@ def pair_flow(vol_a: np.ndarray, vol_b: np.ndarray, grid, windows, overlaps) -> 
 
 
 def ideal_flow(pos_a: np.ndarray, pos_b: np.ndarray, grid, windows, overlaps) -> np.ndarray:
-    """The paper's ideal solution: ``pair_flow`` of volumes of Gaussian particles at the true
-    positions ``(n, 3)`` mm (no reconstruction); velocity ``(nz, ny, nx, 3)`` mm/frame."""
-    from lffsi_jax.flow import particle_volume
+    """The paper's ideal solution: the 3D PIV of ``pair_flow`` on volumes of Gaussian particles
+    at the true positions ``(n, 3)`` mm (no reconstruction); velocity ``(nz, ny, nx, 3)`` mm/frame."""
+    from lffsi_jax.flow import particle_volume, volume_piv
 
-    va, vb = (np.asarray(particle_volume(grid, jnp.asarray(p, jnp.float32))) for p in (pos_a, pos_b))
-    return pair_flow(va, vb, grid, windows, overlaps)["velocity"]
+    va, vb = (particle_volume(grid, jnp.asarray(p, jnp.float32)) for p in (pos_a, pos_b))
+    return np.asarray(volume_piv(va, vb, grid, tuple(windows), tuple(overlaps)).velocity)
