@@ -159,6 +159,22 @@ def test_peak_ratio_snr():
     np.testing.assert_allclose(float(pk.snr), 1.0 / 0.4, rtol=1e-4)
 
 
+@pytest.mark.parametrize("ndim", [2, 3])
+def test_peak_ratio_ignores_the_flank_of_a_broad_peak(ndim):
+    """A single peak broader than the exclusion box (a 5–9 px speckle's correlation) has no
+    second peak: the ratio is inf, not peak / flank value at the box edge (≈ 1.3 here). Its
+    height is the second peak's value where one is added (in 3D too)."""
+    shape, centre = (32,) * ndim, (12,) * ndim
+    broad = _gauss_map(shape, centre, sigma=4.0)
+    pk = find_peaks(jnp.asarray(broad.astype(np.float32)), ndim=ndim, subpixel="gauss3", exclusion=2)
+    assert np.isinf(float(pk.snr)) and bool(pk.valid)
+    other = tuple(c + 12 for c in centre)
+    two = broad + _gauss_map(shape, other, sigma=1.0, height=0.3)
+    pk = find_peaks(jnp.asarray(two.astype(np.float32)), ndim=ndim, subpixel="gauss3", exclusion=2)
+    second = two[other]  # the added peak rides on the broad one's tail
+    np.testing.assert_allclose(float(pk.snr), two[centre] / second, rtol=1e-4)
+
+
 # ---------------------------------------------------------------- validation
 def _np_median_test(u, eps, thr):
     """Hand-written loop reference of the normalised median test (vector norm of components)."""
@@ -239,15 +255,32 @@ def test_warp_matches_scipy(rng, order):
 
 
 def test_interp_matrix_reproduces_linear_and_clamps():
+    """Linear fields are reproduced inside and up to one grid spacing beyond the ends (the
+    pixels between the outermost window centres and the image border), constant further out."""
     src = np.array([7.5, 23.5, 39.5, 55.5])
-    dst = np.array([0.0, 10.0, 31.0, 55.5, 70.0])
+    dst = np.array([0.0, 10.0, 31.0, 55.5, 70.0, 71.5, 90.0])
     for order in (1, 3):
         m = interp_matrix(src, dst, order)
-        np.testing.assert_allclose(m @ (2 * src + 1), [16.0, 21.0, 63.0, 112.0, 112.0], atol=1e-4)
+        np.testing.assert_allclose(m @ (2 * src + 1), [1.0, 21.0, 63.0, 112.0, 141.0, 144.0, 144.0], atol=1e-4)
+        np.testing.assert_allclose(m.sum(1), 1.0, atol=1e-6)
+        m0 = interp_matrix(src, dst, order, extend=0.0)
+        np.testing.assert_allclose(m0 @ (2 * src + 1), [16.0, 21.0, 63.0, 112.0, 112.0, 112.0, 112.0], atol=1e-4)
     field = jnp.asarray(np.random.default_rng(0).random((4, 5, 2)), jnp.float32)
     mats = [interp_matrix(src, dst, 3), interp_matrix(np.arange(5.0), np.arange(5.0), 3)]
     out = np.asarray(resample(field, mats))
     np.testing.assert_allclose(out, np.einsum("ai,ijc->ajc", mats[0], np.asarray(field)), rtol=1e-5)
+
+
+def test_predictor_smoother_keeps_linear_fields():
+    """The [1, 2, 1] predictor smoother leaves linear fields unchanged, end nodes included (a
+    repeated edge value would pull each end node a quarter grid step of gradient inwards)."""
+    from lffsi_jax.correlate._multipass import _smoother
+
+    for n in (3, 5, 9):
+        lin = 3.0 * np.arange(n) - 2.0
+        np.testing.assert_allclose(_smoother(n, True) @ lin, lin, atol=1e-5)
+        noise = (-1.0) ** np.arange(n)  # grid-scale noise is damped inside
+        assert np.all(np.abs((_smoother(n, True) @ noise)[1:-1]) < 1e-6)
 
 
 def test_warp_is_jittable_and_exact_at_integers(rng):

@@ -188,3 +188,114 @@ def test_points_csv_round_trip(tmp_path, rng):
     (tmp_path / "bad.csv").write_text("x,y,z\n1,2,3\n")
     with pytest.raises(ValueError, match=r"bad\.csv: header"):
         read_points_csv(tmp_path / "bad.csv")
+
+
+# ---------------------------------------------------------------- window information, location
+def test_window_information_centroid_and_texture(rng):
+    """Unweighted windows: the information centroid of one radially symmetric dot is its
+    centre (by symmetry of |∇I|²); a straight edge constrains nothing along it (smallest
+    structure-tensor eigenvalue 0), a random texture about 1, a blank window 0."""
+    from lffsi_jax.structure._disparity import window_information
+
+    yy, xx = np.mgrid[0:32, 0:48].astype(np.float64)
+    centre = np.array([7.3, 24.6])  # (row, col), wholly inside the window with origin (0, 16)
+    dot = 1 / (1 + np.exp((np.hypot(yy - centre[0], xx - centre[1]) - 3.0) / 0.6))
+    dot[dot < 1e-6] = 0.0  # the rest of the frame blank
+    grid = window_grid(dot.shape, 16, 0)  # 2 × 3 windows of 16 px
+    cen, tex = window_information(jnp.asarray(dot, jnp.float32), grid, None)
+    np.testing.assert_allclose(np.asarray(cen)[0, 1], centre, atol=0.02)
+    np.testing.assert_allclose(np.asarray(cen)[1, 0], grid.positions()[1, 0], atol=1e-5)  # blank: the centre
+    assert float(tex[1, 0]) == 0.0
+    edge = np.broadcast_to((xx > 23.5).astype(np.float64), dot.shape) * 1.0
+    _, tex_e = window_information(jnp.asarray(edge, jnp.float32), grid, None)
+    assert float(jnp.max(tex_e)) < 1e-6 and float(tex[0, 1]) > 1.0  # the dot: all the frame's texture
+    noise = ndimage.gaussian_filter(rng.normal(size=(64, 96)), 1.5)
+    _, tex_n = window_information(jnp.asarray(noise, jnp.float32), window_grid(noise.shape, 16, 8), "blackman")
+    assert 0.3 < float(jnp.median(tex_n)) < 1.5
+
+
+def test_centroid_location_absorbs_predictor_error(rng):
+    """The reference-fixed final pass, given a predictor with grid-scale errors (true field of
+    a 1–2 % disparity gradient at the window centres + 0.1 px noise): read at the windows'
+    information centroids the result is closer to the truth than read at the centres, where
+    the predictor error's variation between centre and texture stays in (module doc, 4.)."""
+    from lffsi_jax.structure._disparity import _final_pass, window_information
+
+    shape, n_dots = (64, 96), 30
+    cy, cx = rng.uniform(0, shape[0], n_dots), rng.uniform(0, shape[1], n_dots)
+    r = rng.uniform(2.5, 4.5, n_dots)
+    d0, g_r, g_c = np.array([0.4, 1.3]), 0.01, 0.02  # D(p) = d0 + (g_r, g_c)·x_col, x = p + D(p)
+
+    def render(yy, xx):
+        img = np.zeros(yy.shape)
+        for y, x, rr in zip(cy, cx, r, strict=True):
+            img = np.maximum(img, 1 / (1 + np.exp((np.hypot(yy - y, xx - x) - rr) / 0.5)))
+        return img
+
+    def truth(p):  # displacement (row, col) of the reference point p
+        x_col = (p[..., 1] + d0[1]) / (1 - g_c)
+        return np.stack([d0[0] + g_r * x_col, x_col - p[..., 1]], -1)
+
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+    ref = jnp.asarray(render(yy, xx), jnp.float32)
+    view = jnp.asarray(render(yy - d0[0] - g_r * xx, xx - d0[1] - g_c * xx), jnp.float32)  # view(p + D(p)) = ref(p)
+    grid = window_grid(shape, 16, 8)
+    pos = grid.positions()
+    pred = jnp.asarray(truth(pos) + rng.normal(0, 0.1, (*grid.counts, 2)), jnp.float32)
+    cen, tex = window_information(ref, grid, "blackman")
+    opts = dict(order=3, weighting="blackman", subpixel="gauss9", exclusion=4, unbias=True, mask_outside=True,
+                min_inside=0.5)
+    rms = {}
+    for name, at, where in (("centre", None, pos), ("centroid", cen, np.asarray(cen))):
+        d, _, _, valid = _final_pass(ref, view, pred, grid, at=at, **opts)
+        ok = np.asarray(valid) & (np.asarray(tex) > 0.1)
+        rms[name] = np.sqrt(np.mean((np.asarray(d) - truth(where))[ok] ** 2))
+    print(f"final-pass RMS error with a 0.1-px noisy predictor: centre {rms['centre']:.4f}, centroid {rms['centroid']:.4f} px")
+    # measured over seeds: centre 0.041–0.049, centroid 0.032–0.039 px
+    assert rms["centroid"] < 0.9 * rms["centre"] and rms["centroid"] < 0.05
+
+
+# ---------------------------------------------------------------- point-cloud outlier test
+def _plane_cloud(rng, counts=(7, 11), tilt=(0.8, -0.5), noise=0.005, jitter=3.0):
+    rows, cols = counts
+    gy, gx = np.mgrid[0:rows, 0:cols].astype(np.float64) * 1.2
+    x = (gx + rng.uniform(-0.15, 0.15, gx.shape) * jitter / 3).ravel()
+    y = (gy + rng.uniform(-0.15, 0.15, gy.shape) * jitter / 3).ravel()
+    z = 10.0 + tilt[0] * x + tilt[1] * y + rng.normal(0, noise, x.size)
+    return np.stack([x, y, z], -1)
+
+
+def test_plane_outlier_test_flags_outliers_not_inclined_edges(rng):
+    """Points of an inclined plane (gradient 0.8 and 0.5 per mm) at jittered positions, with
+    gaps and three injected outliers: exactly those three are flagged, none of the border or
+    gap neighbours (whose neighbourhoods are one-sided)."""
+    from lffsi_jax.structure._outliers import plane_outlier_test
+
+    xyz = _plane_cloud(rng)
+    valid = np.ones(len(xyz), bool)
+    valid[[15, 40, 41, 60]] = False
+    bad = np.array([0, 23, 52])  # a corner, an interior point, one next to a gap
+    xyz[bad, 2] += np.array([0.3, -0.2, 0.25])
+    out, res = plane_outlier_test(jnp.asarray(xyz), jnp.asarray(valid), (7, 11), eps=0.01)
+    out = np.asarray(out)
+    assert set(np.where(out)[0]) == set(bad)
+    assert not out[~valid].any() and np.all(np.isnan(np.asarray(res)[~valid]))
+
+
+@given(a=st.floats(-5, 5), b=st.floats(-1, 1), c=st.floats(-1, 1), seed=st.integers(0, 2**16))
+def test_plane_outlier_test_is_invariant_to_adding_a_plane(a, b, c, seed):
+    """Property: adding any plane a + b x + c y to the depths changes no residual (up to
+    float32 rounding of the depths, ~1e-5 mm against the 0.01 mm noise level) and no flag."""
+    from lffsi_jax.structure._outliers import plane_outlier_test
+
+    rng = np.random.default_rng(seed)
+    xyz = _plane_cloud(rng, noise=0.02)
+    xyz[rng.choice(len(xyz), 4, replace=False), 2] += rng.choice([-1, 1], 4) * rng.uniform(0.05, 0.5, 4)
+    valid = jnp.asarray(rng.random(len(xyz)) > 0.15)
+    moved = xyz.copy()
+    moved[:, 2] += a + b * xyz[:, 0] + c * xyz[:, 1]
+    o0, r0 = (np.asarray(a) for a in plane_outlier_test(jnp.asarray(xyz), valid, (7, 11), eps=0.01))
+    o1, r1 = (np.asarray(a) for a in plane_outlier_test(jnp.asarray(moved), valid, (7, 11), eps=0.01))
+    np.testing.assert_allclose(r1, r0, rtol=1e-3, atol=5e-3)
+    clear = ~(np.abs(r0 - 2.0) < 0.02)  # not at the threshold itself
+    assert np.array_equal(o0[clear], o1[clear])

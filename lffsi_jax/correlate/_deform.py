@@ -2,8 +2,9 @@
 
 * The predictor, known on a regular vector grid, is resampled to any regular set of points
   (every pixel, or the next pass's window centres) by separable 1D interpolation matrices
-  (static numpy constants, linear or Keys cubic, constant extrapolation beyond the grid), i.e.
-  one small matrix product per axis instead of a gather per pixel.
+  (static numpy constants, linear or Keys cubic, linear extrapolation up to one grid spacing
+  beyond the ends, constant further out), i.e. one small matrix product per axis instead of a
+  gather per pixel.
 * Images are sampled at the displaced positions by multilinear, cubic or quintic B-spline
   interpolation (``(order+1)^d`` flat, unchecked gathers per output pixel from a padded
   source, ``padded_source``/``sample_padded``; coordinates beyond the border are clamped to
@@ -39,15 +40,22 @@ def _keys(t, xp=np):  # used for the (smooth) predictor field
                      0.5 * t3 - 0.5 * t2], -1)
 
 
-def interp_matrix(src: np.ndarray, dst: np.ndarray, order: int = 1) -> np.ndarray:
+def interp_matrix(src: np.ndarray, dst: np.ndarray, order: int = 1, extend: float = 1.0) -> np.ndarray:
     """1D interpolation matrix ``M`` (``len(dst) × len(src)``, float32) with ``M @ f(src) ≈ f(dst)``.
 
-    ``src``: increasing, uniformly spaced sample coordinates (px). Destinations beyond the
-    ends take the end value (constant extrapolation, so it never runs away); order 3 is Keys
-    cubic convolution, exact for quadratics inside and for linear functions up to the ends.
+    ``src``: increasing, uniformly spaced sample coordinates (px). Destinations up to
+    ``extend`` spacings beyond the ends are extrapolated linearly from the two end samples,
+    further ones take the value there (so it never runs away). The pixels between the
+    outermost window centre and the image border (half a window) need it: with a constant
+    end value a disparity or velocity gradient is cut off there, and the border windows read
+    a share of the gradient as displacement (Fig. 4, 30° plate at the focal plane: border
+    points 1.2–1.7 microlenses off, 0.1 with linear extrapolation). Order 3 is Keys cubic
+    convolution inside, exact for quadratics, and linear fields are reproduced everywhere.
     """
     if order not in (1, 3):
         raise ValueError(f"predictor interpolation order must be 1 (linear) or 3 (Keys cubic), got {order!r}")
+    if extend < 0:
+        raise ValueError(f"extend must be >= 0 grid spacings, got {extend}")
     src = np.asarray(src, np.float64)
     dst = np.asarray(dst, np.float64)
     n = len(src)
@@ -55,7 +63,8 @@ def interp_matrix(src: np.ndarray, dst: np.ndarray, order: int = 1) -> np.ndarra
     if n == 1:
         m[:, 0] = 1.0
         return m.astype(np.float32)
-    s = np.clip((dst - src[0]) / (src[1] - src[0]), 0.0, n - 1.0)
+    s_all = np.clip((dst - src[0]) / (src[1] - src[0]), -extend, n - 1.0 + extend)
+    s = np.clip(s_all, 0.0, n - 1.0)
     i0 = np.minimum(np.floor(s).astype(int), n - 2)
     t = s - i0
     rows = np.arange(len(dst))
@@ -74,6 +83,10 @@ def interp_matrix(src: np.ndarray, dst: np.ndarray, order: int = 1) -> np.ndarra
                 np.add.at(m, (rows[g], np.full(g.sum(), inner)), -w[g, j])
             ok = (idx >= 0) & (idx < n)
             np.add.at(m, (rows[ok], idx[ok]), w[ok, j])
+    lo, hi = s_all < 0.0, s_all > n - 1.0
+    m[lo | hi] = 0.0
+    m[lo, 0], m[lo, 1] = 1.0 - s_all[lo], s_all[lo]
+    m[hi, n - 1], m[hi, n - 2] = s_all[hi] - n + 2.0, n - 1.0 - s_all[hi]
     return m.astype(np.float32)
 
 

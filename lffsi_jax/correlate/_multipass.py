@@ -86,13 +86,19 @@ def _peaks_on_grid(a, b, grid: WindowGrid, ndim, weighting, subpixel, window_bat
 
 
 def _smoother(n: int, smooth: bool) -> np.ndarray:
-    """``n × n`` binomial [1, 2, 1] / 4 filter matrix (edge values repeated), or identity."""
+    """``n × n`` binomial [1, 2, 1] / 4 filter matrix, or identity.
+
+    The end nodes are left as they are (a ghost node f[-1] = 2 f[0] - f[1] beyond each end), so
+    linear fields pass unchanged: repeating the edge value instead pulls the end node a
+    quarter of the grid-step gradient towards the interior, a displacement error of the
+    border windows wherever the field has a gradient.
+    """
     m = np.eye(n)
     if smooth and n >= 3:
-        m = 0.5 * m
-        idx = np.arange(n)
-        np.add.at(m, (idx, np.clip(idx - 1, 0, n - 1)), 0.25)
-        np.add.at(m, (idx, np.clip(idx + 1, 0, n - 1)), 0.25)
+        idx = np.arange(1, n - 1)
+        m[idx, idx] = 0.5
+        m[idx, idx - 1] = 0.25
+        m[idx, idx + 1] = 0.25
     return m.astype(np.float32)
 
 

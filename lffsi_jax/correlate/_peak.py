@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
+from jax import lax
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
@@ -30,8 +31,9 @@ class Peaks(NamedTuple):
 
     shift: ``(*b, ndim)`` displacement from window a to window b, px, array-axis order; NaN
         where not ``valid``.
-    snr: ``(*b,)`` peak ratio: highest peak / highest value outside the exclusion box around
-        it (``inf`` where nothing positive remains outside it; 0 where invalid).
+    snr: ``(*b,)`` peak ratio: highest peak / second-highest peak, i.e. the highest local
+        maximum outside the exclusion box around the first (``inf`` where no positive one
+        remains; 0 where invalid).
     strength: ``(*b,)`` correlation peak height (1 for an exact match with normalised maps).
     valid: ``(*b,)`` bool, the peak is interior, positive and the fit finite.
     """
@@ -96,6 +98,20 @@ def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str
     weighting towards zero shift; the integer peak and the SNR use the raw map.
     """
     return locate_peaks(corr, None, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
+
+
+def _is_local_max(corr, ndim: int):
+    """Map pixels not below any of their 3^ndim neighbours (outside the map counts as -inf);
+    separable 3-px maximum filter, 2 maxima per axis."""
+    m = corr
+    for ax in range(corr.ndim - ndim, corr.ndim):
+        pad = [(0, 0)] * corr.ndim
+        pad[ax] = (1, 1)
+        p = jnp.pad(m, pad, constant_values=-jnp.inf)
+        n = m.shape[ax]
+        sl = lambda a, b: lax.slice_in_dim(p, a, b, axis=ax)  # noqa: E731
+        m = jnp.maximum(jnp.maximum(sl(0, n), sl(1, n + 1)), sl(2, n + 2))
+    return corr >= m
 
 
 def locate_peaks(corr, scale, *, ndim: int, subpixel: str, exclusion: int, overlap) -> Peaks:
@@ -172,14 +188,17 @@ def locate_peaks(corr, scale, *, ndim: int, subpixel: str, exclusion: int, overl
     integer = jnp.stack([idx[k] - window[k] // 2 for k in range(ndim)], -1).astype(jnp.float32)
     shift = integer + frac
 
-    # Second peak: highest value outside a (2*exclusion+1)^ndim box around the first.
-    near = None
+    # Second peak: highest local maximum outside a (2*exclusion+1)^ndim box around the first.
+    # Only maxima count: the plain highest value outside the box lies on the flank of a peak
+    # broader than the box (speckles of 5–9 px: ratio ≈ 2 for a clean single match).
+    box = None
     for k in range(ndim):
         shp = [1] * (len(batch) + ndim)
         shp[len(batch) + k] = window[k]
         coord = jnp.arange(window[k], dtype=jnp.int32).reshape(shp)
         nk = jnp.abs(coord - idx[k].reshape(*batch, *([1] * ndim))) <= exclusion
-        near = nk if near is None else near & nk
+        box = nk if box is None else box & nk
+    near = box | ~_is_local_max(corr, ndim)
     second = jnp.max(jnp.where(near, -jnp.inf, corr), axis=tuple(range(-ndim, 0)))
     if scale is not None:
         peak, second = peak * scale, second * scale

@@ -17,6 +17,7 @@ from lffsi_jax.calib import DLFC, triangulate
 from lffsi_jax.correlate import window_grid
 from lffsi_jax.structure._disparity import Disparities, measure_disparities
 from lffsi_jax.structure._icgn import icgn_refine
+from lffsi_jax.structure._outliers import plane_outlier_test
 from lffsi_jax.structure._pointcloud import PointCloud
 from lffsi_jax.structure._ransac import ransac_slope
 
@@ -41,6 +42,15 @@ class BundleConfig(eqx.Module):
     batch_size: views per chunk (memory).
     focal_resolution: see ``calib.triangulate`` (σ_z term near the focal plane), lenslets.
     unbias: divide the window-overlap factor out of the peak fits (``measure_disparities``).
+    min_texture: the smallest window texture (``Disparities.texture``: smallest structure-tensor
+        eigenvalue of the reference window relative to the frame's mean, ~1 typical); windows
+        below are dropped (0 disables).
+    median_threshold, median_eps: outlier test of each point's depth against the plane through
+        its neighbours in the surrounding 5×5 windows (``plane_outlier_test``), after the other
+        checks; ``median_eps``: the depth noise level, mm; threshold <= 0 disables.
+    locate: where a window's bundle is located, ``"centroid"`` (its information centroid) or
+        ``"centre"`` (``measure_disparities``); with ``icgn`` always the centre, where the
+        IC-GN subset measures.
     """
 
     windows: tuple = (32, 16, 16)
@@ -59,6 +69,10 @@ class BundleConfig(eqx.Module):
     batch_size: int | None = None
     focal_resolution: float = 0.5
     unbias: bool = True
+    min_texture: float = 0.1
+    median_threshold: float = 2.0
+    median_eps: float = 0.02
+    locate: str = "centroid"
 
 
 def bundle_points(
@@ -91,10 +105,14 @@ def bundle_points(
     uv_all = jnp.concatenate([jnp.zeros((1, 2), jnp.float32), b], axis=0)
     tri = triangulate(dlfc, st_all, uv_all, valid_all, focal_resolution=config.focal_resolution)
     ok = (fit.ok & (fit.fraction >= config.min_inlier_fraction) & tri.converged
-          & jnp.all(jnp.isfinite(tri.xyz), -1) & jnp.isfinite(tri.rms))
+          & jnp.all(jnp.isfinite(tri.xyz), -1) & jnp.isfinite(tri.rms) & (dis.texture >= config.min_texture))
+    if config.median_threshold > 0:
+        outlier, _ = plane_outlier_test(tri.xyz, ok, tuple(dis.counts), eps=config.median_eps,
+                                        threshold=config.median_threshold)
+        ok = ok & ~outlier
     med_snr = jnp.nanmedian(jnp.where(fit.inliers, dis.snr, jnp.nan), axis=1)
     w_snr = jnp.clip(1.0 - config.snr_threshold / jnp.where(med_snr > 0, med_snr, 1.0), 0.0, 1.0)
-    w_snr = jnp.where(jnp.isfinite(med_snr), w_snr, 0.0)
+    w_snr = jnp.where(jnp.isnan(med_snr), 0.0, w_snr)  # inf: no second peak at all, weight 1
     conf = jnp.where(ok, fit.fraction * w_snr, 0.0)
     xyz = jnp.where(ok[:, None], tri.xyz.astype(jnp.float32), jnp.nan)
     return PointCloud(xyz, tri.rms.astype(jnp.float32), conf, tri.sigma.astype(jnp.float32), ok, dis.st,
@@ -119,7 +137,8 @@ def _reconstruct(views, ref_idx, others, uv_others, dlfc, key, config: BundleCon
     stack = views[others]
     dis = measure_disparities(ref, stack, windows=config.windows, overlaps=config.overlaps,
                               resample_s=config.resample_s, snr_exclusion=config.snr_exclusion,
-                              batch_size=config.batch_size, unbias=config.unbias)
+                              batch_size=config.batch_size, unbias=config.unbias,
+                              locate="centre" if config.icgn else config.locate)
     if config.icgn:
         grid = window_grid(ref.shape, config.windows[-1], config.overlaps[-1])
         px = jnp.stack([dis.disparity[..., 1], dis.disparity[..., 0] * config.resample_s], -1)

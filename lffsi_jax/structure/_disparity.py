@@ -16,6 +16,22 @@
    towards the predictor by a share that grows with the disparity, i.e. with |uv| — a
    per-window *scale* error of the bundle (Fig. 4 at +20 mm, all windows: per-window slope std
    0.0058 → 0.0044, the interior windows' level). Those pixels are removed from both windows.
+4. Where a disparity is located (``locate="centroid"``). A window's correlation peak is the
+   displacement of its *texture*, not of its centre: to first order the residual displacement
+   (true − predictor) at the information centroid x̄ = Σ w²|∇I|² x / Σ w²|∇I|² of the
+   reference window (w the correlation weighting). So the measured disparity is the
+   predictor read at x̄ plus the peak shift, assigned to the point seen at x̄. Reading the
+   predictor at the window centre instead leaves an error ∇(predictor error)·(x̄ − c): with
+   the sparse 5–9 px speckles of the paper x̄ lies up to 5 px off centre, and the predictor's
+   grid-scale error is not removed (Fig. 4, 45° plate at the focal plane: depth error std
+   0.72 → 0.28 microlenses; 30°: 0.26 → 0.21). Moving only the point to x̄ while reading the
+   predictor at the centre doubles the error of tilted plates instead (session-3 note): the
+   disparity gradient times the offset.
+5. Texture. The peak-ratio SNR does not see a window whose only texture is a speckle edge in
+   a corner (a clean single peak, SNR ≫ 4) but whose displacement is poorly constrained
+   across the edge; the smallest eigenvalue of the weighted structure tensor does
+   (``texture``; the "sum of squared subset intensity gradients" of DIC, Pan et al. 2008,
+   per direction). ``bundle_points`` drops windows below ``BundleConfig.min_texture``.
 
 Units: view pixels (array order row, col) inside, microlens units (s, t) outside.
 """
@@ -27,6 +43,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.scipy.ndimage import map_coordinates
 from jaxtyping import Array, Bool, Float
 
 from lffsi_jax.correlate import (
@@ -39,18 +56,22 @@ from lffsi_jax.correlate import (
     piv_stack,
     resample,
     window_grid,
+    window_weights,
 )
 
 
 class Disparities(NamedTuple):
     """Per window (n = number of windows, K views besides the reference).
 
-    st: (n, 2) window centres in the reference view, continuous lenslet coords (s, t).
+    st: (n, 2) where each window's disparities are located in the reference view (its
+        information centroid or its centre, see ``measure_disparities(locate=)``), continuous
+        lenslet coords (s, t).
     disparity: (n, K, 2) (Δs, Δt) from the reference to each view, microlens units; NaN where
         the peak was invalid.
     snr: (n, K) peak ratio of the final pass (0 where invalid, inf where no second peak).
     strength: (n, K) normalised correlation peak height.
     valid: (n, K) the final peak was valid (interior, finite, positive).
+    texture: (n,) texture of the reference window, ~1 typical, 0 none (``window_information``).
     counts: the window grid shape (rows, cols), static.
     """
 
@@ -59,6 +80,7 @@ class Disparities(NamedTuple):
     snr: Float[Array, "n K"]
     strength: Float[Array, "n K"]
     valid: Bool[Array, "n K"]
+    texture: Float[Array, " n"]
     counts: tuple
 
 
@@ -71,9 +93,50 @@ def _fill_outside(win, inside):
     return jnp.where(inside, win, mean)
 
 
+def window_information(ref: Float[Array, "T S"], grid, weighting: str | None):
+    """Information centroid and texture of every window of ``ref`` (module doc, 4., 5.).
+
+    With the per-pixel weights W = w² (w: the correlation weighting) and central-difference
+    gradients g = ∇I of the reference:
+    centroid: (R, C, 2) view px (row, col), Σ W |g|² x / Σ W |g|² (the centre where a window
+        has no texture);
+    texture: (R, C) smallest eigenvalue of the structure tensor Σ W g gᵀ, relative to that of
+        a window of the frame's mean gradient energy (Σ W · ½ mean |g|²): about 1 for
+        windows of typical texture, 0 for textureless windows and for windows whose only
+        texture is an edge (displacement along it is unmeasured).
+    """
+    gy, gx = jnp.gradient(ref.astype(jnp.float32))
+    w = window_weights(grid.window, weighting)
+    w2 = (jnp.ones(grid.window, jnp.float32) if w is None else jnp.asarray(w) ** 2)[None, None]
+    wy, wx = extract_windows(gy, grid) * jnp.sqrt(w2), extract_windows(gx, grid) * jnp.sqrt(w2)
+    jyy, jxx, jxy = (jnp.sum(a * b, axis=(-2, -1)) for a, b in ((wy, wy), (wx, wx), (wy, wx)))
+    total = jyy + jxx
+    offs = []
+    for k in range(2):
+        n = grid.window[k]
+        o = jnp.arange(n, dtype=jnp.float32) - (n - 1) / 2.0
+        o = o[None, None, :, None] if k == 0 else o[None, None, None, :]
+        offs.append(jnp.sum((wy * wy + wx * wx) * o, axis=(-2, -1)) / jnp.where(total > 0, total, 1.0))
+    pos = jnp.asarray(grid.positions(), jnp.float32)
+    centroid = pos + jnp.where((total > 0)[..., None], jnp.stack(offs, -1), 0.0)
+    lam_min = 0.5 * total - jnp.sqrt(0.25 * (jxx - jyy) ** 2 + jxy**2)
+    typical = jnp.sum(w2) * 0.5 * jnp.mean(gy * gy + gx * gx)
+    texture = jnp.where(typical > 0, jnp.maximum(lam_min, 0.0) / jnp.where(typical > 0, typical, 1.0), 0.0)
+    return centroid, texture
+
+
+def _at(field, points):
+    """Bilinear sample of a per-pixel (T, S, 2) field at (R, C, 2) points (row, col), edge-clamped."""
+    return jnp.stack([map_coordinates(field[..., k], [points[..., 0], points[..., 1]], order=1, mode="nearest")
+                      for k in range(field.shape[-1])], -1)
+
+
 def _final_pass(ref, view, disp, grid, *, order, weighting, subpixel, exclusion, unbias, mask_outside,
-                min_inside):
+                min_inside, at=None):
     """Deform ``view`` only, by the predictor ``disp`` (grid, px), and re-correlate.
+
+    at: (R, C, 2) px positions where the predictor is read and the result located
+    (``window_information``); None: the window centres (= ``disp`` itself).
 
     mask_outside: pixels whose deformed sample lies outside ``view`` (the border is clamped,
     so they repeat the edge) are removed from both windows of the pair (``_fill_outside``);
@@ -95,7 +158,8 @@ def _final_pass(ref, view, disp, grid, *, order, weighting, subpixel, exclusion,
     corr = correlate_windows(wa, wb, weighting=weighting)
     overlap = pair_overlap(grid.window, weighting) if unbias else None
     pk = find_peaks(corr, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
-    return disp + pk.shift, pk.snr, pk.strength, pk.valid & (inside_frac >= min_inside)
+    base = disp if at is None else _at(d_px, at)
+    return base + pk.shift, pk.snr, pk.strength, pk.valid & (inside_frac >= min_inside)
 
 
 def measure_disparities(
@@ -111,6 +175,7 @@ def measure_disparities(
     order: int = 3,
     unbias: bool = True,
     final_passes: int = 1,
+    locate: str = "centroid",
     mask_outside: bool = True,
     min_inside: float = 0.5,
     batch_size: int | None = None,
@@ -128,7 +193,11 @@ def measure_disparities(
             the second peak; about the speckle radius in view pixels.
         order: B-spline order of the final pass's deformation (1, 3 or 5).
         unbias: divide the window-overlap factor out of every peak fit (``correlate.piv``).
-        final_passes: reference-fixed passes (each re-deforms by the previous result).
+        final_passes: reference-fixed passes (each re-deforms by the previous result; with
+            ``locate="centroid"`` only the last one reads the predictor at the centroids).
+        locate: ``"centroid"``: each window's disparities belong to the point seen at its
+            information centroid (module doc, 4.); ``"centre"``: to the window centre (what a
+            subset method measuring at the centre, e.g. IC-GN, starts from).
         mask_outside: in the final pass, drop from both windows the pixels whose match lies
             outside the view (see module doc, 3.); min_inside: the smallest share of a
             window's pixels that must remain, else its disparity is flagged invalid.
@@ -140,28 +209,34 @@ def measure_disparities(
     stack = views.astype(jnp.float32)
     if final_passes < 1:
         raise ValueError(f"final_passes must be >= 1, got {final_passes}")
+    if locate not in ("centroid", "centre"):
+        raise ValueError(f"locate must be 'centroid' or 'centre', got {locate!r}")
     opts = dict(weighting=weighting, subpixel=subpixel, exclusion=snr_exclusion, unbias=unbias)
     pred = piv_stack(ref, stack, tuple(windows), tuple(overlaps), batch_size=batch_size, **opts)
     grid = window_grid(ref.shape, windows[-1], overlaps[-1])
     k = stack.shape[0]
+    centroid, texture = window_information(ref, grid, weighting)
+    at = centroid if locate == "centroid" else None
 
     def final(xs):
         view, d = xs
-        for _ in range(final_passes):
+        for i in range(final_passes):
             d_new, snr, strength, valid = _final_pass(ref, view, d, grid, order=order, mask_outside=mask_outside,
-                                                      min_inside=min_inside, **opts)
+                                                      min_inside=min_inside, at=at if i == final_passes - 1 else None,
+                                                      **opts)
             d = jnp.where(valid[..., None], d_new, d)
         return d_new, snr, strength, valid
 
     disp, snr, strength, valid = lax.map(final, (stack, pred.displacement),
                                          batch_size=k if batch_size is None else batch_size)
     n = grid.n_windows
-    pos = jnp.asarray(grid.positions().reshape(n, 2), jnp.float32)  # (row, col)
+    pos = (jnp.asarray(grid.positions(), jnp.float32) if at is None else at).reshape(n, 2)  # (row, col)
     st = jnp.stack([pos[:, 1] / resample_s, pos[:, 0]], -1)
     d = disp.reshape(k, n, 2)
     d = jnp.stack([d[..., 1] / resample_s, d[..., 0]], -1)  # (Δs, Δt)
     to_nk = lambda x: jnp.moveaxis(x.reshape(k, n, *x.shape[3:]), 0, 1)  # noqa: E731
-    return Disparities(st, jnp.moveaxis(d, 0, 1), to_nk(snr), to_nk(strength), to_nk(valid), grid.counts)
+    return Disparities(st, jnp.moveaxis(d, 0, 1), to_nk(snr), to_nk(strength), to_nk(valid), texture.reshape(n),
+                       grid.counts)
 
 
 def view_pixels(st: Float[Array, "... 2"], resample_s: int = 1) -> Float[Array, "... 2"]:

@@ -20,8 +20,9 @@ class PointCloud(eqx.Module):
         → 1 for unambiguous peaks); 0 where not ``valid``.
     sigma: (n, 3) 1σ triangulation uncertainty of x, y, z, mm.
     valid: (n,) the point passed every check (SNR, RANSAC inliers ≥ min, inlier fraction,
-        triangulation converged, finite).
-    st: (n, 2) window centre in the reference view, lenslets.
+        triangulation converged, finite, window texture, median test of the slope).
+    st: (n, 2) where the point is seen in the reference view (its window's information
+        centroid, or the window centre), lenslets.
     slope: (n,) RANSAC disparity slope (microlens units per px of (u, v)).
     inlier_fraction: (n,).
     counts: window grid shape (rows, cols) the points came from (static).

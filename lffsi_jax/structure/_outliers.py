@@ -1,0 +1,64 @@
+"""Outlier test of the point cloud on its window grid that is exact for planar surfaces.
+
+The normalised median test of PIV (Westerweel & Scarano 2005) compares each value with the
+median of its 8 neighbours. Under a gradient that median is biased wherever the neighbours
+are not symmetric about the point (edges, corners, gaps, and points located at their
+windows' information centroids, which are not on a regular grid): on an inclined plate it
+flags good points by the dozen. Here each point's depth is compared with the least-squares
+plane z = a + b (x − x₀) + c (y − y₀) through its valid neighbours in the surrounding 5×5
+windows, normalised by the median absolute residual of those neighbours plus ``eps``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+
+@eqx.filter_jit
+def plane_outlier_test(
+    xyz: Float[Array, "n 3"],
+    valid: Bool[Array, " n"],
+    counts: tuple,
+    *,
+    eps: Float[Array, " n"] | float,
+    threshold: float = 2.0,
+    radius: int = 2,
+) -> tuple[Bool[Array, " n"], Float[Array, " n"]]:
+    """Outlier flags and normalised residuals of the points' depths.
+
+    xyz: (n, 3) points, mm, in window-grid order (``counts`` = (rows, cols), n = rows·cols).
+    valid: (n,) the points that take part; the others neither predict nor are tested.
+    eps: the depth noise level, mm (scalar or per point, e.g. the triangulation σ_z).
+    radius: neighbourhood half-width in windows (2: the 24 surrounding windows).
+    Returns ``(outlier, residual)``: points with fewer than 4 valid neighbours, or collinear
+    ones, are not tested (not outliers, residual NaN).
+    """
+    rows, cols = counts
+    n = rows * cols
+    if xyz.shape != (n, 3) or valid.shape != (n,):
+        raise ValueError(f"xyz must be ({n}, 3) and valid ({n},) for counts {counts}, got {xyz.shape}, {valid.shape}")
+    g = jnp.where(valid[:, None], xyz, jnp.nan).reshape(rows, cols, 3)
+    g = jnp.pad(g, ((radius, radius), (radius, radius), (0, 0)), constant_values=jnp.nan)
+    offs = [(dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1) if (dy, dx) != (0, 0)]
+    nb = jnp.stack([g[radius + dy:radius + dy + rows, radius + dx:radius + dx + cols] for dy, dx in offs], 2)
+    centre = xyz.reshape(rows, cols, 3)
+    ok = jnp.all(jnp.isfinite(nb), -1)  # (rows, cols, m)
+    w = ok.astype(xyz.dtype)
+    dx = jnp.where(ok, nb[..., 0] - centre[..., None, 0], 0.0)
+    dy = jnp.where(ok, nb[..., 1] - centre[..., None, 1], 0.0)
+    z = jnp.where(ok, nb[..., 2], 0.0)
+    a = jnp.stack([w, dx * w, dy * w], -1)  # (rows, cols, m, 3)
+    ata = jnp.einsum("rcmi,rcmj->rcij", a, jnp.stack([w, dx, dy], -1))
+    atz = jnp.einsum("rcmi,rcm->rci", a, z)
+    scale = jnp.maximum(jnp.max(jnp.abs(ata), axis=(-2, -1), keepdims=True), 1e-30)
+    det = jnp.linalg.det(ata / scale)
+    usable = (jnp.sum(ok, -1) >= 4) & (det > 1e-9)
+    coef = jnp.linalg.solve(jnp.where(usable[..., None, None], ata, jnp.eye(3)), atz[..., None])[..., 0]
+    fit = coef[..., 0:1] + coef[..., 1:2] * dx + coef[..., 2:3] * dy
+    spread = jnp.nanmedian(jnp.where(ok, jnp.abs(z - fit), jnp.nan), axis=-1)
+    eps = jnp.broadcast_to(jnp.asarray(eps, xyz.dtype), (n,)).reshape(rows, cols)
+    res = jnp.abs(centre[..., 2] - coef[..., 0]) / (spread + eps)
+    res = jnp.where(usable & valid.reshape(rows, cols), res, jnp.nan).reshape(n)
+    return jnp.where(jnp.isfinite(res), res > threshold, False), res
