@@ -19,8 +19,8 @@ from typing import NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
-from jax import lax
 import numpy as np
+from jax import lax
 from jaxtyping import Array, Bool, Float
 
 SUBPIXEL = ("gauss3", "gauss9", "parabolic")
@@ -109,8 +109,8 @@ def _is_local_max(corr, ndim: int):
         pad[ax] = (1, 1)
         p = jnp.pad(m, pad, constant_values=-jnp.inf)
         n = m.shape[ax]
-        sl = lambda a, b: lax.slice_in_dim(p, a, b, axis=ax)  # noqa: E731
-        m = jnp.maximum(jnp.maximum(sl(0, n), sl(1, n + 1)), sl(2, n + 2))
+        left, mid, right = (lax.slice_in_dim(p, i, i + n, axis=ax) for i in range(3))
+        m = jnp.maximum(jnp.maximum(left, mid), right)
     return corr >= m
 
 
