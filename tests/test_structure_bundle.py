@@ -75,13 +75,11 @@ def test_bundling_recovers_plate_depth(plates):
               f"std {err.std() / ml:.3f} microlenses")
         # never NaN points flagged valid
         assert np.all(np.isfinite(np.asarray(pc.xyz)[v])) and np.all(np.isnan(np.asarray(pc.xyz)[~v]))
-        assert v.sum() >= 5
-        # Bounds: the multipass correlation of 16-px windows underestimates the disparity by
-        # ≈ 2–3 % (incomplete convergence of the passes on 5–9 px speckles, measured), i.e.
-        # ≈ 2 microlenses at 10 mm, plus ≈ 1 microlens from the calibration (the DLFC fit's own
-        # depth error on dot centres, see test_calib_pipeline); scatter ≈ 0.05 px per
-        # disparity over ~40 inlier views, plus window-to-window bias variation: < 1.5.
-        assert abs(err.mean()) < 3.0 * ml and err.std() < 1.5 * ml
+        assert v.sum() >= 8
+        # Measured (session 4, 48×32-lenslet crop, 24 windows): 9–12 valid, bias −0.29 … +0.30
+        # microlenses (the 5-depth calibration's own depth error), std 0.15–0.22. Session 2 allowed
+        # bias 3 and std 1.5 (disparities 2–3 % short, no centroid location / texture check).
+        assert abs(err.mean()) < 0.6 * ml and err.std() < 0.4 * ml
 
 
 def test_plain_and_icgn_depth_accuracy(plates):
@@ -93,11 +91,10 @@ def test_plain_and_icgn_depth_accuracy(plates):
             err, _ = _errors(reconstruct(vw, uv, cal.dlfc, jax.random.key(0), cfg), z0, tilt)
             acc.append(np.sqrt(np.mean(err**2)) / ml)
     print("RMS depth error, microlenses: plain", np.round(plain, 3), "ICGN", np.round(icgn, 3))
-    # Without the window-overlap correction of the peak fit the plain method underestimated
-    # every disparity by 2–3 % (RMS 1.9–2.7 microlenses here); with it: 0.26–0.57 (measured),
-    # ICGN 0.33–0.69. Both below 1 microlens RMS on each plate (the calibration's own depth
-    # error, ≲ 0.3 microlens bias per depth for order 3, is part of it).
-    assert max(plain) < 0.8 and max(icgn) < 1.0
+    # Measured (session 4): plain 0.29–0.36, ICGN 0.22–0.58 microlenses RMS (the calibration's
+    # ±0.3 depth bias is part of it); without the window-overlap correction of the peak fit the
+    # plain method read every disparity 2–3 % short (RMS 1.9–2.7 microlenses here).
+    assert max(plain) < 0.5 and max(icgn) < 0.8
 
 
 def test_cli_end_to_end_and_bad_inputs(dataset, plates, tmp_path, capsys):
@@ -122,6 +119,15 @@ def test_cli_end_to_end_and_bad_inputs(dataset, plates, tmp_path, capsys):
     blank = (out / "blank/points.csv").read_text().splitlines()
     assert blank == [HEADER] and not (out / "blank/surface.vts").exists()
     assert "0 valid points" in (out / "blank/status.txt").read_text()
+    # the texture and outlier flags reach the bundling: an unreachable texture drops every point,
+    # switching both checks off keeps at least as many as the defaults
+    n_default = len(pts["xyz"])
+    for flags, check in ((["--min-texture", "1e9"], lambda n: n == 0),
+                         (["--min-texture", "0", "--median-threshold", "0"], lambda n: n >= n_default)):
+        out2 = tmp_path / f"out_{flags[1]}"
+        assert main(["surface", str(frames / "plate.tif"), "--calibration", str(dataset / "cal.npz"),
+                     "--out", str(out2), *flags]) == 0
+        assert check(len(read_points_csv(out2 / "plate/points.csv")["xyz"]))
     # a calibration from another camera (shape mismatch) is a clear error naming the frame
     other = tmp_path / "small.tif"
     write_tiff(other, np.zeros((100, 120), np.uint16))
