@@ -167,3 +167,36 @@ def test_unbias_option_reaches_the_peak_fit(plates):
             err, _ = _errors(reconstruct(views[(z0, 0.0)], uv, cal.dlfc, jax.random.key(0), cfg), z0, 0.0)
             rms[unbias] = np.sqrt(np.mean(err**2)) / ml
         assert rms[True] < 0.8 < 1.2 < rms[False], rms
+
+
+@pytest.mark.realdata
+def test_real_letters_lie_on_one_disparity_line(shared_data):
+    """Real raw frame (plenoptomos letters, rectangular MLA, 48 px per lenslet, views of 20×27
+    lenslets): the centre view against 80 others 4 … 16 px apart in the aperture. The letters lie
+    near the focal plane (no parallax to see by eye between the corner views), so every view's
+    disparity lies on one line through the origin with a slope near 0: all views RANSAC inliers,
+    RMS residual well under the 0.2-lenslet threshold, and a textured window — the bundle model
+    and the correlation on images no renderer made."""
+    import imageio.v3 as iio
+
+    from lffsi_jax.lightfield import fit_grid
+    from lffsi_jax.structure import measure_disparities, ransac_slope, split_reference
+
+    folder = shared_data / "plenoptomos_letters"
+    if not folder.is_dir():
+        pytest.skip("plenoptomos_letters absent")
+    read = lambda n: iio.imread(folder / n).astype(np.float32)  # noqa: E731
+    white, dark, raw = read("letters_ULF_M1_white.png"), read("letters_ULF_M1_dark.png"), read("letters_ULF_M1.png")
+    grid = fit_grid(white, dark)
+    uv = np.array([[u, v] for u in range(-16, 17, 4) for v in range(-16, 17, 4)], np.float32)
+    views, _ = perspective_views(raw, grid, jnp.asarray(uv), dark=dark, white=white)
+    views = jnp.nan_to_num(views)[:, :, :22]  # the raw image's right-hand part is dark
+    r, o = split_reference(views, uv)
+    dis = measure_disparities(views[r], views[o], windows=(16,), overlaps=(0,), snr_exclusion=2)
+    assert dis.disparity.shape[0] == 1 and bool(jnp.all(dis.valid))
+    fit = ransac_slope(dis.disparity[0], jnp.asarray(uv[o]), dis.valid[0], jax.random.key(0), threshold=0.2)
+    print(f"letters: slope {float(fit.slope):+.4f} lenslets/px, inliers {float(fit.fraction):.2f}, "
+          f"RMS {float(fit.rms):.3f} lenslets, texture {float(dis.texture[0]):.2f}")
+    # measured: slope −0.001, all 80 inliers, RMS 0.047, texture 1.0
+    assert abs(float(fit.slope)) < 0.01 and float(fit.fraction) == 1.0 and float(fit.rms) < 0.1
+    assert float(dis.texture[0]) > 0.5
