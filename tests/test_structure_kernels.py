@@ -299,3 +299,21 @@ def test_plane_outlier_test_is_invariant_to_adding_a_plane(a, b, c, seed):
     np.testing.assert_allclose(r1, r0, rtol=1e-3, atol=5e-3)
     clear = ~(np.abs(r0 - 2.0) < 0.02)  # not at the threshold itself
     assert np.array_equal(o0[clear], o1[clear])
+
+
+def test_window_information_ignores_nan_pixels(rng):
+    """NaN pixels (unlit lenslets) give no texture where they are and do not poison the frame's
+    normalisation: the other windows keep their values."""
+    from lffsi_jax.structure._disparity import window_information
+
+    img = ndimage.gaussian_filter(rng.normal(size=(48, 64)), 1.5).astype(np.float32)
+    grid = window_grid(img.shape, 16, 0)
+    _, clean = window_information(jnp.asarray(img), grid, "blackman")
+    holed = img.copy()
+    holed[:16, :16] = np.nan
+    _, tex = window_information(jnp.asarray(holed), grid, "blackman")
+    tex, clean = np.asarray(tex), np.asarray(clean)
+    assert np.all(np.isfinite(tex)) and tex[0, 0] < 0.1 * np.median(clean)
+    # the other windows: the same up to the frame mean, which lost one window's energy
+    ratio = tex[1:, 1:] / clean[1:, 1:]
+    assert np.allclose(ratio, ratio.mean(), rtol=1e-4) and 0.9 < ratio.mean() < 1.3

@@ -106,6 +106,8 @@ def window_information(ref: Float[Array, "T S"], grid, weighting: str | None):
         texture is an edge (displacement along it is unmeasured).
     """
     gy, gx = jnp.gradient(ref.astype(jnp.float32))
+    finite = jnp.isfinite(gy) & jnp.isfinite(gx)  # NaN pixels (e.g. unlit lenslets) carry no texture
+    gy, gx = jnp.where(finite, gy, 0.0), jnp.where(finite, gx, 0.0)
     w = window_weights(grid.window, weighting)
     w2 = (jnp.ones(grid.window, jnp.float32) if w is None else jnp.asarray(w) ** 2)[None, None]
     wy, wx = extract_windows(gy, grid) * jnp.sqrt(w2), extract_windows(gx, grid) * jnp.sqrt(w2)
@@ -120,7 +122,7 @@ def window_information(ref: Float[Array, "T S"], grid, weighting: str | None):
     pos = jnp.asarray(grid.positions(), jnp.float32)
     centroid = pos + jnp.where((total > 0)[..., None], jnp.stack(offs, -1), 0.0)
     lam_min = 0.5 * total - jnp.sqrt(0.25 * (jxx - jyy) ** 2 + jxy**2)
-    typical = jnp.sum(w2) * 0.5 * jnp.mean(gy * gy + gx * gx)
+    typical = jnp.sum(w2) * 0.5 * jnp.sum(gy * gy + gx * gx) / jnp.maximum(jnp.sum(finite), 1)
     texture = jnp.where(typical > 0, jnp.maximum(lam_min, 0.0) / jnp.where(typical > 0, typical, 1.0), 0.0)
     return centroid, texture
 
