@@ -123,7 +123,7 @@ def test_cli_end_to_end_and_bad_inputs(dataset, plates, tmp_path, capsys):
     # switching both checks off keeps at least as many as the defaults
     n_default = len(pts["xyz"])
     for flags, check in ((["--min-texture", "1e9"], lambda n: n == 0),
-                         (["--min-texture", "0", "--median-threshold", "0"], lambda n: n >= n_default)):
+                         (["--min-texture", "0", "--outlier-threshold", "0"], lambda n: n >= n_default)):
         out2 = tmp_path / f"out_{flags[1]}"
         assert main(["surface", str(frames / "plate.tif"), "--calibration", str(dataset / "cal.npz"),
                      "--out", str(out2), *flags]) == 0

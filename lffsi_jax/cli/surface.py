@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
         "SNR above --snr, fit a RANSAC line through the origin per window (outliers beyond "
         "--ransac-threshold microlenses), triangulate the inlier bundle with the inverse DLFC, drop "
         "textureless windows (--min-texture) and points off the plane of their neighbours "
-        "(--median-threshold) and fit a smooth surface. Writes DIR/<frame>/points.csv, points.vtp, surface.vts, surface.npz, where <frame> is "
+        "(--outlier-threshold) and fit a smooth surface. Writes DIR/<frame>/points.csv, points.vtp, surface.vts, surface.npz, where <frame> is "
         "the file stem of a single-image TIFF and <stem>_<page> (page index from 0, 5 digits, e.g. "
         "surface_00003) for each page of a multi-page TIFF (e.g. the surface.tif of `lffsi separate`).",
     )
@@ -51,7 +51,7 @@ def add_parser(sub) -> None:
     p.add_argument("--min-texture", type=float, default=0.1,
                    help="smallest window texture (structure-tensor eigenvalue relative to the frame's mean, "
                    "~1 typical; default 0.1; 0 disables)")
-    p.add_argument("--median-threshold", type=float, default=2.0,
+    p.add_argument("--outlier-threshold", type=float, default=2.0,
                    help="outlier test of each point's depth against the plane through its neighbours "
                    "(normalised residual; default 2; 0 disables)")
     p.add_argument("--icgn", action="store_true", help="refine every disparity by IC-GN (slower, more precise)")
@@ -178,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
             config = BundleConfig(windows=wins, overlaps=ovl, snr_threshold=args.snr, snr_exclusion=max(2, wins[-1] // 4),
                                   ransac_threshold=args.ransac_threshold,
                                   min_inlier_fraction=args.min_inlier_fraction, icgn=args.icgn, resample_s=rs,
-                                  min_texture=args.min_texture, median_threshold=args.median_threshold,
+                                  min_texture=args.min_texture, outlier_threshold=args.outlier_threshold,
                                   aspect=float(np.sqrt(3) / 2) if hexagonal else 1.0)
         pc = reconstruct(views, uv, cal.dlfc, jax.random.fold_in(key, i), config)
         valid = np.asarray(pc.valid) & (np.asarray(pc.sigma)[:, 2] <= args.max_sigma_z)

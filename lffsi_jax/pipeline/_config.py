@@ -69,7 +69,7 @@ class SurfaceCfg(_Strict):
     min_inliers: int = Field(default=8, ge=2)  # fewest RANSAC inlier views of a point
     min_inlier_fraction: float = Field(default=0.5, ge=0, le=1)
     min_texture: float = Field(default=0.1, ge=0)  # smallest window texture (~1 typical; 0 disables)
-    median_threshold: float = Field(default=2.0, ge=0)  # point-vs-neighbour-plane outlier test (0 disables)
+    outlier_threshold: float = Field(default=2.0, ge=0)  # point-vs-neighbour-plane outlier test (0 disables)
     icgn: bool = False  # refine every disparity by IC-GN (removes the multipass bias; ≈ 3× slower)
     z_range_mm: tuple[float, float] | None = None  # where the structure can be; points outside are dropped
     view_kernel: Literal["gaussian", "bilinear"] = "gaussian"  # view sampling (lightfield.perspective_views)

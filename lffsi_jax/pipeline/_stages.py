@@ -56,7 +56,7 @@ def reconstruct_surface(views: np.ndarray, st: np.ndarray, uv: np.ndarray, dlfc,
     bc = BundleConfig(windows=tuple(cfg.windows), overlaps=tuple(cfg.overlaps), snr_threshold=cfg.snr,
                       snr_exclusion=cfg.snr_exclusion, ransac_threshold=cfg.ransac_threshold,
                       min_inliers=min(cfg.min_inliers, len(uv) - 1), min_inlier_fraction=cfg.min_inlier_fraction,
-                      min_texture=cfg.min_texture, median_threshold=cfg.median_threshold, icgn=cfg.icgn)
+                      min_texture=cfg.min_texture, outlier_threshold=cfg.outlier_threshold, icgn=cfg.icgn)
     pc = reconstruct(jnp.asarray(views), jnp.asarray(uv, jnp.float32), dlfc, key, bc)
     xyz = np.asarray(pc.xyz, np.float32)
     valid = np.asarray(pc.valid) & np.all(np.isfinite(xyz), 1)

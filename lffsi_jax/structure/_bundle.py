@@ -45,9 +45,9 @@ class BundleConfig(eqx.Module):
     min_texture: the smallest window texture (``Disparities.texture``: smallest structure-tensor
         eigenvalue of the reference window relative to the frame's mean, ~1 typical); windows
         below are dropped (0 disables).
-    median_threshold, median_eps: outlier test of each point's depth against the plane through
+    outlier_threshold, outlier_eps: outlier test of each point's depth against the plane through
         its neighbours in the surrounding 5×5 windows (``plane_outlier_test``), after the other
-        checks; ``median_eps``: the depth noise level, mm; threshold <= 0 disables.
+        checks; ``outlier_eps``: the depth noise level, mm; threshold <= 0 disables.
     locate: where a window's bundle is located, ``"centroid"`` (its information centroid) or
         ``"centre"`` (``measure_disparities``); with ``icgn`` always the centre, where the
         IC-GN subset measures.
@@ -70,8 +70,8 @@ class BundleConfig(eqx.Module):
     focal_resolution: float = 0.5
     unbias: bool = True
     min_texture: float = 0.1
-    median_threshold: float = 2.0
-    median_eps: float = 0.02
+    outlier_threshold: float = 2.0
+    outlier_eps: float = 0.02
     locate: str = "centroid"
 
 
@@ -106,9 +106,9 @@ def bundle_points(
     tri = triangulate(dlfc, st_all, uv_all, valid_all, focal_resolution=config.focal_resolution)
     ok = (fit.ok & (fit.fraction >= config.min_inlier_fraction) & tri.converged
           & jnp.all(jnp.isfinite(tri.xyz), -1) & jnp.isfinite(tri.rms) & (dis.texture >= config.min_texture))
-    if config.median_threshold > 0:
-        outlier, _ = plane_outlier_test(tri.xyz, ok, tuple(dis.counts), eps=config.median_eps,
-                                        threshold=config.median_threshold)
+    if config.outlier_threshold > 0:
+        outlier, _ = plane_outlier_test(tri.xyz, ok, tuple(dis.counts), eps=config.outlier_eps,
+                                        threshold=config.outlier_threshold)
         ok = ok & ~outlier
     med_snr = jnp.nanmedian(jnp.where(fit.inliers, dis.snr, jnp.nan), axis=1)
     w_snr = jnp.clip(1.0 - config.snr_threshold / jnp.where(med_snr > 0, med_snr, 1.0), 0.0, 1.0)
