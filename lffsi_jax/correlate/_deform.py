@@ -49,7 +49,7 @@ def interp_matrix(src: np.ndarray, dst: np.ndarray, order: int = 1, extend: floa
     outermost window centre and the image border (half a window) need it: with a constant
     end value a disparity or velocity gradient is cut off there, and the border windows read
     a share of the gradient as displacement (Fig. 4, 30° plate at the focal plane: border
-    points 1.2–1.7 microlenses off, 0.1 with linear extrapolation). Order 3 is Keys cubic
+    points 1.2–1.7 microlenses off, ≤ 0.3 with linear extrapolation). Order 3 is Keys cubic
     convolution inside, exact for quadratics, and linear fields are reproduced everywhere.
     """
     if order not in (1, 3):
