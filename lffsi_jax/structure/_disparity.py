@@ -43,7 +43,6 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.scipy.ndimage import map_coordinates
 from jaxtyping import Array, Bool, Float
 
 from lffsi_jax.correlate import (
@@ -55,6 +54,7 @@ from lffsi_jax.correlate import (
     pair_overlap,
     piv_stack,
     resample,
+    warp,
     window_grid,
     window_weights,
 )
@@ -129,8 +129,8 @@ def window_information(ref: Float[Array, "T S"], grid, weighting: str | None):
 
 def _at(field, points):
     """Bilinear sample of a per-pixel (T, S, 2) field at (R, C, 2) points (row, col), edge-clamped."""
-    return jnp.stack([map_coordinates(field[..., k], [points[..., 0], points[..., 1]], order=1, mode="nearest")
-                      for k in range(field.shape[-1])], -1)
+    coords = jnp.moveaxis(points, -1, 0)
+    return jnp.stack([warp(field[..., k], coords, 1) for k in range(field.shape[-1])], -1)
 
 
 def _final_pass(ref, view, disp, grid, *, order, weighting, subpixel, exclusion, unbias, mask_outside,
