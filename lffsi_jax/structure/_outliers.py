@@ -49,8 +49,8 @@ def plane_outlier_test(
     dx = jnp.where(ok, nb[..., 0] - centre[..., None, 0], 0.0)
     dy = jnp.where(ok, nb[..., 1] - centre[..., None, 1], 0.0)
     z = jnp.where(ok, nb[..., 2], 0.0)
-    a = jnp.stack([w, dx * w, dy * w], -1)  # (rows, cols, m, 3)
-    ata = jnp.einsum("rcmi,rcmj->rcij", a, jnp.stack([w, dx, dy], -1))
+    a = jnp.stack([w, dx, dy], -1)  # (rows, cols, m, 3) design rows, zero for missing neighbours
+    ata = jnp.einsum("rcmi,rcmj->rcij", a, a)
     atz = jnp.einsum("rcmi,rcm->rci", a, z)
     scale = jnp.maximum(jnp.max(jnp.abs(ata), axis=(-2, -1), keepdims=True), 1e-30)
     det = jnp.linalg.det(ata / scale)
