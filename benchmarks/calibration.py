@@ -11,33 +11,15 @@ implementation (``scipy.ndimage.map_coordinates`` order 1, one call per view) on
 from __future__ import annotations
 
 import argparse
-import platform
-import subprocess
-import time
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-def machine_info() -> str:
-    try:
-        model = next(line.split(":", 1)[1].strip() for line in subprocess.run(
-            ["lscpu"], capture_output=True, text=True).stdout.splitlines() if line.startswith("Model name"))
-    except Exception:
-        model = platform.processor() or "unknown CPU"
-    import os
-
-    return f"{model}, {os.cpu_count()} cores, JAX {jax.__version__} ({jax.default_backend()}), Python {platform.python_version()}"
-
-
-def _time(fn, repeat=3):
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine, measure  # both sides timed the same way
 
 
 def bench_decoding(small: bool = False) -> dict:
@@ -59,15 +41,11 @@ def bench_decoding(small: bool = False) -> dict:
     uv = np.stack([uu.ravel(), vv.ravel()], -1) + np.float32(0.25)  # sub-pixel angular coordinates
     raw_j, uv_j = jnp.asarray(raw), jnp.asarray(uv)
 
-    t0 = time.perf_counter()
-    views, _ = lf.perspective_views(raw_j, grid, uv_j)
-    jax.block_until_ready(views)
-    first = time.perf_counter() - t0
-    ours = _time(lambda: lf.perspective_views(raw_j, grid, uv_j)[0])
+    t_ours, views = measure(lambda: lf.perspective_views(raw_j, grid, uv_j)[0])
+    first, ours = t_ours.first, t_ours.wall
     c_np = np.asarray(centres)
-    t0 = time.perf_counter()
-    ref = lf.views_numpy_reference(raw, c_np, uv)
-    peer = time.perf_counter() - t0
+    t_peer, ref = measure(lambda: lf.views_numpy_reference(raw, c_np, uv))
+    peer = t_peer.wall
     err = float(np.max(np.abs(np.asarray(views) - ref)))
     mp = h * w / 1e6
     samples = uv.shape[0] * grid.n_s * grid.n_t
@@ -107,10 +85,8 @@ def bench_dlfc_fit(small: bool = False, case=None) -> dict:
     _, _, xyz, uvs, st = case or _dlfc_case(small)
     res = {}
     for order in (3, 4):
-        t0 = time.perf_counter()
-        fit_dlfc(xyz, uvs, st, order=order)
-        first = time.perf_counter() - t0
-        ours = _time(lambda o=order: fit_dlfc(xyz, uvs, st, order=o)[0].coeffs)
+        t_ours, _ = measure(lambda o=order: fit_dlfc(xyz, uvs, st, order=o)[0].coeffs)
+        first, ours = t_ours.first, t_ours.wall
 
         def peer(o=order):
             p = np.concatenate([xyz, uvs], 1)
@@ -119,7 +95,7 @@ def bench_dlfc_fit(small: bool = False, case=None) -> dict:
             a = np.prod(q[:, None, :] ** exponents(o)[None], axis=2)
             return np.linalg.lstsq(a, st, rcond=None)[0]
 
-        t_peer = _time(peer)
+        t_peer = measure(peer)[0].wall
         res[order] = (first, ours, t_peer)
         print(f"[dlfc fit] order {order}, {len(xyz)} correspondences, {exponents(order).shape[0]} terms: "
               f"ours {ours * 1e3:.1f} ms (first call incl. compile {first:.2f} s), NumPy lstsq {t_peer * 1e3:.1f} ms, "
@@ -142,11 +118,8 @@ def bench_triangulation(small: bool = False, case=None) -> dict:
     pts[:, 2] = np.where(np.abs(pts[:, 2]) < 2, 2.0, pts[:, 2])
     obs = np.asarray(dlfc_map(model, pts[:, None, :], uv[None])) + rng.normal(0, 0.02, (n, len(uv), 2))
     obs_j = jnp.asarray(obs, jnp.float32)
-    t0 = time.perf_counter()
-    jax.block_until_ready(triangulate(model, obs_j, uv))
-    first = time.perf_counter() - t0
-    ours = _time(lambda: triangulate(model, obs_j, uv).xyz)
-    out = triangulate(model, obs_j, uv)
+    t_ours, out = measure(lambda: triangulate(model, obs_j, uv))
+    first, ours = t_ours.first, t_ours.wall
     err_ours = np.sqrt(np.mean((np.asarray(out.xyz) - pts) ** 2, axis=0))
 
     e = model.exponents
@@ -157,9 +130,9 @@ def bench_triangulation(small: bool = False, case=None) -> dict:
         return (np.prod(q[:, None, :] ** e[None], axis=2) @ c - s).ravel()
 
     m = 100 if small else 200
-    t0 = time.perf_counter()
-    sol = [least_squares(resid, np.zeros(3) + cen[:3], args=(obs[i],), method="lm").x for i in range(m)]
-    t_peer = (time.perf_counter() - t0) / m
+    timing, sol = measure(lambda: [least_squares(resid, np.zeros(3) + cen[:3], args=(obs[i],), method="lm").x
+                                   for i in range(m)])
+    t_peer = timing.wall / m
     err_peer = np.sqrt(np.mean((np.array(sol) - pts[:m]) ** 2, axis=0))
     rate, rate_peer = n / ours, 1 / t_peer
     print(f"[triangulation] {n} points × {len(uv)} views, DLFC order 4, 0.02-lenslet noise: ours {ours * 1e3:.1f} ms "
@@ -174,7 +147,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", action="store_true", help="a 120×80-lenslet crop instead of the full frame")
     args = ap.parse_args(argv)
-    print(machine_info())
+    print(machine())
     bench_decoding(args.small)
     case = _dlfc_case(args.small)
     bench_dlfc_fit(args.small, case)

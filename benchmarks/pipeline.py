@@ -46,13 +46,13 @@ class RSSSampler(threading.Thread):
 def larger_case(folder: Path) -> Path:
     """The default case at 192×128 lenslets (4× the lenslets) with a flow volume of the same
     particle density (particles per mm³) filling the larger field of view."""
-    synth = (ROOT / "configs" / "default_synth.toml").read_text()
+    synth = (ROOT / "lffsi_jax" / "configs" / "default_synth.toml").read_text()
     for a, b in (("crop = [96, 64]", "crop = [192, 128]"),
                  ("volume_mm = [[-6.5, 6.5], [-4.5, 4.5], [-6.5, 6.5]]", "volume_mm = [[-12.5, 12.5], [-8.5, 8.5], [-6.5, 6.5]]")):
         assert a in synth, a
         synth = synth.replace(a, b)
     (folder / "synth.toml").write_text(synth)
-    run = (ROOT / "configs" / "default_run.toml").read_text()
+    run = (ROOT / "lffsi_jax" / "configs" / "default_run.toml").read_text()
     for a, b in (('"default_synth.toml"', '"synth.toml"'),
                  ("volume_mm = [-6.0, 6.0, -4.0, 4.0, -6.0, 6.0]", "volume_mm = [-12.0, 12.0, -8.0, 8.0, -6.0, 6.0]")):
         assert a in run, a
@@ -106,8 +106,8 @@ def main() -> None:
     lines = ["## lffsi run pipeline (benchmarks/pipeline.py)", "", f"machine: {machine()}", ""]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        lines += bench("default case (configs/default_run.toml: 96×64 lenslets, 16 frames, 49 views, 80×53×80 voxels of 0.15 mm)",
-                       ROOT / "configs" / "default_run.toml", tmp / "default")
+        lines += bench("default case (lffsi_jax/configs/default_run.toml: 96×64 lenslets, 16 frames, 49 views, 80×53×80 voxels of 0.15 mm)",
+                       ROOT / "lffsi_jax" / "configs" / "default_run.toml", tmp / "default")
         if not args.small:
             (tmp / "large").mkdir()
             lines += bench("larger case (192×128 lenslets, 16 frames, 49 views, 160×107×80 voxels of 0.15 mm)",

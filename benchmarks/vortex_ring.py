@@ -30,7 +30,7 @@ def main():
     import jax
     from tomo import machine
 
-    from lffsi_jax.flow import StudyConfig, run_study
+    from lffsi_jax.studies import StudyConfig, run_study
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true", help="smaller volume, 25 views, fewer frames")

@@ -7,9 +7,8 @@ PIV), ``structure`` (disparity bundling, surfaces), ``flow`` (MART, 3D PIV), ``f
 (recomposition), ``io`` (files).
 """
 
-__version__ = "0.1.0"
-
 from lffsi_jax import calib, correlate, flow, fsi, lightfield, optics, separate, structure, synth
+from lffsi_jax._version import __version__
 
 __all__ = [
     "__version__", "calib", "correlate", "flow", "fsi", "lightfield", "optics", "separate", "structure", "synth",

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
-from lffsi_jax.flow import VolumeGrid, particle_volume, volume_piv
-from lffsi_jax.pipeline._stages import ideal_flow
+from lffsi_jax.flow import FlowSettings, VolumeGrid, ideal_field, particle_volume, volume_piv
 
 GRID = VolumeGrid.from_bounds((-6, 6, -4, 4, -6, 6), 0.25)  # 48 × 32 × 48 voxels
 
@@ -42,6 +41,7 @@ def test_ideal_flow_recovers_a_uniform_displacement(positions):
     displacement to within the peak locking of its small particle images (σ 0.6 voxel, 3×3×3:
     up to ≈ 0.05 voxel = 0.0125 mm; measured 0.006 mm)."""
     d = np.array([0.12, -0.05, 0.2], np.float32)
-    v = ideal_flow(positions, positions + d, GRID, [24, 16], [12, 12])[1:-1, 1:-1, 1:-1].reshape(-1, 3)
+    settings = FlowSettings((-6, 6, -4, 4, -6, 6), 0.25, windows=(24, 16), overlaps=(12, 12))
+    v = np.asarray(ideal_field(positions, positions + d, settings).velocity)[1:-1, 1:-1, 1:-1].reshape(-1, 3)
     np.testing.assert_allclose(np.median(v, 0), d, atol=0.0125)
     assert np.all(np.isfinite(v))

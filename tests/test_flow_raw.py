@@ -157,6 +157,6 @@ def test_flow_raw_bad_inputs(calibrated, capsys, tmp_path):
     for i in range(2):
         write_tiff(two / f"f{i}.tif", frame)
     rc, err = run(two, "--background", "min")
-    assert rc == 1 and "empty after --background min" in err
+    assert rc == 1 and "empty after removing the background ('min')" in err
     rc, err = run(two, "--background", "median")
-    assert rc == 1 and "median needs at least 3 frames" in err
+    assert rc == 1 and "median background needs at least 3 frames" in err

@@ -62,8 +62,8 @@ def test_surface_velocity_matches_derivative_of_sinusoid():
     want = a * 2 * np.pi * f * np.cos(2 * np.pi * f * t)
     # central differences: error ≈ v·(ωdt)²/6 = 235·(0.0785)²/6 ≈ 0.24 mm/s inside; float32 h / (2dt): ~0.01
     np.testing.assert_allclose(got[1:-1], want[1:-1], atol=0.3)
-    # one-sided at the ends: error ≈ a ω² dt / 2 ≈ 9.3 mm/s
-    np.testing.assert_allclose(got[[0, -1]], want[[0, -1]], atol=10.0)
+    # second-order one-sided at the ends: error ≈ v·(ωdt)²/3 ≈ 0.5 mm/s
+    np.testing.assert_allclose(got[[0, -1]], want[[0, -1]], atol=1.0)
     # exact for a linear motion (second-order differences of a line), all frames
     np.testing.assert_allclose(np.asarray(surface_velocity(jnp.asarray(2.5 * t, jnp.float32), dt)), 2.5, rtol=1e-3)
 

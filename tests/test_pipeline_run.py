@@ -1,9 +1,11 @@
-"""``lffsi run`` end to end on a tiny synthetic case: outputs against the run's arrays,
-kill-and-resume gives identical results without recomputing finished frames."""
+"""``lffsi run`` end to end on a tiny synthetic case: outputs against the run's arrays and the
+truth, kill-and-resume gives identical results without recomputing finished items, and Dask
+workers (one of them killed mid-task) give the same results as the synchronous path."""
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -61,6 +63,8 @@ windows = [8]
 overlaps = [4]
 [fsi]
 continuity = true
+[compute]
+scheduler = "synchronous"
 [output]
 dir = "out"
 figures = {figures}
@@ -85,13 +89,10 @@ def tiny(tmp_path_factory):
 def test_end_to_end_summary_and_figures(tiny):
     folder, res = tiny
     s = res["summary"]
-    # the tiny crop (32×28 lenslets, 9 views) is far from the paper's accuracy; these bounds only
-    # catch a broken stage: depth error within 3 mm of a 6–9 mm plate, |velocity error| < 1 mm/frame
     assert s["surface_points"] > 10 and abs(s["surface_bias_mm"]) < 3 and s["surface_std_mm"] < 3
     assert all(0 <= s[f"{c}_std_mm_per_frame"] < 1.0 for c in "uvw")
     assert s["ideal_pairs"] == 3 and all(0 <= s[f"ideal_{c}_std_mm_per_frame"] < 1.0 for c in "uvw")
     assert 0 < s["pod_q_star"] <= 1 and -1 <= s["pod_ssim"] <= 1
-    assert 0 < s["pod_q_star_floor"] <= 1 and -1 <= s["pod_ssim_floor"] <= 1
     pngs = {p.name for p in (folder / "out" / "figures").glob("*.png")}
     assert {"pod_spectrum.png", "depth_error.png", "u_cross_section.png", "time_trace.png"} <= pngs
     for p in (folder / "out" / "figures").glob("*.png"):
@@ -99,10 +100,8 @@ def test_end_to_end_summary_and_figures(tiny):
     assert "| surface depth error std |" in (folder / "out" / "report.md").read_text()
 
 
-def test_netcdf_and_vtk_match_the_run_arrays(tiny):
+def test_netcdf_zarr_and_vtk_match_the_run_arrays(tiny):
     import pyvista as pv
-
-    from lffsi_jax.pipeline._files import load_npz
 
     folder, res = tiny
     out = folder / "out"
@@ -111,17 +110,21 @@ def test_netcdf_and_vtk_match_the_run_arrays(tiny):
     assert ds.x.attrs["units"] == "mm" and ds.time.attrs["units"] == "s"
     assert json.loads(ds.attrs["input_sha256"])["camera"] and ds.attrs["software"].startswith("lffsi_jax")
     assert "[flow]" in ds.attrs["config"]
+    # the per-item store opens with xarray, one group per stage, every item done
+    pairs = xr.open_zarr(out / "results.zarr", group="pair").load()
+    frames = xr.open_zarr(out / "results.zarr", group="surface").load()
+    assert pairs.done.values.all() and frames.done.values.all() and pairs.velocity.dims == ("pair", "z", "y", "x",
+                                                                                            "component")
     # flow vectors: the per-pair PIV results ×frame rate, NaN exactly where masked behind the surface
-    pair0 = load_npz(out / "pairs" / "flow_00000.npz")
     fluid = ds.fluid.values[0].astype(bool)
-    np.testing.assert_allclose(ds.u.values[0][fluid], 100.0 * pair0["velocity"][..., 0][fluid], rtol=1e-6)
+    np.testing.assert_allclose(ds.u.values[0][fluid], 100.0 * pairs.velocity.values[0][..., 0][fluid], rtol=1e-6)
+    np.testing.assert_allclose(ds.x.values, pairs.x.values, atol=1e-6)
     assert np.all(np.isnan(ds.u.values[0][~fluid]))
     z = ds.z.values[:, None, None]
     h = 0.5 * (ds.surface_height.values[0] + ds.surface_height.values[1])
     assert not np.any(fluid & (z > np.nanmin(h)) & (z > np.nanmax(h)))  # nothing kept beyond the surface
     # surface points: as triangulated for frame 2
-    s2 = load_npz(out / "frames" / "surface_00002.npz")
-    np.testing.assert_array_equal(ds.surface_points.values[2], s2["xyz"])
+    np.testing.assert_array_equal(ds.surface_points.values[2], frames.xyz.values[2])
     # VTK image data: same velocity (x fastest) and vorticity
     img = pv.read(out / "vtk" / "flow_00001.vti")
     assert img.dimensions == (ds.x.size, ds.y.size, ds.z.size)
@@ -142,40 +145,80 @@ def _snapshot(path: Path) -> dict:
         return {k: ds[k].values.copy() for k in ds.data_vars} | {"attrs": dict(ds.attrs)}
 
 
-def test_kill_and_resume_gives_identical_outputs(tiny, tmp_path):
-    folder, res = tiny
-    cfg, base, text = load_run_config(folder / "run.toml")
-    out = tmp_path / "resumed"
-    out.mkdir()
-    shutil.copytree(folder / "out" / "data", out / "data")  # the data set (with its completion marker)
-    shutil.copy(folder / "out" / ".data.done", out / ".data.done")
-
-    def fail_after_two(stage, index):
-        if stage == "surface" and index == 1:
-            raise KeyboardInterrupt("simulated Ctrl-C after two surface frames")
-
-    with pytest.raises(KeyboardInterrupt):
-        run_pipeline(cfg, base, text, out=out, quiet=True, hook=fail_after_two)
-    done = sorted((out / "frames").glob("surface_*.npz"))
-    assert [p.name for p in done] == ["surface_00000.npz", "surface_00001.npz"]
-    assert not list((out / "frames").glob(".*.tmp*")) and not (out / "results.nc").exists()
-    mtimes = {p: p.stat().st_mtime_ns for p in [*done, out / "calibration.npz", out / "separation" / "particles.tif"]}
-    run_pipeline(cfg, base, text, out=out, quiet=True)
-    assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes  # finished work was not recomputed
-    a, b = _snapshot(res["dataset"]), _snapshot(out / "results.nc")
+def _assert_same_results(a_path: Path, b_path: Path) -> None:
+    a, b = _snapshot(a_path), _snapshot(b_path)
     assert a.keys() == b.keys()
     for k in a:
         if k == "attrs":
             assert a[k] == b[k]
         else:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bit-identical (NaN-equal)
-    # a re-run with nothing to do recomputes nothing: per-frame files and the outputs untouched,
+
+
+def _copy_inputs(src: Path, dst: Path, *extra: str) -> None:
+    """The data set and any finished ``extra`` stage outputs (with their completion markers)."""
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in ("data", *extra):
+        (shutil.copytree if (src / name).is_dir() else shutil.copy)(src / name, dst / name)
+        marker = src / f".{name}.done"
+        if marker.exists():
+            shutil.copy(marker, dst / marker.name)
+
+
+def test_kill_and_resume_gives_identical_outputs(tiny, tmp_path):
+    from lffsi_jax.pipeline._store import ItemStore
+
+    folder, res = tiny
+    cfg, base, text = load_run_config(folder / "run.toml")
+    out = tmp_path / "resumed"
+    _copy_inputs(folder / "out", out)
+
+    def interrupt_at_surface_2(stage, index):
+        if stage == "surface" and index == 2:
+            raise KeyboardInterrupt("simulated Ctrl-C during surface frame 2")
+
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(cfg, base, text, out=out, quiet=True, hook=interrupt_at_surface_2)
+    store = ItemStore(out / "results.zarr")
+    assert store.done("surface").tolist() == [True, True, False, False]  # frame 2 lost, 0 and 1 kept
+    assert not store.done("volume").any() and not (out / "results.nc").exists()
+    mtimes = {p: p.stat().st_mtime_ns for p in [out / "calibration.npz", out / "separation" / "particles.tif",
+                                                *(out / "results.zarr" / "surface" / "xyz" / "c").rglob("*")]
+              if p.is_file()}
+    run_pipeline(cfg, base, text, out=out, quiet=True)
+    assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes  # finished work was not recomputed
+    _assert_same_results(res["dataset"], out / "results.nc")
+    # a re-run with nothing to do recomputes nothing: the store and the outputs untouched,
     # the same summary returned (read back from results.nc)
-    finished = [*(out / "frames").iterdir(), *(out / "vtk").iterdir(), out / "results.nc", out / "report.md"]
+    finished = [p for p in (out / "results.zarr").rglob("*") if p.is_file()]
+    finished += [*(out / "vtk").iterdir(), out / "results.nc", out / "report.md"]
     before = {p: p.stat().st_mtime_ns for p in finished}
     again = run_pipeline(cfg, base, text, out=out, quiet=True)
     assert {p: p.stat().st_mtime_ns for p in before} == before
-    assert again["summary"] == json.loads(b["attrs"]["accuracy"])
+    assert again["summary"] == json.loads(_snapshot(out / "results.nc")["attrs"]["accuracy"])
+
+
+def kill_first_volume_worker(stage, index):
+    """Dask fault injection: the worker running volume 1 dies (once, marked by a file)."""
+    import os
+
+    flag = Path(os.environ["LFFSI_TEST_KILL_FLAG"])
+    if stage == "volume" and index == 1 and not flag.exists():
+        flag.write_text("killed")
+        os._exit(1)
+
+
+def test_dask_workers_give_the_synchronous_results_and_survive_a_killed_worker(tiny, tmp_path, monkeypatch):
+    folder, res = tiny
+    cfg, base, text = load_run_config(folder / "run.toml")
+    out = tmp_path / "dask"
+    _copy_inputs(folder / "out", out, "calibration.npz", "separation")
+    flag = tmp_path / "killed"
+    monkeypatch.setenv("LFFSI_TEST_KILL_FLAG", str(flag))  # inherited by the worker processes
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
+    run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="local", workers=2, hook=kill_first_volume_worker)
+    assert flag.read_text() == "killed"  # a worker did die mid-task, and its task was rerun
+    _assert_same_results(res["dataset"], out / "results.nc")
 
 
 def test_surface_cli_names_one_folder_per_page_of_a_multipage_tiff(tiny, tmp_path, capsys):

@@ -168,8 +168,10 @@ def test_surface_velocity_of_translating_plate():
     np.testing.assert_allclose(vel, v, rtol=1e-4)  # exact for linear motion (float32 round-off)
     acc = 2.0 * t**2  # z = t² → dz/dt = 2t (second-order differences are exact for quadratics)
     np.testing.assert_allclose(np.asarray(surface_velocity(jnp.asarray(acc[:, None]), 0.01))[:, 0], 4.0 * t, atol=1e-5)
-    with pytest.raises(ValueError, match="at least 3"):
-        surface_velocity(jnp.zeros((2, 3)), 0.01)
+    two = np.asarray(surface_velocity(jnp.asarray(heights[:2], jnp.float32), 0.01))
+    np.testing.assert_allclose(two, v, rtol=1e-4)  # two surfaces: the first-order difference, both frames
+    with pytest.raises(ValueError, match="at least 2"):
+        surface_velocity(jnp.zeros((1, 3)), 0.01)
 
 
 def test_points_csv_round_trip(tmp_path, rng):

@@ -14,6 +14,8 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
+import zipfile
+import zlib
 from pathlib import Path
 from typing import NamedTuple
 
@@ -47,7 +49,7 @@ def sha256(path: str | Path) -> str:
 def save_calibration(path: str | Path, *, grid, dlfc: DLFC, report: FitReport, camera_toml: str,
                      inputs: dict[str, str | Path]) -> Path:
     """Write the calibration file atomically; ``inputs`` maps a role/name to a file to checksum."""
-    from lffsi_jax import __version__
+    from lffsi_jax._version import __version__
     from lffsi_jax.lightfield import grid_to_arrays
 
     arrays = {
@@ -69,15 +71,26 @@ def save_calibration(path: str | Path, *, grid, dlfc: DLFC, report: FitReport, c
 
 def load_calibration(path: str | Path) -> Calibration:
     """Read and validate a calibration file; errors name the file and the missing/bad key."""
-    from lffsi_jax.lightfield import grid_from_arrays
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
-    try:
-        z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise ValueError(f"{path}: not a calibration file ({err})") from None
+    with open(path, "rb") as fh:  # our own handle: NumPy leaks its own on a corrupt archive
+        try:
+            z = np.load(fh, allow_pickle=False)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"{path}: not a calibration file ({err}); give the .npz written by `lffsi calibrate`") from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError(f"{path}: not a calibration file (a single array, not an .npz archive)")
+        try:
+            return _read(z, path)
+        except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+            raise ValueError(f"{path}: damaged calibration file ({err}); rerun `lffsi calibrate`") from None
+
+
+def _read(z, path: Path) -> Calibration:
+    """The calibration held by an open archive ``z`` (checks name ``path`` and the key)."""
+    from lffsi_jax.lightfield import grid_from_arrays
+
     with z:
         if "format" not in z or str(z["format"]) != FORMAT:
             raise ValueError(f"{path}: not a calibration file (format key missing or not {FORMAT})")

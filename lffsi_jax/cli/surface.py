@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
 
 def _ints(text: str) -> tuple[int, ...]:
     try:
@@ -67,6 +69,8 @@ def add_parser(sub) -> None:
                    help="flag points whose depth uncertainty exceeds this, mm (default 1; near the focal plane "
                    "depth is ill-posed)")
     p.add_argument("--dark", type=Path, default=None, help="dark image subtracted from every frame")
+    p.add_argument("--white", type=Path, default=None,
+                   help="white image: views are devignetted by it (as `lffsi run` does); default none")
     p.add_argument("--view-kernel", choices=("gaussian", "bilinear"), default="gaussian",
                    help="how views are sampled from the raw frame: a Gaussian of σ 0.7 px, the same angular "
                         "footprint in every lenslet (default; Fig. 4 std 0.32 → 0.18 microlenses at 0°), "
@@ -105,8 +109,6 @@ def _frame_files(items: list[Path]) -> list[tuple[str, Path, int | None]]:
 
 
 def _read_frame(f: Path, page: int | None):
-    import numpy as np
-
     from lffsi_jax.io.stacks import open_stack
     from lffsi_jax.io.tiff import read_tiff
 
@@ -116,32 +118,21 @@ def _read_frame(f: Path, page: int | None):
         return np.asarray(st.read_frames(page, page + 1)[0], np.float32)
 
 
-def _windows(args, shape):
-    if args.windows is not None:
-        wins = args.windows
-    else:
-        wins = (32, 16, 16)
-        while max(wins) > min(shape) and min(wins) > 8:
-            wins = tuple(w // 2 for w in wins)
-    ovl = args.overlaps if args.overlaps is not None else tuple(w // 2 for w in wins)
-    if len(ovl) != len(wins):
-        raise ValueError(f"--overlaps {ovl} needs one entry per window {wins}")
-    if max(wins) > min(shape):
-        raise ValueError(f"--windows {wins} do not fit the {shape[1]}×{shape[0]} perspective views; use smaller windows")
-    return wins, ovl
-
-
-def run(args: argparse.Namespace) -> int:
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    from tqdm.auto import tqdm
-
-    from lffsi_jax.calib import load_calibration, view_grid
-    from lffsi_jax.io.pointcloud import write_points_csv, write_points_vtp, write_surface
+def _image(path: Path | None, shape, flag: str):
     from lffsi_jax.io.tiff import read_tiff
-    from lffsi_jax.lightfield import perspective_views
-    from lffsi_jax.structure import BundleConfig, fit_smooth_surface, height_curvature, reconstruct
+
+    if path is None:
+        return None
+    img = read_tiff(path).astype(np.float32)
+    if img.shape != tuple(shape):
+        raise ValueError(f"{flag} {path}: shape {img.shape} differs from the calibration's {tuple(shape)}")
+    return img
+
+
+def settings_from_args(args, cal):
+    """The surface settings of these flags (``structure.surface_settings``: the library's
+    defaults for everything not given)."""
+    from lffsi_jax.structure import surface_settings
 
     for name, val, lo in (("--snr", args.snr, 0.0), ("--ransac-threshold", args.ransac_threshold, 1e-9),
                           ("--smooth", args.smooth, 0.0), ("--max-sigma-z", args.max_sigma_z, 1e-9)):
@@ -151,56 +142,50 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--min-inlier-fraction must lie in [0, 1], got {args.min_inlier_fraction}")
     if args.grid < 3:
         raise ValueError(f"--grid must be at least 3, got {args.grid}")
+    try:
+        return surface_settings(cal, uv_radius=args.uv_radius, view_kernel=args.view_kernel,
+                                max_sigma_z_mm=args.max_sigma_z, windows=args.windows, overlaps=args.overlaps,
+                                snr_threshold=args.snr, ransac_threshold=args.ransac_threshold,
+                                min_inlier_fraction=args.min_inlier_fraction, icgn=args.icgn,
+                                min_texture=args.min_texture, outlier_threshold=args.outlier_threshold)
+    except ValueError as err:
+        msg = str(err).replace("uv_radius", "--uv-radius").replace("windows", "--windows")
+        raise ValueError(f"{msg} ({args.calibration})") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+    from tqdm.auto import tqdm
+
+    from lffsi_jax.calib import load_calibration
+    from lffsi_jax.io.pointcloud import write_points_csv, write_points_vtp, write_surface
+    from lffsi_jax.structure import fit_surface, reconstruct_frame
+
     cal = load_calibration(args.calibration)
+    settings = settings_from_args(args, cal)
     files = _frame_files(args.frames)
-    cal_views = np.asarray(cal.report.get("views", np.zeros((0, 2))))
-    radius = args.uv_radius if args.uv_radius is not None else (
-        float(np.max(np.hypot(cal_views[:, 0], cal_views[:, 1]))) if cal_views.size else 5.0)
-    if not radius >= 1:
-        raise ValueError(f"--uv-radius must be at least 1 px, got {radius}")
-    uv = view_grid(radius)
-    dark = None if args.dark is None else read_tiff(args.dark).astype(np.float32)
-    if dark is not None and dark.shape != cal.grid.image_shape:
-        raise ValueError(f"{args.dark}: shape {dark.shape} differs from the calibration's {cal.grid.image_shape}")
+    dark = _image(args.dark, cal.grid.image_shape, "--dark")
+    white = _image(args.white, cal.grid.image_shape, "--white")
     key = jax.random.key(args.seed)
-    config = None
     for i, (name, f, page) in enumerate(tqdm(files, desc="surface", unit="frame")):
-        raw = _read_frame(f, page)
-        if raw.shape != cal.grid.image_shape:
-            where = f if page is None else f"{f} (page {page})"
-            raise ValueError(f"{where}: image shape {raw.shape} differs from the calibration's {cal.grid.image_shape} "
-                             f"({args.calibration} was made for another camera or crop)")
-        views, _ = perspective_views(raw, cal.grid, uv, dark=dark, kernel=args.view_kernel)
-        if config is None:
-            wins, ovl = _windows(args, views.shape[1:])
-            hexagonal = cal.grid.kind == "hexagonal"
-            rs = 2 if hexagonal else 1
-            config = BundleConfig(windows=wins, overlaps=ovl, snr_threshold=args.snr, snr_exclusion=max(2, wins[-1] // 4),
-                                  ransac_threshold=args.ransac_threshold,
-                                  min_inlier_fraction=args.min_inlier_fraction, icgn=args.icgn, resample_s=rs,
-                                  min_texture=args.min_texture, outlier_threshold=args.outlier_threshold,
-                                  aspect=float(np.sqrt(3) / 2) if hexagonal else 1.0)
-        pc = reconstruct(views, uv, cal.dlfc, jax.random.fold_in(key, i), config)
-        valid = np.asarray(pc.valid) & (np.asarray(pc.sigma)[:, 2] <= args.max_sigma_z)
+        where = f if page is None else f"{f} (page {page})"
+        pc = reconstruct_frame(_read_frame(f, page), cal, settings, jax.random.fold_in(key, i), dark=dark,
+                               white=white, name=str(where))
         out = args.out / name
         out.mkdir(parents=True, exist_ok=True)
-        write_points_csv(out / "points.csv", pc.xyz, pc.residual, pc.confidence, valid)
-        write_points_vtp(out / "points.vtp", pc.xyz, pc.residual, pc.confidence, valid)
-        n = int(valid.sum())
-        if n >= 3:
-            xyz = jnp.where(jnp.asarray(valid)[:, None], pc.xyz, jnp.nan)
-            hg = fit_smooth_surface(xyz, jnp.where(jnp.asarray(valid), pc.confidence + 1e-3, 0.0),
-                                    (args.grid, args.grid), jnp.asarray(args.smooth, jnp.float32))
-            dx, dy = (float(v) for v in hg.spacing)
-            curv = height_curvature(hg.z, dx, dy)
-            c = {k: np.asarray(curv[k]) for k in ("k_max", "k1", "k2")}
+        write_points_csv(out / "points.csv", pc.xyz, pc.residual, pc.confidence, pc.valid)
+        write_points_vtp(out / "points.vtp", pc.xyz, pc.residual, pc.confidence, pc.valid)
+        fit = fit_surface(pc, args.grid, args.smooth)
+        if fit is not None:
+            hg, curv = fit
+            c = {k: curv[k] for k in ("k_max", "k1", "k2")}
             for suffix in (".vts", ".npz"):
                 write_surface(out / f"surface{suffix}", hg.x, hg.y, hg.z, curvature=c, support=hg.support)
-            status = f"{n} valid points of {valid.size} windows"
+            status = f"{pc.n_valid} valid points of {pc.valid.size} windows"
         else:
-            status = (f"{n} valid points of {valid.size} windows: no surface fitted (no texture, too little "
-                      "disparity (plate on the focal plane), or the wrong calibration)")
-            tqdm.write(f"lffsi surface: {f}{'' if page is None else f' page {page}'}: {status}")
+            status = (f"{pc.n_valid} valid points of {pc.valid.size} windows: no surface fitted (no texture, too "
+                      "little disparity (plate on the focal plane), or the wrong calibration)")
+            tqdm.write(f"lffsi surface: {where}: {status}")
         (out / "status.txt").write_text(status + "\n")
     print(f"wrote {len(files)} frame folder(s) to {args.out}")
     return 0

@@ -14,7 +14,7 @@ def add_parser(sub) -> None:
         "frames (camera bit-depth range), white and dark images, dot-target images with target.toml, "
         "camera.toml, and the ground truth in truth/truth.nc. See configs/ for the paper's cases.",
     )
-    p.add_argument("config", type=Path, help="synthetic-case TOML (e.g. configs/default_synth.toml)")
+    p.add_argument("config", type=Path, help="synthetic-case TOML (e.g. configs/section52_vortex_plate.toml)")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
     p.add_argument("--frames", type=int, default=None, help="override [sequence] n_frames")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

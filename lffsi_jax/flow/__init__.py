@@ -1,5 +1,6 @@
 """Flow reconstruction: matrix-free lines of sight, MLOS/MART, ideal particle volumes, 3D PIV
-of volumes (via ``lffsi_jax.correlate``), vorticity, and the vortex-ring study."""
+of volumes (via ``lffsi_jax.correlate``) and vorticity; the stage driver (``flow_settings``,
+``raw_views``, ``reconstruct_volume``, ``pair_field``, ``reconstruct_pairs``)."""
 
 from lffsi_jax.flow._field import VectorField, field_from_piv, volume_piv
 from lffsi_jax.flow._ideal import particle_volume
@@ -13,14 +14,61 @@ from lffsi_jax.flow._projector import (
     coverage,
     fit_geometry,
 )
-from lffsi_jax.flow._study import StudyConfig, run_study
+from lffsi_jax.flow._reconstruct import (
+    FlowSettings,
+    background,
+    flow_geometry,
+    flow_settings,
+    ideal_field,
+    object_lenslet_mm,
+    pair_field,
+    raw_views,
+    reconstruct_pairs,
+    reconstruct_volume,
+    view_resample,
+)
+from lffsi_jax.flow._series import FlowSeries
 from lffsi_jax.flow._views import blur_views, chief_ray, particle_views, surface_views
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.flow._vorticity import to_physical, velocity_gradient, vorticity
 
 __all__ = [
-    "CallableProjector", "MARTResult", "Projector", "RayProjector", "StudyConfig", "VectorField",
-    "ViewGeometry", "VolumeGrid", "back_project", "blur_views", "chief_ray", "coverage", "field_from_piv", "fit_geometry",
-    "forward_project", "mart", "mlos", "particle_views", "particle_volume", "projection_error", "quality",
-    "run_study", "surface_views", "to_physical", "uniform_init", "velocity_gradient", "volume_piv", "vorticity",
+    "CallableProjector",
+    "FlowSeries",
+    "FlowSettings",
+    "MARTResult",
+    "Projector",
+    "RayProjector",
+    "VectorField",
+    "ViewGeometry",
+    "VolumeGrid",
+    "back_project",
+    "background",
+    "blur_views",
+    "chief_ray",
+    "coverage",
+    "field_from_piv",
+    "fit_geometry",
+    "flow_geometry",
+    "flow_settings",
+    "forward_project",
+    "ideal_field",
+    "mart",
+    "mlos",
+    "object_lenslet_mm",
+    "pair_field",
+    "particle_views",
+    "particle_volume",
+    "projection_error",
+    "quality",
+    "raw_views",
+    "reconstruct_pairs",
+    "reconstruct_volume",
+    "surface_views",
+    "to_physical",
+    "uniform_init",
+    "velocity_gradient",
+    "view_resample",
+    "volume_piv",
+    "vorticity",
 ]

@@ -33,6 +33,23 @@ class VectorField(eqx.Module):
         d = lambda a: a[1] - a[0] if a.shape[0] > 1 else jnp.ones((), a.dtype)  # noqa: E731
         return jnp.stack([d(self.x), d(self.y), d(self.z)])
 
+    def to_xarray(self):
+        """The field with the truth file's dims: ``velocity (x, y, z, component)`` mm/frame,
+        ``snr`` and ``valid`` (x, y, z); so ``ds.velocity - truth.displacement.interp_like(ds)``
+        compares them directly."""
+        import numpy as np
+        import xarray as xr
+
+        xyz = (2, 1, 0)  # (z, y, x) → (x, y, z)
+        coords = {c: (c, np.asarray(a), {"units": "mm"}) for c, a in zip("xyz", (self.x, self.y, self.z), strict=True)}
+        coords["component"] = ["x", "y", "z"]
+        return xr.Dataset({
+            "velocity": (("x", "y", "z", "component"), np.transpose(np.asarray(self.velocity), (*xyz, 3)),
+                         {"units": "mm/frame", "long_name": "displacement per frame (u, v, w)"}),
+            "snr": (("x", "y", "z"), np.transpose(np.asarray(self.snr), xyz)),
+            "valid": (("x", "y", "z"), np.transpose(np.asarray(self.valid), xyz).astype(np.int8)),
+        }, coords=coords)
+
 
 def field_from_piv(result, grid: VolumeGrid) -> VectorField:
     """Convert a ``correlate.PIVResult`` on volumes of ``grid`` (voxels, axes z, y, x) to mm."""

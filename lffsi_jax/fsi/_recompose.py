@@ -1,5 +1,6 @@
 """Surface and flow on common coordinates: surface heights at the flow's (x, y), flow masked
-behind the surface, surface velocity by central differences, motion envelope, time traces."""
+behind the surface, motion envelope, time traces (the surface velocity is
+``structure.surface_velocity``)."""
 
 from __future__ import annotations
 
@@ -40,18 +41,6 @@ def mask_behind(
                          f"and (ny, nx) = height.shape = {height.shape}; interpolate with height_at first")
     behind = (z[:, None, None] > height[None]) & jnp.isfinite(height)[None]
     return jnp.where(behind[..., None], jnp.nan, velocity), ~behind
-
-
-@jax.jit
-def surface_velocity(heights: Float[Array, "T ..."], dt: float) -> Float[Array, "T ..."]:
-    """dz/dt of a time series of surfaces (mm/s for ``dt`` in s): second-order central
-    differences inside, first-order one-sided differences at the first and last frame."""
-    if heights.shape[0] < 2:
-        raise ValueError(f"surface_velocity needs at least 2 frames, got {heights.shape[0]}")
-    inner = (heights[2:] - heights[:-2]) / (2 * dt)
-    first = (heights[1:2] - heights[:1]) / dt
-    last = (heights[-1:] - heights[-2:-1]) / dt
-    return jnp.concatenate([first, inner, last], axis=0)
 
 
 @jax.jit

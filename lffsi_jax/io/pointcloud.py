@@ -102,3 +102,20 @@ def write_surface(path, x, y, z, *, curvature: dict | None = None, support=None)
     for k, v in fields.items():
         grid.point_data[k] = np.asarray(v).ravel(order="F")
     return _atomic(path, lambda tmp: grid.save(tmp, binary=True), ".vts")
+
+
+def write_height_vtp(path, xs, ys, height, point_data: dict[str, np.ndarray] | None = None) -> Path:
+    """A height map z(y, x) (mm, NaN where unknown) on the grid ``xs`` × ``ys`` (mm) as VTK
+    PolyData: the finite nodes, triangulated (Delaunay in x, y) when there are at least 3, with
+    the same-shaped ``point_data`` arrays sampled at those nodes."""
+    import pyvista as pv
+
+    h = np.asarray(height, np.float64)
+    gx, gy = np.meshgrid(np.asarray(xs, np.float64), np.asarray(ys, np.float64))
+    ok = np.isfinite(h)
+    poly = pv.PolyData(np.column_stack([gx[ok], gy[ok], h[ok]]))
+    if ok.sum() >= 3:
+        poly = poly.delaunay_2d()
+    for name, a in (point_data or {}).items():
+        poly.point_data[name] = np.asarray(a)[ok]
+    return _atomic(Path(path), lambda tmp: poly.save(tmp), ".vtp")

@@ -2,6 +2,7 @@
 (hexagonal lattices resampled onto a rectangular (s, t) grid)."""
 
 from lffsi_jax.lightfield._decode import (
+    KERNELS,
     LightField,
     decode,
     perspective_views,
@@ -20,7 +21,7 @@ from lffsi_jax.lightfield._grid import (
 from lffsi_jax.lightfield._sample import bilinear, median3x3
 
 __all__ = [
-    "LensletGrid", "LightField", "bilinear", "decode", "fit_grid", "grid_from_arrays", "grid_to_arrays",
+    "KERNELS", "LensletGrid", "LightField", "bilinear", "decode", "fit_grid", "grid_from_arrays", "grid_to_arrays",
     "load_grid", "median3x3", "perspective_views", "resample_rows", "row_shift", "save_grid",
     "views_numpy_reference",
 ]

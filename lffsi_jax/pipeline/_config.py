@@ -4,6 +4,7 @@ tables as defaults), outputs. Unknown keys are errors naming the file and the ke
 from __future__ import annotations
 
 import hashlib
+from importlib import resources
 from pathlib import Path
 from typing import Literal
 
@@ -11,8 +12,13 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from lffsi_jax.io._validation import load_toml, validate
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-DEFAULT_RUN = CONFIGS / "default_run.toml"
+
+def builtin_config(name: str) -> Path:
+    """Path of a config shipped with the package (``lffsi_jax/configs/NAME``, package data)."""
+    path = Path(str(resources.files("lffsi_jax") / "configs" / name))
+    if not path.is_file():
+        raise FileNotFoundError(f"{name}: no such built-in config (the package data of lffsi_jax/configs/)")
+    return path
 
 
 class _Strict(BaseModel):
@@ -56,16 +62,17 @@ class SeparationCfg(_Strict):
 
 
 class ViewsCfg(_Strict):
-    uv_radius: float = Field(default=4.0, ge=1)  # integer perspectives with u²+v² ≤ r², px (4: 49 views)
+    # integer perspectives with u²+v² ≤ r², px (4: 49 views); default: the calibration's own views
+    uv_radius: float | None = Field(default=None, ge=1)
 
 
 class SurfaceCfg(_Strict):
-    windows: list[int] = [64, 32, 32]  # Table 2: disparity windows per pass, px
-    overlaps: list[int] = [32, 16, 16]
+    windows: list[int] | None = None  # disparity windows per pass, px (default: the library's, fitting the views)
+    overlaps: list[int] | None = None  # default: half the windows
     snr: float = Field(default=4.0, ge=0)  # minimum correlation peak ratio
     ransac_threshold: float = Field(default=0.2, gt=0)  # microlens units
     grid_mm: float = Field(default=0.5, gt=0)  # spacing of the gridded height map
-    snr_exclusion: int = Field(default=4, ge=1)  # peak-ratio exclusion half-width, px (≈ speckle radius)
+    snr_exclusion: int | None = Field(default=None, ge=1)  # peak-ratio exclusion half-width, px (default: window/4)
     min_inliers: int = Field(default=8, ge=2)  # fewest RANSAC inlier views of a point
     min_inlier_fraction: float = Field(default=0.5, ge=0, le=1)
     min_texture: float = Field(default=0.1, ge=0)  # smallest window texture (~1 typical; 0 disables)
@@ -73,10 +80,11 @@ class SurfaceCfg(_Strict):
     icgn: bool = False  # refine every disparity by IC-GN (removes the multipass bias; ≈ 3× slower)
     z_range_mm: tuple[float, float] | None = None  # where the structure can be; points outside are dropped
     view_kernel: Literal["gaussian", "bilinear"] = "gaussian"  # view sampling (lightfield.perspective_views)
+    max_sigma_z_mm: float = Field(default=1.0, gt=0)  # drop points with a larger 1σ depth uncertainty
 
     @model_validator(mode="after")
     def _passes(self):
-        if len(self.windows) != len(self.overlaps):
+        if self.windows is not None and self.overlaps is not None and len(self.windows) != len(self.overlaps):
             raise ValueError("windows and overlaps need one value per pass each")
         return self
 
@@ -89,19 +97,21 @@ class SurfaceCfg(_Strict):
 
 
 class FlowCfg(_Strict):
+    """None: the library's default (``flow.flow_settings``: what follows from the calibration)."""
+
     volume_mm: tuple[float, float, float, float, float, float] | None = None  # x0 x1 y0 y1 z0 z1
-    voxel_mm: float = Field(default=0.1, gt=0)  # Table 2: 0.1 mm
+    voxel_mm: float | None = Field(default=None, gt=0)  # Table 2: 0.1 mm, or the object-space lenslet if finer
     iterations: int = Field(default=8, ge=1)  # Table 2: 8
     relaxation: float = Field(default=0.8, gt=0, le=2)  # Table 2: 0.8
-    views_per_block: int = Field(default=1, ge=1)
-    view_blur_lenslets: float = Field(default=0.0, ge=0)  # Gaussian σ on each particle view before MART
+    views_per_block: int | None = Field(default=None, ge=1)  # default: the largest divisor of K ≤ √K
+    view_blur_lenslets: float | None = Field(default=None, ge=0)  # Gaussian σ on each view (raw frames: 0.8)
     geometry_tol_px: float = Field(default=0.05, gt=0)  # allowed non-affinity of the calibration per slice
-    windows: list[int] = [64, 48, 32, 32]  # Table 2: 3D PIV windows per pass, voxels
-    overlaps: list[int] = [32, 24, 16, 16]
+    windows: list[int] | None = None  # Table 2: 64 48 32 32 voxels, halved until they fit the volume
+    overlaps: list[int] | None = None  # Table 2: 32 24 16 16
 
     @model_validator(mode="after")
     def _passes(self):
-        if len(self.windows) != len(self.overlaps):
+        if self.windows is not None and self.overlaps is not None and len(self.windows) != len(self.overlaps):
             raise ValueError("windows and overlaps need one value per pass each")
         return self
 
@@ -111,6 +121,21 @@ class FsiCfg(_Strict):
     trace_x_over_l: float = 0.75  # chordwise position of the time trace (x = x0 + x/L · L)
     trace_y_mm: float = 0.0
     continuity: bool = False  # also estimate w = −∫ ∂u/∂x dz (∂v/∂y = 0)
+
+
+class ComputeCfg(_Strict):
+    """Where the per-frame tasks run: "local" (an embedded Dask LocalCluster of ``workers``
+    processes), "synchronous" (this process) or a scheduler address "tcp://host:8786"."""
+
+    scheduler: str = "local"
+    workers: int | None = Field(default=None, ge=1)  # local: default the number of cores
+
+    @field_validator("scheduler")
+    @classmethod
+    def _address(cls, v):
+        if v not in ("local", "synchronous") and not v.startswith(("tcp://", "tls://", "ucx://", "inproc://")):
+            raise ValueError(f"{v!r} must be 'local', 'synchronous' or a scheduler address such as tcp://host:8786")
+        return v
 
 
 class OutputCfg(_Strict):
@@ -128,14 +153,15 @@ class RunConfig(_Strict):
     surface: SurfaceCfg = SurfaceCfg()
     flow: FlowCfg = FlowCfg()
     fsi: FsiCfg = FsiCfg()
+    compute: ComputeCfg = ComputeCfg()
     output: OutputCfg = OutputCfg()
 
 
 def load_run_config(path: str | Path | None = None) -> tuple[RunConfig, Path, str]:
-    """Load and validate a run config (default: ``configs/default_run.toml``).
+    """Load and validate a run config (default: the built-in ``default_run.toml``).
 
     Returns (config, its folder for relative paths, its text)."""
-    path = Path(path) if path is not None else DEFAULT_RUN
+    path = Path(path) if path is not None else builtin_config("default_run.toml")
     cfg = validate(RunConfig, load_toml(path), str(path))
     return cfg, path.resolve().parent, path.read_text()
 
@@ -153,3 +179,42 @@ def stage_hash(*parts) -> str:
     import json
 
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def surface_settings(cfg: RunConfig, calibration):
+    """The run's ``structure.SurfaceSettings`` (the library's defaults where the config is silent)."""
+    from lffsi_jax.structure import surface_settings as make
+
+    s = cfg.surface
+    return make(calibration, uv_radius=cfg.views.uv_radius, view_kernel=s.view_kernel, z_range_mm=s.z_range_mm,
+                max_sigma_z_mm=s.max_sigma_z_mm, windows=None if s.windows is None else tuple(s.windows),
+                overlaps=None if s.overlaps is None else tuple(s.overlaps), snr_threshold=s.snr,
+                snr_exclusion=s.snr_exclusion, ransac_threshold=s.ransac_threshold, min_inliers=s.min_inliers,
+                min_inlier_fraction=s.min_inlier_fraction, min_texture=s.min_texture,
+                outlier_threshold=s.outlier_threshold, icgn=s.icgn)
+
+
+def flow_settings(cfg: RunConfig, calibration):
+    """The run's ``flow.FlowSettings`` for raw (POD-separated) frames; errors name the config keys."""
+    from lffsi_jax.flow import flow_settings as make
+
+    f = cfg.flow
+    try:
+        return make(calibration, raw=True, volume_mm=f.volume_mm, voxel_mm=f.voxel_mm, uv_radius=cfg.views.uv_radius,
+                    iterations=f.iterations, relaxation=f.relaxation, views_per_block=f.views_per_block,
+                    view_blur=f.view_blur_lenslets, geometry_tol=f.geometry_tol_px,
+                    windows=None if f.windows is None else tuple(f.windows),
+                    overlaps=None if f.overlaps is None else tuple(f.overlaps))
+    except ValueError as err:
+        msg = str(err)
+        for key, name in (("volume_mm", "flow.volume_mm"), ("voxel_mm", "flow.voxel_mm"),
+                          ("views_per_block", "flow.views_per_block"), ("uv_radius", "views.uv_radius")):
+            msg = msg.replace(key, name)
+        raise ValueError(msg) from None
+
+
+def recompose_settings(cfg: RunConfig):
+    from lffsi_jax.fsi import RecomposeSettings
+
+    return RecomposeSettings(cfg.surface.grid_mm, cfg.fsi.phase_bins, cfg.fsi.trace_x_over_l, cfg.fsi.trace_y_mm,
+                             cfg.fsi.continuity)

@@ -93,7 +93,7 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
     tp, ts = Path(inp.truth).parent / "particles", Path(inp.truth).parent / "surface"
     if tp.is_dir():
         est = open_stack(out / "separation" / "particles.tif")
-        from lffsi_jax.pipeline._run import frame_files
+        from lffsi_jax.pipeline._inputs import frame_files
 
         raws = frame_files(Path(inp.frames))
         dark = float(read_tiff(inp.dark).mean()) if inp.dark is not None else 0.0

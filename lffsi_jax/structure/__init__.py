@@ -9,6 +9,14 @@ from lffsi_jax.structure._curvature import (
     principal_curvatures,
 )
 from lffsi_jax.structure._disparity import Disparities, measure_disparities
+from lffsi_jax.structure._frames import (
+    SurfaceSettings,
+    fit_surface,
+    frame_views,
+    reconstruct_frame,
+    reconstruct_frames,
+    surface_settings,
+)
 from lffsi_jax.structure._icgn import ICGNResult, icgn_refine
 from lffsi_jax.structure._motion import surface_velocity
 from lffsi_jax.structure._pointcloud import PointCloud
@@ -21,8 +29,29 @@ from lffsi_jax.structure._surface_fit import (
 )
 
 __all__ = [
-    "BundleConfig", "Disparities", "HeightGrid", "ICGNResult", "LineFit", "PointCloud", "Polynomial", "bundle_points",
-    "fit_polynomial", "fit_smooth_surface", "height_curvature", "icgn_refine", "max_principal_curvature",
-    "measure_disparities", "principal_curvatures", "ransac_slope", "reconstruct", "split_reference",
+    "BundleConfig",
+    "Disparities",
+    "HeightGrid",
+    "ICGNResult",
+    "LineFit",
+    "PointCloud",
+    "Polynomial",
+    "SurfaceSettings",
+    "bundle_points",
+    "fit_polynomial",
+    "fit_smooth_surface",
+    "fit_surface",
+    "frame_views",
+    "height_curvature",
+    "icgn_refine",
+    "max_principal_curvature",
+    "measure_disparities",
+    "principal_curvatures",
+    "ransac_slope",
+    "reconstruct",
+    "reconstruct_frame",
+    "reconstruct_frames",
+    "split_reference",
+    "surface_settings",
     "surface_velocity",
 ]

@@ -1,6 +1,8 @@
 """Synthetic scenes with ground truth: particles, speckled plates and flags, vortex rings,
 plate motions, calibration targets, and the `lffsi synth` data-set writer."""
 
+from lffsi_jax.synth._config import SynthConfig, load_synth_config
+from lffsi_jax.synth._dataset import write_dataset
 from lffsi_jax.synth._flows import VortexRing, advect, particle_count, random_particles, wrap_into
 from lffsi_jax.synth._frames import render_components, sensor_readout, visible_particles
 from lffsi_jax.synth._motion import sinusoidal, trapezoidal, trapezoidal_period
@@ -8,7 +10,24 @@ from lffsi_jax.synth._surfaces import Flag, Plate, plate_normal
 from lffsi_jax.synth._textures import DotGridTexture, SpeckleTexture, UniformTexture
 
 __all__ = [
-    "DotGridTexture", "Flag", "Plate", "SpeckleTexture", "UniformTexture", "VortexRing", "advect",
-    "particle_count", "plate_normal", "random_particles", "render_components", "sensor_readout",
-    "sinusoidal", "trapezoidal", "trapezoidal_period", "visible_particles", "wrap_into",
+    "DotGridTexture",
+    "Flag",
+    "Plate",
+    "SpeckleTexture",
+    "SynthConfig",
+    "UniformTexture",
+    "VortexRing",
+    "advect",
+    "load_synth_config",
+    "particle_count",
+    "plate_normal",
+    "random_particles",
+    "render_components",
+    "sensor_readout",
+    "sinusoidal",
+    "trapezoidal",
+    "trapezoidal_period",
+    "visible_particles",
+    "wrap_into",
+    "write_dataset",
 ]

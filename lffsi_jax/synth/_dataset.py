@@ -24,7 +24,7 @@ import tomli_w
 import xarray as xr
 from tqdm.auto import tqdm
 
-from lffsi_jax import __version__
+from lffsi_jax._version import __version__
 from lffsi_jax.io._atomic import atomic_write, atomic_write_bytes
 from lffsi_jax.io.camera_file import save_camera
 from lffsi_jax.io.tiff import write_tiff

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lffsi_jax.pipeline._files import atomic
+from lffsi_jax.io._atomic import atomic_write as atomic
 
 
 def _plt():

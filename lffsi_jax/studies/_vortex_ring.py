@@ -33,12 +33,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lffsi_jax.flow._field import VectorField, volume_piv
-from lffsi_jax.flow._ideal import particle_volume
-from lffsi_jax.flow._mart import mart, quality
-from lffsi_jax.flow._projector import RayProjector, fit_geometry
-from lffsi_jax.flow._views import particle_views, surface_views
-from lffsi_jax.flow._volume import VolumeGrid
+from lffsi_jax.flow import (
+    RayProjector,
+    VectorField,
+    VolumeGrid,
+    fit_geometry,
+    mart,
+    particle_views,
+    particle_volume,
+    quality,
+    surface_views,
+    volume_piv,
+)
 from lffsi_jax.optics import Camera, crop, imperx_b6620
 from lffsi_jax.synth import (
     Plate,

@@ -1,0 +1,62 @@
+"""Scaling of ``lffsi run``'s per-frame tasks from 1 to N Dask workers on this machine.
+
+    python benchmarks/dask_scaling.py [CONFIG.toml] [--workers 1 2] [--frames N]
+
+Runs the config once synchronously (calibration, POD and the tasks), then reruns only the tasks
+(surface per frame, MART per frame, PIV per pair: the store is emptied, calibration and POD
+are kept) on a ``LocalCluster`` of each worker count, and prints the wall time of the task
+stage (cluster start and each worker's JIT compilation included, as a user sees them), the
+speed-up over 1 worker and the parallel fraction p of Amdahl's law, S = 1 / ((1 − p) + p/N).
+Default: the built-in ``lffsi run`` case.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _common import machine  # noqa: E402
+
+from lffsi_jax.pipeline import builtin_config, load_run_config, run_pipeline  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("config", nargs="?", type=Path, default=None)
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--frames", type=int, default=None, help="override the synthetic case's frame count")
+    args = ap.parse_args()
+    cfg, base, text = load_run_config(args.config or builtin_config("default_run.toml"))
+    if args.frames:
+        cfg = cfg.model_copy(update={"input": cfg.input.model_copy(update={"n_frames": args.frames})})
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        res = run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="synchronous")
+        rows.append(("synchronous (this process)", res["spans"]["frames"][1] - res["spans"]["frames"][0]))
+        for w in args.workers:
+            shutil.rmtree(out / "results.zarr")
+            (out / ".report.md.done").unlink(missing_ok=True)
+            res = run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="local", workers=w)
+            rows.append((f"LocalCluster, {w} worker{'s' if w > 1 else ''}", res["spans"]["frames"][1]
+                         - res["spans"]["frames"][0]))
+    one = dict(rows).get("LocalCluster, 1 worker")
+    lines = ["## Dask scaling of the per-frame tasks (benchmarks/dask_scaling.py)", "", f"machine: {machine()}", "",
+             f"case: {args.config or 'built-in default'}" + (f", {args.frames} frames" if args.frames else ""), "",
+             "| tasks on | wall s | speed-up over 1 worker | parallel fraction p |", "|---|---:|---:|---:|"]
+    for name, t in rows:
+        n = int(name.split(",")[1].split()[0]) if "worker" in name else None
+        s = one / t if one else float("nan")
+        p = (1 - 1 / s) / (1 - 1 / n) if n and n > 1 else float("nan")
+        lines.append(f"| {name} | {t:.1f} | {s:.2f} | {p:.2f} |")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

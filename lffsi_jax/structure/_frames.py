@@ -1,0 +1,165 @@
+"""The surface stage's driver: raw frames → perspective views → point clouds (→ fitted surfaces).
+
+One road for ``lffsi surface``, ``lffsi run``, notebooks and Dask tasks:
+:func:`surface_settings` fills every setting that follows from the calibration (perspectives,
+hexagonal resampling and aspect, windows that fit the views, the peak-ratio exclusion, the
+RANSAC inlier count), :func:`reconstruct_frame` is the per-frame task and
+:func:`reconstruct_frames` maps it over a sequence; :func:`fit_surface` fits the smooth height
+grid and its curvatures to one point cloud.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import PRNGKeyArray
+
+from lffsi_jax.calib import Calibration, view_grid
+from lffsi_jax.lightfield import KERNELS, perspective_views
+from lffsi_jax.structure._bundle import BundleConfig, reconstruct
+from lffsi_jax.structure._curvature import height_curvature
+from lffsi_jax.structure._pointcloud import PointCloud
+from lffsi_jax.structure._surface_fit import HeightGrid, fit_smooth_surface
+
+HEX_ASPECT = float(np.sqrt(3) / 2)
+
+
+class SurfaceSettings(eqx.Module):
+    """Every setting of the surface stage.
+
+    bundle: the disparity-bundling settings (:class:`BundleConfig`).
+    uv_radius: perspectives u² + v² ≤ r² px (the centre view is the reference).
+    view_kernel: how views are sampled from the raw frame (``lightfield.perspective_views``).
+    z_range_mm: (lower, upper) depths where the structure can be; points outside are dropped
+        (e.g. particle leftovers in POD-separated surface images); None keeps all.
+    max_sigma_z_mm: points whose 1σ depth uncertainty exceeds this are dropped (near the focal
+        plane depth is ill-posed), mm.
+    """
+
+    bundle: BundleConfig
+    uv_radius: float = 5.0
+    view_kernel: str = "gaussian"
+    z_range_mm: tuple[float, float] | None = None
+    max_sigma_z_mm: float = 1.0
+
+    def __check_init__(self):
+        if not self.uv_radius >= 1:
+            raise ValueError(f"uv_radius must be at least 1 px, got {self.uv_radius}")
+        if self.view_kernel not in KERNELS:
+            raise ValueError(f"view_kernel must be one of {tuple(KERNELS)}, got {self.view_kernel!r}")
+        if self.z_range_mm is not None and not self.z_range_mm[0] < self.z_range_mm[1]:
+            raise ValueError(f"z_range_mm must be (lower, upper) with lower < upper, got {self.z_range_mm}")
+        if not self.max_sigma_z_mm > 0:
+            raise ValueError(f"max_sigma_z_mm must be > 0 mm, got {self.max_sigma_z_mm}")
+
+    @property
+    def uv(self) -> np.ndarray:
+        """(K, 2) perspectives, px (centre first)."""
+        return view_grid(self.uv_radius)
+
+
+def _windows(view_shape, windows=None, overlaps=None):
+    """Correlation windows: (32, 16, 16) (the paper's (64, 32, 32) at native resolution),
+    halved until they fit the views; overlaps half the windows."""
+    if windows is None:
+        windows = (32, 16, 16)
+        while max(windows) > min(view_shape) and min(windows) > 8:
+            windows = tuple(w // 2 for w in windows)
+    windows = tuple(int(w) for w in windows)
+    overlaps = tuple(w // 2 for w in windows) if overlaps is None else tuple(int(o) for o in overlaps)
+    if len(overlaps) != len(windows):
+        raise ValueError(f"overlaps {overlaps} need one entry per window {windows}")
+    if max(windows) > min(view_shape):
+        raise ValueError(f"windows {windows} do not fit the {view_shape[1]}×{view_shape[0]} perspective views; "
+                         "use smaller windows")
+    return windows, overlaps
+
+
+def surface_settings(calibration: Calibration, *, uv_radius: float | None = None, view_kernel: str = "gaussian",
+                     z_range_mm=None, max_sigma_z_mm: float = 1.0, **bundle) -> SurfaceSettings:
+    """:class:`SurfaceSettings` with the defaults that follow from the calibration.
+
+    uv_radius: default the calibration's own perspectives (``report/views``), else 5 px.
+    bundle: :class:`BundleConfig` fields; not given (or None): windows that fit the views
+        (see ``_windows``), overlaps half the windows, the peak-ratio exclusion a quarter of
+        the final window (≥ 2 px), at most K − 1 RANSAC inliers, and for a hexagonal lattice
+        views resampled at half pitch along s (``resample_s = 2``) with ``aspect = √3/2``.
+    """
+    bundle = {k: v for k, v in bundle.items() if v is not None}
+    unknown = set(bundle) - set(BundleConfig.__dataclass_fields__)
+    if unknown:
+        raise ValueError(f"unknown surface setting(s) {sorted(unknown)}")
+    grid = calibration.grid
+    if uv_radius is None:
+        views = np.asarray(calibration.report.get("views", np.zeros((0, 2))))
+        uv_radius = float(np.max(np.hypot(views[:, 0], views[:, 1]))) if views.size else 5.0
+    hexagonal = grid.kind == "hexagonal"
+    resample = bundle.setdefault("resample_s", 2 if hexagonal else 1)
+    bundle.setdefault("aspect", HEX_ASPECT if hexagonal else 1.0)
+    view_shape = (grid.n_t, resample * grid.n_s)
+    w, o = _windows(view_shape, bundle.get("windows"), bundle.get("overlaps"))
+    bundle.update(windows=w, overlaps=o)
+    bundle.setdefault("snr_exclusion", max(2, w[-1] // 4))
+    k = len(view_grid(uv_radius)) - 1
+    bundle["min_inliers"] = min(bundle.get("min_inliers", BundleConfig.min_inliers), k)
+    return SurfaceSettings(BundleConfig(**bundle), float(uv_radius), view_kernel,
+                           None if z_range_mm is None else tuple(map(float, z_range_mm)), float(max_sigma_z_mm))
+
+
+def frame_views(raw: np.ndarray, calibration: Calibration, settings: SurfaceSettings, *, dark=None, white=None):
+    """Perspective views (K, T, S) of one raw frame (H, W), sampled by ``settings.view_kernel``
+    after ``dark`` subtraction and ``white`` devignetting."""
+    d = None if dark is None else jnp.asarray(dark, jnp.float32)
+    w = None if white is None else jnp.asarray(white, jnp.float32)
+    views, _ = perspective_views(jnp.asarray(raw, jnp.float32), calibration.grid, jnp.asarray(settings.uv, jnp.float32),
+                                 resample=settings.bundle.resample_s, dark=d, white=w, kernel=settings.view_kernel)
+    return views
+
+
+def reconstruct_frame(raw: np.ndarray, calibration: Calibration, settings: SurfaceSettings, key: PRNGKeyArray, *,
+                      dark=None, white=None, name: str = "frame") -> PointCloud:
+    """Point cloud of one raw frame: views → disparity bundling → inverse-DLFC triangulation,
+    then the depth checks of ``settings`` (``valid`` is False for dropped points)."""
+    raw = np.asarray(raw)
+    if raw.shape != tuple(calibration.grid.image_shape):
+        raise ValueError(f"{name}: image shape {raw.shape} differs from the calibration's {calibration.grid.image_shape} "
+                         "(the calibration was made for another camera or crop)")
+    if not np.all(np.isfinite(raw)):
+        raise ValueError(f"{name}: the frame holds NaN or inf pixels; give raw camera frames (integer counts)")
+    views = frame_views(raw, calibration, settings, dark=dark, white=white)
+    pc = reconstruct(views, jnp.asarray(settings.uv, jnp.float32), calibration.dlfc, key, settings.bundle)
+    valid = pc.valid & jnp.all(jnp.isfinite(pc.xyz), -1) & (pc.sigma[:, 2] <= settings.max_sigma_z_mm)
+    if settings.z_range_mm is not None:
+        z = jnp.nan_to_num(pc.xyz[:, 2], nan=-jnp.inf)
+        valid &= (z >= settings.z_range_mm[0]) & (z <= settings.z_range_mm[1])
+    return dataclasses.replace(pc, valid=valid, xyz=jnp.where(valid[:, None], pc.xyz, jnp.nan),
+                               confidence=jnp.where(valid, pc.confidence, 0.0))
+
+
+def reconstruct_frames(frames: Callable[[int], np.ndarray] | Sequence, n_frames: int, calibration: Calibration,
+                       settings: SurfaceSettings, key: PRNGKeyArray, *, dark=None, white=None,
+                       progress: Callable | None = None, name: str = "frames") -> list[PointCloud]:
+    """:func:`reconstruct_frame` of every frame (``frames(i)`` or ``frames[i]``, raw (H, W)),
+    frame i with the RANSAC key ``jax.random.fold_in(key, i)``."""
+    get = frames if callable(frames) else (lambda i: frames[i])
+    idx = range(n_frames)
+    return [reconstruct_frame(get(i), calibration, settings, jax.random.fold_in(key, i), dark=dark, white=white,
+                              name=f"{name}: frame {i}") for i in (progress(idx) if progress else idx)]
+
+
+def fit_surface(pc: PointCloud, nodes: int = 32, smooth: float = 1.0) -> tuple[HeightGrid, dict] | None:
+    """Smoothness-regularised height grid (``nodes`` × ``nodes``, smoothness λ mm²) over the
+    valid points, weighted by confidence, and its curvatures (``height_curvature``); None with
+    fewer than 3 valid points."""
+    if pc.n_valid < 3:
+        return None
+    xyz = jnp.where(pc.valid[:, None], pc.xyz, jnp.nan)
+    hg = fit_smooth_surface(xyz, jnp.where(pc.valid, pc.confidence + 1e-3, 0.0), (nodes, nodes),
+                            jnp.asarray(smooth, jnp.float32))
+    dx, dy = (float(v) for v in hg.spacing)
+    return hg, {k: np.asarray(v) for k, v in height_curvature(hg.z, dx, dy).items()}
