@@ -16,7 +16,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "lffsi_jax"
 
 # (layer, module-name prefixes relative to lffsi_jax): a module belongs to the longest prefix
 LAYERS = [
-    (0, ("_version", "io._atomic", "io._validation", "io.tiff", "io.stacks")),  # no lffsi imports
+    (0, ("_version", "_notice", "io._atomic", "io._validation", "io.tiff", "io.stacks")),  # no lffsi imports
     (1, ("optics",)),
     (2, ("io.camera_file", "lightfield")),
     (3, ("synth", "calib")),

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from lffsi_jax._notice import compiling
 from lffsi_jax.calib import Calibration, view_grid
 from lffsi_jax.flow._field import VectorField, volume_piv
 from lffsi_jax.flow._mart import mart
@@ -277,12 +278,14 @@ def reconstruct_volume(views: Float[Array, "K T S"], geometry: ViewGeometry, set
     if not v.max() > 0:
         raise ValueError(f"{name} is empty after removing the background ({settings.background!r}) and the "
                          f"threshold {settings.threshold:g} (nothing above the background)")
+    compiling("MART", f"{geometry.n_views} views, a {geometry.vol_shape[::-1]}-voxel volume")
     return mart(geometry, jnp.asarray(v), iterations=settings.iterations, relaxation=settings.relaxation,
                 views_per_block=settings.views_per_block, view_blur=settings.view_blur).volume
 
 
 def pair_field(vol_a, vol_b, grid: VolumeGrid, settings: FlowSettings) -> VectorField:
     """3D multipass PIV of two consecutive volumes (mm/frame)."""
+    compiling("3D PIV", f"{grid.shape[::-1]} voxels, windows {list(settings.windows)}")
     return volume_piv(jnp.asarray(vol_a), jnp.asarray(vol_b), grid, tuple(settings.windows), tuple(settings.overlaps))
 
 

@@ -106,6 +106,9 @@ class FlowCfg(_Strict):
     views_per_block: int | None = Field(default=None, ge=1)  # default: the largest divisor of K ≤ √K
     view_blur_lenslets: float | None = Field(default=None, ge=0)  # Gaussian σ on each view (raw frames: 0.8)
     geometry_tol_px: float = Field(default=0.05, gt=0)  # allowed non-affinity of the calibration per slice
+    # static background of the particle frames, per pixel over time, removed before MART: POD leaves
+    # part of the structure in short sequences, which reads as zero motion (pipeline/_background.py)
+    background: Literal["median", "min", "none"] = "median"
     windows: list[int] | None = None  # Table 2: 64 48 32 32 voxels, halved until they fit the volume
     overlaps: list[int] | None = None  # Table 2: 32 24 16 16
 

@@ -39,22 +39,26 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
     truth = xr.open_dataset(inp.truth, engine="h5netcdf")
     summary: dict = {"object_pitch_mm": ml, "pod_modes": k_modes}
     # surface: every valid point against the true height at its (x, y)
-    errs = []
+    from scipy.interpolate import RegularGridInterpolator
+
+    est, true_z = [], []
     for k in ds.frame.values:
         p = ds.surface_points.values[k][ds.surface_point_valid.values[k].astype(bool)]
         if not p.size:
             continue
-        from scipy.interpolate import RegularGridInterpolator
-
         ht = np.asarray(truth.surface_height.values[k], np.float64)
         interp = RegularGridInterpolator((truth.y.values, truth.x.values), ht, bounds_error=False, fill_value=np.nan)
-        e = p[:, 2] - interp(p[:, [1, 0]])
-        errs.append(e[np.isfinite(e)])
-    if errs:
-        e = np.concatenate(errs)
+        zt = interp(p[:, [1, 0]])
+        ok = np.isfinite(zt)
+        est.append(p[ok, 2])
+        true_z.append(zt[ok])
+    if est and np.concatenate(est).size:
+        zs, zt = np.concatenate(est), np.concatenate(true_z)
+        e, flat = zs - zt, zs.mean() - zt  # the trivial baseline: a flat plane at the mean depth
         summary.update({"surface_points": int(e.size), "surface_bias_mm": float(e.mean()),
                         "surface_std_mm": float(e.std()), "surface_std_microlens": float(e.std() / ml),
-                        "surface_rms_mm": float(np.sqrt((e**2).mean()))})
+                        "surface_rms_mm": float(np.sqrt((e**2).mean())),
+                        "surface_flat_rms_mm": float(np.sqrt((flat**2).mean()))})
     # flow: interior fluid vectors against the analytic vortex ring (mm/frame)
     if "vortex_radius_mm" in truth.attrs:
         a = truth.attrs
@@ -73,7 +77,11 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
         e = np.concatenate([errors(np.stack([ds[c].values[p] for c in "uvw"], -1) / fr) for p in ds.pair.values])
         if e.size:
             std, bias = e.std(0), e.mean(0)
+            zero = np.concatenate([errors(np.zeros_like(true)) for _ in ds.pair.values])  # the trivial baseline
+            summary.update({f"{c}_zero_rms_mm_per_frame": float(np.sqrt((zero[:, i] ** 2).mean()))
+                            for i, c in enumerate("uvw")})
             summary.update({"velocity_vectors": int(e.shape[0]),
+                            **{f"{c}_rms_mm_per_frame": float(np.sqrt((e[:, i] ** 2).mean())) for i, c in enumerate("uvw")},
                             **{f"{c}_std_mm_per_frame": float(std[i]) for i, c in enumerate("uvw")},
                             **{f"{c}_bias_mm_per_frame": float(bias[i]) for i, c in enumerate("uvw")},
                             **{f"{c}_std_microlens": float(std[i] / ml) for i, c in enumerate("uvw")},
@@ -85,6 +93,8 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
             if ei.size:
                 std = ei.std(0)
                 summary.update({"ideal_pairs": int(pairs.size),
+                                **{f"ideal_{c}_rms_mm_per_frame": float(np.sqrt((ei[:, i] ** 2).mean()))
+                                   for i, c in enumerate("uvw")},
                                 **{f"ideal_{c}_std_mm_per_frame": float(std[i]) for i, c in enumerate("uvw")},
                                 **{f"ideal_{c}_std_microlens": float(std[i] / ml) for i, c in enumerate("uvw")}})
     # POD: separated particle frames against the noise-free particle images; the "floor" is the
@@ -98,21 +108,24 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
         raws = frame_files(Path(inp.frames))
         dark = float(read_tiff(inp.dark).mean()) if inp.dark is not None else 0.0
 
-        def score(t, e):  # (q*, SSIM) of an estimate e against the truth t
+        def score(t, e):  # (q*, SSIM) of an estimate e against the truth t (data range traced: no recompile)
             return (float(q_star(jnp.asarray(t), jnp.asarray(e))),
-                    float(ssim(jnp.asarray(t), jnp.asarray(e), data_range=float(t.max()) or 1.0)))
+                    float(ssim(jnp.asarray(t), jnp.asarray(e), data_range=jnp.float32(float(t.max()) or 1.0))))
 
-        sep, floor = [], []
+        sep, floor, raw_scores = [], [], []
         for k in range(est.n_frames):
             t = read_tiff(tp / f"frame_{k:05d}.tif").astype(np.float32)
             sep.append(score(t, est.read_frames(k, k + 1)[0].astype(np.float32)))
-            if ts.is_dir() and len(raws) == est.n_frames:
-                noise = read_tiff(raws[k]).astype(np.float32) - t - read_tiff(ts / f"frame_{k:05d}.tif") - dark
-                floor.append(score(t, t + noise))
+            if len(raws) == est.n_frames:  # the trivial baseline: the unseparated frame
+                raw = read_tiff(raws[k]).astype(np.float32) - dark
+                raw_scores.append(score(t, raw))
+                if ts.is_dir():
+                    floor.append(score(t, raw - read_tiff(ts / f"frame_{k:05d}.tif")))
         summary.update({"pod_q_star": float(np.mean([a for a, _ in sep])), "pod_ssim": float(np.mean([b for _, b in sep]))})
-        if floor:
-            summary.update({"pod_q_star_floor": float(np.mean([a for a, _ in floor])),
-                            "pod_ssim_floor": float(np.mean([b for _, b in floor]))})
+        for name, scores in (("floor", floor), ("unseparated", raw_scores)):
+            if scores:
+                summary.update({f"pod_q_star_{name}": float(np.mean([a for a, _ in scores])),
+                                f"pod_ssim_{name}": float(np.mean([b for _, b in scores]))})
     truth.close()
     return summary
 
@@ -128,17 +141,22 @@ def summary_lines(s: dict) -> list[str]:
     g = s.get
     return [
         f"surface depth error: bias {_f(g('surface_bias_mm'))} mm, std {_f(g('surface_std_mm'))} mm = "
-        f"{_f(g('surface_std_microlens'), '.3f')} microlenses ({g('surface_points', 0)} points)  [paper: {PAPER['surface_std_microlens']}]",
+        f"{_f(g('surface_std_microlens'), '.3f')} microlenses ({g('surface_points', 0)} points; RMS "
+        f"{_f(g('surface_rms_mm'))} mm against {_f(g('surface_flat_rms_mm'))} mm for a flat plane at the mean depth)"
+        f"  [paper: {PAPER['surface_std_microlens']}]",
         "velocity error std (mm/frame): " + ", ".join(f"{c} {_f(g(f'{c}_std_mm_per_frame'))}" for c in "uvw")
         + " = " + ", ".join(f"{_f(g(f'{c}_std_microlens'), '.3f')}" for c in "uvw") + " microlenses"
         + f" ({g('velocity_vectors', 0)} vectors); bias " + ", ".join(f"{c} {_f(g(f'{c}_bias_mm_per_frame'))}" for c in "uvw")
-        + f"; true speed RMS {_f(g('true_speed_rms_mm_per_frame'))} mm/frame",
+        + f"; true speed RMS {_f(g('true_speed_rms_mm_per_frame'))} mm/frame; error RMS "
+        + ", ".join(f"{c} {_f(g(f'{c}_rms_mm_per_frame'))}" for c in "uvw") + " against "
+        + ", ".join(f"{_f(g(f'{c}_zero_rms_mm_per_frame'))}" for c in "uvw") + " for a zero field",
         "ideal solution (the same PIV on volumes of the true particles), error std (mm/frame): "
         + ", ".join(f"{c} {_f(g(f'ideal_{c}_std_mm_per_frame'))}" for c in "uvw")
         + "  [paper: flow errors compared with this ideal, Fig. 7a]",
         f"POD ({g('pod_modes')} surface modes): particle images q* {_f(g('pod_q_star'), '.3f')}, "
         f"SSIM {_f(g('pod_ssim'), '.3f')} (noise floor {_f(g('pod_q_star_floor'), '.3f')} / "
-        f"{_f(g('pod_ssim_floor'), '.3f')})  [paper: {PAPER['pod']}]",
+        f"{_f(g('pod_ssim_floor'), '.3f')}; unseparated frames {_f(g('pod_q_star_unseparated'), '.3f')} / "
+        f"{_f(g('pod_ssim_unseparated'), '.3f')})  [paper: {PAPER['pod']}]",
     ]
 
 
@@ -165,9 +183,14 @@ def write_report(path: Path, ds: xr.Dataset, s: dict, figures: list[Path]) -> Pa
             *[f"| {c} error std, ideal solution | {_f(g(f'ideal_{c}_std_mm_per_frame'))} mm/frame = "
               f"{_f(g(f'ideal_{c}_std_microlens'), '.3f')} microlenses | the paper's reference (Fig. 7a) |" for c in "uvw"],
             f"| true speed RMS (for scale) | {_f(g('true_speed_rms_mm_per_frame'))} mm/frame | |",
+            "| trivial baselines: flat plane at the mean depth (surface RMS); zero field (u, v, w RMS) | "
+            f"{_f(g('surface_flat_rms_mm'))} mm; " + " / ".join(_f(g(f'{c}_zero_rms_mm_per_frame')) for c in "uvw")
+            + " mm/frame | |",
             f"| POD particle q* / SSIM | {_f(g('pod_q_star'), '.3f')} / {_f(g('pod_ssim'), '.3f')} | {PAPER['pod']} |",
             f"| same, noise floor (particle image + the frame's sensor noise) | {_f(g('pod_q_star_floor'), '.3f')} / "
             f"{_f(g('pod_ssim_floor'), '.3f')} | |",
+            f"| same, unseparated frames (trivial baseline) | {_f(g('pod_q_star_unseparated'), '.3f')} / "
+            f"{_f(g('pod_ssim_unseparated'), '.3f')} | |",
         ]
     else:
         lines.append("| (real data: no truth) | | |")

@@ -60,6 +60,18 @@ def _separate(inp, cfg: RunConfig, out: Path, key: str, n: int, force: bool, qui
     return sep
 
 
+def _background(sep: Path, mode: str, key: str, force: bool, quiet: bool) -> Path | None:
+    from lffsi_jax.io.stacks import open_stack
+    from lffsi_jax.pipeline._background import static_background
+
+    path = sep / f"particle_background_{mode}.tif"
+    if mode != "none" and (force or not F.is_done(path, key)):
+        _log(quiet, f"static background of the particle frames ({mode} over time, one streamed pass)")
+        static_background(open_stack(sep / "particles.tif"), mode, path)
+        F.mark_done(path, key)
+    return None if mode == "none" else path
+
+
 def _prepare_store(store: ItemStore, cal, surf, flw, n: int, keys: dict[str, str], force: bool) -> None:
     """Create or reset the per-item groups; their shapes follow from the settings."""
     from lffsi_jax.correlate import window_grid
@@ -116,6 +128,8 @@ def run_pipeline(cfg: RunConfig, base: Path, config_text: str = "", *, out: str 
     h_pod = stage_hash("pod", cfg.separation.model_dump(), cfg.seed,
                        {k: v for k, v in checksums.items() if k.startswith("frame/")})
     sep = _separate(inp, cfg, out, h_pod, n, force, quiet)
+    background = _background(sep, cfg.flow.background, stage_hash("background", h_pod, cfg.flow.background),
+                             force, quiet)
     _span("separate", t)
 
     t = time.perf_counter()
@@ -128,8 +142,8 @@ def run_pipeline(cfg: RunConfig, base: Path, config_text: str = "", *, out: str 
     todo = {"surface": np.flatnonzero(~store.done("surface")).tolist(),
             "volume": np.flatnonzero(~store.done("volume")).tolist(),
             "pair": np.flatnonzero(~store.done("pair")).tolist()}
-    ctx = Context(out, cal_path, sep / "surface.tif", sep / "particles.tif", inp.white, inp.dark, surf, flw, cfg.seed,
-                  stage_hash(keys), hook)
+    ctx = Context(out, cal_path, sep / "surface.tif", sep / "particles.tif", inp.white, inp.dark, background, surf,
+                  flw, cfg.seed, stage_hash(keys), hook)
     if any(todo.values()):
         _log(quiet, f"tasks: {len(todo['surface'])} surface frames, {len(todo['volume'])} MART volumes, "
                     f"{len(todo['pair'])} PIV pairs on {scheduler!r}")

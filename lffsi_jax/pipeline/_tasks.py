@@ -32,6 +32,7 @@ class Context:
     particle_stack: Path
     white: Path | None
     dark: Path | None
+    background: Path | None  # static background of the particle frames (``_background``), or None
     surface: object  # structure.SurfaceSettings
     flow: object  # flow.FlowSettings
     seed: int
@@ -114,7 +115,10 @@ def volume_task(ctx: Context, k: int) -> int:
     from lffsi_jax.flow import raw_views, reconstruct_volume
 
     _, geom = geometry(ctx)
-    views = raw_views(_frame(ctx.particle_stack, k), _cal(ctx), ctx.flow, white=_image(ctx, "white"))
+    frame = _frame(ctx.particle_stack, k)
+    if ctx.background is not None:
+        frame = frame - _image(ctx, "background")
+    views = raw_views(frame, _cal(ctx), ctx.flow, white=_image(ctx, "white"))
     vol = reconstruct_volume(views, geom, ctx.flow, name=f"{ctx.particle_stack} (frame {k})")
     _fault(ctx, "volume", k)
     ctx.store.write("volume", k, {"intensity": np.asarray(vol)})

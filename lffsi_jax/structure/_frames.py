@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
+from lffsi_jax._notice import compiling
 from lffsi_jax.calib import Calibration, view_grid
 from lffsi_jax.lightfield import KERNELS, perspective_views
 from lffsi_jax.structure._bundle import BundleConfig, reconstruct
@@ -132,6 +133,7 @@ def reconstruct_frame(raw: np.ndarray, calibration: Calibration, settings: Surfa
     if not np.all(np.isfinite(raw)):
         raise ValueError(f"{name}: the frame holds NaN or inf pixels; give raw camera frames (integer counts)")
     views = frame_views(raw, calibration, settings, dark=dark, white=white)
+    compiling("surface reconstruction", f"{views.shape[0]} views of {views.shape[2]}×{views.shape[1]}")
     pc = reconstruct(views, jnp.asarray(settings.uv, jnp.float32), calibration.dlfc, key, settings.bundle)
     valid = pc.valid & jnp.all(jnp.isfinite(pc.xyz), -1) & (pc.sigma[:, 2] <= settings.max_sigma_z_mm)
     if settings.z_range_mm is not None:
