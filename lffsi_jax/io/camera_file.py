@@ -9,7 +9,11 @@ Required keys (extra keys are allowed)::
 Optional extensions read when present: ``[sensor] offset_mm, gap_mm, relay_magnification``;
 ``[microlens_array] n_s, n_t, rotation_deg, offset_mm``; ``[main_lens] stop_distance_mm,
 stop_diameter_mm``; ``[medium] refractive_index, gap_mm`` and ``[[layers]] thickness_mm,
-refractive_index`` (flat refracting layers from the lens outwards, e.g. a window).
+refractive_index`` (flat refracting layers from the lens outwards, e.g. a window);
+``[main_lens] distortion_k1`` (mm⁻²), ``distortion_k2`` (mm⁻⁴): radial distortion in the
+microlens-array plane, r → r(1 + k1·r² + k2·r⁴) with r in mm from the optical axis (default 0),
+and ``natural_vignetting`` (bool, default false: cos⁴ fall-off of every ray). Per-lenslet
+jitter and transmission are not file keys.
 """
 
 from __future__ import annotations
@@ -59,6 +63,9 @@ class MainLensSection(_Allow):
     f_number: float | None = Field(default=None, gt=0)
     stop_distance_mm: float = Field(default=0.0, ge=0)
     stop_diameter_mm: float = Field(default=math.inf, gt=0)
+    distortion_k1: float = 0.0  # mm⁻², microlens-array plane
+    distortion_k2: float = 0.0  # mm⁻⁴
+    natural_vignetting: bool = False
 
 
 class LayerSection(_Allow):
@@ -104,6 +111,9 @@ def camera_from_dict(data: dict, source: str = "camera.toml") -> Camera:
         sensor_offset=sen.offset_mm, relay=sen.relay_magnification, layers=layers or (),
         gap=cf.medium.gap_mm, n_object=cf.medium.refractive_index,
         stop_distance=ml.stop_distance_mm, stop_diameter=ml.stop_diameter_mm,
+        distortion=(ml.distortion_k1, ml.distortion_k2) if (ml.distortion_k1 or ml.distortion_k2)
+        else None,
+        natural_vignetting=ml.natural_vignetting,
     )
 
 
@@ -113,7 +123,8 @@ def load_camera(path: str | Path) -> Camera:
 
 
 def camera_to_dict(camera: Camera) -> dict:
-    """The TOML structure of a camera (round-trips through ``camera_from_dict``)."""
+    """The TOML structure of a camera (round-trips through ``camera_from_dict``, except the
+    lattice's per-lenslet jitter and transmission, which have no keys)."""
     f = lambda v: float(np.asarray(v))  # noqa: E731
     lat = camera.lattice
     out = {
@@ -136,6 +147,11 @@ def camera_to_dict(camera: Camera) -> dict:
     }
     if math.isfinite(f(camera.stop_diameter)):
         out["main_lens"]["stop_diameter_mm"] = f(camera.stop_diameter)
+    if camera.distortion is not None:
+        k1, k2 = map(f, camera.distortion)
+        out["main_lens"].update(distortion_k1=k1, distortion_k2=k2)
+    if camera.natural_vignetting:
+        out["main_lens"]["natural_vignetting"] = True
     if camera.layers.shape[0]:
         out["layers"] = [{"thickness_mm": f(t), "refractive_index": f(n)} for t, n in np.asarray(camera.layers)]
     return out

@@ -6,6 +6,10 @@ distance s_i = F(1 − M) → sensor at ``sensor_gap`` (default: the microlens f
 length f) behind the array, optionally seen through a relay of magnification
 ``relay``. World frame: z along the optical axis, z = 0 on the nominal focal plane,
 +z away from the camera; world slopes are dx/dz in the object medium.
+
+Optional imperfections (off by default, at no cost): radial distortion of the main lens in
+the microlens-array plane, natural (cos⁴) vignetting, and per-lenslet jitter and
+transmission (``Lattice``).
 """
 
 from __future__ import annotations
@@ -13,11 +17,14 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from lffsi_jax.optics import _rtm as rtm
 from lffsi_jax.optics._lattice import Lattice, along_last
+
+_UNDISTORT_STEPS = 6  # Newton steps of the inverse distortion (quadratic: 1e-2 → 1e-32 in 4)
 
 
 class Camera(eqx.Module):
@@ -40,6 +47,11 @@ class Camera(eqx.Module):
         n_object: refractive index of the object medium.
         stop_distance, stop_diameter: an optional second circular stop behind the lens
             (mechanical vignetting), mm; ``inf`` diameter disables it.
+        distortion: optional radial distortion (k1 in mm⁻², k2 in mm⁻⁴) of the main lens in the
+            microlens-array plane: a ray meets the array at m·(1 + k1·|m|² + k2·|m|⁴) instead of
+            m (mm from the optical axis), from the same aperture point. ``None`` = none.
+        natural_vignetting: weight every ray by cos⁴θ of its angle behind the main lens
+            (static; the renderers honour it).
     """
 
     main_focal: Float[Array, ""]
@@ -59,6 +71,8 @@ class Camera(eqx.Module):
     width_px: int = eqx.field(static=True)
     height_px: int = eqx.field(static=True)
     bit_depth: int = eqx.field(static=True, default=12)
+    distortion: Float[Array, "2"] | None = None
+    natural_vignetting: bool = eqx.field(static=True, default=False)
 
     def __init__(
         self,
@@ -80,6 +94,8 @@ class Camera(eqx.Module):
         n_object=1.0,
         stop_distance=0.0,
         stop_diameter=math.inf,
+        distortion=None,
+        natural_vignetting: bool = False,
     ):
         as_f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
         self.main_focal = as_f(main_focal)
@@ -96,11 +112,56 @@ class Camera(eqx.Module):
         self.n_object = as_f(n_object)
         self.stop_distance = as_f(stop_distance)
         self.stop_diameter = as_f(stop_diameter)
+        self.distortion = None if distortion is None else as_f(distortion).reshape(2)
+        self.natural_vignetting = bool(natural_vignetting)
         s_i = self.main_focal * (1.0 - self.magnification)
         if f_number is None:  # image-side f-number matched to the microlenses: s_i/D = f/p
             self.aperture = s_i * self.lattice.pitch / self.mla_focal
         else:
             self.aperture = self.main_focal / as_f(f_number)
+
+    def replace(self, **changes) -> Camera:
+        """The same camera with some constructor arguments changed (e.g. ``pixel_pitch``,
+        ``width_px``, ``lattice``, ``distortion``); the aperture is kept through its f-number."""
+        args = dict(
+            main_focal=self.main_focal, magnification=self.magnification, lattice=self.lattice,
+            mla_focal=self.mla_focal, pixel_pitch=self.pixel_pitch, width_px=self.width_px,
+            height_px=self.height_px, f_number=self.f_number, sensor_gap=self.sensor_gap,
+            bit_depth=self.bit_depth, sensor_offset=self.sensor_offset, relay=self.relay,
+            layers=self.layers, gap=self.gap, n_object=self.n_object,
+            stop_distance=self.stop_distance, stop_diameter=self.stop_diameter,
+            distortion=self.distortion, natural_vignetting=self.natural_vignetting)
+        unknown = set(changes) - set(args)
+        if unknown:
+            raise ValueError(f"Camera.replace: unknown argument(s) {sorted(unknown)}; "
+                             f"use {sorted(args)}")
+        args.update(changes)
+        return Camera(**args)
+
+    # ---- main-lens distortion in the microlens-array plane ------------------------------
+    def distort_xy(self, x, y):
+        """Undistorted → distorted array-plane position (mm), radial about the optical axis."""
+        if self.distortion is None:
+            return x, y
+        r2 = x * x + y * y
+        f = 1.0 + self.distortion[0] * r2 + self.distortion[1] * r2 * r2
+        return x * f, y * f
+
+    def undistort_xy(self, x, y):
+        """Inverse of ``distort_xy``: Newton on the radius ratio q = r_u/r_d (fixed steps,
+        differentiable; valid while r(1 + k1 r² + k2 r⁴) increases with r)."""
+        if self.distortion is None:
+            return x, y
+        k1, k2 = self.distortion[0], self.distortion[1]
+        a, b = k1 * (x * x + y * y), k2 * (x * x + y * y) ** 2
+
+        def step(_, q):
+            q2 = q * q
+            g = q * (1.0 + a * q2 + b * q2 * q2) - 1.0
+            return q - g / (1.0 + 3.0 * a * q2 + 5.0 * b * q2 * q2)
+
+        q = jax.lax.fori_loop(0, _UNDISTORT_STEPS, step, 1.0 / (1.0 + a + b))
+        return x * q, y * q
 
     # ---- first-order quantities -------------------------------------------------------
     @property

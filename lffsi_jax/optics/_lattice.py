@@ -29,6 +29,12 @@ class Lattice(eqx.Module):
         pitch: centre-to-centre distance of neighbours, mm.
         rotation: rotation of the lattice about the optical axis, rad.
         offset: position of the array centre relative to the optical axis, mm, shape (2,).
+        jitter: optional per-lenslet displacement of each lenslet's optical centre from its
+            lattice position (decentred lenslets; the cells, their apertures, stay on the
+            lattice), array-plane (x, y) mm, shape (n_t, n_s, 2). ``None`` (the default) is a
+            perfect array at no cost.
+        transmission: optional per-lenslet transmission (1 = nominal, 0 = missing lenslet),
+            shape (n_t, n_s); ``None`` = all 1. The renderers weight each ray by it.
     """
 
     kind: str = eqx.field(static=True)
@@ -37,8 +43,11 @@ class Lattice(eqx.Module):
     pitch: Float[Array, ""]
     rotation: Float[Array, ""]
     offset: Float[Array, "2"]
+    jitter: Float[Array, "n_t n_s 2"] | None = None
+    transmission: Float[Array, "n_t n_s"] | None = None
 
-    def __init__(self, kind, n_s, n_t, pitch, rotation=0.0, offset=(0.0, 0.0)):
+    def __init__(self, kind, n_s, n_t, pitch, rotation=0.0, offset=(0.0, 0.0), *, jitter=None,
+                 transmission=None):
         if kind not in LATTICES:
             raise ValueError(f"lattice must be one of {LATTICES}, got {kind!r}")
         if int(n_s) < 1 or int(n_t) < 1:
@@ -48,6 +57,13 @@ class Lattice(eqx.Module):
         self.pitch = jnp.asarray(pitch, dtype=float)
         self.rotation = jnp.asarray(rotation, dtype=float)
         self.offset = jnp.asarray(offset, dtype=float).reshape(2)
+        self.jitter = None if jitter is None else jnp.asarray(jitter, dtype=float)
+        self.transmission = None if transmission is None else jnp.asarray(transmission, dtype=float)
+        for name, value, shape in (("jitter", self.jitter, (self.n_t, self.n_s, 2)),
+                                   ("transmission", self.transmission, (self.n_t, self.n_s))):
+            if value is not None and value.shape != shape:
+                raise ValueError(f"lattice {name} must have shape {shape} (one entry per lenslet, "
+                                 f"rows first), got {value.shape}")
 
     @property
     def row_spacing(self) -> Float[Array, ""]:
@@ -72,8 +88,8 @@ class Lattice(eqx.Module):
     def _row_shift(self, t):
         return 0.5 * jnp.mod(jnp.round(t), 2.0) - 0.25 if self.kind == "hexagonal" else 0.0
 
-    def position_xy(self, s, t):
-        """Array-plane position (x, y) of lenslet (s, t) (float indices allowed), mm."""
+    def cell_center_xy(self, s, t):
+        """Centre (x, y) of lenslet (s, t)'s cell, mm: its lattice position, without jitter."""
         s = jnp.asarray(s, dtype=self.pitch.dtype)
         t = jnp.asarray(t, dtype=self.pitch.dtype)
         lx = (s - (self.n_s - 1) / 2 + self._row_shift(t)) * self.pitch
@@ -81,13 +97,51 @@ class Lattice(eqx.Module):
         x, y = self.rotate_xy(lx, ly)
         return x + self.offset[0], y + self.offset[1]
 
+    def position_xy(self, s, t):
+        """Array-plane position (x, y) of lenslet (s, t)'s optical centre (float indices ok), mm."""
+        x, y = self.cell_center_xy(s, t)
+        if self.jitter is not None:
+            x = x + self.lenslet_value(self.jitter[..., 0], s, t)
+            y = y + self.lenslet_value(self.jitter[..., 1], s, t)
+        return x, y
+
+    def lenslet_value(self, values: Float[Array, "n_t n_s"], s, t) -> Float[Array, "..."]:
+        """Per-lenslet ``values`` at lenslets (s, t) (rounded, clipped to the array)."""
+        si = jnp.clip(jnp.round(s), 0, self.n_s - 1).astype(jnp.int32)
+        ti = jnp.clip(jnp.round(t), 0, self.n_t - 1).astype(jnp.int32)
+        return values[ti, si]
+
     def fractional_xy(self, x, y):
         """Continuous lattice coordinates (s, t) of array-plane points, see ``fractional_index``."""
         lx, ly = self.unrotate_xy(x - self.offset[0], y - self.offset[1])
         return lx / self.pitch + (self.n_s - 1) / 2, ly / self.row_spacing + (self.n_t - 1) / 2
 
     def nearest_xy(self, x, y):
-        """Nearest lenslet to array-plane points: ``(s, t, centre_x, centre_y, inside)``."""
+        """Lenslet whose cell holds array-plane points: ``(s, t, centre_x, centre_y, inside)``;
+        the centre is its optical centre (with ``jitter``, displaced from the cell's centre)."""
+        s, t = self._nearest_nominal(x, y)
+        inside = (s >= 0) & (s <= self.n_s - 1) & (t >= 0) & (t <= self.n_t - 1)
+        cx, cy = self.position_xy(s, t)
+        return s, t, cx, cy, inside
+
+    def nearest_two_xy(self, x, y):
+        """The nearest and second-nearest optical centres among the lenslet whose cell holds the
+        points and its eight index neighbours: ``(s1, t1, d1, s2, t2, d2)``, d in mm (exact while
+        the jitter stays below a quarter pitch)."""
+        s, t = self._nearest_nominal(x, y)
+        inf = jnp.full(jnp.shape(x), jnp.inf, dtype=self.pitch.dtype)
+        first, second = (inf, s, t), (inf, s, t)
+        for ds in (-1.0, 0.0, 1.0):
+            for dt in (-1.0, 0.0, 1.0):
+                cx, cy = self.position_xy(s + ds, t + dt)
+                cand = ((x - cx) ** 2 + (y - cy) ** 2, s + ds, t + dt)
+                closer, runner_up = cand[0] < first[0], cand[0] < second[0]
+                second = tuple(jnp.where(closer, f, jnp.where(runner_up, c, o))
+                               for f, c, o in zip(first, cand, second, strict=True))
+                first = tuple(jnp.where(closer, c, f) for c, f in zip(cand, first, strict=True))
+        return first[1], first[2], jnp.sqrt(first[0]), second[1], second[2], jnp.sqrt(second[0])
+
+    def _nearest_nominal(self, x, y):
         fs, ft = self.fractional_xy(x, y)
         if self.kind == "rectangular":
             s, t = jnp.round(fs), jnp.round(ft)
@@ -101,9 +155,7 @@ class Lattice(eqx.Module):
             d1 = (fs - s1 - self._row_shift(t1)) ** 2 + (SQRT3_2 * (ft - t1)) ** 2
             first = d0 <= d1
             s, t = jnp.where(first, s0, s1), jnp.where(first, t0, t1)
-        inside = (s >= 0) & (s <= self.n_s - 1) & (t >= 0) & (t <= self.n_t - 1)
-        cx, cy = self.position_xy(s, t)
-        return s, t, cx, cy, inside
+        return s, t
 
     def sample_cell_xy(self, u0, u1, u2):
         """Uniform variates in [0, 1) → a uniform point of a lenslet cell, (dx, dy) mm from its centre.

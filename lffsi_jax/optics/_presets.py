@@ -55,6 +55,7 @@ def crop(camera: Camera, n_s: int, n_t: int, center: tuple[int, int] = (0, 0)) -
     lenslets, see ``crop_origin``) and the sensor region under them.
 
     ``center`` moves the sub-array by whole lenslets (s, t) from the middle of the array.
+    Per-lenslet jitter and transmission are cropped with the array; the rest is kept.
     """
     lat = camera.lattice
     s0, t0 = crop_origin(camera, n_s, n_t, center)
@@ -63,15 +64,12 @@ def crop(camera: Camera, n_s: int, n_t: int, center: tuple[int, int] = (0, 0)) -
     shift = jnp.stack([ds * lat.pitch, dt * lat.row_spacing])
     c, s = jnp.cos(lat.rotation), jnp.sin(lat.rotation)
     shift = jnp.stack([c * shift[0] - s * shift[1], s * shift[0] + c * shift[1]])
-    new_lat = Lattice(lat.kind, n_s, n_t, lat.pitch, lat.rotation, lat.offset + shift)
+    per_lens = {name: None if v is None else v[t0:t0 + n_t, s0:s0 + n_s]
+                for name, v in (("jitter", lat.jitter), ("transmission", lat.transmission))}
+    new_lat = Lattice(lat.kind, n_s, n_t, lat.pitch, lat.rotation, lat.offset + shift, **per_lens)
     scale = float(camera.microimage_scale * camera.relay / camera.pixel_pitch)
     extra = 0.5 if lat.kind == "hexagonal" else 0.0
     w = int(math.ceil((n_s + extra) * float(lat.pitch) * scale))
     h = int(math.ceil(n_t * float(lat.row_spacing) * scale))
     sensor_offset = camera.sensor_offset + shift * camera.microimage_scale * camera.relay
-    return Camera(
-        camera.main_focal, camera.magnification, new_lat, camera.mla_focal, camera.pixel_pitch, w, h,
-        f_number=camera.f_number, sensor_gap=camera.sensor_gap, bit_depth=camera.bit_depth,
-        sensor_offset=sensor_offset, relay=camera.relay, layers=camera.layers, gap=camera.gap,
-        n_object=camera.n_object, stop_distance=camera.stop_distance, stop_diameter=camera.stop_diameter,
-    )
+    return camera.replace(lattice=new_lat, width_px=w, height_px=h, sensor_offset=sensor_offset)

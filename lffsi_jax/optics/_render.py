@@ -16,7 +16,9 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from lffsi_jax.optics._camera import Camera
 from lffsi_jax.optics._sampling import _GOLDEN_ANGLE, hash_uniform, quasi_random
-from lffsi_jax.optics._trace import pixel_ray_xy, ray_through_xy, trace_xy
+from lffsi_jax.optics._trace import pixel_ray_weighted_xy, ray_through_xy, trace_weighted_xy
+
+SURFACE_SAMPLINGS = ("quasi", "random", "grid")
 
 
 def _splat_xy(image: Float[Array, "H W"], col, row, value, kind: str, sigma: float) -> Float[Array, "H W"]:
@@ -83,7 +85,8 @@ def render_particles(
 
     Returns:
         float image (height_px, width_px); energy per particle = intensity × (fraction of rays
-        that reach the sensor).
+        that reach the sensor) × their mean weight (``optics.ray_weight_xy``: cos⁴ vignetting and
+        lenslet transmission, when the camera has them).
     """
     n = positions.shape[0]
     chunk = max(1, min(chunk, n))
@@ -117,12 +120,14 @@ def render_particles(
             ray = jax.vmap(ray_through_xy, (None, 0, 0, 0, 0, 0))(camera, ox, oy, oz, ax, ay)
         else:
             ray = ray_through_xy(camera, p[0], p[1], p[2], ax, ay)
-        return trace_xy(camera, *ray)
+        return trace_weighted_xy(camera, *ray)
 
     def step(img, xs):
         p, v, i = xs
-        col, row, ok = jax.vmap(one_particle)(p, i)
+        col, row, ok, weight = jax.vmap(one_particle)(p, i)
         w = jnp.where(ok, (v / rays_per_particle)[:, None], 0.0)
+        if weight is not None:  # cos⁴ vignetting, lenslet transmission
+            w = w * weight
         return _splat_xy(img, col.reshape(-1), row.reshape(-1), w.reshape(-1), kernel, kernel_sigma_px), None
 
     img0 = jnp.zeros((camera.height_px, camera.width_px), dtype=positions.dtype)
@@ -139,22 +144,30 @@ def render_surface(
     samples_per_pixel: int = 16,
     rows_per_chunk: int = 16,
     jitter: bool = True,
+    sampling: str = "quasi",
 ) -> Float[Array, "H W"]:
     """Raw image of a textured surface (any object with elementwise ``intersect_xy(x0, y0, tx, ty)
     -> (z, hit)`` and ``radiance_xy(x, y)``, e.g. ``synth.Plate``), by tracing pixel rays backwards.
 
-    Each pixel averages ``samples_per_pixel`` rays, jointly quasi-random (R_5 sequence) over
-    the pixel area and its lenslet's cell; with ``jitter`` each pixel gets its own random
-    shift of the pattern (Cranley–Patterson rotation, hashed from the pixel index and ``key``),
-    else every pixel uses the same pattern. Rays blocked by the aperture contribute zero, so
-    vignetting is rendered.
+    Each pixel averages ``samples_per_pixel`` rays over the pixel area × its lenslet's cell
+    (5 variates: pixel x, y; cell x, y; hexagon rhombus), drawn by ``sampling``:
+
+    - ``"quasi"``: jointly quasi-random (R_5 sequence);
+    - ``"grid"``: a regular g × g grid of stratum centres over the pixel, paired with the
+      transposed g × g grid over the cell (``samples_per_pixel`` = g² must be a square);
+    - ``"random"``: independent uniform variates per pixel and sample (``jitter`` is ignored).
+
+    With ``jitter`` each pixel gets its own random shift of the quasi/grid pattern
+    (Cranley–Patterson rotation, hashed from the pixel index and ``key``; unbiased), else every
+    pixel uses the same pattern. Rays blocked by the aperture contribute zero, so vignetting is
+    rendered; each ray is weighted by ``optics.ray_weight_xy`` (cos⁴, lenslet transmission).
 
     Returns:
         float image (height_px, width_px) in the surface's radiance units.
     """
     h, w = camera.height_px, camera.width_px
     n_chunks = -(-h // rows_per_chunk)
-    base = quasi_random(samples_per_pixel, 5).astype(camera.pixel_pitch.dtype)
+    base = _surface_pattern(sampling, samples_per_pixel).astype(camera.pixel_pitch.dtype)
     seed = jax.random.bits(key, (), jnp.uint32)
 
     def chunk_rows(i):
@@ -162,12 +175,33 @@ def render_surface(
         rr, cc = jnp.meshgrid(rows, jnp.arange(w), indexing="ij")
         rr, cc = rr[..., None], cc[..., None]  # (rows, w, 1) against samples (1, 1, s)
         u = [base[None, None, :, k] for k in range(5)]
-        if jitter:
+        if sampling == "random":
+            pix, j = cc + w * rr, jnp.arange(samples_per_pixel)[None, None, :]
+            u = [hash_uniform(pix, j, seed, k).astype(base.dtype) for k in range(5)]
+        elif jitter:
             u = [jnp.mod(u[k] + hash_uniform(cc, rr, seed, k).astype(base.dtype), 1.0) for k in range(5)]
-        x0, y0, tx, ty, ok = pixel_ray_xy(camera, cc + u[0] - 0.5, rr + u[1] - 0.5, u[2], u[3], u[4])
+        x0, y0, tx, ty, ok, weight = pixel_ray_weighted_xy(camera, cc + u[0] - 0.5, rr + u[1] - 0.5,
+                                                           u[2], u[3], u[4])
         z, hit = surface.intersect_xy(x0, y0, tx, ty)
         value = jnp.where(ok & hit, surface.radiance_xy(x0 + tx * z, y0 + ty * z), 0.0)
+        if weight is not None:
+            value = value * weight
         return jnp.mean(value, axis=-1)
 
     img = jax.lax.map(chunk_rows, jnp.arange(n_chunks))
     return img.reshape(n_chunks * rows_per_chunk, w)[:h]
+
+
+def _surface_pattern(sampling: str, n: int) -> Float[Array, "n 5"]:
+    """The per-pixel base pattern of ``render_surface`` (see its ``sampling``)."""
+    if sampling not in SURFACE_SAMPLINGS:
+        raise ValueError(f"render_surface: sampling must be one of {SURFACE_SAMPLINGS}, "
+                         f"got {sampling!r}")
+    if sampling != "grid":
+        return quasi_random(n, 5)  # "random" replaces it per pixel
+    g = int(round(n**0.5))
+    if g * g != n:
+        raise ValueError(f"render_surface: sampling='grid' needs a square samples_per_pixel "
+                         f"(1, 4, 9, 16, 25, …), got {n}; pick another or use sampling='quasi'")
+    a, b = (jnp.arange(n) // g + 0.5) / g, (jnp.arange(n) % g + 0.5) / g
+    return jnp.stack([a, b, b, a, (jnp.arange(n) + 0.5) / n], axis=-1)

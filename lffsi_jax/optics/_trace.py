@@ -4,6 +4,11 @@ A world ray is ``(x0, y0, tx, ty)``: its position on the plane z = 0 (mm) and it
 slopes dx/dz, dy/dz in the object medium. The ``*_xy`` functions take and return
 separate components (they vectorise well when vmapped over rays, as the renderers do);
 the others are the same maps on packed vectors.
+
+The camera's optional imperfections enter here: main-lens distortion moves where a ray
+meets the microlens array (from the same aperture point), and ``ray_weight_xy`` gives the
+radiometric weight of a ray (cos⁴ natural vignetting, lenslet transmission) that the
+renderers multiply in.
 """
 
 from __future__ import annotations
@@ -32,7 +37,11 @@ def _to_mla(camera: Camera, x0, y0, tx, ty):
     ay, thy = _apply(m, y0, -ty)
     thx, thy = thx - ax / camera.main_focal, thy - ay / camera.main_focal
     s_i = camera.image_distance
-    return ax, ay, ax + s_i * thx, ay + s_i * thy, thx, thy
+    mx, my = ax + s_i * thx, ay + s_i * thy
+    if camera.distortion is not None:  # same aperture point, distorted landing point
+        mx, my = camera.distort_xy(mx, my)
+        thx, thy = (mx - ax) / s_i, (my - ay) / s_i
+    return ax, ay, mx, my, thx, thy
 
 
 def _in_stops(camera: Camera, ax, ay, thx, thy):
@@ -41,34 +50,90 @@ def _in_stops(camera: Camera, ax, ay, thx, thy):
     return ok & (sx**2 + sy**2 <= (0.5 * camera.stop_diameter) ** 2)
 
 
-def trace_xy(camera: Camera, x0, y0, tx, ty):
-    """Trace world rays to the sensor: (column, row, ok); see ``trace``."""
+def ray_weight_xy(camera: Camera, s, t, thx, thy):
+    """Radiometric weight of rays through lenslet (s, t) with slopes (thx, thy) behind the main
+    lens: cos⁴θ (if ``camera.natural_vignetting``) × the lenslet's transmission; ``None`` when
+    the camera has neither (weight 1, nothing computed)."""
+    w = None
+    if camera.natural_vignetting:
+        w = 1.0 / (1.0 + thx * thx + thy * thy) ** 2  # cos⁴θ with tan²θ = thx² + thy²
+    if camera.lattice.transmission is not None:
+        tr = camera.lattice.lenslet_value(camera.lattice.transmission, s, t)
+        w = tr if w is None else w * tr
+    return w
+
+
+def trace_weighted_xy(camera: Camera, x0, y0, tx, ty):
+    """``trace_xy`` plus the rays' ``ray_weight_xy`` (``None`` for a perfect camera):
+    (column, row, ok, weight)."""
     ax, ay, mx, my, thx, thy = _to_mla(camera, x0, y0, tx, ty)
     ok = _in_stops(camera, ax, ay, thx, thy)
-    _, _, cx, cy, inside = camera.lattice.nearest_xy(mx, my)
+    s, t, cx, cy, inside = camera.lattice.nearest_xy(mx, my)
+    weight = ray_weight_xy(camera, s, t, thx, thy)
     thx, thy = thx - (mx - cx) / camera.mla_focal, thy - (my - cy) / camera.mla_focal  # thin lenslet
     col, row = camera.sensor_to_pixel_xy(mx + camera.sensor_gap * thx, my + camera.sensor_gap * thy)
     on = (col > -0.5) & (col < camera.width_px - 0.5) & (row > -0.5) & (row < camera.height_px - 0.5)
-    return col, row, ok & inside & on
+    return col, row, ok & inside & on, weight
+
+
+def trace_xy(camera: Camera, x0, y0, tx, ty):
+    """Trace world rays to the sensor: (column, row, ok); see ``trace``."""
+    return trace_weighted_xy(camera, x0, y0, tx, ty)[:3]
+
+
+def _jittered_lenslet(camera: Camera, x, y, u2):
+    """Which lenslet a pixel ray goes through in a jittered array (pixel at array-plane scale
+    (x, y)): that of the nearest microimage, or — where the second-nearest microimage (disc of
+    the aperture's image about its lenslet's optical centre) also covers the pixel — either of
+    the two, chosen by ``u2`` (then reused, rescaled). Returns (s, t, u2', weight 1 or 2)."""
+    lat = camera.lattice
+    s1, t1, _, s2, t2, d2 = lat.nearest_two_xy(x, y)
+    scale = camera.microimage_scale
+    disc = camera.sensor_gap * camera.aperture / (2.0 * camera.image_distance * scale)
+    both = d2 < disc + 0.01 * lat.pitch
+    second = both & (u2 < 0.5)
+    u2 = jnp.where(both, jnp.mod(2.0 * u2, 1.0), u2)
+    return jnp.where(second, s2, s1), jnp.where(second, t2, t1), u2, jnp.where(both, 2.0, 1.0)
+
+
+def pixel_ray_weighted_xy(camera: Camera, col, row, u0, u1, u2):
+    """``pixel_ray_xy`` plus the ray's ``ray_weight_xy`` (``None`` for a perfect camera):
+    (x0, y0, tx, ty, ok, weight)."""
+    xs, ys = camera.pixel_to_sensor_xy(col, row)
+    lat, scale = camera.lattice, camera.microimage_scale
+    if lat.jitter is None:
+        s, t, cx, cy, inside = lat.nearest_xy(xs / scale, ys / scale)
+        dx, dy = lat.sample_cell_xy(u0, u1, u2)
+        mx, my = cx + dx, cy + dy
+    else:  # decentred lenslets: the cell stays on the lattice, the optical centre moves
+        s, t, u2, pick = _jittered_lenslet(camera, xs / scale, ys / scale, u2)
+        inside = (s >= 0) & (s <= lat.n_s - 1) & (t >= 0) & (t <= lat.n_t - 1)
+        cx, cy = lat.position_xy(s, t)
+        mx, my = lat.cell_center_xy(s, t)
+        dx, dy = lat.sample_cell_xy(u0, u1, u2)
+        mx, my, dx, dy = mx + dx, my + dy, mx + dx - cx, my + dy - cy
+    # slope between lenslet and sensor, then undo the lenslet
+    thx = (xs - cx - dx) / camera.sensor_gap + dx / camera.mla_focal
+    thy = (ys - cy - dy) / camera.sensor_gap + dy / camera.mla_focal
+    ax, ay = mx - camera.image_distance * thx, my - camera.image_distance * thy
+    ok = _in_stops(camera, ax, ay, thx, thy) & inside
+    weight = ray_weight_xy(camera, s, t, thx, thy)
+    if lat.jitter is not None:
+        weight = pick if weight is None else weight * pick
+    if camera.distortion is not None:  # the undistorted ray from the same aperture point
+        ux, uy = camera.undistort_xy(mx, my)
+        thx, thy = (ux - ax) / camera.image_distance, (uy - ay) / camera.image_distance
+    thx, thy = thx + ax / camera.main_focal, thy + ay / camera.main_focal  # undo the main lens
+    m_inv = jnp.linalg.inv(camera.object_to_lens(0.0))
+    x0, th0x = _apply(m_inv, ax, thx)
+    y0, th0y = _apply(m_inv, ay, thy)
+    return x0, y0, -th0x, -th0y, ok, weight
 
 
 def pixel_ray_xy(camera: Camera, col, row, u0, u1, u2):
     """World ray leaving sensor position (col, row) backwards through the point of its lenslet's
     cell given by the uniform variates (u0, u1, u2): (x0, y0, tx, ty, ok); see ``pixel_ray``."""
-    xs, ys = camera.pixel_to_sensor_xy(col, row)
-    scale = camera.microimage_scale
-    _, _, cx, cy, inside = camera.lattice.nearest_xy(xs / scale, ys / scale)
-    dx, dy = camera.lattice.sample_cell_xy(u0, u1, u2)
-    # slope between lenslet and sensor, then undo the lenslet
-    thx = (xs - cx - dx) / camera.sensor_gap + dx / camera.mla_focal
-    thy = (ys - cy - dy) / camera.sensor_gap + dy / camera.mla_focal
-    ax, ay = cx + dx - camera.image_distance * thx, cy + dy - camera.image_distance * thy
-    ok = _in_stops(camera, ax, ay, thx, thy) & inside
-    thx, thy = thx + ax / camera.main_focal, thy + ay / camera.main_focal  # undo the main lens
-    m_inv = jnp.linalg.inv(camera.object_to_lens(0.0))
-    x0, th0x = _apply(m_inv, ax, thx)
-    y0, th0y = _apply(m_inv, ay, thy)
-    return x0, y0, -th0x, -th0y, ok
+    return pixel_ray_weighted_xy(camera, col, row, u0, u1, u2)[:5]
 
 
 def project_xy(camera: Camera, px, py, pz, u, v):
@@ -121,5 +186,6 @@ def project(camera: Camera, point: Float[Array, "3"], uv: Float[Array, "2"]) -> 
     return jnp.stack(project_xy(camera, point[0], point[1], point[2], uv[0], uv[1]))
 
 
-__all__ = ["pixel_ray", "pixel_ray_xy", "project", "project_xy", "ray_at", "ray_through", "ray_through_xy",
-           "trace", "trace_xy"]
+__all__ = ["pixel_ray", "pixel_ray_weighted_xy", "pixel_ray_xy", "project", "project_xy", "ray_at",
+           "ray_through", "ray_through_xy", "ray_weight_xy", "trace", "trace_weighted_xy",
+           "trace_xy"]
