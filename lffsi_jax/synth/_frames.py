@@ -1,10 +1,9 @@
-"""Frame formation: surface + particles in one raw image, sensor noise and quantisation."""
+"""Frame formation: surface + particles in one noise-free image (the sensor is ``_sensor``)."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from lffsi_jax.optics import Camera, render_particles, render_surface
@@ -30,11 +29,14 @@ def render_components(
     samples_per_pixel: int = 16,
     particle_diameter_mm: float = 0.0,
     kernel: str = "bilinear",
+    particle_sampling: str = "stratified",
+    surface_sampling: str = "quasi",
 ) -> tuple[Float[Array, "H W"], Float[Array, "H W"]]:
     """Noise-free particle image and surface image (sensor counts) of one frame.
 
     Particles hidden behind the surface are not drawn; a particle's total light is
-    ``particle_counts``; surface radiance 1 maps to ``surface_counts``.
+    ``particle_counts``; surface radiance 1 maps to ``surface_counts``. The sampling patterns
+    are ``render_particles``' ``sampling`` and ``render_surface``'s ``sampling``.
     """
     kp, ks = jax.random.split(key)
     shape = (camera.height_px, camera.width_px)
@@ -42,21 +44,10 @@ def render_components(
     if particles is not None and particles.shape[0]:
         vis = visible_particles(surface, particles) * particle_counts
         p_img = render_particles(camera, particles, vis, kp, rays_per_particle=rays_per_particle,
-                                 diameter_mm=particle_diameter_mm, kernel=kernel)
+                                 diameter_mm=particle_diameter_mm, kernel=kernel,
+                                 sampling=particle_sampling)
     s_img = jnp.zeros(shape)
     if surface is not None:
-        s_img = surface_counts * render_surface(camera, surface, ks, samples_per_pixel=samples_per_pixel)
+        s_img = surface_counts * render_surface(
+            camera, surface, ks, samples_per_pixel=samples_per_pixel, sampling=surface_sampling)
     return p_img, s_img
-
-
-def sensor_readout(
-    image: Float[Array, "H W"], rng: np.random.Generator, *, bit_depth: int = 12,
-    read_noise: float = 2.0, electrons_per_count: float = 1.0, offset: float = 0.0,
-) -> np.ndarray:
-    """Counts → raw frame: shot noise (Poisson in electrons), Gaussian read noise, dark
-    offset, rounding and clipping to the ``bit_depth`` range; returns uint16."""
-    img = np.asarray(image, dtype=np.float64).clip(0)
-    if electrons_per_count > 0:
-        img = rng.poisson(img * electrons_per_count) / electrons_per_count
-    img = img + offset + read_noise * rng.standard_normal(img.shape)
-    return np.clip(np.rint(img), 0, 2**bit_depth - 1).astype(np.uint16)
