@@ -1,6 +1,7 @@
 """Validated configuration of a synthetic data set (``lffsi synth CONFIG``).
 
-Unknown keys are errors; every error names the config file and the key.
+Unknown keys are errors; every error names the config file and the key. Every realism option
+(camera imperfections, sensor pattern, sampling) is off by default.
 """
 
 from __future__ import annotations
@@ -24,6 +25,17 @@ class CameraCfg(_Strict):
     lattice: Literal["rectangular", "hexagonal"] | None = None  # imperx preset only
     magnification: float | None = Field(default=None, lt=0)  # phantom preset only
     crop: tuple[int, int] | None = None  # lenslets (n_s, n_t) around the axis
+    # design (in camera.toml): microimage pitch in px; sets the pixel pitch (e.g. 11.5, 14.03)
+    pixels_per_lenslet: float | None = Field(default=None, gt=2)
+    # imperfections of the true camera (rendered; in camera.toml only if output.camera = "true")
+    mla_rotation_deg: float = Field(default=0.0, ge=-10, le=10)  # array rotation about the axis
+    lenslet_jitter: float = Field(default=0.0, ge=0, le=0.08)  # σ of optical centres, × pitch
+    missing_lenslets: int = Field(default=0, ge=0)  # lenslets with transmission 0
+    dim_lenslets: int = Field(default=0, ge=0)  # lenslets with transmission dim_transmission
+    dim_transmission: float = Field(default=0.5, gt=0, lt=1)
+    distortion_k1: float = 0.0  # mm⁻²: r → r(1 + k1 r² + k2 r⁴) at the microlens array, r in mm
+    distortion_k2: float = 0.0  # mm⁻⁴
+    natural_vignetting: bool = False  # cos⁴ fall-off of every ray behind the main lens
 
 
 class SequenceCfg(_Strict):
@@ -40,6 +52,7 @@ class ParticlesCfg(_Strict):
     rays: int = Field(default=64, ge=1)
     diameter_mm: float = Field(default=0.0, ge=0)
     kernel: Literal["bilinear", "gaussian"] = "bilinear"
+    sampling: Literal["stratified", "random"] = "stratified"  # aperture pattern of each particle
 
 
 class FlowCfg(_Strict):
@@ -67,6 +80,7 @@ class SurfaceCfg(_Strict):
     background: float = Field(default=0.1, ge=0)
     counts: float = Field(default=2000.0, gt=0)  # surface radiance 1 → counts
     samples_per_pixel: int = Field(default=16, ge=1)
+    sampling: Literal["quasi", "random", "grid"] = "quasi"  # pixel-ray pattern (frames and white)
     # flag
     x_le_mm: float = -22.0
     length_mm: float = Field(default=44.5, gt=0)
@@ -78,6 +92,10 @@ class SurfaceCfg(_Strict):
     def _range(self):
         if self.motion != "static" and not self.z_min_mm < self.z_max_mm:
             raise ValueError("z_min_mm must be below z_max_mm")
+        n = self.samples_per_pixel
+        if self.sampling == "grid" and round(n**0.5) ** 2 != n:
+            raise ValueError(f"sampling = 'grid' needs a square samples_per_pixel (4, 9, 16, …), "
+                             f"got {self.samples_per_pixel}")
         return self
 
 
@@ -94,14 +112,26 @@ class SensorCfg(_Strict):
     white_counts: float = Field(default=3000.0, gt=0)
     read_noise_counts: float = Field(default=2.0, ge=0)
     electrons_per_count: float = Field(default=1.0, ge=0)  # 0 disables shot noise
-    dark_offset_counts: float = Field(default=10.0, ge=0)
+    dark_offset_counts: float = Field(default=10.0, ge=0)  # black level; 0: background clips at 0
     vignetting_stop_distance_mm: float = Field(default=0.0, ge=0)
     vignetting_stop_diameter_mm: float | None = Field(default=None, gt=0)
+    gain: float = Field(default=1.0, gt=0)  # analog gain on signal and read noise (not black level)
+    saturation_counts: int | None = Field(default=None, ge=1)  # white clip, counts (≤ 2^bits − 1)
+    prnu_percent: float = Field(default=0.0, ge=0, le=50)  # σ of the per-pixel gain, %
+    dsnu_counts: float = Field(default=0.0, ge=0)  # σ of the per-pixel dark offset, counts
+    column_offset_counts: float = Field(default=0.0, ge=0)  # σ of per-column offsets, counts
+    row_offset_counts: float = Field(default=0.0, ge=0)  # σ of per-row offsets, counts
+    hot_pixel_fraction: float = Field(default=0.0, ge=0, le=0.1)  # stuck at the saturation level
+    dead_pixel_fraction: float = Field(default=0.0, ge=0, le=0.1)  # read 0
+    # write every image as raw − one dark frame (its own noise; dark.tif all zeros), this dtype
+    dark_subtraction: Literal["none", "float32", "int16"] = "none"
+    white_samples_per_pixel: int = Field(default=32, ge=1)  # rays per pixel of white.tif
 
 
 class OutputCfg(_Strict):
     components: bool = True  # noise-free particle-only and surface-only frames in truth/
     truth_grid_mm: float = Field(default=1.0, gt=0)  # spacing of the gridded truth fields
+    camera: Literal["nominal", "true"] = "nominal"  # camera.toml: what a lab knows, or the truth
 
 
 class SynthConfig(_Strict):
@@ -114,13 +144,35 @@ class SynthConfig(_Strict):
     sensor: SensorCfg = SensorCfg()
     output: OutputCfg = OutputCfg()
 
+    @model_validator(mode="after")
+    def _white_grid(self):
+        n = self.sensor.white_samples_per_pixel
+        if self.surface.sampling == "grid" and round(n**0.5) ** 2 != n:
+            raise ValueError(f"surface.sampling = 'grid' also draws white.tif: sensor."
+                             f"white_samples_per_pixel must be a square (16, 36, …), got {n}")
+        return self
+
 
 def load_synth_config(path: str | Path) -> SynthConfig:
+    """Read and validate a synthetic-case TOML; errors name the file and the key."""
     return validate(SynthConfig, load_toml(path), str(path))
 
 
-def build_camera(cfg: SynthConfig, base: Path | None = None) -> Camera:
-    """The camera of a synthetic config: a preset (optionally cropped) or a camera file."""
+def build_camera(cfg: SynthConfig, base: Path | None = None, *, nominal: bool = False) -> Camera:
+    """The camera of a synthetic config: a preset (optionally cropped) or a camera file.
+
+    Returns the true camera that renders the data set (with the ``[camera]`` imperfections,
+    drawn from ``sequence.seed``), or with ``nominal`` the camera a lab would describe (design
+    values only: preset or file, pixels per lenslet, stop, crop). ``base``: folder that a relative
+    ``camera.file`` is read from.
+    """
+    from lffsi_jax.synth._imperfect import imperfect_camera
+
+    cam = _nominal_camera(cfg, base)
+    return cam if nominal else imperfect_camera(cam, cfg.camera, cfg.sequence.seed)
+
+
+def _nominal_camera(cfg: SynthConfig, base: Path | None) -> Camera:
     c = cfg.camera
     if c.file is not None:
         from lffsi_jax.io.camera_file import load_camera
@@ -133,8 +185,15 @@ def build_camera(cfg: SynthConfig, base: Path | None = None) -> Camera:
         cam = PRESETS[c.preset](c.magnification or -0.5)
     if cfg.sensor.vignetting_stop_diameter_mm is not None:
         cam = _with_stop(cam, cfg.sensor.vignetting_stop_distance_mm, cfg.sensor.vignetting_stop_diameter_mm)
-    if c.crop is not None:
+    if c.pixels_per_lenslet is not None:  # same lenslets, a sensor of this pixel pitch under them
+        pp = cam.lattice.pitch * cam.microimage_scale * cam.relay / c.pixels_per_lenslet
+        cam = crop(cam.replace(pixel_pitch=pp), *(c.crop or (cam.lattice.n_s, cam.lattice.n_t)))
+    elif c.crop is not None:
         cam = crop(cam, *c.crop)
+    top = 2**cam.bit_depth - 1
+    if cfg.sensor.saturation_counts is not None and cfg.sensor.saturation_counts > top:
+        raise ValueError(f"sensor.saturation_counts = {cfg.sensor.saturation_counts} exceeds the "
+                         f"camera's {cam.bit_depth}-bit range ({top}); give at most {top}")
     return cam
 
 

@@ -2,7 +2,8 @@
 
 Layout of ``DIR``::
 
-    camera.toml                 the camera (``io.camera_file`` keys)
+    camera.toml                 the camera (``io.camera_file`` keys): the nominal camera a lab
+                                knows, or the true one with ``output.camera = "true"``
     synth.toml                  the config that made the data set
     white.tif, dark.tif         flat-field and dark frames (uint16, ``bit_depth`` range)
     target.toml, calib/z±DD.DDD.tif   dot-grid target file and its images at known depths
@@ -10,6 +11,12 @@ Layout of ``DIR``::
     truth/truth.nc              NetCDF: particle positions per frame, surface depth/heights,
                                 analytic displacement field on a grid, attributes
     truth/particles/, truth/surface/   noise-free component frames (float32), if enabled
+
+With ``sensor.dark_subtraction`` = ``"float32"`` or ``"int16"`` every image (white, target,
+frames) is written as raw − one dark frame (the same dark frame, with its own read noise, for
+the whole set) in that TIFF dtype, so the background is zero-mean with negative values;
+``dark.tif`` is then all zeros (what remains to subtract) and the dark frame that was
+subtracted is ``truth/dark_master.tif`` (uint16).
 """
 
 from __future__ import annotations
@@ -31,10 +38,12 @@ from lffsi_jax.io.tiff import write_tiff
 from lffsi_jax.optics import Camera, render_surface
 from lffsi_jax.synth._config import SynthConfig, build_camera
 from lffsi_jax.synth._flows import VortexRing, advect, particle_count, random_particles, wrap_into
-from lffsi_jax.synth._frames import render_components, sensor_readout, visible_particles
+from lffsi_jax.synth._frames import render_components, visible_particles
 from lffsi_jax.synth._motion import sinusoidal, trapezoidal
+from lffsi_jax.synth._sensor import dark_subtracted, sensor_pattern, sensor_readout
 from lffsi_jax.synth._surfaces import Flag, Plate
 from lffsi_jax.synth._textures import DotGridTexture, SpeckleTexture, UniformTexture
+from lffsi_jax.synth._truth import realism_truth
 
 
 def surface_depth(cfg: SynthConfig, t: float) -> float:
@@ -99,10 +108,38 @@ def write_target(cfg: SynthConfig, camera: Camera, out: Path, key, rng, progress
     atomic_write_bytes(out / "target.toml", tomli_w.dumps(doc).encode())
 
 
-def _readout(cfg: SynthConfig, camera: Camera, img, rng) -> np.ndarray:
+_DARK_SALT = 0xDA4C  # seed stream of the dark frame that dark-subtracted images lose
+
+
+def _pattern(cfg: SynthConfig, camera: Camera):
+    """The sensor's fixed pattern (the same for every image of the data set), or None."""
     s = cfg.sensor
-    return sensor_readout(img, rng, bit_depth=camera.bit_depth, read_noise=s.read_noise_counts,
-                          electrons_per_count=s.electrons_per_count, offset=s.dark_offset_counts)
+    return sensor_pattern(
+        (camera.height_px, camera.width_px), cfg.sequence.seed, prnu=s.prnu_percent / 100,
+        dsnu=s.dsnu_counts, column=s.column_offset_counts, row=s.row_offset_counts,
+        hot_fraction=s.hot_pixel_fraction, dead_fraction=s.dead_pixel_fraction)
+
+
+def _raw(cfg: SynthConfig, camera: Camera, img, rng) -> np.ndarray:
+    s = cfg.sensor
+    return sensor_readout(
+        img, rng, bit_depth=camera.bit_depth, read_noise=s.read_noise_counts,
+        electrons_per_count=s.electrons_per_count, offset=s.dark_offset_counts, gain=s.gain,
+        saturation=s.saturation_counts, pattern=_pattern(cfg, camera))
+
+
+def _dark_master(cfg: SynthConfig, camera: Camera) -> np.ndarray:
+    """The one dark frame that dark-subtracted images have lost (reproducible from the seed)."""
+    rng = np.random.default_rng([_DARK_SALT, cfg.sequence.seed])
+    return _raw(cfg, camera, np.zeros((camera.height_px, camera.width_px)), rng)
+
+
+def _readout(cfg: SynthConfig, camera: Camera, img, rng) -> np.ndarray:
+    """What the data set stores for the noise-free image ``img`` (counts)."""
+    raw = _raw(cfg, camera, img, rng)
+    if cfg.sensor.dark_subtraction == "none":
+        return raw
+    return dark_subtracted(raw, _dark_master(cfg, camera), cfg.sensor.dark_subtraction)
 
 
 def _truth_grid(cfg: SynthConfig):
@@ -113,19 +150,39 @@ def _truth_grid(cfg: SynthConfig):
 
 def write_dataset(cfg: SynthConfig, out: str | Path, *, config_text: str = "", base: Path | None = None,
                   progress: bool = True) -> Path:
-    """Render and write the whole data set described by ``cfg`` into ``out``."""
+    """Render and write the whole data set described by ``cfg`` into ``out`` (layout: module
+    docstring), e.g. ``synth.write_dataset(synth.SynthConfig(sensor={"dark_offset_counts": 0}),
+    "data/")``.
+
+    Args:
+        cfg: the validated config (``SynthConfig``; ``load_synth_config`` reads one from TOML).
+        out: output folder (created).
+        config_text: text stored as ``synth.toml`` (default: ``cfg`` as TOML).
+        base: folder that a relative ``camera.file`` is read from.
+        progress: progress bars.
+
+    Returns:
+        ``out`` as a Path. The images are rendered with the true camera (``build_camera``).
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     camera = build_camera(cfg, base)
     key = jax.random.key(cfg.sequence.seed)
     k_part, k_white, k_target, k_frames = jax.random.split(key, 4)
     rng = np.random.default_rng(cfg.sequence.seed)
-    save_camera(camera, out / "camera.toml")
+    written = camera if cfg.output.camera == "true" else build_camera(cfg, base, nominal=True)
+    save_camera(written, out / "camera.toml")
     atomic_write_bytes(out / "synth.toml", config_text.encode() or tomli_w.dumps(cfg.model_dump(exclude_none=True)).encode())
 
-    white = cfg.sensor.white_counts * render_surface(camera, Plate(0.0, UniformTexture()), k_white, samples_per_pixel=32)
+    white = cfg.sensor.white_counts * render_surface(
+        camera, Plate(0.0, UniformTexture()), k_white,
+        samples_per_pixel=cfg.sensor.white_samples_per_pixel, sampling=cfg.surface.sampling)
     write_tiff(out / "white.tif", _readout(cfg, camera, white, rng))
-    write_tiff(out / "dark.tif", _readout(cfg, camera, jnp.zeros_like(white), rng))
+    dark = _readout(cfg, camera, jnp.zeros_like(white), rng)
+    if cfg.sensor.dark_subtraction != "none":
+        write_tiff(out / "truth/dark_master.tif", _dark_master(cfg, camera))
+        dark = np.zeros_like(dark)
+    write_tiff(out / "dark.tif", dark)
     if cfg.target.enabled:
         write_target(cfg, camera, out, k_target, rng, progress)
 
@@ -144,7 +201,9 @@ def write_dataset(cfg: SynthConfig, out: str | Path, *, config_text: str = "", b
             camera, jax.random.fold_in(k_frames, k), particles=pos if tracks.shape[1] else None,
             particle_counts=p.counts if p else 0.0, surface=surface, surface_counts=cfg.surface.counts,
             rays_per_particle=p.rays if p else 1, samples_per_pixel=cfg.surface.samples_per_pixel,
-            particle_diameter_mm=p.diameter_mm if p else 0.0, kernel=p.kernel if p else "bilinear")
+            particle_diameter_mm=p.diameter_mm if p else 0.0, kernel=p.kernel if p else "bilinear",
+            particle_sampling=p.sampling if p else "stratified",
+            surface_sampling=cfg.surface.sampling)
         write_tiff(out / f"frames/frame_{k:05d}.tif", _readout(cfg, camera, p_img + s_img, rng))
         if cfg.output.components:
             write_tiff(out / f"truth/particles/frame_{k:05d}.tif", np.asarray(p_img, np.float32))
@@ -155,11 +214,12 @@ def write_dataset(cfg: SynthConfig, out: str | Path, *, config_text: str = "", b
             depths[k] = float(surface.height(jnp.zeros(2)))
         if tracks.shape[1]:
             visible[k] = np.asarray(visible_particles(surface, pos)) > 0
-    _write_truth(cfg, out, tracks, visible, depths, heights, (gx, gy, gz), dt)
+    _write_truth(cfg, out, tracks, visible, depths, heights, (gx, gy, gz), dt,
+                 realism_truth(cfg, camera, _pattern(cfg, camera)))
     return out
 
 
-def _write_truth(cfg, out, tracks, visible, depths, heights, grid, dt):
+def _write_truth(cfg, out, tracks, visible, depths, heights, grid, dt, realism):
     gx, gy, gz = grid
     flow = build_flow(cfg)
     data = {
@@ -169,6 +229,7 @@ def _write_truth(cfg, out, tracks, visible, depths, heights, grid, dt):
                              {"long_name": "1 if in front of the surface"}),
         "surface_depth": (("frame",), depths, {"units": "mm", "long_name": "surface z on the optical axis"}),
         "surface_height": (("frame", "y", "x"), heights, {"units": "mm", "long_name": "surface z(x, y)"}),
+        **realism[0],
     }
     if flow is not None:
         pts = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), axis=-1)
@@ -184,6 +245,7 @@ def _write_truth(cfg, out, tracks, visible, depths, heights, grid, dt):
                "config": tomli_w.dumps(cfg.model_dump(exclude_none=True)),
                "config_sha256": hashlib.sha256(tomli_w.dumps(cfg.model_dump(exclude_none=True)).encode()).hexdigest()},
     )
+    ds.attrs.update(realism[1])
     if flow is not None:
         ds.attrs.update({"vortex_center_mm": list(map(float, flow.center)), "vortex_axis": list(map(float, flow.axis)),
                          "vortex_radius_mm": float(flow.radius), "vortex_core_mm": float(flow.core),
