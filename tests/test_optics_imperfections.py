@@ -134,9 +134,9 @@ def test_distortion_gradients_match_finite_differences():
             return jnp.stack([x0, y0, 1e3 * tx, 1e3 * ty])
 
         k = jnp.array([K1, K2])
-        for f, scale in ((proj, 1e-6), (back, 1e-6)):
-            jac = np.asarray(jax.jacfwd(f)(k))
-            rev = np.asarray(jax.jacrev(f)(k))
+        for f, scale in ((jax.jit(proj), 1e-6), (jax.jit(back), 1e-6)):
+            jac = np.asarray(jax.jit(jax.jacfwd(f))(k))
+            rev = np.asarray(jax.jit(jax.jacrev(f))(k))
             for i, h in enumerate((scale, scale * 1e-3)):
                 e = np.zeros(2)
                 e[i] = h
@@ -278,7 +278,8 @@ def _speckle_image(cam, key, n, sampling):
 
 def test_sampling_patterns_render_the_same_mean_image():
     cam = o.crop(o.imperx_b6620(), 10, 8)
-    ref = _speckle_image(cam, jax.random.key(9), 256, "quasi")
+    # reference: 8 independent 16-ray quasi renders averaged (128 rays per pixel, no new compile)
+    ref = np.mean([_speckle_image(cam, jax.random.key(100 + i), 16, "quasi") for i in range(8)], axis=0)
     errs = {}
     for sampling in ("quasi", "random", "grid"):
         a = _speckle_image(cam, jax.random.key(1), 16, sampling)

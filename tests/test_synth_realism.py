@@ -268,7 +268,6 @@ def test_default_config_builds_the_unperturbed_camera():
     """By construction: no option → the true camera is the nominal camera object, and the
     per-lenslet fields are absent (the renderers take the unchanged code path)."""
     cfg = tiny()
-    assert synth.build_camera(cfg) is not None
     true, nominal = synth.build_camera(cfg), synth.build_camera(cfg, nominal=True)
     assert (
         true.lattice.jitter is None
