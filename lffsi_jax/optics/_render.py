@@ -16,7 +16,12 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from lffsi_jax.optics._camera import Camera
 from lffsi_jax.optics._sampling import _GOLDEN_ANGLE, hash_uniform, quasi_random
-from lffsi_jax.optics._trace import pixel_ray_weighted_xy, ray_through_xy, trace_weighted_xy
+from lffsi_jax.optics._trace import (
+    lenslet_candidates_xy,
+    pixel_ray_weighted_xy,
+    ray_through_xy,
+    trace_weighted_xy,
+)
 
 SURFACE_SAMPLINGS = ("quasi", "random", "grid")
 
@@ -180,8 +185,11 @@ def render_surface(
             u = [hash_uniform(pix, j, seed, k).astype(base.dtype) for k in range(5)]
         elif jitter:
             u = [jnp.mod(u[k] + hash_uniform(cc, rr, seed, k).astype(base.dtype), 1.0) for k in range(5)]
-        x0, y0, tx, ty, ok, weight = pixel_ray_weighted_xy(camera, cc + u[0] - 0.5, rr + u[1] - 0.5,
-                                                           u[2], u[3], u[4])
+        cands = None  # jittered array: the candidate lenslets once per pixel, not per ray
+        if camera.lattice.jitter is not None:
+            cands = lenslet_candidates_xy(camera, cc, rr, margin_px=0.71)
+        x0, y0, tx, ty, ok, weight = pixel_ray_weighted_xy(
+            camera, cc + u[0] - 0.5, rr + u[1] - 0.5, u[2], u[3], u[4], candidates=cands)
         z, hit = surface.intersect_xy(x0, y0, tx, ty)
         value = jnp.where(ok & hit, surface.radiance_xy(x0 + tx * z, y0 + ty * z), 0.0)
         if weight is not None:

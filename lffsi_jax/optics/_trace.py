@@ -81,24 +81,37 @@ def trace_xy(camera: Camera, x0, y0, tx, ty):
     return trace_weighted_xy(camera, x0, y0, tx, ty)[:3]
 
 
-def _jittered_lenslet(camera: Camera, x, y, u2):
-    """Which lenslet a pixel ray goes through in a jittered array (pixel at array-plane scale
-    (x, y)): that of the nearest microimage, or — where the second-nearest microimage (disc of
-    the aperture's image about its lenslet's optical centre) also covers the pixel — either of
-    the two, chosen by ``u2`` (then reused, rescaled). Returns (s, t, u2', weight 1 or 2)."""
-    lat = camera.lattice
-    s1, t1, _, s2, t2, d2 = lat.nearest_two_xy(x, y)
-    scale = camera.microimage_scale
+def lenslet_candidates_xy(camera: Camera, col, row, margin_px=0.0):
+    """For a jittered array: the lenslets whose microimage (the disc of the aperture's image
+    about the lenslet's optical centre) may cover sensor positions (col, row) ± ``margin_px``:
+    the nearest, and the second nearest where its disc reaches. Returns ``(first, second, both)``
+    with ``first``/``second`` = (s, t, optical centre x, y)."""
+    lat, scale = camera.lattice, camera.microimage_scale
+    xs, ys = camera.pixel_to_sensor_xy(col, row)
+    s1, t1, _, s2, t2, d2 = lat.nearest_two_xy(xs / scale, ys / scale)
     disc = camera.sensor_gap * camera.aperture / (2.0 * camera.image_distance * scale)
-    both = d2 < disc + 0.01 * lat.pitch
+    margin = 0.01 * lat.pitch + margin_px * camera.pixel_pitch / (camera.relay * scale)
+    return (s1, t1, *lat.position_xy(s1, t1)), (s2, t2, *lat.position_xy(s2, t2)), d2 < disc + margin
+
+
+def _pick_lenslet(candidates, u2):
+    """One of the candidate lenslets by ``u2`` (reused, rescaled, where there are two):
+    (s, t, centre x, centre y, u2', selection weight 1 or 2)."""
+    first, second_one, both = candidates
     second = both & (u2 < 0.5)
     u2 = jnp.where(both, jnp.mod(2.0 * u2, 1.0), u2)
-    return jnp.where(second, s2, s1), jnp.where(second, t2, t1), u2, jnp.where(both, 2.0, 1.0)
+    s, t, cx, cy = (jnp.where(second, b, a) for a, b in zip(first, second_one, strict=True))
+    return s, t, cx, cy, u2, jnp.where(both, 2.0, 1.0)
 
 
-def pixel_ray_weighted_xy(camera: Camera, col, row, u0, u1, u2):
+def pixel_ray_weighted_xy(camera: Camera, col, row, u0, u1, u2, candidates=None):
     """``pixel_ray_xy`` plus the ray's ``ray_weight_xy`` (``None`` for a perfect camera):
-    (x0, y0, tx, ty, ok, weight)."""
+    (x0, y0, tx, ty, ok, weight).
+
+    In a jittered array the ray goes through one of the ``lenslet_candidates_xy`` of (col, row)
+    (chosen by ``u2``, weight 2 where there are two); a renderer may pass ``candidates`` found
+    once per pixel (with a margin of the pixel's half diagonal) instead.
+    """
     xs, ys = camera.pixel_to_sensor_xy(col, row)
     lat, scale = camera.lattice, camera.microimage_scale
     if lat.jitter is None:
@@ -106,9 +119,10 @@ def pixel_ray_weighted_xy(camera: Camera, col, row, u0, u1, u2):
         dx, dy = lat.sample_cell_xy(u0, u1, u2)
         mx, my = cx + dx, cy + dy
     else:  # decentred lenslets: the cell stays on the lattice, the optical centre moves
-        s, t, u2, pick = _jittered_lenslet(camera, xs / scale, ys / scale, u2)
+        if candidates is None:
+            candidates = lenslet_candidates_xy(camera, col, row)
+        s, t, cx, cy, u2, pick = _pick_lenslet(candidates, u2)
         inside = (s >= 0) & (s <= lat.n_s - 1) & (t >= 0) & (t <= lat.n_t - 1)
-        cx, cy = lat.position_xy(s, t)
         mx, my = lat.cell_center_xy(s, t)
         dx, dy = lat.sample_cell_xy(u0, u1, u2)
         mx, my, dx, dy = mx + dx, my + dy, mx + dx - cx, my + dy - cy
@@ -186,6 +200,6 @@ def project(camera: Camera, point: Float[Array, "3"], uv: Float[Array, "2"]) -> 
     return jnp.stack(project_xy(camera, point[0], point[1], point[2], uv[0], uv[1]))
 
 
-__all__ = ["pixel_ray", "pixel_ray_weighted_xy", "pixel_ray_xy", "project", "project_xy", "ray_at",
+__all__ = ["lenslet_candidates_xy", "pixel_ray", "pixel_ray_weighted_xy", "pixel_ray_xy", "project", "project_xy", "ray_at",
            "ray_through", "ray_through_xy", "ray_weight_xy", "trace", "trace_weighted_xy",
            "trace_xy"]
