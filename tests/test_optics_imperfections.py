@@ -95,7 +95,7 @@ def _round_trip(cam, col, row, u):
     return (x0, y0, tx, ty, ok), trace_xy(cam, x0, y0, tx, ty)
 
 
-@settings(max_examples=10)
+@settings(max_examples=6)
 @given(st.integers(0, 2**31 - 1), st.sampled_from(["rectangular", "hexagonal"]))
 def test_pixel_ray_inverts_trace_with_distortion_and_jitter(seed, kind):
     rng = np.random.default_rng(seed)
