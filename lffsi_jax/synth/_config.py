@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from lffsi_jax.io._validation import load_toml, validate
 from lffsi_jax.optics import PRESETS, Camera, crop
+from lffsi_jax.synth._imperfect import imperfect_camera
 
 
 class _Strict(BaseModel):
@@ -166,8 +167,6 @@ def build_camera(cfg: SynthConfig, base: Path | None = None, *, nominal: bool = 
     values only: preset or file, pixels per lenslet, stop, crop). ``base``: folder that a relative
     ``camera.file`` is read from.
     """
-    from lffsi_jax.synth._imperfect import imperfect_camera
-
     cam = _nominal_camera(cfg, base)
     return cam if nominal else imperfect_camera(cam, cfg.camera, cfg.sequence.seed)
 
