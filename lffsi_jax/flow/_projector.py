@@ -15,7 +15,7 @@ shift of it (see ``_project.py``).
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import equinox as eqx
 import jax
@@ -27,6 +27,7 @@ from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.optics import Camera, project
 
 
+@runtime_checkable
 class Projector(Protocol):
     """``(xyz: (n, 3) mm, uv: (2,) px from the microimage centre) -> st: (n, 2)`` lenslet units."""
 

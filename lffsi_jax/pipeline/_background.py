@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lffsi_jax.io.stacks import Stack, write_stack
+from lffsi_jax.io.stacks import Stack
+from lffsi_jax.io.tiff import write_tiff
 
 MODES = ("none", "min", "median")
 
@@ -35,4 +36,5 @@ def static_background(stack: Stack, mode: str, out: Path, block_bytes: int = 32 
     for p0 in range(0, stack.n_pixels, block):
         p1 = min(p0 + block, stack.n_pixels)
         bg[p0:p1] = reduce(np.asarray(stack.read_pixels(p0, p1), np.float32), axis=0)
-    return write_stack(out, bg.reshape(stack.frame_shape))
+    write_tiff(out, bg.reshape(stack.frame_shape))
+    return Path(out)
