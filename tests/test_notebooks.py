@@ -10,7 +10,7 @@ import pytest
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
-@pytest.mark.parametrize("name", ["quick_tour", "surface_accuracy"])
+@pytest.mark.parametrize("name", ["surface_accuracy"])  # quick_tour: tests/test_from_python.py
 def test_notebook_runs_and_is_saved_clean(name, tmp_path):
     from nbclient import NotebookClient
 

@@ -149,9 +149,8 @@ def test_focal_plane_frame_is_flagged(dataset, plates, tmp_path):
     write_tiff(tmp_path / "focal.tif", np.clip(np.asarray(img), 0, 4095).astype(np.uint16))
     out = tmp_path / "out"
     assert main(["surface", str(tmp_path / "focal.tif"), "--calibration", str(dataset / "cal.npz"), "--out", str(out)]) == 0
-    pts = read_points_csv(out / "focal/points.csv")
-    assert len(pts["xyz"]) == 0 or np.all(np.abs(pts["xyz"][:, 2]) < 1.0)
-    assert jnp.isfinite(jnp.asarray(pts["xyz"])).all()
+    assert len(read_points_csv(out / "focal/points.csv")["xyz"]) == 0
+    assert "0 valid points" in (out / "focal/status.txt").read_text()
 
 
 def test_unbias_option_reaches_the_peak_fit(plates):

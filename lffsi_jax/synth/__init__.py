@@ -6,7 +6,14 @@ A notebook writes a data set with ``synth.write_dataset(synth.SynthConfig(sensor
 
 from lffsi_jax.synth._config import SynthConfig, build_camera, load_synth_config
 from lffsi_jax.synth._dataset import write_dataset
-from lffsi_jax.synth._flows import VortexRing, advect, particle_count, random_particles, wrap_into
+from lffsi_jax.synth._flows import (
+    UniformFlow,
+    VortexRing,
+    advect,
+    particle_count,
+    random_particles,
+    wrap_into,
+)
 from lffsi_jax.synth._frames import render_components, visible_particles
 from lffsi_jax.synth._motion import sinusoidal, trapezoidal, trapezoidal_period
 from lffsi_jax.synth._sensor import SensorPattern, dark_subtracted, sensor_pattern, sensor_readout
@@ -20,6 +27,7 @@ __all__ = [
     "SensorPattern",
     "SpeckleTexture",
     "SynthConfig",
+    "UniformFlow",
     "UniformTexture",
     "VortexRing",
     "advect",

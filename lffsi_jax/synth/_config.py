@@ -57,12 +57,13 @@ class ParticlesCfg(_Strict):
 
 
 class FlowCfg(_Strict):
-    kind: Literal["vortex_ring", "none"] = "vortex_ring"
+    kind: Literal["vortex_ring", "uniform", "none"] = "vortex_ring"
     center_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
     axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
     radius_mm: float = Field(default=8.0, gt=0)
     core_mm: float = Field(default=2.5, gt=0)
     circulation_mm2: float = 20.0  # mm²/frame
+    displacement_mm: tuple[float, float, float] = (0.3, 0.0, 0.0)  # kind = "uniform", mm/frame
 
 
 class SurfaceCfg(_Strict):

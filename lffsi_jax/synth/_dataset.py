@@ -37,7 +37,14 @@ from lffsi_jax.io.camera_file import save_camera
 from lffsi_jax.io.tiff import write_tiff
 from lffsi_jax.optics import Camera, render_surface
 from lffsi_jax.synth._config import SynthConfig, build_camera
-from lffsi_jax.synth._flows import VortexRing, advect, particle_count, random_particles, wrap_into
+from lffsi_jax.synth._flows import (
+    UniformFlow,
+    VortexRing,
+    advect,
+    particle_count,
+    random_particles,
+    wrap_into,
+)
 from lffsi_jax.synth._frames import render_components, visible_particles
 from lffsi_jax.synth._motion import sinusoidal, trapezoidal
 from lffsi_jax.synth._sensor import dark_subtracted, sensor_pattern, sensor_readout
@@ -74,6 +81,8 @@ def build_flow(cfg: SynthConfig):
     f = cfg.flow
     if f.kind == "none":
         return None
+    if f.kind == "uniform":
+        return UniformFlow(f.displacement_mm)
     return VortexRing(f.center_mm, f.axis, f.radius_mm, f.core_mm, f.circulation_mm2)
 
 
@@ -246,7 +255,9 @@ def _write_truth(cfg, out, tracks, visible, depths, heights, grid, dt, realism):
                "config_sha256": hashlib.sha256(tomli_w.dumps(cfg.model_dump(exclude_none=True)).encode()).hexdigest()},
     )
     ds.attrs.update(realism[1])
-    if flow is not None:
+    if isinstance(flow, UniformFlow):
+        ds.attrs["uniform_displacement_mm_per_frame"] = list(map(float, flow.displacement))
+    elif flow is not None:
         ds.attrs.update({"vortex_center_mm": list(map(float, flow.center)), "vortex_axis": list(map(float, flow.axis)),
                          "vortex_radius_mm": float(flow.radius), "vortex_core_mm": float(flow.core),
                          "vortex_circulation_mm2_per_frame": float(flow.circulation)})

@@ -103,6 +103,20 @@ class VortexRing(eqx.Module):
         return u_rho[..., None] * e_rho + u_a[..., None] * axis
 
 
+class UniformFlow(eqx.Module):
+    """The same displacement everywhere (mm/frame), shape (3,): a uniform shift, the simplest
+    flow whose truth needs no model (every PIV vector should read it)."""
+
+    displacement: Float[Array, "3"]
+
+    def __init__(self, displacement=(0.3, 0.0, 0.0)):
+        self.displacement = jnp.asarray(displacement, dtype=float)
+
+    def velocity(self, p: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+        """Displacement field (mm/frame) at points ``p`` (mm)."""
+        return jnp.broadcast_to(self.displacement, p.shape)
+
+
 def advect(flow, points: Float[Array, "n 3"], dt: float = 1.0, substeps: int = 4) -> Float[Array, "n 3"]:
     """Move ``points`` through the steady field ``flow.velocity`` over ``dt`` frames (RK4)."""
     h = dt / substeps

@@ -1,0 +1,264 @@
+"""The robustness matrix (issue 13): every stage on cameras, sensors and targets our renderer
+does not make by default, each cell passing a stated accuracy or stopping with a named message.
+
+    python benchmarks/robustness.py [--lattice rect hex] [--conditions NAME ...] [--stages ...]
+
+Rows are conditions (synth config overrides: black level, dark subtraction, clipping, hot and
+dead pixels, fixed pattern, vignetting, distortion, microlens-array imperfections, ray sampling,
+target variants), columns the stages:
+
+- ``calibrate``: ``lffsi calibrate`` through its CLI entry point (the user's road: a failure
+  must be one named message, exit code 1, never a traceback); reprojection RMS in lenslets
+  (bar 0.05) and the triangulated target dots' depth error (std, microlenses, reported).
+- ``surface``: tilted plates (0° at −8 mm, 30° at +6 mm) through ``structure.reconstruct_frame``
+  with that calibration; depth-error std in microlenses against the paper's Fig. 4 value at
+  that tilt (bar: at or below it).
+- ``flow``: a uniform shift (0.30, −0.15, 0.15) mm/frame and a vortex ring, two frames each,
+  through ``flow.reconstruct_pairs``; error std per component in microlenses (bar 0.5).
+
+A cell reads ``pass <number>``, ``FAIL <number>`` (ran, missed the bar) or ``stop: <message>``
+(a clear error from the library: acceptable only where the condition is hopeless); an exception
+that is not a ``ValueError`` is printed as ``RAW <type>`` — a bug.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine
+
+FIG4 = {0.0: 0.123, 15.0: 0.238, 30.0: 0.270, 45.0: 0.347}  # paper, microlenses
+BARS = {"calibrate": 0.05, "flow": 0.5}
+PLATES = ((-8.0, 0.0), (6.0, 30.0))  # (z0 mm, tilt °)
+SHIFT = (0.30, -0.15, 0.15)  # mm/frame
+
+CONDITIONS: dict[str, dict] = {
+    "default (black level 10)": {},
+    "black level 0": {"sensor": {"dark_offset_counts": 0.0}},
+    "dark-subtracted float32": {"sensor": {"dark_subtraction": "float32"}},
+    "dark-subtracted int16": {"sensor": {"dark_subtraction": "int16"}},
+    "clipping (saturation 2600)": {"sensor": {"saturation_counts": 2600}},
+    "hot + dead pixels 0.1 %": {"sensor": {"hot_pixel_fraction": 1e-3, "dead_pixel_fraction": 1e-3}},
+    "PRNU 2 % + row/column pattern": {"sensor": {"prnu_percent": 2.0, "dsnu_counts": 2.0,
+                                                 "column_offset_counts": 2.0, "row_offset_counts": 1.0}},
+    "cos⁴ vignetting + gain 1.5": {"camera": {"natural_vignetting": True}, "sensor": {"gain": 1.5}},
+    "radial distortion": {"camera": {"distortion_k1": 2e-3}},
+    "MLA rotation 0.4°": {"camera": {"mla_rotation_deg": 0.4}},
+    "13.7 px per lenslet": {"camera": {"pixels_per_lenslet": 13.7}},
+    "lenslet jitter 2 %": {"camera": {"lenslet_jitter": 0.02}},
+    "missing + dim lenslets": {"camera": {"missing_lenslets": 6, "dim_lenslets": 12}},
+    "random ray sampling": {"surface": {"sampling": "random"}, "particles": {"sampling": "random"}},
+}
+LATTICES = {"rect": "rectangular", "hex": "hexagonal"}
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in a.items()}
+    for k, v in b.items():
+        out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _config(lattice: str, crop, condition: dict, **parts) -> dict:
+    base = {"camera": {"preset": "imperx_b6620", "lattice": lattice, "crop": list(crop)},
+            "sequence": {"n_frames": 1, "seed": 3}, "particles": None, "flow": {"kind": "none"},
+            "surface": {"kind": "none"}, "target": {"enabled": False}, "output": {"components": False}}
+    return _merge(_merge(base, parts), condition)
+
+
+def _write(cfg: dict, out: Path) -> Path:
+    from lffsi_jax.synth import SynthConfig, write_dataset
+
+    with jax.numpy_rank_promotion("allow"):
+        write_dataset(SynthConfig.model_validate(cfg), out, progress=False)
+    return out
+
+
+class Stop(Exception):
+    """A stage ended with a clear, user-facing message (what a cell reports as ``stop``)."""
+
+
+def _guard(fn):
+    """Run one stage: ``(status, value, message)``; ValueError → stop, anything else → RAW."""
+    try:
+        return fn()
+    except (Stop, ValueError) as err:
+        return "stop", np.nan, str(err).splitlines()[0][:160]
+    except Exception as err:  # a raw exception is what this benchmark looks for
+        tb = traceback.format_exception_only(type(err), err)[-1].strip()
+        return "RAW", np.nan, f"{type(err).__name__}: {tb[:160]}"
+
+
+def calibrate_stage(ds: Path) -> tuple:
+    from lffsi_jax.calib import load_calibration
+    from lffsi_jax.cli.main import main
+
+    argv = ["calibrate", "--white", str(ds / "white.tif"), "--dark", str(ds / "dark.tif"), "--target",
+            str(ds / "target.toml"), "--camera", str(ds / "camera.toml"), "--out", str(ds / "cal.npz")]
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        rc = main(argv)
+    text = err.getvalue().strip()
+    if rc != 0:
+        if "Traceback" in text:
+            return "RAW", np.nan, text.splitlines()[-1][:160]
+        raise Stop(text.splitlines()[-1] if text else f"exit code {rc}")
+    rms = float(load_calibration(ds / "cal.npz").report["rms"])
+    return ("pass" if rms < BARS["calibrate"] else "FAIL"), rms, ""
+
+
+def surface_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
+    from lffsi_jax.calib import load_calibration
+    from lffsi_jax.flow import object_lenslet_mm
+    from lffsi_jax.io.tiff import read_tiff
+    from lffsi_jax.structure import reconstruct_frame, surface_settings
+
+    cal = load_calibration(cal_path)
+    ml = object_lenslet_mm(cal)
+    worst, parts = 0.0, []
+    for z0, tilt in PLATES:
+        ds = _write(_config(lattice, crop, condition, surface={
+            "kind": "plate", "motion": "static", "z_mm": z0, "tilt_deg": tilt, "samples_per_pixel": 16}),
+            tmp / f"plate_{z0:+.0f}_{tilt:.0f}")
+        raw = read_tiff(ds / "frames" / "frame_00000.tif").astype(np.float32)
+        dark = read_tiff(ds / "dark.tif").astype(np.float32)
+        white = read_tiff(ds / "white.tif").astype(np.float32)
+        pc = reconstruct_frame(raw, cal, surface_settings(cal), jax.random.key(0), dark=dark, white=white,
+                               name=str(ds / "frames" / "frame_00000.tif"))
+        v = np.asarray(pc.valid)
+        if v.sum() < 10:
+            raise Stop(f"plate {tilt:.0f}° at {z0:+.0f} mm: only {int(v.sum())} valid points")
+        p = np.asarray(pc.xyz)[v]
+        e = (p[:, 2] - (z0 + p[:, 0] * np.tan(np.deg2rad(tilt)))) / ml
+        std = float(np.std(e))
+        worst = max(worst, std / FIG4[tilt])
+        parts.append(f"{std:.3f}")
+    return ("pass" if worst <= 1.0 else "FAIL"), worst, "/".join(parts)
+
+
+def _flow_error(lattice, crop, condition, cal, tmp: Path, flow: dict, name: str) -> np.ndarray:
+    import xarray as xr
+    from scipy.interpolate import RegularGridInterpolator
+
+    from lffsi_jax.flow import flow_settings, raw_views, reconstruct_pairs
+    from lffsi_jax.io.tiff import read_tiff
+
+    s = flow_settings(cal, background="none")
+    b = np.asarray(s.volume_mm, float).reshape(3, 2)
+    vol = [[b[0, 0] - 0.6, b[0, 1] + 0.6], [b[1, 0] - 0.6, b[1, 1] + 0.6], [b[2, 0] - 0.8, b[2, 1] + 0.8]]
+    ds = _write(_config(lattice, crop, condition, sequence={"n_frames": 2, "seed": 3}, flow=flow,
+                        particles={"density_ppm": 0.053, "volume_mm": vol, "rays": 256, "kernel": "gaussian"}),
+                tmp / name)
+    dark = read_tiff(ds / "dark.tif").astype(np.float32)
+    white = read_tiff(ds / "white.tif").astype(np.float32)
+
+    def views(i):
+        raw = read_tiff(ds / "frames" / f"frame_{i:05d}.tif").astype(np.float32)
+        return raw_views(raw, cal, s, dark=dark, white=white)
+
+    series = reconstruct_pairs(views, 2, s.uv, cal, s, name=str(ds / "frames"))
+    f = series.fields[0]
+    vel = np.asarray(f.velocity)  # (z, y, x, 3)
+    valid = np.asarray(f.valid).astype(bool)
+    with xr.open_dataset(ds / "truth" / "truth.nc", engine="h5netcdf") as t:
+        truth = t.displacement.load()
+    zz, yy, xx = np.meshgrid(np.asarray(f.z), np.asarray(f.y), np.asarray(f.x), indexing="ij")
+    pts = np.stack([xx, yy, zz], -1)
+    ref = np.stack([RegularGridInterpolator((truth.x.values, truth.y.values, truth.z.values),
+                                            truth.values[..., c], bounds_error=False)(pts) for c in range(3)], -1)
+    ok = valid & np.all(np.isfinite(ref), -1)
+    if ok.sum() < 4:
+        raise Stop(f"{name}: only {int(ok.sum())} valid vectors")
+    return np.std(vel[ok] - ref[ok], axis=0)
+
+
+def flow_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
+    from lffsi_jax.calib import load_calibration
+    from lffsi_jax.flow import object_lenslet_mm
+
+    cal = load_calibration(cal_path)
+    ml = object_lenslet_mm(cal)
+    shift = _flow_error(lattice, crop, condition, cal, tmp, {"kind": "uniform", "displacement_mm": list(SHIFT)},
+                        "shift") / ml
+    ring = _flow_error(lattice, crop, condition, cal, tmp, {"kind": "vortex_ring", "radius_mm": 2.5,
+                                                             "core_mm": 1.2, "circulation_mm2": 1.2}, "ring") / ml
+    worst = float(max(shift.max(), ring.max()))
+    detail = "shift " + "/".join(f"{x:.2f}" for x in shift) + ", ring " + "/".join(f"{x:.2f}" for x in ring)
+    return ("pass" if worst < BARS["flow"] else "FAIL"), worst, detail
+
+
+def run_cell(name: str, lattice: str, crop, stages, tmp: Path) -> dict:
+    cond = CONDITIONS[name]
+    out = {}
+    t0 = time.perf_counter()
+    ds = tmp / "calib"
+    target = {"enabled": True, "depths_mm": [-15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0], "samples_per_pixel": 8}
+
+    def synthesise():
+        _write(_config(lattice, crop, cond, target=target), ds)
+        return "pass", 0.0, ""
+
+    made = _guard(synthesise)
+    if made[0] != "pass":
+        return {s: ("synth: " + made[0], np.nan, made[2]) for s in stages} | {"seconds": "0"}
+    times = [time.perf_counter() - t0]
+    out["calibrate"] = _guard(lambda: calibrate_stage(ds))
+    times.append(time.perf_counter() - t0 - sum(times))
+    have_cal = (ds / "cal.npz").exists() and out["calibrate"][0] in ("pass", "FAIL")
+    for stage, fn in (("surface", surface_stage), ("flow", flow_stage)):
+        if stage in stages:
+            out[stage] = (_guard(lambda fn=fn: fn(lattice, crop, cond, ds / "cal.npz", tmp)) if have_cal
+                          else ("skip", np.nan, "no calibration"))
+            times.append(time.perf_counter() - t0 - sum(times))
+    out["seconds"] = "/".join(f"{t:.0f}" for t in times)
+    return out
+
+
+def _cell(r) -> str:
+    status, value, msg = r
+    if status in ("pass", "FAIL"):
+        return f"{status} {value:.3f}" + (f" ({msg})" if msg else "")
+    return f"{status}: {msg}"
+
+
+def main(argv=None) -> list:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--lattice", nargs="+", choices=sorted(LATTICES), default=["rect", "hex"])
+    ap.add_argument("--conditions", nargs="+", default=None, help="condition names (default: all)")
+    ap.add_argument("--stages", nargs="+", choices=("calibrate", "surface", "flow"),
+                    default=["calibrate", "surface", "flow"])
+    ap.add_argument("--crop", type=int, nargs=2, default=(56, 42), help="lenslets (n_s, n_t)")
+    args = ap.parse_args(argv)
+    names = args.conditions or list(CONDITIONS)
+    unknown = set(names) - set(CONDITIONS)
+    if unknown:
+        ap.error(f"unknown conditions {sorted(unknown)}; choose from {list(CONDITIONS)}")
+    print(machine())
+    print("| lattice | condition | " + " | ".join(args.stages) + " | seconds (synth/" + "/".join(args.stages) + ") |")
+    print(f"crop {args.crop[0]}×{args.crop[1]} lenslets; bars: calibration RMS < {BARS['calibrate']} lenslets, "
+          f"plate std ≤ paper Fig. 4 (value: worst std / paper; per plate in microlenses), "
+          f"flow error std < {BARS['flow']} microlenses per component (u/v/w)")
+    rows = []
+    for lat in args.lattice:
+        for name in names:
+            with tempfile.TemporaryDirectory() as tmp:
+                r = run_cell(name, LATTICES[lat], args.crop, args.stages, Path(tmp))
+            rows.append((lat, name, r))
+            print(f"| {lat} | {name} | " + " | ".join(_cell(r[s]) for s in args.stages)
+                  + f" | {r['seconds']} s |", flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
