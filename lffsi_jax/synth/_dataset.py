@@ -93,19 +93,37 @@ def particle_tracks(cfg: SynthConfig, camera: Camera, key) -> np.ndarray:
     return np.stack(out).astype(np.float32)
 
 
-def write_target(cfg: SynthConfig, camera: Camera, out: Path, key, rng, progress: bool) -> None:
+def target_texture(cfg: SynthConfig) -> DotGridTexture:
+    """The rendered dot grid of ``[target]`` (its variants: dark dots, card level, finite size,
+    missing dots, rotation)."""
     t = cfg.target
-    tex = DotGridTexture(t.pitch_mm, t.dot_diameter_mm)
+    lo, hi = (t.background, 1.0) if t.dots == "bright" else (1.0, t.background)
+    return DotGridTexture(t.pitch_mm, t.dot_diameter_mm, background=lo, foreground=hi,
+                          rotation=np.deg2rad(t.rotation_deg),
+                          half_size=np.inf if t.half_size_mm is None else t.half_size_mm,
+                          missing=t.missing_fraction, seed=cfg.sequence.seed + 2)
+
+
+def write_target(cfg: SynthConfig, camera: Camera, out: Path, key, rng, progress: bool) -> None:
+    """Render the target images and write ``target.toml`` (what a lab's target file would say:
+    with ``diameter_error`` / ``z_errors_mm`` it misstates the diameter / depths)."""
+    t = cfg.target
+    tex = target_texture(cfg)
+    card = np.inf if t.half_size_mm is None else t.half_size_mm + 0.5 * t.pitch_mm
     positions = []
     for i, z in enumerate(tqdm(t.depths_mm, desc="calibration target", disable=not progress)):
-        img = t.counts * render_surface(camera, Plate(z, tex), jax.random.fold_in(key, i),
+        plate = Plate(z, tex, tilt_deg=t.tilt_deg, half_size=card)
+        img = t.counts * render_surface(camera, plate, jax.random.fold_in(key, i),
                                         samples_per_pixel=t.samples_per_pixel)
         name = f"calib/z{z:+.3f}.tif"
         write_tiff(out / name, _readout(cfg, camera, img, rng))
-        positions.append({"file": name, "z_mm": float(z)})
-    doc = {"target": {"kind": "dot_grid", "pitch_mm": t.pitch_mm, "dot_diameter_mm": t.dot_diameter_mm},
-           "positions": positions}
-    atomic_write_bytes(out / "target.toml", tomli_w.dumps(doc).encode())
+        stated = float(z) + float(t.z_errors_mm[i]) if t.z_errors_mm else float(z)
+        positions.append({"file": name, "z_mm": stated})
+    head = {"kind": "dot_grid", "pitch_mm": t.pitch_mm,
+            "dot_diameter_mm": t.dot_diameter_mm * (1.0 + t.diameter_error)}
+    if t.dots == "dark":
+        head["dots"] = "dark"
+    atomic_write_bytes(out / "target.toml", tomli_w.dumps({"target": head, "positions": positions}).encode())
 
 
 _DARK_SALT = 0xDA4C  # seed stream of the dark frame that dark-subtracted images lose

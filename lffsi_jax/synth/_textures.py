@@ -69,25 +69,45 @@ class SpeckleTexture(eqx.Module):
 
 
 class DotGridTexture(eqx.Module):
-    """Calibration target: dots of ``diameter`` on a square grid of ``pitch`` (mm), a dot at the origin."""
+    """Calibration target: dots of ``diameter`` on a square grid of ``pitch`` (mm), a dot at the origin.
+
+    Variants (the defaults leave the classic infinite, complete, axis-aligned grid): the grid
+    turned by ``rotation`` (rad) in the target plane; only the dots of nodes (i, j) with
+    max(|i|, |j|)·pitch ≤ ``half_size`` (mm); a fraction ``missing`` of the nodes other than
+    the origin left empty (drawn per node from ``seed``). Dark dots: swap ``background`` and
+    ``foreground``.
+    """
 
     pitch: Float[Array, ""]
     diameter: Float[Array, ""]
     background: Float[Array, ""]
     foreground: Float[Array, ""]
     edge: Float[Array, ""]
+    rotation: Float[Array, ""]
+    half_size: Float[Array, ""]
+    missing: Float[Array, ""]
+    seed: int = eqx.field(static=True)
 
-    def __init__(self, pitch=1.0, diameter=0.45, *, background=0.05, foreground=1.0, edge=0.01):
+    def __init__(self, pitch=1.0, diameter=0.45, *, background=0.05, foreground=1.0, edge=0.01,
+                 rotation=0.0, half_size=jnp.inf, missing=0.0, seed=0):
         f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
         self.pitch, self.diameter = f(pitch), f(diameter)
         self.background, self.foreground, self.edge = f(background), f(foreground), f(edge)
+        self.rotation, self.half_size, self.missing = f(rotation), f(half_size), f(missing)
+        self.seed = int(seed)
 
     def value_xy(self, xi, eta):
         """Radiance at surface coordinates (xi, eta), mm (elementwise)."""
-        dx = xi - jnp.round(xi / self.pitch) * self.pitch
-        dy = eta - jnp.round(eta / self.pitch) * self.pitch
-        r = jnp.sqrt(dx**2 + dy**2 + 1e-12)
-        return self.background + (self.foreground - self.background) * _soft_disc(r, 0.5 * self.diameter, self.edge)
+        c, s = jnp.cos(self.rotation), jnp.sin(self.rotation)  # exactly 1, 0 at rotation 0
+        a, b = c * xi + s * eta, c * eta - s * xi
+        i, j = jnp.round(a / self.pitch), jnp.round(b / self.pitch)
+        r = jnp.sqrt((a - i * self.pitch) ** 2 + (b - j * self.pitch) ** 2 + 1e-12)
+        ii, jj = i.astype(jnp.int32), j.astype(jnp.int32)
+        kept = _hash_uniform(ii, jj, self.seed, 5) >= self.missing
+        present = ((ii == 0) & (jj == 0)) | kept
+        present &= jnp.maximum(jnp.abs(i), jnp.abs(j)) * self.pitch <= self.half_size
+        disc = jnp.where(present, _soft_disc(r, 0.5 * self.diameter, self.edge), 0.0)
+        return self.background + (self.foreground - self.background) * disc
 
     def __call__(self, xi: Float[Array, "... 2"]) -> Float[Array, "..."]:
         return self.value_xy(xi[..., 0], xi[..., 1])
