@@ -1,9 +1,9 @@
 """From dot-target perspective views to DLFC correspondences (x, y, z, u, v) → (s, t).
 
-The optical axis fixes the origin: in each depth's most central view the dot nearest the image
-of the axis is (0, 0); in the other views the same physical dot is found where the nominal
-camera predicts it moves (its parallax, from ``optics.project``), so every view and depth
-indexes the same dot identically.
+The optical axis fixes the origin: in each depth's most central view the grid node nearest the
+image of the axis is (0, 0); in the other views the same node is found where the nominal camera
+predicts it moves (its parallax, from ``optics.project``), so every view and depth indexes the
+same dot identically, even where that dot is missing.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lffsi_jax.calib._target import detect_dots, index_grid
+from lffsi_jax.calib._dots import detect_dots, index_grid
 from lffsi_jax.optics import Camera, project
 
 
@@ -46,47 +46,110 @@ def axis_shift(camera: Camera, z_mm: float, uv: np.ndarray) -> np.ndarray:
     return np.asarray(f(jnp.asarray(uv, jnp.float32))) - np.asarray(project(camera, pt, jnp.zeros(2)))[None, :]
 
 
-def depth_correspondences(
+class ViewGeometry(NamedTuple):
+    """What indexing needs of the camera and the grid: ``axis_st`` (2,) (s, t) of the optical
+    axis in view (0, 0), lenslets; ``sign`` of the magnification (the image of +x points along
+    sign·s); ``aspect`` = row spacing / pitch (1 rectangular, √3/2 hexagonal)."""
+
+    axis_st: np.ndarray
+    sign: float
+    aspect: float
+
+
+def view_geometry(camera: Camera, grid) -> ViewGeometry:
+    """:class:`ViewGeometry` of a nominal ``camera`` and the fitted lenslet ``grid``, e.g.
+    ``depth_correspondences(views, st, uv, z, pitch_mm=1.0, shifts=axis_shift(camera, z, uv),
+    **view_geometry(camera, grid)._asdict())``."""
+    axis = np.asarray(grid.to_st(camera.sensor_to_pixel(jnp.zeros(2))), np.float64)
+    return ViewGeometry(axis, float(np.sign(camera.magnification)),
+                        float(camera.lattice.row_spacing / camera.lattice.pitch))
+
+
+class ViewDiagnostics(NamedTuple):
+    """Per view of one target image: ``dots`` (k,) blobs found, ``used`` (k,) dots indexed,
+    ``contrast`` (k,) dot/background contrast in noise units, ``reason`` (k,) why a view was
+    dropped ("" where used)."""
+
+    dots: np.ndarray
+    used: np.ndarray
+    contrast: np.ndarray
+    reason: tuple[str, ...]
+
+
+def view_correspondences(
     views: np.ndarray, st_coords: np.ndarray, uv: np.ndarray, z_mm: float, *, pitch_mm: float,
-    axis_st: np.ndarray, shifts: np.ndarray, sign: float, dark_dots: bool = False, aspect: float = 1.0,
-    min_dots: int = 5, name: str = "target image",
-) -> Correspondences:
-    """Correspondences of one target position.
+    axis_st: np.ndarray, shifts: np.ndarray, sign: float, aspect: float = 1.0,
+    lit: np.ndarray | None = None, dark_dots: bool = False, min_dots: int = 5,
+    min_contrast: float = 8.0,
+) -> tuple[Correspondences, ViewDiagnostics]:
+    """Correspondences of one target position, and why each dropped view was dropped.
 
     Args:
         views: (k, T, S) perspective views of the target image; st_coords (T, S, 2) their
-            lenslet coordinates; uv (k, 2) their perspectives, px.
-        axis_st: (s, t) of the optical axis in view (0, 0), lenslets. shifts: (k, 2) predicted
-            parallax of an on-axis point in each view (:func:`axis_shift`).
-        sign: sign of the magnification (image of +x along sign·s).
+            lenslet coordinates; uv (k, 2) their perspectives, px; lit (k, T, S) where the
+            microimages are lit (the white image's views; see ``detect_dots``).
+        axis_st, sign, aspect: :func:`view_geometry`. shifts: (k, 2) predicted parallax of an
+            on-axis point in each view (:func:`axis_shift`).
+    """
+    k = len(uv)
+    dots = detect_dots(views, st_coords, lit=lit, dark_dots=dark_dots, min_contrast=min_contrast)
+    counts = np.bincount(dots.view, minlength=k)
+    used = np.zeros(k, int)
+    reason = [""] * k
+    for i in range(k):
+        if dots.contrast[i] <= min_contrast:
+            reason[i] = f"no dots: contrast {dots.contrast[i]:.1f}× the noise (need {min_contrast:g}×)"
+        elif counts[i] < min_dots:
+            reason[i] = f"only {counts[i]} dots (need {min_dots})"
+    usable = sorted((i for i in range(k) if not reason[i]), key=lambda i: float(np.hypot(*uv[i])))
+    ref, origin_ref = None, axis_st  # the most central view with a grid: node (0, 0) nearest the axis
+    out = []
+    for i in usable:
+        sel = dots.view == i
+        guess = origin_ref + shifts[i] - (0.0 if ref is None else shifts[ref])
+        try:
+            g = index_grid(dots.st[sel], guess, sign, aspect=aspect)
+        except ValueError as err:
+            reason[i] = f"no grid: {err}"
+            continue
+        if ref is None:
+            ref, origin_ref = i, g.origin
+        elif g.offset > 0.35:
+            reason[i] = f"grid origin {g.offset:.2f} cells off the predicted parallax"
+            continue
+        n = int(g.ok.sum())
+        if n < min_dots:
+            reason[i] = f"only {n} of {counts[i]} dots on the grid (need {min_dots})"
+            continue
+        used[i] = n
+        xyz = np.concatenate([g.ij[g.ok] * pitch_mm, np.full((n, 1), z_mm)], axis=1)
+        out.append(Correspondences(xyz.astype(float), np.repeat(uv[i][None], n, 0), dots.st[sel][g.ok]))
+    corr = Correspondences.concat(out) if out else _empty()
+    return corr, ViewDiagnostics(counts, used, dots.contrast, tuple(reason))
+
+
+def _empty() -> Correspondences:
+    return Correspondences(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
+
+
+def depth_correspondences(
+    views: np.ndarray, st_coords: np.ndarray, uv: np.ndarray, z_mm: float, *, pitch_mm: float,
+    axis_st: np.ndarray, shifts: np.ndarray, sign: float, dark_dots: bool = False, aspect: float = 1.0,
+    min_dots: int = 5, name: str = "target image", lit: np.ndarray | None = None,
+) -> Correspondences:
+    """:func:`view_correspondences` without the diagnostics.
 
     Raises:
         ValueError naming ``name`` when no view shows enough dots.
     """
-    dots = detect_dots(views, st_coords, dark_dots=dark_dots)
-    counts = np.bincount(dots.view, minlength=len(uv))
-    usable = np.where(counts >= min_dots)[0]
-    if usable.size == 0:
-        raise ValueError(f"{name}: no dots found (at most {counts.max(initial=0)} blobs in a view; need {min_dots}); "
-                         "check the image, the target's dots = 'bright'/'dark', and the lenslet grid")
-    ref = usable[np.argmin(np.hypot(uv[usable, 0], uv[usable, 1]))]
-    sel = dots.view == ref
-    _, _, o, _ = index_grid(dots.st[sel], axis_st + shifts[ref], sign, aspect=aspect)
-    origin_ref = dots.st[sel][o]
-    out = []
-    for k in usable:
-        sel = dots.view == k
-        guess = origin_ref + shifts[k] - shifts[ref]
-        try:
-            ij, ok, o, cell = index_grid(dots.st[sel], guess, sign, aspect=aspect)
-        except ValueError:
-            continue
-        if np.linalg.norm((dots.st[sel][o] - guess) * np.array([1.0, aspect])) > 0.35 * cell:
-            continue  # the origin dot is not where the parallax puts it: skip the view, don't misindex
-        n = int(ok.sum())
-        xyz = np.concatenate([ij[ok] * pitch_mm, np.full((n, 1), z_mm)], axis=1)
-        out.append(Correspondences(xyz.astype(float), np.repeat(uv[k][None], n, 0), dots.st[sel][ok]))
-    return Correspondences.concat(out)
+    corr, diag = view_correspondences(views, st_coords, uv, z_mm, pitch_mm=pitch_mm, axis_st=axis_st,
+                                      shifts=shifts, sign=sign, aspect=aspect, lit=lit,
+                                      dark_dots=dark_dots, min_dots=min_dots)
+    if corr.xyz.shape[0] == 0:
+        raise ValueError(f"{name}: no dots found (at most {diag.dots.max(initial=0)} blobs in a view; "
+                         f"need {min_dots}); check the image, the target's dots = 'bright'/'dark', and "
+                         "the lenslet grid")
+    return corr
 
 
 def group_by_point(corr: Correspondences, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

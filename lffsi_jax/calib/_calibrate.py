@@ -1,0 +1,278 @@
+"""``calibrate``: white image + dot-target images → lenslet grid + DLFC model, with the
+diagnostics of every depth and view (what ``lffsi calibrate`` prints and writes to CAL.report/).
+
+Views with too few dots, and depths with no usable view, are dropped and recorded with the
+reason; the run fails (:class:`CalibrationError`, one message naming the file, the view, the
+depth, the cause and what to try) only when what remains cannot determine the polynomial.
+Gross outliers of the first fit (misindexed dots: > max(6 × the median error, 0.25 lenslets))
+are left out of a second fit and counted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from lffsi_jax.calib._dlfc import DLFC, FitReport, IllConditionedFit, default_z_order, fit_dlfc
+from lffsi_jax.calib._pipeline import (
+    Correspondences,
+    ViewDiagnostics,
+    axis_shift,
+    view_correspondences,
+    view_geometry,
+    view_grid,
+)
+from lffsi_jax.calib._target import Target
+from lffsi_jax.lightfield import fit_grid, perspective_views
+from lffsi_jax.optics import Camera
+
+_WHITE_FLOOR = 0.05  # lit: white-image views above this fraction of their mean (as the decoder)
+_OUTLIER = (6.0, 0.25)  # outliers: error > max(factor × median error, floor lenslets)
+
+
+class DepthReport(NamedTuple):
+    """One target position: its ``file`` and stated ``z_mm``, per-view ``views`` diagnostics
+    (None if never decoded), ``points`` used in the fit, ``dropped``: why the whole depth was
+    left out ("" if used)."""
+
+    file: str
+    z_mm: float
+    views: ViewDiagnostics | None
+    points: int
+    dropped: str
+
+
+class CalibrationResult(NamedTuple):
+    """Everything a calibration found. On failure (``CalibrationError.result``) ``dlfc`` and
+    ``report`` are None and ``message`` says why.
+
+    Attributes:
+        grid: the lenslet grid (``LensletGrid``) or None. dlfc: the model. report: its
+        :class:`FitReport` (over the inliers). correspondences: all observations (n, ·);
+        outliers: (n,) bool, those left out of the final fit. uv: (k, 2) perspectives, px;
+        radius: their radius, px. order, z_order: DLFC degrees. depths: a
+        :class:`DepthReport` per target position. message: "" or the error.
+    """
+
+    grid: object
+    dlfc: DLFC | None
+    report: FitReport | None
+    correspondences: Correspondences
+    outliers: np.ndarray
+    uv: np.ndarray
+    radius: float
+    order: int
+    z_order: int
+    depths: tuple[DepthReport, ...]
+    message: str = ""
+
+    def summary(self) -> str:
+        """The table ``lffsi calibrate`` prints (RMS per depth, lenslets), then what was dropped."""
+        g, r = self.grid, self.report
+        lines = [f"lenslet grid: {g.n_s} × {g.n_t} {g.kind}, pitch {float(g.pitch_px):.3f} px; "
+                 f"{len(self.uv)} perspectives (|uv| ≤ {self.radius:g} px); DLFC order {self.order}"
+                 f"{f' + depth terms to {self.z_order}' if self.z_order else ''}, "
+                 f"condition number {r.condition_number:.3g}",
+                 "reprojection RMS (lenslets = perspective-view pixels):", "    z_mm    points    rms"]
+        for z, n, e in zip(r.depths, r.points_per_depth, r.rms_per_depth, strict=True):
+            lines.append(f"  {z:+8.3f}  {n:8d}  {e:.4f}")
+        lines.append(f"  all       {int(r.points_per_depth.sum()):8d}  {r.rms:.4f}")
+        for d in self.depths:
+            if d.dropped:
+                lines.append(f"dropped z = {d.z_mm:+.3f} mm ({d.file}): {d.dropped}")
+            elif d.views is not None and (d.views.used == 0).any():
+                lines.append(f"z = {d.z_mm:+.3f} mm: {int((d.views.used == 0).sum())} of {len(self.uv)} "
+                             f"views dropped ({_first_reason(d.views, self.uv)})")
+        if self.outliers.any():
+            lines.append(f"{int(self.outliers.sum())} outlier correspondences left out of the fit")
+        return "\n".join(lines)
+
+    def to_json(self) -> dict:
+        """The report as JSON-ready data (``CAL.report/report.json``)."""
+        return _json(self)
+
+
+class CalibrationError(ValueError):
+    """Calibration failed; ``result`` holds what was found up to the failure (for the report)."""
+
+    def __init__(self, message: str, result: CalibrationResult | None = None):
+        super().__init__(message)
+        self.result = result
+
+
+def calibrate(
+    white: np.ndarray, target_images: Sequence[np.ndarray], target: Target, camera: Camera, *,
+    dark: np.ndarray | None = None, order: int = 3, z_order: int | None = None,
+    uv_radius: float | None = None, name: str = "white image", min_dots: int = 5,
+) -> CalibrationResult:
+    """Fit the lenslet grid to ``white`` and the DLFC polynomial to the dot-target images.
+
+    Args:
+        white: (H, W) white (flat-field) image, counts. target_images: one (H, W) image per
+            position of ``target`` (``load_target``), in its order. camera: the nominal camera
+            (lattice kind, magnification sign, parallax of the axis). dark: (H, W) dark image
+            subtracted from every image. order, z_order: DLFC degrees (z_order None:
+            ``default_z_order`` of the usable depths). uv_radius: perspectives with
+            u² + v² ≤ R² px (default min(5, 0.4 × microimage pitch)). name: the white image's
+            name in messages. min_dots: fewest dots a view must show.
+
+    Raises:
+        CalibrationError (a ValueError) with the partial result.
+    """
+    white = _image(white, name)
+    dark = None if dark is None else _image(dark, "dark image", white.shape)
+    empty = Correspondences(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
+    partial = CalibrationResult(None, None, None, empty, np.zeros(0, bool), np.zeros((0, 2)), 0.0, order,
+                                z_order or 0, tuple(DepthReport(str(f), z, None, 0, "not reached")
+                                                    for f, z in zip(target.files, target.z_mm, strict=True)))
+    if len(target_images) != len(target.files):
+        raise CalibrationError(f"{target.source}: {len(target_images)} images for {len(target.files)} "
+                               "positions", partial)
+    try:
+        grid = fit_grid(white, dark, lattice=camera.lattice.kind, name=name)
+    except ValueError as err:
+        msg = str(err) if name in str(err) else f"{name}: {err}"
+        raise CalibrationError(msg, partial._replace(message=msg)) from None
+    radius = float(uv_radius) if uv_radius is not None else min(5.0, 0.4 * float(grid.pitch_px))
+    if not radius >= 1:
+        raise CalibrationError(f"uv_radius must be at least 1 px, got {radius}", partial._replace(grid=grid))
+    uv = view_grid(radius)
+    geo = view_geometry(camera, grid)
+    wv = np.asarray(perspective_views(white, grid, uv, dark=dark)[0])
+    lit = wv > _WHITE_FLOOR * wv.mean()
+    depths, corr = [], []
+    for f, z, img in zip(target.files, target.z_mm, target_images, strict=True):
+        try:
+            img = _image(img, str(f), white.shape)
+        except CalibrationError as err:
+            raise CalibrationError(str(err), partial._replace(grid=grid, message=str(err))) from None
+        views, st = perspective_views(img, grid, uv, dark=dark, white=white)
+        c, diag = view_correspondences(np.asarray(views), np.asarray(st), uv, z, pitch_mm=target.pitch_mm,
+                                       axis_st=geo.axis_st, shifts=axis_shift(camera, z, uv), sign=geo.sign,
+                                       aspect=geo.aspect, lit=lit, dark_dots=target.dark_dots,
+                                       min_dots=min_dots)
+        dropped = "" if c.xyz.shape[0] else f"no usable view ({_first_reason(diag, uv)})"
+        depths.append(DepthReport(str(f), float(z), diag, int(c.xyz.shape[0]), dropped))
+        corr.append(c)
+    c = Correspondences.concat(corr)
+    result = partial._replace(grid=grid, correspondences=c, outliers=np.zeros(len(c.xyz), bool), uv=uv,
+                              radius=radius, depths=tuple(depths))
+    n_used = len({d.z_mm for d in depths if not d.dropped})
+    z_order = default_z_order(order, n_used) if z_order is None else int(z_order)
+    result = result._replace(z_order=z_order)
+    need = max(order, z_order) + 1
+    if n_used < need:
+        msg = _failure(target, depths, uv, n_used, need, order, z_order)
+        raise CalibrationError(msg, result._replace(message=msg))
+    return _fit(result, target)
+
+
+def _fit(result: CalibrationResult, target: Target) -> CalibrationResult:
+    c = result.correspondences
+    keep = np.ones(len(c.xyz), bool)
+    try:
+        for _ in range(2):
+            model, report = fit_dlfc(c.xyz[keep], c.uv[keep], c.st[keep], order=result.order,
+                                     z_order=result.z_order)
+            err = np.linalg.norm(report.residuals, axis=1)
+            bad = err > max(_OUTLIER[0] * np.median(err), _OUTLIER[1])
+            if not bad.any():
+                break
+            keep[np.flatnonzero(keep)[bad]] = False
+    except IllConditionedFit as e:
+        used = ", ".join(f"{d.z_mm:+.3f}" for d in result.depths if not d.dropped)
+        msg = f"{target.source}: {e} (usable depths z = {used} mm; see the dropped views per depth)"
+        raise CalibrationError(msg, result._replace(message=msg)) from None
+    points = {z: int(n) for z, n in zip(report.depths, report.points_per_depth, strict=True)}
+    depths = tuple(d._replace(points=points.get(round(d.z_mm, 6), 0)) for d in result.depths)
+    return result._replace(dlfc=model, report=report, outliers=~keep, depths=depths)
+
+
+def _image(a, name: str, shape: tuple[int, int] | None = None) -> np.ndarray:
+    a = np.asarray(a, np.float32)
+    if a.ndim != 2 or (shape is not None and a.shape != shape):
+        want = "a 2D image" if shape is None else f"the white image's shape {shape}"
+        raise CalibrationError(f"{name}: image shape {a.shape}, expected {want}")
+    if not np.isfinite(a).all():
+        raise CalibrationError(f"{name}: {int((~np.isfinite(a)).sum())} pixels are NaN or infinite; "
+                               "give the recorded image")
+    return a
+
+
+def _dropped_view(diag: ViewDiagnostics) -> int:
+    """The most central dropped view (``view_grid`` puts the centre first)."""
+    return next((i for i, r in enumerate(diag.reason) if r), 0)
+
+
+def _first_reason(diag: ViewDiagnostics, uv: np.ndarray) -> str:
+    """'REASON in view (u, v)' of the most central dropped view."""
+    i = _dropped_view(diag)
+    u, v = (int(round(q)) for q in uv[i])
+    return f"{diag.reason[i]} in view ({u}, {v})"
+
+
+def _hint(reason: str) -> str:
+    if reason.startswith("no dots"):
+        return ("the images show no dots: are they target images, exposed, the dots resolved? is the target "
+                "bright-on-dark (dots = \"bright\") or dark-on-bright (dots = \"dark\")?")
+    if reason.startswith("only"):
+        return ("is the target bright-on-dark (dots = \"bright\") or dark-on-bright (dots = \"dark\")? is the "
+                "black level 0 (then give the matching white image and --dark)? does the card fill the view?")
+    return ("the dots do not form one consistent grid: check the camera file's magnification and the "
+            "target's pitch_mm and z_mm")
+
+
+def _failure(target, depths, uv, n_used, need, order, z_order) -> str:
+    bad = [d for d in depths if d.dropped]
+    first = bad[0]
+    reason = _first_reason(first.views, uv)
+    more = f"; {len(bad) - 1} more depth(s) dropped" if len(bad) > 1 else ""
+    terms = f"order {order}" + (f" + depth terms to {z_order}" if z_order else "")
+    return (f"{target.source}: calibration failed: {n_used} of {len(depths)} target depths usable, DLFC "
+            f"{terms} needs {need}; {reason} of {first.file} (z = {first.z_mm:+.3f} mm){more}; "
+            f"{_hint(first.views.reason[_dropped_view(first.views)])}")
+
+
+def _num(x):
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _json(r: CalibrationResult) -> dict:
+    g, rep = r.grid, r.report
+    inl = ~r.outliers
+    c = r.correspondences
+    err = np.full(len(c.xyz), np.nan)
+    if rep is not None:
+        err[inl] = np.linalg.norm(rep.residuals, axis=1)
+    out_depths = []
+    for d in r.depths:
+        at = np.isclose(c.xyz[:, 2], d.z_mm)
+        views = []
+        if d.views is not None:
+            for i, q in enumerate(r.uv):
+                sel = at & np.all(np.isclose(c.uv, q), axis=1) & inl
+                views.append({"uv": [float(q[0]), float(q[1])], "dots": int(d.views.dots[i]),
+                              "used": int(d.views.used[i]), "contrast": _num(d.views.contrast[i]),
+                              "reason": d.views.reason[i],
+                              "rms": _num(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() and rep else None})
+        sel = at & inl
+        out_depths.append({"file": d.file, "z_mm": d.z_mm, "status": "dropped" if d.dropped else "used",
+                           "reason": d.dropped, "points": int(sel.sum()),
+                           "outliers": int((at & r.outliers).sum()),
+                           "rms": _num(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() and rep else None,
+                           "views": views})
+    return {
+        "status": "failed" if r.message else "ok", "message": r.message,
+        "grid": None if g is None else {"kind": g.kind, "n_s": int(g.n_s), "n_t": int(g.n_t),
+                                        "pitch_px": float(g.pitch_px),
+                                        "rotation_deg": float(np.rad2deg(float(g.rotation)))},
+        "perspectives": {"radius_px": r.radius, "uv": np.asarray(r.uv).tolist()},
+        "dlfc": None if rep is None else {"order": r.order, "z_order": r.z_order,
+                                          "condition_number": _num(rep.condition_number), "rms": rep.rms,
+                                          "max_error": rep.max_error, "points": int(inl.sum()),
+                                          "outliers": int(r.outliers.sum())},
+        "depths": out_depths,
+    }

@@ -1,0 +1,214 @@
+"""Dot detection in perspective views and the indexing of each dot to its (i, j) grid node.
+
+Robust to what real target images do: a background of exactly 0 or below it (dark-subtracted
+float or int16 images), hot and dead pixels, clipped dots, dark dots on a white card, a card
+smaller than the field of view, missing dots, an in-plane rotation, a small tilt and lens
+distortion. Gaps between microimages are told from dark target pixels by the white image's
+views (``lit``), never by the pixel value.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+_PLANE = np.zeros((3, 3, 3), bool)  # in-plane 4-connectivity of a (k, T, S) stack
+_PLANE[1] = ndimage.generate_binary_structure(2, 1)
+_RING = np.zeros((3, 3, 3), bool)  # the 8 in-plane neighbours
+_RING[1] = True
+_RING[1, 1, 1] = False
+
+
+class Dots(NamedTuple):
+    """Blobs found in a view stack: view index (m,), centroid (m, 2) in (s, t) lenslets, area
+    (m,) px, and per view the dot/background contrast in units of the noise (k,)."""
+
+    view: np.ndarray
+    st: np.ndarray
+    area: np.ndarray
+    contrast: np.ndarray
+
+
+def _level(v, lit, q):
+    """Per-view percentile ``q`` over the lit pixels, shape (k, 1, 1) (NaN where none is lit)."""
+    return np.nanpercentile(np.where(lit, v, np.nan), q, axis=(1, 2), keepdims=True)
+
+
+def detect_dots(
+    views: np.ndarray, st_coords: np.ndarray, *, lit: np.ndarray | None = None,
+    dark_dots: bool = False, min_area: float = 3.0, max_area_ratio: float = 6.0,
+    min_contrast: float = 8.0, grow: int = 2, spike: float = 0.2,
+) -> Dots:
+    """Sub-pixel dot centroids in every view at once.
+
+    Per view, over its lit pixels: background = median, dot level = 99.5th percentile, noise =
+    1.48 × MAD. Isolated spikes (a pixel beyond all 8 neighbours by more than ``spike`` × the
+    contrast and 6 noise σ: hot or dead pixels) are clipped to their neighbours first. Pixels
+    above halfway between background and dot level form the blobs (4-connected per view); the
+    centroid weights are the background-subtracted values over each blob grown by ``grow`` px.
+    Dropped: blobs within 2 px of an unlit pixel or the view border, blobs under ``min_area``
+    px or over ``max_area_ratio`` × the view's median blob area (card edges, merged dots), and
+    every blob of a view whose contrast is below ``min_contrast`` × the noise.
+
+    Args:
+        views: (k, T, S) perspective views (any offset, negatives allowed).
+        st_coords: (T, S, 2) their lenslet coordinates (``perspective_views``).
+        lit: (k, T, S) bool, True where the microimages are lit (e.g. the white image's views
+            above 5 % of their mean); None: every finite pixel.
+        dark_dots: dark dots on a bright card (the image is negated).
+    """
+    v = np.asarray(views, np.float32)
+    if v.ndim != 3 or np.shape(st_coords) != (*v.shape[1:], 2):
+        raise ValueError(f"need views (k, T, S) and st_coords (T, S, 2), got {v.shape} and "
+                         f"{np.shape(st_coords)}")
+    lit = np.isfinite(v) & (True if lit is None else np.asarray(lit, bool))
+    if dark_dots:
+        v = -v
+    v = np.where(lit, v, 0.0)
+    k = v.shape[0]
+    if not lit.any():
+        return Dots(np.zeros(0, int), np.zeros((0, 2)), np.zeros(0), np.zeros(k))
+    with np.errstate(all="ignore"):
+        bg, fg = _level(v, lit, 50), _level(v, lit, 99.5)
+        noise = 1.4826 * _level(np.abs(v - bg), lit, 50)
+        noise = np.maximum(noise, 1e-3 * np.abs(fg - bg)) + 1e-6
+        hi = ndimage.maximum_filter(np.where(lit, v, -np.inf), footprint=_RING, mode="nearest")
+        lo = ndimage.minimum_filter(np.where(lit, v, np.inf), footprint=_RING, mode="nearest")
+        step = np.maximum(spike * (fg - bg), 6 * noise)
+        v = np.where(lit & (v > hi + step), hi, np.where(lit & (v < lo - step), lo, v))
+        bg, fg = _level(v, lit, 50), _level(v, lit, 99.5)
+        noise = 1.4826 * _level(np.abs(v - bg), lit, 50)
+        noise = np.maximum(noise, 1e-3 * np.abs(fg - bg)) + 1e-6
+    contrast = np.nan_to_num(((fg - bg) / noise).reshape(k))
+    good = (contrast > min_contrast).reshape(k, 1, 1)
+    bg, fg = np.nan_to_num(bg), np.nan_to_num(fg)
+    labels, n = ndimage.label((v > bg + 0.5 * (fg - bg)) & lit & good, structure=_PLANE)
+    if n == 0:
+        return Dots(np.zeros(0, int), np.zeros((0, 2)), np.zeros(0), contrast)
+    grown = labels
+    for _ in range(grow):
+        grown = np.where(grown > 0, grown, ndimage.grey_dilation(grown, footprint=_PLANE))
+    w = np.clip(v - bg, 0, None) * (grown > 0) * lit
+    idx = np.arange(1, n + 1)
+    kk, ii, jj = np.indices(v.shape, dtype=np.float64)
+    sw = ndimage.sum_labels(w, grown, idx)
+    ci = ndimage.sum_labels(w * ii, grown, idx) / np.maximum(sw, 1e-12)
+    cj = ndimage.sum_labels(w * jj, grown, idx) / np.maximum(sw, 1e-12)
+    area = ndimage.sum_labels(np.ones(v.shape), labels, idx)
+    view = np.rint(ndimage.sum_labels(kk, labels, idx) / np.maximum(area, 1)).astype(int)
+    unlit = ndimage.binary_dilation(~lit, structure=_PLANE, iterations=2)
+    unlit[:, [0, -1], :] = True
+    unlit[:, :, [0, -1]] = True
+    touches = ndimage.maximum(unlit.astype(np.uint8), grown, idx) > 0
+    keep = (~touches) & (area >= min_area) & (sw > 0)
+    typical = np.zeros(k)
+    for i in np.unique(view[keep]):
+        typical[i] = np.median(area[keep & (view == i)])
+    keep &= area <= max_area_ratio * typical[view]
+    o = np.asarray(st_coords[0, 0], np.float64)
+    ds = st_coords[0, 1] - o if v.shape[2] > 1 else np.array([1.0, 0.0])
+    dt = st_coords[1, 0] - o if v.shape[1] > 1 else np.array([0.0, 1.0])
+    st = o[None] + cj[:, None] * ds[None] + ci[:, None] * dt[None]  # the view grid is affine in (j, i)
+    return Dots(view[keep], st[keep], area[keep], contrast)
+
+
+class GridIndex(NamedTuple):
+    """Dots of one view on their grid: ``ij`` (m, 2) int node indices (node (0, 0) nearest the
+    guess), ``ok`` (m,) bool (on a node, alone there), ``origin`` (2,) lenslets: where node
+    (0, 0) lies (fitted), ``offset``: distance guess → node (0, 0) in cells, ``cell``: spacing
+    in metric lenslets."""
+
+    ij: np.ndarray
+    ok: np.ndarray
+    origin: np.ndarray
+    offset: float
+    cell: float
+
+
+def _design(ij, quadratic):
+    i, j = ij[:, 0].astype(float), ij[:, 1].astype(float)
+    cols = [np.ones_like(i), i, j] + ([i * i, i * j, j * j] if quadratic else [])
+    return np.stack(cols, axis=1)
+
+
+def _jacobian(coef, ij, quadratic):
+    """(m, 2, 2) d position / d (i, j) of the fitted map at ``ij`` (rows: d/di, d/dj)."""
+    jac = np.broadcast_to(coef[1:3], (len(ij), 2, 2)).copy()
+    if quadratic:
+        i, j = ij[:, 0, None].astype(float), ij[:, 1, None].astype(float)
+        jac[:, 0] += 2 * i * coef[3] + j * coef[4]
+        jac[:, 1] += i * coef[4] + 2 * j * coef[5]
+    return jac
+
+
+def _fractional(p, ij, coef, quadratic):
+    """Continuous grid indices of positions ``p``: one Newton step of the fitted map from ``ij``."""
+    r = p - _design(ij, quadratic) @ coef
+    return ij + np.linalg.solve(np.transpose(_jacobian(coef, ij, quadratic), (0, 2, 1)), r[..., None])[..., 0]
+
+
+def index_grid(
+    st: np.ndarray, origin_guess: np.ndarray, sign: float, *, aspect: float = 1.0, rounds: int = 4,
+    tolerance: float = 0.3,
+) -> GridIndex:
+    """Integer grid indices (i, j) of the dots of one view.
+
+    The lattice basis comes from nearest-neighbour vectors (median length, 4-fold circular mean
+    of their angles: any in-plane rotation below 45°), oriented so that +i points along
+    ``sign``·s (sign = sign of M) and +j is +i turned by +90°. Indices relative to the dot
+    nearest the guess are refined by fitting index → position (affine, then quadratic: tilt and
+    distortion) and re-rounding ``rounds`` times; node (0, 0) is the node of the fitted map
+    nearest ``origin_guess`` (lenslets), whether a dot is there or not. Dots more than
+    ``tolerance`` cells from their node, or sharing a node, are not ``ok``.
+
+    Args:
+        st: (m, 2) dot centroids, lenslets. aspect: metric size of one t unit in s units (row
+            spacing / pitch: 1 rectangular, √3/2 hexagonal).
+
+    Raises:
+        ValueError: fewer than 5 dots, or dots that do not form a 2D grid.
+    """
+    st = np.asarray(st, np.float64)
+    m = st.shape[0]
+    if m < 5:
+        raise ValueError(f"only {m} dots: need at least 5 to find the grid")
+    scale = np.array([1.0, aspect])
+    p = st * scale
+    d, nb = cKDTree(p).query(p, k=5)
+    vec = (p[nb[:, 1:]] - p[:, None, :]).reshape(-1, 2)
+    a = float(np.median(d[:, 1]))
+    if not a > 0:
+        raise ValueError("dots coincide: no grid spacing")
+    sel = np.abs(d[:, 1:].reshape(-1) - a) < 0.25 * a
+    phi = np.angle(np.mean(np.exp(4j * np.arctan2(vec[sel, 1], vec[sel, 0])))) / 4
+    phi = max((phi + q * np.pi / 2 for q in range(4)), key=lambda c: sign * np.cos(c))
+    basis = a * np.array([[np.cos(phi), np.sin(phi)], [-np.sin(phi), np.cos(phi)]])  # rows e_i, e_j
+    guess = np.asarray(origin_guess, np.float64) * scale
+    seed = int(np.argmin(np.sum((p - guess) ** 2, axis=1)))
+    ij = np.rint((p - p[seed]) @ np.linalg.inv(basis)).astype(int)
+    ok = np.ones(m, bool)
+    coef, quad = None, False
+    for r in range(rounds):
+        quad = r > 0 and ok.sum() >= 12
+        design = _design(ij[ok], quad)
+        if ok.sum() < 3 or np.linalg.matrix_rank(design) < design.shape[1]:
+            raise ValueError(f"{int(ok.sum())} dots on the grid do not span two directions")
+        coef = np.linalg.lstsq(design, p[ok], rcond=None)[0]
+        if abs(np.linalg.det(coef[1:3])) < 1e-6 * a * a:
+            raise ValueError("the dots do not form a 2D grid")
+        frac = _fractional(p, ij, coef, quad)
+        ij = np.rint(frac).astype(int)
+        ok = np.all(np.abs(frac - ij) < tolerance, axis=1)
+    node = np.zeros((1, 2), int)
+    for _ in range(3):
+        g = _fractional(guess[None], node, coef, quad)
+        node = np.rint(g).astype(int)
+    ij = ij - node
+    origin = (_design(node, quad) @ coef)[0] / scale
+    key = ij[:, 0] * 100003 + ij[:, 1]
+    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    ok &= counts[inv.reshape(-1)] == 1
+    return GridIndex(ij, ok, origin, float(np.linalg.norm(g - node)), a)
