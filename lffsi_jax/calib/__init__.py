@@ -7,6 +7,7 @@ from lffsi_jax.calib._calibrate import (
     CalibrationResult,
     DepthReport,
     calibrate,
+    provenance_inputs,
 )
 from lffsi_jax.calib._dlfc import (
     DLFC,
@@ -62,6 +63,7 @@ __all__ = [
     "index_grid",
     "load_calibration",
     "load_target",
+    "provenance_inputs",
     "refine_camera",
     "save_calibration",
     "triangulate",

@@ -130,6 +130,11 @@ def calibrate(
     if len(target_images) != len(target.files):
         raise CalibrationError(f"{target.source}: {len(target_images)} images for {len(target.files)} "
                                "positions", partial)
+    try:  # every image is checked before any work
+        target_images = [_image(img, str(f), white.shape) for f, img in zip(target.files, target_images,
+                                                                             strict=True)]
+    except CalibrationError as err:
+        raise CalibrationError(str(err), partial._replace(message=str(err))) from None
     try:
         grid = fit_grid(white, dark, lattice=camera.lattice.kind, name=name)
     except ValueError as err:
@@ -144,10 +149,6 @@ def calibrate(
     lit = wv > _WHITE_FLOOR * wv.mean()
     depths, corr = [], []
     for f, z, img in zip(target.files, target.z_mm, target_images, strict=True):
-        try:
-            img = _image(img, str(f), white.shape)
-        except CalibrationError as err:
-            raise CalibrationError(str(err), partial._replace(grid=grid, message=str(err))) from None
         views, st = perspective_views(img, grid, uv, dark=dark, white=white)
         c, diag = view_correspondences(np.asarray(views), np.asarray(st), uv, z, pitch_mm=target.pitch_mm,
                                        axis_st=geo.axis_st, shifts=axis_shift(camera, z, uv), sign=geo.sign,
@@ -167,6 +168,13 @@ def calibrate(
         msg = _failure(target, depths, uv, n_used, need, order, z_order)
         raise CalibrationError(msg, result._replace(message=msg))
     return _fit(result, target)
+
+
+def provenance_inputs(white, target: Target, camera, dark=None) -> dict:
+    """The ``inputs`` of ``save_calibration`` for these files: role → path (checksummed there)."""
+    out = {"white": white, "target": target.source, "camera": camera,
+           **{f"position[{i}]": f for i, f in enumerate(target.files)}}
+    return out if dark is None else {**out, "dark": dark}
 
 
 def _fit(result: CalibrationResult, target: Target) -> CalibrationResult:
@@ -226,12 +234,14 @@ def _hint(reason: str) -> str:
 
 def _failure(target, depths, uv, n_used, need, order, z_order) -> str:
     bad = [d for d in depths if d.dropped]
-    first = bad[0]
-    reason = _first_reason(first.views, uv)
-    more = f"; {len(bad) - 1} more depth(s) dropped" if len(bad) > 1 else ""
     terms = f"order {order}" + (f" + depth terms to {z_order}" if z_order else "")
-    return (f"{target.source}: calibration failed: {n_used} of {len(depths)} target depths usable, DLFC "
-            f"{terms} needs {need}; {reason} of {first.file} (z = {first.z_mm:+.3f} mm){more}; "
+    head = (f"{target.source}: calibration failed: {n_used} of {len(depths)} target depths usable, DLFC "
+            f"{terms} needs {need} distinct depths")
+    if not bad:
+        return f"{head}; add positions at other depths, or lower --order/--z-order"
+    first = bad[0]
+    more = f"; {len(bad) - 1} more depth(s) dropped" if len(bad) > 1 else ""
+    return (f"{head}; {_first_reason(first.views, uv)} of {first.file} (z = {first.z_mm:+.3f} mm){more}; "
             f"{_hint(first.views.reason[_dropped_view(first.views)])}")
 
 

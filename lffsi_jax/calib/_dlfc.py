@@ -147,12 +147,17 @@ def _solve(a, b):
 
 
 @jax.jit
-def _fit_kernel(q, st, exps_onehot):
-    """Design matrix + SVD solve (jitted; ``exps_onehot`` carries the static exponent table)."""
+def _fit_kernel(q, st, weight, exps_onehot):
+    """Design matrix + SVD solve (jitted; ``exps_onehot`` carries the static exponent table;
+    rows of ``weight`` 0 are padding, so that a power-of-two row count compiles once)."""
     order = exps_onehot.shape[2] - 1
-    a = jnp.prod(jnp.einsum("nvk,tvk->ntv", powers(q, order), exps_onehot), axis=2)
-    coef, sv = _solve(a, st)
-    return coef, sv, a @ coef - st
+    a = jnp.prod(jnp.einsum("nvk,tvk->ntv", powers(q, order), exps_onehot), axis=2) * weight[:, None]
+    coef, sv = _solve(a, st * weight[:, None])
+    return coef, sv, a @ coef - st * weight[:, None]
+
+
+def _padded(n: int) -> int:
+    return max(256, 1 << (int(n) - 1).bit_length())
 
 
 def fit_dlfc(
@@ -195,8 +200,12 @@ def fit_dlfc(
     center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     onehot = (exps[:, :, None] == np.arange(degree + 1)[None, None, :]).astype(np.float64)
     with jax.enable_x64(True):
-        coef, sv, res = _fit_kernel(jnp.asarray((p - center) / half), jnp.asarray(st), jnp.asarray(onehot))
-        coef, sv, res = np.asarray(coef), np.asarray(sv), np.asarray(res)
+        n, pad = xyz.shape[0], _padded(xyz.shape[0]) - xyz.shape[0]
+        q = np.pad((p - center) / half, ((0, pad), (0, 0)))
+        w = np.pad(np.ones(n), (0, pad))
+        coef, sv, res = _fit_kernel(jnp.asarray(q), jnp.asarray(np.pad(st, ((0, pad), (0, 0)))), jnp.asarray(w),
+                                    jnp.asarray(onehot))
+        coef, sv, res = np.asarray(coef), np.asarray(sv), np.asarray(res)[:n]
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
     if not cond < max_condition:
         raise IllConditionedFit(f"ill-conditioned DLFC fit: condition number {cond:.3g} > {max_condition:.3g} "

@@ -37,15 +37,25 @@ def _level(v, lit, q):
     return np.nanpercentile(np.where(lit, v, np.nan), q, axis=(1, 2), keepdims=True)
 
 
+def _noise(v, lit, bg, fg):
+    """Per-view noise σ (k, 1, 1): 1.48 × the median |difference| of lit neighbours along s, /√2
+    (the dot pattern itself barely enters, unlike a MAD about the median); floored at 1e-3 of
+    the contrast so that noise-free images work."""
+    pair = lit[:, :, 1:] & lit[:, :, :-1]
+    d = np.where(pair, np.abs(np.diff(v, axis=2)), np.nan)
+    sigma = 1.4826 / np.sqrt(2) * np.nanmedian(d, axis=(1, 2), keepdims=True)
+    return np.maximum(np.nan_to_num(sigma), 1e-3 * np.abs(np.nan_to_num(fg - bg))) + 1e-6
+
+
 def detect_dots(
     views: np.ndarray, st_coords: np.ndarray, *, lit: np.ndarray | None = None,
     dark_dots: bool = False, min_area: float = 3.0, max_area_ratio: float = 6.0,
-    min_contrast: float = 8.0, grow: int = 2, spike: float = 0.2,
+    min_contrast: float = 5.0, grow: int = 2, spike: float = 0.2,
 ) -> Dots:
     """Sub-pixel dot centroids in every view at once.
 
-    Per view, over its lit pixels: background = median, dot level = 99.5th percentile, noise =
-    1.48 × MAD. Isolated spikes (a pixel beyond all 8 neighbours by more than ``spike`` × the
+    Per view, over its lit pixels: background = median, dot level = 99.5th percentile, noise
+    from neighbour differences. Isolated spikes (a pixel beyond all 8 neighbours by more than ``spike`` × the
     contrast and 6 noise σ: hot or dead pixels) are clipped to their neighbours first. Pixels
     above halfway between background and dot level form the blobs (4-connected per view); the
     centroid weights are the background-subtracted values over each blob grown by ``grow`` px.
@@ -73,15 +83,13 @@ def detect_dots(
         return Dots(np.zeros(0, int), np.zeros((0, 2)), np.zeros(0), np.zeros(k))
     with np.errstate(all="ignore"):
         bg, fg = _level(v, lit, 50), _level(v, lit, 99.5)
-        noise = 1.4826 * _level(np.abs(v - bg), lit, 50)
-        noise = np.maximum(noise, 1e-3 * np.abs(fg - bg)) + 1e-6
+        noise = _noise(v, lit, bg, fg)
         hi = ndimage.maximum_filter(np.where(lit, v, -np.inf), footprint=_RING, mode="nearest")
         lo = ndimage.minimum_filter(np.where(lit, v, np.inf), footprint=_RING, mode="nearest")
         step = np.maximum(spike * (fg - bg), 6 * noise)
         v = np.where(lit & (v > hi + step), hi, np.where(lit & (v < lo - step), lo, v))
         bg, fg = _level(v, lit, 50), _level(v, lit, 99.5)
-        noise = 1.4826 * _level(np.abs(v - bg), lit, 50)
-        noise = np.maximum(noise, 1e-3 * np.abs(fg - bg)) + 1e-6
+        noise = _noise(v, lit, bg, fg)
     contrast = np.nan_to_num(((fg - bg) / noise).reshape(k))
     good = (contrast > min_contrast).reshape(k, 1, 1)
     bg, fg = np.nan_to_num(bg), np.nan_to_num(fg)
@@ -192,7 +200,7 @@ def index_grid(
     ok = np.ones(m, bool)
     coef, quad = None, False
     for r in range(rounds):
-        quad = r > 0 and ok.sum() >= 12
+        quad = r > 0 and ok.sum() >= 12 and np.linalg.matrix_rank(_design(ij[ok], True)) == 6
         design = _design(ij[ok], quad)
         if ok.sum() < 3 or np.linalg.matrix_rank(design) < design.shape[1]:
             raise ValueError(f"{int(ok.sum())} dots on the grid do not span two directions")

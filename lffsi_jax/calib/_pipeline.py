@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,9 +42,13 @@ def view_grid(radius: float) -> np.ndarray:
 
 def axis_shift(camera: Camera, z_mm: float, uv: np.ndarray) -> np.ndarray:
     """Predicted (s, t) of the on-axis point at depth z in each view minus that in view (0, 0), lenslets."""
-    pt = jnp.array([0.0, 0.0, z_mm])
-    f = jax.vmap(lambda u: project(camera, pt, u))
-    return np.asarray(f(jnp.asarray(uv, jnp.float32))) - np.asarray(project(camera, pt, jnp.zeros(2)))[None, :]
+    return np.asarray(_axis_shift(camera, jnp.asarray(z_mm, jnp.float32), jnp.asarray(uv, jnp.float32)))
+
+
+@eqx.filter_jit
+def _axis_shift(camera, z, uv):
+    pt = jnp.stack([jnp.zeros_like(z), jnp.zeros_like(z), z])
+    return jax.vmap(lambda u: project(camera, pt, u))(uv) - project(camera, pt, jnp.zeros(2))[None, :]
 
 
 class ViewGeometry(NamedTuple):
@@ -80,7 +85,7 @@ def view_correspondences(
     views: np.ndarray, st_coords: np.ndarray, uv: np.ndarray, z_mm: float, *, pitch_mm: float,
     axis_st: np.ndarray, shifts: np.ndarray, sign: float, aspect: float = 1.0,
     lit: np.ndarray | None = None, dark_dots: bool = False, min_dots: int = 5,
-    min_contrast: float = 8.0,
+    min_contrast: float = 5.0,
 ) -> tuple[Correspondences, ViewDiagnostics]:
     """Correspondences of one target position, and why each dropped view was dropped.
 

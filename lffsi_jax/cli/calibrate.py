@@ -31,7 +31,13 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lffsi_jax.calib import CalibrationError, calibrate, load_target, save_calibration
+    from lffsi_jax.calib import (
+        CalibrationError,
+        calibrate,
+        load_target,
+        provenance_inputs,
+        save_calibration,
+    )
     from lffsi_jax.io.camera_file import load_camera
     from lffsi_jax.io.tiff import read_tiff
     from lffsi_jax.viz import calibration_report, report_folder
@@ -50,12 +56,9 @@ def run(args: argparse.Namespace) -> int:
             calibration_report(err.result, white, folder)
             raise CalibrationError(f"{err} (report: {folder}/)") from None
         raise
-    inputs = {"white": args.white, "target": args.target, "camera": args.camera,
-              **{f"position[{i}]": f for i, f in enumerate(target.files)}}
-    if args.dark is not None:
-        inputs["dark"] = args.dark
     save_calibration(args.out, grid=result.grid, dlfc=result.dlfc, report=result.report,
-                     camera_toml=Path(args.camera).read_text(), inputs=inputs)
+                     camera_toml=Path(args.camera).read_text(),
+                     inputs=provenance_inputs(args.white, target, args.camera, args.dark))
     calibration_report(result, white, folder)
     print(result.summary())
     print(f"wrote {args.out}")
