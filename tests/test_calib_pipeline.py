@@ -152,5 +152,6 @@ def test_cli_bad_inputs(dataset, tmp_path, capsys):
     nodots.write_text(tomli_w.dumps(doc))
     assert _cli(dataset, nodots, tmp_path / "c.npz") == 1
     err = capsys.readouterr().err
-    assert "blank.tif: no dots found" in err
+    assert "no dots" in err and "view (0, 0) of " in err and "blank.tif (z = +0.000 mm)" in err, err
+    assert (tmp_path / "c.report/report.json").is_file()  # the report says why
     assert not (tmp_path / "c.npz").exists()

@@ -164,7 +164,7 @@ def calibrate(
     z_order = default_z_order(order, n_used) if z_order is None else int(z_order)
     result = result._replace(z_order=z_order)
     need = max(order, z_order) + 1
-    if n_used < need:
+    if n_used < need and any(d.dropped for d in depths):  # else fit_dlfc says what is missing
         msg = _failure(target, depths, uv, n_used, need, order, z_order)
         raise CalibrationError(msg, result._replace(message=msg))
     return _fit(result, target)
@@ -237,8 +237,6 @@ def _failure(target, depths, uv, n_used, need, order, z_order) -> str:
     terms = f"order {order}" + (f" + depth terms to {z_order}" if z_order else "")
     head = (f"{target.source}: calibration failed: {n_used} of {len(depths)} target depths usable, DLFC "
             f"{terms} needs {need} distinct depths")
-    if not bad:
-        return f"{head}; add positions at other depths, or lower --order/--z-order"
     first = bad[0]
     more = f"; {len(bad) - 1} more depth(s) dropped" if len(bad) > 1 else ""
     return (f"{head}; {_first_reason(first.views, uv)} of {first.file} (z = {first.z_mm:+.3f} mm){more}; "

@@ -153,9 +153,22 @@ def _jacobian(coef, ij, quadratic):
 
 
 def _fractional(p, ij, coef, quadratic):
-    """Continuous grid indices of positions ``p``: one Newton step of the fitted map from ``ij``."""
+    """Continuous grid indices of positions ``p``: one Newton step of the fitted map from ``ij``
+    (r = d·J, J rows d/di, d/dj: d = r·J⁻¹, the 2×2 inverse in closed form)."""
     r = p - _design(ij, quadratic) @ coef
-    return ij + np.linalg.solve(np.transpose(_jacobian(coef, ij, quadratic), (0, 2, 1)), r[..., None])[..., 0]
+    jac = _jacobian(coef, ij, quadratic)
+    (a, b), (c, d) = jac[:, 0].T, jac[:, 1].T
+    det = a * d - b * c
+    det = np.where(np.abs(det) > 1e-12 * (np.abs(a * d) + np.abs(b * c) + 1e-30), det, np.inf)  # stay put
+    return ij + np.stack([r[:, 0] * d - r[:, 1] * c, r[:, 1] * a - r[:, 0] * b], axis=1) / det[:, None]
+
+
+def _spans(ij, quadratic) -> bool:
+    """Whether the nodes ``ij`` determine the map: ≥ 2 (quadratic: 3) distinct i and j, and
+    not all on one line."""
+    need = 3 if quadratic else 2
+    rows = np.unique(ij[:, 0]).size >= need and np.unique(ij[:, 1]).size >= need
+    return rows and np.unique(ij[:, 0] - ij[:, 1]).size >= need
 
 
 def index_grid(
@@ -200,11 +213,10 @@ def index_grid(
     ok = np.ones(m, bool)
     coef, quad = None, False
     for r in range(rounds):
-        quad = r > 0 and ok.sum() >= 12 and np.linalg.matrix_rank(_design(ij[ok], True)) == 6
-        design = _design(ij[ok], quad)
-        if ok.sum() < 3 or np.linalg.matrix_rank(design) < design.shape[1]:
+        quad = r > 0 and ok.sum() >= 12 and _spans(ij[ok], True)
+        if not _spans(ij[ok], False):
             raise ValueError(f"{int(ok.sum())} dots on the grid do not span two directions")
-        coef = np.linalg.lstsq(design, p[ok], rcond=None)[0]
+        coef = np.linalg.lstsq(_design(ij[ok], quad), p[ok], rcond=None)[0]
         if abs(np.linalg.det(coef[1:3])) < 1e-6 * a * a:
             raise ValueError("the dots do not form a 2D grid")
         frac = _fractional(p, ij, coef, quad)
