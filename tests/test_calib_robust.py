@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -74,9 +75,8 @@ def _readout(images, mode: str, seed: int = 0, **sensor):
     return [synth.dark_subtracted(r, master, mode) for r in raw], np.zeros(master.shape, np.float32)
 
 
-def _target(dark_dots=False, n=len(DEPTHS)):
-    from pathlib import Path
-
+def _target(dark_dots=False, n=None):
+    n = len(DEPTHS) if n is None else n
     return Target(PITCH, DIAM, dark_dots, tuple(Path(f"calib/z{z:+.3f}.tif") for z in DEPTHS[:n]), DEPTHS[:n],
                   Path("target.toml"))
 
