@@ -42,11 +42,12 @@ def calibration_report(result, white: np.ndarray | None, folder: str | Path) -> 
     return paths
 
 
-def _panels(n: int, size: float = 2.6):
+def _panels(n: int, size: float = 3.2):
     plt = _plt()
     cols = min(n, 5)
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(size * cols + 0.8, size * rows + 0.4), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(size * cols + 1.2, size * rows + 0.6), squeeze=False,
+                             layout="constrained")
     axes = axes.ravel()
     for ax in axes[n:]:
         ax.set_axis_off()
