@@ -30,14 +30,26 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine
 
-SENSOR = {"black level 64": {"sensor": {"dark_offset_counts": 64}},
-          "black level 0, black card": {"sensor": {"dark_offset_counts": 0}, "target": {"background": 0.0}},
-          "dark-subtracted int16, black card": {"sensor": {"dark_offset_counts": 64, "dark_subtraction": "int16"},
-                                                "target": {"background": 0.0}}}
+SENSOR = {
+    "black level 64": {"sensor": {"dark_offset_counts": 64}},
+    "black level 0, black card": {
+        "sensor": {"dark_offset_counts": 0},
+        "target": {"background": 0.0},
+    },
+    "dark-subtracted int16, black card": {
+        "sensor": {"dark_offset_counts": 64, "dark_subtraction": "int16"},
+        "target": {"background": 0.0},
+    },
+}
 VARIANTS = {
-    "hot + dead pixels 1e-3, saturation 2000": {"sensor": {"dark_offset_counts": 0, "hot_pixel_fraction": 1e-3,
-                                                           "dead_pixel_fraction": 1e-3,
-                                                           "saturation_counts": 2000}},
+    "hot + dead pixels 1e-3, saturation 2000": {
+        "sensor": {
+            "dark_offset_counts": 0,
+            "hot_pixel_fraction": 1e-3,
+            "dead_pixel_fraction": 1e-3,
+            "saturation_counts": 2000,
+        }
+    },
     "dark dots": {"target": {"dots": "dark"}},
     "finite card (half 2 mm)": {"target": {"half_size_mm": 2.0}},
     "10 % dots missing": {"target": {"missing_fraction": 0.1}},
@@ -51,9 +63,14 @@ VARIANTS = {
 def config(kind: str, extra: dict):
     from lffsi_jax.synth import SynthConfig
 
-    base = {"camera": {"crop": [40, 30], "lattice": kind}, "sequence": {"n_frames": 1}, "particles": None,
-            "flow": {"kind": "none"}, "surface": {"kind": "none"},
-            "target": {"depths_mm": [-20.0, -10.0, 0.0, 10.0, 20.0]}}
+    base = {
+        "camera": {"crop": [40, 30], "lattice": kind},
+        "sequence": {"n_frames": 1},
+        "particles": None,
+        "flow": {"kind": "none"},
+        "surface": {"kind": "none"},
+        "target": {"depths_mm": [-20.0, -10.0, 0.0, 10.0, 20.0]},
+    }
     for k, v in extra.items():
         base[k] = {**base.get(k, {}), **v}
     return SynthConfig.model_validate(base)
@@ -68,31 +85,59 @@ def ours(d: Path) -> str:
     tg = calib.load_target(d / "target.toml")
     t0 = time.perf_counter()
     try:
-        r = calib.calibrate(read_tiff(d / "white.tif"), [read_tiff(f) for f in tg.files], tg, cam,
-                            dark=read_tiff(d / "dark.tif"))
+        r = calib.calibrate(
+            read_tiff(d / "white.tif"),
+            [read_tiff(f) for f in tg.files],
+            tg,
+            cam,
+            dark=read_tiff(d / "dark.tif"),
+        )
     except calib.CalibrationError as err:
         return f"FAILED ({err})"
     dt = time.perf_counter() - t0
     c = r.correspondences
     pred = np.asarray(calib.dlfc_map(r.dlfc, c.xyz, c.uv))
-    true = np.asarray(jax.vmap(optics.project, (None, 0, 0))(cam, jnp.asarray(c.xyz, jnp.float32),
-                                                             jnp.asarray(c.uv, jnp.float32)))
+    true = np.asarray(
+        jax.vmap(optics.project, (None, 0, 0))(
+            cam, jnp.asarray(c.xyz, jnp.float32), jnp.asarray(c.uv, jnp.float32)
+        )
+    )
     diff = pred - true
     model = float(np.sqrt(np.mean(np.sum((diff - np.rint(diff.mean(0))) ** 2, -1))))
     per = " ".join(f"{e:.3f}" for e in r.report.rms_per_depth)
     views = sum(int((dr.views.used > 0).sum()) for dr in r.depths if dr.views is not None)
-    return (f"RMS {r.report.rms:.4f} (per depth {per}); DLFC − model {model:.4f}; "
-            f"{len(c.xyz) - int(r.outliers.sum())} points, {views}/{len(r.uv) * len(r.depths)} views, "
-            f"{int(r.outliers.sum())} outliers; {dt:.1f} s")
+    return (
+        f"RMS {r.report.rms:.4f} (per depth {per}); DLFC − model {model:.4f}; "
+        f"{len(c.xyz) - int(r.outliers.sum())} points, {views}/{len(r.uv) * len(r.depths)} views, "
+        f"{int(r.outliers.sum())} outliers; {dt:.1f} s"
+    )
 
 
 def peer(d: Path, path: str) -> str:
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "lffsi_jax.cli.main", "calibrate", "--white", str(d / "white.tif"),
-               "--dark", str(d / "dark.tif"), "--target", str(d / "target.toml"), "--camera",
-               str(d / "camera.toml"), "--out", f"{tmp}/cal.npz"]
-        p = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp,  # not this checkout's package
-                           env={**os.environ, "PYTHONPATH": path})
+        cmd = [
+            sys.executable,
+            "-m",
+            "lffsi_jax.cli.main",
+            "calibrate",
+            "--white",
+            str(d / "white.tif"),
+            "--dark",
+            str(d / "dark.tif"),
+            "--target",
+            str(d / "target.toml"),
+            "--camera",
+            str(d / "camera.toml"),
+            "--out",
+            f"{tmp}/cal.npz",
+        ]
+        p = subprocess.run(
+            cmd,
+            capture_output=True,
+            text=True,
+            cwd=tmp,  # not this checkout's package
+            env={**os.environ, "PYTHONPATH": path},
+        )
     if p.returncode:
         return "FAILED (" + p.stderr.strip().splitlines()[-1][:160] + ")"
     rms = next(line.split()[-1] for line in p.stdout.splitlines() if line.strip().startswith("all"))
@@ -101,7 +146,9 @@ def peer(d: Path, path: str) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--peer", default=None, help="package checkout before calib.calibrate (PYTHONPATH)")
+    ap.add_argument(
+        "--peer", default=None, help="package checkout before calib.calibrate (PYTHONPATH)"
+    )
     ap.add_argument("--only", nargs="*", default=None)
     args = ap.parse_args()
     from lffsi_jax.synth import write_dataset

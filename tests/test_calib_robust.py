@@ -1,10 +1,12 @@
-"""``calib.calibrate`` on cameras and targets it was not tuned to: a black level of 0, dark-subtracted
+"""``calib.calibrate`` on cameras and targets it was not tuned to: a black level of 0,
+dark-subtracted
 images (negatives), hot/dead/clipped pixels, dark dots, a card smaller than the field of view;
 the errors and the report of a hopeless case; corrupted inputs through ``lffsi calibrate``.
 
 The reference is the camera model itself: the rendering camera is the nominal one, so the fitted
 DLFC must reproduce ``optics.project`` of the world points (independent of the dot detection);
-the measured-dot RMS is checked too. Scene: 30×24 (hexagonal 30×28) lenslets, 0.75 mm dot pitch, 5 depths in
+the measured-dot RMS is checked too. Scene: 30×24 (hexagonal 30×28) lenslets, 0.75 mm dot pitch,
+5 depths in
 ±10 mm, 16 rays per pixel (Monte-Carlo noise ≈ 0.03 lenslets RMS per dot).
 """
 
@@ -37,8 +39,18 @@ SPP = 16
 
 
 def _render(cam, texture, key, **plate):
-    return [np.asarray(2500.0 * o.render_surface(cam, synth.Plate(z, texture, **plate), jax.random.fold_in(key, i),
-                                                 samples_per_pixel=SPP)) for i, z in enumerate(DEPTHS)]
+    return [
+        np.asarray(
+            2500.0
+            * o.render_surface(
+                cam,
+                synth.Plate(z, texture, **plate),
+                jax.random.fold_in(key, i),
+                samples_per_pixel=SPP,
+            )
+        )
+        for i, z in enumerate(DEPTHS)
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -49,17 +61,34 @@ def scenes():
     key = jax.random.key(7)
     out = {}
     for kind in ("rectangular", "hexagonal"):
-        full = o.imperx_b6620(kind)  # 10.5 px per lenslet (Table 1: 14.03): half the pixels, 49 views
-        full = full.replace(pixel_pitch=full.lattice.pitch * full.microimage_scale * full.relay / PX_PER_LENSLET)
+        full = o.imperx_b6620(
+            kind
+        )  # 10.5 px per lenslet (Table 1: 14.03): half the pixels, 49 views
+        full = full.replace(
+            pixel_pitch=full.lattice.pitch * full.microimage_scale * full.relay / PX_PER_LENSLET
+        )
         cam = o.crop(full, *CROPS[kind])
-        white = np.asarray(3000.0 * o.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()), key,
-                                                     samples_per_pixel=SPP))
-        out[kind] = {"camera": cam, "white": white,
-                     "bright": _render(cam, synth.DotGridTexture(PITCH, DIAM, background=0.0), key)}
+        white = np.asarray(
+            3000.0
+            * o.render_surface(
+                cam, synth.Plate(0.0, synth.UniformTexture()), key, samples_per_pixel=SPP
+            )
+        )
+        out[kind] = {
+            "camera": cam,
+            "white": white,
+            "bright": _render(cam, synth.DotGridTexture(PITCH, DIAM, background=0.0), key),
+        }
     rect = out["rectangular"]
-    rect["dark"] = _render(rect["camera"], synth.DotGridTexture(PITCH, DIAM, background=1.0, foreground=0.05), key)
-    rect["finite"] = _render(rect["camera"], synth.DotGridTexture(PITCH, DIAM, background=0.0, half_size=1.5),
-                             key, half_size=1.5 + PITCH / 2)
+    rect["dark"] = _render(
+        rect["camera"], synth.DotGridTexture(PITCH, DIAM, background=1.0, foreground=0.05), key
+    )
+    rect["finite"] = _render(
+        rect["camera"],
+        synth.DotGridTexture(PITCH, DIAM, background=0.0, half_size=1.5),
+        key,
+        half_size=1.5 + PITCH / 2,
+    )
     return out
 
 
@@ -77,8 +106,14 @@ def _readout(images, mode: str, seed: int = 0, **sensor):
 
 def _target(dark_dots=False, n=None):
     n = len(DEPTHS) if n is None else n
-    return Target(PITCH, DIAM, dark_dots, tuple(Path(f"calib/z{z:+.3f}.tif") for z in DEPTHS[:n]), DEPTHS[:n],
-                  Path("target.toml"))
+    return Target(
+        PITCH,
+        DIAM,
+        dark_dots,
+        tuple(Path(f"calib/z{z:+.3f}.tif") for z in DEPTHS[:n]),
+        DEPTHS[:n],
+        Path("target.toml"),
+    )
 
 
 def _check(res, cam, min_points: int):
@@ -86,29 +121,45 @@ def _check(res, cam, min_points: int):
     MC noise of 16 rays/px averaged by the polynomial) and the dots (< 0.05 lenslets)."""
     c = res.correspondences
     pred = np.asarray(dlfc_map(res.dlfc, c.xyz, c.uv))
-    true = np.asarray(jax.vmap(o.project, (None, 0, 0))(cam, jnp.asarray(c.xyz, jnp.float32),
-                                                        jnp.asarray(c.uv, jnp.float32)))
+    true = np.asarray(
+        jax.vmap(o.project, (None, 0, 0))(
+            cam, jnp.asarray(c.xyz, jnp.float32), jnp.asarray(c.uv, jnp.float32)
+        )
+    )
     # the fitted grid may number the lenslets from a partial edge lenslet: a whole-lenslet shift
     shift = np.rint(np.mean(pred - true, axis=0))
     model_rms = float(np.sqrt(np.mean(np.sum((pred - true - shift) ** 2, -1))))
     print(res.summary(), f"\nDLFC − project RMS {model_rms:.4f} lenslets")
     assert res.report.rms < 0.05 and model_rms < 0.03
-    assert res.report.depths.tolist() == list(DEPTHS) and np.all(res.report.points_per_depth >= min_points)
+    assert res.report.depths.tolist() == list(DEPTHS) and np.all(
+        res.report.points_per_depth >= min_points
+    )
 
 
-@pytest.mark.parametrize(("kind", "mode", "with_dark"), [
-    ("rectangular", "zero", False), ("rectangular", "int16", True), ("hexagonal", "zero", True),
-    ("hexagonal", "float32", False)])
+@pytest.mark.parametrize(
+    ("kind", "mode", "with_dark"),
+    [
+        ("rectangular", "zero", False),
+        ("rectangular", "int16", True),
+        ("hexagonal", "zero", True),
+        ("hexagonal", "float32", False),
+    ],
+)
 def test_zero_background_calibrates(scenes, kind, mode, with_dark):
     """Black card, black level 0 (gaps and background both read 0) or dark-subtracted (the
-    background scatters around 0); the rectangular zero case also has hot, dead and clipped pixels."""
+    background scatters around 0); the rectangular zero case also has hot, dead and clipped
+    pixels."""
     s = scenes[kind]
     extra = {"saturation": 2200} if mode == "zero" and kind == "rectangular" else {}
     images, dark = _readout(s["bright"], mode, **extra)
     if extra:
         pat = synth.sensor_pattern(images[0].shape, 3, hot_fraction=5e-4, dead_fraction=5e-4)
-        images = [np.where(pat.hot, 2200, np.where(pat.dead, 0, im)).astype(np.uint16) for im in images]
-        assert sum(int((im == 2200).sum()) for im in images) > 5 * pat.hot.sum()  # dots are clipped too
+        images = [
+            np.where(pat.hot, 2200, np.where(pat.dead, 0, im)).astype(np.uint16) for im in images
+        ]
+        assert (
+            sum(int((im == 2200).sum()) for im in images) > 5 * pat.hot.sum()
+        )  # dots are clipped too
     white, _ = _readout([s["white"]], mode, seed=1)
     res = calibrate(white[0], images, _target(), s["camera"], dark=dark if with_dark else None)
     _check(res, s["camera"], min_points=20 * 25)  # ≥ 20 dots in ≥ 25 of 49 views at every depth
@@ -143,10 +194,22 @@ def _files(tmp_path, scenes, images):
     for z, im in zip(DEPTHS, images, strict=True):
         tifffile.imwrite(tmp_path / f"calib/z{z:+.3f}.tif", im)
         pos.append({"file": f"calib/z{z:+.3f}.tif", "z_mm": z})
-    doc = {"target": {"kind": "dot_grid", "pitch_mm": PITCH, "dot_diameter_mm": DIAM}, "positions": pos}
+    doc = {
+        "target": {"kind": "dot_grid", "pitch_mm": PITCH, "dot_diameter_mm": DIAM},
+        "positions": pos,
+    }
     (tmp_path / "target.toml").write_text(tomli_w.dumps(doc))
-    return ["calibrate", "--white", str(tmp_path / "white.tif"), "--target", str(tmp_path / "target.toml"),
-            "--camera", str(tmp_path / "camera.toml"), "--out", str(tmp_path / "cal.npz")]
+    return [
+        "calibrate",
+        "--white",
+        str(tmp_path / "white.tif"),
+        "--target",
+        str(tmp_path / "target.toml"),
+        "--camera",
+        str(tmp_path / "camera.toml"),
+        "--out",
+        str(tmp_path / "cal.npz"),
+    ]
 
 
 def _cli(argv) -> tuple[int, str]:
@@ -158,15 +221,29 @@ def _cli(argv) -> tuple[int, str]:
 
 def test_hopeless_case_names_file_view_depth_and_writes_the_report(scenes, tmp_path):
     rng = np.random.default_rng(0)
-    uniform = [synth.sensor_readout(np.full_like(scenes["rectangular"]["white"], 500.0), rng) for _ in DEPTHS]
+    uniform = [
+        synth.sensor_readout(np.full_like(scenes["rectangular"]["white"], 500.0), rng)
+        for _ in DEPTHS
+    ]
     rc, err = _cli(_files(tmp_path, scenes, uniform))
     msg = err.strip()
-    assert rc == 1 and len(msg.splitlines()) == 1 and "Traceback" not in msg and "unexpected" not in msg
+    assert (
+        rc == 1
+        and len(msg.splitlines()) == 1
+        and "Traceback" not in msg
+        and "unexpected" not in msg
+    )
     assert "calib/z-10.000.tif" in msg and "view (0, 0)" in msg and "z = -10.000 mm" in msg, msg
     assert "no dots" in msg and 'dots = "dark"' in msg and "cal.report" in msg, msg
     doc = json.loads((tmp_path / "cal.report/report.json").read_text())
-    assert doc["status"] == "failed" and doc["message"] and doc["grid"]["n_s"] == CROPS["rectangular"][0]
-    assert all(d["status"] == "dropped" and d["reason"].startswith("no usable view") for d in doc["depths"])
+    assert (
+        doc["status"] == "failed"
+        and doc["message"]
+        and doc["grid"]["n_s"] == CROPS["rectangular"][0]
+    )
+    assert all(
+        d["status"] == "dropped" and d["reason"].startswith("no usable view") for d in doc["depths"]
+    )
     assert {v["reason"][:8] for d in doc["depths"] for v in d["views"]} == {"no dots:"}
     assert (tmp_path / "cal.report/grid_fit.png").stat().st_size > 1000
     assert not (tmp_path / "cal.npz").exists()
@@ -186,7 +263,15 @@ def test_cli_writes_the_report(scenes, tmp_path):
 
 
 IMAGE_DAMAGE = ("truncate", "garbage", "nan", "wrong_shape", "empty", "uniform", "zeros", "noise")
-FILE_DAMAGE = ("no_key", "bad_kind", "pitch_0", "missing_image", "not_toml", "dots_typo", "one_depth")
+FILE_DAMAGE = (
+    "no_key",
+    "bad_kind",
+    "pitch_0",
+    "missing_image",
+    "not_toml",
+    "dots_typo",
+    "one_depth",
+)
 
 
 def _damage_image(path, how, rng, shape):
@@ -207,8 +292,10 @@ def _damage_image(path, how, rng, shape):
 
 
 def _damage_file(path, how):
-    doc = {"target": {"kind": "dot_grid", "pitch_mm": PITCH, "dot_diameter_mm": DIAM},
-           "positions": [{"file": f"calib/z{z:+.3f}.tif", "z_mm": z} for z in DEPTHS]}
+    doc = {
+        "target": {"kind": "dot_grid", "pitch_mm": PITCH, "dot_diameter_mm": DIAM},
+        "positions": [{"file": f"calib/z{z:+.3f}.tif", "z_mm": z} for z in DEPTHS],
+    }
     if how == "no_key":
         del doc["target"]["pitch_mm"]
     elif how == "bad_kind":
@@ -225,8 +312,12 @@ def _damage_file(path, how):
 
 
 @settings(max_examples=12)
-@given(what=st.sampled_from(("image",) * 8 + FILE_DAMAGE), how=st.sampled_from(IMAGE_DAMAGE),
-       depth=st.integers(0, len(DEPTHS) - 1), seed=st.integers(0, 2**16))
+@given(
+    what=st.sampled_from(("image",) * 8 + FILE_DAMAGE),
+    how=st.sampled_from(IMAGE_DAMAGE),
+    depth=st.integers(0, len(DEPTHS) - 1),
+    seed=st.integers(0, 2**16),
+)
 def test_corrupted_target_gives_one_line(scenes, tmp_path_factory, what, how, depth, seed):
     d = tmp_path_factory.mktemp("fuzz")
     images, _ = _readout(scenes["rectangular"]["bright"], "zero")

@@ -32,7 +32,8 @@ def test_default_grid_is_unchanged_to_the_bit():
         dy = eta - jnp.round(eta / tex.pitch) * tex.pitch
         r = jnp.sqrt(dx**2 + dy**2 + 1e-12)
         return tex.background + (tex.foreground - tex.background) * jax.nn.sigmoid(
-            (0.5 * tex.diameter - r) / tex.edge)
+            (0.5 * tex.diameter - r) / tex.edge
+        )
 
     new = jax.jit(lambda a, b: tex.value_xy(a, b))(xi, eta)
     assert np.array_equal(np.asarray(new), np.asarray(jax.jit(classic)(xi, eta)))
@@ -47,8 +48,13 @@ def test_rotated_grid_has_its_dots_at_the_rotated_nodes(deg, pitch):
     x, y = pitch * (c * i - s * j), pitch * (s * i + c * j)  # node (i, j) turned by +deg
     on = np.asarray(tex.value_xy(jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)))
     assert np.all(on > 0.99)
-    half = pitch * (c * (i + 0.5) - s * (j + 0.5)), pitch * (s * (i + 0.5) + c * (j + 0.5))  # cell corners
-    off = np.asarray(tex.value_xy(jnp.asarray(half[0], jnp.float32), jnp.asarray(half[1], jnp.float32)))
+    half = (
+        pitch * (c * (i + 0.5) - s * (j + 0.5)),
+        pitch * (s * (i + 0.5) + c * (j + 0.5)),
+    )  # cell corners
+    off = np.asarray(
+        tex.value_xy(jnp.asarray(half[0], jnp.float32), jnp.asarray(half[1], jnp.float32))
+    )
     assert np.all(off < 0.06)
 
 
@@ -68,21 +74,34 @@ def test_missing_dots_and_finite_card():
 
 
 def test_target_file_states_what_the_config_says(tmp_path):
-    cfg = synth.SynthConfig.model_validate({"camera": {"crop": [8, 6]}, "target": {
-        "depths_mm": [-5.0, 5.0], "samples_per_pixel": 1, "dots": "dark", "background": 0.0,
-        "diameter_error": 0.2, "z_errors_mm": [0.0, 0.1]}})
+    cfg = synth.SynthConfig.model_validate(
+        {
+            "camera": {"crop": [8, 6]},
+            "target": {
+                "depths_mm": [-5.0, 5.0],
+                "samples_per_pixel": 1,
+                "dots": "dark",
+                "background": 0.0,
+                "diameter_error": 0.2,
+                "z_errors_mm": [0.0, 0.1],
+            },
+        }
+    )
     cam = synth.build_camera(cfg)
     write_target(cfg, cam, tmp_path, jax.random.key(0), np.random.default_rng(0), False)
     doc = tomllib.loads((tmp_path / "target.toml").read_text())
-    assert doc["target"]["dots"] == "dark" and doc["target"]["dot_diameter_mm"] == pytest.approx(0.54)
+    assert doc["target"]["dots"] == "dark" and doc["target"]["dot_diameter_mm"] == pytest.approx(
+        0.54
+    )
     assert [p["z_mm"] for p in doc["positions"]] == [-5.0, pytest.approx(5.1)]
     tg = load_target(tmp_path / "target.toml")
     assert tg.dark_dots and tg.z_mm[1] == pytest.approx(5.1)
     tex = target_texture(cfg)  # dark dots: card 1, dots at the card level given (0)
     assert float(tex.value_xy(jnp.float32(0.0), jnp.float32(0.0))) < 0.01
     assert float(tex.value_xy(jnp.float32(0.5), jnp.float32(0.5))) > 0.99
-    plain = synth.SynthConfig.model_validate({"camera": {"crop": [8, 6]}, "target": {
-        "depths_mm": [0.0], "samples_per_pixel": 1}})
+    plain = synth.SynthConfig.model_validate(
+        {"camera": {"crop": [8, 6]}, "target": {"depths_mm": [0.0], "samples_per_pixel": 1}}
+    )
     write_target(plain, cam, tmp_path / "plain", jax.random.key(0), np.random.default_rng(0), False)
     doc = tomllib.loads((tmp_path / "plain/target.toml").read_text())
     assert set(doc["target"]) == {"kind", "pitch_mm", "dot_diameter_mm"}  # no new key by default
@@ -90,6 +109,8 @@ def test_target_file_states_what_the_config_says(tmp_path):
 
 def test_z_errors_need_one_per_depth():
     with pytest.raises(ValueError, match="z_errors_mm needs one value per depth"):
-        synth.SynthConfig.model_validate({"target": {"depths_mm": [0.0, 1.0], "z_errors_mm": [0.1]}})
+        synth.SynthConfig.model_validate(
+            {"target": {"depths_mm": [0.0, 1.0], "z_errors_mm": [0.1]}}
+        )
     default = synth.SynthConfig().target
     assert default.dots == "bright" and default.half_size_mm is None and default.z_errors_mm == []

@@ -71,11 +71,14 @@ class CalibrationResult(NamedTuple):
     def summary(self) -> str:
         """The table ``lffsi calibrate`` prints (RMS per depth, lenslets), then what was dropped."""
         g, r = self.grid, self.report
-        lines = [f"lenslet grid: {g.n_s} × {g.n_t} {g.kind}, pitch {float(g.pitch_px):.3f} px; "
-                 f"{len(self.uv)} perspectives (|uv| ≤ {self.radius:g} px); DLFC order {self.order}"
-                 f"{f' + depth terms to {self.z_order}' if self.z_order else ''}, "
-                 f"condition number {r.condition_number:.3g}",
-                 "reprojection RMS (lenslets = perspective-view pixels):", "    z_mm    points    rms"]
+        lines = [
+            f"lenslet grid: {g.n_s} × {g.n_t} {g.kind}, pitch {float(g.pitch_px):.3f} px; "
+            f"{len(self.uv)} perspectives (|uv| ≤ {self.radius:g} px); DLFC order {self.order}"
+            f"{f' + depth terms to {self.z_order}' if self.z_order else ''}, "
+            f"condition number {r.condition_number:.3g}",
+            "reprojection RMS (lenslets = perspective-view pixels):",
+            "    z_mm    points    rms",
+        ]
         for z, n, e in zip(r.depths, r.points_per_depth, r.rms_per_depth, strict=True):
             lines.append(f"  {z:+8.3f}  {n:8d}  {e:.4f}")
         lines.append(f"  all       {int(r.points_per_depth.sum()):8d}  {r.rms:.4f}")
@@ -83,8 +86,10 @@ class CalibrationResult(NamedTuple):
             if d.dropped:
                 lines.append(f"dropped z = {d.z_mm:+.3f} mm ({d.file}): {d.dropped}")
             elif d.views is not None and (d.views.used == 0).any():
-                lines.append(f"z = {d.z_mm:+.3f} mm: {int((d.views.used == 0).sum())} of {len(self.uv)} "
-                             f"views dropped ({_first_reason(d.views, self.uv)})")
+                lines.append(
+                    f"z = {d.z_mm:+.3f} mm: {int((d.views.used == 0).sum())} of {len(self.uv)} "
+                    f"views dropped ({_first_reason(d.views, self.uv)})"
+                )
         if self.outliers.any():
             lines.append(f"{int(self.outliers.sum())} outlier correspondences left out of the fit")
         return "\n".join(lines)
@@ -103,9 +108,17 @@ class CalibrationError(ValueError):
 
 
 def calibrate(
-    white: np.ndarray, target_images: Sequence[np.ndarray], target: Target, camera: Camera, *,
-    dark: np.ndarray | None = None, order: int = 3, z_order: int | None = None,
-    uv_radius: float | None = None, name: str = "white image", min_dots: int = 5,
+    white: np.ndarray,
+    target_images: Sequence[np.ndarray],
+    target: Target,
+    camera: Camera,
+    *,
+    dark: np.ndarray | None = None,
+    order: int = 3,
+    z_order: int | None = None,
+    uv_radius: float | None = None,
+    name: str = "white image",
+    min_dots: int = 5,
 ) -> CalibrationResult:
     """Fit the lenslet grid to ``white`` and the DLFC polynomial to the dot-target images.
 
@@ -124,15 +137,31 @@ def calibrate(
     white = _image(white, name)
     dark = None if dark is None else _image(dark, "dark image", white.shape)
     empty = Correspondences(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
-    partial = CalibrationResult(None, None, None, empty, np.zeros(0, bool), np.zeros((0, 2)), 0.0, order,
-                                z_order or 0, tuple(DepthReport(str(f), z, None, 0, "not reached")
-                                                    for f, z in zip(target.files, target.z_mm, strict=True)))
+    partial = CalibrationResult(
+        None,
+        None,
+        None,
+        empty,
+        np.zeros(0, bool),
+        np.zeros((0, 2)),
+        0.0,
+        order,
+        z_order or 0,
+        tuple(
+            DepthReport(str(f), z, None, 0, "not reached")
+            for f, z in zip(target.files, target.z_mm, strict=True)
+        ),
+    )
     if len(target_images) != len(target.files):
-        raise CalibrationError(f"{target.source}: {len(target_images)} images for {len(target.files)} "
-                               "positions", partial)
+        raise CalibrationError(
+            f"{target.source}: {len(target_images)} images for {len(target.files)} positions",
+            partial,
+        )
     try:  # every image is checked before any work
-        target_images = [_image(img, str(f), white.shape) for f, img in zip(target.files, target_images,
-                                                                             strict=True)]
+        target_images = [
+            _image(img, str(f), white.shape)
+            for f, img in zip(target.files, target_images, strict=True)
+        ]
     except CalibrationError as err:
         raise CalibrationError(str(err), partial._replace(message=str(err))) from None
     try:
@@ -142,7 +171,9 @@ def calibrate(
         raise CalibrationError(msg, partial._replace(message=msg)) from None
     radius = float(uv_radius) if uv_radius is not None else min(5.0, 0.4 * float(grid.pitch_px))
     if not radius >= 1:
-        raise CalibrationError(f"uv_radius must be at least 1 px, got {radius}", partial._replace(grid=grid))
+        raise CalibrationError(
+            f"uv_radius must be at least 1 px, got {radius}", partial._replace(grid=grid)
+        )
     uv = view_grid(radius)
     geo = view_geometry(camera, grid)
     wv = np.asarray(perspective_views(white, grid, uv, dark=dark)[0])
@@ -150,16 +181,32 @@ def calibrate(
     depths, corr = [], []
     for f, z, img in zip(target.files, target.z_mm, target_images, strict=True):
         views, st = perspective_views(img, grid, uv, dark=dark, white=white)
-        c, diag = view_correspondences(np.asarray(views), np.asarray(st), uv, z, pitch_mm=target.pitch_mm,
-                                       axis_st=geo.axis_st, shifts=axis_shift(camera, z, uv), sign=geo.sign,
-                                       aspect=geo.aspect, lit=lit, dark_dots=target.dark_dots,
-                                       min_dots=min_dots)
+        c, diag = view_correspondences(
+            np.asarray(views),
+            np.asarray(st),
+            uv,
+            z,
+            pitch_mm=target.pitch_mm,
+            axis_st=geo.axis_st,
+            shifts=axis_shift(camera, z, uv),
+            sign=geo.sign,
+            aspect=geo.aspect,
+            lit=lit,
+            dark_dots=target.dark_dots,
+            min_dots=min_dots,
+        )
         dropped = "" if c.xyz.shape[0] else f"no usable view ({_first_reason(diag, uv)})"
         depths.append(DepthReport(str(f), float(z), diag, int(c.xyz.shape[0]), dropped))
         corr.append(c)
     c = Correspondences.concat(corr)
-    result = partial._replace(grid=grid, correspondences=c, outliers=np.zeros(len(c.xyz), bool), uv=uv,
-                              radius=radius, depths=tuple(depths))
+    result = partial._replace(
+        grid=grid,
+        correspondences=c,
+        outliers=np.zeros(len(c.xyz), bool),
+        uv=uv,
+        radius=radius,
+        depths=tuple(depths),
+    )
     n_used = len({d.z_mm for d in depths if not d.dropped})
     z_order = default_z_order(order, n_used) if z_order is None else int(z_order)
     result = result._replace(z_order=z_order)
@@ -172,8 +219,12 @@ def calibrate(
 
 def provenance_inputs(white, target: Target, camera, dark=None) -> dict:
     """The ``inputs`` of ``save_calibration`` for these files: role → path (checksummed there)."""
-    out = {"white": white, "target": target.source, "camera": camera,
-           **{f"position[{i}]": f for i, f in enumerate(target.files)}}
+    out = {
+        "white": white,
+        "target": target.source,
+        "camera": camera,
+        **{f"position[{i}]": f for i, f in enumerate(target.files)},
+    }
     return out if dark is None else {**out, "dark": dark}
 
 
@@ -182,8 +233,9 @@ def _fit(result: CalibrationResult, target: Target) -> CalibrationResult:
     keep = np.ones(len(c.xyz), bool)
     try:
         for _ in range(2):
-            model, report = fit_dlfc(c.xyz[keep], c.uv[keep], c.st[keep], order=result.order,
-                                     z_order=result.z_order)
+            model, report = fit_dlfc(
+                c.xyz[keep], c.uv[keep], c.st[keep], order=result.order, z_order=result.z_order
+            )
             err = np.linalg.norm(report.residuals, axis=1)
             bad = err > max(_OUTLIER[0] * np.median(err), _OUTLIER[1])
             if not bad.any():
@@ -204,8 +256,10 @@ def _image(a, name: str, shape: tuple[int, int] | None = None) -> np.ndarray:
         want = "a 2D image" if shape is None else f"the white image's shape {shape}"
         raise CalibrationError(f"{name}: image shape {a.shape}, expected {want}")
     if not np.isfinite(a).all():
-        raise CalibrationError(f"{name}: {int((~np.isfinite(a)).sum())} pixels are NaN or infinite; "
-                               "give the recorded image")
+        raise CalibrationError(
+            f"{name}: {int((~np.isfinite(a)).sum())} pixels are NaN or infinite; "
+            "give the recorded image"
+        )
     return a
 
 
@@ -223,24 +277,38 @@ def _first_reason(diag: ViewDiagnostics, uv: np.ndarray) -> str:
 
 def _hint(reason: str) -> str:
     if reason.startswith("no dots"):
-        return ("the images show no dots: are they target images, exposed, the dots resolved? is the target "
-                "bright-on-dark (dots = \"bright\") or dark-on-bright (dots = \"dark\")?")
+        return (
+            "the images show no dots: are they target images, exposed, the dots resolved? "
+            "is the target "
+            'bright-on-dark (dots = "bright") or dark-on-bright (dots = "dark")?'
+        )
     if reason.startswith("only"):
-        return ("is the target bright-on-dark (dots = \"bright\") or dark-on-bright (dots = \"dark\")? is the "
-                "black level 0 (then give the matching white image and --dark)? does the card fill the view?")
-    return ("the dots do not form one consistent grid: check the camera file's magnification and the "
-            "target's pitch_mm and z_mm")
+        return (
+            'is the target bright-on-dark (dots = "bright") or dark-on-bright (dots = "dark")? '
+            "is the black level 0 (then give the matching white image and --dark)? "
+            "does the card fill the view?"
+        )
+    return (
+        "the dots do not form one consistent grid: check the camera file's magnification and the "
+        "target's pitch_mm and z_mm"
+    )
 
 
 def _failure(target, depths, uv, n_used, need, order, z_order) -> str:
     bad = [d for d in depths if d.dropped]
     terms = f"order {order}" + (f" + depth terms to {z_order}" if z_order else "")
-    head = (f"{target.source}: calibration failed: {n_used} of {len(depths)} target depths usable, DLFC "
-            f"{terms} needs {need} distinct depths")
+    head = (
+        f"{target.source}: calibration failed: {n_used} of {len(depths)} target depths usable, "
+        "DLFC "
+        f"{terms} needs {need} distinct depths"
+    )
     first = bad[0]
     more = f"; {len(bad) - 1} more depth(s) dropped" if len(bad) > 1 else ""
-    return (f"{head}; {_first_reason(first.views, uv)} of {first.file} (z = {first.z_mm:+.3f} mm){more}; "
-            f"{_hint(first.views.reason[_dropped_view(first.views)])}")
+    return (
+        f"{head}; {_first_reason(first.views, uv)} of {first.file} "
+        f"(z = {first.z_mm:+.3f} mm){more}; "
+        f"{_hint(first.views.reason[_dropped_view(first.views)])}"
+    )
 
 
 def _num(x):
@@ -262,25 +330,52 @@ def _json(r: CalibrationResult) -> dict:
         if d.views is not None:
             for i, q in enumerate(r.uv):
                 sel = at & np.all(np.isclose(c.uv, q), axis=1) & inl
-                views.append({"uv": [float(q[0]), float(q[1])], "dots": int(d.views.dots[i]),
-                              "used": int(d.views.used[i]), "contrast": _num(d.views.contrast[i]),
-                              "reason": d.views.reason[i],
-                              "rms": _num(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() and rep else None})
+                views.append(
+                    {
+                        "uv": [float(q[0]), float(q[1])],
+                        "dots": int(d.views.dots[i]),
+                        "used": int(d.views.used[i]),
+                        "contrast": _num(d.views.contrast[i]),
+                        "reason": d.views.reason[i],
+                        "rms": _num(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() and rep else None,
+                    }
+                )
         sel = at & inl
-        out_depths.append({"file": d.file, "z_mm": d.z_mm, "status": "dropped" if d.dropped else "used",
-                           "reason": d.dropped, "points": int(sel.sum()),
-                           "outliers": int((at & r.outliers).sum()),
-                           "rms": _num(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() and rep else None,
-                           "views": views})
+        out_depths.append(
+            {
+                "file": d.file,
+                "z_mm": d.z_mm,
+                "status": "dropped" if d.dropped else "used",
+                "reason": d.dropped,
+                "points": int(sel.sum()),
+                "outliers": int((at & r.outliers).sum()),
+                "rms": _num(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() and rep else None,
+                "views": views,
+            }
+        )
     return {
-        "status": "failed" if r.message else "ok", "message": r.message,
-        "grid": None if g is None else {"kind": g.kind, "n_s": int(g.n_s), "n_t": int(g.n_t),
-                                        "pitch_px": float(g.pitch_px),
-                                        "rotation_deg": float(np.rad2deg(float(g.rotation)))},
+        "status": "failed" if r.message else "ok",
+        "message": r.message,
+        "grid": None
+        if g is None
+        else {
+            "kind": g.kind,
+            "n_s": int(g.n_s),
+            "n_t": int(g.n_t),
+            "pitch_px": float(g.pitch_px),
+            "rotation_deg": float(np.rad2deg(float(g.rotation))),
+        },
         "perspectives": {"radius_px": r.radius, "uv": np.asarray(r.uv).tolist()},
-        "dlfc": None if rep is None else {"order": r.order, "z_order": r.z_order,
-                                          "condition_number": _num(rep.condition_number), "rms": rep.rms,
-                                          "max_error": rep.max_error, "points": int(inl.sum()),
-                                          "outliers": int(r.outliers.sum())},
+        "dlfc": None
+        if rep is None
+        else {
+            "order": r.order,
+            "z_order": r.z_order,
+            "condition_number": _num(rep.condition_number),
+            "rms": rep.rms,
+            "max_error": rep.max_error,
+            "points": int(inl.sum()),
+            "outliers": int(r.outliers.sum()),
+        },
         "depths": out_depths,
     }

@@ -151,7 +151,8 @@ def _fit_kernel(q, st, weight, exps_onehot):
     """Design matrix + SVD solve (jitted; ``exps_onehot`` carries the static exponent table;
     rows of ``weight`` 0 are padding, so that a power-of-two row count compiles once)."""
     order = exps_onehot.shape[2] - 1
-    a = jnp.prod(jnp.einsum("nvk,tvk->ntv", powers(q, order), exps_onehot), axis=2) * weight[:, None]
+    a = jnp.prod(jnp.einsum("nvk,tvk->ntv", powers(q, order), exps_onehot), axis=2)
+    a = a * weight[:, None]
     coef, sv = _solve(a, st * weight[:, None])
     return coef, sv, a @ coef - st * weight[:, None]
 
@@ -203,7 +204,8 @@ def fit_dlfc(
         n, pad = xyz.shape[0], _padded(xyz.shape[0]) - xyz.shape[0]
         q = np.pad((p - center) / half, ((0, pad), (0, 0)))
         w = np.pad(np.ones(n), (0, pad))
-        coef, sv, res = _fit_kernel(jnp.asarray(q), jnp.asarray(np.pad(st, ((0, pad), (0, 0)))), jnp.asarray(w),
+        st_pad = np.pad(st, ((0, pad), (0, 0)))
+        coef, sv, res = _fit_kernel(jnp.asarray(q), jnp.asarray(st_pad), jnp.asarray(w),
                                     jnp.asarray(onehot))
         coef, sv, res = np.asarray(coef), np.asarray(sv), np.asarray(res)[:n]
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")

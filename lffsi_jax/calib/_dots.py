@@ -48,14 +48,22 @@ def _noise(v, lit, bg, fg):
 
 
 def detect_dots(
-    views: np.ndarray, st_coords: np.ndarray, *, lit: np.ndarray | None = None,
-    dark_dots: bool = False, min_area: float = 3.0, max_area_ratio: float = 6.0,
-    min_contrast: float = 5.0, grow: int = 2, spike: float = 0.2,
+    views: np.ndarray,
+    st_coords: np.ndarray,
+    *,
+    lit: np.ndarray | None = None,
+    dark_dots: bool = False,
+    min_area: float = 3.0,
+    max_area_ratio: float = 6.0,
+    min_contrast: float = 5.0,
+    grow: int = 2,
+    spike: float = 0.2,
 ) -> Dots:
     """Sub-pixel dot centroids in every view at once.
 
     Per view, over its lit pixels: background = median, dot level = 99.5th percentile, noise
-    from neighbour differences. Isolated spikes (a pixel beyond all 8 neighbours by more than ``spike`` × the
+    from neighbour differences. Isolated spikes (a pixel beyond all 8 neighbours by more than
+    ``spike`` × the
     contrast and 6 noise σ: hot or dead pixels) are clipped to their neighbours first. Pixels
     above halfway between background and dot level form the blobs (4-connected per view); the
     centroid weights are the background-subtracted values over each blob grown by ``grow`` px.
@@ -72,8 +80,9 @@ def detect_dots(
     """
     v = np.asarray(views, np.float32)
     if v.ndim != 3 or np.shape(st_coords) != (*v.shape[1:], 2):
-        raise ValueError(f"need views (k, T, S) and st_coords (T, S, 2), got {v.shape} and "
-                         f"{np.shape(st_coords)}")
+        raise ValueError(
+            f"need views (k, T, S) and st_coords (T, S, 2), got {v.shape} and {np.shape(st_coords)}"
+        )
     lit = np.isfinite(v) & (True if lit is None else np.asarray(lit, bool))
     if dark_dots:
         v = -v
@@ -119,7 +128,9 @@ def detect_dots(
     o = np.asarray(st_coords[0, 0], np.float64)
     ds = st_coords[0, 1] - o if v.shape[2] > 1 else np.array([1.0, 0.0])
     dt = st_coords[1, 0] - o if v.shape[1] > 1 else np.array([0.0, 1.0])
-    st = o[None] + cj[:, None] * ds[None] + ci[:, None] * dt[None]  # the view grid is affine in (j, i)
+    st = (
+        o[None] + cj[:, None] * ds[None] + ci[:, None] * dt[None]
+    )  # the view grid is affine in (j, i)
     return Dots(view[keep], st[keep], area[keep], contrast)
 
 
@@ -159,8 +170,12 @@ def _fractional(p, ij, coef, quadratic):
     jac = _jacobian(coef, ij, quadratic)
     (a, b), (c, d) = jac[:, 0].T, jac[:, 1].T
     det = a * d - b * c
-    det = np.where(np.abs(det) > 1e-12 * (np.abs(a * d) + np.abs(b * c) + 1e-30), det, np.inf)  # stay put
-    return ij + np.stack([r[:, 0] * d - r[:, 1] * c, r[:, 1] * a - r[:, 0] * b], axis=1) / det[:, None]
+    det = np.where(
+        np.abs(det) > 1e-12 * (np.abs(a * d) + np.abs(b * c) + 1e-30), det, np.inf
+    )  # stay put
+    return (
+        ij + np.stack([r[:, 0] * d - r[:, 1] * c, r[:, 1] * a - r[:, 0] * b], axis=1) / det[:, None]
+    )
 
 
 def _spans(ij, quadratic) -> bool:
@@ -172,7 +187,12 @@ def _spans(ij, quadratic) -> bool:
 
 
 def index_grid(
-    st: np.ndarray, origin_guess: np.ndarray, sign: float, *, aspect: float = 1.0, rounds: int = 4,
+    st: np.ndarray,
+    origin_guess: np.ndarray,
+    sign: float,
+    *,
+    aspect: float = 1.0,
+    rounds: int = 4,
     tolerance: float = 0.3,
 ) -> GridIndex:
     """Integer grid indices (i, j) of the dots of one view.

@@ -42,13 +42,15 @@ def view_grid(radius: float) -> np.ndarray:
 
 def axis_shift(camera: Camera, z_mm: float, uv: np.ndarray) -> np.ndarray:
     """Predicted (s, t) of the on-axis point at depth z in each view minus that in view (0, 0), lenslets."""
-    return np.asarray(_axis_shift(camera, jnp.asarray(z_mm, jnp.float32), jnp.asarray(uv, jnp.float32)))
+    z, uv = jnp.asarray(z_mm, jnp.float32), jnp.asarray(uv, jnp.float32)
+    return np.asarray(_axis_shift(camera, z, uv))
 
 
 @eqx.filter_jit
 def _axis_shift(camera, z, uv):
     pt = jnp.stack([jnp.zeros_like(z), jnp.zeros_like(z), z])
-    return jax.vmap(lambda u: project(camera, pt, u))(uv) - project(camera, pt, jnp.zeros(2))[None, :]
+    centre = project(camera, pt, jnp.zeros(2))
+    return jax.vmap(lambda u: project(camera, pt, u))(uv) - centre[None, :]
 
 
 class ViewGeometry(NamedTuple):
@@ -103,11 +105,13 @@ def view_correspondences(
     reason = [""] * k
     for i in range(k):
         if dots.contrast[i] <= min_contrast:
-            reason[i] = f"no dots: contrast {dots.contrast[i]:.1f}× the noise (need {min_contrast:g}×)"
+            reason[i] = (f"no dots: contrast {dots.contrast[i]:.1f}× the noise "
+                         f"(need {min_contrast:g}×)")
         elif counts[i] < min_dots:
             reason[i] = f"only {counts[i]} dots (need {min_dots})"
     usable = sorted((i for i in range(k) if not reason[i]), key=lambda i: float(np.hypot(*uv[i])))
-    ref, origin_ref = None, axis_st  # the most central view with a grid: node (0, 0) nearest the axis
+    # the most central view with a grid is the reference: its node (0, 0) is nearest the axis
+    ref, origin_ref = None, axis_st
     out = []
     for i in usable:
         sel = dots.view == i
@@ -128,7 +132,8 @@ def view_correspondences(
             continue
         used[i] = n
         xyz = np.concatenate([g.ij[g.ok] * pitch_mm, np.full((n, 1), z_mm)], axis=1)
-        out.append(Correspondences(xyz.astype(float), np.repeat(uv[i][None], n, 0), dots.st[sel][g.ok]))
+        uvs = np.repeat(uv[i][None], n, 0)
+        out.append(Correspondences(xyz.astype(float), uvs, dots.st[sel][g.ok]))
     corr = Correspondences.concat(out) if out else _empty()
     return corr, ViewDiagnostics(counts, used, dots.contrast, tuple(reason))
 
@@ -139,21 +144,22 @@ def _empty() -> Correspondences:
 
 def depth_correspondences(
     views: np.ndarray, st_coords: np.ndarray, uv: np.ndarray, z_mm: float, *, pitch_mm: float,
-    axis_st: np.ndarray, shifts: np.ndarray, sign: float, dark_dots: bool = False, aspect: float = 1.0,
-    min_dots: int = 5, name: str = "target image", lit: np.ndarray | None = None,
+    axis_st: np.ndarray, shifts: np.ndarray, sign: float, dark_dots: bool = False,
+    aspect: float = 1.0, min_dots: int = 5, name: str = "target image",
+    lit: np.ndarray | None = None,
 ) -> Correspondences:
     """:func:`view_correspondences` without the diagnostics.
 
     Raises:
         ValueError naming ``name`` when no view shows enough dots.
     """
-    corr, diag = view_correspondences(views, st_coords, uv, z_mm, pitch_mm=pitch_mm, axis_st=axis_st,
-                                      shifts=shifts, sign=sign, aspect=aspect, lit=lit,
-                                      dark_dots=dark_dots, min_dots=min_dots)
+    corr, diag = view_correspondences(views, st_coords, uv, z_mm, pitch_mm=pitch_mm,
+                                      axis_st=axis_st, shifts=shifts, sign=sign, aspect=aspect,
+                                      lit=lit, dark_dots=dark_dots, min_dots=min_dots)
     if corr.xyz.shape[0] == 0:
-        raise ValueError(f"{name}: no dots found (at most {diag.dots.max(initial=0)} blobs in a view; "
-                         f"need {min_dots}); check the image, the target's dots = 'bright'/'dark', and "
-                         "the lenslet grid")
+        raise ValueError(f"{name}: no dots found (at most {diag.dots.max(initial=0)} blobs in a "
+                         f"view; need {min_dots}); check the image, the target's "
+                         "dots = 'bright'/'dark', and the lenslet grid")
     return corr
 
 

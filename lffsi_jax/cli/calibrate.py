@@ -13,8 +13,9 @@ def add_parser(sub) -> None:
         description="Fit the lenslet grid to the white image, decode every target image into perspective "
         "views, detect and index the dots, fit the DLFC polynomial (s, t) = P(x, y, z, u, v) and write one "
         "calibration file (.npz: grid, DLFC coefficients, per-depth/per-view RMS, camera, provenance). "
-        "Prints the reprojection RMS per depth in lenslets (perspective-view pixels) and writes CAL.report/ "
-        "next to --out CAL.npz (report.json, grid/dot-count/residual figures), also when calibration fails.",
+        "Prints the reprojection RMS per depth in lenslets (perspective-view pixels) and writes "
+        "CAL.report/ next to --out CAL.npz (report.json, grid/dot-count/residual figures), also "
+        "when calibration fails.",
     )
     p.add_argument("--white", type=Path, required=True, help="white (flat-field) image, TIFF")
     p.add_argument("--dark", type=Path, default=None, help="dark image, TIFF (subtracted first)")
@@ -49,8 +50,8 @@ def run(args: argparse.Namespace) -> int:
     images = [read_tiff(f) for f in target.files]
     folder = report_folder(args.out)
     try:
-        result = calibrate(white, images, target, camera, dark=dark, order=args.order, z_order=args.z_order,
-                           uv_radius=args.uv_radius, name=str(args.white))
+        result = calibrate(white, images, target, camera, dark=dark, order=args.order,
+                           z_order=args.z_order, uv_radius=args.uv_radius, name=str(args.white))
     except CalibrationError as err:
         if err.result is not None:
             calibration_report(err.result, white, folder)

@@ -48,14 +48,16 @@ def _calibrate(inp, cfg: RunConfig, out: Path, key: str, force: bool, quiet: boo
         target, white = load_target(inp.target), read_tiff(inp.white)
         c = cfg.calibration
         try:
-            res = calibrate(white, [read_tiff(f) for f in target.files], target, load_camera(inp.camera),
+            res = calibrate(white, [read_tiff(f) for f in target.files], target,
+                            load_camera(inp.camera),
                             dark=None if inp.dark is None else read_tiff(inp.dark), order=c.order,
                             z_order=c.z_order, uv_radius=c.uv_radius, name=str(inp.white))
         except CalibrationError as err:
             if err.result is not None:
                 calibration_report(err.result, white, report_folder(path))
             raise
-        save_calibration(path, grid=res.grid, dlfc=res.dlfc, report=res.report, camera_toml=inp.camera.read_text(),
+        save_calibration(path, grid=res.grid, dlfc=res.dlfc, report=res.report,
+                         camera_toml=inp.camera.read_text(),
                          inputs=provenance_inputs(inp.white, target, inp.camera, inp.dark))
         calibration_report(res, white, report_folder(path))
         if not quiet:

@@ -108,13 +108,14 @@ class TargetCfg(_Strict):
     counts: float = Field(default=2500.0, gt=0)
     samples_per_pixel: int = Field(default=16, ge=1)
     # variants of the target and of what its file says (all off by default)
-    dots: Literal["bright", "dark"] = "bright"  # dark: dots of radiance `background` on a white card
+    dots: Literal["bright", "dark"] = "bright"  # dark: dots at `background` on a white card
     background: float = Field(default=0.05, ge=0, le=1)  # card radiance (dots 1); 0: exactly black
-    half_size_mm: float | None = Field(default=None, gt=0)  # finite card: whole dots with |x|, |y| ≤ this
-    missing_fraction: float = Field(default=0.0, ge=0, le=0.5)  # dots left out at random (not the origin)
+    half_size_mm: float | None = Field(default=None, gt=0)  # finite card: dots at |x|, |y| ≤ this
+    missing_fraction: float = Field(default=0.0, ge=0, le=0.5)  # dots left out (never the origin)
     rotation_deg: float = Field(default=0.0, ge=-40, le=40)  # grid rotation in the target plane
-    tilt_deg: float = Field(default=0.0, gt=-30, lt=30)  # card tilt about the y axis (z grows with x)
-    diameter_error: float = Field(default=0.0, gt=-0.5, lt=1)  # target.toml diameter = rendered × (1 + this)
+    tilt_deg: float = Field(default=0.0, gt=-30, lt=30)  # card tilt about y (z grows with x)
+    # target.toml says dot diameter × (1 + diameter_error), the dots are rendered at the true one
+    diameter_error: float = Field(default=0.0, gt=-0.5, lt=1)
     z_errors_mm: list[float] = []  # per depth: target.toml z = rendered z + this (empty: exact)
 
     @model_validator(mode="after")

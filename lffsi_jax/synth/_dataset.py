@@ -123,7 +123,8 @@ def write_target(cfg: SynthConfig, camera: Camera, out: Path, key, rng, progress
             "dot_diameter_mm": t.dot_diameter_mm * (1.0 + t.diameter_error)}
     if t.dots == "dark":
         head["dots"] = "dark"
-    atomic_write_bytes(out / "target.toml", tomli_w.dumps({"target": head, "positions": positions}).encode())
+    doc = {"target": head, "positions": positions}
+    atomic_write_bytes(out / "target.toml", tomli_w.dumps(doc).encode())
 
 
 _DARK_SALT = 0xDA4C  # seed stream of the dark frame that dark-subtracted images lose

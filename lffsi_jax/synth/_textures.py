@@ -69,7 +69,8 @@ class SpeckleTexture(eqx.Module):
 
 
 class DotGridTexture(eqx.Module):
-    """Calibration target: dots of ``diameter`` on a square grid of ``pitch`` (mm), a dot at the origin.
+    """Calibration target: dots of ``diameter`` on a square grid of ``pitch`` (mm), a dot at the
+    origin.
 
     Variants (the defaults leave the classic infinite, complete, axis-aligned grid): the grid
     turned by ``rotation`` (rad) in the target plane; only the dots of nodes (i, j) with

@@ -46,8 +46,13 @@ def _panels(n: int, size: float = 3.2):
     plt = _plt()
     cols = min(n, 5)
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(size * cols + 1.2, size * rows + 0.6), squeeze=False,
-                             layout="constrained")
+    fig, axes = plt.subplots(
+        rows,
+        cols,
+        figsize=(size * cols + 1.2, size * rows + 0.6),
+        squeeze=False,
+        layout="constrained",
+    )
     axes = axes.ravel()
     for ax in axes[n:]:
         ax.set_axis_off()
@@ -62,8 +67,11 @@ def _grid_fit(result, white: np.ndarray, path: Path) -> Path:
     half = 60 if g is None else int(5 * float(g.pitch_px))
     cy, cx = h // 2, w // 2
     box = (max(cx - half, 0), min(cx + half, w), max(cy - half, 0), min(cy + half, h))
-    ax.imshow(white[box[2]:box[3], box[0]:box[1]], cmap="gray",
-              extent=(box[0] - 0.5, box[1] - 0.5, box[3] - 0.5, box[2] - 0.5))
+    ax.imshow(
+        white[box[2] : box[3], box[0] : box[1]],
+        cmap="gray",
+        extent=(box[0] - 0.5, box[1] - 0.5, box[3] - 0.5, box[2] - 0.5),
+    )
     if g is not None:
         c = np.asarray(g.centers).reshape(-1, 2)
         inside = (c[:, 0] >= box[0]) & (c[:, 0] < box[1]) & (c[:, 1] >= box[2]) & (c[:, 1] < box[3])
@@ -89,11 +97,17 @@ def _dots_per_view(doc: dict, path: Path) -> Path:
             img[q, u] = v["dots"]
             if v["reason"]:
                 ax.plot(u - r, q - r, "x", color="C3", ms=7)
-        im = ax.imshow(img, origin="lower", extent=(-r - 0.5, r + 0.5, -r - 0.5, r + 0.5), vmin=0, vmax=vmax)
-        ax.set_title(f"z = {d['z_mm']:+.2f} mm" + (" (dropped)" if d["status"] == "dropped" else ""),
-                     fontsize=9)
+        im = ax.imshow(
+            img, origin="lower", extent=(-r - 0.5, r + 0.5, -r - 0.5, r + 0.5), vmin=0, vmax=vmax
+        )
+        ax.set_title(
+            f"z = {d['z_mm']:+.2f} mm" + (" (dropped)" if d["status"] == "dropped" else ""),
+            fontsize=9,
+        )
         ax.set(xlabel="u (px)", ylabel="v (px)")
-    fig.colorbar(im, ax=list(axes[: len(depths)]), label="dots found (× = view dropped)", shrink=0.8)
+    fig.colorbar(
+        im, ax=list(axes[: len(depths)]), label="dots found (× = view dropped)", shrink=0.8
+    )
     return _save(fig, path)
 
 
@@ -113,5 +127,7 @@ def _residuals(result, path: Path) -> Path:
         ax.set_title(f"z = {depth:+.2f} mm, RMS {rms:.3f}", fontsize=9)
         ax.set(xlabel="s (lenslets)", ylabel="t (lenslets)", aspect="equal")
         ax.invert_yaxis()
-    fig.colorbar(sc, ax=list(axes[: len(rep.depths)]), label="|error| (lenslets); × outlier", shrink=0.8)
+    fig.colorbar(
+        sc, ax=list(axes[: len(rep.depths)]), label="|error| (lenslets); × outlier", shrink=0.8
+    )
     return _save(fig, path)
