@@ -8,11 +8,14 @@
    unlike a plain centroid), then a robust affine lattice fit (least squares with iterative
    4·MAD outlier rejection) to the fully lit lenslets surrounded by neighbours.
 4. Validity: the microimage disc (radius pitch/2) lies on the sensor (0.5 px tolerance) and holds
-   at least ``min_fill`` of the light of a typical (90th-percentile) lenslet.
+   at least ``min_fill`` of the light of a typical (90th-percentile) lenslet. Status
+   (``_status``): ok / dim / missing against the lenslet's neighbourhood, edge, dark.
+5. Per-lenslet centres by point symmetry in each lenslet's own cell (``_symmetry``); the grid's
+   ``residual`` is that centre − the lattice model.
 
 The grid's ``centers`` are the affine lattice model by default: exact for a precise microlens
-array and unbiased for vignetted lenslets, whose measured centroids are pulled by the cut. With
-``per_lens=True`` valid inlier lenslets get model + their measured residual instead.
+array and unbiased for vignetted lenslets, whose measured centres are pulled by the cut. With
+``per_lens=True`` valid, fully lit ``ok`` lenslets get their own (symmetry) centre instead.
 """
 
 from __future__ import annotations
@@ -26,8 +29,10 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from lffsi_jax.lightfield._coarse import coarse_lattice, index_lattice
-from lffsi_jax.lightfield._grid import LATTICE_KINDS, LensletGrid, _model, row_shift
+from lffsi_jax.lightfield._grid import LATTICE_KINDS, STATUS, LensletGrid, _model, row_shift
 from lffsi_jax.lightfield._sample import median3x3
+from lffsi_jax.lightfield._status import lenslet_status
+from lffsi_jax.lightfield._symmetry import symmetry_centres
 
 _REJECT_STEPS = 5
 
@@ -101,10 +106,16 @@ def _measure_row(img, centres, basis, kind, hx, hy):
     r = jnp.where(fund > 0, r - jnp.round(r), r - 0.5 * jnp.round(2.0 * r))
     dq = solve(pred + r, wt)
     pitch = jnp.linalg.norm(basis[0])
+    shift = dq @ basis  # photometry about the measured centre (a jittered lenslet is off the model)
+    rx, ry = rx - shift[:, 0, None, None], ry - shift[:, 1, None, None]
     r2 = rx * rx + ry * ry
     inner = jnp.sum(jnp.where(r2 <= (0.3 * pitch) ** 2, vals, 0.0), axis=(1, 2))
     light = jnp.sum(jnp.where(r2 <= (0.5 * pitch) ** 2, vals, 0.0), axis=(1, 2))
-    return centres + dq @ basis, jnp.stack([light, (light - inner) / jnp.maximum(inner, 1e-12)], -1)
+    # smooth (cos²) disc window: its sum changes only to second order with a residual offset
+    taper = jnp.cos(jnp.pi * jnp.sqrt(r2) / pitch) ** 2
+    smooth = jnp.sum(jnp.where(r2 <= (0.5 * pitch) ** 2, taper, 0.0) * vals, axis=(1, 2))
+    ring = (light - inner) / jnp.maximum(inner, 1e-12)
+    return centres + shift, jnp.stack([light, ring, smooth], -1)
 
 
 def _masked_median(x, mask):
@@ -157,11 +168,11 @@ def _refine(img, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, rounds):
     st = jnp.stack([s + row_shift(kind, t), t], axis=-1).reshape(-1, 2)
 
     def one_round(carry, _):
-        origin, basis, _, _, _ = carry
+        origin, basis = carry[:2]
         pitch = jnp.linalg.norm(basis[0])
         model = _model(kind, origin, basis, n_s, n_t)
         meas, photo = jax.lax.map(lambda c: _measure_row(img, c, basis, kind, hx, hy), model)
-        light, ring = photo[..., 0], photo[..., 1]
+        light, ring, smooth = photo[..., 0], photo[..., 1], photo[..., 2]
         r = 0.5 * pitch + 0.5
         inside = ((model[..., 0] - r >= -0.5 - 0.5) & (model[..., 0] + r <= ww - 0.5 + 0.5)
                   & (model[..., 1] - r >= -0.5 - 0.5) & (model[..., 1] + r <= hh - 0.5 + 0.5))
@@ -171,16 +182,21 @@ def _refine(img, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, rounds):
         # and vignetted ones (cut microimages) bias the phase: fit only fully lit lenslets (light
         # ≥ _FIT_FILL of the local maximum over the 3×3 lenslet neighbourhood, so a smooth natural
         # fall-off keeps them while a vignetting edge does not)
-        local = jax.lax.reduce_window(jnp.where(inside, light, 0.0), -jnp.inf, jax.lax.max, (5, 5), (1, 1), "SAME")
-        lit = valid & (light >= _FIT_FILL * local) & (ring > 0)
+        local = jax.lax.reduce_window(jnp.where(inside, smooth, 0.0), -jnp.inf, jax.lax.max,
+                                      (5, 5), (1, 1), "SAME")
+        lit = valid & (smooth >= _FIT_FILL * local) & (ring > 0)
         core = lit & _all_neighbours(lit, kind)
         origin, basis, inl = _affine_fit(st, meas.reshape(-1, 2), core.reshape(-1))
-        return (origin, basis, meas, valid, inl.reshape(n_t, n_s)), None
+        status = lenslet_status(light, inside, min_fill * ref)
+        return (origin, basis, meas, valid, inl.reshape(n_t, n_s), lit, status), None
 
-    init = (origin, basis, jnp.zeros((n_t, n_s, 2)), jnp.zeros((n_t, n_s), bool), jnp.zeros((n_t, n_s), bool))
-    (origin, basis, meas, valid, inl), _ = jax.lax.scan(one_round, init, None, length=rounds)
+    none = jnp.zeros((n_t, n_s), bool)
+    init = (origin, basis, jnp.zeros((n_t, n_s, 2)), none, none, none,
+            jnp.zeros((n_t, n_s), jnp.int8))
+    (origin, basis, meas, valid, inl, lit, status), _ = jax.lax.scan(one_round, init, None,
+                                                                     length=rounds)
     model = _model(kind, origin, basis, n_s, n_t)
-    return origin, basis, model, meas, valid, inl
+    return origin, basis, model, meas, valid, inl, lit, status
 
 
 def fit_grid(
@@ -202,7 +218,8 @@ def fit_grid(
         lattice: ``"auto"``, ``"rectangular"`` or ``"hexagonal"``.
         pitch_px: expected microimage pitch (restricts the spectral search to 0.75–1.3× of it).
         min_fill: a valid lenslet's disc holds at least this fraction of a typical lenslet's light.
-        per_lens: return model + measured residual for valid inlier lenslets instead of the model.
+        per_lens: return each valid, fully lit ``ok`` lenslet's own (point-symmetry) centre
+            instead of the lattice model's.
         rounds: measure–fit rounds.
         name: what to call the image in error messages (e.g. its file name).
 
@@ -221,6 +238,15 @@ def fit_grid(
     dark = np.zeros_like(white) if dark is None else np.asarray(dark, dtype=np.float32)
     if dark.shape != white.shape:
         raise ValueError(f"dark image shape {dark.shape} differs from the {name}'s {white.shape}")
+    bad = int(np.sum(~np.isfinite(white)) + np.sum(~np.isfinite(dark)))
+    if bad:
+        raise ValueError(f"{name}: {bad} pixels of the white/dark images are NaN or infinite; "
+                         "replace them (e.g. by the dark level) before fitting the grid")
+    above = float(np.mean(white > dark))
+    if above < 0.05:
+        raise ValueError(f"{name}: only {100 * above:.1f} % of its pixels are brighter than the "
+                         "dark frame; check that the white and dark images are not swapped and "
+                         "that the white image is exposed")
     if pitch_px is not None and not pitch_px > 2:
         raise ValueError(f"pitch_px must be > 2 px, got {pitch_px}")
     rough = np.asarray(median3x3(jnp.asarray(white - dark)))
@@ -233,12 +259,20 @@ def fit_grid(
     img = _preprocess(jnp.asarray(white), jnp.asarray(dark))
     hx = math.ceil(abs(basis[0, 0]) + abs(basis[1, 0]) + 0.05 * pitch) + 1  # patch ⊇ window
     hy = math.ceil(abs(basis[0, 1]) + abs(basis[1, 1]) + 0.05 * pitch) + 1
-    origin, basis, model, meas, valid, inl = _refine(
+    origin, basis, model, _, valid, inl, lit, status = _refine(
         img, jnp.asarray(origin, jnp.float32), jnp.asarray(basis, jnp.float32),
         jnp.float32(min_fill), kind=kind, n_s=n_s, n_t=n_t, hx=hx, hy=hy, rounds=int(rounds))
     n_in = int(jnp.sum(inl))
     if n_in < 6:
-        raise ValueError(f"{name}: only {n_in} lenslets could be measured; the image shows no usable lattice")
+        raise ValueError(
+            f"{name}: only {n_in} fully lit lenslets with lit neighbours could be measured "
+            f"({int(jnp.sum(valid))} of {n_s}×{n_t} are lit); the lattice fit needs ≥ 6. Check "
+            "the dark frame and the exposure, give pitch_px, or use a larger crop of the white "
+            "image")
+    e_s = float(np.linalg.norm(basis[0]))
+    cell = 0.5 * min(e_s, abs(float(np.linalg.det(basis))) / e_s)  # half the pitch / row spacing
+    meas = symmetry_centres(img, model, cell)
     residual = jnp.where(valid[..., None], meas - model, 0.0)
-    centers = jnp.where((valid & inl)[..., None], meas, model) if per_lens else model
-    return LensletGrid(kind, white.shape, origin, basis, centers, valid, residual)
+    own = valid & lit & (status == STATUS.index("ok"))
+    centers = jnp.where(own[..., None], meas, model) if per_lens else model
+    return LensletGrid(kind, white.shape, origin, basis, centers, valid, residual, status)

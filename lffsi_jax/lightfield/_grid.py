@@ -10,6 +10,11 @@ pitch to the right of even rows). The lattice model is affine in these coordinat
     pixel(s_c, t_c) = origin + s_c·basis[0] + t_c·basis[1]
 
 (``basis[0]``: one pitch along a row, ``basis[1]``: one row spacing, both in pixels).
+
+Lenslet status (``LensletGrid.status``, int8 codes indexing :data:`STATUS`): ``ok``; ``dim``
+(< 75 % of the light of its neighbours: dust, a dim lenslet); ``missing`` (< 25 %: a dead lenslet,
+opaque dust); ``edge`` (its microimage leaves the sensor); ``dark`` (unlit like its neighbours:
+vignetted or outside the main lens's image).
 """
 
 from __future__ import annotations
@@ -19,11 +24,12 @@ from pathlib import Path
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from lffsi_jax.io._atomic import atomic_write
 
 LATTICE_KINDS = ("rectangular", "hexagonal")
+STATUS = ("ok", "dim", "missing", "edge", "dark")  # LensletGrid.status codes 0…4
 _FORMAT = "lffsi_jax.lenslet_grid/1"
 
 
@@ -46,7 +52,9 @@ class LensletGrid(eqx.Module):
         centers: microimage centres (column, row), shape (n_t, n_s, 2), px. ``fit_grid`` returns
             the lattice-model centres (``model_centers()``) unless asked for per-lens centres.
         valid: lenslets whose microimage lies fully on the sensor and is lit, shape (n_t, n_s).
-        residual: measured centroid − lattice model, shape (n_t, n_s, 2), px (0 where unmeasured).
+        residual: measured centre − lattice model, shape (n_t, n_s, 2), px (0 where unmeasured).
+        status: per-lenslet code into :data:`STATUS`, shape (n_t, n_s), int8 (default: ``ok``
+            where valid, ``dark`` elsewhere).
     """
 
     kind: str = eqx.field(static=True)
@@ -56,9 +64,10 @@ class LensletGrid(eqx.Module):
     centers: Float[Array, "n_t n_s 2"]
     valid: Bool[Array, "n_t n_s"]
     residual: Float[Array, "n_t n_s 2"]
+    status: Int[Array, "n_t n_s"]
 
-    def __init__(self, kind, image_shape, origin, basis, centers=None, valid=None, residual=None, *,
-                 n_s: int | None = None, n_t: int | None = None):
+    def __init__(self, kind, image_shape, origin, basis, centers=None, valid=None, residual=None,
+                 status=None, *, n_s: int | None = None, n_t: int | None = None):
         if kind not in LATTICE_KINDS:
             raise ValueError(f"lattice kind must be one of {LATTICE_KINDS}, got {kind!r}")
         self.kind = kind
@@ -76,6 +85,11 @@ class LensletGrid(eqx.Module):
         self.valid = jnp.ones(shape, bool) if valid is None else jnp.asarray(valid, dtype=bool)
         self.residual = jnp.zeros((*shape, 2), jnp.float32) if residual is None else jnp.asarray(
             residual, dtype=jnp.float32)
+        if status is None:
+            status = jnp.where(self.valid, 0, STATUS.index("dark"))
+        self.status = jnp.asarray(status, dtype=jnp.int8)
+        if self.status.shape != shape:
+            raise ValueError(f"status must have shape {shape} (n_t, n_s), got {self.status.shape}")
 
     # ---- sizes -----------------------------------------------------------------------------
     @property
@@ -100,6 +114,11 @@ class LensletGrid(eqx.Module):
     def rotation(self) -> Float[Array, ""]:
         """Angle of the lattice rows from the sensor's x (column) axis, rad (+ = towards +row)."""
         return jnp.arctan2(self.basis[0, 1], self.basis[0, 0])
+
+    def status_counts(self) -> dict[str, int]:
+        """Number of lenslets of each status, e.g. ``{"ok": 13900, "dim": 3, ...}``."""
+        codes = np.asarray(self.status)
+        return {name: int(np.sum(codes == i)) for i, name in enumerate(STATUS)}
 
     # ---- coordinate conversions ------------------------------------------------------------
     def continuous_index(self, s, t) -> Float[Array, "... 2"]:
@@ -167,11 +186,13 @@ def grid_to_arrays(grid: LensletGrid, prefix: str = "grid/") -> dict[str, np.nda
         f"{prefix}centers": np.asarray(grid.centers),
         f"{prefix}valid": np.asarray(grid.valid),
         f"{prefix}residual": np.asarray(grid.residual),
+        f"{prefix}status": np.asarray(grid.status),
     }
 
 
 def grid_from_arrays(arrays, prefix: str = "grid/", *, source: str = "arrays") -> LensletGrid:
-    """Inverse of :func:`grid_to_arrays`; ``arrays`` is a dict or an open ``np.load`` npz."""
+    """Inverse of :func:`grid_to_arrays`; ``arrays`` is a dict or an open ``np.load`` npz.
+    ``status`` is optional (files written before it existed: ``ok`` where valid, else ``dark``)."""
     keys = ("format", "kind", "image_shape", "origin", "basis", "centers", "valid", "residual")
     missing = [k for k in keys if f"{prefix}{k}" not in arrays]
     if missing:
@@ -179,8 +200,13 @@ def grid_from_arrays(arrays, prefix: str = "grid/", *, source: str = "arrays") -
     if str(arrays[f"{prefix}format"]) != _FORMAT:
         raise ValueError(f"{source}: unknown grid format {arrays[f'{prefix}format']!s} (expected {_FORMAT})")
     g = {k: np.asarray(arrays[f"{prefix}{k}"]) for k in keys[1:]}
+    status = np.asarray(arrays[f"{prefix}status"]) if f"{prefix}status" in arrays else None
+    if status is not None and (status.shape != g["valid"].shape or status.min(initial=0) < 0
+                               or status.max(initial=0) >= len(STATUS)):
+        raise ValueError(f"{source}: {prefix}status must hold codes 0…{len(STATUS) - 1} of shape "
+                         f"{g['valid'].shape}, got shape {status.shape}")
     return LensletGrid(str(g["kind"]), tuple(int(v) for v in g["image_shape"]), g["origin"], g["basis"],
-                       g["centers"], g["valid"], g["residual"])
+                       g["centers"], g["valid"], g["residual"], status)
 
 
 def save_grid(grid: LensletGrid, path: str | Path) -> Path:
