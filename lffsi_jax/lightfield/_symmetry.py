@@ -27,8 +27,12 @@ from lffsi_jax.lightfield._sample import bilinear
 _MAX_SHIFT = 0.25  # a refined centre stays within this many pitches (2·radius) of its start
 
 
-def _offsets(half: int):
-    oy, ox = jnp.meshgrid(jnp.arange(-half, half + 1), jnp.arange(-half, half + 1), indexing="ij")
+_MAX_TAPS = 10  # window taps per radius: larger microimages are sampled every ``step`` px
+
+
+def _offsets(half: int, step: int):
+    k = jnp.arange(-half, half + 1) * step
+    oy, ox = jnp.meshgrid(k, k, indexing="ij")
     return jnp.stack([ox.reshape(-1), oy.reshape(-1)], axis=-1).astype(jnp.float32)
 
 
@@ -49,11 +53,11 @@ def _refine_one(img, gx, gy, c0, off, w, max_shift, iters):
     return jax.lax.fori_loop(0, iters, step, c0)
 
 
-@partial(jax.jit, static_argnames=("half", "iters"))
-def _symmetry_kernel(img, centres, radius, *, half, iters):
+@partial(jax.jit, static_argnames=("half", "step", "iters"))
+def _symmetry_kernel(img, centres, radius, *, half, step, iters):
     gy, gx = jnp.gradient(img)
-    off = _offsets(half)
-    w = jnp.clip(radius + 0.5 - jnp.linalg.norm(off, axis=-1), 0.0, 1.0)
+    off = _offsets(half, step)
+    w = jnp.clip((radius - jnp.linalg.norm(off, axis=-1)) / step + 0.5, 0.0, 1.0)
     max_shift = _MAX_SHIFT * 2.0 * radius
     row = jax.vmap(lambda c: _refine_one(img, gx, gy, c, off, w, max_shift, iters))
     return jax.lax.map(row, centres)  # one lenslet row at a time bounds the memory
@@ -71,13 +75,15 @@ def symmetry_centres(
     Args:
         img: dark-subtracted, despeckled white image.
         centres: starting centres (the lattice model), px.
-        radius: window radius, px (half the pitch: the lenslet's own cell; traced).
+        radius: window radius, px (half the pitch: the lenslet's own cell; traced). Sampled
+            every pixel up to 10 px, every ⌈radius/10⌉ px beyond (bilinear).
         iters: Gauss–Newton steps (static; 6 converge from ≤ 1 px off).
 
     Returns:
         refined centres, each within ``0.5·radius`` of its start, px. Meaningful only where
         the microimage is lit and whole (``LensletGrid.status`` ``ok``).
     """
-    half = math.ceil(float(radius)) + 1
+    step = max(1, math.ceil(float(radius) / _MAX_TAPS))
+    half = math.ceil(float(radius) / step) + 1
     return _symmetry_kernel(jnp.asarray(img, jnp.float32), jnp.asarray(centres, jnp.float32),
-                            jnp.float32(radius), half=half, iters=int(iters))
+                            jnp.float32(radius), half=half, step=step, iters=int(iters))
