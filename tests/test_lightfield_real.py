@@ -150,3 +150,146 @@ def test_wrong_grids_miss_the_microimages(case, request):
     # 2 % pitch about the centre: 0.01 pitch per lenslet from it on average; half a lenslet
     for wrong in (_wrong(grid, scale=0.98), _wrong(grid, scale=1.02), _wrong(grid, (0.5, 0.5))):
         assert median_miss(wrong) > 0.05 * pitch > 5 * right
+
+
+def _rotated_basis(pitch, angle):
+    c, s = math.cos(angle), math.sin(angle)
+    return pitch * np.array([[c, s], [-s, c]])
+
+
+@pytest.fixture(scope="module")
+def faulty_white():
+    """A real white's faults on an analytic one: 3° rotation, 13.37 px pitch, vignetting to 40 %
+    in the corners, 3 dim (×0.5) and 2 missing lenslets, 40 hot pixels, a noisy dark frame
+    (white − dark < 0 in the gaps)."""
+    rng = np.random.default_rng(11)
+    shape, pitch, angle = (300, 360), 13.37, math.radians(3.0)
+    basis = _rotated_basis(pitch, angle)
+    n_s, n_t = 30, 26
+    origin = np.array([-20.0, -15.0])
+    tr = np.ones((n_t, n_s))
+    dim, missing = [(8, 10), (14, 20), (19, 7)], [(11, 15), (6, 22)]
+    for t, s in dim:
+        tr[t, s] = 0.5
+    for t, s in missing:
+        tr[t, s] = 0.0
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    rr = np.hypot(cols - 180, rows - 150) / np.hypot(180, 150)
+    envelope = 1.0 / (1.0 + 0.58 * rr**2) ** 2  # 0.40 at the corners
+    img, centres = disc_white(shape, origin, basis, n_s, n_t, radius=0.45 * pitch, transmission=tr,
+                              envelope=envelope)
+    dark = 20.0 + rng.normal(0, 3.0, shape)
+    white = 20.0 + 1000.0 * img + rng.normal(0, 3.0, shape)
+    white.reshape(-1)[rng.choice(white.size, 40, replace=False)] = 4095.0
+    return white.astype(np.float32), dark.astype(np.float32), centres, basis, dim, missing
+
+
+def test_faulty_white_fits_and_flags(faulty_white):
+    white, dark, centres, basis, dim, missing = faulty_white
+    assert np.mean(white - dark < 0) > 0.03  # negatives after dark subtraction (3.7 %)
+    grid = lf.fit_grid(white, dark, min_fill=0.2, per_lens=True, name="faulty.tif")
+    assert abs(float(grid.pitch_px) - 13.37) < 2e-3 and abs(float(grid.rotation) - math.radians(3)) < 2e-4
+    # lenslet indices of the truth in the grid's frame (an integer offset)
+    (s0, t0), inside = grid.nearest_lenslet(jnp.asarray(centres[0, 0]))
+    st_true = np.asarray(grid.to_st(jnp.asarray(centres)))
+    np.testing.assert_allclose(st_true - np.rint(st_true), 0.0, atol=0.005)
+    idx = np.rint(st_true).astype(int)
+    on = (idx[..., 0] >= 0) & (idx[..., 0] < grid.n_s) & (idx[..., 1] >= 0) & (idx[..., 1] < grid.n_t)
+    status = np.full(centres.shape[:2], -1)
+    status[on] = np.asarray(grid.status)[idx[on][:, 1], idx[on][:, 0]]
+    model = np.full(centres.shape, np.nan)
+    model[on] = np.asarray(grid.centers)[idx[on][:, 1], idx[on][:, 0]]
+    code = {n: i for i, n in enumerate(lf.STATUS)}
+    assert all(status[t, s] == code["dim"] for t, s in dim)
+    assert all(status[t, s] == code["missing"] for t, s in missing)
+    ok = status == code["ok"]
+    # every other on-sensor lenslet: ok (min_fill 0.2 keeps the 40 % corners lit) or edge
+    flagged = {(t, s) for t, s in zip(*np.nonzero((status != code["ok"]) & (status != code["edge"])
+                                                   & (status != -1)), strict=True)}
+    assert flagged == set(dim) | set(missing)
+    assert ok.sum() > 400 and bool(np.asarray(grid.valid)[idx[ok][:, 1], idx[ok][:, 0]].all())
+    # centres within 0.05 px of the truth, also per lens (vignetting gradient, hot pixels)
+    assert np.abs(model[ok] - centres[ok]).max() < 0.05
+    # default min_fill 0.5: the dim corners are "dark" (unlit like their neighbours), not dim
+    corners = lf.fit_grid(white, dark, name="faulty.tif")
+    counts = corners.status_counts()
+    assert counts["dark"] > 0 and counts["dim"] == 3 and counts["missing"] == 2
+
+
+def test_errors_name_the_file_and_what_to_try(faulty_white):
+    white, dark = faulty_white[:2]
+    with pytest.raises(ValueError, match=r"faulty\.tif: .*not swapped"):
+        lf.fit_grid(dark, white, name="faulty.tif")
+    bad = white.copy()
+    bad[5, 7] = np.nan
+    with pytest.raises(ValueError, match=r"faulty\.tif: 1 pixels .* NaN"):
+        lf.fit_grid(bad, dark, name="faulty.tif")
+    with pytest.raises(ValueError, match=r"faulty\.tif: .*no microlens lattice"):
+        lf.fit_grid(np.random.default_rng(0).normal(100, 5, (200, 240)), name="faulty.tif")
+
+
+@pytest.fixture(scope="module")
+def shift_white():
+    """An analytic white larger than the crops, 12.5 px pitch: a 250 × 200 px crop shifted by
+    whole pixels holds exactly 20 × 16 lenslet centres (fractional positions 0.25 or 0.75 px, a
+    rotation of 0.0005 rad moves them ≤ 0.125 px), so no example recompiles."""
+    pitch = 12.5
+    img, _ = disc_white((240, 290), np.array([3.75, 4.75]), _rotated_basis(pitch, 5e-4), 24, 20,
+                        radius=0.44 * pitch)
+    return (1000.0 * img).astype(np.float32)
+
+
+@settings(max_examples=5)
+@given(dx=st.integers(0, 30), dy=st.integers(0, 30))
+def test_integer_shift_shifts_the_grid(shift_white, dx, dy):
+    ref = lf.fit_grid(shift_white[:200, :250])
+    moved = lf.fit_grid(shift_white[dy:dy + 200, dx:dx + 250])
+    assert (moved.n_s, moved.n_t) == (ref.n_s, ref.n_t)
+    np.testing.assert_allclose(moved.basis, ref.basis, atol=2e-3)
+    # every lattice point of the moved crop, shifted back, is a lattice point of the reference
+    back = np.asarray(moved.centers) + np.array([dx, dy], np.float32)
+    q = np.asarray(ref.to_st(back))
+    np.testing.assert_allclose(q - np.rint(q), 0.0, atol=2e-3)
+    # and so are the per-lens centres (residuals move with the image)
+    np.testing.assert_allclose(np.asarray(moved.residual)[np.asarray(moved.status) == OK].std(),
+                               np.asarray(ref.residual)[np.asarray(ref.status) == OK].std(), atol=5e-3)
+
+
+def test_status_round_trips_and_old_files_load(tmp_path):
+    status = np.zeros((9, 11), np.int8)
+    status[2, 3], status[4, 5], status[0, :] = 1, 2, 3
+    grid = lf.LensletGrid("rectangular", (100, 120), (5.2, 6.1), [[10.0, 0.1], [-0.1, 10.0]],
+                          n_s=11, n_t=9, valid=status == 0, status=status)
+    back = lf.load_grid(lf.save_grid(grid, tmp_path / "g.npz"))
+    np.testing.assert_array_equal(back.status, status)
+    assert back.status_counts() == {"ok": 86, "dim": 1, "missing": 1, "edge": 11, "dark": 0}
+    old = {k: v for k, v in lf.grid_to_arrays(grid).items() if k != "grid/status"}
+    legacy = lf.grid_from_arrays(old)  # files written before the status existed
+    np.testing.assert_array_equal(legacy.status, np.where(status == 0, 0, lf.STATUS.index("dark")))
+    with pytest.raises(ValueError, match="grid/status must hold codes"):
+        lf.grid_from_arrays({**old, "grid/status": np.full((9, 11), 7, np.int8)}, source="g.npz")
+
+
+def test_jittered_small_white_fits_and_per_lens_follows_the_jitter():
+    """The synth realism ``[camera] lenslet_jitter`` = 0.06 pitch on a 14×10-lenslet crop (that
+    stopped fit_grid before: 'only 0 lenslets could be measured')."""
+    cfg = synth.SynthConfig.model_validate({"camera": {"crop": [14, 10], "lenslet_jitter": 0.06}})
+    cam = synth.build_camera(cfg)
+    img = optics.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1),
+                                samples_per_pixel=16)
+    raw = synth.sensor_readout(3000.0 * np.asarray(img), np.random.default_rng(0), read_noise=3.0,
+                               offset=10.0).astype(np.float32)
+    grid = lf.fit_grid(raw, np.full_like(raw, 10.0), per_lens=True)
+    truth = np.asarray(cam.microimage_centers()).reshape(-1, 2)
+    ok = (np.asarray(grid.status) == OK).reshape(-1)
+    own = (np.asarray(grid.model_centers()) + np.asarray(grid.residual)).reshape(-1, 2)[ok]
+    near = np.linalg.norm(own[:, None] - truth[None], axis=-1)
+    j = near.argmin(1)
+    assert near.min(1).max() < 1.0 and len(set(j)) == len(j) > 100
+    # displacement from the best affine lattice: measured vs true; measured slope 1.09,
+    # correlation 0.99 (the lattice fit's lock-in centres gave 0.25 here, 0.50 at σ 0.03)
+    a = np.column_stack([np.asarray(grid.st_coords()).reshape(-1, 2)[ok], np.ones(len(j))])
+    t_off = truth[j] - a @ np.linalg.lstsq(a, truth[j], rcond=None)[0]
+    m_off = own - a @ np.linalg.lstsq(a, own, rcond=None)[0]
+    slope = np.sum(m_off * t_off) / np.sum(t_off**2)
+    assert 0.95 < slope < 1.2 and np.corrcoef(m_off.ravel(), t_off.ravel())[0, 1] > 0.97

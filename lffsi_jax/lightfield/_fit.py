@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+from scipy import ndimage
 
 from lffsi_jax.lightfield._coarse import coarse_lattice, index_lattice
 from lffsi_jax.lightfield._grid import LATTICE_KINDS, STATUS, LensletGrid, _model, row_shift
@@ -40,6 +41,19 @@ _REJECT_STEPS = 5
 @jax.jit
 def _preprocess(white, dark):
     return jnp.maximum(median3x3(white - dark), 0.0)
+
+
+def _flat_field(img, pitch):
+    """``img`` over its local mean (Gaussian of σ = 2 pitches, normalised at the borders; the
+    lattice's ripple is gone at that scale): a vignetting gradient across a microimage would
+    pull its measured centre towards the bright side (2e-4 of the pitch on a white falling to
+    40 % in the corners). Zero where the local mean is below 2 % of its maximum."""
+    a = np.asarray(img, np.float64)
+    sigma = 2.0 * pitch
+    ones = ndimage.gaussian_filter(np.ones_like(a), sigma, mode="constant")
+    mean = ndimage.gaussian_filter(a, sigma, mode="constant") / ones
+    lit = mean > 0.02 * mean.max()
+    return jnp.asarray(np.where(lit, a / np.where(lit, mean, 1.0), 0.0), jnp.float32)
 
 
 _FIT_FILL = 0.95  # lattice-fit lenslets: light ≥ this fraction of the brightest within 2 lenslets
@@ -66,8 +80,9 @@ def _patches(img, base, hx, hy):
     return jnp.where(inside, vals, 0.0), ox.astype(jnp.float32), oy.astype(jnp.float32)
 
 
-def _measure_row(img, centres, basis, kind, hx, hy):
-    """Lock-in estimate of one row of microimage centres (centres (n, 2), px) and their disc light.
+def _measure_row(img, flat, centres, basis, kind, hx, hy):
+    """Lock-in estimate of one row of microimage centres (centres (n, 2), px) from the
+    flat-fielded image ``flat``, and their disc light in ``img``.
 
     In lattice units q = (x − c)·basis⁻¹ the white image is periodic with reciprocal vectors
     k₁, k₂. The phases of its Fourier coefficients at k₁, k₂ under a separable Hann window of
@@ -78,13 +93,14 @@ def _measure_row(img, centres, basis, kind, hx, hy):
     """
     base = jnp.round(centres).astype(jnp.int32)
     vals, ox, oy = _patches(img, base, hx, hy)
+    fvals = _patches(flat, base, hx, hy)[0]
     binv = jnp.linalg.inv(basis)
     rx = ox[None] - (centres - base)[:, 0, None, None]
     ry = oy[None] - (centres - base)[:, 1, None, None]
     qs = rx * binv[0, 0] + ry * binv[1, 0]
     qt = rx * binv[0, 1] + ry * binv[1, 1]
     win = (jnp.where(jnp.abs(qs) < 1.0, jnp.cos(0.5 * jnp.pi * qs) ** 2, 0.0)
-           * jnp.where(jnp.abs(qt) < 1.0, jnp.cos(0.5 * jnp.pi * qt) ** 2, 0.0)) * vals
+           * jnp.where(jnp.abs(qt) < 1.0, jnp.cos(0.5 * jnp.pi * qt) ** 2, 0.0)) * fvals
     ks = jnp.asarray(_HARMONICS[kind], jnp.float32)  # (m, 2)
     theta = 2.0 * jnp.pi * (ks[:, 0, None, None, None] * qs[None] + ks[:, 1, None, None, None] * qt[None])
     re = jnp.sum(win[None] * jnp.cos(theta), axis=(2, 3)).T  # (n, m)
@@ -162,7 +178,7 @@ def _all_neighbours(mask, kind):
 
 
 @partial(jax.jit, static_argnames=("kind", "n_s", "n_t", "hx", "hy", "rounds"))
-def _refine(img, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, rounds):
+def _refine(img, flat, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, rounds):
     hh, ww = img.shape
     t, s = jnp.meshgrid(jnp.arange(n_t, dtype=jnp.float32), jnp.arange(n_s, dtype=jnp.float32), indexing="ij")
     st = jnp.stack([s + row_shift(kind, t), t], axis=-1).reshape(-1, 2)
@@ -171,7 +187,7 @@ def _refine(img, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, rounds):
         origin, basis = carry[:2]
         pitch = jnp.linalg.norm(basis[0])
         model = _model(kind, origin, basis, n_s, n_t)
-        meas, photo = jax.lax.map(lambda c: _measure_row(img, c, basis, kind, hx, hy), model)
+        meas, photo = jax.lax.map(lambda c: _measure_row(img, flat, c, basis, kind, hx, hy), model)
         light, ring, smooth = photo[..., 0], photo[..., 1], photo[..., 2]
         r = 0.5 * pitch + 0.5
         inside = ((model[..., 0] - r >= -0.5 - 0.5) & (model[..., 0] + r <= ww - 0.5 + 0.5)
@@ -259,8 +275,9 @@ def fit_grid(
     img = _preprocess(jnp.asarray(white), jnp.asarray(dark))
     hx = math.ceil(abs(basis[0, 0]) + abs(basis[1, 0]) + 0.05 * pitch) + 1  # patch ⊇ window
     hy = math.ceil(abs(basis[0, 1]) + abs(basis[1, 1]) + 0.05 * pitch) + 1
+    flat = _flat_field(img, pitch)
     origin, basis, model, _, valid, inl, lit, status = _refine(
-        img, jnp.asarray(origin, jnp.float32), jnp.asarray(basis, jnp.float32),
+        img, flat, jnp.asarray(origin, jnp.float32), jnp.asarray(basis, jnp.float32),
         jnp.float32(min_fill), kind=kind, n_s=n_s, n_t=n_t, hx=hx, hy=hy, rounds=int(rounds))
     n_in = int(jnp.sum(inl))
     if n_in < 6:
@@ -271,7 +288,7 @@ def fit_grid(
             "image")
     e_s = float(np.linalg.norm(basis[0]))
     cell = 0.5 * min(e_s, abs(float(np.linalg.det(basis))) / e_s)  # half the pitch / row spacing
-    meas = symmetry_centres(img, model, cell)
+    meas = symmetry_centres(flat, model, cell)
     residual = jnp.where(valid[..., None], meas - model, 0.0)
     own = valid & lit & (status == STATUS.index("ok"))
     centers = jnp.where(own[..., None], meas, model) if per_lens else model
