@@ -5,7 +5,10 @@ Keys: ``format``; ``grid/...`` (the lenslet grid, ``lightfield.grid_to_arrays``,
 (n_terms, 5), ``dlfc/center``, ``dlfc/half_range`` (5,), ``dlfc/order``, ``dlfc/z_order`` (0 in files written before it existed); ``report/depths`` (mm),
 ``report/rms_per_depth``, ``report/points_per_depth``, ``report/views`` (px),
 ``report/rms_per_view`` (lenslets), ``report/rms``, ``report/condition_number``;
-``camera_toml`` (text); ``provenance/software``, ``provenance/created`` (ISO 8601 UTC),
+``views/kernel`` (the view-sampling kernel the target views were decoded with,
+``lightfield.KERNELS``; "bilinear" in files written before it existed),
+``views/aperture_radius_px`` (radius of the lit microimage disk in the white image, px; absent
+in older files); ``camera_toml`` (text); ``provenance/software``, ``provenance/created`` (ISO 8601 UTC),
 ``provenance/inputs`` (JSON: file name → SHA-256). Written atomically; no pickles.
 """
 
@@ -29,13 +32,17 @@ FORMAT = "lffsi_jax.calibration/1"
 
 
 class Calibration(NamedTuple):
-    """A loaded calibration: grid (``LensletGrid``), DLFC model, fit summary, camera TOML text, provenance."""
+    """A loaded calibration: grid (``LensletGrid``), DLFC model, fit summary, camera TOML text,
+    provenance, the kernel its target views were sampled with (``lightfield.KERNELS``) and the
+    radius of the lit microimage disk (px; None: not measured, files before it existed)."""
 
     grid: object
     dlfc: DLFC
     report: dict
     camera_toml: str
     provenance: dict
+    view_kernel: str = "bilinear"
+    aperture_radius_px: float | None = None
 
 
 def sha256(path: str | Path) -> str:
@@ -47,8 +54,11 @@ def sha256(path: str | Path) -> str:
 
 
 def save_calibration(path: str | Path, *, grid, dlfc: DLFC, report: FitReport, camera_toml: str,
-                     inputs: dict[str, str | Path]) -> Path:
-    """Write the calibration file atomically; ``inputs`` maps a role/name to a file to checksum."""
+                     inputs: dict[str, str | Path], view_kernel: str = "bilinear",
+                     aperture_radius_px: float | None = None) -> Path:
+    """Write the calibration file atomically; ``inputs`` maps a role/name to a file to checksum;
+    ``view_kernel``: how the target views were sampled; ``aperture_radius_px``: the lit
+    microimage disk's radius (``lightfield.aperture_radius``)."""
     from lffsi_jax._version import __version__
     from lffsi_jax.lightfield import grid_to_arrays
 
@@ -61,6 +71,8 @@ def save_calibration(path: str | Path, *, grid, dlfc: DLFC, report: FitReport, c
         "report/points_per_depth": report.points_per_depth, "report/views": report.views,
         "report/rms_per_view": report.rms_per_view, "report/rms": np.array(report.rms),
         "report/condition_number": np.array(report.condition_number),
+        "views/kernel": np.array(view_kernel),
+        **({} if aperture_radius_px is None else {"views/aperture_radius_px": np.array(float(aperture_radius_px))}),
         "camera_toml": np.array(camera_toml),
         "provenance/software": np.array(f"lffsi_jax {__version__}"),
         "provenance/created": np.array(datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")),
@@ -89,7 +101,7 @@ def load_calibration(path: str | Path) -> Calibration:
 
 def _read(z, path: Path) -> Calibration:
     """The calibration held by an open archive ``z`` (checks name ``path`` and the key)."""
-    from lffsi_jax.lightfield import grid_from_arrays
+    from lffsi_jax.lightfield import KERNELS, grid_from_arrays
 
     with z:
         if "format" not in z or str(z["format"]) != FORMAT:
@@ -114,4 +126,10 @@ def _read(z, path: Path) -> Calibration:
         prov = {k.split("/", 1)[1]: str(z[k]) for k in z.files if k.startswith("provenance/")}
         if "inputs" in prov:
             prov["inputs"] = json.loads(prov["inputs"])
-        return Calibration(grid, dlfc, report, str(z["camera_toml"]), prov)
+        kernel = str(z["views/kernel"]) if "views/kernel" in z else "bilinear"  # older files: bilinear
+        if kernel not in KERNELS:
+            raise ValueError(f"{path}: views/kernel = {kernel!r} is not one of {tuple(KERNELS)}")
+        radius = float(z["views/aperture_radius_px"]) if "views/aperture_radius_px" in z else None
+        if radius is not None and not radius > 0:
+            raise ValueError(f"{path}: views/aperture_radius_px = {radius} is not a positive radius")
+        return Calibration(grid, dlfc, report, str(z["camera_toml"]), prov, kernel, radius)

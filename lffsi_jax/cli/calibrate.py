@@ -25,6 +25,9 @@ def add_parser(sub) -> None:
                    help="extra depth terms z^j·{1,x,y,u,v} up to this degree (> --order; 0: none). Default: "
                         "5 with order 3 when the target has ≥ 7 depths (removes the ±0.2-microlens depth "
                         "bias of a cubic in z), else 0")
+    p.add_argument("--view-kernel", choices=("gaussian", "bilinear"), default="bilinear",
+                   help="how the target views are sampled from the raw images (default bilinear; stored "
+                        "in the calibration, which `lffsi surface` uses to place its own views)")
     p.add_argument("--uv-radius", type=float, default=None,
                    help="use integer perspectives with u²+v² ≤ R² px (default: min(5, 0.4 × microimage pitch))")
 
@@ -44,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from lffsi_jax.calib._target import load_target
     from lffsi_jax.io.camera_file import load_camera
     from lffsi_jax.io.tiff import read_tiff
-    from lffsi_jax.lightfield import fit_grid, perspective_views
+    from lffsi_jax.lightfield import aperture_radius, fit_grid, perspective_views
 
     camera = load_camera(args.camera)
     target = load_target(args.target)
@@ -59,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
     if not radius >= 1:
         raise ValueError(f"--uv-radius must be at least 1 px, got {radius}")
     uv = view_grid(radius)
+    disk = aperture_radius(white if dark is None else white - dark, grid)
     axis_st = np.asarray(grid.to_st(camera.sensor_to_pixel(jnp.zeros(2))))
     aspect = float(camera.lattice.row_spacing / camera.lattice.pitch)
     sign = float(np.sign(camera.magnification))
@@ -67,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         raw = read_tiff(f).astype(np.float32)
         if raw.shape != white.shape:
             raise ValueError(f"{f}: image shape {raw.shape} differs from the white image's {white.shape}")
-        views, st = perspective_views(raw, grid, uv, dark=dark, white=white)
+        views, st = perspective_views(raw, grid, uv, dark=dark, white=white, kernel=args.view_kernel)
         c = depth_correspondences(np.asarray(views), np.asarray(st), uv, z, pitch_mm=target.pitch_mm,
                                   axis_st=axis_st, shifts=axis_shift(camera, z, uv), sign=sign,
                                   dark_dots=target.dark_dots, aspect=aspect, name=str(f))
@@ -85,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     if args.dark is not None:
         inputs["dark"] = args.dark
     save_calibration(args.out, grid=grid, dlfc=model, report=report, camera_toml=Path(args.camera).read_text(),
-                     inputs=inputs)
+                     inputs=inputs, view_kernel=args.view_kernel, aperture_radius_px=disk)
     print(f"lenslet grid: {grid.n_s} × {grid.n_t} {grid.kind}, pitch {float(grid.pitch_px):.3f} px; "
           f"{len(uv)} perspectives (|uv| ≤ {radius:g} px); DLFC order {args.order}"
           f"{f' + depth terms to {z_order}' if z_order else ''}, "

@@ -10,6 +10,7 @@ from lffsi_jax.lightfield._decode import (
     views_numpy_reference,
 )
 from lffsi_jax.lightfield._fit import fit_grid
+from lffsi_jax.lightfield._footprint import aperture_radius, footprint_uv
 from lffsi_jax.lightfield._grid import (
     LensletGrid,
     grid_from_arrays,
@@ -21,7 +22,8 @@ from lffsi_jax.lightfield._grid import (
 from lffsi_jax.lightfield._sample import bilinear, median3x3
 
 __all__ = [
-    "KERNELS", "LensletGrid", "LightField", "bilinear", "decode", "fit_grid", "grid_from_arrays", "grid_to_arrays",
+    "KERNELS", "LensletGrid", "LightField", "aperture_radius", "bilinear", "decode", "fit_grid",
+    "footprint_uv", "grid_from_arrays", "grid_to_arrays",
     "load_grid", "median3x3", "perspective_views", "resample_rows", "row_shift", "save_grid",
     "views_numpy_reference",
 ]

@@ -66,27 +66,31 @@ class LightField(eqx.Module):
         return self.data[iv, iu]
 
 
-def _sample_views(raw, centers, uv, chunk, sigma=0.0):
-    """(k, n_t, n_s) samples of ``raw`` at centers + uv (bilinear, or Gaussian of ``sigma`` px
-    when ``sigma`` > 0), ``chunk`` views at a time."""
+def sample(image: Float[Array, "H W"], px: Float[Array, "... 2"], kernel: str) -> Float[Array, "..."]:
+    """``image`` sampled at pixel positions ``px`` (column, row) with a ``KERNELS`` kernel."""
+    sigma = KERNELS[kernel]
+    return gaussian(image, px, sigma) if sigma > 0 else bilinear(image, px)
+
+
+def _sample_views(raw, centers, uv, chunk, kernel="bilinear"):
+    """(k, n_t, n_s) samples of ``raw`` at centers + uv by ``kernel``, ``chunk`` views at a time."""
     k = uv.shape[0]
     n_chunks = -(-k // chunk)
     pad = jnp.concatenate([uv, jnp.zeros((n_chunks * chunk - k, 2), uv.dtype)]).reshape(n_chunks, chunk, 2)
 
     def one_chunk(uvc):
-        pts = centers[None] + uvc[:, None, None, :]
-        return gaussian(raw, pts, sigma) if sigma > 0 else bilinear(raw, pts)
+        return sample(raw, centers[None] + uvc[:, None, None, :], kernel)
 
     out = jax.lax.map(one_chunk, pad)
     return out.reshape(n_chunks * chunk, *centers.shape[:2])[:k]
 
 
-@partial(jax.jit, static_argnames=("chunk", "sigma"))
-def _decode_kernel(raw, dark, white, centers, uv, chunk, sigma=0.0):
+@partial(jax.jit, static_argnames=("chunk", "kernel"))
+def _decode_kernel(raw, dark, white, centers, uv, chunk, kernel="bilinear"):
     img = raw.astype(jnp.float32) - dark
-    vals = _sample_views(img, centers, uv, chunk, sigma)
+    vals = _sample_views(img, centers, uv, chunk, kernel)
     if white is not None:
-        wv = _sample_views(white, centers, uv, chunk, sigma)
+        wv = _sample_views(white, centers, uv, chunk, kernel)
         ref = jnp.mean(wv)
         vals = jnp.where(wv > _WHITE_FLOOR * ref, vals * ref / jnp.maximum(wv, 1e-12), 0.0)
     return vals
@@ -173,9 +177,9 @@ def resample_rows(views: Float[Array, "k n_t n_s"], kind: str, resample: int):
     return out, jnp.stack([ss, tt], axis=-1)
 
 
-@partial(jax.jit, static_argnames=("kind", "resample", "chunk", "sigma"))
-def _views_kernel(raw, dark, white, centers, uv, *, kind, resample, chunk, sigma=0.0):
-    vals = _decode_kernel(raw, dark, white, centers, uv, chunk, sigma)
+@partial(jax.jit, static_argnames=("kind", "resample", "chunk", "kernel"))
+def _views_kernel(raw, dark, white, centers, uv, *, kind, resample, chunk, kernel="bilinear"):
+    vals = _decode_kernel(raw, dark, white, centers, uv, chunk, kernel)
     if kind == "rectangular" and resample == 1:
         t, s = jnp.meshgrid(jnp.arange(centers.shape[0], dtype=jnp.float32),
                             jnp.arange(centers.shape[1], dtype=jnp.float32), indexing="ij")
@@ -226,7 +230,7 @@ def perspective_views(
         raise ValueError(f"kernel must be one of {tuple(KERNELS)}, got {kernel!r}")
     raw, d, w = _prepare(raw, grid, dark, white)
     return _views_kernel(raw, d, w, grid.centers, uv, kind=grid.kind, resample=int(resample),
-                         chunk=_chunk_for(grid, uv.shape[0]), sigma=KERNELS[kernel])
+                         chunk=_chunk_for(grid, uv.shape[0]), kernel=kernel)
 
 
 def views_numpy_reference(raw: np.ndarray, centers: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ from jaxtyping import PRNGKeyArray
 
 from lffsi_jax._notice import compiling
 from lffsi_jax.calib import Calibration, view_grid
-from lffsi_jax.lightfield import KERNELS, perspective_views
+from lffsi_jax.lightfield import KERNELS, footprint_uv, perspective_views
 from lffsi_jax.structure._bundle import BundleConfig, reconstruct
 from lffsi_jax.structure._curvature import height_curvature
 from lffsi_jax.structure._pointcloud import PointCloud
@@ -40,6 +40,8 @@ class SurfaceSettings(eqx.Module):
         (e.g. particle leftovers in POD-separated surface images); None keeps all.
     max_sigma_z_mm: points whose 1σ depth uncertainty exceeds this are dropped (near the focal
         plane depth is ill-posed), mm.
+    bundle_uv: (K, 2) where the views look from, px, for the bundling and the DLFC, in the order
+        of ``uv`` (:func:`bundle_uv`); None: ``uv``.
     """
 
     bundle: BundleConfig
@@ -47,6 +49,7 @@ class SurfaceSettings(eqx.Module):
     view_kernel: str = "gaussian"
     z_range_mm: tuple[float, float] | None = None
     max_sigma_z_mm: float = 1.0
+    bundle_uv: np.ndarray | None = None
 
     def __check_init__(self):
         if not self.uv_radius >= 1:
@@ -62,6 +65,26 @@ class SurfaceSettings(eqx.Module):
     def uv(self) -> np.ndarray:
         """(K, 2) perspectives, px (centre first)."""
         return view_grid(self.uv_radius)
+
+
+def bundle_uv(calibration: Calibration, uv: np.ndarray, kernel: str) -> np.ndarray:
+    """(K, 2) positions (px) of views sampled at ``uv`` by ``kernel``, in the DLFC's (u, v).
+
+    A view looks from the light centroid of its footprint (``lightfield.footprint_uv``), which
+    near the microimage edge lies inside ``uv``, the more the wider the kernel; the DLFC's (u, v)
+    are those of the calibration's views (``calibration.view_kernel``). Each view's (u, v) is
+    scaled per axis by its centroid over the centroid the calibration's kernel gives there. The
+    disk radius is the calibration's (``aperture_radius_px``), or half the microimage pitch
+    (f-number matched) for files that lack it.
+    """
+    uv = np.asarray(uv, np.float32)
+    radius = calibration.aperture_radius_px or 0.5 * float(calibration.grid.pitch_px)
+    if kernel == calibration.view_kernel:
+        return uv
+    ours = np.asarray(footprint_uv(uv, kernel, radius, calibration.grid))
+    theirs = np.asarray(footprint_uv(uv, calibration.view_kernel, radius, calibration.grid))
+    nz = np.abs(theirs) > 1e-6
+    return np.where(nz, uv * ours / np.where(nz, theirs, 1.0), uv).astype(np.float32)
 
 
 def _windows(view_shape, windows=None, overlaps=None):
@@ -109,7 +132,8 @@ def surface_settings(calibration: Calibration, *, uv_radius: float | None = None
     k = len(view_grid(uv_radius)) - 1
     bundle["min_inliers"] = min(bundle.get("min_inliers", BundleConfig.min_inliers), k)
     return SurfaceSettings(BundleConfig(**bundle), float(uv_radius), view_kernel,
-                           None if z_range_mm is None else tuple(map(float, z_range_mm)), float(max_sigma_z_mm))
+                           None if z_range_mm is None else tuple(map(float, z_range_mm)), float(max_sigma_z_mm),
+                           bundle_uv(calibration, view_grid(uv_radius), view_kernel))
 
 
 def frame_views(raw: np.ndarray, calibration: Calibration, settings: SurfaceSettings, *, dark=None, white=None):
@@ -134,7 +158,8 @@ def reconstruct_frame(raw: np.ndarray, calibration: Calibration, settings: Surfa
         raise ValueError(f"{name}: the frame holds NaN or inf pixels; give raw camera frames (integer counts)")
     views = frame_views(raw, calibration, settings, dark=dark, white=white)
     compiling("surface reconstruction", f"{views.shape[0]} views of {views.shape[2]}×{views.shape[1]}")
-    pc = reconstruct(views, jnp.asarray(settings.uv, jnp.float32), calibration.dlfc, key, settings.bundle)
+    uv = settings.uv if settings.bundle_uv is None else settings.bundle_uv
+    pc = reconstruct(views, jnp.asarray(uv, jnp.float32), calibration.dlfc, key, settings.bundle)
     valid = pc.valid & jnp.all(jnp.isfinite(pc.xyz), -1) & (pc.sigma[:, 2] <= settings.max_sigma_z_mm)
     if settings.z_range_mm is not None:
         z = jnp.nan_to_num(pc.xyz[:, 2], nan=-jnp.inf)
