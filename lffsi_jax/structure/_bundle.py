@@ -22,8 +22,19 @@ from lffsi_jax.structure._pointcloud import PointCloud
 from lffsi_jax.structure._ransac import ransac_slope
 
 
+def _f32(x):
+    return jnp.asarray(x, jnp.float32)
+
+
+def _traced(default: float):
+    """A float setting held as a float32 array leaf: changing it does not recompile."""
+    return eqx.field(default=default, converter=_f32)
+
+
 class BundleConfig(eqx.Module):
-    """Settings of the surface reconstruction (all static: the object is the config).
+    """Settings of the surface reconstruction (the object is the config). Ints, strings and
+    tuples (shapes, loop counts, choices) are static; the float thresholds are float32 array
+    leaves, so ``reconstruct`` with another threshold reuses its compilation.
 
     windows, overlaps: correlation passes, view px (paper: (64, 32, 32), (32, 16, 16) on
         942×628 views; half that on native 471×313 views).
@@ -55,23 +66,23 @@ class BundleConfig(eqx.Module):
 
     windows: tuple = (32, 16, 16)
     overlaps: tuple = (16, 8, 8)
-    snr_threshold: float = 4.0
+    snr_threshold: Float[Array, ""] = _traced(4.0)
     snr_exclusion: int = 4
-    ransac_threshold: float = 0.2
+    ransac_threshold: Float[Array, ""] = _traced(0.2)
     n_hypotheses: int = 32
     min_inliers: int = 8
-    min_inlier_fraction: float = 0.5
+    min_inlier_fraction: Float[Array, ""] = _traced(0.5)
     icgn: bool = False
     icgn_iterations: int = 20
     icgn_shape: str = "affine"
     resample_s: int = 1
-    aspect: float = 1.0
+    aspect: Float[Array, ""] = _traced(1.0)
     batch_size: int | None = None
-    focal_resolution: float = 0.5
+    focal_resolution: Float[Array, ""] = _traced(0.5)
     unbias: bool = True
-    min_texture: float = 0.1
-    outlier_threshold: float = 2.0
-    outlier_eps: float = 0.02
+    min_texture: Float[Array, ""] = _traced(0.1)
+    outlier_threshold: Float[Array, ""] = _traced(2.0)
+    outlier_eps: Float[Array, ""] = _traced(0.02)
     locate: str = "centroid"
 
 
@@ -106,10 +117,9 @@ def bundle_points(
     tri = triangulate(dlfc, st_all, uv_all, valid_all, focal_resolution=config.focal_resolution)
     ok = (fit.ok & (fit.fraction >= config.min_inlier_fraction) & tri.converged
           & jnp.all(jnp.isfinite(tri.xyz), -1) & jnp.isfinite(tri.rms) & (dis.texture >= config.min_texture))
-    if config.outlier_threshold > 0:
-        outlier, _ = plane_outlier_test(tri.xyz, ok, tuple(dis.counts), eps=config.outlier_eps,
-                                        threshold=config.outlier_threshold)
-        ok = ok & ~outlier
+    outlier, _ = plane_outlier_test(tri.xyz, ok, tuple(dis.counts), eps=config.outlier_eps,
+                                    threshold=config.outlier_threshold)
+    ok = ok & ~(outlier & (config.outlier_threshold > 0))
     med_snr = jnp.nanmedian(jnp.where(fit.inliers, dis.snr, jnp.nan), axis=1)
     w_snr = jnp.clip(1.0 - config.snr_threshold / jnp.where(med_snr > 0, med_snr, 1.0), 0.0, 1.0)
     w_snr = jnp.where(jnp.isnan(med_snr), 0.0, w_snr)  # inf: no second peak at all, weight 1
