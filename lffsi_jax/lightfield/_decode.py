@@ -66,10 +66,12 @@ class LightField(eqx.Module):
         return self.data[iv, iu]
 
 
-def sample(image: Float[Array, "H W"], px: Float[Array, "... 2"], kernel: str) -> Float[Array, "..."]:
-    """``image`` sampled at pixel positions ``px`` (column, row) with a ``KERNELS`` kernel."""
+def sample(image: Float[Array, "H W"], px: Float[Array, "... 2"], kernel: str, center=None,
+           radius=None) -> Float[Array, "..."]:
+    """``image`` sampled at pixel positions ``px`` (column, row) with a ``KERNELS`` kernel; the
+    Gaussian's taps stay within ``radius`` px of the microimage ``center`` (``gaussian``)."""
     sigma = KERNELS[kernel]
-    return gaussian(image, px, sigma) if sigma > 0 else bilinear(image, px)
+    return gaussian(image, px, sigma, center=center, radius=radius) if sigma > 0 else bilinear(image, px)
 
 
 def _sample_views(raw, centers, uv, chunk, kernel="bilinear"):
@@ -78,8 +80,12 @@ def _sample_views(raw, centers, uv, chunk, kernel="bilinear"):
     n_chunks = -(-k // chunk)
     pad = jnp.concatenate([uv, jnp.zeros((n_chunks * chunk - k, 2), uv.dtype)]).reshape(n_chunks, chunk, 2)
 
+    radius = 0.5 * jnp.linalg.norm(centers[0, 1] - centers[0, 0]) - 0.5 if centers.shape[1] > 1 else None
+    c = jnp.broadcast_to(centers[None], (chunk, *centers.shape))
+
     def one_chunk(uvc):
-        return sample(raw, centers[None] + uvc[:, None, None, :], kernel)
+        return sample(raw, centers[None] + uvc[:, None, None, :], kernel,
+                      None if radius is None else c, radius)
 
     out = jax.lax.map(one_chunk, pad)
     return out.reshape(n_chunks * chunk, *centers.shape[:2])[:k]

@@ -23,7 +23,7 @@ from lffsi_jax.lightfield._grid import LensletGrid
 _HALF = 4  # px beyond the disk that a local image keeps (the widest kernel reaches 3.5 px)
 _MAX_LENSLETS = 64  # fractional centre positions averaged over
 
-def _centroids(uv, fractions, radius, *, size, kernel, supersample):
+def _centroids(uv, fractions, radius, cut, *, size, kernel, supersample):
     """Mean over ``fractions`` of the footprint centroids; eager (a few hundred array ops: a jit
     of the 7 × 7-tap Gaussian would compile for ~20 s)."""
     from lffsi_jax.lightfield._decode import sample
@@ -41,7 +41,8 @@ def _centroids(uv, fractions, radius, *, size, kernel, supersample):
         wx = jnp.mean(lit * dx.reshape(1, 1, size, supersample), axis=(1, 3))
         wy = jnp.mean(lit * dy.reshape(size, supersample, 1, 1), axis=(1, 3))
         pts = c[None, :] + uv
-        s0, sx, sy = (sample(img, pts, kernel) for img in (w, wx, wy))
+        cc = jnp.broadcast_to(c, pts.shape)
+        s0, sx, sy = (sample(img, pts, kernel, cc, cut) for img in (w, wx, wy))
         return jnp.stack([sx, sy], -1) / jnp.maximum(s0, 1e-12)[:, None]
 
     return jnp.mean(jax.vmap(one)(fractions), axis=0)
@@ -55,7 +56,9 @@ def footprint_uv(
         uv: (k, 2) nominal view positions, px. kernel: a ``KERNELS`` name.
         radius_px: radius of the lit microimage disk, px (:func:`aperture_radius`).
         grid: its lenslets' fractional centre positions are averaged over (at most 64 of
-            them, evenly spread); None: a uniform 8 × 8 set of fractional positions.
+            them, evenly spread), and the Gaussian's taps stay within half its pitch of the
+            centre, as in ``perspective_views``; None: a uniform 8 × 8 set of fractional
+            positions and taps within ``radius_px``.
 
     Returns:
         (k, 2) centroids; (u, v) where the footprint lies inside the disk, less near its edge.
@@ -77,7 +80,8 @@ def footprint_uv(
     uv = jnp.asarray(uv, jnp.float32)
     size = 2 * int(np.ceil(float(radius_px) + float(jnp.max(jnp.abs(uv)) if uv.size else 0.0))) + 2 * _HALF + 1
     size = max(size, 2 * int(np.ceil(float(radius_px))) + 2 * _HALF + 1)
-    return _centroids(uv, jnp.asarray(frac, jnp.float32), jnp.asarray(radius_px, jnp.float32), size=size,
+    cut = float(radius_px) - 0.5 if grid is None else 0.5 * float(grid.pitch_px) - 0.5
+    return _centroids(uv, jnp.asarray(frac, jnp.float32), jnp.asarray(radius_px, jnp.float32), cut, size=size,
                       kernel=kernel, supersample=6)
 
 def aperture_radius(white: Float[Array, "H W"], grid: LensletGrid) -> float:

@@ -27,29 +27,44 @@ def bilinear(image: Float[Array, "H W"], px: Float[Array, "... 2"]) -> Float[Arr
     return top + fy * (bot - top)
 
 
-def gaussian(image: Float[Array, "H W"], px: Float[Array, "... 2"], sigma: float, half: int = 3) -> Float[Array, "..."]:
+def gaussian(image: Float[Array, "H W"], px: Float[Array, "... 2"], sigma: float, half: int = 3,
+             center: Float[Array, "... 2"] | None = None, radius=None) -> Float[Array, "..."]:
     """Normalised Gaussian-weighted mean (σ = ``sigma`` px) of the ``(2·half + 1)²`` pixels around
     the nearest pixel to each position ``px`` (column, row); out-of-image taps count as 0.
 
     Unlike bilinear weights, whose spread and skew change with the fractional part of the
     position, the footprint is the same Gaussian (centred on the position) for every sample, up
-    to truncation (``half`` = 3, σ ≤ 0.85 px: the nearer tail is cut at ≥ 3σ)."""
+    to truncation (``half`` = 3, σ ≤ 0.85 px: the nearer tail is cut at ≥ 3σ). With ``center``
+    (same shape as ``px``) and ``radius`` (px), taps whose pixel centre lies farther than
+    ``radius`` from ``center`` get no weight: a view sample near a microimage's edge then takes
+    no light from the neighbouring microimage."""
     h, w = image.shape
     pad = jnp.pad(image, half + 1)
     x = jnp.clip(px[..., 0], -1.0, w)
     y = jnp.clip(px[..., 1], -1.0, h)
     x0, y0 = jnp.round(x), jnp.round(y)
-    offs = jnp.arange(-half, half + 1, dtype=jnp.float32).reshape((1,) * x.ndim + (2 * half + 1,))
+    n = 2 * half + 1
+    offs = jnp.arange(-half, half + 1, dtype=jnp.float32).reshape((1,) * x.ndim + (n,))
     wx = jnp.exp(-0.5 * ((x0[..., None] + offs - x[..., None]) / sigma) ** 2)  # (..., n)
     wy = jnp.exp(-0.5 * ((y0[..., None] + offs - y[..., None]) / sigma) ** 2)
     stride = w + 2 * (half + 1)
     base = (y0.astype(jnp.int32) + half + 1) * stride + x0.astype(jnp.int32) + half + 1
     flat = pad.reshape(-1)
     acc = jnp.zeros(x.shape, image.dtype)
-    for j in range(2 * half + 1):
-        row = sum(wx[..., i] * flat[base + (j - half) * stride + (i - half)] for i in range(2 * half + 1))
-        acc = acc + wy[..., j] * row
-    return acc / (jnp.sum(wx, -1) * jnp.sum(wy, -1))
+    if center is None:
+        for j in range(n):
+            row = sum(wx[..., i] * flat[base + (j - half) * stride + (i - half)] for i in range(n))
+            acc = acc + wy[..., j] * row
+        return acc / (jnp.sum(wx, -1) * jnp.sum(wy, -1))
+    dx = x0[..., None] + offs - center[..., 0, None]  # tap pixel centre − microimage centre
+    dy = y0[..., None] + offs - center[..., 1, None]
+    norm = jnp.zeros(x.shape, image.dtype)
+    for j in range(n):
+        for i in range(n):
+            wt = wx[..., i] * wy[..., j] * (dx[..., i] ** 2 + dy[..., j] ** 2 <= radius**2)
+            acc = acc + wt * flat[base + (j - half) * stride + (i - half)]
+            norm = norm + wt
+    return acc / jnp.maximum(norm, 1e-30)
 
 
 def _sort2(a, b):

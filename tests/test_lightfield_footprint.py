@@ -1,0 +1,110 @@
+"""Where a decoded view looks from: ``lightfield.footprint_uv`` against an independent NumPy
+reference, and the disparity of decoded views of a plane on a hexagonal camera with 11.5 px per
+lenslet, where the σ 0.7 px Gaussian kernel's footprint reaches the microimage edge."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lffsi_jax.calib import Calibration, view_grid
+from lffsi_jax.lightfield import LensletGrid, aperture_radius, footprint_uv, perspective_views
+from lffsi_jax.optics import crop, phantom_veo4k, project, render_surface
+from lffsi_jax.structure._frames import bundle_uv
+from lffsi_jax.synth import Plate, UniformTexture
+
+
+def _reference_centroid(u, kernel, radius, frac, n=64):
+    """Light centroid of one footprint, NumPy: explicit kernel weights over the pixels around
+    centre + u (Gaussian: only pixels centred within radius − ½ of the centre), each pixel's lit
+    area and its centroid by n × n sub-pixel samples of the disk."""
+    pos = np.asarray(frac, float) + np.asarray(u, float)  # centre at frac, sample at pos
+    x0 = np.round(pos)
+    offs = np.arange(-3, 4)
+    if kernel == "gaussian":
+        w1 = [np.exp(-0.5 * ((x0[a] + offs - pos[a]) / 0.7) ** 2) for a in range(2)]
+    else:
+        w1 = [np.clip(1 - np.abs(x0[a] + offs - pos[a]), 0, None) for a in range(2)]
+    sub = (np.arange(n) + 0.5) / n - 0.5
+    num, den = np.zeros(2), 0.0
+    for j, wy in zip(offs, w1[1], strict=True):
+        for i, wx in zip(offs, w1[0], strict=True):
+            far = np.hypot(x0[0] + i - frac[0], x0[1] + j - frac[1]) > radius - 0.5
+            if wx * wy == 0 or (kernel == "gaussian" and far):
+                continue
+            xs = x0[0] + i + sub[None, :] - frac[0]
+            ys = x0[1] + j + sub[:, None] - frac[1]
+            lit = (xs**2 + ys**2 <= radius**2).astype(float)
+            den += wx * wy * lit.mean()
+            num += wx * wy * np.array([(lit * xs).mean(), (lit * ys).mean()])
+    return num / den
+
+
+@pytest.mark.parametrize("kernel", ["bilinear", "gaussian"])
+def test_footprint_centroid_matches_numpy_reference(kernel):
+    uv = np.array([[0.0, 0.0], [2.0, 1.0], [4.0, 0.0], [4.0, 2.0], [-3.0, -3.0]])
+    radius = 5.75
+    got = np.asarray(footprint_uv(uv, kernel, radius))
+    g = (np.arange(8) + 0.5) / 8
+    fr = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    fr = fr - np.round(fr)
+    ref = np.mean([[_reference_centroid(u, kernel, radius, f) for u in uv] for f in fr], axis=0)
+    # 6 × 6 sub-pixel samples (ours) vs 64 × 64 (reference): lit areas agree to ~1e-3 px²
+    np.testing.assert_allclose(got, ref, atol=2e-3)
+    np.testing.assert_allclose(got[:2], uv[:2], atol=2e-3)  # inside the disk: the nominal uv
+    if kernel == "gaussian":  # at the edge the centroid lies > 1 % inside (the measured bias)
+        assert np.hypot(*got[3]) < 0.99 * np.hypot(*uv[3])
+
+
+def _hex_camera():
+    """Phantom-like hexagonal camera (60 mm, M −0.5) with 11.5 px per lenslet, 20 × 16 lenslets."""
+    cam = phantom_veo4k(-0.5)
+    pp = cam.lattice.pitch * cam.microimage_scale * cam.relay / 11.5
+    return crop(cam.replace(pixel_pitch=pp), 20, 16)
+
+
+def _model_grid(cam) -> LensletGrid:
+    c = np.asarray(cam.microimage_centers(), np.float64)
+    e_s = c[0, 1] - c[0, 0]
+    e_t = c[1, 0] - c[0, 0] - 0.5 * e_s  # rows 0 / 1 sit at s − ¼ / s + ¼
+    return LensletGrid("hexagonal", (cam.height_px, cam.width_px), c[0, 0] + 0.25 * e_s, np.stack([e_s, e_t]), c)
+
+
+class _Ramp(eqx.Module):
+    """Radiance 1 + x / 20 mm: a view's value is linear in where its rays meet the plate."""
+
+    def value_xy(self, xi, eta):
+        return 1.0 + xi / 20.0
+
+
+def test_hex_gaussian_views_disparity_scale_after_footprint_correction():
+    cam = _hex_camera()
+    grid = _model_grid(cam)
+    z0 = 15.0
+    key = jax.random.key(0)
+    with jax.numpy_rank_promotion("allow"):
+        ramp = render_surface(cam, Plate(z0, _Ramp()), key, samples_per_pixel=16)
+        flat = render_surface(cam, Plate(z0, UniformTexture(1.0)), key, samples_per_pixel=16)
+    assert abs(float(cam.pixels_per_lenslet) - 11.5) < 1e-3
+    uv = view_grid(4.6)
+    ring = np.hypot(uv[:, 0], uv[:, 1]) > 4.0  # the outer views, whose footprint meets the edge
+    # devignetted by the flat plate: a view pixel holds 1 + x̄/20, x̄ the footprint's mean plate x
+    views, st = perspective_views(ramp, grid, uv, white=flat, kernel="gaussian", resample=1)
+    v = np.asarray(views)[:, 3:-3, 3:-3]
+    s = np.asarray(st)[3:-3, 3:-3, 0]
+    g = np.polyfit(s.ravel(), v[0].ravel(), 1)[0]  # d(value)/ds of the centre view
+    d_meas = -(v - v[:1]).reshape(len(uv), -1).mean(1) / g  # view disparity along s, lenslets
+    p = jnp.asarray([0.0, 0.0, z0])
+    d_true = lambda q: np.asarray(jax.vmap(lambda w: project(cam, p, w))(jnp.asarray(q, jnp.float32)))[:, 0] \
+        - float(project(cam, p, jnp.zeros(2))[0])  # noqa: E731
+    cal = Calibration(grid, None, {}, "", {}, "bilinear", aperture_radius(flat, grid))
+    assert abs(cal.aperture_radius_px - 5.75) < 0.1  # the disk of an f-number-matched camera
+    sel = ring & (np.abs(uv[:, 0]) >= 3)
+    old = d_meas[sel] / d_true(uv)[sel] - 1  # nominal (u, v): the old path
+    new = d_meas[sel] / d_true(bundle_uv(cal, uv, "gaussian"))[sel] - 1
+    # measured: old −1.9 % (|uv| 4) … −4.0 % (|uv| 4.5), new +0.15 … −0.23 %
+    assert np.mean(old) < -0.01
+    assert abs(np.mean(new)) < 0.002 and np.max(np.abs(new)) < 0.005
