@@ -6,7 +6,13 @@ The DLFC calibration is fitted by ``lffsi calibrate`` from rendered dot-target i
 −20 … 20 mm every 5 mm (16 spp, sensor noise); the plates are rendered with 32 spp, other keys,
 Poisson noise (2000 counts peak) and read noise.
 
-    python benchmarks/fig4.py [--small]
+    python benchmarks/fig4.py [--small] [--lattice hexagonal --pixels-per-lenslet 11.5]
+        [--methods plain] [--kernel gaussian|bilinear]
+
+``--lattice hexagonal``: the Phantom-like camera (60 mm, M −0.5, hexagonal lenslets; with
+``--pixels-per-lenslet`` that many px per microimage), views at half pitch along s, t in rows
+(``surface_settings``). Also prints the depth-scale error: the slope of the depth error against
+the true depth over the plates with |z0| ≤ 15 mm.
 
 Prints the std of the depth error (microlenses = 0.154 mm) per tilt beside the paper's
 0.123 / 0.238 / 0.270 / 0.347 (over all points of all depths, bias included, and the mean of the
@@ -33,7 +39,7 @@ PAPER = {0.0: 0.123, 15.0: 0.238, 30.0: 0.270, 45.0: 0.347}
 
 
 def calibrated_dataset(crop, out: Path, *, preset="imperx_b6620", magnification=None, stop=None,
-                       depths=(-20.0, -10.0, 0.0, 10.0, 20.0), order=3):
+                       depths=(-20.0, -10.0, 0.0, 10.0, 20.0), order=3, pixels_per_lenslet=None):
     """A synthetic data set (white, dark, dot targets at −20 … 20 mm) and its calibration."""
     from lffsi_jax.cli.main import main
     from lffsi_jax.synth._config import SynthConfig
@@ -42,6 +48,8 @@ def calibrated_dataset(crop, out: Path, *, preset="imperx_b6620", magnification=
     cam = {"crop": list(crop), "preset": preset}
     if magnification is not None:
         cam["magnification"] = magnification
+    if pixels_per_lenslet is not None:
+        cam["pixels_per_lenslet"] = pixels_per_lenslet
     sensor = {} if stop is None else {"vignetting_stop_distance_mm": stop[0], "vignetting_stop_diameter_mm": stop[1]}
     cfg = SynthConfig.model_validate({
         "camera": cam, "sequence": {"n_frames": 1}, "particles": None, "flow": {"kind": "none"},
@@ -68,13 +76,16 @@ def plate_views(cam, grid, uv, z0, tilt, key, rng, *, spp=32, seed=11, counts=20
     return perspective_views(raw, grid, uv, kernel=kernel)[0]
 
 
-def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0):
-    """Depth errors (mm) at the valid points, and the point count, for one method."""
-    from lffsi_jax.structure import BundleConfig, fit_smooth_surface, reconstruct
+def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0, kernel="gaussian"):
+    """Depth errors (mm) at the valid points, and the point count, for one method (settings of
+    ``surface_settings``: for a hexagonal camera half-pitch views; views placed by ``kernel``)."""
+    from lffsi_jax.structure import fit_smooth_surface, reconstruct, surface_settings
 
-    cfg = BundleConfig(windows=windows, overlaps=overlaps, icgn=method.startswith("icgn"),
-                       icgn_shape="translation" if "icgn-t" in method else "affine")
-    pc = reconstruct(views, uv, cal.dlfc, key, cfg)
+    st = surface_settings(cal, uv_radius=float(np.max(np.hypot(uv[:, 0], uv[:, 1]))), view_kernel=kernel,
+                          windows=windows, overlaps=overlaps, icgn=method.startswith("icgn"),
+                          icgn_shape="translation" if "icgn-t" in method else "affine", min_inliers=8,
+                          snr_exclusion=4)
+    pc = reconstruct(views, st.bundle_uv, cal.dlfc, key, st.bundle)
     v = np.asarray(pc.valid)
     p = np.asarray(pc.xyz)[v]
     truth = z0 + p[:, 0] * np.tan(np.deg2rad(tilt))
@@ -82,14 +93,18 @@ def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0):
         xyz = jnp.where(pc.valid[:, None], pc.xyz, jnp.nan)
         hg = fit_smooth_surface(xyz, jnp.where(pc.valid, pc.confidence + 1e-3, 0.0), (12, 12), jnp.asarray(lam))
         z = np.asarray(hg(jnp.asarray(p[:, :2])))
-        return z - truth, int(v.sum())
-    return p[:, 2] - truth, int(v.sum())
+        return z - truth, int(v.sum()), truth
+    return p[:, 2] - truth, int(v.sum()), truth
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true", help="crop 56×40 lenslets, 5 depths (minutes on 2 cores)")
     ap.add_argument("--order", type=int, choices=(3, 4), default=3, help="DLFC order (default 3)")
+    ap.add_argument("--lattice", choices=("rectangular", "hexagonal"), default="rectangular")
+    ap.add_argument("--pixels-per-lenslet", type=float, default=None, help="microimage pitch, px")
+    ap.add_argument("--methods", default="plain,plain+smooth,icgn,icgn+smooth")
+    ap.add_argument("--kernel", choices=("gaussian", "bilinear"), default="gaussian", help="view kernel")
     args = ap.parse_args(argv)
     from lffsi_jax.calib import load_calibration, view_grid
     from lffsi_jax.io.camera_file import load_camera
@@ -97,18 +112,21 @@ def main(argv=None):
     crop = (56, 40) if args.small else (96, 64)
     depths = [-20.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0] if args.small else [float(z) for z in range(-20, 21, 5)]
     tilts = [0.0, 15.0, 30.0, 45.0]
-    methods = ["plain", "plain+smooth", "icgn", "icgn+smooth"]
+    methods = args.methods.split(",")
+    hexagonal = args.lattice == "hexagonal"
     windows, overlaps = (32, 16, 16), (16, 8, 8)
     print(machine())
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         ds = calibrated_dataset(crop, Path(tmp), depths=[float(z) for z in range(-20, 21, 5)],
-                                order=args.order)
+                                order=args.order, preset="phantom_veo4k" if hexagonal else "imperx_b6620",
+                                magnification=-0.5 if hexagonal else None,
+                                pixels_per_lenslet=args.pixels_per_lenslet)
         cam, cal = load_camera(ds / "camera.toml"), load_calibration(ds / "cal.npz")
         print(f"calibration ({crop[0]}×{crop[1]} lenslets): {time.perf_counter() - t0:.0f} s, "
               f"reprojection RMS {float(cal.report['rms']):.4f} lenslets")
     ml = float(cam.object_pitch)
-    uv = view_grid(5)
+    uv = view_grid(5 if not hexagonal else float(np.max(np.hypot(*np.asarray(cal.report["views"]).T))))
     rng = np.random.default_rng(1)
     rows = []
     for ti, tilt in enumerate(tilts):
@@ -116,11 +134,14 @@ def main(argv=None):
         near = {m: [] for m in methods}
         per_depth = {m: [] for m in methods}
         counts = {m: 0 for m in methods}
+        truths = {m: [] for m in methods}
         for di, z0 in enumerate(depths):
-            vw = plate_views(cam, cal.grid, uv, z0, tilt, jax.random.key(1000 * ti + di), rng)
+            vw = plate_views(cam, cal.grid, uv, z0, tilt, jax.random.key(1000 * ti + di), rng, kernel=args.kernel)
             for m in methods:
-                e, n = errors(cal, vw, uv, z0, tilt, m, jax.random.key(di), windows, overlaps)
+                e, n, tr = errors(cal, vw, uv, z0, tilt, m, jax.random.key(di), windows, overlaps,
+                                  kernel=args.kernel)
                 errs[m].append(e)
+                truths[m].append(tr)
                 counts[m] += n
                 if e.size >= 3:
                     per_depth[m].append(np.std(e))
@@ -131,12 +152,17 @@ def main(argv=None):
         for m in methods:
             e = np.concatenate(errs[m])
             nb = np.concatenate(near[m]) if near[m] else np.zeros(0)
+            tr = np.concatenate(truths[m])
+            near15 = np.abs(tr) <= 15.5
+            scale = np.polyfit(tr[near15], e[near15], 1)[0] if near15.sum() >= 3 else np.nan
             rows.append((tilt, m, np.std(e) / ml, np.mean(per_depth[m]) / ml if per_depth[m] else np.nan,
-                         np.mean(nb) / ml if nb.size else np.nan, counts[m]))
-    print(f"\nFig. 4 (crop {crop[0]}×{crop[1]} lenslets, views {crop[1]}×{crop[0]}, 81 perspectives, depths {depths} mm)")
-    print("tilt  method        std, all points  mean per-depth std  paper   bias |z0|≤5 mm   points  (microlenses)")
-    for tilt, m, s, sd, b, n in rows:
-        print(f"{tilt:4.0f}  {m:12s}  {s:15.3f}  {sd:18.3f}  {PAPER[tilt]:.3f}  {b:+14.3f}   {n:6d}")
+                         np.mean(nb) / ml if nb.size else np.nan, counts[m], 100 * scale))
+    print(f"\nFig. 4 ({args.lattice}, crop {crop[0]}×{crop[1]} lenslets, {len(uv)} perspectives, "
+          f"{args.kernel} views, depths {depths} mm)")
+    print("tilt  method        std, all points  mean per-depth std  paper   bias |z0|≤5 mm   points  "
+          "scale error % (|z0| ≤ 15)  (microlenses)")
+    for tilt, m, s, sd, b, n, sc in rows:
+        print(f"{tilt:4.0f}  {m:12s}  {s:15.3f}  {sd:18.3f}  {PAPER[tilt]:.3f}  {b:+14.3f}   {n:6d}  {sc:+8.3f}")
     return rows
 
 
