@@ -72,8 +72,9 @@ def test_subpixel_views_match_scipy(rng):
     np.testing.assert_allclose(dec.views(), ref, rtol=1e-5, atol=1e-3)
 
 
-def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3):
-    """Independent reference: an explicit loop over views, lenslets and the 7×7 taps (float64)."""
+def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3, cut=np.inf):
+    """Independent reference: an explicit loop over views, lenslets and the 7×7 taps (float64),
+    taps whose pixel centre lies farther than ``cut`` px from the lenslet centre left out."""
     out = np.zeros((len(uv), *centers.shape[:2]))
     h, w = raw.shape
     for k, (u, v) in enumerate(uv):
@@ -84,6 +85,8 @@ def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3):
                 num = den = 0.0
                 for j in range(y0 - half, y0 + half + 1):
                     for i in range(x0 - half, x0 + half + 1):
+                        if np.hypot(i - centers[t, s_, 0], j - centers[t, s_, 1]) > cut:
+                            continue
                         wgt = np.exp(-0.5 * ((i - x) ** 2 + (j - y) ** 2) / sigma**2)
                         num += wgt * (raw[j, i] if 0 <= j < h and 0 <= i < w else 0.0)
                         den += wgt
@@ -93,15 +96,19 @@ def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3):
 
 def test_gaussian_views_match_loop_and_are_unbiased(rng):
     """``kernel="gaussian"``: the normalised σ 0.7 px Gaussian of the 7×7 pixels around centre +
-    (u, v), against an explicit loop; on a linear ramp it returns the ramp at the sample position
+    (u, v) that lie within half the pitch − ½ px of the centre, against an explicit loop; near the
+    centre, on a linear ramp it returns the ramp at the sample position
     (truncation bias < 0.002 px here, the point of the kernel: bilinear weights change their
     footprint with the fractional position, the Gaussian does not)."""
     raw = rng.uniform(0, 100, (90, 110)).astype(np.float32)
     grid = lf.LensletGrid("rectangular", raw.shape, (6.3, 5.7), [[10.1, 0.2], [-0.2, 8.7]], n_s=9, n_t=9)
     uv = rng.uniform(-4, 4, (4, 2)).astype(np.float32)
     views, _ = lf.perspective_views(raw, grid, uv, kernel="gaussian")
-    ref = _gaussian_views_loop(raw.astype(np.float64), np.asarray(grid.centers, np.float64), uv.astype(np.float64))
+    cut = 0.5 * np.hypot(10.1, 0.2) - 0.5
+    ref = _gaussian_views_loop(raw.astype(np.float64), np.asarray(grid.centers, np.float64), uv.astype(np.float64),
+                               cut=cut)
     np.testing.assert_allclose(views, ref, rtol=1e-5, atol=1e-3)  # float32 weights and sums
+    uv = rng.uniform(-0.5, 0.5, (4, 2)).astype(np.float32)  # taps cut only at weights < 1e-7
     yy, xx = np.mgrid[0:90, 0:110].astype(np.float32)
     ramp = 3.0 * xx + 2.0 * yy + 1.0
     views, _ = lf.perspective_views(ramp, grid, uv, kernel="gaussian")
