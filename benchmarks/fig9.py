@@ -35,7 +35,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     from lffsi_jax.calib import load_calibration, view_grid
     from lffsi_jax.io.camera_file import load_camera
-    from lffsi_jax.structure import BundleConfig, fit_polynomial, reconstruct
+    from lffsi_jax.structure import BundleConfig, bundle_uv, fit_polynomial, reconstruct
 
     crop = (48, 36) if args.small else (80, 56)
     print(machine())
@@ -48,6 +48,7 @@ def main(argv=None):
     mism = eqx.tree_at(lambda c: (c.stop_distance, c.stop_diameter), cam,
                        (jnp.asarray(20.0), jnp.asarray(0.8 * float(cam.aperture))))
     uv = view_grid(5)
+    uv_b = bundle_uv(cal, uv, "gaussian")  # where the Gaussian-sampled views look from
     rng = np.random.default_rng(2)
     depths = np.arange(-15.0, 15.1, 3.0)
     ml = float(cam.object_pitch)
@@ -58,7 +59,7 @@ def main(argv=None):
         meas, stds, counts = [], [], []
         for i, z in enumerate(depths):
             vw = plate_views(mism, cal.grid, uv, float(z), 0.0, jax.random.key(50 + i), rng, seed=21)
-            pc = reconstruct(vw, uv, cal.dlfc, jax.random.key(i), cfg)
+            pc = reconstruct(vw, uv_b, cal.dlfc, jax.random.key(i), cfg)
             v = np.asarray(pc.valid)
             p = np.asarray(pc.xyz)[v]
             # a plane through ≤ 3 points has no residual: the std about it needs ≥ 5 points

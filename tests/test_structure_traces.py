@@ -37,8 +37,9 @@ def test_other_float_settings_do_not_retrace(monkeypatch, rng):
     counted = eqx.debug.assert_max_traces(_bundle.bundle_points, max_traces=1)
     monkeypatch.setattr(_bundle, "bundle_points", counted)  # runs once per trace of _reconstruct
     raw = rng.poisson(200.0, cal.grid.image_shape).astype(np.float32)
-    a = surface_settings(cal)
-    b = surface_settings(cal, **_FLOATS)
+    small = dict(windows=(16, 8), overlaps=(8, 4))  # two passes: less to compile
+    a = surface_settings(cal, **small)
+    b = surface_settings(cal, **small, **_FLOATS)
     key = jax.random.key(0)
     pa = reconstruct_frame(raw, cal, a, key)
     pb = reconstruct_frame(raw, cal, b, key)  # a retrace would raise in assert_max_traces

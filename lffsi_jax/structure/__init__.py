@@ -11,6 +11,7 @@ from lffsi_jax.structure._curvature import (
 from lffsi_jax.structure._disparity import Disparities, measure_disparities
 from lffsi_jax.structure._frames import (
     SurfaceSettings,
+    bundle_uv,
     fit_surface,
     frame_views,
     reconstruct_frame,
@@ -38,6 +39,7 @@ __all__ = [
     "Polynomial",
     "SurfaceSettings",
     "bundle_points",
+    "bundle_uv",
     "fit_polynomial",
     "fit_smooth_surface",
     "fit_surface",
