@@ -25,7 +25,7 @@ from lffsi_jax.calib._pipeline import (
     view_grid,
 )
 from lffsi_jax.calib._target import Target
-from lffsi_jax.lightfield import fit_grid, perspective_views
+from lffsi_jax.lightfield import KERNELS, aperture_radius, fit_grid, perspective_views
 from lffsi_jax.optics import Camera
 
 _WHITE_FLOOR = 0.05  # lit: white-image views above this fraction of their mean (as the decoder)
@@ -67,6 +67,19 @@ class CalibrationResult(NamedTuple):
     z_order: int
     depths: tuple[DepthReport, ...]
     message: str = ""
+    view_kernel: str = "bilinear"
+    aperture_radius_px: float | None = None
+
+    def calibration(self, camera_toml: str = "", provenance: dict | None = None):
+        """The result as the stages use it: the :class:`Calibration` that ``save_calibration``
+        then ``load_calibration`` give (same grid, model, report keys and view kernel)."""
+        from lffsi_jax.calib._calfile import Calibration, report_arrays
+
+        if self.dlfc is None:
+            raise ValueError(f"calibration failed, nothing to use: {self.message}")
+        report = {k.split("/", 1)[1]: v for k, v in report_arrays(self.report).items()}
+        return Calibration(self.grid, self.dlfc, report, camera_toml, dict(provenance or {}),
+                           self.view_kernel, self.aperture_radius_px)
 
     def summary(self) -> str:
         """The table ``lffsi calibrate`` prints (RMS per depth, lenslets), then what was dropped."""
@@ -119,6 +132,7 @@ def calibrate(
     uv_radius: float | None = None,
     name: str = "white image",
     min_dots: int = 5,
+    view_kernel: str = "bilinear",
 ) -> CalibrationResult:
     """Fit the lenslet grid to ``white`` and the DLFC polynomial to the dot-target images.
 
@@ -129,11 +143,15 @@ def calibrate(
             subtracted from every image. order, z_order: DLFC degrees (z_order None:
             ``default_z_order`` of the usable depths). uv_radius: perspectives with
             u² + v² ≤ R² px (default min(5, 0.4 × microimage pitch)). name: the white image's
-            name in messages. min_dots: fewest dots a view must show.
+            name in messages. min_dots: fewest dots a view must show. view_kernel: how the
+            target views are sampled (``lightfield.KERNELS``; stored in the calibration, which
+            the surface stage uses to place its own views).
 
     Raises:
         CalibrationError (a ValueError) with the partial result.
     """
+    if view_kernel not in KERNELS:
+        raise CalibrationError(f"view_kernel must be one of {tuple(KERNELS)}, got {view_kernel!r}")
     white = _image(white, name)
     dark = None if dark is None else _image(dark, "dark image", white.shape)
     empty = Correspondences(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
@@ -180,7 +198,7 @@ def calibrate(
     lit = wv > _WHITE_FLOOR * wv.mean()
     depths, corr = [], []
     for f, z, img in zip(target.files, target.z_mm, target_images, strict=True):
-        views, st = perspective_views(img, grid, uv, dark=dark, white=white)
+        views, st = perspective_views(img, grid, uv, dark=dark, white=white, kernel=view_kernel)
         c, diag = view_correspondences(
             np.asarray(views),
             np.asarray(st),
@@ -206,6 +224,8 @@ def calibrate(
         uv=uv,
         radius=radius,
         depths=tuple(depths),
+        view_kernel=view_kernel,
+        aperture_radius_px=float(aperture_radius(white if dark is None else white - dark, grid)),
     )
     n_used = len({d.z_mm for d in depths if not d.dropped})
     z_order = default_z_order(order, n_used) if z_order is None else int(z_order)
