@@ -103,7 +103,7 @@ FLAGS = {"volume_mm": "--volume", "voxel_mm": "--voxel", "views_per_block": "--v
 
 def _settings(args, los, **kw):
     """``flow.flow_settings`` with the library's setting names in errors turned into flags."""
-    from lffsi_jax import flow
+    import lffsi_jax.flow as flow
 
     try:
         return flow.flow_settings(los, **kw)
@@ -118,7 +118,7 @@ def _settings(args, los, **kw):
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from lffsi_jax import flow
+    import lffsi_jax.flow as flow
     from lffsi_jax.io.fields import write_flow
     from lffsi_jax.io.frames import ViewFrames, open_particle_frames, square_uv
 

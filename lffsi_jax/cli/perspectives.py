@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import tifffile
 
-    from lffsi_jax import lightfield as lf
+    import lffsi_jax.lightfield as lf
     from lffsi_jax.io.tiff import write_tiff
 
     if args.uv_radius < 0:

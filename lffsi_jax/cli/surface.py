@@ -154,22 +154,20 @@ def settings_from_args(args, cal):
 
 
 def run(args: argparse.Namespace) -> int:
-    import jax
     from tqdm.auto import tqdm
 
     from lffsi_jax.calib import load_calibration
     from lffsi_jax.io.pointcloud import write_points_csv, write_points_vtp, write_surface
-    from lffsi_jax.structure import fit_surface, reconstruct_frame
+    from lffsi_jax.structure import fit_surface, frame_key, reconstruct_frame
 
     cal = load_calibration(args.calibration)
     settings = settings_from_args(args, cal)
     files = _frame_files(args.frames)
     dark = _image(args.dark, cal.grid.image_shape, "--dark")
     white = _image(args.white, cal.grid.image_shape, "--white")
-    key = jax.random.key(args.seed)
     for i, (name, f, page) in enumerate(tqdm(files, desc="surface", unit="frame")):
         where = f if page is None else f"{f} (page {page})"
-        pc = reconstruct_frame(_read_frame(f, page), cal, settings, jax.random.fold_in(key, i), dark=dark,
+        pc = reconstruct_frame(_read_frame(f, page), cal, settings, frame_key(args.seed, i), dark=dark,
                                white=white, name=str(where))
         out = args.out / name
         out.mkdir(parents=True, exist_ok=True)

@@ -58,7 +58,8 @@ def _calibrate(inp, cfg: RunConfig, out: Path, key: str, force: bool, quiet: boo
             raise
         save_calibration(path, grid=res.grid, dlfc=res.dlfc, report=res.report,
                          camera_toml=inp.camera.read_text(),
-                         inputs=provenance_inputs(inp.white, target, inp.camera, inp.dark))
+                         inputs=provenance_inputs(inp.white, target, inp.camera, inp.dark),
+                         view_kernel=res.view_kernel, aperture_radius_px=res.aperture_radius_px)
         calibration_report(res, white, report_folder(path))
         if not quiet:
             print(res.summary())

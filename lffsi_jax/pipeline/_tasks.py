@@ -83,12 +83,10 @@ def _fault(ctx: Context, stage: str, k: int) -> None:
 
 def surface_task(ctx: Context, k: int) -> int:
     """Point cloud of frame ``k`` of the separated surface stack (``structure.reconstruct_frame``)."""
-    import jax
-
-    from lffsi_jax.structure import reconstruct_frame
+    from lffsi_jax.structure import frame_key, reconstruct_frame
 
     pc = reconstruct_frame(_frame(ctx.surface_stack, k), _cal(ctx), ctx.surface,
-                           jax.random.fold_in(jax.random.key(ctx.seed), k), dark=_image(ctx, "dark"),
+                           frame_key(ctx.seed, k), dark=_image(ctx, "dark"),
                            white=_image(ctx, "white"), name=f"{ctx.surface_stack} (frame {k})")
     arrays = {f: np.asarray(getattr(pc, f)) for f in ("xyz", "residual", "confidence", "sigma", "valid", "st",
                                                         "slope", "inlier_fraction")}

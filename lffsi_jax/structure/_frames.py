@@ -168,6 +168,12 @@ def reconstruct_frame(raw: np.ndarray, calibration: Calibration, settings: Surfa
                                confidence=jnp.where(valid, pc.confidence, 0.0))
 
 
+def frame_key(seed: int, index: int) -> PRNGKeyArray:
+    """The RANSAC key of frame ``index`` of a run with ``seed`` (what ``lffsi surface`` and
+    ``lffsi run`` use, so both give identical point clouds)."""
+    return jax.random.fold_in(jax.random.key(int(seed)), int(index))
+
+
 def reconstruct_frames(frames: Callable[[int], np.ndarray] | Sequence, n_frames: int, calibration: Calibration,
                        settings: SurfaceSettings, key: PRNGKeyArray, *, dark=None, white=None,
                        progress: Callable | None = None, name: str = "frames") -> list[PointCloud]:
