@@ -11,8 +11,10 @@ target variants), columns the stages:
   must be one named message, exit code 1, never a traceback); reprojection RMS in lenslets
   (bar 0.05) and the triangulated target dots' depth error (std, microlenses, reported).
 - ``surface``: tilted plates (0° at −8 mm, 30° at +6 mm) through ``structure.reconstruct_frame``
-  with that calibration; depth-error std in microlenses against the paper's Fig. 4 value at
-  that tilt (bar: at or below it).
+  and ``structure.fit_surface`` (what ``lffsi surface`` writes) with that calibration;
+  depth-error std in microlenses of the points and of the fitted surface at the points, per
+  plate; the cell's value is the fitted surface's worst std / the paper's Fig. 4 value at that
+  tilt (bar: ≤ 1).
 - ``flow``: a uniform shift (0.30, −0.15, 0.15) mm/frame and a vortex ring, two frames each,
   through ``flow.reconstruct_pairs``; error std per component in microlenses (bar 0.5).
 
@@ -52,7 +54,8 @@ CONDITIONS: dict[str, dict] = {
     "hot + dead pixels 0.1 %": {"sensor": {"hot_pixel_fraction": 1e-3, "dead_pixel_fraction": 1e-3}},
     "PRNU 2 % + row/column pattern": {"sensor": {"prnu_percent": 2.0, "dsnu_counts": 2.0,
                                                  "column_offset_counts": 2.0, "row_offset_counts": 1.0}},
-    "cos⁴ vignetting + gain 1.5": {"camera": {"natural_vignetting": True}, "sensor": {"gain": 1.5}},
+    "cos⁴ vignetting": {"camera": {"natural_vignetting": True}},
+    "gain 1.5 (white clipped)": {"sensor": {"gain": 1.5}},
     "radial distortion": {"camera": {"distortion_k1": 2e-3}},
     "MLA rotation 0.4°": {"camera": {"mla_rotation_deg": 0.4}},
     "13.7 px per lenslet": {"camera": {"pixels_per_lenslet": 13.7}},
@@ -122,7 +125,7 @@ def surface_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
     from lffsi_jax.calib import load_calibration
     from lffsi_jax.flow import object_lenslet_mm
     from lffsi_jax.io.tiff import read_tiff
-    from lffsi_jax.structure import reconstruct_frame, surface_settings
+    from lffsi_jax.structure import fit_surface, reconstruct_frame, surface_settings
 
     cal = load_calibration(cal_path)
     ml = object_lenslet_mm(cal)
@@ -140,11 +143,13 @@ def surface_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
         if v.sum() < 10:
             raise Stop(f"plate {tilt:.0f}° at {z0:+.0f} mm: only {int(v.sum())} valid points")
         p = np.asarray(pc.xyz)[v]
-        e = (p[:, 2] - (z0 + p[:, 0] * np.tan(np.deg2rad(tilt)))) / ml
-        std = float(np.std(e))
-        worst = max(worst, std / FIG4[tilt])
-        parts.append(f"{std:.3f}")
-    return ("pass" if worst <= 1.0 else "FAIL"), worst, "/".join(parts)
+        plane = z0 + p[:, 0] * np.tan(np.deg2rad(tilt))
+        points = float(np.std(p[:, 2] - plane)) / ml
+        hg, _ = fit_surface(pc)  # the fitted surface ``lffsi surface`` writes (smoothness-regularised)
+        fitted = float(np.std(np.asarray(hg(jax.numpy.asarray(p[:, :2]))) - plane)) / ml
+        worst = max(worst, fitted / FIG4[tilt])
+        parts.append(f"{points:.3f}/{fitted:.3f}")
+    return ("pass" if worst <= 1.0 else "FAIL"), worst, ", ".join(parts)
 
 
 def _flow_error(lattice, crop, condition, cal, tmp: Path, flow: dict, name: str) -> np.ndarray:
