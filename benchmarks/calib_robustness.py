@@ -76,7 +76,7 @@ def config(kind: str, extra: dict):
     return SynthConfig.model_validate(base)
 
 
-def ours(d: Path) -> str:
+def ours(d: Path, rotation_deg: float = 0.0) -> str:
     from lffsi_jax import calib, optics
     from lffsi_jax.io.camera_file import load_camera
     from lffsi_jax.io.tiff import read_tiff
@@ -97,9 +97,11 @@ def ours(d: Path) -> str:
     dt = time.perf_counter() - t0
     c = r.correspondences
     pred = np.asarray(calib.dlfc_map(r.dlfc, c.xyz, c.uv))
+    a = np.deg2rad(rotation_deg)  # the world frame is the target's: turned by the grid rotation
+    xyz = c.xyz @ np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]])
     true = np.asarray(
         jax.vmap(optics.project, (None, 0, 0))(
-            cam, jnp.asarray(c.xyz, jnp.float32), jnp.asarray(c.uv, jnp.float32)
+            cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(c.uv, jnp.float32)
         )
     )
     diff = pred - true
@@ -162,7 +164,8 @@ def main() -> None:
                 continue
             d = Path(tmp) / f"{kind}-{abs(hash(name))}"
             write_dataset(config(kind, extra), d, progress=False)
-            line = f"{kind:11s} | {name:40s} | ours: {ours(d)}"
+            rot = extra.get("target", {}).get("rotation_deg", 0.0)
+            line = f"{kind:11s} | {name:40s} | ours: {ours(d, rot)}"
             if args.peer and name in SENSOR:
                 line += f" | before: {peer(d, args.peer)}"
             print(line, flush=True)
