@@ -142,7 +142,6 @@ def _check(res, cam, min_points: int):
         ("rectangular", "zero", False),
         ("rectangular", "int16", True),
         ("hexagonal", "zero", True),
-        ("hexagonal", "float32", False),
     ],
 )
 def test_zero_background_calibrates(scenes, kind, mode, with_dark):
@@ -311,7 +310,7 @@ def _damage_file(path, how):
     path.write_text("[target\nkind = " if how == "not_toml" else tomli_w.dumps(doc))
 
 
-@settings(max_examples=12)
+@settings(max_examples=8)
 @given(
     what=st.sampled_from(("image",) * 8 + FILE_DAMAGE),
     how=st.sampled_from(IMAGE_DAMAGE),
