@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lffsi_jax.calib._diagnose import failure_message, first_reason, result_json
 from lffsi_jax.calib._dlfc import DLFC, FitReport, IllConditionedFit, default_z_order, fit_dlfc
 from lffsi_jax.calib._pipeline import (
     Correspondences,
@@ -88,7 +89,7 @@ class CalibrationResult(NamedTuple):
             elif d.views is not None and (d.views.used == 0).any():
                 lines.append(
                     f"z = {d.z_mm:+.3f} mm: {int((d.views.used == 0).sum())} of {len(self.uv)} "
-                    f"views dropped ({_first_reason(d.views, self.uv)})"
+                    f"views dropped ({first_reason(d.views, self.uv)})"
                 )
         if self.outliers.any():
             lines.append(f"{int(self.outliers.sum())} outlier correspondences left out of the fit")
@@ -96,7 +97,7 @@ class CalibrationResult(NamedTuple):
 
     def to_json(self) -> dict:
         """The report as JSON-ready data (``CAL.report/report.json``)."""
-        return _json(self)
+        return result_json(self)
 
 
 class CalibrationError(ValueError):
@@ -195,7 +196,7 @@ def calibrate(
             dark_dots=target.dark_dots,
             min_dots=min_dots,
         )
-        dropped = "" if c.xyz.shape[0] else f"no usable view ({_first_reason(diag, uv)})"
+        dropped = "" if c.xyz.shape[0] else f"no usable view ({first_reason(diag, uv)})"
         depths.append(DepthReport(str(f), float(z), diag, int(c.xyz.shape[0]), dropped))
         corr.append(c)
     c = Correspondences.concat(corr)
@@ -212,7 +213,7 @@ def calibrate(
     result = result._replace(z_order=z_order)
     need = max(order, z_order) + 1
     if n_used < need and any(d.dropped for d in depths):  # else fit_dlfc says what is missing
-        msg = _failure(target, depths, uv, n_used, need, order, z_order)
+        msg = failure_message(target, depths, uv, n_used, need, order, z_order)
         raise CalibrationError(msg, result._replace(message=msg))
     return _fit(result, target)
 
@@ -261,121 +262,3 @@ def _image(a, name: str, shape: tuple[int, int] | None = None) -> np.ndarray:
             "give the recorded image"
         )
     return a
-
-
-def _dropped_view(diag: ViewDiagnostics) -> int:
-    """The most central dropped view (``view_grid`` puts the centre first)."""
-    return next((i for i, r in enumerate(diag.reason) if r), 0)
-
-
-def _first_reason(diag: ViewDiagnostics, uv: np.ndarray) -> str:
-    """'REASON in view (u, v)' of the most central dropped view."""
-    i = _dropped_view(diag)
-    u, v = (int(round(q)) for q in uv[i])
-    return f"{diag.reason[i]} in view ({u}, {v})"
-
-
-def _hint(reason: str) -> str:
-    if reason.startswith("no dots"):
-        return (
-            "the images show no dots: are they target images, exposed, the dots resolved? "
-            "is the target "
-            'bright-on-dark (dots = "bright") or dark-on-bright (dots = "dark")?'
-        )
-    if reason.startswith("only"):
-        return (
-            'is the target bright-on-dark (dots = "bright") or dark-on-bright (dots = "dark")? '
-            "is the black level 0 (then give the matching white image and --dark)? "
-            "does the card fill the view?"
-        )
-    return (
-        "the dots do not form one consistent grid: check the camera file's magnification and the "
-        "target's pitch_mm and z_mm"
-    )
-
-
-def _failure(target, depths, uv, n_used, need, order, z_order) -> str:
-    bad = [d for d in depths if d.dropped]
-    terms = f"order {order}" + (f" + depth terms to {z_order}" if z_order else "")
-    head = (
-        f"{target.source}: calibration failed: {n_used} of {len(depths)} target depths usable, "
-        "DLFC "
-        f"{terms} needs {need} distinct depths"
-    )
-    first = bad[0]
-    more = f"; {len(bad) - 1} more depth(s) dropped" if len(bad) > 1 else ""
-    return (
-        f"{head}; {_first_reason(first.views, uv)} of {first.file} "
-        f"(z = {first.z_mm:+.3f} mm){more}; "
-        f"{_hint(first.views.reason[_dropped_view(first.views)])}"
-    )
-
-
-def _num(x):
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
-def _json(r: CalibrationResult) -> dict:
-    g, rep = r.grid, r.report
-    inl = ~r.outliers
-    c = r.correspondences
-    err = np.full(len(c.xyz), np.nan)
-    if rep is not None:
-        err[inl] = np.linalg.norm(rep.residuals, axis=1)
-    out_depths = []
-    for d in r.depths:
-        at = np.isclose(c.xyz[:, 2], d.z_mm)
-        views = []
-        if d.views is not None:
-            for i, q in enumerate(r.uv):
-                sel = at & np.all(np.isclose(c.uv, q), axis=1) & inl
-                views.append(
-                    {
-                        "uv": [float(q[0]), float(q[1])],
-                        "dots": int(d.views.dots[i]),
-                        "used": int(d.views.used[i]),
-                        "contrast": _num(d.views.contrast[i]),
-                        "reason": d.views.reason[i],
-                        "rms": _num(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() and rep else None,
-                    }
-                )
-        sel = at & inl
-        out_depths.append(
-            {
-                "file": d.file,
-                "z_mm": d.z_mm,
-                "status": "dropped" if d.dropped else "used",
-                "reason": d.dropped,
-                "points": int(sel.sum()),
-                "outliers": int((at & r.outliers).sum()),
-                "rms": _num(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() and rep else None,
-                "views": views,
-            }
-        )
-    return {
-        "status": "failed" if r.message else "ok",
-        "message": r.message,
-        "grid": None
-        if g is None
-        else {
-            "kind": g.kind,
-            "n_s": int(g.n_s),
-            "n_t": int(g.n_t),
-            "pitch_px": float(g.pitch_px),
-            "rotation_deg": float(np.rad2deg(float(g.rotation))),
-        },
-        "perspectives": {"radius_px": r.radius, "uv": np.asarray(r.uv).tolist()},
-        "dlfc": None
-        if rep is None
-        else {
-            "order": r.order,
-            "z_order": r.z_order,
-            "condition_number": _num(rep.condition_number),
-            "rms": rep.rms,
-            "max_error": rep.max_error,
-            "points": int(inl.sum()),
-            "outliers": int(r.outliers.sum()),
-        },
-        "depths": out_depths,
-    }
