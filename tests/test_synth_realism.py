@@ -190,8 +190,8 @@ def test_realistic_dataset_end_to_end(tmp_path):
     off = truth - seed
     assert abs(np.sum((est - seed) * off) / np.sum(off**2) - 1) < 0.06
     assert np.sqrt(np.mean((est - truth) ** 2)) < 0.12 < 0.3 < np.sqrt(np.mean(off**2))
-    # lightfield.fit_grid finds the array (its per-lens residuals recover only ~half the jitter:
-    # slope 0.5, correlation 0.77 — reported to the lenslet-grid owner; bounds loose on purpose)
+    # lightfield.fit_grid finds the array (bounds loose on purpose; its per-lens centres follow
+    # the jitter: tests/test_lightfield_real.py)
     grid = lf.fit_grid(white.astype(np.float32), dark.astype(np.float32), per_lens=True)
     assert (
         abs(float(grid.pitch_px) - 11.5) < 0.05
