@@ -56,8 +56,8 @@ def bench_real(case, pitch_guess):
         return pts, lattice_from_points(pts)
 
     t_peer, (pts, (basis, _, _, _)) = measure(peer, warmup=1, repeat=2)
-    report(f"{case} {white.shape[1]}×{white.shape[0]} px, {grid.n_s}×{grid.n_t} lenslets", t_ours,
-           t_peer, peer_name="skimage blobs + lattice")
+    report(f"{case} {white.shape[1]}×{white.shape[0]} px, {grid.n_s}×{grid.n_t} lenslets",
+           t_ours, t_peer, peer_name="skimage blobs + lattice")
     ok = np.asarray(grid.status) == lf.STATUS.index("ok")
     own = (np.asarray(grid.model_centers()) + np.asarray(grid.residual))[ok]
     d_own = np.linalg.norm(pts[:, None] - own[None], axis=-1).min(1)
@@ -71,14 +71,16 @@ def bench_real(case, pitch_guess):
           f"{math.degrees(float(grid.rotation)):.4f}°, blobs "
           f"{math.degrees(math.atan2(basis[0, 1], basis[0, 0])):.4f}°")
     print(f"  blob ↔ per-lens centre median {np.median(d_own[near]):.3f} px (p95 "
-          f"{np.percentile(d_own[near], 95):.3f}), ↔ lattice model {np.median(d_model[near]):.3f} px, "
-          f"{near.sum()} blobs; per-lens residual RMS {np.sqrt(np.mean(res**2)):.3f} px")
+          f"{np.percentile(d_own[near], 95):.3f}), ↔ lattice model "
+          f"{np.median(d_model[near]):.3f} px, {near.sum()} blobs; per-lens residual RMS "
+          f"{np.sqrt(np.mean(res**2)):.3f} px")
     print(f"  status {grid.status_counts()}; neighbouring-view NCC (high-passed, devignetted, all "
           f"valid lenslets) min {ncc.min():.3f} median {np.median(ncc):.3f}")
 
 
 def jitter_slope(sigma, crop):
-    cfg = synth.SynthConfig.model_validate({"camera": {"crop": list(crop), "lenslet_jitter": sigma}})
+    cfg = synth.SynthConfig.model_validate(
+        {"camera": {"crop": list(crop), "lenslet_jitter": sigma}})
     cam = synth.build_camera(cfg)
     img = optics.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1),
                                 samples_per_pixel=16)
@@ -95,8 +97,8 @@ def jitter_slope(sigma, crop):
     slope = np.sum(m_off * t_off) / np.sum(t_off**2)
     print(f"jitter σ {sigma} pitch, {crop[0]}×{crop[1]} lenslets: slope {slope:.3f}, correlation "
           f"{np.corrcoef(m_off.ravel(), t_off.ravel())[0, 1]:.3f}, RMS error "
-          f"{np.sqrt(np.mean((m_off - t_off) ** 2)):.3f} px against {np.sqrt(np.mean(t_off**2)):.3f}"
-          f" px true, {ok.sum()} lenslets")
+          f"{np.sqrt(np.mean((m_off - t_off) ** 2)):.3f} px against "
+          f"{np.sqrt(np.mean(t_off**2)):.3f} px true, {ok.sum()} lenslets")
 
 
 def main():

@@ -17,7 +17,8 @@ def blob_centres(white: np.ndarray, pitch: float, frac: float = 0.7) -> np.ndarr
     lenslet; intensity-weighted centroids of blobs of typical area off the image border."""
     img = ndimage.gaussian_filter(np.asarray(white, float), 1.0)
     env = ndimage.maximum_filter(img, size=int(2 * pitch) + 1)
-    props = measure.regionprops(measure.label(img > frac * env, connectivity=1), intensity_image=img)
+    labels = measure.label(img > frac * env, connectivity=1)
+    props = measure.regionprops(labels, intensity_image=img)
     area = np.median([p.area for p in props])
     h, w = img.shape
     out = [p.centroid_weighted[::-1] for p in props

@@ -40,7 +40,8 @@ def _real(folder, names, crop=(slice(None), slice(None))):
 
 @pytest.fixture(scope="module")
 def urchin():
-    white, dark, raw = _real(URCHIN, ["radiometry_frame.tif", "dark_frame.tif", "light_field.tif"], CROP)
+    names = ["radiometry_frame.tif", "dark_frame.tif", "light_field.tif"]
+    white, dark, raw = _real(URCHIN, names, CROP)
     return white, dark, raw, lf.fit_grid(white, dark, name="radiometry_frame.tif")
 
 
@@ -185,16 +186,17 @@ def faulty_white():
 
 
 def test_faulty_white_fits_and_flags(faulty_white):
-    white, dark, centres, basis, dim, missing = faulty_white
+    white, dark, centres, _, dim, missing = faulty_white
     assert np.mean(white - dark < 0) > 0.03  # negatives after dark subtraction (3.7 %)
     grid = lf.fit_grid(white, dark, min_fill=0.2, per_lens=True, name="faulty.tif")
-    assert abs(float(grid.pitch_px) - 13.37) < 2e-3 and abs(float(grid.rotation) - math.radians(3)) < 2e-4
+    assert abs(float(grid.pitch_px) - 13.37) < 2e-3
+    assert abs(float(grid.rotation) - math.radians(3)) < 2e-4
     # lenslet indices of the truth in the grid's frame (an integer offset)
-    (s0, t0), inside = grid.nearest_lenslet(jnp.asarray(centres[0, 0]))
     st_true = np.asarray(grid.to_st(jnp.asarray(centres)))
     np.testing.assert_allclose(st_true - np.rint(st_true), 0.0, atol=0.005)
     idx = np.rint(st_true).astype(int)
-    on = (idx[..., 0] >= 0) & (idx[..., 0] < grid.n_s) & (idx[..., 1] >= 0) & (idx[..., 1] < grid.n_t)
+    on = ((idx[..., 0] >= 0) & (idx[..., 0] < grid.n_s)
+          & (idx[..., 1] >= 0) & (idx[..., 1] < grid.n_t))
     status = np.full(centres.shape[:2], -1)
     status[on] = np.asarray(grid.status)[idx[on][:, 1], idx[on][:, 0]]
     model = np.full(centres.shape, np.nan)
@@ -251,8 +253,8 @@ def test_integer_shift_shifts_the_grid(shift_white, dx, dy):
     q = np.asarray(ref.to_st(back))
     np.testing.assert_allclose(q - np.rint(q), 0.0, atol=2e-3)
     # and so are the per-lens centres (residuals move with the image)
-    np.testing.assert_allclose(np.asarray(moved.residual)[np.asarray(moved.status) == OK].std(),
-                               np.asarray(ref.residual)[np.asarray(ref.status) == OK].std(), atol=5e-3)
+    spread = [np.asarray(g.residual)[np.asarray(g.status) == OK].std() for g in (moved, ref)]
+    assert abs(spread[0] - spread[1]) < 5e-3
 
 
 def test_status_round_trips_and_old_files_load(tmp_path):
@@ -273,7 +275,8 @@ def test_status_round_trips_and_old_files_load(tmp_path):
 def test_jittered_small_white_fits_and_per_lens_follows_the_jitter():
     """The synth realism ``[camera] lenslet_jitter`` = 0.06 pitch on a 14×10-lenslet crop (that
     stopped fit_grid before: 'only 0 lenslets could be measured')."""
-    cfg = synth.SynthConfig.model_validate({"camera": {"crop": [14, 10], "lenslet_jitter": 0.06}})
+    cfg = synth.SynthConfig.model_validate(
+        {"camera": {"crop": [14, 10], "lenslet_jitter": 0.06}})
     cam = synth.build_camera(cfg)
     img = optics.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1),
                                 samples_per_pixel=16)

@@ -22,7 +22,7 @@ from lffsi_jax.lightfield._grid import (
 from lffsi_jax.lightfield._sample import bilinear, median3x3
 
 __all__ = [
-    "KERNELS", "LensletGrid", "LightField", "bilinear", "decode", "fit_grid", "grid_from_arrays", "grid_to_arrays",
-    "load_grid", "median3x3", "perspective_views", "resample_rows", "row_shift", "save_grid", "STATUS",
-    "views_numpy_reference",
+    "KERNELS", "STATUS", "LensletGrid", "LightField", "bilinear", "decode", "fit_grid",
+    "grid_from_arrays", "grid_to_arrays", "load_grid", "median3x3", "perspective_views",
+    "resample_rows", "row_shift", "save_grid", "views_numpy_reference",
 ]

@@ -1,6 +1,7 @@
 """``fit_grid``: white image (+ dark) → :class:`LensletGrid`.
 
-1. Dark subtraction and a 3×3 median (hot/dead pixels).
+1. Dark subtraction (negatives clipped) and a 3×3 median (hot/dead pixels); centres are
+   measured on the image over its local mean (``_flat_field``: vignetting removed).
 2. Coarse lattice (pitch, rotation, kind, a lattice point) from the Fourier spectrum (``_coarse``).
 3. Jitted refinement, repeated ``rounds`` times: every microimage centre from the phases of the
    local Fourier components at the lattice's fundamentals (separable Hann window of two pitches
