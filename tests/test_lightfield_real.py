@@ -272,6 +272,7 @@ def test_status_round_trips_and_old_files_load(tmp_path):
         lf.grid_from_arrays({**old, "grid/status": np.full((9, 11), 7, np.int8)}, source="g.npz")
 
 
+@pytest.mark.slow  # renders a white (compilation ≈ 20 s of its ≈ 40 s under load)
 def test_jittered_small_white_fits_and_per_lens_follows_the_jitter():
     """The synth realism ``[camera] lenslet_jitter`` = 0.06 pitch on a 14×10-lenslet crop (that
     stopped fit_grid before: 'only 0 lenslets could be measured')."""

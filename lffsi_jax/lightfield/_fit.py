@@ -48,11 +48,23 @@ def _flat_field(img, pitch):
     """``img`` over its local mean (Gaussian of σ = 2 pitches, normalised at the borders; the
     lattice's ripple is gone at that scale): a vignetting gradient across a microimage would
     pull its measured centre towards the bright side (2e-4 of the pitch on a white falling to
-    40 % in the corners). Zero where the local mean is below 2 % of its maximum."""
-    a = np.asarray(img, np.float64)
-    sigma = 2.0 * pitch
-    ones = ndimage.gaussian_filter(np.ones_like(a), sigma, mode="constant")
-    mean = ndimage.gaussian_filter(a, sigma, mode="constant") / ones
+    40 % in the corners). Zero where the local mean is below 2 % of its maximum. The mean is
+    computed on ⌊pitch/2⌋-px block means and interpolated back (it is smooth at that scale)."""
+    a = np.asarray(img, np.float32)
+    h, w = a.shape
+    f = max(1, int(pitch // 2))
+    hb, wb = -(-h // f), -(-w // f)
+    pad = np.zeros((hb * f, wb * f), np.float32)
+    pad[:h, :w] = a
+    cover = np.zeros_like(pad)
+    cover[:h, :w] = 1.0
+    blocks = [x.reshape(hb, f, wb, f).sum((1, 3)) for x in (pad, cover)]
+    sm = [ndimage.gaussian_filter(x, 2.0 * pitch / f, mode="constant") for x in blocks]
+    small = sm[0] / np.maximum(sm[1], 1e-12)
+    rows = (np.arange(h) + 0.5) / f - 0.5  # pixel centres in block coordinates
+    cols = (np.arange(w) + 0.5) / f - 0.5
+    mean = ndimage.map_coordinates(small, np.meshgrid(rows, cols, indexing="ij"), order=1,
+                                   mode="nearest")
     lit = mean > 0.02 * mean.max()
     return jnp.asarray(np.where(lit, a / np.where(lit, mean, 1.0), 0.0), jnp.float32)
 
