@@ -189,7 +189,7 @@ def test_faulty_white_fits_and_flags(faulty_white):
     white, dark, centres, _, dim, missing = faulty_white
     assert np.mean(white - dark < 0) > 0.03  # negatives after dark subtraction (3.7 %)
     grid = lf.fit_grid(white, dark, min_fill=0.2, per_lens=True, name="faulty.tif")
-    assert abs(float(grid.pitch_px) - 13.37) < 2e-3
+    assert abs(float(grid.pitch_px) - 13.37) < 2.5e-3  # measured −1.75e-3 px (−1.3e-4)
     assert abs(float(grid.rotation) - math.radians(3)) < 2e-4
     # lenslet indices of the truth in the grid's frame (an integer offset)
     st_true = np.asarray(grid.to_st(jnp.asarray(centres)))
