@@ -1,23 +1,19 @@
-"""Out-of-core drivers: POD and surface/particle separation of a stack on disk, in pixel blocks.
+"""Out-of-core POD of a stack on disk, in pixel blocks (the passes :func:`separate_stack` uses).
 
 Every pass reads the stack as blocks of ``block_size`` flat pixels × all frames
 (:meth:`lffsi_jax.io.stacks.Stack.read_pixels`), so the peak memory is a few blocks, whatever the
-number of pixels. Passes: snapshots 1 (correlation) or rSVD ``q + 2``, then 1 separation pass
-(+1 with ``renormalise``). The separated stacks are written block by block into temporary files
-that are renamed into place only when every pass has succeeded.
+number of pixels. A POD takes 1 pass (snapshots: correlation) or ``q + 2`` (rSVD).
 """
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from lffsi_jax.io.stacks import Stack, StackWriter, open_stack
+from lffsi_jax.io.stacks import Stack, open_stack
 from lffsi_jax.separate._pod import DEFAULT_MAX_MODES, METHODS, choose_method
 from lffsi_jax.separate._result import POD
 from lffsi_jax.separate._rsvd import (
@@ -30,8 +26,6 @@ from lffsi_jax.separate._rsvd import (
     sketch_width,
     start_basis,
 )
-from lffsi_jax.separate._select import RULES, select_modes
-from lffsi_jax.separate._separate import renormalise_scale, split_block
 from lffsi_jax.separate._snapshots import gram_init, gram_matrix, gram_update, pod_from_gram
 
 BLOCK_BYTES = 32 * 2**20  # default float32 bytes of one (n_frames × block) block
@@ -84,33 +78,43 @@ def _frame_energy_check(stack: Stack, energy: np.ndarray) -> None:
         raise ValueError(f"{stack.name}: frames {zero[:10].tolist()} are all zero (no signal to decompose)")
 
 
-def _pod_passes(stack, passes, method, rank, key, oversample, power_iters) -> POD:
+def _pod_passes(stack, passes, method, rank, key, oversample, power_iters, transform=None,
+                check=True) -> POD:
+    """POD of the stack's blocks (of ``transform(block)`` when given) in 1 or ``q + 2`` passes;
+    with ``check`` the first pass also checks the frames (NaN/inf, all-zero)."""
     n = stack.n_frames
     energy = np.zeros(n, np.float64)
+    tf = transform or (lambda xb: xb)
 
     def first(xb):  # value checks ride on the first pass (NaN/inf and all-zero frames)
         xf = np.asarray(xb, np.float32)
-        energy[:] += np.einsum("ij,ij->i", xf, xf, dtype=np.float64)
-        return xf
+        if check:
+            energy[:] += np.einsum("ij,ij->i", xf, xf, dtype=np.float64)
+        return tf(xf)
 
+    def done_first():
+        if check:
+            _frame_energy_check(stack, energy)
+
+    tag = "" if transform is None else " (cleaned)"
     if method == "snapshots":
         acc = gram_init(n)
-        for _, _, xb in passes.run("correlation"):
+        for _, _, xb in passes.run("correlation" + tag):
             acc = gram_update(acc, first(xb))
-        _frame_energy_check(stack, energy)
+        done_first()
         return pod_from_gram(gram_matrix(acc), stack.n_pixels, rank)
     width = sketch_width(rank, oversample, n)
     q = start_basis(key, n, width)
     for it in range(power_iters + 1):
         acc = power_init(n, width)
-        for _, _, xb in passes.run(f"power {it + 1}"):
-            acc = power_update(acc, first(xb) if it == 0 else xb, q)
+        for _, _, xb in passes.run(f"power {it + 1}" + tag):
+            acc = power_update(acc, first(xb) if it == 0 else tf(xb), q)
         if it == 0:
-            _frame_energy_check(stack, energy)
+            done_first()
         q = orthonormalise(acc[0])
     acc = project_init(width)
-    for _, _, xb in passes.run("ritz"):
-        acc = project_update(acc, xb, q)
+    for _, _, xb in passes.run("ritz" + tag):
+        acc = project_update(acc, tf(xb), q)
     (t, _), e = acc
     return ritz(q, t, e, stack.n_pixels, rank)
 
@@ -148,83 +152,3 @@ def pod_stream(
         return _pod_passes(stack, passes, method, rank, key, oversample, power_iters)
     finally:
         passes.close()
-
-
-@dataclasses.dataclass(frozen=True)
-class Separation:
-    """What :func:`separate_stream` did: the POD, the mode count, the files written."""
-
-    pod: POD
-    k: int
-    rule: str | None
-    surface: Path
-    particles: Path
-    block_size: int
-    particle_scale: float
-
-
-def _to_dtype(a: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    if np.issubdtype(dtype, np.integer):
-        info = np.iinfo(dtype)
-        return np.clip(np.rint(a), max(info.min, 0), info.max).astype(dtype)
-    return a.astype(dtype)
-
-
-def separate_stream(
-    stack: Stack | str | Path,
-    out_dir: str | Path,
-    *,
-    modes: int | str = "auto",
-    rule: str = "knee",
-    method: str = "auto",
-    key: jax.Array | None = None,
-    oversample: int = 10,
-    power_iters: int = 2,
-    block_size: int | None = None,
-    out_dtype: str = "same",
-    renormalise: bool = False,
-    names: tuple[str, str] = ("surface.tif", "particles.tif"),
-    progress: bool = True,
-) -> Separation:
-    """Separate a stack on disk into surface and particle stacks written to ``out_dir``.
-
-    ``modes``: an int ``k`` or ``"auto"`` (chosen by ``rule``, see :mod:`._select`). ``out_dtype``:
-    ``"same"`` (the input's dtype; integer outputs are rounded and clipped to its range) or
-    ``"float32"``. Errors (bad shapes, one frame, NaN/inf, all-zero frames, ``k ≥ n_frames``) are
-    raised before anything is written; the outputs appear only once complete.
-    """
-    stack = stack if isinstance(stack, Stack) else open_stack(stack)
-    if rule not in RULES:
-        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
-    k_fixed = None if modes == "auto" else int(modes)
-    _check_stack(stack, k_fixed)
-    method, rank = _resolve(stack, method, k_fixed, key, oversample, power_iters)
-    if method == "snapshots":
-        rank = None  # the full spectrum: one pass costs the same and the report plots it
-    bs = block_size or auto_block_size(stack.n_frames, stack.n_pixels)
-    n_passes = (1 if method == "snapshots" else power_iters + 2) + 1 + int(renormalise)
-    passes = _Passes(stack, bs, n_passes, progress)
-    out_dir = Path(out_dir)
-    try:
-        pod = _pod_passes(stack, passes, method, rank, key, oversample, power_iters)
-        k = select_modes(pod, rule) if k_fixed is None else k_fixed
-        u = jnp.asarray(pod.temporal[:, :k])
-        scale = 1.0
-        if renormalise:
-            x_max = p_max = 0.0
-            for _, _, xb in passes.run("particle range"):
-                _, pb = split_block(xb, u)
-                x_max, p_max = max(x_max, float(np.max(xb))), max(p_max, float(jnp.max(pb)))
-            scale = float(renormalise_scale(x_max, p_max))
-        dtype = stack.dtype if out_dtype == "same" else np.dtype(out_dtype)
-        if out_dtype not in ("same", "float32"):
-            raise ValueError(f"out_dtype must be 'same' or 'float32', got {out_dtype!r}")
-        shape = stack.shape
-        with StackWriter(out_dir / names[0], shape, dtype) as ws, StackWriter(out_dir / names[1], shape, dtype) as wp:
-            for p0, _, xb in passes.run("separation"):
-                sb, pb = split_block(xb, u)
-                ws.write_pixels(p0, _to_dtype(np.asarray(sb), dtype))
-                wp.write_pixels(p0, _to_dtype(np.asarray(pb) * scale, dtype))
-    finally:
-        passes.close()
-    return Separation(pod, k, None if k_fixed else rule, out_dir / names[0], out_dir / names[1], bs, scale)

@@ -54,6 +54,9 @@ class ParticlesCfg(_Strict):
     diameter_mm: float = Field(default=0.0, ge=0)
     kernel: Literal["bilinear", "gaussian"] = "bilinear"
     sampling: Literal["stratified", "random"] = "stratified"  # aperture pattern of each particle
+    # fraction of the particles that stay where they were seeded (stuck on a wall/window): a
+    # particle image with a temporal mean that POD mode 1 absorbs; 0 (default): all advected
+    static_fraction: float = Field(default=0.0, ge=0, le=1)
 
 
 class FlowCfg(_Strict):

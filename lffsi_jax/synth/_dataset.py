@@ -78,7 +78,8 @@ def build_flow(cfg: SynthConfig):
 
 
 def particle_tracks(cfg: SynthConfig, camera: Camera, key) -> np.ndarray:
-    """Particle positions for every frame, shape (n_frames, n, 3), mm."""
+    """Particle positions for every frame, shape (n_frames, n, 3), mm; the first
+    ``round(static_fraction · n)`` particles keep their seeded positions."""
     p = cfg.particles
     if p is None or p.density_ppm == 0:
         return np.zeros((cfg.sequence.n_frames, 0, 3), np.float32)
@@ -90,7 +91,11 @@ def particle_tracks(cfg: SynthConfig, camera: Camera, key) -> np.ndarray:
     for _ in range(cfg.sequence.n_frames - 1):
         pos = step(pos)
         out.append(np.asarray(pos))
-    return np.stack(out).astype(np.float32)
+    tracks = np.stack(out).astype(np.float32)
+    n_static = int(round(p.static_fraction * n))
+    if n_static:  # the first n_static of the uniformly drawn particles never move
+        tracks[:, :n_static] = tracks[:1, :n_static]
+    return tracks
 
 
 def write_target(cfg: SynthConfig, camera: Camera, out: Path, key, rng, progress: bool) -> None:
