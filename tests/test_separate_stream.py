@@ -138,7 +138,8 @@ def test_cli_end_to_end(tmp_path, capsys):
     write_stack(tmp_path / "in.tif", x)
     out = tmp_path / "out"
     argv = ["separate", str(tmp_path / "in.tif"), "--out", str(out),
-            "--modes", "3", "--method", "snapshots", "--block-size", "128", "--no-progress"]
+            "--modes", "3", "--method", "snapshots", "--block-size", "128", "--algorithm", "pod",
+            "--no-progress"]
     assert main(argv) == 0
     assert {p.name for p in out.iterdir()} == {"surface.tif", "particles.tif", "spectrum.csv", "spectrum.npy",
                                               "spectrum.png", "report.md"}
@@ -148,7 +149,7 @@ def test_cli_end_to_end(tmp_path, capsys):
     s_ref = np.asarray(separate(x.astype(np.float32), ref.temporal[:, :3])[0])
     assert np.max(np.abs(tifffile.imread(out / "surface.tif") - np.clip(s_ref, 0, 65535))) <= 1.0
     assert "K = 3" in (out / "report.md").read_text()
-    assert main([*argv[:-5], "--modes", "x"]) == 1
+    assert main([*argv[:-7], "--modes", "x"]) == 1
     assert "--modes" in capsys.readouterr().err
     # the console script itself (one subprocess): help lists the command
     r = subprocess.run([sys.executable, "-m", "lffsi_jax.cli.main", "separate", "--help"],

@@ -2,25 +2,24 @@
 
 Writes ``surface.tif`` and ``particles.tif`` (the input's dtype, or float32 with ``--float32``),
 the singular-value spectrum (``spectrum.csv``, ``spectrum.npy``, ``spectrum.png``) and ``report.md``.
-Every file is written under a temporary name and renamed when complete.
+Every file is written under a temporary name and renamed when complete. The work is
+``separate.separate_stack``; this module parses the flags, calls it and writes the report.
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
-
-import numpy as np
-
-from lffsi_jax.io._atomic import atomic_write
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "separate", help="separate surface and particle images by POD",
         description="POD separation (Mendez et al. 2017) of an image stack: surface = first K modes, "
-        "particles = the rest (clipped at 0). STACK: a folder of TIFFs, a multi-page TIFF, a .npy "
+        "particles = the rest (clipped at 0). The default --algorithm robust recomputes the K modes "
+        "from particle-free frames (--iterations passes), puts the particles' temporal mean back "
+        "into the particle stack and soft-thresholds it at --threshold × its per-pixel noise σ; "
+        "--algorithm pod is the plain POD. STACK: a folder of TIFFs, a multi-page TIFF, a .npy "
         "file or a .zarr array; it is streamed in pixel blocks, so it may exceed memory.",
     )
     p.add_argument("stack", type=Path, help="input stack")
@@ -35,6 +34,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--power-iters", type=int, default=2, help="rSVD power iterations (default 2)")
     p.add_argument("--float32", action="store_true", help="write float32 stacks instead of the input dtype")
     p.add_argument("--renormalise", action="store_true", help="scale particles to the input's maximum")
+    p.add_argument("--algorithm", default="robust", choices=["robust", "pod"],
+                   help="robust (default: particle-free modes, particle mean restored, soft threshold) "
+                   "or pod (plain POD)")
+    p.add_argument("--iterations", type=int, default=3,
+                   help="robust: re-estimations of the surface modes, one streamed POD each (default 3)")
+    p.add_argument("--threshold", type=float, default=1.0,
+                   help="robust: particle soft threshold in units of the per-pixel noise σ (default 1; 0: none)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -51,70 +57,37 @@ def _modes(value: str) -> int | str:
     return k
 
 
-_atomic = atomic_write
+def settings_from_args(args: argparse.Namespace):
+    """The ``SeparateSettings`` of these flags; errors name the flag."""
+    from lffsi_jax.separate import SeparateSettings
 
-
-def write_spectrum(out: Path, sigma: np.ndarray, fraction: np.ndarray, k: int) -> None:
-    """``spectrum.csv`` / ``.npy`` (mode, sigma, energy fraction, cumulative) and ``spectrum.png``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    table = np.column_stack([np.arange(1, sigma.size + 1), sigma, fraction, np.cumsum(fraction)])
-    _atomic(out / "spectrum.csv", lambda f: np.savetxt(
-        f, table, delimiter=",", fmt=["%d", "%.8g", "%.8g", "%.8g"],
-        header="mode,sigma,energy_fraction,cumulative_energy", comments=""))
-    _atomic(out / "spectrum.npy", lambda f: np.save(f, table))
-
-    fig, ax = plt.subplots(figsize=(5, 3.4), dpi=120)
-    ax.semilogy(table[:, 0], np.maximum(sigma, np.finfo(np.float32).tiny), ".-", lw=0.8, ms=3)
-    ax.axvline(k + 0.5, color="C3", ls="--", lw=1, label=f"surface | particles (K = {k})")
-    ax.set_xlabel("POD mode")
-    ax.set_ylabel("singular value σ")
-    ax.legend(frameon=False)
-    fig.tight_layout()
-    _atomic(out / "spectrum.png", lambda f: fig.savefig(f, format="png"))
-    plt.close(fig)
+    modes = _modes(str(args.modes))
+    try:
+        return SeparateSettings(
+            modes=modes, rule=args.rule, algorithm=args.algorithm, method=args.method,
+            iterations=args.iterations, threshold=args.threshold, power_iters=args.power_iters,
+            seed=args.seed, block_size=args.block_size, renormalise=args.renormalise,
+            out_dtype="float32" if args.float32 else "same")
+    except ValueError as err:
+        msg = str(err)
+        for field in ("block_size", "power_iters", "iterations", "threshold", "seed"):
+            msg = msg.replace(f"SeparateSettings.{field}", "--" + field.replace("_", "-"))
+        raise ValueError(msg) from None
 
 
 def run(args: argparse.Namespace) -> int:
-    import jax
-
+    from lffsi_jax.io.separation import write_report, write_spectrum
     from lffsi_jax.io.stacks import open_stack
-    from lffsi_jax.separate import separate_stream
+    from lffsi_jax.separate import separate_stack
+    from lffsi_jax.viz import pod_spectrum
 
-    modes = _modes(str(args.modes))
-    if args.block_size is not None and args.block_size < 1:
-        raise ValueError(f"--block-size: expected a positive integer, got {args.block_size}")
+    settings = settings_from_args(args)
     stack = open_stack(args.stack)
-    t0 = time.perf_counter()
-    res = separate_stream(
-        stack, args.out, modes=modes, rule=args.rule, method=args.method, key=jax.random.key(args.seed),
-        power_iters=args.power_iters, block_size=args.block_size,
-        out_dtype="float32" if args.float32 else "same", renormalise=args.renormalise,
-        progress=not args.no_progress,
-    )
-    seconds = time.perf_counter() - t0
-    sigma = np.asarray(res.pod.sigma, np.float64)
-    frac = np.asarray(res.pod.energy_fraction(), np.float64)
-    write_spectrum(args.out, sigma, frac, res.k)
-    surf_e = float(frac[: res.k].sum())
-    lines = [
-        "# POD separation report", "",
-        f"- input: `{stack.name}` — {stack.n_frames} frames of {stack.shape[1]}×{stack.shape[2]} px, {stack.dtype}",
-        f"- method: {res.pod.method} ({res.pod.rank} modes computed), block {res.block_size} px, "
-        f"seed {args.seed}, {seconds:.2f} s",
-        f"- surface modes K = {res.k}" + (f" (rule `{res.rule}`)" if res.rule else " (given)"),
-        f"- energy in the surface modes: {100 * surf_e:.3f} %; in the computed particle modes: "
-        f"{100 * float(frac[res.k:].sum()):.3f} %; outside the computed modes: "
-        f"{100 * max(0.0, 1 - float(frac.sum())):.3f} %",
-        f"- outputs: `{res.surface.name}`, `{res.particles.name}` "
-        f"({'float32' if args.float32 else stack.dtype}), particle scale {res.particle_scale:.4g}",
-        "- spectrum: `spectrum.csv`, `spectrum.npy` (mode, sigma, energy_fraction, cumulative), `spectrum.png`",
-        "", "| mode | σ | energy fraction |", "|---:|---:|---:|",
-        *[f"| {i + 1} | {sigma[i]:.6g} | {frac[i]:.3e} |" for i in range(min(sigma.size, max(10, res.k + 5)))],
-    ]
-    _atomic(args.out / "report.md", lambda f: Path(f).write_text("\n".join(lines) + "\n"))
-    print(f"lffsi separate: K = {res.k} surface modes ({res.pod.method}); wrote {args.out}")
+    res = separate_stack(stack, settings, args.out, progress=not args.no_progress)
+    write_spectrum(args.out, res.pod.sigma, res.pod.energy_fraction())
+    pod_spectrum(res.pod.sigma, res.k, args.out / "spectrum.png")
+    write_report(args.out, res, name=stack.name, shape=stack.shape, dtype=str(stack.dtype),
+                 out_dtype="float32" if args.float32 else str(stack.dtype))
+    print(f"lffsi separate: K = {res.k} surface modes ({res.settings.algorithm}, {res.pod.method}); "
+          f"wrote {args.out}")
     return 0

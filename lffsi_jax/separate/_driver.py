@@ -127,7 +127,7 @@ def separate_stack(
                                     lambda xb, prev=prev: clean_block(xb, prev), False)
             us.append(jnp.asarray(pod_clean.temporal[:, :k]))
         modes = jnp.stack(us)
-        thr = jnp.float32(s.threshold)
+        thr = float(s.threshold)
 
         def split(xb):
             if s.algorithm == "pod":

@@ -22,51 +22,49 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 MAD_TO_SIGMA = 1.4826  # σ of a Gaussian = 1.4826 × its median absolute deviation
 
 
+@jax.jit
 def _project(u, yb):
     a = jax.lax.dot_general(u, yb, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
     return jnp.dot(u, a, preferred_element_type=jnp.float32)
 
 
+def _median(a: np.ndarray) -> np.ndarray:
+    """Per-pixel temporal median on the host: NumPy's introselect is 5–25× faster than XLA's CPU
+    sort (60×150k block: 0.5 s against 2.8 s)."""
+    return np.median(a, axis=0)
+
+
 def _residual(xb, u, yb):
     """(L, R, med_t R) for surface modes ``u`` fitted to the particle-free frames ``yb``."""
-    low = _project(u, yb)
+    low = np.asarray(_project(u, yb))
     r = xb - low
-    return low, r, jnp.median(r, axis=0)
+    return low, r, _median(r)
 
 
-def _clean(xb: Float[Array, "n b"], us: Float[Array, "j n k"]) -> Float[Array, "n b"]:
-    """``Y⁽ʲ⁾`` of a block: ``X`` minus the particle estimate of each of the ``j`` mode sets."""
-
-    def step(yb, u):
+def clean_block(xb: Float[Array, "n b"], us: Float[Array, "j n k"]) -> np.ndarray:
+    """Particle-free frames ``Y⁽ʲ⁾`` ``(n, b)`` of a pixel block ``X_b`` given the mode sets
+    ``U⁽⁰⁾…U⁽ʲ⁻¹⁾`` stacked as ``(j, n, k)`` (``j = 0``: ``X_b`` itself)."""
+    xb = np.asarray(xb, np.float32)
+    yb = xb
+    for u in jnp.asarray(us, jnp.float32):
         _, r, med = _residual(xb, u, yb)
-        return xb - jnp.maximum(r - med[None, :], 0.0), None
-
-    return jax.lax.scan(step, xb, us)[0]
-
-
-def _clean_block(xb, us):
-    xb = xb.astype(jnp.float32)
-    return _clean(xb, us.astype(jnp.float32))
+        yb = xb - np.maximum(r - med[None, :], 0.0)
+    return yb
 
 
-def _robust_split(xb, us, threshold):
-    xb = xb.astype(jnp.float32)
-    us = us.astype(jnp.float32)
-    low, r, med = _residual(xb, us[-1], _clean(xb, us[:-1]))
+def robust_split_block(xb: Float[Array, "n b"], us: Float[Array, "j n k"], threshold: float):
+    """Streaming step: ``(surface_b, particles_b)`` of a pixel block ``(n, b)`` from the mode sets
+    ``(j + 1, n, k)`` (the last one separates) and ``threshold`` (units of the per-pixel noise σ);
+    see the module docstring."""
+    xb = np.asarray(xb, np.float32)
+    us = jnp.asarray(us, jnp.float32)
+    low, r, med = _residual(xb, us[-1], clean_block(xb, us[:-1]))
     d = r - med[None, :]
-    sigma = MAD_TO_SIGMA * jnp.median(jnp.abs(d), axis=0)
-    return low + med[None, :], jnp.maximum(d - threshold * sigma[None, :], 0.0)
-
-
-clean_block = jax.jit(_clean_block)
-clean_block.__doc__ = """Particle-free frames ``Y⁽ʲ⁾`` ``(n, b)`` of a pixel block ``X_b`` given the
-mode sets ``U⁽⁰⁾…U⁽ʲ⁻¹⁾`` stacked as ``(j, n, k)`` (``j = 0``: ``X_b`` itself)."""
-robust_split_block = jax.jit(_robust_split)
-robust_split_block.__doc__ = """Streaming step: ``(surface_b, particles_b)`` of a pixel block
-``(n, b)`` from the mode sets ``(j + 1, n, k)`` (the last one separates) and the traced float
-``threshold`` (units of the per-pixel noise σ); see the module docstring."""
+    sigma = MAD_TO_SIGMA * _median(np.abs(d))
+    return low + med[None, :], np.maximum(d - np.float32(threshold) * sigma[None, :], 0.0)
