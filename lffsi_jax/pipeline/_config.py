@@ -59,6 +59,10 @@ class SeparationCfg(_Strict):
     rule: Literal["mendez", "knee", "energy"] = "knee"
     method: Literal["auto", "snapshots", "rsvd"] = "auto"
     power_iters: int = Field(default=2, ge=0)
+    # robust: surface modes from particle-free frames, particle mean restored, soft threshold
+    algorithm: Literal["robust", "pod"] = "robust"
+    iterations: int = Field(default=3, ge=0)  # robust re-estimations of the modes (1 pass each)
+    threshold: float = Field(default=1.0, ge=0)  # particle soft threshold, × per-pixel noise σ
 
 
 class ViewsCfg(_Strict):

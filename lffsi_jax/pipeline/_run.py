@@ -42,18 +42,17 @@ def _calibrate(inp, cfg: RunConfig, out: Path, key: str, force: bool, quiet: boo
 
 
 def _separate(inp, cfg: RunConfig, out: Path, key: str, n: int, force: bool, quiet: bool) -> Path:
-    import jax
-
     from lffsi_jax.io.stacks import open_stack
-    from lffsi_jax.separate import separate_stream
+    from lffsi_jax.separate import SeparateSettings, separate_stack
 
     sep = out / "separation"
     if force or not F.is_done(sep / "particles.tif", key):
-        _log(quiet, f"POD separation of {n} frames (one streamed pass)")
         s = cfg.separation
-        res = separate_stream(open_stack(inp.frames), sep, modes=s.modes, rule=s.rule, method=s.method,
-                              key=jax.random.key(cfg.seed), power_iters=s.power_iters, out_dtype="float32",
-                              progress=not quiet)
+        _log(quiet, f"POD separation of {n} frames ({s.algorithm}, streamed passes)")
+        settings = SeparateSettings(modes=s.modes, rule=s.rule, algorithm=s.algorithm, method=s.method,
+                                    iterations=s.iterations, threshold=s.threshold,
+                                    power_iters=s.power_iters, seed=cfg.seed, out_dtype="float32")
+        res = separate_stack(open_stack(inp.frames), settings, sep, progress=not quiet)
         F.save_npz(sep / "pod.npz", sigma=np.asarray(res.pod.sigma), energy=np.asarray(res.pod.energy_fraction()),
                    k=np.array(res.k))
         F.mark_done(sep / "particles.tif", key)
