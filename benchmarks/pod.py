@@ -7,7 +7,9 @@ randomized_svd and a NumPy method of snapshots, on the same float32 snapshot mat
 Every method runs in its own subprocess (the matrix is loaded from a .npy in a temp dir), so its
 peak RSS (``ru_maxrss``) is measured fairly; "RSS over data" subtracts the RSS after loading.
 Accuracy: max relative error of the top-k singular values against a float64 method-of-snapshots
-truth. Our rows report the first call (compile + run) and a second, timed call.
+truth. Every method, ours and the peers, is timed by ``_common.measure`` (the first call, then
+the median of 3 warm calls); sklearn's randomized_svd gets our oversampling (10) and power
+iterations (2, or 4 for the ``_q4`` rows).
 """
 
 from __future__ import annotations
@@ -90,8 +92,12 @@ def peak_rss_mb() -> float:
 
 
 def child(method: str, path: str, k: int) -> dict:
+    """Time one method with ``_common.measure`` (1 warm-up, 3 timed calls, median): the same for
+    ours and every peer; rSVD peers use our oversampling and power iterations."""
     x = np.load(path)
     rss_data = peak_rss_mb()
+    from _common import measure
+
     out: dict = {"method": method}
     if method.startswith("ours"):
         import jax
@@ -103,33 +109,20 @@ def child(method: str, path: str, k: int) -> dict:
         del x
         if method.startswith("ours_rsvd"):
             q = int(method.split("_q")[1]) if "_q" in method else POWER_ITERS
-            f = lambda: rsvd(xj, k, jax.random.key(0), oversample=OVERSAMPLE, power_iters=q)  # noqa: E731
+            f = lambda: rsvd(xj, k, jax.random.key(0), oversample=OVERSAMPLE, power_iters=q).sigma  # noqa: E731
         else:
-            f = lambda: snapshots(xj, block_size=8192)  # noqa: E731
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        r = jax.block_until_ready(f())
-        out["seconds"] = time.perf_counter() - t0
-        out["first_call"] = first
-        s = np.asarray(r.sigma[:k], np.float64)
+            f = lambda: snapshots(xj, block_size=8192).sigma  # noqa: E731
     elif method == "numpy_svd":
-        t0 = time.perf_counter()
-        s = np.linalg.svd(x, full_matrices=False, compute_uv=True)[1][:k]
-        out["seconds"] = time.perf_counter() - t0
-    elif method == "sklearn_randomized":
+        f = lambda: np.linalg.svd(x, full_matrices=False, compute_uv=True)[1]  # noqa: E731
+    elif method.startswith("sklearn_randomized"):
         from sklearn.utils.extmath import randomized_svd
 
-        t0 = time.perf_counter()
-        s = randomized_svd(x, k, random_state=0)[1]
-        out["seconds"] = time.perf_counter() - t0
+        q = int(method.split("_q")[1]) if "_q" in method else POWER_ITERS
+        f = lambda: randomized_svd(x, k, n_oversamples=OVERSAMPLE, n_iter=q, random_state=0)[1]  # noqa: E731
     elif method == "numpy_snapshots":
-        t0 = time.perf_counter()
-        c = x @ x.T
-        lam, _ = np.linalg.eigh(c)
-        s = np.sqrt(np.maximum(lam[::-1][:k], 0))
-        out["seconds"] = time.perf_counter() - t0
+        def f():
+            lam = np.linalg.eigh(x @ x.T)[0]
+            return np.sqrt(np.maximum(lam[::-1], 0))
     elif method == "truth":
         n = x.shape[0]
         c = np.zeros((n, n))
@@ -137,10 +130,12 @@ def child(method: str, path: str, k: int) -> dict:
             b = x[:, p0 : p0 + 16384].astype(np.float64)
             c += b @ b.T
         s = np.sqrt(np.maximum(np.linalg.eigvalsh(c)[::-1][:k], 0))
-        out["seconds"] = 0.0
+        return {"method": method, "sigma": [float(v) for v in s], "seconds": 0.0}
     else:
         raise ValueError(method)
-    out["sigma"] = [float(v) for v in s]
+    t, s = measure(f, warmup=1, repeat=3)
+    out.update(seconds=t.wall, first_call=t.first, cpu=t.cpu, spread=(t.wall_min, t.wall_max))
+    out["sigma"] = [float(v) for v in np.asarray(s, np.float64)[:k]]
     out["rss_mb"] = peak_rss_mb()
     out["rss_data_mb"] = rss_data
     return out
@@ -187,6 +182,9 @@ def bench_size(n, h, w, k, methods, tmp, bw, gflops) -> list[str]:
         if others:
             fastest = min(others, key=others.get)
             print(f"ours_rsvd / fastest peer ({fastest}) = {ours / others[fastest]:.2f}; ours_rsvd / bound = {ours / bound:.2f}")
+    if "ours_snapshots" in res and "numpy_snapshots" in res:
+        o, p_ = res["ours_snapshots"]["seconds"], res["numpy_snapshots"]["seconds"]
+        print(f"ours_snapshots / numpy_snapshots = {o / p_:.2f} (same measure: 1 warm-up, median of 3)")
     table = [f"\n### {n}×{h}×{w} float32, top-{k}\n", "| method | s | first call s | peak RSS MB | RSS over data MB | top-k σ rel. err |",
              "|---|---:|---:|---:|---:|---:|"]
     for m, s, fc, rss, over, err in rows:
@@ -260,7 +258,8 @@ def main() -> None:
     bw, gflops = hardware_rates()
     print(f"memory bandwidth (NumPy copy) {bw:.1f} GB/s; float32 GEMM {gflops:.0f} GFLOP/s")
     sizes = ["200x256x256"] if a.small else a.sizes
-    methods = ["ours_rsvd", "ours_rsvd_q4", "ours_snapshots", "numpy_snapshots", "sklearn_randomized"]
+    methods = ["ours_rsvd", "ours_rsvd_q4", "ours_snapshots", "numpy_snapshots", "sklearn_randomized",
+               "sklearn_randomized_q4"]
     if not a.skip_dense:
         methods.append("numpy_svd")
     md = [f"machine: {machine()}; bandwidth {bw:.1f} GB/s, GEMM {gflops:.0f} GFLOP/s; "
