@@ -200,3 +200,22 @@ def test_small_scene_renders_quickly(key):
     assert float(p_img.sum()) == pytest.approx(20000.0, rel=1e-4)
     assert 0.05 * 2000 < float(s_img.mean()) < 2000
     jax.block_until_ready(s_img)
+
+
+def test_static_fraction_holds_the_first_particles_still():
+    """``particles.static_fraction``: the first round(f·n) particles keep their seeded positions;
+    the others follow exactly the trajectories of the default (f = 0) set."""
+    import jax
+
+    from lffsi_jax.synth._dataset import particle_tracks
+
+    base = tiny_config()
+    cam = synth.build_camera(base)
+    key = jax.random.key(0)
+    moving = particle_tracks(base, cam, key)
+    cfg = tiny_config(particles={**base.particles.model_dump(), "static_fraction": 0.5})
+    tracks = particle_tracks(cfg, cam, key)
+    m = round(0.5 * moving.shape[1])
+    np.testing.assert_array_equal(tracks[:, :m], np.broadcast_to(moving[:1, :m], tracks[:, :m].shape))
+    np.testing.assert_array_equal(tracks[:, m:], moving[:, m:])
+    assert np.abs(moving[1:, :m] - moving[:1, :m]).max() > 1e-3  # they would have moved
