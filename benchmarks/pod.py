@@ -162,9 +162,11 @@ def bench_size(n, h, w, k, methods, tmp, bw, gflops) -> list[str]:
         res[m] = r
         err = float(np.max(np.abs(np.array(r["sigma"]) / truth - 1)))
         extra = f" (first call {r['first_call']:.2f} s)" if "first_call" in r else ""
-        print(f"{m:20s} {r['seconds']:8.3f} s{extra:26s} peak RSS {r['rss_mb']:7.0f} MB "
+        extra += f" cpu {r['cpu']:.3f} s" if "cpu" in r else ""
+        print(f"{m:20s} {r['seconds']:8.3f} s{extra:40s} peak RSS {r['rss_mb']:7.0f} MB "
               f"(over data {r['rss_mb'] - r['rss_data_mb']:6.0f} MB)  top-{k} σ rel err {err:.1e}", flush=True)
-        rows.append((m, r["seconds"], r.get("first_call"), r["rss_mb"], r["rss_mb"] - r["rss_data_mb"], err))
+        rows.append((m, r["seconds"], r.get("first_call"), r["rss_mb"], r["rss_mb"] - r["rss_data_mb"], err,
+                     r.get("cpu")))
     os.unlink(path)
     p, width = h * w, min(k + OVERSAMPLE, n)
     passes = POWER_ITERS + 2
@@ -185,10 +187,11 @@ def bench_size(n, h, w, k, methods, tmp, bw, gflops) -> list[str]:
     if "ours_snapshots" in res and "numpy_snapshots" in res:
         o, p_ = res["ours_snapshots"]["seconds"], res["numpy_snapshots"]["seconds"]
         print(f"ours_snapshots / numpy_snapshots = {o / p_:.2f} (same measure: 1 warm-up, median of 3)")
-    table = [f"\n### {n}×{h}×{w} float32, top-{k}\n", "| method | s | first call s | peak RSS MB | RSS over data MB | top-k σ rel. err |",
-             "|---|---:|---:|---:|---:|---:|"]
-    for m, s, fc, rss, over, err in rows:
-        table.append(f"| {m} | {s:.3f} | {'' if fc is None else f'{fc:.2f}'} | {rss:.0f} | {over:.0f} | {err:.1e} |")
+    table = [f"\n### {n}×{h}×{w} float32, top-{k}\n",
+             "| method | s (median of 3) | cpu s | first call s | peak RSS MB | RSS over data MB | top-k σ rel. err |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for m, s, fc, rss, over, err, cpu in rows:
+        table.append(f"| {m} | {s:.3f} | {cpu:.3f} | {fc:.2f} | {rss:.0f} | {over:.0f} | {err:.1e} |")
     table.append(f"\nbound for ours_rsvd ({passes} passes, l = {width}): {bound:.3f} s "
                  f"(bandwidth {bw:.1f} GB/s, GEMM {gflops:.0f} GFLOP/s)")
     return table
