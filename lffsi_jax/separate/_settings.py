@@ -52,8 +52,9 @@ class SeparateSettings(eqx.Module):
     renormalise: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
-        if self.modes != "auto":
-            _int("modes", self.modes, 1)
+        if self.modes != "auto" and (isinstance(self.modes, bool) or not isinstance(self.modes, int)
+                                     or self.modes < 1):
+            raise ValueError(f"SeparateSettings.modes: expected 'auto' or an integer ≥ 1, got {self.modes!r}")
         _choice("rule", self.rule, RULES)
         _choice("algorithm", self.algorithm, ALGORITHMS)
         _choice("method", self.method, METHODS)
