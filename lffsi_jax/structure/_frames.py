@@ -60,6 +60,9 @@ class SurfaceSettings(eqx.Module):
             raise ValueError(f"z_range_mm must be (lower, upper) with lower < upper, got {self.z_range_mm}")
         if not self.max_sigma_z_mm > 0:
             raise ValueError(f"max_sigma_z_mm must be > 0 mm, got {self.max_sigma_z_mm}")
+        if self.bundle_uv is not None and np.shape(self.bundle_uv) != self.uv.shape:
+            raise ValueError(f"bundle_uv must be {self.uv.shape} (one row per view of uv_radius "
+                             f"{self.uv_radius}), got {np.shape(self.bundle_uv)}; use surface_settings")
 
     @property
     def uv(self) -> np.ndarray:
