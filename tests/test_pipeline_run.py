@@ -15,52 +15,54 @@ import xarray as xr
 
 from lffsi_jax.pipeline import load_run_config, run_pipeline
 
+# A case whose numbers mean something (measured: surface RMS 0.197 mm against 0.328 mm for a flat
+# plane at the mean depth; u error RMS 0.119 against 0.427 mm/frame for a zero field, ideal
+# solution's std 0.019; POD particle q* 0.41 against 0.17 unseparated): a tilted static plate
+# behind particles in the through-flow of a large vortex ring (≈ 0.42 mm/frame along x), a
+# 5-depth dot target at the default pitch (a finer target at 2 rays/px calibrated to 0.29
+# lenslets and made every surface meaningless), voxels finer than the object-space lenslet.
 SYNTH = """
 [camera]
 preset = "imperx_b6620"
-crop = [32, 28]
+crop = [40, 32]
 [sequence]
-n_frames = 4
+n_frames = 5
 frame_rate_hz = 100.0
 seed = 0
 [particles]
-density_ppm = 0.05
-volume_mm = [[-2.5, 2.5], [-2.0, 2.0], [-3.0, 3.0]]
-rays = 16
+density_ppm = 0.06
+volume_mm = [[-3.6, 3.6], [-2.9, 2.9], [-2.5, 2.5]]
+rays = 32
+kernel = "gaussian"
 [flow]
-radius_mm = 1.5
-core_mm = 0.8
-circulation_mm2 = 1.0
+radius_mm = 6.0
+core_mm = 2.5
+circulation_mm2 = 4.0
 [surface]
-z_min_mm = 6.0
-z_max_mm = 9.0
-frequency_hz = 25.0
+motion = "static"
+z_mm = 9.0
+tilt_deg = 20.0
 samples_per_pixel = 2
+counts = 1000.0
 [target]
-depths_mm = [-10.0, -5.0, 0.0, 5.0, 10.0]
-pitch_mm = 0.8
-dot_diameter_mm = 0.35
-samples_per_pixel = 2
+depths_mm = [-12.0, -6.0, 0.0, 6.0, 12.0]
+samples_per_pixel = 4
 """
 
 RUN = """
 [input]
 synthetic = "synth.toml"
 [calibration]
-uv_radius = 2.0
+uv_radius = 3.0
 [views]
-uv_radius = 1.5
-[surface]
-windows = [16]
-overlaps = [8]
-snr = 1.5
+uv_radius = 2.0
 [flow]
-volume_mm = [-2.0, 2.0, -1.5, 1.5, -2.0, 2.0]
-voxel_mm = 0.25
+volume_mm = [-2.4, 2.4, -1.8, 1.8, -2.0, 2.0]
+voxel_mm = 0.15
 iterations = 4
-geometry_tol_px = 0.5  # the 5-depth tiny calibration is less affine per slice
-windows = [8]
-overlaps = [4]
+geometry_tol_px = 0.5  # the 5-depth calibration is less affine per slice
+windows = [12]
+overlaps = [6]
 [fsi]
 continuity = true
 [compute]
@@ -89,10 +91,11 @@ def tiny(tmp_path_factory):
 def test_end_to_end_summary_and_figures(tiny):
     folder, res = tiny
     s = res["summary"]
-    assert s["surface_points"] > 10 and abs(s["surface_bias_mm"]) < 3 and s["surface_std_mm"] < 3
-    assert all(0 <= s[f"{c}_std_mm_per_frame"] < 1.0 for c in "uvw")
-    assert s["ideal_pairs"] == 3 and all(0 <= s[f"ideal_{c}_std_mm_per_frame"] < 1.0 for c in "uvw")
-    assert 0 < s["pod_q_star"] <= 1 and -1 <= s["pod_ssim"] <= 1
+    # each result against its trivial answer, at margins set by the measured values (top of file)
+    assert s["surface_points"] > 10 and s["surface_rms_mm"] < 0.75 * s["surface_flat_rms_mm"]
+    assert s["u_rms_mm_per_frame"] < 0.5 * s["u_zero_rms_mm_per_frame"] and s["u_std_mm_per_frame"] < 0.15
+    assert s["ideal_pairs"] == 4 and s["ideal_u_std_mm_per_frame"] < s["u_std_mm_per_frame"]
+    assert s["pod_q_star"] > s["pod_q_star_unseparated"] + 0.1 and s["pod_ssim"] > s["pod_ssim_unseparated"] + 0.2
     pngs = {p.name for p in (folder / "out" / "figures").glob("*.png")}
     assert {"pod_spectrum.png", "depth_error.png", "u_cross_section.png", "time_trace.png"} <= pngs
     for p in (folder / "out" / "figures").glob("*.png"):
@@ -180,7 +183,7 @@ def test_kill_and_resume_gives_identical_outputs(tiny, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         run_pipeline(cfg, base, text, out=out, quiet=True, hook=interrupt_at_surface_2)
     store = ItemStore(out / "results.zarr")
-    assert store.done("surface").tolist() == [True, True, False, False]  # frame 2 lost, 0 and 1 kept
+    assert store.done("surface").tolist() == [True, True, False, False, False]  # frame 2 lost, 0 and 1 kept
     assert not store.done("volume").any() and not (out / "results.nc").exists()
     mtimes = {p: p.stat().st_mtime_ns for p in [out / "calibration.npz", out / "separation" / "particles.tif",
                                                 *(out / "results.zarr" / "surface" / "xyz" / "c").rglob("*")]
@@ -232,7 +235,7 @@ def test_surface_cli_names_one_folder_per_page_of_a_multipage_tiff(tiny, tmp_pat
     out = folder / "out"
     stack = out / "separation" / "surface.tif"
     pages = tifffile.imread(stack)
-    assert pages.ndim == 3 and pages.shape[0] == 4
+    assert pages.ndim == 3 and pages.shape[0] == 5
     singles = tmp_path / "singles"
     singles.mkdir()
     for k, page in enumerate(pages):
@@ -242,7 +245,7 @@ def test_surface_cli_names_one_folder_per_page_of_a_multipage_tiff(tiny, tmp_pat
     assert main(["surface", str(stack), "--out", str(tmp_path / "a"), *opts]) == 0
     assert main(["surface", str(singles), "--out", str(tmp_path / "b"), *opts]) == 0
     names = sorted(p.name for p in (tmp_path / "a").iterdir())
-    assert names == [f"surface_{k:05d}" for k in range(4)] == sorted(p.name for p in (tmp_path / "b").iterdir())
+    assert names == [f"surface_{k:05d}" for k in range(5)] == sorted(p.name for p in (tmp_path / "b").iterdir())
     for name in names:  # same pixels, same RANSAC key (frame index) → identical point clouds
         assert (tmp_path / "a" / name / "points.csv").read_text() == (tmp_path / "b" / name / "points.csv").read_text()
     # a page folder and a single-image file of the same name collide: a clear error, exit 1
