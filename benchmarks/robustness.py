@@ -7,9 +7,10 @@ Rows are conditions (synth config overrides: black level, dark subtraction, clip
 dead pixels, fixed pattern, vignetting, distortion, microlens-array imperfections, ray sampling,
 target variants), columns the stages:
 
-- ``calibrate``: ``lffsi calibrate`` through its CLI entry point (the user's road: a failure
-  must be one named message, exit code 1, never a traceback); reprojection RMS in lenslets
-  (bar 0.05) and the triangulated target dots' depth error (std, microlenses, reported).
+- ``calibrate``: ``calib.calibrate`` (the driver ``lffsi calibrate`` runs; its CLI turns a
+  ``CalibrationError`` into one line and exit code 1, tested in tests/test_calib_robust.py);
+  reprojection RMS in lenslets (bar 0.05) and the target dots triangulated back through the
+  fitted DLFC: their depth-error std in microlenses (reported).
 - ``surface``: tilted plates (0° at −8 mm, 30° at +6 mm) through ``structure.reconstruct_frame``
   and ``structure.fit_surface`` (what ``lffsi surface`` writes) with that calibration;
   depth-error std in microlenses of the points and of the fitted surface at the points, per
@@ -26,8 +27,6 @@ that is not a ``ValueError`` is printed as ``RAW <type>`` — a bug.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import sys
 import tempfile
 import time
@@ -62,6 +61,17 @@ CONDITIONS: dict[str, dict] = {
     "lenslet jitter 2 %": {"camera": {"lenslet_jitter": 0.02}},
     "missing + dim lenslets": {"camera": {"missing_lenslets": 6, "dim_lenslets": 12}},
     "random ray sampling": {"surface": {"sampling": "random"}, "particles": {"sampling": "random"}},
+    # target variants: only the calibration sees them (the surface shows what a bad fit costs)
+    "black card, black level 0": {"sensor": {"dark_offset_counts": 0.0}, "target": {"background": 0.0},
+                                  "stages": ("calibrate", "surface")},
+    "dark dots on a bright card": {"target": {"dots": "dark"}, "stages": ("calibrate", "surface")},
+    "card smaller than the view": {"target": {"half_size_mm": 2.0}, "stages": ("calibrate", "surface")},
+    "dot diameter 15 % off the file": {"target": {"diameter_error": 0.15}, "stages": ("calibrate", "surface")},
+    "10 % of the dots missing": {"target": {"missing_fraction": 0.1}, "stages": ("calibrate", "surface")},
+    "grid rotated 10° in its plane": {"target": {"rotation_deg": 10.0}, "stages": ("calibrate", "surface")},
+    "card tilted 2°": {"target": {"tilt_deg": 2.0}, "stages": ("calibrate", "surface")},
+    "z of +5 mm stated as +5.1 mm": {"target": {"z_errors_mm": [0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0]},
+                                     "stages": ("calibrate", "surface")},
 }
 LATTICES = {"rect": "rectangular", "hex": "hexagonal"}
 
@@ -104,21 +114,31 @@ def _guard(fn):
 
 
 def calibrate_stage(ds: Path) -> tuple:
-    from lffsi_jax.calib import load_calibration
-    from lffsi_jax.cli.main import main
+    """``calib.calibrate`` + ``save_calibration`` (what ``lffsi calibrate`` runs), then the dots
+    triangulated back through the fitted DLFC: reprojection RMS (lenslets) and the dots' depth
+    error std (microlenses)."""
+    import jax.numpy as jnp
 
-    argv = ["calibrate", "--white", str(ds / "white.tif"), "--dark", str(ds / "dark.tif"), "--target",
-            str(ds / "target.toml"), "--camera", str(ds / "camera.toml"), "--out", str(ds / "cal.npz")]
-    err = io.StringIO()
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
-        rc = main(argv)
-    text = err.getvalue().strip()
-    if rc != 0:
-        if "Traceback" in text:
-            return "RAW", np.nan, text.splitlines()[-1][:160]
-        raise Stop(text.splitlines()[-1] if text else f"exit code {rc}")
-    rms = float(load_calibration(ds / "cal.npz").report["rms"])
-    return ("pass" if rms < BARS["calibrate"] else "FAIL"), rms, ""
+    from lffsi_jax import calib
+    from lffsi_jax.flow import object_lenslet_mm
+    from lffsi_jax.io import load_camera, read_tiff
+
+    target = calib.load_target(ds / "target.toml")
+    dark = read_tiff(ds / "dark.tif")
+    res = calib.calibrate(read_tiff(ds / "white.tif"), [read_tiff(f) for f in target.files], target,
+                          load_camera(ds / "camera.toml"), dark=dark, name=str(ds / "white.tif"))
+    calib.save_calibration(ds / "cal.npz", grid=res.grid, dlfc=res.dlfc, report=res.report,
+                           camera_toml=(ds / "camera.toml").read_text(), inputs={},
+                           view_kernel=res.view_kernel, aperture_radius_px=res.aperture_radius_px)
+    keep = ~res.outliers
+    c = res.correspondences
+    xyz, st, valid = calib.group_by_point(calib.Correspondences(c.xyz[keep], c.uv[keep], c.st[keep]), res.uv)
+    tri = calib.triangulate(res.dlfc, jnp.asarray(np.nan_to_num(st), jnp.float32), jnp.asarray(res.uv, jnp.float32),
+                            jnp.asarray(valid))
+    ok = np.asarray(tri.converged) & (valid.sum(1) >= 3)
+    dz = (np.asarray(tri.xyz)[ok, 2] - xyz[ok, 2]) / object_lenslet_mm(res.calibration())
+    rms = float(res.report.rms)
+    return ("pass" if rms < BARS["calibrate"] else "FAIL"), rms, f"dots z {np.std(dz):.2f} ml"
 
 
 def surface_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
@@ -204,14 +224,17 @@ def flow_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
 
 
 def run_cell(name: str, lattice: str, crop, stages, tmp: Path) -> dict:
-    cond = CONDITIONS[name]
+    cond = dict(CONDITIONS[name])
+    only = cond.pop("stages", None)
+    todo = [s for s in stages if only is None or s in only]
+    target_cond = cond.pop("target", {})
     out = {}
     t0 = time.perf_counter()
     ds = tmp / "calib"
     target = {"enabled": True, "depths_mm": [-15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0], "samples_per_pixel": 8}
 
     def synthesise():
-        _write(_config(lattice, crop, cond, target=target), ds)
+        _write(_config(lattice, crop, cond, target=_merge(target, target_cond)), ds)
         return "pass", 0.0, ""
 
     made = _guard(synthesise)
@@ -222,7 +245,9 @@ def run_cell(name: str, lattice: str, crop, stages, tmp: Path) -> dict:
     times.append(time.perf_counter() - t0 - sum(times))
     have_cal = (ds / "cal.npz").exists() and out["calibrate"][0] in ("pass", "FAIL")
     for stage, fn in (("surface", surface_stage), ("flow", flow_stage)):
-        if stage in stages:
+        if stage not in todo:
+            out[stage] = ("n/a", np.nan, "")
+        elif stage in stages:
             out[stage] = (_guard(lambda fn=fn: fn(lattice, crop, cond, ds / "cal.npz", tmp)) if have_cal
                           else ("skip", np.nan, "no calibration"))
             times.append(time.perf_counter() - t0 - sum(times))
@@ -232,6 +257,8 @@ def run_cell(name: str, lattice: str, crop, stages, tmp: Path) -> dict:
 
 def _cell(r) -> str:
     status, value, msg = r
+    if status == "n/a":
+        return "—"
     if status in ("pass", "FAIL"):
         return f"{status} {value:.3f}" + (f" ({msg})" if msg else "")
     return f"{status}: {msg}"
