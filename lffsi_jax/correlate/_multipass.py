@@ -29,6 +29,7 @@ from lffsi_jax.correlate._deform import deform_padded, interp_matrix, padded_sou
 from lffsi_jax.correlate._fft import correlate_windows, pair_overlap
 from lffsi_jax.correlate._gridcorr import grid_peaks
 from lffsi_jax.correlate._peak import Peaks, find_peaks
+from lffsi_jax.correlate._piv_settings import PIVSettings, piv_settings
 from lffsi_jax.correlate._validate import normalized_median_test, replace_outliers
 from lffsi_jax.correlate._windows import WindowGrid, extract_windows, window_grid
 
@@ -110,9 +111,9 @@ def _component_first(field, mats):
     return [resample(field[..., c:c + 1], mats)[..., 0] for c in range(field.shape[-1])]
 
 
-def _one_pass(a, b, src, token, prev, prev_grid, grid, *, order, predictor_order, smooth, symmetric, weighting,
-              subpixel, median_eps, median_threshold, replace_iter, window_batch, exclusion, unbias):
+def _one_pass(a, b, src, token, prev, prev_grid, grid, order, s: PIVSettings, unbias: bool):
     ndim = a.ndim
+    predictor_order, smooth, symmetric = s.predictor_order, s.smooth, s.symmetric
     if prev is None:
         pred = jnp.zeros((*grid.counts, ndim), jnp.float32)
         da, db = a, b
@@ -126,11 +127,11 @@ def _one_pass(a, b, src, token, prev, prev_grid, grid, *, order, predictor_order
         da, db = _unfused(lambda pa, pb, d: deform_padded(pa, pb, a.shape, d, order=order, symmetric=symmetric,
                                                            keep_a=None if order > 1 else a),
                           token, *src, _component_first(prev, to_pixels))
-    pk = _peaks_on_grid(da, db, grid, ndim, weighting, subpixel, window_batch, exclusion, unbias)
+    pk = _peaks_on_grid(da, db, grid, ndim, s.weighting, s.subpixel, s.window_batch, s.exclusion, unbias)
     disp = pred + pk.shift  # NaN where the peak is invalid
-    outlier, _ = normalized_median_test(disp, pk.valid, eps=median_eps, threshold=median_threshold)
+    outlier, _ = normalized_median_test(disp, pk.valid, eps=s.median_eps, threshold=s.median_threshold)
     valid = pk.valid & ~outlier
-    filled, ok = replace_outliers(disp, valid, n_iter=replace_iter)
+    filled, ok = replace_outliers(disp, valid, n_iter=s.replace_iter)
     # Last resort where no valid neighbour exists: the predictor (later passes) or the median
     # of all valid vectors (first pass); zero when nothing at all is valid.
     if prev is None:
@@ -158,53 +159,48 @@ def _check(img_a, img_b, windows, overlaps, ndim):
     if img_a.ndim != ndim or img_a.shape != img_b.shape:
         raise ValueError(f"expected two {ndim}-D arrays of the same shape, got {img_a.shape} and "
                          f"{img_b.shape}")
-    if len(windows) != len(overlaps) or len(windows) == 0:
-        raise ValueError(f"windows {windows} and overlaps {overlaps} must be non-empty sequences of "
-                         "the same length (one entry per pass)")
     return [window_grid(img_a.shape, w, o) for w, o in zip(windows, overlaps, strict=True)]
 
 
-def _piv(img_a, img_b, grids, token, **kw):
+def _piv(img_a, img_b, grids, token, s: PIVSettings):
     a = img_a.astype(jnp.float32)
     b = img_b.astype(jnp.float32)
-    orders = _per_pass(kw.pop("order"), len(grids), a.ndim)
+    orders = _per_pass(s.order, len(grids), a.ndim)
+    unbias = True if s.unbias is None else s.unbias
     # Deformation samples the original images every pass: spline coefficients once per order.
     srcs = {o: (padded_source(a, o), padded_source(b, o)) for o in set(orders[1:])}
     prev, prev_grid = None, None
     for i, grid in enumerate(grids):
-        prev, pk, valid = _one_pass(a, b, srcs.get(orders[i]), token, prev, prev_grid, grid,
-                                    order=orders[i], **kw)
+        prev, pk, valid = _one_pass(a, b, srcs.get(orders[i]), token, prev, prev_grid, grid, orders[i], s, unbias)
         prev_grid = grid
     pos = jnp.asarray(grids[-1].positions(), jnp.float32)
     return PIVResult(pos, prev, pk.snr, pk.strength, valid, ~valid)
 
 
-_DEFAULTS = dict(order=None, predictor_order=3, smooth=True, symmetric=True, weighting=None, subpixel="gauss3",
-                 median_eps=0.1, median_threshold=2.0, replace_iter=4, window_batch=None, exclusion=2,
-                 unbias=True)
+def _settings(settings, windows, overlaps, kw) -> PIVSettings:
+    given = dict(kw)
+    if windows is not None:
+        given["windows"] = windows
+    if overlaps is not None:
+        given["overlaps"] = overlaps
+    if settings is None and ("windows" not in given or "overlaps" not in given):
+        raise ValueError("piv needs windows and overlaps (one entry per pass), or settings=PIVSettings(...)")
+    return piv_settings(settings, **given)
 
 
-@eqx.filter_jit
 def piv(
     img_a: Float[Array, "*shape"],
     img_b: Float[Array, "*shape"],
-    windows: tuple,
-    overlaps: tuple,
+    windows: tuple | None = None,
+    overlaps: tuple | None = None,
     *,
-    order: int | tuple[int, ...] | None = None,
-    predictor_order: int = 3,
-    smooth: bool = True,
-    symmetric: bool = True,
-    weighting: str | None = None,
-    subpixel: str = "gauss3",
-    median_eps: float = 0.1,
-    median_threshold: float = 2.0,
-    replace_iter: int = 4,
-    window_batch: int | None = None,
-    exclusion: int = 2,
-    unbias: bool = True,
+    settings: PIVSettings | None = None,
+    **kw,
 ) -> PIVResult:
     """Multipass window-deformation PIV of one pair of 2D images or 3D volumes.
+
+    settings: a :class:`PIVSettings`; ``windows``, ``overlaps`` and any of its fields given as
+    keywords replace its values (without ``settings``, ``windows`` and ``overlaps`` are needed):
 
     windows, overlaps: one entry per pass; each an int (same on every axis) or an ``ndim``
         tuple, px. E.g. ``(64, 32, 32)`` and ``(32, 16, 16)``.
@@ -220,7 +216,7 @@ def piv(
     symmetric: deform both images by ±half the predictor (else only image b).
     weighting: ``None`` or ``"blackman"`` window weighting.
     subpixel: ``"gauss3"``, ``"gauss9"`` (2D) or ``"parabolic"``.
-    median_eps, median_threshold: normalised median test parameters (px, -).
+    median_eps, median_threshold: normalised median test parameters (px, -); traced.
     replace_iter: sweeps of neighbour-median replacement.
     window_batch: windows per chunk (``lax.map``) to bound memory; ``None``: automatic (2D:
         chunks of about a million window pixels, kept in cache; 3D: all at once).
@@ -228,14 +224,17 @@ def piv(
         (peak-ratio SNR); about the particle/speckle image radius.
     unbias: divide the window-overlap factor (``pair_overlap``) out of the peak fit, removing
         the pull towards zero shift of the window edge and weighting (largest for broad
-        peaks: large speckles, blurred images, and in the first, undeformed pass).
+        peaks: large speckles, blurred images, and in the first, undeformed pass); None: on.
     """
-    grids = _check(img_a, img_b, tuple(windows), tuple(overlaps), img_a.ndim)
-    return _piv(img_a, img_b, grids, img_a.reshape(-1)[0], order=order, predictor_order=predictor_order,
-                smooth=smooth,
-                symmetric=symmetric, weighting=weighting, subpixel=subpixel, median_eps=median_eps,
-                median_threshold=median_threshold, replace_iter=replace_iter,
-                window_batch=window_batch, exclusion=exclusion, unbias=unbias)
+    s = _settings(settings, windows, overlaps, kw)
+    _check(img_a, img_b, s.windows, s.overlaps, img_a.ndim)
+    return _piv_jit(img_a, img_b, s)
+
+
+@eqx.filter_jit
+def _piv_jit(img_a, img_b, s: PIVSettings) -> PIVResult:
+    grids = _check(img_a, img_b, s.windows, s.overlaps, img_a.ndim)
+    return _piv(img_a, img_b, grids, img_a.reshape(-1)[0], s)
 
 
 def piv2d(img_a: Float[Array, "H W"], img_b: Float[Array, "H W"],
@@ -246,10 +245,10 @@ def piv2d(img_a: Float[Array, "H W"], img_b: Float[Array, "H W"],
     return piv(img_a, img_b, tuple(windows), tuple(overlaps), **kw)
 
 
-def piv3d(vol_a: Float[Array, "D H W"], vol_b: Float[Array, "D H W"],
-          windows: tuple = (64, 48, 32, 32), overlaps: tuple = (32, 24, 16, 16), **kw) -> PIVResult:
-    """3D multipass PIV of two volumes (see ``piv``); defaults 64→48→32→32 voxels, 50 %
-    overlap, displacements in voxels, axis order ``(z, y, x)``.
+def piv3d(vol_a: Float[Array, "D H W"], vol_b: Float[Array, "D H W"], windows: tuple | None = None,
+          overlaps: tuple | None = None, *, settings: PIVSettings | None = None, **kw) -> PIVResult:
+    """3D multipass PIV of two volumes (see ``piv``); defaults (``PIVSettings``) 64→48→32→32
+    voxels, 50 % overlap, displacements in voxels, axis order ``(z, y, x)``.
 
     The window-overlap correction is off by default in 3D (``unbias=False``; pass True to have
     it): plenoptic/tomographic particles are elongated along z (light-field MART: depth s.d.
@@ -260,34 +259,37 @@ def piv3d(vol_a: Float[Array, "D H W"], vol_b: Float[Array, "D H W"],
     windows: RMS 0.026–0.032 voxel on, 0.021–0.025 off)."""
     if vol_a.ndim != 3:
         raise ValueError(f"piv3d takes 3-D volumes, got shape {vol_a.shape}; use piv2d for images")
-    kw.setdefault("unbias", False)
-    return piv(vol_a, vol_b, tuple(windows), tuple(overlaps), **kw)
+    if settings is None or settings.unbias is None:
+        kw.setdefault("unbias", False)
+    s = _settings(settings if settings is not None else PIVSettings(), windows, overlaps, kw)
+    return piv(vol_a, vol_b, settings=s)
 
 
-@eqx.filter_jit
 def piv_stack(
     reference: Float[Array, "*shape"],
     stack: Float[Array, "K ..."],
-    windows: tuple,
-    overlaps: tuple,
+    windows: tuple | None = None,
+    overlaps: tuple | None = None,
     *,
     batch_size: int | None = None,
+    settings: PIVSettings | None = None,
     **kw,
 ) -> PIVResult:
     """PIV of one reference image against each of ``K`` images (e.g. the centre perspective
     against every other perspective): every field of the result gains a leading ``K`` axis.
 
     batch_size: pairs processed at once (``lax.map``) to bound memory; ``None``: all K.
-    Other keywords as for ``piv``.
+    settings and other keywords as for ``piv``.
     """
     if stack.ndim != reference.ndim + 1 or stack.shape[1:] != reference.shape:
         raise ValueError(f"stack must be (K, *reference.shape) = (K, {reference.shape}), got {stack.shape}")
-    opts = {**_DEFAULTS, **kw}
-    unknown = set(kw) - set(_DEFAULTS)
-    if unknown:
-        raise ValueError(f"unknown keyword(s) {sorted(unknown)}; allowed: {sorted(_DEFAULTS)}")
-    grids = _check(reference, stack[0], tuple(windows), tuple(overlaps), reference.ndim)
+    s = _settings(settings, windows, overlaps, kw)
+    _check(reference, stack[0], s.windows, s.overlaps, reference.ndim)
+    return _piv_stack(reference, stack, s, stack.shape[0] if batch_size is None else int(batch_size))
+
+
+@eqx.filter_jit
+def _piv_stack(reference, stack, s: PIVSettings, batch_size: int) -> PIVResult:
+    grids = _check(reference, stack[0], s.windows, s.overlaps, reference.ndim)
     token = reference.reshape(-1)[0]  # unbatched, see _unfused
-    res = lax.map(lambda b: _piv(reference, b, grids, token, **opts), stack,
-                  batch_size=stack.shape[0] if batch_size is None else batch_size)
-    return res
+    return lax.map(lambda b: _piv(reference, b, grids, token, s), stack, batch_size=batch_size)

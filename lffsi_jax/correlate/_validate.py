@@ -81,7 +81,6 @@ def _masked(field, valid):
     return jnp.where(valid[..., None], field, jnp.nan)
 
 
-@eqx.filter_jit
 def normalized_median_test(
     field: Float[Array, "*grid c"],
     valid: Bool[Array, "*grid"] | None = None,
@@ -94,11 +93,17 @@ def normalized_median_test(
     field: ``(*grid, c)`` vectors on a regular ``ndim = field.ndim - 1`` grid (px); NaN or
         ``valid == False`` entries are excluded as neighbours and reported as outliers.
     eps: the expected noise level (px) of the correlation, 0.1 px by default.
-    Returns ``(outlier, residual)``; residual is NaN where it cannot be computed.
+    Returns ``(outlier, residual)``; residual is NaN where it cannot be computed. ``eps`` and
+    ``threshold`` are traced (new values do not recompile).
     """
-    ndim = field.ndim - 1
-    if ndim not in (1, 2, 3):
+    if field.ndim - 1 not in (1, 2, 3):
         raise ValueError(f"field must be (*grid, components) with a 1-3-D grid, got shape {field.shape}")
+    return _median_test(field, valid, jnp.asarray(eps, jnp.float32), jnp.asarray(threshold, jnp.float32))
+
+
+@eqx.filter_jit
+def _median_test(field, valid, eps, threshold):
+    ndim = field.ndim - 1
     f = _masked(field, valid)
     nb = neighbours(f, ndim)
     med = nanmedian(nb)

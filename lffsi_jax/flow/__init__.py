@@ -5,6 +5,7 @@ of volumes (via ``lffsi_jax.correlate``) and vorticity; the stage driver (``flow
 from lffsi_jax.flow._field import VectorField, field_from_piv, volume_piv
 from lffsi_jax.flow._ideal import particle_volume
 from lffsi_jax.flow._mart import MARTResult, mart, mlos, projection_error, quality, uniform_init
+from lffsi_jax.flow._mart_settings import MARTSettings
 from lffsi_jax.flow._project import back_project, forward_project
 from lffsi_jax.flow._projector import (
     CallableProjector,
@@ -37,6 +38,7 @@ __all__ = [
     "FlowSeries",
     "FlowSettings",
     "MARTResult",
+    "MARTSettings",
     "Projector",
     "RayProjector",
     "VectorField",

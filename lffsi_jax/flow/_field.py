@@ -7,7 +7,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from lffsi_jax.correlate import piv3d
+from lffsi_jax.correlate import PIVSettings, piv3d
 from lffsi_jax.flow._volume import VolumeGrid
 
 
@@ -63,12 +63,14 @@ def field_from_piv(result, grid: VolumeGrid) -> VectorField:
 
 def volume_piv(
     vol_a: Float[Array, "nz ny nx"], vol_b: Float[Array, "nz ny nx"], grid: VolumeGrid,
-    windows: tuple = (64, 48, 32, 32), overlaps: tuple = (32, 24, 16, 16), **kw,
+    windows: tuple | None = None, overlaps: tuple | None = None, *, settings: PIVSettings | None = None,
+    **kw,
 ) -> VectorField:
-    """Multipass window-deformation 3D PIV of two volumes on ``grid`` (paper Table 2 defaults);
-    ``kw`` go to ``correlate.piv3d`` (whose window-overlap correction is off by default: MART
-    particles of a plenoptic camera are elongated along z, see there)."""
+    """Multipass window-deformation 3D PIV of two volumes on ``grid`` (paper Table 2 defaults,
+    ``correlate.PIVSettings``); ``settings`` and ``kw`` go to ``correlate.piv3d`` (whose
+    window-overlap correction is off by default: MART particles of a plenoptic camera are
+    elongated along z, see there)."""
     if vol_a.shape != grid.shape or vol_b.shape != grid.shape:
         raise ValueError(f"volumes {vol_a.shape}, {vol_b.shape} must both have the grid shape {grid.shape}")
-    res = piv3d(vol_a, vol_b, tuple(windows), tuple(overlaps), **kw)
+    res = piv3d(vol_a, vol_b, windows, overlaps, settings=settings, **kw)
     return field_from_piv(res, grid)

@@ -13,7 +13,6 @@ from lffsi_jax.flow._volume import VolumeGrid
 _OFFS = jnp.stack(jnp.meshgrid(*(jnp.arange(-1, 2),) * 3, indexing="ij"), -1).reshape(-1, 3)
 
 
-@eqx.filter_jit
 def particle_volume(
     grid: VolumeGrid,
     positions: Float[Array, "n 3"],
@@ -24,7 +23,13 @@ def particle_volume(
 ) -> Float[Array, "nz ny nx"]:
     """Volume ``(nz, ny, nx)`` with one Gaussian blob (σ = ``sigma_vox`` voxels, truncated to
     the 3×3×3 voxels around the nearest voxel, weights summing to the intensity) per particle
-    at ``positions`` (x, y, z; mm). Particles outside the grid deposit only what falls inside."""
+    at ``positions`` (x, y, z; mm). Particles outside the grid deposit only what falls inside.
+    ``sigma_vox`` is traced (a new value does not recompile); ``chunk`` particles per scan step."""
+    return _particle_volume(grid, positions, intensities, jnp.asarray(sigma_vox, jnp.float32), int(chunk))
+
+
+@eqx.filter_jit
+def _particle_volume(grid: VolumeGrid, positions, intensities, sigma_vox, chunk: int):
     n = positions.shape[0]
     val = jnp.ones(n, jnp.float32) if intensities is None else jnp.asarray(intensities, jnp.float32)
     n_chunks = max(1, -(-n // chunk))

@@ -19,9 +19,10 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float
 
+from lffsi_jax.flow._mart_settings import MARTSettings, mart_settings
 from lffsi_jax.flow._project import back_slices, forward_views
 from lffsi_jax.flow._projector import ViewGeometry
-from lffsi_jax.flow._views import blur_views
+from lffsi_jax.flow._views import blur_traced
 
 
 class MARTResult(eqx.Module):
@@ -79,50 +80,52 @@ def projection_error(geom: ViewGeometry, volume, views) -> Float[Array, ""]:
     return jnp.sqrt(jnp.sum(r**2) / jnp.sum(views**2))
 
 
-@eqx.filter_jit
 def mart(
     geom: ViewGeometry,
     views: Float[Array, "K n_t n_s"],
     *,
-    iterations: int = 8,
-    relaxation: float = 0.8,
-    views_per_block: int = 1,
+    settings: MARTSettings | None = None,
     init: str | Float[Array, "nz ny nx"] = "mlos",
-    eps: float = 1e-6,
-    exact_error: bool = False,
-    view_blur: float = 0.0,
+    **overrides,
 ) -> MARTResult:
     """MART reconstruction of the particle volume from perspective views.
 
-    iterations: full sweeps over all views (paper: 8; flag case 10).
-    relaxation: μ (paper: 0.8; flag case 0.75).
-    views_per_block: views updated together (must divide K); blocks take every
-        ``K / views_per_block``-th view so each spans the aperture.
+    settings: a :class:`MARTSettings` (default: its defaults); any of its fields may also be
+        given as a keyword (``iterations=10, relaxation=0.75, views_per_block=9, eps=1e-6,
+        exact_error=True, view_blur=0.8``), replacing the value of ``settings``.
     init: ``"mlos"``, ``"uniform"`` or a non-negative start volume.
-    eps: regulariser of the ratio, relative to the mean view intensity.
-    exact_error: compute ‖A E − I‖/‖I‖ after each iteration (one more projection).
-    view_blur: σ (lenslets) of a Gaussian blur of the views first (``blur_views``; 0: none);
-        ≈ 0.8 for views decoded from raw plenoptic frames.
+
+    Blocks of ``views_per_block`` views take every ``K / views_per_block``-th view so each spans
+    the aperture. Float settings are traced: a new μ, ε or σ reuses the compiled function.
     """
+    s = mart_settings(settings, **overrides)
     _check_views(geom, views)
     k = geom.n_views
-    if views_per_block < 1 or k % views_per_block:
-        raise ValueError(f"views_per_block={views_per_block} must divide the number of views {k}")
-    views = views.astype(jnp.float32) if view_blur == 0 else blur_views(views, view_blur)
+    if k % s.views_per_block:
+        raise ValueError(f"views_per_block={s.views_per_block} must divide the number of views {k}")
     if isinstance(init, str):
         if init not in ("mlos", "uniform"):
             raise ValueError(f"init must be 'mlos', 'uniform' or a volume, got {init!r}")
+    elif init.shape != geom.vol_shape:
+        raise ValueError(f"init volume shape {init.shape} must be {geom.vol_shape}")
+    return _mart(geom, views, s, init)
+
+
+@eqx.filter_jit
+def _mart(geom: ViewGeometry, views, s: MARTSettings, init) -> MARTResult:
+    k = geom.n_views
+    views = views.astype(jnp.float32)
+    views = lax.cond(s.view_blur > 0, lambda v: blur_traced(v, s.view_blur, s.blur_radius), lambda v: v, views)
+    if isinstance(init, str):
         e0 = mlos(geom, views) if init == "mlos" else uniform_init(geom, views)
     else:
-        if init.shape != geom.vol_shape:
-            raise ValueError(f"init volume shape {init.shape} must be {geom.vol_shape}")
         e0 = jnp.maximum(init.astype(jnp.float32), 0.0)
-    n_blocks = k // views_per_block
-    order = jnp.arange(k).reshape(views_per_block, n_blocks).T  # (n_blocks, B), strided
+    n_blocks = k // s.views_per_block
+    order = jnp.arange(k).reshape(s.views_per_block, n_blocks).T  # (n_blocks, B), strided
     blk_views, blk_disp = views[order], geom.disparity[order]
-    e_abs = eps * jnp.mean(views)
+    e_abs = s.eps * jnp.mean(views)
     norm = jnp.sum(views**2)
-    mu = relaxation / views_per_block
+    mu = s.relaxation / s.views_per_block
 
     def block(carry, xs):
         e, sq = carry
@@ -134,10 +137,10 @@ def mart(
 
     def sweep(e, _):
         (e, sq), _ = lax.scan(block, (e, jnp.zeros((), jnp.float32)), (blk_views, blk_disp))
-        err = projection_error(geom, e, views) if exact_error else jnp.sqrt(sq / norm)
+        err = projection_error(geom, e, views) if s.exact_error else jnp.sqrt(sq / norm)
         return e, err
 
-    e, err = lax.scan(sweep, e0, None, length=iterations)
+    e, err = lax.scan(sweep, e0, None, length=s.iterations)
     return MARTResult(e, err)
 
 

@@ -25,8 +25,10 @@ from jaxtyping import Array, Float
 
 from lffsi_jax._notice import compiling
 from lffsi_jax.calib import Calibration, view_grid
+from lffsi_jax.correlate import TABLE2_OVERLAPS, TABLE2_WINDOWS, PIVSettings
 from lffsi_jax.flow._field import VectorField, volume_piv
 from lffsi_jax.flow._mart import mart
+from lffsi_jax.flow._mart_settings import MARTSettings
 from lffsi_jax.flow._projector import CallableProjector, RayProjector, ViewGeometry, fit_geometry
 from lffsi_jax.flow._series import FlowSeries
 from lffsi_jax.flow._volume import VolumeGrid
@@ -62,8 +64,8 @@ class FlowSettings(eqx.Module):
     relaxation: float = 0.8
     views_per_block: int = 1
     view_blur: float = 0.0
-    windows: tuple[int, ...] = (64, 48, 32, 32)
-    overlaps: tuple[int, ...] = (32, 24, 16, 16)
+    windows: tuple[int, ...] = TABLE2_WINDOWS
+    overlaps: tuple[int, ...] = TABLE2_OVERLAPS
     background: str = "none"
     threshold: float = 0.0
     geometry_tol: float = 0.05
@@ -94,6 +96,15 @@ class FlowSettings(eqx.Module):
 
     def grid(self) -> VolumeGrid:
         return VolumeGrid.from_bounds(self.volume_mm, self.voxel_mm)
+
+    def mart_settings(self) -> MARTSettings:
+        """The MART part (float settings traced: a new μ or σ does not recompile)."""
+        return MARTSettings(iterations=self.iterations, relaxation=self.relaxation,
+                            views_per_block=self.views_per_block, view_blur=self.view_blur)
+
+    def piv_settings(self) -> PIVSettings:
+        """The 3D PIV part (window passes static; window-overlap correction off, as ``piv3d``)."""
+        return PIVSettings(windows=tuple(self.windows), overlaps=tuple(self.overlaps), unbias=False)
 
 
 def object_lenslet_mm(calibration: Calibration) -> float:
@@ -279,14 +290,13 @@ def reconstruct_volume(views: Float[Array, "K T S"], geometry: ViewGeometry, set
         raise ValueError(f"{name} is empty after removing the background ({settings.background!r}) and the "
                          f"threshold {settings.threshold:g} (nothing above the background)")
     compiling("MART", f"{geometry.n_views} views, a {geometry.vol_shape[::-1]}-voxel volume")
-    return mart(geometry, jnp.asarray(v), iterations=settings.iterations, relaxation=settings.relaxation,
-                views_per_block=settings.views_per_block, view_blur=settings.view_blur).volume
+    return mart(geometry, jnp.asarray(v), settings=settings.mart_settings()).volume
 
 
 def pair_field(vol_a, vol_b, grid: VolumeGrid, settings: FlowSettings) -> VectorField:
     """3D multipass PIV of two consecutive volumes (mm/frame)."""
     compiling("3D PIV", f"{grid.shape[::-1]} voxels, windows {list(settings.windows)}")
-    return volume_piv(jnp.asarray(vol_a), jnp.asarray(vol_b), grid, tuple(settings.windows), tuple(settings.overlaps))
+    return volume_piv(jnp.asarray(vol_a), jnp.asarray(vol_b), grid, settings=settings.piv_settings())
 
 
 def ideal_field(pos_a, pos_b, settings: FlowSettings) -> VectorField:

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float
 
+from lffsi_jax.flow._mart_settings import BLUR_RADIUS
 from lffsi_jax.optics import Camera, rtm
 
 
@@ -27,12 +28,10 @@ def _blob_image(st, val, view_shape, sigma, radius):
     return jnp.zeros(nt * ns, jnp.float32).at[flat.ravel()].add(w.ravel(), mode="drop").reshape(nt, ns)
 
 
-def _gauss_1d(x, sigma: float, axis: int):
-    """Gaussian of σ px along ``axis``, edge values repeated (SciPy ``mode="nearest"``, truncated
-    at ``int(4σ + 0.5)`` px like ``scipy.ndimage.gaussian_filter``)."""
-    r = int(4.0 * sigma + 0.5)
-    k = jnp.exp(-0.5 * (jnp.arange(-r, r + 1, dtype=jnp.float32) / sigma) ** 2)
-    k = k / jnp.sum(k)
+def _gauss_1d(x, k, axis: int):
+    """Convolution with the ``2r + 1`` taps ``k`` along ``axis``, edge values repeated (SciPy
+    ``mode="nearest"``)."""
+    r = (k.shape[0] - 1) // 2
     pad = [(0, 0)] * x.ndim
     pad[axis] = (r, r)
     xp = jnp.pad(x, pad, mode="edge")
@@ -40,20 +39,47 @@ def _gauss_1d(x, sigma: float, axis: int):
     return sum(k[i] * lax.slice_in_dim(xp, i, i + n, axis=axis) for i in range(2 * r + 1))
 
 
+def gauss_taps(sigma: Float[Array, ""], radius: int) -> Float[Array, " taps"]:
+    """``2·radius + 1`` normalised Gaussian taps of σ = ``sigma`` px (traced), zero beyond SciPy's
+    truncation ``int(4σ + 0.5)`` (as ``scipy.ndimage.gaussian_filter``); σ = 0: a unit impulse."""
+    i = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
+    keep = jnp.abs(i) <= jnp.floor(4.0 * sigma + 0.5)
+    k = jnp.where(keep, jnp.exp(-0.5 * (i / jnp.maximum(sigma, 1e-6)) ** 2), 0.0)
+    return k / jnp.sum(k)
+
+
+def blur_traced(views: Float[Array, "K n_t n_s"], sigma: Float[Array, ""], radius: int):
+    """Separable Gaussian blur of every view with a traced σ and a static tap radius."""
+    k = gauss_taps(sigma, radius)
+    return _gauss_1d(_gauss_1d(views.astype(jnp.float32), k, 1), k, 2)
+
+
 @eqx.filter_jit
+def _blur(views, sigma, radius: int):
+    return blur_traced(views, sigma, radius)
+
+
 def blur_views(views: Float[Array, "K n_t n_s"], sigma: float) -> Float[Array, "K n_t n_s"]:
-    """Separable Gaussian blur of σ = ``sigma`` view pixels (lenslets) of every view.
+    """Separable Gaussian blur of σ = ``sigma`` view pixels (lenslets) of every view (σ traced:
+    values up to 0.875 share one compilation).
 
     A decoded plenoptic view is lenslet-quantised: an in-focus particle lights one lenslet per
     view, while MART's bilinear footprint spreads a voxel over four; σ ≈ 0.8 lenslets makes the
     data and the model agree (``benchmarks/RESULTS.md``, "lffsi run pipeline")."""
-    if not sigma > 0:
+    s = float(sigma)
+    if not s > 0:
         raise ValueError(f"view blur σ must be > 0 lenslets, got {sigma}")
-    v = views.astype(jnp.float32)
-    return _gauss_1d(_gauss_1d(v, float(sigma), 1), float(sigma), 2)
+    return _blur(views, jnp.asarray(s, jnp.float32), max(BLUR_RADIUS, int(4.0 * s + 0.5)))
 
 
 @eqx.filter_jit
+def _particle_views(projector, uv, view_shape: tuple[int, int], positions, intensities, sigma_px, radius: int):
+    val = jnp.ones(positions.shape[0], jnp.float32) if intensities is None else intensities
+    pos = jnp.asarray(positions, jnp.float32)
+    return jax.lax.map(lambda u: _blob_image(projector(pos, u), val, view_shape, sigma_px, radius),
+                       jnp.asarray(uv, jnp.float32))
+
+
 def particle_views(
     projector,
     uv: Float[Array, "K 2"],
@@ -65,11 +91,10 @@ def particle_views(
     radius: int = 2,
 ) -> Float[Array, "K n_t n_s"]:
     """Perspective views ``P_{u,v}[t, s]`` of point particles drawn as Gaussian blobs of σ =
-    ``sigma_px`` lenslets (peak-normalised to unit volume × intensity) at their projections."""
-    val = jnp.ones(positions.shape[0], jnp.float32) if intensities is None else intensities
-    pos = jnp.asarray(positions, jnp.float32)
-    return jax.lax.map(lambda u: _blob_image(projector(pos, u), val, view_shape, sigma_px, radius),
-                       jnp.asarray(uv, jnp.float32))
+    ``sigma_px`` lenslets (traced; peak-normalised to unit volume × intensity) at their
+    projections, truncated ``radius`` px (static) around the nearest pixel."""
+    return _particle_views(projector, uv, tuple(int(v) for v in view_shape), positions, intensities,
+                           jnp.asarray(sigma_px, jnp.float32), int(radius))
 
 
 def chief_ray(camera: Camera, st: Float[Array, "2"], uv: Float[Array, "2"]) -> Float[Array, "4"]:
