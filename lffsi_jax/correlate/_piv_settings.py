@@ -67,8 +67,8 @@ class PIVSettings(eqx.Module):
                  unbias: bool | None = None):
         self.windows, self.overlaps = _passes("windows", windows), _passes("overlaps", overlaps)
         if len(self.windows) != len(self.overlaps):
-            raise ValueError(f"PIV settings: windows {self.windows} and overlaps {self.overlaps} need the "
-                             "same number of passes")
+            raise ValueError(f"PIV settings: windows {self.windows} and overlaps {self.overlaps} must "
+                             "have the same length (one entry per pass)")
         self.median_eps = _float("median_eps", median_eps, lambda v: v > 0, "> 0 px")
         self.median_threshold = _float("median_threshold", median_threshold, lambda v: v > 0, "> 0")
         if predictor_order not in (1, 3):
