@@ -106,11 +106,15 @@ def test_kernels_trace_once(monkeypatch, volume):
     vol, pos = volume
     rng = np.random.default_rng(2)
     views = project.forward_project(GEOM, vol)
-    for mod, name in ((project, "forward_project"), (project, "back_project"), (mart_mod, "mlos")):
-        f = guard(monkeypatch, mod, name)
-        arg = views if name != "forward_project" else vol
-        f(GEOM, arg)
-        f(eqx.tree_at(lambda g: g.disparity, GEOM, GEOM.disparity + 0.25), 2.0 * arg)
+    moved = eqx.tree_at(lambda g: g.disparity, GEOM, GEOM.disparity + 0.25)  # inside the canvas box
+    for name, public, arg in (("_forward_project", project.forward_project, vol),
+                              ("_back_project", project.back_project, views)):
+        guard(monkeypatch, project, name)
+        public(GEOM, arg)
+        public(moved, 2.0 * arg)
+    f = guard(monkeypatch, mart_mod, "mlos")
+    f(GEOM, views)
+    f(moved, 2.0 * views)
     guard(monkeypatch, views_mod, "_blur")
     views_mod.blur_views(views, 0.5)
     views_mod.blur_views(views, 0.8)

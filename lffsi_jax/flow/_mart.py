@@ -20,7 +20,7 @@ from jax import lax
 from jaxtyping import Array, Float
 
 from lffsi_jax.flow._mart_settings import MARTSettings, mart_settings
-from lffsi_jax.flow._project import back_slices, forward_views
+from lffsi_jax.flow._project import back_slices, check_box, forward_views
 from lffsi_jax.flow._projector import ViewGeometry
 from lffsi_jax.flow._views import blur_traced
 
@@ -100,6 +100,7 @@ def mart(
     """
     s = mart_settings(settings, **overrides)
     _check_views(geom, views)
+    check_box(geom)
     k = geom.n_views
     if k % s.views_per_block:
         raise ValueError(f"views_per_block={s.views_per_block} must divide the number of views {k}")

@@ -7,16 +7,31 @@ projection is the exact adjoint (the same weights, gathered), so ``<A x, y> = <x
 float precision. The weight of a voxel in a view is the product of two bilinear kernels (a
 footprint of ≤ 3×3 view pixels, summing to 1 inside the view). Nothing is stored: slices are
 processed one at a time in a ``lax.scan`` (memory: the volume, the views and one slice).
+
+Memory traffic (issue 15.1; the issue-14 kernel is ``benchmarks/mart_reference.py``):
+
+* an axis-aligned splat and its adjoint are 1-D bilinear resamplings along each axis, done as
+  a few whole-row / whole-column gathers (``ViewGeometry.taps`` voxels per footprint pixel,
+  2 footprint pixels per voxel) instead of dense products with the interpolation matrices,
+  which cost ``O(nx·Wq·ny + Hq·ny·Wq)`` flops per slice (1.8 Tflop per paper-size iteration);
+* the canvases (a view padded by a footprint on each side, so any shift fits) are cut to the
+  box the fitted disparities reach (``ViewGeometry.canvas_box``): at the paper's size 10× less
+  memory, so a block's canvases stay in cache; each view's canvas window is read and written
+  once per slice (one fused 4-tap update), the view loop unrolled for blocks of ≤ UNROLL;
+* ``forward_views`` of many views (initialisation, exact error) walks over chunks of views,
+  so the canvases in memory stay within ``CANVAS_BYTES``.
 """
 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jaxtyping import Array, Float
 
-from lffsi_jax.flow._projector import ViewGeometry
+from lffsi_jax.flow._projector import ViewGeometry, _canvas_shape, canvas_box
 
 
 def _coords(lin, off, ny, nx):
@@ -39,36 +54,57 @@ def _bilinear(qs, qt, q_shape):
     return idx, wts
 
 
-def _interp_matrix(c, n_out):
-    """``(n_out, len(c))`` bilinear deposit weights of points at coordinates ``c`` (clipped)."""
-    c = jnp.clip(c, 0.0, n_out - 1.0)
-    c0 = jnp.clip(jnp.floor(c), 0, n_out - 2)
-    f = c - c0
-    rows = jnp.arange(n_out, dtype=c.dtype)[:, None]
-    return jnp.where(rows == c0[None, :], 1 - f[None, :], 0.0) + jnp.where(rows == c0[None, :] + 1, f[None, :], 0.0)
+def _deposit(a, b, n, w, i=None):
+    """Footprint cell ``c0`` (float) and fraction ``f`` of the points ``a·i + b`` (default every
+    ``i < n``) on a grid of ``w`` cells, clipped as the issue-14 interpolation matrices."""
+    i = jnp.arange(n, dtype=jnp.float32) if i is None else i
+    c = jnp.clip(a * i + b, 0.0, w - 1.0)
+    c0 = jnp.clip(jnp.floor(c), 0, w - 2)
+    return c0, c - c0
 
 
-def _axis_matrices(lin, off, ny, nx, q_shape):
-    tx = _interp_matrix(lin[0, 0] * jnp.arange(nx, dtype=jnp.float32) + off[0], q_shape[1])  # (Wq, nx)
-    ty = _interp_matrix(lin[1, 1] * jnp.arange(ny, dtype=jnp.float32) + off[1], q_shape[0])  # (Hq, ny)
-    return tx, ty
+_BLOCK = 64  # footprint cells per block of the separable splat's banded matrix products
 
 
-def _splat(e, lin, off, q_shape, separable):
+def _resample(x, a, b, w, taps):
+    """Bilinear deposit of the columns of ``x (m, n)`` at ``a·i + b`` onto ``w`` cells:
+    ``(m, w)``, as the dense product with the interpolation matrix, but block-banded: each block
+    of ``_BLOCK`` cells takes the ``L`` columns that can reach it (a window from ``taps``, the
+    most points per cell) — one batched product of ``(m, L) @ (L, _BLOCK)`` blocks."""
+    m, n = x.shape
+    nb = -(-w // _BLOCK)
+    span = min(n, int(np.ceil((_BLOCK + 2) * (taps - 1) / 2)) + 3)  # L
+    first = jnp.arange(nb, dtype=jnp.float32) * _BLOCK
+    ends = jnp.stack([(first - b) / a, (first + _BLOCK - 1 - b) / a])
+    lo = jnp.clip(jnp.floor(jnp.min(ends, axis=0) - 1.0 / jnp.abs(a) - 0.01), 0, n - span).astype(jnp.int32)
+    i = (lo[:, None] + jnp.arange(span, dtype=jnp.int32)[None, :]).astype(jnp.float32)  # (nb, L)
+    c0, f = _deposit(a, b, n, w, i)
+    c = first[:, None, None] + jnp.arange(_BLOCK, dtype=jnp.float32)[None, None, :]  # (nb, 1, BLOCK)
+    wts = jnp.where(c0[..., None] == c, (1 - f)[..., None], 0.0) + jnp.where(c0[..., None] + 1 == c, f[..., None], 0.0)
+    slabs = jax.vmap(lambda s: lax.dynamic_slice_in_dim(x, s, span, axis=1))(lo)  # (nb, m, L)
+    out = jnp.einsum("kml,klc->mkc", slabs, wts).reshape(m, nb * _BLOCK)
+    return out[:, :w]
+
+
+def _splat(e, lin, off, q_shape, taps):
     """Slice ``(ny, nx)`` → footprint grid ``q_shape`` (bilinear deposit)."""
-    if separable:  # axis-aligned map: Q = T_y E T_xᵀ, two small dense products, no scatter
-        tx, ty = _axis_matrices(lin, off, *e.shape, q_shape)
-        return ty @ (e @ tx.T)
+    if taps is not None:  # axis-aligned: along x, then along y, block-banded products
+        x = _resample(e, lin[0, 0], off[0], q_shape[1], taps[0])  # (ny, Wq)
+        return _resample(x.T, lin[1, 1], off[1], q_shape[0], taps[1]).T
     idx, wts = _bilinear(*_coords(lin, off, *e.shape), q_shape)
     out = jnp.zeros(q_shape[0] * q_shape[1], e.dtype).at[idx.ravel()].add((wts * e[None]).ravel())
     return out.reshape(q_shape)
 
 
-def _gather(q, lin, off, ny, nx, separable):
+def _gather(q, lin, off, ny, nx, taps):
     """Adjoint of ``_splat``: footprint grid → slice ``(ny, nx)``."""
-    if separable:
-        tx, ty = _axis_matrices(lin, off, ny, nx, q.shape)
-        return (ty.T @ q) @ tx
+    if taps is not None:  # two taps per voxel along y, then along x
+        c0, f = _deposit(lin[1, 1], off[1], ny, q.shape[0])
+        c0 = c0.astype(jnp.int32)
+        z = (1 - f)[:, None] * jnp.take(q, c0, axis=0) + f[:, None] * jnp.take(q, c0 + 1, axis=0)
+        c0, f = _deposit(lin[0, 0], off[0], nx, q.shape[1])
+        c0 = c0.astype(jnp.int32)
+        return (1 - f)[None, :] * jnp.take(z, c0, axis=1) + f[None, :] * jnp.take(z, c0 + 1, axis=1)
     idx, wts = _bilinear(*_coords(lin, off, ny, nx), q.shape)
     return jnp.sum(wts * q.ravel()[idx], axis=0)
 
@@ -82,51 +118,109 @@ def _split(d, q_shape, view_shape):
     return f, start
 
 
-def _shift(q, f):
-    fx, fy = f[0], f[1]
-    p = lambda a, b: jnp.pad(q, (a, b))  # noqa: E731
-    return ((1 - fy) * (1 - fx) * p((0, 1), (0, 1)) + (1 - fy) * fx * p((0, 1), (1, 0))
-            + fy * (1 - fx) * p((1, 0), (0, 1)) + fy * fx * p((1, 0), (1, 0)))
+def _weights(f):
+    """The four bilinear shift weights ``(1-fy)(1-fx), (1-fy)fx, fy(1-fx), fy·fx``."""
+    fx, fy = f[..., 0], f[..., 1]
+    return (1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx
+
+
+def _shift(qp, f):
+    """``q`` (padded by one cell: ``qp``) shifted bilinearly by ``f``: ``(Hq + 1, Wq + 1)``,
+    four taps of one buffer in one fused pass."""
+    w00, w01, w10, w11 = _weights(f)
+    return w00 * qp[1:, 1:] + w01 * qp[1:, :-1] + w10 * qp[:-1, 1:] + w11 * qp[:-1, :-1]
 
 
 def _shift_t(r, f):
-    fx, fy = f[0], f[1]
-    return ((1 - fy) * (1 - fx) * r[:-1, :-1] + (1 - fy) * fx * r[:-1, 1:]
-            + fy * (1 - fx) * r[1:, :-1] + fy * fx * r[1:, 1:])
+    """Adjoint of ``_shift`` for windows ``r (..., Hq + 1, Wq + 1)`` and fractions ``f (..., 2)``."""
+    w00, w01, w10, w11 = (w[..., None, None] for w in _weights(f))
+    return (w00 * r[..., :-1, :-1] + w01 * r[..., :-1, 1:] + w10 * r[..., 1:, :-1] + w11 * r[..., 1:, 1:])
 
 
-def _canvas_shape(q_shape, view_shape):
-    return view_shape[0] + 2 * q_shape[0] + 2, view_shape[1] + 2 * q_shape[1] + 2
-
-
-def forward_views(geom: ViewGeometry, volume, disparity) -> Float[Array, "B n_t n_s"]:
-    """Projection of ``volume (nz, ny, nx)`` into the views with ``disparity (B, nz, 2)``."""
-    qh, qw = geom.q_shape
-    nt, ns = geom.view_shape
+def _box(geom: ViewGeometry):
     ch, cw = _canvas_shape(geom.q_shape, geom.view_shape)
+    return geom.canvas_box if geom.canvas_box is not None else (0, ch, 0, cw)
+
+
+def check_box(geom: ViewGeometry) -> None:
+    """ValueError when the (concrete) disparities reach beyond the geometry's static canvas
+    box, i.e. the disparity was changed after ``fit_geometry`` (rebuild the geometry)."""
+    if geom.canvas_box is None or isinstance(geom.disparity, jax.core.Tracer):
+        return
+    t0, t1, s0, s1 = canvas_box(np.asarray(geom.disparity), geom.q_shape, geom.view_shape, margin=0)
+    b = geom.canvas_box
+    if t0 < b[0] or t1 > b[1] or s0 < b[2] or s1 > b[3]:
+        raise ValueError("the geometry's disparities moved beyond the canvas box fit_geometry computed; "
+                         "rebuild the geometry with fit_geometry (or dataclasses.replace(canvas_box=None))")
+
+
+def _views_to_box(views, geom):
+    """Views ``(B, n_t, n_s)`` → their padded canvases cut to the box (static pads / crops)."""
+    t0, t1, s0, s1 = _box(geom)
+    lo_t, lo_s = geom.q_shape[0] + 1 - t0, geom.q_shape[1] + 1 - s0
+    cfg = ((0, 0, 0), (lo_t, t1 - t0 - geom.view_shape[0] - lo_t, 0), (lo_s, s1 - s0 - geom.view_shape[1] - lo_s, 0))
+    return lax.pad(views, jnp.zeros((), views.dtype), cfg)
+
+
+def _box_to_views(canvases, geom):
+    """Inverse of ``_views_to_box``: box canvases → views (zero where the box does not reach)."""
+    t0, t1, s0, s1 = _box(geom)
+    lo_t, lo_s = t0 - geom.q_shape[0] - 1, s0 - geom.q_shape[1] - 1
+    cfg = ((0, 0, 0), (lo_t, geom.view_shape[0] - (t1 - t0) - lo_t, 0),
+           (lo_s, geom.view_shape[1] - (s1 - s0) - lo_s, 0))
+    return lax.pad(canvases, jnp.zeros((), canvases.dtype), cfg)
+
+
+def _starts(d, geom):
+    """Fractions ``(B, 2)`` and canvas-box window starts of the views' disparities ``d (B, 2)``."""
+    t0, t1, s0, s1 = _box(geom)
+    qh, qw = geom.q_shape
+    f, (t, s) = jax.vmap(lambda dk: _split(dk, geom.q_shape, geom.view_shape))(d)
+    return f, jnp.clip(t - t0, 0, t1 - t0 - qh - 1), jnp.clip(s - s0, 0, s1 - s0 - qw - 1)
+
+
+CANVAS_BYTES = 1 << 29  # canvases of views projected together in forward_views (512 MiB)
+UNROLL = 16  # view loops of at most this many views are unrolled (XLA keeps the windows in place)
+
+
+def _chunk(n_views: int, canvas_px: int) -> int:
+    """Views per pass: the largest divisor of ``n_views`` whose canvases fit CANVAS_BYTES."""
+    most = max(1, CANVAS_BYTES // (4 * canvas_px))
+    return max(d for d in range(1, n_views + 1) if n_views % d == 0 and d <= most)
+
+
+def _forward_block(geom: ViewGeometry, volume, disparity):
+    qh, qw = geom.q_shape
+    t0, t1, s0, s1 = _box(geom)
     n_b = disparity.shape[0]
 
     def step(canvases, xs):
         e, lin, off, d = xs
-        q = _splat(e, lin, off, geom.q_shape, geom.separable)
+        qp = jnp.pad(_splat(e, lin, off, geom.q_shape, geom.taps), 1)
+        f, ts, ss = _starts(d, geom)
 
         def place(k, canvases):  # un-batched dynamic slices stay in place (no scatter)
-            f, (t0, s0) = _split(d[k], geom.q_shape, geom.view_shape)
-            start = (k, t0, s0)
+            start = (k, ts[k], ss[k])
             cur = lax.dynamic_slice(canvases, start, (1, qh + 1, qw + 1))
-            return lax.dynamic_update_slice(canvases, cur + _shift(q, f)[None], start)
+            return lax.dynamic_update_slice(canvases, cur + _shift(qp, f[k])[None], start)
 
-        return lax.fori_loop(0, n_b, place, canvases), None
+        return lax.fori_loop(0, n_b, place, canvases, unroll=n_b <= UNROLL), None
 
-    c0 = jnp.zeros((n_b, ch, cw), volume.dtype)
+    c0 = jnp.zeros((n_b, t1 - t0, s1 - s0), volume.dtype)
     xs = (volume, geom.linear, geom.q_offset, jnp.swapaxes(disparity, 0, 1))
     canvases, _ = lax.scan(step, c0, xs)
-    return canvases[:, qh + 1:qh + 1 + nt, qw + 1:qw + 1 + ns]
+    return _box_to_views(canvases, geom)
 
 
-def _pad_views(views, geom):
-    qh, qw = geom.q_shape
-    return jnp.pad(views, ((0, 0), (qh + 1, qh + 1), (qw + 1, qw + 1)))
+def forward_views(geom: ViewGeometry, volume, disparity) -> Float[Array, "B n_t n_s"]:
+    """Projection of ``volume (nz, ny, nx)`` into the views with ``disparity (B, nz, 2)``."""
+    n_b = disparity.shape[0]
+    t0, t1, s0, s1 = _box(geom)
+    c = _chunk(n_b, (t1 - t0) * (s1 - s0))
+    if c == n_b:
+        return _forward_block(geom, volume, disparity)
+    out = lax.map(lambda d: _forward_block(geom, volume, d), disparity.reshape(n_b // c, c, *disparity.shape[1:]))
+    return out.reshape(n_b, *geom.view_shape)
 
 
 def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
@@ -134,18 +228,19 @@ def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
     returns ``fn(volume_slice, back_slice)`` per slice instead (fused updates)."""
     qh, qw = geom.q_shape
     nz, ny, nx = geom.vol_shape
-    canvases = _pad_views(views, geom)
+    canvases = _views_to_box(views, geom)
+    n_b = views.shape[0]
 
     def step(_, xs):
         lin, off, d, e = xs
+        f, ts, ss = _starts(d, geom)
 
         def take(k, g):
-            f, (t0, s0) = _split(d[k], geom.q_shape, geom.view_shape)
-            r = lax.dynamic_slice(canvases, (k, t0, s0), (1, qh + 1, qw + 1))[0]
-            return g + _shift_t(r, f)
+            r = lax.dynamic_slice(canvases, (k, ts[k], ss[k]), (1, qh + 1, qw + 1))[0]
+            return g + _shift_t(r, f[k])
 
-        g = lax.fori_loop(0, views.shape[0], take, jnp.zeros(geom.q_shape, views.dtype))
-        b = _gather(g, lin, off, ny, nx, geom.separable)
+        g = lax.fori_loop(0, n_b, take, jnp.zeros(geom.q_shape, views.dtype), unroll=n_b <= UNROLL)
+        b = _gather(g, lin, off, ny, nx, geom.taps)
         return None, (b if fn is None else fn(e, b))
 
     vol = jnp.zeros((nz, 1, 1), views.dtype) if volume is None else volume
@@ -153,18 +248,28 @@ def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
     return out
 
 
-@eqx.filter_jit
 def forward_project(geom: ViewGeometry, volume: Float[Array, "nz ny nx"]) -> Float[Array, "K n_t n_s"]:
     """All perspective views ``P_{u,v}[t, s]`` of ``volume`` (intensity per voxel)."""
     if volume.shape != geom.vol_shape:
         raise ValueError(f"volume shape {volume.shape} does not match the geometry's {geom.vol_shape}")
-    return forward_views(geom, volume.astype(jnp.float32), geom.disparity)
+    check_box(geom)
+    return _forward_project(geom, volume)
 
 
 @eqx.filter_jit
+def _forward_project(geom: ViewGeometry, volume):
+    return forward_views(geom, volume.astype(jnp.float32), geom.disparity)
+
+
 def back_project(geom: ViewGeometry, views: Float[Array, "K n_t n_s"]) -> Float[Array, "nz ny nx"]:
     """Exact adjoint of ``forward_project``: views → volume."""
     if views.shape != (geom.n_views, *geom.view_shape):
         raise ValueError(f"views shape {views.shape} must be (K, n_t, n_s) = "
                          f"{(geom.n_views, *geom.view_shape)}")
+    check_box(geom)
+    return _back_project(geom, views)
+
+
+@eqx.filter_jit
+def _back_project(geom: ViewGeometry, views):
     return back_slices(geom, views.astype(jnp.float32), geom.disparity)

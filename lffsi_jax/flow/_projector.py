@@ -69,7 +69,12 @@ class ViewGeometry(eqx.Module):
     residual: largest deviation of the factored map from the projector, px.
     view_shape ``(n_t, n_s)``, q_shape ``(Hq, Wq)``, vol_shape ``(nz, ny, nx)``: static.
     separable: the linear part is axis-aligned (no lattice rotation), so the voxel → footprint
-        splat is a pair of small dense products (faster than a scatter); static.
+        splat is a 1-D resampling per axis (faster than a scatter); static.
+    taps: ``(along s, along t)`` most voxels depositing on one footprint pixel per axis
+        (``⌊2/|L_z|⌋ + 2`` over the slices) for the separable splat, or None (scatter); static.
+        Set by ``fit_geometry``; rebuild the geometry when ``linear`` changes.
+    canvas_box: ``(t0, t1, s0, s1)`` part of the projection canvas the footprints reach at these
+        disparities (``_project.canvas_box``; None: the whole canvas); static.
     """
 
     linear: Float[Array, "nz 2 2"]
@@ -81,6 +86,8 @@ class ViewGeometry(eqx.Module):
     q_shape: tuple[int, int] = eqx.field(static=True)
     vol_shape: tuple[int, int, int] = eqx.field(static=True)
     separable: bool = eqx.field(static=True, default=False)
+    taps: tuple[int, int] | None = eqx.field(static=True, default=None)
+    canvas_box: tuple[int, int, int, int] | None = eqx.field(static=True, default=None)
 
     @property
     def n_views(self) -> int:
@@ -90,6 +97,21 @@ class ViewGeometry(eqx.Module):
         """View-pixel (s, t) of voxel indices ``ij`` in slice ``slice_index`` of view ``k``."""
         q = ij @ self.linear[slice_index].T + self.q_offset[slice_index][None, :]
         return q + self.disparity[k, slice_index][None, :]
+
+
+def _canvas_shape(q_shape, view_shape):
+    return view_shape[0] + 2 * q_shape[0] + 2, view_shape[1] + 2 * q_shape[1] + 2
+
+
+def canvas_box(disparity: np.ndarray, q_shape, view_shape, margin: int = 2) -> tuple[int, int, int, int]:
+    """``(t0, t1, s0, s1)``: the part of the full canvas (view padded by ``Hq + 1``, ``Wq + 1``)
+    that the footprints of ``disparity (K, nz, 2)`` reach, widened by ``margin`` px."""
+    ch, cw = _canvas_shape(q_shape, view_shape)
+    n = np.floor(np.asarray(disparity, np.float64))
+    t = np.clip(n[..., 1] + q_shape[0] + 1, 0, view_shape[0] + q_shape[0] + 1)
+    s = np.clip(n[..., 0] + q_shape[1] + 1, 0, view_shape[1] + q_shape[1] + 1)
+    return (max(0, int(t.min()) - margin), min(ch, int(t.max()) + q_shape[0] + 1 + margin),
+            max(0, int(s.min()) - margin), min(cw, int(s.max()) + q_shape[1] + 1 + margin))
 
 
 def _sample_ij(nx: int, ny: int, n: int = 5) -> np.ndarray:
@@ -152,8 +174,11 @@ def fit_geometry(
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     cross = np.abs(lin[:, 0, 1]) * ny + np.abs(lin[:, 1, 0]) * nx  # px moved by the off-diagonal terms
     separable = bool(np.max(cross) < 1e-4)
-    return ViewGeometry(f32(lin), f32(q_off), f32(off - q_off[None]), f32(uv), f32(residual),
-                        (n_t, n_s), q_shape, grid.shape, separable)
+    taps = tuple(int(np.floor(2.0 / np.min(np.abs(lin[:, k, k])) + 0.02)) + 2 for k in (0, 1)) if separable else None
+    disp = off - q_off[None]
+    box = canvas_box(disp.astype(np.float32), q_shape, (n_t, n_s))
+    return ViewGeometry(f32(lin), f32(q_off), f32(disp), f32(uv), f32(residual),
+                        (n_t, n_s), q_shape, grid.shape, separable, taps, box)
 
 
 def coverage(geom: ViewGeometry, n: int = 24) -> np.ndarray:

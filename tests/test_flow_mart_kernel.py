@@ -1,0 +1,87 @@
+"""The issue-15 projection kernel (block-banded separable splat, canvases cut to the footprint
+box, unrolled view loops, chunked many-view projection) against the issue-14 kernel kept in
+``benchmarks/mart_reference.py``: same projections, same back projections, same MART volumes."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lffsi_jax.flow._project as project
+from lffsi_jax.flow import (
+    RayProjector,
+    VolumeGrid,
+    fit_geometry,
+    forward_project,
+    mart,
+    particle_volume,
+)
+from lffsi_jax.optics import crop, imperx_b6620
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import mart_reference as ref
+
+CAM = crop(imperx_b6620(), 32, 24)
+U = np.array([-4.0, -2.0, 0.0, 2.0, 4.0], np.float32)
+UV = np.stack(np.meshgrid(U, U, indexing="xy"), -1).reshape(-1, 2)  # 25 views
+# voxel coarser than the object-space lenslet (|L| > 1: 3 taps) and finer (|L| < 1: more taps)
+GEOMS = {v: fit_geometry(RayProjector(CAM), VolumeGrid.from_bounds((-1.8, 1.8, -1.4, 1.4, -2.0, 2.0), v),
+                         UV, (24, 32)) for v in (0.15, 0.05)}
+
+
+def rel(a, b):
+    return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
+
+
+@pytest.fixture(scope="module", params=sorted(GEOMS))
+def case(request):
+    geom = GEOMS[request.param]
+    key = jax.random.key(4)
+    vol = jax.random.uniform(key, geom.vol_shape) ** 8  # sparse, particle-like, all voxels > 0
+    return geom, vol
+
+
+def test_projection_matches_reference_kernel(case, monkeypatch):
+    geom, vol = case
+    assert geom.taps is not None and geom.canvas_box is not None
+    d = geom.disparity[::5]  # a block of 5 views
+    want = ref.forward_views(geom, vol, d)
+    # float32 sums of the same products in another order: ≈ 1e-7 relative
+    assert rel(jax.jit(lambda e: project.forward_views(geom, e, d))(vol), want) < 1e-6
+    views = jax.random.uniform(jax.random.key(1), want.shape)
+    back = jax.jit(lambda v: project.back_slices(geom, v, d))(views)
+    assert rel(back, ref.back_slices(geom, views, d)) < 1e-6
+    monkeypatch.setattr(project, "CANVAS_BYTES", 1)  # one view per pass: the chunked road
+    assert rel(jax.jit(lambda e: project.forward_views(geom, e, geom.disparity))(vol),
+               ref.forward_views(geom, vol, geom.disparity)) < 1e-6
+
+
+def test_mart_matches_reference_kernel():
+    geom = GEOMS[0.15]
+    pos = jax.random.uniform(jax.random.key(7), (60, 3), minval=-1.0, maxval=1.0) * jnp.array([[1.6, 1.2, 1.8]])
+    grid = VolumeGrid.from_bounds((-1.8, 1.8, -1.4, 1.4, -2.0, 2.0), 0.15)
+    views = forward_project(geom, particle_volume(grid, pos))
+    new = mart(geom, views, iterations=4, views_per_block=5, init="uniform")
+    old, err = ref.reference_mart(geom, views, 4, 5)
+    # issue 15.1's criterion: relative difference < 1e-5 against the issue-14 volumes
+    assert rel(new.volume, old) < 1e-5, rel(new.volume, old)
+    np.testing.assert_allclose(np.asarray(new.error), np.asarray(err), rtol=1e-5)
+    assert float(err[-1]) < 0.7 * float(err[0])  # MART did work: the comparison is not of two starts
+
+
+def test_moved_disparity_is_refused():
+    # a volume much smaller than the field of view: the canvas box is a small part of the canvas
+    geom = fit_geometry(RayProjector(CAM), VolumeGrid.from_bounds((-0.5, 0.5, -0.5, 0.5, -1.0, 1.0), 0.1),
+                        UV, (24, 32))
+    box, full = geom.canvas_box, project._canvas_shape(geom.q_shape, geom.view_shape)
+    assert box[1] - box[0] < full[0] and box[3] - box[2] < full[1]
+    forward_project(geom, jnp.ones(geom.vol_shape))  # as fitted: fine
+    moved = eqx.tree_at(lambda g: g.disparity, geom, geom.disparity - 6.0)
+    with pytest.raises(ValueError, match="rebuild the geometry"):
+        forward_project(moved, jnp.ones(geom.vol_shape))
