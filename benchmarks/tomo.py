@@ -1,11 +1,18 @@
-"""MART per-iteration time and memory: matrix-free ``lffsi_jax.flow.mart`` vs a SciPy
-sparse-matrix MART with precomputed bilinear weights, on the same volume and views; then one
-MART iteration at the paper's size (400×400×240 voxels, 81 views of 942×628) in a fresh process.
+"""MART per-iteration time and memory: matrix-free ``lffsi_jax.flow.mart`` vs the issue-14
+kernel (``mart_reference.py``) and a SciPy sparse-matrix MART with precomputed bilinear
+weights, on the same volume and views; then one MART iteration at the paper's size
+(400×400×240 voxels, 81 views of 942×628) in a fresh process, beside the memory-traffic bound.
 
-    python benchmarks/tomo.py [--small] [--skip-paper] [--out benchmarks/results/tomo.json]
+    python benchmarks/tomo.py [--small] [--skip-paper] [--slab 24] [--out benchmarks/results/tomo.json]
 
 Reference (issue 6): 128×128×64 voxels, 81 views of 64×64: sparse ≈ 0.34 s/iteration, 3.5 GB
-of stored weights. Goals: ≥ 2× faster per iteration, ≥ 10× less memory.
+of stored weights. Goals: ≥ 2× faster per iteration, ≥ 10× less memory (issue 6); ≥ 20× SciPy
+sparse, paper size ≤ 3× the memory-traffic bound, peak RSS ≤ 4 GB (issue 15.1).
+
+Bound (issue 15.1): a bilinear update of a view-pixel footprint moves 6 B on average (forward:
+read + write the canvas, 8 B; back: read it, 4 B), and a sweep makes ``2·nz·K·Hq·Wq`` of them
+(``Hq × Wq`` the slice footprint); the timed call adds the uniform start's projection (1.5×).
+Bound = bytes / ``_common.bandwidth()`` measured in the same process.
 """
 
 from __future__ import annotations
@@ -13,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -21,17 +27,16 @@ import time
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import bandwidth, machine
 
-def machine() -> str:
-    import jax
 
-    cpu = platform.processor() or "cpu"
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        cpu = next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, jax {jax.__version__} ({jax.default_backend()})"
+def traffic_bound(geom, iterations: int = 1, init: bool = True) -> tuple[float, float]:
+    """(bytes, seconds) of the issue-15.1 memory-traffic bound of a timed MART call."""
+    nz = geom.vol_shape[0]
+    updates = nz * geom.n_views * geom.q_shape[0] * geom.q_shape[1] * (2 * iterations + (1 if init else 0))
+    nbytes = 6.0 * updates
+    return nbytes, nbytes / bandwidth()
 
 
 def peak_rss_mb() -> float:
@@ -75,21 +80,38 @@ def setup(n_lenslets, vol_shape, n_side, n_particles, pitch=None, seed=0, voxel=
     return cam, grid, geom, views
 
 
-def time_ours(geom, views, block, iters=(2, 8), repeats=2):
+def time_ours(geom, views, block, iters=(2, 8), repeats=2, kernel="ours"):
     """Seconds per MART iteration (difference of an ``iters[1]`` and an ``iters[0]`` run, so the
-    uniform initialisation's projection is excluded; best of ``repeats``) and compile time."""
+    uniform initialisation's projection is excluded; best of ``repeats``) and compile time;
+    ``kernel="reference"``: the issue-14 kernel (``mart_reference.py``)."""
     import jax
+    from mart_reference import reference_mart
 
     from lffsi_jax.flow import mart
 
     def run(n):
         t = time.perf_counter()
-        jax.block_until_ready(mart(geom, views, iterations=n, views_per_block=block, init="uniform").volume)
+        if kernel == "ours":
+            jax.block_until_ready(mart(geom, views, iterations=n, views_per_block=block, init="uniform").volume)
+        else:
+            jax.block_until_ready(reference_mart(geom, views, n, block))
         return time.perf_counter() - t
 
     first = run(iters[0])
     best = {n: min(run(n) for _ in range(repeats)) for n in iters}
     return (best[iters[1]] - best[iters[0]]) / (iters[1] - iters[0]), first - best[iters[0]]
+
+
+def compare_kernels(geom, views, block, iterations) -> float:
+    """‖ours − issue-14‖ / ‖issue-14‖ of the volumes after ``iterations`` (uniform start)."""
+    import jax.numpy as jnp
+    from mart_reference import reference_mart
+
+    from lffsi_jax.flow import mart
+
+    new = mart(geom, views, iterations=iterations, views_per_block=block, init="uniform").volume
+    old, _ = reference_mart(geom, views, iterations, block)
+    return float(jnp.linalg.norm(new - old) / jnp.linalg.norm(old))
 
 
 def sparse_blocks(geom, block):
@@ -156,6 +178,16 @@ def small(args):
         res[f"ours_s_per_iter_block{b}"] = t
         res[f"ours_compile_s_block{b}"] = c
         print(f"ours (matrix-free, {b} views/block): {t:.3f} s/iteration (compile {c:.1f} s)")
+    t, c = time_ours(geom, views, block, kernel="reference")
+    res[f"reference_s_per_iter_block{block}"] = t
+    print(f"issue-14 kernel (mart_reference.py, {block} views/block): {t:.3f} s/iteration (compile {c:.1f} s); "
+          f"ours is {t / res[f'ours_s_per_iter_block{block}']:.2f}× faster")
+    res["rel_diff_vs_reference"] = compare_kernels(geom, views, block, 8)
+    print(f"8 iterations: ‖ours − issue-14‖/‖issue-14‖ = {res['rel_diff_vs_reference']:.2e}")
+    _, bound = traffic_bound(geom, iterations=1, init=False)
+    res["bound_s_per_iter"] = bound
+    print(f"memory-traffic bound {bound:.4f} s/iteration → ours {res[f'ours_s_per_iter_block{block}'] / bound:.1f}× "
+          "the bound")
     res["ours_peak_rss_mb"] = peak_rss_mb()
     res["ours_rss_increase_mb"] = rss_mb() - base_rss
     ours_state = 4 * (3 * np.prod(shape) + 2 * views.size)  # volume in/out/update + views, ratio
@@ -182,6 +214,7 @@ def small(args):
           f"{build:.1f} s): {res['sparse_s_per_iter']:.3f} s/iteration, weights {nbytes / 2**20:.0f} MB "
           f"(+ transpose {nbytes_t / 2**20:.0f} MB)")
     speed = res["sparse_s_per_iter"] / res[f"ours_s_per_iter_block{block}"]
+    res["speedup_reference_vs_sparse"] = res["sparse_s_per_iter"] / res[f"reference_s_per_iter_block{block}"]
     mem = nbytes / ours_state
     res["speedup_same_blocks"] = speed
     res["memory_ratio_weights_vs_our_state"] = mem
@@ -194,31 +227,51 @@ def small(args):
 
 def paper(args):
     import jax
+    from mart_reference import reference_mart
 
     from lffsi_jax.flow import mart
 
     res = {"machine": machine()}
     lens = (942, 628)
-    shape = (240, 400, 400)
+    shape = (args.slab or 240, 400, 400)
     t = time.perf_counter()
-    _cam, grid, geom, views = setup(lens, shape, 9, n_particles=7944, pitch=0.0385, voxel=0.1)
+    _cam, grid, geom, views = setup(lens, shape, 9, n_particles=round(7944 * shape[0] / 240), pitch=0.0385,
+                                    voxel=0.1)
     res["setup_s"] = time.perf_counter() - t
     res["voxel_mm"] = float(grid.voxel)
     res["volume"] = shape[::-1]
-    print(f"paper size: {shape[::-1]} voxels of {float(grid.voxel):.3f} mm, 81 views of 942×628, "
-          f"7944 particles; setup {res['setup_s']:.1f} s, RSS {rss_mb():.0f} MB")
-    for block in (9,):
+    res["footprint"] = geom.q_shape
+    print(f"{'paper size' if not args.slab else f'paper-size slab of {shape[0]} slices'}: {shape[::-1]} voxels of "
+          f"{float(grid.voxel):.3f} mm, 81 views of 942×628 (footprint {geom.q_shape[1]}×{geom.q_shape[0]}, canvas "
+          f"box {geom.canvas_box}); setup {res['setup_s']:.1f} s, RSS {rss_mb():.0f} MB")
+    block = 9
+    kernels = {"ours": lambda: mart(geom, views, iterations=1, views_per_block=block, init="uniform").volume}
+    if args.slab:
+        kernels["issue-14 kernel"] = lambda: reference_mart(geom, views, 1, block)[0]
+    out = {}
+    for name, fn in kernels.items():
         t = time.perf_counter()
-        r = mart(geom, views, iterations=1, views_per_block=block, init="uniform")
-        jax.block_until_ready(r.volume)
-        res[f"first_call_s_block{block}"] = time.perf_counter() - t
+        jax.block_until_ready(fn())
+        first = time.perf_counter() - t
         t = time.perf_counter()
-        r = mart(geom, views, iterations=1, views_per_block=block, init="uniform")
-        jax.block_until_ready(r.volume)
-        res[f"iteration_s_block{block}"] = time.perf_counter() - t
-        print(f"one MART iteration ({block} views/block, uniform init incl. one projection): "
-              f"{res[f'iteration_s_block{block}']:.1f} s (first call incl. compile "
-              f"{res[f'first_call_s_block{block}']:.1f} s); rel. error {float(r.error[0]):.3f}")
+        out[name] = jax.block_until_ready(fn())
+        res[f"{name}_iteration_s"] = time.perf_counter() - t
+        res[f"{name}_first_call_s"] = first
+        res[f"{name}_peak_rss_mb"] = peak_rss_mb()
+        print(f"{name}: one MART iteration ({block} views/block, uniform init incl. one projection): "
+              f"{res[f'{name}_iteration_s']:.2f} s (first call incl. compile {first:.1f} s); peak RSS so far "
+              f"{res[f'{name}_peak_rss_mb']:.0f} MB", flush=True)
+    nbytes, bound = traffic_bound(geom)
+    res["bound_s"], res["bound_bytes"] = bound, nbytes
+    print(f"memory-traffic bound {nbytes / 1e9:.1f} GB / {nbytes / bound / 1e9:.1f} GB/s = {bound:.2f} s → ours "
+          f"{res['ours_iteration_s'] / bound:.1f}× the bound")
+    if args.slab:
+        old = out["issue-14 kernel"]
+        res["rel_diff_vs_reference"] = float(jax.numpy.linalg.norm(out["ours"] - old) / jax.numpy.linalg.norm(old))
+        print(f"‖ours − issue-14‖/‖issue-14‖ = {res['rel_diff_vs_reference']:.2e}; issue-14 kernel / ours = "
+              f"{res['issue-14 kernel_iteration_s'] / res['ours_iteration_s']:.2f}×; ×{240 / shape[0]:g} slices → "
+              f"paper size ≈ {res['ours_iteration_s'] * 240 / shape[0]:.1f} s ours, "
+              f"{res['issue-14 kernel_iteration_s'] * 240 / shape[0]:.1f} s issue-14 kernel")
     res["peak_rss_mb"] = peak_rss_mb()
     print(f"peak RSS {res['peak_rss_mb']:.0f} MB (machine total {os_mem_gb():.0f} GB)")
     return res
@@ -234,7 +287,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true", help="quick run (64×64×32 voxels, 25 views)")
     ap.add_argument("--skip-paper", action="store_true")
-    ap.add_argument("--paper-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--paper-only", action="store_true", help="only the paper-size run (in this process)")
+    ap.add_argument("--slab", type=int, default=0,
+                    help="paper-size views and lateral size, SLAB depth slices only, both kernels (extrapolate ×240/SLAB)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.paper_only:
@@ -242,7 +297,8 @@ def main():
         return
     res = {"small": small(args)}
     if not args.skip_paper and not args.small:
-        proc = subprocess.run([sys.executable, __file__, "--paper-only"], capture_output=True, text=True)
+        extra = ["--slab", str(args.slab)] if args.slab else []
+        proc = subprocess.run([sys.executable, __file__, "--paper-only", *extra], capture_output=True, text=True)
         print(proc.stdout.strip().rsplit("\n", 1)[0])
         if proc.returncode == 0:
             res["paper"] = json.loads(proc.stdout.strip().splitlines()[-1])
