@@ -1,19 +1,19 @@
 """Forward-model throughput: rays traced per second (particle rendering) and pixel samples per
 second (surface rendering), ours (JAX, jitted, vmapped, chunked) vs a plain NumPy implementation
-of the same ray trace (benchmarks/numpy_trace.py) in the same process.
+of the same ray trace (benchmarks/numpy_trace.py) in the same process. Both sides are timed by
+``_common.measure`` (one warm-up, median of 3 warm runs).
 
-    python benchmarks/forward.py [--small]
+    python benchmarks/forward.py [--small] [--large]   (--large: also the 3298×2190 surface)
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import machine, timed
+from _common import machine, measure, report
 from numpy_trace import render_plate_numpy, trace_points
 
 from lffsi_jax import optics as o
@@ -45,15 +45,13 @@ def bench_particles(cam, n, rays):
     pts = np.column_stack([rng.uniform(-half[0], half[0], n), rng.uniform(-half[1], half[1], n), rng.uniform(-12, 12, n)])
     pj = jnp.asarray(pts, jnp.float32)
     fn = lambda: o.render_particles(cam, pj, jnp.ones(n), key, rays_per_particle=rays, chunk=1024)  # noqa: E731
-    compile_s, ours_s, _ = timed(fn)
+    ours, _ = measure(fn)
     ap = np.asarray(jax.vmap(lambda k: o.disc_samples(k, rays, 0.5 * cam.aperture))(jax.random.split(key, n)))
-    t0 = time.perf_counter()
-    numpy_render(cam, pts, ap)
-    np_s = time.perf_counter() - t0
+    peer, _ = measure(numpy_render, cam, pts, ap)
     total = n * rays
-    print(f"particles {cam.width_px}×{cam.height_px}, {n} particles × {rays} rays: ours {total / ours_s / 1e6:.2f} M rays/s "
-          f"(compile+first {compile_s:.2f} s), NumPy {total / np_s / 1e6:.2f} M rays/s, ratio {np_s / ours_s:.1f}×")
-    return total / ours_s, total / np_s
+    report(f"particles {cam.width_px}×{cam.height_px}, {n} particles × {rays} rays", ours, peer, peer_name="NumPy",
+           unit_count=total, unit="rays")
+    return total / ours.wall, total / peer.wall
 
 
 def bench_surface(cam, spp):
@@ -62,38 +60,41 @@ def bench_surface(cam, spp):
     tex = synth.DotGridTexture(1.0, 0.45)
     plate = synth.Plate(10.0, tex, tilt_deg=15.0)
     fn = lambda: o.render_surface(cam, plate, key, samples_per_pixel=spp)  # noqa: E731
-    compile_s, ours_s, ours = timed(fn, repeat=2)
+    ours_t, ours = measure(fn)
 
     def np_tex(xi, eta):
         d2 = (xi - np.rint(xi)) ** 2 + (eta - np.rint(eta)) ** 2
         return 0.05 + 0.95 / (1 + np.exp(-(0.225 - np.sqrt(d2 + 1e-12)) / 0.01))
 
     samples = np.asarray(o.quasi_random(spp, 5))
-    t0 = time.perf_counter()
-    ref = render_plate_numpy(samples, F=float(cam.main_focal), M=float(cam.magnification), D=float(cam.aperture),
-                             pitch=float(cam.lattice.pitch), f_ml=float(cam.mla_focal), pixel=float(cam.pixel_pitch),
-                             width=cam.width_px, height=cam.height_px, n_s=cam.lattice.n_s, n_t=cam.lattice.n_t,
-                             z0=10.0, tilt=np.radians(15.0), texture=np_tex,
-                             offset=np.asarray(cam.lattice.offset), sensor_offset=np.asarray(cam.sensor_offset))
-    np_s = time.perf_counter() - t0
+    def peer():
+        return render_plate_numpy(samples, F=float(cam.main_focal), M=float(cam.magnification), D=float(cam.aperture),
+                                  pitch=float(cam.lattice.pitch), f_ml=float(cam.mla_focal),
+                                  pixel=float(cam.pixel_pitch), width=cam.width_px, height=cam.height_px,
+                                  n_s=cam.lattice.n_s, n_t=cam.lattice.n_t, z0=10.0, tilt=np.radians(15.0),
+                                  texture=np_tex, offset=np.asarray(cam.lattice.offset),
+                                  sensor_offset=np.asarray(cam.sensor_offset))
+
+    peer_t, ref = measure(peer)
     total = cam.width_px * cam.height_px * spp
     agree = np.corrcoef(np.asarray(ours).ravel(), ref.ravel())[0, 1]
-    print(f"surface {cam.width_px}×{cam.height_px} px × {spp} samples: ours {total / ours_s / 1e6:.2f} M samples/s "
-          f"(compile+first {compile_s:.2f} s), NumPy {total / np_s / 1e6:.2f} M samples/s, ratio {np_s / ours_s:.1f}× "
-          f"(images agree: r = {agree:.3f}; ours jitters samples per pixel)")
-    return total / ours_s
+    report(f"surface {cam.width_px}×{cam.height_px} px × {spp} samples", ours_t, peer_t, peer_name="NumPy",
+           unit_count=total, unit="samples")
+    print(f"(images agree: r = {agree:.3f}; ours jitters samples per pixel)")
+    return total / ours_t.wall
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true")
+    ap.add_argument("--large", action="store_true", help="also the 3298×2190 surface (NumPy: minutes per run)")
     args = ap.parse_args()
     print(machine())
     full = o.imperx_b6620()
-    sizes = [(o.crop(full, 64, 48), 2000, 64)] if args.small else [(o.crop(full, 64, 48), 2000, 64), (o.crop(full, 235, 156), 20000, 128)]
-    for cam, n, rays in sizes:
+    small, big = o.crop(full, 64, 48), o.crop(full, 235, 156)
+    for cam, n, rays in [(small, 2000, 64)] + ([] if args.small else [(big, 20000, 128)]):
         bench_particles(cam, n, rays)
-    for cam in ([o.crop(full, 64, 48)] if args.small else [o.crop(full, 64, 48), o.crop(full, 235, 156)]):
+    for cam in [small] + ([big] if args.large else []):
         bench_surface(cam, 16)
 
 
