@@ -10,10 +10,11 @@ processed one at a time in a ``lax.scan`` (memory: the volume, the views and one
 
 Memory traffic (issue 15.1; the issue-14 kernel is ``benchmarks/mart_reference.py``):
 
-* an axis-aligned splat and its adjoint are 1-D bilinear resamplings along each axis, done as
-  a few whole-row / whole-column gathers (``ViewGeometry.taps`` voxels per footprint pixel,
-  2 footprint pixels per voxel) instead of dense products with the interpolation matrices,
-  which cost ``O(nx·Wq·ny + Hq·ny·Wq)`` flops per slice (1.8 Tflop per paper-size iteration);
+* an axis-aligned splat is a 1-D bilinear resampling along each axis; as dense products with
+  the interpolation matrices it costs ``O(nx·Wq·ny + Hq·ny·Wq)`` flops per slice (1.8 Tflop per
+  paper-size iteration), so large slices use block-banded products (blocks of ``_BLOCK``
+  footprint cells times the ``L`` voxel columns that reach them, ``ViewGeometry.taps``) and the
+  adjoint a 2-tap gather per voxel and axis; small slices keep the dense products;
 * the canvases (a view padded by a footprint on each side, so any shift fits) are cut to the
   box the fitted disparities reach (``ViewGeometry.canvas_box``): at the paper's size 10× less
   memory, so a block's canvases stay in cache; each view's canvas window is read and written
@@ -63,6 +64,21 @@ def _deposit(a, b, n, w, i=None):
     return c0, c - c0
 
 
+def _interp_matrix(c, n_out):
+    """``(n_out, len(c))`` bilinear deposit weights of points at coordinates ``c`` (clipped)."""
+    c = jnp.clip(c, 0.0, n_out - 1.0)
+    c0 = jnp.clip(jnp.floor(c), 0, n_out - 2)
+    f = c - c0
+    rows = jnp.arange(n_out, dtype=c.dtype)[:, None]
+    return jnp.where(rows == c0[None, :], 1 - f[None, :], 0.0) + jnp.where(rows == c0[None, :] + 1, f[None, :], 0.0)
+
+
+def _axis_matrices(lin, off, ny, nx, q_shape):
+    tx = _interp_matrix(lin[0, 0] * jnp.arange(nx, dtype=jnp.float32) + off[0], q_shape[1])  # (Wq, nx)
+    ty = _interp_matrix(lin[1, 1] * jnp.arange(ny, dtype=jnp.float32) + off[1], q_shape[0])  # (Hq, ny)
+    return tx, ty
+
+
 _BLOCK = 64  # footprint cells per block of the separable splat's banded matrix products
 
 
@@ -73,7 +89,7 @@ def _resample(x, a, b, w, taps):
     most points per cell) — one batched product of ``(m, L) @ (L, _BLOCK)`` blocks."""
     m, n = x.shape
     nb = -(-w // _BLOCK)
-    span = min(n, int(np.ceil((_BLOCK + 2) * (taps - 1) / 2)) + 3)  # L
+    span = _span(n, taps)
     first = jnp.arange(nb, dtype=jnp.float32) * _BLOCK
     ends = jnp.stack([(first - b) / a, (first + _BLOCK - 1 - b) / a])
     lo = jnp.clip(jnp.floor(jnp.min(ends, axis=0) - 1.0 / jnp.abs(a) - 0.01), 0, n - span).astype(jnp.int32)
@@ -86,8 +102,21 @@ def _resample(x, a, b, w, taps):
     return out[:, :w]
 
 
+def _span(n: int, taps: int) -> int:
+    """Columns ``L`` of one block of ``_resample``."""
+    return min(n, int(np.ceil((_BLOCK + 2) * (taps - 1) / 2)) + 3)
+
+
+def _banded(shape, taps) -> bool:
+    """Block-banded products pay (``L`` at most half the voxels on both axes); else dense."""
+    return taps is not None and all(2 * _span(n, t) <= n for n, t in zip(shape[::-1], taps, strict=True))
+
+
 def _splat(e, lin, off, q_shape, taps):
     """Slice ``(ny, nx)`` → footprint grid ``q_shape`` (bilinear deposit)."""
+    if taps is not None and not _banded(e.shape, taps):  # small slices: two small dense products
+        tx, ty = _axis_matrices(lin, off, *e.shape, q_shape)
+        return ty @ (e @ tx.T)
     if taps is not None:  # axis-aligned: along x, then along y, block-banded products
         x = _resample(e, lin[0, 0], off[0], q_shape[1], taps[0])  # (ny, Wq)
         return _resample(x.T, lin[1, 1], off[1], q_shape[0], taps[1]).T
@@ -98,6 +127,9 @@ def _splat(e, lin, off, q_shape, taps):
 
 def _gather(q, lin, off, ny, nx, taps):
     """Adjoint of ``_splat``: footprint grid → slice ``(ny, nx)``."""
+    if taps is not None and not _banded((ny, nx), taps):
+        tx, ty = _axis_matrices(lin, off, ny, nx, q.shape)
+        return (ty.T @ q) @ tx
     if taps is not None:  # two taps per voxel along y, then along x
         c0, f = _deposit(lin[1, 1], off[1], ny, q.shape[0])
         c0 = c0.astype(jnp.int32)
@@ -181,6 +213,11 @@ def _starts(d, geom):
 
 CANVAS_BYTES = 1 << 29  # canvases of views projected together in forward_views (512 MiB)
 UNROLL = 16  # view loops of at most this many views are unrolled (XLA keeps the windows in place)
+UNROLL_PX = 1 << 16  # ... when a window has at least this many pixels (small windows: a plain loop)
+
+
+def _unroll(geom: ViewGeometry, n_b: int) -> bool:
+    return n_b <= UNROLL and (geom.q_shape[0] + 1) * (geom.q_shape[1] + 1) >= UNROLL_PX
 
 
 def _chunk(n_views: int, canvas_px: int) -> int:
@@ -204,7 +241,7 @@ def _forward_block(geom: ViewGeometry, volume, disparity):
             cur = lax.dynamic_slice(canvases, start, (1, qh + 1, qw + 1))
             return lax.dynamic_update_slice(canvases, cur + _shift(qp, f[k])[None], start)
 
-        return lax.fori_loop(0, n_b, place, canvases, unroll=n_b <= UNROLL), None
+        return lax.fori_loop(0, n_b, place, canvases, unroll=_unroll(geom, n_b)), None
 
     c0 = jnp.zeros((n_b, t1 - t0, s1 - s0), volume.dtype)
     xs = (volume, geom.linear, geom.q_offset, jnp.swapaxes(disparity, 0, 1))
@@ -239,7 +276,7 @@ def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
             r = lax.dynamic_slice(canvases, (k, ts[k], ss[k]), (1, qh + 1, qw + 1))[0]
             return g + _shift_t(r, f[k])
 
-        g = lax.fori_loop(0, n_b, take, jnp.zeros(geom.q_shape, views.dtype), unroll=n_b <= UNROLL)
+        g = lax.fori_loop(0, n_b, take, jnp.zeros(geom.q_shape, views.dtype), unroll=_unroll(geom, n_b))
         b = _gather(g, lin, off, ny, nx, geom.taps)
         return None, (b if fn is None else fn(e, b))
 
