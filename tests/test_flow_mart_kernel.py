@@ -33,13 +33,18 @@ UV = np.stack(np.meshgrid(U, U, indexing="xy"), -1).reshape(-1, 2)  # 25 views
 # voxel coarser than the object-space lenslet (|L| > 1: 3 taps) and finer (|L| < 1: more taps)
 GEOMS = {v: fit_geometry(RayProjector(CAM), VolumeGrid.from_bounds((-1.8, 1.8, -1.4, 1.4, -2.0, 2.0), v),
                          UV, (24, 32)) for v in (0.15, 0.05)}
+# 144 × 144 voxels (4 slices): large enough for the block-banded splat (the paper-size road)
+_BIG = crop(imperx_b6620(), 200, 200)
+_P = float(_BIG.object_pitch)
+GEOMS["banded"] = fit_geometry(RayProjector(_BIG), VolumeGrid((-71.5 * 1.2 * _P, -71.5 * 1.2 * _P, -1.5), 1.2 * _P,
+                                                               (4, 144, 144)), UV[::6], (200, 200))
 
 
 def rel(a, b):
     return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
 
 
-@pytest.fixture(scope="module", params=sorted(GEOMS))
+@pytest.fixture(scope="module", params=list(GEOMS))
 def case(request):
     geom = GEOMS[request.param]
     key = jax.random.key(4)
@@ -50,7 +55,8 @@ def case(request):
 def test_projection_matches_reference_kernel(case, monkeypatch):
     geom, vol = case
     assert geom.taps is not None and geom.canvas_box is not None
-    d = geom.disparity[::5]  # a block of 5 views
+    assert project._banded(geom.vol_shape[1:], geom.taps) == (geom.vol_shape[1] == 144)
+    d = geom.disparity[::2]  # a block of views
     want = ref.forward_views(geom, vol, d)
     # float32 sums of the same products in another order: ≈ 1e-7 relative
     assert rel(jax.jit(lambda e: project.forward_views(geom, e, d))(vol), want) < 1e-6
