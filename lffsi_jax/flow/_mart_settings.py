@@ -4,7 +4,7 @@
 computation's structure (static fields); the relaxation μ, the ratio regulariser ε and the
 view blur σ are float32 array leaves, so a new value reuses the compiled MART. The view blur
 always runs, with the taps beyond SciPy's truncation radius ``int(4σ + 0.5)`` weighted 0 (σ = 0:
-a unit impulse, the views unchanged), so every σ ≤ 0.875 lenslet shares one compilation.
+a unit impulse, the views unchanged), so every σ < 1.125 lenslet shares one compilation.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-BLUR_RADIUS = 4  # static blur taps either side: enough for σ ≤ 0.875 lenslet (int(4σ + 0.5) ≤ 4)
+BLUR_RADIUS = 4  # static blur taps either side: enough for σ < 1.125 lenslet (int(4σ + 0.5) ≤ 4)
 
 
 def _concrete(x) -> float | None:

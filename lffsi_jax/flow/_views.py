@@ -61,7 +61,7 @@ def _blur(views, sigma, radius: int):
 
 def blur_views(views: Float[Array, "K n_t n_s"], sigma: float) -> Float[Array, "K n_t n_s"]:
     """Separable Gaussian blur of σ = ``sigma`` view pixels (lenslets) of every view (σ traced:
-    values up to 0.875 share one compilation).
+    values below 1.125 share one compilation).
 
     A decoded plenoptic view is lenslet-quantised: an in-focus particle lights one lenslet per
     view, while MART's bilinear footprint spreads a voxel over four; σ ≈ 0.8 lenslets makes the
