@@ -22,10 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from lffsi_jax.lightfield._grid import LensletGrid, row_shift
+from lffsi_jax.lightfield._fill import fill_lenslets
+from lffsi_jax.lightfield._flat import flat_field
+from lffsi_jax.lightfield._grid import STATUS, LensletGrid, row_shift
 from lffsi_jax.lightfield._sample import bilinear, gaussian
 
-_WHITE_FLOOR = 0.05  # devignetting: samples darker than this fraction of the white's mean → 0
+_WHITE_FLOOR = 0.05  # devignetting: samples with less of their footprint lit and good → 0
 
 
 class LightField(eqx.Module):
@@ -92,14 +94,22 @@ def _sample_views(raw, centers, uv, chunk, kernel="bilinear"):
 
 
 @partial(jax.jit, static_argnames=("chunk", "kernel"))
-def _decode_kernel(raw, dark, white, centers, uv, chunk, kernel="bilinear"):
+def _decode_kernel(raw, dark, white, centers, uv, chunk, kernel="bilinear", status=None):
+    """(k, n_t, n_s) samples; with ``white``: flat-fielded per pixel, devignetted, and the
+    samples of unlit lenslets (< 5 % of the footprint lit and good, or ``status`` ``missing``;
+    not ``edge``) filled from their neighbours (``_fill``)."""
     img = raw.astype(jnp.float32) - dark
-    vals = _sample_views(img, centers, uv, chunk, kernel)
-    if white is not None:
-        wv = _sample_views(white, centers, uv, chunk, kernel)
-        ref = jnp.mean(wv)
-        vals = jnp.where(wv > _WHITE_FLOOR * ref, vals * ref / jnp.maximum(wv, 1e-12), 0.0)
-    return vals
+    if white is None:
+        return _sample_views(img, centers, uv, chunk, kernel)
+    correction, weight = flat_field(white)  # per-pixel gain and bad pixels (``_flat``)
+    vals = _sample_views(img * correction, centers, uv, chunk, kernel)
+    wv = _sample_views(weight, centers, uv, chunk, kernel)  # footprint's good fraction
+    lit = wv > _WHITE_FLOOR
+    vals = jnp.where(lit, vals / jnp.maximum(wv, 1e-12), 0.0)
+    if status is None:
+        return vals
+    bad = (~lit | (status == STATUS.index("missing"))[None]) & (status != STATUS.index("edge"))[None]
+    return fill_lenslets(vals, bad)
 
 
 def _prepare(raw, grid: LensletGrid, dark, white):
@@ -144,8 +154,9 @@ def decode(
         n_uv: views per angular axis (odd: the centre view u = v = 0 is included).
         uv_step: angular step between views, px (1 = one sensor pixel; any float).
         dark: dark image subtracted from ``raw`` (and from the white).
-        devignette_white: white image; samples are divided by it (scaled by its mean), and
-            set to 0 where it is below 5 % of its mean.
+        devignette_white: white image; the frame is divided by it pixel by pixel (``_flat``:
+            in units of its mean lit level; bad and unlit pixels left out), samples with under
+            5 % of their footprint lit are 0, and those of unlit lenslets are filled (``_fill``).
 
     Returns:
         :class:`LightField` with u = v = (i − n_uv//2)·uv_step, i = 0 … n_uv−1.
@@ -157,7 +168,8 @@ def decode(
     ax = (jnp.arange(n_uv, dtype=jnp.float32) - n_uv // 2) * jnp.float32(uv_step)
     vv, uu = jnp.meshgrid(ax, ax, indexing="ij")
     uv = jnp.stack([uu.reshape(-1), vv.reshape(-1)], axis=-1)
-    vals = _decode_kernel(raw, d, w, grid.centers, uv, _chunk_for(grid, n_uv * n_uv))
+    vals = _decode_kernel(raw, d, w, grid.centers, uv, _chunk_for(grid, n_uv * n_uv),
+                          status=grid.status)
     return LightField(vals.reshape(n_uv, n_uv, grid.n_t, grid.n_s), ax, ax, grid.st_coords(), grid.valid, grid.kind)
 
 
@@ -184,8 +196,9 @@ def resample_rows(views: Float[Array, "k n_t n_s"], kind: str, resample: int):
 
 
 @partial(jax.jit, static_argnames=("kind", "resample", "chunk", "kernel"))
-def _views_kernel(raw, dark, white, centers, uv, *, kind, resample, chunk, kernel="bilinear"):
-    vals = _decode_kernel(raw, dark, white, centers, uv, chunk, kernel)
+def _views_kernel(raw, dark, white, centers, uv, *, kind, resample, chunk, kernel="bilinear",
+                  status=None):
+    vals = _decode_kernel(raw, dark, white, centers, uv, chunk, kernel, status)
     if kind == "rectangular" and resample == 1:
         t, s = jnp.meshgrid(jnp.arange(centers.shape[0], dtype=jnp.float32),
                             jnp.arange(centers.shape[1], dtype=jnp.float32), indexing="ij")
@@ -238,7 +251,7 @@ def perspective_views(
         raise ValueError(f"kernel must be one of {tuple(KERNELS)}, got {kernel!r}")
     raw, d, w = _prepare(raw, grid, dark, white)
     return _views_kernel(raw, d, w, grid.centers, uv, kind=grid.kind, resample=int(resample),
-                         chunk=_chunk_for(grid, uv.shape[0]), kernel=kernel)
+                         chunk=_chunk_for(grid, uv.shape[0]), kernel=kernel, status=grid.status)
 
 
 def views_numpy_reference(raw: np.ndarray, centers: np.ndarray, uv: np.ndarray) -> np.ndarray:
