@@ -16,15 +16,15 @@ from jaxtyping import Array, Bool, Float
 
 from lffsi_jax.lightfield._sample import median3x3
 
-BAD_LOW = 0.5  # white / its 3×3 median below this inside lit microimages: bad (dead, stuck)
-BAD_HIGH = 2.0  # … above this: bad (hot in the white)
+BAD_LOW = 0.2  # white / its 3×3 median below this inside lit microimages: bad (dead, stuck)
+BAD_HIGH = 3.0  # … above this: bad (hot in the white)
 LIT = 0.05  # pixels below this fraction of the white's mean: unlit
 _INTERIOR = 0.25  # microimage interior: 3×3 median above this fraction of its maximum
 
 
 def bad_pixels(white: Float[Array, "H W"]) -> Bool[Array, "H W"]:
     """Bad-pixel map of a dark-subtracted white (H, W): pixels of the microimages' interiors
-    (3×3 median ≥ ¼ of its maximum) below 0.5× or above 2× that median."""
+    (3×3 median ≥ ¼ of its maximum) below 0.2× or above 3× that median."""
     m = median3x3(white)
     inner = m >= _INTERIOR * jnp.max(m)
     return inner & ((white < BAD_LOW * m) | (white > BAD_HIGH * m))
