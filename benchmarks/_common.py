@@ -24,15 +24,24 @@ import numpy as np
 def machine() -> str:
     """One line: CPU model, cores, load, JAX version and backend (device name on a GPU)."""
     try:
-        model = next(line.split(":", 1)[1].strip() for line in subprocess.run(
-            ["lscpu"], capture_output=True, text=True).stdout.splitlines() if line.startswith("Model name"))
+        model = next(
+            line.split(":", 1)[1].strip()
+            for line in subprocess.run(
+                ["lscpu"], capture_output=True, text=True
+            ).stdout.splitlines()
+            if line.startswith("Model name")
+        )
     except (StopIteration, FileNotFoundError):
         model = platform.processor() or "unknown CPU"
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     dev = jax.devices()[0]
-    backend = jax.default_backend() if dev.platform == "cpu" else f"{dev.platform}: {dev.device_kind}"
-    return (f"{model}, {os.cpu_count()} cores, load {load:.1f}, Python {platform.python_version()}, "
-            f"JAX {jax.__version__} ({backend})")
+    backend = (
+        jax.default_backend() if dev.platform == "cpu" else f"{dev.platform}: {dev.device_kind}"
+    )
+    return (
+        f"{model}, {os.cpu_count()} cores, load {load:.1f}, Python {platform.python_version()}, "
+        f"JAX {jax.__version__} ({backend})"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +78,9 @@ def measure(fn, *args, warmup: int = 1, repeat: int = 3) -> tuple[Timing, object
         cpus.append(time.process_time() - c0)
     if warmup == 0:
         first = walls[0]
-    return Timing(first, statistics.median(walls), statistics.median(cpus), min(walls), max(walls), len(walls)), out
+    return Timing(
+        first, statistics.median(walls), statistics.median(cpus), min(walls), max(walls), len(walls)
+    ), out
 
 
 def timed(fn, *args, repeat: int = 3):
@@ -78,16 +89,26 @@ def timed(fn, *args, repeat: int = 3):
     return t.first, t.wall, out
 
 
-def report(name: str, ours: Timing, peer: Timing | None = None, *, peer_name: str = "peer",
-           bound_s: float | None = None, unit_count: float | None = None, unit: str = "") -> str:
+def report(
+    name: str,
+    ours: Timing,
+    peer: Timing | None = None,
+    *,
+    peer_name: str = "peer",
+    bound_s: float | None = None,
+    unit_count: float | None = None,
+    unit: str = "",
+) -> str:
     """One printed line: ours (wall and CPU), the peer, ours/peer speed-up, and ours over the
     hardware bound; returns it."""
     parts = [f"{name}: ours {ours.wall:.4g} s (cpu {ours.cpu:.4g} s, first {ours.first:.3g} s)"]
     if unit_count:
         parts.append(f"{unit_count / ours.wall:.4g} {unit}/s")
     if peer is not None:
-        parts.append(f"{peer_name} {peer.wall:.4g} s (cpu {peer.cpu:.4g} s) → speed-up {peer.wall / ours.wall:.2f}× "
-                     f"wall, {peer.cpu / max(ours.cpu, 1e-12):.2f}× cpu")
+        parts.append(
+            f"{peer_name} {peer.wall:.4g} s (cpu {peer.cpu:.4g} s) → speed-up {peer.wall / ours.wall:.2f}× "
+            f"wall, {peer.cpu / max(ours.cpu, 1e-12):.2f}× cpu"
+        )
     if bound_s is not None:
         parts.append(f"bound {bound_s:.3g} s → {ours.wall / bound_s:.2f}× the bound")
     line = "; ".join(parts)

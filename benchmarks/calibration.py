@@ -34,8 +34,9 @@ def bench_decoding(small: bool = False) -> dict:
     raw = rng.uniform(0, 4095, (h, w)).astype(np.float32)
     with jax.numpy_rank_promotion("allow"):
         centres = cam.microimage_centers()
-    grid = lf.LensletGrid("rectangular", (h, w), centres[0, 0], np.diag([float(cam.pixels_per_lenslet)] * 2),
-                          centres)
+    grid = lf.LensletGrid(
+        "rectangular", (h, w), centres[0, 0], np.diag([float(cam.pixels_per_lenslet)] * 2), centres
+    )
     r = np.arange(-4, 5, dtype=np.float32)
     vv, uu = np.meshgrid(r, r, indexing="ij")
     uv = np.stack([uu.ravel(), vv.ravel()], -1) + np.float32(0.25)  # sub-pixel angular coordinates
@@ -49,14 +50,28 @@ def bench_decoding(small: bool = False) -> dict:
     err = float(np.max(np.abs(np.asarray(views) - ref)))
     mp = h * w / 1e6
     samples = uv.shape[0] * grid.n_s * grid.n_t
-    res = dict(size=f"{w}×{h} ({mp:.1f} MP) → {uv.shape[0]} views of {grid.n_s}×{grid.n_t}",
-               compile_s=first - ours, ours_s=ours, peer_s=peer, ours_mp_s=mp / ours, peer_mp_s=mp / peer,
-               ratio=peer / ours, samples_per_s=samples / ours, max_abs_diff=err)
+    res = dict(
+        size=f"{w}×{h} ({mp:.1f} MP) → {uv.shape[0]} views of {grid.n_s}×{grid.n_t}",
+        compile_s=first - ours,
+        ours_s=ours,
+        peer_s=peer,
+        ours_mp_s=mp / ours,
+        peer_mp_s=mp / peer,
+        ratio=peer / ours,
+        samples_per_s=samples / ours,
+        max_abs_diff=err,
+    )
     print(f"[decoding] {res['size']}")
-    print(f"  ours (jitted, one call): {ours * 1e3:8.1f} ms  {res['ours_mp_s']:8.1f} raw MP/s  "
-          f"{res['samples_per_s'] / 1e6:.1f} M samples/s   (compile {res['compile_s']:.2f} s)")
-    print(f"  SciPy map_coordinates per view: {peer * 1e3:8.1f} ms  {res['peer_mp_s']:8.1f} raw MP/s")
-    print(f"  ratio SciPy/ours: {res['ratio']:.1f}×   max |ours − SciPy| = {err:.2e} (raw counts ≤ 4095)")
+    print(
+        f"  ours (jitted, one call): {ours * 1e3:8.1f} ms  {res['ours_mp_s']:8.1f} raw MP/s  "
+        f"{res['samples_per_s'] / 1e6:.1f} M samples/s   (compile {res['compile_s']:.2f} s)"
+    )
+    print(
+        f"  SciPy map_coordinates per view: {peer * 1e3:8.1f} ms  {res['peer_mp_s']:8.1f} raw MP/s"
+    )
+    print(
+        f"  ratio SciPy/ours: {res['ratio']:.1f}×   max |ours − SciPy| = {err:.2e} (raw counts ≤ 4095)"
+    )
     # bound: each sample reads 4 pixels and writes 1 float32 (~20 B) → memory-bandwidth bound
     print(f"  traffic ≈ {samples * 20 / ours / 1e9:.2f} GB/s of gathered data")
     return res
@@ -71,10 +86,18 @@ def _dlfc_case(small: bool):
     half_x = 0.45 * cam.lattice.n_s * float(cam.object_pitch)
     half_y = 0.45 * cam.lattice.n_t * float(cam.object_pitch)
     uv = view_grid(5)
-    g = np.stack(np.meshgrid(np.linspace(-half_x, half_x, 25), np.linspace(-half_y, half_y, 17)), -1).reshape(-1, 2)
-    pts = np.concatenate([np.concatenate([g, np.full((len(g), 1), z)], 1) for z in np.linspace(-20, 20, 9)])
+    g = np.stack(
+        np.meshgrid(np.linspace(-half_x, half_x, 25), np.linspace(-half_y, half_y, 17)), -1
+    ).reshape(-1, 2)
+    pts = np.concatenate(
+        [np.concatenate([g, np.full((len(g), 1), z)], 1) for z in np.linspace(-20, 20, 9)]
+    )
     xyz, uvs = np.repeat(pts, len(uv), 0), np.tile(uv, (len(pts), 1))
-    st = np.asarray(jax.vmap(optics.project, (None, 0, 0))(cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uvs, jnp.float32)))
+    st = np.asarray(
+        jax.vmap(optics.project, (None, 0, 0))(
+            cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uvs, jnp.float32)
+        )
+    )
     return cam, uv, xyz, uvs, st
 
 
@@ -97,9 +120,11 @@ def bench_dlfc_fit(small: bool = False, case=None) -> dict:
 
         t_peer = measure(peer)[0].wall
         res[order] = (first, ours, t_peer)
-        print(f"[dlfc fit] order {order}, {len(xyz)} correspondences, {exponents(order).shape[0]} terms: "
-              f"ours {ours * 1e3:.1f} ms (first call incl. compile {first:.2f} s), NumPy lstsq {t_peer * 1e3:.1f} ms, "
-              f"ratio NumPy/ours {t_peer / ours:.2f}×")
+        print(
+            f"[dlfc fit] order {order}, {len(xyz)} correspondences, {exponents(order).shape[0]} terms: "
+            f"ours {ours * 1e3:.1f} ms (first call incl. compile {first:.2f} s), NumPy lstsq {t_peer * 1e3:.1f} ms, "
+            f"ratio NumPy/ours {t_peer / ours:.2f}×"
+        )
     return res
 
 
@@ -116,36 +141,48 @@ def bench_triangulation(small: bool = False, case=None) -> dict:
     lo, hi = xyz.min(0), xyz.max(0)
     pts = rng.uniform(lo * 0.9, hi * 0.9, (n, 3))
     pts[:, 2] = np.where(np.abs(pts[:, 2]) < 2, 2.0, pts[:, 2])
-    obs = np.asarray(dlfc_map(model, pts[:, None, :], uv[None])) + rng.normal(0, 0.02, (n, len(uv), 2))
+    obs = np.asarray(dlfc_map(model, pts[:, None, :], uv[None])) + rng.normal(
+        0, 0.02, (n, len(uv), 2)
+    )
     obs_j = jnp.asarray(obs, jnp.float32)
     t_ours, out = measure(lambda: triangulate(model, obs_j, uv))
     first, ours = t_ours.first, t_ours.wall
     err_ours = np.sqrt(np.mean((np.asarray(out.xyz) - pts) ** 2, axis=0))
 
     e = model.exponents
-    c, cen, half = (np.asarray(a, np.float64) for a in (model.coeffs, model.center, model.half_range))
+    c, cen, half = (
+        np.asarray(a, np.float64) for a in (model.coeffs, model.center, model.half_range)
+    )
 
     def resid(p, s):  # straightforward NumPy DLFC evaluation in all views
         q = (np.concatenate([np.broadcast_to(p, (len(uv), 3)), uv], 1) - cen) / half
         return (np.prod(q[:, None, :] ** e[None], axis=2) @ c - s).ravel()
 
     m = 100 if small else 200
-    timing, sol = measure(lambda: [least_squares(resid, np.zeros(3) + cen[:3], args=(obs[i],), method="lm").x
-                                   for i in range(m)])
+    timing, sol = measure(
+        lambda: [
+            least_squares(resid, np.zeros(3) + cen[:3], args=(obs[i],), method="lm").x
+            for i in range(m)
+        ]
+    )
     t_peer = timing.wall / m
     err_peer = np.sqrt(np.mean((np.array(sol) - pts[:m]) ** 2, axis=0))
     rate, rate_peer = n / ours, 1 / t_peer
-    print(f"[triangulation] {n} points × {len(uv)} views, DLFC order 4, 0.02-lenslet noise: ours {ours * 1e3:.1f} ms "
-          f"= {rate:,.0f} points/s (first call incl. compile {first:.2f} s, {float(jnp.mean(out.converged)):.1%} converged); "
-          f"SciPy least_squares per point {t_peer * 1e3:.2f} ms = {rate_peer:,.0f} points/s (timed on {m}); "
-          f"ratio {rate / rate_peer:,.0f}×")
+    print(
+        f"[triangulation] {n} points × {len(uv)} views, DLFC order 4, 0.02-lenslet noise: ours {ours * 1e3:.1f} ms "
+        f"= {rate:,.0f} points/s (first call incl. compile {first:.2f} s, {float(jnp.mean(out.converged)):.1%} converged); "
+        f"SciPy least_squares per point {t_peer * 1e3:.2f} ms = {rate_peer:,.0f} points/s (timed on {m}); "
+        f"ratio {rate / rate_peer:,.0f}×"
+    )
     print(f"  rms error x,y,z: ours {err_ours} mm, SciPy {err_peer} mm")
     return {"n": n, "ours_s": ours, "first_s": first, "rate": rate, "peer_rate": rate_peer}
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--small", action="store_true", help="a 120×80-lenslet crop instead of the full frame")
+    ap.add_argument(
+        "--small", action="store_true", help="a 120×80-lenslet crop instead of the full frame"
+    )
     args = ap.parse_args(argv)
     print(machine())
     bench_decoding(args.small)

@@ -78,7 +78,9 @@ def ours_rms(res):
 
 def fft_rate(n=8192, w=32, repeat=5):
     x = jnp.asarray(np.random.default_rng(0).random((n, w, w), np.float32))
-    f = jax.jit(lambda a, b: jnp.fft.irfft2(jnp.conj(jnp.fft.rfft2(a)) * jnp.fft.rfft2(b), s=(w, w)))
+    f = jax.jit(
+        lambda a, b: jnp.fft.irfft2(jnp.conj(jnp.fft.rfft2(a)) * jnp.fft.rfft2(b), s=(w, w))
+    )
     jax.block_until_ready(f(x, x))
     best, _, _, _ = clock(lambda: jax.block_until_ready(f(x, x)), repeat)
     return n / best
@@ -87,7 +89,9 @@ def fft_rate(n=8192, w=32, repeat=5):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", action="store_true", help="942×628 only, fewer repeats")
-    ap.add_argument("--repeat", type=int, default=None, help="timed runs per code (median reported)")
+    ap.add_argument(
+        "--repeat", type=int, default=None, help="timed runs per code (median reported)"
+    )
     args = ap.parse_args()
     print(machine())
     sizes = [(628, 942)] if args.small else [(628, 942), (2048, 2048)]
@@ -103,22 +107,35 @@ def main() -> None:
         openpiv_run(a, b)  # warm-up (imports, caches)
         ow, oc, ores, old = clock(lambda: openpiv_run(a, b), repeat)  # noqa: B023
         orms, on = openpiv_rms(ores, h)
-        print(f"  OpenPIV windef     : {ow:7.3f} s wall, {oc:6.3f} s CPU, {on / ow:9,.0f} vectors/s, RMS {orms:.4f} px "
-              f"(load {old})")
-        rows.append(f"| {w}×{h} | OpenPIV windef | {old} | {ow:.3f} | {oc:.3f} | {on / ow:,.0f} | {orms:.4f} | – |")
-        for label, kw in [("ours (default)", {}), ("ours (median thr 3)", {"median_threshold": 3.0})]:
+        print(
+            f"  OpenPIV windef     : {ow:7.3f} s wall, {oc:6.3f} s CPU, {on / ow:9,.0f} vectors/s, RMS {orms:.4f} px "
+            f"(load {old})"
+        )
+        rows.append(
+            f"| {w}×{h} | OpenPIV windef | {old} | {ow:.3f} | {oc:.3f} | {on / ow:,.0f} | {orms:.4f} | – |"
+        )
+        for label, kw in [
+            ("ours (default)", {}),
+            ("ours (median thr 3)", {"median_threshold": 3.0}),
+        ]:
             run = lambda kw=kw: jax.block_until_ready(piv2d(ja, jb, WINDOWS, OVERLAPS, **kw))  # noqa: B023, E731
             t0 = time.perf_counter()
             run()
             compile_s = time.perf_counter() - t0
             ww, wc, res, ld = clock(run, repeat)
             rms, n, frac = ours_rms(res)
-            print(f"  {label:19s}: {ww:7.3f} s wall, {wc:6.3f} s CPU, {n / ww:9,.0f} vectors/s, RMS {rms:.4f} px "
-                  f"(valid {frac:.3f}, compile+first {compile_s:.1f} s, load {ld}); "
-                  f"speed-up wall {ow / ww:.2f}×, CPU {oc / wc:.2f}×")
-            rows.append(f"| {w}×{h} | {label} | {ld} | {ww:.3f} | {wc:.3f} | {n / ww:,.0f} | {rms:.4f} | "
-                        f"{ow / ww:.2f}× / {oc / wc:.2f}× |")
-    print("\n| pair | code | load | wall s | CPU s | vectors/s (wall) | RMS px | speed-up wall / CPU |")
+            print(
+                f"  {label:19s}: {ww:7.3f} s wall, {wc:6.3f} s CPU, {n / ww:9,.0f} vectors/s, RMS {rms:.4f} px "
+                f"(valid {frac:.3f}, compile+first {compile_s:.1f} s, load {ld}); "
+                f"speed-up wall {ow / ww:.2f}×, CPU {oc / wc:.2f}×"
+            )
+            rows.append(
+                f"| {w}×{h} | {label} | {ld} | {ww:.3f} | {wc:.3f} | {n / ww:,.0f} | {rms:.4f} | "
+                f"{ow / ww:.2f}× / {oc / wc:.2f}× |"
+            )
+    print(
+        "\n| pair | code | load | wall s | CPU s | vectors/s (wall) | RMS px | speed-up wall / CPU |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     print("\n".join(rows))
 

@@ -30,26 +30,44 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("config", nargs="?", type=Path, default=None)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--frames", type=int, default=None, help="override the synthetic case's frame count")
+    ap.add_argument(
+        "--frames", type=int, default=None, help="override the synthetic case's frame count"
+    )
     args = ap.parse_args()
     cfg, base, text = load_run_config(args.config or builtin_config("default_run.toml"))
     if args.frames:
-        cfg = cfg.model_copy(update={"input": cfg.input.model_copy(update={"n_frames": args.frames})})
+        cfg = cfg.model_copy(
+            update={"input": cfg.input.model_copy(update={"n_frames": args.frames})}
+        )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         res = run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="synchronous")
-        rows.append(("synchronous (this process)", res["spans"]["frames"][1] - res["spans"]["frames"][0]))
+        rows.append(
+            ("synchronous (this process)", res["spans"]["frames"][1] - res["spans"]["frames"][0])
+        )
         for w in args.workers:
             shutil.rmtree(out / "results.zarr")
             (out / ".report.md.done").unlink(missing_ok=True)
             res = run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="local", workers=w)
-            rows.append((f"LocalCluster, {w} worker{'s' if w > 1 else ''}", res["spans"]["frames"][1]
-                         - res["spans"]["frames"][0]))
+            rows.append(
+                (
+                    f"LocalCluster, {w} worker{'s' if w > 1 else ''}",
+                    res["spans"]["frames"][1] - res["spans"]["frames"][0],
+                )
+            )
     one = dict(rows).get("LocalCluster, 1 worker")
-    lines = ["## Dask scaling of the per-frame tasks (benchmarks/dask_scaling.py)", "", f"machine: {machine()}", "",
-             f"case: {args.config or 'built-in default'}" + (f", {args.frames} frames" if args.frames else ""), "",
-             "| tasks on | wall s | speed-up over 1 worker | parallel fraction p |", "|---|---:|---:|---:|"]
+    lines = [
+        "## Dask scaling of the per-frame tasks (benchmarks/dask_scaling.py)",
+        "",
+        f"machine: {machine()}",
+        "",
+        f"case: {args.config or 'built-in default'}"
+        + (f", {args.frames} frames" if args.frames else ""),
+        "",
+        "| tasks on | wall s | speed-up over 1 worker | parallel fraction p |",
+        "|---|---:|---:|---:|",
+    ]
     for name, t in rows:
         n = int(name.split(",")[1].split()[0]) if "worker" in name else None
         s = one / t if one else float("nan")

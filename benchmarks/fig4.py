@@ -38,8 +38,17 @@ from _common import machine
 PAPER = {0.0: 0.123, 15.0: 0.238, 30.0: 0.270, 45.0: 0.347}
 
 
-def calibrated_dataset(crop, out: Path, *, preset="imperx_b6620", magnification=None, stop=None,
-                       depths=(-20.0, -10.0, 0.0, 10.0, 20.0), order=3, pixels_per_lenslet=None):
+def calibrated_dataset(
+    crop,
+    out: Path,
+    *,
+    preset="imperx_b6620",
+    magnification=None,
+    stop=None,
+    depths=(-20.0, -10.0, 0.0, 10.0, 20.0),
+    order=3,
+    pixels_per_lenslet=None,
+):
     """A synthetic data set (white, dark, dot targets at −20 … 20 mm) and its calibration."""
     from lffsi_jax.cli.main import main
     from lffsi_jax.synth._config import SynthConfig
@@ -50,20 +59,51 @@ def calibrated_dataset(crop, out: Path, *, preset="imperx_b6620", magnification=
         cam["magnification"] = magnification
     if pixels_per_lenslet is not None:
         cam["pixels_per_lenslet"] = pixels_per_lenslet
-    sensor = {} if stop is None else {"vignetting_stop_distance_mm": stop[0], "vignetting_stop_diameter_mm": stop[1]}
-    cfg = SynthConfig.model_validate({
-        "camera": cam, "sequence": {"n_frames": 1}, "particles": None, "flow": {"kind": "none"},
-        "surface": {"kind": "none"}, "target": {"depths_mm": list(depths), "samples_per_pixel": 16},
-        "output": {"components": False}, "sensor": sensor})
+    sensor = (
+        {}
+        if stop is None
+        else {"vignetting_stop_distance_mm": stop[0], "vignetting_stop_diameter_mm": stop[1]}
+    )
+    cfg = SynthConfig.model_validate(
+        {
+            "camera": cam,
+            "sequence": {"n_frames": 1},
+            "particles": None,
+            "flow": {"kind": "none"},
+            "surface": {"kind": "none"},
+            "target": {"depths_mm": list(depths), "samples_per_pixel": 16},
+            "output": {"components": False},
+            "sensor": sensor,
+        }
+    )
     with jax.numpy_rank_promotion("allow"):
         write_dataset(cfg, out, progress=False)
-    assert main(["calibrate", "--white", str(out / "white.tif"), "--dark", str(out / "dark.tif"), "--target",
-                 str(out / "target.toml"), "--camera", str(out / "camera.toml"), "--out", str(out / "cal.npz"),
-                 "--order", str(order)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "--white",
+                str(out / "white.tif"),
+                "--dark",
+                str(out / "dark.tif"),
+                "--target",
+                str(out / "target.toml"),
+                "--camera",
+                str(out / "camera.toml"),
+                "--out",
+                str(out / "cal.npz"),
+                "--order",
+                str(order),
+            ]
+        )
+        == 0
+    )
     return out
 
 
-def plate_views(cam, grid, uv, z0, tilt, key, rng, *, spp=32, seed=11, counts=2000.0, kernel="gaussian"):
+def plate_views(
+    cam, grid, uv, z0, tilt, key, rng, *, spp=32, seed=11, counts=2000.0, kernel="gaussian"
+):
     from lffsi_jax.lightfield import perspective_views
     from lffsi_jax.optics import render_surface
     from lffsi_jax.synth import Plate, SpeckleTexture
@@ -71,8 +111,12 @@ def plate_views(cam, grid, uv, z0, tilt, key, rng, *, spp=32, seed=11, counts=20
     ml = float(cam.object_pitch)
     tex = SpeckleTexture(5 * ml, 9 * ml, fill=0.6, seed=seed)
     with jax.numpy_rank_promotion("allow"):
-        img = counts * render_surface(cam, Plate(z0, tex, tilt_deg=tilt), key, samples_per_pixel=spp)
-    raw = rng.poisson(np.asarray(img)).astype(np.float32) + rng.normal(0, 2.0, img.shape).astype(np.float32)
+        img = counts * render_surface(
+            cam, Plate(z0, tex, tilt_deg=tilt), key, samples_per_pixel=spp
+        )
+    raw = rng.poisson(np.asarray(img)).astype(np.float32) + rng.normal(0, 2.0, img.shape).astype(
+        np.float32
+    )
     return perspective_views(raw, grid, uv, kernel=kernel)[0]
 
 
@@ -81,17 +125,26 @@ def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0, k
     ``surface_settings``: for a hexagonal camera half-pitch views; views placed by ``kernel``)."""
     from lffsi_jax.structure import fit_smooth_surface, reconstruct, surface_settings
 
-    st = surface_settings(cal, uv_radius=float(np.max(np.hypot(uv[:, 0], uv[:, 1]))), view_kernel=kernel,
-                          windows=windows, overlaps=overlaps, icgn=method.startswith("icgn"),
-                          icgn_shape="translation" if "icgn-t" in method else "affine", min_inliers=8,
-                          snr_exclusion=4)
+    st = surface_settings(
+        cal,
+        uv_radius=float(np.max(np.hypot(uv[:, 0], uv[:, 1]))),
+        view_kernel=kernel,
+        windows=windows,
+        overlaps=overlaps,
+        icgn=method.startswith("icgn"),
+        icgn_shape="translation" if "icgn-t" in method else "affine",
+        min_inliers=8,
+        snr_exclusion=4,
+    )
     pc = reconstruct(views, st.bundle_uv, cal.dlfc, key, st.bundle)
     v = np.asarray(pc.valid)
     p = np.asarray(pc.xyz)[v]
     truth = z0 + p[:, 0] * np.tan(np.deg2rad(tilt))
     if method.endswith("+smooth") and v.sum() >= 3:
         xyz = jnp.where(pc.valid[:, None], pc.xyz, jnp.nan)
-        hg = fit_smooth_surface(xyz, jnp.where(pc.valid, pc.confidence + 1e-3, 0.0), (12, 12), jnp.asarray(lam))
+        hg = fit_smooth_surface(
+            xyz, jnp.where(pc.valid, pc.confidence + 1e-3, 0.0), (12, 12), jnp.asarray(lam)
+        )
         z = np.asarray(hg(jnp.asarray(p[:, :2])))
         return z - truth, int(v.sum()), truth
     return p[:, 2] - truth, int(v.sum()), truth
@@ -99,18 +152,26 @@ def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0, k
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--small", action="store_true", help="crop 56×40 lenslets, 5 depths (minutes on 2 cores)")
+    ap.add_argument(
+        "--small", action="store_true", help="crop 56×40 lenslets, 5 depths (minutes on 2 cores)"
+    )
     ap.add_argument("--order", type=int, choices=(3, 4), default=3, help="DLFC order (default 3)")
     ap.add_argument("--lattice", choices=("rectangular", "hexagonal"), default="rectangular")
     ap.add_argument("--pixels-per-lenslet", type=float, default=None, help="microimage pitch, px")
     ap.add_argument("--methods", default="plain,plain+smooth,icgn,icgn+smooth")
-    ap.add_argument("--kernel", choices=("gaussian", "bilinear"), default="gaussian", help="view kernel")
+    ap.add_argument(
+        "--kernel", choices=("gaussian", "bilinear"), default="gaussian", help="view kernel"
+    )
     args = ap.parse_args(argv)
     from lffsi_jax.calib import load_calibration, view_grid
     from lffsi_jax.io.camera_file import load_camera
 
     crop = (56, 40) if args.small else (96, 64)
-    depths = [-20.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0] if args.small else [float(z) for z in range(-20, 21, 5)]
+    depths = (
+        [-20.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0]
+        if args.small
+        else [float(z) for z in range(-20, 21, 5)]
+    )
     tilts = [0.0, 15.0, 30.0, 45.0]
     methods = args.methods.split(",")
     hexagonal = args.lattice == "hexagonal"
@@ -118,15 +179,24 @@ def main(argv=None):
     print(machine())
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        ds = calibrated_dataset(crop, Path(tmp), depths=[float(z) for z in range(-20, 21, 5)],
-                                order=args.order, preset="phantom_veo4k" if hexagonal else "imperx_b6620",
-                                magnification=-0.5 if hexagonal else None,
-                                pixels_per_lenslet=args.pixels_per_lenslet)
+        ds = calibrated_dataset(
+            crop,
+            Path(tmp),
+            depths=[float(z) for z in range(-20, 21, 5)],
+            order=args.order,
+            preset="phantom_veo4k" if hexagonal else "imperx_b6620",
+            magnification=-0.5 if hexagonal else None,
+            pixels_per_lenslet=args.pixels_per_lenslet,
+        )
         cam, cal = load_camera(ds / "camera.toml"), load_calibration(ds / "cal.npz")
-        print(f"calibration ({crop[0]}×{crop[1]} lenslets): {time.perf_counter() - t0:.0f} s, "
-              f"reprojection RMS {float(cal.report['rms']):.4f} lenslets")
+        print(
+            f"calibration ({crop[0]}×{crop[1]} lenslets): {time.perf_counter() - t0:.0f} s, "
+            f"reprojection RMS {float(cal.report['rms']):.4f} lenslets"
+        )
     ml = float(cam.object_pitch)
-    uv = view_grid(5 if not hexagonal else float(np.max(np.hypot(*np.asarray(cal.report["views"]).T))))
+    uv = view_grid(
+        5 if not hexagonal else float(np.max(np.hypot(*np.asarray(cal.report["views"]).T)))
+    )
     rng = np.random.default_rng(1)
     rows = []
     for ti, tilt in enumerate(tilts):
@@ -136,10 +206,22 @@ def main(argv=None):
         counts = {m: 0 for m in methods}
         truths = {m: [] for m in methods}
         for di, z0 in enumerate(depths):
-            vw = plate_views(cam, cal.grid, uv, z0, tilt, jax.random.key(1000 * ti + di), rng, kernel=args.kernel)
+            vw = plate_views(
+                cam, cal.grid, uv, z0, tilt, jax.random.key(1000 * ti + di), rng, kernel=args.kernel
+            )
             for m in methods:
-                e, n, tr = errors(cal, vw, uv, z0, tilt, m, jax.random.key(di), windows, overlaps,
-                                  kernel=args.kernel)
+                e, n, tr = errors(
+                    cal,
+                    vw,
+                    uv,
+                    z0,
+                    tilt,
+                    m,
+                    jax.random.key(di),
+                    windows,
+                    overlaps,
+                    kernel=args.kernel,
+                )
                 errs[m].append(e)
                 truths[m].append(tr)
                 counts[m] += n
@@ -147,22 +229,40 @@ def main(argv=None):
                     per_depth[m].append(np.std(e))
                 if abs(z0) <= 5:
                     near[m].append(e)
-                print(f"  tilt {tilt:4.0f}° z0 {z0:+5.0f} mm {m:12s}: {n:3d} points, bias {np.mean(e) / ml:+.3f}, "
-                      f"std {np.std(e) / ml:.3f} microlenses", flush=True)
+                print(
+                    f"  tilt {tilt:4.0f}° z0 {z0:+5.0f} mm {m:12s}: {n:3d} points, bias {np.mean(e) / ml:+.3f}, "
+                    f"std {np.std(e) / ml:.3f} microlenses",
+                    flush=True,
+                )
         for m in methods:
             e = np.concatenate(errs[m])
             nb = np.concatenate(near[m]) if near[m] else np.zeros(0)
             tr = np.concatenate(truths[m])
             near15 = np.abs(tr) <= 15.5
             scale = np.polyfit(tr[near15], e[near15], 1)[0] if near15.sum() >= 3 else np.nan
-            rows.append((tilt, m, np.std(e) / ml, np.mean(per_depth[m]) / ml if per_depth[m] else np.nan,
-                         np.mean(nb) / ml if nb.size else np.nan, counts[m], 100 * scale))
-    print(f"\nFig. 4 ({args.lattice}, crop {crop[0]}×{crop[1]} lenslets, {len(uv)} perspectives, "
-          f"{args.kernel} views, depths {depths} mm)")
-    print("tilt  method        std, all points  mean per-depth std  paper   bias |z0|≤5 mm   points  "
-          "scale error % (|z0| ≤ 15)  (microlenses)")
+            rows.append(
+                (
+                    tilt,
+                    m,
+                    np.std(e) / ml,
+                    np.mean(per_depth[m]) / ml if per_depth[m] else np.nan,
+                    np.mean(nb) / ml if nb.size else np.nan,
+                    counts[m],
+                    100 * scale,
+                )
+            )
+    print(
+        f"\nFig. 4 ({args.lattice}, crop {crop[0]}×{crop[1]} lenslets, {len(uv)} perspectives, "
+        f"{args.kernel} views, depths {depths} mm)"
+    )
+    print(
+        "tilt  method        std, all points  mean per-depth std  paper   bias |z0|≤5 mm   points  "
+        "scale error % (|z0| ≤ 15)  (microlenses)"
+    )
     for tilt, m, s, sd, b, n, sc in rows:
-        print(f"{tilt:4.0f}  {m:12s}  {s:15.3f}  {sd:18.3f}  {PAPER[tilt]:.3f}  {b:+14.3f}   {n:6d}  {sc:+8.3f}")
+        print(
+            f"{tilt:4.0f}  {m:12s}  {s:15.3f}  {sd:18.3f}  {PAPER[tilt]:.3f}  {b:+14.3f}   {n:6d}  {sc:+8.3f}"
+        )
     return rows
 
 

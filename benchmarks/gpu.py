@@ -46,14 +46,18 @@ def device_bandwidth(n_bytes: int) -> float:
     x = jnp.ones(n_bytes // 4, jnp.float32)
     f = jax.jit(lambda a: a * 1.0001)
     jax.block_until_ready(f(x))
-    best = min((lambda t0: (jax.block_until_ready(f(x)), time.perf_counter() - t0)[1])(time.perf_counter())
-               for _ in range(5))
+    best = min(
+        (lambda t0: (jax.block_until_ready(f(x)), time.perf_counter() - t0)[1])(time.perf_counter())
+        for _ in range(5)
+    )
     return 2 * x.nbytes / best
 
 
 def line(task: str, seconds: float, nbytes: float, rate: float, extra: str = "") -> None:
     bound = nbytes / rate
-    print(f"{task}: {seconds:.4g} s; bound {bound:.3g} s → {seconds / bound:.1f}×{extra}", flush=True)
+    print(
+        f"{task}: {seconds:.4g} s; bound {bound:.3g} s → {seconds / bound:.1f}×{extra}", flush=True
+    )
 
 
 def bench_mart(tiny: bool, rate: float, memory: int) -> None:
@@ -67,13 +71,23 @@ def bench_mart(tiny: bool, rate: float, memory: int) -> None:
         _, _, geom, views = setup((32, 32), (16, 32, 32), 3, n_particles=40)
         block = 3
     else:
-        _, _, geom, views = setup((942, 628), (240, 400, 400), 9, n_particles=7944, pitch=0.0385, voxel=0.1)
+        _, _, geom, views = setup(
+            (942, 628), (240, 400, 400), 9, n_particles=7944, pitch=0.0385, voxel=0.1
+        )
         block = 9
-    t, _ = measure(lambda: mart(geom, views, iterations=1, views_per_block=block, init="uniform").volume,
-                   repeat=1 if not tiny else 2)
+    t, _ = measure(
+        lambda: mart(geom, views, iterations=1, views_per_block=block, init="uniform").volume,
+        repeat=1 if not tiny else 2,
+    )
     nbytes, _ = traffic_bound(geom)
-    line(f"mart {geom.vol_shape[::-1]} voxels, {geom.n_views} views of {geom.view_shape[1]}×{geom.view_shape[0]}, "
-         "one iteration + uniform init", t.wall, nbytes, rate, f" (first call {t.first:.3g} s)")
+    line(
+        f"mart {geom.vol_shape[::-1]} voxels, {geom.n_views} views of {geom.view_shape[1]}×{geom.view_shape[0]}, "
+        "one iteration + uniform init",
+        t.wall,
+        nbytes,
+        rate,
+        f" (first call {t.first:.3g} s)",
+    )
 
 
 def bench_piv(tiny: bool, rate: float, memory: int) -> None:
@@ -90,16 +104,23 @@ def bench_piv(tiny: bool, rate: float, memory: int) -> None:
     va = particle_volume(grid, jnp.asarray(pos, jnp.float32))
     vb = particle_volume(grid, jnp.asarray(pos + shift, jnp.float32))
     grids = [window_grid(shape, w, o) for w, o in zip(windows, overlaps, strict=True)]
-    per_window = 16 * max(w**3 for w in windows)  # both windows, spectra, map: ≈ 4 float32 copies each
+    per_window = 16 * max(
+        w**3 for w in windows
+    )  # both windows, spectra, map: ≈ 4 float32 copies each
     batch = max(1, int(memory // 8 // per_window))
     batch = None if batch >= max(g.n_windows for g in grids) else batch
     s = PIVSettings(windows=windows, overlaps=overlaps, unbias=False, window_batch=batch)
     t, f = measure(lambda: volume_piv(va, vb, grid, settings=s).velocity)
     err = np.asarray(f) - shift
     nbytes = sum(2 * 3 * 4 * g.n_windows * int(np.prod(g.window)) for g in grids)
-    line(f"piv3d {shape[::-1]} voxels, windows {windows}", t.wall, nbytes, rate,
-         f" ({np.prod(f.shape[:3])} vectors, RMS {np.sqrt(np.mean(err**2)) / 0.1:.3f} voxel, "
-         f"window batch {batch}, first call {t.first:.3g} s)")
+    line(
+        f"piv3d {shape[::-1]} voxels, windows {windows}",
+        t.wall,
+        nbytes,
+        rate,
+        f" ({np.prod(f.shape[:3])} vectors, RMS {np.sqrt(np.mean(err**2)) / 0.1:.3f} voxel, "
+        f"window batch {batch}, first call {t.first:.3g} s)",
+    )
 
 
 def bench_surface(tiny: bool, rate: float) -> None:
@@ -116,31 +137,56 @@ def bench_surface(tiny: bool, rate: float) -> None:
     w, h = cam.lattice.n_s * float(cam.object_pitch), cam.lattice.n_t * float(cam.object_pitch)
     pts = np.array([(x * w, y * h, z) for z in np.linspace(-20, 20, 9) for x in g for y in g])
     xyz, uvv = np.repeat(pts, len(uv), 0), np.tile(uv, (len(pts), 1))
-    st = jax.vmap(optics.project, (None, 0, 0))(cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uvv, jnp.float32))
+    st = jax.vmap(optics.project, (None, 0, 0))(
+        cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uvv, jnp.float32)
+    )
     dlfc = fit_dlfc(xyz, uvv, np.asarray(st), order=3, z_order=default_z_order(3, 9))[0]
     with jax.numpy_rank_promotion("allow"):
         centres = cam.microimage_centers()
-    grid = lf.LensletGrid("rectangular", (cam.height_px, cam.width_px), centres[0, 0],
-                          np.diag([float(cam.pixels_per_lenslet)] * 2), centres)
+    grid = lf.LensletGrid(
+        "rectangular",
+        (cam.height_px, cam.width_px),
+        centres[0, 0],
+        np.diag([float(cam.pixels_per_lenslet)] * 2),
+        centres,
+    )
     cal = Calibration(grid, dlfc, {"views": uv}, "", {})
-    settings = surface_settings(cal, **(dict(windows=(16,), overlaps=(8,), n_hypotheses=8) if tiny else {}))
-    raw = np.random.default_rng(0).uniform(0, 4095, (cam.height_px, cam.width_px)).astype(np.float32)
-    t, _ = measure(lambda: reconstruct_frame(raw, cal, settings, jax.random.key(0)).xyz, repeat=1 if not tiny else 2)
+    settings = surface_settings(
+        cal, **(dict(windows=(16,), overlaps=(8,), n_hypotheses=8) if tiny else {})
+    )
+    raw = (
+        np.random.default_rng(0).uniform(0, 4095, (cam.height_px, cam.width_px)).astype(np.float32)
+    )
+    t, _ = measure(
+        lambda: reconstruct_frame(raw, cal, settings, jax.random.key(0)).xyz,
+        repeat=1 if not tiny else 2,
+    )
     nbytes = 4 * raw.size + 4 * len(uv) * cam.lattice.n_s * cam.lattice.n_t
-    line(f"surface frame {cam.width_px}×{cam.height_px} px raw → {len(uv)} views of "
-         f"{cam.lattice.n_s}×{cam.lattice.n_t} → points", t.wall, nbytes, rate, f" (first call {t.first:.3g} s)")
+    line(
+        f"surface frame {cam.width_px}×{cam.height_px} px raw → {len(uv)} views of "
+        f"{cam.lattice.n_s}×{cam.lattice.n_t} → points",
+        t.wall,
+        nbytes,
+        rate,
+        f" (first call {t.first:.3g} s)",
+    )
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tiny", action="store_true", help="tiny sizes, seconds on a CPU (dry run)")
-    ap.add_argument("--only", default="mart,piv,surface", help="comma-separated subset of mart,piv,surface")
+    ap.add_argument(
+        "--only", default="mart,piv,surface", help="comma-separated subset of mart,piv,surface"
+    )
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
     memory = device_memory()
     rate = device_bandwidth(1 << (24 if args.tiny else 28))
-    print(f"device: {dev.platform} {dev.device_kind}, {memory / 2**30:.1f} GiB, copy rate {rate / 1e9:.1f} GB/s, "
-          f"JAX {jax.__version__}", flush=True)
+    print(
+        f"device: {dev.platform} {dev.device_kind}, {memory / 2**30:.1f} GiB, copy rate {rate / 1e9:.1f} GB/s, "
+        f"JAX {jax.__version__}",
+        flush=True,
+    )
     tasks = set(args.only.split(","))
     if "mart" in tasks:
         bench_mart(args.tiny, rate, memory)

@@ -56,8 +56,12 @@ def bench_real(case, pitch_guess):
         return pts, lattice_from_points(pts)
 
     t_peer, (pts, (basis, _, _, _)) = measure(peer, warmup=1, repeat=2)
-    report(f"{case} {white.shape[1]}×{white.shape[0]} px, {grid.n_s}×{grid.n_t} lenslets",
-           t_ours, t_peer, peer_name="skimage blobs + lattice")
+    report(
+        f"{case} {white.shape[1]}×{white.shape[0]} px, {grid.n_s}×{grid.n_t} lenslets",
+        t_ours,
+        t_peer,
+        peer_name="skimage blobs + lattice",
+    )
     ok = np.asarray(grid.status) == lf.STATUS.index("ok")
     own = (np.asarray(grid.model_centers()) + np.asarray(grid.residual))[ok]
     d_own = np.linalg.norm(pts[:, None] - own[None], axis=-1).min(1)
@@ -66,26 +70,35 @@ def bench_real(case, pitch_guess):
     res = np.asarray(grid.residual)[ok]
     views, _ = lf.perspective_views(raw, grid, jnp.asarray(UV), dark=dark, white=white)
     ncc = neighbour_ncc(np.asarray(views), UV, np.asarray(grid.valid))
-    print(f"  pitch ours {float(grid.pitch_px):.4f} px, blobs {np.linalg.norm(basis[0]):.4f} px; "
-          f"row spacing {float(grid.row_spacing_px):.4f} px; rotation ours "
-          f"{math.degrees(float(grid.rotation)):.4f}°, blobs "
-          f"{math.degrees(math.atan2(basis[0, 1], basis[0, 0])):.4f}°")
-    print(f"  blob ↔ per-lens centre median {np.median(d_own[near]):.3f} px (p95 "
-          f"{np.percentile(d_own[near], 95):.3f}), ↔ lattice model "
-          f"{np.median(d_model[near]):.3f} px, {near.sum()} blobs; per-lens residual RMS "
-          f"{np.sqrt(np.mean(res**2)):.3f} px")
-    print(f"  status {grid.status_counts()}; neighbouring-view NCC (high-passed, devignetted, all "
-          f"valid lenslets) min {ncc.min():.3f} median {np.median(ncc):.3f}")
+    print(
+        f"  pitch ours {float(grid.pitch_px):.4f} px, blobs {np.linalg.norm(basis[0]):.4f} px; "
+        f"row spacing {float(grid.row_spacing_px):.4f} px; rotation ours "
+        f"{math.degrees(float(grid.rotation)):.4f}°, blobs "
+        f"{math.degrees(math.atan2(basis[0, 1], basis[0, 0])):.4f}°"
+    )
+    print(
+        f"  blob ↔ per-lens centre median {np.median(d_own[near]):.3f} px (p95 "
+        f"{np.percentile(d_own[near], 95):.3f}), ↔ lattice model "
+        f"{np.median(d_model[near]):.3f} px, {near.sum()} blobs; per-lens residual RMS "
+        f"{np.sqrt(np.mean(res**2)):.3f} px"
+    )
+    print(
+        f"  status {grid.status_counts()}; neighbouring-view NCC (high-passed, devignetted, all "
+        f"valid lenslets) min {ncc.min():.3f} median {np.median(ncc):.3f}"
+    )
 
 
 def jitter_slope(sigma, crop):
     cfg = synth.SynthConfig.model_validate(
-        {"camera": {"crop": list(crop), "lenslet_jitter": sigma}})
+        {"camera": {"crop": list(crop), "lenslet_jitter": sigma}}
+    )
     cam = synth.build_camera(cfg)
-    img = optics.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1),
-                                samples_per_pixel=16)
-    raw = synth.sensor_readout(3000.0 * np.asarray(img), np.random.default_rng(0), read_noise=3.0,
-                               offset=10.0).astype(np.float32)
+    img = optics.render_surface(
+        cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1), samples_per_pixel=16
+    )
+    raw = synth.sensor_readout(
+        3000.0 * np.asarray(img), np.random.default_rng(0), read_noise=3.0, offset=10.0
+    ).astype(np.float32)
     grid = lf.fit_grid(raw, np.full_like(raw, 10.0))
     truth = np.asarray(cam.microimage_centers()).reshape(-1, 2)
     ok = (np.asarray(grid.status) == lf.STATUS.index("ok")).reshape(-1)
@@ -95,10 +108,12 @@ def jitter_slope(sigma, crop):
     t_off = truth[j] - a @ np.linalg.lstsq(a, truth[j], rcond=None)[0]
     m_off = own - a @ np.linalg.lstsq(a, own, rcond=None)[0]
     slope = np.sum(m_off * t_off) / np.sum(t_off**2)
-    print(f"jitter σ {sigma} pitch, {crop[0]}×{crop[1]} lenslets: slope {slope:.3f}, correlation "
-          f"{np.corrcoef(m_off.ravel(), t_off.ravel())[0, 1]:.3f}, RMS error "
-          f"{np.sqrt(np.mean((m_off - t_off) ** 2)):.3f} px against "
-          f"{np.sqrt(np.mean(t_off**2)):.3f} px true, {ok.sum()} lenslets")
+    print(
+        f"jitter σ {sigma} pitch, {crop[0]}×{crop[1]} lenslets: slope {slope:.3f}, correlation "
+        f"{np.corrcoef(m_off.ravel(), t_off.ravel())[0, 1]:.3f}, RMS error "
+        f"{np.sqrt(np.mean((m_off - t_off) ** 2)):.3f} px against "
+        f"{np.sqrt(np.mean(t_off**2)):.3f} px true, {ok.sum()} lenslets"
+    )
 
 
 def main():

@@ -40,12 +40,18 @@ def _interp_matrix(c, n_out):
     c0 = jnp.clip(jnp.floor(c), 0, n_out - 2)
     f = c - c0
     rows = jnp.arange(n_out, dtype=c.dtype)[:, None]
-    return jnp.where(rows == c0[None, :], 1 - f[None, :], 0.0) + jnp.where(rows == c0[None, :] + 1, f[None, :], 0.0)
+    return jnp.where(rows == c0[None, :], 1 - f[None, :], 0.0) + jnp.where(
+        rows == c0[None, :] + 1, f[None, :], 0.0
+    )
 
 
 def _axis_matrices(lin, off, ny, nx, q_shape):
-    tx = _interp_matrix(lin[0, 0] * jnp.arange(nx, dtype=jnp.float32) + off[0], q_shape[1])  # (Wq, nx)
-    ty = _interp_matrix(lin[1, 1] * jnp.arange(ny, dtype=jnp.float32) + off[1], q_shape[0])  # (Hq, ny)
+    tx = _interp_matrix(
+        lin[0, 0] * jnp.arange(nx, dtype=jnp.float32) + off[0], q_shape[1]
+    )  # (Wq, nx)
+    ty = _interp_matrix(
+        lin[1, 1] * jnp.arange(ny, dtype=jnp.float32) + off[1], q_shape[0]
+    )  # (Hq, ny)
     return tx, ty
 
 
@@ -72,22 +78,32 @@ def _split(d, q_shape, view_shape):
     n = jnp.floor(d)
     f = d - n
     h, w = q_shape
-    start = (jnp.clip(n[1] + h + 1, 0, view_shape[0] + h + 1).astype(jnp.int32),
-             jnp.clip(n[0] + w + 1, 0, view_shape[1] + w + 1).astype(jnp.int32))
+    start = (
+        jnp.clip(n[1] + h + 1, 0, view_shape[0] + h + 1).astype(jnp.int32),
+        jnp.clip(n[0] + w + 1, 0, view_shape[1] + w + 1).astype(jnp.int32),
+    )
     return f, start
 
 
 def _shift(q, f):
     fx, fy = f[0], f[1]
     p = lambda a, b: jnp.pad(q, (a, b))  # noqa: E731
-    return ((1 - fy) * (1 - fx) * p((0, 1), (0, 1)) + (1 - fy) * fx * p((0, 1), (1, 0))
-            + fy * (1 - fx) * p((1, 0), (0, 1)) + fy * fx * p((1, 0), (1, 0)))
+    return (
+        (1 - fy) * (1 - fx) * p((0, 1), (0, 1))
+        + (1 - fy) * fx * p((0, 1), (1, 0))
+        + fy * (1 - fx) * p((1, 0), (0, 1))
+        + fy * fx * p((1, 0), (1, 0))
+    )
 
 
 def _shift_t(r, f):
     fx, fy = f[0], f[1]
-    return ((1 - fy) * (1 - fx) * r[:-1, :-1] + (1 - fy) * fx * r[:-1, 1:]
-            + fy * (1 - fx) * r[1:, :-1] + fy * fx * r[1:, 1:])
+    return (
+        (1 - fy) * (1 - fx) * r[:-1, :-1]
+        + (1 - fy) * fx * r[:-1, 1:]
+        + fy * (1 - fx) * r[1:, :-1]
+        + fy * fx * r[1:, 1:]
+    )
 
 
 def _canvas_shape(q_shape, view_shape):
@@ -116,7 +132,7 @@ def forward_views(geom: ViewGeometry, volume, disparity) -> Float[Array, "B n_t 
     c0 = jnp.zeros((n_b, ch, cw), volume.dtype)
     xs = (volume, geom.linear, geom.q_offset, jnp.swapaxes(disparity, 0, 1))
     canvases, _ = lax.scan(step, c0, xs)
-    return canvases[:, qh + 1:qh + 1 + nt, qw + 1:qw + 1 + ns]
+    return canvases[:, qh + 1 : qh + 1 + nt, qw + 1 : qw + 1 + ns]
 
 
 def _pad_views(views, geom):
@@ -149,14 +165,23 @@ def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
 
 
 @eqx.filter_jit
-def reference_mart(geom: ViewGeometry, views, iterations: int, views_per_block: int, relaxation=0.8,
-                   eps=1e-6, init=None):
+def reference_mart(
+    geom: ViewGeometry,
+    views,
+    iterations: int,
+    views_per_block: int,
+    relaxation=0.8,
+    eps=1e-6,
+    init=None,
+):
     """Issue-14 ``flow.mart(..., init="uniform")`` (or a given start) on this kernel; returns
     ``(volume, error)`` with the error accumulated over the blocks of each sweep."""
     views = views.astype(jnp.float32)
     if init is None:
         e0 = jnp.ones(geom.vol_shape, jnp.float32)
-        e0 = e0 * (jnp.sum(views) / jnp.maximum(jnp.sum(forward_views(geom, e0, geom.disparity)), 1e-30))
+        e0 = e0 * (
+            jnp.sum(views) / jnp.maximum(jnp.sum(forward_views(geom, e0, geom.disparity)), 1e-30)
+        )
     else:
         e0 = init.astype(jnp.float32)
     k = geom.n_views

@@ -38,8 +38,24 @@ def nearest_lenslet(x, y, kind, pitch, n_s, n_t, offset=(0.0, 0.0)):
     return cx + offset[0], cy + offset[1], inside
 
 
-def trace_points(points, aperture_xy, *, F, M, D, pitch, f_ml, pixel, width, height, kind, n_s, n_t,
-                 offset=(0.0, 0.0), sensor_offset=(0.0, 0.0)):
+def trace_points(
+    points,
+    aperture_xy,
+    *,
+    F,
+    M,
+    D,
+    pitch,
+    f_ml,
+    pixel,
+    width,
+    height,
+    kind,
+    n_s,
+    n_t,
+    offset=(0.0, 0.0),
+    sensor_offset=(0.0, 0.0),
+):
     """Sensor pixel hits (column, row) of rays from ``points`` (n, 3) through ``aperture_xy`` (n, r, 2).
 
     Returns (px, py, ok) each of shape (n, r).
@@ -67,8 +83,25 @@ def trace_points(points, aperture_xy, *, F, M, D, pitch, f_ml, pixel, width, hei
     return px, py, ok
 
 
-def render_plate_numpy(samples, *, F, M, D, pitch, f_ml, pixel, width, height, n_s, n_t, z0, tilt, texture,
-                       offset=(0.0, 0.0), sensor_offset=(0.0, 0.0)):
+def render_plate_numpy(
+    samples,
+    *,
+    F,
+    M,
+    D,
+    pitch,
+    f_ml,
+    pixel,
+    width,
+    height,
+    n_s,
+    n_t,
+    z0,
+    tilt,
+    texture,
+    offset=(0.0, 0.0),
+    sensor_offset=(0.0, 0.0),
+):
     """Backward render of a tilted plate (rectangular lattice): ``samples`` (k, 5) uniforms shared
     by all pixels (pixel offset 2, lenslet cell 2, unused 1); ``texture(xi, eta)`` in mm."""
     s_i = F * (1 - M)
@@ -80,7 +113,9 @@ def render_plate_numpy(samples, *, F, M, D, pitch, f_ml, pixel, width, height, n
     for u in samples:
         xs = (cols + u[0] - 0.5 - (width - 1) / 2) * pixel + sensor_offset[0]
         ys = (rows + u[1] - 0.5 - (height - 1) / 2) * pixel + sensor_offset[1]
-        cx, cy, inside = nearest_lenslet(xs / scale, ys / scale, "rectangular", pitch, n_s, n_t, offset)
+        cx, cy, inside = nearest_lenslet(
+            xs / scale, ys / scale, "rectangular", pitch, n_s, n_t, offset
+        )
         lx, ly = cx + (u[2] - 0.5) * pitch, cy + (u[3] - 0.5) * pitch
         # slope between lenslet and sensor, undo the lenslet, back to the main lens
         tx = (xs - lx) / f_ml + (lx - cx) / f_ml

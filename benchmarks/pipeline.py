@@ -47,14 +47,24 @@ def larger_case(folder: Path) -> Path:
     """The default case at 192×128 lenslets (4× the lenslets) with a flow volume of the same
     particle density (particles per mm³) filling the larger field of view."""
     synth = (ROOT / "lffsi_jax" / "configs" / "default_synth.toml").read_text()
-    for a, b in (("crop = [96, 64]", "crop = [192, 128]"),
-                 ("volume_mm = [[-6.5, 6.5], [-4.5, 4.5], [-6.5, 6.5]]", "volume_mm = [[-12.5, 12.5], [-8.5, 8.5], [-6.5, 6.5]]")):
+    for a, b in (
+        ("crop = [96, 64]", "crop = [192, 128]"),
+        (
+            "volume_mm = [[-6.5, 6.5], [-4.5, 4.5], [-6.5, 6.5]]",
+            "volume_mm = [[-12.5, 12.5], [-8.5, 8.5], [-6.5, 6.5]]",
+        ),
+    ):
         assert a in synth, a
         synth = synth.replace(a, b)
     (folder / "synth.toml").write_text(synth)
     run = (ROOT / "lffsi_jax" / "configs" / "default_run.toml").read_text()
-    for a, b in (('"default_synth.toml"', '"synth.toml"'),
-                 ("volume_mm = [-6.0, 6.0, -4.0, 4.0, -6.0, 6.0]", "volume_mm = [-12.0, 12.0, -8.0, 8.0, -6.0, 6.0]")):
+    for a, b in (
+        ('"default_synth.toml"', '"synth.toml"'),
+        (
+            "volume_mm = [-6.0, 6.0, -4.0, 4.0, -6.0, 6.0]",
+            "volume_mm = [-12.0, 12.0, -8.0, 8.0, -6.0, 6.0]",
+        ),
+    ):
         assert a in run, a
         run = run.replace(a, b)
     (folder / "run.toml").write_text(run)
@@ -75,22 +85,35 @@ def bench(name: str, config: Path, out: Path) -> list[str]:
     lines = [f"### {name}", "", "| stage | wall s | peak RSS MiB |", "|---|---:|---:|"]
     for stage, (a, b) in res["spans"].items():
         lines.append(f"| {stage} | {b - a:.1f} | {sampler.peak(a, b):.0f} |")
-    lines += [f"| **total** | {total:.1f} | {sampler.peak(t0, t0 + total):.0f} |",
-              f"| resume (nothing to do) | {resume:.1f} | |", ""]
+    lines += [
+        f"| **total** | {total:.1f} | {sampler.peak(t0, t0 + total):.0f} |",
+        f"| resume (nothing to do) | {resume:.1f} | |",
+        "",
+    ]
     s = res["summary"]
     g = s.get
-    lines += ["| accuracy vs truth | value |", "|---|---:|",
-              f"| surface depth error std / bias | {g('surface_std_mm', float('nan')):.4f} / {g('surface_bias_mm', float('nan')):+.4f} mm "
-              f"= {g('surface_std_microlens', float('nan')):.3f} microlenses ({g('surface_points', 0)} points) |"]
+    lines += [
+        "| accuracy vs truth | value |",
+        "|---|---:|",
+        f"| surface depth error std / bias | {g('surface_std_mm', float('nan')):.4f} / {g('surface_bias_mm', float('nan')):+.4f} mm "
+        f"= {g('surface_std_microlens', float('nan')):.3f} microlenses ({g('surface_points', 0)} points) |",
+    ]
     for c in "uvw":
-        lines.append(f"| {c} error std / bias | {g(f'{c}_std_mm_per_frame', float('nan')):.4f} / "
-                     f"{g(f'{c}_bias_mm_per_frame', float('nan')):+.4f} mm/frame = {g(f'{c}_std_microlens', float('nan')):.3f} microlenses |")
+        lines.append(
+            f"| {c} error std / bias | {g(f'{c}_std_mm_per_frame', float('nan')):.4f} / "
+            f"{g(f'{c}_bias_mm_per_frame', float('nan')):+.4f} mm/frame = {g(f'{c}_std_microlens', float('nan')):.3f} microlenses |"
+        )
     for c in "uvw":
-        lines.append(f"| {c} error std, ideal solution ({g('ideal_pairs', 0)} pairs) | "
-                     f"{g(f'ideal_{c}_std_mm_per_frame', float('nan')):.4f} mm/frame = "
-                     f"{g(f'ideal_{c}_std_microlens', float('nan')):.3f} microlenses |")
-    lines += [f"| true speed RMS (scale) | {g('true_speed_rms_mm_per_frame', float('nan')):.4f} mm/frame ({g('velocity_vectors', 0)} vectors) |",
-              f"| POD particle q* / SSIM ({g('pod_modes')} modes) | {g('pod_q_star', float('nan')):.3f} / {g('pod_ssim', float('nan')):.3f} |", ""]
+        lines.append(
+            f"| {c} error std, ideal solution ({g('ideal_pairs', 0)} pairs) | "
+            f"{g(f'ideal_{c}_std_mm_per_frame', float('nan')):.4f} mm/frame = "
+            f"{g(f'ideal_{c}_std_microlens', float('nan')):.3f} microlenses |"
+        )
+    lines += [
+        f"| true speed RMS (scale) | {g('true_speed_rms_mm_per_frame', float('nan')):.4f} mm/frame ({g('velocity_vectors', 0)} vectors) |",
+        f"| POD particle q* / SSIM ({g('pod_modes')} modes) | {g('pod_q_star', float('nan')):.3f} / {g('pod_ssim', float('nan')):.3f} |",
+        "",
+    ]
     return lines
 
 
@@ -106,15 +129,24 @@ def main() -> None:
     lines = ["## lffsi run pipeline (benchmarks/pipeline.py)", "", f"machine: {machine()}", ""]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        lines += bench("default case (lffsi_jax/configs/default_run.toml: 96×64 lenslets, 16 frames, 49 views, 80×53×80 voxels of 0.15 mm)",
-                       ROOT / "lffsi_jax" / "configs" / "default_run.toml", tmp / "default")
+        lines += bench(
+            "default case (lffsi_jax/configs/default_run.toml: 96×64 lenslets, 16 frames, 49 views, 80×53×80 voxels of 0.15 mm)",
+            ROOT / "lffsi_jax" / "configs" / "default_run.toml",
+            tmp / "default",
+        )
         if not args.small:
             (tmp / "large").mkdir()
-            lines += bench("larger case (192×128 lenslets, 16 frames, 49 views, 160×107×80 voxels of 0.15 mm)",
-                           larger_case(tmp / "large"), tmp / "large" / "out")
+            lines += bench(
+                "larger case (192×128 lenslets, 16 frames, 49 views, 160×107×80 voxels of 0.15 mm)",
+                larger_case(tmp / "large"),
+                tmp / "large" / "out",
+            )
     text = "\n".join(lines)
     print(text)
-    for out in (ROOT / "benchmarks" / "results" / "pipeline.md", ROOT / "benchmarks" / "results" / "pipeline_section.md"):
+    for out in (
+        ROOT / "benchmarks" / "results" / "pipeline.md",
+        ROOT / "benchmarks" / "results" / "pipeline_section.md",
+    ):
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text + "\n")
 

@@ -46,8 +46,14 @@ def scipy_batch(a, b):
     centre = (p * strides).sum(1)
     out = np.empty((n, 3))
     for k in range(3):
-        lm, l0, lp = (np.log(np.maximum(np.take_along_axis(flat, (centre + o * strides[k])[:, None], 1)[:, 0], 1e-9))
-                      for o in (-1, 0, 1))
+        lm, l0, lp = (
+            np.log(
+                np.maximum(
+                    np.take_along_axis(flat, (centre + o * strides[k])[:, None], 1)[:, 0], 1e-9
+                )
+            )
+            for o in (-1, 0, 1)
+        )
         out[:, k] = p[:, k] - w[k] // 2 + 0.5 * (lm - lp) / (lm - 2 * l0 + lp)
     return out
 
@@ -68,8 +74,14 @@ def main() -> None:
     f = jax.jit(lambda x, y: find_peaks(correlate_windows(x, y, ndim=3), ndim=3))
     ours, res = measure(f, ja, jb)
     peer, ref = measure(scipy_batch, wa, wb)
-    report(f"{n} window pairs of 32³ (correlate + subpixel peak)", ours, peer, peer_name="SciPy batched",
-           unit_count=n, unit="pairs")
+    report(
+        f"{n} window pairs of 32³ (correlate + subpixel peak)",
+        ours,
+        peer,
+        peer_name="SciPy batched",
+        unit_count=n,
+        unit="pairs",
+    )
     print(f"max |ours - scipy| shift {np.nanmax(np.abs(np.asarray(res.shift) - ref)):.2e} voxel")
 
     size = (64, 64, 64) if args.small else (96, 96, 96)
@@ -78,8 +90,12 @@ def main() -> None:
     t, res = measure(lambda: piv3d(jva, jvb, (32, 32), (16, 16)))
     err = np.asarray(res.displacement).reshape(-1, 3) - shift
     nvec = err.shape[0]
-    report(f"piv3d {size} voxels, windows (32, 32) overlap 16, {nvec} vectors", t, unit_count=2 * nvec,
-           unit="window pairs (both passes)")
+    report(
+        f"piv3d {size} voxels, windows (32, 32) overlap 16, {nvec} vectors",
+        t,
+        unit_count=2 * nvec,
+        unit="window pairs (both passes)",
+    )
     print(f"RMS error {np.sqrt(np.mean(err**2)):.4f} voxel, bias {np.round(err.mean(0), 4)}")
 
 

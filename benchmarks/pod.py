@@ -40,7 +40,9 @@ def make_data(n: int, h: int, w: int, seed: int = 0, frames: slice | None = None
     modes = rng.standard_normal((8, p), dtype=np.float32)
     phase = rng.random(8)
     t = np.arange(n)[frames or slice(None)]
-    amp = (np.geomspace(40.0, 4.0, 8)[:, None] * np.sin(np.outer(np.arange(1, 9), 2 * np.pi * t / 97.0) + phase[:, None]))
+    amp = np.geomspace(40.0, 4.0, 8)[:, None] * np.sin(
+        np.outer(np.arange(1, 9), 2 * np.pi * t / 97.0) + phase[:, None]
+    )
     out = np.empty((t.size, p), np.float32)
     for j, ti in enumerate(t):
         r = np.random.default_rng([seed, int(ti)])
@@ -57,7 +59,11 @@ def machine() -> str:
 
     cpu = "?"
     try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+        cpu = next(
+            line.split(":", 1)[1].strip()
+            for line in open("/proc/cpuinfo")
+            if line.startswith("model name")
+        )
     except (OSError, StopIteration):
         pass
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, NumPy {np.__version__}, JAX {jax.__version__}"
@@ -120,6 +126,7 @@ def child(method: str, path: str, k: int) -> dict:
         q = int(method.split("_q")[1]) if "_q" in method else POWER_ITERS
         f = lambda: randomized_svd(x, k, n_oversamples=OVERSAMPLE, n_iter=q, random_state=0)[1]  # noqa: E731
     elif method == "numpy_snapshots":
+
         def f():
             lam = np.linalg.eigh(x @ x.T)[0]
             return np.sqrt(np.maximum(lam[::-1], 0))
@@ -142,7 +149,12 @@ def child(method: str, path: str, k: int) -> dict:
 
 
 def run_child(args: list[str], timeout: float = 3600) -> dict:
-    r = subprocess.run([sys.executable, __file__, "--child", *args], capture_output=True, text=True, timeout=timeout)
+    r = subprocess.run(
+        [sys.executable, __file__, "--child", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     if r.returncode != 0:
         raise RuntimeError(r.stderr[-2000:])
     return json.loads(r.stdout.strip().splitlines()[-1])
@@ -153,8 +165,11 @@ def bench_size(n, h, w, k, methods, tmp, bw, gflops) -> list[str]:
     path = str(Path(tmp) / f"x_{n}_{h}_{w}.npy")
     t0 = time.perf_counter()
     np.save(path, make_data(n, h, w))
-    print(f"\n## {n} frames × {h}×{w} px float32 ({n * h * w * 4 / 1e9:.2f} GB); data made in "
-          f"{time.perf_counter() - t0:.0f} s", flush=True)
+    print(
+        f"\n## {n} frames × {h}×{w} px float32 ({n * h * w * 4 / 1e9:.2f} GB); data made in "
+        f"{time.perf_counter() - t0:.0f} s",
+        flush=True,
+    )
     truth = np.array(run_child(["truth", path, str(k)])["sigma"])
     rows, res = [], {}
     for m in methods:
@@ -163,37 +178,64 @@ def bench_size(n, h, w, k, methods, tmp, bw, gflops) -> list[str]:
         err = float(np.max(np.abs(np.array(r["sigma"]) / truth - 1)))
         extra = f" (first call {r['first_call']:.2f} s)" if "first_call" in r else ""
         extra += f" cpu {r['cpu']:.3f} s" if "cpu" in r else ""
-        print(f"{m:20s} {r['seconds']:8.3f} s{extra:40s} peak RSS {r['rss_mb']:7.0f} MB "
-              f"(over data {r['rss_mb'] - r['rss_data_mb']:6.0f} MB)  top-{k} σ rel err {err:.1e}", flush=True)
-        rows.append((m, r["seconds"], r.get("first_call"), r["rss_mb"], r["rss_mb"] - r["rss_data_mb"], err,
-                     r.get("cpu")))
+        print(
+            f"{m:20s} {r['seconds']:8.3f} s{extra:40s} peak RSS {r['rss_mb']:7.0f} MB "
+            f"(over data {r['rss_mb'] - r['rss_data_mb']:6.0f} MB)  top-{k} σ rel err {err:.1e}",
+            flush=True,
+        )
+        rows.append(
+            (
+                m,
+                r["seconds"],
+                r.get("first_call"),
+                r["rss_mb"],
+                r["rss_mb"] - r["rss_data_mb"],
+                err,
+                r.get("cpu"),
+            )
+        )
     os.unlink(path)
     p, width = h * w, min(k + OVERSAMPLE, n)
     passes = POWER_ITERS + 2
     flops = (POWER_ITERS + 1) * 4 * n * p * width + 2 * n * p * width + 2 * p * width**2
     t_bw, t_fl = passes * n * p * 4 / (bw * 1e9), flops / (gflops * 1e9)
     bound = passes * max(n * p * 4 / (bw * 1e9), flops / passes / (gflops * 1e9))
-    print(f"bound for ours_rsvd: {passes} passes × {n * p * 4 / 1e9:.2f} GB at {bw:.1f} GB/s = {t_bw:.3f} s; "
-          f"{flops / 1e9:.1f} GFLOP at {gflops:.0f} GFLOP/s = {t_fl:.3f} s → bound {bound:.3f} s", flush=True)
+    print(
+        f"bound for ours_rsvd: {passes} passes × {n * p * 4 / 1e9:.2f} GB at {bw:.1f} GB/s = {t_bw:.3f} s; "
+        f"{flops / 1e9:.1f} GFLOP at {gflops:.0f} GFLOP/s = {t_fl:.3f} s → bound {bound:.3f} s",
+        flush=True,
+    )
     snap_fl = 2 * n * n * p
-    print(f"bound for ours_snapshots: 1 pass {n * p * 4 / (bw * 1e9):.3f} s; {snap_fl / 1e9:.0f} GFLOP = "
-          f"{snap_fl / (gflops * 1e9):.3f} s (NumPy's syrk needs half: {snap_fl / 2e9 / gflops:.3f} s)")
+    print(
+        f"bound for ours_snapshots: 1 pass {n * p * 4 / (bw * 1e9):.3f} s; {snap_fl / 1e9:.0f} GFLOP = "
+        f"{snap_fl / (gflops * 1e9):.3f} s (NumPy's syrk needs half: {snap_fl / 2e9 / gflops:.3f} s)"
+    )
     if "ours_rsvd" in res:
         ours = res["ours_rsvd"]["seconds"]
         others = {m: res[m]["seconds"] for m in res if not m.startswith("ours")}
         if others:
             fastest = min(others, key=others.get)
-            print(f"ours_rsvd / fastest peer ({fastest}) = {ours / others[fastest]:.2f}; ours_rsvd / bound = {ours / bound:.2f}")
+            print(
+                f"ours_rsvd / fastest peer ({fastest}) = {ours / others[fastest]:.2f}; ours_rsvd / bound = {ours / bound:.2f}"
+            )
     if "ours_snapshots" in res and "numpy_snapshots" in res:
         o, p_ = res["ours_snapshots"]["seconds"], res["numpy_snapshots"]["seconds"]
-        print(f"ours_snapshots / numpy_snapshots = {o / p_:.2f} (same measure: 1 warm-up, median of 3)")
-    table = [f"\n### {n}×{h}×{w} float32, top-{k}\n",
-             "| method | s (median of 3) | cpu s | first call s | peak RSS MB | RSS over data MB | top-k σ rel. err |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+        print(
+            f"ours_snapshots / numpy_snapshots = {o / p_:.2f} (same measure: 1 warm-up, median of 3)"
+        )
+    table = [
+        f"\n### {n}×{h}×{w} float32, top-{k}\n",
+        "| method | s (median of 3) | cpu s | first call s | peak RSS MB | RSS over data MB | top-k σ rel. err |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for m, s, fc, rss, over, err, cpu in rows:
-        table.append(f"| {m} | {s:.3f} | {cpu:.3f} | {fc:.2f} | {rss:.0f} | {over:.0f} | {err:.1e} |")
-    table.append(f"\nbound for ours_rsvd ({passes} passes, l = {width}): {bound:.3f} s "
-                 f"(bandwidth {bw:.1f} GB/s, GEMM {gflops:.0f} GFLOP/s)")
+        table.append(
+            f"| {m} | {s:.3f} | {cpu:.3f} | {fc:.2f} | {rss:.0f} | {over:.0f} | {err:.1e} |"
+        )
+    table.append(
+        f"\nbound for ours_rsvd ({passes} passes, l = {width}): {bound:.3f} s "
+        f"(bandwidth {bw:.1f} GB/s, GEMM {gflops:.0f} GFLOP/s)"
+    )
     return table
 
 
@@ -205,8 +247,13 @@ def ooc_child(path: str, out: str) -> dict:
 
     t0 = time.perf_counter()
     r = separate_stream(path, out, key=jax.random.key(0), progress=False)
-    return {"seconds": time.perf_counter() - t0, "k": r.k, "method": r.pod.method, "block": r.block_size,
-            "rss_mb": peak_rss_mb()}
+    return {
+        "seconds": time.perf_counter() - t0,
+        "k": r.k,
+        "method": r.pod.method,
+        "block": r.block_size,
+        "rss_mb": peak_rss_mb(),
+    }
 
 
 def bench_ooc(gb: float, tmp_root: str) -> list[str]:
@@ -219,33 +266,53 @@ def bench_ooc(gb: float, tmp_root: str) -> list[str]:
         t0 = time.perf_counter()
         for i0 in range(0, n, 50):
             blk = make_data(n, side, side, frames=slice(i0, i0 + 50))
-            mm[i0 : i0 + 50] = np.clip(blk * 100, 0, 65535).astype(np.uint16).reshape(-1, side, side)
+            mm[i0 : i0 + 50] = (
+                np.clip(blk * 100, 0, 65535).astype(np.uint16).reshape(-1, side, side)
+            )
             mm.flush()
         del mm
         size = os.path.getsize(path) / 1e9
-        print(f"\n## out-of-core: {n}×{side}×{side} uint16 = {size:.2f} GB on disk (written in "
-              f"{time.perf_counter() - t0:.0f} s)", flush=True)
-        r = subprocess.run([sys.executable, __file__, "--ooc-child", path, os.path.join(tmp, "out")],
-                           capture_output=True, text=True, timeout=7200)
+        print(
+            f"\n## out-of-core: {n}×{side}×{side} uint16 = {size:.2f} GB on disk (written in "
+            f"{time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
+        r = subprocess.run(
+            [sys.executable, __file__, "--ooc-child", path, os.path.join(tmp, "out")],
+            capture_output=True,
+            text=True,
+            timeout=7200,
+        )
         if r.returncode != 0:
             raise RuntimeError(r.stderr[-2000:])
         res = json.loads(r.stdout.strip().splitlines()[-1])
-        print(f"separate_stream: {res['seconds']:.0f} s, method {res['method']}, K = {res['k']}, block "
-              f"{res['block']} px, peak RSS {res['rss_mb']:.0f} MB (goal < 2048 MB)", flush=True)
-        return [f"\n### out-of-core {n}×{side}×{side} uint16, {size:.2f} GB (.npy on disk)\n",
-                f"separate_stream (auto method = {res['method']}, K = {res['k']} by `mendez`): "
-                f"{res['seconds']:.0f} s, peak RSS {res['rss_mb']:.0f} MB, surface + particle uint16 stacks written"]
+        print(
+            f"separate_stream: {res['seconds']:.0f} s, method {res['method']}, K = {res['k']}, block "
+            f"{res['block']} px, peak RSS {res['rss_mb']:.0f} MB (goal < 2048 MB)",
+            flush=True,
+        )
+        return [
+            f"\n### out-of-core {n}×{side}×{side} uint16, {size:.2f} GB (.npy on disk)\n",
+            f"separate_stream (auto method = {res['method']}, K = {res['k']} by `mendez`): "
+            f"{res['seconds']:.0f} s, peak RSS {res['rss_mb']:.0f} MB, surface + particle uint16 stacks written",
+        ]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--small", action="store_true", help="quick run: 200×256×256")
     ap.add_argument("--sizes", nargs="*", default=["500x512x512", "1000x942x628"])
-    ap.add_argument("--k", type=int, default=9, help="top-k compared (the data have 9 signal modes)")
+    ap.add_argument(
+        "--k", type=int, default=9, help="top-k compared (the data have 9 signal modes)"
+    )
     ap.add_argument("--skip-dense", action="store_true", help="skip numpy.linalg.svd")
-    ap.add_argument("--ooc", type=float, default=0.0, help="also separate an out-of-core stack of this many GB")
+    ap.add_argument(
+        "--ooc", type=float, default=0.0, help="also separate an out-of-core stack of this many GB"
+    )
     ap.add_argument("--tmp", default="/tmp", help="folder for the temporary stacks")
     ap.add_argument("--out", default=None, help="append the markdown tables to this file")
     ap.add_argument("--child", nargs=3, metavar=("METHOD", "PATH", "K"), help=argparse.SUPPRESS)
@@ -261,12 +328,20 @@ def main() -> None:
     bw, gflops = hardware_rates()
     print(f"memory bandwidth (NumPy copy) {bw:.1f} GB/s; float32 GEMM {gflops:.0f} GFLOP/s")
     sizes = ["200x256x256"] if a.small else a.sizes
-    methods = ["ours_rsvd", "ours_rsvd_q4", "ours_snapshots", "numpy_snapshots", "sklearn_randomized",
-               "sklearn_randomized_q4"]
+    methods = [
+        "ours_rsvd",
+        "ours_rsvd_q4",
+        "ours_snapshots",
+        "numpy_snapshots",
+        "sklearn_randomized",
+        "sklearn_randomized_q4",
+    ]
     if not a.skip_dense:
         methods.append("numpy_svd")
-    md = [f"machine: {machine()}; bandwidth {bw:.1f} GB/s, GEMM {gflops:.0f} GFLOP/s; "
-          f"ours_rsvd: oversample {OVERSAMPLE}, power_iters {POWER_ITERS} ({POWER_ITERS + 2} passes)"]
+    md = [
+        f"machine: {machine()}; bandwidth {bw:.1f} GB/s, GEMM {gflops:.0f} GFLOP/s; "
+        f"ours_rsvd: oversample {OVERSAMPLE}, power_iters {POWER_ITERS} ({POWER_ITERS + 2} passes)"
+    ]
     with tempfile.TemporaryDirectory(dir=a.tmp, prefix="pod_bench_") as tmp:
         for s in sizes:
             n, h, w = (int(v) for v in s.split("x"))

@@ -43,25 +43,48 @@ PAPER = {0.053: (0.982, 0.977, 0.850)}  # Table 3: particle q*, particle SSIM, b
 
 def config(ppm: float, n: int, static: float) -> SynthConfig:
     return SynthConfig(
-        camera={"crop": (32, 24)}, sequence={"n_frames": n, "seed": 3},
-        particles={"density_ppm": ppm, "volume_mm": ((-2.6, 2.6), (-2.0, 2.0), (-6.5, 6.5)), "rays": 256,
-                   "counts": 100000.0, "kernel": "gaussian", "static_fraction": static},
-        flow={"center_mm": (0.0, -8.0, 0.0), "radius_mm": 8.0, "core_mm": 2.5, "circulation_mm2": 20.0},
-        surface={"frequency_hz": 100.0 / 15, "counts": 1500.0}, target={"enabled": False},
-        sensor={"read_noise_counts": 17.0, "electrons_per_count": 4.0})
+        camera={"crop": (32, 24)},
+        sequence={"n_frames": n, "seed": 3},
+        particles={
+            "density_ppm": ppm,
+            "volume_mm": ((-2.6, 2.6), (-2.0, 2.0), (-6.5, 6.5)),
+            "rays": 256,
+            "counts": 100000.0,
+            "kernel": "gaussian",
+            "static_fraction": static,
+        },
+        flow={
+            "center_mm": (0.0, -8.0, 0.0),
+            "radius_mm": 8.0,
+            "core_mm": 2.5,
+            "circulation_mm2": 20.0,
+        },
+        surface={"frequency_hz": 100.0 / 15, "counts": 1500.0},
+        target={"enabled": False},
+        sensor={"read_noise_counts": 17.0, "electrons_per_count": 4.0},
+    )
 
 
 def load(folder: Path):
     def stack(pattern):
-        return np.stack([tifffile.imread(f) for f in sorted(glob.glob(str(folder / pattern)))]).astype(np.float32)
+        return np.stack(
+            [tifffile.imread(f) for f in sorted(glob.glob(str(folder / pattern)))]
+        ).astype(np.float32)
 
-    return stack("frames/*.tif") - 10.0, stack("truth/particles/*.tif"), stack("truth/surface/*.tif")
+    return (
+        stack("frames/*.tif") - 10.0,
+        stack("truth/particles/*.tif"),
+        stack("truth/surface/*.tif"),
+    )
 
 
 def scores(p, s, p_est, s_est, data_range):
     j = jnp.asarray
-    return (float(jnp.mean(q_star(j(p), j(p_est)))), float(jnp.mean(ssim(j(p), j(p_est), data_range))),
-            float(jnp.mean(ssim(j(s), j(s_est), data_range))))
+    return (
+        float(jnp.mean(q_star(j(p), j(p_est)))),
+        float(jnp.mean(ssim(j(p), j(p_est), data_range))),
+        float(jnp.mean(ssim(j(s), j(s_est), data_range))),
+    )
 
 
 def oracle_k(x, p, k_max=8):
@@ -88,26 +111,38 @@ def study(ppm, n, static, cache: Path) -> list[str]:
     ratio = float(p.mean(0).mean() / np.sqrt(np.mean(p**2)))
     ko = oracle_k(x, p)
     rows = [("noise floor", "–", scores(p, s, p + noise, s + noise, rng), 0.0)]
-    for name, st in (("plain POD, knee", SeparateSettings(algorithm="pod", out_dtype="float32")),
-                     ("plain POD, oracle K", SeparateSettings(algorithm="pod", modes=ko, out_dtype="float32")),
-                     ("robust, knee", SeparateSettings(out_dtype="float32")),
-                     ("robust, oracle K of plain POD", SeparateSettings(modes=ko, out_dtype="float32"))):
+    for name, st in (
+        ("plain POD, knee", SeparateSettings(algorithm="pod", out_dtype="float32")),
+        ("plain POD, oracle K", SeparateSettings(algorithm="pod", modes=ko, out_dtype="float32")),
+        ("robust, knee", SeparateSettings(out_dtype="float32")),
+        ("robust, oracle K of plain POD", SeparateSettings(modes=ko, out_dtype="float32")),
+    ):
         r = separate_stack(x, st, progress=False)
         rows.append((name, str(r.k), scores(p, s, r.particles, r.surface, rng), r.seconds))
     if ppm in PAPER:
         rows.append(("paper Table 3", "–", PAPER[ppm], float("nan")))
-    head = (f"\n{ppm:g} ppm, {n} frames of {x.shape[1]}×{x.shape[2]} px, static fraction {static:g} "
-            f"(particle temporal mean / RMS = {ratio:.2f}), noise σ / max = {noise.std() / rng:.4f}")
-    lines = [head, "", "| method | K | particle q* | particle SSIM | surface SSIM | s |",
-             "|---|---:|---:|---:|---:|---:|"]
+    head = (
+        f"\n{ppm:g} ppm, {n} frames of {x.shape[1]}×{x.shape[2]} px, static fraction {static:g} "
+        f"(particle temporal mean / RMS = {ratio:.2f}), noise σ / max = {noise.std() / rng:.4f}"
+    )
+    lines = [
+        head,
+        "",
+        "| method | K | particle q* | particle SSIM | surface SSIM | s |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for name, k, (q, sp, ss), sec in rows:
-        lines.append(f"| {name} | {k} | {q:.4f} | {sp:.4f} | {ss:.4f} | {'' if sec != sec else f'{sec:.1f}'} |")
+        lines.append(
+            f"| {name} | {k} | {q:.4f} | {sp:.4f} | {ss:.4f} | {'' if sec != sec else f'{sec:.1f}'} |"
+        )
     print("\n".join(lines), flush=True)
     return lines
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--densities", type=float, nargs="+", default=[0.02, 0.053, 0.065])
     ap.add_argument("--static", type=float, default=0.0, help="particles.static_fraction")

@@ -32,8 +32,11 @@ def cameras(base: o.Camera) -> dict[str, o.Camera]:
         "cos4": base.replace(natural_vignetting=True),
         "transmission": base.replace(lattice=lattice(transmission=tr)),
         "jitter": base.replace(lattice=lattice(jitter=jit)),
-        "all": base.replace(distortion=(1e-4, -1e-7), natural_vignetting=True,
-                            lattice=lattice(jitter=jit, transmission=tr)),
+        "all": base.replace(
+            distortion=(1e-4, -1e-7),
+            natural_vignetting=True,
+            lattice=lattice(jitter=jit, transmission=tr),
+        ),
     }
 
 
@@ -42,9 +45,16 @@ def bench_render(base: o.Camera, spp: int, n_particles: int, rays: int) -> None:
     white = synth.Plate(0.0, synth.UniformTexture())
     rng = np.random.default_rng(1)
     half = np.array([base.width_px, base.height_px]) * float(base.pixel_pitch)
-    pts = jnp.asarray(np.column_stack([rng.uniform(-half[0], half[0], n_particles),
-                                       rng.uniform(-half[1], half[1], n_particles),
-                                       rng.uniform(-8, 8, n_particles)]), jnp.float32)
+    pts = jnp.asarray(
+        np.column_stack(
+            [
+                rng.uniform(-half[0], half[0], n_particles),
+                rng.uniform(-half[1], half[1], n_particles),
+                rng.uniform(-8, 8, n_particles),
+            ]
+        ),
+        jnp.float32,
+    )
     ones = jnp.ones(n_particles)
 
     def surface(cam):
@@ -56,8 +66,10 @@ def bench_render(base: o.Camera, spp: int, n_particles: int, rays: int) -> None:
     t_s, _ = measure(surface, base, warmup=1, repeat=3)
     t_p, _ = measure(particles, base, warmup=1, repeat=3)
     px = base.width_px * base.height_px * spp
-    print(f"perfect camera {base.width_px}×{base.height_px} px: white {px / t_s.wall / 1e6:.2f} M samples/s, "
-          f"particles {n_particles * rays / t_p.wall / 1e6:.2f} M rays/s")
+    print(
+        f"perfect camera {base.width_px}×{base.height_px} px: white {px / t_s.wall / 1e6:.2f} M samples/s, "
+        f"particles {n_particles * rays / t_p.wall / 1e6:.2f} M rays/s"
+    )
     for name, cam in cameras(base).items():
         t, _ = measure(surface, cam, warmup=1, repeat=3)
         report(f"render_surface white, {name}", t, t_s, peer_name="perfect camera")
@@ -67,15 +79,35 @@ def bench_render(base: o.Camera, spp: int, n_particles: int, rays: int) -> None:
 
 def bench_readout(shape: tuple[int, int]) -> None:
     img = np.full(shape, 1500.0)
-    pat = synth.sensor_pattern(shape, 0, prnu=0.01, dsnu=1.0, column=1.0, row=1.0,
-                               hot_fraction=1e-3, dead_fraction=1e-3)
+    pat = synth.sensor_pattern(
+        shape, 0, prnu=0.01, dsnu=1.0, column=1.0, row=1.0, hot_fraction=1e-3, dead_fraction=1e-3
+    )
     t_plain, _ = measure(lambda: synth.sensor_readout(img, np.random.default_rng(0)), repeat=3)
-    t_pat, _ = measure(lambda: synth.sensor_readout(img, np.random.default_rng(0), gain=1.5,
-                                                   saturation=3000, pattern=pat), repeat=3)
-    t_draw, _ = measure(lambda: synth.sensor_pattern(shape, 0, prnu=0.01, dsnu=1.0, column=1.0, row=1.0,
-                                                     hot_fraction=1e-3, dead_fraction=1e-3), repeat=3)
-    report(f"sensor_readout {shape[1]}×{shape[0]} with gain, saturation and pattern", t_pat, t_plain,
-           peer_name="plain readout")
+    t_pat, _ = measure(
+        lambda: synth.sensor_readout(
+            img, np.random.default_rng(0), gain=1.5, saturation=3000, pattern=pat
+        ),
+        repeat=3,
+    )
+    t_draw, _ = measure(
+        lambda: synth.sensor_pattern(
+            shape,
+            0,
+            prnu=0.01,
+            dsnu=1.0,
+            column=1.0,
+            row=1.0,
+            hot_fraction=1e-3,
+            dead_fraction=1e-3,
+        ),
+        repeat=3,
+    )
+    report(
+        f"sensor_readout {shape[1]}×{shape[0]} with gain, saturation and pattern",
+        t_pat,
+        t_plain,
+        peer_name="plain readout",
+    )
     report(f"sensor_pattern draw {shape[1]}×{shape[0]}", t_draw, t_plain, peer_name="plain readout")
 
 

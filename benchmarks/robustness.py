@@ -51,9 +51,17 @@ CONDITIONS: dict[str, dict] = {
     "dark-subtracted float32": {"sensor": {"dark_subtraction": "float32"}},
     "dark-subtracted int16": {"sensor": {"dark_subtraction": "int16"}},
     "clipping (saturation 2600)": {"sensor": {"saturation_counts": 2600}},
-    "hot + dead pixels 0.1 %": {"sensor": {"hot_pixel_fraction": 1e-3, "dead_pixel_fraction": 1e-3}},
-    "PRNU 2 % + row/column pattern": {"sensor": {"prnu_percent": 2.0, "dsnu_counts": 2.0,
-                                                 "column_offset_counts": 2.0, "row_offset_counts": 1.0}},
+    "hot + dead pixels 0.1 %": {
+        "sensor": {"hot_pixel_fraction": 1e-3, "dead_pixel_fraction": 1e-3}
+    },
+    "PRNU 2 % + row/column pattern": {
+        "sensor": {
+            "prnu_percent": 2.0,
+            "dsnu_counts": 2.0,
+            "column_offset_counts": 2.0,
+            "row_offset_counts": 1.0,
+        }
+    },
     "cos⁴ vignetting": {"camera": {"natural_vignetting": True}},
     "gain 1.5 (white clipped)": {"sensor": {"gain": 1.5}},
     "radial distortion": {"camera": {"distortion_k1": 2e-3}},
@@ -63,16 +71,33 @@ CONDITIONS: dict[str, dict] = {
     "missing + dim lenslets": {"camera": {"missing_lenslets": 6, "dim_lenslets": 12}},
     "random ray sampling": {"surface": {"sampling": "random"}, "particles": {"sampling": "random"}},
     # target variants: only the calibration sees them (the surface shows what a bad fit costs)
-    "black card, black level 0": {"sensor": {"dark_offset_counts": 0.0}, "target": {"background": 0.0},
-                                  "stages": ("calibrate", "surface")},
+    "black card, black level 0": {
+        "sensor": {"dark_offset_counts": 0.0},
+        "target": {"background": 0.0},
+        "stages": ("calibrate", "surface"),
+    },
     "dark dots on a bright card": {"target": {"dots": "dark"}, "stages": ("calibrate", "surface")},
-    "card smaller than the view": {"target": {"half_size_mm": 2.0}, "stages": ("calibrate", "surface")},
-    "dot diameter 15 % off the file": {"target": {"diameter_error": 0.15}, "stages": ("calibrate", "surface")},
-    "10 % of the dots missing": {"target": {"missing_fraction": 0.1}, "stages": ("calibrate", "surface")},
-    "grid rotated 10° in its plane": {"target": {"rotation_deg": 10.0}, "stages": ("calibrate", "surface")},
+    "card smaller than the view": {
+        "target": {"half_size_mm": 2.0},
+        "stages": ("calibrate", "surface"),
+    },
+    "dot diameter 15 % off the file": {
+        "target": {"diameter_error": 0.15},
+        "stages": ("calibrate", "surface"),
+    },
+    "10 % of the dots missing": {
+        "target": {"missing_fraction": 0.1},
+        "stages": ("calibrate", "surface"),
+    },
+    "grid rotated 10° in its plane": {
+        "target": {"rotation_deg": 10.0},
+        "stages": ("calibrate", "surface"),
+    },
     "card tilted 2°": {"target": {"tilt_deg": 2.0}, "stages": ("calibrate", "surface")},
-    "z of +5 mm stated as +5.1 mm": {"target": {"z_errors_mm": [0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0]},
-                                     "stages": ("calibrate", "surface")},
+    "z of +5 mm stated as +5.1 mm": {
+        "target": {"z_errors_mm": [0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0]},
+        "stages": ("calibrate", "surface"),
+    },
 }
 LATTICES = {"rect": "rectangular", "hex": "hexagonal"}
 
@@ -80,14 +105,22 @@ LATTICES = {"rect": "rectangular", "hex": "hexagonal"}
 def _merge(a: dict, b: dict) -> dict:
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in a.items()}
     for k, v in b.items():
-        out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = (
+            _merge(out.get(k, {}), v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        )
     return out
 
 
 def _config(lattice: str, crop, condition: dict, **parts) -> dict:
-    base = {"camera": {"preset": "imperx_b6620", "lattice": lattice, "crop": list(crop)},
-            "sequence": {"n_frames": 1, "seed": 3}, "particles": None, "flow": {"kind": "none"},
-            "surface": {"kind": "none"}, "target": {"enabled": False}, "output": {"components": False}}
+    base = {
+        "camera": {"preset": "imperx_b6620", "lattice": lattice, "crop": list(crop)},
+        "sequence": {"n_frames": 1, "seed": 3},
+        "particles": None,
+        "flow": {"kind": "none"},
+        "surface": {"kind": "none"},
+        "target": {"enabled": False},
+        "output": {"components": False},
+    }
     return _merge(_merge(base, parts), condition)
 
 
@@ -126,16 +159,35 @@ def calibrate_stage(ds: Path) -> tuple:
 
     target = calib.load_target(ds / "target.toml")
     dark = read_tiff(ds / "dark.tif")
-    res = calib.calibrate(read_tiff(ds / "white.tif"), [read_tiff(f) for f in target.files], target,
-                          load_camera(ds / "camera.toml"), dark=dark, name=str(ds / "white.tif"))
-    calib.save_calibration(ds / "cal.npz", grid=res.grid, dlfc=res.dlfc, report=res.report,
-                           camera_toml=(ds / "camera.toml").read_text(), inputs={},
-                           view_kernel=res.view_kernel, aperture_radius_px=res.aperture_radius_px)
+    res = calib.calibrate(
+        read_tiff(ds / "white.tif"),
+        [read_tiff(f) for f in target.files],
+        target,
+        load_camera(ds / "camera.toml"),
+        dark=dark,
+        name=str(ds / "white.tif"),
+    )
+    calib.save_calibration(
+        ds / "cal.npz",
+        grid=res.grid,
+        dlfc=res.dlfc,
+        report=res.report,
+        camera_toml=(ds / "camera.toml").read_text(),
+        inputs={},
+        view_kernel=res.view_kernel,
+        aperture_radius_px=res.aperture_radius_px,
+    )
     keep = ~res.outliers
     c = res.correspondences
-    xyz, st, valid = calib.group_by_point(calib.Correspondences(c.xyz[keep], c.uv[keep], c.st[keep]), res.uv)
-    tri = calib.triangulate(res.dlfc, jnp.asarray(np.nan_to_num(st), jnp.float32), jnp.asarray(res.uv, jnp.float32),
-                            jnp.asarray(valid))
+    xyz, st, valid = calib.group_by_point(
+        calib.Correspondences(c.xyz[keep], c.uv[keep], c.st[keep]), res.uv
+    )
+    tri = calib.triangulate(
+        res.dlfc,
+        jnp.asarray(np.nan_to_num(st), jnp.float32),
+        jnp.asarray(res.uv, jnp.float32),
+        jnp.asarray(valid),
+    )
     ok = np.asarray(tri.converged) & (valid.sum(1) >= 3)
     dz = (np.asarray(tri.xyz)[ok, 2] - xyz[ok, 2]) / object_lenslet_mm(res.calibration())
     rms = float(res.report.rms)
@@ -152,21 +204,42 @@ def surface_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
     ml = object_lenslet_mm(cal)
     worst, parts = 0.0, []
     for z0, tilt in PLATES:
-        ds = _write(_config(lattice, crop, condition, surface={
-            "kind": "plate", "motion": "static", "z_mm": z0, "tilt_deg": tilt, "samples_per_pixel": 16}),
-            tmp / f"plate_{z0:+.0f}_{tilt:.0f}")
+        ds = _write(
+            _config(
+                lattice,
+                crop,
+                condition,
+                surface={
+                    "kind": "plate",
+                    "motion": "static",
+                    "z_mm": z0,
+                    "tilt_deg": tilt,
+                    "samples_per_pixel": 16,
+                },
+            ),
+            tmp / f"plate_{z0:+.0f}_{tilt:.0f}",
+        )
         raw = read_tiff(ds / "frames" / "frame_00000.tif").astype(np.float32)
         dark = read_tiff(ds / "dark.tif").astype(np.float32)
         white = read_tiff(ds / "white.tif").astype(np.float32)
-        pc = reconstruct_frame(raw, cal, surface_settings(cal), jax.random.key(0), dark=dark, white=white,
-                               name=str(ds / "frames" / "frame_00000.tif"))
+        pc = reconstruct_frame(
+            raw,
+            cal,
+            surface_settings(cal),
+            jax.random.key(0),
+            dark=dark,
+            white=white,
+            name=str(ds / "frames" / "frame_00000.tif"),
+        )
         v = np.asarray(pc.valid)
         if v.sum() < 10:
             raise Stop(f"plate {tilt:.0f}° at {z0:+.0f} mm: only {int(v.sum())} valid points")
         p = np.asarray(pc.xyz)[v]
         plane = z0 + p[:, 0] * np.tan(np.deg2rad(tilt))
         points = float(np.std(p[:, 2] - plane)) / ml
-        hg, _ = fit_surface(pc)  # the fitted surface ``lffsi surface`` writes (smoothness-regularised)
+        hg, _ = fit_surface(
+            pc
+        )  # the fitted surface ``lffsi surface`` writes (smoothness-regularised)
         fitted = float(np.std(np.asarray(hg(jax.numpy.asarray(p[:, :2]))) - plane)) / ml
         worst = max(worst, points / FIG4[tilt])
         parts.append(f"{points:.3f}/{fitted:.3f}")
@@ -182,10 +255,22 @@ def _flow_error(lattice, crop, condition, cal, tmp: Path, flow: dict, name: str)
 
     s = flow_settings(cal, background="none")
     b = np.asarray(s.volume_mm, float).reshape(3, 2)
-    vol = [[b[0, 0] - 0.6, b[0, 1] + 0.6], [b[1, 0] - 0.6, b[1, 1] + 0.6], [b[2, 0] - 0.8, b[2, 1] + 0.8]]
-    ds = _write(_config(lattice, crop, condition, sequence={"n_frames": 2, "seed": 3}, flow=flow,
-                        particles={"density_ppm": 0.053, "volume_mm": vol, "rays": 256, "kernel": "gaussian"}),
-                tmp / name)
+    vol = [
+        [b[0, 0] - 0.6, b[0, 1] + 0.6],
+        [b[1, 0] - 0.6, b[1, 1] + 0.6],
+        [b[2, 0] - 0.8, b[2, 1] + 0.8],
+    ]
+    ds = _write(
+        _config(
+            lattice,
+            crop,
+            condition,
+            sequence={"n_frames": 2, "seed": 3},
+            flow=flow,
+            particles={"density_ppm": 0.053, "volume_mm": vol, "rays": 256, "kernel": "gaussian"},
+        ),
+        tmp / name,
+    )
     dark = read_tiff(ds / "dark.tif").astype(np.float32)
     white = read_tiff(ds / "white.tif").astype(np.float32)
 
@@ -201,8 +286,17 @@ def _flow_error(lattice, crop, condition, cal, tmp: Path, flow: dict, name: str)
         truth = t.displacement.load()
     zz, yy, xx = np.meshgrid(np.asarray(f.z), np.asarray(f.y), np.asarray(f.x), indexing="ij")
     pts = np.stack([xx, yy, zz], -1)
-    ref = np.stack([RegularGridInterpolator((truth.x.values, truth.y.values, truth.z.values),
-                                            truth.values[..., c], bounds_error=False)(pts) for c in range(3)], -1)
+    ref = np.stack(
+        [
+            RegularGridInterpolator(
+                (truth.x.values, truth.y.values, truth.z.values),
+                truth.values[..., c],
+                bounds_error=False,
+            )(pts)
+            for c in range(3)
+        ],
+        -1,
+    )
     ok = valid & np.all(np.isfinite(ref), -1)
     if ok.sum() < 4:
         raise Stop(f"{name}: only {int(ok.sum())} valid vectors")
@@ -215,12 +309,37 @@ def flow_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
 
     cal = load_calibration(cal_path)
     ml = object_lenslet_mm(cal)
-    shift = _flow_error(lattice, crop, condition, cal, tmp, {"kind": "uniform", "displacement_mm": list(SHIFT)},
-                        "shift") / ml
-    ring = _flow_error(lattice, crop, condition, cal, tmp, {"kind": "vortex_ring", "radius_mm": 2.5,
-                                                             "core_mm": 1.2, "circulation_mm2": 1.2}, "ring") / ml
+    shift = (
+        _flow_error(
+            lattice,
+            crop,
+            condition,
+            cal,
+            tmp,
+            {"kind": "uniform", "displacement_mm": list(SHIFT)},
+            "shift",
+        )
+        / ml
+    )
+    ring = (
+        _flow_error(
+            lattice,
+            crop,
+            condition,
+            cal,
+            tmp,
+            {"kind": "vortex_ring", "radius_mm": 2.5, "core_mm": 1.2, "circulation_mm2": 1.2},
+            "ring",
+        )
+        / ml
+    )
     worst = float(max(shift.max(), ring.max()))
-    detail = "shift " + "/".join(f"{x:.2f}" for x in shift) + ", ring " + "/".join(f"{x:.2f}" for x in ring)
+    detail = (
+        "shift "
+        + "/".join(f"{x:.2f}" for x in shift)
+        + ", ring "
+        + "/".join(f"{x:.2f}" for x in ring)
+    )
     return ("pass" if worst < BARS["flow"] else "FAIL"), worst, detail
 
 
@@ -232,7 +351,11 @@ def run_cell(name: str, lattice: str, crop, stages, tmp: Path) -> dict:
     out = {}
     t0 = time.perf_counter()
     ds = tmp / "calib"
-    target = {"enabled": True, "depths_mm": [-15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0], "samples_per_pixel": 8}
+    target = {
+        "enabled": True,
+        "depths_mm": [-15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0],
+        "samples_per_pixel": 8,
+    }
 
     def synthesise():
         _write(_config(lattice, crop, cond, target=_merge(target, target_cond)), ds)
@@ -249,8 +372,11 @@ def run_cell(name: str, lattice: str, crop, stages, tmp: Path) -> dict:
         if stage not in todo:
             out[stage] = ("n/a", np.nan, "")
         elif stage in stages:
-            out[stage] = (_guard(lambda fn=fn: fn(lattice, crop, cond, ds / "cal.npz", tmp)) if have_cal
-                          else ("skip", np.nan, "no calibration"))
+            out[stage] = (
+                _guard(lambda fn=fn: fn(lattice, crop, cond, ds / "cal.npz", tmp))
+                if have_cal
+                else ("skip", np.nan, "no calibration")
+            )
             times.append(time.perf_counter() - t0 - sum(times))
     out["seconds"] = "/".join(f"{t:.0f}" for t in times)
     return out
@@ -269,8 +395,12 @@ def main(argv=None) -> list:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lattice", nargs="+", choices=sorted(LATTICES), default=["rect", "hex"])
     ap.add_argument("--conditions", nargs="+", default=None, help="condition names (default: all)")
-    ap.add_argument("--stages", nargs="+", choices=("calibrate", "surface", "flow"),
-                    default=["calibrate", "surface", "flow"])
+    ap.add_argument(
+        "--stages",
+        nargs="+",
+        choices=("calibrate", "surface", "flow"),
+        default=["calibrate", "surface", "flow"],
+    )
     ap.add_argument("--crop", type=int, nargs=2, default=(56, 42), help="lenslets (n_s, n_t)")
     args = ap.parse_args(argv)
     names = args.conditions or list(CONDITIONS)
@@ -278,18 +408,30 @@ def main(argv=None) -> list:
     if unknown:
         ap.error(f"unknown conditions {sorted(unknown)}; choose from {list(CONDITIONS)}")
     print(machine())
-    print("| lattice | condition | " + " | ".join(args.stages) + " | seconds (synth/" + "/".join(args.stages) + ") |")
-    print(f"crop {args.crop[0]}×{args.crop[1]} lenslets; bars: calibration RMS < {BARS['calibrate']} lenslets, "
-          f"plate std ≤ paper Fig. 4 (value: worst std / paper; per plate in microlenses), "
-          f"flow error std < {BARS['flow']} microlenses per component (u/v/w)")
+    print(
+        "| lattice | condition | "
+        + " | ".join(args.stages)
+        + " | seconds (synth/"
+        + "/".join(args.stages)
+        + ") |"
+    )
+    print(
+        f"crop {args.crop[0]}×{args.crop[1]} lenslets; bars: calibration RMS < {BARS['calibrate']} lenslets, "
+        f"plate std ≤ paper Fig. 4 (value: worst std / paper; per plate in microlenses), "
+        f"flow error std < {BARS['flow']} microlenses per component (u/v/w)"
+    )
     rows = []
     for lat in args.lattice:
         for name in names:
             with tempfile.TemporaryDirectory() as tmp:
                 r = run_cell(name, LATTICES[lat], args.crop, args.stages, Path(tmp))
             rows.append((lat, name, r))
-            print(f"| {lat} | {name} | " + " | ".join(_cell(r[s]) for s in args.stages)
-                  + f" | {r['seconds']} s |", flush=True)
+            print(
+                f"| {lat} | {name} | "
+                + " | ".join(_cell(r[s]) for s in args.stages)
+                + f" | {r['seconds']} s |",
+                flush=True,
+            )
     return rows
 
 

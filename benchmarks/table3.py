@@ -75,20 +75,35 @@ def _cache_path(cache: Path, tag: str, **params) -> Path:
 
 def render_surface_seq(cam, n_frames: int, seed: int, spp: int, cache: Path) -> np.ndarray:
     """Surface frames ``(n, H, W)`` (sensor counts): each distinct plate depth rendered once."""
-    path = _cache_path(cache, "surface", n=n_frames, lens=(cam.width_px, cam.height_px), seed=seed, spp=spp)
+    path = _cache_path(
+        cache, "surface", n=n_frames, lens=(cam.width_px, cam.height_px), seed=seed, spp=spp
+    )
     if path.exists():
         return np.load(path)
     ml = float(cam.object_pitch)
     tex = SpeckleTexture(5 * ml, 9 * ml, fill=0.6, background=0.1, seed=seed + 1)
     key = jax.random.key(seed)
-    t = np.arange(n_frames) / n_frames  # 10 cycles over the sequence (as ``synth.sinusoidal``, in float64)
-    zr = np.round(15.0 - 3.0 * np.cos(2 * np.pi * 10.0 * t), 6)  # equal depths (to 1 nm) share one render
+    t = (
+        np.arange(n_frames) / n_frames
+    )  # 10 cycles over the sequence (as ``synth.sinusoidal``, in float64)
+    zr = np.round(
+        15.0 - 3.0 * np.cos(2 * np.pi * 10.0 * t), 6
+    )  # equal depths (to 1 nm) share one render
     uniq, inv = np.unique(zr, return_inverse=True)
     t0 = time.perf_counter()
-    imgs = np.stack([np.asarray(render_components(cam, key, surface=Plate(float(zu), tex), samples_per_pixel=spp)[1])
-                     for zu in uniq]).astype(np.float32)
-    print(f"surface: {uniq.size} distinct depths for {n_frames} frames of {cam.height_px}×{cam.width_px} px "
-          f"rendered in {time.perf_counter() - t0:.0f} s", flush=True)
+    imgs = np.stack(
+        [
+            np.asarray(
+                render_components(cam, key, surface=Plate(float(zu), tex), samples_per_pixel=spp)[1]
+            )
+            for zu in uniq
+        ]
+    ).astype(np.float32)
+    print(
+        f"surface: {uniq.size} distinct depths for {n_frames} frames of {cam.height_px}×{cam.width_px} px "
+        f"rendered in {time.perf_counter() - t0:.0f} s",
+        flush=True,
+    )
     out = imgs[inv.ravel()]
     np.save(path, out)
     return out
@@ -102,8 +117,16 @@ def render_particle_seqs(cam, n_frames: int, seed: int, cache: Path) -> tuple[di
     the ring; div v = v_ρ/ρ), so the density over the window drifts in time (×0.94–1.09 over 500
     frames with the window on the core); the subsets are sized so that the *time-mean* density over the window is the
     table's ppm, and the range is reported."""
-    path = _cache_path(cache, "particles", n=n_frames, lens=(cam.width_px, cam.height_px), seed=seed, ring=RING,
-                       box=SEED_BOX, dens=DENSITIES)
+    path = _cache_path(
+        cache,
+        "particles",
+        n=n_frames,
+        lens=(cam.width_px, cam.height_px),
+        seed=seed,
+        ring=RING,
+        box=SEED_BOX,
+        dens=DENSITIES,
+    )
     if path.with_suffix(".npz").exists():
         z = np.load(path.with_suffix(".npz"), allow_pickle=True)
         return {d: z[f"d{i}"] for i, d in enumerate(DENSITIES) if d > 0}, z["stats"].item()
@@ -111,7 +134,9 @@ def render_particle_seqs(cam, n_frames: int, seed: int, cache: Path) -> tuple[di
     z0, z1 = VOLUME[2]
     box = np.array(SEED_BOX)
     hx, hy = cam.lattice.n_s * ml / 2 + MARGIN, cam.lattice.n_t * ml / 2 + MARGIN
-    window_lenslets = (2 * hx) * (2 * hy) / ml**2  # the rendered window incl. margin, in microlenses
+    window_lenslets = (
+        (2 * hx) * (2 * hy) / ml**2
+    )  # the rendered window incl. margin, in microlenses
     rho = max(DENSITIES) / (ml**2 * (z1 - z0))  # particles per mm³ at the top density
     n_seed = round(rho * np.prod(box[:, 1] - box[:, 0]))
     key = jax.random.key(seed)
@@ -123,7 +148,9 @@ def render_particle_seqs(cam, n_frames: int, seed: int, cache: Path) -> tuple[di
     traj_idx, traj_pos, disp = [], [], []
     for _ in range(n_frames):  # pass 1: trajectories, and which particles are over the window
         p = np.asarray(pos)
-        idx = np.flatnonzero((np.abs(p[:, 0]) < hx) & (np.abs(p[:, 1]) < hy) & (p[:, 2] >= z0) & (p[:, 2] <= z1))
+        idx = np.flatnonzero(
+            (np.abs(p[:, 0]) < hx) & (np.abs(p[:, 1]) < hy) & (p[:, 2] >= z0) & (p[:, 2] <= z1)
+        )
         new = step(pos)
         traj_idx.append(idx)
         traj_pos.append(p[idx].astype(np.float32))
@@ -131,18 +158,28 @@ def render_particle_seqs(cam, n_frames: int, seed: int, cache: Path) -> tuple[di
         pos = new
     counts = np.array([i.size for i in traj_idx], np.float64)
     drift = counts.mean() / (max(DENSITIES) * window_lenslets)  # time-mean over nominal
-    print(f"trajectories of {n_seed} particles in {time.perf_counter() - t0:.0f} s; density over the window "
-          f"min/mean/max = {counts.min() / counts.mean():.2f}/1/{counts.max() / counts.mean():.2f} × its mean "
-          f"(mean = {drift:.2f} × the seeded density)", flush=True)
+    print(
+        f"trajectories of {n_seed} particles in {time.perf_counter() - t0:.0f} s; density over the window "
+        f"min/mean/max = {counts.min() / counts.mean():.2f}/1/{counts.max() / counts.mean():.2f} × its mean "
+        f"(mean = {drift:.2f} × the seeded density)",
+        flush=True,
+    )
     d_all = np.concatenate(disp) / ml
-    stats = {"drift": drift, "range": (counts.min() / counts.mean(), counts.max() / counts.mean()),
-             "disp_ml_p5_50_95": tuple(np.percentile(d_all, [5, 50, 95]))}
-    render = jax.jit(lambda p, v: render_particles(cam, p, v, kp, rays_per_particle=64, kernel="gaussian"))
+    stats = {
+        "drift": drift,
+        "range": (counts.min() / counts.mean(), counts.max() / counts.mean()),
+        "disp_ml_p5_50_95": tuple(np.percentile(d_all, [5, 50, 95])),
+    }
+    render = jax.jit(
+        lambda p, v: render_particles(cam, p, v, kp, rays_per_particle=64, kernel="gaussian")
+    )
     out = {}
     for d in DENSITIES:
         if d == 0:
             continue
-        n_d = round(n_seed * d / max(DENSITIES) / drift)  # the first n_d particles: a uniform subset
+        n_d = round(
+            n_seed * d / max(DENSITIES) / drift
+        )  # the first n_d particles: a uniform subset
         sub = [(ix < n_d) for ix in traj_idx]
         cap = int(max(m.sum() for m in sub)) + 8  # fixed shape: one compile per density
         frames, cnt = [], []
@@ -154,10 +191,16 @@ def render_particle_seqs(cam, n_frames: int, seed: int, cache: Path) -> tuple[di
             cnt.append(m.sum())
         out[d] = np.stack(frames).astype(np.float32)
         stats[d] = {"n_seed": n_d, "ppm_mean": float(np.mean(cnt)) / window_lenslets}
-        print(f"  {d:.3f} ppm: {n_d} particles seeded, time-mean {stats[d]['ppm_mean']:.3f} ppm over the window "
-              f"({time.perf_counter() - t0:.0f} s)", flush=True)
-    np.savez(path.with_suffix(".npz"), stats=np.array(stats, dtype=object),
-             **{f"d{i}": out[d] for i, d in enumerate(DENSITIES) if d > 0})
+        print(
+            f"  {d:.3f} ppm: {n_d} particles seeded, time-mean {stats[d]['ppm_mean']:.3f} ppm over the window "
+            f"({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
+    np.savez(
+        path.with_suffix(".npz"),
+        stats=np.array(stats, dtype=object),
+        **{f"d{i}": out[d] for i, d in enumerate(DENSITIES) if d > 0},
+    )
     return out, stats
 
 
@@ -167,14 +210,30 @@ def metrics(true_p, est_p, true_s, est_s, chunk: int = 100) -> tuple[float, ...]
     for i in range(0, true_p.shape[0], chunk):
         sl = slice(i, i + chunk)
         tp, ep, ts, es = (jnp.asarray(a[sl]) for a in (true_p, est_p, true_s, est_s))
-        acc.append(np.stack([np.asarray(v, np.float64) for v in (
-            psnr(tp, ep, 1.0), psnr(ts, es, 1.0), psnr_eq4(tp, ep, 1.0), psnr_eq4(ts, es, 1.0),
-            q_star(tp, ep), q_star(ts, es), ssim(tp, ep, 1.0), ssim(ts, es, 1.0))]))
+        acc.append(
+            np.stack(
+                [
+                    np.asarray(v, np.float64)
+                    for v in (
+                        psnr(tp, ep, 1.0),
+                        psnr(ts, es, 1.0),
+                        psnr_eq4(tp, ep, 1.0),
+                        psnr_eq4(ts, es, 1.0),
+                        q_star(tp, ep),
+                        q_star(ts, es),
+                        ssim(tp, ep, 1.0),
+                        ssim(ts, es, 1.0),
+                    )
+                ]
+            )
+        )
     a = np.concatenate(acc, axis=1)
     return tuple(float(np.nanmean(r)) for r in a)
 
 
-def oracle_k(x: np.ndarray, tp: np.ndarray, u: np.ndarray, k_max: int, n_eval: int = 100) -> tuple[int, np.ndarray]:
+def oracle_k(
+    x: np.ndarray, tp: np.ndarray, u: np.ndarray, k_max: int, n_eval: int = 100
+) -> tuple[int, np.ndarray]:
     """The K ∈ [1, k_max] maximising mean particle q* over ``n_eval`` frames (uses the truth)."""
     rows = np.linspace(0, x.shape[0] - 1, min(n_eval, x.shape[0])).astype(int)
     flat = x.reshape(x.shape[0], -1)
@@ -192,13 +251,21 @@ def oracle_k(x: np.ndarray, tp: np.ndarray, u: np.ndarray, k_max: int, n_eval: i
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--small", action="store_true", help="200 frames, 16×12 lenslets")
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--lenslets", type=int, nargs=2, default=(32, 24))
-    ap.add_argument("--rules", nargs="+", default=["knee", "mendez"], help="rule names or fixed K values")
-    ap.add_argument("--oracle", action="store_true", help="also report the truth-optimal K (reference)")
-    ap.add_argument("--spectrum", action="store_true", help="print the head of σ_i/σ_bulk per density")
+    ap.add_argument(
+        "--rules", nargs="+", default=["knee", "mendez"], help="rule names or fixed K values"
+    )
+    ap.add_argument(
+        "--oracle", action="store_true", help="also report the truth-optimal K (reference)"
+    )
+    ap.add_argument(
+        "--spectrum", action="store_true", help="print the head of σ_i/σ_bulk per density"
+    )
     ap.add_argument("--cache", default="/tmp/lffsi_table3")
     ap.add_argument("--out", default=None, help="append the markdown table to this file")
     a = ap.parse_args()
@@ -207,8 +274,10 @@ def main() -> None:
     cache.mkdir(parents=True, exist_ok=True)
     cam = crop(imperx_b6620(), *lens)
     surf = render_surface_seq(cam, n, 0, 4, cache)
-    hdr = ("| ppm | rule | K | PSNR p std | PSNR b std | PSNR p Eq.4 | PSNR b Eq.4 (paper p / b) | q* p (paper) | "
-           "q* b (paper) | SSIM p (paper) | SSIM b (paper) |")
+    hdr = (
+        "| ppm | rule | K | PSNR p std | PSNR b std | PSNR p Eq.4 | PSNR b Eq.4 (paper p / b) | q* p (paper) | "
+        "q* b (paper) | SSIM p (paper) | SSIM b (paper) |"
+    )
     all_parts, stats = render_particle_seqs(cam, n, 0, cache)
     rows = []
     print("\n" + hdr, flush=True)
@@ -226,26 +295,39 @@ def main() -> None:
             ks.append(("oracle", ko))
         if a.spectrum:
             s = np.asarray(res.sigma, np.float64)
-            print(f"  σ_i/median σ (i = 1..40): {np.array2string(s[:40] / np.median(s), precision=1, max_line_width=200)}")
+            print(
+                f"  σ_i/median σ (i = 1..40): {np.array2string(s[:40] / np.median(s), precision=1, max_line_width=200)}"
+            )
         P = PAPER[d]
         for r, k in ks:
             s_est, p_est = separate(x, res.temporal[:, :k])
             ps, pb, e4p, e4b, qp, qb, sp, sb = metrics(tp, np.asarray(p_est), ts, np.asarray(s_est))
-            row = (f"| {d:.3f} | {r} | {k} | {ps:.2f} | {pb:.2f} | {e4p:.2f} | {e4b:.2f} ({P[0]:.2f} / {P[1]:.2f}) | "
-                   f"{qp:.3f} ({P[2]:.3f}) | {qb:.3f} ({P[3]:.3f}) | {sp:.3f} ({P[4]:.3f}) | {sb:.3f} ({P[5]:.3f}) |")
+            row = (
+                f"| {d:.3f} | {r} | {k} | {ps:.2f} | {pb:.2f} | {e4p:.2f} | {e4b:.2f} ({P[0]:.2f} / {P[1]:.2f}) | "
+                f"{qp:.3f} ({P[2]:.3f}) | {qb:.3f} ({P[3]:.3f}) | {sp:.3f} ({P[4]:.3f}) | {sb:.3f} ({P[5]:.3f}) |"
+            )
             print(row, flush=True)
             rows.append(row)
-    info = (f"\n{n} frames of {cam.height_px}×{cam.width_px} px ({lens[0]}×{lens[1]} lenslets, Imperx B6620 crop), "
-            f"particles in 40×40×24 mm advected by the vortex ring {RING}, plate 12–18 mm, 10 cycles, noise-free "
-            f"frames normalised to I_max = 1.")
-    disp = (f"Particle displacement over the window p5/p50/p95 = "
-            f"{'/'.join(f'{v:.1f}' for v in stats['disp_ml_p5_50_95'])} microlenses/frame; window density "
-            f"min/max = {stats['range'][0]:.2f}/{stats['range'][1]:.2f} × its time mean; time-mean ppm: "
-            + ", ".join(f"{stats[d]['ppm_mean']:.3f}" for d in DENSITIES if d > 0))
+    info = (
+        f"\n{n} frames of {cam.height_px}×{cam.width_px} px ({lens[0]}×{lens[1]} lenslets, Imperx B6620 crop), "
+        f"particles in 40×40×24 mm advected by the vortex ring {RING}, plate 12–18 mm, 10 cycles, noise-free "
+        f"frames normalised to I_max = 1."
+    )
+    disp = (
+        f"Particle displacement over the window p5/p50/p95 = "
+        f"{'/'.join(f'{v:.1f}' for v in stats['disp_ml_p5_50_95'])} microlenses/frame; window density "
+        f"min/max = {stats['range'][0]:.2f}/{stats['range'][1]:.2f} × its time mean; time-mean ppm: "
+        + ", ".join(f"{stats[d]['ppm_mean']:.3f}" for d in DENSITIES if d > 0)
+    )
     print(info + "\n" + disp)
     if a.out:
         with open(a.out, "a") as f:
-            f.write("\n".join(["", "### Table 3 reproduction", info, disp, "", hdr, "|" + "---|" * 11, *rows]) + "\n")
+            f.write(
+                "\n".join(
+                    ["", "### Table 3 reproduction", info, disp, "", hdr, "|" + "---|" * 11, *rows]
+                )
+                + "\n"
+            )
 
 
 if __name__ == "__main__":

@@ -34,7 +34,13 @@ from _common import bandwidth, machine
 def traffic_bound(geom, iterations: int = 1, init: bool = True) -> tuple[float, float]:
     """(bytes, seconds) of the issue-15.1 memory-traffic bound of a timed MART call."""
     nz = geom.vol_shape[0]
-    updates = nz * geom.n_views * geom.q_shape[0] * geom.q_shape[1] * (2 * iterations + (1 if init else 0))
+    updates = (
+        nz
+        * geom.n_views
+        * geom.q_shape[0]
+        * geom.q_shape[1]
+        * (2 * iterations + (1 if init else 0))
+    )
     nbytes = 6.0 * updates
     return nbytes, nbytes / bandwidth()
 
@@ -60,12 +66,22 @@ def setup(n_lenslets, vol_shape, n_side, n_particles, pitch=None, seed=0, voxel=
     if pitch is None:
         cam = crop(base, n_lenslets[0], n_lenslets[1])
     else:  # views resampled at a finer pitch (the paper's 942×628 views of the 470×313 array)
-        cam = Camera(base.main_focal, base.magnification, Lattice("rectangular", *n_lenslets, pitch),
-                     base.mla_focal, base.pixel_pitch, base.width_px, base.height_px, f_number=base.f_number)
+        cam = Camera(
+            base.main_focal,
+            base.magnification,
+            Lattice("rectangular", *n_lenslets, pitch),
+            base.mla_focal,
+            base.pixel_pitch,
+            base.width_px,
+            base.height_px,
+            f_number=base.f_number,
+        )
     nz, ny, nx = vol_shape
     fov = 0.98 * float(cam.object_pitch) * min(n_lenslets)
     voxel = fov / max(nx, ny) if voxel is None else voxel
-    grid = VolumeGrid((-(nx - 1) / 2 * voxel, -(ny - 1) / 2 * voxel, -(nz - 1) / 2 * voxel), voxel, vol_shape)
+    grid = VolumeGrid(
+        (-(nx - 1) / 2 * voxel, -(ny - 1) / 2 * voxel, -(nz - 1) / 2 * voxel), voxel, vol_shape
+    )
     h = (n_side - 1) // 2
     u = np.arange(-h, h + 1, dtype=np.float32) * (4.0 / h)
     uv = np.stack(np.meshgrid(u, u, indexing="xy"), -1).reshape(-1, 2)
@@ -73,8 +89,10 @@ def setup(n_lenslets, vol_shape, n_side, n_particles, pitch=None, seed=0, voxel=
     view_shape = (n_lenslets[1], n_lenslets[0])
     geom = fit_geometry(proj, grid, uv, view_shape)
     b = np.asarray(grid.bounds()) * 0.95
-    pos = jnp.asarray(b[:, 0] + np.random.default_rng(seed).uniform(size=(n_particles, 3)) * (b[:, 1] - b[:, 0]),
-                      jnp.float32)
+    pos = jnp.asarray(
+        b[:, 0] + np.random.default_rng(seed).uniform(size=(n_particles, 3)) * (b[:, 1] - b[:, 0]),
+        jnp.float32,
+    )
     views = particle_views(proj, uv, view_shape, pos)
     jax.block_until_ready(views)
     return cam, grid, geom, views
@@ -92,7 +110,9 @@ def time_ours(geom, views, block, iters=(2, 8), repeats=2, kernel="ours"):
     def run(n):
         t = time.perf_counter()
         if kernel == "ours":
-            jax.block_until_ready(mart(geom, views, iterations=n, views_per_block=block, init="uniform").volume)
+            jax.block_until_ready(
+                mart(geom, views, iterations=n, views_per_block=block, init="uniform").volume
+            )
         else:
             jax.block_until_ready(reference_mart(geom, views, n, block))
         return time.perf_counter() - t
@@ -144,8 +164,11 @@ def sparse_blocks(geom, block):
                     rows.append((r * nt * ns + t * ns + s)[ok].astype(np.int32))
                     cols.append(vox[ok].astype(np.int32))
                     vals.append((wa * wc)[ok])
-        m = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(len(views_b) * nt * ns, nz * ny * nx), dtype=np.float32)
+        m = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(len(views_b) * nt * ns, nz * ny * nx),
+            dtype=np.float32,
+        )
         m.indices = m.indices.astype(np.int32)
         m.indptr = m.indptr.astype(np.int32)
         mats.append((views_b, m, m.T.tocsr()))
@@ -180,14 +203,18 @@ def small(args):
         print(f"ours (matrix-free, {b} views/block): {t:.3f} s/iteration (compile {c:.1f} s)")
     t, c = time_ours(geom, views, block, kernel="reference")
     res[f"reference_s_per_iter_block{block}"] = t
-    print(f"issue-14 kernel (mart_reference.py, {block} views/block): {t:.3f} s/iteration (compile {c:.1f} s); "
-          f"ours is {t / res[f'ours_s_per_iter_block{block}']:.2f}× faster")
+    print(
+        f"issue-14 kernel (mart_reference.py, {block} views/block): {t:.3f} s/iteration (compile {c:.1f} s); "
+        f"ours is {t / res[f'ours_s_per_iter_block{block}']:.2f}× faster"
+    )
     res["rel_diff_vs_reference"] = compare_kernels(geom, views, block, 8)
     print(f"8 iterations: ‖ours − issue-14‖/‖issue-14‖ = {res['rel_diff_vs_reference']:.2e}")
     _, bound = traffic_bound(geom, iterations=1, init=False)
     res["bound_s_per_iter"] = bound
-    print(f"memory-traffic bound {bound:.4f} s/iteration → ours {res[f'ours_s_per_iter_block{block}'] / bound:.1f}× "
-          "the bound")
+    print(
+        f"memory-traffic bound {bound:.4f} s/iteration → ours {res[f'ours_s_per_iter_block{block}'] / bound:.1f}× "
+        "the bound"
+    )
     res["ours_peak_rss_mb"] = peak_rss_mb()
     res["ours_rss_increase_mb"] = rss_mb() - base_rss
     ours_state = 4 * (3 * np.prod(shape) + 2 * views.size)  # volume in/out/update + views, ratio
@@ -210,16 +237,22 @@ def small(args):
     for _ in range(n_it):
         sparse_mart_iteration(mats, e, v, 0.8, eps)
     res["sparse_s_per_iter"] = (time.perf_counter() - t) / n_it
-    print(f"scipy sparse ({block} views/block, {sum(m.nnz for _, m, _ in mats) / 1e6:.0f} M weights, build "
-          f"{build:.1f} s): {res['sparse_s_per_iter']:.3f} s/iteration, weights {nbytes / 2**20:.0f} MB "
-          f"(+ transpose {nbytes_t / 2**20:.0f} MB)")
+    print(
+        f"scipy sparse ({block} views/block, {sum(m.nnz for _, m, _ in mats) / 1e6:.0f} M weights, build "
+        f"{build:.1f} s): {res['sparse_s_per_iter']:.3f} s/iteration, weights {nbytes / 2**20:.0f} MB "
+        f"(+ transpose {nbytes_t / 2**20:.0f} MB)"
+    )
     speed = res["sparse_s_per_iter"] / res[f"ours_s_per_iter_block{block}"]
-    res["speedup_reference_vs_sparse"] = res["sparse_s_per_iter"] / res[f"reference_s_per_iter_block{block}"]
+    res["speedup_reference_vs_sparse"] = (
+        res["sparse_s_per_iter"] / res[f"reference_s_per_iter_block{block}"]
+    )
     mem = nbytes / ours_state
     res["speedup_same_blocks"] = speed
     res["memory_ratio_weights_vs_our_state"] = mem
-    print(f"ratio at {block} views/block: {speed:.2f}× faster; stored weights / our state (volume ×3 + views ×2) "
-          f"= {mem:.0f}×")
+    print(
+        f"ratio at {block} views/block: {speed:.2f}× faster; stored weights / our state (volume ×3 + views ×2) "
+        f"= {mem:.0f}×"
+    )
     del mats
     jnp.zeros(1)
     return res
@@ -235,17 +268,24 @@ def paper(args):
     lens = (942, 628)
     shape = (args.slab or 240, 400, 400)
     t = time.perf_counter()
-    _cam, grid, geom, views = setup(lens, shape, 9, n_particles=round(7944 * shape[0] / 240), pitch=0.0385,
-                                    voxel=0.1)
+    _cam, grid, geom, views = setup(
+        lens, shape, 9, n_particles=round(7944 * shape[0] / 240), pitch=0.0385, voxel=0.1
+    )
     res["setup_s"] = time.perf_counter() - t
     res["voxel_mm"] = float(grid.voxel)
     res["volume"] = shape[::-1]
     res["footprint"] = geom.q_shape
-    print(f"{'paper size' if not args.slab else f'paper-size slab of {shape[0]} slices'}: {shape[::-1]} voxels of "
-          f"{float(grid.voxel):.3f} mm, 81 views of 942×628 (footprint {geom.q_shape[1]}×{geom.q_shape[0]}, canvas "
-          f"box {geom.canvas_box}); setup {res['setup_s']:.1f} s, RSS {rss_mb():.0f} MB")
+    print(
+        f"{'paper size' if not args.slab else f'paper-size slab of {shape[0]} slices'}: {shape[::-1]} voxels of "
+        f"{float(grid.voxel):.3f} mm, 81 views of 942×628 (footprint {geom.q_shape[1]}×{geom.q_shape[0]}, canvas "
+        f"box {geom.canvas_box}); setup {res['setup_s']:.1f} s, RSS {rss_mb():.0f} MB"
+    )
     block = 9
-    kernels = {"ours": lambda: mart(geom, views, iterations=1, views_per_block=block, init="uniform").volume}
+    kernels = {
+        "ours": lambda: (
+            mart(geom, views, iterations=1, views_per_block=block, init="uniform").volume
+        )
+    }
     if args.slab:
         kernels["issue-14 kernel"] = lambda: reference_mart(geom, views, 1, block)[0]
     out = {}
@@ -258,20 +298,29 @@ def paper(args):
         res[f"{name}_iteration_s"] = time.perf_counter() - t
         res[f"{name}_first_call_s"] = first
         res[f"{name}_peak_rss_mb"] = peak_rss_mb()
-        print(f"{name}: one MART iteration ({block} views/block, uniform init incl. one projection): "
-              f"{res[f'{name}_iteration_s']:.2f} s (first call incl. compile {first:.1f} s); peak RSS so far "
-              f"{res[f'{name}_peak_rss_mb']:.0f} MB", flush=True)
+        print(
+            f"{name}: one MART iteration ({block} views/block, uniform init incl. one projection): "
+            f"{res[f'{name}_iteration_s']:.2f} s (first call incl. compile {first:.1f} s); peak RSS so far "
+            f"{res[f'{name}_peak_rss_mb']:.0f} MB",
+            flush=True,
+        )
     nbytes, bound = traffic_bound(geom)
     res["bound_s"], res["bound_bytes"] = bound, nbytes
-    print(f"memory-traffic bound {nbytes / 1e9:.1f} GB / {nbytes / bound / 1e9:.1f} GB/s = {bound:.2f} s → ours "
-          f"{res['ours_iteration_s'] / bound:.1f}× the bound")
+    print(
+        f"memory-traffic bound {nbytes / 1e9:.1f} GB / {nbytes / bound / 1e9:.1f} GB/s = {bound:.2f} s → ours "
+        f"{res['ours_iteration_s'] / bound:.1f}× the bound"
+    )
     if args.slab:
         old = out["issue-14 kernel"]
-        res["rel_diff_vs_reference"] = float(jax.numpy.linalg.norm(out["ours"] - old) / jax.numpy.linalg.norm(old))
-        print(f"‖ours − issue-14‖/‖issue-14‖ = {res['rel_diff_vs_reference']:.2e}; issue-14 kernel / ours = "
-              f"{res['issue-14 kernel_iteration_s'] / res['ours_iteration_s']:.2f}×; ×{240 / shape[0]:g} slices → "
-              f"paper size ≈ {res['ours_iteration_s'] * 240 / shape[0]:.1f} s ours, "
-              f"{res['issue-14 kernel_iteration_s'] * 240 / shape[0]:.1f} s issue-14 kernel")
+        res["rel_diff_vs_reference"] = float(
+            jax.numpy.linalg.norm(out["ours"] - old) / jax.numpy.linalg.norm(old)
+        )
+        print(
+            f"‖ours − issue-14‖/‖issue-14‖ = {res['rel_diff_vs_reference']:.2e}; issue-14 kernel / ours = "
+            f"{res['issue-14 kernel_iteration_s'] / res['ours_iteration_s']:.2f}×; ×{240 / shape[0]:g} slices → "
+            f"paper size ≈ {res['ours_iteration_s'] * 240 / shape[0]:.1f} s ours, "
+            f"{res['issue-14 kernel_iteration_s'] * 240 / shape[0]:.1f} s issue-14 kernel"
+        )
     res["peak_rss_mb"] = peak_rss_mb()
     print(f"peak RSS {res['peak_rss_mb']:.0f} MB (machine total {os_mem_gb():.0f} GB)")
     return res
@@ -287,9 +336,15 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true", help="quick run (64×64×32 voxels, 25 views)")
     ap.add_argument("--skip-paper", action="store_true")
-    ap.add_argument("--paper-only", action="store_true", help="only the paper-size run (in this process)")
-    ap.add_argument("--slab", type=int, default=0,
-                    help="paper-size views and lateral size, SLAB depth slices only, both kernels (extrapolate ×240/SLAB)")
+    ap.add_argument(
+        "--paper-only", action="store_true", help="only the paper-size run (in this process)"
+    )
+    ap.add_argument(
+        "--slab",
+        type=int,
+        default=0,
+        help="paper-size views and lateral size, SLAB depth slices only, both kernels (extrapolate ×240/SLAB)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.paper_only:
@@ -298,7 +353,9 @@ def main():
     res = {"small": small(args)}
     if not args.skip_paper and not args.small:
         extra = ["--slab", str(args.slab)] if args.slab else []
-        proc = subprocess.run([sys.executable, __file__, "--paper-only", *extra], capture_output=True, text=True)
+        proc = subprocess.run(
+            [sys.executable, __file__, "--paper-only", *extra], capture_output=True, text=True
+        )
         print(proc.stdout.strip().rsplit("\n", 1)[0])
         if proc.returncode == 0:
             res["paper"] = json.loads(proc.stdout.strip().splitlines()[-1])

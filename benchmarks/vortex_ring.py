@@ -37,10 +37,22 @@ def main():
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.small:
-        cfg = StudyConfig(lenslets=80, volume=(-5.0, 5.0, -5.0, 5.0, -3.0, 3.0), views_per_side=5,
-                          views_per_block=5, pod_views=5, ring_radius=2.5, ring_core=1.0, circulation=1.0,
-                          n_frames=120, plate_period=24, pairs=(50, 60), windows=(24, 16), overlaps=(12, 8),
-                          plate_z=(4.0, 6.0))
+        cfg = StudyConfig(
+            lenslets=80,
+            volume=(-5.0, 5.0, -5.0, 5.0, -3.0, 3.0),
+            views_per_side=5,
+            views_per_block=5,
+            pod_views=5,
+            ring_radius=2.5,
+            ring_core=1.0,
+            circulation=1.0,
+            n_frames=120,
+            plate_period=24,
+            pairs=(50, 60),
+            windows=(24, 16),
+            overlaps=(12, 8),
+            plate_z=(4.0, 6.0),
+        )
     else:
         cfg = StudyConfig()
     print(machine())
@@ -50,18 +62,30 @@ def main():
     wall = time.perf_counter() - t
     pitch = float(cfg.camera().object_pitch)
     cases = [c for c in ("ideal", "without_structure", "with_structure") if c in res]
-    print(f"\nstd of the velocity error, mm/frame | microlenses (1 microlens = {pitch:.3f} mm), {wall:.0f} s total")
+    print(
+        f"\nstd of the velocity error, mm/frame | microlenses (1 microlens = {pitch:.3f} mm), {wall:.0f} s total"
+    )
     print("| case | u | v | w | valid | MART Q |\n|---|---|---|---|---|---|")
     for case in cases:
         r = res[case]
-        cells = [f"{m:.4f} \\| {ml:.3f}" for m, ml in zip(r["std_mm"], r["std_microlens"], strict=True)]
+        cells = [
+            f"{m:.4f} \\| {ml:.3f}" for m, ml in zip(r["std_mm"], r["std_microlens"], strict=True)
+        ]
         q = f"{r['mart_quality']:.3f}" if "mart_quality" in r else "–"
         print(f"| {case.replace('_', ' ')} | {' | '.join(cells)} | {r['valid']:.2f} | {q} |")
-    print(f"{res['ideal']['n_vectors']} interior vectors over {len(cfg.pairs)} pairs; "
-          f"true rms velocity (u, v, w): {np.round(res['ideal']['true_rms_mm'], 4)} mm/frame")
-    out = {"machine": machine(), "wall_s": wall, "config": dict(vars(cfg)),
-           "results": {c: {k: np.asarray(v).tolist() for k, v in r.items() if k != "err_mm"}
-                       for c, r in res.items()}}
+    print(
+        f"{res['ideal']['n_vectors']} interior vectors over {len(cfg.pairs)} pairs; "
+        f"true rms velocity (u, v, w): {np.round(res['ideal']['true_rms_mm'], 4)} mm/frame"
+    )
+    out = {
+        "machine": machine(),
+        "wall_s": wall,
+        "config": dict(vars(cfg)),
+        "results": {
+            c: {k: np.asarray(v).tolist() for k, v in r.items() if k != "err_mm"}
+            for c, r in res.items()
+        },
+    }
     if "with_structure" in res and "without_structure" in res:
         ea, eb = res["without_structure"]["err_mm"], res["with_structure"]["err_mm"]
         a, b = ea.std(axis=0), eb.std(axis=0)
@@ -70,25 +94,49 @@ def main():
         lo, hi = _bootstrap_increase(ea, eb)
         dml = (b - a) / pitch
         added = (eb - ea).std(axis=0) / pitch
-        w_ok = all(res[c]["std_mm"][2] > max(res[c]["std_mm"][:2]) for c in ("without_structure", "with_structure"))
-        out["increase"] = {"per_component": inc.tolist(), "ci95_low": lo.tolist(), "ci95_high": hi.tolist(),
-                           "total": float(tot), "microlens": dml.tolist(), "added_std_microlens": added.tolist()}
+        w_ok = all(
+            res[c]["std_mm"][2] > max(res[c]["std_mm"][:2])
+            for c in ("without_structure", "with_structure")
+        )
+        out["increase"] = {
+            "per_component": inc.tolist(),
+            "ci95_low": lo.tolist(),
+            "ci95_high": hi.tolist(),
+            "total": float(tot),
+            "microlens": dml.tolist(),
+            "added_std_microlens": added.tolist(),
+        }
         print("\n| paper statement (Section 5.2.2) | here |\n|---|---|")
-        print(f"| w error considerably larger than u, v (tomographic cases) | {'yes' if w_ok else 'NO'}: w/max(u, v) = "
-              f"{res['without_structure']['std_mm'][2] / max(res['without_structure']['std_mm'][:2]):.2f} without, "
-              f"{res['with_structure']['std_mm'][2] / max(res['with_structure']['std_mm'][:2]):.2f} with structure |")
-        print("| structure raises the error in u, v, w | " + ", ".join(
-            f"{c} {100 * i:+.1f} % [{100 * lo_:+.1f}, {100 * hi_:+.1f}]" for c, i, lo_, hi_ in zip("uvw", inc, lo, hi,
-                                                                                                   strict=True)) + " |")
-        print(f"| increase < 16 % | {'yes' if np.all(inc < 0.16) else 'NO'}: max {100 * np.max(inc):+.1f} % "
-              f"(|std| {100 * tot:+.1f} %) |")
-        print(f"| increase < 0.3 microlenses | {'yes' if np.all(dml < 0.3) else 'NO'}: max {np.max(dml):+.3f} |")
-        print(f"| (extra) std of with − without field, microlenses | u {added[0]:.3f}, v {added[1]:.3f}, "
-              f"w {added[2]:.3f} |")
+        print(
+            f"| w error considerably larger than u, v (tomographic cases) | {'yes' if w_ok else 'NO'}: w/max(u, v) = "
+            f"{res['without_structure']['std_mm'][2] / max(res['without_structure']['std_mm'][:2]):.2f} without, "
+            f"{res['with_structure']['std_mm'][2] / max(res['with_structure']['std_mm'][:2]):.2f} with structure |"
+        )
+        print(
+            "| structure raises the error in u, v, w | "
+            + ", ".join(
+                f"{c} {100 * i:+.1f} % [{100 * lo_:+.1f}, {100 * hi_:+.1f}]"
+                for c, i, lo_, hi_ in zip("uvw", inc, lo, hi, strict=True)
+            )
+            + " |"
+        )
+        print(
+            f"| increase < 16 % | {'yes' if np.all(inc < 0.16) else 'NO'}: max {100 * np.max(inc):+.1f} % "
+            f"(|std| {100 * tot:+.1f} %) |"
+        )
+        print(
+            f"| increase < 0.3 microlenses | {'yes' if np.all(dml < 0.3) else 'NO'}: max {np.max(dml):+.3f} |"
+        )
+        print(
+            f"| (extra) std of with − without field, microlenses | u {added[0]:.3f}, v {added[1]:.3f}, "
+            f"w {added[2]:.3f} |"
+        )
         pod = res["pod"]
-        print(f"POD: {pod['surface_modes']} surface modes (rule {cfg.pod_rule!r}); {pod['distinct_depths']} distinct "
-              f"plate depths; σ_i/σ_1 = {np.round(pod['sigma_head'][:6], 4)}; separated vs structure-free views "
-              f"Q = {pod['view_quality']:.4f}, intensity ratio {pod['intensity_ratio']:.3f}")
+        print(
+            f"POD: {pod['surface_modes']} surface modes (rule {cfg.pod_rule!r}); {pod['distinct_depths']} distinct "
+            f"plate depths; σ_i/σ_1 = {np.round(pod['sigma_head'][:6], 4)}; separated vs structure-free views "
+            f"Q = {pod['view_quality']:.4f}, intensity ratio {pod['intensity_ratio']:.3f}"
+        )
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1, default=float)

@@ -11,5 +11,14 @@ from lffsi_jax import calib, correlate, flow, fsi, lightfield, optics, separate,
 from lffsi_jax._version import __version__
 
 __all__ = [
-    "__version__", "calib", "correlate", "flow", "fsi", "lightfield", "optics", "separate", "structure", "synth",
+    "__version__",
+    "calib",
+    "correlate",
+    "flow",
+    "fsi",
+    "lightfield",
+    "optics",
+    "separate",
+    "structure",
+    "synth",
 ]

@@ -16,5 +16,8 @@ def compiling(stage: str, key) -> None:
         return
     _SEEN.add((stage, key))
     if not os.environ.get("LFFSI_QUIET"):
-        print(f"[lffsi_jax] {stage}: compiling for {key} (first call only; later calls reuse it)", file=sys.stderr,
-              flush=True)
+        print(
+            f"[lffsi_jax] {stage}: compiling for {key} (first call only; later calls reuse it)",
+            file=sys.stderr,
+            flush=True,
+        )

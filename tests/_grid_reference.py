@@ -21,9 +21,14 @@ def blob_centres(white: np.ndarray, pitch: float, frac: float = 0.7) -> np.ndarr
     props = measure.regionprops(labels, intensity_image=img)
     area = np.median([p.area for p in props])
     h, w = img.shape
-    out = [p.centroid_weighted[::-1] for p in props
-           if 0.6 * area < p.area < 1.4 * area and min(p.bbox[:2]) > 0
-           and p.bbox[2] < h and p.bbox[3] < w]
+    out = [
+        p.centroid_weighted[::-1]
+        for p in props
+        if 0.6 * area < p.area < 1.4 * area
+        and min(p.bbox[:2]) > 0
+        and p.bbox[2] < h
+        and p.bbox[3] < w
+    ]
     return np.asarray(out, float)
 
 
@@ -43,8 +48,9 @@ def lattice_from_points(pts: np.ndarray):
     return coef[:2], coef[2], st, pts - a @ coef
 
 
-def disc_white(shape, origin, basis, n_s, n_t, *, radius, edge=0.6, transmission=None,
-               envelope=None):
+def disc_white(
+    shape, origin, basis, n_s, n_t, *, radius, edge=0.6, transmission=None, envelope=None
+):
     """Analytic white image of a rectangular array: lenslet (s, t) at origin + s·e_s + t·e_t
     (px) lights a disc of ``radius`` px with a tanh edge of width ``edge`` px, times its
     ``transmission`` (n_t, n_s) and the smooth ``envelope`` (H, W) (vignetting). Returns the
@@ -63,8 +69,11 @@ def disc_white(shape, origin, basis, n_s, n_t, *, radius, edge=0.6, transmission
             ok = (si >= 0) & (si < n_s) & (ti >= 0) & (ti < n_t)
             c = centres[ti.clip(0, n_t - 1), si.clip(0, n_s - 1)]
             r = np.hypot(cols - c[..., 0], rows - c[..., 1])
-            img += np.where(ok, tr[ti.clip(0, n_t - 1), si.clip(0, n_s - 1)], 0.0) * 0.5 * (
-                1.0 - np.tanh((r - radius) / edge))
+            img += (
+                np.where(ok, tr[ti.clip(0, n_t - 1), si.clip(0, n_s - 1)], 0.0)
+                * 0.5
+                * (1.0 - np.tanh((r - radius) / edge))
+            )
     return img * (1.0 if envelope is None else envelope), centres
 
 

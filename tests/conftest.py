@@ -13,8 +13,12 @@ from hypothesis import HealthCheck, settings
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 settings.register_profile(
-    "lffsi", deadline=None, max_examples=20, suppress_health_check=[HealthCheck.too_slow],
-    derandomize=True, print_blob=True,
+    "lffsi",
+    deadline=None,
+    max_examples=20,
+    suppress_health_check=[HealthCheck.too_slow],
+    derandomize=True,
+    print_blob=True,
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "lffsi"))
 

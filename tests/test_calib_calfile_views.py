@@ -13,14 +13,20 @@ def _save(path, **kw):
     rng = np.random.default_rng(0)
     xyz = rng.uniform(-1, 1, (200, 3))
     uv = rng.integers(-3, 4, (200, 2)).astype(float)
-    st = np.stack([xyz[:, 0] + 0.1 * uv[:, 0] * xyz[:, 2], xyz[:, 1] + 0.1 * uv[:, 1] * xyz[:, 2]], -1)
+    st = np.stack(
+        [xyz[:, 0] + 0.1 * uv[:, 0] * xyz[:, 2], xyz[:, 1] + 0.1 * uv[:, 1] * xyz[:, 2]], -1
+    )
     model, report = fit_dlfc(xyz, uv, st, order=2)
     grid = LensletGrid("hexagonal", (40, 60), (5.0, 5.0), [[11.5, 0.0], [0.0, 9.96]], n_s=4, n_t=3)
-    return save_calibration(path, grid=grid, dlfc=model, report=report, camera_toml="", inputs={}, **kw)
+    return save_calibration(
+        path, grid=grid, dlfc=model, report=report, camera_toml="", inputs={}, **kw
+    )
 
 
 def test_view_keys_round_trip_and_old_files_read_as_bilinear(tmp_path):
-    cal = load_calibration(_save(tmp_path / "a.npz", view_kernel="gaussian", aperture_radius_px=5.7))
+    cal = load_calibration(
+        _save(tmp_path / "a.npz", view_kernel="gaussian", aperture_radius_px=5.7)
+    )
     assert cal.view_kernel == "gaussian" and abs(cal.aperture_radius_px - 5.7) < 1e-12
     old = dict(np.load(_save(tmp_path / "b.npz")))
     del old["views/kernel"]
@@ -29,8 +35,13 @@ def test_view_keys_round_trip_and_old_files_read_as_bilinear(tmp_path):
     assert cal.view_kernel == "bilinear" and cal.aperture_radius_px is None
 
 
-@pytest.mark.parametrize("key, value, match", [("views/kernel", "box", "views/kernel"),
-                                                ("views/aperture_radius_px", -1.0, "aperture_radius_px")])
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        ("views/kernel", "box", "views/kernel"),
+        ("views/aperture_radius_px", -1.0, "aperture_radius_px"),
+    ],
+)
 def test_bad_view_keys_name_the_file_and_key(tmp_path, key, value, match):
     z = dict(np.load(_save(tmp_path / "a.npz", aperture_radius_px=5.0)))
     z[key] = np.array(value)

@@ -26,13 +26,19 @@ def test_term_counts():
     # depth terms z^j·{1, x, y, u, v} of total degree 4 and 5: 2 × 5 more
     e = exponents(3, 5)
     assert e.shape == (66, 5) and np.array_equal(e[:56], exponents(3))
-    assert np.all(e[56:].sum(axis=1) > 3) and np.all(e[56:, 2] >= 3) and np.all(np.delete(e[56:], 2, 1).sum(1) <= 1)
+    assert (
+        np.all(e[56:].sum(axis=1) > 3)
+        and np.all(e[56:, 2] >= 3)
+        and np.all(np.delete(e[56:], 2, 1).sum(1) <= 1)
+    )
     assert len({tuple(r) for r in e}) == 66
     with pytest.raises(ValueError, match="z_order must be 0"):
         exponents(3, 3)
     from lffsi_jax.calib import default_z_order
 
-    assert [default_z_order(3, n) for n in (5, 6, 7, 9)] == [0, 0, 5, 5] and default_z_order(4, 9) == 0
+    assert [default_z_order(3, n) for n in (5, 6, 7, 9)] == [0, 0, 5, 5] and default_z_order(
+        4, 9
+    ) == 0
 
 
 @given(order=st.sampled_from([3, 4]), seed=st.integers(0, 2**31 - 1))
@@ -47,7 +53,9 @@ def test_exact_polynomial_recovered(order, seed):
     st_ = np.prod(q[:, None, :] ** e[None], axis=2) @ coef  # NumPy reference evaluation
     model, rep = fit_dlfc(xyz, uv, st_, order=order)
     # exact data: float64 solve, well conditioned (cond < 1e3) → coefficients to ~1e-9 relative
-    np.testing.assert_allclose(np.asarray(model.coeffs, np.float64), coef, atol=1e-6 * np.abs(coef).max())
+    np.testing.assert_allclose(
+        np.asarray(model.coeffs, np.float64), coef, atol=1e-6 * np.abs(coef).max()
+    )
     assert rep.rms < 1e-4  # float32 storage of coefficients: |st| ≲ 1e3 × 1e-7
     np.testing.assert_allclose(np.asarray(dlfc_map(model, xyz[:50], uv[:50])), st_[:50], atol=1e-3)
 
@@ -59,7 +67,9 @@ def test_fit_ray_model_model_error():
     pts = np.array([(x, y, z) for z in np.linspace(-20, 20, 9) for x in g for y in g[2:-2]])
     xyz, uv = np.repeat(pts, len(UV), 0), np.tile(UV, (len(pts), 1))
     with jax.enable_x64(True):
-        c64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if isinstance(a, jax.Array) else a, cam)
+        c64 = jax.tree.map(
+            lambda a: jnp.asarray(a, jnp.float64) if isinstance(a, jax.Array) else a, cam
+        )
         st_ = np.asarray(jax.vmap(project, (None, 0, 0))(c64, jnp.asarray(xyz), jnp.asarray(uv)))
     rms = {}
     for order, z_order in ((3, 0), (4, 0), (3, 5)):
@@ -96,12 +106,20 @@ def test_calibration_file_round_trip_with_depth_terms(rng, tmp_path):
     grid = LensletGrid("rectangular", (60, 80), (5, 5), [[10, 0], [0, 10]], n_s=7, n_t=5)
     for z_order in (5, 0):
         model, rep = fit_dlfc(xyz, uv, st_, order=3, z_order=z_order)
-        path = save_calibration(tmp_path / f"cal{z_order}.npz", grid=grid, dlfc=model, report=rep,
-                                camera_toml="", inputs={})
+        path = save_calibration(
+            tmp_path / f"cal{z_order}.npz",
+            grid=grid,
+            dlfc=model,
+            report=rep,
+            camera_toml="",
+            inputs={},
+        )
         cal = load_calibration(path)
         assert (cal.dlfc.order, cal.dlfc.z_order) == (3, z_order)
-        np.testing.assert_array_equal(np.asarray(dlfc_map(cal.dlfc, xyz[:20], uv[:20])),
-                                      np.asarray(dlfc_map(model, xyz[:20], uv[:20])))
+        np.testing.assert_array_equal(
+            np.asarray(dlfc_map(cal.dlfc, xyz[:20], uv[:20])),
+            np.asarray(dlfc_map(model, xyz[:20], uv[:20])),
+        )
     # a file written before z_order existed (no dlfc/z_order key) reads as z_order = 0
     old = dict(np.load(tmp_path / "cal0.npz"))
     del old["dlfc/z_order"]

@@ -37,10 +37,16 @@ DEPTHS = [-20.0, -10.0, 0.0, 10.0, 20.0]
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("calib_ds")
-    cfg = SynthConfig.model_validate({
-        "camera": {"crop": [40, 28]}, "sequence": {"n_frames": 1}, "particles": None,
-        "flow": {"kind": "none"}, "surface": {"kind": "none"},
-        "target": {"depths_mm": DEPTHS, "samples_per_pixel": 32}})
+    cfg = SynthConfig.model_validate(
+        {
+            "camera": {"crop": [40, 28]},
+            "sequence": {"n_frames": 1},
+            "particles": None,
+            "flow": {"kind": "none"},
+            "surface": {"kind": "none"},
+            "target": {"depths_mm": DEPTHS, "samples_per_pixel": 32},
+        }
+    )
     write_dataset(cfg, out, progress=False)
     return out
 
@@ -56,11 +62,24 @@ def calibrated(dataset):
     axis = np.asarray(grid.to_st(cam.sensor_to_pixel(jnp.zeros(2))))
 
     def corr(img, z, white_img):
-        views, st = perspective_views(img, grid, uv, dark=dark if white_img is not None else None, white=white_img)
-        return depth_correspondences(np.asarray(views), np.asarray(st), uv, z, pitch_mm=tg.pitch_mm, axis_st=axis,
-                                     shifts=axis_shift(cam, z, uv), sign=-1.0)
+        views, st = perspective_views(
+            img, grid, uv, dark=dark if white_img is not None else None, white=white_img
+        )
+        return depth_correspondences(
+            np.asarray(views),
+            np.asarray(st),
+            uv,
+            z,
+            pitch_mm=tg.pitch_mm,
+            axis_st=axis,
+            shifts=axis_shift(cam, z, uv),
+            sign=-1.0,
+        )
 
-    cs = [corr(read_tiff(f).astype(np.float32), z, white) for f, z in zip(tg.files, tg.z_mm, strict=True)]
+    cs = [
+        corr(read_tiff(f).astype(np.float32), z, white)
+        for f, z in zip(tg.files, tg.z_mm, strict=True)
+    ]
     model, report = fit_dlfc(*Correspondences.concat(cs), order=3)
     return cam, grid, uv, cs, model, report, corr
 
@@ -99,22 +118,45 @@ def test_model_mismatch(calibrated, key):
     """Test images differ from the calibration images: new depths, 16 instead of 32 samples per
     pixel, no sensor noise, and a vignetting stop that darkens the outer views."""
     cam, _, uv, _, model, _, corr = calibrated
-    vign = eqx.tree_at(lambda c: (c.stop_distance, c.stop_diameter), cam,
-                       (jnp.asarray(20.0), jnp.asarray(0.8 * float(cam.aperture))))
+    vign = eqx.tree_at(
+        lambda c: (c.stop_distance, c.stop_diameter),
+        cam,
+        (jnp.asarray(20.0), jnp.asarray(0.8 * float(cam.aperture))),
+    )
     ml = float(cam.object_pitch)
     for i, z in enumerate((-15.0, 5.0)):
-        img = 2500.0 * render_surface(vign, Plate(z, DotGridTexture(1.0, 0.45)), jax.random.fold_in(key, i),
-                                      samples_per_pixel=16)
+        img = 2500.0 * render_surface(
+            vign,
+            Plate(z, DotGridTexture(1.0, 0.45)),
+            jax.random.fold_in(key, i),
+            samples_per_pixel=16,
+        )
         err, n, converged = _triangulated_errors(model, cam, uv, corr(np.asarray(img), z, None))
         rms = np.sqrt(np.mean(err**2, axis=0))
         print(f"mismatch z={z:+.0f} mm: {n} dots, rms x,y,z = {rms / ml} microlenses")
         # 16 spp (noisier) and vignetting (asymmetric blobs in the outer views): 2× the bounds above
-        assert n >= 6 and converged and rms[0] < 0.1 * ml and rms[1] < 0.1 * ml and rms[2] < 2.0 * ml
+        assert (
+            n >= 6 and converged and rms[0] < 0.1 * ml and rms[1] < 0.1 * ml and rms[2] < 2.0 * ml
+        )
 
 
 def _cli(d: Path, target: Path, out: Path, *extra) -> int:
-    return main(["calibrate", "--white", str(d / "white.tif"), "--dark", str(d / "dark.tif"), "--target",
-                 str(target), "--camera", str(d / "camera.toml"), "--out", str(out), *extra])
+    return main(
+        [
+            "calibrate",
+            "--white",
+            str(d / "white.tif"),
+            "--dark",
+            str(d / "dark.tif"),
+            "--target",
+            str(target),
+            "--camera",
+            str(d / "camera.toml"),
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
 
 
 def test_cli_end_to_end(dataset, tmp_path, capsys):
@@ -127,23 +169,32 @@ def test_cli_end_to_end(dataset, tmp_path, capsys):
     assert cal.dlfc.z_order == 0  # 5 target depths: too few for the default depth terms (≥ 7)
     assert cal.grid.n_s == 40 and cal.grid.n_t == 28
     assert set(cal.provenance["inputs"]) >= {"white", "dark", "camera", "target", "position[0]"}
-    assert len(cal.provenance["inputs"]["white"]["sha256"]) == 64 and "lffsi_jax" in cal.provenance["software"]
+    assert (
+        len(cal.provenance["inputs"]["white"]["sha256"]) == 64
+        and "lffsi_jax" in cal.provenance["software"]
+    )
 
 
 def test_cli_bad_inputs(dataset, tmp_path, capsys):
-    doc = {"target": {"kind": "dot_grid", "pitch_mm": 1.0},
-           "positions": [{"file": str(dataset / "calib/z+0.000.tif"), "z_mm": 0.0}]}
+    doc = {
+        "target": {"kind": "dot_grid", "pitch_mm": 1.0},
+        "positions": [{"file": str(dataset / "calib/z+0.000.tif"), "z_mm": 0.0}],
+    }
     bad = tmp_path / "missing_key.toml"
     bad.write_text(tomli_w.dumps(doc))
     assert _cli(dataset, bad, tmp_path / "a.npz") == 1
-    assert "missing_key.toml: target.dot_diameter_mm: missing required key" in capsys.readouterr().err
+    assert (
+        "missing_key.toml: target.dot_diameter_mm: missing required key" in capsys.readouterr().err
+    )
 
     doc["target"]["dot_diameter_mm"] = 0.45
     one = tmp_path / "one_depth.toml"
     one.write_text(tomli_w.dumps(doc))
     assert _cli(dataset, one, tmp_path / "b.npz") == 1
     err = capsys.readouterr().err
-    assert "one_depth.toml" in err and "ill-conditioned" in err and "z takes 1 distinct value" in err
+    assert (
+        "one_depth.toml" in err and "ill-conditioned" in err and "z takes 1 distinct value" in err
+    )
 
     blank = tmp_path / "blank.tif"
     write_tiff(blank, read_tiff(dataset / "dark.tif"))

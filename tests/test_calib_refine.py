@@ -11,20 +11,27 @@ from lffsi_jax.optics import crop, imperx_b6620, project
 
 
 def _to64(tree):
-    return jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a, tree)
+    return jax.tree.map(
+        lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a, tree
+    )
 
 
 @pytest.fixture(scope="module")
 def case():
     cam = crop(imperx_b6620(), 48, 32)
-    cam = eqx.tree_at(lambda c: (c.lattice.rotation, c.lattice.offset), cam,
-                      (jnp.asarray(0.002), jnp.asarray([0.01, -0.005])))
+    cam = eqx.tree_at(
+        lambda c: (c.lattice.rotation, c.lattice.offset),
+        cam,
+        (jnp.asarray(0.002), jnp.asarray([0.01, -0.005])),
+    )
     uv = view_grid(5)[::6]
     g = np.arange(-3.0, 4.0, 2.0)
     pts = np.array([(x, y, z) for z in (-20, -10, 0, 10, 20) for x in g for y in g])
     xyz, uvs = np.repeat(pts, len(uv), 0), np.tile(uv, (len(pts), 1))
     with jax.enable_x64(True):
-        st = np.asarray(jax.vmap(project, (None, 0, 0))(_to64(cam), jnp.asarray(xyz), jnp.asarray(uvs)))
+        st = np.asarray(
+            jax.vmap(project, (None, 0, 0))(_to64(cam), jnp.asarray(xyz), jnp.asarray(uvs))
+        )
     return cam, xyz, uvs, st
 
 
@@ -52,11 +59,26 @@ def test_refinement_recovers_perturbed_camera(case):
     cam, xyz, uvs, st = case
     true = {p: np.asarray(PARAMETERS[p][0](cam)) for p in PARAMETERS}
     pert = eqx.tree_at(
-        lambda c: (c.main_focal, c.magnification, c.sensor_gap, c.lattice.rotation, c.lattice.offset), cam,
-        (cam.main_focal * 1.03, cam.magnification * 0.96, cam.sensor_gap * 1.05, jnp.asarray(0.0),
-         jnp.asarray([0.0, 0.0])))
+        lambda c: (
+            c.main_focal,
+            c.magnification,
+            c.sensor_gap,
+            c.lattice.rotation,
+            c.lattice.offset,
+        ),
+        cam,
+        (
+            cam.main_focal * 1.03,
+            cam.magnification * 0.96,
+            cam.sensor_gap * 1.05,
+            jnp.asarray(0.0),
+            jnp.asarray([0.0, 0.0]),
+        ),
+    )
     r = refine_camera(pert, xyz, uvs, st)
-    assert r.converged and r.rms_before > 0.3 and r.rms_after < 1e-8  # exact data → float64 round-off
+    assert (
+        r.converged and r.rms_before > 0.3 and r.rms_after < 1e-8
+    )  # exact data → float64 round-off
     for name, v in r.values.items():
         np.testing.assert_allclose(v, true[name], rtol=1e-7, atol=1e-9)
     # with 0.02-lenslet noise the parameters come back within 0.2 % (and rotation/offset to µrad/µm)
@@ -70,5 +92,10 @@ def test_refinement_recovers_perturbed_camera(case):
 
 def test_unknown_parameter():
     with pytest.raises(ValueError, match="subset"):
-        refine_camera(crop(imperx_b6620(), 8, 8), np.zeros((1, 3)), np.zeros((1, 2)), np.zeros((1, 2)),
-                      params=("focal",))
+        refine_camera(
+            crop(imperx_b6620(), 8, 8),
+            np.zeros((1, 3)),
+            np.zeros((1, 2)),
+            np.zeros((1, 2)),
+            params=("focal",),
+        )

@@ -17,7 +17,11 @@ def model():
     g = np.arange(-7.0, 8.0)
     pts = np.array([(x, y, z) for z in np.linspace(-20, 20, 9) for x in g for y in g[2:-2]])
     xyz, uv = np.repeat(pts, len(UV), 0), np.tile(UV, (len(pts), 1))
-    st_ = np.asarray(jax.vmap(project, (None, 0, 0))(cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uv, jnp.float32)))
+    st_ = np.asarray(
+        jax.vmap(project, (None, 0, 0))(
+            cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uv, jnp.float32)
+        )
+    )
     return fit_dlfc(xyz, uv, st_, order=4)[0]
 
 
@@ -55,7 +59,9 @@ def test_noise_and_mask(model, rng):
     # the Gauss–Newton σ must describe the scatter: normalised errors have unit RMS (±25 % for 128 pts)
     ratio = np.sqrt(np.mean((err / sig) ** 2, axis=0))
     assert np.all((ratio > 0.75) & (ratio < 1.25)), ratio
-    np.testing.assert_allclose(np.asarray(res.rms), sigma * np.sqrt(2), rtol=0.3)  # 2D RMS of N(0, σ²) pairs
+    np.testing.assert_allclose(
+        np.asarray(res.rms), sigma * np.sqrt(2), rtol=0.3
+    )  # 2D RMS of N(0, σ²) pairs
 
 
 def test_unconvergeable_points_are_flagged(model, rng):

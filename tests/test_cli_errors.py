@@ -31,17 +31,40 @@ def calibrated(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli_errors")
     save_camera(CAM, d / "camera.toml")
     uv = view_grid(2.0)
-    g = np.stack(np.meshgrid(np.linspace(-1.6, 1.6, 5), np.linspace(-1.3, 1.3, 5), np.linspace(-4, 4, 5),
-                             indexing="ij"), -1).reshape(-1, 3)
+    g = np.stack(
+        np.meshgrid(
+            np.linspace(-1.6, 1.6, 5),
+            np.linspace(-1.3, 1.3, 5),
+            np.linspace(-4, 4, 5),
+            indexing="ij",
+        ),
+        -1,
+    ).reshape(-1, 3)
     xyz = np.repeat(g, len(uv), 0)
     uvs = np.tile(uv, (len(g), 1))
-    stv = np.asarray(jax.vmap(lambda p, q: project(CAM, p, q))(jnp.asarray(xyz, jnp.float32), jnp.asarray(uvs, jnp.float32)))
+    stv = np.asarray(
+        jax.vmap(lambda p, q: project(CAM, p, q))(
+            jnp.asarray(xyz, jnp.float32), jnp.asarray(uvs, jnp.float32)
+        )
+    )
     model, report = fit_dlfc(xyz, uvs, stv, order=3)
     c = np.asarray(CAM.microimage_centers())
-    grid = LensletGrid("rectangular", SHAPE, c[0, 0], np.stack([c[0, 1] - c[0, 0], c[1, 0] - c[0, 0]]),
-                       n_s=CAM.lattice.n_s, n_t=CAM.lattice.n_t)
-    save_calibration(d / "cal.npz", grid=grid, dlfc=model, report=report, camera_toml=(d / "camera.toml").read_text(),
-                     inputs={"camera": d / "camera.toml"})
+    grid = LensletGrid(
+        "rectangular",
+        SHAPE,
+        c[0, 0],
+        np.stack([c[0, 1] - c[0, 0], c[1, 0] - c[0, 0]]),
+        n_s=CAM.lattice.n_s,
+        n_t=CAM.lattice.n_t,
+    )
+    save_calibration(
+        d / "cal.npz",
+        grid=grid,
+        dlfc=model,
+        report=report,
+        camera_toml=(d / "camera.toml").read_text(),
+        inputs={"camera": d / "camera.toml"},
+    )
     rng = np.random.default_rng(0)
     tifffile.imwrite(d / "raw.tif", rng.integers(0, 4000, SHAPE, dtype=np.uint16))
     return d
@@ -53,18 +76,25 @@ def _run(argv, capsys) -> tuple[int, str]:
     return rc, err
 
 
-@pytest.mark.parametrize("exc", [
-    lambda: np.linalg.inv(np.zeros((2, 2))),  # numpy LinAlgError (a ValueError raised inside numpy)
-    lambda: np.zeros(3)[5],  # IndexError
-    lambda: jnp.zeros((2, 3)) @ jnp.zeros((2, 3)),  # a JAX shape error (TypeError)
-])
+@pytest.mark.parametrize(
+    "exc",
+    [
+        lambda: np.linalg.inv(
+            np.zeros((2, 2))
+        ),  # numpy LinAlgError (a ValueError raised inside numpy)
+        lambda: np.zeros(3)[5],  # IndexError
+        lambda: jnp.zeros((2, 3)) @ jnp.zeros((2, 3)),  # a JAX shape error (TypeError)
+    ],
+)
 def test_unexpected_library_errors_are_one_line(exc, monkeypatch, capsys):
     from lffsi_jax.cli import surface
 
     monkeypatch.setattr(surface, "run", lambda args: exc())
     rc, err = _run(["surface", "x.tif", "--calibration", "c.npz", "--out", "o"], capsys)
     assert rc == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1
-    assert err.startswith("lffsi surface: error: unexpected failure") and "report it" in err  # says what to do
+    assert (
+        err.startswith("lffsi surface: error: unexpected failure") and "report it" in err
+    )  # says what to do
 
 
 def test_ctrl_c_is_exit_130_without_traceback(monkeypatch, capsys):
@@ -78,7 +108,15 @@ def test_ctrl_c_is_exit_130_without_traceback(monkeypatch, capsys):
     assert rc == 130 and "interrupted" in err and "Traceback" not in err
 
 
-CORRUPTIONS = ("truncate", "garbage", "float_nan", "wrong_shape", "three_d", "empty_file", "json_as_tif")
+CORRUPTIONS = (
+    "truncate",
+    "garbage",
+    "float_nan",
+    "wrong_shape",
+    "three_d",
+    "empty_file",
+    "json_as_tif",
+)
 
 
 def _corrupt(path, how: str, rng) -> None:
@@ -104,8 +142,12 @@ COMMANDS = ("surface", "flow", "separate", "perspectives")
 
 
 @settings(max_examples=24)
-@given(command=st.sampled_from(COMMANDS), how=st.sampled_from(CORRUPTIONS), seed=st.integers(0, 2**16))
-def test_corrupted_frames_give_a_message_not_a_traceback(calibrated, tmp_path_factory, command, how, seed):
+@given(
+    command=st.sampled_from(COMMANDS), how=st.sampled_from(CORRUPTIONS), seed=st.integers(0, 2**16)
+)
+def test_corrupted_frames_give_a_message_not_a_traceback(
+    calibrated, tmp_path_factory, command, how, seed
+):
     import contextlib
     import io
 
@@ -114,16 +156,31 @@ def test_corrupted_frames_give_a_message_not_a_traceback(calibrated, tmp_path_fa
     bad.write_bytes((calibrated / "raw.tif").read_bytes())
     _corrupt(bad, how, np.random.default_rng(seed))
     cal = str(calibrated / "cal.npz")
-    argv = {"surface": ["surface", str(bad), "--calibration", cal, "--out", str(d / "o")],
-            "flow": ["flow", str(bad), "--calibration", cal, "--out", str(d / "o"), "--quiet", "--windows", "8",
-                     "--overlaps", "4"],
-            "separate": ["separate", str(bad), "--out", str(d / "o")],
-            "perspectives": ["perspectives", str(bad), "--calibration", cal, "--out", str(d / "o")]}[command]
+    argv = {
+        "surface": ["surface", str(bad), "--calibration", cal, "--out", str(d / "o")],
+        "flow": [
+            "flow",
+            str(bad),
+            "--calibration",
+            cal,
+            "--out",
+            str(d / "o"),
+            "--quiet",
+            "--windows",
+            "8",
+            "--overlaps",
+            "4",
+        ],
+        "separate": ["separate", str(bad), "--out", str(d / "o")],
+        "perspectives": ["perspectives", str(bad), "--calibration", cal, "--out", str(d / "o")],
+    }[command]
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         rc = cli.main(argv)
     text = err.getvalue()
-    msg = text.strip().splitlines()[-1] if text.strip() else ""  # progress bars may precede it on stderr
+    msg = (
+        text.strip().splitlines()[-1] if text.strip() else ""
+    )  # progress bars may precede it on stderr
     assert rc == 1, (command, how, text)
     assert "Traceback" not in text and msg.startswith(f"lffsi {command}: error: "), text
     assert "unexpected failure" not in msg, msg  # a named message, not the safety net
@@ -135,6 +192,17 @@ def test_corrupted_calibration_is_named(calibrated, tmp_path, capsys, how):
     bad = tmp_path / "cal.npz"
     raw = (calibrated / "cal.npz").read_bytes()
     bad.write_bytes({"garbage": b"\x00" * 64, "truncate": raw[: len(raw) // 3], "json": b"{}"}[how])
-    rc, err = _run(["surface", str(calibrated / "raw.tif"), "--calibration", str(bad), "--out", str(tmp_path / "o")],
-                   capsys)
-    assert rc == 1 and "cal.npz" in err and "Traceback" not in err and "unexpected failure" not in err, err
+    rc, err = _run(
+        [
+            "surface",
+            str(calibrated / "raw.tif"),
+            "--calibration",
+            str(bad),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capsys,
+    )
+    assert (
+        rc == 1 and "cal.npz" in err and "Traceback" not in err and "unexpected failure" not in err
+    ), err

@@ -46,13 +46,17 @@ def test_window_grid_layout():
     assert g.positions().shape == (5, 3, 2)
 
 
-@pytest.mark.parametrize("bad", [dict(window=200), dict(window=16, overlap=16), dict(window=(8, 8, 8))])
+@pytest.mark.parametrize(
+    "bad", [dict(window=200), dict(window=16, overlap=16), dict(window=(8, 8, 8))]
+)
 def test_window_grid_errors(bad):
     with pytest.raises(ValueError):
         window_grid((64, 64), bad["window"], bad.get("overlap", 0))
 
 
-@pytest.mark.parametrize("shape,window,overlap", [((40, 50), 16, 8), ((20, 24, 28), (8, 8, 12), (4, 0, 6))])
+@pytest.mark.parametrize(
+    "shape,window,overlap", [((40, 50), 16, 8), ((20, 24, 28), (8, 8, 12), (4, 0, 6))]
+)
 def test_extract_windows_matches_slicing(rng, shape, window, overlap):
     img = rng.random(shape).astype(np.float32)
     g = window_grid(shape, window, overlap)
@@ -71,7 +75,9 @@ def test_correlation_matches_numpy(rng, window):
     b = rng.random((5, *window)).astype(np.float32)
     got = np.asarray(correlate_windows(jnp.asarray(a), jnp.asarray(b), ndim=nd))
     # float32 FFT round trip of unit-normalised maps: ~1e-6 rounding
-    np.testing.assert_allclose(got, _np_corr(a.astype(np.float64), b.astype(np.float64), nd), atol=2e-6)
+    np.testing.assert_allclose(
+        got, _np_corr(a.astype(np.float64), b.astype(np.float64), nd), atol=2e-6
+    )
 
 
 @pytest.mark.parametrize("weighting", [None, "blackman"])
@@ -87,7 +93,9 @@ def test_reference_vs_stack_broadcasts(rng):
     ref = rng.random((6, 16, 16)).astype(np.float32)
     stack = rng.random((3, 6, 16, 16)).astype(np.float32)
     got = np.asarray(correlate_windows(jnp.asarray(ref), jnp.asarray(stack)))
-    loop = np.stack([np.asarray(correlate_windows(jnp.asarray(ref), jnp.asarray(s))) for s in stack])
+    loop = np.stack(
+        [np.asarray(correlate_windows(jnp.asarray(ref), jnp.asarray(s))) for s in stack]
+    )
     np.testing.assert_allclose(got, loop, atol=1e-6)
 
 
@@ -131,7 +139,9 @@ def test_gauss9_handles_elliptic_rotated_peak():
 def test_subpixel_3d_and_parabolic():
     true = np.array([1.25, -3.4, 0.3])
     m = _gauss_map((16, 16, 16), 8 + true).astype(np.float32)
-    np.testing.assert_allclose(np.asarray(find_peaks(jnp.asarray(m), ndim=3).shift), true, atol=2e-4)
+    np.testing.assert_allclose(
+        np.asarray(find_peaks(jnp.asarray(m), ndim=3).shift), true, atol=2e-4
+    )
     # parabolic: exact for a sampled parabola around the peak
     x = np.arange(16.0)
     par = (10.0 - (x[:, None] - 8.3) ** 2 - (x[None, :] - 7.6) ** 2).astype(np.float32)
@@ -140,7 +150,9 @@ def test_subpixel_3d_and_parabolic():
 
 
 def test_border_peaks_flagged():
-    maps = np.stack([_gauss_map((16, 16), c) for c in [(0.0, 7.0), (8.0, 15.2), (7.0, 7.0)]]).astype(np.float32)
+    maps = np.stack(
+        [_gauss_map((16, 16), c) for c in [(0.0, 7.0), (8.0, 15.2), (7.0, 7.0)]]
+    ).astype(np.float32)
     pk = find_peaks(jnp.asarray(maps))
     np.testing.assert_array_equal(np.asarray(pk.valid), [False, False, True])
     assert np.all(np.isnan(np.asarray(pk.shift)[:2])) and np.all(np.asarray(pk.snr)[:2] == 0)
@@ -153,7 +165,9 @@ def test_border_peaks_flagged():
 
 
 def test_peak_ratio_snr():
-    m = _gauss_map((32, 32), (10, 10), sigma=1.0) + _gauss_map((32, 32), (22, 24), sigma=1.0, height=0.4)
+    m = _gauss_map((32, 32), (10, 10), sigma=1.0) + _gauss_map(
+        (32, 32), (22, 24), sigma=1.0, height=0.4
+    )
     pk = find_peaks(jnp.asarray(m.astype(np.float32)), exclusion=2)
     # highest 1.0 at (10, 10); second highest outside the 5×5 box is the other peak, 0.4
     np.testing.assert_allclose(float(pk.snr), 1.0 / 0.4, rtol=1e-4)
@@ -166,7 +180,9 @@ def test_peak_ratio_ignores_the_flank_of_a_broad_peak(ndim):
     height is the second peak's value where one is added (in 3D too)."""
     shape, centre = (32,) * ndim, (12,) * ndim
     broad = _gauss_map(shape, centre, sigma=4.0)
-    pk = find_peaks(jnp.asarray(broad.astype(np.float32)), ndim=ndim, subpixel="gauss3", exclusion=2)
+    pk = find_peaks(
+        jnp.asarray(broad.astype(np.float32)), ndim=ndim, subpixel="gauss3", exclusion=2
+    )
     assert np.isinf(float(pk.snr)) and bool(pk.valid)
     other = tuple(c + 12 for c in centre)
     two = broad + _gauss_map(shape, other, sigma=1.0, height=0.3)
@@ -246,12 +262,17 @@ def test_warp_matches_scipy(rng, order):
     co = np.stack([yy + 0.7 * np.sin(xx / 5), xx - 1.3 * np.cos(yy / 7)])
     got = np.asarray(warp(jnp.asarray(img), jnp.asarray(co, jnp.float32), order))
     mode = "nearest" if order == 1 else "mirror"
-    ref = ndi.map_coordinates(img.astype(np.float64), np.clip(co, 0, [[[29]], [[40]]]), order=order, mode=mode)
+    ref = ndi.map_coordinates(
+        img.astype(np.float64), np.clip(co, 0, [[[29]], [[40]]]), order=order, mode=mode
+    )
     # identical interpolants; differences are float32 rounding of O(1) values
     np.testing.assert_allclose(got, ref, atol=1e-5)
     if order > 1:
-        np.testing.assert_allclose(np.asarray(spline_coefficients(jnp.asarray(img), order)),
-                                   ndi.spline_filter(img.astype(np.float64), order, mode="mirror"), atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(spline_coefficients(jnp.asarray(img), order)),
+            ndi.spline_filter(img.astype(np.float64), order, mode="mirror"),
+            atol=1e-5,
+        )
 
 
 def test_interp_matrix_reproduces_linear_and_clamps():
@@ -261,10 +282,14 @@ def test_interp_matrix_reproduces_linear_and_clamps():
     dst = np.array([0.0, 10.0, 31.0, 55.5, 70.0, 71.5, 90.0])
     for order in (1, 3):
         m = interp_matrix(src, dst, order)
-        np.testing.assert_allclose(m @ (2 * src + 1), [1.0, 21.0, 63.0, 112.0, 141.0, 144.0, 144.0], atol=1e-4)
+        np.testing.assert_allclose(
+            m @ (2 * src + 1), [1.0, 21.0, 63.0, 112.0, 141.0, 144.0, 144.0], atol=1e-4
+        )
         np.testing.assert_allclose(m.sum(1), 1.0, atol=1e-6)
         m0 = interp_matrix(src, dst, order, extend=0.0)
-        np.testing.assert_allclose(m0 @ (2 * src + 1), [16.0, 21.0, 63.0, 112.0, 112.0, 112.0, 112.0], atol=1e-4)
+        np.testing.assert_allclose(
+            m0 @ (2 * src + 1), [16.0, 21.0, 63.0, 112.0, 112.0, 112.0, 112.0], atol=1e-4
+        )
     field = jnp.asarray(np.random.default_rng(0).random((4, 5, 2)), jnp.float32)
     mats = [interp_matrix(src, dst, 3), interp_matrix(np.arange(5.0), np.arange(5.0), 3)]
     out = np.asarray(resample(field, mats))
@@ -303,8 +328,8 @@ def test_pair_overlap_matches_brute_force(weighting):
     ref = np.zeros(window)
     for i, j in itertools.product(range(window[0]), range(window[1])):
         sy, sx = i - window[0] // 2, j - window[1] // 2
-        a = w[max(0, -sy):window[0] - max(0, sy), max(0, -sx):window[1] - max(0, sx)]
-        b = w[max(0, sy):window[0] + min(0, sy), max(0, sx):window[1] + min(0, sx)]
+        a = w[max(0, -sy) : window[0] - max(0, sy), max(0, -sx) : window[1] - max(0, sx)]
+        b = w[max(0, sy) : window[0] + min(0, sy), max(0, sx) : window[1] + min(0, sx)]
         ref[i, j] = (a * b).sum() / (w * w).sum()
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-7)  # float32 of an exact sum
 
@@ -351,14 +376,30 @@ def test_chunked_grid_matches_whole_grid(rng, monkeypatch, weighting, subpixel):
     b = np.roll(a, (2, -1), (0, 1)) + 0.2 * rng.random((110, 90)).astype(np.float32)
     g = window_grid(a.shape, 16, 8)
     ov = pair_overlap(g.window, weighting)
-    ref = find_peaks(correlate_windows(extract_windows(jnp.asarray(a), g), extract_windows(jnp.asarray(b), g),
-                                       weighting=weighting), subpixel=subpixel, overlap=ov)
-    got = _gridcorr.grid_peaks(jnp.asarray(a), jnp.asarray(b), g, weighting=weighting, subpixel=subpixel,
-                               exclusion=2, overlap=ov)
+    ref = find_peaks(
+        correlate_windows(
+            extract_windows(jnp.asarray(a), g),
+            extract_windows(jnp.asarray(b), g),
+            weighting=weighting,
+        ),
+        subpixel=subpixel,
+        overlap=ov,
+    )
+    got = _gridcorr.grid_peaks(
+        jnp.asarray(a),
+        jnp.asarray(b),
+        g,
+        weighting=weighting,
+        subpixel=subpixel,
+        exclusion=2,
+        overlap=ov,
+    )
     np.testing.assert_array_equal(np.asarray(got.valid), np.asarray(ref.valid))
     # same maps up to float32 rounding (normalisation applied to the peak values only)
     for f in ("shift", "snr", "strength"):
-        np.testing.assert_allclose(np.asarray(getattr(got, f)), np.asarray(getattr(ref, f)), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(getattr(got, f)), np.asarray(getattr(ref, f)), rtol=1e-4, atol=1e-5
+        )
 
 
 def test_deform_pair_matches_warp_formula(rng):
@@ -374,10 +415,18 @@ def test_deform_pair_matches_warp_formula(rng):
         # independent reference: SciPy map_coordinates at the clamped displaced positions
         mode = "nearest" if order == 1 else "mirror"
         hi = np.array([39.0, 51.0])[:, None, None]
-        ra = ndi.map_coordinates(a.astype(np.float64), np.clip(grid - 0.5 * dd, 0, hi), order=order, mode=mode)
-        rb = ndi.map_coordinates(b.astype(np.float64), np.clip(grid + 0.5 * dd, 0, hi), order=order, mode=mode)
+        ra = ndi.map_coordinates(
+            a.astype(np.float64), np.clip(grid - 0.5 * dd, 0, hi), order=order, mode=mode
+        )
+        rb = ndi.map_coordinates(
+            b.astype(np.float64), np.clip(grid + 0.5 * dd, 0, hi), order=order, mode=mode
+        )
         np.testing.assert_allclose(np.asarray(da), ra, atol=1e-5)  # float32 rounding of O(1) values
         np.testing.assert_allclose(np.asarray(db), rb, atol=1e-5)
-        _, db1 = deform_pair(jnp.asarray(a), jnp.asarray(b), jnp.asarray(d), order=order, symmetric=False)
-        rb1 = ndi.map_coordinates(b.astype(np.float64), np.clip(grid + dd, 0, hi), order=order, mode=mode)
+        _, db1 = deform_pair(
+            jnp.asarray(a), jnp.asarray(b), jnp.asarray(d), order=order, symmetric=False
+        )
+        rb1 = ndi.map_coordinates(
+            b.astype(np.float64), np.clip(grid + dd, 0, hi), order=order, mode=mode
+        )
         np.testing.assert_allclose(np.asarray(db1), rb1, atol=1e-5)

@@ -29,7 +29,10 @@ def _tg(amp, lam):
 
     def f(p):
         y, x = p[..., 0], p[..., 1]
-        return np.stack([-amp * np.cos(k * x) * np.sin(k * y), amp * np.sin(k * x) * np.cos(k * y)], -1)
+        return np.stack(
+            [-amp * np.cos(k * x) * np.sin(k * y), amp * np.sin(k * x) * np.cos(k * y)], -1
+        )
+
     return f
 
 
@@ -63,7 +66,11 @@ def _peak_locking(diameter, rng, n_frac=16):
     curve = []
     for f in fs:
         a, b = particle_pair((256, 256), np.array([f, 0.0]), rng, diameter=diameter, density=0.05)
-        pk = find_peaks(correlate_windows(extract_windows(jnp.asarray(a), g), extract_windows(jnp.asarray(b), g)))
+        pk = find_peaks(
+            correlate_windows(
+                extract_windows(jnp.asarray(a), g), extract_windows(jnp.asarray(b), g)
+            )
+        )
         curve.append(np.nanmean(np.asarray(pk.shift)[..., 0]) - f)
     design = np.stack([np.ones_like(fs), fs], 1)
     resid = np.asarray(curve) - design @ np.linalg.lstsq(design, np.asarray(curve), rcond=None)[0]
@@ -73,7 +80,9 @@ def _peak_locking(diameter, rng, n_frac=16):
 def test_peak_locking_grows_for_small_particles(rng):
     pl2, _ = _peak_locking(2.0, rng)
     pl1, curve1 = _peak_locking(1.0, rng)
-    print(f"peak-locking error: d=2 px {pl2:.4f} px, d=1 px {pl1:.4f} px; d=1 curve {np.round(curve1, 3)}")
+    print(
+        f"peak-locking error: d=2 px {pl2:.4f} px, d=1 px {pl1:.4f} px; d=1 curve {np.round(curve1, 3)}"
+    )
     # under-resolved particles (d = 1 px) lock the fit towards whole pixels (measured ≈ 4×
     # the d = 2 px value); bounded well inside the half pixel (< 0.1 px)
     assert pl1 > 2.0 * pl2 and pl1 < 0.1
@@ -171,7 +180,9 @@ def test_stack_matches_pairwise(rng):
     assert out.displacement.shape == (3, 5, 5, 2)
     for k in range(3):
         one = piv2d(jnp.asarray(ref), jnp.asarray(stack[k]), (32, 32), (16, 16))
-        np.testing.assert_allclose(np.asarray(out.displacement[k]), np.asarray(one.displacement), atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(out.displacement[k]), np.asarray(one.displacement), atol=1e-5
+        )
 
 
 def test_textureless_and_bad_input():

@@ -24,14 +24,35 @@ def case(tmp_path_factory):
     d = tmp_path_factory.mktemp("flow")
     save_camera(CAM, d / "camera.toml")
     box = jnp.array([[-2.2, 2.2], [-2.2, 2.2], [-1.2, 1.2]])
-    pos = box[None, :, 0] + jax.random.uniform(jax.random.key(3), (500, 3)) * (box[:, 1] - box[:, 0])[None]
-    frames = [particle_views(RayProjector(CAM), UV, (40, 40), pos + f * SHIFT[None]) for f in range(2)]
+    pos = (
+        box[None, :, 0]
+        + jax.random.uniform(jax.random.key(3), (500, 3)) * (box[:, 1] - box[:, 0])[None]
+    )
+    frames = [
+        particle_views(RayProjector(CAM), UV, (40, 40), pos + f * SHIFT[None]) for f in range(2)
+    ]
     np.save(d / "views.npy", np.stack([np.asarray(f) for f in frames]))
     return d
 
 
-ARGS = ["--volume", "-1.6", "1.6", "-1.6", "1.6", "-1.2", "1.2", "--voxel", "0.1", "--windows", "16",
-        "--overlaps", "8", "--iterations", "4", "--quiet"]
+ARGS = [
+    "--volume",
+    "-1.6",
+    "1.6",
+    "-1.6",
+    "1.6",
+    "-1.2",
+    "1.2",
+    "--voxel",
+    "0.1",
+    "--windows",
+    "16",
+    "--overlaps",
+    "8",
+    "--iterations",
+    "4",
+    "--quiet",
+]
 
 
 @pytest.mark.slow  # ~35 s: compiling correlate.piv3d dominates
@@ -40,8 +61,20 @@ def test_cli_flow_tiny_case(case, capsys):
     import xarray as xr
 
     out = case / "out"
-    rc = main(["flow", str(case / "views.npy"), "--camera", str(case / "camera.toml"), "--out", str(out),
-               "--frame-rate", "50", "--save-volumes", *ARGS])
+    rc = main(
+        [
+            "flow",
+            str(case / "views.npy"),
+            "--camera",
+            str(case / "camera.toml"),
+            "--out",
+            str(out),
+            "--frame-rate",
+            "50",
+            "--save-volumes",
+            *ARGS,
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     ds = xr.open_dataset(out / "flow.nc")
     assert ds["u"].shape == (1, 2, 3, 3) and ds["x"].attrs["units"] == "mm"
@@ -51,7 +84,9 @@ def test_cli_flow_tiny_case(case, capsys):
     np.testing.assert_allclose([float(ds["u"][c]), float(ds["v"][c])], SHIFT[:2], atol=0.03)
     np.testing.assert_allclose(float(ds["u_physical"][c]), 50 * float(ds["u"][c]), rtol=1e-6)
     grid = pv.read(out / "flow_pair_0000.vti")
-    np.testing.assert_allclose(grid.point_data["velocity"][:, 0], ds["u"][0].values.ravel(), rtol=1e-6)
+    np.testing.assert_allclose(
+        grid.point_data["velocity"][:, 0], ds["u"][0].values.ravel(), rtol=1e-6
+    )
     vol = xr.open_dataset(out / "volumes.nc")["intensity"]
     assert vol.shape == (2, 24, 32, 32) and float(vol.min()) >= 0.0
     ds.close()

@@ -24,13 +24,20 @@ GRID = VolumeGrid(POINT - VOXEL * IDX, VOXEL, (5, 9, 9))
 
 @pytest.fixture(scope="module")
 def decoded():
-    white = optics.render_surface(CAM, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(0),
-                                  samples_per_pixel=4)
-    raw = optics.render_surface(CAM, synth.Plate(POINT[2], Blob(jnp.asarray(POINT[:2]), 1.2 * float(CAM.object_pitch))),
-                                jax.random.key(1), samples_per_pixel=16)
+    white = optics.render_surface(
+        CAM, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(0), samples_per_pixel=4
+    )
+    raw = optics.render_surface(
+        CAM,
+        synth.Plate(POINT[2], Blob(jnp.asarray(POINT[:2]), 1.2 * float(CAM.object_pitch))),
+        jax.random.key(1),
+        samples_per_pixel=16,
+    )
     grid = lf.fit_grid(np.asarray(white))
     views, _ = lf.perspective_views(raw, grid, UV)  # hexagonal: resample = 2 by default
-    (s0, t0), _ = grid.nearest_lenslet(CAM.microimage_centers()[0, 0])  # grid index of camera lenslet (0, 0)
+    (s0, t0), _ = grid.nearest_lenslet(
+        CAM.microimage_centers()[0, 0]
+    )  # grid index of camera lenslet (0, 0)
     return np.asarray(views), grid, (int(s0), int(t0))
 
 
@@ -47,9 +54,15 @@ def test_hex_resampled_geometry_matches_decoded_views(decoded):
     geom = fit_geometry(RayProjector(CAM), GRID, UV, views.shape[1:], resample=2)
     # the paraxial ray model is affine per slice for the hexagonal lattice too (float32 rounding)
     assert float(geom.residual) < 1e-3
-    pred = np.stack([np.asarray(geom.view_coords(k, jnp.asarray(IDX[None, :2], jnp.float32), int(IDX[2]))[0])
-                     for k in range(len(UV))])
-    truth = np.stack([np.asarray(optics.project(CAM, jnp.asarray(POINT), jnp.asarray(q))) for q in UV])
+    pred = np.stack(
+        [
+            np.asarray(geom.view_coords(k, jnp.asarray(IDX[None, :2], jnp.float32), int(IDX[2]))[0])
+            for k in range(len(UV))
+        ]
+    )
+    truth = np.stack(
+        [np.asarray(optics.project(CAM, jnp.asarray(POINT), jnp.asarray(q))) for q in UV]
+    )
     np.testing.assert_allclose(pred, truth * [2.0, 1.0], atol=2e-3)  # (2·s, t), exact up to float32
     # the spot's centroid in the decoded (resampled) views lies where the geometry puts the voxel:
     # 0.05 lenslet is the decoding bound of test_lightfield_decode (= 0.1 px along the resampled s)
@@ -62,12 +75,21 @@ def test_hex_resampled_geometry_matches_decoded_views(decoded):
 
 
 def test_hex_resampled_adjoint(key):
-    geom = fit_geometry(RayProjector(CAM), GRID, UV, (CAM.lattice.n_t, 2 * CAM.lattice.n_s), resample=2,
-                        max_uncovered=1.0)
+    geom = fit_geometry(
+        RayProjector(CAM),
+        GRID,
+        UV,
+        (CAM.lattice.n_t, 2 * CAM.lattice.n_s),
+        resample=2,
+        max_uncovered=1.0,
+    )
     kx, ky = jax.random.split(key)
     x = jax.random.uniform(kx, GRID.shape)
     y = jax.random.normal(ky, (len(UV), *geom.view_shape))
-    lhs, rhs = float(jnp.vdot(forward_project(geom, x), y)), float(jnp.vdot(x, back_project(geom, y)))
+    lhs, rhs = (
+        float(jnp.vdot(forward_project(geom, x), y)),
+        float(jnp.vdot(x, back_project(geom, y))),
+    )
     # float32 sums of ~2e3 products: bound by 1e-5 of the absolute scale Σ|x||Aᵀy|
     assert abs(lhs - rhs) <= 1e-5 * float(jnp.vdot(jnp.abs(x), back_project(geom, jnp.abs(y))))
 
@@ -88,15 +110,46 @@ def test_cli_flow_hex_resampled_views(tmp_path, capsys):
     u = np.array([-4.0, 0.0, 4.0], np.float32)
     uv = np.stack(np.meshgrid(u, u, indexing="xy"), -1).reshape(-1, 2)
     ray = RayProjector(cam)
-    resampled = CallableProjector(lambda xyz, q: ray(xyz, q) * jnp.array([[2.0, 1.0]]))  # view px (2·s, t)
+    resampled = CallableProjector(
+        lambda xyz, q: ray(xyz, q) * jnp.array([[2.0, 1.0]])
+    )  # view px (2·s, t)
     box = jnp.array([[-2.2, 2.2], [-2.2, 2.2], [-1.2, 1.2]])
-    pos = box[None, :, 0] + jax.random.uniform(jax.random.key(3), (500, 3)) * (box[:, 1] - box[:, 0])[None]
+    pos = (
+        box[None, :, 0]
+        + jax.random.uniform(jax.random.key(3), (500, 3)) * (box[:, 1] - box[:, 0])[None]
+    )
     shift = np.array([0.3, -0.2, 0.0], np.float32)
-    frames = [np.asarray(particle_views(resampled, uv, (40, 80), pos + f * shift[None], sigma_px=1.0)) for f in range(2)]
+    frames = [
+        np.asarray(particle_views(resampled, uv, (40, 80), pos + f * shift[None], sigma_px=1.0))
+        for f in range(2)
+    ]
     np.save(tmp_path / "views.npy", np.stack(frames))
-    rc = main(["flow", str(tmp_path / "views.npy"), "--camera", str(tmp_path / "camera.toml"), "--out",
-               str(tmp_path / "out"), "--volume", "-1.6", "1.6", "-1.6", "1.6", "-1.2", "1.2", "--voxel", "0.1",
-               "--windows", "16", "--overlaps", "8", "--iterations", "4", "--quiet"])
+    rc = main(
+        [
+            "flow",
+            str(tmp_path / "views.npy"),
+            "--camera",
+            str(tmp_path / "camera.toml"),
+            "--out",
+            str(tmp_path / "out"),
+            "--volume",
+            "-1.6",
+            "1.6",
+            "-1.6",
+            "1.6",
+            "-1.2",
+            "1.2",
+            "--voxel",
+            "0.1",
+            "--windows",
+            "16",
+            "--overlaps",
+            "8",
+            "--iterations",
+            "4",
+            "--quiet",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     import xarray as xr
 

@@ -95,7 +95,9 @@ def test_ideal_particle_volume_vs_numpy(rng):
     grid = VolumeGrid.from_bounds((0.0, 2.0, 0.0, 2.0, 0.0, 1.0), 0.1)
     pos = rng.uniform([0.3, 0.3, 0.3], [1.7, 1.7, 0.7], (20, 3)).astype(np.float32)
     val = rng.uniform(1, 2, 20).astype(np.float32)
-    got = np.asarray(particle_volume(grid, jnp.asarray(pos), jnp.asarray(val), sigma_vox=0.6, chunk=8))
+    got = np.asarray(
+        particle_volume(grid, jnp.asarray(pos), jnp.asarray(val), sigma_vox=0.6, chunk=8)
+    )
     ref = np.zeros(grid.shape)
     origin = np.asarray(grid.origin, float)
     for p, v in zip(pos, val, strict=True):
@@ -121,10 +123,14 @@ def test_view_blur_matches_scipy_and_feeds_mart(particles, sigma, rng):
     (float32 sums: 1e-5 relative), and ``mart(view_blur=σ)`` reconstructs the blurred views."""
     v = rng.random((3, 20, 17)).astype(np.float32)
     ref = gaussian_filter(v.astype(np.float64), (0, sigma, sigma), mode="nearest")
-    np.testing.assert_allclose(np.asarray(blur_views(jnp.asarray(v), sigma)), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(blur_views(jnp.asarray(v), sigma)), ref, rtol=1e-5, atol=1e-6
+    )
     views = forward_project(GEOM, particles[1])
     a = mart(GEOM, views, iterations=2, views_per_block=5, view_blur=sigma).volume
     b = mart(GEOM, blur_views(views, sigma), iterations=2, views_per_block=5).volume
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * float(jnp.max(b)))
+    np.testing.assert_allclose(
+        np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * float(jnp.max(b))
+    )
     with pytest.raises(ValueError, match="blur"):
         blur_views(jnp.asarray(v), 0.0)

@@ -31,13 +31,24 @@ CAM = crop(imperx_b6620(), 32, 24)
 U = np.array([-4.0, -2.0, 0.0, 2.0, 4.0], np.float32)
 UV = np.stack(np.meshgrid(U, U, indexing="xy"), -1).reshape(-1, 2)  # 25 views
 # voxel coarser than the object-space lenslet (|L| > 1: 3 taps) and finer (|L| < 1: more taps)
-GEOMS = {v: fit_geometry(RayProjector(CAM), VolumeGrid.from_bounds((-1.8, 1.8, -1.4, 1.4, -2.0, 2.0), v),
-                         UV, (24, 32)) for v in (0.15, 0.05)}
+GEOMS = {
+    v: fit_geometry(
+        RayProjector(CAM),
+        VolumeGrid.from_bounds((-1.8, 1.8, -1.4, 1.4, -2.0, 2.0), v),
+        UV,
+        (24, 32),
+    )
+    for v in (0.15, 0.05)
+}
 # 144 × 144 voxels (4 slices): large enough for the block-banded splat (the paper-size road)
 _BIG = crop(imperx_b6620(), 200, 200)
 _P = float(_BIG.object_pitch)
-GEOMS["banded"] = fit_geometry(RayProjector(_BIG), VolumeGrid((-71.5 * 1.2 * _P, -71.5 * 1.2 * _P, -1.5), 1.2 * _P,
-                                                               (4, 144, 144)), UV[::6], (200, 200))
+GEOMS["banded"] = fit_geometry(
+    RayProjector(_BIG),
+    VolumeGrid((-71.5 * 1.2 * _P, -71.5 * 1.2 * _P, -1.5), 1.2 * _P, (4, 144, 144)),
+    UV[::6],
+    (200, 200),
+)
 
 
 def rel(a, b):
@@ -64,13 +75,20 @@ def test_projection_matches_reference_kernel(case, monkeypatch):
     back = jax.jit(lambda v: project.back_slices(geom, v, d))(views)
     assert rel(back, ref.back_slices(geom, views, d)) < 1e-6
     monkeypatch.setattr(project, "CANVAS_BYTES", 1)  # one view per pass: the chunked road
-    assert rel(jax.jit(lambda e: project.forward_views(geom, e, geom.disparity))(vol),
-               ref.forward_views(geom, vol, geom.disparity)) < 1e-6
+    assert (
+        rel(
+            jax.jit(lambda e: project.forward_views(geom, e, geom.disparity))(vol),
+            ref.forward_views(geom, vol, geom.disparity),
+        )
+        < 1e-6
+    )
 
 
 def test_mart_matches_reference_kernel():
     geom = GEOMS[0.15]
-    pos = jax.random.uniform(jax.random.key(7), (60, 3), minval=-1.0, maxval=1.0) * jnp.array([[1.6, 1.2, 1.8]])
+    pos = jax.random.uniform(jax.random.key(7), (60, 3), minval=-1.0, maxval=1.0) * jnp.array(
+        [[1.6, 1.2, 1.8]]
+    )
     grid = VolumeGrid.from_bounds((-1.8, 1.8, -1.4, 1.4, -2.0, 2.0), 0.15)
     views = forward_project(geom, particle_volume(grid, pos))
     new = mart(geom, views, iterations=4, views_per_block=5, init="uniform")
@@ -78,13 +96,19 @@ def test_mart_matches_reference_kernel():
     # issue 15.1's criterion: relative difference < 1e-5 against the issue-14 volumes
     assert rel(new.volume, old) < 1e-5, rel(new.volume, old)
     np.testing.assert_allclose(np.asarray(new.error), np.asarray(err), rtol=1e-5)
-    assert float(err[-1]) < 0.7 * float(err[0])  # MART did work: the comparison is not of two starts
+    assert float(err[-1]) < 0.7 * float(
+        err[0]
+    )  # MART did work: the comparison is not of two starts
 
 
 def test_moved_disparity_is_refused():
     # a volume much smaller than the field of view: the canvas box is a small part of the canvas
-    geom = fit_geometry(RayProjector(CAM), VolumeGrid.from_bounds((-0.5, 0.5, -0.5, 0.5, -1.0, 1.0), 0.1),
-                        UV, (24, 32))
+    geom = fit_geometry(
+        RayProjector(CAM),
+        VolumeGrid.from_bounds((-0.5, 0.5, -0.5, 0.5, -1.0, 1.0), 0.1),
+        UV,
+        (24, 32),
+    )
     box, full = geom.canvas_box, project._canvas_shape(geom.q_shape, geom.view_shape)
     assert box[1] - box[0] < full[0] and box[3] - box[2] < full[1]
     forward_project(geom, jnp.ones(geom.vol_shape))  # as fitted: fine

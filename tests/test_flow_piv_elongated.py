@@ -20,7 +20,9 @@ def positions():
 
 
 def _elongated(p):
-    return gaussian_filter(np.asarray(particle_volume(GRID, jnp.asarray(p))), (8.0, 0.0, 0.0))  # σ_z 2 mm
+    return gaussian_filter(
+        np.asarray(particle_volume(GRID, jnp.asarray(p))), (8.0, 0.0, 0.0)
+    )  # σ_z 2 mm
 
 
 @pytest.mark.parametrize("shift", [(0.3, 0.0, 0.0), (0.0, 0.2, 0.0)])
@@ -29,7 +31,13 @@ def test_lateral_shift_of_elongated_particles_reads_no_depth_motion(positions, s
     z profile of the correlation peak turned into a slope: w = +0.24 mm after two passes
     (``unbias=True``); the 3D default (off) reads |w| < 0.01 mm."""
     d = np.asarray(shift, np.float32)
-    f = volume_piv(jnp.asarray(_elongated(positions)), jnp.asarray(_elongated(positions + d)), GRID, (24, 16), (12, 12))
+    f = volume_piv(
+        jnp.asarray(_elongated(positions)),
+        jnp.asarray(_elongated(positions + d)),
+        GRID,
+        (24, 16),
+        (12, 12),
+    )
     v = np.asarray(f.velocity)[1:-1, 1:-1, 1:-1].reshape(-1, 3)
     # lateral components: 4 mm windows of ≈ 13 particles each, 1 % of the shift + 5 mm/1000
     np.testing.assert_allclose(np.nanmedian(v[:, :2], 0), d[:2], atol=0.01)
@@ -42,6 +50,8 @@ def test_ideal_flow_recovers_a_uniform_displacement(positions):
     up to ≈ 0.05 voxel = 0.0125 mm; measured 0.006 mm)."""
     d = np.array([0.12, -0.05, 0.2], np.float32)
     settings = FlowSettings((-6, 6, -4, 4, -6, 6), 0.25, windows=(24, 16), overlaps=(12, 12))
-    v = np.asarray(ideal_field(positions, positions + d, settings).velocity)[1:-1, 1:-1, 1:-1].reshape(-1, 3)
+    v = np.asarray(ideal_field(positions, positions + d, settings).velocity)[
+        1:-1, 1:-1, 1:-1
+    ].reshape(-1, 3)
     np.testing.assert_allclose(np.median(v, 0), d, atol=0.0125)
     assert np.all(np.isfinite(v))

@@ -89,8 +89,13 @@ def test_forward_matches_numpy_reference(rng):
     geom = fit_geometry(RayProjector(CAM), grid, UV[[0, 4, 8]], (24, 32))
     assert geom.separable  # ray model, unrotated lattice: the dense-product path
     vol = rng.uniform(size=grid.shape).astype(np.float32)
-    ref = _numpy_forward(np.asarray(geom.linear, float), np.asarray(geom.q_offset, float),
-                         np.asarray(geom.disparity, float), vol.astype(float), (24, 32))
+    ref = _numpy_forward(
+        np.asarray(geom.linear, float),
+        np.asarray(geom.q_offset, float),
+        np.asarray(geom.disparity, float),
+        vol.astype(float),
+        (24, 32),
+    )
     got = np.asarray(forward_project(geom, jnp.asarray(vol)))
     # float32 vs float64 accumulation of ≤ 100 terms of size ≤ 1: ~1e-5 absolute
     np.testing.assert_allclose(got, ref, atol=1e-4)
@@ -109,11 +114,19 @@ def test_rotated_lattice_scatter_path_matches_numpy_reference(rng):
     geom = fit_geometry(CallableProjector(fn, pointwise=True), grid, UV[[0, 4, 8]], (24, 32))
     assert not geom.separable
     vol = rng.uniform(size=grid.shape).astype(np.float32)
-    ref = _numpy_forward(np.asarray(geom.linear, float), np.asarray(geom.q_offset, float),
-                         np.asarray(geom.disparity, float), vol.astype(float), (24, 32))
+    ref = _numpy_forward(
+        np.asarray(geom.linear, float),
+        np.asarray(geom.q_offset, float),
+        np.asarray(geom.disparity, float),
+        vol.astype(float),
+        (24, 32),
+    )
     np.testing.assert_allclose(forward_project(geom, jnp.asarray(vol)), ref, atol=1e-4)
     y = jnp.asarray(rng.normal(size=(3, 24, 32)), jnp.float32)
-    lhs, rhs = jnp.vdot(forward_project(geom, jnp.asarray(vol)), y), jnp.vdot(vol, back_project(geom, y))
+    lhs, rhs = (
+        jnp.vdot(forward_project(geom, jnp.asarray(vol)), y),
+        jnp.vdot(vol, back_project(geom, y)),
+    )
     np.testing.assert_allclose(lhs, rhs, rtol=1e-5)  # ~200 terms in float32
 
 
@@ -126,12 +139,16 @@ def test_single_voxel_centroid_is_its_projection():
     xyz = GRID.index_to_world(jnp.array([13.0, 7.0, 10.0]))
     for k in range(9):
         w = views[k] / jnp.sum(views[k])
-        np.testing.assert_allclose([jnp.sum(w * s), jnp.sum(w * t)], project(CAM, xyz, UV[k]), atol=1e-3)
+        np.testing.assert_allclose(
+            [jnp.sum(w * s), jnp.sum(w * t)], project(CAM, xyz, UV[k]), atol=1e-3
+        )
         np.testing.assert_allclose(jnp.sum(views[k]), 1.0, atol=1e-5)  # weights sum to 1 inside
 
 
 def test_dlfc_adapter_pointwise_and_batched():
-    fn = lambda p, uv: jnp.stack([10 + 3 * p[0] + 0.2 * uv[0] * p[2], 8 + 3 * p[1] + 0.2 * uv[1] * p[2]])  # noqa: E731
+    fn = lambda p, uv: jnp.stack(  # noqa: E731
+        [10 + 3 * p[0] + 0.2 * uv[0] * p[2], 8 + 3 * p[1] + 0.2 * uv[1] * p[2]]
+    )
     g1 = fit_geometry(CallableProjector(fn, pointwise=True), GRID, UV, (24, 32))
     g2 = fit_geometry(CallableProjector(jax.vmap(fn, (0, None))), GRID, UV, (24, 32))
     np.testing.assert_allclose(g1.disparity, g2.disparity, atol=1e-5)
@@ -168,8 +185,19 @@ def test_dlfc_calibration_plugs_in():
     # the projector, and compare the resulting lines of sight with the ray model's
     from lffsi_jax.calib import fit_dlfc
 
-    g = np.stack(np.meshgrid(np.linspace(-2.2, 2.2, 7), np.linspace(-1.7, 1.7, 7), np.linspace(-3.2, 3.2, 7),
-                             indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+    g = (
+        np.stack(
+            np.meshgrid(
+                np.linspace(-2.2, 2.2, 7),
+                np.linspace(-1.7, 1.7, 7),
+                np.linspace(-3.2, 3.2, 7),
+                indexing="ij",
+            ),
+            -1,
+        )
+        .reshape(-1, 3)
+        .astype(np.float32)
+    )
     u5 = np.arange(-4.0, 5.0, 2.0, dtype=np.float32)  # an order-3 fit needs ≥ 4 distinct u and v
     uv5 = np.stack(np.meshgrid(u5, u5, indexing="xy"), -1).reshape(-1, 2)
     xyz = np.repeat(g, len(uv5), axis=0)

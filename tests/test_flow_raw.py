@@ -49,8 +49,26 @@ dot_diameter_mm = 0.45
 samples_per_pixel = 8
 """
 
-FLOW = ["--volume", "-2.4", "2.4", "-2.4", "2.4", "-1.8", "1.8", "--voxel", "0.15", "--windows", "16",
-        "--overlaps", "8", "--iterations", "6", "--uv-radius", "3", "--quiet"]
+FLOW = [
+    "--volume",
+    "-2.4",
+    "2.4",
+    "-2.4",
+    "2.4",
+    "-1.8",
+    "1.8",
+    "--voxel",
+    "0.15",
+    "--windows",
+    "16",
+    "--overlaps",
+    "8",
+    "--iterations",
+    "6",
+    "--uv-radius",
+    "3",
+    "--quiet",
+]
 
 
 @pytest.fixture(scope="module")
@@ -59,36 +77,88 @@ def calibrated(tmp_path_factory) -> Path:
     (d / "synth.toml").write_text(SYNTH)
     ds = d / "ds"
     assert main(["synth", str(d / "synth.toml"), "--out", str(ds), "--quiet"]) == 0
-    assert main(["calibrate", "--white", str(ds / "white.tif"), "--dark", str(ds / "dark.tif"), "--target",
-                 str(ds / "target.toml"), "--camera", str(ds / "camera.toml"), "--out", str(d / "cal.npz"),
-                 "--uv-radius", "3"]) == 0
-    assert main(["separate", str(ds / "frames"), "--out", str(d / "sep"), "--modes", "1", "--float32",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "--white",
+                str(ds / "white.tif"),
+                "--dark",
+                str(ds / "dark.tif"),
+                "--target",
+                str(ds / "target.toml"),
+                "--camera",
+                str(ds / "camera.toml"),
+                "--out",
+                str(d / "cal.npz"),
+                "--uv-radius",
+                "3",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "separate",
+                str(ds / "frames"),
+                "--out",
+                str(d / "sep"),
+                "--modes",
+                "1",
+                "--float32",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     return d
 
 
 def _errors(flow_nc: Path, truth_nc: Path):
     """(measured − analytic) at every vector of every pair, and the analytic field, (m, 3) mm/frame."""
     ds, tr = xr.open_dataset(flow_nc), xr.open_dataset(truth_nc)
-    ring = VortexRing(tr.attrs["vortex_center_mm"], tr.attrs["vortex_axis"], tr.attrs["vortex_radius_mm"],
-                      tr.attrs["vortex_core_mm"], tr.attrs["vortex_circulation_mm2_per_frame"])
+    ring = VortexRing(
+        tr.attrs["vortex_center_mm"],
+        tr.attrs["vortex_axis"],
+        tr.attrs["vortex_radius_mm"],
+        tr.attrs["vortex_core_mm"],
+        tr.attrs["vortex_circulation_mm2_per_frame"],
+    )
     z, y, x = np.meshgrid(ds.z.values, ds.y.values, ds.x.values, indexing="ij")
     true = np.asarray(ring.velocity(jnp.asarray(np.stack([x, y, z], -1), jnp.float32)))
     meas = np.stack([ds[c].values for c in "uvw"], -1)  # (pair, z, y, x, 3)
     ds.close()
     tr.close()
-    return (meas - true[None]).reshape(-1, 3), np.broadcast_to(true[None], meas.shape).reshape(-1, 3)
+    return (meas - true[None]).reshape(-1, 3), np.broadcast_to(true[None], meas.shape).reshape(
+        -1, 3
+    )
 
 
 @pytest.mark.slow  # ≈ 45 s with the fixture: synth + calibrate + MART/PIV compile
 def test_flow_on_raw_frame_folder(calibrated, capsys):
     d = calibrated
     out = d / "out_raw"
-    rc = main(["flow", str(d / "ds" / "frames"), "--calibration", str(d / "cal.npz"), "--dark",
-               str(d / "ds" / "dark.tif"), "--background", "min", "--out", str(out), *FLOW])
+    rc = main(
+        [
+            "flow",
+            str(d / "ds" / "frames"),
+            "--calibration",
+            str(d / "cal.npz"),
+            "--dark",
+            str(d / "ds" / "dark.tif"),
+            "--background",
+            "min",
+            "--out",
+            str(out),
+            *FLOW,
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     err, true = _errors(out / "flow.nc", d / "ds" / "truth" / "truth.nc")
-    assert err.shape == (3 * 18, 3) and np.sqrt(np.mean(true[:, 0] ** 2)) > 0.35  # 3 pairs of 3×3×2 vectors
+    assert (
+        err.shape == (3 * 18, 3) and np.sqrt(np.mean(true[:, 0] ** 2)) > 0.35
+    )  # 3 pairs of 3×3×2 vectors
     # 29 views of a 40×40-lenslet crop, 16³-voxel windows with ≈ 14 particles, the static plate
     # removed by the per-pixel minimum over the 4 frames: the mean displacement (0.38 mm/frame) to
     # within 0.03 mm (1/5 voxel; measured ≤ 0.018) and the rms error of each component below
@@ -101,8 +171,19 @@ def test_flow_on_raw_frame_folder(calibrated, capsys):
 def test_flow_on_separated_particles_tif(calibrated, capsys):
     d = calibrated
     out = d / "out_sep"
-    rc = main(["flow", str(d / "sep" / "particles.tif"), "--calibration", str(d / "cal.npz"), "--background",
-               "min", "--out", str(out), *FLOW])
+    rc = main(
+        [
+            "flow",
+            str(d / "sep" / "particles.tif"),
+            "--calibration",
+            str(d / "cal.npz"),
+            "--background",
+            "min",
+            "--out",
+            str(out),
+            *FLOW,
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     err, _ = _errors(out / "flow.nc", d / "ds" / "truth" / "truth.nc")
     # a POD of only 4 frames: mode 1 (the mean) holds 1/4 of every particle, so the separated
@@ -128,7 +209,12 @@ def test_flow_raw_bad_inputs(calibrated, capsys, tmp_path):
     far = FLOW.copy()
     far[6] = "12"
     rc, err = run(d / "ds" / "frames", args=far)
-    assert rc == 1 and "--volume z" in err and "cal.npz" in err and "not covered by the calibration" in err
+    assert (
+        rc == 1
+        and "--volume z" in err
+        and "cal.npz" in err
+        and "not covered by the calibration" in err
+    )
     # all-zero particle frames
     write_tiff(tmp_path / "zeros.tif", np.zeros((2, *frame.shape), np.float32))
     rc, err = run(tmp_path / "zeros.tif")

@@ -51,7 +51,9 @@ def guard(monkeypatch, module, name):
 
 @pytest.fixture(scope="module")
 def volume():
-    pos = jax.random.uniform(jax.random.key(3), (30, 3), minval=-0.8, maxval=0.8) * jnp.array([[1, 1, 0.5]])
+    pos = jax.random.uniform(jax.random.key(3), (30, 3), minval=-0.8, maxval=0.8) * jnp.array(
+        [[1, 1, 0.5]]
+    )
     return ideal.particle_volume(GRID, pos), pos
 
 
@@ -59,12 +61,23 @@ def test_mart_float_settings_do_not_recompile(monkeypatch, volume):
     views = project.forward_project(GEOM, volume[0])
     guard(monkeypatch, mart_mod, "_mart")
     a = mart_mod.mart(GEOM, views, settings=MARTSettings(iterations=2, views_per_block=3))
-    b = mart_mod.mart(GEOM, views, settings=MARTSettings(iterations=2, views_per_block=3, relaxation=0.5,
-                                                         eps=1e-5, view_blur=0.6))
-    c = mart_mod.mart(GEOM, views, iterations=2, views_per_block=3, relaxation=1.2, view_blur=0.3)  # old style
-    assert not np.allclose(np.asarray(a.volume), np.asarray(b.volume))  # the values did reach the kernel
+    b = mart_mod.mart(
+        GEOM,
+        views,
+        settings=MARTSettings(
+            iterations=2, views_per_block=3, relaxation=0.5, eps=1e-5, view_blur=0.6
+        ),
+    )
+    c = mart_mod.mart(
+        GEOM, views, iterations=2, views_per_block=3, relaxation=1.2, view_blur=0.3
+    )  # old style
+    assert not np.allclose(
+        np.asarray(a.volume), np.asarray(b.volume)
+    )  # the values did reach the kernel
     assert not np.allclose(np.asarray(b.volume), np.asarray(c.volume))
-    with pytest.raises(RuntimeError, match="traced"):  # the guard has teeth: a static change retraces
+    with pytest.raises(
+        RuntimeError, match="traced"
+    ):  # the guard has teeth: a static change retraces
         mart_mod.mart(GEOM, views, iterations=3, views_per_block=3)
 
 
@@ -72,8 +85,14 @@ def test_flow_driver_float_settings_do_not_recompile(monkeypatch, volume):
     views = np.asarray(project.forward_project(GEOM, volume[0]))
     guard(monkeypatch, mart_mod, "_mart")
     guard(monkeypatch, multipass, "_piv_jit")
-    kw = dict(volume_mm=(-1.0, 1.0, -1.0, 1.0, -0.5, 0.5), voxel_mm=0.125, iterations=2, n_views=9,
-              windows=(8,), overlaps=(4,))
+    kw = dict(
+        volume_mm=(-1.0, 1.0, -1.0, 1.0, -0.5, 0.5),
+        voxel_mm=0.125,
+        iterations=2,
+        n_views=9,
+        windows=(8,),
+        overlaps=(4,),
+    )
     s1, s2 = flow_settings(**kw), flow_settings(**kw, relaxation=0.6, view_blur=0.8, threshold=0.01)
     va, vb = (reconstruct_volume(views, GEOM, s) for s in (s1, s2))
     pair_field(va, vb, GRID, s1)
@@ -86,8 +105,16 @@ def test_piv_float_settings_do_not_recompile(monkeypatch):
     guard(monkeypatch, multipass, "_piv_jit")
     s = PIVSettings(windows=(16, 8), overlaps=(8, 4))
     multipass.piv(a, b, settings=s)
-    multipass.piv(a, b, settings=PIVSettings(windows=(16, 8), overlaps=(8, 4), median_eps=0.2, median_threshold=3.0))
-    multipass.piv2d(a, b, (16, 8), (8, 4), median_eps=0.05)  # old keyword road, same static settings
+    multipass.piv(
+        a,
+        b,
+        settings=PIVSettings(
+            windows=(16, 8), overlaps=(8, 4), median_eps=0.2, median_threshold=3.0
+        ),
+    )
+    multipass.piv2d(
+        a, b, (16, 8), (8, 4), median_eps=0.05
+    )  # old keyword road, same static settings
     guard(monkeypatch, multipass, "_piv_stack")
     stack = jnp.stack([a, b])
     multipass.piv_stack(a, stack, settings=PIVSettings(windows=(16,), overlaps=(8,)))
@@ -99,7 +126,9 @@ def test_piv3d_float_settings_do_not_recompile(monkeypatch):
     va, vb = (jnp.asarray(rng.random((20, 20, 20)), jnp.float32) for _ in range(2))
     guard(monkeypatch, multipass, "_piv_jit")
     multipass.piv3d(va, vb, (8,), (4,))
-    multipass.piv3d(va, vb, settings=PIVSettings(windows=(8,), overlaps=(4,), median_eps=0.3, unbias=False))
+    multipass.piv3d(
+        va, vb, settings=PIVSettings(windows=(8,), overlaps=(4,), median_eps=0.3, unbias=False)
+    )
 
 
 def test_kernels_trace_once(monkeypatch, volume):
@@ -107,8 +136,10 @@ def test_kernels_trace_once(monkeypatch, volume):
     rng = np.random.default_rng(2)
     views = project.forward_project(GEOM, vol)
     moved = eqx.tree_at(lambda g: g.disparity, GEOM, GEOM.disparity + 0.25)  # inside the canvas box
-    for name, public, arg in (("_forward_project", project.forward_project, vol),
-                              ("_back_project", project.back_project, views)):
+    for name, public, arg in (
+        ("_forward_project", project.forward_project, vol),
+        ("_back_project", project.back_project, views),
+    ):
         guard(monkeypatch, project, name)
         public(GEOM, arg)
         public(moved, 2.0 * arg)
@@ -135,17 +166,35 @@ def test_kernels_trace_once(monkeypatch, volume):
     validate.normalized_median_test(field + 1, eps=0.2, threshold=1.5)
     img = jnp.asarray(rng.random((32, 32)), jnp.float32)
     grid = window_grid((32, 32), 16, 8)
-    arrays = {"replace_outliers": (field, field[..., 0] > 0), "nanmedian": (field,),
-              "correlate_windows": (img[None, :16, :16], img[None, 8:24, 8:24]),
-              "find_peaks": (img[None, :16, :16],), "extract_windows": (img, grid),
-              "extract_at": (img, jnp.array([[0, 0], [3, 4]]), (8, 8)),
-              "resample": (field, [np.eye(6, dtype=np.float32)] * 2), "spline_coefficients": (img,),
-              "warp": (img, jnp.stack([jnp.full((4,), 3.5), jnp.arange(4.0)])),
-              "deform_pair": (img, img, jnp.zeros((32, 32, 2)))}
-    mods = {"replace_outliers": validate, "nanmedian": validate, "correlate_windows": fft, "find_peaks": peak,
-            "extract_windows": windows, "extract_at": windows, "resample": deform, "spline_coefficients": deform,
-            "warp": deform, "deform_pair": deform}
+    arrays = {
+        "replace_outliers": (field, field[..., 0] > 0),
+        "nanmedian": (field,),
+        "correlate_windows": (img[None, :16, :16], img[None, 8:24, 8:24]),
+        "find_peaks": (img[None, :16, :16],),
+        "extract_windows": (img, grid),
+        "extract_at": (img, jnp.array([[0, 0], [3, 4]]), (8, 8)),
+        "resample": (field, [np.eye(6, dtype=np.float32)] * 2),
+        "spline_coefficients": (img,),
+        "warp": (img, jnp.stack([jnp.full((4,), 3.5), jnp.arange(4.0)])),
+        "deform_pair": (img, img, jnp.zeros((32, 32, 2))),
+    }
+    mods = {
+        "replace_outliers": validate,
+        "nanmedian": validate,
+        "correlate_windows": fft,
+        "find_peaks": peak,
+        "extract_windows": windows,
+        "extract_at": windows,
+        "resample": deform,
+        "spline_coefficients": deform,
+        "warp": deform,
+        "deform_pair": deform,
+    }
     for name, args in arrays.items():
         f = guard(monkeypatch, mods[name], name)
         f(*args)
-        f(*jax.tree.map(lambda x: x + 1 if isinstance(x, jax.Array) and x.dtype == jnp.float32 else x, args))
+        f(
+            *jax.tree.map(
+                lambda x: x + 1 if isinstance(x, jax.Array) and x.dtype == jnp.float32 else x, args
+            )
+        )

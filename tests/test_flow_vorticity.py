@@ -38,13 +38,24 @@ def test_vortex_ring_vorticity_vs_autodiff_curl():
     u = jax.jit(lambda q: ring.velocity(q))(p)
     jac = jax.jit(jax.vmap(jax.jacfwd(lambda q: ring.velocity(q[None])[0])))(p.reshape(-1, 3))
     jac = jac.reshape(*p.shape[:3], 3, 3)
-    want = jnp.stack([jac[..., 2, 1] - jac[..., 1, 2], jac[..., 0, 2] - jac[..., 2, 0],
-                      jac[..., 1, 0] - jac[..., 0, 1]], axis=-1)
+    want = jnp.stack(
+        [
+            jac[..., 2, 1] - jac[..., 1, 2],
+            jac[..., 0, 2] - jac[..., 2, 0],
+            jac[..., 1, 0] - jac[..., 0, 1],
+        ],
+        axis=-1,
+    )
     got = vorticity(u, h)
     # the model's meridional swirl has v_ρ ≠ 0 on the ring axis (direction singular there): compare
     # away from the axis (ρ > 0.3 mm) and off the faces
     d = p - jnp.asarray(ring.center)[None, None, None, :]
-    rho = jnp.linalg.norm(d - jnp.sum(d * ring.axis[None, None, None, :], -1, keepdims=True) * ring.axis[None, None, None, :], axis=-1)
+    rho = jnp.linalg.norm(
+        d
+        - jnp.sum(d * ring.axis[None, None, None, :], -1, keepdims=True)
+        * ring.axis[None, None, None, :],
+        axis=-1,
+    )
     inner = (rho > 0.3).at[0].set(False).at[-1].set(False).at[:, 0].set(False).at[:, -1].set(False)
     inner = inner.at[:, :, 0].set(False).at[:, :, -1].set(False)
     # central differences: error h²/6·|∂³u| ≲ h²/6 · Γ/σ⁴·O(10) ≈ 0.05²/6·40·10 ≈ 0.07 of a peak
@@ -72,7 +83,9 @@ def test_field_from_piv_units_and_axes():
     disp = jnp.broadcast_to(jnp.array([1.0, 2.0, 3.0]), pos.shape)  # (dz, dy, dx) voxels
     ones = jnp.ones(pos.shape[:3])
     f = field_from_piv(PIVResult(pos, disp, ones, ones, ones > 0, ones < 0), grid)
-    np.testing.assert_allclose(f.velocity, jnp.broadcast_to(jnp.array([0.3, 0.2, 0.1]), pos.shape), atol=1e-6)
+    np.testing.assert_allclose(
+        f.velocity, jnp.broadcast_to(jnp.array([0.3, 0.2, 0.1]), pos.shape), atol=1e-6
+    )
     np.testing.assert_allclose(f.x, 1.0 + 0.1 * (c + 2), atol=1e-5)
     np.testing.assert_allclose(f.y, 2.0 + 0.1 * (c + 1), atol=1e-5)
     np.testing.assert_allclose(f.z, 3.0 + 0.1 * c, atol=1e-5)

@@ -16,7 +16,9 @@ def _grid(h=0.25, half=5.0):
 def test_sphere_cap_mean_gauss_and_max_principal():
     r = 20.0
     _x, gx, gy = _grid()
-    z = -np.sqrt(r**2 - gx**2 - gy**2)  # bulges towards +z: κ₁ = κ₂ = 1/r (structure's sign convention)
+    z = -np.sqrt(
+        r**2 - gx**2 - gy**2
+    )  # bulges towards +z: κ₁ = κ₂ = 1/r (structure's sign convention)
     c = curvature_maps(np.stack([z, z + 3.0]), 0.25, 0.25)  # two frames, batched
     inner = (slice(None), slice(2, -2), slice(2, -2))
     # float32 heights ≈ 20 mm: second differences carry ≈ 1e-7·20/h² = 3e-5 /mm of round-off,
@@ -42,7 +44,9 @@ def test_saddle_against_monge_patch_formulas():
     # round-off of heights ≤ 2 mm over h² = 0.0625 mm²: ≈ 1e-5 /mm
     np.testing.assert_allclose(c["mean"][inner], hh[inner], atol=3e-5)
     np.testing.assert_allclose(c["gauss"][inner], kk[inner], atol=1e-5)
-    np.testing.assert_allclose(c["k_max"][inner], np.where(np.abs(k1) >= np.abs(k2), k1, k2)[inner], atol=3e-5)
+    np.testing.assert_allclose(
+        c["k_max"][inner], np.where(np.abs(k1) >= np.abs(k2), k1, k2)[inner], atol=3e-5
+    )
     assert np.all(c["gauss"][inner] < 0)  # a saddle
 
 

@@ -16,7 +16,10 @@ PACKAGE = Path(__file__).resolve().parents[1] / "lffsi_jax"
 
 # (layer, module-name prefixes relative to lffsi_jax): a module belongs to the longest prefix
 LAYERS = [
-    (0, ("_version", "_notice", "io._atomic", "io._validation", "io.tiff", "io.stacks")),  # no lffsi imports
+    (
+        0,
+        ("_version", "_notice", "io._atomic", "io._validation", "io.tiff", "io.stacks"),
+    ),  # no lffsi imports
     (1, ("optics",)),
     (2, ("io.camera_file", "lightfield")),
     (3, ("synth", "calib")),
@@ -68,7 +71,7 @@ def _imports(path: Path) -> set[str]:
             continue
         for n in names:
             if n == "lffsi_jax" or n.startswith("lffsi_jax."):
-                out.add(n[len("lffsi_jax."):] if n != "lffsi_jax" else "__init__")
+                out.add(n[len("lffsi_jax.") :] if n != "lffsi_jax" else "__init__")
     return out
 
 
@@ -112,8 +115,10 @@ def test_no_upward_imports():
 def test_no_import_cycles():
     """Module-level cycles (a package's ``__init__`` re-exporting its own private modules is
     not a cycle unless one of them imports the package back through another module)."""
-    graph = {m: {d for d in deps if not (d == m.rpartition(".")[0] and m.startswith(d + "."))}
-             for m, deps in GRAPH.items()}
+    graph = {
+        m: {d for d in deps if not (d == m.rpartition(".")[0] and m.startswith(d + "."))}
+        for m, deps in GRAPH.items()
+    }
     # a module importing its own package's __init__ depends on all of its siblings: keep that edge
     state: dict[str, int] = {}
     cycles = []
@@ -123,7 +128,7 @@ def test_no_import_cycles():
         stack.append(m)
         for d in sorted(graph.get(m, ())):
             if state.get(d) == 1:
-                cycles.append(" → ".join([*stack[stack.index(d):], d]))
+                cycles.append(" → ".join([*stack[stack.index(d) :], d]))
             elif d not in state:
                 visit(d, stack)
         stack.pop()
@@ -149,4 +154,6 @@ def test_cli_holds_no_algorithm(path):
             used |= {a.name.split(".")[0] for a in node.names}
         elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
             used.add(node.module.split(".")[0])
-    assert not used & set(ALGORITHM_IMPORTS), f"{path.name} imports {sorted(used & set(ALGORITHM_IMPORTS))}"
+    assert not used & set(ALGORITHM_IMPORTS), (
+        f"{path.name} imports {sorted(used & set(ALGORITHM_IMPORTS))}"
+    )

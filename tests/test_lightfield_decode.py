@@ -22,18 +22,30 @@ def test_view_positions_match_project(kind):
     for the hexagonal lattice this checks the resampled (s, t) convention."""
     cam = optics.crop(optics.imperx_b6620(kind), 14, 14)
     point = jnp.array([0.07, -0.04, 6.0])
-    white = optics.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(0),
-                                  samples_per_pixel=4)
-    raw = optics.render_surface(cam, synth.Plate(point[2], Blob(point[:2], 1.2 * float(cam.object_pitch))),
-                                jax.random.key(1), samples_per_pixel=16)  # 4 spp leaves ~0.07 lenslet of render noise
+    white = optics.render_surface(
+        cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(0), samples_per_pixel=4
+    )
+    raw = optics.render_surface(
+        cam,
+        synth.Plate(point[2], Blob(point[:2], 1.2 * float(cam.object_pitch))),
+        jax.random.key(1),
+        samples_per_pixel=16,
+    )  # 4 spp leaves ~0.07 lenslet of render noise
     grid = lf.fit_grid(np.asarray(white))
     uv = jnp.array([[0.0, 0.0], [3.0, 0.0], [0.0, -3.0], [-3.0, 3.0], [2.5, 1.5]])
     views, stc = lf.perspective_views(raw, grid, uv)
     assert views.shape == (5, grid.n_t, (2 if kind == "hexagonal" else 1) * grid.n_s)
     w = np.asarray(views)
-    cen = np.einsum("ktsc,kts->kc", np.broadcast_to(np.asarray(stc), (5, *stc.shape)), w) / w.sum((1, 2))[:, None]
-    (s0, t0), _ = grid.nearest_lenslet(cam.microimage_centers()[0, 0])  # grid index of camera lenslet (0, 0)
-    truth = np.stack([np.asarray(optics.project(cam, point, q)) for q in uv]) + np.array([int(s0), int(t0)])
+    cen = (
+        np.einsum("ktsc,kts->kc", np.broadcast_to(np.asarray(stc), (5, *stc.shape)), w)
+        / w.sum((1, 2))[:, None]
+    )
+    (s0, t0), _ = grid.nearest_lenslet(
+        cam.microimage_centers()[0, 0]
+    )  # grid index of camera lenslet (0, 0)
+    truth = np.stack([np.asarray(optics.project(cam, point, q)) for q in uv]) + np.array(
+        [int(s0), int(t0)]
+    )
     # the spot moves by ~1 lenslet between these views; 0.05 lenslet is the acceptance bound
     # (measured ≈ 0.01: render noise and the grid's < 0.05 px error)
     np.testing.assert_allclose(cen, truth, atol=0.05)
@@ -49,8 +61,10 @@ def test_decode_recovers_synthesised_light_field(seed, ox, oy):
     for t in range(n_t):
         for s in range(n_s):
             cx, cy = ox + s * p, oy + t * p
-            raw[cy - 4:cy + 5, cx - 4:cx + 5] = lf_true[:, :, t, s]
-    grid = lf.LensletGrid("rectangular", raw.shape, (ox, oy), [[p, 0.0], [0.0, p]], n_s=n_s, n_t=n_t)
+            raw[cy - 4 : cy + 5, cx - 4 : cx + 5] = lf_true[:, :, t, s]
+    grid = lf.LensletGrid(
+        "rectangular", raw.shape, (ox, oy), [[p, 0.0], [0.0, p]], n_s=n_s, n_t=n_t
+    )
     out = lf.decode(raw, grid, n_uv=n)
     np.testing.assert_allclose(out.data, lf_true, atol=1e-6)  # exact samples: only float rounding
     np.testing.assert_array_equal(out.u, np.arange(-4, 5))
@@ -60,7 +74,9 @@ def test_decode_recovers_synthesised_light_field(seed, ox, oy):
 def test_subpixel_views_match_scipy(rng):
     """Sub-pixel views agree with scipy.ndimage.map_coordinates (order 1) per view."""
     raw = rng.uniform(0, 100, (90, 110)).astype(np.float32)
-    grid = lf.LensletGrid("hexagonal", raw.shape, (6.3, 5.7), [[10.1, 0.2], [-0.2, 8.7]], n_s=9, n_t=9)
+    grid = lf.LensletGrid(
+        "hexagonal", raw.shape, (6.3, 5.7), [[10.1, 0.2], [-0.2, 8.7]], n_s=9, n_t=9
+    )
     uv = rng.uniform(-4, 4, (6, 2)).astype(np.float32)
     views, _ = lf.perspective_views(raw, grid, uv, resample=1)
     native = lf.views_numpy_reference(raw, np.asarray(grid.centers), uv)
@@ -101,21 +117,27 @@ def test_gaussian_views_match_loop_and_are_unbiased(rng):
     (truncation bias < 0.002 px here, the point of the kernel: bilinear weights change their
     footprint with the fractional position, the Gaussian does not)."""
     raw = rng.uniform(0, 100, (90, 110)).astype(np.float32)
-    grid = lf.LensletGrid("rectangular", raw.shape, (6.3, 5.7), [[10.1, 0.2], [-0.2, 8.7]], n_s=9, n_t=9)
+    grid = lf.LensletGrid(
+        "rectangular", raw.shape, (6.3, 5.7), [[10.1, 0.2], [-0.2, 8.7]], n_s=9, n_t=9
+    )
     uv = rng.uniform(-4, 4, (4, 2)).astype(np.float32)
     views, _ = lf.perspective_views(raw, grid, uv, kernel="gaussian")
     cut = 0.5 * np.hypot(10.1, 0.2) - 0.5
-    ref = _gaussian_views_loop(raw.astype(np.float64), np.asarray(grid.centers, np.float64), uv.astype(np.float64),
-                               cut=cut)
+    ref = _gaussian_views_loop(
+        raw.astype(np.float64), np.asarray(grid.centers, np.float64), uv.astype(np.float64), cut=cut
+    )
     np.testing.assert_allclose(views, ref, rtol=1e-5, atol=1e-3)  # float32 weights and sums
     uv = rng.uniform(-0.5, 0.5, (4, 2)).astype(np.float32)  # taps cut only at weights < 1e-7
     yy, xx = np.mgrid[0:90, 0:110].astype(np.float32)
     ramp = 3.0 * xx + 2.0 * yy + 1.0
     views, _ = lf.perspective_views(ramp, grid, uv, kernel="gaussian")
     pos = np.asarray(grid.centers)[None] + uv[:, None, None, :]
-    inner = np.all((pos >= 4) & (pos <= np.array([110, 90]) - 5), -1)  # all 7×7 taps inside the image
-    np.testing.assert_allclose(np.asarray(views)[inner], (3.0 * pos[..., 0] + 2.0 * pos[..., 1] + 1.0)[inner],
-                               atol=0.01)  # 0.01 / 3 px
+    inner = np.all(
+        (pos >= 4) & (pos <= np.array([110, 90]) - 5), -1
+    )  # all 7×7 taps inside the image
+    np.testing.assert_allclose(
+        np.asarray(views)[inner], (3.0 * pos[..., 0] + 2.0 * pos[..., 1] + 1.0)[inner], atol=0.01
+    )  # 0.01 / 3 px
     with pytest.raises(ValueError, match="kernel"):
         lf.perspective_views(raw, grid, uv, kernel="cubic")
 
@@ -136,7 +158,11 @@ def test_plenoptomos_letters(shared_data):
     if not folder.is_dir():
         pytest.skip("plenoptomos_letters absent")
     read = lambda n: iio.imread(folder / n).astype(np.float32)  # noqa: E731
-    white, dark, raw = read("letters_ULF_M1_white.png"), read("letters_ULF_M1_dark.png"), read("letters_ULF_M1.png")
+    white, dark, raw = (
+        read("letters_ULF_M1_white.png"),
+        read("letters_ULF_M1_dark.png"),
+        read("letters_ULF_M1.png"),
+    )
     grid = lf.fit_grid(white, dark)
     assert grid.kind == "rectangular"
     assert 46.0 < float(grid.pitch_px) < 50.0  # README: about 48 px per lenslet

@@ -25,15 +25,19 @@ def _scene():
     """White and a speckled plate at −8 mm on an 8 × 7 lenslet crop ((H, W) counts), and the
     grid of the camera's true microimage centres."""
     cam = optics.crop(optics.imperx_b6620("rectangular"), 8, 7)
-    white = 3000.0 * optics.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()),
-                                           jax.random.key(0), samples_per_pixel=16)
+    white = 3000.0 * optics.render_surface(
+        cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(0), samples_per_pixel=16
+    )
     p = float(cam.object_pitch)
     tex = synth.SpeckleTexture(1.5 * p, 3 * p, fill=0.8, background=0.2, edge=0.2 * p, seed=1)
-    raw = 3000.0 * optics.render_surface(cam, synth.Plate(-8.0, tex), jax.random.key(1),
-                                         samples_per_pixel=2)
+    raw = 3000.0 * optics.render_surface(
+        cam, synth.Plate(-8.0, tex), jax.random.key(1), samples_per_pixel=2
+    )
     c = np.asarray(cam.microimage_centers(), np.float32)  # the true centres: (n_t, n_s, 2) px
     pitch = float(np.linalg.norm(c[0, 1] - c[0, 0]))
-    grid = lf.LensletGrid("rectangular", white.shape, c[0, 0], [[pitch, 0.0], [0.0, pitch]], centers=c)
+    grid = lf.LensletGrid(
+        "rectangular", white.shape, c[0, 0], [[pitch, 0.0], [0.0, pitch]], centers=c
+    )
     return np.asarray(white), np.asarray(raw), grid
 
 
@@ -101,12 +105,14 @@ def test_missing_lenslet_is_filled():
     away from it unchanged."""
     white, raw, grid = _scene()
     c = np.asarray(grid.centers)[3, 4]
-    yy, xx = np.mgrid[:white.shape[0], :white.shape[1]]
+    yy, xx = np.mgrid[: white.shape[0], : white.shape[1]]
     hole = (xx - c[0]) ** 2 + (yy - c[1]) ** 2 < (0.5 * float(grid.pitch_px)) ** 2
     w, r = np.where(hole, 0.0, white), np.where(hole, 0.0, raw)
     clean = np.asarray(lf.perspective_views(raw, grid, UV, white=white)[0])
     out = np.asarray(lf.perspective_views(r, grid, UV, white=w)[0])
-    ref = np.asarray(fill_lenslets(jnp.asarray(clean), jnp.zeros(clean.shape, bool).at[:, 3, 4].set(True)))
+    ref = np.asarray(
+        fill_lenslets(jnp.asarray(clean), jnp.zeros(clean.shape, bool).at[:, 3, 4].set(True))
+    )
     np.testing.assert_allclose(out[:, 3, 4], ref[:, 3, 4], rtol=0.02)
     ring = clean[:, 2:5, 3:6].reshape(len(UV), 9)[:, [0, 1, 2, 3, 5, 6, 7, 8]]
     assert np.all((out[:, 3, 4] >= ring.min(1)) & (out[:, 3, 4] <= ring.max(1)))  # no outlier
@@ -116,8 +122,12 @@ def test_missing_lenslet_is_filled():
     np.testing.assert_allclose(out[:, far], clean[:, far], rtol=3e-3)
 
 
-@given(a=st.floats(-2, 2), b=st.floats(-2, 2), shape=st.sampled_from([(5, 7), (6, 6)]),
-       seed=st.integers(0, 99))
+@given(
+    a=st.floats(-2, 2),
+    b=st.floats(-2, 2),
+    shape=st.sampled_from([(5, 7), (6, 6)]),
+    seed=st.integers(0, 99),
+)
 def test_fill_is_exact_on_a_linear_ramp(a, b, shape, seed):
     """Isolated bad samples of a linear field a·t + b·s are filled exactly (mean of the
     symmetric 3×3 ring of a plane); good samples are untouched."""

@@ -70,7 +70,9 @@ def _model_grid(cam) -> LensletGrid:
     c = np.asarray(cam.microimage_centers(), np.float64)
     e_s = c[0, 1] - c[0, 0]
     e_t = c[1, 0] - c[0, 0] - 0.5 * e_s  # rows 0 / 1 sit at s − ¼ / s + ¼
-    return LensletGrid("hexagonal", (cam.height_px, cam.width_px), c[0, 0] + 0.25 * e_s, np.stack([e_s, e_t]), c)
+    return LensletGrid(
+        "hexagonal", (cam.height_px, cam.width_px), c[0, 0] + 0.25 * e_s, np.stack([e_s, e_t]), c
+    )
 
 
 class _Ramp(eqx.Module):
@@ -98,8 +100,10 @@ def test_hex_gaussian_views_disparity_scale_after_footprint_correction():
     g = np.polyfit(s.ravel(), v[0].ravel(), 1)[0]  # d(value)/ds of the centre view
     d_meas = -(v - v[:1]).reshape(len(uv), -1).mean(1) / g  # view disparity along s, lenslets
     p = jnp.asarray([0.0, 0.0, z0])
-    d_true = lambda q: np.asarray(jax.vmap(lambda w: project(cam, p, w))(jnp.asarray(q, jnp.float32)))[:, 0] \
-        - float(project(cam, p, jnp.zeros(2))[0])  # noqa: E731
+    d_true = lambda q: (  # noqa: E731
+        np.asarray(jax.vmap(lambda w: project(cam, p, w))(jnp.asarray(q, jnp.float32)))[:, 0]
+        - float(project(cam, p, jnp.zeros(2))[0])
+    )
     cal = Calibration(grid, None, {}, "", {}, "bilinear", aperture_radius(flat, grid))
     assert abs(cal.aperture_radius_px - 5.75) < 0.1  # the disk of an f-number-matched camera
     sel = ring & (np.abs(uv[:, 0]) >= 3)

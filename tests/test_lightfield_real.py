@@ -73,8 +73,15 @@ def _wrong(grid, shift=(0.0, 0.0), scale=1.0):
     """The grid with its lattice scaled about its centre lenslet and shifted (lenslets)."""
     c = jnp.asarray([(grid.n_s - 1) / 2, (grid.n_t - 1) / 2])
     origin = grid.to_pixel(c) - scale * (c @ grid.basis) + jnp.asarray(shift) @ grid.basis
-    return lf.LensletGrid(grid.kind, grid.image_shape, origin, scale * grid.basis, n_s=grid.n_s,
-                          n_t=grid.n_t, valid=grid.valid)
+    return lf.LensletGrid(
+        grid.kind,
+        grid.image_shape,
+        origin,
+        scale * grid.basis,
+        n_s=grid.n_s,
+        n_t=grid.n_t,
+        valid=grid.valid,
+    )
 
 
 @pytest.mark.realdata
@@ -124,8 +131,10 @@ def test_views_are_consistent_only_with_the_right_grid(case, request):
     # the scene's area: valid lenslets where the heavily smoothed raw image is lit
     lit = ndimage.gaussian_filter(raw - dark, 3 * float(grid.pitch_px))
     c = np.rint(np.asarray(grid.centers)).astype(int)
-    mask = np.asarray(grid.valid) & (lit[c[..., 1].clip(0, raw.shape[0] - 1),
-                                         c[..., 0].clip(0, raw.shape[1] - 1)] > 0.3 * lit.max())
+    mask = np.asarray(grid.valid) & (
+        lit[c[..., 1].clip(0, raw.shape[0] - 1), c[..., 0].clip(0, raw.shape[1] - 1)]
+        > 0.3 * lit.max()
+    )
     good = _views_ncc(raw, dark, white, grid, mask)
     half = _views_ncc(raw, dark, white, _wrong(grid, shift=(0.5, 0.5)), mask)
     # measured min over 12 pairs: urchin 0.988, letters 0.997; shifted half a lenslet (samples
@@ -174,11 +183,12 @@ def faulty_white():
         tr[t, s] = 0.5
     for t, s in missing:
         tr[t, s] = 0.0
-    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    rows, cols = np.mgrid[0 : shape[0], 0 : shape[1]]
     rr = np.hypot(cols - 180, rows - 150) / np.hypot(180, 150)
     envelope = 1.0 / (1.0 + 0.58 * rr**2) ** 2  # 0.40 at the corners
-    img, centres = disc_white(shape, origin, basis, n_s, n_t, radius=0.45 * pitch, transmission=tr,
-                              envelope=envelope)
+    img, centres = disc_white(
+        shape, origin, basis, n_s, n_t, radius=0.45 * pitch, transmission=tr, envelope=envelope
+    )
     dark = 20.0 + rng.normal(0, 3.0, shape)
     white = 20.0 + 1000.0 * img + rng.normal(0, 3.0, shape)
     white.reshape(-1)[rng.choice(white.size, 40, replace=False)] = 4095.0
@@ -195,8 +205,12 @@ def test_faulty_white_fits_and_flags(faulty_white):
     st_true = np.asarray(grid.to_st(jnp.asarray(centres)))
     np.testing.assert_allclose(st_true - np.rint(st_true), 0.0, atol=0.005)
     idx = np.rint(st_true).astype(int)
-    on = ((idx[..., 0] >= 0) & (idx[..., 0] < grid.n_s)
-          & (idx[..., 1] >= 0) & (idx[..., 1] < grid.n_t))
+    on = (
+        (idx[..., 0] >= 0)
+        & (idx[..., 0] < grid.n_s)
+        & (idx[..., 1] >= 0)
+        & (idx[..., 1] < grid.n_t)
+    )
     status = np.full(centres.shape[:2], -1)
     status[on] = np.asarray(grid.status)[idx[on][:, 1], idx[on][:, 0]]
     model = np.full(centres.shape, np.nan)
@@ -206,8 +220,13 @@ def test_faulty_white_fits_and_flags(faulty_white):
     assert all(status[t, s] == code["missing"] for t, s in missing)
     ok = status == code["ok"]
     # every other on-sensor lenslet: ok (min_fill 0.2 keeps the 40 % corners lit) or edge
-    flagged = {(t, s) for t, s in zip(*np.nonzero((status != code["ok"]) & (status != code["edge"])
-                                                   & (status != -1)), strict=True)}
+    flagged = {
+        (t, s)
+        for t, s in zip(
+            *np.nonzero((status != code["ok"]) & (status != code["edge"]) & (status != -1)),
+            strict=True,
+        )
+    }
     assert flagged == set(dim) | set(missing)
     assert ok.sum() > 400 and bool(np.asarray(grid.valid)[idx[ok][:, 1], idx[ok][:, 0]].all())
     # centres within 0.05 px of the truth, also per lens (vignetting gradient, hot pixels)
@@ -236,8 +255,9 @@ def shift_white():
     whole pixels holds exactly 20 × 16 lenslet centres (fractional positions 0.25 or 0.75 px, a
     rotation of 0.0005 rad moves them ≤ 0.125 px), so no example recompiles."""
     pitch = 12.5
-    img, _ = disc_white((240, 290), np.array([3.75, 4.75]), _rotated_basis(pitch, 5e-4), 24, 20,
-                        radius=0.44 * pitch)
+    img, _ = disc_white(
+        (240, 290), np.array([3.75, 4.75]), _rotated_basis(pitch, 5e-4), 24, 20, radius=0.44 * pitch
+    )
     return (1000.0 * img).astype(np.float32)
 
 
@@ -245,7 +265,7 @@ def shift_white():
 @given(dx=st.integers(0, 30), dy=st.integers(0, 30))
 def test_integer_shift_shifts_the_grid(shift_white, dx, dy):
     ref = lf.fit_grid(shift_white[:200, :250])
-    moved = lf.fit_grid(shift_white[dy:dy + 200, dx:dx + 250])
+    moved = lf.fit_grid(shift_white[dy : dy + 200, dx : dx + 250])
     assert (moved.n_s, moved.n_t) == (ref.n_s, ref.n_t)
     np.testing.assert_allclose(moved.basis, ref.basis, atol=2e-3)
     # every lattice point of the moved crop, shifted back, is a lattice point of the reference
@@ -260,8 +280,16 @@ def test_integer_shift_shifts_the_grid(shift_white, dx, dy):
 def test_status_round_trips_and_old_files_load(tmp_path):
     status = np.zeros((9, 11), np.int8)
     status[2, 3], status[4, 5], status[0, :] = 1, 2, 3
-    grid = lf.LensletGrid("rectangular", (100, 120), (5.2, 6.1), [[10.0, 0.1], [-0.1, 10.0]],
-                          n_s=11, n_t=9, valid=status == 0, status=status)
+    grid = lf.LensletGrid(
+        "rectangular",
+        (100, 120),
+        (5.2, 6.1),
+        [[10.0, 0.1], [-0.1, 10.0]],
+        n_s=11,
+        n_t=9,
+        valid=status == 0,
+        status=status,
+    )
     back = lf.load_grid(lf.save_grid(grid, tmp_path / "g.npz"))
     np.testing.assert_array_equal(back.status, status)
     assert back.status_counts() == {"ok": 86, "dim": 1, "missing": 1, "edge": 11, "dark": 0}
@@ -276,13 +304,14 @@ def test_status_round_trips_and_old_files_load(tmp_path):
 def test_jittered_small_white_fits_and_per_lens_follows_the_jitter():
     """The synth realism ``[camera] lenslet_jitter`` = 0.06 pitch on a 14×10-lenslet crop (that
     stopped fit_grid before: 'only 0 lenslets could be measured')."""
-    cfg = synth.SynthConfig.model_validate(
-        {"camera": {"crop": [14, 10], "lenslet_jitter": 0.06}})
+    cfg = synth.SynthConfig.model_validate({"camera": {"crop": [14, 10], "lenslet_jitter": 0.06}})
     cam = synth.build_camera(cfg)
-    img = optics.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1),
-                                samples_per_pixel=16)
-    raw = synth.sensor_readout(3000.0 * np.asarray(img), np.random.default_rng(0), read_noise=3.0,
-                               offset=10.0).astype(np.float32)
+    img = optics.render_surface(
+        cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1), samples_per_pixel=16
+    )
+    raw = synth.sensor_readout(
+        3000.0 * np.asarray(img), np.random.default_rng(0), read_noise=3.0, offset=10.0
+    ).astype(np.float32)
     grid = lf.fit_grid(raw, np.full_like(raw, 10.0), per_lens=True)
     truth = np.asarray(cam.microimage_centers()).reshape(-1, 2)
     ok = (np.asarray(grid.status) == OK).reshape(-1)

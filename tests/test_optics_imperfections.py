@@ -279,7 +279,9 @@ def _speckle_image(cam, key, n, sampling):
 def test_sampling_patterns_render_the_same_mean_image():
     cam = o.crop(o.imperx_b6620(), 10, 8)
     # reference: 8 independent 16-ray quasi renders averaged (128 rays per pixel, no new compile)
-    ref = np.mean([_speckle_image(cam, jax.random.key(100 + i), 16, "quasi") for i in range(8)], axis=0)
+    ref = np.mean(
+        [_speckle_image(cam, jax.random.key(100 + i), 16, "quasi") for i in range(8)], axis=0
+    )
     errs = {}
     for sampling in ("quasi", "random", "grid"):
         a = _speckle_image(cam, jax.random.key(1), 16, sampling)

@@ -11,10 +11,14 @@ from lffsi_jax import optics as o
 from lffsi_jax import synth
 
 
-@given(st.integers(0, 2**31 - 1), st.sampled_from([16, 64]), st.sampled_from(["bilinear", "gaussian"]))
+@given(
+    st.integers(0, 2**31 - 1), st.sampled_from([16, 64]), st.sampled_from(["bilinear", "gaussian"])
+)
 def test_splat_conserves_energy(seed, n, kind):
     rng = np.random.default_rng(seed)
-    px = jnp.asarray(rng.uniform(2, 37, (n, 2)), jnp.float32)  # inside a 40×40 image, off the border
+    px = jnp.asarray(
+        rng.uniform(2, 37, (n, 2)), jnp.float32
+    )  # inside a 40×40 image, off the border
     val = jnp.asarray(rng.uniform(0, 1, n), jnp.float32)
     img = o.splat(jnp.zeros((40, 40)), px, val, kind)
     np.testing.assert_allclose(float(img.sum()), float(val.sum()), rtol=1e-5)
@@ -34,7 +38,11 @@ def integer_pitch_camera():
 
 
 @settings(max_examples=6)
-@given(st.integers(0, 2**31 - 1), st.sampled_from([-9.0, 6.0]), st.sampled_from([(1, 0), (0, 2), (2, 1)]))
+@given(
+    st.integers(0, 2**31 - 1),
+    st.sampled_from([-9.0, 6.0]),
+    st.sampled_from([(1, 0), (0, 2), (2, 1)]),
+)
 def test_translated_scene_renders_translated(seed, z, shift):
     # moving an object at depth z by Δ = −k·p·S_o(z)/s_i moves its light field by k lenslets, which
     # is exactly k·14 pixels on the sensor (same aperture samples: same key and particle order)
@@ -44,9 +52,17 @@ def test_translated_scene_renders_translated(seed, z, shift):
     k = np.asarray(shift, float)
     delta = -k * float(cam.lattice.pitch) * float(cam.reduced_depth(z)) / float(cam.image_distance)
     key = jax.random.key(seed)
-    a = np.asarray(o.render_particles(cam, jnp.asarray(pts, jnp.float32), jnp.ones(5), key, rays_per_particle=256))
+    a = np.asarray(
+        o.render_particles(
+            cam, jnp.asarray(pts, jnp.float32), jnp.ones(5), key, rays_per_particle=256
+        )
+    )
     moved = pts + np.array([delta[0], delta[1], 0.0])
-    b = np.asarray(o.render_particles(cam, jnp.asarray(moved, jnp.float32), jnp.ones(5), key, rays_per_particle=256))
+    b = np.asarray(
+        o.render_particles(
+            cam, jnp.asarray(moved, jnp.float32), jnp.ones(5), key, rays_per_particle=256
+        )
+    )
     dx, dy = int(shift[0] * 14), int(shift[1] * 14)
     np.testing.assert_allclose(b[dy:, dx:], a[: a.shape[0] - dy, : a.shape[1] - dx], atol=2e-5)
     assert a.sum() > 0.9 * 5  # the scene is inside the field, so the comparison is not vacuous
@@ -54,13 +70,23 @@ def test_translated_scene_renders_translated(seed, z, shift):
 
 def test_particle_image_gradients_match_finite_differences(key):
     with jax.enable_x64(True):
-        cam = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx.is_inexact_array(x) else x, o.crop(o.imperx_b6620(), 12, 10))
+        cam = jax.tree.map(
+            lambda x: x.astype(jnp.float64) if eqx.is_inexact_array(x) else x,
+            o.crop(o.imperx_b6620(), 12, 10),
+        )
         pts = jnp.array([[0.05, -0.1, 6.0], [-0.2, 0.1, -8.0]], jnp.float64)
         weights = jax.random.uniform(key, (cam.height_px, cam.width_px), jnp.float64)
 
         def loss(p, c):
-            img = o.render_particles(c, p, jnp.ones(2, jnp.float64), key, rays_per_particle=24,
-                                     kernel="gaussian", kernel_sigma_px=0.7)
+            img = o.render_particles(
+                c,
+                p,
+                jnp.ones(2, jnp.float64),
+                key,
+                rays_per_particle=24,
+                kernel="gaussian",
+                kernel_sigma_px=0.7,
+            )
             return jnp.sum(img * weights)
 
         g = jax.grad(loss)(pts, cam)
@@ -83,7 +109,10 @@ def test_particle_image_gradients_match_finite_differences(key):
 
 def test_surface_image_gradient_matches_finite_differences(key):
     with jax.enable_x64(True):
-        cam = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx.is_inexact_array(x) else x, o.crop(o.imperx_b6620(), 6, 4))
+        cam = jax.tree.map(
+            lambda x: x.astype(jnp.float64) if eqx.is_inexact_array(x) else x,
+            o.crop(o.imperx_b6620(), 6, 4),
+        )
         tex = synth.SpeckleTexture(0.6, 1.0, seed=3, edge=0.1)
 
         def loss(z0):
@@ -98,12 +127,20 @@ def test_surface_image_gradient_matches_finite_differences(key):
 
 def test_white_image_shows_vignetting_with_a_stop(key):
     cam = o.crop(o.imperx_b6620(), 30, 20)
-    white = o.render_surface(cam, synth.Plate(0.0, synth.UniformTexture()), key, samples_per_pixel=8)
+    white = o.render_surface(
+        cam, synth.Plate(0.0, synth.UniformTexture()), key, samples_per_pixel=8
+    )
     mc = np.rint(np.asarray(cam.microimage_centers())).astype(int)
     centre_vals = np.asarray(white)[mc[..., 1], mc[..., 0]]
     np.testing.assert_allclose(centre_vals, 1.0, atol=1e-6)  # unvignetted: every ray passes
-    stopped = eqx.tree_at(lambda c: (c.stop_distance, c.stop_diameter), cam, (jnp.asarray(60.0), jnp.asarray(16.5)))
-    w2 = np.asarray(o.render_surface(stopped, synth.Plate(0.0, synth.UniformTexture()), key, samples_per_pixel=8))
+    stopped = eqx.tree_at(
+        lambda c: (c.stop_distance, c.stop_diameter), cam, (jnp.asarray(60.0), jnp.asarray(16.5))
+    )
+    w2 = np.asarray(
+        o.render_surface(
+            stopped, synth.Plate(0.0, synth.UniformTexture()), key, samples_per_pixel=8
+        )
+    )
     # the extra stop clips the outer perspectives of the outer lenslets only
     assert w2.sum() < 0.97 * np.asarray(white).sum()
     np.testing.assert_allclose(w2[mc[10, 15, 1], mc[10, 15, 0]], 1.0, atol=1e-6)
@@ -120,17 +157,38 @@ def test_surface_render_matches_independent_numpy_trace():
 
     cam = o.crop(o.imperx_b6620(), 16, 12)
     tex = synth.DotGridTexture(1.0, 0.45, edge=0.01)
-    ours = np.asarray(o.render_surface(cam, synth.Plate(8.0, tex, tilt_deg=20.0), jax.random.key(0),
-                                       samples_per_pixel=8, jitter=False))
+    ours = np.asarray(
+        o.render_surface(
+            cam,
+            synth.Plate(8.0, tex, tilt_deg=20.0),
+            jax.random.key(0),
+            samples_per_pixel=8,
+            jitter=False,
+        )
+    )
 
     def np_tex(xi, eta):
         d = np.sqrt((xi - np.rint(xi)) ** 2 + (eta - np.rint(eta)) ** 2 + 1e-12)
         return 0.05 + 0.95 / (1 + np.exp(-(0.225 - d) / 0.01))
 
-    ref = render_plate_numpy(np.asarray(o.quasi_random(8, 5)), F=85.0, M=-0.5, D=float(cam.aperture), pitch=0.077,
-                             f_ml=0.308, pixel=0.0055, width=cam.width_px, height=cam.height_px, n_s=16, n_t=12,
-                             z0=8.0, tilt=np.radians(20.0), texture=np_tex,
-                             offset=np.asarray(cam.lattice.offset), sensor_offset=np.asarray(cam.sensor_offset))
+    ref = render_plate_numpy(
+        np.asarray(o.quasi_random(8, 5)),
+        F=85.0,
+        M=-0.5,
+        D=float(cam.aperture),
+        pitch=0.077,
+        f_ml=0.308,
+        pixel=0.0055,
+        width=cam.width_px,
+        height=cam.height_px,
+        n_s=16,
+        n_t=12,
+        z0=8.0,
+        tilt=np.radians(20.0),
+        texture=np_tex,
+        offset=np.asarray(cam.lattice.offset),
+        sensor_offset=np.asarray(cam.sensor_offset),
+    )
     # a sample that lands within float error of a lenslet or aperture edge can flip: compare robustly
     diff = np.abs(ours - ref)
     assert np.mean(diff < 1e-3) > 0.995
@@ -147,4 +205,6 @@ def test_render_does_not_recompile_for_new_values(key):
 
     f = eqx.filter_jit(render)
     f(cam, pts)
-    f(eqx.tree_at(lambda c: c.main_focal, cam, jnp.asarray(86.0, jnp.float32)), pts + 1.0)  # new values, same shapes
+    f(
+        eqx.tree_at(lambda c: c.main_focal, cam, jnp.asarray(86.0, jnp.float32)), pts + 1.0
+    )  # new values, same shapes

@@ -14,7 +14,12 @@ indices = st.floats(1.0, 2.0)
 
 @given(lengths, lengths)
 def test_free_space_composes_additively(a, b):
-    np.testing.assert_allclose(rtm.compose(rtm.free_space(a), rtm.free_space(b)), rtm.free_space(a + b), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(
+        rtm.compose(rtm.free_space(a), rtm.free_space(b)),
+        rtm.free_space(a + b),
+        rtol=1e-5,
+        atol=1e-3,
+    )
 
 
 @given(focals, focals)
@@ -28,10 +33,18 @@ def test_thin_lenses_in_contact_add_powers(f1, f2):
 @given(lengths, focals, indices, indices)
 def test_inverses_and_determinants(d, f, n1, n2):
     # free space and thin lenses preserve étendue (det 1); refraction scales slopes by n1/n2
-    for m, det in ((rtm.free_space(d), 1.0), (rtm.thin_lens(f), 1.0), (rtm.flat_interface(n1, n2), n1 / n2)):
+    for m, det in (
+        (rtm.free_space(d), 1.0),
+        (rtm.thin_lens(f), 1.0),
+        (rtm.flat_interface(n1, n2), n1 / n2),
+    ):
         np.testing.assert_allclose(jnp.linalg.det(m), det, rtol=1e-5)
-    np.testing.assert_allclose(rtm.compose(rtm.free_space(d), rtm.free_space(-d)), jnp.eye(2), atol=1e-4)
-    np.testing.assert_allclose(rtm.compose(rtm.flat_interface(n1, n2), rtm.flat_interface(n2, n1)), jnp.eye(2), atol=1e-6)
+    np.testing.assert_allclose(
+        rtm.compose(rtm.free_space(d), rtm.free_space(-d)), jnp.eye(2), atol=1e-4
+    )
+    np.testing.assert_allclose(
+        rtm.compose(rtm.flat_interface(n1, n2), rtm.flat_interface(n2, n1)), jnp.eye(2), atol=1e-6
+    )
 
 
 @given(st.floats(20, 200), st.floats(-2.0, -0.1))

@@ -25,13 +25,15 @@ def data(tmp_path, rng) -> Path:
     tifffile.imwrite(tmp_path / "target_z0.tif", img())
     (tmp_path / "target.toml").write_text(
         '[target]\nkind = "dot_grid"\npitch_mm = 1.0\ndot_diameter_mm = 0.45\n'
-        '[[positions]]\nfile = "target_z0.tif"\nz_mm = 0.0\n')
+        '[[positions]]\nfile = "target_z0.tif"\nz_mm = 0.0\n'
+    )
     (tmp_path / "frames").mkdir()
     for k in range(3):
         tifffile.imwrite(tmp_path / "frames" / f"f{k}.tif", img())
     (tmp_path / "run.toml").write_text(
         '[input]\nframes = "frames"\nwhite = "white.tif"\ntarget = "target.toml"\ncamera = "camera.toml"\n'
-        '[output]\ndir = "out"\n')
+        '[output]\ndir = "out"\n'
+    )
     # a previous run's result that a failed run must leave intact
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "results.nc").write_bytes(b"previous results")
@@ -49,14 +51,14 @@ def _untouched(data: Path) -> None:
 
 
 def test_config_typo_names_the_key_and_file(data, capsys):
-    (data / "run.toml").write_text('[flow]\nvoxel_mn = 0.1\n')
+    (data / "run.toml").write_text("[flow]\nvoxel_mn = 0.1\n")
     rc, err = _run(data, capsys)
     assert rc == 1 and "run.toml" in err and "flow.voxel_mn" in err and "unknown key" in err
     _untouched(data)
 
 
 def test_config_bad_value_and_conflicting_sources(data, capsys):
-    (data / "run.toml").write_text('[flow]\nrelaxation = 3.0\n')
+    (data / "run.toml").write_text("[flow]\nrelaxation = 3.0\n")
     rc, err = _run(data, capsys)
     assert rc == 1 and "flow.relaxation" in err
     (data / "run.toml").write_text('[input]\nsynthetic = "x.toml"\nframes = "frames"\n')
@@ -73,7 +75,10 @@ def test_missing_file(data, capsys):
 
 
 def test_wrong_bit_depth(data, capsys):
-    tifffile.imwrite(data / "frames" / "f1.tif", np.full(tifffile.imread(data / "white.tif").shape, 5000, np.uint16))
+    tifffile.imwrite(
+        data / "frames" / "f1.tif",
+        np.full(tifffile.imread(data / "white.tif").shape, 5000, np.uint16),
+    )
     rc, err = _run(data, capsys)
     assert rc == 1 and "f1.tif" in err and "12-bit" in err
     _untouched(data)
@@ -95,7 +100,9 @@ def test_truncated_tiff(data, capsys):
 
 
 def test_float_frames_rejected(data, capsys):
-    tifffile.imwrite(data / "frames" / "f1.tif", np.zeros(tifffile.imread(data / "white.tif").shape, np.float32))
+    tifffile.imwrite(
+        data / "frames" / "f1.tif", np.zeros(tifffile.imread(data / "white.tif").shape, np.float32)
+    )
     rc, err = _run(data, capsys)
     assert rc == 1 and "f1.tif" in err and "integer" in err
     _untouched(data)
@@ -123,7 +130,7 @@ def test_single_frame_is_too_few(data, capsys):
 
 
 def test_broken_toml_names_the_file(data, capsys):
-    (data / "run.toml").write_text('[flow]\nvoxel_mm = \n')
+    (data / "run.toml").write_text("[flow]\nvoxel_mm = \n")
     rc, err = _run(data, capsys)
     assert rc == 1 and "run.toml" in err
     _untouched(data)
@@ -138,7 +145,7 @@ def test_truncated_target_image(data, capsys):
 
 
 def test_bad_surface_depth_range_names_the_key(data, capsys):
-    (data / "run.toml").write_text('[surface]\nz_range_mm = [20.0, 5.0]\n')
+    (data / "run.toml").write_text("[surface]\nz_range_mm = [20.0, 5.0]\n")
     rc, err = _run(data, capsys)
     assert rc == 1 and "surface.z_range_mm" in err and "lower < upper" in err
     _untouched(data)

@@ -93,9 +93,15 @@ def test_end_to_end_summary_and_figures(tiny):
     s = res["summary"]
     # each result against its trivial answer, at margins set by the measured values (top of file)
     assert s["surface_points"] > 10 and s["surface_rms_mm"] < 0.75 * s["surface_flat_rms_mm"]
-    assert s["u_rms_mm_per_frame"] < 0.5 * s["u_zero_rms_mm_per_frame"] and s["u_std_mm_per_frame"] < 0.15
+    assert (
+        s["u_rms_mm_per_frame"] < 0.5 * s["u_zero_rms_mm_per_frame"]
+        and s["u_std_mm_per_frame"] < 0.15
+    )
     assert s["ideal_pairs"] == 4 and s["ideal_u_std_mm_per_frame"] < s["u_std_mm_per_frame"]
-    assert s["pod_q_star"] > s["pod_q_star_unseparated"] + 0.1 and s["pod_ssim"] > s["pod_ssim_unseparated"] + 0.2
+    assert (
+        s["pod_q_star"] > s["pod_q_star_unseparated"] + 0.1
+        and s["pod_ssim"] > s["pod_ssim_unseparated"] + 0.2
+    )
     pngs = {p.name for p in (folder / "out" / "figures").glob("*.png")}
     assert {"pod_spectrum.png", "depth_error.png", "u_cross_section.png", "time_trace.png"} <= pngs
     for p in (folder / "out" / "figures").glob("*.png"):
@@ -111,21 +117,30 @@ def test_netcdf_zarr_and_vtk_match_the_run_arrays(tiny):
     with xr.open_dataset(res["dataset"], engine="h5netcdf") as ds:
         ds = ds.load()
     assert ds.x.attrs["units"] == "mm" and ds.time.attrs["units"] == "s"
-    assert json.loads(ds.attrs["input_sha256"])["camera"] and ds.attrs["software"].startswith("lffsi_jax")
+    assert json.loads(ds.attrs["input_sha256"])["camera"] and ds.attrs["software"].startswith(
+        "lffsi_jax"
+    )
     assert "[flow]" in ds.attrs["config"]
     # the per-item store opens with xarray, one group per stage, every item done
     pairs = xr.open_zarr(out / "results.zarr", group="pair").load()
     frames = xr.open_zarr(out / "results.zarr", group="surface").load()
-    assert pairs.done.values.all() and frames.done.values.all() and pairs.velocity.dims == ("pair", "z", "y", "x",
-                                                                                            "component")
+    assert (
+        pairs.done.values.all()
+        and frames.done.values.all()
+        and pairs.velocity.dims == ("pair", "z", "y", "x", "component")
+    )
     # flow vectors: the per-pair PIV results ×frame rate, NaN exactly where masked behind the surface
     fluid = ds.fluid.values[0].astype(bool)
-    np.testing.assert_allclose(ds.u.values[0][fluid], 100.0 * pairs.velocity.values[0][..., 0][fluid], rtol=1e-6)
+    np.testing.assert_allclose(
+        ds.u.values[0][fluid], 100.0 * pairs.velocity.values[0][..., 0][fluid], rtol=1e-6
+    )
     np.testing.assert_allclose(ds.x.values, pairs.x.values, atol=1e-6)
     assert np.all(np.isnan(ds.u.values[0][~fluid]))
     z = ds.z.values[:, None, None]
     h = 0.5 * (ds.surface_height.values[0] + ds.surface_height.values[1])
-    assert not np.any(fluid & (z > np.nanmin(h)) & (z > np.nanmax(h)))  # nothing kept beyond the surface
+    assert not np.any(
+        fluid & (z > np.nanmin(h)) & (z > np.nanmax(h))
+    )  # nothing kept beyond the surface
     # surface points: as triangulated for frame 2
     np.testing.assert_array_equal(ds.surface_points.values[2], frames.xyz.values[2])
     # VTK image data: same velocity (x fastest) and vorticity
@@ -133,14 +148,20 @@ def test_netcdf_zarr_and_vtk_match_the_run_arrays(tiny):
     assert img.dimensions == (ds.x.size, ds.y.size, ds.z.size)
     vel = np.stack([ds[c].values[1] for c in "uvw"], -1).reshape(-1, 3)
     np.testing.assert_array_equal(np.asarray(img.point_data["velocity"]), vel)
-    np.testing.assert_allclose(img.points[1], [ds.x.values[1], ds.y.values[0], ds.z.values[0]], atol=1e-5)
+    np.testing.assert_allclose(
+        img.points[1], [ds.x.values[1], ds.y.values[0], ds.z.values[0]], atol=1e-5
+    )
     # VTK PolyData surface: points are the finite height-map nodes, with curvature arrays
     poly = pv.read(out / "vtk" / "surface_00001.vtp")
     hh = ds.surface_height.values[1]
     ok = np.isfinite(hh)
     gx, gy = np.meshgrid(ds.xs.values, ds.ys.values)
-    np.testing.assert_allclose(np.asarray(poly.points), np.column_stack([gx[ok], gy[ok], hh[ok]]), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(poly.point_data["mean_curvature"]), ds.mean_curvature.values[1][ok])
+    np.testing.assert_allclose(
+        np.asarray(poly.points), np.column_stack([gx[ok], gy[ok], hh[ok]]), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        np.asarray(poly.point_data["mean_curvature"]), ds.mean_curvature.values[1][ok]
+    )
 
 
 def _snapshot(path: Path) -> dict:
@@ -183,11 +204,23 @@ def test_kill_and_resume_gives_identical_outputs(tiny, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         run_pipeline(cfg, base, text, out=out, quiet=True, hook=interrupt_at_surface_2)
     store = ItemStore(out / "results.zarr")
-    assert store.done("surface").tolist() == [True, True, False, False, False]  # frame 2 lost, 0 and 1 kept
+    assert store.done("surface").tolist() == [
+        True,
+        True,
+        False,
+        False,
+        False,
+    ]  # frame 2 lost, 0 and 1 kept
     assert not store.done("volume").any() and not (out / "results.nc").exists()
-    mtimes = {p: p.stat().st_mtime_ns for p in [out / "calibration.npz", out / "separation" / "particles.tif",
-                                                *(out / "results.zarr" / "surface" / "xyz" / "c").rglob("*")]
-              if p.is_file()}
+    mtimes = {
+        p: p.stat().st_mtime_ns
+        for p in [
+            out / "calibration.npz",
+            out / "separation" / "particles.tif",
+            *(out / "results.zarr" / "surface" / "xyz" / "c").rglob("*"),
+        ]
+        if p.is_file()
+    }
     run_pipeline(cfg, base, text, out=out, quiet=True)
     assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes  # finished work was not recomputed
     _assert_same_results(res["dataset"], out / "results.nc")
@@ -211,15 +244,29 @@ def kill_first_volume_worker(stage, index):
         os._exit(1)
 
 
-def test_dask_workers_give_the_synchronous_results_and_survive_a_killed_worker(tiny, tmp_path, monkeypatch):
+def test_dask_workers_give_the_synchronous_results_and_survive_a_killed_worker(
+    tiny, tmp_path, monkeypatch
+):
     folder, res = tiny
     cfg, base, text = load_run_config(folder / "run.toml")
     out = tmp_path / "dask"
     _copy_inputs(folder / "out", out, "calibration.npz", "separation")
     flag = tmp_path / "killed"
     monkeypatch.setenv("LFFSI_TEST_KILL_FLAG", str(flag))  # inherited by the worker processes
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
-    run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="local", workers=2, hook=kill_first_volume_worker)
+    monkeypatch.setenv(
+        "PYTHONPATH",
+        os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]),
+    )
+    run_pipeline(
+        cfg,
+        base,
+        text,
+        out=out,
+        quiet=True,
+        scheduler="local",
+        workers=2,
+        hook=kill_first_volume_worker,
+    )
     assert flag.read_text() == "killed"  # a worker did die mid-task, and its task was rerun
     _assert_same_results(res["dataset"], out / "results.nc")
 
@@ -240,15 +287,40 @@ def test_surface_cli_names_one_folder_per_page_of_a_multipage_tiff(tiny, tmp_pat
     singles.mkdir()
     for k, page in enumerate(pages):
         tifffile.imwrite(singles / f"surface_{k:05d}.tif", page)
-    opts = ["--calibration", str(out / "calibration.npz"), "--windows", "16", "--snr", "1.5", "--uv-radius", "1.5",
-            "--grid", "4"]  # a coarse fitted surface keeps the test fast
+    opts = [
+        "--calibration",
+        str(out / "calibration.npz"),
+        "--windows",
+        "16",
+        "--snr",
+        "1.5",
+        "--uv-radius",
+        "1.5",
+        "--grid",
+        "4",
+    ]  # a coarse fitted surface keeps the test fast
     assert main(["surface", str(stack), "--out", str(tmp_path / "a"), *opts]) == 0
     assert main(["surface", str(singles), "--out", str(tmp_path / "b"), *opts]) == 0
     names = sorted(p.name for p in (tmp_path / "a").iterdir())
-    assert names == [f"surface_{k:05d}" for k in range(5)] == sorted(p.name for p in (tmp_path / "b").iterdir())
+    assert (
+        names
+        == [f"surface_{k:05d}" for k in range(5)]
+        == sorted(p.name for p in (tmp_path / "b").iterdir())
+    )
     for name in names:  # same pixels, same RANSAC key (frame index) → identical point clouds
-        assert (tmp_path / "a" / name / "points.csv").read_text() == (tmp_path / "b" / name / "points.csv").read_text()
+        assert (tmp_path / "a" / name / "points.csv").read_text() == (
+            tmp_path / "b" / name / "points.csv"
+        ).read_text()
     # a page folder and a single-image file of the same name collide: a clear error, exit 1
     capsys.readouterr()
-    rc = main(["surface", str(stack), str(singles / "surface_00001.tif"), "--out", str(tmp_path / "c"), *opts])
+    rc = main(
+        [
+            "surface",
+            str(stack),
+            str(singles / "surface_00001.tif"),
+            "--out",
+            str(tmp_path / "c"),
+            *opts,
+        ]
+    )
     assert rc == 1 and "surface_00001" in capsys.readouterr().err and not (tmp_path / "c").exists()

@@ -35,7 +35,9 @@ def low_rank_plus_noise(rng, n=N, p=P, k=K, noise=0.05, mean=3.0):
 
 
 def max_angle(a, b) -> float:
-    return float(np.max(scipy.linalg.subspace_angles(np.asarray(a, np.float64), np.asarray(b, np.float64))))
+    return float(
+        np.max(scipy.linalg.subspace_angles(np.asarray(a, np.float64), np.asarray(b, np.float64)))
+    )
 
 
 @given(seed=st.integers(0, 10_000), noise=st.sampled_from([0.01, 0.05]))
@@ -65,8 +67,9 @@ def test_rsvd_full_rank_is_exact(key, rng):
     x = rng.standard_normal((12, 300)).astype(np.float32)
     res = rsvd(x, 12, key, oversample=0, power_iters=0)
     # l = n: the sketch spans everything, so the Ritz step is an exact (float32) SVD
-    np.testing.assert_allclose(np.asarray(res.sigma), np.linalg.svd(x.astype(np.float64), compute_uv=False),
-                               rtol=2e-5)
+    np.testing.assert_allclose(
+        np.asarray(res.sigma), np.linalg.svd(x.astype(np.float64), compute_uv=False), rtol=2e-5
+    )
 
 
 def test_snapshots_match_dense_svd_and_rsvd(key, rng):
@@ -92,8 +95,12 @@ def test_block_size_does_not_change_result(block):
     assert np.max(np.abs(c - c_ref)) < 1e-6 * np.max(np.abs(c_ref))
     key = jax.random.key(1)
     a, b = rsvd(x, K + 1, key, block_size=block), rsvd(x, K + 1, key, block_size=None)
-    np.testing.assert_allclose(np.asarray(a.sigma), np.asarray(b.sigma), rtol=1e-5)  # float rounding only
-    np.testing.assert_allclose(np.abs(np.asarray(a.temporal)), np.abs(np.asarray(b.temporal)), atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(a.sigma), np.asarray(b.sigma), rtol=1e-5
+    )  # float rounding only
+    np.testing.assert_allclose(
+        np.abs(np.asarray(a.temporal)), np.abs(np.asarray(b.temporal)), atol=1e-4
+    )
 
 
 def test_rsvd_reproducible_with_key(rng):
@@ -108,7 +115,9 @@ def test_separate_reconstruction_identity(rng):
     s, p = separate(x.reshape(N, 30, 40), res.temporal[:, :3])
     u = np.asarray(res.temporal[:, :3], np.float64)
     s_ref = u @ (u.T @ x.astype(np.float64))
-    np.testing.assert_allclose(np.asarray(s).reshape(N, -1), s_ref, atol=2e-4)  # float32 GEMM of |x| ≈ 3
+    np.testing.assert_allclose(
+        np.asarray(s).reshape(N, -1), s_ref, atol=2e-4
+    )  # float32 GEMM of |x| ≈ 3
     np.testing.assert_allclose(np.asarray(p).reshape(N, -1), np.maximum(x - s_ref, 0), atol=2e-4)
     # all modes: the surface is the data itself, nothing left for the particles
     s_all, p_all = separate(x, res.temporal)
@@ -126,7 +135,9 @@ def test_select_modes_rules(rng):
     assert frac[:k99].sum() >= 0.99 > frac[: k99 - 1].sum()
     # truncated (rSVD) spectrum: the residual-energy bulk estimate gives the same count
     assert select_modes(rsvd(x, 12, jax.random.key(0), power_iters=2), "mendez") == K + 1
-    assert gavish_donoho_omega(1.0) == pytest.approx(2.86, abs=0.01)  # Gavish & Donoho (2014), β = 1
+    assert gavish_donoho_omega(1.0) == pytest.approx(
+        2.86, abs=0.01
+    )  # Gavish & Donoho (2014), β = 1
 
 
 def test_pod_dispatch_and_errors(rng, key):

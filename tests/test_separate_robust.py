@@ -24,8 +24,15 @@ def depth_scene(n=40, h=48, w=64, seed=0, density=0.004, static=0.15, noise=0.01
     tex = ndimage.gaussian_filter(rng.random((h + 16, w + 16)), 2.0)
     tex = (tex - tex.min()) / np.ptp(tex)
     z = np.sin(2 * np.pi * np.arange(n) / 10)
-    surf = np.stack([0.5 * ndimage.gaussian_filter(ndimage.shift(tex, (0, 3 * zi), order=3),
-                                                   0.5 + 0.4 * (1 + zi))[8:-8, 8:-8] for zi in z])
+    surf = np.stack(
+        [
+            0.5
+            * ndimage.gaussian_filter(
+                ndimage.shift(tex, (0, 3 * zi), order=3), 0.5 + 0.4 * (1 + zi)
+            )[8:-8, 8:-8]
+            for zi in z
+        ]
+    )
     m = int(density * h * w)
     pos, vel = rng.random((m, 2)) * (h, w), rng.normal(0, 1.5, (m, 2))
     vel[: int(static * m)] = 0
@@ -36,7 +43,11 @@ def depth_scene(n=40, h=48, w=64, seed=0, density=0.004, static=0.15, noise=0.01
         for (py, px), a in zip((pos + t * vel) % (h, w), amp, strict=True):
             part[t] += a * np.exp(-((yy - py) ** 2 + (xx - px) ** 2) / (2 * 0.7**2))
     clean = surf + part
-    x = clean + noise * rng.standard_normal(clean.shape) + 0.01 * np.sqrt(clean) * rng.standard_normal(clean.shape)
+    x = (
+        clean
+        + noise * rng.standard_normal(clean.shape)
+        + 0.01 * np.sqrt(clean) * rng.standard_normal(clean.shape)
+    )
     return x.astype(np.float32), part.astype(np.float32), surf.astype(np.float32)
 
 
@@ -64,15 +75,24 @@ def reference(x, k, iterations, threshold):
 
 
 @settings(max_examples=6, deadline=None)
-@given(block=st.sampled_from([7, 250, 1000, None]), iterations=st.sampled_from([0, 2]),
-       threshold=st.floats(0.0, 2.0))
+@given(
+    block=st.sampled_from([7, 250, 1000, None]),
+    iterations=st.sampled_from([0, 2]),
+    threshold=st.floats(0.0, 2.0),
+)
 def test_streamed_equals_dense_reference(block, iterations, threshold):
     """Any pixel block size gives the dense float64 reference (float32 rounding: 1e-4 of the
     surface range)."""
     x = X[:24, :20, :30]
     s_ref, p_ref = reference(x, 3, iterations, threshold)
-    cfg = SeparateSettings(modes=3, iterations=iterations, threshold=threshold, method="snapshots",
-                           block_size=block, out_dtype="float32")
+    cfg = SeparateSettings(
+        modes=3,
+        iterations=iterations,
+        threshold=threshold,
+        method="snapshots",
+        block_size=block,
+        out_dtype="float32",
+    )
     res = separate_stack(x, cfg, progress=False)
     tol = 1e-4 * float(np.ptp(x))
     np.testing.assert_allclose(res.surface.reshape(24, -1), s_ref, atol=tol)
@@ -81,8 +101,11 @@ def test_streamed_equals_dense_reference(block, iterations, threshold):
 
 def _scores(p_est, s_est, data_range):
     j = np.asarray
-    return (float(np.mean(j(q_star(PART, p_est)))), float(np.mean(j(ssim(PART, p_est, data_range)))),
-            float(np.mean(j(ssim(SURF, s_est, data_range)))))
+    return (
+        float(np.mean(j(q_star(PART, p_est)))),
+        float(np.mean(j(ssim(PART, p_est, data_range)))),
+        float(np.mean(j(ssim(SURF, s_est, data_range)))),
+    )
 
 
 def test_robust_beats_plain_pod_and_reaches_the_noise_floor():
@@ -103,15 +126,24 @@ def test_robust_beats_plain_pod_and_reaches_the_noise_floor():
     assert uq < fq - 0.03 and up < fp - 0.01
 
 
-@pytest.mark.parametrize("kw, msg", [
-    ({"modes": 0}, "SeparateSettings.modes"), ({"modes": "all"}, "SeparateSettings.modes"),
-    ({"rule": "elbow"}, "SeparateSettings.rule"), ({"algorithm": "rpca"}, "SeparateSettings.algorithm"),
-    ({"method": "svd"}, "SeparateSettings.method"), ({"iterations": -1}, "SeparateSettings.iterations"),
-    ({"threshold": -0.5}, "SeparateSettings.threshold"), ({"threshold": "x"}, "SeparateSettings.threshold"),
-    ({"power_iters": 1.5}, "SeparateSettings.power_iters"), ({"block_size": 0}, "SeparateSettings.block_size"),
-    ({"out_dtype": "uint8"}, "SeparateSettings.out_dtype"), ({"seed": -1}, "SeparateSettings.seed"),
-    ({"renormalise": "yes"}, "SeparateSettings.renormalise"),
-])
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        ({"modes": 0}, "SeparateSettings.modes"),
+        ({"modes": "all"}, "SeparateSettings.modes"),
+        ({"rule": "elbow"}, "SeparateSettings.rule"),
+        ({"algorithm": "rpca"}, "SeparateSettings.algorithm"),
+        ({"method": "svd"}, "SeparateSettings.method"),
+        ({"iterations": -1}, "SeparateSettings.iterations"),
+        ({"threshold": -0.5}, "SeparateSettings.threshold"),
+        ({"threshold": "x"}, "SeparateSettings.threshold"),
+        ({"power_iters": 1.5}, "SeparateSettings.power_iters"),
+        ({"block_size": 0}, "SeparateSettings.block_size"),
+        ({"out_dtype": "uint8"}, "SeparateSettings.out_dtype"),
+        ({"seed": -1}, "SeparateSettings.seed"),
+        ({"renormalise": "yes"}, "SeparateSettings.renormalise"),
+    ],
+)
 def test_settings_validation_names_the_setting(kw, msg):
     with pytest.raises(ValueError, match=msg):
         SeparateSettings(**kw)
@@ -123,10 +155,30 @@ def test_cli_robust_default_writes_the_same_files(tmp_path, capsys):
     x = np.rint(1000 * X[:, :24, :32]).clip(0).astype(np.uint16)
     write_stack(tmp_path / "in.tif", x)
     out = tmp_path / "out"
-    assert main(["separate", str(tmp_path / "in.tif"), "--out", str(out), "--modes", "3",
-                 "--threshold", "0.5", "--no-progress"]) == 0
-    assert {p.name for p in out.iterdir()} == {"surface.tif", "particles.tif", "spectrum.csv", "spectrum.npy",
-                                              "spectrum.png", "report.md"}
+    assert (
+        main(
+            [
+                "separate",
+                str(tmp_path / "in.tif"),
+                "--out",
+                str(out),
+                "--modes",
+                "3",
+                "--threshold",
+                "0.5",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    assert {p.name for p in out.iterdir()} == {
+        "surface.tif",
+        "particles.tif",
+        "spectrum.csv",
+        "spectrum.npy",
+        "spectrum.png",
+        "report.md",
+    }
     p_ref = reference(x.astype(np.float32), 3, 3, 0.5)[1]
     got = tifffile.imread(out / "particles.tif")
     assert got.dtype == np.uint16

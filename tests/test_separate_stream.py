@@ -35,7 +35,9 @@ def formats(tmp_path, x):
     tifffile.imwrite(tmp_path / "multi.tif", x, photometric="minisblack")
     tifffile.imwrite(tmp_path / "zlib.tif", x, photometric="minisblack", compression="zlib")
     np.save(tmp_path / "stack.npy", x)
-    z = zarr.open_array(str(tmp_path / "stack.zarr"), mode="w", shape=x.shape, chunks=(8, 7, W), dtype=x.dtype)
+    z = zarr.open_array(
+        str(tmp_path / "stack.zarr"), mode="w", shape=x.shape, chunks=(8, 7, W), dtype=x.dtype
+    )
     z[:] = x
     return ["folder", "multi.tif", "zlib.tif", "stack.npy", "stack.zarr"]
 
@@ -65,19 +67,37 @@ def test_writer_pixel_blocks_and_atomicity(tmp_path):
 def test_streaming_equals_in_memory(tmp_path, method):
     x = scene()
     key = jax.random.key(3)
-    ref = pod(x.astype(np.float32), method=method, rank=None if method == "snapshots" else 4, key=key)
+    ref = pod(
+        x.astype(np.float32), method=method, rank=None if method == "snapshots" else 4, key=key
+    )
     k = 3  # with rSVD the driver sketches rank k: the in-memory reference must too
-    ref_k = ref if method == "snapshots" else pod(x.astype(np.float32), method=method, rank=k, key=key)
+    ref_k = (
+        ref if method == "snapshots" else pod(x.astype(np.float32), method=method, rank=k, key=key)
+    )
     s_ref, p_ref = (np.asarray(a) for a in separate(x.astype(np.float32), ref_k.temporal[:, :k]))
     names = formats(tmp_path, x)
     for name in names if method == "snapshots" else ["multi.tif", "stack.npy"]:
-        res = pod_stream(tmp_path / name, method=method, rank=None if method == "snapshots" else 4,
-                         key=key, block_size=97, progress=False)
+        res = pod_stream(
+            tmp_path / name,
+            method=method,
+            rank=None if method == "snapshots" else 4,
+            key=key,
+            block_size=97,
+            progress=False,
+        )
         # same float32 arithmetic on other block boundaries: rounding-level differences only
         np.testing.assert_allclose(np.asarray(res.sigma[:4]), np.asarray(ref.sigma[:4]), rtol=2e-5)
         out = tmp_path / f"out_{name}"
-        sep = separate_stream(tmp_path / name, out, modes=k, method=method, key=key, block_size=97,
-                              out_dtype="float32", progress=False)
+        sep = separate_stream(
+            tmp_path / name,
+            out,
+            modes=k,
+            method=method,
+            key=key,
+            block_size=97,
+            out_dtype="float32",
+            progress=False,
+        )
         s, p = tifffile.imread(sep.surface), tifffile.imread(sep.particles)
         # intensities ~1e3: 1e-2 absolute is float32 rounding of the reconstruction
         np.testing.assert_allclose(s, s_ref, atol=2e-2)
@@ -86,8 +106,9 @@ def test_streaming_equals_in_memory(tmp_path, method):
 
 def test_integer_output_and_auto_modes(tmp_path):
     x = scene()
-    sep = separate_stream(write_stack(tmp_path / "in.tif", x), tmp_path / "o", progress=False,
-                          key=jax.random.key(0))
+    sep = separate_stream(
+        write_stack(tmp_path / "in.tif", x), tmp_path / "o", progress=False, key=jax.random.key(0)
+    )
     ref = pod(x.astype(np.float32))
     assert sep.k == select_modes(ref, "knee") and sep.k >= 1
     s_ref, p_ref = (np.asarray(a) for a in separate(x.astype(np.float32), ref.temporal[:, : sep.k]))
@@ -100,10 +121,18 @@ def test_integer_output_and_auto_modes(tmp_path):
 
 def test_renormalise(tmp_path):
     x = scene()
-    sep = separate_stream(write_stack(tmp_path / "in.tif", x), tmp_path / "o", modes=2, renormalise=True,
-                          out_dtype="float32", progress=False)
+    sep = separate_stream(
+        write_stack(tmp_path / "in.tif", x),
+        tmp_path / "o",
+        modes=2,
+        renormalise=True,
+        out_dtype="float32",
+        progress=False,
+    )
     p = tifffile.imread(sep.particles)
-    assert p.max() == pytest.approx(float(x.max()), rel=1e-5)  # particle peak mapped onto input peak
+    assert p.max() == pytest.approx(
+        float(x.max()), rel=1e-5
+    )  # particle peak mapped onto input peak
 
 
 def bad_inputs(tmp_path):
@@ -119,9 +148,13 @@ def bad_inputs(tmp_path):
     zero[6] = 0
     write_stack(tmp_path / "zero.tif", zero)
     write_stack(tmp_path / "ok.tif", x)
-    return [("shapes", {}, "b.tif: frame of shape"), ("one.tif", {}, "at least 2 frames"),
-            ("nan.tif", {}, r"frames \[4\] hold NaN"), ("zero.tif", {}, r"frames \[6\] are all zero"),
-            ("ok.tif", {"modes": N}, "only 30 frames")]
+    return [
+        ("shapes", {}, "b.tif: frame of shape"),
+        ("one.tif", {}, "at least 2 frames"),
+        ("nan.tif", {}, r"frames \[4\] hold NaN"),
+        ("zero.tif", {}, r"frames \[6\] are all zero"),
+        ("ok.tif", {"modes": N}, "only 30 frames"),
+    ]
 
 
 def test_bad_inputs_raise_and_write_nothing(tmp_path):
@@ -137,21 +170,45 @@ def test_cli_end_to_end(tmp_path, capsys):
     x = scene()
     write_stack(tmp_path / "in.tif", x)
     out = tmp_path / "out"
-    argv = ["separate", str(tmp_path / "in.tif"), "--out", str(out),
-            "--modes", "3", "--method", "snapshots", "--block-size", "128", "--algorithm", "pod",
-            "--no-progress"]
+    argv = [
+        "separate",
+        str(tmp_path / "in.tif"),
+        "--out",
+        str(out),
+        "--modes",
+        "3",
+        "--method",
+        "snapshots",
+        "--block-size",
+        "128",
+        "--algorithm",
+        "pod",
+        "--no-progress",
+    ]
     assert main(argv) == 0
-    assert {p.name for p in out.iterdir()} == {"surface.tif", "particles.tif", "spectrum.csv", "spectrum.npy",
-                                              "spectrum.png", "report.md"}
+    assert {p.name for p in out.iterdir()} == {
+        "surface.tif",
+        "particles.tif",
+        "spectrum.csv",
+        "spectrum.npy",
+        "spectrum.png",
+        "report.md",
+    }
     ref = pod(x.astype(np.float32))
     spec = np.loadtxt(out / "spectrum.csv", delimiter=",", skiprows=1)
-    np.testing.assert_allclose(spec[:, 1], np.asarray(ref.sigma), rtol=1e-5)  # σ written as computed
+    np.testing.assert_allclose(
+        spec[:, 1], np.asarray(ref.sigma), rtol=1e-5
+    )  # σ written as computed
     s_ref = np.asarray(separate(x.astype(np.float32), ref.temporal[:, :3])[0])
     assert np.max(np.abs(tifffile.imread(out / "surface.tif") - np.clip(s_ref, 0, 65535))) <= 1.0
     assert "K = 3" in (out / "report.md").read_text()
     assert main([*argv[:-7], "--modes", "x"]) == 1
     assert "--modes" in capsys.readouterr().err
     # the console script itself (one subprocess): help lists the command
-    r = subprocess.run([sys.executable, "-m", "lffsi_jax.cli.main", "separate", "--help"],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "lffsi_jax.cli.main", "separate", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0 and "--modes" in r.stdout

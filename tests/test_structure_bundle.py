@@ -30,15 +30,37 @@ CONFIG = BundleConfig(windows=(32, 16, 16), overlaps=(16, 8, 8))
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("surface_ds")
-    cfg = SynthConfig.model_validate({
-        "camera": {"crop": list(CROP)}, "sequence": {"n_frames": 1, "seed": 5}, "particles": None,
-        "flow": {"kind": "none"}, "surface": {"kind": "plate", "motion": "static", "z_mm": -10.0, "samples_per_pixel": 8},
-        "target": {"depths_mm": [-20.0, -10.0, 0.0, 10.0, 20.0], "samples_per_pixel": 16},
-        "output": {"components": False}})
+    cfg = SynthConfig.model_validate(
+        {
+            "camera": {"crop": list(CROP)},
+            "sequence": {"n_frames": 1, "seed": 5},
+            "particles": None,
+            "flow": {"kind": "none"},
+            "surface": {"kind": "plate", "motion": "static", "z_mm": -10.0, "samples_per_pixel": 8},
+            "target": {"depths_mm": [-20.0, -10.0, 0.0, 10.0, 20.0], "samples_per_pixel": 16},
+            "output": {"components": False},
+        }
+    )
     write_dataset(cfg, out, progress=False)
     cal = out / "cal.npz"
-    assert main(["calibrate", "--white", str(out / "white.tif"), "--dark", str(out / "dark.tif"), "--target",
-                 str(out / "target.toml"), "--camera", str(out / "camera.toml"), "--out", str(cal)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "--white",
+                str(out / "white.tif"),
+                "--dark",
+                str(out / "dark.tif"),
+                "--target",
+                str(out / "target.toml"),
+                "--camera",
+                str(out / "camera.toml"),
+                "--out",
+                str(cal),
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -53,7 +75,9 @@ def plates(dataset):
     rng = np.random.default_rng(3)
     out = {}
     for i, (z0, tilt) in enumerate([(-10.0, 0.0), (12.0, 0.0), (-10.0, 30.0), (12.0, 30.0)]):
-        img = 2000.0 * render_surface(cam, Plate(z0, tex, tilt_deg=tilt), jax.random.key(100 + i), samples_per_pixel=8)
+        img = 2000.0 * render_surface(
+            cam, Plate(z0, tex, tilt_deg=tilt), jax.random.key(100 + i), samples_per_pixel=8
+        )
         raw = rng.poisson(np.asarray(img)).astype(np.float32)
         out[(z0, tilt)] = perspective_views(raw, cal.grid, uv)[0]
     return cam, cal, uv, out
@@ -71,10 +95,14 @@ def test_bundling_recovers_plate_depth(plates):
     for (z0, tilt), vw in views.items():
         pc = reconstruct(vw, uv, cal.dlfc, jax.random.key(0), CONFIG)
         err, v = _errors(pc, z0, tilt)
-        print(f"plain z0={z0:+.0f} tilt={tilt:.0f}: {v.sum()}/{v.size} valid, bias {err.mean() / ml:+.3f}, "
-              f"std {err.std() / ml:.3f} microlenses")
+        print(
+            f"plain z0={z0:+.0f} tilt={tilt:.0f}: {v.sum()}/{v.size} valid, bias {err.mean() / ml:+.3f}, "
+            f"std {err.std() / ml:.3f} microlenses"
+        )
         # never NaN points flagged valid
-        assert np.all(np.isfinite(np.asarray(pc.xyz)[v])) and np.all(np.isnan(np.asarray(pc.xyz)[~v]))
+        assert np.all(np.isfinite(np.asarray(pc.xyz)[v])) and np.all(
+            np.isnan(np.asarray(pc.xyz)[~v])
+        )
         assert v.sum() >= 8
         # Measured (session 4, 48×32-lenslet crop, 24 windows): 9–12 valid, bias −0.29 … +0.30
         # microlenses (the 5-depth calibration's own depth error), std 0.15–0.22. Session 2 allowed
@@ -87,7 +115,10 @@ def test_plain_and_icgn_depth_accuracy(plates):
     ml = float(cam.object_pitch)
     plain, icgn = [], []
     for (z0, tilt), vw in views.items():
-        for cfg, acc in ((CONFIG, plain), (BundleConfig(windows=CONFIG.windows, overlaps=CONFIG.overlaps, icgn=True), icgn)):
+        for cfg, acc in (
+            (CONFIG, plain),
+            (BundleConfig(windows=CONFIG.windows, overlaps=CONFIG.overlaps, icgn=True), icgn),
+        ):
             err, _ = _errors(reconstruct(vw, uv, cal.dlfc, jax.random.key(0), cfg), z0, tilt)
             acc.append(np.sqrt(np.mean(err**2)) / ml)
     print("RMS depth error, microlenses: plain", np.round(plain, 3), "ICGN", np.round(icgn, 3))
@@ -105,7 +136,10 @@ def test_cli_end_to_end_and_bad_inputs(dataset, plates, tmp_path, capsys):
     write_tiff(frames / "plate.tif", read_tiff(dataset / "frames/frame_00000.tif"))
     write_tiff(frames / "blank.tif", read_tiff(dataset / "dark.tif"))  # no texture
     out = tmp_path / "out"
-    assert main(["surface", str(frames), "--calibration", str(dataset / "cal.npz"), "--out", str(out)]) == 0
+    assert (
+        main(["surface", str(frames), "--calibration", str(dataset / "cal.npz"), "--out", str(out)])
+        == 0
+    )
     assert (out / "plate/points.csv").read_text().splitlines()[0] == HEADER
     pts = read_points_csv(out / "plate/points.csv")
     assert len(pts["xyz"]) >= 5 and np.all(np.isfinite(pts["xyz"]))
@@ -114,7 +148,9 @@ def test_cli_end_to_end_and_bad_inputs(dataset, plates, tmp_path, capsys):
     for name in ("points.vtp", "surface.vts", "surface.npz"):
         assert (out / "plate" / name).is_file()
     surf = np.load(out / "plate/surface.npz")
-    assert abs(np.median(surf["z_mm"]) + 10.0) < 1.5 * ml and np.all(np.isfinite(surf["k_max_per_mm"]))
+    assert abs(np.median(surf["z_mm"]) + 10.0) < 1.5 * ml and np.all(
+        np.isfinite(surf["k_max_per_mm"])
+    )
     # blank frame: an empty, flagged result (header only), no surface
     blank = (out / "blank/points.csv").read_text().splitlines()
     assert blank == [HEADER] and not (out / "blank/surface.vts").exists()
@@ -122,21 +158,49 @@ def test_cli_end_to_end_and_bad_inputs(dataset, plates, tmp_path, capsys):
     # the texture and outlier flags reach the bundling: an unreachable texture drops every point,
     # switching both checks off keeps at least as many as the defaults
     n_default = len(pts["xyz"])
-    for flags, check in ((["--min-texture", "1e9"], lambda n: n == 0),
-                         (["--min-texture", "0", "--outlier-threshold", "0"], lambda n: n >= n_default)):
+    for flags, check in (
+        (["--min-texture", "1e9"], lambda n: n == 0),
+        (["--min-texture", "0", "--outlier-threshold", "0"], lambda n: n >= n_default),
+    ):
         out2 = tmp_path / f"out_{flags[1]}"
-        assert main(["surface", str(frames / "plate.tif"), "--calibration", str(dataset / "cal.npz"),
-                     "--out", str(out2), *flags]) == 0
+        assert (
+            main(
+                [
+                    "surface",
+                    str(frames / "plate.tif"),
+                    "--calibration",
+                    str(dataset / "cal.npz"),
+                    "--out",
+                    str(out2),
+                    *flags,
+                ]
+            )
+            == 0
+        )
         assert check(len(read_points_csv(out2 / "plate/points.csv")["xyz"]))
     # a calibration from another camera (shape mismatch) is a clear error naming the frame
     other = tmp_path / "small.tif"
     write_tiff(other, np.zeros((100, 120), np.uint16))
     capsys.readouterr()
-    assert main(["surface", str(other), "--calibration", str(dataset / "cal.npz"), "--out", str(out)]) == 1
+    assert (
+        main(["surface", str(other), "--calibration", str(dataset / "cal.npz"), "--out", str(out)])
+        == 1
+    )
     err = capsys.readouterr().err
     assert "small.tif" in err and "differs from the calibration" in err
-    assert main(["surface", str(tmp_path / "missing.tif"), "--calibration", str(dataset / "cal.npz"),
-                 "--out", str(out)]) == 1
+    assert (
+        main(
+            [
+                "surface",
+                str(tmp_path / "missing.tif"),
+                "--calibration",
+                str(dataset / "cal.npz"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 1
+    )
 
 
 def test_focal_plane_frame_is_flagged(dataset, plates, tmp_path):
@@ -145,11 +209,27 @@ def test_focal_plane_frame_is_flagged(dataset, plates, tmp_path):
     points written lie at the plate's depth."""
     cam = load_camera(dataset / "camera.toml")
     ml = float(cam.object_pitch)
-    img = 2000.0 * render_surface(cam, Plate(0.0, SpeckleTexture(5 * ml, 9 * ml, seed=2)), jax.random.key(7),
-                                  samples_per_pixel=8)
+    img = 2000.0 * render_surface(
+        cam,
+        Plate(0.0, SpeckleTexture(5 * ml, 9 * ml, seed=2)),
+        jax.random.key(7),
+        samples_per_pixel=8,
+    )
     write_tiff(tmp_path / "focal.tif", np.clip(np.asarray(img), 0, 4095).astype(np.uint16))
     out = tmp_path / "out"
-    assert main(["surface", str(tmp_path / "focal.tif"), "--calibration", str(dataset / "cal.npz"), "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "surface",
+                str(tmp_path / "focal.tif"),
+                "--calibration",
+                str(dataset / "cal.npz"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     z = read_points_csv(out / "focal/points.csv")["xyz"][:, 2]
     # measured: 13 of the windows pass, all within 0.025 mm of the plate; the rest are flagged
     assert 0 < z.size < 40 and np.all(np.abs(z) < 0.1)
@@ -165,7 +245,9 @@ def test_unbias_option_reaches_the_peak_fit(plates):
         rms = {}
         for unbias in (True, False):
             cfg = BundleConfig(windows=CONFIG.windows, overlaps=CONFIG.overlaps, unbias=unbias)
-            err, _ = _errors(reconstruct(views[(z0, 0.0)], uv, cal.dlfc, jax.random.key(0), cfg), z0, 0.0)
+            err, _ = _errors(
+                reconstruct(views[(z0, 0.0)], uv, cal.dlfc, jax.random.key(0), cfg), z0, 0.0
+            )
             rms[unbias] = np.sqrt(np.mean(err**2)) / ml
         assert rms[True] < 0.8 < 1.2 < rms[False], rms
 
@@ -187,7 +269,11 @@ def test_real_letters_lie_on_one_disparity_line(shared_data):
     if not folder.is_dir():
         pytest.skip("plenoptomos_letters absent")
     read = lambda n: iio.imread(folder / n).astype(np.float32)  # noqa: E731
-    white, dark, raw = read("letters_ULF_M1_white.png"), read("letters_ULF_M1_dark.png"), read("letters_ULF_M1.png")
+    white, dark, raw = (
+        read("letters_ULF_M1_white.png"),
+        read("letters_ULF_M1_dark.png"),
+        read("letters_ULF_M1.png"),
+    )
     grid = fit_grid(white, dark)
     uv = np.array([[u, v] for u in range(-16, 17, 4) for v in range(-16, 17, 4)], np.float32)
     views, _ = perspective_views(raw, grid, jnp.asarray(uv), dark=dark, white=white)
@@ -195,9 +281,13 @@ def test_real_letters_lie_on_one_disparity_line(shared_data):
     r, o = split_reference(views, uv)
     dis = measure_disparities(views[r], views[o], windows=(16,), overlaps=(0,), snr_exclusion=2)
     assert dis.disparity.shape[0] == 1 and bool(jnp.all(dis.valid))
-    fit = ransac_slope(dis.disparity[0], jnp.asarray(uv[o]), dis.valid[0], jax.random.key(0), threshold=0.2)
-    print(f"letters: slope {float(fit.slope):+.4f} lenslets/px, inliers {float(fit.fraction):.2f}, "
-          f"RMS {float(fit.rms):.3f} lenslets, texture {float(dis.texture[0]):.2f}")
+    fit = ransac_slope(
+        dis.disparity[0], jnp.asarray(uv[o]), dis.valid[0], jax.random.key(0), threshold=0.2
+    )
+    print(
+        f"letters: slope {float(fit.slope):+.4f} lenslets/px, inliers {float(fit.fraction):.2f}, "
+        f"RMS {float(fit.rms):.3f} lenslets, texture {float(dis.texture[0]):.2f}"
+    )
     # measured: slope −0.001, all 80 inliers, RMS 0.047, texture 1.0
     assert abs(float(fit.slope)) < 0.01 and float(fit.fraction) == 1.0 and float(fit.rms) < 0.1
     assert float(dis.texture[0]) > 0.5

@@ -34,7 +34,9 @@ def test_ransac_recovers_slope_with_outliers(slope, n_out, seed):
     d[out] += rng.choice([-1, 1], (n_out, 1)) * rng.uniform(0.6, 3.0, (n_out, 2))  # gross outliers
     valid = np.ones(80, bool)
     valid[rng.choice(80, 5, replace=False)] = False
-    fit = ransac_slope(jnp.asarray(d, jnp.float32), UV, jnp.asarray(valid), jax.random.key(seed), threshold=0.2)
+    fit = ransac_slope(
+        jnp.asarray(d, jnp.float32), UV, jnp.asarray(valid), jax.random.key(seed), threshold=0.2
+    )
     # LS slope over ≥ 40 inliers with |uv| ≤ 5: σ_m = 0.03/√(Σ|b|²) ≈ 0.001; 0.01 is 10σ
     assert bool(fit.ok) and abs(float(fit.slope) - slope) < 0.01
     inl = np.asarray(fit.inliers)
@@ -51,7 +53,7 @@ def test_ransac_flags_empty_and_nan():
 
 def _speckle(rng, shape, n_dots=60):
     img = np.zeros(shape)
-    yy, xx = np.mgrid[:shape[0], :shape[1]]
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
     for _ in range(n_dots):
         cy, cx, r = rng.uniform(0, shape[0]), rng.uniform(0, shape[1]), rng.uniform(2.5, 4.5)
         img = np.maximum(img, 1 / (1 + np.exp((np.hypot(yy - cy, xx - cx) - r) / 0.5)))
@@ -70,8 +72,12 @@ def test_icgn_matches_or_beats_correlation(rng):
     g = window_grid(ref.shape, 16, 8)
     # windows whose match lies inside the view (|shift| ≤ 3 px): the periodic shift wraps content
     # at the edges, which the correlation's border mask drops and IC-GN does not
-    inner = (np.asarray(dis.st)[:, 0] > 12) & (np.asarray(dis.st)[:, 0] < 84) & \
-            (np.asarray(dis.st)[:, 1] > 12) & (np.asarray(dis.st)[:, 1] < 52)
+    inner = (
+        (np.asarray(dis.st)[:, 0] > 12)
+        & (np.asarray(dis.st)[:, 0] < 84)
+        & (np.asarray(dis.st)[:, 1] > 12)
+        & (np.asarray(dis.st)[:, 1] < 52)
+    )
     truth = shifts[None, :, ::-1]  # (Δs, Δt) = (col, row)
     err_c = np.asarray(dis.disparity)[inner] - truth
     px = jnp.stack([dis.disparity[..., 1], dis.disparity[..., 0]], -1)
@@ -80,8 +86,10 @@ def test_icgn_matches_or_beats_correlation(rng):
     rms_c, rms_i = np.sqrt(np.nanmean(err_c**2)), np.sqrt(np.nanmean(err_i**2))
     med_c, p90_c = np.nanpercentile(np.abs(err_c), [50, 90])
     med_i, p90_i = np.nanpercentile(np.abs(err_i), [50, 90])
-    print(f"|disparity error| median / p90 / RMS: correlation {med_c:.4f} / {p90_c:.4f} / {rms_c:.4f} px, "
-          f"IC-GN {med_i:.4f} / {p90_i:.4f} / {rms_i:.4f} px, converged {np.asarray(res.converged)[inner].mean():.2f}")
+    print(
+        f"|disparity error| median / p90 / RMS: correlation {med_c:.4f} / {p90_c:.4f} / {rms_c:.4f} px, "
+        f"IC-GN {med_i:.4f} / {p90_i:.4f} / {rms_i:.4f} px, converged {np.asarray(res.converged)[inner].mean():.2f}"
+    )
     assert np.asarray(res.converged)[inner].mean() > 0.9
     # typical (median) error: IC-GN ≲ 0.006 px on this noise-0.01 speckle, at most the
     # correlation's; the 90th percentile (windows with one or two dots) not worse either
@@ -95,21 +103,30 @@ def test_border_mask_removes_edge_bias(rng):
     repeats the edge pixels) they are biased."""
     big = _speckle(rng, (64, 128), 120)
     shift = np.array([0.0, 4.6])  # (row, col) px
-    moved = np.real(np.fft.ifft2(ndimage.fourier_shift(np.fft.fft2(big), shift)))  # moved(x) = big(x - d)
+    moved = np.real(
+        np.fft.ifft2(ndimage.fourier_shift(np.fft.fft2(big), shift))
+    )  # moved(x) = big(x - d)
     ref, view = big[:, 16:112], moved[:, 16:112]
     ref_j = jnp.asarray(ref + rng.normal(0, 0.01, ref.shape), jnp.float32)
     view_j = jnp.asarray(view + rng.normal(0, 0.01, view.shape), jnp.float32)[None]
     errs = {}
     for mask in (False, True):
-        dis = measure_disparities(ref_j, view_j, windows=(32, 16, 16), overlaps=(16, 8, 8), mask_outside=mask)
+        dis = measure_disparities(
+            ref_j, view_j, windows=(32, 16, 16), overlaps=(16, 8, 8), mask_outside=mask
+        )
         col = np.asarray(dis.st)[:, 0]
         e = np.asarray(dis.disparity)[:, 0, 0] - shift[1]
         ok = np.asarray(dis.valid)[:, 0]
-        errs[mask] = (np.nanmedian(np.abs(e[ok & (col > 85)])), np.nanmedian(np.abs(e[ok & (col > 20) & (col < 76)])))
+        errs[mask] = (
+            np.nanmedian(np.abs(e[ok & (col > 85)])),
+            np.nanmedian(np.abs(e[ok & (col > 20) & (col < 76)])),
+        )
     edge_off, inner_off = errs[False]
     edge_on, inner_on = errs[True]
-    print(f"median |error| px, right-edge / interior windows: mask off {edge_off:.4f} / {inner_off:.4f}, "
-          f"on {edge_on:.4f} / {inner_on:.4f}")
+    print(
+        f"median |error| px, right-edge / interior windows: mask off {edge_off:.4f} / {inner_off:.4f}, "
+        f"on {edge_on:.4f} / {inner_on:.4f}"
+    )
     # interior windows are unaffected by the mask (every match inside); the edge windows (4.6 of
     # 16 px outside) go from biased (0.135 px measured) to near interior accuracy (0.033 vs 0.011 px)
     assert abs(inner_on - inner_off) < 1e-3
@@ -131,7 +148,9 @@ def test_smooth_fit_reduces_noise(rng):
     assert np.asarray(hg.outlier)[:15].all() and np.asarray(hg.outlier)[15:].mean() < 0.02
     poly, out = fit_polynomial(xyz, jnp.ones(n), 2)
     perr = np.asarray(poly(jnp.asarray(xy, jnp.float32))) - truth
-    assert np.sqrt(np.mean(perr[15:] ** 2)) < 0.015 and np.asarray(out)[:15].all()  # exact model, 6 terms
+    assert (
+        np.sqrt(np.mean(perr[15:] ** 2)) < 0.015 and np.asarray(out)[:15].all()
+    )  # exact model, 6 terms
 
 
 @pytest.mark.parametrize("kind", ["sphere", "cylinder", "paraboloid"])
@@ -157,7 +176,9 @@ def test_curvature_of_analytic_surfaces(kind):
     # central differences, h = 0.05 mm: O(h² f'''') ≈ 1e-5 relative on these smooth surfaces
     np.testing.assert_allclose(got1, k1, atol=2e-4 * np.abs(k1).max() + 1e-8)
     np.testing.assert_allclose(got2, k2, atol=2e-4 * np.abs(k1).max() + 1e-8)
-    np.testing.assert_allclose(kmax, np.where(np.abs(k1) >= np.abs(k2), k1, k2), atol=2e-4 * np.abs(k1).max() + 1e-8)
+    np.testing.assert_allclose(
+        kmax, np.where(np.abs(k1) >= np.abs(k2), k1, k2), atol=2e-4 * np.abs(k1).max() + 1e-8
+    )
 
 
 def test_surface_velocity_of_translating_plate():
@@ -167,9 +188,13 @@ def test_surface_velocity_of_translating_plate():
     vel = np.asarray(surface_velocity(jnp.asarray(heights, jnp.float32), 0.01))
     np.testing.assert_allclose(vel, v, rtol=1e-4)  # exact for linear motion (float32 round-off)
     acc = 2.0 * t**2  # z = t² → dz/dt = 2t (second-order differences are exact for quadratics)
-    np.testing.assert_allclose(np.asarray(surface_velocity(jnp.asarray(acc[:, None]), 0.01))[:, 0], 4.0 * t, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(surface_velocity(jnp.asarray(acc[:, None]), 0.01))[:, 0], 4.0 * t, atol=1e-5
+    )
     two = np.asarray(surface_velocity(jnp.asarray(heights[:2], jnp.float32), 0.01))
-    np.testing.assert_allclose(two, v, rtol=1e-4)  # two surfaces: the first-order difference, both frames
+    np.testing.assert_allclose(
+        two, v, rtol=1e-4
+    )  # two surfaces: the first-order difference, both frames
     with pytest.raises(ValueError, match="at least 2"):
         surface_velocity(jnp.zeros((1, 3)), 0.01)
 
@@ -206,13 +231,19 @@ def test_window_information_centroid_and_texture(rng):
     grid = window_grid(dot.shape, 16, 0)  # 2 × 3 windows of 16 px
     cen, tex = window_information(jnp.asarray(dot, jnp.float32), grid, None)
     np.testing.assert_allclose(np.asarray(cen)[0, 1], centre, atol=0.02)
-    np.testing.assert_allclose(np.asarray(cen)[1, 0], grid.positions()[1, 0], atol=1e-5)  # blank: the centre
+    np.testing.assert_allclose(
+        np.asarray(cen)[1, 0], grid.positions()[1, 0], atol=1e-5
+    )  # blank: the centre
     assert float(tex[1, 0]) == 0.0
     edge = np.broadcast_to((xx > 23.5).astype(np.float64), dot.shape) * 1.0
     _, tex_e = window_information(jnp.asarray(edge, jnp.float32), grid, None)
-    assert float(jnp.max(tex_e)) < 1e-6 and float(tex[0, 1]) > 1.0  # the dot: all the frame's texture
+    assert (
+        float(jnp.max(tex_e)) < 1e-6 and float(tex[0, 1]) > 1.0
+    )  # the dot: all the frame's texture
     noise = ndimage.gaussian_filter(rng.normal(size=(64, 96)), 1.5)
-    _, tex_n = window_information(jnp.asarray(noise, jnp.float32), window_grid(noise.shape, 16, 8), "blackman")
+    _, tex_n = window_information(
+        jnp.asarray(noise, jnp.float32), window_grid(noise.shape, 16, 8), "blackman"
+    )
     assert 0.3 < float(jnp.median(tex_n)) < 1.5
 
 
@@ -238,21 +269,32 @@ def test_centroid_location_absorbs_predictor_error(rng):
         x_col = (p[..., 1] + d0[1]) / (1 - g_c)
         return np.stack([d0[0] + g_r * x_col, x_col - p[..., 1]], -1)
 
-    yy, xx = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
     ref = jnp.asarray(render(yy, xx), jnp.float32)
-    view = jnp.asarray(render(yy - d0[0] - g_r * xx, xx - d0[1] - g_c * xx), jnp.float32)  # view(p + D(p)) = ref(p)
+    view = jnp.asarray(
+        render(yy - d0[0] - g_r * xx, xx - d0[1] - g_c * xx), jnp.float32
+    )  # view(p + D(p)) = ref(p)
     grid = window_grid(shape, 16, 8)
     pos = grid.positions()
     pred = jnp.asarray(truth(pos) + rng.normal(0, 0.1, (*grid.counts, 2)), jnp.float32)
     cen, tex = window_information(ref, grid, "blackman")
-    opts = dict(order=3, weighting="blackman", subpixel="gauss9", exclusion=4, unbias=True, mask_outside=True,
-                min_inside=0.5)
+    opts = dict(
+        order=3,
+        weighting="blackman",
+        subpixel="gauss9",
+        exclusion=4,
+        unbias=True,
+        mask_outside=True,
+        min_inside=0.5,
+    )
     rms = {}
     for name, at, where in (("centre", None, pos), ("centroid", cen, np.asarray(cen))):
         d, _, _, valid = _final_pass(ref, view, pred, grid, at=at, **opts)
         ok = np.asarray(valid) & (np.asarray(tex) > 0.1)
         rms[name] = np.sqrt(np.mean((np.asarray(d) - truth(where))[ok] ** 2))
-    print(f"final-pass RMS error with a 0.1-px noisy predictor: centre {rms['centre']:.4f}, centroid {rms['centroid']:.4f} px")
+    print(
+        f"final-pass RMS error with a 0.1-px noisy predictor: centre {rms['centre']:.4f}, centroid {rms['centroid']:.4f} px"
+    )
     # measured over seeds: centre 0.041–0.049, centroid 0.032–0.039 px
     assert rms["centroid"] < 0.9 * rms["centre"] and rms["centroid"] < 0.05
 
@@ -292,12 +334,16 @@ def test_plane_outlier_test_is_invariant_to_adding_a_plane(a, b, c, seed):
 
     rng = np.random.default_rng(seed)
     xyz = _plane_cloud(rng, noise=0.02)
-    xyz[rng.choice(len(xyz), 4, replace=False), 2] += rng.choice([-1, 1], 4) * rng.uniform(0.05, 0.5, 4)
+    xyz[rng.choice(len(xyz), 4, replace=False), 2] += rng.choice([-1, 1], 4) * rng.uniform(
+        0.05, 0.5, 4
+    )
     valid = jnp.asarray(rng.random(len(xyz)) > 0.15)
     moved = xyz.copy()
     moved[:, 2] += a + b * xyz[:, 0] + c * xyz[:, 1]
     o0, r0 = (np.asarray(a) for a in plane_outlier_test(jnp.asarray(xyz), valid, (7, 11), eps=0.01))
-    o1, r1 = (np.asarray(a) for a in plane_outlier_test(jnp.asarray(moved), valid, (7, 11), eps=0.01))
+    o1, r1 = (
+        np.asarray(a) for a in plane_outlier_test(jnp.asarray(moved), valid, (7, 11), eps=0.01)
+    )
     np.testing.assert_allclose(r1, r0, rtol=1e-3, atol=5e-3)
     clear = ~(np.abs(r0 - 2.0) < 0.02)  # not at the threshold itself
     assert np.array_equal(o0[clear], o1[clear])

@@ -13,22 +13,45 @@ from lffsi_jax.lightfield import LensletGrid
 from lffsi_jax.optics import crop, imperx_b6620, project
 from lffsi_jax.structure import _bundle, reconstruct, reconstruct_frame, surface_settings
 
-_FLOATS = dict(snr_threshold=3.0, ransac_threshold=0.3, min_inlier_fraction=0.4, focal_resolution=0.4,
-               min_texture=0.05, outlier_threshold=1.5, outlier_eps=0.03, aspect=0.9)
+_FLOATS = dict(
+    snr_threshold=3.0,
+    ransac_threshold=0.3,
+    min_inlier_fraction=0.4,
+    focal_resolution=0.4,
+    min_texture=0.05,
+    outlier_threshold=1.5,
+    outlier_eps=0.03,
+    aspect=0.9,
+)
 
 
 def _calibration():
     cam = crop(imperx_b6620(), 24, 20)
     uv = view_grid(2.0)
-    g = np.stack(np.meshgrid(np.linspace(-1.5, 1.5, 4), np.linspace(-1.2, 1.2, 4), np.linspace(-10, 10, 6),
-                             indexing="ij"), -1).reshape(-1, 3)
+    g = np.stack(
+        np.meshgrid(
+            np.linspace(-1.5, 1.5, 4),
+            np.linspace(-1.2, 1.2, 4),
+            np.linspace(-10, 10, 6),
+            indexing="ij",
+        ),
+        -1,
+    ).reshape(-1, 3)
     xyz, uvs = np.repeat(g, len(uv), 0), np.tile(uv, (len(g), 1))
-    st = np.asarray(jax.vmap(lambda p, q: project(cam, p, q))(jnp.asarray(xyz, jnp.float32),
-                                                               jnp.asarray(uvs, jnp.float32)))
+    st = np.asarray(
+        jax.vmap(lambda p, q: project(cam, p, q))(
+            jnp.asarray(xyz, jnp.float32), jnp.asarray(uvs, jnp.float32)
+        )
+    )
     model, _ = fit_dlfc(xyz, uvs, st, order=3)
     c = np.asarray(cam.microimage_centers(), np.float64)
-    grid = LensletGrid("rectangular", (cam.height_px, cam.width_px), c[0, 0], np.stack([c[0, 1] - c[0, 0],
-                                                                                       c[1, 0] - c[0, 0]]), c)
+    grid = LensletGrid(
+        "rectangular",
+        (cam.height_px, cam.width_px),
+        c[0, 0],
+        np.stack([c[0, 1] - c[0, 0], c[1, 0] - c[0, 0]]),
+        c,
+    )
     return Calibration(grid, model, {"views": uv}, "", {})
 
 

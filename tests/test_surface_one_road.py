@@ -29,7 +29,9 @@ def _model_grid(cam) -> LensletGrid:
     hexagonal = cam.lattice.kind == "hexagonal"
     e_t = c[1, 0] - c[0, 0] - (0.5 * e_s if hexagonal else 0.0)  # rows 0 / 1 sit at s − ¼ / s + ¼
     origin = c[0, 0] + (0.25 * e_s if hexagonal else 0.0)
-    return LensletGrid(cam.lattice.kind, (cam.height_px, cam.width_px), origin, np.stack([e_s, e_t]), c)
+    return LensletGrid(
+        cam.lattice.kind, (cam.height_px, cam.width_px), origin, np.stack([e_s, e_t]), c
+    )
 
 
 @pytest.fixture(scope="module", params=["rectangular", "hexagonal"])
@@ -40,14 +42,30 @@ def case(request, tmp_path_factory):
     save_camera(cam, d / "camera.toml")
     uv = view_grid(2.0)
     half = 0.45 * float(cam.object_pitch) * np.array([36, 28])
-    g = np.stack(np.meshgrid(np.linspace(-half[0], half[0], 5), np.linspace(-half[1], half[1], 5),
-                             np.linspace(-12, 12, 7), indexing="ij"), -1).reshape(-1, 3)
+    g = np.stack(
+        np.meshgrid(
+            np.linspace(-half[0], half[0], 5),
+            np.linspace(-half[1], half[1], 5),
+            np.linspace(-12, 12, 7),
+            indexing="ij",
+        ),
+        -1,
+    ).reshape(-1, 3)
     xyz, uvs = np.repeat(g, len(uv), 0), np.tile(uv, (len(g), 1))
-    st = np.asarray(jax.vmap(lambda p, q: project(cam, p, q))(jnp.asarray(xyz, jnp.float32),
-                                                               jnp.asarray(uvs, jnp.float32)))
+    st = np.asarray(
+        jax.vmap(lambda p, q: project(cam, p, q))(
+            jnp.asarray(xyz, jnp.float32), jnp.asarray(uvs, jnp.float32)
+        )
+    )
     model, report = fit_dlfc(xyz, uvs, st, order=3, z_order=5)
-    save_calibration(d / "cal.npz", grid=_model_grid(cam), dlfc=model, report=report,
-                     camera_toml=(d / "camera.toml").read_text(), inputs={"camera": d / "camera.toml"})
+    save_calibration(
+        d / "cal.npz",
+        grid=_model_grid(cam),
+        dlfc=model,
+        report=report,
+        camera_toml=(d / "camera.toml").read_text(),
+        inputs={"camera": d / "camera.toml"},
+    )
     ml = float(cam.object_pitch)
     plate = Plate(8.0, SpeckleTexture(5 * ml, 9 * ml, seed=3), tilt_deg=10.0)
     img = 2000.0 * render_surface(cam, plate, jax.random.key(1), samples_per_pixel=4)
@@ -56,16 +74,35 @@ def case(request, tmp_path_factory):
 
 
 def test_lffsi_surface_and_lffsi_run_give_identical_points(case, capsys):
-    assert main(["surface", str(case / "frame.tif"), "--calibration", str(case / "cal.npz"), "--out",
-                 str(case / "cli"), "--grid", "4"]) == 0
+    assert (
+        main(
+            [
+                "surface",
+                str(case / "frame.tif"),
+                "--calibration",
+                str(case / "cal.npz"),
+                "--out",
+                str(case / "cli"),
+                "--grid",
+                "4",
+            ]
+        )
+        == 0
+    )
     cli = read_points_csv(case / "cli" / "frame" / "points.csv")
     cal = load_calibration(case / "cal.npz")
-    run = surface_settings(RunConfig(), cal)  # what `lffsi run` builds from a config silent on [surface]
-    pc = reconstruct_frame(tifffile.imread(case / "frame.tif"), cal, run, jax.random.fold_in(jax.random.key(0), 0))
+    run = surface_settings(
+        RunConfig(), cal
+    )  # what `lffsi run` builds from a config silent on [surface]
+    pc = reconstruct_frame(
+        tifffile.imread(case / "frame.tif"), cal, run, jax.random.fold_in(jax.random.key(0), 0)
+    )
     v = np.asarray(pc.valid)
     # a plate at 8 mm: the check is only meaningful with a real point cloud on it
     assert v.sum() >= 10 and abs(np.median(np.asarray(pc.xyz)[v, 2]) - 8.0) < 0.5
     np.testing.assert_allclose(cli["xyz"], np.asarray(pc.xyz)[v], atol=1e-5)  # the CSV's 6 decimals
     np.testing.assert_allclose(cli["confidence"], np.asarray(pc.confidence)[v], rtol=1e-5)
-    if cal.grid.kind == "hexagonal":  # both resample hexagonal views at half pitch, t counted in rows
+    if (
+        cal.grid.kind == "hexagonal"
+    ):  # both resample hexagonal views at half pitch, t counted in rows
         assert run.bundle.resample_s == 2 and abs(run.bundle.aspect - np.sqrt(3) / 2) < 1e-6

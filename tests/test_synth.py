@@ -29,7 +29,9 @@ def test_dot_grid_texture_values():
 
 
 def test_speckle_covers_the_expected_fraction(rng):
-    tex = synth.SpeckleTexture(0.8, 1.2, fill=0.6, background=0.0, foreground=1.0, edge=0.005, seed=4)
+    tex = synth.SpeckleTexture(
+        0.8, 1.2, fill=0.6, background=0.0, foreground=1.0, edge=0.005, seed=4
+    )
     pts = jnp.asarray(rng.uniform(-40, 40, (200000, 2)), jnp.float32)
     cover = float(jnp.mean(tex(pts) > 0.5))
     # expected coverage of independent dots (one per cell of 1.5 mm), overlaps small: fill·E[πd²/4]/cell²
@@ -50,7 +52,16 @@ def test_plate_intersection_is_analytic(z0, tilt, tx, ty):
 
 
 def test_flag_intersection_satisfies_height(rng):
-    flag = synth.Flag(8.0, synth.UniformTexture(), x_le=-5, length=10, width=6, amplitude=2.5, wavelength=12, time=0.013)
+    flag = synth.Flag(
+        8.0,
+        synth.UniformTexture(),
+        x_le=-5,
+        length=10,
+        width=6,
+        amplitude=2.5,
+        wavelength=12,
+        time=0.013,
+    )
     for x0 in rng.uniform(-4.9, 4.9, 10):
         ray = jnp.array([x0, 0.5, 0.04, -0.02])
         z, hit = flag.intersect(ray)
@@ -60,13 +71,19 @@ def test_flag_intersection_satisfies_height(rng):
 
 
 def test_vortex_ring_velocity():
-    ring = synth.VortexRing(center=(1.0, 2.0, 3.0), axis=(0, 0, 1), radius=6.0, core=1.5, circulation=10.0)
+    ring = synth.VortexRing(
+        center=(1.0, 2.0, 3.0), axis=(0, 0, 1), radius=6.0, core=1.5, circulation=10.0
+    )
     c = jnp.array([1.0, 2.0, 3.0])
     v = ring.velocity(c)
     # at the centre u_a = (1/ρ)∂(ρφ)/∂ρ → 2φ'(0) = 2Γ/(πR)·(1 − e^(−R²/σ²))
-    np.testing.assert_allclose(v, [0, 0, 2 * 10 / (np.pi * 6) * (1 - np.exp(-16))], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(
+        v, [0, 0, 2 * 10 / (np.pi * 6) * (1 - np.exp(-16))], rtol=1e-4, atol=1e-6
+    )
     # on the axis the flow is purely axial (no radial component, smooth across the axis)
-    on_axis = np.asarray(ring.velocity(jnp.array([[1.0, 2.0, 5.0], [1.0 + 1e-3, 2.0, 5.0], [1.0 - 1e-3, 2.0, 5.0]])))
+    on_axis = np.asarray(
+        ring.velocity(jnp.array([[1.0, 2.0, 5.0], [1.0 + 1e-3, 2.0, 5.0], [1.0 - 1e-3, 2.0, 5.0]]))
+    )
     np.testing.assert_allclose(on_axis[0, :2], 0.0, atol=1e-6)
     np.testing.assert_allclose(on_axis[1], on_axis[2] * np.array([-1, 1, 1]), atol=1e-5)
     # circulation on a circle of radius a around the core: Γ(1 − e^(−a²/σ²))
@@ -74,7 +91,9 @@ def test_vortex_ring_velocity():
     phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
     pts = np.column_stack([1 + 6 + a * np.cos(phi), np.full(n, 2.0), 3 + a * np.sin(phi)])
     tang = np.column_stack([-np.sin(phi), np.zeros(n), np.cos(phi)])
-    circ = np.sum(np.asarray(ring.velocity(jnp.asarray(pts, jnp.float32))) * tang) * 2 * np.pi * a / n
+    circ = (
+        np.sum(np.asarray(ring.velocity(jnp.asarray(pts, jnp.float32))) * tang) * 2 * np.pi * a / n
+    )
     # the Gaussian core's circulation Γ(1 − e^(−a²/σ²)), up to the axisymmetric (ring-curvature)
     # correction of order a/R = 1/6 (measured 6.6 %)
     np.testing.assert_allclose(abs(circ), 10 * (1 - np.exp(-(a**2) / 1.5**2)), rtol=0.1)
@@ -82,7 +101,9 @@ def test_vortex_ring_velocity():
 
 def test_vortex_ring_is_divergence_free(rng):
     with jax.enable_x64(True):
-        ring = synth.VortexRing(center=(0.5, -1.0, 2.0), axis=(0.0, 0.6, 0.8), radius=6.0, core=1.5, circulation=10.0)
+        ring = synth.VortexRing(
+            center=(0.5, -1.0, 2.0), axis=(0.0, 0.6, 0.8), radius=6.0, core=1.5, circulation=10.0
+        )
         for q in rng.uniform(-8, 10, (12, 3)):
             jac = np.asarray(jax.jacfwd(ring.velocity)(jnp.asarray(q)))
             assert abs(np.trace(jac)) < 1e-10 * max(np.linalg.norm(jac), 1e-3)
@@ -114,7 +135,9 @@ def test_trapezoidal_profile_limits():
     np.testing.assert_allclose([z.min(), z.max()], [5.0, 17.0], atol=1e-3)
     np.testing.assert_allclose(np.abs(v).max(), 10.0, rtol=1e-3)
     assert np.percentile(np.abs(a), 99) < 35.0 * 1.05
-    np.testing.assert_allclose(period, 2 * (12.0 / 10.0 + 10.0 / 35.0), rtol=1e-9)  # stroke/v + v/a, out and back
+    np.testing.assert_allclose(
+        period, 2 * (12.0 / 10.0 + 10.0 / 35.0), rtol=1e-9
+    )  # stroke/v + v/a, out and back
 
 
 def test_sinusoidal_motion():
@@ -130,12 +153,21 @@ def test_particles_behind_the_surface_are_hidden():
 
 
 def tiny_config(**over):
-    cfg = SynthConfig.model_validate({
-        "camera": {"crop": [16, 12]}, "sequence": {"n_frames": 3},
-        "particles": {"density_ppm": 0.5, "volume_mm": [[-1.2, 1.2], [-0.9, 0.9], [-5, 5]], "rays": 16},
-        "flow": {"radius_mm": 0.8, "core_mm": 0.3, "circulation_mm2": 0.3},
-        "surface": {"samples_per_pixel": 2, "frequency_hz": 25.0},
-        "target": {"depths_mm": [-10.0, 10.0], "samples_per_pixel": 2}, **over})
+    cfg = SynthConfig.model_validate(
+        {
+            "camera": {"crop": [16, 12]},
+            "sequence": {"n_frames": 3},
+            "particles": {
+                "density_ppm": 0.5,
+                "volume_mm": [[-1.2, 1.2], [-0.9, 0.9], [-5, 5]],
+                "rays": 16,
+            },
+            "flow": {"radius_mm": 0.8, "core_mm": 0.3, "circulation_mm2": 0.3},
+            "surface": {"samples_per_pixel": 2, "frequency_hz": 25.0},
+            "target": {"depths_mm": [-10.0, 10.0], "samples_per_pixel": 2},
+            **over,
+        }
+    )
     return cfg
 
 
@@ -150,7 +182,9 @@ def test_write_dataset(tmp_path):
     assert (cam.width_px, cam.height_px) == raw.shape[::-1]
     ds = xr.open_dataset(out / "truth" / "truth.nc")
     assert ds.particle_position.shape == (3, round(0.5 * 16 * 12), 3)
-    np.testing.assert_allclose(ds.surface_depth.values, synth.sinusoidal(np.arange(3) / 100.0, 12.0, 18.0, 25.0), atol=1e-5)
+    np.testing.assert_allclose(
+        ds.surface_depth.values, synth.sinusoidal(np.arange(3) / 100.0, 12.0, 18.0, 25.0), atol=1e-5
+    )
     # frames are particles + surface + noise: the noise-free components add up to the frame
     p = tifffile.imread(out / "truth/particles/frame_00000.tif")
     s = tifffile.imread(out / "truth/surface/frame_00000.tif")
@@ -159,7 +193,9 @@ def test_write_dataset(tmp_path):
     # particles advect by the analytic field between frames
     ring = synth.VortexRing(radius=0.8, core=0.3, circulation=0.3)
     p0, p1 = ds.particle_position.values[0], ds.particle_position.values[1]
-    moved = np.asarray(synth.wrap_into(synth.advect(ring, jnp.asarray(p0)), cfg.particles.volume_mm))
+    moved = np.asarray(
+        synth.wrap_into(synth.advect(ring, jnp.asarray(p0)), cfg.particles.volume_mm)
+    )
     np.testing.assert_allclose(p1, moved, atol=1e-5)
     targets = (out / "target.toml").read_text()
     assert 'file = "calib/z-10.000.tif"' in targets and "z_mm = 10.0" in targets
@@ -188,15 +224,23 @@ def test_every_command_has_help(capsys):
         out = capsys.readouterr().out
         assert out.startswith(f"usage: lffsi {name}") and len(out) > 200, name
     # the installed entry point runs
-    res = subprocess.run([sys.executable, "-m", "lffsi_jax.cli.main", "--help"], capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "lffsi_jax.cli.main", "--help"], capture_output=True, text=True
+    )
     assert res.returncode == 0 and "synth" in res.stdout
 
 
 def test_small_scene_renders_quickly(key):
     cam = o.crop(o.imperx_b6620(), 20, 16)
     tex = synth.SpeckleTexture(5 * 0.154, 9 * 0.154)
-    p_img, s_img = synth.render_components(cam, key, particles=jnp.array([[0.0, 0.0, 3.0]]), surface=synth.Plate(10.0, tex),
-                                           samples_per_pixel=2, rays_per_particle=32)
+    p_img, s_img = synth.render_components(
+        cam,
+        key,
+        particles=jnp.array([[0.0, 0.0, 3.0]]),
+        surface=synth.Plate(10.0, tex),
+        samples_per_pixel=2,
+        rays_per_particle=32,
+    )
     assert float(p_img.sum()) == pytest.approx(20000.0, rel=1e-4)
     assert 0.05 * 2000 < float(s_img.mean()) < 2000
     jax.block_until_ready(s_img)
@@ -216,6 +260,8 @@ def test_static_fraction_holds_the_first_particles_still():
     cfg = tiny_config(particles={**base.particles.model_dump(), "static_fraction": 0.5})
     tracks = particle_tracks(cfg, cam, key)
     m = round(0.5 * moving.shape[1])
-    np.testing.assert_array_equal(tracks[:, :m], np.broadcast_to(moving[:1, :m], tracks[:, :m].shape))
+    np.testing.assert_array_equal(
+        tracks[:, :m], np.broadcast_to(moving[:1, :m], tracks[:, :m].shape)
+    )
     np.testing.assert_array_equal(tracks[:, m:], moving[:, m:])
     assert np.abs(moving[1:, :m] - moving[:1, :m]).max() > 1e-3  # they would have moved

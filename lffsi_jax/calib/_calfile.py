@@ -53,9 +53,17 @@ def sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def save_calibration(path: str | Path, *, grid, dlfc: DLFC, report: FitReport, camera_toml: str,
-                     inputs: dict[str, str | Path], view_kernel: str = "bilinear",
-                     aperture_radius_px: float | None = None) -> Path:
+def save_calibration(
+    path: str | Path,
+    *,
+    grid,
+    dlfc: DLFC,
+    report: FitReport,
+    camera_toml: str,
+    inputs: dict[str, str | Path],
+    view_kernel: str = "bilinear",
+    aperture_radius_px: float | None = None,
+) -> Path:
     """Write the calibration file atomically; ``inputs`` maps a role/name to a file to checksum;
     ``view_kernel``: how the target views were sampled; ``aperture_radius_px``: the lit
     microimage disk's radius (``lightfield.aperture_radius``)."""
@@ -63,27 +71,44 @@ def save_calibration(path: str | Path, *, grid, dlfc: DLFC, report: FitReport, c
     from lffsi_jax.lightfield import grid_to_arrays
 
     arrays = {
-        "format": np.array(FORMAT), **grid_to_arrays(grid),
-        "dlfc/coeffs": np.asarray(dlfc.coeffs, np.float64), "dlfc/exponents": dlfc.exponents,
-        "dlfc/center": np.asarray(dlfc.center, np.float64), "dlfc/half_range": np.asarray(dlfc.half_range, np.float64),
-        "dlfc/order": np.array(dlfc.order), "dlfc/z_order": np.array(dlfc.z_order),
+        "format": np.array(FORMAT),
+        **grid_to_arrays(grid),
+        "dlfc/coeffs": np.asarray(dlfc.coeffs, np.float64),
+        "dlfc/exponents": dlfc.exponents,
+        "dlfc/center": np.asarray(dlfc.center, np.float64),
+        "dlfc/half_range": np.asarray(dlfc.half_range, np.float64),
+        "dlfc/order": np.array(dlfc.order),
+        "dlfc/z_order": np.array(dlfc.z_order),
         **report_arrays(report),
         "views/kernel": np.array(view_kernel),
-        **({} if aperture_radius_px is None else {"views/aperture_radius_px": np.array(float(aperture_radius_px))}),
+        **(
+            {}
+            if aperture_radius_px is None
+            else {"views/aperture_radius_px": np.array(float(aperture_radius_px))}
+        ),
         "camera_toml": np.array(camera_toml),
         "provenance/software": np.array(f"lffsi_jax {__version__}"),
-        "provenance/created": np.array(datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")),
-        "provenance/inputs": np.array(json.dumps({k: {"path": str(v), "sha256": sha256(v)} for k, v in inputs.items()})),
+        "provenance/created": np.array(
+            datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        ),
+        "provenance/inputs": np.array(
+            json.dumps({k: {"path": str(v), "sha256": sha256(v)} for k, v in inputs.items()})
+        ),
     }
     return atomic_write(path, lambda tmp: np.savez(tmp, **arrays), suffix=".npz")
 
 
 def report_arrays(report: FitReport) -> dict[str, np.ndarray]:
     """The ``report/…`` keys of a calibration file for a fit report."""
-    return {"report/depths": np.asarray(report.depths), "report/rms_per_depth": np.asarray(report.rms_per_depth),
-            "report/points_per_depth": np.asarray(report.points_per_depth), "report/views": np.asarray(report.views),
-            "report/rms_per_view": np.asarray(report.rms_per_view), "report/rms": np.array(report.rms),
-            "report/condition_number": np.array(report.condition_number)}
+    return {
+        "report/depths": np.asarray(report.depths),
+        "report/rms_per_depth": np.asarray(report.rms_per_depth),
+        "report/points_per_depth": np.asarray(report.points_per_depth),
+        "report/views": np.asarray(report.views),
+        "report/rms_per_view": np.asarray(report.rms_per_view),
+        "report/rms": np.array(report.rms),
+        "report/condition_number": np.array(report.condition_number),
+    }
 
 
 def load_calibration(path: str | Path) -> Calibration:
@@ -95,13 +120,19 @@ def load_calibration(path: str | Path) -> Calibration:
         try:
             z = np.load(fh, allow_pickle=False)
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-            raise ValueError(f"{path}: not a calibration file ({err}); give the .npz written by `lffsi calibrate`") from None
+            raise ValueError(
+                f"{path}: not a calibration file ({err}); give the .npz written by `lffsi calibrate`"
+            ) from None
         if not isinstance(z, np.lib.npyio.NpzFile):
-            raise ValueError(f"{path}: not a calibration file (a single array, not an .npz archive)")
+            raise ValueError(
+                f"{path}: not a calibration file (a single array, not an .npz archive)"
+            )
         try:
             return _read(z, path)
         except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
-            raise ValueError(f"{path}: damaged calibration file ({err}); rerun `lffsi calibrate`") from None
+            raise ValueError(
+                f"{path}: damaged calibration file ({err}); rerun `lffsi calibrate`"
+            ) from None
 
 
 def _read(z, path: Path) -> Calibration:
@@ -111,7 +142,14 @@ def _read(z, path: Path) -> Calibration:
     with z:
         if "format" not in z or str(z["format"]) != FORMAT:
             raise ValueError(f"{path}: not a calibration file (format key missing or not {FORMAT})")
-        need = ["dlfc/coeffs", "dlfc/exponents", "dlfc/center", "dlfc/half_range", "dlfc/order", "camera_toml"]
+        need = [
+            "dlfc/coeffs",
+            "dlfc/exponents",
+            "dlfc/center",
+            "dlfc/half_range",
+            "dlfc/order",
+            "camera_toml",
+        ]
         missing = [k for k in need if k not in z]
         if missing:
             raise ValueError(f"{path}: missing key(s) {', '.join(missing)}")
@@ -120,21 +158,32 @@ def _read(z, path: Path) -> Calibration:
         coeffs = z["dlfc/coeffs"]
         exps = exponents(order, z_order)
         if not np.array_equal(z["dlfc/exponents"], exps) or coeffs.shape != (exps.shape[0], 2):
-            raise ValueError(f"{path}: dlfc/exponents or dlfc/coeffs do not match dlfc/order = {order}, "
-                             f"dlfc/z_order = {z_order}")
+            raise ValueError(
+                f"{path}: dlfc/exponents or dlfc/coeffs do not match dlfc/order = {order}, "
+                f"dlfc/z_order = {z_order}"
+            )
         if not (np.all(np.isfinite(coeffs)) and np.all(z["dlfc/half_range"] > 0)):
             raise ValueError(f"{path}: dlfc/coeffs not finite or dlfc/half_range not positive")
-        dlfc = DLFC(jnp.asarray(coeffs), jnp.asarray(z["dlfc/center"]), jnp.asarray(z["dlfc/half_range"]), order,
-                    z_order)
+        dlfc = DLFC(
+            jnp.asarray(coeffs),
+            jnp.asarray(z["dlfc/center"]),
+            jnp.asarray(z["dlfc/half_range"]),
+            order,
+            z_order,
+        )
         grid = grid_from_arrays(z, source=str(path))
         report = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("report/")}
         prov = {k.split("/", 1)[1]: str(z[k]) for k in z.files if k.startswith("provenance/")}
         if "inputs" in prov:
             prov["inputs"] = json.loads(prov["inputs"])
-        kernel = str(z["views/kernel"]) if "views/kernel" in z else "bilinear"  # older files: bilinear
+        kernel = (
+            str(z["views/kernel"]) if "views/kernel" in z else "bilinear"
+        )  # older files: bilinear
         if kernel not in KERNELS:
             raise ValueError(f"{path}: views/kernel = {kernel!r} is not one of {tuple(KERNELS)}")
         radius = float(z["views/aperture_radius_px"]) if "views/aperture_radius_px" in z else None
         if radius is not None and not radius > 0:
-            raise ValueError(f"{path}: views/aperture_radius_px = {radius} is not a positive radius")
+            raise ValueError(
+                f"{path}: views/aperture_radius_px = {radius} is not a positive radius"
+            )
         return Calibration(grid, dlfc, report, str(z["camera_toml"]), prov, kernel, radius)

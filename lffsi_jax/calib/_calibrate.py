@@ -79,8 +79,15 @@ class CalibrationResult(NamedTuple):
         if self.dlfc is None:
             raise ValueError(f"calibration failed, nothing to use: {self.message}")
         report = {k.split("/", 1)[1]: v for k, v in report_arrays(self.report).items()}
-        return Calibration(self.grid, self.dlfc, report, camera_toml, dict(provenance or {}),
-                           self.view_kernel, self.aperture_radius_px)
+        return Calibration(
+            self.grid,
+            self.dlfc,
+            report,
+            camera_toml,
+            dict(provenance or {}),
+            self.view_kernel,
+            self.aperture_radius_px,
+        )
 
     def summary(self) -> str:
         """The table ``lffsi calibrate`` prints (RMS per depth, lenslets), then what was dropped."""

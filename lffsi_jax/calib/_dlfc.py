@@ -34,8 +34,12 @@ def exponents(order: int, z_order: int = 0) -> np.ndarray:
         raise ValueError(f"DLFC order must be at least 1, got {order}")
     if int(z_order) not in (0,) and int(z_order) <= int(order):
         raise ValueError(f"DLFC z_order must be 0 (none) or above order = {order}, got {z_order}")
-    rows = [e for d in range(int(order) + 1) for e in itertools.product(range(d + 1), repeat=N_VARS)
-            if sum(e) == d]
+    rows = [
+        e
+        for d in range(int(order) + 1)
+        for e in itertools.product(range(d + 1), repeat=N_VARS)
+        if sum(e) == d
+    ]
     base = sorted(rows, key=lambda e: (sum(e), tuple(-v for v in e)))
     extra = []
     for d in range(int(order) + 1, int(z_order) + 1):
@@ -90,7 +94,9 @@ class DLFC(eqx.Module):
         """Highest total degree of any term."""
         return max(self.order, self.z_order)
 
-    def normalise(self, xyz: Float[Array, "... 3"], uv: Float[Array, "... 2"]) -> Float[Array, "... 5"]:
+    def normalise(
+        self, xyz: Float[Array, "... 3"], uv: Float[Array, "... 2"]
+    ) -> Float[Array, "... 5"]:
         p = jnp.concatenate(_split(xyz, uv), axis=-1)
         lead = (1,) * (p.ndim - 1)
         return (p - self.center.reshape(*lead, 5)) / self.half_range.reshape(*lead, 5)
@@ -110,11 +116,15 @@ def _split(xyz, uv):
 
 
 @eqx.filter_jit
-def dlfc_map(dlfc: DLFC, xyz: Float[Array, "... 3"], uv: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+def dlfc_map(
+    dlfc: DLFC, xyz: Float[Array, "... 3"], uv: Float[Array, "... 2"]
+) -> Float[Array, "... 2"]:
     """DLFC forward map over any batch shape (broadcast): world mm, view px → (s, t) lenslets."""
     xyz, uv = _split(xyz, uv)
     shape = xyz.shape[:-1]
-    out = jax.vmap(dlfc)(xyz.reshape(-1, 3).astype(dlfc.coeffs.dtype), uv.reshape(-1, 2).astype(dlfc.coeffs.dtype))
+    out = jax.vmap(dlfc)(
+        xyz.reshape(-1, 3).astype(dlfc.coeffs.dtype), uv.reshape(-1, 2).astype(dlfc.coeffs.dtype)
+    )
     return out.reshape(*shape, 2)
 
 
@@ -162,8 +172,13 @@ def _padded(n: int) -> int:
 
 
 def fit_dlfc(
-    xyz: Float[Array, "n 3"], uv: Float[Array, "n 2"], st: Float[Array, "n 2"], *, order: int = 3,
-    z_order: int = 0, max_condition: float = 1e8,
+    xyz: Float[Array, "n 3"],
+    uv: Float[Array, "n 2"],
+    st: Float[Array, "n 2"],
+    *,
+    order: int = 3,
+    z_order: int = 0,
+    max_condition: float = 1e8,
 ) -> tuple[DLFC, FitReport]:
     """Fit the DLFC polynomial to correspondences (x, y, z; u, v) → (s, t).
 
@@ -182,8 +197,15 @@ def fit_dlfc(
         polynomial (e.g. all positions at one depth, fewer than K + 1 depths or views).
     """
     xyz, uv, st = (np.asarray(a, dtype=np.float64) for a in (xyz, uv, st))
-    if xyz.ndim != 2 or xyz.shape[1] != 3 or uv.shape != (xyz.shape[0], 2) or st.shape != (xyz.shape[0], 2):
-        raise ValueError(f"need xyz (n, 3), uv (n, 2), st (n, 2); got {xyz.shape}, {uv.shape}, {st.shape}")
+    if (
+        xyz.ndim != 2
+        or xyz.shape[1] != 3
+        or uv.shape != (xyz.shape[0], 2)
+        or st.shape != (xyz.shape[0], 2)
+    ):
+        raise ValueError(
+            f"need xyz (n, 3), uv (n, 2), st (n, 2); got {xyz.shape}, {uv.shape}, {st.shape}"
+        )
     exps = exponents(order, z_order)
     degree = max(int(order), int(z_order))
     p = np.concatenate([xyz, uv], axis=1)
@@ -195,9 +217,12 @@ def fit_dlfc(
             what = "depths (calibration positions)" if name == "z" else f"distinct {name} values"
             raise IllConditionedFit(
                 f"ill-conditioned DLFC fit: {name} takes {n_distinct} distinct value(s); a degree-{need} "
-                f"polynomial needs at least {need + 1} {what} (add positions or lower --order/--z-order)")
+                f"polynomial needs at least {need + 1} {what} (add positions or lower --order/--z-order)"
+            )
     if xyz.shape[0] < exps.shape[0]:
-        raise IllConditionedFit(f"ill-conditioned DLFC fit: {xyz.shape[0]} correspondences for {exps.shape[0]} coefficients")
+        raise IllConditionedFit(
+            f"ill-conditioned DLFC fit: {xyz.shape[0]} correspondences for {exps.shape[0]} coefficients"
+        )
     center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     onehot = (exps[:, :, None] == np.arange(degree + 1)[None, None, :]).astype(np.float64)
     with jax.enable_x64(True):
@@ -205,14 +230,19 @@ def fit_dlfc(
         q = np.pad((p - center) / half, ((0, pad), (0, 0)))
         w = np.pad(np.ones(n), (0, pad))
         st_pad = np.pad(st, ((0, pad), (0, 0)))
-        coef, sv, res = _fit_kernel(jnp.asarray(q), jnp.asarray(st_pad), jnp.asarray(w),
-                                    jnp.asarray(onehot))
+        coef, sv, res = _fit_kernel(
+            jnp.asarray(q), jnp.asarray(st_pad), jnp.asarray(w), jnp.asarray(onehot)
+        )
         coef, sv, res = np.asarray(coef), np.asarray(sv), np.asarray(res)[:n]
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
     if not cond < max_condition:
-        raise IllConditionedFit(f"ill-conditioned DLFC fit: condition number {cond:.3g} > {max_condition:.3g} "
-                                "(the positions/views do not span x, y, z, u, v; lower --order or add positions)")
-    model = DLFC(jnp.asarray(coef), jnp.asarray(center), jnp.asarray(half), int(order), int(z_order))
+        raise IllConditionedFit(
+            f"ill-conditioned DLFC fit: condition number {cond:.3g} > {max_condition:.3g} "
+            "(the positions/views do not span x, y, z, u, v; lower --order or add positions)"
+        )
+    model = DLFC(
+        jnp.asarray(coef), jnp.asarray(center), jnp.asarray(half), int(order), int(z_order)
+    )
     return model, _report(xyz, uv, res, cond)
 
 
@@ -221,8 +251,17 @@ def _report(xyz, uv, res, cond) -> FitReport:
     depths, di = np.unique(np.round(xyz[:, 2], 6), return_inverse=True)
     views, vi = np.unique(np.round(uv, 6), axis=0, return_inverse=True)
     vi = vi.reshape(-1)
-    per = lambda idx, n: np.sqrt(np.bincount(idx, err2, n) / np.maximum(np.bincount(idx, None, n), 1))  # noqa: E731
+    per = lambda idx, n: np.sqrt(  # noqa: E731
+        np.bincount(idx, err2, n) / np.maximum(np.bincount(idx, None, n), 1)
+    )
     return FitReport(
-        rms=float(np.sqrt(err2.mean())), max_error=float(np.sqrt(err2.max())), condition_number=cond,
-        depths=depths, rms_per_depth=per(di, depths.size), points_per_depth=np.bincount(di, None, depths.size).astype(int),
-        views=views, rms_per_view=per(vi, views.shape[0]), residuals=res)
+        rms=float(np.sqrt(err2.mean())),
+        max_error=float(np.sqrt(err2.max())),
+        condition_number=cond,
+        depths=depths,
+        rms_per_depth=per(di, depths.size),
+        points_per_depth=np.bincount(di, None, depths.size).astype(int),
+        views=views,
+        rms_per_view=per(vi, views.shape[0]),
+        residuals=res,
+    )

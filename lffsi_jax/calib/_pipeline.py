@@ -30,13 +30,23 @@ class Correspondences(NamedTuple):
     @staticmethod
     def concat(items) -> Correspondences:
         items = list(items)
-        return Correspondences(*(np.concatenate([getattr(c, f) for c in items]) for f in Correspondences._fields))
+        return Correspondences(
+            *(np.concatenate([getattr(c, f) for c in items]) for f in Correspondences._fields)
+        )
 
 
 def view_grid(radius: float) -> np.ndarray:
     """Integer perspectives (u, v) with u² + v² ≤ radius² (px), centre first; radius 5 gives 81."""
     r = math.floor(radius)
-    uv = np.array([(u, v) for v in range(-r, r + 1) for u in range(-r, r + 1) if u * u + v * v <= radius**2 + 1e-9], float)
+    uv = np.array(
+        [
+            (u, v)
+            for v in range(-r, r + 1)
+            for u in range(-r, r + 1)
+            if u * u + v * v <= radius**2 + 1e-9
+        ],
+        float,
+    )
     return uv[np.argsort(np.hypot(uv[:, 0], uv[:, 1]), kind="stable")]
 
 
@@ -68,8 +78,11 @@ def view_geometry(camera: Camera, grid) -> ViewGeometry:
     ``depth_correspondences(views, st, uv, z, pitch_mm=1.0, shifts=axis_shift(camera, z, uv),
     **view_geometry(camera, grid)._asdict())``."""
     axis = np.asarray(grid.to_st(camera.sensor_to_pixel(jnp.zeros(2))), np.float64)
-    return ViewGeometry(axis, float(np.sign(camera.magnification)),
-                        float(camera.lattice.row_spacing / camera.lattice.pitch))
+    return ViewGeometry(
+        axis,
+        float(np.sign(camera.magnification)),
+        float(camera.lattice.row_spacing / camera.lattice.pitch),
+    )
 
 
 class ViewDiagnostics(NamedTuple):
@@ -84,9 +97,19 @@ class ViewDiagnostics(NamedTuple):
 
 
 def view_correspondences(
-    views: np.ndarray, st_coords: np.ndarray, uv: np.ndarray, z_mm: float, *, pitch_mm: float,
-    axis_st: np.ndarray, shifts: np.ndarray, sign: float, aspect: float = 1.0,
-    lit: np.ndarray | None = None, dark_dots: bool = False, min_dots: int = 5,
+    views: np.ndarray,
+    st_coords: np.ndarray,
+    uv: np.ndarray,
+    z_mm: float,
+    *,
+    pitch_mm: float,
+    axis_st: np.ndarray,
+    shifts: np.ndarray,
+    sign: float,
+    aspect: float = 1.0,
+    lit: np.ndarray | None = None,
+    dark_dots: bool = False,
+    min_dots: int = 5,
     min_contrast: float = 5.0,
 ) -> tuple[Correspondences, ViewDiagnostics]:
     """Correspondences of one target position, and why each dropped view was dropped.
@@ -105,8 +128,9 @@ def view_correspondences(
     reason = [""] * k
     for i in range(k):
         if dots.contrast[i] <= min_contrast:
-            reason[i] = (f"no dots: contrast {dots.contrast[i]:.1f}× the noise "
-                         f"(need {min_contrast:g}×)")
+            reason[i] = (
+                f"no dots: contrast {dots.contrast[i]:.1f}× the noise (need {min_contrast:g}×)"
+            )
         elif counts[i] < min_dots:
             reason[i] = f"only {counts[i]} dots (need {min_dots})"
     usable = sorted((i for i in range(k) if not reason[i]), key=lambda i: float(np.hypot(*uv[i])))
@@ -143,9 +167,19 @@ def _empty() -> Correspondences:
 
 
 def depth_correspondences(
-    views: np.ndarray, st_coords: np.ndarray, uv: np.ndarray, z_mm: float, *, pitch_mm: float,
-    axis_st: np.ndarray, shifts: np.ndarray, sign: float, dark_dots: bool = False,
-    aspect: float = 1.0, min_dots: int = 5, name: str = "target image",
+    views: np.ndarray,
+    st_coords: np.ndarray,
+    uv: np.ndarray,
+    z_mm: float,
+    *,
+    pitch_mm: float,
+    axis_st: np.ndarray,
+    shifts: np.ndarray,
+    sign: float,
+    dark_dots: bool = False,
+    aspect: float = 1.0,
+    min_dots: int = 5,
+    name: str = "target image",
     lit: np.ndarray | None = None,
 ) -> Correspondences:
     """:func:`view_correspondences` without the diagnostics.
@@ -153,17 +187,32 @@ def depth_correspondences(
     Raises:
         ValueError naming ``name`` when no view shows enough dots.
     """
-    corr, diag = view_correspondences(views, st_coords, uv, z_mm, pitch_mm=pitch_mm,
-                                      axis_st=axis_st, shifts=shifts, sign=sign, aspect=aspect,
-                                      lit=lit, dark_dots=dark_dots, min_dots=min_dots)
+    corr, diag = view_correspondences(
+        views,
+        st_coords,
+        uv,
+        z_mm,
+        pitch_mm=pitch_mm,
+        axis_st=axis_st,
+        shifts=shifts,
+        sign=sign,
+        aspect=aspect,
+        lit=lit,
+        dark_dots=dark_dots,
+        min_dots=min_dots,
+    )
     if corr.xyz.shape[0] == 0:
-        raise ValueError(f"{name}: no dots found (at most {diag.dots.max(initial=0)} blobs in a "
-                         f"view; need {min_dots}); check the image, the target's "
-                         "dots = 'bright'/'dark', and the lenslet grid")
+        raise ValueError(
+            f"{name}: no dots found (at most {diag.dots.max(initial=0)} blobs in a "
+            f"view; need {min_dots}); check the image, the target's "
+            "dots = 'bright'/'dark', and the lenslet grid"
+        )
     return corr
 
 
-def group_by_point(corr: Correspondences, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def group_by_point(
+    corr: Correspondences, uv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Observations per world point for :func:`triangulate`.
 
     Returns ``(xyz, st, valid)``: the m distinct points (m, 3) mm, their image positions in the

@@ -48,12 +48,23 @@ class Refinement(NamedTuple):
 
 
 def _to64(tree):
-    return jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a, tree)
+    return jax.tree.map(
+        lambda a: jnp.asarray(a, jnp.float64) if eqx.is_inexact_array(a) else a, tree
+    )
 
 
 def refine_camera(
-    camera: Camera, xyz, uv, st, *, params: tuple[str, ...] = DEFAULT, microimage_pitch_px: float | None = None,
-    pitch_weight: float = 100.0, max_steps: int = 100, rtol: float = 1e-10, atol: float = 1e-10,
+    camera: Camera,
+    xyz,
+    uv,
+    st,
+    *,
+    params: tuple[str, ...] = DEFAULT,
+    microimage_pitch_px: float | None = None,
+    pitch_weight: float = 100.0,
+    max_steps: int = 100,
+    rtol: float = 1e-10,
+    atol: float = 1e-10,
 ) -> Refinement:
     """Refine ``params`` of ``camera`` so that ``project`` reproduces the observations.
 
@@ -72,8 +83,10 @@ def refine_camera(
         cam0 = _to64(camera)
         xyz, uv, st = (jnp.asarray(np.asarray(a, np.float64)) for a in (xyz, uv, st))
         base = [PARAMETERS[p][0](cam0) for p in params]
-        scales = [jnp.abs(b) if PARAMETERS[p][1] == "rel" else jnp.full_like(b, PARAMETERS[p][1])
-                  for p, b in zip(params, base, strict=True)]
+        scales = [
+            jnp.abs(b) if PARAMETERS[p][1] == "rel" else jnp.full_like(b, PARAMETERS[p][1])
+            for p, b in zip(params, base, strict=True)
+        ]
 
         def build(theta):
             vals = [b + s * t for b, s, t in zip(base, scales, theta, strict=True)]
@@ -83,19 +96,34 @@ def refine_camera(
             cam = build(theta)
             r = (jax.vmap(project, (None, 0, 0))(cam, xyz, uv) - st).reshape(-1)
             if microimage_pitch_px is not None:
-                r = jnp.concatenate([r, pitch_weight * (cam.pixels_per_lenslet - microimage_pitch_px)[None]])
+                r = jnp.concatenate(
+                    [r, pitch_weight * (cam.pixels_per_lenslet - microimage_pitch_px)[None]]
+                )
             return r
 
         theta0 = [jnp.zeros_like(b) for b in base]
         sol = _solve(residual, theta0, max_steps, rtol, atol)
         cam = build(sol.value)
-        rms = lambda c: float(jnp.sqrt(jnp.mean(jnp.sum((jax.vmap(project, (None, 0, 0))(c, xyz, uv) - st) ** 2, -1))))  # noqa: E731
+        rms = lambda c: float(  # noqa: E731
+            jnp.sqrt(jnp.mean(jnp.sum((jax.vmap(project, (None, 0, 0))(c, xyz, uv) - st) ** 2, -1)))
+        )
         values = {p: np.asarray(PARAMETERS[p][0](cam)) for p in params}
-        return Refinement(cam, rms(cam0), rms(cam), bool(sol.result == optx.RESULTS.successful),
-                          int(sol.stats["num_steps"]), values)
+        return Refinement(
+            cam,
+            rms(cam0),
+            rms(cam),
+            bool(sol.result == optx.RESULTS.successful),
+            int(sol.stats["num_steps"]),
+            values,
+        )
 
 
 @eqx.filter_jit
 def _solve(residual, theta0, max_steps, rtol, atol):
-    return optx.least_squares(residual, optx.LevenbergMarquardt(rtol=rtol, atol=atol), theta0,
-                              max_steps=max_steps, throw=False)
+    return optx.least_squares(
+        residual,
+        optx.LevenbergMarquardt(rtol=rtol, atol=atol),
+        theta0,
+        max_steps=max_steps,
+        throw=False,
+    )

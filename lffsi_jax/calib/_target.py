@@ -62,9 +62,18 @@ def load_target(path: str | Path) -> Target:
     """Read and validate a target file; errors name the file and the key."""
     path = Path(path)
     tf = validate(TargetFile, load_toml(path), str(path))
-    files = tuple((path.parent / p.file) if not Path(p.file).is_absolute() else Path(p.file) for p in tf.positions)
+    files = tuple(
+        (path.parent / p.file) if not Path(p.file).is_absolute() else Path(p.file)
+        for p in tf.positions
+    )
     for i, f in enumerate(files):
         if not f.is_file():
             raise FileNotFoundError(f"{path}: positions[{i}].file: no such image {f}")
-    return Target(tf.target.pitch_mm, tf.target.dot_diameter_mm, tf.target.dots == "dark", files,
-                  tuple(p.z_mm for p in tf.positions), path)
+    return Target(
+        tf.target.pitch_mm,
+        tf.target.dot_diameter_mm,
+        tf.target.dots == "dark",
+        files,
+        tuple(p.z_mm for p in tf.positions),
+        path,
+    )

@@ -71,7 +71,9 @@ def _residual_fn(coef, st, w, xyz_e):
     k = st.shape[0]
 
     def residual(y):
-        return ((_monomials(y, xyz_e) @ coef.reshape(coef.shape[0], -1)).reshape(k, 2) - st) * w[:, None]
+        return ((_monomials(y, xyz_e) @ coef.reshape(coef.shape[0], -1)).reshape(k, 2) - st) * w[
+            :, None
+        ]
 
     return residual
 
@@ -94,8 +96,13 @@ def _rj(residual, y):
 def _optimistix_point(coef, st, w, xyz_e, max_steps, rtol, atol):
     residual = _residual_fn(coef, st, w, xyz_e)
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    sol = optx.least_squares(lambda y, _: residual(y), solver, _start(residual, st.dtype),
-                             max_steps=max_steps, throw=False)
+    sol = optx.least_squares(
+        lambda y, _: residual(y),
+        solver,
+        _start(residual, st.dtype),
+        max_steps=max_steps,
+        throw=False,
+    )
     return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
 
@@ -123,10 +130,23 @@ def _lm_point(coef, st, w, xyz_e, max_steps, rtol, atol):
         accept = jnp.isfinite(loss_new) & (loss_new <= loss)
         small = jnp.all(jnp.abs(step) <= atol + rtol * jnp.abs(y))
         y = jnp.where(accept, y_new, y)
-        return (y, jnp.where(accept, loss_new, loss), jnp.where(accept, lam * 0.3, lam * 4.0), small, small, it + 1)
+        return (
+            y,
+            jnp.where(accept, loss_new, loss),
+            jnp.where(accept, lam * 0.3, lam * 4.0),
+            small,
+            small,
+            it + 1,
+        )
 
-    init = (y0, jnp.sum(residual(y0) ** 2), jnp.asarray(1e-3, st.dtype), jnp.asarray(False), jnp.asarray(False),
-            jnp.asarray(0))
+    init = (
+        y0,
+        jnp.sum(residual(y0) ** 2),
+        jnp.asarray(1e-3, st.dtype),
+        jnp.asarray(False),
+        jnp.asarray(False),
+        jnp.asarray(0),
+    )
     y, _, _, _, done, it = jax.lax.while_loop(cond, body, init)
     return y, done, it
 
@@ -154,7 +174,12 @@ def _statistics(coef, st, w, xyz_e, y, half, sigma_floor, focal_resolution):
         return 2 * jnp.max(jnp.linalg.norm(v - mean[None, :], axis=1) * wn)
 
     res = jnp.maximum(focal_resolution, 1e-12)
-    band = res / jnp.maximum(spread(g), 1e-12) / jnp.sqrt(3.0) * jnp.clip(1.0 - spread(model) / res, 0.0, 1.0)
+    band = (
+        res
+        / jnp.maximum(spread(g), 1e-12)
+        / jnp.sqrt(3.0)
+        * jnp.clip(1.0 - spread(model) / res, 0.0, 1.0)
+    )
     sig = sig.at[2].set(jnp.sqrt(sig[2] ** 2 + jnp.where(focal_resolution > 0, band, 0.0) ** 2))
     ok = (n_valid >= 2) & jnp.all(jnp.isfinite(y)) & jnp.isfinite(rms) & (jnp.linalg.det(jtj) > 0)
     return rms, sig, n_valid, ok & jnp.all(jnp.isfinite(sig))
@@ -205,7 +230,9 @@ def triangulate(
     n, k = st.shape[:2]
     uv = jnp.asarray(uv, dtype=dtype)
     if uv.shape not in ((k, 2), (n, k, 2)):
-        raise ValueError(f"uv must be ({k}, 2) or ({n}, {k}, 2) to match st {st.shape}, got {uv.shape}")
+        raise ValueError(
+            f"uv must be ({k}, 2) or ({n}, {k}, 2) to match st {st.shape}, got {uv.shape}"
+        )
     valid = jnp.ones((n, k), bool) if valid is None else jnp.asarray(valid, bool)
     if valid.shape != (n, k):
         raise ValueError(f"valid must be ({n}, {k}) to match st, got {valid.shape}")
@@ -227,6 +254,8 @@ def triangulate(
         coef = _view_coeffs(dlfc, uv)
         y, rms, ok, sig, nv, steps = jax.vmap(lambda s, ww: one(coef, s, ww))(st, w)
     else:
-        y, rms, ok, sig, nv, steps = jax.vmap(lambda u, s, ww: one(_view_coeffs(dlfc, u), s, ww))(uv, st, w)
+        y, rms, ok, sig, nv, steps = jax.vmap(lambda u, s, ww: one(_view_coeffs(dlfc, u), s, ww))(
+            uv, st, w
+        )
     xyz = dlfc.center[None, :3] + dlfc.half_range[None, :3] * y
     return Triangulation(xyz, rms, ok, sig, nv.astype(jnp.int32), steps.astype(jnp.int32))

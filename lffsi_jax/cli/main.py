@@ -32,7 +32,8 @@ _PACKAGE = str(Path(__file__).resolve().parents[1])
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="lffsi", description="Single-camera light-field fluid-structure interaction diagnostics."
+        prog="lffsi",
+        description="Single-camera light-field fluid-structure interaction diagnostics.",
     )
     from lffsi_jax._version import __version__
 
@@ -52,7 +53,11 @@ def _origin(err: BaseException) -> tuple[str | None, str | None]:
             ours, foreign = f"lffsi_jax.{'.'.join(rel.parts)}:{frame.name}", None
         else:
             parts = Path(frame.filename).parts
-            pkg = parts[parts.index("site-packages") + 1] if "site-packages" in parts else Path(frame.filename).stem
+            pkg = (
+                parts[parts.index("site-packages") + 1]
+                if "site-packages" in parts
+                else Path(frame.filename).stem
+            )
             foreign = foreign or pkg
     return ours, foreign
 
@@ -64,9 +69,11 @@ def report_error(command: str, err: BaseException) -> str:
         return f"lffsi {command}: error: {err}"
     what = f"{type(err).__name__}: {err}"
     inside = f" inside {foreign}" if foreign else ""
-    return (f"lffsi {command}: error: unexpected failure{inside} in {where or 'lffsi'} ({what}). This is a bug or an "
-            "input the checks did not anticipate: please report it with the command line; LFFSI_DEBUG=1 prints "
-            "the traceback")
+    return (
+        f"lffsi {command}: error: unexpected failure{inside} in {where or 'lffsi'} ({what}). This is a bug or an "
+        "input the checks did not anticipate: please report it with the command line; LFFSI_DEBUG=1 prints "
+        "the traceback"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,8 +86,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
-        print(f"lffsi {args.command}: interrupted; finished results are kept (rerun the same command to resume "
-              "where supported)", file=sys.stderr)
+        print(
+            f"lffsi {args.command}: interrupted; finished results are kept (rerun the same command to resume "
+            "where supported)",
+            file=sys.stderr,
+        )
         return 130
     except Exception as err:  # the safety net: one line, never a traceback (unless asked for)
         if os.environ.get("LFFSI_DEBUG"):

@@ -18,14 +18,27 @@ def add_parser(sub) -> None:
     )
     p.add_argument("raw", type=Path, help="raw frame (TIFF or PNG)")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--calibration", type=Path, help="calibration .npz (or a grid .npz from save_grid)")
+    src.add_argument(
+        "--calibration", type=Path, help="calibration .npz (or a grid .npz from save_grid)"
+    )
     src.add_argument("--white", type=Path, help="white image to fit the lenslet grid from")
-    p.add_argument("--dark", type=Path, default=None, help="dark image (subtracted from raw and white)")
+    p.add_argument(
+        "--dark", type=Path, default=None, help="dark image (subtracted from raw and white)"
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
-    p.add_argument("--uv-radius", type=int, default=4, help="views u, v = -R … R pixels (default 4: 81 views)")
+    p.add_argument(
+        "--uv-radius", type=int, default=4, help="views u, v = -R … R pixels (default 4: 81 views)"
+    )
     p.add_argument("--uv-step", type=float, default=1.0, help="angular step between views, px")
-    p.add_argument("--resample", type=int, default=None, help="samples per lenslet along s (default 1 rect, 2 hex)")
-    p.add_argument("--devignette", action="store_true", help="divide by the white image (needs --white)")
+    p.add_argument(
+        "--resample",
+        type=int,
+        default=None,
+        help="samples per lenslet along s (default 1 rect, 2 hex)",
+    )
+    p.add_argument(
+        "--devignette", action="store_true", help="divide by the white image (needs --white)"
+    )
 
 
 def _read(path: Path):
@@ -70,19 +83,26 @@ def run(args: argparse.Namespace) -> int:
     else:
         grid = lf.fit_grid(white, dark, name=str(args.white))
     if raw.shape != grid.image_shape:
-        raise ValueError(f"{args.raw}: shape {raw.shape} differs from the calibration's {grid.image_shape}")
+        raise ValueError(
+            f"{args.raw}: shape {raw.shape} differs from the calibration's {grid.image_shape}"
+        )
     r = np.arange(-args.uv_radius, args.uv_radius + 1) * args.uv_step
     vv, uu = np.meshgrid(r, r, indexing="ij")
     uv = np.stack([uu.ravel(), vv.ravel()], axis=-1).astype(np.float32)
-    views, _ = lf.perspective_views(raw, grid, uv, resample=args.resample, dark=dark,
-                                    white=white if args.devignette else None)
+    views, _ = lf.perspective_views(
+        raw, grid, uv, resample=args.resample, dark=dark, white=white if args.devignette else None
+    )
     views = np.asarray(views, dtype=np.float32)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for (u, v), img in zip(uv, views, strict=True):
         write_tiff(out / f"view_u{u:+g}_v{v:+g}.tif", img)
     atomic_write(out / "views.tif", lambda tmp: tifffile.imwrite(tmp, views))
-    (out / "views_uv.csv").write_text("index,u_px,v_px\n" + "".join(f"{i},{u:g},{v:g}\n" for i, (u, v) in enumerate(uv)))
-    print(f"wrote {len(uv)} perspective views of {views.shape[2]}×{views.shape[1]} to {out} "
-          f"({grid.kind} grid, pitch {float(grid.pitch_px):.3f} px, {int(grid.valid.sum())} valid lenslets)")
+    (out / "views_uv.csv").write_text(
+        "index,u_px,v_px\n" + "".join(f"{i},{u:g},{v:g}\n" for i, (u, v) in enumerate(uv))
+    )
+    print(
+        f"wrote {len(uv)} perspective views of {views.shape[2]}×{views.shape[1]} to {out} "
+        f"({grid.kind} grid, pitch {float(grid.pitch_px):.3f} px, {int(grid.valid.sum())} valid lenslets)"
+    )
     return 0

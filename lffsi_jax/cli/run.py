@@ -16,20 +16,38 @@ from pathlib import Path
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("run", help="end-to-end LF FSI: calibrate, POD, surface, flow, recomposition, outputs",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("config", type=Path, nargs="?", default=None, help="run config TOML (default: built-in)")
-    p.add_argument("--out", type=Path, default=None, help="run folder (default: [output] dir of the config)")
+    p = sub.add_parser(
+        "run",
+        help="end-to-end LF FSI: calibrate, POD, surface, flow, recomposition, outputs",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "config", type=Path, nargs="?", default=None, help="run config TOML (default: built-in)"
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, help="run folder (default: [output] dir of the config)"
+    )
     p.add_argument("--force", action="store_true", help="recompute every stage and frame")
     p.add_argument("--quiet", action="store_true", help="only the final summary")
-    p.add_argument("--scheduler", default=None,
-                   help="where the per-frame tasks run: local (an embedded Dask LocalCluster, the default), "
-                        "synchronous (this process) or a Dask scheduler address tcp://host:8786 (overrides "
-                        "[compute] scheduler)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="Dask workers of a local cluster (default: the number of cores; overrides [compute] workers)")
-    p.add_argument("--dry-run", action="store_true",
-                   help="validate the config and its inputs, print where everything comes from, run nothing")
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        help="where the per-frame tasks run: local (an embedded Dask LocalCluster, the default), "
+        "synchronous (this process) or a Dask scheduler address tcp://host:8786 (overrides "
+        "[compute] scheduler)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="Dask workers of a local cluster (default: the number of cores; overrides [compute] workers)",
+    )
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="validate the config and its inputs, print where everything comes from, run nothing",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,8 +58,11 @@ def run(args: argparse.Namespace) -> int:
     cfg, base, text = load_run_config(args.config)
     if args.scheduler is not None or args.workers is not None:
         given = {"scheduler": args.scheduler, "workers": args.workers}
-        compute = validate(ComputeCfg, {**cfg.compute.model_dump(), **{k: v for k, v in given.items() if v}},
-                           "--scheduler/--workers")
+        compute = validate(
+            ComputeCfg,
+            {**cfg.compute.model_dump(), **{k: v for k, v in given.items() if v}},
+            "--scheduler/--workers",
+        )
         cfg = cfg.model_copy(update={"compute": compute})
     if args.dry_run:
         for line in describe_run(cfg, base, args.config, out=args.out):

@@ -14,7 +14,8 @@ from pathlib import Path
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
-        "separate", help="separate surface and particle images by POD",
+        "separate",
+        help="separate surface and particle images by POD",
         description="POD separation (Mendez et al. 2017) of an image stack: surface = first K modes, "
         "particles = the rest (clipped at 0). The default --algorithm robust recomputes the K modes "
         "from particle-free frames (--iterations passes), puts the particles' temporal mean back "
@@ -25,22 +26,50 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("stack", type=Path, help="input stack")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--modes", default="auto", help="number of surface modes K, or 'auto' (default)")
-    p.add_argument("--rule", default="knee", choices=["mendez", "knee", "energy"],
-                   help="automatic mode rule (with --modes auto; default knee: the end of the surface modes' high-energy head)")
-    p.add_argument("--method", default="auto", choices=["auto", "snapshots", "rsvd"],
-                   help="decomposition (default auto: fewer FLOPs)")
-    p.add_argument("--block-size", type=int, default=None, help="pixels per block (default: ~32 MB blocks)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the randomized SVD (default 0)")
+    p.add_argument(
+        "--rule",
+        default="knee",
+        choices=["mendez", "knee", "energy"],
+        help="automatic mode rule (with --modes auto; default knee: the end of the surface modes' high-energy head)",
+    )
+    p.add_argument(
+        "--method",
+        default="auto",
+        choices=["auto", "snapshots", "rsvd"],
+        help="decomposition (default auto: fewer FLOPs)",
+    )
+    p.add_argument(
+        "--block-size", type=int, default=None, help="pixels per block (default: ~32 MB blocks)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="PRNG seed of the randomized SVD (default 0)"
+    )
     p.add_argument("--power-iters", type=int, default=2, help="rSVD power iterations (default 2)")
-    p.add_argument("--float32", action="store_true", help="write float32 stacks instead of the input dtype")
-    p.add_argument("--renormalise", action="store_true", help="scale particles to the input's maximum")
-    p.add_argument("--algorithm", default="robust", choices=["robust", "pod"],
-                   help="robust (default: particle-free modes, particle mean restored, soft threshold) "
-                   "or pod (plain POD)")
-    p.add_argument("--iterations", type=int, default=3,
-                   help="robust: re-estimations of the surface modes, one streamed POD each (default 3)")
-    p.add_argument("--threshold", type=float, default=1.0,
-                   help="robust: particle soft threshold in units of the per-pixel noise σ (default 1; 0: none)")
+    p.add_argument(
+        "--float32", action="store_true", help="write float32 stacks instead of the input dtype"
+    )
+    p.add_argument(
+        "--renormalise", action="store_true", help="scale particles to the input's maximum"
+    )
+    p.add_argument(
+        "--algorithm",
+        default="robust",
+        choices=["robust", "pod"],
+        help="robust (default: particle-free modes, particle mean restored, soft threshold) "
+        "or pod (plain POD)",
+    )
+    p.add_argument(
+        "--iterations",
+        type=int,
+        default=3,
+        help="robust: re-estimations of the surface modes, one streamed POD each (default 3)",
+    )
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=1.0,
+        help="robust: particle soft threshold in units of the per-pixel noise σ (default 1; 0: none)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -64,10 +93,18 @@ def settings_from_args(args: argparse.Namespace):
     modes = _modes(str(args.modes))
     try:
         return SeparateSettings(
-            modes=modes, rule=args.rule, algorithm=args.algorithm, method=args.method,
-            iterations=args.iterations, threshold=args.threshold, power_iters=args.power_iters,
-            seed=args.seed, block_size=args.block_size, renormalise=args.renormalise,
-            out_dtype="float32" if args.float32 else "same")
+            modes=modes,
+            rule=args.rule,
+            algorithm=args.algorithm,
+            method=args.method,
+            iterations=args.iterations,
+            threshold=args.threshold,
+            power_iters=args.power_iters,
+            seed=args.seed,
+            block_size=args.block_size,
+            renormalise=args.renormalise,
+            out_dtype="float32" if args.float32 else "same",
+        )
     except ValueError as err:
         msg = str(err)
         for field in ("block_size", "power_iters", "iterations", "threshold", "seed"):
@@ -86,8 +123,16 @@ def run(args: argparse.Namespace) -> int:
     res = separate_stack(stack, settings, args.out, progress=not args.no_progress)
     write_spectrum(args.out, res.pod.sigma, res.pod.energy_fraction())
     pod_spectrum(res.pod.sigma, res.k, args.out / "spectrum.png")
-    write_report(args.out, res, name=stack.name, shape=stack.shape, dtype=str(stack.dtype),
-                 out_dtype="float32" if args.float32 else str(stack.dtype))
-    print(f"lffsi separate: K = {res.k} surface modes ({res.settings.algorithm}, {res.pod.method}); "
-          f"wrote {args.out}")
+    write_report(
+        args.out,
+        res,
+        name=stack.name,
+        shape=stack.shape,
+        dtype=str(stack.dtype),
+        out_dtype="float32" if args.float32 else str(stack.dtype),
+    )
+    print(
+        f"lffsi separate: K = {res.k} surface modes ({res.settings.algorithm}, {res.pod.method}); "
+        f"wrote {args.out}"
+    )
     return 0

@@ -14,7 +14,9 @@ def add_parser(sub) -> None:
         "frames (camera bit-depth range), white and dark images, dot-target images with target.toml, "
         "camera.toml, and the ground truth in truth/truth.nc. See configs/ for the paper's cases.",
     )
-    p.add_argument("config", type=Path, help="synthetic-case TOML (e.g. configs/section52_vortex_plate.toml)")
+    p.add_argument(
+        "config", type=Path, help="synthetic-case TOML (e.g. configs/section52_vortex_plate.toml)"
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
     p.add_argument("--frames", type=int, default=None, help="override [sequence] n_frames")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -29,7 +31,12 @@ def run(args: argparse.Namespace) -> int:
         if args.frames < 1:
             raise ValueError("--frames must be at least 1")
         cfg.sequence.n_frames = args.frames
-    out = write_dataset(cfg, args.out, config_text=Path(args.config).read_text(),
-                        base=Path(args.config).parent, progress=not args.quiet)
+    out = write_dataset(
+        cfg,
+        args.out,
+        config_text=Path(args.config).read_text(),
+        base=Path(args.config).parent,
+        progress=not args.quiet,
+    )
     print(f"wrote synthetic data set to {out}")
     return 0

@@ -34,13 +34,20 @@ ORDERS = (1, 3, 5)
 def _keys(t, xp=np):  # used for the (smooth) predictor field
     """Keys cubic-convolution weights (a = -0.5) for taps at -1, 0, 1, 2 around ``floor(x)``."""
     t2, t3 = t * t, t * t * t
-    return xp.stack([-0.5 * t3 + t2 - 0.5 * t,
-                     1.5 * t3 - 2.5 * t2 + 1.0,
-                     -1.5 * t3 + 2.0 * t2 + 0.5 * t,
-                     0.5 * t3 - 0.5 * t2], -1)
+    return xp.stack(
+        [
+            -0.5 * t3 + t2 - 0.5 * t,
+            1.5 * t3 - 2.5 * t2 + 1.0,
+            -1.5 * t3 + 2.0 * t2 + 0.5 * t,
+            0.5 * t3 - 0.5 * t2,
+        ],
+        -1,
+    )
 
 
-def interp_matrix(src: np.ndarray, dst: np.ndarray, order: int = 1, extend: float = 1.0) -> np.ndarray:
+def interp_matrix(
+    src: np.ndarray, dst: np.ndarray, order: int = 1, extend: float = 1.0
+) -> np.ndarray:
     """1D interpolation matrix ``M`` (``len(dst) × len(src)``, float32) with ``M @ f(src) ≈ f(dst)``.
 
     ``src``: increasing, uniformly spaced sample coordinates (px). Destinations up to
@@ -53,7 +60,9 @@ def interp_matrix(src: np.ndarray, dst: np.ndarray, order: int = 1, extend: floa
     convolution inside, exact for quadratics, and linear fields are reproduced everywhere.
     """
     if order not in (1, 3):
-        raise ValueError(f"predictor interpolation order must be 1 (linear) or 3 (Keys cubic), got {order!r}")
+        raise ValueError(
+            f"predictor interpolation order must be 1 (linear) or 3 (Keys cubic), got {order!r}"
+        )
     if extend < 0:
         raise ValueError(f"extend must be >= 0 grid spacings, got {extend}")
     src = np.asarray(src, np.float64)
@@ -102,9 +111,11 @@ def resample(field: Float[Array, "*grid c"], mats: list[np.ndarray]) -> Float[Ar
 def _beta(n: int, x: np.ndarray) -> np.ndarray:
     """Centred B-spline of degree ``n`` (float64, truncated-power form)."""
     from math import comb, factorial
+
     x = np.asarray(x, np.float64)
-    return sum((-1) ** j * comb(n + 1, j) * np.maximum(x + (n + 1) / 2 - j, 0.0) ** n
-               for j in range(n + 2)) / factorial(n)
+    return sum(
+        (-1) ** j * comb(n + 1, j) * np.maximum(x + (n + 1) / 2 - j, 0.0) ** n for j in range(n + 2)
+    ) / factorial(n)
 
 
 @functools.cache
@@ -127,7 +138,7 @@ def _prefilter_taps(n: int) -> np.ndarray:
     h = np.fft.fftshift(h)
     centre = size // 2
     half = int(np.max(np.nonzero(np.abs(h) > 1e-7 * np.abs(h).max())[0]) - centre)
-    return h[centre - half: centre + half + 1].astype(np.float32)
+    return h[centre - half : centre + half + 1].astype(np.float32)
 
 
 @eqx.filter_jit
@@ -157,7 +168,9 @@ def tap_pad(order: int) -> int:
     return int(np.max(np.abs(offs)))
 
 
-def padded_source(image: Float[Array, "..."], order: int, *, prefiltered: bool = False) -> Float[Array, "..."]:
+def padded_source(
+    image: Float[Array, "..."], order: int, *, prefiltered: bool = False
+) -> Float[Array, "..."]:
     """What ``warp`` samples: the image (order 1, edge-padded) or its B-spline coefficients
     (mirror-padded: the coefficients of the mirrored signal), padded by ``tap_pad(order)``.
 
@@ -179,8 +192,10 @@ def _coefficients(c, order: int, extra: int = 0):
     for ax in range(c.ndim):
         n = c.shape[ax]
         if n <= half:
-            raise ValueError(f"order-{order} interpolation needs > {half} samples per axis; "
-                             f"axis {ax} has {n}: use order=1")
+            raise ValueError(
+                f"order-{order} interpolation needs > {half} samples per axis; "
+                f"axis {ax} has {n}: use order=1"
+            )
     if extra and min(c.shape) <= half + extra:  # too small to pad first: pad the coefficients
         return jnp.pad(_coefficients(c, order), extra, mode="reflect")
     # one reflect pad of every axis; filtering an axis consumes its `half` px of the pad
@@ -194,8 +209,9 @@ def _coefficients(c, order: int, extra: int = 0):
     return p
 
 
-def sample_padded(p: Float[Array, "..."], shape: tuple[int, ...], coords: Float[Array, "d ..."],
-                  order: int) -> Float[Array, "..."]:
+def sample_padded(
+    p: Float[Array, "..."], shape: tuple[int, ...], coords: Float[Array, "d ..."], order: int
+) -> Float[Array, "..."]:
     """``warp`` from ``padded_source(image, order)`` (``shape``: the unpadded image shape)."""
     ndim = len(shape)
     offs, _ = _tap_polys(order)
@@ -210,11 +226,14 @@ def sample_padded(p: Float[Array, "..."], shape: tuple[int, ...], coords: Float[
         f = jnp.floor(x)
         base = base + (f.astype(jnp.int32) + pad) * int(strides[k])
         wts.append(_weights(x - f, order))
-    dnums = lax.GatherDimensionNumbers(offset_dims=(), collapsed_slice_dims=(0,), start_index_map=(0,))
+    dnums = lax.GatherDimensionNumbers(
+        offset_dims=(), collapsed_slice_dims=(0,), start_index_map=(0,)
+    )
 
     def tap(off):
-        return lax.gather(flat, (base + off)[..., None], dnums, (1,),
-                          mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+        return lax.gather(
+            flat, (base + off)[..., None], dnums, (1,), mode=lax.GatherScatterMode.PROMISE_IN_BOUNDS
+        )
 
     def nested(k, off):  # separable sum, innermost axis last: fewer weight products
         out = 0.0
@@ -228,8 +247,13 @@ def sample_padded(p: Float[Array, "..."], shape: tuple[int, ...], coords: Float[
 
 
 @eqx.filter_jit
-def warp(image: Float[Array, "..."], coords: Float[Array, "d ..."], order: int = 3,
-         *, prefiltered: bool = False) -> Float[Array, "..."]:
+def warp(
+    image: Float[Array, "..."],
+    coords: Float[Array, "d ..."],
+    order: int = 3,
+    *,
+    prefiltered: bool = False,
+) -> Float[Array, "..."]:
     """Sample ``image`` at fractional pixel coordinates ``coords`` (``(ndim, *out)``, array-axis
     order); coordinates are clamped to the image, so the border value continues beyond it.
 
@@ -241,7 +265,9 @@ def warp(image: Float[Array, "..."], coords: Float[Array, "d ..."], order: int =
         raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
     ndim = image.ndim
     if coords.shape[0] != ndim:
-        raise ValueError(f"coords must have shape ({ndim}, ...) for a {ndim}-D image, got {coords.shape}")
+        raise ValueError(
+            f"coords must have shape ({ndim}, ...) for a {ndim}-D image, got {coords.shape}"
+        )
     p = padded_source(image, order, prefiltered=prefiltered)
     return sample_padded(p, image.shape, coords.astype(jnp.float32), order)
 
@@ -270,24 +296,39 @@ def deform_pair(
     """
     ndim = img_a.ndim
     if img_b.shape != img_a.shape or disp.shape != (*img_a.shape, ndim):
-        raise ValueError(f"shapes must be a, b: {img_a.shape} and disp: {(*img_a.shape, ndim)}; "
-                         f"got {img_b.shape} and {disp.shape}")
+        raise ValueError(
+            f"shapes must be a, b: {img_a.shape} and disp: {(*img_a.shape, ndim)}; "
+            f"got {img_b.shape} and {disp.shape}"
+        )
     if prefiltered and order > 1:
-        pa, pb = (jnp.pad(x.astype(jnp.float32), tap_pad(order), mode="reflect") for x in (img_a, img_b))
+        pa, pb = (
+            jnp.pad(x.astype(jnp.float32), tap_pad(order), mode="reflect") for x in (img_a, img_b)
+        )
     else:
         pa, pb = padded_source(img_a, order), padded_source(img_b, order)
-    return deform_padded(pa, pb, img_a.shape, jnp.moveaxis(disp, -1, 0), order=order, symmetric=symmetric,
-                         keep_a=img_a.astype(jnp.float32) if not (prefiltered and order > 1) else None)
+    return deform_padded(
+        pa,
+        pb,
+        img_a.shape,
+        jnp.moveaxis(disp, -1, 0),
+        order=order,
+        symmetric=symmetric,
+        keep_a=img_a.astype(jnp.float32) if not (prefiltered and order > 1) else None,
+    )
 
 
-def deform_padded(pa, pb, shape: tuple[int, ...], disp, *, order: int, symmetric: bool, keep_a=None):
+def deform_padded(
+    pa, pb, shape: tuple[int, ...], disp, *, order: int, symmetric: bool, keep_a=None
+):
     """``deform_pair`` from ``padded_source`` arrays, with the displacement component-first
     (``(ndim, *shape)``, or a sequence of ``ndim`` arrays of ``shape``); ``keep_a``: the
     undeformed ``a'`` of the non-symmetric mode (else it is resampled from ``pa`` at the pixels)."""
     ndim = len(shape)
     grid = [lax.broadcasted_iota(jnp.float32, shape, k) for k in range(ndim)]
     if symmetric:
-        return (sample_padded(pa, shape, [grid[k] - 0.5 * disp[k] for k in range(ndim)], order),
-                sample_padded(pb, shape, [grid[k] + 0.5 * disp[k] for k in range(ndim)], order))
+        return (
+            sample_padded(pa, shape, [grid[k] - 0.5 * disp[k] for k in range(ndim)], order),
+            sample_padded(pb, shape, [grid[k] + 0.5 * disp[k] for k in range(ndim)], order),
+        )
     a = keep_a if keep_a is not None else sample_padded(pa, shape, grid, order)
     return a, sample_padded(pb, shape, [grid[k] + disp[k] for k in range(ndim)], order)

@@ -129,11 +129,15 @@ def correlate_windows(
     are 0). All in float32; one batched ``rfftn``/``irfftn`` over all pairs.
     """
     if win_a.ndim < ndim or win_b.ndim < ndim:
-        raise ValueError(f"windows need at least ndim={ndim} axes; got shapes {win_a.shape}, {win_b.shape}")
+        raise ValueError(
+            f"windows need at least ndim={ndim} axes; got shapes {win_a.shape}, {win_b.shape}"
+        )
     window = tuple(win_a.shape[-ndim:])
     if tuple(win_b.shape[-ndim:]) != window:
-        raise ValueError(f"window shapes differ: {window} vs {tuple(win_b.shape[-ndim:])}; "
-                         "both stacks must use the same window size")
+        raise ValueError(
+            f"window shapes differ: {window} vs {tuple(win_b.shape[-ndim:])}; "
+            "both stacks must use the same window size"
+        )
     corr, scale = correlate_raw(win_a, win_b, ndim=ndim, weighting=weighting)
     if normalize:
         corr = corr * jnp.expand_dims(scale, tuple(range(-ndim, 0)))

@@ -36,7 +36,9 @@ def grid_peaks(a, b, grid: WindowGrid, *, weighting, subpixel, exclusion, overla
         wa = jax.vmap(lambda o: lax.dynamic_slice(a, (o[0], o[1]), (wy, wx)))(o)
         wb = jax.vmap(lambda o: lax.dynamic_slice(b, (o[0], o[1]), (wy, wx)))(o)
         corr, scale = correlate_raw(wa, wb, ndim=2, weighting=weighting)
-        return locate_peaks(corr, scale, ndim=2, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
+        return locate_peaks(
+            corr, scale, ndim=2, subpixel=subpixel, exclusion=exclusion, overlap=overlap
+        )
 
     # chunk k holds windows k*batch ... (the last one is moved back to end at the last window)
     first = np.minimum(np.arange(n_chunks) * batch, n - batch)
@@ -46,6 +48,6 @@ def grid_peaks(a, b, grid: WindowGrid, *, weighting, subpixel, exclusion, overla
 
     def join(x):
         head = x[:-1].reshape(-1, *x.shape[2:])
-        return jnp.concatenate([head, x[-1, batch - tail:]], 0).reshape(*grid.counts, *x.shape[2:])
+        return jnp.concatenate([head, x[-1, batch - tail :]], 0).reshape(*grid.counts, *x.shape[2:])
 
     return jax.tree.map(join, res)

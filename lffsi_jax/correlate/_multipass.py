@@ -67,7 +67,9 @@ def _unfused(fn, token, *args):
     return lax.cond(token == token, fn, fn, *args)
 
 
-def _peaks_on_grid(a, b, grid: WindowGrid, ndim, weighting, subpixel, window_batch, exclusion, unbias) -> Peaks:
+def _peaks_on_grid(
+    a, b, grid: WindowGrid, ndim, weighting, subpixel, window_batch, exclusion, unbias
+) -> Peaks:
     overlap = pair_overlap(grid.window, weighting) if unbias else None
 
     def peaks_of(wa, wb):
@@ -75,14 +77,19 @@ def _peaks_on_grid(a, b, grid: WindowGrid, ndim, weighting, subpixel, window_bat
         return find_peaks(corr, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
 
     if ndim == 2 and window_batch is None:
-        return grid_peaks(a, b, grid, weighting=weighting, subpixel=subpixel, exclusion=exclusion,
-                          overlap=overlap)
+        return grid_peaks(
+            a, b, grid, weighting=weighting, subpixel=subpixel, exclusion=exclusion, overlap=overlap
+        )
     if window_batch is None or window_batch >= grid.n_windows:
         return peaks_of(extract_windows(a, grid), extract_windows(b, grid))
     origins = jnp.asarray(grid.origins())
-    res = lax.map(lambda o: peaks_of(lax.dynamic_slice(a, tuple(o), grid.window),
-                                     lax.dynamic_slice(b, tuple(o), grid.window)),
-                  origins, batch_size=window_batch)
+    res = lax.map(
+        lambda o: peaks_of(
+            lax.dynamic_slice(a, tuple(o), grid.window), lax.dynamic_slice(b, tuple(o), grid.window)
+        ),
+        origins,
+        batch_size=window_batch,
+    )
     return jax.tree.map(lambda x: x.reshape(*grid.counts, *x.shape[1:]), res)
 
 
@@ -108,7 +115,7 @@ def _component_first(field, mats):
     if len(mats) == 2:  # M_y @ f @ M_x^T: two plain matmuls, output already row-major
         my, mxt = jnp.asarray(mats[0]), jnp.asarray(np.ascontiguousarray(mats[1].T))
         return [(my @ field[..., c]) @ mxt for c in range(field.shape[-1])]
-    return [resample(field[..., c:c + 1], mats)[..., 0] for c in range(field.shape[-1])]
+    return [resample(field[..., c : c + 1], mats)[..., 0] for c in range(field.shape[-1])]
 
 
 def _one_pass(a, b, src, token, prev, prev_grid, grid, order, s: PIVSettings, unbias: bool):
@@ -119,17 +126,36 @@ def _one_pass(a, b, src, token, prev, prev_grid, grid, order, s: PIVSettings, un
         da, db = a, b
     else:
         filt = [_smoother(prev_grid.counts[k], smooth) for k in range(ndim)]
-        to_centres = [interp_matrix(prev_grid.centres(k), grid.centres(k), predictor_order) @ filt[k]
-                      for k in range(ndim)]
-        to_pixels = [interp_matrix(prev_grid.centres(k), np.arange(grid.shape[k]), predictor_order)
-                     @ filt[k] for k in range(ndim)]
+        to_centres = [
+            interp_matrix(prev_grid.centres(k), grid.centres(k), predictor_order) @ filt[k]
+            for k in range(ndim)
+        ]
+        to_pixels = [
+            interp_matrix(prev_grid.centres(k), np.arange(grid.shape[k]), predictor_order) @ filt[k]
+            for k in range(ndim)
+        ]
         pred = resample(prev, to_centres)
-        da, db = _unfused(lambda pa, pb, d: deform_padded(pa, pb, a.shape, d, order=order, symmetric=symmetric,
-                                                           keep_a=None if order > 1 else a),
-                          token, *src, _component_first(prev, to_pixels))
-    pk = _peaks_on_grid(da, db, grid, ndim, s.weighting, s.subpixel, s.window_batch, s.exclusion, unbias)
+        da, db = _unfused(
+            lambda pa, pb, d: deform_padded(
+                pa,
+                pb,
+                a.shape,
+                d,
+                order=order,
+                symmetric=symmetric,
+                keep_a=None if order > 1 else a,
+            ),
+            token,
+            *src,
+            _component_first(prev, to_pixels),
+        )
+    pk = _peaks_on_grid(
+        da, db, grid, ndim, s.weighting, s.subpixel, s.window_batch, s.exclusion, unbias
+    )
     disp = pred + pk.shift  # NaN where the peak is invalid
-    outlier, _ = normalized_median_test(disp, pk.valid, eps=s.median_eps, threshold=s.median_threshold)
+    outlier, _ = normalized_median_test(
+        disp, pk.valid, eps=s.median_eps, threshold=s.median_threshold
+    )
     valid = pk.valid & ~outlier
     filled, ok = replace_outliers(disp, valid, n_iter=s.replace_iter)
     # Last resort where no valid neighbour exists: the predictor (later passes) or the median
@@ -157,8 +183,9 @@ def _per_pass(order, n: int, ndim: int) -> tuple[int, ...]:
 
 def _check(img_a, img_b, windows, overlaps, ndim):
     if img_a.ndim != ndim or img_a.shape != img_b.shape:
-        raise ValueError(f"expected two {ndim}-D arrays of the same shape, got {img_a.shape} and "
-                         f"{img_b.shape}")
+        raise ValueError(
+            f"expected two {ndim}-D arrays of the same shape, got {img_a.shape} and {img_b.shape}"
+        )
     return [window_grid(img_a.shape, w, o) for w, o in zip(windows, overlaps, strict=True)]
 
 
@@ -171,7 +198,9 @@ def _piv(img_a, img_b, grids, token, s: PIVSettings):
     srcs = {o: (padded_source(a, o), padded_source(b, o)) for o in set(orders[1:])}
     prev, prev_grid = None, None
     for i, grid in enumerate(grids):
-        prev, pk, valid = _one_pass(a, b, srcs.get(orders[i]), token, prev, prev_grid, grid, orders[i], s, unbias)
+        prev, pk, valid = _one_pass(
+            a, b, srcs.get(orders[i]), token, prev, prev_grid, grid, orders[i], s, unbias
+        )
         prev_grid = grid
     pos = jnp.asarray(grids[-1].positions(), jnp.float32)
     return PIVResult(pos, prev, pk.snr, pk.strength, valid, ~valid)
@@ -184,7 +213,9 @@ def _settings(settings, windows, overlaps, kw) -> PIVSettings:
     if overlaps is not None:
         given["overlaps"] = overlaps
     if settings is None and ("windows" not in given or "overlaps" not in given):
-        raise ValueError("piv needs windows and overlaps (one entry per pass), or settings=PIVSettings(...)")
+        raise ValueError(
+            "piv needs windows and overlaps (one entry per pass), or settings=PIVSettings(...)"
+        )
     return piv_settings(settings, **given)
 
 
@@ -237,16 +268,28 @@ def _piv_jit(img_a, img_b, s: PIVSettings) -> PIVResult:
     return _piv(img_a, img_b, grids, img_a.reshape(-1)[0], s)
 
 
-def piv2d(img_a: Float[Array, "H W"], img_b: Float[Array, "H W"],
-          windows: tuple = (64, 32, 32), overlaps: tuple = (32, 16, 16), **kw) -> PIVResult:
+def piv2d(
+    img_a: Float[Array, "H W"],
+    img_b: Float[Array, "H W"],
+    windows: tuple = (64, 32, 32),
+    overlaps: tuple = (32, 16, 16),
+    **kw,
+) -> PIVResult:
     """2D multipass PIV (see ``piv``); defaults 64→32→32 px windows at 50 % overlap."""
     if img_a.ndim != 2:
         raise ValueError(f"piv2d takes 2-D images, got shape {img_a.shape}; use piv3d for volumes")
     return piv(img_a, img_b, tuple(windows), tuple(overlaps), **kw)
 
 
-def piv3d(vol_a: Float[Array, "D H W"], vol_b: Float[Array, "D H W"], windows: tuple | None = None,
-          overlaps: tuple | None = None, *, settings: PIVSettings | None = None, **kw) -> PIVResult:
+def piv3d(
+    vol_a: Float[Array, "D H W"],
+    vol_b: Float[Array, "D H W"],
+    windows: tuple | None = None,
+    overlaps: tuple | None = None,
+    *,
+    settings: PIVSettings | None = None,
+    **kw,
+) -> PIVResult:
     """3D multipass PIV of two volumes (see ``piv``); defaults (``PIVSettings``) 64→48→32→32
     voxels, 50 % overlap, displacements in voxels, axis order ``(z, y, x)``.
 
@@ -282,10 +325,14 @@ def piv_stack(
     settings and other keywords as for ``piv``.
     """
     if stack.ndim != reference.ndim + 1 or stack.shape[1:] != reference.shape:
-        raise ValueError(f"stack must be (K, *reference.shape) = (K, {reference.shape}), got {stack.shape}")
+        raise ValueError(
+            f"stack must be (K, *reference.shape) = (K, {reference.shape}), got {stack.shape}"
+        )
     s = _settings(settings, windows, overlaps, kw)
     _check(reference, stack[0], s.windows, s.overlaps, reference.ndim)
-    return _piv_stack(reference, stack, s, stack.shape[0] if batch_size is None else int(batch_size))
+    return _piv_stack(
+        reference, stack, s, stack.shape[0] if batch_size is None else int(batch_size)
+    )
 
 
 @eqx.filter_jit

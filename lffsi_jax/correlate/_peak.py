@@ -86,8 +86,14 @@ def _gauss9(nbhd: Float[Array, "*b 9"], fallback: Float[Array, "*b 2"]) -> Float
 
 
 @eqx.filter_jit
-def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str = "gauss3",
-               exclusion: int = 2, overlap: np.ndarray | None = None) -> Peaks:
+def find_peaks(
+    corr: Float[Array, "*b *window"],
+    *,
+    ndim: int = 2,
+    subpixel: str = "gauss3",
+    exclusion: int = 2,
+    overlap: np.ndarray | None = None,
+) -> Peaks:
     """Locate the peak of each correlation map (zero shift at index ``W // 2``, see
     ``correlate_windows``); the last ``ndim`` axes are the map.
 
@@ -97,7 +103,9 @@ def find_peaks(corr: Float[Array, "*b *window"], *, ndim: int = 2, subpixel: str
     neighbourhood values before the subpixel fit, which removes the pull of the window edge /
     weighting towards zero shift; the integer peak and the SNR use the raw map.
     """
-    return locate_peaks(corr, None, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
+    return locate_peaks(
+        corr, None, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap
+    )
 
 
 def _is_local_max(corr, ndim: int):
@@ -141,7 +149,9 @@ def locate_peaks(corr, scale, *, ndim: int, subpixel: str, exclusion: int, overl
         ar = jnp.arange(n, dtype=jnp.int32).reshape((1,) * len(batch) + (n,))
         return jnp.min(jnp.where(x == target[..., None], ar, n), axis=-1)
 
-    irow = jnp.minimum(first(rowmax, peak, rows), rows - 1)  # all-NaN map: any index (flagged below)
+    irow = jnp.minimum(
+        first(rowmax, peak, rows), rows - 1
+    )  # all-NaN map: any index (flagged below)
     row = jnp.take_along_axis(flat, irow[..., None] * nx + _row(np.arange(nx), len(batch)), axis=-1)
     imax = irow * nx + jnp.minimum(first(row, peak, nx), nx - 1)
     strides = np.cumprod((1, *window[::-1]))[:-1][::-1]  # C-order strides, per axis
@@ -159,13 +169,25 @@ def locate_peaks(corr, scale, *, ndim: int, subpixel: str, exclusion: int, overl
         def gather(offs):
             at = centre[..., None] + _row(offs, len(batch))
             vals = jnp.take_along_axis(flat, at, axis=-1)
-            return vals if overlap is None else vals / jnp.asarray(overlap, jnp.float32).reshape(-1)[at]
+            return (
+                vals
+                if overlap is None
+                else vals / jnp.asarray(overlap, jnp.float32).reshape(-1)[at]
+            )
 
         if subpixel == "gauss9":
-            offs = np.array([dy * int(strides[0]) + dx * int(strides[1])
-                             for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+            offs = np.array(
+                [
+                    dy * int(strides[0]) + dx * int(strides[1])
+                    for dy in (-1, 0, 1)
+                    for dx in (-1, 0, 1)
+                ]
+            )
             nbhd = gather(offs)
-            three = [(nbhd[..., 1], nbhd[..., 4], nbhd[..., 7]), (nbhd[..., 3], nbhd[..., 4], nbhd[..., 5])]
+            three = [
+                (nbhd[..., 1], nbhd[..., 4], nbhd[..., 7]),
+                (nbhd[..., 3], nbhd[..., 4], nbhd[..., 5]),
+            ]
             g3 = jnp.stack([_three_point(*three[k], "gauss3") for k in range(2)], -1)
             return _gauss9(nbhd, g3), three
         offs = np.array([[-int(strides[k]), 0, int(strides[k])] for k in range(ndim)]).ravel()

@@ -29,7 +29,9 @@ def _float(name: str, value, ok, need: str) -> Float[Array, ""]:
 
 def _passes(name: str, value) -> tuple:
     items = (value,) if isinstance(value, int | np.integer) else tuple(value)
-    out = tuple(int(v) if isinstance(v, int | np.integer) else tuple(int(x) for x in v) for v in items)
+    out = tuple(
+        int(v) if isinstance(v, int | np.integer) else tuple(int(x) for x in v) for v in items
+    )
     if not out:
         raise ValueError(f"PIV settings: {name} needs one entry per pass, got {value!r}")
     return out
@@ -60,29 +62,57 @@ class PIVSettings(eqx.Module):
     exclusion: int = eqx.field(static=True)
     unbias: bool | None = eqx.field(static=True)
 
-    def __init__(self, *, windows=TABLE2_WINDOWS, overlaps=TABLE2_OVERLAPS, median_eps=0.1,
-                 median_threshold=2.0, order=None, predictor_order: int = 3, smooth: bool = True,
-                 symmetric: bool = True, weighting: str | None = None, subpixel: str = "gauss3",
-                 replace_iter: int = 4, window_batch: int | None = None, exclusion: int = 2,
-                 unbias: bool | None = None):
+    def __init__(
+        self,
+        *,
+        windows=TABLE2_WINDOWS,
+        overlaps=TABLE2_OVERLAPS,
+        median_eps=0.1,
+        median_threshold=2.0,
+        order=None,
+        predictor_order: int = 3,
+        smooth: bool = True,
+        symmetric: bool = True,
+        weighting: str | None = None,
+        subpixel: str = "gauss3",
+        replace_iter: int = 4,
+        window_batch: int | None = None,
+        exclusion: int = 2,
+        unbias: bool | None = None,
+    ):
         self.windows, self.overlaps = _passes("windows", windows), _passes("overlaps", overlaps)
         if len(self.windows) != len(self.overlaps):
-            raise ValueError(f"PIV settings: windows {self.windows} and overlaps {self.overlaps} must "
-                             "have the same length (one entry per pass)")
+            raise ValueError(
+                f"PIV settings: windows {self.windows} and overlaps {self.overlaps} must "
+                "have the same length (one entry per pass)"
+            )
         self.median_eps = _float("median_eps", median_eps, lambda v: v > 0, "> 0 px")
         self.median_threshold = _float("median_threshold", median_threshold, lambda v: v > 0, "> 0")
         if predictor_order not in (1, 3):
-            raise ValueError(f"PIV settings: predictor_order must be 1 or 3, got {predictor_order!r}")
+            raise ValueError(
+                f"PIV settings: predictor_order must be 1 or 3, got {predictor_order!r}"
+            )
         if weighting not in WEIGHTINGS:
-            raise ValueError(f"PIV settings: weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+            raise ValueError(
+                f"PIV settings: weighting must be one of {WEIGHTINGS}, got {weighting!r}"
+            )
         if subpixel not in SUBPIXEL:
             raise ValueError(f"PIV settings: subpixel must be one of {SUBPIXEL}, got {subpixel!r}")
-        for name, n, lo in (("replace_iter", replace_iter, 0), ("exclusion", exclusion, 0),
-                            ("window_batch", 1 if window_batch is None else window_batch, 1)):
+        for name, n, lo in (
+            ("replace_iter", replace_iter, 0),
+            ("exclusion", exclusion, 0),
+            ("window_batch", 1 if window_batch is None else window_batch, 1),
+        ):
             if int(n) != n or n < lo:
                 raise ValueError(f"PIV settings: {name} must be an integer ≥ {lo}, got {n!r}")
-        self.order = order if order is None or isinstance(order, int) else tuple(int(o) for o in order)
-        self.predictor_order, self.smooth, self.symmetric = int(predictor_order), bool(smooth), bool(symmetric)
+        self.order = (
+            order if order is None or isinstance(order, int) else tuple(int(o) for o in order)
+        )
+        self.predictor_order, self.smooth, self.symmetric = (
+            int(predictor_order),
+            bool(smooth),
+            bool(symmetric),
+        )
         self.weighting, self.subpixel, self.replace_iter = weighting, subpixel, int(replace_iter)
         self.window_batch = None if window_batch is None else int(window_batch)
         self.exclusion = int(exclusion)

@@ -16,8 +16,12 @@ import numpy as np
 from scipy.special import erf
 
 
-def render(shape: tuple[int, ...], positions: np.ndarray, diameter: float = 2.0,
-           intensity: float | np.ndarray = 1.0) -> np.ndarray:
+def render(
+    shape: tuple[int, ...],
+    positions: np.ndarray,
+    diameter: float = 2.0,
+    intensity: float | np.ndarray = 1.0,
+) -> np.ndarray:
     """Image/volume of Gaussian particles at ``positions`` (``(n, ndim)`` px, array-axis order)."""
     shape = tuple(int(s) for s in shape)
     ndim = len(shape)
@@ -32,9 +36,9 @@ def render(shape: tuple[int, ...], positions: np.ndarray, diameter: float = 2.0,
     flat = np.zeros_like(inside, dtype=np.int64)
     stride = 1
     for k in reversed(range(ndim)):
-        idx = base[:, k:k + 1] + offs[None, :]  # (n, m)
-        lo = (idx - 0.5 - pos[:, k:k + 1]) / (math.sqrt(2.0) * sigma)
-        hi = (idx + 0.5 - pos[:, k:k + 1]) / (math.sqrt(2.0) * sigma)
+        idx = base[:, k : k + 1] + offs[None, :]  # (n, m)
+        lo = (idx - 0.5 - pos[:, k : k + 1]) / (math.sqrt(2.0) * sigma)
+        hi = (idx + 0.5 - pos[:, k : k + 1]) / (math.sqrt(2.0) * sigma)
         e = 0.5 * (erf(hi) - erf(lo))
         shp = [len(pos)] + [1] * ndim
         shp[1 + k] = len(offs)
@@ -42,8 +46,11 @@ def render(shape: tuple[int, ...], positions: np.ndarray, diameter: float = 2.0,
         inside = inside & ((idx >= 0) & (idx < shape[k])).reshape(shp)
         flat = flat + (idx * stride).reshape(shp)
         stride *= shape[k]
-    out = np.bincount(flat[inside], weights=np.broadcast_to(weights, inside.shape)[inside],
-                      minlength=int(np.prod(shape)))
+    out = np.bincount(
+        flat[inside],
+        weights=np.broadcast_to(weights, inside.shape)[inside],
+        minlength=int(np.prod(shape)),
+    )
     return out.reshape(shape).astype(np.float32)
 
 
@@ -79,10 +86,12 @@ def particle_pair(
 
 def sine_field(amplitude: float = 2.0, wavelength: float = 128.0):
     """Smooth 2D test field: ``u_y = A sin(2π x / λ)``, ``u_x = A cos(2π y / λ)`` (px)."""
+
     def f(p: np.ndarray) -> np.ndarray:
         y, x = p[..., 0], p[..., 1]
         k = 2.0 * np.pi / wavelength
         return np.stack([amplitude * np.sin(k * x), amplitude * np.cos(k * y)], -1)
+
     return f
 
 
@@ -97,4 +106,5 @@ def lamb_oseen(centre: tuple[float, float], core: float = 24.0, peak: float = 3.
         r2 = np.maximum(dy * dy + dx * dx, 1e-12)
         g = circ * (1.0 - np.exp(-r2 / core**2)) / r2
         return np.stack([g * dx, -g * dy], -1)
+
     return f

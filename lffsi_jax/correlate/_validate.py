@@ -97,8 +97,12 @@ def normalized_median_test(
     ``threshold`` are traced (new values do not recompile).
     """
     if field.ndim - 1 not in (1, 2, 3):
-        raise ValueError(f"field must be (*grid, components) with a 1-3-D grid, got shape {field.shape}")
-    return _median_test(field, valid, jnp.asarray(eps, jnp.float32), jnp.asarray(threshold, jnp.float32))
+        raise ValueError(
+            f"field must be (*grid, components) with a 1-3-D grid, got shape {field.shape}"
+        )
+    return _median_test(
+        field, valid, jnp.asarray(eps, jnp.float32), jnp.asarray(threshold, jnp.float32)
+    )
 
 
 @eqx.filter_jit

@@ -25,8 +25,10 @@ def as_tuple(value: int | tuple[int, ...], ndim: int, name: str) -> tuple[int, .
         return (int(value),) * ndim
     out = tuple(int(v) for v in value)
     if len(out) != ndim:
-        raise ValueError(f"{name} has {len(out)} entries but the data is {ndim}-D; give one int "
-                         f"(same on every axis) or {ndim} ints")
+        raise ValueError(
+            f"{name} has {len(out)} entries but the data is {ndim}-D; give one int "
+            f"(same on every axis) or {ndim} ints"
+        )
     return out
 
 
@@ -66,7 +68,9 @@ class WindowGrid:
 
     def positions(self) -> np.ndarray:
         """Window centres, shape ``(*counts, ndim)`` (px, array-axis order)."""
-        return np.stack(np.meshgrid(*[self.centres(k) for k in range(self.ndim)], indexing="ij"), -1)
+        return np.stack(
+            np.meshgrid(*[self.centres(k) for k in range(self.ndim)], indexing="ij"), -1
+        )
 
     def origins(self) -> np.ndarray:
         """Window start pixels, shape ``(n_windows, ndim)`` int32, C order over the grid."""
@@ -74,8 +78,9 @@ class WindowGrid:
         return np.stack([g.ravel() for g in grids], -1).astype(np.int32)
 
 
-def window_grid(shape: tuple[int, ...], window: int | tuple[int, ...],
-                overlap: int | tuple[int, ...] = 0) -> WindowGrid:
+def window_grid(
+    shape: tuple[int, ...], window: int | tuple[int, ...], overlap: int | tuple[int, ...] = 0
+) -> WindowGrid:
     """Grid of windows of size ``window`` overlapping by ``overlap`` px, centred in ``shape``."""
     shape = tuple(int(s) for s in shape)
     ndim = len(shape)
@@ -83,14 +88,19 @@ def window_grid(shape: tuple[int, ...], window: int | tuple[int, ...],
     ovl = as_tuple(overlap, ndim, "overlap")
     for k in range(ndim):
         if not 4 <= win[k] <= shape[k]:
-            raise ValueError(f"window {win} does not fit the data shape {shape} (axis {k}); "
-                             "use windows of at least 4 px and at most the data size")
+            raise ValueError(
+                f"window {win} does not fit the data shape {shape} (axis {k}); "
+                "use windows of at least 4 px and at most the data size"
+            )
         if not 0 <= ovl[k] < win[k]:
-            raise ValueError(f"overlap {ovl} must satisfy 0 <= overlap < window {win} on every axis")
+            raise ValueError(
+                f"overlap {ovl} must satisfy 0 <= overlap < window {win} on every axis"
+            )
     step = tuple(w - o for w, o in zip(win, ovl, strict=True))
     counts = tuple((s - w) // st + 1 for s, w, st in zip(shape, win, step, strict=True))
-    offset = tuple((s - (w + (n - 1) * st)) // 2
-                   for s, w, st, n in zip(shape, win, step, counts, strict=True))
+    offset = tuple(
+        (s - (w + (n - 1) * st)) // 2 for s, w, st, n in zip(shape, win, step, counts, strict=True)
+    )
     return WindowGrid(shape, win, step, counts, offset)
 
 
@@ -103,15 +113,18 @@ def extract_windows(image: Float[Array, "..."], grid: WindowGrid) -> Float[Array
     it materialises one index per pixel.)
     """
     if tuple(image.shape) != grid.shape:
-        raise ValueError(f"image shape {tuple(image.shape)} does not match the grid's {grid.shape}; "
-                         "build the grid with window_grid(image.shape, ...)")
+        raise ValueError(
+            f"image shape {tuple(image.shape)} does not match the grid's {grid.shape}; "
+            "build the grid with window_grid(image.shape, ...)"
+        )
     wins = extract_at(image, jnp.asarray(grid.origins()), grid.window)
     return wins.reshape(*grid.counts, *grid.window)
 
 
 @eqx.filter_jit
-def extract_at(image: Float[Array, "*shape"], origins: Int[Array, "n ndim"],
-               window: tuple[int, ...]) -> Float[Array, "n ..."]:
+def extract_at(
+    image: Float[Array, "*shape"], origins: Int[Array, "n ndim"], window: tuple[int, ...]
+) -> Float[Array, "n ..."]:
     """Windows of size ``window`` starting at ``origins`` (int, px): shape ``(n, *window)``.
 
     A batched ``dynamic_slice`` (one XLA gather); used for chunked processing (``lax.map``),

@@ -41,14 +41,26 @@ class VectorField(eqx.Module):
         import xarray as xr
 
         xyz = (2, 1, 0)  # (z, y, x) → (x, y, z)
-        coords = {c: (c, np.asarray(a), {"units": "mm"}) for c, a in zip("xyz", (self.x, self.y, self.z), strict=True)}
+        coords = {
+            c: (c, np.asarray(a), {"units": "mm"})
+            for c, a in zip("xyz", (self.x, self.y, self.z), strict=True)
+        }
         coords["component"] = ["x", "y", "z"]
-        return xr.Dataset({
-            "velocity": (("x", "y", "z", "component"), np.transpose(np.asarray(self.velocity), (*xyz, 3)),
-                         {"units": "mm/frame", "long_name": "displacement per frame (u, v, w)"}),
-            "snr": (("x", "y", "z"), np.transpose(np.asarray(self.snr), xyz)),
-            "valid": (("x", "y", "z"), np.transpose(np.asarray(self.valid), xyz).astype(np.int8)),
-        }, coords=coords)
+        return xr.Dataset(
+            {
+                "velocity": (
+                    ("x", "y", "z", "component"),
+                    np.transpose(np.asarray(self.velocity), (*xyz, 3)),
+                    {"units": "mm/frame", "long_name": "displacement per frame (u, v, w)"},
+                ),
+                "snr": (("x", "y", "z"), np.transpose(np.asarray(self.snr), xyz)),
+                "valid": (
+                    ("x", "y", "z"),
+                    np.transpose(np.asarray(self.valid), xyz).astype(np.int8),
+                ),
+            },
+            coords=coords,
+        )
 
 
 def field_from_piv(result, grid: VolumeGrid) -> VectorField:
@@ -62,8 +74,13 @@ def field_from_piv(result, grid: VolumeGrid) -> VectorField:
 
 
 def volume_piv(
-    vol_a: Float[Array, "nz ny nx"], vol_b: Float[Array, "nz ny nx"], grid: VolumeGrid,
-    windows: tuple | None = None, overlaps: tuple | None = None, *, settings: PIVSettings | None = None,
+    vol_a: Float[Array, "nz ny nx"],
+    vol_b: Float[Array, "nz ny nx"],
+    grid: VolumeGrid,
+    windows: tuple | None = None,
+    overlaps: tuple | None = None,
+    *,
+    settings: PIVSettings | None = None,
     **kw,
 ) -> VectorField:
     """Multipass window-deformation 3D PIV of two volumes on ``grid`` (paper Table 2 defaults,
@@ -71,6 +88,8 @@ def volume_piv(
     window-overlap correction is off by default: MART particles of a plenoptic camera are
     elongated along z, see there)."""
     if vol_a.shape != grid.shape or vol_b.shape != grid.shape:
-        raise ValueError(f"volumes {vol_a.shape}, {vol_b.shape} must both have the grid shape {grid.shape}")
+        raise ValueError(
+            f"volumes {vol_a.shape}, {vol_b.shape} must both have the grid shape {grid.shape}"
+        )
     res = piv3d(vol_a, vol_b, windows, overlaps, settings=settings, **kw)
     return field_from_piv(res, grid)

@@ -25,7 +25,9 @@ def particle_volume(
     the 3×3×3 voxels around the nearest voxel, weights summing to the intensity) per particle
     at ``positions`` (x, y, z; mm). Particles outside the grid deposit only what falls inside.
     ``sigma_vox`` is traced (a new value does not recompile); ``chunk`` particles per scan step."""
-    return _particle_volume(grid, positions, intensities, jnp.asarray(sigma_vox, jnp.float32), int(chunk))
+    return _particle_volume(
+        grid, positions, intensities, jnp.asarray(sigma_vox, jnp.float32), int(chunk)
+    )
 
 
 @eqx.filter_jit
@@ -52,4 +54,3 @@ def _particle_volume(grid: VolumeGrid, positions, intensities, sigma_vox, chunk:
 
     vol, _ = lax.scan(step, jnp.zeros(grid.n_voxels, jnp.float32), (idx, val))
     return vol.reshape(grid.shape)
-

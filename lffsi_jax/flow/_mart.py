@@ -36,8 +36,10 @@ class MARTResult(eqx.Module):
 
 def _check_views(geom: ViewGeometry, views):
     if views.shape != (geom.n_views, *geom.view_shape):
-        raise ValueError(f"views must have shape (K, n_t, n_s) = {(geom.n_views, *geom.view_shape)}, "
-                         f"got {views.shape}")
+        raise ValueError(
+            f"views must have shape (K, n_t, n_s) = {(geom.n_views, *geom.view_shape)}, "
+            f"got {views.shape}"
+        )
 
 
 def _scale_to(geom, e, views):
@@ -116,7 +118,9 @@ def mart(
 def _mart(geom: ViewGeometry, views, s: MARTSettings, init) -> MARTResult:
     k = geom.n_views
     views = views.astype(jnp.float32)
-    views = lax.cond(s.view_blur > 0, lambda v: blur_traced(v, s.view_blur, s.blur_radius), lambda v: v, views)
+    views = lax.cond(
+        s.view_blur > 0, lambda v: blur_traced(v, s.view_blur, s.blur_radius), lambda v: v, views
+    )
     if isinstance(init, str):
         e0 = mlos(geom, views) if init == "mlos" else uniform_init(geom, views)
     else:

@@ -57,8 +57,17 @@ class MARTSettings(eqx.Module):
     exact_error: bool = eqx.field(static=True)
     blur_radius: int = eqx.field(static=True)
 
-    def __init__(self, *, relaxation=0.8, eps=1e-6, view_blur=0.0, iterations: int = 8,
-                 views_per_block: int = 1, exact_error: bool = False, blur_radius: int = BLUR_RADIUS):
+    def __init__(
+        self,
+        *,
+        relaxation=0.8,
+        eps=1e-6,
+        view_blur=0.0,
+        iterations: int = 8,
+        views_per_block: int = 1,
+        exact_error: bool = False,
+        blur_radius: int = BLUR_RADIUS,
+    ):
         own = "MART settings"
         check("relaxation", relaxation, lambda v: 0 < v <= 2, "in (0, 2]", own)
         check("eps", eps, lambda v: v > 0, "> 0", own)

@@ -70,12 +70,18 @@ def _interp_matrix(c, n_out):
     c0 = jnp.clip(jnp.floor(c), 0, n_out - 2)
     f = c - c0
     rows = jnp.arange(n_out, dtype=c.dtype)[:, None]
-    return jnp.where(rows == c0[None, :], 1 - f[None, :], 0.0) + jnp.where(rows == c0[None, :] + 1, f[None, :], 0.0)
+    return jnp.where(rows == c0[None, :], 1 - f[None, :], 0.0) + jnp.where(
+        rows == c0[None, :] + 1, f[None, :], 0.0
+    )
 
 
 def _axis_matrices(lin, off, ny, nx, q_shape):
-    tx = _interp_matrix(lin[0, 0] * jnp.arange(nx, dtype=jnp.float32) + off[0], q_shape[1])  # (Wq, nx)
-    ty = _interp_matrix(lin[1, 1] * jnp.arange(ny, dtype=jnp.float32) + off[1], q_shape[0])  # (Hq, ny)
+    tx = _interp_matrix(
+        lin[0, 0] * jnp.arange(nx, dtype=jnp.float32) + off[0], q_shape[1]
+    )  # (Wq, nx)
+    ty = _interp_matrix(
+        lin[1, 1] * jnp.arange(ny, dtype=jnp.float32) + off[1], q_shape[0]
+    )  # (Hq, ny)
     return tx, ty
 
 
@@ -92,11 +98,17 @@ def _resample(x, a, b, w, taps):
     span = _span(n, taps)
     first = jnp.arange(nb, dtype=jnp.float32) * _BLOCK
     ends = jnp.stack([(first - b) / a, (first + _BLOCK - 1 - b) / a])
-    lo = jnp.clip(jnp.floor(jnp.min(ends, axis=0) - 1.0 / jnp.abs(a) - 0.01), 0, n - span).astype(jnp.int32)
+    lo = jnp.clip(jnp.floor(jnp.min(ends, axis=0) - 1.0 / jnp.abs(a) - 0.01), 0, n - span).astype(
+        jnp.int32
+    )
     i = (lo[:, None] + jnp.arange(span, dtype=jnp.int32)[None, :]).astype(jnp.float32)  # (nb, L)
     c0, f = _deposit(a, b, n, w, i)
-    c = first[:, None, None] + jnp.arange(_BLOCK, dtype=jnp.float32)[None, None, :]  # (nb, 1, BLOCK)
-    wts = jnp.where(c0[..., None] == c, (1 - f)[..., None], 0.0) + jnp.where(c0[..., None] + 1 == c, f[..., None], 0.0)
+    c = (
+        first[:, None, None] + jnp.arange(_BLOCK, dtype=jnp.float32)[None, None, :]
+    )  # (nb, 1, BLOCK)
+    wts = jnp.where(c0[..., None] == c, (1 - f)[..., None], 0.0) + jnp.where(
+        c0[..., None] + 1 == c, f[..., None], 0.0
+    )
     slabs = jax.vmap(lambda s: lax.dynamic_slice_in_dim(x, s, span, axis=1))(lo)  # (nb, m, L)
     out = jnp.einsum("kml,klc->mkc", slabs, wts).reshape(m, nb * _BLOCK)
     return out[:, :w]
@@ -109,7 +121,9 @@ def _span(n: int, taps: int) -> int:
 
 def _banded(shape, taps) -> bool:
     """Block-banded products pay (``L`` at most half the voxels on both axes); else dense."""
-    return taps is not None and all(2 * _span(n, t) <= n for n, t in zip(shape[::-1], taps, strict=True))
+    return taps is not None and all(
+        2 * _span(n, t) <= n for n, t in zip(shape[::-1], taps, strict=True)
+    )
 
 
 def _splat(e, lin, off, q_shape, taps):
@@ -145,8 +159,10 @@ def _split(d, q_shape, view_shape):
     n = jnp.floor(d)
     f = d - n
     h, w = q_shape
-    start = (jnp.clip(n[1] + h + 1, 0, view_shape[0] + h + 1).astype(jnp.int32),
-             jnp.clip(n[0] + w + 1, 0, view_shape[1] + w + 1).astype(jnp.int32))
+    start = (
+        jnp.clip(n[1] + h + 1, 0, view_shape[0] + h + 1).astype(jnp.int32),
+        jnp.clip(n[0] + w + 1, 0, view_shape[1] + w + 1).astype(jnp.int32),
+    )
     return f, start
 
 
@@ -166,7 +182,12 @@ def _shift(qp, f):
 def _shift_t(r, f):
     """Adjoint of ``_shift`` for windows ``r (..., Hq + 1, Wq + 1)`` and fractions ``f (..., 2)``."""
     w00, w01, w10, w11 = (w[..., None, None] for w in _weights(f))
-    return (w00 * r[..., :-1, :-1] + w01 * r[..., :-1, 1:] + w10 * r[..., 1:, :-1] + w11 * r[..., 1:, 1:])
+    return (
+        w00 * r[..., :-1, :-1]
+        + w01 * r[..., :-1, 1:]
+        + w10 * r[..., 1:, :-1]
+        + w11 * r[..., 1:, 1:]
+    )
 
 
 def _box(geom: ViewGeometry):
@@ -182,15 +203,21 @@ def check_box(geom: ViewGeometry) -> None:
     t0, t1, s0, s1 = canvas_box(np.asarray(geom.disparity), geom.q_shape, geom.view_shape, margin=0)
     b = geom.canvas_box
     if t0 < b[0] or t1 > b[1] or s0 < b[2] or s1 > b[3]:
-        raise ValueError("the geometry's disparities moved beyond the canvas box fit_geometry computed; "
-                         "rebuild the geometry with fit_geometry (or dataclasses.replace(canvas_box=None))")
+        raise ValueError(
+            "the geometry's disparities moved beyond the canvas box fit_geometry computed; "
+            "rebuild the geometry with fit_geometry (or dataclasses.replace(canvas_box=None))"
+        )
 
 
 def _views_to_box(views, geom):
     """Views ``(B, n_t, n_s)`` → their padded canvases cut to the box (static pads / crops)."""
     t0, t1, s0, s1 = _box(geom)
     lo_t, lo_s = geom.q_shape[0] + 1 - t0, geom.q_shape[1] + 1 - s0
-    cfg = ((0, 0, 0), (lo_t, t1 - t0 - geom.view_shape[0] - lo_t, 0), (lo_s, s1 - s0 - geom.view_shape[1] - lo_s, 0))
+    cfg = (
+        (0, 0, 0),
+        (lo_t, t1 - t0 - geom.view_shape[0] - lo_t, 0),
+        (lo_s, s1 - s0 - geom.view_shape[1] - lo_s, 0),
+    )
     return lax.pad(views, jnp.zeros((), views.dtype), cfg)
 
 
@@ -198,8 +225,11 @@ def _box_to_views(canvases, geom):
     """Inverse of ``_views_to_box``: box canvases → views (zero where the box does not reach)."""
     t0, t1, s0, s1 = _box(geom)
     lo_t, lo_s = t0 - geom.q_shape[0] - 1, s0 - geom.q_shape[1] - 1
-    cfg = ((0, 0, 0), (lo_t, geom.view_shape[0] - (t1 - t0) - lo_t, 0),
-           (lo_s, geom.view_shape[1] - (s1 - s0) - lo_s, 0))
+    cfg = (
+        (0, 0, 0),
+        (lo_t, geom.view_shape[0] - (t1 - t0) - lo_t, 0),
+        (lo_s, geom.view_shape[1] - (s1 - s0) - lo_s, 0),
+    )
     return lax.pad(canvases, jnp.zeros((), canvases.dtype), cfg)
 
 
@@ -256,7 +286,10 @@ def forward_views(geom: ViewGeometry, volume, disparity) -> Float[Array, "B n_t 
     c = _chunk(n_b, (t1 - t0) * (s1 - s0))
     if c == n_b:
         return _forward_block(geom, volume, disparity)
-    out = lax.map(lambda d: _forward_block(geom, volume, d), disparity.reshape(n_b // c, c, *disparity.shape[1:]))
+    out = lax.map(
+        lambda d: _forward_block(geom, volume, d),
+        disparity.reshape(n_b // c, c, *disparity.shape[1:]),
+    )
     return out.reshape(n_b, *geom.view_shape)
 
 
@@ -276,7 +309,9 @@ def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
             r = lax.dynamic_slice(canvases, (k, ts[k], ss[k]), (1, qh + 1, qw + 1))[0]
             return g + _shift_t(r, f[k])
 
-        g = lax.fori_loop(0, n_b, take, jnp.zeros(geom.q_shape, views.dtype), unroll=_unroll(geom, n_b))
+        g = lax.fori_loop(
+            0, n_b, take, jnp.zeros(geom.q_shape, views.dtype), unroll=_unroll(geom, n_b)
+        )
         b = _gather(g, lin, off, ny, nx, geom.taps)
         return None, (b if fn is None else fn(e, b))
 
@@ -285,10 +320,14 @@ def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
     return out
 
 
-def forward_project(geom: ViewGeometry, volume: Float[Array, "nz ny nx"]) -> Float[Array, "K n_t n_s"]:
+def forward_project(
+    geom: ViewGeometry, volume: Float[Array, "nz ny nx"]
+) -> Float[Array, "K n_t n_s"]:
     """All perspective views ``P_{u,v}[t, s]`` of ``volume`` (intensity per voxel)."""
     if volume.shape != geom.vol_shape:
-        raise ValueError(f"volume shape {volume.shape} does not match the geometry's {geom.vol_shape}")
+        raise ValueError(
+            f"volume shape {volume.shape} does not match the geometry's {geom.vol_shape}"
+        )
     check_box(geom)
     return _forward_project(geom, volume)
 
@@ -301,8 +340,9 @@ def _forward_project(geom: ViewGeometry, volume):
 def back_project(geom: ViewGeometry, views: Float[Array, "K n_t n_s"]) -> Float[Array, "nz ny nx"]:
     """Exact adjoint of ``forward_project``: views → volume."""
     if views.shape != (geom.n_views, *geom.view_shape):
-        raise ValueError(f"views shape {views.shape} must be (K, n_t, n_s) = "
-                         f"{(geom.n_views, *geom.view_shape)}")
+        raise ValueError(
+            f"views shape {views.shape} must be (K, n_t, n_s) = {(geom.n_views, *geom.view_shape)}"
+        )
     check_box(geom)
     return _back_project(geom, views)
 

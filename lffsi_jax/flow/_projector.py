@@ -104,15 +104,21 @@ def _canvas_shape(q_shape, view_shape):
     return view_shape[0] + 2 * q_shape[0] + 2, view_shape[1] + 2 * q_shape[1] + 2
 
 
-def canvas_box(disparity: np.ndarray, q_shape, view_shape, margin: int = 2) -> tuple[int, int, int, int]:
+def canvas_box(
+    disparity: np.ndarray, q_shape, view_shape, margin: int = 2
+) -> tuple[int, int, int, int]:
     """``(t0, t1, s0, s1)``: the part of the full canvas (view padded by ``Hq + 1``, ``Wq + 1``)
     that the footprints of ``disparity (K, nz, 2)`` reach, widened by ``margin`` px."""
     ch, cw = _canvas_shape(q_shape, view_shape)
     n = np.floor(np.asarray(disparity, np.float64))
     t = np.clip(n[..., 1] + q_shape[0] + 1, 0, view_shape[0] + q_shape[0] + 1)
     s = np.clip(n[..., 0] + q_shape[1] + 1, 0, view_shape[1] + q_shape[1] + 1)
-    return (max(0, int(t.min()) - margin), min(ch, int(t.max()) + q_shape[0] + 1 + margin),
-            max(0, int(s.min()) - margin), min(cw, int(s.max()) + q_shape[1] + 1 + margin))
+    return (
+        max(0, int(t.min()) - margin),
+        min(ch, int(t.max()) + q_shape[0] + 1 + margin),
+        max(0, int(s.min()) - margin),
+        min(cw, int(s.max()) + q_shape[1] + 1 + margin),
+    )
 
 
 def _sample_ij(nx: int, ny: int, n: int = 5) -> np.ndarray:
@@ -142,20 +148,31 @@ def fit_geometry(
         scaled accordingly.
     """
     if int(resample) != resample or resample < 1:
-        raise ValueError(f"resample must be a positive integer (view samples per lenslet along s), got {resample}")
+        raise ValueError(
+            f"resample must be a positive integer (view samples per lenslet along s), got {resample}"
+        )
     uv = np.asarray(uv, dtype=np.float32).reshape(-1, 2)
     nz, ny, nx = grid.shape
     n_t, n_s = (int(v) for v in view_shape)
     ij = _sample_ij(nx, ny)
 
-    pts = np.concatenate([np.broadcast_to(ij, (nz, *ij.shape)), np.broadcast_to(np.arange(nz)[:, None, None],
-                          (nz, ij.shape[0], 1))], axis=-1).reshape(-1, 3)
+    pts = np.concatenate(
+        [
+            np.broadcast_to(ij, (nz, *ij.shape)),
+            np.broadcast_to(np.arange(nz)[:, None, None], (nz, ij.shape[0], 1)),
+        ],
+        axis=-1,
+    ).reshape(-1, 3)
     xyz = grid.index_to_world(jnp.asarray(pts, jnp.float32))
     st = jax.jit(jax.vmap(lambda u: projector(xyz, u)))(jnp.asarray(uv))
-    st = np.asarray(st, dtype=np.float64).reshape(len(uv), nz, ij.shape[0], 2) * np.array([resample, 1.0])
+    st = np.asarray(st, dtype=np.float64).reshape(len(uv), nz, ij.shape[0], 2) * np.array(
+        [resample, 1.0]
+    )
     if not np.all(np.isfinite(st)):
-        raise ValueError("the projector returned non-finite (s, t) for part of the volume: the "
-                         "calibration does not cover the requested volume")
+        raise ValueError(
+            "the projector returned non-finite (s, t) for part of the volume: the "
+            "calibration does not cover the requested volume"
+        )
     design = np.concatenate([ij, np.ones((ij.shape[0], 1))], axis=1)  # (m, 3)
     coef = np.einsum("pm,kzmc->kzpc", np.linalg.pinv(design), st)  # (K, nz, 3, 2)
     lin = coef[:, :, :2, :].mean(axis=0).transpose(0, 2, 1)  # (nz, 2, 2): [s,t] = lin @ [i,j]
@@ -163,9 +180,11 @@ def fit_geometry(
     off = (st - base[None]).mean(axis=2)  # (K, nz, 2)
     residual = float(np.max(np.abs(st - base[None] - off[:, :, None, :])))
     if residual > tol:
-        raise ValueError(f"the projector is not affine per depth slice with a view-independent linear "
-                         f"part: largest deviation {residual:.3f} px > tol={tol} px; use smaller "
-                         "volumes/voxel slabs or raise tol")
+        raise ValueError(
+            f"the projector is not affine per depth slice with a view-independent linear "
+            f"part: largest deviation {residual:.3f} px > tol={tol} px; use smaller "
+            "volumes/voxel slabs or raise tol"
+        )
     corners = np.array([[0, 0], [nx - 1, 0], [0, ny - 1], [nx - 1, ny - 1]], float)
     cq = np.einsum("zcd,md->zmc", lin, corners)  # (nz, 4, 2)
     q_off = -cq.min(axis=1)
@@ -173,13 +192,30 @@ def fit_geometry(
     q_shape = (int(np.ceil(extent[1])) + 2, int(np.ceil(extent[0])) + 2)
     _check_coverage(lin, off, nx, ny, n_s, n_t, max_uncovered)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    cross = np.abs(lin[:, 0, 1]) * ny + np.abs(lin[:, 1, 0]) * nx  # px moved by the off-diagonal terms
+    cross = (
+        np.abs(lin[:, 0, 1]) * ny + np.abs(lin[:, 1, 0]) * nx
+    )  # px moved by the off-diagonal terms
     separable = bool(np.max(cross) < 1e-4)
-    taps = tuple(int(np.floor(2.0 / np.min(np.abs(lin[:, k, k])) + 0.02)) + 2 for k in (0, 1)) if separable else None
+    taps = (
+        tuple(int(np.floor(2.0 / np.min(np.abs(lin[:, k, k])) + 0.02)) + 2 for k in (0, 1))
+        if separable
+        else None
+    )
     disp = off - q_off[None]
     box = canvas_box(disp.astype(np.float32), q_shape, (n_t, n_s))
-    return ViewGeometry(f32(lin), f32(q_off), f32(disp), f32(uv), f32(residual),
-                        (n_t, n_s), q_shape, grid.shape, separable, taps, box)
+    return ViewGeometry(
+        f32(lin),
+        f32(q_off),
+        f32(disp),
+        f32(uv),
+        f32(residual),
+        (n_t, n_s),
+        q_shape,
+        grid.shape,
+        separable,
+        taps,
+        box,
+    )
 
 
 def coverage(geom: ViewGeometry, n: int = 24) -> np.ndarray:
@@ -187,14 +223,21 @@ def coverage(geom: ViewGeometry, n: int = 24) -> np.ndarray:
     ``(nz, n·n)`` (0 = seen by no view)."""
     off = np.asarray(geom.q_offset)[None] + np.asarray(geom.disparity)
     _, ny, nx = geom.vol_shape
-    return _count(np.asarray(geom.linear, float), off, nx, ny, geom.view_shape[1], geom.view_shape[0], n)
+    return _count(
+        np.asarray(geom.linear, float), off, nx, ny, geom.view_shape[1], geom.view_shape[0], n
+    )
 
 
 def _count(lin, off, nx, ny, n_s, n_t, n=24):
     ii, jj = np.meshgrid(np.linspace(0, nx - 1, min(nx, n)), np.linspace(0, ny - 1, min(ny, n)))
     ij = np.stack([ii.ravel(), jj.ravel()], axis=1)
     p = np.einsum("zcd,md->zmc", lin, ij)[None] + off[:, :, None, :]  # (K, nz, m, 2)
-    inside = ((p[..., 0] >= -0.5) & (p[..., 0] <= n_s - 0.5) & (p[..., 1] >= -0.5) & (p[..., 1] <= n_t - 0.5))
+    inside = (
+        (p[..., 0] >= -0.5)
+        & (p[..., 0] <= n_s - 0.5)
+        & (p[..., 1] >= -0.5)
+        & (p[..., 1] <= n_t - 0.5)
+    )
     return inside.sum(axis=0)
 
 
@@ -202,10 +245,14 @@ def _check_coverage(lin, off, nx, ny, n_s, n_t, max_uncovered):
     count = _count(lin, off, nx, ny, n_s, n_t)
     frac = float(np.mean(count == 0))
     if frac > max_uncovered:
-        p = np.einsum("zcd,md->zmc", lin, np.array([[0, 0], [nx - 1, ny - 1]], float))[None] + off[:, :, None, :]
+        p = (
+            np.einsum("zcd,md->zmc", lin, np.array([[0, 0], [nx - 1, ny - 1]], float))[None]
+            + off[:, :, None, :]
+        )
         lo, hi = p.min(axis=(0, 1, 2)), p.max(axis=(0, 1, 2))
         raise ValueError(
             f"the calibration / camera field of view does not cover the requested volume: {100 * frac:.0f} % "
             f"of the voxels project outside every perspective view (views are {n_s}×{n_t} lenslets; the "
             f"volume spans s ∈ [{lo[0]:.0f}, {hi[0]:.0f}], t ∈ [{lo[1]:.0f}, {hi[1]:.0f}]); shrink the "
-            "volume (--volume) or check the calibration")
+            "volume (--volume) or check the calibration"
+        )

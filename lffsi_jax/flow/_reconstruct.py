@@ -73,18 +73,28 @@ class FlowSettings(eqx.Module):
     def __check_init__(self):
         b = np.asarray(self.volume_mm, float)
         if b.shape != (6,) or not np.all(np.isfinite(b)) or np.any(b[1::2] <= b[::2]):
-            raise ValueError(f"volume_mm must be (x0, x1, y0, y1, z0, z1) with x0 < x1 etc., got {self.volume_mm}")
-        checks = ((self.voxel_mm > 0, "voxel_mm must be > 0 mm"), (self.uv_radius >= 1, "uv_radius must be ≥ 1 px"),
-                  (self.iterations >= 1, "iterations must be ≥ 1"),
-                  (0 < self.relaxation <= 2, "relaxation must lie in (0, 2]"),
-                  (self.views_per_block >= 1, "views_per_block must be ≥ 1"),
-                  (self.view_blur >= 0, "view_blur must be ≥ 0 lenslets"), (self.threshold >= 0, "threshold must be ≥ 0"),
-                  (self.geometry_tol > 0, "geometry_tol must be > 0 px"),
-                  (len(self.windows) == len(self.overlaps) and len(self.windows) > 0,
-                   "windows and overlaps need one value per pass each"),
-                  (all(0 <= o < w for w, o in zip(self.windows, self.overlaps, strict=False)),
-                   "each overlap must lie in [0, window)"),
-                  (self.background in BACKGROUNDS, f"background must be one of {BACKGROUNDS}"))
+            raise ValueError(
+                f"volume_mm must be (x0, x1, y0, y1, z0, z1) with x0 < x1 etc., got {self.volume_mm}"
+            )
+        checks = (
+            (self.voxel_mm > 0, "voxel_mm must be > 0 mm"),
+            (self.uv_radius >= 1, "uv_radius must be ≥ 1 px"),
+            (self.iterations >= 1, "iterations must be ≥ 1"),
+            (0 < self.relaxation <= 2, "relaxation must lie in (0, 2]"),
+            (self.views_per_block >= 1, "views_per_block must be ≥ 1"),
+            (self.view_blur >= 0, "view_blur must be ≥ 0 lenslets"),
+            (self.threshold >= 0, "threshold must be ≥ 0"),
+            (self.geometry_tol > 0, "geometry_tol must be > 0 px"),
+            (
+                len(self.windows) == len(self.overlaps) and len(self.windows) > 0,
+                "windows and overlaps need one value per pass each",
+            ),
+            (
+                all(0 <= o < w for w, o in zip(self.windows, self.overlaps, strict=False)),
+                "each overlap must lie in [0, window)",
+            ),
+            (self.background in BACKGROUNDS, f"background must be one of {BACKGROUNDS}"),
+        )
         for ok, msg in checks:
             if not ok:
                 raise ValueError(f"flow settings: {msg} (got {self})")
@@ -99,8 +109,12 @@ class FlowSettings(eqx.Module):
 
     def mart_settings(self) -> MARTSettings:
         """The MART part (float settings traced: a new μ or σ does not recompile)."""
-        return MARTSettings(iterations=self.iterations, relaxation=self.relaxation,
-                            views_per_block=self.views_per_block, view_blur=self.view_blur)
+        return MARTSettings(
+            iterations=self.iterations,
+            relaxation=self.relaxation,
+            views_per_block=self.views_per_block,
+            view_blur=self.view_blur,
+        )
 
     def piv_settings(self) -> PIVSettings:
         """The 3D PIV part (window passes static; window-overlap correction off, as ``piv3d``)."""
@@ -130,8 +144,10 @@ def _fitting_windows(windows, overlaps, shape) -> tuple[tuple[int, ...], tuple[i
     while max(w) > min(shape) and min(w) >= 16:
         w, o = tuple(v // 2 for v in w), tuple(v // 2 for v in o)
     if max(w) > min(shape):
-        raise ValueError(f"the volume ({shape[2]}, {shape[1]}, {shape[0]}) voxels (x, y, z) is smaller than the "
-                         f"PIV window {max(w)}; enlarge volume_mm or use a smaller voxel_mm or smaller windows")
+        raise ValueError(
+            f"the volume ({shape[2]}, {shape[1]}, {shape[0]}) voxels (x, y, z) is smaller than the "
+            f"PIV window {max(w)}; enlarge volume_mm or use a smaller voxel_mm or smaller windows"
+        )
     return w, o
 
 
@@ -140,8 +156,13 @@ def _block(k: int) -> int:
     return max(d for d in range(1, math.isqrt(k) + 1) if k % d == 0)
 
 
-def flow_settings(lines_of_sight: Calibration | Camera | None = None, *, raw: bool = True,
-                  n_views: int | None = None, **overrides) -> FlowSettings:
+def flow_settings(
+    lines_of_sight: Calibration | Camera | None = None,
+    *,
+    raw: bool = True,
+    n_views: int | None = None,
+    **overrides,
+) -> FlowSettings:
     """:class:`FlowSettings` with every default that follows from the calibration filled in.
 
     Args:
@@ -178,14 +199,22 @@ def flow_settings(lines_of_sight: Calibration | Camera | None = None, *, raw: bo
         box = np.asarray(lines_of_sight.dlfc.half_range, float)
         half = 0.9 * box[:2]
     elif "volume_mm" not in given:
-        raise ValueError("volume_mm is needed when no calibration or camera gives the field of view")
+        raise ValueError(
+            "volume_mm is needed when no calibration or camera gives the field of view"
+        )
     if lines_of_sight is not None:
         if "voxel_mm" not in given:  # Table 2's 0.1 mm, or finer where the lenslet is finer
             given["voxel_mm"] = min(0.1, _round_down(lenslet))
         if "volume_mm" not in given:
             dz = 0.6 * half.min()
-            given["volume_mm"] = (centre[0] - half[0], centre[0] + half[0], centre[1] - half[1], centre[1] + half[1],
-                                  -dz, dz)
+            given["volume_mm"] = (
+                centre[0] - half[0],
+                centre[0] + half[0],
+                centre[1] - half[1],
+                centre[1] + half[1],
+                -dz,
+                dz,
+            )
         if box is not None:
             _check_calibrated(centre, box, given["volume_mm"])
     given.setdefault("view_blur", RAW_VIEW_BLUR if raw else 0.0)
@@ -200,20 +229,25 @@ def flow_settings(lines_of_sight: Calibration | Camera | None = None, *, raw: bo
         s = dataclasses.replace(s, windows=w, overlaps=o)
     elif max(s.windows) > min(s.grid().shape):
         shape = s.grid().shape
-        raise ValueError(f"the volume ({shape[2]}, {shape[1]}, {shape[0]}) voxels (x, y, z) is smaller than the "
-                         f"largest PIV window {max(s.windows)}; enlarge volume_mm, reduce voxel_mm or the windows")
+        raise ValueError(
+            f"the volume ({shape[2]}, {shape[1]}, {shape[0]}) voxels (x, y, z) is smaller than the "
+            f"largest PIV window {max(s.windows)}; enlarge volume_mm, reduce voxel_mm or the windows"
+        )
     return s
 
 
 def _check_calibrated(c, h, bounds) -> None:
     b = np.asarray(bounds, float).reshape(3, 2)
-    for k, (name, margin) in enumerate((("x", _LATERAL_MARGIN), ("y", _LATERAL_MARGIN), ("z", _DEPTH_MARGIN))):
+    for k, (name, margin) in enumerate(
+        (("x", _LATERAL_MARGIN), ("y", _LATERAL_MARGIN), ("z", _DEPTH_MARGIN))
+    ):
         lo, hi = c[k] - h[k] * (1 + 2 * margin), c[k] + h[k] * (1 + 2 * margin)
         if b[k, 0] < lo - 1e-9 or b[k, 1] > hi + 1e-9:
             raise ValueError(
                 f"volume_mm {name} ∈ [{b[k, 0]:g}, {b[k, 1]:g}] mm is not covered by the calibration: it was fitted on "
                 f"{name} ∈ [{c[k] - h[k]:g}, {c[k] + h[k]:g}] mm (usable to [{lo:g}, {hi:g}]); shrink the volume or "
-                "calibrate with target positions spanning it")
+                "calibrate with target positions spanning it"
+            )
 
 
 def view_resample(kind: str, lattice: tuple[int, int], view_shape) -> int:
@@ -225,12 +259,15 @@ def view_resample(kind: str, lattice: tuple[int, int], view_shape) -> int:
         return 1
     if kind == "hexagonal" and n_t == lattice[0] and n_s == 2 * lattice[1]:
         return 2
-    raise ValueError(f"the views are {n_s}×{n_t} but the camera's lenslet array is {lattice[1]}×{lattice[0]} ({kind}); "
-                     "use the calibration (or camera) the views were decoded with")
+    raise ValueError(
+        f"the views are {n_s}×{n_t} but the camera's lenslet array is {lattice[1]}×{lattice[0]} ({kind}); "
+        "use the calibration (or camera) the views were decoded with"
+    )
 
 
-def flow_geometry(lines_of_sight: Calibration | Camera, settings: FlowSettings, uv, view_shape
-                  ) -> tuple[VolumeGrid, ViewGeometry, int]:
+def flow_geometry(
+    lines_of_sight: Calibration | Camera, settings: FlowSettings, uv, view_shape
+) -> tuple[VolumeGrid, ViewGeometry, int]:
     """Volume grid, factored MART geometry and view samples per lenslet along s of the
     calibrated (DLFC) or exact (ray-model) lines of sight, for the perspectives ``uv`` (K, 2)
     px and views ``view_shape`` (n_t, n_s)."""
@@ -240,21 +277,37 @@ def flow_geometry(lines_of_sight: Calibration | Camera, settings: FlowSettings, 
         proj, kind, shape = RayProjector(lines_of_sight), lat.kind, (lat.n_t, lat.n_s)
     else:
         g = lines_of_sight.grid
-        proj, kind, shape = CallableProjector(lines_of_sight.dlfc, pointwise=True), g.kind, (g.n_t, g.n_s)
+        proj, kind, shape = (
+            CallableProjector(lines_of_sight.dlfc, pointwise=True),
+            g.kind,
+            (g.n_t, g.n_s),
+        )
     r = view_resample(kind, shape, view_shape)
-    geom = fit_geometry(proj, grid, jnp.asarray(uv, jnp.float32), tuple(int(v) for v in view_shape), resample=r,
-                        tol=settings.geometry_tol)
+    geom = fit_geometry(
+        proj,
+        grid,
+        jnp.asarray(uv, jnp.float32),
+        tuple(int(v) for v in view_shape),
+        resample=r,
+        tol=settings.geometry_tol,
+    )
     return grid, geom, r
 
 
-def raw_views(frame: np.ndarray, calibration: Calibration, settings: FlowSettings, *, dark=None,
-              white=None) -> Float[Array, "K T S"]:
+def raw_views(
+    frame: np.ndarray, calibration: Calibration, settings: FlowSettings, *, dark=None, white=None
+) -> Float[Array, "K T S"]:
     """Particle perspective views (K, T, S) of one raw frame (H, W): the perspectives of
     ``settings.uv`` sampled bilinearly after ``dark`` subtraction and ``white`` devignetting."""
     d = None if dark is None else jnp.asarray(dark, jnp.float32)
     w = None if white is None else jnp.asarray(white, jnp.float32)
-    views, _ = perspective_views(jnp.asarray(frame, jnp.float32), calibration.grid,
-                                 jnp.asarray(settings.uv, jnp.float32), dark=d, white=w)
+    views, _ = perspective_views(
+        jnp.asarray(frame, jnp.float32),
+        calibration.grid,
+        jnp.asarray(settings.uv, jnp.float32),
+        dark=d,
+        white=w,
+    )
     return views
 
 
@@ -276,8 +329,14 @@ def background(views_of: Callable[[int], np.ndarray], n: int, mode: str) -> np.n
     return np.median(np.stack([np.asarray(views_of(i), np.float32) for i in idx]), axis=0)
 
 
-def reconstruct_volume(views: Float[Array, "K T S"], geometry: ViewGeometry, settings: FlowSettings, *,
-                       background: np.ndarray | float = 0.0, name: str = "frame") -> Float[Array, "nz ny nx"]:
+def reconstruct_volume(
+    views: Float[Array, "K T S"],
+    geometry: ViewGeometry,
+    settings: FlowSettings,
+    *,
+    background: np.ndarray | float = 0.0,
+    name: str = "frame",
+) -> Float[Array, "nz ny nx"]:
     """MART volume (nz, ny, nx) of one frame's particle views, after removing ``background``
     and ``settings.threshold``. ValueError naming ``name`` for NaN/inf or empty views."""
     v = np.asarray(views, np.float32)
@@ -287,8 +346,10 @@ def reconstruct_volume(views: Float[Array, "K T S"], geometry: ViewGeometry, set
         raise ValueError(f"{name} is an empty particle image (all views ≤ 0)")
     v = np.maximum(v - background - settings.threshold, 0)
     if not v.max() > 0:
-        raise ValueError(f"{name} is empty after removing the background ({settings.background!r}) and the "
-                         f"threshold {settings.threshold:g} (nothing above the background)")
+        raise ValueError(
+            f"{name} is empty after removing the background ({settings.background!r}) and the "
+            f"threshold {settings.threshold:g} (nothing above the background)"
+        )
     compiling("MART", f"{geometry.n_views} views, a {geometry.vol_shape[::-1]}-voxel volume")
     return mart(geometry, jnp.asarray(v), settings=settings.mart_settings()).volume
 
@@ -296,7 +357,9 @@ def reconstruct_volume(views: Float[Array, "K T S"], geometry: ViewGeometry, set
 def pair_field(vol_a, vol_b, grid: VolumeGrid, settings: FlowSettings) -> VectorField:
     """3D multipass PIV of two consecutive volumes (mm/frame)."""
     compiling("3D PIV", f"{grid.shape[::-1]} voxels, windows {list(settings.windows)}")
-    return volume_piv(jnp.asarray(vol_a), jnp.asarray(vol_b), grid, settings=settings.piv_settings())
+    return volume_piv(
+        jnp.asarray(vol_a), jnp.asarray(vol_b), grid, settings=settings.piv_settings()
+    )
 
 
 def ideal_field(pos_a, pos_b, settings: FlowSettings) -> VectorField:
@@ -310,9 +373,17 @@ def ideal_field(pos_a, pos_b, settings: FlowSettings) -> VectorField:
     return pair_field(va, vb, grid, settings)
 
 
-def reconstruct_pairs(views_of: Callable[[int], np.ndarray] | Sequence, n_frames: int, uv,
-                      lines_of_sight: Calibration | Camera, settings: FlowSettings, *, keep_volumes: bool = False,
-                      progress: Callable | None = None, name: str = "frames") -> FlowSeries:
+def reconstruct_pairs(
+    views_of: Callable[[int], np.ndarray] | Sequence,
+    n_frames: int,
+    uv,
+    lines_of_sight: Calibration | Camera,
+    settings: FlowSettings,
+    *,
+    keep_volumes: bool = False,
+    progress: Callable | None = None,
+    name: str = "frames",
+) -> FlowSeries:
     """MART volume of every frame and 3D PIV of every consecutive pair.
 
     Args:
@@ -330,7 +401,9 @@ def reconstruct_pairs(views_of: Callable[[int], np.ndarray] | Sequence, n_frames
         raise ValueError(f"{name}: each frame's views must be (K, n_t, n_s), got {first.shape}")
     grid, geom, resample = flow_geometry(lines_of_sight, settings, uv, first.shape[1:])
     bg = background(get, n_frames, settings.background)
-    vol = lambda i: reconstruct_volume(get(i), geom, settings, background=bg, name=f"{name}: frame {i}")  # noqa: E731
+    vol = lambda i: reconstruct_volume(  # noqa: E731
+        get(i), geom, settings, background=bg, name=f"{name}: frame {i}"
+    )
     prev = vol(0)
     vols = [np.asarray(prev)] if keep_volumes else None
     fields = []

@@ -33,25 +33,53 @@ class FlowSeries(eqx.Module):
         vort = np.stack([np.asarray(vorticity(f.velocity, f.spacing)) for f in self.fields])
         dims = ("pair", "z", "y", "x")
         data = {c: (dims, vel[..., i], {"units": "mm/frame"}) for i, c in enumerate("uvw")}
-        data["vorticity"] = ((*dims, "component"), vort, {"units": "1/frame", "components": "x y z"})
+        data["vorticity"] = (
+            (*dims, "component"),
+            vort,
+            {"units": "1/frame", "components": "x y z"},
+        )
         data["valid"] = (dims, np.stack([np.asarray(f.valid) for f in self.fields]).astype(np.int8))
         data["snr"] = (dims, np.stack([np.asarray(f.snr) for f in self.fields]))
         if frame_rate_hz is not None:
             for i, c in enumerate("uvw"):
-                data[f"{c}_physical"] = (dims, np.asarray(to_physical(vel[..., i], frame_rate_hz)), {"units": "mm/s"})
-            data["vorticity_physical"] = ((*dims, "component"), np.asarray(to_physical(vort, frame_rate_hz)),
-                                          {"units": "1/s"})
+                data[f"{c}_physical"] = (
+                    dims,
+                    np.asarray(to_physical(vel[..., i], frame_rate_hz)),
+                    {"units": "mm/s"},
+                )
+            data["vorticity_physical"] = (
+                (*dims, "component"),
+                np.asarray(to_physical(vort, frame_rate_hz)),
+                {"units": "1/s"},
+            )
         n = len(self.fields)
-        coords = {"x": ("x", np.asarray(f0.x), {"units": "mm"}), "y": ("y", np.asarray(f0.y), {"units": "mm"}),
-                  "z": ("z", np.asarray(f0.z), {"units": "mm"}), "pair": np.arange(n), "frame_a": ("pair", np.arange(n)),
-                  "component": ["x", "y", "z"]}
+        coords = {
+            "x": ("x", np.asarray(f0.x), {"units": "mm"}),
+            "y": ("y", np.asarray(f0.y), {"units": "mm"}),
+            "z": ("z", np.asarray(f0.z), {"units": "mm"}),
+            "pair": np.arange(n),
+            "frame_a": ("pair", np.arange(n)),
+            "component": ["x", "y", "z"],
+        }
         s = self.settings
-        attrs = {k: (list(v) if isinstance(v, tuple) else v) for k, v in
-                 (("background", s.background), ("threshold", s.threshold), ("view_blur_lenslets", s.view_blur),
-                  ("voxel_mm", s.voxel_mm), ("volume_mm", s.volume_mm), ("iterations", s.iterations),
-                  ("relaxation", s.relaxation), ("views_per_block", s.views_per_block),
-                  ("windows", s.windows), ("overlaps", s.overlaps))}
-        attrs.update(view_resample=self.view_resample, geometry_residual_px=self.geometry_residual_px)
+        attrs = {
+            k: (list(v) if isinstance(v, tuple) else v)
+            for k, v in (
+                ("background", s.background),
+                ("threshold", s.threshold),
+                ("view_blur_lenslets", s.view_blur),
+                ("voxel_mm", s.voxel_mm),
+                ("volume_mm", s.volume_mm),
+                ("iterations", s.iterations),
+                ("relaxation", s.relaxation),
+                ("views_per_block", s.views_per_block),
+                ("windows", s.windows),
+                ("overlaps", s.overlaps),
+            )
+        }
+        attrs.update(
+            view_resample=self.view_resample, geometry_residual_px=self.geometry_residual_px
+        )
         if frame_rate_hz is not None:
             attrs["frame_rate_hz"] = frame_rate_hz
         return xr.Dataset(data, coords=coords, attrs=attrs)
@@ -63,5 +91,7 @@ class FlowSeries(eqx.Module):
         if self.volumes is None:
             raise ValueError("no volumes were kept (reconstruct_pairs(..., keep_volumes=True))")
         g = self.grid
-        return xr.Dataset({"intensity": (("frame", "z", "y", "x"), np.stack(self.volumes))},
-                          coords={c: (c, np.asarray(g.axis(k)), {"units": "mm"}) for k, c in enumerate("xyz")})
+        return xr.Dataset(
+            {"intensity": (("frame", "z", "y", "x"), np.stack(self.volumes))},
+            coords={c: (c, np.asarray(g.axis(k)), {"units": "mm"}) for k, c in enumerate("xyz")},
+        )

@@ -25,7 +25,9 @@ def _blob_image(st, val, view_shape, sigma, radius):
     ci = c.astype(jnp.int32)
     inside = (ci[..., 0] >= 0) & (ci[..., 0] < ns) & (ci[..., 1] >= 0) & (ci[..., 1] < nt)
     flat = jnp.where(inside, ci[..., 1] * ns + ci[..., 0], nt * ns)
-    return jnp.zeros(nt * ns, jnp.float32).at[flat.ravel()].add(w.ravel(), mode="drop").reshape(nt, ns)
+    return (
+        jnp.zeros(nt * ns, jnp.float32).at[flat.ravel()].add(w.ravel(), mode="drop").reshape(nt, ns)
+    )
 
 
 def _gauss_1d(x, k, axis: int):
@@ -73,11 +75,15 @@ def blur_views(views: Float[Array, "K n_t n_s"], sigma: float) -> Float[Array, "
 
 
 @eqx.filter_jit
-def _particle_views(projector, uv, view_shape: tuple[int, int], positions, intensities, sigma_px, radius: int):
+def _particle_views(
+    projector, uv, view_shape: tuple[int, int], positions, intensities, sigma_px, radius: int
+):
     val = jnp.ones(positions.shape[0], jnp.float32) if intensities is None else intensities
     pos = jnp.asarray(positions, jnp.float32)
-    return jax.lax.map(lambda u: _blob_image(projector(pos, u), val, view_shape, sigma_px, radius),
-                       jnp.asarray(uv, jnp.float32))
+    return jax.lax.map(
+        lambda u: _blob_image(projector(pos, u), val, view_shape, sigma_px, radius),
+        jnp.asarray(uv, jnp.float32),
+    )
 
 
 def particle_views(
@@ -93,14 +99,23 @@ def particle_views(
     """Perspective views ``P_{u,v}[t, s]`` of point particles drawn as Gaussian blobs of σ =
     ``sigma_px`` lenslets (traced; peak-normalised to unit volume × intensity) at their
     projections, truncated ``radius`` px (static) around the nearest pixel."""
-    return _particle_views(projector, uv, tuple(int(v) for v in view_shape), positions, intensities,
-                           jnp.asarray(sigma_px, jnp.float32), int(radius))
+    return _particle_views(
+        projector,
+        uv,
+        tuple(int(v) for v in view_shape),
+        positions,
+        intensities,
+        jnp.asarray(sigma_px, jnp.float32),
+        int(radius),
+    )
 
 
 def chief_ray(camera: Camera, st: Float[Array, "2"], uv: Float[Array, "2"]) -> Float[Array, "4"]:
     """World ray ``(x0, y0, tx, ty)`` seen by perspective ``uv`` at lenslet coordinates ``st``."""
     lat = camera.lattice
-    local = jnp.stack([(st[0] - (lat.n_s - 1) / 2) * lat.pitch, (st[1] - (lat.n_t - 1) / 2) * lat.row_spacing])
+    local = jnp.stack(
+        [(st[0] - (lat.n_s - 1) / 2) * lat.pitch, (st[1] - (lat.n_t - 1) / 2) * lat.row_spacing]
+    )
     x_mla = lat._rot() @ local + lat.offset  # inverse of Lattice.fractional_index
     xa = camera.baseline(uv)
     th = (x_mla - xa) / camera.image_distance
@@ -114,7 +129,9 @@ def surface_views(camera: Camera, surface, uv: Float[Array, "K 2"]) -> Float[Arr
     """Perspective views of a textured surface (``intersect`` / ``radiance`` as in
     ``synth``), one chief ray per lenslet and perspective (no antialiasing)."""
     nt, ns = camera.lattice.n_t, camera.lattice.n_s
-    t, s = jnp.meshgrid(jnp.arange(nt, dtype=jnp.float32), jnp.arange(ns, dtype=jnp.float32), indexing="ij")
+    t, s = jnp.meshgrid(
+        jnp.arange(nt, dtype=jnp.float32), jnp.arange(ns, dtype=jnp.float32), indexing="ij"
+    )
     st = jnp.stack([s.ravel(), t.ravel()], axis=-1)
 
     def one(u):
@@ -122,6 +139,7 @@ def surface_views(camera: Camera, surface, uv: Float[Array, "K 2"]) -> Float[Arr
             ray = chief_ray(camera, p, u)
             z, hit = surface.intersect(ray)
             return jnp.where(hit, surface.radiance(ray, z), 0.0)
+
         return jax.vmap(px)(st).reshape(nt, ns)
 
     return jax.lax.map(one, jnp.asarray(uv, jnp.float32))

@@ -39,7 +39,9 @@ class VolumeGrid(eqx.Module):
         the voxel count per axis is ``round((hi - lo) / voxel)`` and the grid is centred."""
         b = np.asarray(bounds, dtype=float).reshape(3, 2)
         if np.any(b[:, 1] <= b[:, 0]):
-            raise ValueError(f"volume bounds must be (x0, x1, y0, y1, z0, z1) with x0 < x1 etc., got {bounds}")
+            raise ValueError(
+                f"volume bounds must be (x0, x1, y0, y1, z0, z1) with x0 < x1 etc., got {bounds}"
+            )
         n = [max(1, round((hi - lo) / voxel)) for lo, hi in b]
         centre = b.mean(axis=1)
         origin = centre - 0.5 * (np.asarray(n) - 1) * voxel

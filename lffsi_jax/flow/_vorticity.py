@@ -18,7 +18,9 @@ def velocity_gradient(
     if velocity.ndim != 4 or velocity.shape[-1] != 3:
         raise ValueError(f"velocity must be (nz, ny, nx, 3), got {velocity.shape}")
     if min(velocity.shape[:3]) < 2:
-        raise ValueError(f"need at least 2 vectors along each axis for gradients, got {velocity.shape[:3]}")
+        raise ValueError(
+            f"need at least 2 vectors along each axis for gradients, got {velocity.shape[:3]}"
+        )
     h = jnp.broadcast_to(jnp.asarray(spacing, velocity.dtype), (3,))
     # array axis 2 is x, 1 is y, 0 is z
     d = [jnp.gradient(velocity, h[b], axis=2 - b) for b in range(3)]  # each (…, 3): ∂u_·/∂x_b
@@ -28,8 +30,10 @@ def velocity_gradient(
 def vorticity(velocity: Float[Array, "nz ny nx 3"], spacing) -> Float[Array, "nz ny nx 3"]:
     """ω = ∇ × u, (ω_x, ω_y, ω_z); units velocity/mm (1/frame for mm/frame)."""
     g = velocity_gradient(velocity, spacing)
-    return jnp.stack([g[..., 2, 1] - g[..., 1, 2], g[..., 0, 2] - g[..., 2, 0], g[..., 1, 0] - g[..., 0, 1]],
-                     axis=-1)
+    return jnp.stack(
+        [g[..., 2, 1] - g[..., 1, 2], g[..., 0, 2] - g[..., 2, 0], g[..., 1, 0] - g[..., 0, 1]],
+        axis=-1,
+    )
 
 
 def to_physical(per_frame, frame_rate_hz: float | None):

@@ -11,7 +11,11 @@ from jaxtyping import Array, Float
 
 @partial(jax.jit, static_argnames="start")
 def continuity_w(
-    u: Float[Array, "nz ny nx"], dx: float, dz: float, *, w0: Float[Array, "ny nx"] | float = 0.0,
+    u: Float[Array, "nz ny nx"],
+    dx: float,
+    dz: float,
+    *,
+    w0: Float[Array, "ny nx"] | float = 0.0,
     start: str = "first",
 ) -> Float[Array, "nz ny nx"]:
     """w from incompressibility with ∂v/∂y assumed 0: ∂w/∂z = −∂u/∂x, integrated along z.

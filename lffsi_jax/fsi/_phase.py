@@ -10,7 +10,9 @@ from jaxtyping import Array, Float, Int
 
 
 @jax.jit
-def amplitude_spectrum(trace: Float[Array, " T"], dt: float) -> tuple[Float[Array, " F"], Float[Array, " F"]]:
+def amplitude_spectrum(
+    trace: Float[Array, " T"], dt: float
+) -> tuple[Float[Array, " F"], Float[Array, " F"]]:
     """One-sided amplitude spectrum of a time trace (mean removed, Hann window, amplitude
     normalised so a pure sinusoid of amplitude A peaks near A). Returns (frequency Hz, amplitude)."""
     n = trace.shape[0]
@@ -33,13 +35,18 @@ def dominant_frequency(trace: Float[Array, " T"], dt: float) -> Float[Array, ""]
     km, kp = jnp.clip(k - 1, 0, a.shape[0] - 1), jnp.clip(k + 1, 0, a.shape[0] - 1)
     la, lb, lc = (jnp.log(jnp.maximum(a[i], 1e-30)) for i in (km, k, kp))
     den = la - 2 * lb + lc
-    delta = jnp.where((km > 0) & (km < k) & (kp > k) & (den < 0),  # not against the DC image
-                      0.5 * (la - lc) / jnp.where(den < 0, den, -1.0), 0.0)
+    delta = jnp.where(
+        (km > 0) & (km < k) & (kp > k) & (den < 0),  # not against the DC image
+        0.5 * (la - lc) / jnp.where(den < 0, den, -1.0),
+        0.0,
+    )
     return (f[k] + jnp.clip(delta, -0.5, 0.5) * (f[1] - f[0])).astype(jnp.float32)
 
 
 @jax.jit
-def phase_of(trace: Float[Array, " T"], times: Float[Array, " T"], frequency: float) -> Float[Array, ""]:
+def phase_of(
+    trace: Float[Array, " T"], times: Float[Array, " T"], frequency: float
+) -> Float[Array, ""]:
     """Phase (cycles, in [0, 1)) at t = 0 of the fundamental ``frequency`` in ``trace``: the
     trace ≈ mean + A cos(2π(f t + φ)), so φ is where phase 0 (the trace's maximum) falls."""
     c = jnp.sum((trace - jnp.mean(trace)) * jnp.exp(-2j * jnp.pi * frequency * times))
@@ -47,7 +54,9 @@ def phase_of(trace: Float[Array, " T"], times: Float[Array, " T"], frequency: fl
 
 
 @jax.jit
-def phase_bins(times: Float[Array, " T"], frequency: float, n_bins: int, phase0: float = 0.0) -> Int[Array, " T"]:
+def phase_bins(
+    times: Float[Array, " T"], frequency: float, n_bins: int, phase0: float = 0.0
+) -> Int[Array, " T"]:
     """Phase bin (0 … n_bins−1) of each time (s): phase = frac(f t + phase0), bins of width 1/n_bins
     centred on k/n_bins (bin 0 holds phases within ±½ bin of 0)."""
     phase = jnp.mod(frequency * times + phase0 + 0.5 / n_bins, 1.0)
@@ -55,12 +64,15 @@ def phase_bins(times: Float[Array, " T"], frequency: float, n_bins: int, phase0:
 
 
 @partial(jax.jit, static_argnames="n_bins")
-def phase_average(fields: Float[Array, "T ..."], bins: Int[Array, " T"], n_bins: int
-                  ) -> tuple[Float[Array, "n_bins ..."], Int[Array, "n_bins ..."]]:
+def phase_average(
+    fields: Float[Array, "T ..."], bins: Int[Array, " T"], n_bins: int
+) -> tuple[Float[Array, "n_bins ..."], Int[Array, "n_bins ..."]]:
     """NaN-aware mean of ``fields`` over the frames of each phase bin; returns (mean, count).
     Bins with no finite sample are NaN."""
     if bins.shape != fields.shape[:1]:
-        raise ValueError(f"bins {bins.shape} must have one entry per frame of fields {fields.shape}")
+        raise ValueError(
+            f"bins {bins.shape} must have one entry per frame of fields {fields.shape}"
+        )
     ok = jnp.isfinite(fields)
     s = jax.ops.segment_sum(jnp.where(ok, fields, 0.0), bins, num_segments=n_bins)
     n = jax.ops.segment_sum(ok.astype(jnp.int32), bins, num_segments=n_bins)

@@ -17,41 +17,61 @@ def _frac_index(axis: Float[Array, " n"], q: Float[Array, "..."]) -> Float[Array
 
 @jax.jit
 def height_at(
-    height: Float[Array, "ny nx"], xs: Float[Array, " nx"], ys: Float[Array, " ny"],
-    xq: Float[Array, " mx"], yq: Float[Array, " my"],
+    height: Float[Array, "ny nx"],
+    xs: Float[Array, " nx"],
+    ys: Float[Array, " ny"],
+    xq: Float[Array, " mx"],
+    yq: Float[Array, " my"],
 ) -> Float[Array, "my mx"]:
     """Surface height (mm) bilinearly interpolated from its grid (``xs``, ``ys``, mm, uniform) to
     the grid ``xq`` × ``yq`` (mm). NaN where the surface is unknown or outside its grid."""
     iy, ix = jnp.meshgrid(_frac_index(ys, yq), _frac_index(xs, xq), indexing="ij")
-    inside = (ix >= -1e-6) & (ix <= xs.shape[0] - 1 + 1e-6) & (iy >= -1e-6) & (iy <= ys.shape[0] - 1 + 1e-6)
+    inside = (
+        (ix >= -1e-6)
+        & (ix <= xs.shape[0] - 1 + 1e-6)
+        & (iy >= -1e-6)
+        & (iy <= ys.shape[0] - 1 + 1e-6)
+    )
     h = jax.scipy.ndimage.map_coordinates(height, [iy, ix], order=1, mode="nearest")
     return jnp.where(inside, h, jnp.nan)
 
 
 @jax.jit
 def mask_behind(
-    velocity: Float[Array, "nz ny nx 3"], z: Float[Array, " nz"], height: Float[Array, "ny nx"],
+    velocity: Float[Array, "nz ny nx 3"],
+    z: Float[Array, " nz"],
+    height: Float[Array, "ny nx"],
 ) -> tuple[Float[Array, "nz ny nx 3"], Bool[Array, "nz ny nx"]]:
     """Mask the flow behind the surface: vectors with z beyond the surface height at their
     (x, y) (``height`` on the flow's (y, x) grid, mm; NaN = no surface there) become NaN.
 
     Returns the masked velocity and ``fluid`` (True where the vector is kept)."""
     if velocity.ndim != 4 or velocity.shape[:3] != (z.shape[0], *height.shape):
-        raise ValueError(f"velocity {velocity.shape} must be (nz, ny, nx, 3) with nz = len(z) = {z.shape[0]} "
-                         f"and (ny, nx) = height.shape = {height.shape}; interpolate with height_at first")
+        raise ValueError(
+            f"velocity {velocity.shape} must be (nz, ny, nx, 3) with nz = len(z) = {z.shape[0]} "
+            f"and (ny, nx) = height.shape = {height.shape}; interpolate with height_at first"
+        )
     behind = (z[:, None, None] > height[None]) & jnp.isfinite(height)[None]
     return jnp.where(behind[..., None], jnp.nan, velocity), ~behind
 
 
 @jax.jit
-def envelope(heights: Float[Array, "T ..."]) -> tuple[Float[Array, "..."], Float[Array, "..."], Float[Array, "..."]]:
+def envelope(
+    heights: Float[Array, "T ..."],
+) -> tuple[Float[Array, "..."], Float[Array, "..."], Float[Array, "..."]]:
     """Envelope of the surface motion over time: (lower, upper, mean) height, NaN-aware (mm)."""
     return jnp.nanmin(heights, axis=0), jnp.nanmax(heights, axis=0), jnp.nanmean(heights, axis=0)
 
 
 def time_trace(
-    heights: Float[Array, "T ny nx"], xs: Float[Array, " nx"], ys: Float[Array, " ny"], x_over_l: float,
-    *, x_le: float, length: float, y: float = 0.0,
+    heights: Float[Array, "T ny nx"],
+    xs: Float[Array, " nx"],
+    ys: Float[Array, " ny"],
+    x_over_l: float,
+    *,
+    x_le: float,
+    length: float,
+    y: float = 0.0,
 ) -> Float[Array, " T"]:
     """Height time trace (mm) at chordwise position ``x/L`` (x = ``x_le`` + ``x_over_l``·``length``,
     mm) and span position ``y`` (mm), bilinear in (x, y)."""

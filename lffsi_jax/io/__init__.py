@@ -17,14 +17,26 @@ Names load on first use (each from its own module).
 from importlib import import_module
 
 _WHERE = {
-    "load_camera": "camera_file", "save_camera": "camera_file", "camera_from_dict": "camera_file",
+    "load_camera": "camera_file",
+    "save_camera": "camera_file",
+    "camera_from_dict": "camera_file",
     "camera_to_dict": "camera_file",
-    "read_tiff": "tiff", "write_tiff": "tiff",
-    "Stack": "stacks", "open_stack": "stacks", "write_stack": "stacks", "StackWriter": "stacks",
-    "ViewFrames": "frames", "open_particle_frames": "frames",
-    "read_points_csv": "pointcloud", "write_points_csv": "pointcloud", "write_points_vtp": "pointcloud",
-    "write_surface": "pointcloud", "write_height_vtp": "pointcloud",
-    "write_netcdf": "fields", "write_vti": "fields", "write_flow": "fields",
+    "read_tiff": "tiff",
+    "write_tiff": "tiff",
+    "Stack": "stacks",
+    "open_stack": "stacks",
+    "write_stack": "stacks",
+    "StackWriter": "stacks",
+    "ViewFrames": "frames",
+    "open_particle_frames": "frames",
+    "read_points_csv": "pointcloud",
+    "write_points_csv": "pointcloud",
+    "write_points_vtp": "pointcloud",
+    "write_surface": "pointcloud",
+    "write_height_vtp": "pointcloud",
+    "write_netcdf": "fields",
+    "write_vti": "fields",
+    "write_flow": "fields",
 }
 __all__ = sorted(_WHERE)
 

@@ -8,7 +8,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 
-def atomic_write(path: str | Path, write: Callable[[str], object], suffix: str | None = None) -> Path:
+def atomic_write(
+    path: str | Path, write: Callable[[str], object], suffix: str | None = None
+) -> Path:
     """Call ``write(tmp)`` on a temporary file next to ``path``, then rename it over ``path``.
 
     ``suffix`` (default: ``path``'s own) ends the temporary name, for writers that pick the
@@ -17,7 +19,9 @@ def atomic_write(path: str | Path, write: Callable[[str], object], suffix: str |
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{suffix or path.suffix}")
+    fd, tmp = tempfile.mkstemp(
+        dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{suffix or path.suffix}"
+    )
     os.close(fd)
     try:
         write(tmp)

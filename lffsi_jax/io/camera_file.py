@@ -103,15 +103,32 @@ def camera_from_dict(data: dict, source: str = "camera.toml") -> Camera:
     reduced = cf.medium.gap_mm + sum(t / n for t, n in layers)
     s_o = ml.focal_length_mm * (1 - 1 / ml.magnification)
     if reduced >= s_o:
-        raise ValueError(f"{source}: [layers]/[medium] gap_mm: the layers reach past the focal plane ({reduced:.1f} ≥ {s_o:.1f} mm)")
-    lat = Lattice(mla.lattice, n_s, n_t, mla.pitch_mm, math.radians(mla.rotation_deg), mla.offset_mm)
+        raise ValueError(
+            f"{source}: [layers]/[medium] gap_mm: the layers reach past the focal plane ({reduced:.1f} ≥ {s_o:.1f} mm)"
+        )
+    lat = Lattice(
+        mla.lattice, n_s, n_t, mla.pitch_mm, math.radians(mla.rotation_deg), mla.offset_mm
+    )
     return Camera(
-        ml.focal_length_mm, ml.magnification, lat, mla.focal_length_mm, sen.pixel_pitch_mm,
-        sen.width_px, sen.height_px, f_number=ml.f_number, sensor_gap=sen.gap_mm, bit_depth=sen.bit_depth,
-        sensor_offset=sen.offset_mm, relay=sen.relay_magnification, layers=layers or (),
-        gap=cf.medium.gap_mm, n_object=cf.medium.refractive_index,
-        stop_distance=ml.stop_distance_mm, stop_diameter=ml.stop_diameter_mm,
-        distortion=(ml.distortion_k1, ml.distortion_k2) if (ml.distortion_k1 or ml.distortion_k2)
+        ml.focal_length_mm,
+        ml.magnification,
+        lat,
+        mla.focal_length_mm,
+        sen.pixel_pitch_mm,
+        sen.width_px,
+        sen.height_px,
+        f_number=ml.f_number,
+        sensor_gap=sen.gap_mm,
+        bit_depth=sen.bit_depth,
+        sensor_offset=sen.offset_mm,
+        relay=sen.relay_magnification,
+        layers=layers or (),
+        gap=cf.medium.gap_mm,
+        n_object=cf.medium.refractive_index,
+        stop_distance=ml.stop_distance_mm,
+        stop_diameter=ml.stop_diameter_mm,
+        distortion=(ml.distortion_k1, ml.distortion_k2)
+        if (ml.distortion_k1 or ml.distortion_k2)
         else None,
         natural_vignetting=ml.natural_vignetting,
     )
@@ -129,19 +146,28 @@ def camera_to_dict(camera: Camera) -> dict:
     lat = camera.lattice
     out = {
         "sensor": {
-            "pixel_pitch_mm": f(camera.pixel_pitch), "width_px": camera.width_px,
-            "height_px": camera.height_px, "bit_depth": camera.bit_depth,
-            "offset_mm": [f(v) for v in camera.sensor_offset], "gap_mm": f(camera.sensor_gap),
+            "pixel_pitch_mm": f(camera.pixel_pitch),
+            "width_px": camera.width_px,
+            "height_px": camera.height_px,
+            "bit_depth": camera.bit_depth,
+            "offset_mm": [f(v) for v in camera.sensor_offset],
+            "gap_mm": f(camera.sensor_gap),
             "relay_magnification": f(camera.relay),
         },
         "microlens_array": {
-            "lattice": lat.kind, "pitch_mm": f(lat.pitch), "focal_length_mm": f(camera.mla_focal),
-            "n_s": lat.n_s, "n_t": lat.n_t, "rotation_deg": math.degrees(f(lat.rotation)),
+            "lattice": lat.kind,
+            "pitch_mm": f(lat.pitch),
+            "focal_length_mm": f(camera.mla_focal),
+            "n_s": lat.n_s,
+            "n_t": lat.n_t,
+            "rotation_deg": math.degrees(f(lat.rotation)),
             "offset_mm": [f(v) for v in lat.offset],
         },
         "main_lens": {
-            "focal_length_mm": f(camera.main_focal), "magnification": f(camera.magnification),
-            "f_number": f(camera.f_number), "stop_distance_mm": f(camera.stop_distance),
+            "focal_length_mm": f(camera.main_focal),
+            "magnification": f(camera.magnification),
+            "f_number": f(camera.f_number),
+            "stop_distance_mm": f(camera.stop_distance),
         },
         "medium": {"refractive_index": f(camera.n_object), "gap_mm": f(camera.gap)},
     }
@@ -153,7 +179,9 @@ def camera_to_dict(camera: Camera) -> dict:
     if camera.natural_vignetting:
         out["main_lens"]["natural_vignetting"] = True
     if camera.layers.shape[0]:
-        out["layers"] = [{"thickness_mm": f(t), "refractive_index": f(n)} for t, n in np.asarray(camera.layers)]
+        out["layers"] = [
+            {"thickness_mm": f(t), "refractive_index": f(n)} for t, n in np.asarray(camera.layers)
+        ]
     return out
 
 

@@ -25,11 +25,15 @@ def write_vti(path: str | Path, x, y, z, point_data: dict[str, np.ndarray]) -> P
 
     x, y, z = (np.asarray(a, float) for a in (x, y, z))
     spacing = tuple(float(a[1] - a[0]) if a.size > 1 else 1.0 for a in (x, y, z))
-    img = pv.ImageData(dimensions=(x.size, y.size, z.size), spacing=spacing, origin=(x[0], y[0], z[0]))
+    img = pv.ImageData(
+        dimensions=(x.size, y.size, z.size), spacing=spacing, origin=(x[0], y[0], z[0])
+    )
     for name, a in point_data.items():
         a = np.asarray(a)
         if a.shape[:3] != (z.size, y.size, x.size):
-            raise ValueError(f"{path}: point data {name!r} has shape {a.shape}, expected ({z.size}, {y.size}, {x.size}[, 3])")
+            raise ValueError(
+                f"{path}: point data {name!r} has shape {a.shape}, expected ({z.size}, {y.size}, {x.size}[, 3])"
+            )
         img.point_data[name] = a.reshape(z.size * y.size * x.size, -1).squeeze()
     return atomic_write(path, lambda tmp: img.save(tmp), suffix=".vti")
 
@@ -43,9 +47,19 @@ def write_flow(out: str | Path, ds, *, vtk: bool = True, volumes=None) -> list[P
     if vtk:
         for p in ds.pair.values:
             vel = np.stack([ds[c].values[p] for c in "uvw"], -1)
-            written.append(write_vti(out / f"flow_pair_{int(p):04d}.vti", ds.x.values, ds.y.values, ds.z.values,
-                                     {"velocity": vel, "vorticity": ds.vorticity.values[p],
-                                      "valid": ds.valid.values[p].astype(np.uint8)}))
+            written.append(
+                write_vti(
+                    out / f"flow_pair_{int(p):04d}.vti",
+                    ds.x.values,
+                    ds.y.values,
+                    ds.z.values,
+                    {
+                        "velocity": vel,
+                        "vorticity": ds.vorticity.values[p],
+                        "valid": ds.valid.values[p].astype(np.uint8),
+                    },
+                )
+            )
     if volumes is not None:
         written.append(write_netcdf(out / "volumes.nc", volumes))
     return written

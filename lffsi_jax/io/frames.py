@@ -44,7 +44,9 @@ def square_uv(n_views: int, radius: float, name: str) -> np.ndarray:
     """(K, 2) perspectives of a square √K × √K view grid with u, v from −radius to +radius px."""
     m = round(np.sqrt(n_views))
     if m * m != n_views:
-        raise ValueError(f"{name}: {n_views} views are not a square grid; give a NetCDF file with u, v coordinates")
+        raise ValueError(
+            f"{name}: {n_views} views are not a square grid; give a NetCDF file with u, v coordinates"
+        )
     u = np.linspace(-radius, radius, m, dtype=np.float32)
     return np.stack(np.meshgrid(u, u, indexing="xy"), -1).reshape(-1, 2)
 
@@ -64,14 +66,22 @@ def open_particle_frames(path: str | Path) -> Stack | ViewFrames:
         shape = np.load(files[0], mmap_mode="r").shape
         for f in files[1:]:
             if np.load(f, mmap_mode="r").shape != shape:
-                raise ValueError(f"{f}: frame shape differs from {files[0].name}'s {shape}; all frames must have the "
-                                 "same (n_views, n_t, n_s)")
-        out = ViewFrames(lambda i: np.load(files[i]).astype(np.float32), len(files), shape, None, str(path))
+                raise ValueError(
+                    f"{f}: frame shape differs from {files[0].name}'s {shape}; all frames must have the "
+                    "same (n_views, n_t, n_s)"
+                )
+        out = ViewFrames(
+            lambda i: np.load(files[i]).astype(np.float32), len(files), shape, None, str(path)
+        )
     elif path.suffix == ".npy":
         arr = np.load(path, mmap_mode="r")
         if arr.ndim != 4:
-            raise ValueError(f"{path}: expected (n_frames, n_views, n_t, n_s), got shape {arr.shape}")
-        out = ViewFrames(lambda i: np.asarray(arr[i], np.float32), arr.shape[0], arr.shape[1:], None, str(path))
+            raise ValueError(
+                f"{path}: expected (n_frames, n_views, n_t, n_s), got shape {arr.shape}"
+            )
+        out = ViewFrames(
+            lambda i: np.asarray(arr[i], np.float32), arr.shape[0], arr.shape[1:], None, str(path)
+        )
     elif path.suffix in (".nc", ".h5", ".netcdf"):
         import xarray as xr
 
@@ -85,9 +95,13 @@ def open_particle_frames(path: str | Path) -> Stack | ViewFrames:
             raise ValueError(f"{path}: needs coordinates 'u' and 'v' along 'view' (px)")
         da = ds["views"]
         uv = np.stack([ds["u"].values, ds["v"].values], axis=1).astype(np.float32)
-        out = ViewFrames(lambda i: np.asarray(da[i].values, np.float32), da.shape[0], da.shape[1:], uv, str(path))
+        out = ViewFrames(
+            lambda i: np.asarray(da[i].values, np.float32), da.shape[0], da.shape[1:], uv, str(path)
+        )
     else:
-        raise ValueError(f"{path}: particle frames must be raw TIFF frames, a .nc or .npy file or a folder of .npy files")
+        raise ValueError(
+            f"{path}: particle frames must be raw TIFF frames, a .nc or .npy file or a folder of .npy files"
+        )
     if len(out.shape) != 3:
         raise ValueError(f"{path}: each frame must be (n_views, n_t, n_s), got {out.shape}")
     if out.uv is not None and out.uv.shape[0] != out.shape[0]:

@@ -30,8 +30,10 @@ def _valid_rows(xyz, residual, confidence, valid):
     residual = np.asarray(residual, np.float64).reshape(-1)
     confidence = np.asarray(confidence, np.float64).reshape(-1)
     if not residual.shape[0] == confidence.shape[0] == xyz.shape[0]:
-        raise ValueError(f"xyz (n, 3), residual (n,), confidence (n,) disagree: {xyz.shape}, "
-                         f"{residual.shape}, {confidence.shape}")
+        raise ValueError(
+            f"xyz (n, 3), residual (n,), confidence (n,) disagree: {xyz.shape}, "
+            f"{residual.shape}, {confidence.shape}"
+        )
     keep = np.ones(xyz.shape[0], bool) if valid is None else np.asarray(valid, bool).reshape(-1)
     keep = keep & np.all(np.isfinite(xyz), 1) & np.isfinite(residual) & np.isfinite(confidence)
     return xyz[keep], residual[keep], confidence[keep]
@@ -40,7 +42,10 @@ def _valid_rows(xyz, residual, confidence, valid):
 def write_points_csv(path, xyz, residual, confidence, valid=None) -> Path:
     """Write the valid, finite points to ``path`` (CSV, header :data:`HEADER`)."""
     xyz, res, conf = _valid_rows(xyz, residual, confidence, valid)
-    body = "".join(f"{x:.6f},{y:.6f},{z:.6f},{r:.6g},{c:.6g}\n" for (x, y, z), r, c in zip(xyz, res, conf, strict=True))
+    body = "".join(
+        f"{x:.6f},{y:.6f},{z:.6f},{r:.6g},{c:.6g}\n"
+        for (x, y, z), r, c in zip(xyz, res, conf, strict=True)
+    )
     text = HEADER + "\n" + body
 
     def write(tmp):
@@ -57,10 +62,14 @@ def read_points_csv(path) -> dict[str, np.ndarray]:
         raise FileNotFoundError(f"{path}: no such file")
     lines = path.read_text().splitlines()
     if not lines or lines[0].strip() != HEADER:
-        raise ValueError(f"{path}: header must be exactly {HEADER!r}, got {lines[0] if lines else ''!r}")
+        raise ValueError(
+            f"{path}: header must be exactly {HEADER!r}, got {lines[0] if lines else ''!r}"
+        )
     rows = [ln for ln in lines[1:] if ln.strip()]
     try:
-        data = np.array([[float(v) for v in ln.split(",")] for ln in rows], np.float64).reshape(-1, 5)
+        data = np.array([[float(v) for v in ln.split(",")] for ln in rows], np.float64).reshape(
+            -1, 5
+        )
     except ValueError as err:
         raise ValueError(f"{path}: every row needs 5 numbers ({err})") from None
     return {"xyz": data[:, :3], "residual": data[:, 3], "confidence": data[:, 4]}
@@ -91,7 +100,12 @@ def write_surface(path, x, y, z, *, curvature: dict | None = None, support=None)
     if support is not None:
         fields["support"] = np.asarray(support, np.uint8)
     if path.suffix == ".npz":
-        arrays = {"x_mm": x, "y_mm": y, "z_mm": z, **{k: v for k, v in fields.items() if k != "height_mm"}}
+        arrays = {
+            "x_mm": x,
+            "y_mm": y,
+            "z_mm": z,
+            **{k: v for k, v in fields.items() if k != "height_mm"},
+        }
         return _atomic(path, lambda tmp: np.savez(tmp, **arrays), ".npz")
     if path.suffix != ".vts":
         raise ValueError(f"{path}: surface file must end in .vts or .npz")

@@ -120,7 +120,9 @@ class RawFramesStack(Stack):
         view = memoryview(out.reshape(-1).view(np.uint8))
         got = os.preadv(self._fd(file), [view], offset)
         if got != out.nbytes:
-            raise ValueError(f"{file}: truncated (wanted {out.nbytes} bytes at offset {offset}, got {got})")
+            raise ValueError(
+                f"{file}: truncated (wanted {out.nbytes} bytes at offset {offset}, got {got})"
+            )
 
     def _frames(self, i0, i1):
         out = np.empty((i1 - i0, *self.frame_shape), self.dtype)
@@ -188,7 +190,9 @@ def _tiff_frames(file: Path) -> tuple[tuple[int, ...], np.dtype, list, bool]:
             if len(shape) == 2:
                 shape = (1, *shape)
             if len(shape) != 3:
-                raise ValueError(f"{file}: expected grey-scale frames, got a TIFF series of shape {shape}")
+                raise ValueError(
+                    f"{file}: expected grey-scale frames, got a TIFF series of shape {shape}"
+                )
             frame_bytes = shape[1] * shape[2] * dtype.itemsize
             if series.dataoffset is not None:
                 locs = [(str(file), series.dataoffset + i * frame_bytes) for i in range(shape[0])]
@@ -215,7 +219,9 @@ def open_stack(path: str | Path | np.ndarray) -> Stack:
         if arr.ndim == 2:
             arr = arr[None]
         if arr.ndim != 3 or not arr.flags.c_contiguous:
-            raise ValueError(f"{path}: expected a C-ordered (n_frames, H, W) array, got shape {arr.shape}")
+            raise ValueError(
+                f"{path}: expected a C-ordered (n_frames, H, W) array, got shape {arr.shape}"
+            )
         off, shape, dtype = arr.offset, arr.shape, arr.dtype
         del arr
         fb = shape[1] * shape[2] * dtype.itemsize
@@ -224,7 +230,9 @@ def open_stack(path: str | Path | np.ndarray) -> Stack:
         shape, dtype, locs, raw = _tiff_frames(path)
         cls = RawFramesStack if raw else DecodedFramesStack
         return cls(name, shape, dtype, locs)
-    if path.is_dir() and (path.suffix == ".zarr" or (path / "zarr.json").exists() or (path / ".zarray").exists()):
+    if path.is_dir() and (
+        path.suffix == ".zarr" or (path / "zarr.json").exists() or (path / ".zarray").exists()
+    ):
         import zarr
 
         try:
@@ -240,7 +248,11 @@ def open_stack(path: str | Path | np.ndarray) -> Stack:
             raise ValueError(f"{path}: expected a (n_frames, H, W) Zarr array, got shape {z.shape}")
         return ZarrStack(z, name)
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in TIFF_SUFFIXES and not p.name.startswith("."))
+        files = sorted(
+            p
+            for p in path.iterdir()
+            if p.suffix.lower() in TIFF_SUFFIXES and not p.name.startswith(".")
+        )
         if not files:
             raise ValueError(f"{path}: folder holds no .tif/.tiff files")
         first_shape, dtype, _, _ = _tiff_frames(files[0])
@@ -256,7 +268,9 @@ def open_stack(path: str | Path | np.ndarray) -> Stack:
             all_raw &= raw
         n = len(files)
         if not all_raw:
-            return DecodedFramesStack(name, (n, *first_shape[1:]), dtype, [(str(f), 0) for f in files])
+            return DecodedFramesStack(
+                name, (n, *first_shape[1:]), dtype, [(str(f), 0) for f in files]
+            )
         return RawFramesStack(name, (n, *first_shape[1:]), dtype, locs)
     raise ValueError(f"{path}: not a stack (expected a folder of TIFFs, .tif/.tiff, .npy or .zarr)")
 
@@ -269,11 +283,17 @@ class StackWriter:
     """
 
     def __init__(self, path: str | Path, shape: tuple[int, int, int], dtype):
-        self.path, self.shape, self.dtype = Path(path), tuple(int(s) for s in shape), np.dtype(dtype)
+        self.path, self.shape, self.dtype = (
+            Path(path),
+            tuple(int(s) for s in shape),
+            np.dtype(dtype),
+        )
         if len(self.shape) != 3 or min(self.shape) < 1:
             raise ValueError(f"{path}: writer needs a (n_frames, H, W) shape, got {shape}")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(
+            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp"
+        )
         os.close(fd)
         self._tmp = Path(tmp)
         try:
@@ -281,7 +301,9 @@ class StackWriter:
                 mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=self.dtype, shape=self.shape)
                 offset = mm.offset
             elif self.path.suffix in TIFF_SUFFIXES:
-                mm = tifffile.memmap(tmp, shape=self.shape, dtype=self.dtype, photometric="minisblack")
+                mm = tifffile.memmap(
+                    tmp, shape=self.shape, dtype=self.dtype, photometric="minisblack"
+                )
                 offset = mm.offset
             else:
                 raise ValueError(f"{path}: output must end in .tif, .tiff or .npy")
@@ -303,14 +325,22 @@ class StackWriter:
         """Write ``frames`` ``(n, H, W)`` at frame index ``i0``."""
         frames = np.asarray(frames)
         if frames.shape[1:] != self.shape[1:] or not 0 <= i0 <= i0 + len(frames) <= self.shape[0]:
-            raise ValueError(f"{self.path}: frames {frames.shape} at {i0} do not fit stack {self.shape}")
+            raise ValueError(
+                f"{self.path}: frames {frames.shape} at {i0} do not fit stack {self.shape}"
+            )
         self._pwrite(frames, self._offset + i0 * self.n_pixels * self.dtype.itemsize)
 
     def write_pixels(self, p0: int, block: np.ndarray) -> None:
         """Write ``block`` ``(n_frames, b)`` at flat pixel ``p0`` of every frame."""
         block = np.ascontiguousarray(block, self.dtype)
-        if block.ndim != 2 or block.shape[0] != self.shape[0] or not 0 <= p0 <= p0 + block.shape[1] <= self.n_pixels:
-            raise ValueError(f"{self.path}: pixel block {block.shape} at {p0} does not fit stack {self.shape}")
+        if (
+            block.ndim != 2
+            or block.shape[0] != self.shape[0]
+            or not 0 <= p0 <= p0 + block.shape[1] <= self.n_pixels
+        ):
+            raise ValueError(
+                f"{self.path}: pixel block {block.shape} at {p0} does not fit stack {self.shape}"
+            )
         step, fb = self.dtype.itemsize, self.n_pixels * self.dtype.itemsize
         for j in range(self.shape[0]):
             self._pwrite(block[j], self._offset + j * fb + p0 * step)

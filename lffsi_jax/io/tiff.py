@@ -26,6 +26,12 @@ def read_tiff(path: str | Path, *, bit_depth: int | None = None) -> np.ndarray:
         raise ValueError(f"{path}: cannot read as TIFF ({err})") from None
     if img.ndim != 2:
         raise ValueError(f"{path}: expected one 2D image, got shape {img.shape}")
-    if bit_depth is not None and np.issubdtype(img.dtype, np.integer) and int(img.max()) >= 2**bit_depth:
-        raise ValueError(f"{path}: values up to {int(img.max())} exceed the camera's {bit_depth}-bit range")
+    if (
+        bit_depth is not None
+        and np.issubdtype(img.dtype, np.integer)
+        and int(img.max()) >= 2**bit_depth
+    ):
+        raise ValueError(
+            f"{path}: values up to {int(img.max())} exceed the camera's {bit_depth}-bit range"
+        )
     return img

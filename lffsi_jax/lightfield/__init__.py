@@ -23,8 +23,22 @@ from lffsi_jax.lightfield._grid import (
 from lffsi_jax.lightfield._sample import bilinear, median3x3
 
 __all__ = [
-    "KERNELS", "STATUS", "LensletGrid", "LightField", "aperture_radius", "bilinear", "decode", "fit_grid",
-    "footprint_uv", "grid_from_arrays", "grid_to_arrays",
-    "load_grid", "median3x3", "perspective_views", "resample_rows", "row_shift", "save_grid",
+    "KERNELS",
+    "STATUS",
+    "LensletGrid",
+    "LightField",
+    "aperture_radius",
+    "bilinear",
+    "decode",
+    "fit_grid",
+    "footprint_uv",
+    "grid_from_arrays",
+    "grid_to_arrays",
+    "load_grid",
+    "median3x3",
+    "perspective_views",
+    "resample_rows",
+    "row_shift",
+    "save_grid",
     "views_numpy_reference",
 ]

@@ -20,10 +20,12 @@ _SIGNIFICANCE = 200.0  # lattice peak / median spectral power: noise alone gives
 
 def _peak_subbin(p: np.ndarray, iy: int, ix: int) -> tuple[float, float]:
     """Sub-bin peak position by a parabola through the log power along each axis."""
+
     def vertex(a, b, c):
         a, b, c = (math.log(max(v, 1e-30)) for v in (a, b, c))
         den = a - 2 * b + c
         return 0.0 if den >= 0 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+
     n = p.shape[0]
     dy = vertex(p[(iy - 1) % n, ix], p[iy, ix], p[(iy + 1) % n, ix])
     dx = vertex(p[iy, (ix - 1) % n], p[iy, ix], p[iy, (ix + 1) % n])
@@ -38,7 +40,7 @@ def reciprocal_peaks(white: np.ndarray, pitch_px: float | None, name: str):
     if n < 32:
         raise ValueError(f"{name}: image {w}×{h} px is too small to show a lenslet lattice")
     y0, x0 = (h - n) // 2, (w - n) // 2
-    crop = np.asarray(white[y0:y0 + n, x0:x0 + n], dtype=np.float64)
+    crop = np.asarray(white[y0 : y0 + n, x0 : x0 + n], dtype=np.float64)
     crop = crop - crop.mean()
     win = np.hanning(n)
     spec = np.fft.fftshift(np.fft.fft2(crop * np.outer(win, win)))
@@ -60,7 +62,8 @@ def reciprocal_peaks(white: np.ndarray, pitch_px: float | None, name: str):
             f"{name}: the white image shows no microlens lattice (strongest periodic component is "
             f"{ratio:.1f}× the median spectral power, need ≥ {_SIGNIFICANCE:.0f}); check that it is a "
             "flat-field image of the microlens array, in focus and not saturated"
-            + ("" if pitch_px is None else f", and that the pitch hint {pitch_px} px is right"))
+            + ("" if pitch_px is None else f", and that the pitch hint {pitch_px} px is right")
+        )
     is_max = (power == ndimage.maximum_filter(power, size=3, mode="wrap")) & (power > 0.05 * pmax)
     iy, ix = np.nonzero(is_max)
     ks, ps = [], []
@@ -86,17 +89,23 @@ def _choose_basis(ks, ps, lattice, name):
             continue
         best = k if best is None or nk < np.linalg.norm(best) - 1e-9 else best
     if best is None:
-        raise ValueError(f"{name}: the white image shows only one family of lenslet rows; "
-                         "the lattice needs two independent periodicities")
+        raise ValueError(
+            f"{name}: the white image shows only one family of lenslet rows; "
+            "the lattice needs two independent periodicities"
+        )
     k2 = best if np.dot(k1, best) >= 0 else -best
     angle = math.degrees(math.acos(np.clip(np.dot(k1, k2) / (n1 * np.linalg.norm(k2)), -1, 1)))
     found = "rectangular" if abs(angle - 90) < 10 else "hexagonal" if abs(angle - 60) < 10 else None
     if found is None:
-        raise ValueError(f"{name}: the lattice's reciprocal vectors are {angle:.1f}° apart; "
-                         "neither rectangular (90°) nor hexagonal (60°)")
+        raise ValueError(
+            f"{name}: the lattice's reciprocal vectors are {angle:.1f}° apart; "
+            "neither rectangular (90°) nor hexagonal (60°)"
+        )
     if lattice != "auto" and lattice != found:
-        raise ValueError(f"{name}: lattice={lattice!r} was requested but the white image shows a "
-                         f"{found} lattice (reciprocal vectors {angle:.1f}° apart)")
+        raise ValueError(
+            f"{name}: lattice={lattice!r} was requested but the white image shows a "
+            f"{found} lattice (reciprocal vectors {angle:.1f}° apart)"
+        )
     return k1, k2, found
 
 
@@ -109,8 +118,10 @@ def _lattice_vectors(a1, a2, kind):
     if kind == "rectangular":
         rest = [c for c in short if abs(np.dot(c, e_s)) < 0.5 * np.dot(e_s, e_s)]
         return e_s, max(rest, key=lambda c: c[1] / np.linalg.norm(c))
-    d = max((c for c in short if np.dot(c, e_s) > 0 and abs(np.dot(c, e_s)) < 0.9 * np.dot(e_s, e_s)),
-            key=lambda c: c[1])
+    d = max(
+        (c for c in short if np.dot(c, e_s) > 0 and abs(np.dot(c, e_s)) < 0.9 * np.dot(e_s, e_s)),
+        key=lambda c: c[1],
+    )
     return e_s, d - 0.5 * e_s
 
 
@@ -127,8 +138,12 @@ def coarse_lattice(white: np.ndarray, lattice: str, pitch_px: float | None, name
     centre = (n - 1) / 2
     yy, xx = np.mgrid[0:n, 0:n].astype(float)
     weighted = crop * np.outer(win, win)
-    phases = [np.angle(np.sum(weighted * np.exp(-2j * np.pi * (k[0] * (xx - centre) + k[1] * (yy - centre)))))
-              for k in (k1, k2)]
+    phases = [
+        np.angle(
+            np.sum(weighted * np.exp(-2j * np.pi * (k[0] * (xx - centre) + k[1] * (yy - centre))))
+        )
+        for k in (k1, k2)
+    ]
     offset = amat @ (-np.asarray(phases) / (2 * np.pi))
     origin = corner + centre + offset
     return kind, origin, np.stack([e_s, e_t])
@@ -146,7 +161,12 @@ def index_lattice(kind: str, origin, basis, shape) -> tuple[np.ndarray, int, int
     jj, ii = np.meshgrid(j, i, indexing="ij")
     sc = ii + (0.5 * np.mod(jj, 2) if kind == "hexagonal" else 0.0)
     px = origin + sc[..., None] * basis[0] + jj[..., None] * basis[1]
-    on = (px[..., 0] >= -0.5) & (px[..., 0] <= w - 0.5) & (px[..., 1] >= -0.5) & (px[..., 1] <= h - 0.5)
+    on = (
+        (px[..., 0] >= -0.5)
+        & (px[..., 0] <= w - 0.5)
+        & (px[..., 1] >= -0.5)
+        & (px[..., 1] <= h - 0.5)
+    )
     if on.sum() < 4:
         raise ValueError("fewer than 4 lenslet centres fall on the sensor")
     sc, tj = sc[on], jj[on]

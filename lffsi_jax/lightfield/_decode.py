@@ -68,26 +68,40 @@ class LightField(eqx.Module):
         return self.data[iv, iu]
 
 
-def sample(image: Float[Array, "H W"], px: Float[Array, "... 2"], kernel: str, center=None,
-           radius=None) -> Float[Array, "..."]:
+def sample(
+    image: Float[Array, "H W"], px: Float[Array, "... 2"], kernel: str, center=None, radius=None
+) -> Float[Array, "..."]:
     """``image`` sampled at pixel positions ``px`` (column, row) with a ``KERNELS`` kernel; the
     Gaussian's taps stay within ``radius`` px of the microimage ``center`` (``gaussian``)."""
     sigma = KERNELS[kernel]
-    return gaussian(image, px, sigma, center=center, radius=radius) if sigma > 0 else bilinear(image, px)
+    return (
+        gaussian(image, px, sigma, center=center, radius=radius)
+        if sigma > 0
+        else bilinear(image, px)
+    )
 
 
 def _sample_views(raw, centers, uv, chunk, kernel="bilinear"):
     """(k, n_t, n_s) samples of ``raw`` at centers + uv by ``kernel``, ``chunk`` views at a time."""
     k = uv.shape[0]
     n_chunks = -(-k // chunk)
-    pad = jnp.concatenate([uv, jnp.zeros((n_chunks * chunk - k, 2), uv.dtype)]).reshape(n_chunks, chunk, 2)
+    pad = jnp.concatenate([uv, jnp.zeros((n_chunks * chunk - k, 2), uv.dtype)]).reshape(
+        n_chunks, chunk, 2
+    )
 
-    radius = 0.5 * jnp.linalg.norm(centers[0, 1] - centers[0, 0]) - 0.5 if centers.shape[1] > 1 else None
+    radius = (
+        0.5 * jnp.linalg.norm(centers[0, 1] - centers[0, 0]) - 0.5 if centers.shape[1] > 1 else None
+    )
     c = jnp.broadcast_to(centers[None], (chunk, *centers.shape))
 
     def one_chunk(uvc):
-        return sample(raw, centers[None] + uvc[:, None, None, :], kernel,
-                      None if radius is None else c, radius)
+        return sample(
+            raw,
+            centers[None] + uvc[:, None, None, :],
+            kernel,
+            None if radius is None else c,
+            radius,
+        )
 
     out = jax.lax.map(one_chunk, pad)
     return out.reshape(n_chunks * chunk, *centers.shape[:2])[:k]
@@ -108,14 +122,18 @@ def _decode_kernel(raw, dark, white, centers, uv, chunk, kernel="bilinear", stat
     vals = jnp.where(lit, vals / jnp.maximum(wv, 1e-12), 0.0)
     if status is None:
         return vals
-    bad = (~lit | (status == STATUS.index("missing"))[None]) & (status != STATUS.index("edge"))[None]
+    bad = (~lit | (status == STATUS.index("missing"))[None]) & (status != STATUS.index("edge"))[
+        None
+    ]
     return fill_lenslets(vals, bad)
 
 
 def _prepare(raw, grid: LensletGrid, dark, white):
     raw = jnp.asarray(raw)
     if raw.shape != grid.image_shape:
-        raise ValueError(f"raw image shape {raw.shape} differs from the grid's image shape {grid.image_shape}")
+        raise ValueError(
+            f"raw image shape {raw.shape} differs from the grid's image shape {grid.image_shape}"
+        )
     d = jnp.zeros((), jnp.float32) if dark is None else jnp.asarray(dark, jnp.float32)
     if d.ndim and d.shape != raw.shape:
         raise ValueError(f"dark image shape {d.shape} differs from the raw image's {raw.shape}")
@@ -124,7 +142,9 @@ def _prepare(raw, grid: LensletGrid, dark, white):
     if white is not None:
         w = jnp.asarray(white, jnp.float32)
         if w.shape != raw.shape:
-            raise ValueError(f"white image shape {w.shape} differs from the raw image's {raw.shape}")
+            raise ValueError(
+                f"white image shape {w.shape} differs from the raw image's {raw.shape}"
+            )
         w = jnp.maximum(w - d, 0.0)
     return raw, d, w
 
@@ -168,9 +188,17 @@ def decode(
     ax = (jnp.arange(n_uv, dtype=jnp.float32) - n_uv // 2) * jnp.float32(uv_step)
     vv, uu = jnp.meshgrid(ax, ax, indexing="ij")
     uv = jnp.stack([uu.reshape(-1), vv.reshape(-1)], axis=-1)
-    vals = _decode_kernel(raw, d, w, grid.centers, uv, _chunk_for(grid, n_uv * n_uv),
-                          status=grid.status)
-    return LightField(vals.reshape(n_uv, n_uv, grid.n_t, grid.n_s), ax, ax, grid.st_coords(), grid.valid, grid.kind)
+    vals = _decode_kernel(
+        raw, d, w, grid.centers, uv, _chunk_for(grid, n_uv * n_uv), status=grid.status
+    )
+    return LightField(
+        vals.reshape(n_uv, n_uv, grid.n_t, grid.n_s),
+        ax,
+        ax,
+        grid.st_coords(),
+        grid.valid,
+        grid.kind,
+    )
 
 
 def resample_rows(views: Float[Array, "k n_t n_s"], kind: str, resample: int):
@@ -196,12 +224,16 @@ def resample_rows(views: Float[Array, "k n_t n_s"], kind: str, resample: int):
 
 
 @partial(jax.jit, static_argnames=("kind", "resample", "chunk", "kernel"))
-def _views_kernel(raw, dark, white, centers, uv, *, kind, resample, chunk, kernel="bilinear",
-                  status=None):
+def _views_kernel(
+    raw, dark, white, centers, uv, *, kind, resample, chunk, kernel="bilinear", status=None
+):
     vals = _decode_kernel(raw, dark, white, centers, uv, chunk, kernel, status)
     if kind == "rectangular" and resample == 1:
-        t, s = jnp.meshgrid(jnp.arange(centers.shape[0], dtype=jnp.float32),
-                            jnp.arange(centers.shape[1], dtype=jnp.float32), indexing="ij")
+        t, s = jnp.meshgrid(
+            jnp.arange(centers.shape[0], dtype=jnp.float32),
+            jnp.arange(centers.shape[1], dtype=jnp.float32),
+            indexing="ij",
+        )
         return vals, jnp.stack([s, t], axis=-1)
     return resample_rows(vals, kind, resample)
 
@@ -250,8 +282,18 @@ def perspective_views(
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {tuple(KERNELS)}, got {kernel!r}")
     raw, d, w = _prepare(raw, grid, dark, white)
-    return _views_kernel(raw, d, w, grid.centers, uv, kind=grid.kind, resample=int(resample),
-                         chunk=_chunk_for(grid, uv.shape[0]), kernel=kernel, status=grid.status)
+    return _views_kernel(
+        raw,
+        d,
+        w,
+        grid.centers,
+        uv,
+        kind=grid.kind,
+        resample=int(resample),
+        chunk=_chunk_for(grid, uv.shape[0]),
+        kernel=kernel,
+        status=grid.status,
+    )
 
 
 def views_numpy_reference(raw: np.ndarray, centers: np.ndarray, uv: np.ndarray) -> np.ndarray:

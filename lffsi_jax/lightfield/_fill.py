@@ -19,11 +19,12 @@ def _neighbour_sum(x: Float[Array, "k n_t n_s"]) -> Float[Array, "k n_t n_s"]:
     """Sum over the 3×3 lenslet neighbourhood (zero outside the array)."""
     n_t, n_s = x.shape[1:]
     p = jnp.pad(x, ((0, 0), (1, 1), (1, 1)))
-    return sum(p[:, i:i + n_t, j:j + n_s] for i in range(3) for j in range(3))
+    return sum(p[:, i : i + n_t, j : j + n_s] for i in range(3) for j in range(3))
 
 
-def fill_lenslets(views: Float[Array, "k n_t n_s"], bad: Bool[Array, "k n_t n_s"]
-                  ) -> Float[Array, "k n_t n_s"]:
+def fill_lenslets(
+    views: Float[Array, "k n_t n_s"], bad: Bool[Array, "k n_t n_s"]
+) -> Float[Array, "k n_t n_s"]:
     """``views`` with the ``bad`` samples replaced by the mean of their good 3×3 neighbours,
     repeated ``_RINGS`` times so filled samples feed the next ring; samples with no good
     neighbour within ``_RINGS`` lenslets keep their value."""

@@ -63,8 +63,9 @@ def _flat_field(img, pitch):
     small = sm[0] / np.maximum(sm[1], 1e-12)
     rows = (np.arange(h) + 0.5) / f - 0.5  # pixel centres in block coordinates
     cols = (np.arange(w) + 0.5) / f - 0.5
-    mean = ndimage.map_coordinates(small, np.meshgrid(rows, cols, indexing="ij"), order=1,
-                                   mode="nearest")
+    mean = ndimage.map_coordinates(
+        small, np.meshgrid(rows, cols, indexing="ij"), order=1, mode="nearest"
+    )
     lit = mean > 0.02 * mean.max()
     return jnp.asarray(np.where(lit, a / np.where(lit, mean, 1.0), 0.0), jnp.float32)
 
@@ -74,12 +75,23 @@ _FIT_FILL = 0.95  # lattice-fit lenslets: light ≥ this fraction of the brighte
 # reciprocal lattice vectors in lattice units (k·q, q = (s_c, t_c)): the first three shells
 _HARMONICS = {
     "rectangular": ((1.0, 0.0), (0.0, 1.0), (1.0, 1.0), (1.0, -1.0), (2.0, 0.0), (0.0, 2.0)),
-    "hexagonal": ((1.0, -0.5), (0.0, 1.0), (1.0, 0.5), (1.0, 1.5), (1.0, -1.5), (2.0, 0.0),
-                  (2.0, -1.0), (0.0, 2.0), (2.0, 1.0)),
+    "hexagonal": (
+        (1.0, -0.5),
+        (0.0, 1.0),
+        (1.0, 0.5),
+        (1.0, 1.5),
+        (1.0, -1.5),
+        (2.0, 0.0),
+        (2.0, -1.0),
+        (0.0, 2.0),
+        (2.0, 1.0),
+    ),
 }
 
-_FUNDAMENTAL = {k: jnp.asarray([1.0 if i < (2 if k == "rectangular" else 3) else 0.0 for i in range(len(v))])
-                for k, v in _HARMONICS.items()}
+_FUNDAMENTAL = {
+    k: jnp.asarray([1.0 if i < (2 if k == "rectangular" else 3) else 0.0 for i in range(len(v))])
+    for k, v in _HARMONICS.items()
+}
 
 
 def _patches(img, base, hx, hy):
@@ -112,10 +124,16 @@ def _measure_row(img, flat, centres, basis, kind, hx, hy):
     ry = oy[None] - (centres - base)[:, 1, None, None]
     qs = rx * binv[0, 0] + ry * binv[1, 0]
     qt = rx * binv[0, 1] + ry * binv[1, 1]
-    win = (jnp.where(jnp.abs(qs) < 1.0, jnp.cos(0.5 * jnp.pi * qs) ** 2, 0.0)
-           * jnp.where(jnp.abs(qt) < 1.0, jnp.cos(0.5 * jnp.pi * qt) ** 2, 0.0)) * fvals
+    win = (
+        jnp.where(jnp.abs(qs) < 1.0, jnp.cos(0.5 * jnp.pi * qs) ** 2, 0.0)
+        * jnp.where(jnp.abs(qt) < 1.0, jnp.cos(0.5 * jnp.pi * qt) ** 2, 0.0)
+    ) * fvals
     ks = jnp.asarray(_HARMONICS[kind], jnp.float32)  # (m, 2)
-    theta = 2.0 * jnp.pi * (ks[:, 0, None, None, None] * qs[None] + ks[:, 1, None, None, None] * qt[None])
+    theta = (
+        2.0
+        * jnp.pi
+        * (ks[:, 0, None, None, None] * qs[None] + ks[:, 1, None, None, None] * qt[None])
+    )
     re = jnp.sum(win[None] * jnp.cos(theta), axis=(2, 3)).T  # (n, m)
     im = -jnp.sum(win[None] * jnp.sin(theta), axis=(2, 3)).T
     b = -jnp.arctan2(im, re) / (2.0 * jnp.pi)  # k_m·δq mod 1
@@ -180,7 +198,7 @@ def _all_neighbours(mask, kind):
     """True where every lattice neighbour of a lenslet exists and is in ``mask``."""
     p = jnp.pad(mask, 1, constant_values=False)
     n_t, n_s = mask.shape
-    sh = lambda dt, ds: p[1 + dt:1 + dt + n_t, 1 + ds:1 + ds + n_s]  # noqa: E731
+    sh = lambda dt, ds: p[1 + dt : 1 + dt + n_t, 1 + ds : 1 + ds + n_s]  # noqa: E731
     out = mask & sh(0, -1) & sh(0, 1)
     if kind == "rectangular":
         return out & sh(-1, 0) & sh(1, 0)
@@ -193,7 +211,9 @@ def _all_neighbours(mask, kind):
 @partial(jax.jit, static_argnames=("kind", "n_s", "n_t", "hx", "hy", "rounds"))
 def _refine(img, flat, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, rounds):
     hh, ww = img.shape
-    t, s = jnp.meshgrid(jnp.arange(n_t, dtype=jnp.float32), jnp.arange(n_s, dtype=jnp.float32), indexing="ij")
+    t, s = jnp.meshgrid(
+        jnp.arange(n_t, dtype=jnp.float32), jnp.arange(n_s, dtype=jnp.float32), indexing="ij"
+    )
     st = jnp.stack([s + row_shift(kind, t), t], axis=-1).reshape(-1, 2)
 
     def one_round(carry, _):
@@ -203,16 +223,21 @@ def _refine(img, flat, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, round
         meas, photo = jax.lax.map(lambda c: _measure_row(img, flat, c, basis, kind, hx, hy), model)
         light, ring, smooth = photo[..., 0], photo[..., 1], photo[..., 2]
         r = 0.5 * pitch + 0.5
-        inside = ((model[..., 0] - r >= -0.5 - 0.5) & (model[..., 0] + r <= ww - 0.5 + 0.5)
-                  & (model[..., 1] - r >= -0.5 - 0.5) & (model[..., 1] + r <= hh - 0.5 + 0.5))
+        inside = (
+            (model[..., 0] - r >= -0.5 - 0.5)
+            & (model[..., 0] + r <= ww - 0.5 + 0.5)
+            & (model[..., 1] - r >= -0.5 - 0.5)
+            & (model[..., 1] + r <= hh - 0.5 + 0.5)
+        )
         ref = jnp.nanpercentile(jnp.where(inside, light, jnp.nan), 90.0)
         valid = inside & (light >= min_fill * ref)
         # lenslets next to an invalid one see a lopsided neighbourhood: measure, don't fit
         # and vignetted ones (cut microimages) bias the phase: fit only fully lit lenslets (light
         # ≥ _FIT_FILL of the local maximum over the 3×3 lenslet neighbourhood, so a smooth natural
         # fall-off keeps them while a vignetting edge does not)
-        local = jax.lax.reduce_window(jnp.where(inside, smooth, 0.0), -jnp.inf, jax.lax.max,
-                                      (5, 5), (1, 1), "SAME")
+        local = jax.lax.reduce_window(
+            jnp.where(inside, smooth, 0.0), -jnp.inf, jax.lax.max, (5, 5), (1, 1), "SAME"
+        )
         lit = valid & (smooth >= _FIT_FILL * local) & (ring > 0)
         core = lit & _all_neighbours(lit, kind)
         origin, basis, inl = _affine_fit(st, meas.reshape(-1, 2), core.reshape(-1))
@@ -220,10 +245,18 @@ def _refine(img, flat, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, round
         return (origin, basis, meas, valid, inl.reshape(n_t, n_s), lit, status), None
 
     none = jnp.zeros((n_t, n_s), bool)
-    init = (origin, basis, jnp.zeros((n_t, n_s, 2)), none, none, none,
-            jnp.zeros((n_t, n_s), jnp.int8))
-    (origin, basis, meas, valid, inl, lit, status), _ = jax.lax.scan(one_round, init, None,
-                                                                     length=rounds)
+    init = (
+        origin,
+        basis,
+        jnp.zeros((n_t, n_s, 2)),
+        none,
+        none,
+        none,
+        jnp.zeros((n_t, n_s), jnp.int8),
+    )
+    (origin, basis, meas, valid, inl, lit, status), _ = jax.lax.scan(
+        one_round, init, None, length=rounds
+    )
     model = _model(kind, origin, basis, n_s, n_t)
     return origin, basis, model, meas, valid, inl, lit, status
 
@@ -269,36 +302,53 @@ def fit_grid(
         raise ValueError(f"dark image shape {dark.shape} differs from the {name}'s {white.shape}")
     bad = int(np.sum(~np.isfinite(white)) + np.sum(~np.isfinite(dark)))
     if bad:
-        raise ValueError(f"{name}: {bad} pixels of the white/dark images are NaN or infinite; "
-                         "replace them (e.g. by the dark level) before fitting the grid")
+        raise ValueError(
+            f"{name}: {bad} pixels of the white/dark images are NaN or infinite; "
+            "replace them (e.g. by the dark level) before fitting the grid"
+        )
     above = float(np.mean(white > dark))
     if above < 0.05:
-        raise ValueError(f"{name}: only {100 * above:.1f} % of its pixels are brighter than the "
-                         "dark frame; check that the white and dark images are not swapped and "
-                         "that the white image is exposed")
+        raise ValueError(
+            f"{name}: only {100 * above:.1f} % of its pixels are brighter than the "
+            "dark frame; check that the white and dark images are not swapped and "
+            "that the white image is exposed"
+        )
     if pitch_px is not None and not pitch_px > 2:
         raise ValueError(f"pitch_px must be > 2 px, got {pitch_px}")
     rough = np.asarray(median3x3(jnp.asarray(white - dark)))
     kind, origin, basis = coarse_lattice(rough, lattice, pitch_px, name)
     pitch = float(np.linalg.norm(basis[0]))
     if not 3.0 <= pitch <= min(white.shape) / 3:
-        raise ValueError(f"{name}: the lattice pitch found ({pitch:.2f} px) is implausible for a "
-                         f"{white.shape[1]}×{white.shape[0]} image; give pitch_px")
+        raise ValueError(
+            f"{name}: the lattice pitch found ({pitch:.2f} px) is implausible for a "
+            f"{white.shape[1]}×{white.shape[0]} image; give pitch_px"
+        )
     origin, n_s, n_t = index_lattice(kind, origin, basis, white.shape)
     img = _preprocess(jnp.asarray(white), jnp.asarray(dark))
     hx = math.ceil(abs(basis[0, 0]) + abs(basis[1, 0]) + 0.05 * pitch) + 1  # patch ⊇ window
     hy = math.ceil(abs(basis[0, 1]) + abs(basis[1, 1]) + 0.05 * pitch) + 1
     flat = _flat_field(img, pitch)
     origin, basis, model, _, valid, inl, lit, status = _refine(
-        img, flat, jnp.asarray(origin, jnp.float32), jnp.asarray(basis, jnp.float32),
-        jnp.float32(min_fill), kind=kind, n_s=n_s, n_t=n_t, hx=hx, hy=hy, rounds=int(rounds))
+        img,
+        flat,
+        jnp.asarray(origin, jnp.float32),
+        jnp.asarray(basis, jnp.float32),
+        jnp.float32(min_fill),
+        kind=kind,
+        n_s=n_s,
+        n_t=n_t,
+        hx=hx,
+        hy=hy,
+        rounds=int(rounds),
+    )
     n_in = int(jnp.sum(inl))
     if n_in < 6:
         raise ValueError(
             f"{name}: only {n_in} fully lit lenslets with lit neighbours could be measured "
             f"({int(jnp.sum(valid))} of {n_s}×{n_t} are lit); the lattice fit needs ≥ 6. Check "
             "the dark frame and the exposure, give pitch_px, or use a larger crop of the white "
-            "image")
+            "image"
+        )
     e_s = float(np.linalg.norm(basis[0]))
     cell = 0.5 * min(e_s, abs(float(np.linalg.det(basis))) / e_s)  # half the pitch / row spacing
     meas = symmetry_centres(flat, model, cell)

@@ -23,6 +23,7 @@ from lffsi_jax.lightfield._grid import LensletGrid
 _HALF = 4  # px beyond the disk that a local image keeps (the widest kernel reaches 3.5 px)
 _MAX_LENSLETS = 64  # fractional centre positions averaged over
 
+
 def _centroids(uv, fractions, radius, cut, *, size, kernel, supersample):
     """Mean over ``fractions`` of the footprint centroids; eager (a few hundred array ops: a jit
     of the 7 × 7-tap Gaussian would compile for ~20 s)."""
@@ -46,6 +47,7 @@ def _centroids(uv, fractions, radius, cut, *, size, kernel, supersample):
         return jnp.stack([sx, sy], -1) / jnp.maximum(s0, 1e-12)[:, None]
 
     return jnp.mean(jax.vmap(one)(fractions), axis=0)
+
 
 def footprint_uv(
     uv: Float[Array, "k 2"], kernel: str, radius_px: float, grid: LensletGrid | None = None
@@ -78,18 +80,32 @@ def footprint_uv(
             raise ValueError("the lenslet grid has no valid lenslets")
         frac = (c - np.round(c))[:: max(1, c.shape[0] // _MAX_LENSLETS)]
     uv = jnp.asarray(uv, jnp.float32)
-    size = 2 * int(np.ceil(float(radius_px) + float(jnp.max(jnp.abs(uv)) if uv.size else 0.0))) + 2 * _HALF + 1
+    size = (
+        2 * int(np.ceil(float(radius_px) + float(jnp.max(jnp.abs(uv)) if uv.size else 0.0)))
+        + 2 * _HALF
+        + 1
+    )
     size = max(size, 2 * int(np.ceil(float(radius_px))) + 2 * _HALF + 1)
     cut = float(radius_px) - 0.5 if grid is None else 0.5 * float(grid.pitch_px) - 0.5
-    return _centroids(uv, jnp.asarray(frac, jnp.float32), jnp.asarray(radius_px, jnp.float32), cut, size=size,
-                      kernel=kernel, supersample=6)
+    return _centroids(
+        uv,
+        jnp.asarray(frac, jnp.float32),
+        jnp.asarray(radius_px, jnp.float32),
+        cut,
+        size=size,
+        kernel=kernel,
+        supersample=6,
+    )
+
 
 def aperture_radius(white: Float[Array, "H W"], grid: LensletGrid) -> float:
     """Radius (px) of the lit microimage disk: √(A/π), A the median over the valid lenslets of a
     microimage's light divided by its centre value (dark-subtracted ``white``)."""
     w = np.asarray(white, np.float32)
     if w.shape != tuple(grid.image_shape):
-        raise ValueError(f"white image shape {w.shape} differs from the grid's image shape {grid.image_shape}")
+        raise ValueError(
+            f"white image shape {w.shape} differs from the grid's image shape {grid.image_shape}"
+        )
     rows, cols = np.indices(w.shape)
     px = jnp.asarray(np.stack([cols, rows], -1).reshape(-1, 2), jnp.float32)
     st, inside = (np.asarray(a) for a in grid.nearest_lenslet(px))
@@ -98,7 +114,13 @@ def aperture_radius(white: Float[Array, "H W"], grid: LensletGrid) -> float:
     from lffsi_jax.lightfield._sample import bilinear
 
     peak = np.asarray(bilinear(jnp.asarray(w), grid.centers)).reshape(-1)
-    ok = np.asarray(grid.valid).reshape(-1) & (peak > 0.5 * np.median(peak[peak > 0])) if np.any(peak > 0) else None
+    ok = (
+        np.asarray(grid.valid).reshape(-1) & (peak > 0.5 * np.median(peak[peak > 0]))
+        if np.any(peak > 0)
+        else None
+    )
     if ok is None or not ok.any():
-        raise ValueError("white image: no lit microimage centres; check the white image and the lenslet grid")
+        raise ValueError(
+            "white image: no lit microimage centres; check the white image and the lenslet grid"
+        )
     return float(np.sqrt(np.median(light[ok] / peak[ok]) / np.pi))

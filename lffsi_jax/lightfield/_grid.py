@@ -66,8 +66,20 @@ class LensletGrid(eqx.Module):
     residual: Float[Array, "n_t n_s 2"]
     status: Int[Array, "n_t n_s"]
 
-    def __init__(self, kind, image_shape, origin, basis, centers=None, valid=None, residual=None,
-                 status=None, *, n_s: int | None = None, n_t: int | None = None):
+    def __init__(
+        self,
+        kind,
+        image_shape,
+        origin,
+        basis,
+        centers=None,
+        valid=None,
+        residual=None,
+        status=None,
+        *,
+        n_s: int | None = None,
+        n_t: int | None = None,
+    ):
         if kind not in LATTICE_KINDS:
             raise ValueError(f"lattice kind must be one of {LATTICE_KINDS}, got {kind!r}")
         self.kind = kind
@@ -83,8 +95,11 @@ class LensletGrid(eqx.Module):
             raise ValueError(f"centers must have shape (n_t, n_s, 2), got {self.centers.shape}")
         shape = self.centers.shape[:2]
         self.valid = jnp.ones(shape, bool) if valid is None else jnp.asarray(valid, dtype=bool)
-        self.residual = jnp.zeros((*shape, 2), jnp.float32) if residual is None else jnp.asarray(
-            residual, dtype=jnp.float32)
+        self.residual = (
+            jnp.zeros((*shape, 2), jnp.float32)
+            if residual is None
+            else jnp.asarray(residual, dtype=jnp.float32)
+        )
         if status is None:
             status = jnp.where(self.valid, 0, STATUS.index("dark"))
         self.status = jnp.asarray(status, dtype=jnp.int8)
@@ -108,7 +123,10 @@ class LensletGrid(eqx.Module):
     @property
     def row_spacing_px(self) -> Float[Array, ""]:
         """Distance between rows of microimages, px."""
-        return jnp.abs(self.basis[0, 0] * self.basis[1, 1] - self.basis[0, 1] * self.basis[1, 0]) / self.pitch_px
+        return (
+            jnp.abs(self.basis[0, 0] * self.basis[1, 1] - self.basis[0, 1] * self.basis[1, 0])
+            / self.pitch_px
+        )
 
     @property
     def rotation(self) -> Float[Array, ""]:
@@ -134,7 +152,9 @@ class LensletGrid(eqx.Module):
     def to_st(self, px: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
         """Pixel coordinates (column, row) → continuous lenslet coordinates (s_c, t_c)."""
         px = jnp.asarray(px, jnp.float32)
-        return (px - jnp.reshape(self.origin, (1,) * (px.ndim - 1) + (2,))) @ jnp.linalg.inv(self.basis)
+        return (px - jnp.reshape(self.origin, (1,) * (px.ndim - 1) + (2,))) @ jnp.linalg.inv(
+            self.basis
+        )
 
     def lenslet_pixel(self, s, t) -> Float[Array, "... 2"]:
         """Lattice-model microimage centre of lenslet (s, t), px."""
@@ -169,7 +189,9 @@ class LensletGrid(eqx.Module):
 
 
 def _model(kind, origin, basis, n_s, n_t):
-    t, s = jnp.meshgrid(jnp.arange(n_t, dtype=jnp.float32), jnp.arange(n_s, dtype=jnp.float32), indexing="ij")
+    t, s = jnp.meshgrid(
+        jnp.arange(n_t, dtype=jnp.float32), jnp.arange(n_s, dtype=jnp.float32), indexing="ij"
+    )
     st = jnp.stack([s + row_shift(kind, t), t], axis=-1)
     return st @ basis + jnp.reshape(origin, (1, 1, 2))
 
@@ -196,17 +218,34 @@ def grid_from_arrays(arrays, prefix: str = "grid/", *, source: str = "arrays") -
     keys = ("format", "kind", "image_shape", "origin", "basis", "centers", "valid", "residual")
     missing = [k for k in keys if f"{prefix}{k}" not in arrays]
     if missing:
-        raise ValueError(f"{source}: not a lenslet grid (missing {', '.join(prefix + k for k in missing)})")
+        raise ValueError(
+            f"{source}: not a lenslet grid (missing {', '.join(prefix + k for k in missing)})"
+        )
     if str(arrays[f"{prefix}format"]) != _FORMAT:
-        raise ValueError(f"{source}: unknown grid format {arrays[f'{prefix}format']!s} (expected {_FORMAT})")
+        raise ValueError(
+            f"{source}: unknown grid format {arrays[f'{prefix}format']!s} (expected {_FORMAT})"
+        )
     g = {k: np.asarray(arrays[f"{prefix}{k}"]) for k in keys[1:]}
     status = np.asarray(arrays[f"{prefix}status"]) if f"{prefix}status" in arrays else None
-    if status is not None and (status.shape != g["valid"].shape or status.min(initial=0) < 0
-                               or status.max(initial=0) >= len(STATUS)):
-        raise ValueError(f"{source}: {prefix}status must hold codes 0…{len(STATUS) - 1} of shape "
-                         f"{g['valid'].shape}, got shape {status.shape}")
-    return LensletGrid(str(g["kind"]), tuple(int(v) for v in g["image_shape"]), g["origin"], g["basis"],
-                       g["centers"], g["valid"], g["residual"], status)
+    if status is not None and (
+        status.shape != g["valid"].shape
+        or status.min(initial=0) < 0
+        or status.max(initial=0) >= len(STATUS)
+    ):
+        raise ValueError(
+            f"{source}: {prefix}status must hold codes 0…{len(STATUS) - 1} of shape "
+            f"{g['valid'].shape}, got shape {status.shape}"
+        )
+    return LensletGrid(
+        str(g["kind"]),
+        tuple(int(v) for v in g["image_shape"]),
+        g["origin"],
+        g["basis"],
+        g["centers"],
+        g["valid"],
+        g["residual"],
+        status,
+    )
 
 
 def save_grid(grid: LensletGrid, path: str | Path) -> Path:

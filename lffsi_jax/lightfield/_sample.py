@@ -27,8 +27,14 @@ def bilinear(image: Float[Array, "H W"], px: Float[Array, "... 2"]) -> Float[Arr
     return top + fy * (bot - top)
 
 
-def gaussian(image: Float[Array, "H W"], px: Float[Array, "... 2"], sigma: float, half: int = 3,
-             center: Float[Array, "... 2"] | None = None, radius=None) -> Float[Array, "..."]:
+def gaussian(
+    image: Float[Array, "H W"],
+    px: Float[Array, "... 2"],
+    sigma: float,
+    half: int = 3,
+    center: Float[Array, "... 2"] | None = None,
+    radius=None,
+) -> Float[Array, "..."]:
     """Normalised Gaussian-weighted mean (σ = ``sigma`` px) of the ``(2·half + 1)²`` pixels around
     the nearest pixel to each position ``px`` (column, row); out-of-image taps count as 0.
 
@@ -77,7 +83,7 @@ def median3x3(image: Float[Array, "H W"]) -> Float[Array, "H W"]:
     shifted copies so XLA fuses it into one pass (removes hot and dead pixels)."""
     h, w = image.shape
     p = jnp.pad(image, 1, mode="edge")
-    v = [p[i:i + h, j:j + w] for i in range(3) for j in range(3)]
+    v = [p[i : i + h, j : j + w] for i in range(3) for j in range(3)]
     # Paeth's median-of-9 network
     for a, b in ((1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8)):
         v[a], v[b] = _sort2(v[a], v[b])

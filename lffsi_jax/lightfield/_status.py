@@ -17,19 +17,26 @@ MISSING = 0.25  # below this: "missing"
 _REACH = 2  # neighbourhood half-width, lenslets
 
 
-def local_median(light: Float[Array, "n_t n_s"], use: Bool[Array, "n_t n_s"]
-                 ) -> Float[Array, "n_t n_s"]:
+def local_median(
+    light: Float[Array, "n_t n_s"], use: Bool[Array, "n_t n_s"]
+) -> Float[Array, "n_t n_s"]:
     """Median of ``light`` over the ``use`` lenslets within ±2 lenslets (NaN where none)."""
     n_t, n_s = light.shape
     r = _REACH
     p = jnp.pad(jnp.where(use, light, jnp.nan), r, constant_values=jnp.nan)
-    stack = jnp.stack([p[r + dt:r + dt + n_t, r + ds:r + ds + n_s]
-                       for dt in range(-r, r + 1) for ds in range(-r, r + 1)])
+    stack = jnp.stack(
+        [
+            p[r + dt : r + dt + n_t, r + ds : r + ds + n_s]
+            for dt in range(-r, r + 1)
+            for ds in range(-r, r + 1)
+        ]
+    )
     return jnp.nanmedian(stack, axis=0)
 
 
-def lenslet_status(light: Float[Array, "n_t n_s"], inside: Bool[Array, "n_t n_s"],
-                   lit_level) -> Int[Array, "n_t n_s"]:
+def lenslet_status(
+    light: Float[Array, "n_t n_s"], inside: Bool[Array, "n_t n_s"], lit_level
+) -> Int[Array, "n_t n_s"]:
     """Status codes: ``edge`` (microimage off the sensor: ``~inside``), ``dark`` (neighbourhood
     median below ``lit_level``, counts), ``missing`` / ``dim`` (light below 25 % / 75 % of the
     neighbourhood median), ``dark`` (below ``lit_level`` although the neighbourhood is lit),

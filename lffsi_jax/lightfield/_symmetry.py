@@ -85,5 +85,11 @@ def symmetry_centres(
     """
     step = max(1, math.ceil(float(radius) / _MAX_TAPS))
     half = math.ceil(float(radius) / step) + 1
-    return _symmetry_kernel(jnp.asarray(img, jnp.float32), jnp.asarray(centres, jnp.float32),
-                            jnp.float32(radius), half=half, step=step, iters=int(iters))
+    return _symmetry_kernel(
+        jnp.asarray(img, jnp.float32),
+        jnp.asarray(centres, jnp.float32),
+        jnp.float32(radius),
+        half=half,
+        step=step,
+        iters=int(iters),
+    )

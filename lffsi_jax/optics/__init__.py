@@ -9,7 +9,23 @@ from lffsi_jax.optics._sampling import disc_samples, quasi_random
 from lffsi_jax.optics._trace import pixel_ray, project, ray_at, ray_through, trace
 
 __all__ = [
-    "LATTICES", "PRESETS", "Camera", "Lattice", "crop", "crop_origin", "disc_samples", "imperx_b6620",
-    "phantom_veo4k", "pixel_ray", "project", "quasi_random", "ray_at", "ray_through", "render_particles",
-    "render_surface", "rtm", "splat", "trace",
+    "LATTICES",
+    "PRESETS",
+    "Camera",
+    "Lattice",
+    "crop",
+    "crop_origin",
+    "disc_samples",
+    "imperx_b6620",
+    "phantom_veo4k",
+    "pixel_ray",
+    "project",
+    "quasi_random",
+    "ray_at",
+    "ray_through",
+    "render_particles",
+    "render_surface",
+    "rtm",
+    "splat",
+    "trace",
 ]

@@ -104,7 +104,11 @@ class Camera(eqx.Module):
         self.mla_focal = as_f(mla_focal)
         self.sensor_gap = self.mla_focal if sensor_gap is None else as_f(sensor_gap)
         self.pixel_pitch = as_f(pixel_pitch)
-        self.width_px, self.height_px, self.bit_depth = int(width_px), int(height_px), int(bit_depth)
+        self.width_px, self.height_px, self.bit_depth = (
+            int(width_px),
+            int(height_px),
+            int(bit_depth),
+        )
         self.sensor_offset = as_f(sensor_offset).reshape(2)
         self.relay = as_f(relay)
         self.layers = as_f(layers).reshape(-1, 2)
@@ -124,17 +128,31 @@ class Camera(eqx.Module):
         """The same camera with some constructor arguments changed (e.g. ``pixel_pitch``,
         ``width_px``, ``lattice``, ``distortion``); the aperture is kept through its f-number."""
         args = dict(
-            main_focal=self.main_focal, magnification=self.magnification, lattice=self.lattice,
-            mla_focal=self.mla_focal, pixel_pitch=self.pixel_pitch, width_px=self.width_px,
-            height_px=self.height_px, f_number=self.f_number, sensor_gap=self.sensor_gap,
-            bit_depth=self.bit_depth, sensor_offset=self.sensor_offset, relay=self.relay,
-            layers=self.layers, gap=self.gap, n_object=self.n_object,
-            stop_distance=self.stop_distance, stop_diameter=self.stop_diameter,
-            distortion=self.distortion, natural_vignetting=self.natural_vignetting)
+            main_focal=self.main_focal,
+            magnification=self.magnification,
+            lattice=self.lattice,
+            mla_focal=self.mla_focal,
+            pixel_pitch=self.pixel_pitch,
+            width_px=self.width_px,
+            height_px=self.height_px,
+            f_number=self.f_number,
+            sensor_gap=self.sensor_gap,
+            bit_depth=self.bit_depth,
+            sensor_offset=self.sensor_offset,
+            relay=self.relay,
+            layers=self.layers,
+            gap=self.gap,
+            n_object=self.n_object,
+            stop_distance=self.stop_distance,
+            stop_diameter=self.stop_diameter,
+            distortion=self.distortion,
+            natural_vignetting=self.natural_vignetting,
+        )
         unknown = set(changes) - set(args)
         if unknown:
-            raise ValueError(f"Camera.replace: unknown argument(s) {sorted(unknown)}; "
-                             f"use {sorted(args)}")
+            raise ValueError(
+                f"Camera.replace: unknown argument(s) {sorted(unknown)}; use {sorted(args)}"
+            )
         args.update(changes)
         return Camera(**args)
 
@@ -213,23 +231,37 @@ class Camera(eqx.Module):
     # ---- sensor coordinates ------------------------------------------------------------
     def sensor_to_pixel_xy(self, x, y):
         """Component form of ``sensor_to_pixel``: (column, row)."""
-        return ((self.relay * x - self.sensor_offset[0]) / self.pixel_pitch + (self.width_px - 1) / 2,
-                (self.relay * y - self.sensor_offset[1]) / self.pixel_pitch + (self.height_px - 1) / 2)
+        return (
+            (self.relay * x - self.sensor_offset[0]) / self.pixel_pitch + (self.width_px - 1) / 2,
+            (self.relay * y - self.sensor_offset[1]) / self.pixel_pitch + (self.height_px - 1) / 2,
+        )
 
     def pixel_to_sensor_xy(self, col, row):
         """Component form of ``pixel_to_sensor``: (x, y) mm."""
-        return (((col - (self.width_px - 1) / 2) * self.pixel_pitch + self.sensor_offset[0]) / self.relay,
-                ((row - (self.height_px - 1) / 2) * self.pixel_pitch + self.sensor_offset[1]) / self.relay)
+        return (
+            ((col - (self.width_px - 1) / 2) * self.pixel_pitch + self.sensor_offset[0])
+            / self.relay,
+            ((row - (self.height_px - 1) / 2) * self.pixel_pitch + self.sensor_offset[1])
+            / self.relay,
+        )
 
     def sensor_to_pixel(self, xy: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
         """Microlens-focal-plane position (mm) → sensor pixel coordinates (column, row)."""
-        centre = jnp.array([(self.width_px - 1) / 2, (self.height_px - 1) / 2], dtype=self.pixel_pitch.dtype)
-        return (self.relay * xy - along_last(self.sensor_offset, xy)) / self.pixel_pitch + along_last(centre, xy)
+        centre = jnp.array(
+            [(self.width_px - 1) / 2, (self.height_px - 1) / 2], dtype=self.pixel_pitch.dtype
+        )
+        return (
+            self.relay * xy - along_last(self.sensor_offset, xy)
+        ) / self.pixel_pitch + along_last(centre, xy)
 
     def pixel_to_sensor(self, px: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
         """Sensor pixel coordinates (column, row) → microlens-focal-plane position, mm."""
-        centre = jnp.array([(self.width_px - 1) / 2, (self.height_px - 1) / 2], dtype=self.pixel_pitch.dtype)
-        return ((px - along_last(centre, px)) * self.pixel_pitch + along_last(self.sensor_offset, px)) / self.relay
+        centre = jnp.array(
+            [(self.width_px - 1) / 2, (self.height_px - 1) / 2], dtype=self.pixel_pitch.dtype
+        )
+        return (
+            (px - along_last(centre, px)) * self.pixel_pitch + along_last(self.sensor_offset, px)
+        ) / self.relay
 
     def microimage_centers(self) -> Float[Array, "n_t n_s 2"]:
         """Microimage centres in pixel coordinates (column, row): lenslet centres × (s_i + gap)/s_i."""

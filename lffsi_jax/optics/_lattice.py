@@ -46,8 +46,18 @@ class Lattice(eqx.Module):
     jitter: Float[Array, "n_t n_s 2"] | None = None
     transmission: Float[Array, "n_t n_s"] | None = None
 
-    def __init__(self, kind, n_s, n_t, pitch, rotation=0.0, offset=(0.0, 0.0), *, jitter=None,
-                 transmission=None):
+    def __init__(
+        self,
+        kind,
+        n_s,
+        n_t,
+        pitch,
+        rotation=0.0,
+        offset=(0.0, 0.0),
+        *,
+        jitter=None,
+        transmission=None,
+    ):
         if kind not in LATTICES:
             raise ValueError(f"lattice must be one of {LATTICES}, got {kind!r}")
         if int(n_s) < 1 or int(n_t) < 1:
@@ -59,11 +69,15 @@ class Lattice(eqx.Module):
         self.offset = jnp.asarray(offset, dtype=float).reshape(2)
         self.jitter = None if jitter is None else jnp.asarray(jitter, dtype=float)
         self.transmission = None if transmission is None else jnp.asarray(transmission, dtype=float)
-        for name, value, shape in (("jitter", self.jitter, (self.n_t, self.n_s, 2)),
-                                   ("transmission", self.transmission, (self.n_t, self.n_s))):
+        for name, value, shape in (
+            ("jitter", self.jitter, (self.n_t, self.n_s, 2)),
+            ("transmission", self.transmission, (self.n_t, self.n_s)),
+        ):
             if value is not None and value.shape != shape:
-                raise ValueError(f"lattice {name} must have shape {shape} (one entry per lenslet, "
-                                 f"rows first), got {value.shape}")
+                raise ValueError(
+                    f"lattice {name} must have shape {shape} (one entry per lenslet, "
+                    f"rows first), got {value.shape}"
+                )
 
     @property
     def row_spacing(self) -> Float[Array, ""]:
@@ -136,8 +150,10 @@ class Lattice(eqx.Module):
                 cx, cy = self.position_xy(s + ds, t + dt)
                 cand = ((x - cx) ** 2 + (y - cy) ** 2, s + ds, t + dt)
                 closer, runner_up = cand[0] < first[0], cand[0] < second[0]
-                second = tuple(jnp.where(closer, f, jnp.where(runner_up, c, o))
-                               for f, c, o in zip(first, cand, second, strict=True))
+                second = tuple(
+                    jnp.where(closer, f, jnp.where(runner_up, c, o))
+                    for f, c, o in zip(first, cand, second, strict=True)
+                )
                 first = tuple(jnp.where(closer, c, f) for c, f in zip(cand, first, strict=True))
         return first[1], first[2], jnp.sqrt(first[0]), second[1], second[2], jnp.sqrt(second[0])
 
@@ -202,7 +218,9 @@ class Lattice(eqx.Module):
         xy = jnp.asarray(xy)
         return jnp.stack(self.fractional_xy(xy[..., 0], xy[..., 1]), axis=-1)
 
-    def nearest(self, xy: Float[Array, "... 2"]) -> tuple[Int[Array, "... 2"], Float[Array, "... 2"], Array]:
+    def nearest(
+        self, xy: Float[Array, "... 2"]
+    ) -> tuple[Int[Array, "... 2"], Float[Array, "... 2"], Array]:
         """Nearest lenslet to points ``xy`` (mm).
 
         Returns ``(index, centre, inside)``: integer ``(s, t)`` index, the lenslet centre in
@@ -216,7 +234,9 @@ class Lattice(eqx.Module):
         """Vertices of the lenslet's Voronoi cell around its centre (lattice frame rotated), mm."""
         if self.kind == "rectangular":
             h = 0.5 * self.pitch
-            v = jnp.stack([jnp.stack([h, h]), jnp.stack([-h, h]), jnp.stack([-h, -h]), jnp.stack([h, -h])])
+            v = jnp.stack(
+                [jnp.stack([h, h]), jnp.stack([-h, h]), jnp.stack([-h, -h]), jnp.stack([h, -h])]
+            )
         else:
             r = self.pitch / jnp.sqrt(3.0)
             ang = jnp.deg2rad(30.0 + 60.0 * jnp.arange(6))

@@ -32,13 +32,17 @@ def phantom_veo4k(magnification: float = -0.5) -> Camera:
     """Table 4 camera: Phantom VEO4K (4096×2304, 6.7 µm) behind a 70/50 relay, hexagonal
     248×151 lenslets of 0.077 mm / 0.308 mm, 60 mm main lens at M = −0.5 or −0.62."""
     lat = Lattice("hexagonal", 248, 151, 0.077)
-    return Camera(60.0, magnification, lat, 0.308, 0.0067, 4096, 2304, bit_depth=12, relay=70.0 / 50.0)
+    return Camera(
+        60.0, magnification, lat, 0.308, 0.0067, 4096, 2304, bit_depth=12, relay=70.0 / 50.0
+    )
 
 
 PRESETS = {"imperx_b6620": imperx_b6620, "phantom_veo4k": phantom_veo4k}
 
 
-def crop_origin(camera: Camera, n_s: int, n_t: int, center: tuple[int, int] = (0, 0)) -> tuple[int, int]:
+def crop_origin(
+    camera: Camera, n_s: int, n_t: int, center: tuple[int, int] = (0, 0)
+) -> tuple[int, int]:
     """Index (s0, t0) in the full array of the cropped array's lenslet (0, 0)."""
     lat = camera.lattice
     s0 = (lat.n_s - n_s) // 2 + int(center[0])
@@ -46,7 +50,9 @@ def crop_origin(camera: Camera, n_s: int, n_t: int, center: tuple[int, int] = (0
     if lat.kind == "hexagonal":
         t0 -= t0 % 2  # keep the row parity, so the half-pitch row shift is unchanged
     if n_s < 1 or n_t < 1 or s0 < 0 or t0 < 0 or s0 + n_s > lat.n_s or t0 + n_t > lat.n_t:
-        raise ValueError(f"crop to {n_s}×{n_t} lenslets at {tuple(center)} must lie within the {lat.n_s}×{lat.n_t} array")
+        raise ValueError(
+            f"crop to {n_s}×{n_t} lenslets at {tuple(center)} must lie within the {lat.n_s}×{lat.n_t} array"
+        )
     return s0, t0
 
 
@@ -64,8 +70,10 @@ def crop(camera: Camera, n_s: int, n_t: int, center: tuple[int, int] = (0, 0)) -
     shift = jnp.stack([ds * lat.pitch, dt * lat.row_spacing])
     c, s = jnp.cos(lat.rotation), jnp.sin(lat.rotation)
     shift = jnp.stack([c * shift[0] - s * shift[1], s * shift[0] + c * shift[1]])
-    per_lens = {name: None if v is None else v[t0:t0 + n_t, s0:s0 + n_s]
-                for name, v in (("jitter", lat.jitter), ("transmission", lat.transmission))}
+    per_lens = {
+        name: None if v is None else v[t0 : t0 + n_t, s0 : s0 + n_s]
+        for name, v in (("jitter", lat.jitter), ("transmission", lat.transmission))
+    }
     new_lat = Lattice(lat.kind, n_s, n_t, lat.pitch, lat.rotation, lat.offset + shift, **per_lens)
     scale = float(camera.microimage_scale * camera.relay / camera.pixel_pitch)
     extra = 0.5 if lat.kind == "hexagonal" else 0.0

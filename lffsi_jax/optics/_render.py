@@ -26,7 +26,9 @@ from lffsi_jax.optics._trace import (
 SURFACE_SAMPLINGS = ("quasi", "random", "grid")
 
 
-def _splat_xy(image: Float[Array, "H W"], col, row, value, kind: str, sigma: float) -> Float[Array, "H W"]:
+def _splat_xy(
+    image: Float[Array, "H W"], col, row, value, kind: str, sigma: float
+) -> Float[Array, "H W"]:
     """Deposit ``value`` at fractional pixel positions (col, row), all of shape (n,)."""
     h, w = image.shape
     if kind == "bilinear":
@@ -37,7 +39,10 @@ def _splat_xy(image: Float[Array, "H W"], col, row, value, kind: str, sigma: flo
     elif kind == "gaussian":
         c0, r0 = jnp.round(col), jnp.round(row)
         offs = tuple((dc, dr) for dr in (-1, 0, 1) for dc in (-1, 0, 1))
-        raw = [jnp.exp(-0.5 * ((c0 + dc - col) ** 2 + (r0 + dr - row) ** 2) / sigma**2) for dc, dr in offs]
+        raw = [
+            jnp.exp(-0.5 * ((c0 + dc - col) ** 2 + (r0 + dr - row) ** 2) / sigma**2)
+            for dc, dr in offs
+        ]
         norm = sum(raw)
         wts = tuple(r / norm for r in raw)
     else:
@@ -55,8 +60,13 @@ def _splat_xy(image: Float[Array, "H W"], col, row, value, kind: str, sigma: flo
 
 
 @functools.partial(jax.jit, static_argnames=("kind",))
-def splat(image: Float[Array, "H W"], px: Float[Array, "n 2"], value: Float[Array, "n"],
-          kind: str = "bilinear", sigma: float = 0.6) -> Float[Array, "H W"]:
+def splat(
+    image: Float[Array, "H W"],
+    px: Float[Array, "n 2"],
+    value: Float[Array, "n"],
+    kind: str = "bilinear",
+    sigma: float = 0.6,
+) -> Float[Array, "H W"]:
     """Deposit ``value`` at fractional pixel positions ``px`` (column, row); energy-conserving
     inside the image, deposits that fall outside are dropped."""
     return _splat_xy(image, px[:, 0], px[:, 1], value, kind, sigma)
@@ -109,7 +119,9 @@ def render_particles(
         h = lambda salt: hash_uniform(i, ray_index, seed, salt).astype(positions.dtype)  # noqa: E731
         if sampling == "stratified":  # sunflower pattern, random rotation and radial jitter
             r = radius * jnp.sqrt((ray_index + h(0)) / rays_per_particle)
-            phi = ray_index * _GOLDEN_ANGLE + 2 * jnp.pi * hash_uniform(i, 0, seed, 1).astype(positions.dtype)
+            phi = ray_index * _GOLDEN_ANGLE + 2 * jnp.pi * hash_uniform(i, 0, seed, 1).astype(
+                positions.dtype
+            )
         elif sampling == "random":
             r, phi = radius * jnp.sqrt(h(0)), 2 * jnp.pi * h(1)
         else:
@@ -118,10 +130,17 @@ def render_particles(
 
     def one_particle(p, i):
         ax, ay, h = aperture_samples(i)
-        if diameter_mm > 0:  # static: a point source needs no jitter; Gaussian offsets by Box–Muller
+        if (
+            diameter_mm > 0
+        ):  # static: a point source needs no jitter; Gaussian offsets by Box–Muller
             rad = jnp.sqrt(-2 * jnp.log(jnp.maximum(h(2), 1e-7))) * (diameter_mm / 4.0)
-            ox, oy = p[0] + rad * jnp.cos(2 * jnp.pi * h(3)), p[1] + rad * jnp.sin(2 * jnp.pi * h(3))
-            oz = p[2] + (diameter_mm / 4.0) * jnp.sqrt(-2 * jnp.log(jnp.maximum(h(4), 1e-7))) * jnp.cos(2 * jnp.pi * h(5))
+            ox, oy = (
+                p[0] + rad * jnp.cos(2 * jnp.pi * h(3)),
+                p[1] + rad * jnp.sin(2 * jnp.pi * h(3)),
+            )
+            oz = p[2] + (diameter_mm / 4.0) * jnp.sqrt(
+                -2 * jnp.log(jnp.maximum(h(4), 1e-7))
+            ) * jnp.cos(2 * jnp.pi * h(5))
             ray = jax.vmap(ray_through_xy, (None, 0, 0, 0, 0, 0))(camera, ox, oy, oz, ax, ay)
         else:
             ray = ray_through_xy(camera, p[0], p[1], p[2], ax, ay)
@@ -133,7 +152,9 @@ def render_particles(
         w = jnp.where(ok, (v / rays_per_particle)[:, None], 0.0)
         if weight is not None:  # cos⁴ vignetting, lenslet transmission
             w = w * weight
-        return _splat_xy(img, col.reshape(-1), row.reshape(-1), w.reshape(-1), kernel, kernel_sigma_px), None
+        return _splat_xy(
+            img, col.reshape(-1), row.reshape(-1), w.reshape(-1), kernel, kernel_sigma_px
+        ), None
 
     img0 = jnp.zeros((camera.height_px, camera.width_px), dtype=positions.dtype)
     img, _ = jax.lax.scan(step, img0, (pos, val, index))
@@ -184,12 +205,16 @@ def render_surface(
             pix, j = cc + w * rr, jnp.arange(samples_per_pixel)[None, None, :]
             u = [hash_uniform(pix, j, seed, k).astype(base.dtype) for k in range(5)]
         elif jitter:
-            u = [jnp.mod(u[k] + hash_uniform(cc, rr, seed, k).astype(base.dtype), 1.0) for k in range(5)]
+            u = [
+                jnp.mod(u[k] + hash_uniform(cc, rr, seed, k).astype(base.dtype), 1.0)
+                for k in range(5)
+            ]
         cands = None  # jittered array: the candidate lenslets once per pixel, not per ray
         if camera.lattice.jitter is not None:
             cands = lenslet_candidates_xy(camera, cc, rr, margin_px=0.71)
         x0, y0, tx, ty, ok, weight = pixel_ray_weighted_xy(
-            camera, cc + u[0] - 0.5, rr + u[1] - 0.5, u[2], u[3], u[4], candidates=cands)
+            camera, cc + u[0] - 0.5, rr + u[1] - 0.5, u[2], u[3], u[4], candidates=cands
+        )
         z, hit = surface.intersect_xy(x0, y0, tx, ty)
         value = jnp.where(ok & hit, surface.radiance_xy(x0 + tx * z, y0 + ty * z), 0.0)
         if weight is not None:
@@ -203,13 +228,16 @@ def render_surface(
 def _surface_pattern(sampling: str, n: int) -> Float[Array, "n 5"]:
     """The per-pixel base pattern of ``render_surface`` (see its ``sampling``)."""
     if sampling not in SURFACE_SAMPLINGS:
-        raise ValueError(f"render_surface: sampling must be one of {SURFACE_SAMPLINGS}, "
-                         f"got {sampling!r}")
+        raise ValueError(
+            f"render_surface: sampling must be one of {SURFACE_SAMPLINGS}, got {sampling!r}"
+        )
     if sampling != "grid":
         return quasi_random(n, 5)  # "random" replaces it per pixel
     g = int(round(n**0.5))
     if g * g != n:
-        raise ValueError(f"render_surface: sampling='grid' needs a square samples_per_pixel "
-                         f"(1, 4, 9, 16, 25, …), got {n}; pick another or use sampling='quasi'")
+        raise ValueError(
+            f"render_surface: sampling='grid' needs a square samples_per_pixel "
+            f"(1, 4, 9, 16, 25, …), got {n}; pick another or use sampling='quasi'"
+        )
     a, b = (jnp.arange(n) // g + 0.5) / g, (jnp.arange(n) % g + 0.5) / g
     return jnp.stack([a, b, b, a, (jnp.arange(n) + 0.5) / n], axis=-1)

@@ -9,7 +9,9 @@ from jaxtyping import Array, Float, PRNGKeyArray
 _GOLDEN_ANGLE = jnp.pi * (3.0 - jnp.sqrt(5.0))
 
 
-def disc_samples(key: PRNGKeyArray, n: int, radius, sampling: str = "stratified") -> Float[Array, "n 2"]:
+def disc_samples(
+    key: PRNGKeyArray, n: int, radius, sampling: str = "stratified"
+) -> Float[Array, "n 2"]:
     """``n`` points uniform over a disc of ``radius`` (mm).
 
     ``"stratified"``: a sunflower (Fibonacci) pattern with a random rotation and radial
@@ -42,8 +44,13 @@ def hash_uniform(i, j, seed, salt: int) -> Float[Array, "..."]:
     """Deterministic uniform [0, 1) from integer indices ``i, j`` and a ``seed`` (PCG-style
     integer hash): cheap per-pixel randomness without a PRNG key per pixel."""
     x = (jnp.asarray(i).astype(jnp.uint32) * jnp.uint32(0x8DA6B343)) ^ (
-        jnp.asarray(j).astype(jnp.uint32) * jnp.uint32(0xD8163841))
-    x = x ^ (jnp.asarray(seed).astype(jnp.uint32) * jnp.uint32(0xCB1AB31F)) ^ jnp.uint32(salt * 0x9E3779B9 & 0xFFFFFFFF)
+        jnp.asarray(j).astype(jnp.uint32) * jnp.uint32(0xD8163841)
+    )
+    x = (
+        x
+        ^ (jnp.asarray(seed).astype(jnp.uint32) * jnp.uint32(0xCB1AB31F))
+        ^ jnp.uint32(salt * 0x9E3779B9 & 0xFFFFFFFF)
+    )
     for _ in range(2):
         x = x * jnp.uint32(747796405) + jnp.uint32(2891336453)
         x = ((x >> ((x >> 28) + 4)) ^ x) * jnp.uint32(277803737)

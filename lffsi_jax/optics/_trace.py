@@ -70,9 +70,14 @@ def trace_weighted_xy(camera: Camera, x0, y0, tx, ty):
     ok = _in_stops(camera, ax, ay, thx, thy)
     s, t, cx, cy, inside = camera.lattice.nearest_xy(mx, my)
     weight = ray_weight_xy(camera, s, t, thx, thy)
-    thx, thy = thx - (mx - cx) / camera.mla_focal, thy - (my - cy) / camera.mla_focal  # thin lenslet
+    thx, thy = (
+        thx - (mx - cx) / camera.mla_focal,
+        thy - (my - cy) / camera.mla_focal,
+    )  # thin lenslet
     col, row = camera.sensor_to_pixel_xy(mx + camera.sensor_gap * thx, my + camera.sensor_gap * thy)
-    on = (col > -0.5) & (col < camera.width_px - 0.5) & (row > -0.5) & (row < camera.height_px - 0.5)
+    on = (
+        (col > -0.5) & (col < camera.width_px - 0.5) & (row > -0.5) & (row < camera.height_px - 0.5)
+    )
     return col, row, ok & inside & on, weight
 
 
@@ -91,7 +96,11 @@ def lenslet_candidates_xy(camera: Camera, col, row, margin_px=0.0):
     s1, t1, _, s2, t2, d2 = lat.nearest_two_xy(xs / scale, ys / scale)
     disc = camera.sensor_gap * camera.aperture / (2.0 * camera.image_distance * scale)
     margin = 0.01 * lat.pitch + margin_px * camera.pixel_pitch / (camera.relay * scale)
-    return (s1, t1, *lat.position_xy(s1, t1)), (s2, t2, *lat.position_xy(s2, t2)), d2 < disc + margin
+    return (
+        (s1, t1, *lat.position_xy(s1, t1)),
+        (s2, t2, *lat.position_xy(s2, t2)),
+        d2 < disc + margin,
+    )
 
 
 def _pick_lenslet(candidates, u2):
@@ -159,9 +168,13 @@ def project_xy(camera: Camera, px, py, pz, u, v):
 
 
 # ---- vector API --------------------------------------------------------------------------
-def ray_through(camera: Camera, point: Float[Array, "3"], aperture_xy: Float[Array, "2"]) -> Float[Array, "4"]:
+def ray_through(
+    camera: Camera, point: Float[Array, "3"], aperture_xy: Float[Array, "2"]
+) -> Float[Array, "4"]:
     """World ray from ``point`` (x, y, z; mm) that reaches the main lens at ``aperture_xy`` (mm)."""
-    return jnp.stack(ray_through_xy(camera, point[0], point[1], point[2], aperture_xy[0], aperture_xy[1]))
+    return jnp.stack(
+        ray_through_xy(camera, point[0], point[1], point[2], aperture_xy[0], aperture_xy[1])
+    )
 
 
 def trace(camera: Camera, ray: Float[Array, "4"]) -> tuple[Float[Array, "2"], Bool[Array, ""]]:
@@ -175,7 +188,9 @@ def trace(camera: Camera, ray: Float[Array, "4"]) -> tuple[Float[Array, "2"], Bo
     return jnp.stack([col, row]), ok
 
 
-def pixel_ray(camera: Camera, pixel: Float[Array, "2"], cell_uv: Float[Array, "3"]) -> tuple[Float[Array, "4"], Bool[Array, ""]]:
+def pixel_ray(
+    camera: Camera, pixel: Float[Array, "2"], cell_uv: Float[Array, "3"]
+) -> tuple[Float[Array, "4"], Bool[Array, ""]]:
     """World ray that leaves sensor position ``pixel`` (column, row; fractional) backwards
     through the point of its lenslet's cell given by the uniform variates ``cell_uv``.
 
@@ -200,6 +215,18 @@ def project(camera: Camera, point: Float[Array, "3"], uv: Float[Array, "2"]) -> 
     return jnp.stack(project_xy(camera, point[0], point[1], point[2], uv[0], uv[1]))
 
 
-__all__ = ["lenslet_candidates_xy", "pixel_ray", "pixel_ray_weighted_xy", "pixel_ray_xy", "project", "project_xy", "ray_at",
-           "ray_through", "ray_through_xy", "ray_weight_xy", "trace", "trace_weighted_xy",
-           "trace_xy"]
+__all__ = [
+    "lenslet_candidates_xy",
+    "pixel_ray",
+    "pixel_ray_weighted_xy",
+    "pixel_ray_xy",
+    "project",
+    "project_xy",
+    "ray_at",
+    "ray_through",
+    "ray_through_xy",
+    "ray_weight_xy",
+    "trace",
+    "trace_weighted_xy",
+    "trace_xy",
+]

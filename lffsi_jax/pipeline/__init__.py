@@ -8,5 +8,13 @@ from lffsi_jax.pipeline._outputs import write_vtk
 from lffsi_jax.pipeline._report import summary_lines
 from lffsi_jax.pipeline._run import run_pipeline
 
-__all__ = ["RunConfig", "builtin_config", "check_inputs", "describe_run", "load_run_config", "run_pipeline", "summary_lines",
-           "write_vtk"]
+__all__ = [
+    "RunConfig",
+    "builtin_config",
+    "check_inputs",
+    "describe_run",
+    "load_run_config",
+    "run_pipeline",
+    "summary_lines",
+    "write_vtk",
+]

@@ -21,7 +21,9 @@ from lffsi_jax.io.tiff import write_tiff
 MODES = ("none", "min", "median")
 
 
-def static_background(stack: Stack, mode: str, out: Path, block_bytes: int = 32 << 20) -> Path | None:
+def static_background(
+    stack: Stack, mode: str, out: Path, block_bytes: int = 32 << 20
+) -> Path | None:
     """Per-pixel ``"median"`` or ``"min"`` of ``stack`` over its frames, written to ``out``
     (one float32 frame); None for ``"none"``."""
     if mode not in MODES:
@@ -29,7 +31,9 @@ def static_background(stack: Stack, mode: str, out: Path, block_bytes: int = 32 
     if mode == "none":
         return None
     if mode == "median" and stack.n_frames < 3:
-        raise ValueError(f"flow.background = 'median' needs at least 3 frames, got {stack.n_frames}; use 'none'")
+        raise ValueError(
+            f"flow.background = 'median' needs at least 3 frames, got {stack.n_frames}; use 'none'"
+        )
     reduce = np.median if mode == "median" else np.min
     block = max(256, block_bytes // (4 * stack.n_frames))
     bg = np.empty(stack.n_pixels, np.float32)

@@ -17,7 +17,9 @@ def builtin_config(name: str) -> Path:
     """Path of a config shipped with the package (``lffsi_jax/configs/NAME``, package data)."""
     path = Path(str(resources.files("lffsi_jax") / "configs" / name))
     if not path.is_file():
-        raise FileNotFoundError(f"{name}: no such built-in config (the package data of lffsi_jax/configs/)")
+        raise FileNotFoundError(
+            f"{name}: no such built-in config (the package data of lffsi_jax/configs/)"
+        )
     return path
 
 
@@ -35,7 +37,9 @@ class InputCfg(_Strict):
     dark: str | None = None
     target: str | None = None  # target.toml
     camera: str | None = None  # camera.toml
-    frame_rate_hz: float | None = Field(default=None, gt=0)  # real data (synthetic: from its config)
+    frame_rate_hz: float | None = Field(
+        default=None, gt=0
+    )  # real data (synthetic: from its config)
 
     @model_validator(mode="after")
     def _one_source(self):
@@ -50,7 +54,9 @@ class InputCfg(_Strict):
 
 class CalibrationCfg(_Strict):
     order: Literal[3, 4] = 3  # DLFC polynomial order
-    z_order: int | None = Field(default=None, ge=0)  # extra depth terms (None: `lffsi calibrate`'s default)
+    z_order: int | None = Field(
+        default=None, ge=0
+    )  # extra depth terms (None: `lffsi calibrate`'s default)
     uv_radius: float | None = Field(default=None, ge=1)  # perspectives used for the fit, px
 
 
@@ -71,24 +77,42 @@ class ViewsCfg(_Strict):
 
 
 class SurfaceCfg(_Strict):
-    windows: list[int] | None = None  # disparity windows per pass, px (default: the library's, fitting the views)
+    windows: list[int] | None = (
+        None  # disparity windows per pass, px (default: the library's, fitting the views)
+    )
     overlaps: list[int] | None = None  # default: half the windows
     snr: float = Field(default=4.0, ge=0)  # minimum correlation peak ratio
     ransac_threshold: float = Field(default=0.2, gt=0)  # microlens units
     grid_mm: float = Field(default=0.5, gt=0)  # spacing of the gridded height map
-    snr_exclusion: int | None = Field(default=None, ge=1)  # peak-ratio exclusion half-width, px (default: window/4)
+    snr_exclusion: int | None = Field(
+        default=None, ge=1
+    )  # peak-ratio exclusion half-width, px (default: window/4)
     min_inliers: int = Field(default=8, ge=2)  # fewest RANSAC inlier views of a point
     min_inlier_fraction: float = Field(default=0.5, ge=0, le=1)
-    min_texture: float = Field(default=0.1, ge=0)  # smallest window texture (~1 typical; 0 disables)
-    outlier_threshold: float = Field(default=2.0, ge=0)  # point-vs-neighbour-plane outlier test (0 disables)
+    min_texture: float = Field(
+        default=0.1, ge=0
+    )  # smallest window texture (~1 typical; 0 disables)
+    outlier_threshold: float = Field(
+        default=2.0, ge=0
+    )  # point-vs-neighbour-plane outlier test (0 disables)
     icgn: bool = False  # refine every disparity by IC-GN (removes the multipass bias; ≈ 3× slower)
-    z_range_mm: tuple[float, float] | None = None  # where the structure can be; points outside are dropped
-    view_kernel: Literal["gaussian", "bilinear"] = "gaussian"  # view sampling (lightfield.perspective_views)
-    max_sigma_z_mm: float = Field(default=1.0, gt=0)  # drop points with a larger 1σ depth uncertainty
+    z_range_mm: tuple[float, float] | None = (
+        None  # where the structure can be; points outside are dropped
+    )
+    view_kernel: Literal["gaussian", "bilinear"] = (
+        "gaussian"  # view sampling (lightfield.perspective_views)
+    )
+    max_sigma_z_mm: float = Field(
+        default=1.0, gt=0
+    )  # drop points with a larger 1σ depth uncertainty
 
     @model_validator(mode="after")
     def _passes(self):
-        if self.windows is not None and self.overlaps is not None and len(self.windows) != len(self.overlaps):
+        if (
+            self.windows is not None
+            and self.overlaps is not None
+            and len(self.windows) != len(self.overlaps)
+        ):
             raise ValueError("windows and overlaps need one value per pass each")
         return self
 
@@ -104,21 +128,35 @@ class FlowCfg(_Strict):
     """None: the library's default (``flow.flow_settings``: what follows from the calibration)."""
 
     volume_mm: tuple[float, float, float, float, float, float] | None = None  # x0 x1 y0 y1 z0 z1
-    voxel_mm: float | None = Field(default=None, gt=0)  # Table 2: 0.1 mm, or the object-space lenslet if finer
+    voxel_mm: float | None = Field(
+        default=None, gt=0
+    )  # Table 2: 0.1 mm, or the object-space lenslet if finer
     iterations: int = Field(default=8, ge=1)  # Table 2: 8
     relaxation: float = Field(default=0.8, gt=0, le=2)  # Table 2: 0.8
-    views_per_block: int | None = Field(default=None, ge=1)  # default: the largest divisor of K ≤ √K
-    view_blur_lenslets: float | None = Field(default=None, ge=0)  # Gaussian σ on each view (raw frames: 0.8)
-    geometry_tol_px: float = Field(default=0.05, gt=0)  # allowed non-affinity of the calibration per slice
+    views_per_block: int | None = Field(
+        default=None, ge=1
+    )  # default: the largest divisor of K ≤ √K
+    view_blur_lenslets: float | None = Field(
+        default=None, ge=0
+    )  # Gaussian σ on each view (raw frames: 0.8)
+    geometry_tol_px: float = Field(
+        default=0.05, gt=0
+    )  # allowed non-affinity of the calibration per slice
     # static background of the particle frames, per pixel over time, removed before MART: POD leaves
     # part of the structure in short sequences, which reads as zero motion (pipeline/_background.py)
     background: Literal["median", "min", "none"] = "median"
-    windows: list[int] | None = None  # Table 2: 64 48 32 32 voxels, halved until they fit the volume
+    windows: list[int] | None = (
+        None  # Table 2: 64 48 32 32 voxels, halved until they fit the volume
+    )
     overlaps: list[int] | None = None  # Table 2: 32 24 16 16
 
     @model_validator(mode="after")
     def _passes(self):
-        if self.windows is not None and self.overlaps is not None and len(self.windows) != len(self.overlaps):
+        if (
+            self.windows is not None
+            and self.overlaps is not None
+            and len(self.windows) != len(self.overlaps)
+        ):
             raise ValueError("windows and overlaps need one value per pass each")
         return self
 
@@ -140,8 +178,12 @@ class ComputeCfg(_Strict):
     @field_validator("scheduler")
     @classmethod
     def _address(cls, v):
-        if v not in ("local", "synchronous") and not v.startswith(("tcp://", "tls://", "ucx://", "inproc://")):
-            raise ValueError(f"{v!r} must be 'local', 'synchronous' or a scheduler address such as tcp://host:8786")
+        if v not in ("local", "synchronous") and not v.startswith(
+            ("tcp://", "tls://", "ucx://", "inproc://")
+        ):
+            raise ValueError(
+                f"{v!r} must be 'local', 'synchronous' or a scheduler address such as tcp://host:8786"
+            )
         return v
 
 
@@ -193,12 +235,23 @@ def surface_settings(cfg: RunConfig, calibration):
     from lffsi_jax.structure import surface_settings as make
 
     s = cfg.surface
-    return make(calibration, uv_radius=cfg.views.uv_radius, view_kernel=s.view_kernel, z_range_mm=s.z_range_mm,
-                max_sigma_z_mm=s.max_sigma_z_mm, windows=None if s.windows is None else tuple(s.windows),
-                overlaps=None if s.overlaps is None else tuple(s.overlaps), snr_threshold=s.snr,
-                snr_exclusion=s.snr_exclusion, ransac_threshold=s.ransac_threshold, min_inliers=s.min_inliers,
-                min_inlier_fraction=s.min_inlier_fraction, min_texture=s.min_texture,
-                outlier_threshold=s.outlier_threshold, icgn=s.icgn)
+    return make(
+        calibration,
+        uv_radius=cfg.views.uv_radius,
+        view_kernel=s.view_kernel,
+        z_range_mm=s.z_range_mm,
+        max_sigma_z_mm=s.max_sigma_z_mm,
+        windows=None if s.windows is None else tuple(s.windows),
+        overlaps=None if s.overlaps is None else tuple(s.overlaps),
+        snr_threshold=s.snr,
+        snr_exclusion=s.snr_exclusion,
+        ransac_threshold=s.ransac_threshold,
+        min_inliers=s.min_inliers,
+        min_inlier_fraction=s.min_inlier_fraction,
+        min_texture=s.min_texture,
+        outlier_threshold=s.outlier_threshold,
+        icgn=s.icgn,
+    )
 
 
 def flow_settings(cfg: RunConfig, calibration):
@@ -207,15 +260,28 @@ def flow_settings(cfg: RunConfig, calibration):
 
     f = cfg.flow
     try:
-        return make(calibration, raw=True, volume_mm=f.volume_mm, voxel_mm=f.voxel_mm, uv_radius=cfg.views.uv_radius,
-                    iterations=f.iterations, relaxation=f.relaxation, views_per_block=f.views_per_block,
-                    view_blur=f.view_blur_lenslets, geometry_tol=f.geometry_tol_px,
-                    windows=None if f.windows is None else tuple(f.windows),
-                    overlaps=None if f.overlaps is None else tuple(f.overlaps))
+        return make(
+            calibration,
+            raw=True,
+            volume_mm=f.volume_mm,
+            voxel_mm=f.voxel_mm,
+            uv_radius=cfg.views.uv_radius,
+            iterations=f.iterations,
+            relaxation=f.relaxation,
+            views_per_block=f.views_per_block,
+            view_blur=f.view_blur_lenslets,
+            geometry_tol=f.geometry_tol_px,
+            windows=None if f.windows is None else tuple(f.windows),
+            overlaps=None if f.overlaps is None else tuple(f.overlaps),
+        )
     except ValueError as err:
         msg = str(err)
-        for key, name in (("volume_mm", "flow.volume_mm"), ("voxel_mm", "flow.voxel_mm"),
-                          ("views_per_block", "flow.views_per_block"), ("uv_radius", "views.uv_radius")):
+        for key, name in (
+            ("volume_mm", "flow.volume_mm"),
+            ("voxel_mm", "flow.voxel_mm"),
+            ("views_per_block", "flow.views_per_block"),
+            ("uv_radius", "views.uv_radius"),
+        ):
             msg = msg.replace(key, name)
         raise ValueError(msg) from None
 
@@ -223,5 +289,10 @@ def flow_settings(cfg: RunConfig, calibration):
 def recompose_settings(cfg: RunConfig):
     from lffsi_jax.fsi import RecomposeSettings
 
-    return RecomposeSettings(cfg.surface.grid_mm, cfg.fsi.phase_bins, cfg.fsi.trace_x_over_l, cfg.fsi.trace_y_mm,
-                             cfg.fsi.continuity)
+    return RecomposeSettings(
+        cfg.surface.grid_mm,
+        cfg.fsi.phase_bins,
+        cfg.fsi.trace_x_over_l,
+        cfg.fsi.trace_y_mm,
+        cfg.fsi.continuity,
+    )

@@ -33,26 +33,43 @@ def client_for(scheduler: str, workers: int | None, quiet: bool):
 
     if scheduler == "local":
         n = workers or max(1, os.cpu_count() or 1)
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
-                Client(cluster) as client:
+        with (
+            LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0"
+            ) as cluster,
+            Client(cluster) as client,
+        ):
             _log(quiet, f"Dask LocalCluster: {n} workers; dashboard {client.dashboard_link}")
             yield client
     else:
         with Client(scheduler, timeout="30s") as client:
-            _log(quiet, f"Dask cluster {scheduler}: {len(client.scheduler_info()['workers'])} workers; "
-                        f"dashboard {client.dashboard_link}")
+            _log(
+                quiet,
+                f"Dask cluster {scheduler}: {len(client.scheduler_info()['workers'])} workers; "
+                f"dashboard {client.dashboard_link}",
+            )
             yield client
 
 
-def run_tasks(ctx: Context, todo: dict[str, list[int]], *, scheduler: str = "synchronous",
-              workers: int | None = None, quiet: bool = False) -> None:
+def run_tasks(
+    ctx: Context,
+    todo: dict[str, list[int]],
+    *,
+    scheduler: str = "synchronous",
+    workers: int | None = None,
+    quiet: bool = False,
+) -> None:
     """Run the surface, volume and pair tasks listed in ``todo`` (indices per stage)."""
     n = sum(len(v) for v in todo.values())
     if n == 0:
         return
     if scheduler == "synchronous":
         with tqdm(total=n, desc="frames and pairs", disable=quiet) as bar:
-            for stage, fn in (("surface", surface_task), ("volume", volume_task), ("pair", pair_task)):
+            for stage, fn in (
+                ("surface", surface_task),
+                ("volume", volume_task),
+                ("pair", pair_task),
+            ):
                 for k in todo.get(stage, []):
                     fn(ctx, k)
                     bar.set_postfix_str(f"{stage} {k}")
@@ -61,12 +78,21 @@ def run_tasks(ctx: Context, todo: dict[str, list[int]], *, scheduler: str = "syn
     from distributed import as_completed
 
     with client_for(scheduler, workers, quiet) as client:
-        submit = lambda fn, k, *deps: client.submit(fn, ctx, k, *deps, pure=False,  # noqa: E731
-                                                    key=f"{fn.__name__}-{k}-{ctx.key}")
+        submit = lambda fn, k, *deps: client.submit(  # noqa: E731
+            fn,
+            ctx,
+            k,
+            *deps,
+            pure=False,
+            key=f"{fn.__name__}-{k}-{ctx.key}",
+        )
         futures = [submit(surface_task, k) for k in todo.get("surface", [])]
         volumes = {k: submit(volume_task, k) for k in todo.get("volume", [])}
         futures += list(volumes.values())
-        futures += [submit(pair_task, k, *(volumes[j] for j in (k, k + 1) if j in volumes)) for k in todo.get("pair", [])]
+        futures += [
+            submit(pair_task, k, *(volumes[j] for j in (k, k + 1) if j in volumes))
+            for k in todo.get("pair", [])
+        ]
         with tqdm(total=n, desc="tasks on Dask workers", disable=quiet) as bar:
             for fut in as_completed(futures):
                 fut.result()  # re-raises a task's error here, with its message

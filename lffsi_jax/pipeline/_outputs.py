@@ -23,9 +23,19 @@ def surfaces_of(store: ItemStore, n: int) -> list:
     out = []
     for k in range(n):
         a = store.read("surface", k)
-        out.append(PointCloud(jnp.asarray(a["xyz"]), jnp.asarray(a["residual"]), jnp.asarray(a["confidence"]),
-                              jnp.asarray(a["sigma"]), jnp.asarray(a["valid"].astype(bool)), jnp.asarray(a["st"]),
-                              jnp.asarray(a["slope"]), jnp.asarray(a["inlier_fraction"]), counts))
+        out.append(
+            PointCloud(
+                jnp.asarray(a["xyz"]),
+                jnp.asarray(a["residual"]),
+                jnp.asarray(a["confidence"]),
+                jnp.asarray(a["sigma"]),
+                jnp.asarray(a["valid"].astype(bool)),
+                jnp.asarray(a["st"]),
+                jnp.asarray(a["slope"]),
+                jnp.asarray(a["inlier_fraction"]),
+                counts,
+            )
+        )
     return out
 
 
@@ -37,9 +47,16 @@ def flow_of(store: ItemStore, n: int, settings):
     fields = []
     for k in range(n - 1):
         a = store.read("pair", k)
-        fields.append(VectorField(jnp.asarray(c["x"], jnp.float32), jnp.asarray(c["y"], jnp.float32),
-                                  jnp.asarray(c["z"], jnp.float32), jnp.asarray(a["velocity"]), jnp.asarray(a["snr"]),
-                                  jnp.asarray(a["valid"].astype(bool))))
+        fields.append(
+            VectorField(
+                jnp.asarray(c["x"], jnp.float32),
+                jnp.asarray(c["y"], jnp.float32),
+                jnp.asarray(c["z"], jnp.float32),
+                jnp.asarray(a["velocity"]),
+                jnp.asarray(a["snr"]),
+                jnp.asarray(a["valid"].astype(bool)),
+            )
+        )
     return FlowSeries(fields, settings.grid(), settings)
 
 
@@ -52,18 +69,45 @@ def write_vtk(ds: xr.Dataset, folder: Path) -> list[Path]:
     written = []
     names = ("mean_curvature", "gaussian_curvature", "max_principal_curvature", "surface_velocity")
     for k in ds.frame.values:
-        written.append(write_height_vtp(folder / f"surface_{k:05d}.vtp", ds.xs.values, ds.ys.values,
-                                        ds.surface_height.values[k], {n: ds[n].values[k] for n in names}))
+        written.append(
+            write_height_vtp(
+                folder / f"surface_{k:05d}.vtp",
+                ds.xs.values,
+                ds.ys.values,
+                ds.surface_height.values[k],
+                {n: ds[n].values[k] for n in names},
+            )
+        )
     for p in ds.pair.values:
         vel = np.stack([ds[c].values[p] for c in "uvw"], -1)
-        written.append(write_vti(folder / f"flow_{p:05d}.vti", ds.x.values, ds.y.values, ds.z.values,
-                                 {"velocity": vel, "vorticity": ds.vorticity.values[p],
-                                  "fluid": ds.fluid.values[p].astype(np.uint8)}))
+        written.append(
+            write_vti(
+                folder / f"flow_{p:05d}.vti",
+                ds.x.values,
+                ds.y.values,
+                ds.z.values,
+                {
+                    "velocity": vel,
+                    "vorticity": ds.vorticity.values[p],
+                    "fluid": ds.fluid.values[p].astype(np.uint8),
+                },
+            )
+        )
     return written
 
 
-def recompose_and_write(cfg, config_text: str, out: Path, inp, store: ItemStore, n: int, checksums: dict,
-                        flow_settings, *, quiet: bool) -> dict:
+def recompose_and_write(
+    cfg,
+    config_text: str,
+    out: Path,
+    inp,
+    store: ItemStore,
+    n: int,
+    checksums: dict,
+    flow_settings,
+    *,
+    quiet: bool,
+) -> dict:
     """Recompose, score against the truth (``_report.accuracy``) and write every output."""
     from lffsi_jax._version import __version__
     from lffsi_jax.flow import ideal_field
@@ -72,15 +116,32 @@ def recompose_and_write(cfg, config_text: str, out: Path, inp, store: ItemStore,
     from lffsi_jax.pipeline._config import recompose_settings
     from lffsi_jax.pipeline._report import accuracy, write_report
 
-    ds = recompose(surfaces_of(store, n), flow_of(store, n, flow_settings), recompose_settings(cfg),
-                   float(inp.frame_rate_hz))
+    ds = recompose(
+        surfaces_of(store, n),
+        flow_of(store, n, flow_settings),
+        recompose_settings(cfg),
+        float(inp.frame_rate_hz),
+    )
     pod = F.load_npz(out / "separation" / "pod.npz")
     ds["pod_sigma"] = (("mode",), pod["sigma"])
     ds["pod_energy"] = (("mode",), pod["energy"])
-    summary = accuracy(ds, inp, out, load_camera(inp.camera), int(pod["k"]), ideal=lambda a, b: np.asarray(ideal_field(a, b, flow_settings).velocity))
-    ds.attrs.update({"config": config_text, "software": f"lffsi_jax {__version__}",
-                     "input_sha256": json.dumps(checksums, sort_keys=True), "pod_modes": int(pod["k"]),
-                     "accuracy": json.dumps(summary, sort_keys=True)})
+    summary = accuracy(
+        ds,
+        inp,
+        out,
+        load_camera(inp.camera),
+        int(pod["k"]),
+        ideal=lambda a, b: np.asarray(ideal_field(a, b, flow_settings).velocity),
+    )
+    ds.attrs.update(
+        {
+            "config": config_text,
+            "software": f"lffsi_jax {__version__}",
+            "input_sha256": json.dumps(checksums, sort_keys=True),
+            "pod_modes": int(pod["k"]),
+            "accuracy": json.dumps(summary, sort_keys=True),
+        }
+    )
     from lffsi_jax.io.fields import write_netcdf
 
     path = write_netcdf(out / "results.nc", ds)

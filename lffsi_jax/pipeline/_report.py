@@ -17,7 +17,9 @@ PAPER = {  # Section 5 of the paper (values quoted in its text)
 }
 
 
-def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, ideal_pairs: int = 5) -> dict:
+def accuracy(
+    ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, ideal_pairs: int = 5
+) -> dict:
     """Surface depth error (mm, microlenses), velocity error std u/v/w (mm/frame, microlenses)
     and POD q*/SSIM of the particle images, against the truth of a synthetic data set (empty
     dict for real data).
@@ -47,7 +49,9 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
         if not p.size:
             continue
         ht = np.asarray(truth.surface_height.values[k], np.float64)
-        interp = RegularGridInterpolator((truth.y.values, truth.x.values), ht, bounds_error=False, fill_value=np.nan)
+        interp = RegularGridInterpolator(
+            (truth.y.values, truth.x.values), ht, bounds_error=False, fill_value=np.nan
+        )
         zt = interp(p[:, [1, 0]])
         ok = np.isfinite(zt)
         est.append(p[ok, 2])
@@ -55,48 +59,90 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
     if est and np.concatenate(est).size:
         zs, zt = np.concatenate(est), np.concatenate(true_z)
         e, flat = zs - zt, zs.mean() - zt  # the trivial baseline: a flat plane at the mean depth
-        summary.update({"surface_points": int(e.size), "surface_bias_mm": float(e.mean()),
-                        "surface_std_mm": float(e.std()), "surface_std_microlens": float(e.std() / ml),
-                        "surface_rms_mm": float(np.sqrt((e**2).mean())),
-                        "surface_flat_rms_mm": float(np.sqrt((flat**2).mean()))})
+        summary.update(
+            {
+                "surface_points": int(e.size),
+                "surface_bias_mm": float(e.mean()),
+                "surface_std_mm": float(e.std()),
+                "surface_std_microlens": float(e.std() / ml),
+                "surface_rms_mm": float(np.sqrt((e**2).mean())),
+                "surface_flat_rms_mm": float(np.sqrt((flat**2).mean())),
+            }
+        )
     # flow: interior fluid vectors against the analytic vortex ring (mm/frame)
     if "vortex_radius_mm" in truth.attrs:
         a = truth.attrs
-        ring = VortexRing(tuple(a["vortex_center_mm"]), tuple(a["vortex_axis"]), float(a["vortex_radius_mm"]),
-                          float(a["vortex_core_mm"]), float(a["vortex_circulation_mm2_per_frame"]))
+        ring = VortexRing(
+            tuple(a["vortex_center_mm"]),
+            tuple(a["vortex_axis"]),
+            float(a["vortex_radius_mm"]),
+            float(a["vortex_core_mm"]),
+            float(a["vortex_circulation_mm2_per_frame"]),
+        )
         z, y, x = np.meshgrid(ds.z.values, ds.y.values, ds.x.values, indexing="ij")
         pts = jnp.asarray(np.stack([x, y, z], -1), jnp.float32)
         true = np.asarray(ring.velocity(pts.reshape(-1, 3))).reshape(*x.shape, 3)
         fr = float(ds.attrs["frame_rate_hz"])
-        inner = tuple(slice(1, -1) if m >= 4 else slice(None) for m in true.shape[:3])  # drop edge vectors
+        inner = tuple(
+            slice(1, -1) if m >= 4 else slice(None) for m in true.shape[:3]
+        )  # drop edge vectors
 
         def errors(est):
             d = (est - true)[inner].reshape(-1, 3)
             return d[np.all(np.isfinite(d), 1)]
 
-        e = np.concatenate([errors(np.stack([ds[c].values[p] for c in "uvw"], -1) / fr) for p in ds.pair.values])
+        e = np.concatenate(
+            [errors(np.stack([ds[c].values[p] for c in "uvw"], -1) / fr) for p in ds.pair.values]
+        )
         if e.size:
             std, bias = e.std(0), e.mean(0)
-            zero = np.concatenate([errors(np.zeros_like(true)) for _ in ds.pair.values])  # the trivial baseline
-            summary.update({f"{c}_zero_rms_mm_per_frame": float(np.sqrt((zero[:, i] ** 2).mean()))
-                            for i, c in enumerate("uvw")})
-            summary.update({"velocity_vectors": int(e.shape[0]),
-                            **{f"{c}_rms_mm_per_frame": float(np.sqrt((e[:, i] ** 2).mean())) for i, c in enumerate("uvw")},
-                            **{f"{c}_std_mm_per_frame": float(std[i]) for i, c in enumerate("uvw")},
-                            **{f"{c}_bias_mm_per_frame": float(bias[i]) for i, c in enumerate("uvw")},
-                            **{f"{c}_std_microlens": float(std[i] / ml) for i, c in enumerate("uvw")},
-                            "true_speed_rms_mm_per_frame": float(np.sqrt((true**2).sum(-1).mean()))})
+            zero = np.concatenate(
+                [errors(np.zeros_like(true)) for _ in ds.pair.values]
+            )  # the trivial baseline
+            summary.update(
+                {
+                    f"{c}_zero_rms_mm_per_frame": float(np.sqrt((zero[:, i] ** 2).mean()))
+                    for i, c in enumerate("uvw")
+                }
+            )
+            summary.update(
+                {
+                    "velocity_vectors": int(e.shape[0]),
+                    **{
+                        f"{c}_rms_mm_per_frame": float(np.sqrt((e[:, i] ** 2).mean()))
+                        for i, c in enumerate("uvw")
+                    },
+                    **{f"{c}_std_mm_per_frame": float(std[i]) for i, c in enumerate("uvw")},
+                    **{f"{c}_bias_mm_per_frame": float(bias[i]) for i, c in enumerate("uvw")},
+                    **{f"{c}_std_microlens": float(std[i] / ml) for i, c in enumerate("uvw")},
+                    "true_speed_rms_mm_per_frame": float(np.sqrt((true**2).sum(-1).mean())),
+                }
+            )
         if ideal is not None and "particle_position" in truth and ds.pair.size:
             pos = truth.particle_position.values
-            pairs = np.unique(np.linspace(0, ds.pair.size - 1, min(ideal_pairs, ds.pair.size)).round().astype(int))
+            pairs = np.unique(
+                np.linspace(0, ds.pair.size - 1, min(ideal_pairs, ds.pair.size)).round().astype(int)
+            )
             ei = np.concatenate([errors(np.asarray(ideal(pos[p], pos[p + 1]))) for p in pairs])
             if ei.size:
                 std = ei.std(0)
-                summary.update({"ideal_pairs": int(pairs.size),
-                                **{f"ideal_{c}_rms_mm_per_frame": float(np.sqrt((ei[:, i] ** 2).mean()))
-                                   for i, c in enumerate("uvw")},
-                                **{f"ideal_{c}_std_mm_per_frame": float(std[i]) for i, c in enumerate("uvw")},
-                                **{f"ideal_{c}_std_microlens": float(std[i] / ml) for i, c in enumerate("uvw")}})
+                summary.update(
+                    {
+                        "ideal_pairs": int(pairs.size),
+                        **{
+                            f"ideal_{c}_rms_mm_per_frame": float(np.sqrt((ei[:, i] ** 2).mean()))
+                            for i, c in enumerate("uvw")
+                        },
+                        **{
+                            f"ideal_{c}_std_mm_per_frame": float(std[i])
+                            for i, c in enumerate("uvw")
+                        },
+                        **{
+                            f"ideal_{c}_std_microlens": float(std[i] / ml)
+                            for i, c in enumerate("uvw")
+                        },
+                    }
+                )
     # POD: separated particle frames against the noise-free particle images; the "floor" is the
     # same score of the particle image plus the frame's own sensor noise (raw − particles −
     # surface − dark level), the best any separation of these frames can reach
@@ -108,9 +154,19 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
         raws = frame_files(Path(inp.frames))
         dark = float(read_tiff(inp.dark).mean()) if inp.dark is not None else 0.0
 
-        def score(t, e):  # (q*, SSIM) of an estimate e against the truth t (data range traced: no recompile)
-            return (float(q_star(jnp.asarray(t), jnp.asarray(e))),
-                    float(ssim(jnp.asarray(t), jnp.asarray(e), data_range=jnp.float32(float(t.max()) or 1.0))))
+        def score(
+            t, e
+        ):  # (q*, SSIM) of an estimate e against the truth t (data range traced: no recompile)
+            return (
+                float(q_star(jnp.asarray(t), jnp.asarray(e))),
+                float(
+                    ssim(
+                        jnp.asarray(t),
+                        jnp.asarray(e),
+                        data_range=jnp.float32(float(t.max()) or 1.0),
+                    )
+                ),
+            )
 
         sep, floor, raw_scores = [], [], []
         for k in range(est.n_frames):
@@ -121,11 +177,20 @@ def accuracy(ds: xr.Dataset, inp, out: Path, camera, k_modes: int, ideal=None, i
                 raw_scores.append(score(t, raw))
                 if ts.is_dir():
                     floor.append(score(t, raw - read_tiff(ts / f"frame_{k:05d}.tif")))
-        summary.update({"pod_q_star": float(np.mean([a for a, _ in sep])), "pod_ssim": float(np.mean([b for _, b in sep]))})
+        summary.update(
+            {
+                "pod_q_star": float(np.mean([a for a, _ in sep])),
+                "pod_ssim": float(np.mean([b for _, b in sep])),
+            }
+        )
         for name, scores in (("floor", floor), ("unseparated", raw_scores)):
             if scores:
-                summary.update({f"pod_q_star_{name}": float(np.mean([a for a, _ in scores])),
-                                f"pod_ssim_{name}": float(np.mean([b for _, b in scores]))})
+                summary.update(
+                    {
+                        f"pod_q_star_{name}": float(np.mean([a for a, _ in scores])),
+                        f"pod_ssim_{name}": float(np.mean([b for _, b in scores])),
+                    }
+                )
     truth.close()
     return summary
 
@@ -144,12 +209,18 @@ def summary_lines(s: dict) -> list[str]:
         f"{_f(g('surface_std_microlens'), '.3f')} microlenses ({g('surface_points', 0)} points; RMS "
         f"{_f(g('surface_rms_mm'))} mm against {_f(g('surface_flat_rms_mm'))} mm for a flat plane at the mean depth)"
         f"  [paper: {PAPER['surface_std_microlens']}]",
-        "velocity error std (mm/frame): " + ", ".join(f"{c} {_f(g(f'{c}_std_mm_per_frame'))}" for c in "uvw")
-        + " = " + ", ".join(f"{_f(g(f'{c}_std_microlens'), '.3f')}" for c in "uvw") + " microlenses"
-        + f" ({g('velocity_vectors', 0)} vectors); bias " + ", ".join(f"{c} {_f(g(f'{c}_bias_mm_per_frame'))}" for c in "uvw")
+        "velocity error std (mm/frame): "
+        + ", ".join(f"{c} {_f(g(f'{c}_std_mm_per_frame'))}" for c in "uvw")
+        + " = "
+        + ", ".join(f"{_f(g(f'{c}_std_microlens'), '.3f')}" for c in "uvw")
+        + " microlenses"
+        + f" ({g('velocity_vectors', 0)} vectors); bias "
+        + ", ".join(f"{c} {_f(g(f'{c}_bias_mm_per_frame'))}" for c in "uvw")
         + f"; true speed RMS {_f(g('true_speed_rms_mm_per_frame'))} mm/frame; error RMS "
-        + ", ".join(f"{c} {_f(g(f'{c}_rms_mm_per_frame'))}" for c in "uvw") + " against "
-        + ", ".join(f"{_f(g(f'{c}_zero_rms_mm_per_frame'))}" for c in "uvw") + " for a zero field",
+        + ", ".join(f"{c} {_f(g(f'{c}_rms_mm_per_frame'))}" for c in "uvw")
+        + " against "
+        + ", ".join(f"{_f(g(f'{c}_zero_rms_mm_per_frame'))}" for c in "uvw")
+        + " for a zero field",
         "ideal solution (the same PIV on volumes of the true particles), error std (mm/frame): "
         + ", ".join(f"{c} {_f(g(f'ideal_{c}_std_mm_per_frame'))}" for c in "uvw")
         + "  [paper: flow errors compared with this ideal, Fig. 7a]",
@@ -163,28 +234,38 @@ def summary_lines(s: dict) -> list[str]:
 def write_report(path: Path, ds: xr.Dataset, s: dict, figures: list[Path]) -> Path:
     g = s.get
     lines = [
-        "# lffsi run report", "",
+        "# lffsi run report",
+        "",
         f"- software: {ds.attrs.get('software', '')}; frames: {ds.frame.size}, pairs: {ds.pair.size}, "
         f"frame rate {ds.attrs['frame_rate_hz']:g} Hz",
         f"- POD surface modes: {ds.attrs.get('pod_modes')}; dominant surface frequency "
         f"{_f(ds.attrs['dominant_frequency_hz'], '.3f')} Hz (trace at x = {ds.attrs['trace_x_mm']:.2f} mm)",
         f"- flow grid: {ds.x.size}×{ds.y.size}×{ds.z.size} vectors; surface grid {ds.xs.size}×{ds.ys.size}",
-        "- results: `results.nc` (xarray/NetCDF), `vtk/surface_*.vtp`, `vtk/flow_*.vti` (ParaView)", "",
-        "## Accuracy against the truth", "",
-        "| quantity | this run | paper |", "|---|---:|---|",
+        "- results: `results.nc` (xarray/NetCDF), `vtk/surface_*.vtp`, `vtk/flow_*.vti` (ParaView)",
+        "",
+        "## Accuracy against the truth",
+        "",
+        "| quantity | this run | paper |",
+        "|---|---:|---|",
     ]
     if s:
         lines += [
             f"| surface depth error std | {_f(g('surface_std_mm'))} mm = {_f(g('surface_std_microlens'), '.3f')} microlenses "
             f"(bias {_f(g('surface_bias_mm'))} mm) | {PAPER['surface_std_microlens']} |",
-            *[f"| {c} error std | {_f(g(f'{c}_std_mm_per_frame'))} mm/frame = {_f(g(f'{c}_std_microlens'), '.3f')} "
-              f"microlenses (bias {_f(g(f'{c}_bias_mm_per_frame'))} mm/frame) | {PAPER['velocity_std'] if c == 'u' else ''} |"
-              for c in "uvw"],
-            *[f"| {c} error std, ideal solution | {_f(g(f'ideal_{c}_std_mm_per_frame'))} mm/frame = "
-              f"{_f(g(f'ideal_{c}_std_microlens'), '.3f')} microlenses | the paper's reference (Fig. 7a) |" for c in "uvw"],
+            *[
+                f"| {c} error std | {_f(g(f'{c}_std_mm_per_frame'))} mm/frame = {_f(g(f'{c}_std_microlens'), '.3f')} "
+                f"microlenses (bias {_f(g(f'{c}_bias_mm_per_frame'))} mm/frame) | {PAPER['velocity_std'] if c == 'u' else ''} |"
+                for c in "uvw"
+            ],
+            *[
+                f"| {c} error std, ideal solution | {_f(g(f'ideal_{c}_std_mm_per_frame'))} mm/frame = "
+                f"{_f(g(f'ideal_{c}_std_microlens'), '.3f')} microlenses | the paper's reference (Fig. 7a) |"
+                for c in "uvw"
+            ],
             f"| true speed RMS (for scale) | {_f(g('true_speed_rms_mm_per_frame'))} mm/frame | |",
             "| trivial baselines: flat plane at the mean depth (surface RMS); zero field (u, v, w RMS) | "
-            f"{_f(g('surface_flat_rms_mm'))} mm; " + " / ".join(_f(g(f'{c}_zero_rms_mm_per_frame')) for c in "uvw")
+            f"{_f(g('surface_flat_rms_mm'))} mm; "
+            + " / ".join(_f(g(f"{c}_zero_rms_mm_per_frame")) for c in "uvw")
             + " mm/frame | |",
             f"| POD particle q* / SSIM | {_f(g('pod_q_star'), '.3f')} / {_f(g('pod_ssim'), '.3f')} | {PAPER['pod']} |",
             f"| same, noise floor (particle image + the frame's sensor noise) | {_f(g('pod_q_star_floor'), '.3f')} / "

@@ -48,18 +48,31 @@ def _calibrate(inp, cfg: RunConfig, out: Path, key: str, force: bool, quiet: boo
         target, white = load_target(inp.target), read_tiff(inp.white)
         c = cfg.calibration
         try:
-            res = calibrate(white, [read_tiff(f) for f in target.files], target,
-                            load_camera(inp.camera),
-                            dark=None if inp.dark is None else read_tiff(inp.dark), order=c.order,
-                            z_order=c.z_order, uv_radius=c.uv_radius, name=str(inp.white))
+            res = calibrate(
+                white,
+                [read_tiff(f) for f in target.files],
+                target,
+                load_camera(inp.camera),
+                dark=None if inp.dark is None else read_tiff(inp.dark),
+                order=c.order,
+                z_order=c.z_order,
+                uv_radius=c.uv_radius,
+                name=str(inp.white),
+            )
         except CalibrationError as err:
             if err.result is not None:
                 calibration_report(err.result, white, report_folder(path))
             raise
-        save_calibration(path, grid=res.grid, dlfc=res.dlfc, report=res.report,
-                         camera_toml=inp.camera.read_text(),
-                         inputs=provenance_inputs(inp.white, target, inp.camera, inp.dark),
-                         view_kernel=res.view_kernel, aperture_radius_px=res.aperture_radius_px)
+        save_calibration(
+            path,
+            grid=res.grid,
+            dlfc=res.dlfc,
+            report=res.report,
+            camera_toml=inp.camera.read_text(),
+            inputs=provenance_inputs(inp.white, target, inp.camera, inp.dark),
+            view_kernel=res.view_kernel,
+            aperture_radius_px=res.aperture_radius_px,
+        )
         calibration_report(res, white, report_folder(path))
         if not quiet:
             print(res.summary())
@@ -76,12 +89,24 @@ def _separate(inp, cfg: RunConfig, out: Path, key: str, n: int, force: bool, qui
     if force or not F.is_done(sep / "particles.tif", key):
         s = cfg.separation
         _log(quiet, f"POD separation of {n} frames ({s.algorithm}, streamed passes)")
-        settings = SeparateSettings(modes=s.modes, rule=s.rule, algorithm=s.algorithm, method=s.method,
-                                    iterations=s.iterations, threshold=s.threshold,
-                                    power_iters=s.power_iters, seed=cfg.seed, out_dtype="float32")
+        settings = SeparateSettings(
+            modes=s.modes,
+            rule=s.rule,
+            algorithm=s.algorithm,
+            method=s.method,
+            iterations=s.iterations,
+            threshold=s.threshold,
+            power_iters=s.power_iters,
+            seed=cfg.seed,
+            out_dtype="float32",
+        )
         res = separate_stack(open_stack(inp.frames), settings, sep, progress=not quiet)
-        F.save_npz(sep / "pod.npz", sigma=np.asarray(res.pod.sigma), energy=np.asarray(res.pod.energy_fraction()),
-                   k=np.array(res.k))
+        F.save_npz(
+            sep / "pod.npz",
+            sigma=np.asarray(res.pod.sigma),
+            energy=np.asarray(res.pod.energy_fraction()),
+            k=np.array(res.k),
+        )
         F.mark_done(sep / "particles.tif", key)
     return sep
 
@@ -92,33 +117,60 @@ def _background(sep: Path, mode: str, key: str, force: bool, quiet: bool) -> Pat
 
     path = sep / f"particle_background_{mode}.tif"
     if mode != "none" and (force or not F.is_done(path, key)):
-        _log(quiet, f"static background of the particle frames ({mode} over time, one streamed pass)")
+        _log(
+            quiet, f"static background of the particle frames ({mode} over time, one streamed pass)"
+        )
         static_background(open_stack(sep / "particles.tif"), mode, path)
         F.mark_done(path, key)
     return None if mode == "none" else path
 
 
-def _prepare_store(store: ItemStore, cal, surf, flw, n: int, keys: dict[str, str], force: bool) -> None:
+def _prepare_store(
+    store: ItemStore, cal, surf, flw, n: int, keys: dict[str, str], force: bool
+) -> None:
     """Create or reset the per-item groups; their shapes follow from the settings."""
     from lffsi_jax.correlate import window_grid
 
     r = surf.bundle.resample_s
-    wg = window_grid((cal.grid.n_t, r * cal.grid.n_s), surf.bundle.windows[-1], surf.bundle.overlaps[-1])
-    store.prepare("surface", keys["surface"], n, {"point": wg.n_windows, "component": 3, "st": 2},
-                  counts=wg.counts, reset=force)
+    wg = window_grid(
+        (cal.grid.n_t, r * cal.grid.n_s), surf.bundle.windows[-1], surf.bundle.overlaps[-1]
+    )
+    store.prepare(
+        "surface",
+        keys["surface"],
+        n,
+        {"point": wg.n_windows, "component": 3, "st": 2},
+        counts=wg.counts,
+        reset=force,
+    )
     grid = flw.grid()
     nz, ny, nx = grid.shape
     store.prepare("volume", keys["volume"], n, {"vz": nz, "vy": ny, "vx": nx}, reset=force)
     pg = window_grid(grid.shape, flw.windows[-1], flw.overlaps[-1])
     origin, voxel = np.asarray(grid.origin, float), float(grid.voxel)
     coords = {c: origin[k] + voxel * pg.centres(2 - k) for k, c in enumerate("xyz")}
-    store.prepare("pair", keys["pair"], n - 1, {"z": pg.counts[0], "y": pg.counts[1], "x": pg.counts[2],
-                                                 "component": 3}, coords=coords, reset=force)
+    store.prepare(
+        "pair",
+        keys["pair"],
+        n - 1,
+        {"z": pg.counts[0], "y": pg.counts[1], "x": pg.counts[2], "component": 3},
+        coords=coords,
+        reset=force,
+    )
 
 
-def run_pipeline(cfg: RunConfig, base: Path, config_text: str = "", *, out: str | Path | None = None,
-                 force: bool = False, quiet: bool = False, hook=None, scheduler: str | None = None,
-                 workers: int | None = None) -> dict:
+def run_pipeline(
+    cfg: RunConfig,
+    base: Path,
+    config_text: str = "",
+    *,
+    out: str | Path | None = None,
+    force: bool = False,
+    quiet: bool = False,
+    hook=None,
+    scheduler: str | None = None,
+    workers: int | None = None,
+) -> dict:
     """Run every stage; returns ``{"out", "dataset", "summary", "figures", "timings", "spans"}``.
 
     ``scheduler``/``workers`` override the config's ``[compute]``; ``hook(stage, index)`` is the
@@ -145,44 +197,84 @@ def run_pipeline(cfg: RunConfig, base: Path, config_text: str = "", *, out: str 
     n = len(frame_files(inp.frames))
 
     t = time.perf_counter()
-    h_cal = stage_hash("cal", cfg.calibration.model_dump(),
-                       {k: v for k, v in checksums.items() if not k.startswith("frame/")})
+    h_cal = stage_hash(
+        "cal",
+        cfg.calibration.model_dump(),
+        {k: v for k, v in checksums.items() if not k.startswith("frame/")},
+    )
     cal_path, cal = _calibrate(inp, cfg, out, h_cal, force, quiet)
     _span("calibrate", t)
 
     t = time.perf_counter()
-    h_pod = stage_hash("pod", cfg.separation.model_dump(), cfg.seed,
-                       {k: v for k, v in checksums.items() if k.startswith("frame/")})
+    h_pod = stage_hash(
+        "pod",
+        cfg.separation.model_dump(),
+        cfg.seed,
+        {k: v for k, v in checksums.items() if k.startswith("frame/")},
+    )
     sep = _separate(inp, cfg, out, h_pod, n, force, quiet)
-    background = _background(sep, cfg.flow.background, stage_hash("background", h_pod, cfg.flow.background),
-                             force, quiet)
+    background = _background(
+        sep, cfg.flow.background, stage_hash("background", h_pod, cfg.flow.background), force, quiet
+    )
     _span("separate", t)
 
     t = time.perf_counter()
     surf, flw = surface_settings(cfg, cal), flow_settings(cfg, cal)
-    keys = {"surface": stage_hash("surface", h_cal, h_pod, cfg.seed, cfg.views.model_dump(), cfg.surface.model_dump()),
-            "volume": stage_hash("volume", h_cal, h_pod, cfg.views.model_dump(), cfg.flow.model_dump())}
+    keys = {
+        "surface": stage_hash(
+            "surface", h_cal, h_pod, cfg.seed, cfg.views.model_dump(), cfg.surface.model_dump()
+        ),
+        "volume": stage_hash("volume", h_cal, h_pod, cfg.views.model_dump(), cfg.flow.model_dump()),
+    }
     keys["pair"] = stage_hash("pair", keys["volume"])
     store = ItemStore(out / "results.zarr")
     _prepare_store(store, cal, surf, flw, n, keys, force)
-    todo = {"surface": np.flatnonzero(~store.done("surface")).tolist(),
-            "volume": np.flatnonzero(~store.done("volume")).tolist(),
-            "pair": np.flatnonzero(~store.done("pair")).tolist()}
-    ctx = Context(out, cal_path, sep / "surface.tif", sep / "particles.tif", inp.white, inp.dark, background, surf,
-                  flw, cfg.seed, stage_hash(keys), hook)
+    todo = {
+        "surface": np.flatnonzero(~store.done("surface")).tolist(),
+        "volume": np.flatnonzero(~store.done("volume")).tolist(),
+        "pair": np.flatnonzero(~store.done("pair")).tolist(),
+    }
+    ctx = Context(
+        out,
+        cal_path,
+        sep / "surface.tif",
+        sep / "particles.tif",
+        inp.white,
+        inp.dark,
+        background,
+        surf,
+        flw,
+        cfg.seed,
+        stage_hash(keys),
+        hook,
+    )
     if any(todo.values()):
-        _log(quiet, f"tasks: {len(todo['surface'])} surface frames, {len(todo['volume'])} MART volumes, "
-                    f"{len(todo['pair'])} PIV pairs on {scheduler!r}")
+        _log(
+            quiet,
+            f"tasks: {len(todo['surface'])} surface frames, {len(todo['volume'])} MART volumes, "
+            f"{len(todo['pair'])} PIV pairs on {scheduler!r}",
+        )
     run_tasks(ctx, todo, scheduler=scheduler, workers=workers, quiet=quiet)
     _span("frames", t)
 
     t = time.perf_counter()
-    h_out = stage_hash("outputs", keys, cfg.fsi.model_dump(), cfg.output.model_dump(), cfg.surface.grid_mm,
-                       config_text, checksums)
-    if not force and F.is_done(out / "report.md", h_out):  # everything is done: nothing to recompute
+    h_out = stage_hash(
+        "outputs",
+        keys,
+        cfg.fsi.model_dump(),
+        cfg.output.model_dump(),
+        cfg.surface.grid_mm,
+        config_text,
+        checksums,
+    )
+    if not force and F.is_done(
+        out / "report.md", h_out
+    ):  # everything is done: nothing to recompute
         result = finished_result(out)
     else:
-        result = recompose_and_write(cfg, config_text, out, inp, store, n, checksums, flw, quiet=quiet)
+        result = recompose_and_write(
+            cfg, config_text, out, inp, store, n, checksums, flw, quiet=quiet
+        )
         F.mark_done(out / "report.md", h_out)
     _span("recompose_outputs", t)
     result["timings"], result["spans"] = timings, spans

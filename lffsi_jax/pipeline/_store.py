@@ -18,13 +18,28 @@ import zarr
 
 # per stage: array name → (item dims, dtype); the item axis ("frame" or "pair") comes first
 LAYOUT = {
-    "surface": ("frame", {"xyz": (("point", "component"), "f4"), "residual": (("point",), "f4"),
-                          "confidence": (("point",), "f4"), "sigma": (("point", "component"), "f4"),
-                          "valid": (("point",), "i1"), "st": (("point", "st"), "f4"),
-                          "slope": (("point",), "f4"), "inlier_fraction": (("point",), "f4")}),
+    "surface": (
+        "frame",
+        {
+            "xyz": (("point", "component"), "f4"),
+            "residual": (("point",), "f4"),
+            "confidence": (("point",), "f4"),
+            "sigma": (("point", "component"), "f4"),
+            "valid": (("point",), "i1"),
+            "st": (("point", "st"), "f4"),
+            "slope": (("point",), "f4"),
+            "inlier_fraction": (("point",), "f4"),
+        },
+    ),
     "volume": ("frame", {"intensity": (("vz", "vy", "vx"), "f4")}),
-    "pair": ("pair", {"velocity": (("z", "y", "x", "component"), "f4"), "snr": (("z", "y", "x"), "f4"),
-                      "valid": (("z", "y", "x"), "i1")}),
+    "pair": (
+        "pair",
+        {
+            "velocity": (("z", "y", "x", "component"), "f4"),
+            "snr": (("z", "y", "x"), "f4"),
+            "valid": (("z", "y", "x"), "i1"),
+        },
+    ),
 }
 
 
@@ -37,22 +52,37 @@ class ItemStore:
     def _root(self, mode: str = "a"):
         return zarr.open_group(str(self.path), mode=mode, zarr_format=2)
 
-    def prepare(self, stage: str, key: str, n_items: int, sizes: dict[str, int], coords: dict | None = None,
-                counts: tuple = (), reset: bool = False) -> None:
+    def prepare(
+        self,
+        stage: str,
+        key: str,
+        n_items: int,
+        sizes: dict[str, int],
+        coords: dict | None = None,
+        counts: tuple = (),
+        reset: bool = False,
+    ) -> None:
         """Create (or, when ``key`` changed or ``reset``, recreate empty) the ``stage`` group for
         ``n_items`` items of the given dimension ``sizes``; ``coords``: 1D coordinate arrays."""
         item_dim, arrays = LAYOUT[stage]
         root = self._root()
-        if (not reset and stage in root and root[stage].attrs.get("hash") == key
-                and root[stage]["done"].shape == (n_items,)):
+        if (
+            not reset
+            and stage in root
+            and root[stage].attrs.get("hash") == key
+            and root[stage]["done"].shape == (n_items,)
+        ):
             return
         g = root.create_group(stage, overwrite=True)
         for name, (dims, dtype) in arrays.items():
             shape = tuple(sizes[d] for d in dims)
-            a = g.create_array(name, shape=(n_items, *shape), chunks=(1, *shape), dtype=dtype, fill_value=None)
+            a = g.create_array(
+                name, shape=(n_items, *shape), chunks=(1, *shape), dtype=dtype, fill_value=None
+            )
             a.attrs["_ARRAY_DIMENSIONS"] = [item_dim, *dims]
         g.create_array("done", shape=(n_items,), chunks=(1,), dtype="i1", fill_value=None).attrs[
-            "_ARRAY_DIMENSIONS"] = [item_dim]
+            "_ARRAY_DIMENSIONS"
+        ] = [item_dim]
         for name, values in (coords or {}).items():
             v = np.asarray(values)
             a = g.create_array(name, shape=v.shape, dtype=v.dtype, fill_value=None)
@@ -72,7 +102,9 @@ class ItemStore:
             arr = g[name]
             a = np.asarray(a)
             if a.shape != arr.shape[1:]:
-                raise ValueError(f"{self.path}/{stage}/{name}: item {k} has shape {a.shape}, expected {arr.shape[1:]}")
+                raise ValueError(
+                    f"{self.path}/{stage}/{name}: item {k} has shape {a.shape}, expected {arr.shape[1:]}"
+                )
             arr[k] = a.astype(arr.dtype)
         g["done"][k] = 1
 

@@ -85,11 +85,28 @@ def surface_task(ctx: Context, k: int) -> int:
     """Point cloud of frame ``k`` of the separated surface stack (``structure.reconstruct_frame``)."""
     from lffsi_jax.structure import frame_key, reconstruct_frame
 
-    pc = reconstruct_frame(_frame(ctx.surface_stack, k), _cal(ctx), ctx.surface,
-                           frame_key(ctx.seed, k), dark=_image(ctx, "dark"),
-                           white=_image(ctx, "white"), name=f"{ctx.surface_stack} (frame {k})")
-    arrays = {f: np.asarray(getattr(pc, f)) for f in ("xyz", "residual", "confidence", "sigma", "valid", "st",
-                                                        "slope", "inlier_fraction")}
+    pc = reconstruct_frame(
+        _frame(ctx.surface_stack, k),
+        _cal(ctx),
+        ctx.surface,
+        frame_key(ctx.seed, k),
+        dark=_image(ctx, "dark"),
+        white=_image(ctx, "white"),
+        name=f"{ctx.surface_stack} (frame {k})",
+    )
+    arrays = {
+        f: np.asarray(getattr(pc, f))
+        for f in (
+            "xyz",
+            "residual",
+            "confidence",
+            "sigma",
+            "valid",
+            "st",
+            "slope",
+            "inlier_fraction",
+        )
+    }
     _fault(ctx, "surface", k)
     ctx.store.write("surface", k, arrays)
     return int(arrays["valid"].sum())
@@ -133,5 +150,13 @@ def pair_task(ctx: Context, k: int, *_after) -> int:
     va, vb = (store.read("volume", j)["intensity"] for j in (k, k + 1))
     f = pair_field(va, vb, grid, ctx.flow)
     _fault(ctx, "pair", k)
-    store.write("pair", k, {"velocity": np.asarray(f.velocity), "snr": np.asarray(f.snr), "valid": np.asarray(f.valid)})
+    store.write(
+        "pair",
+        k,
+        {
+            "velocity": np.asarray(f.velocity),
+            "snr": np.asarray(f.snr),
+            "valid": np.asarray(f.valid),
+        },
+    )
     return k

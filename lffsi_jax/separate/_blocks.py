@@ -12,12 +12,16 @@ from jaxtyping import Array, Float
 def check_matrix(x, name: str = "X") -> None:
     """Shape check at trace time: ``x`` must be ``(n_frames, n_pixels)`` floating with ≥ 2 frames."""
     if x.ndim != 2:
-        raise ValueError(f"{name}: expected a (n_frames, n_pixels) matrix, got shape {x.shape}; "
-                         "reshape a stack with x.reshape(n_frames, -1)")
+        raise ValueError(
+            f"{name}: expected a (n_frames, n_pixels) matrix, got shape {x.shape}; "
+            "reshape a stack with x.reshape(n_frames, -1)"
+        )
     if x.shape[0] < 2:
         raise ValueError(f"{name}: POD needs at least 2 frames, got {x.shape[0]}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
-        raise ValueError(f"{name}: expected a floating dtype, got {x.dtype}; cast with x.astype(float32)")
+        raise ValueError(
+            f"{name}: expected a floating dtype, got {x.dtype}; cast with x.astype(float32)"
+        )
 
 
 def fold_blocks(fn: Callable, init, x: Float[Array, "n p"], block_size: int | None):

@@ -78,7 +78,9 @@ class _ArrayOut:
 def _writers(out_dir, shape, dtype, names):
     if out_dir is None:
         return _ArrayOut(shape, dtype), _ArrayOut(shape, dtype)
-    return StackWriter(out_dir / names[0], shape, dtype), StackWriter(out_dir / names[1], shape, dtype)
+    return StackWriter(out_dir / names[0], shape, dtype), StackWriter(
+        out_dir / names[1], shape, dtype
+    )
 
 
 def separate_stack(
@@ -122,9 +124,17 @@ def separate_stack(
         us, pod_clean = [jnp.asarray(pod.temporal[:, :k])], pod
         for j in range(iters):
             prev = jnp.stack(us)
-            pod_clean = _pod_passes(stack, passes, method, None if rank is None else k,
-                                    jax.random.fold_in(key, j + 1), s.oversample, s.power_iters,
-                                    lambda xb, prev=prev: clean_block(xb, prev), False)
+            pod_clean = _pod_passes(
+                stack,
+                passes,
+                method,
+                None if rank is None else k,
+                jax.random.fold_in(key, j + 1),
+                s.oversample,
+                s.power_iters,
+                lambda xb, prev=prev: clean_block(xb, prev),
+                False,
+            )
             us.append(jnp.asarray(pod_clean.temporal[:, :k]))
         modes = jnp.stack(us)
         thr = float(s.threshold)
@@ -154,8 +164,18 @@ def separate_stack(
         surface, particles = ws.a.reshape(stack.shape), wp.a.reshape(stack.shape)
     else:
         surface, particles = out_dir / names[0], out_dir / names[1]
-    return Separation(pod, k, None if k_fixed else s.rule, surface, particles, bs, scale, s, pod_clean,
-                      time.perf_counter() - t0)
+    return Separation(
+        pod,
+        k,
+        None if k_fixed else s.rule,
+        surface,
+        particles,
+        bs,
+        scale,
+        s,
+        pod_clean,
+        time.perf_counter() - t0,
+    )
 
 
 def separate_stream(
@@ -177,7 +197,15 @@ def separate_stream(
 ) -> Separation:
     """Plain-POD keyword form of :func:`separate_stack` (``algorithm="pod"`` by default), writing
     to ``out_dir``."""
-    settings = SeparateSettings(modes=modes, rule=rule, algorithm=algorithm, method=method,
-                                oversample=oversample, power_iters=power_iters, block_size=block_size,
-                                out_dtype=out_dtype, renormalise=renormalise)
+    settings = SeparateSettings(
+        modes=modes,
+        rule=rule,
+        algorithm=algorithm,
+        method=method,
+        oversample=oversample,
+        power_iters=power_iters,
+        block_size=block_size,
+        out_dtype=out_dtype,
+        renormalise=renormalise,
+    )
     return separate_stack(stack, settings, out_dir, key=key, names=names, progress=progress)

@@ -23,7 +23,9 @@ from jaxtyping import Array, Float
 
 def _check(true, est, name):
     if true.shape != est.shape or true.ndim < 2:
-        raise ValueError(f"{name}: true {true.shape} and est {est.shape} must be equal (..., H, W) shapes")
+        raise ValueError(
+            f"{name}: true {true.shape} and est {est.shape} must be equal (..., H, W) shapes"
+        )
 
 
 def mse(true: Float[Array, "... H W"], est: Float[Array, "... H W"]) -> Float[Array, "..."]:

@@ -13,7 +13,9 @@ METHODS = ("auto", "snapshots", "rsvd")
 DEFAULT_MAX_MODES = 40  # modes computed by rSVD when the mode count is chosen automatically
 
 
-def choose_method(n_frames: int, rank: int | None, *, oversample: int = 10, power_iters: int = 2) -> str:
+def choose_method(
+    n_frames: int, rank: int | None, *, oversample: int = 10, power_iters: int = 2
+) -> str:
     """``"snapshots"`` or ``"rsvd"``, whichever makes fewer FLOPs.
 
     Snapshots: ``2 n² p`` (one pass; all ``n`` modes). rSVD: ``(4(q+1) + 2)·n·p·l`` with
@@ -41,7 +43,9 @@ def check_frames(x: np.ndarray, name: str = "stack") -> None:
             raise ValueError(f"{name}: frames {bad[:10].tolist()} hold NaN or inf values")
     zero = np.flatnonzero(~flat.any(axis=1))
     if zero.size:
-        raise ValueError(f"{name}: frames {zero[:10].tolist()} are all zero (no signal to decompose)")
+        raise ValueError(
+            f"{name}: frames {zero[:10].tolist()} are all zero (no signal to decompose)"
+        )
 
 
 def pod(
@@ -74,4 +78,6 @@ def pod(
         rank = min(DEFAULT_MAX_MODES, n)
     if key is None:
         raise ValueError("method='rsvd' needs an explicit PRNG key, e.g. key=jax.random.key(0)")
-    return rsvd(flat, rank, key, oversample=oversample, power_iters=power_iters, block_size=block_size)
+    return rsvd(
+        flat, rank, key, oversample=oversample, power_iters=power_iters, block_size=block_size
+    )

@@ -108,9 +108,13 @@ def rsvd(
     width = sketch_width(rank, oversample, n)
 
     def power(_, q):
-        z, _ = fold_blocks(lambda acc, xb: _power_update(acc, xb, q), power_init(n, width), x, block_size)
+        z, _ = fold_blocks(
+            lambda acc, xb: _power_update(acc, xb, q), power_init(n, width), x, block_size
+        )
         return orthonormalise(z)
 
     q = jax.lax.fori_loop(0, power_iters + 1, power, start_basis(key, n, width))
-    (t, _), energy = fold_blocks(lambda acc, xb: _project_update(acc, xb, q), project_init(width), x, block_size)
+    (t, _), energy = fold_blocks(
+        lambda acc, xb: _project_update(acc, xb, q), project_init(width), x, block_size
+    )
     return ritz(q, t, energy, x.shape[1], rank)

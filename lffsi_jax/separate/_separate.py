@@ -10,7 +10,9 @@ from jaxtyping import Array, Float
 
 def _split(xb, u):
     xb = xb.astype(jnp.float32)
-    a = jax.lax.dot_general(u, xb, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)  # k×b
+    a = jax.lax.dot_general(
+        u, xb, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32
+    )  # k×b
     surface = jnp.dot(u, a, preferred_element_type=jnp.float32)
     return surface, jnp.maximum(xb - surface, 0.0)
 
@@ -32,8 +34,10 @@ def separate(
     mean particle glow that mode 1 absorbed lowers particle peaks; scaling restores the range).
     """
     if x.ndim < 2 or temporal.ndim != 2 or temporal.shape[0] != x.shape[0]:
-        raise ValueError(f"separate: frames {x.shape} and temporal modes {temporal.shape} must share "
-                         "the first (frame) axis; pass pod.temporal[:, :k]")
+        raise ValueError(
+            f"separate: frames {x.shape} and temporal modes {temporal.shape} must share "
+            "the first (frame) axis; pass pod.temporal[:, :k]"
+        )
     flat = x.reshape(x.shape[0], -1)
     surface, particles = _split(flat, temporal.astype(jnp.float32))
     if renormalise:

@@ -52,9 +52,12 @@ class SeparateSettings(eqx.Module):
     renormalise: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
-        if self.modes != "auto" and (isinstance(self.modes, bool) or not isinstance(self.modes, int)
-                                     or self.modes < 1):
-            raise ValueError(f"SeparateSettings.modes: expected 'auto' or an integer ≥ 1, got {self.modes!r}")
+        if self.modes != "auto" and (
+            isinstance(self.modes, bool) or not isinstance(self.modes, int) or self.modes < 1
+        ):
+            raise ValueError(
+                f"SeparateSettings.modes: expected 'auto' or an integer ≥ 1, got {self.modes!r}"
+            )
         _choice("rule", self.rule, RULES)
         _choice("algorithm", self.algorithm, ALGORITHMS)
         _choice("method", self.method, METHODS)
@@ -66,12 +69,15 @@ class SeparateSettings(eqx.Module):
         if self.block_size is not None:
             _int("block_size", self.block_size, 1)
         if not isinstance(self.renormalise, bool):
-            raise ValueError(f"SeparateSettings.renormalise: expected True or False, got {self.renormalise!r}")
+            raise ValueError(
+                f"SeparateSettings.renormalise: expected True or False, got {self.renormalise!r}"
+            )
         try:
             ok = float(self.threshold) >= 0.0
         except (TypeError, ValueError):
             ok = False
         if not ok:
-            raise ValueError(f"SeparateSettings.threshold: expected a number ≥ 0 (units of the per-pixel "
-                             f"noise σ; 0 disables the soft threshold), got {self.threshold!r}")
-
+            raise ValueError(
+                f"SeparateSettings.threshold: expected a number ≥ 0 (units of the per-pixel "
+                f"noise σ; 0 disables the soft threshold), got {self.threshold!r}"
+            )

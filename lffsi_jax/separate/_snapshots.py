@@ -81,11 +81,18 @@ def pod_from_gram(c, n_pixels: int, rank: int | None = None) -> POD:
     lam, u = lam[::-1][:r], u[:, ::-1][:, :r]
     u = u * np.where(u.sum(axis=0) < 0, -1.0, 1.0)[None, :]
     sigma = np.sqrt(np.maximum(lam, 0.0))
-    return POD(jnp.asarray(sigma, jnp.float32), jnp.asarray(u, jnp.float32),
-               jnp.asarray(np.trace(c), jnp.float32), int(n_pixels), "snapshots")
+    return POD(
+        jnp.asarray(sigma, jnp.float32),
+        jnp.asarray(u, jnp.float32),
+        jnp.asarray(np.trace(c), jnp.float32),
+        int(n_pixels),
+        "snapshots",
+    )
 
 
-def snapshots(x: Float[Array, "n p"], *, rank: int | None = None, block_size: int | None = None) -> POD:
+def snapshots(
+    x: Float[Array, "n p"], *, rank: int | None = None, block_size: int | None = None
+) -> POD:
     """Full (or ``rank``-truncated) POD of ``X`` ``(n_frames, n_pixels)`` by the method of snapshots.
 
     The pass over the data is jitted (``gram_accumulate``); the ``n×n`` eigenproblem runs in

@@ -46,8 +46,12 @@ class _Passes:
     def __init__(self, stack: Stack, block_size: int, n_passes: int, progress: bool):
         self.stack, self.blocks = stack, _blocks(stack.n_pixels, block_size)
         self.n_passes, self.done = n_passes, 0
-        self.bar = tqdm(total=n_passes * len(self.blocks), disable=not progress, unit="block",
-                        desc=f"{Path(stack.name).name}")
+        self.bar = tqdm(
+            total=n_passes * len(self.blocks),
+            disable=not progress,
+            unit="block",
+            desc=f"{Path(stack.name).name}",
+        )
 
     def run(self, label: str):
         self.done += 1
@@ -65,8 +69,10 @@ def _check_stack(stack: Stack, rank: int | None) -> None:
     if n < 2:
         raise ValueError(f"{stack.name}: POD needs at least 2 frames, got {n}")
     if rank is not None and not 1 <= rank < n:
-        raise ValueError(f"{stack.name}: {rank} modes requested but the stack has only {n} frames "
-                         f"(at most {n - 1} surface modes, so that particles remain)")
+        raise ValueError(
+            f"{stack.name}: {rank} modes requested but the stack has only {n} frames "
+            f"(at most {n - 1} surface modes, so that particles remain)"
+        )
 
 
 def _frame_energy_check(stack: Stack, energy: np.ndarray) -> None:
@@ -75,11 +81,14 @@ def _frame_energy_check(stack: Stack, energy: np.ndarray) -> None:
         raise ValueError(f"{stack.name}: frames {bad[:10].tolist()} hold NaN or inf values")
     zero = np.flatnonzero(energy == 0)
     if zero.size:
-        raise ValueError(f"{stack.name}: frames {zero[:10].tolist()} are all zero (no signal to decompose)")
+        raise ValueError(
+            f"{stack.name}: frames {zero[:10].tolist()} are all zero (no signal to decompose)"
+        )
 
 
-def _pod_passes(stack, passes, method, rank, key, oversample, power_iters, transform=None,
-                check=True) -> POD:
+def _pod_passes(
+    stack, passes, method, rank, key, oversample, power_iters, transform=None, check=True
+) -> POD:
     """POD of the stack's blocks (of ``transform(block)`` when given) in 1 or ``q + 2`` passes;
     with ``check`` the first pass also checks the frames (NaN/inf, all-zero)."""
     n = stack.n_frames

@@ -106,37 +106,64 @@ def bundle_points(
     b = jnp.asarray(uv, jnp.float32)
     good = dis.valid & (dis.snr >= config.snr_threshold) & jnp.all(jnp.isfinite(dis.disparity), -1)
     scale = jnp.asarray([1.0, config.aspect], jnp.float32)
-    fit = jax.vmap(lambda d, v, kk: ransac_slope(d * scale[None, :], b, v, kk, threshold=config.ransac_threshold,
-                                                 n_hypotheses=config.n_hypotheses,
-                                                 min_inliers=config.min_inliers))(
-        dis.disparity, good, jax.random.split(key, n))
+    fit = jax.vmap(
+        lambda d, v, kk: ransac_slope(
+            d * scale[None, :],
+            b,
+            v,
+            kk,
+            threshold=config.ransac_threshold,
+            n_hypotheses=config.n_hypotheses,
+            min_inliers=config.min_inliers,
+        )
+    )(dis.disparity, good, jax.random.split(key, n))
     st_views = dis.st[:, None, :] + jnp.where(fit.inliers[..., None], dis.disparity, 0.0)
     st_all = jnp.concatenate([dis.st[:, None, :], st_views], axis=1)
     valid_all = jnp.concatenate([jnp.ones((n, 1), bool), fit.inliers], axis=1)
     uv_all = jnp.concatenate([jnp.zeros((1, 2), jnp.float32), b], axis=0)
     tri = triangulate(dlfc, st_all, uv_all, valid_all, focal_resolution=config.focal_resolution)
-    ok = (fit.ok & (fit.fraction >= config.min_inlier_fraction) & tri.converged
-          & jnp.all(jnp.isfinite(tri.xyz), -1) & jnp.isfinite(tri.rms) & (dis.texture >= config.min_texture))
-    outlier, _ = plane_outlier_test(tri.xyz, ok, tuple(dis.counts), eps=config.outlier_eps,
-                                    threshold=config.outlier_threshold)
+    ok = (
+        fit.ok
+        & (fit.fraction >= config.min_inlier_fraction)
+        & tri.converged
+        & jnp.all(jnp.isfinite(tri.xyz), -1)
+        & jnp.isfinite(tri.rms)
+        & (dis.texture >= config.min_texture)
+    )
+    outlier, _ = plane_outlier_test(
+        tri.xyz, ok, tuple(dis.counts), eps=config.outlier_eps, threshold=config.outlier_threshold
+    )
     ok = ok & ~(outlier & (config.outlier_threshold > 0))
     med_snr = jnp.nanmedian(jnp.where(fit.inliers, dis.snr, jnp.nan), axis=1)
     w_snr = jnp.clip(1.0 - config.snr_threshold / jnp.where(med_snr > 0, med_snr, 1.0), 0.0, 1.0)
     w_snr = jnp.where(jnp.isnan(med_snr), 0.0, w_snr)  # inf: no second peak at all, weight 1
     conf = jnp.where(ok, fit.fraction * w_snr, 0.0)
     xyz = jnp.where(ok[:, None], tri.xyz.astype(jnp.float32), jnp.nan)
-    return PointCloud(xyz, tri.rms.astype(jnp.float32), conf, tri.sigma.astype(jnp.float32), ok, dis.st,
-                      fit.slope, fit.fraction, tuple(dis.counts))
+    return PointCloud(
+        xyz,
+        tri.rms.astype(jnp.float32),
+        conf,
+        tri.sigma.astype(jnp.float32),
+        ok,
+        dis.st,
+        fit.slope,
+        fit.fraction,
+        tuple(dis.counts),
+    )
 
 
 def split_reference(views, uv):
     """Index of the centre view (u = v = 0) and the others; raises if it is missing."""
     uv = np.asarray(uv, np.float64)
     if uv.ndim != 2 or uv.shape[1] != 2 or views.shape[0] != uv.shape[0]:
-        raise ValueError(f"uv must be (k, 2) with one row per view ({views.shape[0]}), got {uv.shape}")
+        raise ValueError(
+            f"uv must be (k, 2) with one row per view ({views.shape[0]}), got {uv.shape}"
+        )
     centre = np.where(np.all(np.abs(uv) < 1e-6, axis=1))[0]
     if centre.size != 1:
-        raise ValueError("the perspectives must include the centre view u = v = 0 exactly once (the reference)")
+        raise ValueError(
+            "the perspectives must include the centre view u = v = 0 exactly once (the reference)"
+        )
     others = np.array([i for i in range(uv.shape[0]) if i != centre[0]])
     return int(centre[0]), others
 
@@ -145,15 +172,29 @@ def split_reference(views, uv):
 def _reconstruct(views, ref_idx, others, uv_others, dlfc, key, config: BundleConfig):
     ref = views[ref_idx]
     stack = views[others]
-    dis = measure_disparities(ref, stack, windows=config.windows, overlaps=config.overlaps,
-                              resample_s=config.resample_s, snr_exclusion=config.snr_exclusion,
-                              batch_size=config.batch_size, unbias=config.unbias,
-                              locate="centre" if config.icgn else config.locate)
+    dis = measure_disparities(
+        ref,
+        stack,
+        windows=config.windows,
+        overlaps=config.overlaps,
+        resample_s=config.resample_s,
+        snr_exclusion=config.snr_exclusion,
+        batch_size=config.batch_size,
+        unbias=config.unbias,
+        locate="centre" if config.icgn else config.locate,
+    )
     if config.icgn:
         grid = window_grid(ref.shape, config.windows[-1], config.overlaps[-1])
         px = jnp.stack([dis.disparity[..., 1], dis.disparity[..., 0] * config.resample_s], -1)
-        res = icgn_refine(ref, stack, px, grid, max_iter=config.icgn_iterations, shape=config.icgn_shape,
-                          batch_size=config.batch_size)
+        res = icgn_refine(
+            ref,
+            stack,
+            px,
+            grid,
+            max_iter=config.icgn_iterations,
+            shape=config.icgn_shape,
+            batch_size=config.batch_size,
+        )
         d = jnp.stack([res.disp[..., 1] / config.resample_s, res.disp[..., 0]], -1)
         dis = dis._replace(disparity=d, valid=dis.valid & res.converged)
     return bundle_points(dis, uv_others, dlfc, key, config)
@@ -182,7 +223,9 @@ def reconstruct(
         raise ValueError(f"views must be (k, T, S), got shape {views.shape}")
     ref_idx, others = split_reference(views, uv)
     if min(views.shape[1:]) < max(config.windows):
-        raise ValueError(f"views of {views.shape[2]}×{views.shape[1]} are smaller than the first window "
-                         f"{max(config.windows)} px; use smaller windows (BundleConfig.windows) or larger views")
+        raise ValueError(
+            f"views of {views.shape[2]}×{views.shape[1]} are smaller than the first window "
+            f"{max(config.windows)} px; use smaller windows (BundleConfig.windows) or larger views"
+        )
     uv_o = jnp.asarray(np.asarray(uv, np.float32)[others])
     return _reconstruct(views, ref_idx, jnp.asarray(others), uv_o, dlfc, key, config)

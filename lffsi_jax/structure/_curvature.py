@@ -16,7 +16,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 
-def mean_gaussian_curvature(fx, fy, fxx, fxy, fyy) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+def mean_gaussian_curvature(
+    fx, fy, fxx, fxy, fyy
+) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
     """(H, K): mean and Gaussian curvature from the first and second derivatives of f (any
     broadcast shape; 1/mm and 1/mm² for mm)."""
     e, f, g = 1 + fx * fx, fx * fy, 1 + fy * fy
@@ -39,7 +41,9 @@ def max_principal_curvature(k1, k2) -> Float[Array, "..."]:
 
 
 @eqx.filter_jit
-def height_curvature(z: Float[Array, "*batch ny nx"], dx: float, dy: float) -> dict[str, Float[Array, "*batch ny nx"]]:
+def height_curvature(
+    z: Float[Array, "*batch ny nx"], dx: float, dy: float
+) -> dict[str, Float[Array, "*batch ny nx"]]:
     """Curvatures of a gridded height field (rows along y, spacing ``dy``; columns along x,
     spacing ``dx``; mm) by second-order central differences (first-order one-sided on the outer
     nodes). Leading axes (e.g. frames) are batched; NaN nodes (no surface) make their

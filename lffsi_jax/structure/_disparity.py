@@ -106,7 +106,9 @@ def window_information(ref: Float[Array, "T S"], grid, weighting: str | None):
         texture is an edge (displacement along it is unmeasured).
     """
     gy, gx = jnp.gradient(ref.astype(jnp.float32))
-    finite = jnp.isfinite(gy) & jnp.isfinite(gx)  # NaN pixels (e.g. unlit lenslets) carry no texture
+    finite = jnp.isfinite(gy) & jnp.isfinite(
+        gx
+    )  # NaN pixels (e.g. unlit lenslets) carry no texture
     gy, gx = jnp.where(finite, gy, 0.0), jnp.where(finite, gx, 0.0)
     w = window_weights(grid.window, weighting)
     w2 = (jnp.ones(grid.window, jnp.float32) if w is None else jnp.asarray(w) ** 2)[None, None]
@@ -118,12 +120,16 @@ def window_information(ref: Float[Array, "T S"], grid, weighting: str | None):
         n = grid.window[k]
         o = jnp.arange(n, dtype=jnp.float32) - (n - 1) / 2.0
         o = o[None, None, :, None] if k == 0 else o[None, None, None, :]
-        offs.append(jnp.sum((wy * wy + wx * wx) * o, axis=(-2, -1)) / jnp.where(total > 0, total, 1.0))
+        offs.append(
+            jnp.sum((wy * wy + wx * wx) * o, axis=(-2, -1)) / jnp.where(total > 0, total, 1.0)
+        )
     pos = jnp.asarray(grid.positions(), jnp.float32)
     centroid = pos + jnp.where((total > 0)[..., None], jnp.stack(offs, -1), 0.0)
     lam_min = 0.5 * total - jnp.sqrt(0.25 * (jxx - jyy) ** 2 + jxy**2)
     typical = jnp.sum(w2) * 0.5 * jnp.sum(gy * gy + gx * gx) / jnp.maximum(jnp.sum(finite), 1)
-    texture = jnp.where(typical > 0, jnp.maximum(lam_min, 0.0) / jnp.where(typical > 0, typical, 1.0), 0.0)
+    texture = jnp.where(
+        typical > 0, jnp.maximum(lam_min, 0.0) / jnp.where(typical > 0, typical, 1.0), 0.0
+    )
     return centroid, texture
 
 
@@ -133,8 +139,21 @@ def _at(field, points):
     return jnp.stack([warp(field[..., k], coords, 1) for k in range(field.shape[-1])], -1)
 
 
-def _final_pass(ref, view, disp, grid, *, order, weighting, subpixel, exclusion, unbias, mask_outside,
-                min_inside, at=None):
+def _final_pass(
+    ref,
+    view,
+    disp,
+    grid,
+    *,
+    order,
+    weighting,
+    subpixel,
+    exclusion,
+    unbias,
+    mask_outside,
+    min_inside,
+    at=None,
+):
     """Deform ``view`` only, by the predictor ``disp`` (grid, px), and re-correlate.
 
     at: (R, C, 2) px positions where the predictor is read and the result located
@@ -206,7 +225,9 @@ def measure_disparities(
         batch_size: views processed at once (``lax.map``), to bound memory; None: all.
     """
     if views.ndim != 3 or views.shape[1:] != reference.shape:
-        raise ValueError(f"views must be (K, *reference.shape) = (K, {reference.shape}), got {views.shape}")
+        raise ValueError(
+            f"views must be (K, *reference.shape) = (K, {reference.shape}), got {views.shape}"
+        )
     ref = reference.astype(jnp.float32)
     stack = views.astype(jnp.float32)
     if final_passes < 1:
@@ -223,25 +244,42 @@ def measure_disparities(
     def final(xs):
         view, d = xs
         for i in range(final_passes):
-            d_new, snr, strength, valid = _final_pass(ref, view, d, grid, order=order, mask_outside=mask_outside,
-                                                      min_inside=min_inside, at=at if i == final_passes - 1 else None,
-                                                      **opts)
+            d_new, snr, strength, valid = _final_pass(
+                ref,
+                view,
+                d,
+                grid,
+                order=order,
+                mask_outside=mask_outside,
+                min_inside=min_inside,
+                at=at if i == final_passes - 1 else None,
+                **opts,
+            )
             d = jnp.where(valid[..., None], d_new, d)
         return d_new, snr, strength, valid
 
-    disp, snr, strength, valid = lax.map(final, (stack, pred.displacement),
-                                         batch_size=k if batch_size is None else batch_size)
+    disp, snr, strength, valid = lax.map(
+        final, (stack, pred.displacement), batch_size=k if batch_size is None else batch_size
+    )
     n = grid.n_windows
-    pos = (jnp.asarray(grid.positions(), jnp.float32) if at is None else at).reshape(n, 2)  # (row, col)
+    pos = (jnp.asarray(grid.positions(), jnp.float32) if at is None else at).reshape(
+        n, 2
+    )  # (row, col)
     st = jnp.stack([pos[:, 1] / resample_s, pos[:, 0]], -1)
     d = disp.reshape(k, n, 2)
     d = jnp.stack([d[..., 1] / resample_s, d[..., 0]], -1)  # (Δs, Δt)
     to_nk = lambda x: jnp.moveaxis(x.reshape(k, n, *x.shape[3:]), 0, 1)  # noqa: E731
-    return Disparities(st, jnp.moveaxis(d, 0, 1), to_nk(snr), to_nk(strength), to_nk(valid), texture.reshape(n),
-                       grid.counts)
+    return Disparities(
+        st,
+        jnp.moveaxis(d, 0, 1),
+        to_nk(snr),
+        to_nk(strength),
+        to_nk(valid),
+        texture.reshape(n),
+        grid.counts,
+    )
 
 
 def view_pixels(st: Float[Array, "... 2"], resample_s: int = 1) -> Float[Array, "... 2"]:
     """Continuous lenslet coords (s, t) → view pixel coords (row, col)."""
     return jnp.stack([st[..., 1], st[..., 0] * resample_s], -1)
-

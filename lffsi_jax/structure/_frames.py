@@ -55,14 +55,20 @@ class SurfaceSettings(eqx.Module):
         if not self.uv_radius >= 1:
             raise ValueError(f"uv_radius must be at least 1 px, got {self.uv_radius}")
         if self.view_kernel not in KERNELS:
-            raise ValueError(f"view_kernel must be one of {tuple(KERNELS)}, got {self.view_kernel!r}")
+            raise ValueError(
+                f"view_kernel must be one of {tuple(KERNELS)}, got {self.view_kernel!r}"
+            )
         if self.z_range_mm is not None and not self.z_range_mm[0] < self.z_range_mm[1]:
-            raise ValueError(f"z_range_mm must be (lower, upper) with lower < upper, got {self.z_range_mm}")
+            raise ValueError(
+                f"z_range_mm must be (lower, upper) with lower < upper, got {self.z_range_mm}"
+            )
         if not self.max_sigma_z_mm > 0:
             raise ValueError(f"max_sigma_z_mm must be > 0 mm, got {self.max_sigma_z_mm}")
         if self.bundle_uv is not None and np.shape(self.bundle_uv) != self.uv.shape:
-            raise ValueError(f"bundle_uv must be {self.uv.shape} (one row per view of uv_radius "
-                             f"{self.uv_radius}), got {np.shape(self.bundle_uv)}; use surface_settings")
+            raise ValueError(
+                f"bundle_uv must be {self.uv.shape} (one row per view of uv_radius "
+                f"{self.uv_radius}), got {np.shape(self.bundle_uv)}; use surface_settings"
+            )
 
     @property
     def uv(self) -> np.ndarray:
@@ -98,17 +104,28 @@ def _windows(view_shape, windows=None, overlaps=None):
         while max(windows) > min(view_shape) and min(windows) > 8:
             windows = tuple(w // 2 for w in windows)
     windows = tuple(int(w) for w in windows)
-    overlaps = tuple(w // 2 for w in windows) if overlaps is None else tuple(int(o) for o in overlaps)
+    overlaps = (
+        tuple(w // 2 for w in windows) if overlaps is None else tuple(int(o) for o in overlaps)
+    )
     if len(overlaps) != len(windows):
         raise ValueError(f"overlaps {overlaps} need one entry per window {windows}")
     if max(windows) > min(view_shape):
-        raise ValueError(f"windows {windows} do not fit the {view_shape[1]}×{view_shape[0]} perspective views; "
-                         "use smaller windows")
+        raise ValueError(
+            f"windows {windows} do not fit the {view_shape[1]}×{view_shape[0]} perspective views; "
+            "use smaller windows"
+        )
     return windows, overlaps
 
 
-def surface_settings(calibration: Calibration, *, uv_radius: float | None = None, view_kernel: str = "gaussian",
-                     z_range_mm=None, max_sigma_z_mm: float = 1.0, **bundle) -> SurfaceSettings:
+def surface_settings(
+    calibration: Calibration,
+    *,
+    uv_radius: float | None = None,
+    view_kernel: str = "gaussian",
+    z_range_mm=None,
+    max_sigma_z_mm: float = 1.0,
+    **bundle,
+) -> SurfaceSettings:
     """:class:`SurfaceSettings` with the defaults that follow from the calibration.
 
     uv_radius: default the calibration's own perspectives (``report/views``), else 5 px.
@@ -134,41 +151,75 @@ def surface_settings(calibration: Calibration, *, uv_radius: float | None = None
     bundle.setdefault("snr_exclusion", max(2, w[-1] // 4))
     k = len(view_grid(uv_radius)) - 1
     bundle["min_inliers"] = min(bundle.get("min_inliers", BundleConfig.min_inliers), k)
-    return SurfaceSettings(BundleConfig(**bundle), float(uv_radius), view_kernel,
-                           None if z_range_mm is None else tuple(map(float, z_range_mm)), float(max_sigma_z_mm),
-                           bundle_uv(calibration, view_grid(uv_radius), view_kernel))
+    return SurfaceSettings(
+        BundleConfig(**bundle),
+        float(uv_radius),
+        view_kernel,
+        None if z_range_mm is None else tuple(map(float, z_range_mm)),
+        float(max_sigma_z_mm),
+        bundle_uv(calibration, view_grid(uv_radius), view_kernel),
+    )
 
 
-def frame_views(raw: np.ndarray, calibration: Calibration, settings: SurfaceSettings, *, dark=None, white=None):
+def frame_views(
+    raw: np.ndarray, calibration: Calibration, settings: SurfaceSettings, *, dark=None, white=None
+):
     """Perspective views (K, T, S) of one raw frame (H, W), sampled by ``settings.view_kernel``
     after ``dark`` subtraction and ``white`` devignetting."""
     d = None if dark is None else jnp.asarray(dark, jnp.float32)
     w = None if white is None else jnp.asarray(white, jnp.float32)
-    views, _ = perspective_views(jnp.asarray(raw, jnp.float32), calibration.grid, jnp.asarray(settings.uv, jnp.float32),
-                                 resample=settings.bundle.resample_s, dark=d, white=w, kernel=settings.view_kernel)
+    views, _ = perspective_views(
+        jnp.asarray(raw, jnp.float32),
+        calibration.grid,
+        jnp.asarray(settings.uv, jnp.float32),
+        resample=settings.bundle.resample_s,
+        dark=d,
+        white=w,
+        kernel=settings.view_kernel,
+    )
     return views
 
 
-def reconstruct_frame(raw: np.ndarray, calibration: Calibration, settings: SurfaceSettings, key: PRNGKeyArray, *,
-                      dark=None, white=None, name: str = "frame") -> PointCloud:
+def reconstruct_frame(
+    raw: np.ndarray,
+    calibration: Calibration,
+    settings: SurfaceSettings,
+    key: PRNGKeyArray,
+    *,
+    dark=None,
+    white=None,
+    name: str = "frame",
+) -> PointCloud:
     """Point cloud of one raw frame: views → disparity bundling → inverse-DLFC triangulation,
     then the depth checks of ``settings`` (``valid`` is False for dropped points)."""
     raw = np.asarray(raw)
     if raw.shape != tuple(calibration.grid.image_shape):
-        raise ValueError(f"{name}: image shape {raw.shape} differs from the calibration's {calibration.grid.image_shape} "
-                         "(the calibration was made for another camera or crop)")
+        raise ValueError(
+            f"{name}: image shape {raw.shape} differs from the calibration's {calibration.grid.image_shape} "
+            "(the calibration was made for another camera or crop)"
+        )
     if not np.all(np.isfinite(raw)):
-        raise ValueError(f"{name}: the frame holds NaN or inf pixels; give raw camera frames (integer counts)")
+        raise ValueError(
+            f"{name}: the frame holds NaN or inf pixels; give raw camera frames (integer counts)"
+        )
     views = frame_views(raw, calibration, settings, dark=dark, white=white)
-    compiling("surface reconstruction", f"{views.shape[0]} views of {views.shape[2]}×{views.shape[1]}")
+    compiling(
+        "surface reconstruction", f"{views.shape[0]} views of {views.shape[2]}×{views.shape[1]}"
+    )
     uv = settings.uv if settings.bundle_uv is None else settings.bundle_uv
     pc = reconstruct(views, jnp.asarray(uv, jnp.float32), calibration.dlfc, key, settings.bundle)
-    valid = pc.valid & jnp.all(jnp.isfinite(pc.xyz), -1) & (pc.sigma[:, 2] <= settings.max_sigma_z_mm)
+    valid = (
+        pc.valid & jnp.all(jnp.isfinite(pc.xyz), -1) & (pc.sigma[:, 2] <= settings.max_sigma_z_mm)
+    )
     if settings.z_range_mm is not None:
         z = jnp.nan_to_num(pc.xyz[:, 2], nan=-jnp.inf)
         valid &= (z >= settings.z_range_mm[0]) & (z <= settings.z_range_mm[1])
-    return dataclasses.replace(pc, valid=valid, xyz=jnp.where(valid[:, None], pc.xyz, jnp.nan),
-                               confidence=jnp.where(valid, pc.confidence, 0.0))
+    return dataclasses.replace(
+        pc,
+        valid=valid,
+        xyz=jnp.where(valid[:, None], pc.xyz, jnp.nan),
+        confidence=jnp.where(valid, pc.confidence, 0.0),
+    )
 
 
 def frame_key(seed: int, index: int) -> PRNGKeyArray:
@@ -177,25 +228,50 @@ def frame_key(seed: int, index: int) -> PRNGKeyArray:
     return jax.random.fold_in(jax.random.key(int(seed)), int(index))
 
 
-def reconstruct_frames(frames: Callable[[int], np.ndarray] | Sequence, n_frames: int, calibration: Calibration,
-                       settings: SurfaceSettings, key: PRNGKeyArray, *, dark=None, white=None,
-                       progress: Callable | None = None, name: str = "frames") -> list[PointCloud]:
+def reconstruct_frames(
+    frames: Callable[[int], np.ndarray] | Sequence,
+    n_frames: int,
+    calibration: Calibration,
+    settings: SurfaceSettings,
+    key: PRNGKeyArray,
+    *,
+    dark=None,
+    white=None,
+    progress: Callable | None = None,
+    name: str = "frames",
+) -> list[PointCloud]:
     """:func:`reconstruct_frame` of every frame (``frames(i)`` or ``frames[i]``, raw (H, W)),
     frame i with the RANSAC key ``jax.random.fold_in(key, i)``."""
     get = frames if callable(frames) else (lambda i: frames[i])
     idx = range(n_frames)
-    return [reconstruct_frame(get(i), calibration, settings, jax.random.fold_in(key, i), dark=dark, white=white,
-                              name=f"{name}: frame {i}") for i in (progress(idx) if progress else idx)]
+    return [
+        reconstruct_frame(
+            get(i),
+            calibration,
+            settings,
+            jax.random.fold_in(key, i),
+            dark=dark,
+            white=white,
+            name=f"{name}: frame {i}",
+        )
+        for i in (progress(idx) if progress else idx)
+    ]
 
 
-def fit_surface(pc: PointCloud, nodes: int = 32, smooth: float = 1.0) -> tuple[HeightGrid, dict] | None:
+def fit_surface(
+    pc: PointCloud, nodes: int = 32, smooth: float = 1.0
+) -> tuple[HeightGrid, dict] | None:
     """Smoothness-regularised height grid (``nodes`` × ``nodes``, smoothness λ mm²) over the
     valid points, weighted by confidence, and its curvatures (``height_curvature``); None with
     fewer than 3 valid points."""
     if pc.n_valid < 3:
         return None
     xyz = jnp.where(pc.valid[:, None], pc.xyz, jnp.nan)
-    hg = fit_smooth_surface(xyz, jnp.where(pc.valid, pc.confidence + 1e-3, 0.0), (nodes, nodes),
-                            jnp.asarray(smooth, jnp.float32))
+    hg = fit_smooth_surface(
+        xyz,
+        jnp.where(pc.valid, pc.confidence + 1e-3, 0.0),
+        (nodes, nodes),
+        jnp.asarray(smooth, jnp.float32),
+    )
     dx, dy = (float(v) for v in hg.spacing)
     return hg, {k: np.asarray(v) for k, v in height_curvature(hg.z, dx, dy).items()}

@@ -91,7 +91,9 @@ def _solve_one(coef, centre, p0, f, fn, jac, hinv, xi, *, max_iter, tol, half):
         dp = -hinv @ (jac.T @ e.reshape(-1))
         a = _affine(p) @ jnp.linalg.inv(_affine(dp))
         p_new = _params(a)
-        step = jnp.sqrt(dp[0] ** 2 + dp[3] ** 2) + half * jnp.max(jnp.abs(dp[jnp.array([1, 2, 4, 5])]))
+        step = jnp.sqrt(dp[0] ** 2 + dp[3] ** 2) + half * jnp.max(
+            jnp.abs(dp[jnp.array([1, 2, 4, 5])])
+        )
         ok = jnp.all(jnp.isfinite(p_new))
         return jnp.where(ok, p_new, p), it + 1, (step < tol) | ~ok
 
@@ -124,26 +126,37 @@ def icgn_refine(
     """
     if shape not in ("affine", "translation"):
         raise ValueError(f"shape must be 'affine' or 'translation', got {shape!r}")
-    mask = jnp.asarray([1.0, 1.0, 1.0, 1.0, 1.0, 1.0] if shape == "affine" else [1.0, 0.0, 0.0, 1.0, 0.0, 0.0],
-                       jnp.float32)
+    mask = jnp.asarray(
+        [1.0, 1.0, 1.0, 1.0, 1.0, 1.0] if shape == "affine" else [1.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+        jnp.float32,
+    )
     n, k = init.shape[:2]
     if grid.n_windows != n or views.shape[0] != k or views.shape[1:] != reference.shape:
-        raise ValueError(f"init must be (n_windows={grid.n_windows}, K={views.shape[0]}, 2) for views "
-                         f"{views.shape} and a grid on {reference.shape}; got {init.shape}")
+        raise ValueError(
+            f"init must be (n_windows={grid.n_windows}, K={views.shape[0]}, 2) for views "
+            f"{views.shape} and a grid on {reference.shape}; got {init.shape}"
+        )
     ref = reference.astype(jnp.float32)
     gr, gc = _gradient(ref)
     cut = lambda img: extract_windows(img, grid).reshape(n, *grid.window)  # noqa: E731
     f_all, gr_all, gc_all = cut(ref), cut(gr), cut(gc)
     wr, wc = grid.window
-    xi = jnp.asarray(np.stack(np.meshgrid(np.arange(wr) - (wr - 1) / 2, np.arange(wc) - (wc - 1) / 2,
-                                          indexing="ij")), jnp.float32)
+    xi = jnp.asarray(
+        np.stack(
+            np.meshgrid(np.arange(wr) - (wr - 1) / 2, np.arange(wc) - (wc - 1) / 2, indexing="ij")
+        ),
+        jnp.float32,
+    )
     centres = jnp.asarray(grid.positions().reshape(n, 2), jnp.float32)
     half = 0.5 * float(max(wr, wc))
 
     def prepare(f, fr, fc):
         fm = f - jnp.mean(f)
         fn = jnp.sqrt(jnp.sum(fm * fm))
-        jac = jnp.stack([fr, fr * xi[0], fr * xi[1], fc, fc * xi[0], fc * xi[1]], -1).reshape(-1, 6) * mask[None, :]
+        jac = (
+            jnp.stack([fr, fr * xi[0], fr * xi[1], fc, fc * xi[0], fc * xi[1]], -1).reshape(-1, 6)
+            * mask[None, :]
+        )
         h = jac.T @ jac
         scale = jnp.maximum(jnp.max(jnp.diagonal(h)), 1e-12)
         # Frozen parameters (zero columns) get a unit diagonal, so their update is exactly 0.
@@ -157,12 +170,26 @@ def icgn_refine(
         view, d0 = xs  # (T, S), (n, 2)
         coef = spline_coefficients(view.astype(jnp.float32), 3)
         p0 = jnp.concatenate([d0[:, :1], jnp.zeros((n, 2)), d0[:, 1:], jnp.zeros((n, 2))], -1)
-        solve = lambda c, p, a, b, j, h: _solve_one(coef, c, p, a, b, j, h, xi, max_iter=max_iter,  # noqa: E731
-                                                    tol=tol, half=half)
+        solve = lambda c, p, a, b, j, h: _solve_one(  # noqa: E731
+            coef,
+            c,
+            p,
+            a,
+            b,
+            j,
+            h,
+            xi,
+            max_iter=max_iter,
+            tol=tol,
+            half=half,
+        )
         return jax.vmap(solve)(centres, p0, fm, fn, jac, hinv)
 
-    p, zncc, done, it = lax.map(per_view, (views, jnp.moveaxis(start, 1, 0)),
-                                batch_size=k if batch_size is None else batch_size)
+    p, zncc, done, it = lax.map(
+        per_view,
+        (views, jnp.moveaxis(start, 1, 0)),
+        batch_size=k if batch_size is None else batch_size,
+    )
     disp = jnp.moveaxis(jnp.stack([p[..., 0], p[..., 3]], -1), 0, 1)  # (n, K, 2)
     zncc, done, it = (jnp.moveaxis(x, 0, 1) for x in (zncc, done, it))
     moved = jnp.linalg.norm(disp - start, axis=-1)

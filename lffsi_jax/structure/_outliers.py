@@ -38,11 +38,21 @@ def plane_outlier_test(
     rows, cols = counts
     n = rows * cols
     if xyz.shape != (n, 3) or valid.shape != (n,):
-        raise ValueError(f"xyz must be ({n}, 3) and valid ({n},) for counts {counts}, got {xyz.shape}, {valid.shape}")
+        raise ValueError(
+            f"xyz must be ({n}, 3) and valid ({n},) for counts {counts}, got {xyz.shape}, {valid.shape}"
+        )
     g = jnp.where(valid[:, None], xyz, jnp.nan).reshape(rows, cols, 3)
     g = jnp.pad(g, ((radius, radius), (radius, radius), (0, 0)), constant_values=jnp.nan)
-    offs = [(dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1) if (dy, dx) != (0, 0)]
-    nb = jnp.stack([g[radius + dy:radius + dy + rows, radius + dx:radius + dx + cols] for dy, dx in offs], 2)
+    offs = [
+        (dy, dx)
+        for dy in range(-radius, radius + 1)
+        for dx in range(-radius, radius + 1)
+        if (dy, dx) != (0, 0)
+    ]
+    nb = jnp.stack(
+        [g[radius + dy : radius + dy + rows, radius + dx : radius + dx + cols] for dy, dx in offs],
+        2,
+    )
     centre = xyz.reshape(rows, cols, 3)
     ok = jnp.all(jnp.isfinite(nb), -1)  # (rows, cols, m)
     w = ok.astype(xyz.dtype)
@@ -55,7 +65,9 @@ def plane_outlier_test(
     scale = jnp.maximum(jnp.max(jnp.abs(ata), axis=(-2, -1), keepdims=True), 1e-30)
     det = jnp.linalg.det(ata / scale)
     usable = (jnp.sum(ok, -1) >= 4) & (det > 1e-9)
-    coef = jnp.linalg.solve(jnp.where(usable[..., None, None], ata, jnp.eye(3)), atz[..., None])[..., 0]
+    coef = jnp.linalg.solve(jnp.where(usable[..., None, None], ata, jnp.eye(3)), atz[..., None])[
+        ..., 0
+    ]
     fit = coef[..., 0:1] + coef[..., 1:2] * dx + coef[..., 2:3] * dy
     spread = jnp.nanmedian(jnp.where(ok, jnp.abs(z - fit), jnp.nan), axis=-1)
     eps = jnp.broadcast_to(jnp.asarray(eps, xyz.dtype), (n,)).reshape(rows, cols)

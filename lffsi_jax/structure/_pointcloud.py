@@ -45,5 +45,8 @@ class PointCloud(eqx.Module):
     def valid_arrays(self) -> dict[str, np.ndarray]:
         """The valid points only, as numpy: ``xyz`` (m, 3) mm, ``residual``, ``confidence`` (m,)."""
         v = np.asarray(self.valid)
-        return {"xyz": np.asarray(self.xyz)[v], "residual": np.asarray(self.residual)[v],
-                "confidence": np.asarray(self.confidence)[v]}
+        return {
+            "xyz": np.asarray(self.xyz)[v],
+            "residual": np.asarray(self.residual)[v],
+            "confidence": np.asarray(self.confidence)[v],
+        }

@@ -72,7 +72,9 @@ def ransac_slope(
         min_inliers: fewer inliers than this flag the fit (``ok`` False).
     """
     if d.ndim != 2 or d.shape[-1] != 2 or b.shape != d.shape or valid.shape != d.shape[:1]:
-        raise ValueError(f"need d (k, 2), b (k, 2), valid (k,); got {d.shape}, {b.shape}, {valid.shape}")
+        raise ValueError(
+            f"need d (k, 2), b (k, 2), valid (k,); got {d.shape}, {b.shape}, {valid.shape}"
+        )
     usable = valid & jnp.all(jnp.isfinite(d), -1) & (jnp.sum(b * b, -1) > 0)
     d = jnp.where(usable[:, None], d, 0.0)
     logits = jnp.where(usable, 0.0, -jnp.inf)

@@ -62,8 +62,9 @@ def _cell(x, y, xy):
 
 def _bilinear(z, x, y, xy):
     ix, iy, tx, ty = _cell(x, y, xy)
-    return ((1 - ty) * ((1 - tx) * z[iy, ix] + tx * z[iy, ix + 1])
-            + ty * ((1 - tx) * z[iy + 1, ix] + tx * z[iy + 1, ix + 1]))
+    return (1 - ty) * ((1 - tx) * z[iy, ix] + tx * z[iy, ix + 1]) + ty * (
+        (1 - tx) * z[iy + 1, ix] + tx * z[iy + 1, ix + 1]
+    )
 
 
 def _thin_plate(z, hx, hy):
@@ -88,12 +89,21 @@ class Polynomial(eqx.Module):
 
 def _poly_terms(xy, order, centre, scale):
     q = (xy - centre.reshape((1,) * (xy.ndim - 1) + (2,))) / scale
-    return jnp.stack([q[..., 0] ** i * q[..., 1] ** j for i in range(order + 1) for j in range(order + 1 - i)], -1)
+    return jnp.stack(
+        [q[..., 0] ** i * q[..., 1] ** j for i in range(order + 1) for j in range(order + 1 - i)],
+        -1,
+    )
 
 
 @eqx.filter_jit
-def fit_polynomial(xyz: Float[Array, "n 3"], weight: Float[Array, " n"], order: int = 2, *,
-                   n_robust: int = 3, robust_k: float = 3.0):
+def fit_polynomial(
+    xyz: Float[Array, "n 3"],
+    weight: Float[Array, " n"],
+    order: int = 2,
+    *,
+    n_robust: int = 3,
+    robust_k: float = 3.0,
+):
     """Weighted least-squares bivariate polynomial z = Σ c_ij x^i y^j (total degree ≤ ``order``)
     with robust rounds; returns ``(Polynomial, outlier)``: the fitted surface (callable on
     ``xy``, mm) and the (n,) rejected-point mask. Points with weight 0 or NaN are ignored."""
@@ -173,8 +183,9 @@ def fit_smooth_surface(
     z0 = jnp.where(jnp.isfinite(z0), z0, 0.0)
 
     def interp(z):
-        return ((1 - ty) * ((1 - tx) * z[iy, ix] + tx * z[iy, ix + 1])
-                + ty * ((1 - tx) * z[iy + 1, ix] + tx * z[iy + 1, ix + 1]))
+        return (1 - ty) * ((1 - tx) * z[iy, ix] + tx * z[iy, ix + 1]) + ty * (
+            (1 - tx) * z[iy + 1, ix] + tx * z[iy + 1, ix + 1]
+        )
 
     def penalty(z):
         """The thin-plate rows L z (linear in z), weighted by √(λ A)."""
@@ -187,7 +198,9 @@ def fit_smooth_surface(
 
     n_nodes = ny * nx
     if dense:
-        corners = jnp.stack([iy * nx + ix, iy * nx + ix + 1, (iy + 1) * nx + ix, (iy + 1) * nx + ix + 1], -1)
+        corners = jnp.stack(
+            [iy * nx + ix, iy * nx + ix + 1, (iy + 1) * nx + ix, (iy + 1) * nx + ix + 1], -1
+        )
         bil = jnp.stack([(1 - ty) * (1 - tx), (1 - ty) * tx, ty * (1 - tx), ty * tx], -1)  # (n, 4)
 
         def smooth_rows(zf):
@@ -199,8 +212,12 @@ def fit_smooth_surface(
 
         def solve(w):
             ww = w[:, None] * bil
-            h = jnp.zeros((n_nodes, n_nodes), xyz.dtype).at[corners[:, :, None], corners[:, None, :]].add(
-                ww[:, :, None] * bil[:, None, :]) + ltl
+            h = (
+                jnp.zeros((n_nodes, n_nodes), xyz.dtype)
+                .at[corners[:, :, None], corners[:, None, :]]
+                .add(ww[:, :, None] * bil[:, None, :])
+                + ltl
+            )
             b = jnp.zeros(n_nodes, xyz.dtype).at[corners].add(ww * p[:, 2:3])
             ridge = 1e-7 * jnp.trace(h) / n_nodes  # keeps an empty fit (no data) finite: z = plane
             fac = jsl.cho_factor(h + ridge * jnp.eye(n_nodes, dtype=h.dtype))
@@ -219,7 +236,8 @@ def fit_smooth_surface(
 
     w = lax.fori_loop(0, n_robust, rnd, w0)
     z = solve(w)
-    near = (jnp.abs(gx[None] - p[:, 0, None, None]) <= hx) & (jnp.abs(gy[None] - p[:, 1, None, None]) <= hy)
+    near = (jnp.abs(gx[None] - p[:, 0, None, None]) <= hx) & (
+        jnp.abs(gy[None] - p[:, 1, None, None]) <= hy
+    )
     support = jnp.any(near & (w > 0)[:, None, None], axis=0)
     return HeightGrid(x, y, z, support & ok, use & (w == 0))
-

@@ -48,7 +48,10 @@ class SequenceCfg(_Strict):
 class ParticlesCfg(_Strict):
     density_ppm: float = Field(default=0.053, ge=0)
     volume_mm: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = (
-        (-20.0, 20.0), (-20.0, 20.0), (-12.0, 12.0))
+        (-20.0, 20.0),
+        (-20.0, 20.0),
+        (-12.0, 12.0),
+    )
     counts: float = Field(default=20000.0, gt=0)  # total light of one particle, counts
     rays: int = Field(default=64, ge=1)
     diameter_mm: float = Field(default=0.0, ge=0)
@@ -99,8 +102,10 @@ class SurfaceCfg(_Strict):
             raise ValueError("z_min_mm must be below z_max_mm")
         n = self.samples_per_pixel
         if self.sampling == "grid" and round(n**0.5) ** 2 != n:
-            raise ValueError(f"sampling = 'grid' needs a square samples_per_pixel (4, 9, 16, …), "
-                             f"got {self.samples_per_pixel}")
+            raise ValueError(
+                f"sampling = 'grid' needs a square samples_per_pixel (4, 9, 16, …), "
+                f"got {self.samples_per_pixel}"
+            )
         return self
 
 
@@ -125,8 +130,10 @@ class TargetCfg(_Strict):
     @model_validator(mode="after")
     def _z_errors(self):
         if self.z_errors_mm and len(self.z_errors_mm) != len(self.depths_mm):
-            raise ValueError(f"z_errors_mm needs one value per depth ({len(self.depths_mm)}), "
-                             f"got {len(self.z_errors_mm)}; leave it empty for exact depths")
+            raise ValueError(
+                f"z_errors_mm needs one value per depth ({len(self.depths_mm)}), "
+                f"got {len(self.z_errors_mm)}; leave it empty for exact depths"
+            )
         return self
 
 
@@ -170,8 +177,10 @@ class SynthConfig(_Strict):
     def _white_grid(self):
         n = self.sensor.white_samples_per_pixel
         if self.surface.sampling == "grid" and round(n**0.5) ** 2 != n:
-            raise ValueError(f"surface.sampling = 'grid' also draws white.tif: sensor."
-                             f"white_samples_per_pixel must be a square (16, 36, …), got {n}")
+            raise ValueError(
+                f"surface.sampling = 'grid' also draws white.tif: sensor."
+                f"white_samples_per_pixel must be a square (16, 36, …), got {n}"
+            )
         return self
 
 
@@ -204,7 +213,9 @@ def _nominal_camera(cfg: SynthConfig, base: Path | None) -> Camera:
     else:
         cam = PRESETS[c.preset](c.magnification or -0.5)
     if cfg.sensor.vignetting_stop_diameter_mm is not None:
-        cam = _with_stop(cam, cfg.sensor.vignetting_stop_distance_mm, cfg.sensor.vignetting_stop_diameter_mm)
+        cam = _with_stop(
+            cam, cfg.sensor.vignetting_stop_distance_mm, cfg.sensor.vignetting_stop_diameter_mm
+        )
     if c.pixels_per_lenslet is not None:  # same lenslets, a sensor of this pixel pitch under them
         pp = cam.lattice.pitch * cam.microimage_scale * cam.relay / c.pixels_per_lenslet
         cam = crop(cam.replace(pixel_pitch=pp), *(c.crop or (cam.lattice.n_s, cam.lattice.n_t)))
@@ -212,8 +223,10 @@ def _nominal_camera(cfg: SynthConfig, base: Path | None) -> Camera:
         cam = crop(cam, *c.crop)
     top = 2**cam.bit_depth - 1
     if cfg.sensor.saturation_counts is not None and cfg.sensor.saturation_counts > top:
-        raise ValueError(f"sensor.saturation_counts = {cfg.sensor.saturation_counts} exceeds the "
-                         f"camera's {cam.bit_depth}-bit range ({top}); give at most {top}")
+        raise ValueError(
+            f"sensor.saturation_counts = {cfg.sensor.saturation_counts} exceeds the "
+            f"camera's {cam.bit_depth}-bit range ({top}); give at most {top}"
+        )
     return cam
 
 
@@ -221,5 +234,8 @@ def _with_stop(cam: Camera, distance: float, diameter: float) -> Camera:
     import equinox as eqx
     import jax.numpy as jnp
 
-    return eqx.tree_at(lambda m: (m.stop_distance, m.stop_diameter), cam,
-                       (jnp.asarray(distance, float), jnp.asarray(diameter, float)))
+    return eqx.tree_at(
+        lambda m: (m.stop_distance, m.stop_diameter),
+        cam,
+        (jnp.asarray(distance, float), jnp.asarray(diameter, float)),
+    )

@@ -69,12 +69,26 @@ def build_surface(cfg: SynthConfig, camera: Camera, t: float):
     if s.kind == "none":
         return None
     ml = float(camera.object_pitch)
-    tex = SpeckleTexture(s.speckle_microlenses[0] * ml, s.speckle_microlenses[1] * ml, fill=s.fill,
-                         background=s.background, seed=cfg.sequence.seed + 1)
+    tex = SpeckleTexture(
+        s.speckle_microlenses[0] * ml,
+        s.speckle_microlenses[1] * ml,
+        fill=s.fill,
+        background=s.background,
+        seed=cfg.sequence.seed + 1,
+    )
     if s.kind == "plate":
         return Plate(surface_depth(cfg, t), tex, tilt_deg=s.tilt_deg, half_size=s.half_size_mm)
-    return Flag(s.z_mm, tex, x_le=s.x_le_mm, length=s.length_mm, width=s.width_mm,
-                amplitude=s.amplitude_mm, wavelength=s.wavelength_mm, frequency=s.frequency_hz, time=t)
+    return Flag(
+        s.z_mm,
+        tex,
+        x_le=s.x_le_mm,
+        length=s.length_mm,
+        width=s.width_mm,
+        amplitude=s.amplitude_mm,
+        wavelength=s.wavelength_mm,
+        frequency=s.frequency_hz,
+        time=t,
+    )
 
 
 def build_flow(cfg: SynthConfig):
@@ -95,7 +109,11 @@ def particle_tracks(cfg: SynthConfig, camera: Camera, key) -> np.ndarray:
     n = particle_count(p.density_ppm, camera.lattice.n_s * camera.lattice.n_t)
     pos = random_particles(key, n, p.volume_mm)
     flow = build_flow(cfg)
-    step = jax.jit(lambda q: wrap_into(advect(flow, q), p.volume_mm)) if flow is not None else (lambda q: q)
+    step = (
+        jax.jit(lambda q: wrap_into(advect(flow, q), p.volume_mm))
+        if flow is not None
+        else (lambda q: q)
+    )
     out = [np.asarray(pos)]
     for _ in range(cfg.sequence.n_frames - 1):
         pos = step(pos)
@@ -112,10 +130,16 @@ def target_texture(cfg: SynthConfig) -> DotGridTexture:
     missing dots, rotation)."""
     t = cfg.target
     lo, hi = (t.background, 1.0) if t.dots == "bright" else (1.0, t.background)
-    return DotGridTexture(t.pitch_mm, t.dot_diameter_mm, background=lo, foreground=hi,
-                          rotation=np.deg2rad(t.rotation_deg),
-                          half_size=np.inf if t.half_size_mm is None else t.half_size_mm,
-                          missing=t.missing_fraction, seed=cfg.sequence.seed + 2)
+    return DotGridTexture(
+        t.pitch_mm,
+        t.dot_diameter_mm,
+        background=lo,
+        foreground=hi,
+        rotation=np.deg2rad(t.rotation_deg),
+        half_size=np.inf if t.half_size_mm is None else t.half_size_mm,
+        missing=t.missing_fraction,
+        seed=cfg.sequence.seed + 2,
+    )
 
 
 def write_target(cfg: SynthConfig, camera: Camera, out: Path, key, rng, progress: bool) -> None:
@@ -127,14 +151,18 @@ def write_target(cfg: SynthConfig, camera: Camera, out: Path, key, rng, progress
     positions = []
     for i, z in enumerate(tqdm(t.depths_mm, desc="calibration target", disable=not progress)):
         plate = Plate(z, tex, tilt_deg=t.tilt_deg, half_size=card)
-        img = t.counts * render_surface(camera, plate, jax.random.fold_in(key, i),
-                                        samples_per_pixel=t.samples_per_pixel)
+        img = t.counts * render_surface(
+            camera, plate, jax.random.fold_in(key, i), samples_per_pixel=t.samples_per_pixel
+        )
         name = f"calib/z{z:+.3f}.tif"
         write_tiff(out / name, _readout(cfg, camera, img, rng))
         stated = float(z) + float(t.z_errors_mm[i]) if t.z_errors_mm else float(z)
         positions.append({"file": name, "z_mm": stated})
-    head = {"kind": "dot_grid", "pitch_mm": t.pitch_mm,
-            "dot_diameter_mm": t.dot_diameter_mm * (1.0 + t.diameter_error)}
+    head = {
+        "kind": "dot_grid",
+        "pitch_mm": t.pitch_mm,
+        "dot_diameter_mm": t.dot_diameter_mm * (1.0 + t.diameter_error),
+    }
     if t.dots == "dark":
         head["dots"] = "dark"
     doc = {"target": head, "positions": positions}
@@ -148,17 +176,30 @@ def _pattern(cfg: SynthConfig, camera: Camera):
     """The sensor's fixed pattern (the same for every image of the data set), or None."""
     s = cfg.sensor
     return sensor_pattern(
-        (camera.height_px, camera.width_px), cfg.sequence.seed, prnu=s.prnu_percent / 100,
-        dsnu=s.dsnu_counts, column=s.column_offset_counts, row=s.row_offset_counts,
-        hot_fraction=s.hot_pixel_fraction, dead_fraction=s.dead_pixel_fraction)
+        (camera.height_px, camera.width_px),
+        cfg.sequence.seed,
+        prnu=s.prnu_percent / 100,
+        dsnu=s.dsnu_counts,
+        column=s.column_offset_counts,
+        row=s.row_offset_counts,
+        hot_fraction=s.hot_pixel_fraction,
+        dead_fraction=s.dead_pixel_fraction,
+    )
 
 
 def _raw(cfg: SynthConfig, camera: Camera, img, rng) -> np.ndarray:
     s = cfg.sensor
     return sensor_readout(
-        img, rng, bit_depth=camera.bit_depth, read_noise=s.read_noise_counts,
-        electrons_per_count=s.electrons_per_count, offset=s.dark_offset_counts, gain=s.gain,
-        saturation=s.saturation_counts, pattern=_pattern(cfg, camera))
+        img,
+        rng,
+        bit_depth=camera.bit_depth,
+        read_noise=s.read_noise_counts,
+        electrons_per_count=s.electrons_per_count,
+        offset=s.dark_offset_counts,
+        gain=s.gain,
+        saturation=s.saturation_counts,
+        pattern=_pattern(cfg, camera),
+    )
 
 
 def _dark_master(cfg: SynthConfig, camera: Camera) -> np.ndarray:
@@ -176,13 +217,21 @@ def _readout(cfg: SynthConfig, camera: Camera, img, rng) -> np.ndarray:
 
 
 def _truth_grid(cfg: SynthConfig):
-    vol = np.asarray(cfg.particles.volume_mm if cfg.particles else ((-20, 20), (-20, 20), (-12, 12)), float)
+    vol = np.asarray(
+        cfg.particles.volume_mm if cfg.particles else ((-20, 20), (-20, 20), (-12, 12)), float
+    )
     h = cfg.output.truth_grid_mm
     return [np.arange(lo, hi + 1e-9, h) for lo, hi in vol]
 
 
-def write_dataset(cfg: SynthConfig, out: str | Path, *, config_text: str = "", base: Path | None = None,
-                  progress: bool = True) -> Path:
+def write_dataset(
+    cfg: SynthConfig,
+    out: str | Path,
+    *,
+    config_text: str = "",
+    base: Path | None = None,
+    progress: bool = True,
+) -> Path:
     """Render and write the whole data set described by ``cfg`` into ``out`` (layout: module
     docstring), e.g. ``synth.write_dataset(synth.SynthConfig(sensor={"dark_offset_counts": 0}),
     "data/")``.
@@ -205,11 +254,18 @@ def write_dataset(cfg: SynthConfig, out: str | Path, *, config_text: str = "", b
     rng = np.random.default_rng(cfg.sequence.seed)
     written = camera if cfg.output.camera == "true" else build_camera(cfg, base, nominal=True)
     save_camera(written, out / "camera.toml")
-    atomic_write_bytes(out / "synth.toml", config_text.encode() or tomli_w.dumps(cfg.model_dump(exclude_none=True)).encode())
+    atomic_write_bytes(
+        out / "synth.toml",
+        config_text.encode() or tomli_w.dumps(cfg.model_dump(exclude_none=True)).encode(),
+    )
 
     white = cfg.sensor.white_counts * render_surface(
-        camera, Plate(0.0, UniformTexture()), k_white,
-        samples_per_pixel=cfg.sensor.white_samples_per_pixel, sampling=cfg.surface.sampling)
+        camera,
+        Plate(0.0, UniformTexture()),
+        k_white,
+        samples_per_pixel=cfg.sensor.white_samples_per_pixel,
+        sampling=cfg.surface.sampling,
+    )
     write_tiff(out / "white.tif", _readout(cfg, camera, white, rng))
     dark = _readout(cfg, camera, jnp.zeros_like(white), rng)
     if cfg.sensor.dark_subtraction != "none":
@@ -231,24 +287,42 @@ def write_dataset(cfg: SynthConfig, out: str | Path, *, config_text: str = "", b
         surface = build_surface(cfg, camera, t)
         pos = jnp.asarray(tracks[k])
         p_img, s_img = render_components(
-            camera, jax.random.fold_in(k_frames, k), particles=pos if tracks.shape[1] else None,
-            particle_counts=p.counts if p else 0.0, surface=surface, surface_counts=cfg.surface.counts,
-            rays_per_particle=p.rays if p else 1, samples_per_pixel=cfg.surface.samples_per_pixel,
-            particle_diameter_mm=p.diameter_mm if p else 0.0, kernel=p.kernel if p else "bilinear",
+            camera,
+            jax.random.fold_in(k_frames, k),
+            particles=pos if tracks.shape[1] else None,
+            particle_counts=p.counts if p else 0.0,
+            surface=surface,
+            surface_counts=cfg.surface.counts,
+            rays_per_particle=p.rays if p else 1,
+            samples_per_pixel=cfg.surface.samples_per_pixel,
+            particle_diameter_mm=p.diameter_mm if p else 0.0,
+            kernel=p.kernel if p else "bilinear",
             particle_sampling=p.sampling if p else "stratified",
-            surface_sampling=cfg.surface.sampling)
+            surface_sampling=cfg.surface.sampling,
+        )
         write_tiff(out / f"frames/frame_{k:05d}.tif", _readout(cfg, camera, p_img + s_img, rng))
         if cfg.output.components:
             write_tiff(out / f"truth/particles/frame_{k:05d}.tif", np.asarray(p_img, np.float32))
             write_tiff(out / f"truth/surface/frame_{k:05d}.tif", np.asarray(s_img, np.float32))
         if surface is not None:
             xy = jnp.stack(jnp.meshgrid(jnp.asarray(gx), jnp.asarray(gy)), axis=-1)
-            heights[k] = np.where(np.asarray(surface.covers(xy)), np.asarray(surface.height(xy)), np.nan)
+            heights[k] = np.where(
+                np.asarray(surface.covers(xy)), np.asarray(surface.height(xy)), np.nan
+            )
             depths[k] = float(surface.height(jnp.zeros(2)))
         if tracks.shape[1]:
             visible[k] = np.asarray(visible_particles(surface, pos)) > 0
-    _write_truth(cfg, out, tracks, visible, depths, heights, (gx, gy, gz), dt,
-                 realism_truth(cfg, camera, _pattern(cfg, camera)))
+    _write_truth(
+        cfg,
+        out,
+        tracks,
+        visible,
+        depths,
+        heights,
+        (gx, gy, gz),
+        dt,
+        realism_truth(cfg, camera, _pattern(cfg, camera)),
+    )
     return out
 
 
@@ -256,33 +330,66 @@ def _write_truth(cfg, out, tracks, visible, depths, heights, grid, dt, realism):
     gx, gy, gz = grid
     flow = build_flow(cfg)
     data = {
-        "particle_position": (("frame", "particle", "component"), tracks,
-                              {"units": "mm", "long_name": "particle centre (x, y, z)"}),
-        "particle_visible": (("frame", "particle"), visible.astype(np.int8),
-                             {"long_name": "1 if in front of the surface"}),
-        "surface_depth": (("frame",), depths, {"units": "mm", "long_name": "surface z on the optical axis"}),
-        "surface_height": (("frame", "y", "x"), heights, {"units": "mm", "long_name": "surface z(x, y)"}),
+        "particle_position": (
+            ("frame", "particle", "component"),
+            tracks,
+            {"units": "mm", "long_name": "particle centre (x, y, z)"},
+        ),
+        "particle_visible": (
+            ("frame", "particle"),
+            visible.astype(np.int8),
+            {"long_name": "1 if in front of the surface"},
+        ),
+        "surface_depth": (
+            ("frame",),
+            depths,
+            {"units": "mm", "long_name": "surface z on the optical axis"},
+        ),
+        "surface_height": (
+            ("frame", "y", "x"),
+            heights,
+            {"units": "mm", "long_name": "surface z(x, y)"},
+        ),
         **realism[0],
     }
     if flow is not None:
         pts = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), axis=-1)
         vel = np.asarray(flow.velocity(jnp.asarray(pts, jnp.float32)))
-        data["displacement"] = (("x", "y", "z", "component"), vel.astype(np.float32),
-                                {"units": "mm/frame", "long_name": "analytic displacement per frame"})
+        data["displacement"] = (
+            ("x", "y", "z", "component"),
+            vel.astype(np.float32),
+            {"units": "mm/frame", "long_name": "analytic displacement per frame"},
+        )
     ds = xr.Dataset(
         data,
-        coords={"frame": np.arange(tracks.shape[0]), "time": ("frame", np.arange(tracks.shape[0]) * dt, {"units": "s"}),
-                "component": ["x", "y", "z"], "x": ("x", gx, {"units": "mm"}), "y": ("y", gy, {"units": "mm"}),
-                "z": ("z", gz, {"units": "mm"})},
-        attrs={"software": f"lffsi_jax {__version__}", "frame_rate_hz": cfg.sequence.frame_rate_hz,
-               "config": tomli_w.dumps(cfg.model_dump(exclude_none=True)),
-               "config_sha256": hashlib.sha256(tomli_w.dumps(cfg.model_dump(exclude_none=True)).encode()).hexdigest()},
+        coords={
+            "frame": np.arange(tracks.shape[0]),
+            "time": ("frame", np.arange(tracks.shape[0]) * dt, {"units": "s"}),
+            "component": ["x", "y", "z"],
+            "x": ("x", gx, {"units": "mm"}),
+            "y": ("y", gy, {"units": "mm"}),
+            "z": ("z", gz, {"units": "mm"}),
+        },
+        attrs={
+            "software": f"lffsi_jax {__version__}",
+            "frame_rate_hz": cfg.sequence.frame_rate_hz,
+            "config": tomli_w.dumps(cfg.model_dump(exclude_none=True)),
+            "config_sha256": hashlib.sha256(
+                tomli_w.dumps(cfg.model_dump(exclude_none=True)).encode()
+            ).hexdigest(),
+        },
     )
     ds.attrs.update(realism[1])
     if isinstance(flow, UniformFlow):
         ds.attrs["uniform_displacement_mm_per_frame"] = list(map(float, flow.displacement))
     elif flow is not None:
-        ds.attrs.update({"vortex_center_mm": list(map(float, flow.center)), "vortex_axis": list(map(float, flow.axis)),
-                         "vortex_radius_mm": float(flow.radius), "vortex_core_mm": float(flow.core),
-                         "vortex_circulation_mm2_per_frame": float(flow.circulation)})
+        ds.attrs.update(
+            {
+                "vortex_center_mm": list(map(float, flow.center)),
+                "vortex_axis": list(map(float, flow.axis)),
+                "vortex_radius_mm": float(flow.radius),
+                "vortex_core_mm": float(flow.core),
+                "vortex_circulation_mm2_per_frame": float(flow.circulation),
+            }
+        )
     atomic_write(out / "truth" / "truth.nc", lambda tmp: ds.to_netcdf(tmp, engine="h5netcdf"))

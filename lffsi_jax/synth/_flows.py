@@ -38,7 +38,9 @@ def _log_plus_e1(x):
     (|error| < 5e-5·E1(x) ≤ 1e-5)."""
     k = jnp.arange(1, 12, dtype=jnp.result_type(x)).reshape((1,) * jnp.ndim(x) + (11,))
     xs = jnp.minimum(x, 1.0)[..., None]
-    ein = jnp.sum((-1.0) ** (k + 1) * xs**k / (k * jnp.exp(jax.scipy.special.gammaln(k + 1))), axis=-1)
+    ein = jnp.sum(
+        (-1.0) ** (k + 1) * xs**k / (k * jnp.exp(jax.scipy.special.gammaln(k + 1))), axis=-1
+    )
     xl = jnp.maximum(x, 1.0)
     e1 = jnp.exp(-xl) / xl * (xl**2 + 2.334733 * xl + 0.250621) / (xl**2 + 3.330657 * xl + 1.681534)
     return jnp.where(x < 1.0, ein - _EULER_GAMMA, jnp.log(xl) + e1)
@@ -81,7 +83,9 @@ class VortexRing(eqx.Module):
     core: Float[Array, ""]
     circulation: Float[Array, ""]
 
-    def __init__(self, center=(0.0, 0.0, 0.0), axis=(1.0, 0.0, 0.0), radius=8.0, core=2.5, circulation=20.0):
+    def __init__(
+        self, center=(0.0, 0.0, 0.0), axis=(1.0, 0.0, 0.0), radius=8.0, core=2.5, circulation=20.0
+    ):
         f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
         a = f(axis)
         self.center, self.axis = f(center), a / jnp.linalg.norm(a)
@@ -117,7 +121,9 @@ class UniformFlow(eqx.Module):
         return jnp.broadcast_to(self.displacement, p.shape)
 
 
-def advect(flow, points: Float[Array, "n 3"], dt: float = 1.0, substeps: int = 4) -> Float[Array, "n 3"]:
+def advect(
+    flow, points: Float[Array, "n 3"], dt: float = 1.0, substeps: int = 4
+) -> Float[Array, "n 3"]:
     """Move ``points`` through the steady field ``flow.velocity`` over ``dt`` frames (RK4)."""
     h = dt / substeps
 

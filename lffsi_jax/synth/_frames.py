@@ -43,11 +43,19 @@ def render_components(
     p_img = jnp.zeros(shape)
     if particles is not None and particles.shape[0]:
         vis = visible_particles(surface, particles) * particle_counts
-        p_img = render_particles(camera, particles, vis, kp, rays_per_particle=rays_per_particle,
-                                 diameter_mm=particle_diameter_mm, kernel=kernel,
-                                 sampling=particle_sampling)
+        p_img = render_particles(
+            camera,
+            particles,
+            vis,
+            kp,
+            rays_per_particle=rays_per_particle,
+            diameter_mm=particle_diameter_mm,
+            kernel=kernel,
+            sampling=particle_sampling,
+        )
     s_img = jnp.zeros(shape)
     if surface is not None:
         s_img = surface_counts * render_surface(
-            camera, surface, ks, samples_per_pixel=samples_per_pixel, sampling=surface_sampling)
+            camera, surface, ks, samples_per_pixel=samples_per_pixel, sampling=surface_sampling
+        )
     return p_img, s_img

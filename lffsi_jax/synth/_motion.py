@@ -6,14 +6,18 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 
-def sinusoidal(t: ArrayLike, z_min: float, z_max: float, frequency: float, phase: float = 0.0) -> Float[Array, "..."]:
+def sinusoidal(
+    t: ArrayLike, z_min: float, z_max: float, frequency: float, phase: float = 0.0
+) -> Float[Array, "..."]:
     """Oscillation between ``z_min`` and ``z_max`` (mm) at ``frequency`` (Hz), starting at z_min."""
     t = jnp.asarray(t, dtype=float)
     mid, amp = 0.5 * (z_min + z_max), 0.5 * (z_max - z_min)
     return mid - amp * jnp.cos(2 * jnp.pi * frequency * t + phase)
 
 
-def trapezoidal(t: ArrayLike, z_min: float, z_max: float, v_max: float = 10.0, a_max: float = 35.0) -> Float[Array, "..."]:
+def trapezoidal(
+    t: ArrayLike, z_min: float, z_max: float, v_max: float = 10.0, a_max: float = 35.0
+) -> Float[Array, "..."]:
     """Back-and-forth stage move between ``z_min`` and ``z_max`` (mm) with a trapezoidal
     velocity profile: peak velocity ``v_max`` (mm/s), acceleration ``a_max`` (mm/s²).
 
@@ -44,7 +48,9 @@ def trapezoidal(t: ArrayLike, z_min: float, z_max: float, v_max: float = 10.0, a
     return jnp.where(outward, z_min + dist, z_max - dist)
 
 
-def trapezoidal_period(z_min: float, z_max: float, v_max: float = 10.0, a_max: float = 35.0) -> float:
+def trapezoidal_period(
+    z_min: float, z_max: float, v_max: float = 10.0, a_max: float = 35.0
+) -> float:
     """Period (s) of the out-and-back trapezoidal move."""
     stroke = z_max - z_min
     t_acc = v_max / a_max

@@ -126,11 +126,34 @@ class Flag(_HeightSurface):
     time: Float[Array, ""]
     texture: eqx.Module
 
-    def __init__(self, z0, texture, *, x_le=-22.0, length=44.5, y_c=0.0, width=38.1, amplitude=2.5,
-                 wavelength=60.0, frequency=12.5, time=0.0):
+    def __init__(
+        self,
+        z0,
+        texture,
+        *,
+        x_le=-22.0,
+        length=44.5,
+        y_c=0.0,
+        width=38.1,
+        amplitude=2.5,
+        wavelength=60.0,
+        frequency=12.5,
+        time=0.0,
+    ):
         f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
-        self.z0, self.x_le, self.length, self.y_c, self.width = f(z0), f(x_le), f(length), f(y_c), f(width)
-        self.amplitude, self.wavelength, self.frequency, self.time = f(amplitude), f(wavelength), f(frequency), f(time)
+        self.z0, self.x_le, self.length, self.y_c, self.width = (
+            f(z0),
+            f(x_le),
+            f(length),
+            f(y_c),
+            f(width),
+        )
+        self.amplitude, self.wavelength, self.frequency, self.time = (
+            f(amplitude),
+            f(wavelength),
+            f(frequency),
+            f(time),
+        )
         self.texture = texture
 
     def height_xy(self, x, y):

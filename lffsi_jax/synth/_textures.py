@@ -40,12 +40,27 @@ class SpeckleTexture(eqx.Module):
     edge: Float[Array, ""]
     seed: int = eqx.field(static=True)
 
-    def __init__(self, d_min, d_max, *, cell=None, fill=0.7, background=0.1, foreground=1.0,
-                 edge=0.02, seed=0):
+    def __init__(
+        self,
+        d_min,
+        d_max,
+        *,
+        cell=None,
+        fill=0.7,
+        background=0.1,
+        foreground=1.0,
+        edge=0.02,
+        seed=0,
+    ):
         f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
         self.d_min, self.d_max = f(d_min), f(d_max)
         self.cell = f(1.25 * d_max if cell is None else cell)
-        self.fill, self.background, self.foreground, self.edge = f(fill), f(background), f(foreground), f(edge)
+        self.fill, self.background, self.foreground, self.edge = (
+            f(fill),
+            f(background),
+            f(foreground),
+            f(edge),
+        )
         self.seed = int(seed)
 
     def value_xy(self, xi, eta):
@@ -61,7 +76,9 @@ class SpeckleTexture(eqx.Module):
                 diam = self.d_min + (self.d_max - self.d_min) * _hash_uniform(i, j, self.seed, 3)
                 present = _hash_uniform(i, j, self.seed, 4) < self.fill
                 r = jnp.sqrt((xi - cx) ** 2 + (eta - cy) ** 2 + 1e-12)
-                cover = jnp.maximum(cover, jnp.where(present, _soft_disc(r, 0.5 * diam, self.edge), 0.0))
+                cover = jnp.maximum(
+                    cover, jnp.where(present, _soft_disc(r, 0.5 * diam, self.edge), 0.0)
+                )
         return self.background + (self.foreground - self.background) * cover
 
     def __call__(self, xi: Float[Array, "... 2"]) -> Float[Array, "..."]:
@@ -89,8 +106,19 @@ class DotGridTexture(eqx.Module):
     missing: Float[Array, ""]
     seed: int = eqx.field(static=True)
 
-    def __init__(self, pitch=1.0, diameter=0.45, *, background=0.05, foreground=1.0, edge=0.01,
-                 rotation=0.0, half_size=jnp.inf, missing=0.0, seed=0):
+    def __init__(
+        self,
+        pitch=1.0,
+        diameter=0.45,
+        *,
+        background=0.05,
+        foreground=1.0,
+        edge=0.01,
+        rotation=0.0,
+        half_size=jnp.inf,
+        missing=0.0,
+        seed=0,
+    ):
         f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
         self.pitch, self.diameter = f(pitch), f(diameter)
         self.background, self.foreground, self.edge = f(background), f(foreground), f(edge)

@@ -10,5 +10,13 @@ from lffsi_jax.viz._figures import (
     time_trace,
 )
 
-__all__ = ["calibration_report", "cross_section", "depth_error", "pod_spectrum", "report_folder",
-           "run_figures", "surface_3d", "time_trace"]
+__all__ = [
+    "calibration_report",
+    "cross_section",
+    "depth_error",
+    "pod_spectrum",
+    "report_folder",
+    "run_figures",
+    "surface_3d",
+    "time_trace",
+]
