@@ -106,8 +106,8 @@ def report(
         parts.append(f"{unit_count / ours.wall:.4g} {unit}/s")
     if peer is not None:
         parts.append(
-            f"{peer_name} {peer.wall:.4g} s (cpu {peer.cpu:.4g} s) → speed-up {peer.wall / ours.wall:.2f}× "
-            f"wall, {peer.cpu / max(ours.cpu, 1e-12):.2f}× cpu"
+            f"{peer_name} {peer.wall:.4g} s (cpu {peer.cpu:.4g} s) → speed-up "
+            f"{peer.wall / ours.wall:.2f}× wall, {peer.cpu / max(ours.cpu, 1e-12):.2f}× cpu"
         )
     if bound_s is not None:
         parts.append(f"bound {bound_s:.3g} s → {ours.wall / bound_s:.2f}× the bound")

@@ -70,7 +70,8 @@ def bench_decoding(small: bool = False) -> dict:
         f"  SciPy map_coordinates per view: {peer * 1e3:8.1f} ms  {res['peer_mp_s']:8.1f} raw MP/s"
     )
     print(
-        f"  ratio SciPy/ours: {res['ratio']:.1f}×   max |ours − SciPy| = {err:.2e} (raw counts ≤ 4095)"
+        f"  ratio SciPy/ours: {res['ratio']:.1f}×   max |ours − SciPy| = "
+        f"{err:.2e} (raw counts ≤ 4095)"
     )
     # bound: each sample reads 4 pixels and writes 1 float32 (~20 B) → memory-bandwidth bound
     print(f"  traffic ≈ {samples * 20 / ours / 1e9:.2f} GB/s of gathered data")
@@ -121,9 +122,9 @@ def bench_dlfc_fit(small: bool = False, case=None) -> dict:
         t_peer = measure(peer)[0].wall
         res[order] = (first, ours, t_peer)
         print(
-            f"[dlfc fit] order {order}, {len(xyz)} correspondences, {exponents(order).shape[0]} terms: "
-            f"ours {ours * 1e3:.1f} ms (first call incl. compile {first:.2f} s), NumPy lstsq {t_peer * 1e3:.1f} ms, "
-            f"ratio NumPy/ours {t_peer / ours:.2f}×"
+            f"[dlfc fit] order {order}, {len(xyz)} correspondences, {exponents(order).shape[0]} "
+            f"terms: ours {ours * 1e3:.1f} ms (first call incl. compile {first:.2f} s), NumPy "
+            f"lstsq {t_peer * 1e3:.1f} ms, ratio NumPy/ours {t_peer / ours:.2f}×"
         )
     return res
 
@@ -169,10 +170,11 @@ def bench_triangulation(small: bool = False, case=None) -> dict:
     err_peer = np.sqrt(np.mean((np.array(sol) - pts[:m]) ** 2, axis=0))
     rate, rate_peer = n / ours, 1 / t_peer
     print(
-        f"[triangulation] {n} points × {len(uv)} views, DLFC order 4, 0.02-lenslet noise: ours {ours * 1e3:.1f} ms "
-        f"= {rate:,.0f} points/s (first call incl. compile {first:.2f} s, {float(jnp.mean(out.converged)):.1%} converged); "
-        f"SciPy least_squares per point {t_peer * 1e3:.2f} ms = {rate_peer:,.0f} points/s (timed on {m}); "
-        f"ratio {rate / rate_peer:,.0f}×"
+        f"[triangulation] {n} points × {len(uv)} views, DLFC order 4, 0.02-lenslet "
+        f"noise: ours {ours * 1e3:.1f} ms = {rate:,.0f} points/s (first call incl. "
+        f"compile {first:.2f} s, {float(jnp.mean(out.converged)):.1%} converged); SciPy "
+        f"least_squares per point {t_peer * 1e3:.2f} ms = {rate_peer:,.0f} points/s "
+        f"(timed on {m}); ratio {rate / rate_peer:,.0f}×"
     )
     print(f"  rms error x,y,z: ours {err_ours} mm, SciPy {err_peer} mm")
     return {"n": n, "ours_s": ours, "first_s": first, "rate": rate, "peer_rate": rate_peer}

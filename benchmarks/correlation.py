@@ -108,11 +108,12 @@ def main() -> None:
         ow, oc, ores, old = clock(lambda: openpiv_run(a, b), repeat)  # noqa: B023
         orms, on = openpiv_rms(ores, h)
         print(
-            f"  OpenPIV windef     : {ow:7.3f} s wall, {oc:6.3f} s CPU, {on / ow:9,.0f} vectors/s, RMS {orms:.4f} px "
-            f"(load {old})"
+            f"  OpenPIV windef     : {ow:7.3f} s wall, {oc:6.3f} s CPU, {on / ow:9,.0f} vectors/s, "
+            f"RMS {orms:.4f} px (load {old})"
         )
         rows.append(
-            f"| {w}×{h} | OpenPIV windef | {old} | {ow:.3f} | {oc:.3f} | {on / ow:,.0f} | {orms:.4f} | – |"
+            f"| {w}×{h} | OpenPIV windef | {old} | {ow:.3f} | {oc:.3f} | "
+            f"{on / ow:,.0f} | {orms:.4f} | – |"
         )
         for label, kw in [
             ("ours (default)", {}),
@@ -125,8 +126,8 @@ def main() -> None:
             ww, wc, res, ld = clock(run, repeat)
             rms, n, frac = ours_rms(res)
             print(
-                f"  {label:19s}: {ww:7.3f} s wall, {wc:6.3f} s CPU, {n / ww:9,.0f} vectors/s, RMS {rms:.4f} px "
-                f"(valid {frac:.3f}, compile+first {compile_s:.1f} s, load {ld}); "
+                f"  {label:19s}: {ww:7.3f} s wall, {wc:6.3f} s CPU, {n / ww:9,.0f} vectors/s, RMS "
+                f"{rms:.4f} px (valid {frac:.3f}, compile+first {compile_s:.1f} s, load {ld}); "
                 f"speed-up wall {ow / ww:.2f}×, CPU {oc / wc:.2f}×"
             )
             rows.append(
@@ -134,7 +135,8 @@ def main() -> None:
                 f"{ow / ww:.2f}× / {oc / wc:.2f}× |"
             )
     print(
-        "\n| pair | code | load | wall s | CPU s | vectors/s (wall) | RMS px | speed-up wall / CPU |"
+        "\n| pair | code | load | wall s | CPU s | vectors/s (wall) | "
+        "RMS px | speed-up wall / CPU |"
     )
     print("|---|---|---|---|---|---|---|---|")
     print("\n".join(rows))

@@ -44,8 +44,8 @@ def main(argv=None):
         ds = calibrated_dataset(crop, Path(tmp), preset="phantom_veo4k", magnification=-0.62)
         cam, cal = load_camera(ds / "camera.toml"), load_calibration(ds / "cal.npz")
         print(
-            f"calibration ({crop[0]}×{crop[1]} hexagonal lenslets): {time.perf_counter() - t0:.0f} s, "
-            f"reprojection RMS {float(cal.report['rms']):.4f} lenslets"
+            f"calibration ({crop[0]}×{crop[1]} hexagonal lenslets): {time.perf_counter() - t0:.0f} "
+            f"s, reprojection RMS {float(cal.report['rms']):.4f} lenslets"
         )
     mism = eqx.tree_at(
         lambda c: (c.stop_distance, c.stop_diameter),
@@ -93,8 +93,8 @@ def main(argv=None):
         slope, icpt = np.polyfit(depths[ok], np.asarray(meas)[ok], 1)
         res[m] = (slope, icpt, float(np.nanmean(stds)), counts)
     print(
-        f"\nFig. 9 (Phantom-like hexagonal camera M = -0.62, crop {crop[0]}×{crop[1]}, views {crop[1]}×{2 * crop[0]}, "
-        f"81 perspectives; microlens = {ml:.3f} mm)"
+        f"\nFig. 9 (Phantom-like hexagonal camera M = -0.62, crop {crop[0]}×{crop[1]}, views "
+        f"{crop[1]}×{2 * crop[0]}, 81 perspectives; microlens = {ml:.3f} mm)"
     )
     print("method  slope (paper 0.99)  offset mm  mean std mm (paper 0.12)  points per depth")
     for m, (s, c, sd, n) in res.items():

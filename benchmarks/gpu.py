@@ -81,8 +81,8 @@ def bench_mart(tiny: bool, rate: float, memory: int) -> None:
     )
     nbytes, _ = traffic_bound(geom)
     line(
-        f"mart {geom.vol_shape[::-1]} voxels, {geom.n_views} views of {geom.view_shape[1]}×{geom.view_shape[0]}, "
-        "one iteration + uniform init",
+        f"mart {geom.vol_shape[::-1]} voxels, {geom.n_views} views of "
+        f"{geom.view_shape[1]}×{geom.view_shape[0]}, one iteration + uniform init",
         t.wall,
         nbytes,
         rate,
@@ -183,8 +183,8 @@ def main(argv=None) -> None:
     memory = device_memory()
     rate = device_bandwidth(1 << (24 if args.tiny else 28))
     print(
-        f"device: {dev.platform} {dev.device_kind}, {memory / 2**30:.1f} GiB, copy rate {rate / 1e9:.1f} GB/s, "
-        f"JAX {jax.__version__}",
+        f"device: {dev.platform} {dev.device_kind}, {memory / 2**30:.1f} GiB, copy rate "
+        f"{rate / 1e9:.1f} GB/s, JAX {jax.__version__}",
         flush=True,
     )
     tasks = set(args.only.split(","))

@@ -95,13 +95,16 @@ def bench(name: str, config: Path, out: Path) -> list[str]:
     lines += [
         "| accuracy vs truth | value |",
         "|---|---:|",
-        f"| surface depth error std / bias | {g('surface_std_mm', float('nan')):.4f} / {g('surface_bias_mm', float('nan')):+.4f} mm "
-        f"= {g('surface_std_microlens', float('nan')):.3f} microlenses ({g('surface_points', 0)} points) |",
+        f"| surface depth error std / bias | {g('surface_std_mm', float('nan')):.4f} / "
+        f"{g('surface_bias_mm', float('nan')):+.4f} mm = "
+        f"{g('surface_std_microlens', float('nan')):.3f} microlenses "
+        f"({g('surface_points', 0)} points) |",
     ]
     for c in "uvw":
         lines.append(
             f"| {c} error std / bias | {g(f'{c}_std_mm_per_frame', float('nan')):.4f} / "
-            f"{g(f'{c}_bias_mm_per_frame', float('nan')):+.4f} mm/frame = {g(f'{c}_std_microlens', float('nan')):.3f} microlenses |"
+            f"{g(f'{c}_bias_mm_per_frame', float('nan')):+.4f} mm/frame = "
+            f"{g(f'{c}_std_microlens', float('nan')):.3f} microlenses |"
         )
     for c in "uvw":
         lines.append(
@@ -110,8 +113,10 @@ def bench(name: str, config: Path, out: Path) -> list[str]:
             f"{g(f'ideal_{c}_std_microlens', float('nan')):.3f} microlenses |"
         )
     lines += [
-        f"| true speed RMS (scale) | {g('true_speed_rms_mm_per_frame', float('nan')):.4f} mm/frame ({g('velocity_vectors', 0)} vectors) |",
-        f"| POD particle q* / SSIM ({g('pod_modes')} modes) | {g('pod_q_star', float('nan')):.3f} / {g('pod_ssim', float('nan')):.3f} |",
+        f"| true speed RMS (scale) | {g('true_speed_rms_mm_per_frame', float('nan')):.4f} mm/frame "
+        f"({g('velocity_vectors', 0)} vectors) |",
+        f"| POD particle q* / SSIM ({g('pod_modes')} modes) | {g('pod_q_star', float('nan')):.3f} "
+        f"/ {g('pod_ssim', float('nan')):.3f} |",
         "",
     ]
     return lines
@@ -130,7 +135,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         lines += bench(
-            "default case (lffsi_jax/configs/default_run.toml: 96×64 lenslets, 16 frames, 49 views, 80×53×80 voxels of 0.15 mm)",
+            "default case (lffsi_jax/configs/default_run.toml: 96×64 lenslets, 16 frames, 49 "
+            "views, 80×53×80 voxels of 0.15 mm)",
             ROOT / "lffsi_jax" / "configs" / "default_run.toml",
             tmp / "default",
         )

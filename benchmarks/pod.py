@@ -201,14 +201,16 @@ def bench_size(n, h, w, k, methods, tmp, bw, gflops) -> list[str]:
     t_bw, t_fl = passes * n * p * 4 / (bw * 1e9), flops / (gflops * 1e9)
     bound = passes * max(n * p * 4 / (bw * 1e9), flops / passes / (gflops * 1e9))
     print(
-        f"bound for ours_rsvd: {passes} passes × {n * p * 4 / 1e9:.2f} GB at {bw:.1f} GB/s = {t_bw:.3f} s; "
-        f"{flops / 1e9:.1f} GFLOP at {gflops:.0f} GFLOP/s = {t_fl:.3f} s → bound {bound:.3f} s",
+        f"bound for ours_rsvd: {passes} passes × {n * p * 4 / 1e9:.2f} GB at {bw:.1f} "
+        f"GB/s = {t_bw:.3f} s; {flops / 1e9:.1f} GFLOP at {gflops:.0f} GFLOP/s = "
+        f"{t_fl:.3f} s → bound {bound:.3f} s",
         flush=True,
     )
     snap_fl = 2 * n * n * p
     print(
-        f"bound for ours_snapshots: 1 pass {n * p * 4 / (bw * 1e9):.3f} s; {snap_fl / 1e9:.0f} GFLOP = "
-        f"{snap_fl / (gflops * 1e9):.3f} s (NumPy's syrk needs half: {snap_fl / 2e9 / gflops:.3f} s)"
+        f"bound for ours_snapshots: 1 pass {n * p * 4 / (bw * 1e9):.3f} s; {snap_fl / 1e9:.0f} "
+        f"GFLOP = {snap_fl / (gflops * 1e9):.3f} s (NumPy's syrk needs half: "
+        f"{snap_fl / 2e9 / gflops:.3f} s)"
     )
     if "ours_rsvd" in res:
         ours = res["ours_rsvd"]["seconds"]
@@ -216,16 +218,19 @@ def bench_size(n, h, w, k, methods, tmp, bw, gflops) -> list[str]:
         if others:
             fastest = min(others, key=others.get)
             print(
-                f"ours_rsvd / fastest peer ({fastest}) = {ours / others[fastest]:.2f}; ours_rsvd / bound = {ours / bound:.2f}"
+                f"ours_rsvd / fastest peer ({fastest}) = {ours / others[fastest]:.2f}; ours_rsvd / "
+                f"bound = {ours / bound:.2f}"
             )
     if "ours_snapshots" in res and "numpy_snapshots" in res:
         o, p_ = res["ours_snapshots"]["seconds"], res["numpy_snapshots"]["seconds"]
         print(
-            f"ours_snapshots / numpy_snapshots = {o / p_:.2f} (same measure: 1 warm-up, median of 3)"
+            f"ours_snapshots / numpy_snapshots = {o / p_:.2f} (same "
+            "measure: 1 warm-up, median of 3)"
         )
     table = [
         f"\n### {n}×{h}×{w} float32, top-{k}\n",
-        "| method | s (median of 3) | cpu s | first call s | peak RSS MB | RSS over data MB | top-k σ rel. err |",
+        "| method | s (median of 3) | cpu s | first call s | peak RSS MB | RSS over "
+        "data MB | top-k σ rel. err |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for m, s, fc, rss, over, err, cpu in rows:
@@ -287,14 +292,15 @@ def bench_ooc(gb: float, tmp_root: str) -> list[str]:
             raise RuntimeError(r.stderr[-2000:])
         res = json.loads(r.stdout.strip().splitlines()[-1])
         print(
-            f"separate_stream: {res['seconds']:.0f} s, method {res['method']}, K = {res['k']}, block "
-            f"{res['block']} px, peak RSS {res['rss_mb']:.0f} MB (goal < 2048 MB)",
+            f"separate_stream: {res['seconds']:.0f} s, method {res['method']}, K = {res['k']}, "
+            f"block {res['block']} px, peak RSS {res['rss_mb']:.0f} MB (goal < 2048 MB)",
             flush=True,
         )
         return [
             f"\n### out-of-core {n}×{side}×{side} uint16, {size:.2f} GB (.npy on disk)\n",
-            f"separate_stream (auto method = {res['method']}, K = {res['k']} by `mendez`): "
-            f"{res['seconds']:.0f} s, peak RSS {res['rss_mb']:.0f} MB, surface + particle uint16 stacks written",
+            f"separate_stream (auto method = {res['method']}, K = {res['k']} by "
+            f"`mendez`): {res['seconds']:.0f} s, peak RSS {res['rss_mb']:.0f} MB, "
+            "surface + particle uint16 stacks written",
         ]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

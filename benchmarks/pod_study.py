@@ -133,7 +133,8 @@ def study(ppm, n, static, cache: Path) -> list[str]:
     ]
     for name, k, (q, sp, ss), sec in rows:
         lines.append(
-            f"| {name} | {k} | {q:.4f} | {sp:.4f} | {ss:.4f} | {'' if sec != sec else f'{sec:.1f}'} |"
+            f"| {name} | {k} | {q:.4f} | {sp:.4f} | {ss:.4f} | "
+            f"{'' if sec != sec else f'{sec:.1f}'} |"
         )
     print("\n".join(lines), flush=True)
     return lines

@@ -67,8 +67,8 @@ def bench_render(base: o.Camera, spp: int, n_particles: int, rays: int) -> None:
     t_p, _ = measure(particles, base, warmup=1, repeat=3)
     px = base.width_px * base.height_px * spp
     print(
-        f"perfect camera {base.width_px}×{base.height_px} px: white {px / t_s.wall / 1e6:.2f} M samples/s, "
-        f"particles {n_particles * rays / t_p.wall / 1e6:.2f} M rays/s"
+        f"perfect camera {base.width_px}×{base.height_px} px: white {px / t_s.wall / 1e6:.2f} M "
+        f"samples/s, particles {n_particles * rays / t_p.wall / 1e6:.2f} M rays/s"
     )
     for name, cam in cameras(base).items():
         t, _ = measure(surface, cam, warmup=1, repeat=3)

@@ -416,8 +416,8 @@ def main(argv=None) -> list:
         + ") |"
     )
     print(
-        f"crop {args.crop[0]}×{args.crop[1]} lenslets; bars: calibration RMS < {BARS['calibrate']} lenslets, "
-        f"plate std ≤ paper Fig. 4 (value: worst std / paper; per plate in microlenses), "
+        f"crop {args.crop[0]}×{args.crop[1]} lenslets; bars: calibration RMS < {BARS['calibrate']} "
+        "lenslets, plate std ≤ paper Fig. 4 (value: worst std / paper; per plate in microlenses), "
         f"flow error std < {BARS['flow']} microlenses per component (u/v/w)"
     )
     rows = []

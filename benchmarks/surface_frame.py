@@ -103,8 +103,8 @@ def main(argv=None):
 
     c_dec, t_dec, _ = timed(lambda: lf.perspective_views(raw, grid, uv_j)[0])
     print(
-        f"sizes: raw {cam.width_px}×{cam.height_px}, {len(uv)} views of {cam.lattice.n_s}×{cam.lattice.n_t}, "
-        "windows 32/16/16 overlaps 16/8/8"
+        f"sizes: raw {cam.width_px}×{cam.height_px}, {len(uv)} views of "
+        f"{cam.lattice.n_s}×{cam.lattice.n_t}, windows 32/16/16 overlaps 16/8/8"
     )
     print(f"decode raw → 81 views:         {t_dec:8.2f} s   (compile {c_dec:.1f} s)")
     total = {"plain": t_dec}
@@ -118,8 +118,9 @@ def main(argv=None):
         v = np.asarray(pc.valid)
         err = np.asarray(pc.xyz)[v, 2] - 10.0
         print(
-            f"bundling ({name:5s}):              {t:8.2f} s   (compile {c:.1f} s); {v.sum()}/{v.size} valid points, "
-            f"z error mean {err.mean():+.3f} mm std {err.std():.3f} mm"
+            f"bundling ({name:5s}):              {t:8.2f} s   (compile {c:.1f} "
+            f"s); {v.sum()}/{v.size} valid points, z error mean "
+            f"{err.mean():+.3f} mm std {err.std():.3f} mm"
         )
         xyz = jnp.where(pc.valid[:, None], pc.xyz, jnp.nan)
         cs, ts, _ = timed(

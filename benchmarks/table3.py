@@ -100,8 +100,8 @@ def render_surface_seq(cam, n_frames: int, seed: int, spp: int, cache: Path) -> 
         ]
     ).astype(np.float32)
     print(
-        f"surface: {uniq.size} distinct depths for {n_frames} frames of {cam.height_px}×{cam.width_px} px "
-        f"rendered in {time.perf_counter() - t0:.0f} s",
+        f"surface: {uniq.size} distinct depths for {n_frames} frames of "
+        f"{cam.height_px}×{cam.width_px} px rendered in {time.perf_counter() - t0:.0f} s",
         flush=True,
     )
     out = imgs[inv.ravel()]
@@ -159,9 +159,10 @@ def render_particle_seqs(cam, n_frames: int, seed: int, cache: Path) -> tuple[di
     counts = np.array([i.size for i in traj_idx], np.float64)
     drift = counts.mean() / (max(DENSITIES) * window_lenslets)  # time-mean over nominal
     print(
-        f"trajectories of {n_seed} particles in {time.perf_counter() - t0:.0f} s; density over the window "
-        f"min/mean/max = {counts.min() / counts.mean():.2f}/1/{counts.max() / counts.mean():.2f} × its mean "
-        f"(mean = {drift:.2f} × the seeded density)",
+        f"trajectories of {n_seed} particles in {time.perf_counter() - t0:.0f} s; density over the "
+        "window min/mean/max = "
+        f"{counts.min() / counts.mean():.2f}/1/{counts.max() / counts.mean():.2f} × its mean (mean "
+        f"= {drift:.2f} × the seeded density)",
         flush=True,
     )
     d_all = np.concatenate(disp) / ml
@@ -192,8 +193,8 @@ def render_particle_seqs(cam, n_frames: int, seed: int, cache: Path) -> tuple[di
         out[d] = np.stack(frames).astype(np.float32)
         stats[d] = {"n_seed": n_d, "ppm_mean": float(np.mean(cnt)) / window_lenslets}
         print(
-            f"  {d:.3f} ppm: {n_d} particles seeded, time-mean {stats[d]['ppm_mean']:.3f} ppm over the window "
-            f"({time.perf_counter() - t0:.0f} s)",
+            f"  {d:.3f} ppm: {n_d} particles seeded, time-mean {stats[d]['ppm_mean']:.3f} ppm over "
+            f"the window ({time.perf_counter() - t0:.0f} s)",
             flush=True,
         )
     np.savez(
@@ -275,8 +276,8 @@ def main() -> None:
     cam = crop(imperx_b6620(), *lens)
     surf = render_surface_seq(cam, n, 0, 4, cache)
     hdr = (
-        "| ppm | rule | K | PSNR p std | PSNR b std | PSNR p Eq.4 | PSNR b Eq.4 (paper p / b) | q* p (paper) | "
-        "q* b (paper) | SSIM p (paper) | SSIM b (paper) |"
+        "| ppm | rule | K | PSNR p std | PSNR b std | PSNR p Eq.4 | PSNR b Eq.4 (paper p / b) | "
+        "q* p (paper) | q* b (paper) | SSIM p (paper) | SSIM b (paper) |"
     )
     all_parts, stats = render_particle_seqs(cam, n, 0, cache)
     rows = []
@@ -296,27 +297,30 @@ def main() -> None:
         if a.spectrum:
             s = np.asarray(res.sigma, np.float64)
             print(
-                f"  σ_i/median σ (i = 1..40): {np.array2string(s[:40] / np.median(s), precision=1, max_line_width=200)}"
+                "  σ_i/median σ (i = 1..40): "
+                f"{np.array2string(s[:40] / np.median(s), precision=1, max_line_width=200)}"
             )
         P = PAPER[d]
         for r, k in ks:
             s_est, p_est = separate(x, res.temporal[:, :k])
             ps, pb, e4p, e4b, qp, qb, sp, sb = metrics(tp, np.asarray(p_est), ts, np.asarray(s_est))
             row = (
-                f"| {d:.3f} | {r} | {k} | {ps:.2f} | {pb:.2f} | {e4p:.2f} | {e4b:.2f} ({P[0]:.2f} / {P[1]:.2f}) | "
-                f"{qp:.3f} ({P[2]:.3f}) | {qb:.3f} ({P[3]:.3f}) | {sp:.3f} ({P[4]:.3f}) | {sb:.3f} ({P[5]:.3f}) |"
+                f"| {d:.3f} | {r} | {k} | {ps:.2f} | {pb:.2f} | {e4p:.2f} | {e4b:.2f} ({P[0]:.2f} "
+                f"/ {P[1]:.2f}) | {qp:.3f} ({P[2]:.3f}) | {qb:.3f} ({P[3]:.3f}) | {sp:.3f} "
+                f"({P[4]:.3f}) | {sb:.3f} ({P[5]:.3f}) |"
             )
             print(row, flush=True)
             rows.append(row)
     info = (
-        f"\n{n} frames of {cam.height_px}×{cam.width_px} px ({lens[0]}×{lens[1]} lenslets, Imperx B6620 crop), "
-        f"particles in 40×40×24 mm advected by the vortex ring {RING}, plate 12–18 mm, 10 cycles, noise-free "
-        f"frames normalised to I_max = 1."
+        f"\n{n} frames of {cam.height_px}×{cam.width_px} px ({lens[0]}×{lens[1]} lenslets, Imperx "
+        f"B6620 crop), particles in 40×40×24 mm advected by the vortex ring {RING}, plate 12–18 "
+        "mm, 10 cycles, noise-free frames normalised to I_max = 1."
     )
     disp = (
-        f"Particle displacement over the window p5/p50/p95 = "
-        f"{'/'.join(f'{v:.1f}' for v in stats['disp_ml_p5_50_95'])} microlenses/frame; window density "
-        f"min/max = {stats['range'][0]:.2f}/{stats['range'][1]:.2f} × its time mean; time-mean ppm: "
+        "Particle displacement over the window p5/p50/p95 = "
+        f"{'/'.join(f'{v:.1f}' for v in stats['disp_ml_p5_50_95'])} microlenses/frame; "
+        f"window density min/max = {stats['range'][0]:.2f}/{stats['range'][1]:.2f} × its "
+        "time mean; time-mean ppm: "
         + ", ".join(f"{stats[d]['ppm_mean']:.3f}" for d in DENSITIES if d > 0)
     )
     print(info + "\n" + disp)

@@ -63,7 +63,8 @@ def main():
     pitch = float(cfg.camera().object_pitch)
     cases = [c for c in ("ideal", "without_structure", "with_structure") if c in res]
     print(
-        f"\nstd of the velocity error, mm/frame | microlenses (1 microlens = {pitch:.3f} mm), {wall:.0f} s total"
+        "\nstd of the velocity error, mm/frame | microlenses (1 microlens = "
+        f"{pitch:.3f} mm), {wall:.0f} s total"
     )
     print("| case | u | v | w | valid | MART Q |\n|---|---|---|---|---|---|")
     for case in cases:
@@ -108,9 +109,9 @@ def main():
         }
         print("\n| paper statement (Section 5.2.2) | here |\n|---|---|")
         print(
-            f"| w error considerably larger than u, v (tomographic cases) | {'yes' if w_ok else 'NO'}: w/max(u, v) = "
-            f"{res['without_structure']['std_mm'][2] / max(res['without_structure']['std_mm'][:2]):.2f} without, "
-            f"{res['with_structure']['std_mm'][2] / max(res['with_structure']['std_mm'][:2]):.2f} with structure |"
+            "| w error considerably larger than u, v (tomographic cases) | "
+            f"{'yes' if w_ok else 'NO'}: w/max(u, v) = "
+            f"{res['without_structure']['std_mm'][2] / max(res['without_structure']['std_mm'][:2]):.2f} without, {res['with_structure']['std_mm'][2] / max(res['with_structure']['std_mm'][:2]):.2f} with structure |"
         )
         print(
             "| structure raises the error in u, v, w | "
@@ -121,21 +122,23 @@ def main():
             + " |"
         )
         print(
-            f"| increase < 16 % | {'yes' if np.all(inc < 0.16) else 'NO'}: max {100 * np.max(inc):+.1f} % "
-            f"(|std| {100 * tot:+.1f} %) |"
+            f"| increase < 16 % | {'yes' if np.all(inc < 0.16) else 'NO'}: max "
+            f"{100 * np.max(inc):+.1f} % (|std| {100 * tot:+.1f} %) |"
         )
         print(
-            f"| increase < 0.3 microlenses | {'yes' if np.all(dml < 0.3) else 'NO'}: max {np.max(dml):+.3f} |"
+            "| increase < 0.3 microlenses | "
+            f"{'yes' if np.all(dml < 0.3) else 'NO'}: max {np.max(dml):+.3f} |"
         )
         print(
-            f"| (extra) std of with − without field, microlenses | u {added[0]:.3f}, v {added[1]:.3f}, "
-            f"w {added[2]:.3f} |"
+            f"| (extra) std of with − without field, microlenses | u {added[0]:.3f}, v "
+            f"{added[1]:.3f}, w {added[2]:.3f} |"
         )
         pod = res["pod"]
         print(
-            f"POD: {pod['surface_modes']} surface modes (rule {cfg.pod_rule!r}); {pod['distinct_depths']} distinct "
-            f"plate depths; σ_i/σ_1 = {np.round(pod['sigma_head'][:6], 4)}; separated vs structure-free views "
-            f"Q = {pod['view_quality']:.4f}, intensity ratio {pod['intensity_ratio']:.3f}"
+            f"POD: {pod['surface_modes']} surface modes (rule {cfg.pod_rule!r}); "
+            f"{pod['distinct_depths']} distinct plate depths; σ_i/σ_1 = "
+            f"{np.round(pod['sigma_head'][:6], 4)}; separated vs structure-free views Q = "
+            f"{pod['view_quality']:.4f}, intensity ratio {pod['intensity_ratio']:.3f}"
         )
     if args.out:
         with open(args.out, "w") as f:

@@ -121,7 +121,8 @@ def load_calibration(path: str | Path) -> Calibration:
             z = np.load(fh, allow_pickle=False)
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
             raise ValueError(
-                f"{path}: not a calibration file ({err}); give the .npz written by `lffsi calibrate`"
+                f"{path}: not a calibration file ({err}); give the .npz "
+                "written by `lffsi calibrate`"
             ) from None
         if not isinstance(z, np.lib.npyio.NpzFile):
             raise ValueError(

@@ -216,12 +216,14 @@ def fit_dlfc(
         if n_distinct <= need:
             what = "depths (calibration positions)" if name == "z" else f"distinct {name} values"
             raise IllConditionedFit(
-                f"ill-conditioned DLFC fit: {name} takes {n_distinct} distinct value(s); a degree-{need} "
-                f"polynomial needs at least {need + 1} {what} (add positions or lower --order/--z-order)"
+                f"ill-conditioned DLFC fit: {name} takes {n_distinct} distinct value(s); "
+                f"a degree-{need} polynomial needs at least {need + 1} {what} (add "
+                "positions or lower --order/--z-order)"
             )
     if xyz.shape[0] < exps.shape[0]:
         raise IllConditionedFit(
-            f"ill-conditioned DLFC fit: {xyz.shape[0]} correspondences for {exps.shape[0]} coefficients"
+            f"ill-conditioned DLFC fit: {xyz.shape[0]} correspondences for "
+            f"{exps.shape[0]} coefficients"
         )
     center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     onehot = (exps[:, :, None] == np.arange(degree + 1)[None, None, :]).astype(np.float64)

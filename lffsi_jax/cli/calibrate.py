@@ -9,13 +9,14 @@ from pathlib import Path
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "calibrate",
-        help="fit the lenslet grid and the DLFC polynomial from a white image and dot-target images",
-        description="Fit the lenslet grid to the white image, decode every target image into perspective "
-        "views, detect and index the dots, fit the DLFC polynomial (s, t) = P(x, y, z, u, v) and write one "
-        "calibration file (.npz: grid, DLFC coefficients, per-depth/per-view RMS, camera, provenance). "
-        "Prints the reprojection RMS per depth in lenslets (perspective-view pixels) and writes "
-        "CAL.report/ next to --out CAL.npz (report.json, grid/dot-count/residual figures), also "
-        "when calibration fails.",
+        help="fit the lenslet grid and the DLFC polynomial from a white "
+        "image and dot-target images",
+        description="Fit the lenslet grid to the white image, decode every target image into "
+        "perspective views, detect and index the dots, fit the DLFC polynomial (s, t) = P(x, y, "
+        "z, u, v) and write one calibration file (.npz: grid, DLFC coefficients, "
+        "per-depth/per-view RMS, camera, provenance). Prints the reprojection RMS per depth in "
+        "lenslets (perspective-view pixels) and writes CAL.report/ next to --out CAL.npz "
+        "(report.json, grid/dot-count/residual figures), also when calibration fails.",
     )
     p.add_argument("--white", type=Path, required=True, help="white (flat-field) image, TIFF")
     p.add_argument("--dark", type=Path, default=None, help="dark image, TIFF (subtracted first)")
@@ -46,7 +47,8 @@ def add_parser(sub) -> None:
         "--uv-radius",
         type=float,
         default=None,
-        help="use integer perspectives with u²+v² ≤ R² px (default: min(5, 0.4 × microimage pitch))",
+        help="use integer perspectives with u²+v² ≤ R² px (default: "
+        "min(5, 0.4 × microimage pitch))",
     )
 
 

@@ -78,7 +78,8 @@ def add_parser(sub) -> None:
         type=int,
         nargs="+",
         default=None,
-        help="PIV windows per pass, voxels (default: the paper's 64 48 32 32, halved until they fit the volume)",
+        help="PIV windows per pass, voxels (default: the paper's 64 48 32 32, halved "
+        "until they fit the volume)",
     )
     p.add_argument(
         "--overlaps",
@@ -91,8 +92,8 @@ def add_parser(sub) -> None:
         "--uv-radius",
         type=float,
         default=None,
-        help="raw frames: perspectives u² + v² ≤ r² (default: the calibration's); .npy input: outermost "
-        "u, v (default 4); px",
+        help="raw frames: perspectives u² + v² ≤ r² (default: the calibration's); .npy input: "
+        "outermost u, v (default 4); px",
     )
     p.add_argument(
         "--dark", type=Path, default=None, help="raw frames: dark image subtracted first (TIFF)"
@@ -118,14 +119,15 @@ def add_parser(sub) -> None:
         type=float,
         default=None,
         metavar="LENSLETS",
-        help="Gaussian σ (lenslets) applied to every view before MART (default: 0.8 for raw frames, whose "
-        "in-focus particles light one lenslet per view; 0 for view files)",
+        help="Gaussian σ (lenslets) applied to every view before MART (default: 0.8 for raw "
+        "frames, whose in-focus particles light one lenslet per view; 0 for view files)",
     )
     p.add_argument(
         "--geometry-tol",
         type=float,
         default=None,
-        help="allowed deviation of the per-slice affine line-of-sight model from the calibration, px",
+        help="allowed deviation of the per-slice affine line-of-sight "
+        "model from the calibration, px",
     )
     p.add_argument("--save-volumes", action="store_true", help="also write the MART volumes")
     p.add_argument(
@@ -198,11 +200,13 @@ def run(args: argparse.Namespace) -> int:
     raw = not isinstance(frames, ViewFrames)
     if not raw and (args.dark is not None or args.white is not None):
         raise ValueError(
-            f"{args.frames}: --dark/--white apply to raw TIFF frames only (these are perspective views)"
+            f"{args.frames}: --dark/--white apply to raw TIFF frames only "
+            "(these are perspective views)"
         )
     if raw and cal is None:
         raise ValueError(
-            f"{args.frames}: raw frames need --calibration (its lenslet grid decodes them into views)"
+            f"{args.frames}: raw frames need --calibration (its lenslet "
+            "grid decodes them into views)"
         )
     overrides = dict(
         volume_mm=tuple(args.volume) if args.volume else None,
@@ -221,8 +225,9 @@ def run(args: argparse.Namespace) -> int:
     if raw:
         if tuple(frames.shape[1:]) != tuple(cal.grid.image_shape):
             raise ValueError(
-                f"{args.frames}: frames are {frames.shape[2]}×{frames.shape[1]} px but the calibration "
-                f"{args.calibration} is for {cal.grid.image_shape[1]}×{cal.grid.image_shape[0]} px"
+                f"{args.frames}: frames are {frames.shape[2]}×{frames.shape[1]} px but the "
+                f"calibration {args.calibration} is for "
+                f"{cal.grid.image_shape[1]}×{cal.grid.image_shape[0]} px"
             )
         settings = _settings(args, cal, raw=True, **overrides)
         dark, white = (
@@ -256,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
     ds = series.to_xarray(args.frame_rate)
     write_flow(args.out, ds, volumes=series.volumes_xarray() if args.save_volumes else None)
     print(
-        f"wrote {n - 1} vector fields ({ds.sizes['x']}, {ds.sizes['y']}, {ds.sizes['z']} vectors x, y, z; "
-        f"voxel {settings.voxel_mm:g} mm, windows {list(settings.windows)}) to {args.out}"
+        f"wrote {n - 1} vector fields ({ds.sizes['x']}, {ds.sizes['y']}, {ds.sizes['z']} vectors "
+        f"x, y, z; voxel {settings.voxel_mm:g} mm, windows {list(settings.windows)}) to {args.out}"
     )
     return 0

@@ -70,9 +70,9 @@ def report_error(command: str, err: BaseException) -> str:
     what = f"{type(err).__name__}: {err}"
     inside = f" inside {foreign}" if foreign else ""
     return (
-        f"lffsi {command}: error: unexpected failure{inside} in {where or 'lffsi'} ({what}). This is a bug or an "
-        "input the checks did not anticipate: please report it with the command line; LFFSI_DEBUG=1 prints "
-        "the traceback"
+        f"lffsi {command}: error: unexpected failure{inside} in {where or 'lffsi'} ({what}). This "
+        "is a bug or an input the checks did not anticipate: please report it with the command "
+        "line; LFFSI_DEBUG=1 prints the traceback"
     )
 
 
@@ -87,8 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
         print(
-            f"lffsi {args.command}: interrupted; finished results are kept (rerun the same command to resume "
-            "where supported)",
+            f"lffsi {args.command}: interrupted; finished results are kept (rerun the same command "
+            "to resume where supported)",
             file=sys.stderr,
         )
         return 130

@@ -11,10 +11,11 @@ from lffsi_jax.io._atomic import atomic_write
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "perspectives",
-        help="decode a raw plenoptic frame into perspective views (TIFF per view + multipage stack)",
-        description="Decode RAW with the lenslet grid of a calibration file (written by `lffsi calibrate`), "
-        "or of a white image fitted on the fly, and write one 32-bit float TIFF per view "
-        "(view_u{u}_v{v}.tif) plus views.tif (all views, v-major) and views_uv.csv.",
+        help="decode a raw plenoptic frame into perspective views (TIFF "
+        "per view + multipage stack)",
+        description="Decode RAW with the lenslet grid of a calibration file (written by `lffsi "
+        "calibrate`), or of a white image fitted on the fly, and write one 32-bit float TIFF per "
+        "view (view_u{u}_v{v}.tif) plus views.tif (all views, v-major) and views_uv.csv.",
     )
     p.add_argument("raw", type=Path, help="raw frame (TIFF or PNG)")
     src = p.add_mutually_exclusive_group(required=True)
@@ -102,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
         "index,u_px,v_px\n" + "".join(f"{i},{u:g},{v:g}\n" for i, (u, v) in enumerate(uv))
     )
     print(
-        f"wrote {len(uv)} perspective views of {views.shape[2]}×{views.shape[1]} to {out} "
-        f"({grid.kind} grid, pitch {float(grid.pitch_px):.3f} px, {int(grid.valid.sum())} valid lenslets)"
+        f"wrote {len(uv)} perspective views of {views.shape[2]}×{views.shape[1]} to "
+        f"{out} ({grid.kind} grid, pitch {float(grid.pitch_px):.3f} px, "
+        f"{int(grid.valid.sum())} valid lenslets)"
     )
     return 0

@@ -41,7 +41,8 @@ def add_parser(sub) -> None:
         "--workers",
         type=int,
         default=None,
-        help="Dask workers of a local cluster (default: the number of cores; overrides [compute] workers)",
+        help="Dask workers of a local cluster (default: the number of cores; "
+        "overrides [compute] workers)",
     )
     p.add_argument(
         "--dry-run",

@@ -16,12 +16,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "separate",
         help="separate surface and particle images by POD",
-        description="POD separation (Mendez et al. 2017) of an image stack: surface = first K modes, "
-        "particles = the rest (clipped at 0). The default --algorithm robust recomputes the K modes "
-        "from particle-free frames (--iterations passes), puts the particles' temporal mean back "
-        "into the particle stack and soft-thresholds it at --threshold × its per-pixel noise σ; "
-        "--algorithm pod is the plain POD. STACK: a folder of TIFFs, a multi-page TIFF, a .npy "
-        "file or a .zarr array; it is streamed in pixel blocks, so it may exceed memory.",
+        description="POD separation (Mendez et al. 2017) of an image stack: surface = first "
+        "K modes, particles = the rest (clipped at 0). The default --algorithm robust "
+        "recomputes the K modes from particle-free frames (--iterations passes), puts the "
+        "particles' temporal mean back into the particle stack and soft-thresholds it at "
+        "--threshold × its per-pixel noise σ; --algorithm pod is the plain POD. STACK: a "
+        "folder of TIFFs, a multi-page TIFF, a .npy file or a .zarr array; it is streamed in "
+        "pixel blocks, so it may exceed memory.",
     )
     p.add_argument("stack", type=Path, help="input stack")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -30,7 +31,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--rule",
         default="knee",
         choices=["mendez", "knee", "energy"],
-        help="automatic mode rule (with --modes auto; default knee: the end of the surface modes' high-energy head)",
+        help="automatic mode rule (with --modes auto; default knee: the end of the "
+        "surface modes' high-energy head)",
     )
     p.add_argument(
         "--method",
@@ -68,7 +70,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--threshold",
         type=float,
         default=1.0,
-        help="robust: particle soft threshold in units of the per-pixel noise σ (default 1; 0: none)",
+        help="robust: particle soft threshold in units of the per-pixel "
+        "noise σ (default 1; 0: none)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p

@@ -34,14 +34,16 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "surface",
         help="reconstruct surface point clouds from raw plenoptic frames (disparity bundling)",
-        description="Decode each frame into perspective views with the calibration's lenslet grid, correlate "
-        "the centre view with every other view (multigrid window deformation), keep disparities with "
-        "SNR above --snr, fit a RANSAC line through the origin per window (outliers beyond "
-        "--ransac-threshold microlenses), triangulate the inlier bundle with the inverse DLFC, drop "
-        "textureless windows (--min-texture) and points off the plane of their neighbours "
-        "(--outlier-threshold) and fit a smooth surface. Writes DIR/<frame>/points.csv, points.vtp, surface.vts, surface.npz, where <frame> is "
-        "the file stem of a single-image TIFF and <stem>_<page> (page index from 0, 5 digits, e.g. "
-        "surface_00003) for each page of a multi-page TIFF (e.g. the surface.tif of `lffsi separate`).",
+        description="Decode each frame into perspective views with the calibration's lenslet "
+        "grid, correlate the centre view with every other view (multigrid window "
+        "deformation), keep disparities with SNR above --snr, fit a RANSAC line through the "
+        "origin per window (outliers beyond --ransac-threshold microlenses), triangulate the "
+        "inlier bundle with the inverse DLFC, drop textureless windows (--min-texture) and "
+        "points off the plane of their neighbours (--outlier-threshold) and fit a smooth "
+        "surface. Writes DIR/<frame>/points.csv, points.vtp, surface.vts, surface.npz, where "
+        "<frame> is the file stem of a single-image TIFF and <stem>_<page> (page index from "
+        "0, 5 digits, e.g. surface_00003) for each page of a multi-page TIFF (e.g. the "
+        "surface.tif of `lffsi separate`).",
     )
     p.add_argument(
         "frames",
@@ -118,8 +120,8 @@ def add_parser(sub) -> None:
         "--max-sigma-z",
         type=float,
         default=1.0,
-        help="flag points whose depth uncertainty exceeds this, mm (default 1; near the focal plane "
-        "depth is ill-posed)",
+        help="flag points whose depth uncertainty exceeds this, mm (default 1; near the focal "
+        "plane depth is ill-posed)",
     )
     p.add_argument("--dark", type=Path, default=None, help="dark image subtracted from every frame")
     p.add_argument(
@@ -276,8 +278,9 @@ def run(args: argparse.Namespace) -> int:
             status = f"{pc.n_valid} valid points of {pc.valid.size} windows"
         else:
             status = (
-                f"{pc.n_valid} valid points of {pc.valid.size} windows: no surface fitted (no texture, too "
-                "little disparity (plate on the focal plane), or the wrong calibration)"
+                f"{pc.n_valid} valid points of {pc.valid.size} windows: no surface "
+                "fitted (no texture, too little disparity (plate on the focal plane), "
+                "or the wrong calibration)"
             )
             tqdm.write(f"lffsi surface: {where}: {status}")
         (out / "status.txt").write_text(status + "\n")

@@ -9,10 +9,12 @@ from pathlib import Path
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "synth",
-        help="render a synthetic data set (raw frames, white, dark, target images, camera.toml, truth)",
-        description="Render a synthetic plenoptic data set as a lab would record it: 16-bit TIFF raw "
-        "frames (camera bit-depth range), white and dark images, dot-target images with target.toml, "
-        "camera.toml, and the ground truth in truth/truth.nc. See configs/ for the paper's cases.",
+        help="render a synthetic data set (raw frames, white, dark, target "
+        "images, camera.toml, truth)",
+        description="Render a synthetic plenoptic data set as a lab would record it: "
+        "16-bit TIFF raw frames (camera bit-depth range), white and dark images, "
+        "dot-target images with target.toml, camera.toml, and the ground truth in "
+        "truth/truth.nc. See configs/ for the paper's cases.",
     )
     p.add_argument(
         "config", type=Path, help="synthetic-case TOML (e.g. configs/section52_vortex_plate.toml)"

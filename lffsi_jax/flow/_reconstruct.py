@@ -74,7 +74,8 @@ class FlowSettings(eqx.Module):
         b = np.asarray(self.volume_mm, float)
         if b.shape != (6,) or not np.all(np.isfinite(b)) or np.any(b[1::2] <= b[::2]):
             raise ValueError(
-                f"volume_mm must be (x0, x1, y0, y1, z0, z1) with x0 < x1 etc., got {self.volume_mm}"
+                "volume_mm must be (x0, x1, y0, y1, z0, z1) with x0 < x1 "
+                f"etc., got {self.volume_mm}"
             )
         checks = (
             (self.voxel_mm > 0, "voxel_mm must be > 0 mm"),
@@ -230,8 +231,9 @@ def flow_settings(
     elif max(s.windows) > min(s.grid().shape):
         shape = s.grid().shape
         raise ValueError(
-            f"the volume ({shape[2]}, {shape[1]}, {shape[0]}) voxels (x, y, z) is smaller than the "
-            f"largest PIV window {max(s.windows)}; enlarge volume_mm, reduce voxel_mm or the windows"
+            f"the volume ({shape[2]}, {shape[1]}, {shape[0]}) voxels (x, y, z) is "
+            f"smaller than the largest PIV window {max(s.windows)}; enlarge volume_mm, "
+            "reduce voxel_mm or the windows"
         )
     return s
 
@@ -244,8 +246,9 @@ def _check_calibrated(c, h, bounds) -> None:
         lo, hi = c[k] - h[k] * (1 + 2 * margin), c[k] + h[k] * (1 + 2 * margin)
         if b[k, 0] < lo - 1e-9 or b[k, 1] > hi + 1e-9:
             raise ValueError(
-                f"volume_mm {name} ∈ [{b[k, 0]:g}, {b[k, 1]:g}] mm is not covered by the calibration: it was fitted on "
-                f"{name} ∈ [{c[k] - h[k]:g}, {c[k] + h[k]:g}] mm (usable to [{lo:g}, {hi:g}]); shrink the volume or "
+                f"volume_mm {name} ∈ [{b[k, 0]:g}, {b[k, 1]:g}] mm is not covered by the "
+                f"calibration: it was fitted on {name} ∈ [{c[k] - h[k]:g}, "
+                f"{c[k] + h[k]:g}] mm (usable to [{lo:g}, {hi:g}]); shrink the volume or "
                 "calibrate with target positions spanning it"
             )
 
@@ -260,8 +263,8 @@ def view_resample(kind: str, lattice: tuple[int, int], view_shape) -> int:
     if kind == "hexagonal" and n_t == lattice[0] and n_s == 2 * lattice[1]:
         return 2
     raise ValueError(
-        f"the views are {n_s}×{n_t} but the camera's lenslet array is {lattice[1]}×{lattice[0]} ({kind}); "
-        "use the calibration (or camera) the views were decoded with"
+        f"the views are {n_s}×{n_t} but the camera's lenslet array is {lattice[1]}×{lattice[0]} "
+        f"({kind}); use the calibration (or camera) the views were decoded with"
     )
 
 

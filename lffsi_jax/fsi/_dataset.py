@@ -84,7 +84,8 @@ def recompose(
     n = len(surfaces)
     if n < 2 or len(flow.fields) != n - 1:
         raise ValueError(
-            f"recompose needs ≥ 2 surfaces and one flow field per pair, got {n} and {len(flow.fields)}"
+            "recompose needs ≥ 2 surfaces and one flow field per pair, got "
+            f"{n} and {len(flow.fields)}"
         )
     dt = 1.0 / frame_rate_hz
     pts = [_valid_points(pc) for pc in surfaces]

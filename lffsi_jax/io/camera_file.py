@@ -104,7 +104,8 @@ def camera_from_dict(data: dict, source: str = "camera.toml") -> Camera:
     s_o = ml.focal_length_mm * (1 - 1 / ml.magnification)
     if reduced >= s_o:
         raise ValueError(
-            f"{source}: [layers]/[medium] gap_mm: the layers reach past the focal plane ({reduced:.1f} ≥ {s_o:.1f} mm)"
+            f"{source}: [layers]/[medium] gap_mm: the layers reach past the focal plane "
+            f"({reduced:.1f} ≥ {s_o:.1f} mm)"
         )
     lat = Lattice(
         mla.lattice, n_s, n_t, mla.pitch_mm, math.radians(mla.rotation_deg), mla.offset_mm

@@ -32,7 +32,8 @@ def write_vti(path: str | Path, x, y, z, point_data: dict[str, np.ndarray]) -> P
         a = np.asarray(a)
         if a.shape[:3] != (z.size, y.size, x.size):
             raise ValueError(
-                f"{path}: point data {name!r} has shape {a.shape}, expected ({z.size}, {y.size}, {x.size}[, 3])"
+                f"{path}: point data {name!r} has shape {a.shape}, expected "
+                f"({z.size}, {y.size}, {x.size}[, 3])"
             )
         img.point_data[name] = a.reshape(z.size * y.size * x.size, -1).squeeze()
     return atomic_write(path, lambda tmp: img.save(tmp), suffix=".vti")

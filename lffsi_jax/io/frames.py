@@ -45,7 +45,8 @@ def square_uv(n_views: int, radius: float, name: str) -> np.ndarray:
     m = round(np.sqrt(n_views))
     if m * m != n_views:
         raise ValueError(
-            f"{name}: {n_views} views are not a square grid; give a NetCDF file with u, v coordinates"
+            f"{name}: {n_views} views are not a square grid; give a NetCDF "
+            "file with u, v coordinates"
         )
     u = np.linspace(-radius, radius, m, dtype=np.float32)
     return np.stack(np.meshgrid(u, u, indexing="xy"), -1).reshape(-1, 2)
@@ -67,8 +68,8 @@ def open_particle_frames(path: str | Path) -> Stack | ViewFrames:
         for f in files[1:]:
             if np.load(f, mmap_mode="r").shape != shape:
                 raise ValueError(
-                    f"{f}: frame shape differs from {files[0].name}'s {shape}; all frames must have the "
-                    "same (n_views, n_t, n_s)"
+                    f"{f}: frame shape differs from {files[0].name}'s {shape}; all frames must "
+                    "have the same (n_views, n_t, n_s)"
                 )
         out = ViewFrames(
             lambda i: np.load(files[i]).astype(np.float32), len(files), shape, None, str(path)
@@ -100,7 +101,8 @@ def open_particle_frames(path: str | Path) -> Stack | ViewFrames:
         )
     else:
         raise ValueError(
-            f"{path}: particle frames must be raw TIFF frames, a .nc or .npy file or a folder of .npy files"
+            f"{path}: particle frames must be raw TIFF frames, a .nc or .npy file "
+            "or a folder of .npy files"
         )
     if len(out.shape) != 3:
         raise ValueError(f"{path}: each frame must be (n_views, n_t, n_s), got {out.shape}")

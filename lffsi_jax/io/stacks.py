@@ -261,8 +261,9 @@ def open_stack(path: str | Path | np.ndarray) -> Stack:
             shape, dt, loc, raw = _tiff_frames(f)
             if shape[0] != 1 or shape[1:] != first_shape[1:] or dt != dtype:
                 raise ValueError(
-                    f"{f}: frame of shape {shape[1:]} {dt} (x{shape[0]}) differs from {files[0].name}'s "
-                    f"{first_shape[1:]} {dtype}; all frames in {path} must be single 2D images of one shape"
+                    f"{f}: frame of shape {shape[1:]} {dt} (x{shape[0]}) differs from "
+                    f"{files[0].name}'s {first_shape[1:]} {dtype}; all frames in {path} must be "
+                    "single 2D images of one shape"
                 )
             locs += loc
             all_raw &= raw

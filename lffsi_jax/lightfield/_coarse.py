@@ -60,8 +60,8 @@ def reciprocal_peaks(white: np.ndarray, pitch_px: float | None, name: str):
         ratio = pmax / max(ref, 1e-30)
         raise ValueError(
             f"{name}: the white image shows no microlens lattice (strongest periodic component is "
-            f"{ratio:.1f}× the median spectral power, need ≥ {_SIGNIFICANCE:.0f}); check that it is a "
-            "flat-field image of the microlens array, in focus and not saturated"
+            f"{ratio:.1f}× the median spectral power, need ≥ {_SIGNIFICANCE:.0f}); check that it "
+            "is a flat-field image of the microlens array, in focus and not saturated"
             + ("" if pitch_px is None else f", and that the pitch hint {pitch_px} px is right")
         )
     is_max = (power == ndimage.maximum_filter(power, size=3, mode="wrap")) & (power > 0.05 * pmax)

@@ -51,7 +51,8 @@ def crop_origin(
         t0 -= t0 % 2  # keep the row parity, so the half-pitch row shift is unchanged
     if n_s < 1 or n_t < 1 or s0 < 0 or t0 < 0 or s0 + n_s > lat.n_s or t0 + n_t > lat.n_t:
         raise ValueError(
-            f"crop to {n_s}×{n_t} lenslets at {tuple(center)} must lie within the {lat.n_s}×{lat.n_t} array"
+            f"crop to {n_s}×{n_t} lenslets at {tuple(center)} must lie within the "
+            f"{lat.n_s}×{lat.n_t} array"
         )
     return s0, t0
 

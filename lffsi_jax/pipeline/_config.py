@@ -182,7 +182,8 @@ class ComputeCfg(_Strict):
             ("tcp://", "tls://", "ucx://", "inproc://")
         ):
             raise ValueError(
-                f"{v!r} must be 'local', 'synchronous' or a scheduler address such as tcp://host:8786"
+                f"{v!r} must be 'local', 'synchronous' or a scheduler "
+                "address such as tcp://host:8786"
             )
         return v
 

@@ -74,7 +74,8 @@ def check_inputs(inp: Inputs) -> None:
         img = read_tiff(f, bit_depth=bits)
         if not np.issubdtype(img.dtype, np.integer):
             raise ValueError(
-                f"{f}: {what} has dtype {img.dtype}; raw frames must be integer ({bits}-bit in 16-bit TIFF)"
+                f"{f}: {what} has dtype {img.dtype}; raw frames must be integer "
+                f"({bits}-bit in 16-bit TIFF)"
             )
         if img.shape != white.shape:
             raise ValueError(
@@ -117,7 +118,8 @@ def resolve_inputs(cfg: RunConfig, base: Path, out: Path, *, force: bool, quiet:
         shutil.rmtree(tmp, ignore_errors=True)
         if not quiet:
             print(
-                f"[lffsi run] synthesising {synth_path.name} ({scfg.sequence.n_frames} frames) into {data}",
+                f"[lffsi run] synthesising {synth_path.name} "
+                f"({scfg.sequence.n_frames} frames) into {data}",
                 flush=True,
             )
         write_dataset(scfg, tmp, base=synth_path.parent, progress=not quiet)

@@ -205,10 +205,10 @@ def summary_lines(s: dict) -> list[str]:
         return ["no truth available (real data): see report.md for the results"]
     g = s.get
     return [
-        f"surface depth error: bias {_f(g('surface_bias_mm'))} mm, std {_f(g('surface_std_mm'))} mm = "
-        f"{_f(g('surface_std_microlens'), '.3f')} microlenses ({g('surface_points', 0)} points; RMS "
-        f"{_f(g('surface_rms_mm'))} mm against {_f(g('surface_flat_rms_mm'))} mm for a flat plane at the mean depth)"
-        f"  [paper: {PAPER['surface_std_microlens']}]",
+        f"surface depth error: bias {_f(g('surface_bias_mm'))} mm, std {_f(g('surface_std_mm'))} "
+        f"mm = {_f(g('surface_std_microlens'), '.3f')} microlenses ({g('surface_points', 0)} "
+        f"points; RMS {_f(g('surface_rms_mm'))} mm against {_f(g('surface_flat_rms_mm'))} mm for a "
+        f"flat plane at the mean depth)  [paper: {PAPER['surface_std_microlens']}]",
         "velocity error std (mm/frame): "
         + ", ".join(f"{c} {_f(g(f'{c}_std_mm_per_frame'))}" for c in "uvw")
         + " = "
@@ -224,9 +224,10 @@ def summary_lines(s: dict) -> list[str]:
         "ideal solution (the same PIV on volumes of the true particles), error std (mm/frame): "
         + ", ".join(f"{c} {_f(g(f'ideal_{c}_std_mm_per_frame'))}" for c in "uvw")
         + "  [paper: flow errors compared with this ideal, Fig. 7a]",
-        f"POD ({g('pod_modes')} surface modes): particle images q* {_f(g('pod_q_star'), '.3f')}, "
-        f"SSIM {_f(g('pod_ssim'), '.3f')} (noise floor {_f(g('pod_q_star_floor'), '.3f')} / "
-        f"{_f(g('pod_ssim_floor'), '.3f')}; unseparated frames {_f(g('pod_q_star_unseparated'), '.3f')} / "
+        f"POD ({g('pod_modes')} surface modes): particle images q* "
+        f"{_f(g('pod_q_star'), '.3f')}, SSIM {_f(g('pod_ssim'), '.3f')} (noise floor "
+        f"{_f(g('pod_q_star_floor'), '.3f')} / {_f(g('pod_ssim_floor'), '.3f')}; unseparated "
+        f"frames {_f(g('pod_q_star_unseparated'), '.3f')} / "
         f"{_f(g('pod_ssim_unseparated'), '.3f')})  [paper: {PAPER['pod']}]",
     ]
 
@@ -236,11 +237,13 @@ def write_report(path: Path, ds: xr.Dataset, s: dict, figures: list[Path]) -> Pa
     lines = [
         "# lffsi run report",
         "",
-        f"- software: {ds.attrs.get('software', '')}; frames: {ds.frame.size}, pairs: {ds.pair.size}, "
-        f"frame rate {ds.attrs['frame_rate_hz']:g} Hz",
+        f"- software: {ds.attrs.get('software', '')}; frames: {ds.frame.size}, pairs: "
+        f"{ds.pair.size}, frame rate {ds.attrs['frame_rate_hz']:g} Hz",
         f"- POD surface modes: {ds.attrs.get('pod_modes')}; dominant surface frequency "
-        f"{_f(ds.attrs['dominant_frequency_hz'], '.3f')} Hz (trace at x = {ds.attrs['trace_x_mm']:.2f} mm)",
-        f"- flow grid: {ds.x.size}×{ds.y.size}×{ds.z.size} vectors; surface grid {ds.xs.size}×{ds.ys.size}",
+        f"{_f(ds.attrs['dominant_frequency_hz'], '.3f')} Hz (trace at x = "
+        f"{ds.attrs['trace_x_mm']:.2f} mm)",
+        f"- flow grid: {ds.x.size}×{ds.y.size}×{ds.z.size} vectors; surface grid "
+        f"{ds.xs.size}×{ds.ys.size}",
         "- results: `results.nc` (xarray/NetCDF), `vtk/surface_*.vtp`, `vtk/flow_*.vti` (ParaView)",
         "",
         "## Accuracy against the truth",
@@ -250,27 +253,33 @@ def write_report(path: Path, ds: xr.Dataset, s: dict, figures: list[Path]) -> Pa
     ]
     if s:
         lines += [
-            f"| surface depth error std | {_f(g('surface_std_mm'))} mm = {_f(g('surface_std_microlens'), '.3f')} microlenses "
-            f"(bias {_f(g('surface_bias_mm'))} mm) | {PAPER['surface_std_microlens']} |",
+            f"| surface depth error std | {_f(g('surface_std_mm'))} mm = "
+            f"{_f(g('surface_std_microlens'), '.3f')} microlenses (bias {_f(g('surface_bias_mm'))} "
+            f"mm) | {PAPER['surface_std_microlens']} |",
             *[
-                f"| {c} error std | {_f(g(f'{c}_std_mm_per_frame'))} mm/frame = {_f(g(f'{c}_std_microlens'), '.3f')} "
-                f"microlenses (bias {_f(g(f'{c}_bias_mm_per_frame'))} mm/frame) | {PAPER['velocity_std'] if c == 'u' else ''} |"
+                f"| {c} error std | {_f(g(f'{c}_std_mm_per_frame'))} mm/frame = "
+                f"{_f(g(f'{c}_std_microlens'), '.3f')} microlenses (bias "
+                f"{_f(g(f'{c}_bias_mm_per_frame'))} mm/frame) | "
+                f"{PAPER['velocity_std'] if c == 'u' else ''} |"
                 for c in "uvw"
             ],
             *[
-                f"| {c} error std, ideal solution | {_f(g(f'ideal_{c}_std_mm_per_frame'))} mm/frame = "
-                f"{_f(g(f'ideal_{c}_std_microlens'), '.3f')} microlenses | the paper's reference (Fig. 7a) |"
+                f"| {c} error std, ideal solution | {_f(g(f'ideal_{c}_std_mm_per_frame'))} "
+                f"mm/frame = {_f(g(f'ideal_{c}_std_microlens'), '.3f')} microlenses | the "
+                "paper's reference (Fig. 7a) |"
                 for c in "uvw"
             ],
             f"| true speed RMS (for scale) | {_f(g('true_speed_rms_mm_per_frame'))} mm/frame | |",
-            "| trivial baselines: flat plane at the mean depth (surface RMS); zero field (u, v, w RMS) | "
-            f"{_f(g('surface_flat_rms_mm'))} mm; "
+            "| trivial baselines: flat plane at the mean depth (surface RMS); zero field (u, v, w "
+            f"RMS) | {_f(g('surface_flat_rms_mm'))} mm; "
             + " / ".join(_f(g(f"{c}_zero_rms_mm_per_frame")) for c in "uvw")
             + " mm/frame | |",
-            f"| POD particle q* / SSIM | {_f(g('pod_q_star'), '.3f')} / {_f(g('pod_ssim'), '.3f')} | {PAPER['pod']} |",
-            f"| same, noise floor (particle image + the frame's sensor noise) | {_f(g('pod_q_star_floor'), '.3f')} / "
-            f"{_f(g('pod_ssim_floor'), '.3f')} | |",
-            f"| same, unseparated frames (trivial baseline) | {_f(g('pod_q_star_unseparated'), '.3f')} / "
+            f"| POD particle q* / SSIM | {_f(g('pod_q_star'), '.3f')} / "
+            f"{_f(g('pod_ssim'), '.3f')} | {PAPER['pod']} |",
+            "| same, noise floor (particle image + the frame's sensor noise) | "
+            f"{_f(g('pod_q_star_floor'), '.3f')} / {_f(g('pod_ssim_floor'), '.3f')} | |",
+            "| same, unseparated frames (trivial baseline) | "
+            f"{_f(g('pod_q_star_unseparated'), '.3f')} / "
             f"{_f(g('pod_ssim_unseparated'), '.3f')} | |",
         ]
     else:

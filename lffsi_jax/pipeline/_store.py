@@ -103,7 +103,8 @@ class ItemStore:
             a = np.asarray(a)
             if a.shape != arr.shape[1:]:
                 raise ValueError(
-                    f"{self.path}/{stage}/{name}: item {k} has shape {a.shape}, expected {arr.shape[1:]}"
+                    f"{self.path}/{stage}/{name}: item {k} has shape "
+                    f"{a.shape}, expected {arr.shape[1:]}"
                 )
             arr[k] = a.astype(arr.dtype)
         g["done"][k] = 1

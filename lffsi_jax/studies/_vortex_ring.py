@@ -267,10 +267,10 @@ def run_study(
             out["with_structure"]["surface_modes"] = diag["surface_modes"]
             out["pod"] = diag
             log(
-                f"POD: {diag['surface_modes']} surface modes of {cfg.n_frames} frames (rule {cfg.pod_rule!r}); "
-                f"separated vs structure-free views: Q = {diag['view_quality']:.3f} "
-                f"({diag['view_quality_thresholded']:.3f} after background subtraction), "
-                f"intensity ratio {diag['intensity_ratio']:.3f}"
+                f"POD: {diag['surface_modes']} surface modes of {cfg.n_frames} frames (rule "
+                f"{cfg.pod_rule!r}); separated vs structure-free views: Q = "
+                f"{diag['view_quality']:.3f} ({diag['view_quality_thresholded']:.3f} after "
+                f"background subtraction), intensity ratio {diag['intensity_ratio']:.3f}"
             )
     return out
 

@@ -84,7 +84,8 @@ def time_trace(ds, path: Path) -> Path:
     ax.set(
         xlabel="t (s)",
         ylabel="surface z (mm)",
-        title=f"x = {ds.attrs['trace_x_mm']:.2f} mm, f = {ds.attrs['dominant_frequency_hz']:.2f} Hz",
+        title=f"x = {ds.attrs['trace_x_mm']:.2f} mm, f = "
+        f"{ds.attrs['dominant_frequency_hz']:.2f} Hz",
     )
     fig.tight_layout()
     return _save(fig, path)
@@ -129,7 +130,8 @@ def surface_3d(ds, path: Path, frame: int = 0, quiet: bool = False) -> Path | No
     except Exception as err:  # no OpenGL/OSMesa context on this machine
         if not quiet:
             print(
-                f"[lffsi run] 3D figure skipped: VTK off-screen rendering failed here ({type(err).__name__}: {err})"
+                "[lffsi run] 3D figure skipped: VTK off-screen rendering failed here "
+                f"({type(err).__name__}: {err})"
             )
         return None
 
