@@ -86,7 +86,7 @@ def bench_particles(cam, n, rays):
 
 
 def bench_surface(cam, spp):
-    """Tilted dot-grid plate; the NumPy peer traces the same pixel rays with closed-form formulas."""
+    """Tilted dot-grid plate; the NumPy peer traces the same pixel rays in closed form."""
     key = jax.random.key(0)
     tex = synth.DotGridTexture(1.0, 0.45)
     plate = synth.Plate(10.0, tex, tilt_deg=15.0)

@@ -66,11 +66,13 @@ def machine() -> str:
         )
     except (OSError, StopIteration):
         pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, NumPy {np.__version__}, JAX {jax.__version__}"
+    versions = f"Python {platform.python_version()}, NumPy {np.__version__}, JAX {jax.__version__}"
+    return f"{cpu}, {os.cpu_count()} cores, {versions}"
 
 
 def hardware_rates() -> tuple[float, float]:
-    """(memory bandwidth GB/s from a 512 MB NumPy copy, float32 GEMM GFLOP/s from a 2048³ matmul)."""
+    """(memory bandwidth GB/s from a 512 MB NumPy copy, float32 GEMM GFLOP/s from a 2048³
+    matmul)."""
     a = np.ones(2**27, np.float32)
     b = np.empty_like(a)
     np.copyto(b, a)
@@ -90,7 +92,8 @@ def _timed(f) -> float:
 
 # ---------------------------------------------------------------- child: run one method
 def peak_rss_mb() -> float:
-    """This process's peak resident set (VmHWM; ru_maxrss would include the parent's, kept over exec)."""
+    """This process's peak resident set, MB (VmHWM: ru_maxrss would include the parent's, which is
+    kept over exec)."""
     for line in open("/proc/self/status"):
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024

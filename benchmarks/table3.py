@@ -1,6 +1,7 @@
 """The paper's Table 3: POD separation of a moving speckle plate and particles at six densities.
 
-    python benchmarks/table3.py [--small] [--frames 1000] [--lenslets 32 24] [--rules mendez knee 16]
+    python benchmarks/table3.py [--small] [--frames 1000] [--lenslets 32 24] \\
+        [--rules mendez knee 16]
 
 Scene (Section 5.2 of the paper, ``lffsi_jax.synth`` + ``lffsi_jax.optics``):
 
@@ -22,12 +23,14 @@ Scene (Section 5.2 of the paper, ``lffsi_jax.synth`` + ``lffsi_jax.optics``):
 * Frames: the noise-free sum, normalised so the sequence maximum is 1 (I_max = 1).
 
 POD: our method of snapshots over the whole sequence. K: each of ``--rules`` (a rule name of
-``select_modes`` or a fixed int; ``knee`` is the one to use, see ``separate._select``), plus, as a reference only, the K that maximises particle q*
-against the truth ("oracle", searched on 100 frames). Metrics per raw frame, averaged over frames:
-q* (Eq. 6), SSIM (scikit-image-equivalent, 7×7 window), PSNR standard 10·log10(1/MSE) and the
-paper's Eq. 4 10·log10(1/√MSE) (= half the standard one at I_max = 1).
+``select_modes`` or a fixed int; ``knee`` is the one to use, see ``separate._select``), plus, as
+a reference only, the K that maximises particle q* against the truth ("oracle", searched on 100
+frames). Metrics per raw frame, averaged over frames: q* (Eq. 6), SSIM
+(scikit-image-equivalent, 7×7 window), PSNR standard 10·log10(1/MSE) and the paper's Eq. 4
+10·log10(1/√MSE) (= half the standard one at I_max = 1).
 
-Rendered sequences are cached as .npy under ``--cache`` (default /tmp/lffsi_table3), never in the repo.
+Rendered sequences are cached as .npy under ``--cache`` (default /tmp/lffsi_table3), never in
+the repo.
 """
 
 from __future__ import annotations
@@ -115,8 +118,8 @@ def render_particle_seqs(cam, n_frames: int, seed: int, cache: Path) -> tuple[di
     One set of trajectories serves every density: the densities are nested random subsets of it.
     The ring is not divergence-free (``synth.VortexRing`` is the 2D Lamb–Oseen core swept around
     the ring; div v = v_ρ/ρ), so the density over the window drifts in time (×0.94–1.09 over 500
-    frames with the window on the core); the subsets are sized so that the *time-mean* density over the window is the
-    table's ppm, and the range is reported."""
+    frames with the window on the core); the subsets are sized so that the *time-mean* density
+    over the window is the table's ppm, and the range is reported."""
     path = _cache_path(
         cache,
         "particles",

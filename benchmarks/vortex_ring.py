@@ -99,6 +99,10 @@ def main():
             res[c]["std_mm"][2] > max(res[c]["std_mm"][:2])
             for c in ("without_structure", "with_structure")
         )
+        w_over_uv = {
+            c: res[c]["std_mm"][2] / max(res[c]["std_mm"][:2])
+            for c in ("without_structure", "with_structure")
+        }
         out["increase"] = {
             "per_component": inc.tolist(),
             "ci95_low": lo.tolist(),
@@ -110,8 +114,8 @@ def main():
         print("\n| paper statement (Section 5.2.2) | here |\n|---|---|")
         print(
             "| w error considerably larger than u, v (tomographic cases) | "
-            f"{'yes' if w_ok else 'NO'}: w/max(u, v) = "
-            f"{res['without_structure']['std_mm'][2] / max(res['without_structure']['std_mm'][:2]):.2f} without, {res['with_structure']['std_mm'][2] / max(res['with_structure']['std_mm'][:2]):.2f} with structure |"
+            f"{'yes' if w_ok else 'NO'}: w/max(u, v) = {w_over_uv['without_structure']:.2f} "
+            f"without, {w_over_uv['with_structure']:.2f} with structure |"
         )
         print(
             "| structure raises the error in u, v, w | "

@@ -11,7 +11,7 @@ _SEEN: set = set()
 
 
 def compiling(stage: str, key) -> None:
-    """Say, once per ``(stage, key)`` in this process, that ``stage`` is compiling for new shapes."""
+    """Say, once per ``(stage, key)`` in this process, that ``stage`` compiles for new shapes."""
     if (stage, key) in _SEEN:
         return
     _SEEN.add((stage, key))

@@ -2,14 +2,16 @@
 
 Keys: ``format``; ``grid/...`` (the lenslet grid, ``lightfield.grid_to_arrays``, so
 ``lightfield.load_grid(CAL)`` reads it too); ``dlfc/coeffs`` (n_terms, 2), ``dlfc/exponents``
-(n_terms, 5), ``dlfc/center``, ``dlfc/half_range`` (5,), ``dlfc/order``, ``dlfc/z_order`` (0 in files written before it existed); ``report/depths`` (mm),
-``report/rms_per_depth``, ``report/points_per_depth``, ``report/views`` (px),
+(n_terms, 5), ``dlfc/center``, ``dlfc/half_range`` (5,), ``dlfc/order``, ``dlfc/z_order`` (0 in
+files written before it existed); ``report/depths`` (mm), ``report/rms_per_depth``,
+``report/points_per_depth``, ``report/views`` (px),
 ``report/rms_per_view`` (lenslets), ``report/rms``, ``report/condition_number``;
 ``views/kernel`` (the view-sampling kernel the target views were decoded with,
 ``lightfield.KERNELS``; "bilinear" in files written before it existed),
 ``views/aperture_radius_px`` (radius of the lit microimage disk in the white image, px; absent
-in older files); ``camera_toml`` (text); ``provenance/software``, ``provenance/created`` (ISO 8601 UTC),
-``provenance/inputs`` (JSON: file name → SHA-256). Written atomically; no pickles.
+in older files); ``camera_toml`` (text); ``provenance/software``, ``provenance/created``
+(ISO 8601 UTC), ``provenance/inputs`` (JSON: file name → SHA-256). Written atomically; no
+pickles.
 """
 
 from __future__ import annotations

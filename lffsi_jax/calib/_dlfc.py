@@ -5,10 +5,11 @@ terms, K = 4: 126 terms). Optionally (``z_order`` Z > K) it also holds the highe
 powers of the constant and linear terms, z^j·m for m ∈ {1, x, y, u, v} up to total degree Z:
 the true mapping depends on depth through 1/(S_o + z), which a cubic in z misses by ±0.2
 microlenses of depth over ±20 mm (Table 1 camera), while K = 3, Z = 5 (66 terms) fits it
-as well as K = 4 without the 60 extra lateral terms that noisy dot data cannot pin down. Each coordinate is mapped to [-1, 1] by the span of the fitting
-data before the basis is formed, which keeps the design matrix well conditioned; the fit is
-linear least squares (SVD, float64). (x, y, z) in mm, (u, v) in pixels from the microimage
-centre, (s, t) continuous lenslet coordinates (perspective-view pixels at native resolution).
+as well as K = 4 without the 60 extra lateral terms that noisy dot data cannot pin down. Each
+coordinate is mapped to [-1, 1] by the span of the fitting data before the basis is formed,
+which keeps the design matrix well conditioned; the fit is linear least squares (SVD,
+float64). (x, y, z) in mm, (u, v) in pixels from the microimage centre, (s, t) continuous
+lenslet coordinates (perspective-view pixels at native resolution).
 """
 
 from __future__ import annotations
@@ -129,7 +130,8 @@ def dlfc_map(
 
 
 class FitReport(NamedTuple):
-    """Reprojection errors of a DLFC fit: RMS of the 2D error |Δ(s, t)|, lenslets (= perspective-view pixels)."""
+    """Reprojection errors of a DLFC fit: RMS of the 2D error |Δ(s, t)|, in lenslets
+    (= perspective-view pixels)."""
 
     rms: float
     max_error: float
@@ -147,7 +149,7 @@ class IllConditionedFit(ValueError):
 
 
 def _solve(a, b):
-    """Column-equilibrated SVD least squares in float64; returns coefficients and singular values."""
+    """Column-equilibrated SVD least squares in float64; returns (coefficients, singular values)."""
     norms = jnp.sqrt(jnp.sum(a**2, axis=0))
     norms = jnp.where(norms > 0, norms, 1.0)
     u, sv, vt = jnp.linalg.svd(a / norms[None, :], full_matrices=False)

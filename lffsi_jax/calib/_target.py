@@ -48,7 +48,7 @@ class TargetFile(_Strict):
 
 
 class Target(NamedTuple):
-    """A loaded target file: grid geometry and the images (absolute paths) with their depths (mm)."""
+    """A loaded target file: grid geometry, and the images (absolute paths) with depths (mm)."""
 
     pitch_mm: float
     dot_diameter_mm: float

@@ -1,4 +1,5 @@
-"""``lffsi perspectives RAW --calibration CAL --out DIR``: write perspective views of a raw frame."""
+"""``lffsi perspectives RAW --calibration CAL --out DIR``: write the perspective views of a raw
+frame."""
 
 from __future__ import annotations
 

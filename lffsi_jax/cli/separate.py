@@ -1,9 +1,9 @@
 """``lffsi separate STACK --out DIR``: POD separation of a stack into surface and particle stacks.
 
 Writes ``surface.tif`` and ``particles.tif`` (the input's dtype, or float32 with ``--float32``),
-the singular-value spectrum (``spectrum.csv``, ``spectrum.npy``, ``spectrum.png``) and ``report.md``.
-Every file is written under a temporary name and renamed when complete. The work is
-``separate.separate_stack``; this module parses the flags, calls it and writes the report.
+the singular-value spectrum (``spectrum.csv``, ``spectrum.npy``, ``spectrum.png``) and
+``report.md``. Every file is written under a temporary name and renamed when complete. The work
+is ``separate.separate_stack``; this module parses the flags, calls it and writes the report.
 """
 
 from __future__ import annotations

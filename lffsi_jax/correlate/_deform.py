@@ -48,7 +48,7 @@ def _keys(t, xp=np):  # used for the (smooth) predictor field
 def interp_matrix(
     src: np.ndarray, dst: np.ndarray, order: int = 1, extend: float = 1.0
 ) -> np.ndarray:
-    """1D interpolation matrix ``M`` (``len(dst) × len(src)``, float32) with ``M @ f(src) ≈ f(dst)``.
+    """1D interpolation matrix ``M`` (``len(dst) × len(src)``, float32): ``M @ f(src) ≈ f(dst)``.
 
     ``src``: increasing, uniformly spaced sample coordinates (px). Destinations up to
     ``extend`` spacings beyond the ends are extrapolated linearly from the two end samples,
@@ -101,7 +101,7 @@ def interp_matrix(
 
 @eqx.filter_jit
 def resample(field: Float[Array, "*grid c"], mats: list[np.ndarray]) -> Float[Array, "*out c"]:
-    """Separable resampling: axis ``k`` of ``field`` is mapped by ``mats[k]`` (``out_k × grid_k``)."""
+    """Separable resampling: ``mats[k]`` (``out_k × grid_k``) maps axis ``k`` of ``field``."""
     out = field
     for k, m in enumerate(mats):
         out = jnp.moveaxis(jnp.tensordot(jnp.asarray(m), out, axes=([1], [k])), 0, k)

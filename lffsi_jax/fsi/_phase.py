@@ -14,7 +14,9 @@ def amplitude_spectrum(
     trace: Float[Array, " T"], dt: float
 ) -> tuple[Float[Array, " F"], Float[Array, " F"]]:
     """One-sided amplitude spectrum of a time trace (mean removed, Hann window, amplitude
-    normalised so a pure sinusoid of amplitude A peaks near A). Returns (frequency Hz, amplitude)."""
+    normalised so a pure sinusoid of amplitude A peaks near A).
+
+    Returns (frequency Hz, amplitude)."""
     n = trace.shape[0]
     x = trace - jnp.mean(trace)
     w = 0.5 - 0.5 * jnp.cos(2 * jnp.pi * jnp.arange(n) / n)

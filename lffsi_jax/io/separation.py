@@ -17,7 +17,8 @@ def spectrum_table(sigma: np.ndarray, fraction: np.ndarray) -> np.ndarray:
 
 
 def write_spectrum(out: Path, sigma: np.ndarray, fraction: np.ndarray) -> None:
-    """``out/spectrum.csv`` (header ``mode,sigma,energy_fraction,cumulative_energy``) and ``.npy``."""
+    """Write ``out/spectrum.csv`` (header ``mode,sigma,energy_fraction,cumulative_energy``) and
+    ``.npy``."""
     table = spectrum_table(sigma, fraction)
     atomic_write(
         Path(out) / "spectrum.csv",

@@ -12,8 +12,8 @@ memory-mapped, so the resident memory of the process is bounded by the block req
 file counts towards RSS). Compressed TIFFs are decoded frame by frame (``read_pixels`` then decodes
 every frame: correct but slow; prefer uncompressed stacks for out-of-core work).
 
-Writers (:class:`StackWriter`) create a contiguous uncompressed multi-page TIFF (or ``.npy``) under a
-temporary name in the destination folder, accept frame blocks or pixel blocks, and only
+Writers (:class:`StackWriter`) create a contiguous uncompressed multi-page TIFF (or ``.npy``)
+under a temporary name in the destination folder, accept frame blocks or pixel blocks, and only
 ``commit()`` renames it into place: a failure leaves nothing half-written behind.
 """
 

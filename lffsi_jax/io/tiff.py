@@ -16,7 +16,7 @@ def write_tiff(path: str | Path, image: np.ndarray) -> None:
 
 
 def read_tiff(path: str | Path, *, bit_depth: int | None = None) -> np.ndarray:
-    """Read one 2D image; errors name the file (missing, truncated, not 2D, beyond ``bit_depth``)."""
+    """Read one 2D image; errors name the file (missing, truncated, not 2D, over ``bit_depth``)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")

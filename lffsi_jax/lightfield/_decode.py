@@ -297,8 +297,8 @@ def perspective_views(
 
 
 def views_numpy_reference(raw: np.ndarray, centers: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Straightforward SciPy decoding (``scipy.ndimage.map_coordinates`` per view, order 1, zero outside),
-    the independent reference for tests and benchmarks; (k, n_t, n_s)."""
+    """Straightforward SciPy decoding (``scipy.ndimage.map_coordinates`` per view, order 1, zero
+    outside), the independent reference for tests and benchmarks; (k, n_t, n_s)."""
     from scipy import ndimage
 
     img = np.asarray(raw, np.float32)

@@ -95,7 +95,8 @@ _FUNDAMENTAL = {
 
 
 def _patches(img, base, hx, hy):
-    """Pixel values of (2hy+1)×(2hx+1) patches around integer pixels ``base`` (n, 2); 0 off the image."""
+    """Pixel values of (2hy+1)×(2hx+1) patches around integer pixels ``base`` (n, 2); 0 off the
+    image."""
     oy, ox = jnp.meshgrid(jnp.arange(-hy, hy + 1), jnp.arange(-hx, hx + 1), indexing="ij")
     cols = base[:, 0, None, None] + ox[None]
     rows = base[:, 1, None, None] + oy[None]
@@ -170,7 +171,9 @@ def _masked_median(x, mask):
 
 
 def _affine_fit(st, xy, mask):
-    """Robust least squares xy ≈ origin + st @ basis over ``mask``; returns (origin, basis, inliers)."""
+    """Robust least squares xy ≈ origin + st @ basis over ``mask``.
+
+    Returns (origin, basis, inliers)."""
     w0 = mask.astype(jnp.float32)
 
     def solve(w):

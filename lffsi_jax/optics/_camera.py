@@ -199,7 +199,7 @@ class Camera(eqx.Module):
 
     @property
     def object_pitch(self) -> Float[Array, ""]:
-        """One microlens in object space at the focal plane, pitch/|M|, mm (the depth-error unit)."""
+        """One microlens in object space at the focal plane, pitch/|M| in mm (depth-error unit)."""
         return self.lattice.pitch / jnp.abs(self.magnification)
 
     @property
@@ -214,7 +214,8 @@ class Camera(eqx.Module):
         return (self.image_distance + self.sensor_gap) / self.image_distance
 
     def object_to_lens(self, z: ArrayLike) -> Float[Array, "2 2"]:
-        """Ray-transfer matrix from world depth ``z`` (object medium) to just before the main lens."""
+        """Ray-transfer matrix from world depth ``z`` (object medium) to just before the main
+        lens."""
         mats = [rtm.free_space(self.object_medium_distance + z)]
         n_prev = self.n_object
         for k in range(self.layers.shape[0] - 1, -1, -1):
@@ -264,7 +265,8 @@ class Camera(eqx.Module):
         ) / self.relay
 
     def microimage_centers(self) -> Float[Array, "n_t n_s 2"]:
-        """Microimage centres in pixel coordinates (column, row): lenslet centres × (s_i + gap)/s_i."""
+        """Microimage centres in pixel coordinates (column, row): lenslet centres ×
+        (s_i + gap)/s_i."""
         return self.sensor_to_pixel(self.lattice.centers() * self.microimage_scale)
 
     @property
@@ -274,12 +276,14 @@ class Camera(eqx.Module):
 
     # ---- perspectives and depth --------------------------------------------------------
     def baseline(self, uv: ArrayLike) -> Float[Array, "... 2"]:
-        """Aperture displacement B = −s_i·h/f of perspective ``uv`` (pixels from the microimage centre), mm."""
+        """Aperture displacement B = −s_i·h/f (mm) of perspective ``uv`` (pixels from the
+        microimage centre)."""
         h = jnp.asarray(uv) * self.pixel_pitch / self.relay
         return -self.image_distance * h / self.sensor_gap
 
     def disparity(self, z: ArrayLike, uv: ArrayLike) -> Float[Array, "... 2"]:
-        """Disparity of a point at depth ``z`` (mm) in perspective ``uv`` relative to the centre view.
+        """Disparity of a point at depth ``z`` (mm) in perspective ``uv``, relative to the centre
+        view.
 
         d = B(1 − s_i/S_i') from the thin-lens relation (paper Eq. 2), in microlens units.
         """
@@ -288,7 +292,8 @@ class Camera(eqx.Module):
         return self.baseline(uv) * factor[..., None] / self.lattice.pitch
 
     def depth_from_disparity(self, d: ArrayLike, baseline: ArrayLike) -> Float[Array, "..."]:
-        """Invert Eq. 2: depth z (mm) from disparity ``d`` (microlens units) at aperture displacement ``baseline`` (mm)."""
+        """Invert Eq. 2: depth z (mm) from disparity ``d`` (microlens units) at aperture
+        displacement ``baseline`` (mm)."""
         ratio = jnp.asarray(d) * self.lattice.pitch / jnp.asarray(baseline)
         inv_so = 1.0 / self.main_focal - (1.0 - ratio) / self.image_distance
         return (1.0 / inv_so - self.object_distance) * self.n_object

@@ -24,7 +24,7 @@ def _apply(m, x, th):
 
 
 def ray_through_xy(camera: Camera, px, py, pz, ax, ay):
-    """World ray (x0, y0, tx, ty) from the point (px, py, pz) that meets the main lens at (ax, ay)."""
+    """World ray (x0, y0, tx, ty) from the point (px, py, pz) meeting the main lens at (ax, ay)."""
     m = camera.object_to_lens(pz)
     tx, ty = -(ax - m[0, 0] * px) / m[0, 1], -(ay - m[0, 0] * py) / m[0, 1]
     return px - tx * pz, py - ty * pz, tx, ty

@@ -232,7 +232,7 @@ def stage_hash(*parts) -> str:
 
 
 def surface_settings(cfg: RunConfig, calibration):
-    """The run's ``structure.SurfaceSettings`` (the library's defaults where the config is silent)."""
+    """The run's ``structure.SurfaceSettings`` (library defaults where the config is silent)."""
     from lffsi_jax.structure import surface_settings as make
 
     s = cfg.surface
@@ -256,7 +256,7 @@ def surface_settings(cfg: RunConfig, calibration):
 
 
 def flow_settings(cfg: RunConfig, calibration):
-    """The run's ``flow.FlowSettings`` for raw (POD-separated) frames; errors name the config keys."""
+    """The run's ``flow.FlowSettings`` for raw (POD-separated) frames; errors name config keys."""
     from lffsi_jax.flow import flow_settings as make
 
     f = cfg.flow

@@ -82,7 +82,8 @@ def _fault(ctx: Context, stage: str, k: int) -> None:
 
 
 def surface_task(ctx: Context, k: int) -> int:
-    """Point cloud of frame ``k`` of the separated surface stack (``structure.reconstruct_frame``)."""
+    """Point cloud of frame ``k`` of the separated surface stack
+    (``structure.reconstruct_frame``)."""
     from lffsi_jax.structure import frame_key, reconstruct_frame
 
     pc = reconstruct_frame(

@@ -10,7 +10,7 @@ from jaxtyping import Array, Float
 
 
 def check_matrix(x, name: str = "X") -> None:
-    """Shape check at trace time: ``x`` must be ``(n_frames, n_pixels)`` floating with ≥ 2 frames."""
+    """Shape check at trace time: ``x`` must be ``(n_frames, n_pixels)`` floating, ≥ 2 frames."""
     if x.ndim != 2:
         raise ValueError(
             f"{name}: expected a (n_frames, n_pixels) matrix, got shape {x.shape}; "

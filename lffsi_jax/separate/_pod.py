@@ -31,7 +31,7 @@ def choose_method(
 
 
 def check_frames(x: np.ndarray, name: str = "stack") -> None:
-    """Value checks at the boundary: ≥ 2 frames, finite, no all-zero frame (errors name ``name``)."""
+    """Value checks at the boundary: ≥ 2 frames, finite, no all-zero frame; errors name ``name``."""
     if x.ndim < 2:
         raise ValueError(f"{name}: expected (n_frames, ...) frames, got shape {x.shape}")
     if x.shape[0] < 2:

@@ -5,9 +5,9 @@ For ``X`` ``(n_frames, n_pixels)`` with ``n ≪ p`` we sketch the temporal range
 is the same block product ``Z = Σ_b X_b (X_bᵀ Q)`` and nothing of size ``p`` is random: the result
 cannot depend on the pixel block size. ``power_iters = q`` gives the subspace
 ``span((X Xᵀ)^{q+1} G)``, i.e. HMT's power scheme with ``q + ½`` iterations, each followed by a QR
-re-orthonormalisation. A last pass forms ``T = Qᵀ X Xᵀ Q = Σ_b W_bᵀ W_b`` (``W_b = X_bᵀ Q``) and ``‖X‖_F²``; and the
-Rayleigh–Ritz step ``T = W Λ Wᵀ`` gives ``σ = √λ``, ``U = Q W`` (the SVD of ``B = Qᵀ X`` without
-storing ``B``).
+re-orthonormalisation. A last pass forms ``T = Qᵀ X Xᵀ Q = Σ_b W_bᵀ W_b`` (``W_b = X_bᵀ Q``)
+and ``‖X‖_F²``; and the Rayleigh–Ritz step ``T = W Λ Wᵀ`` gives ``σ = √λ``, ``U = Q W`` (the SVD
+of ``B = Qᵀ X`` without storing ``B``).
 
 Cost: ``q + 2`` passes, each reading ``X`` once: ``q + 1`` power passes of ``4 n p l`` FLOPs and
 the Ritz pass of ``2 n p l + 2 p l²``. Accuracy in float32:

@@ -12,8 +12,8 @@ Three rules; ``select_modes(pod, rule)`` dispatches.
   with a truncated spectrum (randomized SVD) it is the root-mean bulk eigenvalue estimated from the
   energy left outside the computed modes, ``√((‖X‖² − Σσ²)/(n − r))``. This is our formalisation of
   Mendez et al.'s criterion, not a transcription of their code.
-* ``"knee"`` (default): the knee of the log singular-value curve: the mode farthest below the chord from the
-  first to the last (normalised) point of ``log σ_i`` against ``i``.
+* ``"knee"`` (default): the knee of the log singular-value curve: the mode farthest below the
+  chord from the first to the last (normalised) point of ``log σ_i`` against ``i``.
 * ``"energy"``: the fewest modes whose cumulative energy fraction reaches ``energy`` (e.g. 0.99).
 
 Which rule for surface/particle separation (benchmarks/table3.py, the paper's Section 5.2 scene):
@@ -40,12 +40,14 @@ RULES = ("mendez", "knee", "energy")
 
 
 def gavish_donoho_omega(beta: float) -> float:
-    """``ω(β)`` of the optimal hard singular-value threshold for unknown noise (β = short/long side)."""
+    """``ω(β)`` of the optimal hard singular-value threshold for unknown noise
+    (β = short side / long side)."""
     return 0.56 * beta**3 - 0.95 * beta**2 + 1.82 * beta + 1.43
 
 
 def bulk_level(pod: POD) -> float:
-    """Singular value of the random (particle) bulk: median σ (full spectrum) or residual-energy RMS."""
+    """Singular value of the random (particle) bulk: the median σ (full spectrum) or the
+    residual-energy RMS."""
     s = np.asarray(pod.sigma, np.float64)
     n = pod.n_frames
     if pod.rank >= n:
@@ -79,7 +81,7 @@ def _energy(pod: POD, energy: float) -> int:
 
 
 def select_modes(pod: POD, rule: str = "knee", *, energy: float = 0.99) -> int:
-    """Number of surface modes ``k`` (``1 ≤ k ≤ rank``, and ``k < n_frames`` so particles remain)."""
+    """Number of surface modes ``k`` (``1 ≤ k ≤ rank``; ``k < n_frames`` so particles remain)."""
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     k = {"mendez": _mendez, "knee": _knee}[rule](pod) if rule != "energy" else _energy(pod, energy)

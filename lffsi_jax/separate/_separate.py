@@ -19,7 +19,8 @@ def _split(xb, u):
 
 split_block = jax.jit(_split)
 split_block.__doc__ = """Streaming step: ``(surface_b, particles_b)`` of a pixel block ``(n, b)``
-given the surface temporal modes ``U_k`` ``(n, k)``: ``S = U_k U_kᵀ X_b``, ``P = max(X_b − S, 0)``."""
+given the surface temporal modes ``U_k`` ``(n, k)``: ``S = U_k U_kᵀ X_b``,
+``P = max(X_b − S, 0)``."""
 
 
 @eqx.filter_jit

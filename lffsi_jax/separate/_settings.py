@@ -1,4 +1,4 @@
-"""``SeparateSettings``: every choice of a surface/particle separation, validated at construction."""
+"""``SeparateSettings``: every choice of a surface/particle separation, validated when built."""
 
 from __future__ import annotations
 

@@ -93,7 +93,7 @@ def pod_from_gram(c, n_pixels: int, rank: int | None = None) -> POD:
 def snapshots(
     x: Float[Array, "n p"], *, rank: int | None = None, block_size: int | None = None
 ) -> POD:
-    """Full (or ``rank``-truncated) POD of ``X`` ``(n_frames, n_pixels)`` by the method of snapshots.
+    """Full (or ``rank``-truncated) POD of ``X`` ``(n_frames, n_pixels)``, method of snapshots.
 
     The pass over the data is jitted (``gram_accumulate``); the ``n×n`` eigenproblem runs in
     float64 LAPACK. ``block_size`` pixels per block (None: one GEMM); the result does not depend on

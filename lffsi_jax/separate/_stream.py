@@ -151,7 +151,8 @@ def pod_stream(
     block_size: int | None = None,
     progress: bool = True,
 ) -> POD:
-    """POD of a stack on disk (path or :class:`Stack`) in pixel blocks; see :func:`separate_stream`."""
+    """POD of a stack on disk (path or :class:`Stack`) in pixel blocks; see
+    :func:`separate_stream`."""
     stack = stack if isinstance(stack, Stack) else open_stack(stack)
     _check_stack(stack, rank)
     method, rank = _resolve(stack, method, rank, key, oversample, power_iters)

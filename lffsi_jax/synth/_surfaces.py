@@ -112,7 +112,8 @@ class Flag(_HeightSurface):
     w(x, t) = amplitude·((x − x_le)/L)²·sin(k(x − x_le) − 2πf·t) for x_le ≤ x ≤ x_le + L,
     |y − y_c| ≤ width/2, around the mean depth ``z0``.
 
-    Attributes (mm, s, Hz): z0, x_le, length L, y_c, width, amplitude (tip), wavelength, frequency, time.
+    Attributes (mm, s, Hz): z0, x_le, length L, y_c, width, amplitude (tip), wavelength,
+    frequency, time.
     """
 
     z0: Float[Array, ""]
