@@ -103,8 +103,8 @@ def _dlfc_case(small: bool):
 
 
 def bench_dlfc_fit(small: bool = False, case=None) -> dict:
-    """DLFC fit (order 3 and 4, float64 SVD in JAX) vs NumPy on the same design matrix with
-    ``np.linalg.lstsq``."""
+    """DLFC fit (order 3 and 4, float64 SVD in JAX) vs NumPy:
+    ``np.linalg.lstsq`` on the same design matrix."""
     from lffsi_jax.calib import exponents, fit_dlfc
 
     _, _, xyz, uvs, st = case or _dlfc_case(small)

@@ -56,8 +56,7 @@ def trace_points(
     offset=(0.0, 0.0),
     sensor_offset=(0.0, 0.0),
 ):
-    """Sensor pixel hits (column, row) of rays from ``points`` (n, 3) through ``aperture_xy``
-    (n, r, 2).
+    """Sensor pixel hits (column, row) of rays from ``points`` (n, 3) via ``aperture_xy`` (n, r, 2).
 
     Returns (px, py, ok) each of shape (n, r).
     """

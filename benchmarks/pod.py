@@ -71,8 +71,7 @@ def machine() -> str:
 
 
 def hardware_rates() -> tuple[float, float]:
-    """(memory bandwidth GB/s from a 512 MB NumPy copy, float32 GEMM GFLOP/s from a 2048³
-    matmul)."""
+    """(memory bandwidth GB/s of a 512 MB NumPy copy, float32 GEMM GFLOP/s of a 2048³ matmul)."""
     a = np.ones(2**27, np.float32)
     b = np.empty_like(a)
     np.copyto(b, a)

@@ -29,8 +29,8 @@ frames). Metrics per raw frame, averaged over frames: q* (Eq. 6), SSIM
 (scikit-image-equivalent, 7×7 window), PSNR standard 10·log10(1/MSE) and the paper's Eq. 4
 10·log10(1/√MSE) (= half the standard one at I_max = 1).
 
-Rendered sequences are cached as .npy under ``--cache`` (default /tmp/lffsi_table3), never in
-the repo.
+Rendered sequences are cached as .npy under ``--cache`` (default /tmp/lffsi_table3),
+never in the repo.
 """
 
 from __future__ import annotations

@@ -1,5 +1,7 @@
-"""Synthetic calibration end to end: rendered dot target → grid → views → dots → DLFC → triangulation,
-and ``lffsi calibrate`` (errors in lenslets = perspective-view pixels, mm and microlenses)."""
+"""Synthetic calibration end to end: rendered dot target → grid → views → dots → DLFC →
+triangulation, and ``lffsi calibrate``.
+
+Errors in lenslets (= perspective-view pixels), mm and microlenses."""
 
 from pathlib import Path
 

@@ -56,7 +56,8 @@ def test_noise_and_mask(model, rng):
     assert bool(jnp.all(res.converged))
     err = np.asarray(res.xyz) - xyz
     sig = np.asarray(res.sigma)
-    # the Gauss–Newton σ must describe the scatter: normalised errors have unit RMS (±25 % for 128 pts)
+    # the Gauss–Newton σ must describe the scatter:
+    # normalised errors have unit RMS (±25 % for 128 pts)
     ratio = np.sqrt(np.mean((err / sig) ** 2, axis=0))
     assert np.all((ratio > 0.75) & (ratio < 1.25)), ratio
     np.testing.assert_allclose(

@@ -370,7 +370,8 @@ def test_tied_maxima_take_the_first_in_c_order(rng):
 def test_chunked_grid_matches_whole_grid(rng, monkeypatch, weighting, subpixel):
     from lffsi_jax.correlate import _gridcorr
 
-    # small chunks (3 windows of 16², 13 × 10 = 130 windows): many chunks and an overlapping last one
+    # small chunks (3 windows of 16², 13 × 10 = 130 windows):
+    # many chunks and an overlapping last one
     monkeypatch.setattr(_gridcorr, "_CHUNK", 3 * 16 * 16)
     a = rng.random((110, 90)).astype(np.float32)
     b = np.roll(a, (2, -1), (0, 1)) + 0.2 * rng.random((110, 90)).astype(np.float32)

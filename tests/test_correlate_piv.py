@@ -81,7 +81,8 @@ def test_peak_locking_grows_for_small_particles(rng):
     pl2, _ = _peak_locking(2.0, rng)
     pl1, curve1 = _peak_locking(1.0, rng)
     print(
-        f"peak-locking error: d=2 px {pl2:.4f} px, d=1 px {pl1:.4f} px; d=1 curve {np.round(curve1, 3)}"
+        f"peak-locking error: d=2 px {pl2:.4f} px, d=1 px {pl1:.4f} px; "
+        f"d=1 curve {np.round(curve1, 3)}"
     )
     # under-resolved particles (d = 1 px) lock the fit towards whole pixels (measured ≈ 4×
     # the d = 2 px value); bounded well inside the half pixel (< 0.1 px)

@@ -116,7 +116,8 @@ def calibrated(tmp_path_factory) -> Path:
 
 
 def _errors(flow_nc: Path, truth_nc: Path):
-    """(measured − analytic) at every vector of every pair, and the analytic field, (m, 3) mm/frame."""
+    """(measured − analytic) at every vector of every pair, and the analytic field:
+    (m, 3) mm/frame each."""
     ds, tr = xr.open_dataset(flow_nc), xr.open_dataset(truth_nc)
     ring = VortexRing(
         tr.attrs["vortex_center_mm"],

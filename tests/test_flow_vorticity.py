@@ -30,7 +30,8 @@ def test_curl_of_linear_field_is_exact():
 
 
 def test_vortex_ring_vorticity_vs_autodiff_curl():
-    # centre off the grid lines: the analytic formula's autodiff is singular exactly on the ring axis
+    # centre off the grid lines:
+    # the analytic formula's autodiff is singular exactly on the ring axis
     ring = VortexRing((1.3123, 1.4071, 1.5), (0.0, 0.6, 0.8), 1.0, 0.4, 1.0)
     h = 0.06
     z, y, x = _grid(h, (52, 48, 44))

@@ -1,5 +1,6 @@
-"""The recomposed surface curvatures (``fsi.curvature_maps``) come from ``structure.height_curvature`` (one
-implementation): mean, Gaussian and maximum principal curvature against analytic surfaces."""
+"""The recomposed surface curvatures (``fsi.curvature_maps``) come from
+``structure.height_curvature`` (one implementation): mean, Gaussian and maximum principal
+curvature against analytic surfaces."""
 
 from __future__ import annotations
 

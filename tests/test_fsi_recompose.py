@@ -64,7 +64,8 @@ def test_surface_velocity_matches_derivative_of_sinusoid():
     h = 15 + a * np.sin(2 * np.pi * f * t)
     got = np.asarray(surface_velocity(jnp.asarray(h, jnp.float32), dt))
     want = a * 2 * np.pi * f * np.cos(2 * np.pi * f * t)
-    # central differences: error ≈ v·(ωdt)²/6 = 235·(0.0785)²/6 ≈ 0.24 mm/s inside; float32 h / (2dt): ~0.01
+    # central differences: error ≈ v·(ωdt)²/6 = 235·(0.0785)²/6 ≈ 0.24 mm/s inside;
+    # float32 h / (2dt): ~0.01
     np.testing.assert_allclose(got[1:-1], want[1:-1], atol=0.3)
     # second-order one-sided at the ends: error ≈ v·(ωdt)²/3 ≈ 0.5 mm/s
     np.testing.assert_allclose(got[[0, -1]], want[[0, -1]], atol=1.0)
@@ -85,7 +86,8 @@ def test_envelope_and_time_trace_of_a_travelling_wave():
     )
     h = h.astype(np.float32)
     lo, hi, _ = (np.asarray(a) for a in envelope(jnp.asarray(h)))
-    # 32 samples over 4 periods (8 per period, phase-locked): the max sampled |sin| ≥ cos(π/8)=0.92 of amp
+    # 32 samples over 4 periods (8 per period, phase-locked):
+    # the max sampled |sin| ≥ cos(π/8)=0.92 of amp
     assert np.all(hi[0] <= amp + 1e-5) and np.all(hi[0] >= 0.92 * amp)
     np.testing.assert_allclose(lo, -hi, atol=0.1 * amp.max())
     tr = np.asarray(
@@ -101,10 +103,12 @@ def test_dominant_frequency_of_a_sinusoid(f, phase):
     t = np.arange(n) * dt
     trace = 2.0 + 1.5 * np.cos(2 * np.pi * (f * t + phase))
     got = float(dominant_frequency(jnp.asarray(trace, jnp.float32), dt))
-    # bin width 1.5625 Hz; Hann + log-parabola interpolation is within ~2 % of a bin for a clean tone
+    # bin width 1.5625 Hz;
+    # Hann + log-parabola interpolation is within ~2 % of a bin for a clean tone
     assert abs(got - f) < 0.05 * (1 / (n * dt))
     ph = float(phase_of(jnp.asarray(trace, jnp.float32), jnp.asarray(t, jnp.float32), got))
-    # phase from the fundamental's Fourier coefficient; leakage of a non-integer cycle count: 0.05 cycles
+    # phase from the fundamental's Fourier coefficient;
+    # leakage of a non-integer cycle count: 0.05 cycles
     assert min(abs(ph - phase % 1), 1 - abs(ph - phase % 1)) < 0.05
 
 
@@ -148,7 +152,8 @@ def test_phase_average_recovers_the_phase_locked_field(rng):
 
 @pytest.mark.parametrize("start", ["first", "last"])
 def test_continuity_w_against_analytic_incompressible_field(start):
-    # u = A sin(a x) g(z), g = cos(b z); ∂w/∂z = −A a cos(a x) g(z)  →  w = −A a cos(a x) (sin(b z) − sin(b z0)) / b
+    # u = A sin(a x) g(z), g = cos(b z); ∂w/∂z = −A a cos(a x) g(z)
+    #   →  w = −A a cos(a x) (sin(b z) − sin(b z0)) / b
     a, b, amp = 0.5, 0.4, 2.0
     x, z = np.linspace(-6, 6, 61), np.linspace(-4, 4, 41)
     zz, _yy, xx = np.meshgrid(z, np.zeros(3), x, indexing="ij")
@@ -160,8 +165,8 @@ def test_continuity_w_against_analytic_incompressible_field(start):
             jnp.asarray(u, jnp.float32), float(x[1] - x[0]), float(z[1] - z[0]), start=start
         )
     )
-    # errors: central differences (a dx)²/6 ≈ 4e-3 relative, one-sided edges (a² dx/2 ≈ 0.025 of |∂u/∂x|)
-    # and trapezoid (b dz)²·L/12; max |w| ≈ 3.6
+    # errors: central differences (a dx)²/6 ≈ 4e-3 relative, one-sided edges
+    # (a² dx/2 ≈ 0.025 of |∂u/∂x|) and trapezoid (b dz)²·L/12; max |w| ≈ 3.6
     interior = np.abs(got - want)[:, :, 1:-1]
     assert interior.max() < 0.02 * np.abs(want).max()
     assert np.abs(got - want).max() < 0.06 * np.abs(want).max()

@@ -61,7 +61,8 @@ def test_defocused_point_spreads_over_predicted_lenslets(kind, z, key):
         cam.aperture * jnp.abs(1 - cam.image_distance / s_img)
     )  # blur-spot diameter at the MLA
     predicted = np.pi * blur**2 / 4 / float(cam.lattice.cell_area())
-    # lenslets touched by a disc of diameter b: between the area count and the area count of a disc one pitch wider
+    # lenslets touched by a disc of diameter b:
+    # between the area count and the area count of a disc one pitch wider
     wider = np.pi * (blur + float(cam.lattice.pitch)) ** 2 / 4 / float(cam.lattice.cell_area())
     assert 0.8 * predicted <= len(centres) <= 1.1 * wider
     extent = np.ptp(centres[:, 0])

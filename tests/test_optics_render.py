@@ -22,7 +22,8 @@ def test_splat_conserves_energy(seed, n, kind):
     val = jnp.asarray(rng.uniform(0, 1, n), jnp.float32)
     img = o.splat(jnp.zeros((40, 40)), px, val, kind)
     np.testing.assert_allclose(float(img.sum()), float(val.sum()), rtol=1e-5)
-    # centroid of each deposit is the deposit position (exact for bilinear; Gaussian truncated at 3×3 is close)
+    # centroid of each deposit is the deposit position
+    # (exact for bilinear; Gaussian truncated at 3×3 is close)
     one = o.splat(jnp.zeros((40, 40)), px[:1], jnp.ones(1), kind)
     rows, cols = np.indices((40, 40))
     c = np.array([(one * cols).sum(), (one * rows).sum()])
@@ -189,7 +190,7 @@ def test_surface_render_matches_independent_numpy_trace():
         offset=np.asarray(cam.lattice.offset),
         sensor_offset=np.asarray(cam.sensor_offset),
     )
-    # a sample that lands within float error of a lenslet or aperture edge can flip: compare robustly
+    # a sample within float error of a lenslet or aperture edge can flip: compare robustly
     diff = np.abs(ours - ref)
     assert np.mean(diff < 1e-3) > 0.995
     assert ref.std() > 0.1  # the texture is resolved, so agreement is not trivial

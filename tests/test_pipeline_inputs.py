@@ -31,8 +31,8 @@ def data(tmp_path, rng) -> Path:
     for k in range(3):
         tifffile.imwrite(tmp_path / "frames" / f"f{k}.tif", img())
     (tmp_path / "run.toml").write_text(
-        '[input]\nframes = "frames"\nwhite = "white.tif"\ntarget = "target.toml"\ncamera = "camera.toml"\n'
-        '[output]\ndir = "out"\n'
+        '[input]\nframes = "frames"\nwhite = "white.tif"\ntarget = "target.toml"\n'
+        'camera = "camera.toml"\n[output]\ndir = "out"\n'
     )
     # a previous run's result that a failed run must leave intact
     (tmp_path / "out").mkdir()

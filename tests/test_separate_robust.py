@@ -111,7 +111,9 @@ def _scores(p_est, s_est, data_range):
 def test_robust_beats_plain_pod_and_reaches_the_noise_floor():
     """Depth-moving plate + particles with a temporal mean. Measured (seed 0, K = 3): plain POD
     q* 0.931, particle SSIM 0.898, surface SSIM 0.948; robust 0.946 / 0.965 / 0.977; noise floor
-    (truth + the frames' own noise) 0.969 / 0.934 / 0.972. Margins are about half the measured gaps."""
+    (truth + the frames' own noise) 0.969 / 0.934 / 0.972.
+
+    Margins are about half the measured gaps."""
     rng = float((PART + SURF).max())
     plain = separate_stack(X, SeparateSettings(modes=3, algorithm="pod"), progress=False)
     robust = separate_stack(X, SeparateSettings(modes=3), progress=False)

@@ -23,7 +23,7 @@ from lffsi_jax.synth import Plate, SpeckleTexture
 
 
 def _model_grid(cam) -> LensletGrid:
-    """The lattice-model lenslet grid of ``cam`` (what ``fit_grid`` finds on a perfect white image)."""
+    """The lattice-model lenslet grid of ``cam`` (``fit_grid``'s result on an ideal white image)."""
     c = np.asarray(cam.microimage_centers(), np.float64)
     e_s = c[0, 1] - c[0, 0]
     hexagonal = cam.lattice.kind == "hexagonal"

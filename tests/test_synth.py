@@ -34,7 +34,8 @@ def test_speckle_covers_the_expected_fraction(rng):
     )
     pts = jnp.asarray(rng.uniform(-40, 40, (200000, 2)), jnp.float32)
     cover = float(jnp.mean(tex(pts) > 0.5))
-    # expected coverage of independent dots (one per cell of 1.5 mm), overlaps small: fill·E[πd²/4]/cell²
+    # expected coverage of independent dots (one per cell of 1.5 mm), overlaps small:
+    #   fill·E[πd²/4]/cell²
     mean_area = np.pi / 4 * (1.2**3 - 0.8**3) / (3 * 0.4)
     expect = 1 - np.exp(-0.6 * mean_area / 1.5**2)
     assert abs(cover - expect) < 0.04

@@ -10,8 +10,8 @@ files written before it existed); ``report/depths`` (mm), ``report/rms_per_depth
 ``lightfield.KERNELS``; "bilinear" in files written before it existed),
 ``views/aperture_radius_px`` (radius of the lit microimage disk in the white image, px; absent
 in older files); ``camera_toml`` (text); ``provenance/software``, ``provenance/created``
-(ISO 8601 UTC), ``provenance/inputs`` (JSON: file name → SHA-256). Written atomically; no
-pickles.
+(ISO 8601 UTC), ``provenance/inputs`` (JSON: file name → SHA-256).
+Written atomically; no pickles.
 """
 
 from __future__ import annotations

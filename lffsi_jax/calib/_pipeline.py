@@ -21,8 +21,7 @@ from lffsi_jax.optics import Camera, project
 
 
 class Correspondences(NamedTuple):
-    """Calibration observations: world xyz (n, 3) mm, perspective uv (n, 2) px, image st (n, 2)
-    lenslets."""
+    """Calibration data: world xyz (n, 3) mm, perspective uv (n, 2) px, image st (n, 2) lenslets."""
 
     xyz: np.ndarray
     uv: np.ndarray
@@ -52,8 +51,7 @@ def view_grid(radius: float) -> np.ndarray:
 
 
 def axis_shift(camera: Camera, z_mm: float, uv: np.ndarray) -> np.ndarray:
-    """Predicted (s, t) of the on-axis point at depth z in each view minus that in view (0, 0),
-    lenslets."""
+    """Predicted (s, t) of the on-axis point at depth z, each view minus view (0, 0), lenslets."""
     z, uv = jnp.asarray(z_mm, jnp.float32), jnp.asarray(uv, jnp.float32)
     return np.asarray(_axis_shift(camera, z, uv))
 

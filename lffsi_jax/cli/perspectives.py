@@ -1,5 +1,4 @@
-"""``lffsi perspectives RAW --calibration CAL --out DIR``: write the perspective views of a raw
-frame."""
+"""``lffsi perspectives RAW --calibration CAL --out DIR``: perspective views of a raw frame."""
 
 from __future__ import annotations
 

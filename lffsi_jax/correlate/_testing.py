@@ -97,8 +97,8 @@ def sine_field(amplitude: float = 2.0, wavelength: float = 128.0):
 
 def lamb_oseen(centre: tuple[float, float], core: float = 24.0, peak: float = 3.0):
     """2D Lamb–Oseen vortex displacement (px) about ``centre`` (row, col): tangential
-    ``u(r) = (Γ/2π) (1 - exp(-r²/core²)) / r``, scaled so its maximum (at r ≈ 1.12 core) is
-    ``peak``."""
+    ``u(r) = (Γ/2π) (1 - exp(-r²/core²)) / r``, scaled so that its maximum, at r ≈ 1.12 core,
+    is ``peak``."""
     cy, cx = centre
     circ = peak * core / 0.638  # Γ/2π; max of (1 - e^{-s²})/s is 0.638 at s = 1.121
 

@@ -48,8 +48,7 @@ def surface_grid(points: Sequence[np.ndarray], spacing: float) -> tuple[np.ndarr
 
 
 def grid_heights(points: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Height map z(y, x) (mm) of valid points (m, 3) by linear interpolation (NaN outside their
-    hull)."""
+    """Height map z(y, x) (mm) of valid points (m, 3), linearly interpolated (NaN off the hull)."""
     from scipy.interpolate import griddata
 
     if points.shape[0] < 3:

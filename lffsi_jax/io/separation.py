@@ -17,8 +17,7 @@ def spectrum_table(sigma: np.ndarray, fraction: np.ndarray) -> np.ndarray:
 
 
 def write_spectrum(out: Path, sigma: np.ndarray, fraction: np.ndarray) -> None:
-    """Write ``out/spectrum.csv`` (header ``mode,sigma,energy_fraction,cumulative_energy``) and
-    ``.npy``."""
+    """``out/spectrum.csv`` (header ``mode,sigma,energy_fraction,cumulative_energy``) + ``.npy``."""
     table = spectrum_table(sigma, fraction)
     atomic_write(
         Path(out) / "spectrum.csv",

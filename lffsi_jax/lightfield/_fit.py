@@ -95,8 +95,7 @@ _FUNDAMENTAL = {
 
 
 def _patches(img, base, hx, hy):
-    """Pixel values of (2hy+1)×(2hx+1) patches around integer pixels ``base`` (n, 2); 0 off the
-    image."""
+    """Pixel values of (2hy+1)×(2hx+1) patches about integer pixels ``base`` (n, 2); 0 off image."""
     oy, ox = jnp.meshgrid(jnp.arange(-hy, hy + 1), jnp.arange(-hx, hx + 1), indexing="ij")
     cols = base[:, 0, None, None] + ox[None]
     rows = base[:, 1, None, None] + oy[None]

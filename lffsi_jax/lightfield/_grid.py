@@ -145,8 +145,7 @@ class LensletGrid(eqx.Module):
         return jnp.stack([s + row_shift(self.kind, t), t], axis=-1)
 
     def to_pixel(self, st: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
-        """Continuous lenslet coordinates (s_c, t_c) → lattice-model pixel coordinates (column,
-        row)."""
+        """Continuous lenslet coordinates (s_c, t_c) → lattice-model pixel coords (column, row)."""
         st = jnp.asarray(st, jnp.float32)
         return st @ self.basis + jnp.reshape(self.origin, (1,) * (st.ndim - 1) + (2,))
 
@@ -162,8 +161,8 @@ class LensletGrid(eqx.Module):
         return self.to_pixel(self.continuous_index(s, t))
 
     def nearest_lenslet(self, px: Float[Array, "... 2"]):
-        """Integer (s, t) of the lenslet whose model centre is nearest ``px``, and whether it is in
-        the grid."""
+        """Integer (s, t) of the lenslet whose model centre is nearest ``px``,
+        and whether it is in the grid."""
         st = self.to_st(px)
         t = jnp.round(st[..., 1])
         if self.kind == "hexagonal":  # the nearest of the two candidate rows

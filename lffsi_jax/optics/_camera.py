@@ -214,8 +214,7 @@ class Camera(eqx.Module):
         return (self.image_distance + self.sensor_gap) / self.image_distance
 
     def object_to_lens(self, z: ArrayLike) -> Float[Array, "2 2"]:
-        """Ray-transfer matrix from world depth ``z`` (object medium) to just before the main
-        lens."""
+        """Ray-transfer matrix from depth ``z`` (object medium) to just before the main lens."""
         mats = [rtm.free_space(self.object_medium_distance + z)]
         n_prev = self.n_object
         for k in range(self.layers.shape[0] - 1, -1, -1):
@@ -282,8 +281,7 @@ class Camera(eqx.Module):
         return -self.image_distance * h / self.sensor_gap
 
     def disparity(self, z: ArrayLike, uv: ArrayLike) -> Float[Array, "... 2"]:
-        """Disparity of a point at depth ``z`` (mm) in perspective ``uv``, relative to the centre
-        view.
+        """Disparity of a point at depth ``z`` (mm) in view ``uv`` relative to the centre view.
 
         d = B(1 − s_i/S_i') from the thin-lens relation (paper Eq. 2), in microlens units.
         """

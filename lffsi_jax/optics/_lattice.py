@@ -174,8 +174,7 @@ class Lattice(eqx.Module):
         return s, t
 
     def sample_cell_xy(self, u0, u1, u2):
-        """Uniform variates in [0, 1) → a uniform point of a lenslet cell, (dx, dy) mm from its
-        centre.
+        """Variates uniform in [0, 1) → a uniform point of a lenslet cell, (dx, dy) mm from centre.
 
         Rectangular cells use ``u0, u1``; hexagonal cells pick one of the three rhombi that tile
         the hexagon with ``u2``.

@@ -22,8 +22,7 @@ def particle_count(density_ppm: float, n_lenslets: int) -> int:
 
 
 def random_particles(key: PRNGKeyArray, n: int, volume: Float[Array, "3 2"]) -> Float[Array, "n 3"]:
-    """``n`` particle positions, uniform in the box ``volume = [[x0, x1], [y0, y1], [z0, z1]]``
-    (mm)."""
+    """``n`` positions uniform in the box ``volume = [[x0, x1], [y0, y1], [z0, z1]]`` (mm)."""
     vol = jnp.asarray(volume, dtype=float)
     u = jax.random.uniform(key, (n, 3))
     return vol[None, :, 0] + u * (vol[None, :, 1] - vol[None, :, 0])
