@@ -17,7 +17,6 @@ import contextlib
 import io
 import os
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -25,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine
+from _common import machine, measure
 
 from lffsi_jax.correlate import piv2d
 from lffsi_jax.correlate._testing import particle_pair
@@ -45,14 +44,11 @@ def load() -> str:
 
 
 def clock(fn, repeat):
-    """(median wall s, median process-CPU s, result, load average before the runs)."""
-    walls, cpus, out, ld = [], [], None, load()
-    for _ in range(repeat):
-        w, c = time.perf_counter(), time.process_time()
-        out = fn()
-        walls.append(time.perf_counter() - w)
-        cpus.append(time.process_time() - c)
-    return float(np.median(walls)), float(np.median(cpus)), out, ld
+    """(median wall s, median process-CPU s, result, load average before the runs, first-call s)
+    of ``repeat`` timed calls after one warm-up: ``_common.measure``, the same for both codes."""
+    ld = load()
+    t, out = measure(fn, warmup=1, repeat=repeat)
+    return t.wall, t.cpu, out, ld, t.first
 
 
 def openpiv_run(a, b):
@@ -81,8 +77,7 @@ def fft_rate(n=8192, w=32, repeat=5):
     f = jax.jit(
         lambda a, b: jnp.fft.irfft2(jnp.conj(jnp.fft.rfft2(a)) * jnp.fft.rfft2(b), s=(w, w))
     )
-    jax.block_until_ready(f(x, x))
-    best, _, _, _ = clock(lambda: jax.block_until_ready(f(x, x)), repeat)
+    best, _, _, _, _ = clock(lambda: jax.block_until_ready(f(x, x)), repeat)
     return n / best
 
 
@@ -104,8 +99,7 @@ def main() -> None:
         a, b = particle_pair((h, w), field, rng)
         ja, jb = jnp.asarray(a), jnp.asarray(b)
         print(f"\n{w}×{h} pair, windows {WINDOWS}, overlaps {OVERLAPS}")
-        openpiv_run(a, b)  # warm-up (imports, caches)
-        ow, oc, ores, old = clock(lambda: openpiv_run(a, b), repeat)  # noqa: B023
+        ow, oc, ores, old, _ = clock(lambda: openpiv_run(a, b), repeat)  # noqa: B023
         orms, on = openpiv_rms(ores, h)
         print(
             f"  OpenPIV windef     : {ow:7.3f} s wall, {oc:6.3f} s CPU, {on / ow:9,.0f} vectors/s, "
@@ -120,10 +114,7 @@ def main() -> None:
             ("ours (median thr 3)", {"median_threshold": 3.0}),
         ]:
             run = lambda kw=kw: jax.block_until_ready(piv2d(ja, jb, WINDOWS, OVERLAPS, **kw))  # noqa: B023, E731
-            t0 = time.perf_counter()
-            run()
-            compile_s = time.perf_counter() - t0
-            ww, wc, res, ld = clock(run, repeat)
+            ww, wc, res, ld, compile_s = clock(run, repeat)
             rms, n, frac = ours_rms(res)
             print(
                 f"  {label:19s}: {ww:7.3f} s wall, {wc:6.3f} s CPU, {n / ww:9,.0f} vectors/s, RMS "

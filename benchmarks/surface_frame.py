@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -23,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine
+from _common import machine, measure
 
 
 def _speckle_views(cam, uv, z, rng):
@@ -91,15 +90,9 @@ def main(argv=None):
     uv_j = jnp.asarray(uv, jnp.float32)
 
     def timed(fn, repeat=2):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        first = time.perf_counter() - t0
-        best = np.inf
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            out = jax.block_until_ready(fn())
-            best = min(best, time.perf_counter() - t0)
-        return first - best, best, out
+        """(compile s, median warm s, result) through the one timing helper."""
+        t, out = measure(fn, repeat=repeat)
+        return t.first - t.wall, t.wall, out
 
     c_dec, t_dec, _ = timed(lambda: lf.perspective_views(raw, grid, uv_j)[0])
     print(
