@@ -53,52 +53,21 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lffsi_jax.calib import (
-        CalibrationError,
-        calibrate,
-        load_target,
-        provenance_inputs,
-        save_calibration,
-    )
-    from lffsi_jax.io.camera_file import load_camera
-    from lffsi_jax.io.tiff import read_tiff
-    from lffsi_jax.viz import calibration_report, report_folder
+    from lffsi_jax.pipeline._calibration import calibrate_files
+    from lffsi_jax.viz import report_folder
 
-    camera = load_camera(args.camera)
-    target = load_target(args.target)
-    white = read_tiff(args.white)
-    dark = None if args.dark is None else read_tiff(args.dark)
-    images = [read_tiff(f) for f in target.files]
-    folder = report_folder(args.out)
-    try:
-        result = calibrate(
-            white,
-            images,
-            target,
-            camera,
-            dark=dark,
-            order=args.order,
-            z_order=args.z_order,
-            uv_radius=args.uv_radius,
-            name=str(args.white),
-            view_kernel=args.view_kernel,
-        )
-    except CalibrationError as err:
-        if err.result is not None:
-            calibration_report(err.result, white, folder)
-            raise CalibrationError(f"{err} (report: {folder}/)") from None
-        raise
-    save_calibration(
+    result = calibrate_files(
+        args.camera,
+        args.target,
+        args.white,
         args.out,
-        grid=result.grid,
-        dlfc=result.dlfc,
-        report=result.report,
-        camera_toml=Path(args.camera).read_text(),
-        inputs=provenance_inputs(args.white, target, args.camera, args.dark),
-        view_kernel=result.view_kernel,
-        aperture_radius_px=result.aperture_radius_px,
+        dark=args.dark,
+        order=args.order,
+        z_order=args.z_order,
+        uv_radius=args.uv_radius,
+        view_kernel=args.view_kernel,
     )
-    calibration_report(result, white, folder)
+    folder = report_folder(args.out)
     print(result.summary())
     print(f"wrote {args.out}")
     print(f"report: {folder}/")

@@ -30,50 +30,23 @@ def _log(quiet: bool, msg: str) -> None:
 
 def _calibrate(inp, cfg: RunConfig, out: Path, key: str, force: bool, quiet: bool):
     """Lenslet grid + DLFC (``calib.calibrate``) → ``RUN/calibration.npz`` and its report folder."""
-    from lffsi_jax.calib import (
-        CalibrationError,
-        calibrate,
-        load_calibration,
-        load_target,
-        provenance_inputs,
-        save_calibration,
-    )
-    from lffsi_jax.io.camera_file import load_camera
-    from lffsi_jax.io.tiff import read_tiff
-    from lffsi_jax.viz import calibration_report, report_folder
+    from lffsi_jax.calib import load_calibration
+    from lffsi_jax.pipeline._calibration import calibrate_files
 
     path = out / "calibration.npz"
     if force or not F.is_done(path, key):
         _log(quiet, "calibrating (lenslet grid + DLFC)")
-        target, white = load_target(inp.target), read_tiff(inp.white)
         c = cfg.calibration
-        try:
-            res = calibrate(
-                white,
-                [read_tiff(f) for f in target.files],
-                target,
-                load_camera(inp.camera),
-                dark=None if inp.dark is None else read_tiff(inp.dark),
-                order=c.order,
-                z_order=c.z_order,
-                uv_radius=c.uv_radius,
-                name=str(inp.white),
-            )
-        except CalibrationError as err:
-            if err.result is not None:
-                calibration_report(err.result, white, report_folder(path))
-            raise
-        save_calibration(
+        res = calibrate_files(
+            inp.camera,
+            inp.target,
+            inp.white,
             path,
-            grid=res.grid,
-            dlfc=res.dlfc,
-            report=res.report,
-            camera_toml=inp.camera.read_text(),
-            inputs=provenance_inputs(inp.white, target, inp.camera, inp.dark),
-            view_kernel=res.view_kernel,
-            aperture_radius_px=res.aperture_radius_px,
+            dark=inp.dark,
+            order=c.order,
+            z_order=c.z_order,
+            uv_radius=c.uv_radius,
         )
-        calibration_report(res, white, report_folder(path))
         if not quiet:
             print(res.summary())
             print(f"wrote {path}")
