@@ -1,0 +1,81 @@
+"""Settings of particle location (detection, refinement, ghost culling) as one frozen pytree:
+values that fix shapes or loop counts static, float values traced (a new value does not
+recompile)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from lffsi_jax.flow._mart_settings import check, f32
+
+OWNER = "locate settings"
+
+
+class LocateSettings(eqx.Module):
+    """Settings of :func:`~lffsi_jax.track.locate_particles`.
+
+    threshold: detection threshold on the MART volume, a fraction of its maximum, in (0, 1).
+    sigma_px: initial particle-image σ, view pixels (lenslets), > 0.
+    support: a view supports a particle when the measured light at its projected pixel, minus
+        the rendering of all other particles, is at least this fraction of the particle's fitted
+        peak, in (0, 1].
+    min_light: ... and at least this fraction of that view's maximum, in [0, 1) (noise floor);
+        a particle whose fitted peak is below this fraction of the brightest view is invalid.
+    min_separation_vox: two detected maxima lie more than this many voxels apart per axis
+        (maximum filter of ``2 m + 1`` voxels), ≥ 1 (static).
+    radius: half-size of the fitted patch per view around the projected particle, px (static).
+    iterations: most Levenberg–Marquardt steps per particle and sweep (static).
+    sweeps: fits of every particle against the views minus all other particles, ≥ 1 (traced:
+        a new count does not recompile).
+    min_views: ghost culling: a particle needs support in at least this many views (static;
+        0: half the views, rounded up).
+    """
+
+    threshold: Float[Array, ""]
+    sigma_px: Float[Array, ""]
+    support: Float[Array, ""]
+    min_light: Float[Array, ""]
+    sweeps: Int[Array, ""]
+    min_separation_vox: int = eqx.field(static=True)
+    radius: int = eqx.field(static=True)
+    iterations: int = eqx.field(static=True)
+    min_views: int = eqx.field(static=True)
+
+    def __init__(
+        self,
+        *,
+        threshold=0.1,
+        sigma_px=0.7,
+        support=0.3,
+        min_light=0.02,
+        min_separation_vox: int = 2,
+        radius: int = 3,
+        iterations: int = 20,
+        sweeps=8,
+        min_views: int = 0,
+    ):
+        check("threshold", threshold, lambda v: 0 < v < 1, "in (0, 1)", OWNER)
+        check("sigma_px", sigma_px, lambda v: v > 0, "> 0 lenslets", OWNER)
+        check("support", support, lambda v: 0 < v <= 1, "in (0, 1]", OWNER)
+        check("min_light", min_light, lambda v: 0 <= v < 1, "in [0, 1)", OWNER)
+        check("sweeps", sweeps, lambda v: v >= 1 and v == int(v), "an integer ≥ 1", OWNER)
+        ints = (
+            ("min_separation_vox", min_separation_vox, 1),
+            ("radius", radius, 1),
+            ("iterations", iterations, 1),
+            ("min_views", min_views, 0),
+        )
+        for name, n, lo in ints:
+            if int(n) != n or n < lo:
+                raise ValueError(f"{OWNER}: {name} must be an integer ≥ {lo}, got {n}")
+        self.threshold, self.sigma_px = f32(threshold), f32(sigma_px)
+        self.support, self.min_light = f32(support), f32(min_light)
+        self.min_separation_vox, self.radius = int(min_separation_vox), int(radius)
+        self.sweeps = jnp.asarray(sweeps, jnp.int32).reshape(())
+        self.iterations, self.min_views = int(iterations), int(min_views)
+
+    def views_needed(self, n_views: int) -> int:
+        """``min_views``, or (0) the default: half the views, rounded up."""
+        return self.min_views if self.min_views > 0 else -(-n_views // 2)
