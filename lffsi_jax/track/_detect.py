@@ -69,7 +69,8 @@ def detect_particles(
     """Candidate particle positions ``(N, 3)`` (x, y, z) mm, brightest first: the local maxima
     of ``volume`` above ``settings.threshold`` × its maximum, at least
     ``settings.min_separation_vox`` voxels apart along some axis (of equal maxima closer than
-    that, such as a flat top, the first in raster order is kept), each refined by a three-point Gaussian fit per axis.
+    that, such as a flat top, the first in raster order is kept), each refined by a three-point
+    Gaussian fit per axis.
 
     Raises ValueError for a volume whose shape differs from ``grid.shape`` or that holds NaN /
     inf or nothing above zero."""
