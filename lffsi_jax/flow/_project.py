@@ -172,22 +172,19 @@ def _weights(f):
     return (1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx
 
 
-def _shift(qp, f):
-    """``q`` (padded by one cell: ``qp``) shifted bilinearly by ``f``: ``(Hq + 1, Wq + 1)``,
-    four taps of one buffer in one fused pass."""
-    w00, w01, w10, w11 = _weights(f)
-    return w00 * qp[1:, 1:] + w01 * qp[1:, :-1] + w10 * qp[:-1, 1:] + w11 * qp[:-1, :-1]
+def _taps(w, get):
+    """``w[0]·get(1, 1) + w[1]·get(1, 0) + w[2]·get(0, 1) + w[3]·get(0, 0)`` for the weights
+    ``w = _weights(f)`` of a bilinear shift: four taps, each one ``dynamic_slice`` of its own
+    (XLA:CPU fuses those into one vectorised pass; static slices of one dynamic slice are not
+    vectorised)."""
+    return w[0] * get(1, 1) + w[1] * get(1, 0) + w[2] * get(0, 1) + w[3] * get(0, 0)
 
 
-def _shift_t(r, f):
-    """Adjoint of ``_shift`` for windows ``r (..., Hq + 1, Wq + 1)`` and fractions ``f (..., 2)``."""
-    w00, w01, w10, w11 = (w[..., None, None] for w in _weights(f))
-    return (
-        w00 * r[..., :-1, :-1]
-        + w01 * r[..., :-1, 1:]
-        + w10 * r[..., 1:, :-1]
-        + w11 * r[..., 1:, 1:]
-    )
+def _plan(disparity, geom):
+    """Per slice and view, the shift weights ``(nz, B, 4)`` and box window starts
+    ``(nz, B, 2)`` int32 of ``disparity (B, nz, 2)``, computed once outside the slice loop."""
+    f, ts, ss = jax.vmap(lambda d: _starts(d, geom))(jnp.swapaxes(disparity, 0, 1))
+    return jnp.stack(_weights(f), axis=-1), jnp.stack([ts, ss], axis=-1).astype(jnp.int32)
 
 
 def _box(geom: ViewGeometry):
@@ -242,21 +239,27 @@ def _starts(d, geom):
 
 
 CANVAS_BYTES = 1 << 29  # canvases of views projected together in forward_views (512 MiB)
-UNROLL = 16  # view loops of at most this many views are unrolled (XLA keeps the windows in place)
-UNROLL_PX = 1 << 16  # ... when a window has at least this many pixels (small windows: a plain loop)
+MAX_VIEWS = 27  # views per pass at most (the per-view updates are unrolled in the slice loop)
 
 
-def _unroll(geom: ViewGeometry, n_b: int) -> bool:
-    return n_b <= UNROLL and (geom.q_shape[0] + 1) * (geom.q_shape[1] + 1) >= UNROLL_PX
+def _passes(n_views: int, canvas_px: int) -> tuple[int, int]:
+    """(passes, views per pass) of ``forward_views``: canvases within CANVAS_BYTES, ≤ MAX_VIEWS
+    views per pass, as few passes as that allows (the last padded with copies of a view)."""
+    most = max(1, min(MAX_VIEWS, CANVAS_BYTES // (4 * canvas_px)))
+    n = -(-n_views // most)
+    return n, -(-n_views // n)
 
 
-def _chunk(n_views: int, canvas_px: int) -> int:
-    """Views per pass: the largest divisor of ``n_views`` whose canvases fit CANVAS_BYTES."""
-    most = max(1, CANVAS_BYTES // (4 * canvas_px))
-    return max(d for d in range(1, n_views + 1) if n_views % d == 0 and d <= most)
+def _shift(qp, f):
+    """``q`` (padded by one cell: ``qp``) shifted bilinearly by ``f``: ``(Hq + 1, Wq + 1)``,
+    four taps of one buffer in one fused pass."""
+    w00, w01, w10, w11 = _weights(f)
+    return w00 * qp[1:, 1:] + w01 * qp[1:, :-1] + w10 * qp[:-1, 1:] + w11 * qp[:-1, :-1]
 
 
 def _forward_block(geom: ViewGeometry, volume, disparity):
+    """Views ``(B, n_t, n_s)``: per slice one padded footprint, and each view's canvas window
+    read and written once in place (one fused 4-tap update per view)."""
     qh, qw = geom.q_shape
     t0, t1, s0, s1 = _box(geom)
     n_b = disparity.shape[0]
@@ -271,7 +274,7 @@ def _forward_block(geom: ViewGeometry, volume, disparity):
             cur = lax.dynamic_slice(canvases, start, (1, qh + 1, qw + 1))
             return lax.dynamic_update_slice(canvases, cur + _shift(qp, f[k])[None], start)
 
-        return lax.fori_loop(0, n_b, place, canvases, unroll=_unroll(geom, n_b)), None
+        return lax.fori_loop(0, n_b, place, canvases, unroll=True), None
 
     c0 = jnp.zeros((n_b, t1 - t0, s1 - s0), volume.dtype)
     xs = (volume, geom.linear, geom.q_offset, jnp.swapaxes(disparity, 0, 1))
@@ -283,41 +286,72 @@ def forward_views(geom: ViewGeometry, volume, disparity) -> Float[Array, "B n_t 
     """Projection of ``volume (nz, ny, nx)`` into the views with ``disparity (B, nz, 2)``."""
     n_b = disparity.shape[0]
     t0, t1, s0, s1 = _box(geom)
-    c = _chunk(n_b, (t1 - t0) * (s1 - s0))
-    if c == n_b:
+    n, c = _passes(n_b, (t1 - t0) * (s1 - s0))
+    if n == 1:
         return _forward_block(geom, volume, disparity)
-    out = lax.map(
-        lambda d: _forward_block(geom, volume, d),
-        disparity.reshape(n_b // c, c, *disparity.shape[1:]),
-    )
-    return out.reshape(n_b, *geom.view_shape)
+    d = jnp.concatenate([disparity, jnp.repeat(disparity[-1:], n * c - n_b, axis=0)])
+    out = lax.map(lambda dc: _forward_block(geom, volume, dc), d.reshape(n, c, *d.shape[1:]))
+    return out.reshape(n * c, *geom.view_shape)[:n_b]
+
+
+def _back_block(geom: ViewGeometry, views, disparity, fn=None, volume=None):
+    """``Σ_views Aᵀ`` per slice, ``(nz, ny, nx)`` (or ``fn(volume_slice, back_slice)``): the
+    windows' four taps read straight from the box canvases and summed into one footprint,
+    which the next loop step gathers onto its slice (software-pipelined: the footprint is a
+    loop carry, so XLA materialises it once instead of re-summing it for each voxel's taps)."""
+    qh, qw = geom.q_shape
+    nz, ny, nx = geom.vol_shape
+    canvases = _views_to_box(views, geom)
+
+    wts, st = _plan(disparity, geom)
+
+    def footprint(i):
+        g = jnp.zeros(geom.q_shape, views.dtype)
+        for k in range(views.shape[0]):  # the adjoint of the forward taps: offsets (1 - i, 1 - j)
+            t, s = st[i, k, 0] + 1, st[i, k, 1] + 1
+            g = g + _taps(
+                wts[i, k],
+                lambda a, b, k=k, t=t, s=s: lax.dynamic_slice(
+                    canvases[k], (t - a, s - b), (qh, qw)
+                ),
+            )
+        return g
+
+    def step(carry, i):  # gathers slice i - 1, sums the footprint of slice i
+        vol, g = carry
+        p = jnp.maximum(i - 1, 0)
+        e = lax.dynamic_index_in_dim(vol, p, keepdims=False)
+        b = _gather(g, geom.linear[p], geom.q_offset[p], ny, nx, geom.taps)
+        new = jnp.where(i > 0, b if fn is None else fn(e, b), e)
+        vol = lax.dynamic_update_index_in_dim(vol, new, p, 0)
+        return (vol, footprint(jnp.minimum(i, nz - 1))), None
+
+    vol = jnp.zeros(geom.vol_shape, views.dtype) if volume is None else volume
+    (vol, _), _ = lax.scan(step, (vol, jnp.zeros(geom.q_shape, views.dtype)), jnp.arange(nz + 1))
+    return vol
 
 
 def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
     """Adjoint of ``forward_views`` summed over the ``B`` views; with ``fn`` and ``volume``,
     returns ``fn(volume_slice, back_slice)`` per slice instead (fused updates)."""
-    qh, qw = geom.q_shape
-    nz, ny, nx = geom.vol_shape
-    canvases = _views_to_box(views, geom)
     n_b = views.shape[0]
+    n, c = _passes(n_b, int(np.prod(_box_shape(geom))))
+    if n == 1:
+        return _back_block(geom, views, disparity, fn, volume)
+    pad = n * c - n_b  # zero views add nothing
+    v = jnp.concatenate([views, jnp.zeros((pad, *views.shape[1:]), views.dtype)])
+    d = jnp.concatenate([disparity, jnp.repeat(disparity[-1:], pad, axis=0)])
+    b, _ = lax.scan(
+        lambda acc, xs: (acc + _back_block(geom, *xs), None),
+        jnp.zeros(geom.vol_shape, views.dtype),
+        (v.reshape(n, c, *v.shape[1:]), d.reshape(n, c, *d.shape[1:])),
+    )
+    return b if fn is None else fn(volume, b)
 
-    def step(_, xs):
-        lin, off, d, e = xs
-        f, ts, ss = _starts(d, geom)
 
-        def take(k, g):
-            r = lax.dynamic_slice(canvases, (k, ts[k], ss[k]), (1, qh + 1, qw + 1))[0]
-            return g + _shift_t(r, f[k])
-
-        g = lax.fori_loop(
-            0, n_b, take, jnp.zeros(geom.q_shape, views.dtype), unroll=_unroll(geom, n_b)
-        )
-        b = _gather(g, lin, off, ny, nx, geom.taps)
-        return None, (b if fn is None else fn(e, b))
-
-    vol = jnp.zeros((nz, 1, 1), views.dtype) if volume is None else volume
-    _, out = lax.scan(step, None, (geom.linear, geom.q_offset, jnp.swapaxes(disparity, 0, 1), vol))
-    return out
+def _box_shape(geom):
+    t0, t1, s0, s1 = _box(geom)
+    return t1 - t0, s1 - s0
 
 
 def forward_project(
