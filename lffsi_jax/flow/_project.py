@@ -85,7 +85,7 @@ def _axis_matrices(lin, off, ny, nx, q_shape):
     return tx, ty
 
 
-_BLOCK = 64  # footprint cells per block of the separable splat's banded matrix products
+_BLOCK = 16  # footprint cells per block of the separable splat's banded matrix products
 
 
 def _resample(x, a, b, w, taps):
@@ -250,35 +250,44 @@ def _passes(n_views: int, canvas_px: int) -> tuple[int, int]:
     return n, -(-n_views // n)
 
 
-def _shift(qp, f):
-    """``q`` (padded by one cell: ``qp``) shifted bilinearly by ``f``: ``(Hq + 1, Wq + 1)``,
-    four taps of one buffer in one fused pass."""
-    w00, w01, w10, w11 = _weights(f)
-    return w00 * qp[1:, 1:] + w01 * qp[1:, :-1] + w10 * qp[:-1, 1:] + w11 * qp[:-1, :-1]
+def _shift(qp, w):
+    """``q`` (padded by one cell: ``qp``) shifted bilinearly with the weights ``w`` (4,) of
+    ``_weights``: ``(Hq + 1, Wq + 1)``, four taps of one buffer in one fused pass."""
+    return w[0] * qp[1:, 1:] + w[1] * qp[1:, :-1] + w[2] * qp[:-1, 1:] + w[3] * qp[:-1, :-1]
 
 
 def _forward_block(geom: ViewGeometry, volume, disparity):
     """Views ``(B, n_t, n_s)``: per slice one padded footprint, and each view's canvas window
-    read and written once in place (one fused 4-tap update per view)."""
+    read and written once in place (one fused 4-tap update per view). Software-pipelined: step
+    ``i`` shifts the footprint of slice ``i - 1`` (a loop carry, so XLA materialises it once
+    instead of fusing the splat into every view's update) and splats slice ``i``."""
     qh, qw = geom.q_shape
     t0, t1, s0, s1 = _box(geom)
+    nz = geom.vol_shape[0]
     n_b = disparity.shape[0]
+    wts, st = _plan(disparity, geom)
 
-    def step(canvases, xs):
-        e, lin, off, d = xs
-        qp = jnp.pad(_splat(e, lin, off, geom.q_shape, geom.taps), 1)
-        f, ts, ss = _starts(d, geom)
+    def step(carry, i):
+        canvases, qp = carry
+        p = jnp.maximum(i - 1, 0)
+        w = jnp.where(i > 0, wts[p], 0.0)  # step 0 has no footprint yet: adds zeros
 
         def place(k, canvases):  # un-batched dynamic slices stay in place (no scatter)
-            start = (k, ts[k], ss[k])
+            start = (k, st[p, k, 0], st[p, k, 1])
             cur = lax.dynamic_slice(canvases, start, (1, qh + 1, qw + 1))
-            return lax.dynamic_update_slice(canvases, cur + _shift(qp, f[k])[None], start)
+            return lax.dynamic_update_slice(canvases, cur + _shift(qp, w[k])[None], start)
 
-        return lax.fori_loop(0, n_b, place, canvases, unroll=True), None
+        canvases = lax.fori_loop(0, n_b, place, canvases, unroll=True)
+        j = jnp.minimum(i, nz - 1)
+        e = lax.dynamic_index_in_dim(volume, j, keepdims=False)
+        return (
+            canvases,
+            jnp.pad(_splat(e, geom.linear[j], geom.q_offset[j], geom.q_shape, geom.taps), 1),
+        ), None
 
     c0 = jnp.zeros((n_b, t1 - t0, s1 - s0), volume.dtype)
-    xs = (volume, geom.linear, geom.q_offset, jnp.swapaxes(disparity, 0, 1))
-    canvases, _ = lax.scan(step, c0, xs)
+    qp0 = jnp.zeros((qh + 2, qw + 2), volume.dtype)
+    (canvases, _), _ = lax.scan(step, (c0, qp0), jnp.arange(nz + 1))
     return _box_to_views(canvases, geom)
 
 
