@@ -1,6 +1,7 @@
 """The issue-15 projection kernel (block-banded separable splat, canvases cut to the footprint
-box, unrolled view loops, chunked many-view projection) against the issue-14 kernel kept in
-``benchmarks/mart_reference.py``: same projections, same back projections, same MART volumes."""
+box, unrolled view loops, per-tap dynamic slices, software-pipelined slice loops, many views in
+passes) against the issue-14 kernel kept in ``benchmarks/mart_reference.py``: same projections,
+same back projections, same MART volumes."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import lffsi_jax.flow._footprint as footprint
 import lffsi_jax.flow._project as project
 from lffsi_jax.flow import (
     RayProjector,
@@ -66,7 +68,7 @@ def case(request):
 def test_projection_matches_reference_kernel(case, monkeypatch):
     geom, vol = case
     assert geom.taps is not None and geom.canvas_box is not None
-    assert project._banded(geom.vol_shape[1:], geom.taps) == (geom.vol_shape[1] == 144)
+    assert footprint.banded(geom.vol_shape[1:], geom.taps) == (geom.vol_shape[1] == 144)
     d = geom.disparity[::2]  # a block of views
     want = ref.forward_views(geom, vol, d)
     # float32 sums of the same products in another order: ≈ 1e-7 relative
@@ -74,14 +76,16 @@ def test_projection_matches_reference_kernel(case, monkeypatch):
     views = jax.random.uniform(jax.random.key(1), want.shape)
     back = jax.jit(lambda v: project.back_slices(geom, v, d))(views)
     assert rel(back, ref.back_slices(geom, views, d)) < 1e-6
-    monkeypatch.setattr(project, "CANVAS_BYTES", 1)  # one view per pass: the chunked road
-    assert (
-        rel(
-            jax.jit(lambda e: project.forward_views(geom, e, geom.disparity))(vol),
-            ref.forward_views(geom, vol, geom.disparity),
-        )
-        < 1e-6
-    )
+    fn = lambda e, b: e * jnp.exp(0.3 * b)  # noqa: E731  (the MART update, fused per slice)
+    upd = jax.jit(lambda v: project.back_slices(geom, v, d, fn=fn, volume=vol))(views)
+    assert rel(upd, ref.back_slices(geom, views, d, fn=fn, volume=vol)) < 1e-6
+    assert rel(upd, vol) > 1e-3  # the update did change the volume
+    monkeypatch.setattr(project, "MAX_VIEWS", 2)  # many views in passes of 2, the last padded
+    fwd = jax.jit(lambda e: project.forward_views(geom, e, geom.disparity))(vol)
+    assert rel(fwd, ref.forward_views(geom, vol, geom.disparity)) < 1e-6
+    all_views = jax.random.uniform(jax.random.key(2), fwd.shape)
+    back = jax.jit(lambda v: project.back_slices(geom, v, geom.disparity))(all_views)
+    assert rel(back, ref.back_slices(geom, all_views, geom.disparity)) < 1e-6
 
 
 def test_mart_matches_reference_kernel():

@@ -8,19 +8,22 @@ float precision. The weight of a voxel in a view is the product of two bilinear 
 footprint of ≤ 3×3 view pixels, summing to 1 inside the view). Nothing is stored: slices are
 processed one at a time in a ``lax.scan`` (memory: the volume, the views and one slice).
 
-Memory traffic (issue 15.1; the issue-14 kernel is ``benchmarks/mart_reference.py``):
+Memory traffic (issue 15.1; the issue-14 kernel is ``benchmarks/mart_reference.py``; the
+splat and its adjoint are in ``_footprint.py``):
 
-* an axis-aligned splat is a 1-D bilinear resampling along each axis; as dense products with
-  the interpolation matrices it costs ``O(nx·Wq·ny + Hq·ny·Wq)`` flops per slice (1.8 Tflop per
-  paper-size iteration), so large slices use block-banded products (blocks of ``_BLOCK``
-  footprint cells times the ``L`` voxel columns that reach them, ``ViewGeometry.taps``) and the
-  adjoint a 2-tap gather per voxel and axis; small slices keep the dense products;
 * the canvases (a view padded by a footprint on each side, so any shift fits) are cut to the
   box the fitted disparities reach (``ViewGeometry.canvas_box``): at the paper's size 10× less
-  memory, so a block's canvases stay in cache; each view's canvas window is read and written
-  once per slice (one fused 4-tap update), the view loop unrolled for blocks of ≤ UNROLL;
-* ``forward_views`` of many views (initialisation, exact error) walks over chunks of views,
-  so the canvases in memory stay within ``CANVAS_BYTES``.
+  memory, so a block's canvases stay in cache;
+* forward: each view's canvas window is read and written once per slice, in place (one fused
+  4-tap update of the shared padded footprint), the view loop unrolled;
+* back: each view's four taps are separate ``dynamic_slice`` reads of its canvas (XLA:CPU
+  vectorises those; static slices of one dynamic slice it does not), summed over the block's
+  views into one footprint per slice;
+* both slice loops are software-pipelined: the footprint of slice ``z`` is a loop carry that
+  step ``z + 1`` consumes, so XLA materialises it once instead of fusing the splat (forward) or
+  the view sum (back) into each of its consumers' elements;
+* many views (initialisation, exact error, ``back_project``) go in passes of ≤ ``MAX_VIEWS``
+  views whose canvases stay within ``CANVAS_BYTES``.
 """
 
 from __future__ import annotations
@@ -32,127 +35,8 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Float
 
+from lffsi_jax.flow._footprint import gather, splat
 from lffsi_jax.flow._projector import ViewGeometry, _canvas_shape, canvas_box
-
-
-def _coords(lin, off, ny, nx):
-    i = jnp.arange(nx, dtype=jnp.float32)[None, :]
-    j = jnp.arange(ny, dtype=jnp.float32)[:, None]
-    qs = lin[0, 0] * i + lin[0, 1] * j + off[0]
-    qt = lin[1, 0] * i + lin[1, 1] * j + off[1]
-    return qs, qt
-
-
-def _bilinear(qs, qt, q_shape):
-    h, w = q_shape
-    qs, qt = jnp.clip(qs, 0.0, w - 1.0), jnp.clip(qt, 0.0, h - 1.0)  # weights in [0, 1]
-    x0 = jnp.clip(jnp.floor(qs), 0, w - 2)
-    y0 = jnp.clip(jnp.floor(qt), 0, h - 2)
-    fx, fy = qs - x0, qt - y0
-    base = (y0 * w + x0).astype(jnp.int32)
-    idx = jnp.stack([base, base + 1, base + w, base + w + 1])
-    wts = jnp.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx])
-    return idx, wts
-
-
-def _deposit(a, b, n, w, i=None):
-    """Footprint cell ``c0`` (float) and fraction ``f`` of the points ``a·i + b`` (default every
-    ``i < n``) on a grid of ``w`` cells, clipped as the issue-14 interpolation matrices."""
-    i = jnp.arange(n, dtype=jnp.float32) if i is None else i
-    c = jnp.clip(a * i + b, 0.0, w - 1.0)
-    c0 = jnp.clip(jnp.floor(c), 0, w - 2)
-    return c0, c - c0
-
-
-def _interp_matrix(c, n_out):
-    """``(n_out, len(c))`` bilinear deposit weights of points at coordinates ``c`` (clipped)."""
-    c = jnp.clip(c, 0.0, n_out - 1.0)
-    c0 = jnp.clip(jnp.floor(c), 0, n_out - 2)
-    f = c - c0
-    rows = jnp.arange(n_out, dtype=c.dtype)[:, None]
-    return jnp.where(rows == c0[None, :], 1 - f[None, :], 0.0) + jnp.where(
-        rows == c0[None, :] + 1, f[None, :], 0.0
-    )
-
-
-def _axis_matrices(lin, off, ny, nx, q_shape):
-    tx = _interp_matrix(
-        lin[0, 0] * jnp.arange(nx, dtype=jnp.float32) + off[0], q_shape[1]
-    )  # (Wq, nx)
-    ty = _interp_matrix(
-        lin[1, 1] * jnp.arange(ny, dtype=jnp.float32) + off[1], q_shape[0]
-    )  # (Hq, ny)
-    return tx, ty
-
-
-_BLOCK = 16  # footprint cells per block of the separable splat's banded matrix products
-
-
-def _resample(x, a, b, w, taps):
-    """Bilinear deposit of the columns of ``x (m, n)`` at ``a·i + b`` onto ``w`` cells:
-    ``(m, w)``, as the dense product with the interpolation matrix, but block-banded: each block
-    of ``_BLOCK`` cells takes the ``L`` columns that can reach it (a window from ``taps``, the
-    most points per cell) — one batched product of ``(m, L) @ (L, _BLOCK)`` blocks."""
-    m, n = x.shape
-    nb = -(-w // _BLOCK)
-    span = _span(n, taps)
-    first = jnp.arange(nb, dtype=jnp.float32) * _BLOCK
-    ends = jnp.stack([(first - b) / a, (first + _BLOCK - 1 - b) / a])
-    lo = jnp.clip(jnp.floor(jnp.min(ends, axis=0) - 1.0 / jnp.abs(a) - 0.01), 0, n - span).astype(
-        jnp.int32
-    )
-    i = (lo[:, None] + jnp.arange(span, dtype=jnp.int32)[None, :]).astype(jnp.float32)  # (nb, L)
-    c0, f = _deposit(a, b, n, w, i)
-    c = (
-        first[:, None, None] + jnp.arange(_BLOCK, dtype=jnp.float32)[None, None, :]
-    )  # (nb, 1, BLOCK)
-    wts = jnp.where(c0[..., None] == c, (1 - f)[..., None], 0.0) + jnp.where(
-        c0[..., None] + 1 == c, f[..., None], 0.0
-    )
-    slabs = jax.vmap(lambda s: lax.dynamic_slice_in_dim(x, s, span, axis=1))(lo)  # (nb, m, L)
-    out = jnp.einsum("kml,klc->mkc", slabs, wts).reshape(m, nb * _BLOCK)
-    return out[:, :w]
-
-
-def _span(n: int, taps: int) -> int:
-    """Columns ``L`` of one block of ``_resample``."""
-    return min(n, int(np.ceil((_BLOCK + 2) * (taps - 1) / 2)) + 3)
-
-
-def _banded(shape, taps) -> bool:
-    """Block-banded products pay (``L`` at most half the voxels on both axes); else dense."""
-    return taps is not None and all(
-        2 * _span(n, t) <= n for n, t in zip(shape[::-1], taps, strict=True)
-    )
-
-
-def _splat(e, lin, off, q_shape, taps):
-    """Slice ``(ny, nx)`` → footprint grid ``q_shape`` (bilinear deposit)."""
-    if taps is not None and not _banded(e.shape, taps):  # small slices: two small dense products
-        tx, ty = _axis_matrices(lin, off, *e.shape, q_shape)
-        return ty @ (e @ tx.T)
-    if taps is not None:  # axis-aligned: along x, then along y, block-banded products
-        x = _resample(e, lin[0, 0], off[0], q_shape[1], taps[0])  # (ny, Wq)
-        return _resample(x.T, lin[1, 1], off[1], q_shape[0], taps[1]).T
-    idx, wts = _bilinear(*_coords(lin, off, *e.shape), q_shape)
-    out = jnp.zeros(q_shape[0] * q_shape[1], e.dtype).at[idx.ravel()].add((wts * e[None]).ravel())
-    return out.reshape(q_shape)
-
-
-def _gather(q, lin, off, ny, nx, taps):
-    """Adjoint of ``_splat``: footprint grid → slice ``(ny, nx)``."""
-    if taps is not None and not _banded((ny, nx), taps):
-        tx, ty = _axis_matrices(lin, off, ny, nx, q.shape)
-        return (ty.T @ q) @ tx
-    if taps is not None:  # two taps per voxel along y, then along x
-        c0, f = _deposit(lin[1, 1], off[1], ny, q.shape[0])
-        c0 = c0.astype(jnp.int32)
-        z = (1 - f)[:, None] * jnp.take(q, c0, axis=0) + f[:, None] * jnp.take(q, c0 + 1, axis=0)
-        c0, f = _deposit(lin[0, 0], off[0], nx, q.shape[1])
-        c0 = c0.astype(jnp.int32)
-        return (1 - f)[None, :] * jnp.take(z, c0, axis=1) + f[None, :] * jnp.take(z, c0 + 1, axis=1)
-    idx, wts = _bilinear(*_coords(lin, off, ny, nx), q.shape)
-    return jnp.sum(wts * q.ravel()[idx], axis=0)
 
 
 def _split(d, q_shape, view_shape):
@@ -282,7 +166,7 @@ def _forward_block(geom: ViewGeometry, volume, disparity):
         e = lax.dynamic_index_in_dim(volume, j, keepdims=False)
         return (
             canvases,
-            jnp.pad(_splat(e, geom.linear[j], geom.q_offset[j], geom.q_shape, geom.taps), 1),
+            jnp.pad(splat(e, geom.linear[j], geom.q_offset[j], geom.q_shape, geom.taps), 1),
         ), None
 
     c0 = jnp.zeros((n_b, t1 - t0, s1 - s0), volume.dtype)
@@ -330,7 +214,7 @@ def _back_block(geom: ViewGeometry, views, disparity, fn=None, volume=None):
         vol, g = carry
         p = jnp.maximum(i - 1, 0)
         e = lax.dynamic_index_in_dim(vol, p, keepdims=False)
-        b = _gather(g, geom.linear[p], geom.q_offset[p], ny, nx, geom.taps)
+        b = gather(g, geom.linear[p], geom.q_offset[p], ny, nx, geom.taps)
         new = jnp.where(i > 0, b if fn is None else fn(e, b), e)
         vol = lax.dynamic_update_index_in_dim(vol, new, p, 0)
         return (vol, footprint(jnp.minimum(i, nz - 1))), None
