@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import bandwidth, machine
+from _common import bandwidth, machine, measure, report
 
 
 def traffic_bound(geom, iterations: int = 1, init: bool = True) -> tuple[float, float]:
@@ -281,6 +281,8 @@ def paper(args):
         f"box {geom.canvas_box}); setup {res['setup_s']:.1f} s, RSS {rss_mb():.0f} MB"
     )
     block = 9
+    if args.slab:
+        res["phases"] = phases(geom, views, block)
     kernels = {
         "ours": lambda: (
             mart(geom, views, iterations=1, views_per_block=block, init="uniform").volume
@@ -323,6 +325,51 @@ def paper(args):
         )
     res["peak_rss_mb"] = peak_rss_mb()
     print(f"peak RSS {res['peak_rss_mb']:.0f} MB (machine total {os_mem_gb():.0f} GB)")
+    return res
+
+
+def phases(geom, views, block: int) -> dict:
+    """Seconds of each phase of one block update of ``block`` views, ours and the issue-14
+    kernel timed alike, beside the phase's traffic bound (forward 8 B per footprint-pixel
+    update, back projection with the fused multiplicative update 4 B)."""
+    import jax
+    import jax.numpy as jnp
+    import mart_reference as ref
+
+    import lffsi_jax.flow._project as project
+
+    order = np.arange(geom.n_views).reshape(block, -1).T
+    d, img = geom.disparity[order[0]], jnp.asarray(views)[order[0]]
+    e = jnp.full(geom.vol_shape, float(jnp.mean(views)), jnp.float32)
+    fn = lambda v, b: v * jnp.exp(0.1 * b)  # noqa: E731
+    updates = geom.vol_shape[0] * block * geom.q_shape[0] * geom.q_shape[1]
+    bw = bandwidth()
+    res = {"bandwidth_gb_s": bw / 1e9}
+    for phase, nbytes, ours, old in (
+        (
+            "forward",
+            8,
+            lambda v: project.forward_views(geom, e, d),
+            lambda v: ref.forward_views(geom, e, d),
+        ),
+        (
+            "back+update",
+            4,
+            lambda v: project.back_slices(geom, v, d, fn=fn, volume=e),
+            lambda v: ref.back_slices(geom, v, d, fn=fn, volume=e),
+        ),
+    ):
+        t_ours, _ = measure(jax.jit(ours), img)
+        t_old, _ = measure(jax.jit(old), img)
+        report(
+            f"{phase} ({block} views, {geom.vol_shape[0]} slices)",
+            t_ours,
+            t_old,
+            peer_name="issue-14 kernel",
+            bound_s=nbytes * updates / bw,
+        )
+        res[phase] = {"ours_s": t_ours.wall, "ours_cpu_s": t_ours.cpu, "issue14_s": t_old.wall}
+        res[phase]["bound_s"] = nbytes * updates / bw
     return res
 
 
