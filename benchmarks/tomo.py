@@ -3,7 +3,8 @@ kernel (``mart_reference.py``) and a SciPy sparse-matrix MART with precomputed b
 weights, on the same volume and views; then one MART iteration at the paper's size
 (400×400×240 voxels, 81 views of 942×628) in a fresh process, beside the memory-traffic bound.
 
-    python benchmarks/tomo.py [--small] [--skip-paper] [--slab 24] [--out benchmarks/results/tomo.json]
+    python benchmarks/tomo.py [--small] [--skip-paper] [--slab 24]
+        [--out benchmarks/results/tomo.json]
 
 Reference (issue 6): 128×128×64 voxels, 81 views of 64×64: sparse ≈ 0.34 s/iteration, 3.5 GB
 of stored weights. Goals: ≥ 2× faster per iteration, ≥ 10× less memory (issue 6); ≥ 20× SciPy
@@ -204,7 +205,8 @@ def small(args):
     t, c = time_ours(geom, views, block, kernel="reference")
     res[f"reference_s_per_iter_block{block}"] = t
     print(
-        f"issue-14 kernel (mart_reference.py, {block} views/block): {t:.3f} s/iteration (compile {c:.1f} s); "
+        f"issue-14 kernel (mart_reference.py, {block} views/block): {t:.3f} s/iteration "
+        f"(compile {c:.1f} s); "
         f"ours is {t / res[f'ours_s_per_iter_block{block}']:.2f}× faster"
     )
     res["rel_diff_vs_reference"] = compare_kernels(geom, views, block, 8)
@@ -212,7 +214,8 @@ def small(args):
     _, bound = traffic_bound(geom, iterations=1, init=False)
     res["bound_s_per_iter"] = bound
     print(
-        f"memory-traffic bound {bound:.4f} s/iteration → ours {res[f'ours_s_per_iter_block{block}'] / bound:.1f}× "
+        f"memory-traffic bound {bound:.4f} s/iteration → ours "
+        f"{res[f'ours_s_per_iter_block{block}'] / bound:.1f}× "
         "the bound"
     )
     res["ours_peak_rss_mb"] = peak_rss_mb()
@@ -238,8 +241,10 @@ def small(args):
         sparse_mart_iteration(mats, e, v, 0.8, eps)
     res["sparse_s_per_iter"] = (time.perf_counter() - t) / n_it
     print(
-        f"scipy sparse ({block} views/block, {sum(m.nnz for _, m, _ in mats) / 1e6:.0f} M weights, build "
-        f"{build:.1f} s): {res['sparse_s_per_iter']:.3f} s/iteration, weights {nbytes / 2**20:.0f} MB "
+        f"scipy sparse ({block} views/block, {sum(m.nnz for _, m, _ in mats) / 1e6:.0f} M "
+        f"weights, build "
+        f"{build:.1f} s): {res['sparse_s_per_iter']:.3f} s/iteration, weights "
+        f"{nbytes / 2**20:.0f} MB "
         f"(+ transpose {nbytes_t / 2**20:.0f} MB)"
     )
     speed = res["sparse_s_per_iter"] / res[f"ours_s_per_iter_block{block}"]
@@ -250,7 +255,8 @@ def small(args):
     res["speedup_same_blocks"] = speed
     res["memory_ratio_weights_vs_our_state"] = mem
     print(
-        f"ratio at {block} views/block: {speed:.2f}× faster; stored weights / our state (volume ×3 + views ×2) "
+        f"ratio at {block} views/block: {speed:.2f}× faster; stored weights / our state (volume "
+        f"×3 + views ×2) "
         f"= {mem:.0f}×"
     )
     del mats
@@ -276,8 +282,10 @@ def paper(args):
     res["volume"] = shape[::-1]
     res["footprint"] = geom.q_shape
     print(
-        f"{'paper size' if not args.slab else f'paper-size slab of {shape[0]} slices'}: {shape[::-1]} voxels of "
-        f"{float(grid.voxel):.3f} mm, 81 views of 942×628 (footprint {geom.q_shape[1]}×{geom.q_shape[0]}, canvas "
+        f"{'paper size' if not args.slab else f'paper-size slab of {shape[0]} slices'}: "
+        f"{shape[::-1]} voxels of "
+        f"{float(grid.voxel):.3f} mm, 81 views of 942×628 (footprint "
+        f"{geom.q_shape[1]}×{geom.q_shape[0]}, canvas "
         f"box {geom.canvas_box}); setup {res['setup_s']:.1f} s, RSS {rss_mb():.0f} MB"
     )
     block = 9
@@ -302,14 +310,16 @@ def paper(args):
         res[f"{name}_peak_rss_mb"] = peak_rss_mb()
         print(
             f"{name}: one MART iteration ({block} views/block, uniform init incl. one projection): "
-            f"{res[f'{name}_iteration_s']:.2f} s (first call incl. compile {first:.1f} s); peak RSS so far "
+            f"{res[f'{name}_iteration_s']:.2f} s (first call incl. compile {first:.1f} s); peak "
+            f"RSS so far "
             f"{res[f'{name}_peak_rss_mb']:.0f} MB",
             flush=True,
         )
     nbytes, bound = traffic_bound(geom)
     res["bound_s"], res["bound_bytes"] = bound, nbytes
     print(
-        f"memory-traffic bound {nbytes / 1e9:.1f} GB / {nbytes / bound / 1e9:.1f} GB/s = {bound:.2f} s → ours "
+        f"memory-traffic bound {nbytes / 1e9:.1f} GB / {nbytes / bound / 1e9:.1f} GB/s = "
+        f"{bound:.2f} s → ours "
         f"{res['ours_iteration_s'] / bound:.1f}× the bound"
     )
     if args.slab:
@@ -318,8 +328,10 @@ def paper(args):
             jax.numpy.linalg.norm(out["ours"] - old) / jax.numpy.linalg.norm(old)
         )
         print(
-            f"‖ours − issue-14‖/‖issue-14‖ = {res['rel_diff_vs_reference']:.2e}; issue-14 kernel / ours = "
-            f"{res['issue-14 kernel_iteration_s'] / res['ours_iteration_s']:.2f}×; ×{240 / shape[0]:g} slices → "
+            f"‖ours − issue-14‖/‖issue-14‖ = {res['rel_diff_vs_reference']:.2e}; issue-14 "
+            f"kernel / ours = "
+            f"{res['issue-14 kernel_iteration_s'] / res['ours_iteration_s']:.2f}×; "
+            f"×{240 / shape[0]:g} slices → "
             f"paper size ≈ {res['ours_iteration_s'] * 240 / shape[0]:.1f} s ours, "
             f"{res['issue-14 kernel_iteration_s'] * 240 / shape[0]:.1f} s issue-14 kernel"
         )
@@ -390,7 +402,8 @@ def main():
         "--slab",
         type=int,
         default=0,
-        help="paper-size views and lateral size, SLAB depth slices only, both kernels (extrapolate ×240/SLAB)",
+        help="paper-size views and lateral size, SLAB depth slices only, both kernels "
+        "(extrapolate ×240/SLAB)",
     )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
