@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import jax
@@ -11,6 +13,30 @@ import pytest
 from hypothesis import HealthCheck, settings
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def _compilation_cache() -> str | None:
+    """One on-disk JAX compilation cache per test run, shared by the xdist workers and the
+    processes the tests start (Dask workers, ``benchmarks/gpu.py --tiny``, notebook kernels),
+    which inherit it through ``JAX_COMPILATION_CACHE_DIR``: a program that one process compiled
+    (over 1 s, JAX's default threshold) is loaded by the others, not compiled again. Returns the
+    folder this process created (removed at the end of the run), None when it was inherited or
+    given (set ``JAX_COMPILATION_CACHE_DIR`` to keep a cache across runs)."""
+    created = None
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        created = tempfile.mkdtemp(prefix="lffsi-test-jax-cache-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = created
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    return created
+
+
+_CREATED_CACHE = _compilation_cache()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _CREATED_CACHE is not None:
+        shutil.rmtree(_CREATED_CACHE, ignore_errors=True)
+
 
 settings.register_profile(
     "lffsi",

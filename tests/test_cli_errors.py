@@ -9,8 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import tifffile
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from lffsi_jax.calib import fit_dlfc, save_calibration, view_grid
 from lffsi_jax.cli import main as cli
@@ -64,6 +62,9 @@ def calibrated(tmp_path_factory):
         report=report,
         camera_toml=(d / "camera.toml").read_text(),
         inputs={"camera": d / "camera.toml"},
+        # the exact-model DLFC has no sampling kernel; naming the surface default skips the
+        # footprint correction (``structure.bundle_uv``), ~10 s of eager JAX per command
+        view_kernel="gaussian",
     )
     rng = np.random.default_rng(0)
     tifffile.imwrite(d / "raw.tif", rng.integers(0, 4000, SHAPE, dtype=np.uint16))
@@ -141,20 +142,17 @@ def _corrupt(path, how: str, rng) -> None:
 COMMANDS = ("surface", "flow", "separate", "perspectives")
 
 
-@settings(max_examples=24)
-@given(
-    command=st.sampled_from(COMMANDS), how=st.sampled_from(CORRUPTIONS), seed=st.integers(0, 2**16)
-)
-def test_corrupted_frames_give_a_message_not_a_traceback(
-    calibrated, tmp_path_factory, command, how, seed
-):
+@pytest.mark.parametrize("how", CORRUPTIONS)
+@pytest.mark.parametrize("command", COMMANDS)
+def test_corrupted_frames_give_a_message_not_a_traceback(calibrated, tmp_path, command, how, rng):
+    """Every command × every corruption (each fails before any heavy work: ≈ 0.1 s apiece)."""
     import contextlib
     import io
 
-    d = tmp_path_factory.mktemp("fuzz")
+    d = tmp_path
     bad = d / "frame.tif"
     bad.write_bytes((calibrated / "raw.tif").read_bytes())
-    _corrupt(bad, how, np.random.default_rng(seed))
+    _corrupt(bad, how, rng)
     cal = str(calibrated / "cal.npz")
     argv = {
         "surface": ["surface", str(bad), "--calibration", cal, "--out", str(d / "o")],

@@ -76,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
     if args.devignette and args.white is None:
         raise ValueError("--devignette needs --white")
     raw = _read(args.raw)
+    if not np.all(np.isfinite(raw)):
+        raise ValueError(
+            f"{args.raw}: the frame holds NaN or inf pixels; give raw camera frames (integer counts)"
+        )
     dark = _read(args.dark) if args.dark else None
     white = _read(args.white) if args.white else None
     if args.calibration is not None:
