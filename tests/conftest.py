@@ -15,6 +15,20 @@ from hypothesis import HealthCheck, settings
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
+def _single_threaded_blas() -> None:
+    """One BLAS/LAPACK thread per process (this one, its xdist workers and subprocesses, through
+    the environment): the suite runs a process per core, and two OpenBLAS threads per process
+    on a loaded 2-core machine made a 2048 × 126 SVD take 2–7 s instead of 0.15 s (measured)."""
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
+    from threadpoolctl import threadpool_limits  # numpy (and its BLAS) is loaded already
+
+    threadpool_limits(int(os.environ["OPENBLAS_NUM_THREADS"]))
+
+
+_single_threaded_blas()
+
+
 def _compilation_cache() -> str | None:
     """One on-disk JAX compilation cache per test run, shared by the xdist workers and the
     processes the tests start (Dask workers, ``benchmarks/gpu.py --tiny``, notebook kernels),

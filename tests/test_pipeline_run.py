@@ -15,6 +15,9 @@ import xarray as xr
 
 from lffsi_jax.pipeline import load_run_config, run_pipeline
 
+# one xdist worker runs this module (``--dist loadgroup``): the ``tiny`` run is made once
+pytestmark = pytest.mark.xdist_group("pipeline_run")
+
 # A case whose numbers mean something (measured: surface RMS 0.197 mm against 0.328 mm for a flat
 # plane at the mean depth; u error RMS 0.119 against 0.427 mm/frame for a zero field, ideal
 # solution's std 0.019; POD particle q* 0.41 against 0.17 unseparated): a tilted static plate
@@ -195,7 +198,9 @@ def test_kill_and_resume_gives_identical_outputs(tiny, tmp_path):
     folder, res = tiny
     cfg, base, text = load_run_config(folder / "run.toml")
     out = tmp_path / "resumed"
-    _copy_inputs(folder / "out", out)
+    # the finished calibration and separation of ``tiny`` (as the Dask test): resuming must
+    # keep them and the surface frames the interrupted run finished
+    _copy_inputs(folder / "out", out, "calibration.npz", "separation")
 
     def interrupt_at_surface_2(stage, index):
         if stage == "surface" and index == 2:
