@@ -63,8 +63,8 @@ def test_exact_polynomial_recovered(order, seed):
 def test_fit_ray_model_model_error():
     """Fit on exact ray-model correspondences (no image processing): the pure model error."""
     cam = crop(imperx_b6620(), 96, 64)
-    g = np.arange(-7.0, 8.0)
-    pts = np.array([(x, y, z) for z in np.linspace(-20, 20, 9) for x in g for y in g[2:-2]])
+    g = np.arange(-7.0, 8.0, 2.0)  # every other mm: 10 800 rows, the model errors of every mm
+    pts = np.array([(x, y, z) for z in np.linspace(-20, 20, 9) for x in g for y in g[1:-1]])
     xyz, uv = np.repeat(pts, len(UV), 0), np.tile(UV, (len(pts), 1))
     with jax.enable_x64(True):
         c64 = jax.tree.map(
@@ -76,8 +76,8 @@ def test_fit_ray_model_model_error():
         _, rep = fit_dlfc(xyz, uv, st_, order=order, z_order=z_order)
         rms[order, z_order] = rep.rms
         assert rep.rms_per_depth.shape == (9,) and rep.rms_per_view.shape == (len(UV),)
-    # the ray model is rational in z (1/(s_o + z), |z|/s_o ≤ 0.08): 3rd order ≈ 0.006, 4th ≈ 2e-4
-    # lenslets; 3rd order + depth terms to z^5 (66 terms) ≈ 1e-5 (measured): the lateral
+    # the ray model is rational in z (1/(s_o + z), |z|/s_o ≤ 0.08): 3rd order 0.0067, 4th 2.7e-4
+    # lenslets; 3rd order + depth terms to z^5 (66 terms) 9.8e-6 (measured): the lateral
     # (x, y, u, v) dependence is nearly linear, the depth dependence is what needs the degree.
     assert rms[3, 0] < 0.01 and rms[4, 0] < 1e-3 and rms[4, 0] < rms[3, 0] / 10
     assert rms[3, 5] < 1e-4 and rms[3, 5] < rms[4, 0] / 5
