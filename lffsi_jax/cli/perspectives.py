@@ -78,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     raw = _read(args.raw)
     if not np.all(np.isfinite(raw)):
         raise ValueError(
-            f"{args.raw}: the frame holds NaN or inf pixels; give raw camera frames (integer counts)"
+            f"{args.raw}: the frame holds NaN or inf pixels; "
+            "give raw camera frames (integer counts)"
         )
     dark = _read(args.dark) if args.dark else None
     white = _read(args.white) if args.white else None
