@@ -10,6 +10,7 @@ Point clouds: ``write_points_csv`` / ``read_points_csv`` (``x_mm,y_mm,z_mm,resid
 ``write_points_vtp``, ``write_surface``, ``write_height_vtp``.
 Fields: ``write_netcdf(path, dataset)``, ``write_vti(path, x, y, z, point_data)``,
 ``write_flow(out, dataset)`` (``flow.nc`` + one ``.vti`` per pair).
+Tracks: ``write_tracks(out, tracks, bins)`` (``tracks.nc`` + ``tracks.vtp``), ``read_tracks``.
 
 Names load on first use (each from its own module).
 """
@@ -37,6 +38,10 @@ _WHERE = {
     "write_netcdf": "fields",
     "write_vti": "fields",
     "write_flow": "fields",
+    "tracks_dataset": "tracks",
+    "read_tracks": "tracks",
+    "write_tracks": "tracks",
+    "write_tracks_vtp": "tracks",
 }
 __all__ = sorted(_WHERE)
 

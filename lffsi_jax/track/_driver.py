@@ -1,0 +1,175 @@
+"""The tracking stage's driver: particle frames → particles fitted in 3D → tracks → bins.
+
+Per frame, in the manner of Shake-The-Box: the active tracks are predicted into the frame
+(:class:`Linker`), their particles refined there through the camera model first
+(``refine_particles``), then new particles are sought in the frame (``locate_particles`` on its
+MART volume) away from the known ones, and all of them are linked. One road for ``lffsi track``,
+``lffsi run`` and notebooks; the inputs mirror ``flow.reconstruct_pairs``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import numpy as np
+from scipy.spatial import cKDTree
+
+from lffsi_jax.correlate import window_grid
+from lffsi_jax.flow import (
+    CallableProjector,
+    FlowSettings,
+    RayProjector,
+    background,
+    flow_geometry,
+    flow_settings,
+    reconstruct_volume,
+)
+from lffsi_jax.optics import Camera
+from lffsi_jax.track._bin import TrackBins, bin_tracks
+from lffsi_jax.track._link import Linker, TrackSettings, field_predictor
+from lffsi_jax.track._tracks import Tracks
+
+
+def _fit_api():
+    """The one-frame particle fit: (``locate_particles``, ``refine_particles``,
+    ``LocateSettings``) of ``lffsi_jax.track``."""
+    import lffsi_jax.track as t
+
+    return t.locate_particles, t.refine_particles, t.LocateSettings
+
+
+class TrackingSettings(eqx.Module):
+    """flow: the volume, voxel and MART of the detection volumes (``flow.FlowSettings``; its
+    background and threshold are removed from the views first); locate: the particle fit
+    (``LocateSettings``); link: :class:`TrackSettings`."""
+
+    flow: FlowSettings
+    locate: object
+    link: TrackSettings
+
+
+def tracking_settings(
+    lines_of_sight=None,
+    *,
+    raw: bool = True,
+    n_views: int | None = None,
+    locate=None,
+    link: TrackSettings | None = None,
+    **flow_overrides,
+) -> TrackingSettings:
+    """:class:`TrackingSettings` with the flow part from ``flow.flow_settings`` (the same
+    defaults and checks as ``lffsi flow``) and the defaults of the fit and the linking."""
+    fs = flow_settings(lines_of_sight, raw=raw, n_views=n_views, **flow_overrides)
+    locate = locate if locate is not None else _fit_api()[2]()
+    return TrackingSettings(fs, locate, link or TrackSettings())
+
+
+class TrackResult(eqx.Module):
+    """tracks: :class:`Tracks` (two or more frames); bins: :class:`TrackBins` on the PIV grid;
+    positions: the particles of each frame (N_t, 3) mm; statistics: ``Tracks.statistics``."""
+
+    tracks: Tracks
+    bins: TrackBins
+    positions: list
+    statistics: dict
+    settings: TrackingSettings
+
+
+def piv_axes(settings: FlowSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y, z (mm) of the vectors ``flow.reconstruct_pairs`` gives with ``settings``: the
+    centres of the last pass's windows."""
+    grid = settings.grid()
+    wg = window_grid(grid.shape, settings.windows[-1], settings.overlaps[-1])
+    o, vox = np.asarray(grid.origin, float), float(grid.voxel)
+    return tuple(o[k] + vox * wg.centres(2 - k) for k in range(3))
+
+
+def _projector(lines_of_sight):
+    if isinstance(lines_of_sight, Camera):
+        return RayProjector(lines_of_sight)
+    return CallableProjector(lines_of_sight.dlfc, pointwise=True)
+
+
+def _predictor(flow):
+    """Per-pair predictors of a ``flow.FlowSeries`` (or one of a ``VectorField``)."""
+    if flow is None:
+        return None
+    if hasattr(flow, "fields"):
+        return [field_predictor(f) for f in flow.fields]
+    return field_predictor(flow)
+
+
+def _fresh(new: np.ndarray, known: np.ndarray, radius: float) -> np.ndarray:
+    """The rows of ``new`` farther than ``radius`` mm from every ``known`` particle."""
+    if len(known) == 0 or len(new) == 0:
+        return new
+    d, _ = cKDTree(known).query(new, k=1)
+    return new[d > radius]
+
+
+def reconstruct_tracks(
+    views_of: Callable[[int], np.ndarray] | Sequence,
+    n_frames: int,
+    uv,
+    lines_of_sight,
+    settings: TrackingSettings,
+    *,
+    flow=None,
+    progress: Callable | None = None,
+    name: str = "frames",
+) -> TrackResult:
+    """Particle tracks of a sequence, and their Eulerian bins on the PIV grid.
+
+    Args:
+        views_of: frame index → particle views (K, T, S), or a sequence of view stacks.
+        n_frames: number of frames (≥ 2). uv: (K, 2) perspectives of the views, px.
+        lines_of_sight: the calibration (DLFC) or an exact camera model.
+        settings: :class:`TrackingSettings` (see :func:`tracking_settings`).
+        flow: optional MART + PIV ``flow.FlowSeries`` (or one ``VectorField``) of the same
+            frames: its displacement predicts new particles, and the bins take its grid.
+        progress: optional wrapper of the frame iterator (e.g. ``tqdm``).
+    """
+    if n_frames < 2:
+        raise ValueError(f"{name}: tracking needs at least two frames, got {n_frames}")
+    get = views_of if callable(views_of) else (lambda i: views_of[i])
+    first = np.asarray(get(0))
+    if first.ndim != 3:
+        raise ValueError(f"{name}: each frame's views must be (K, n_t, n_s), got {first.shape}")
+    fs = settings.flow
+    grid, geom, _ = flow_geometry(lines_of_sight, fs, uv, first.shape[1:])
+    proj = _projector(lines_of_sight)
+    uv = np.asarray(uv, np.float32)
+    bg = background(get, n_frames, fs.background)
+    locate, refine, _ = _fit_api()
+    link = Linker(n_frames, settings.link, _predictor(flow))
+    # a new particle this close to a refined one is the same particle
+    same = float(settings.locate.min_separation_vox) * fs.voxel_mm
+    positions = []
+    frames = range(n_frames)
+    for t in progress(frames) if progress else frames:
+        raw = get(t)
+        label = f"{name}: frame {t}"
+        vol = reconstruct_volume(raw, geom, fs, background=bg, name=label)
+        views = np.maximum(np.asarray(raw, np.float32) - bg - fs.threshold, 0)
+        known, pred = np.zeros((0, 3)), None
+        if t > 0:
+            pred = link.predict(t)
+            if len(pred[0]):
+                fit = refine(views, uv, proj, pred[1], settings.locate)
+                xyz, ok = np.asarray(fit.xyz, float), np.asarray(fit.valid, bool)
+                ok &= np.linalg.norm(xyz - pred[1], axis=1) <= pred[2]
+                known = xyz[ok]
+        found = locate(views, uv, proj, settings.locate, volume=vol, grid=grid)
+        new = np.asarray(found.xyz, float)[np.asarray(found.valid, bool)]
+        xyz = np.concatenate([known, _fresh(new, known, same)])
+        positions.append(xyz)
+        link.step(t, xyz, prediction=pred)
+    tracks = link.tracks()
+    if flow is None:
+        axes = piv_axes(fs)
+    else:
+        axes = flow.fields[0] if hasattr(flow, "fields") else flow
+    bins = bin_tracks(tracks, axes, min_length=settings.link.min_length)
+    stats = tracks.statistics(settings.link.min_length)
+    return TrackResult(tracks, bins, positions, stats, settings)

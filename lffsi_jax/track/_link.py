@@ -1,0 +1,232 @@
+"""Linking particles into tracks, frame by frame, in the manner of Shake-The-Box.
+
+Each track is predicted into the next frame by a polynomial through its last frames (a track
+seen once is moved by the flow ``predictor``, or by the displacement of its established
+neighbours); predictions and detections are then paired one-to-one by a global minimum-cost
+assignment within the search radius (so crossing tracks do not swap). A track missing from up
+to ``max_gap`` frames is bridged; unpaired detections start new tracks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import numpy as np
+from scipy.interpolate import RegularGridInterpolator
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import min_weight_full_bipartite_matching
+from scipy.spatial import cKDTree
+
+from lffsi_jax.track._tracks import Tracks
+from lffsi_jax.track._velocity import extrapolate
+
+Predictor = Callable[[np.ndarray], np.ndarray]
+
+
+class TrackSettings(eqx.Module):
+    """Linking and track-fit settings (lengths in mm, counts in frames).
+
+    search_radius_mm: largest distance from a track's polynomial prediction to its next point.
+    init_radius_mm: the same for a track seen once (its prediction is coarser).
+    order: degree of the predicting polynomial; fit_frames: frames it is fitted to (≥ 4 in
+        Shake-The-Box; fewer while a track is young, with the degree lowered to fit).
+    max_gap: missing frames a track may be bridged over.
+    min_length: tracks shorter than this are counted as ghosts and left out of the bins.
+    neighbours: established tracks whose displacement moves a new particle (no predictor).
+    half_window, velocity_order: the local fit of velocity and acceleration (±frames, degree).
+    """
+
+    search_radius_mm: float = 0.3
+    init_radius_mm: float = 0.8
+    order: int = 2
+    fit_frames: int = 4
+    max_gap: int = 1
+    min_length: int = 4
+    neighbours: int = 8
+    half_window: int = 2
+    velocity_order: int = 2
+
+    def __check_init__(self):
+        checks = (
+            (self.search_radius_mm > 0, "search_radius_mm must be > 0 mm"),
+            (self.init_radius_mm > 0, "init_radius_mm must be > 0 mm"),
+            (self.order >= 0, "order must be ≥ 0"),
+            (self.fit_frames >= 2, "fit_frames must be ≥ 2"),
+            (self.max_gap >= 0, "max_gap must be ≥ 0 frames"),
+            (self.min_length >= 2, "min_length must be ≥ 2 frames"),
+            (self.neighbours >= 1, "neighbours must be ≥ 1"),
+            (self.half_window >= 1, "half_window must be ≥ 1 frame"),
+            (
+                1 <= self.velocity_order <= 2 * self.half_window,
+                "velocity_order must lie in [1, 2 half_window]",
+            ),
+        )
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"track settings: {msg} (got {self})")
+
+
+def field_predictor(field) -> Predictor:
+    """Displacement (mm/frame) at any (N, 3) mm points, interpolated trilinearly in a
+    ``flow.VectorField`` (its value at the nearest face outside the grid; 0 where not finite)."""
+    axes = tuple(np.asarray(a, float) for a in (field.z, field.y, field.x))
+    vel = np.asarray(field.velocity, float)
+    vel = np.where(np.isfinite(vel), vel, 0.0)
+    if not all(a.size >= 2 for a in axes):
+        raise ValueError("a field predictor needs a grid of at least 2 vectors along each axis")
+    interp = RegularGridInterpolator(axes, vel, bounds_error=False, fill_value=None)
+    lo, hi = np.array([a[0] for a in axes]), np.array([a[-1] for a in axes])
+
+    def predict(xyz: np.ndarray) -> np.ndarray:
+        return interp(np.clip(np.asarray(xyz, float)[:, ::-1], lo, hi))
+
+    return predict
+
+
+def assign(cost_rows, cost_cols, cost, n_rows: int, n_cols: int) -> np.ndarray:
+    """Globally cheapest one-to-one pairing of rows (tracks) and columns (detections) over the
+    sparse edges ``(cost_rows, cost_cols)`` with costs in [0, 1]; leaving a row or a column
+    unpaired costs 1. Returns (n_rows,) the paired column of each row, or -1."""
+    e = len(cost)
+    if e == 0:
+        return np.full(n_rows, -1)
+    # rows: tracks, then one stand-in per detection; columns: detections, then one per track.
+    # track i — its stand-in column n_cols + i (cost 1); stand-in row n_rows + j — detection
+    # j (cost 1); stand-in row n_rows + j — stand-in column n_cols + i for each edge (i, j)
+    # (cost 0), so that a full matching always exists. All costs + 1: they stay explicit.
+    ar_r, ar_c = np.arange(n_rows), np.arange(n_cols)
+    rows = np.concatenate([cost_rows, ar_r, n_rows + ar_c, n_rows + cost_cols])
+    cols = np.concatenate([cost_cols, n_cols + ar_r, ar_c, n_cols + cost_rows])
+    w = np.concatenate([cost, np.ones(n_rows + n_cols), np.zeros(e)]) + 1.0
+    size = n_rows + n_cols
+    graph = csr_matrix((w, (rows, cols)), shape=(size, size))
+    row, col = min_weight_full_bipartite_matching(graph)
+    out = np.full(size, -1)
+    out[row] = col
+    out = out[:n_rows]
+    return np.where(out < n_cols, out, -1)
+
+
+class Linker:
+    """Incremental Shake-The-Box linking over ``n_frames`` frames (the driver predicts with
+    :meth:`predict`, refines the predictions in the new frame, then calls :meth:`step`)."""
+
+    def __init__(self, n_frames: int, settings: TrackSettings, predictor=None):
+        self.s, self.n_frames, self.predictor = settings, int(n_frames), predictor
+        self.pos = np.full((64, self.n_frames, 3), np.nan)
+        self.last = np.zeros(64, int)
+        self.n = 0
+        self.n_detected = np.zeros(self.n_frames, int)
+
+    def _start(self, t: int, xyz: np.ndarray) -> None:
+        k = len(xyz)
+        while self.n + k > len(self.pos):
+            grow = len(self.pos)
+            self.pos = np.concatenate([self.pos, np.full((grow, self.n_frames, 3), np.nan)])
+            self.last = np.concatenate([self.last, np.zeros(grow, int)])
+        self.pos[self.n : self.n + k, t] = xyz
+        self.last[self.n : self.n + k] = t
+        self.n += k
+
+    def _flow(self, t: int) -> Predictor | None:
+        p = self.predictor
+        if p is None or callable(p):
+            return p
+        return p[min(t - 1, len(p) - 1)]
+
+    def predict(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Active tracks at frame ``t``: (ids (M,), predicted positions (M, 3) mm, search
+        radii (M,) mm)."""
+        s = self.s
+        ids = np.flatnonzero(t - self.last[: self.n] <= s.max_gap + 1)
+        lo = max(0, t - s.fit_frames - s.max_gap)
+        window = np.full((len(ids), s.fit_frames + s.max_gap, 3), np.nan)
+        window[:, window.shape[1] - (t - lo) :] = self.pos[ids, lo:t]
+        pred, count = extrapolate(window, np.ones(len(ids)), s.order)
+        young = count == 1
+        if young.any():
+            last = self.pos[ids[young], self.last[ids[young]]]
+            steps = (t - self.last[ids[young]])[:, None]
+            flow = self._flow(t)
+            if flow is not None:
+                disp = np.asarray(flow(last), float).reshape(-1, 3)
+            else:  # the displacement of the nearest established tracks seen at t - 1
+                est = ~young & (self.last[ids] == t - 1)
+                disp = np.zeros_like(last)
+                if est.any():
+                    p0 = self.pos[ids[est], t - 1]
+                    d = pred[est] - p0
+                    k = min(s.neighbours, int(est.sum()))
+                    _, nn = cKDTree(p0).query(last, k=k)
+                    disp = np.median(d[nn.reshape(len(last), k)], axis=1)
+            pred[young] = last + steps * disp
+        radius = np.where(young, s.init_radius_mm, s.search_radius_mm)
+        return ids, pred, radius
+
+    def step(self, t: int, xyz: np.ndarray, prediction=None) -> None:
+        """Link the detections ``xyz`` (N, 3) mm of frame ``t`` (frames in order from 0)."""
+        xyz = np.asarray(xyz, float).reshape(-1, 3)
+        self.n_detected[t] = len(xyz)
+        if t == 0 or self.n == 0 or len(xyz) == 0:
+            self._start(t, xyz)
+            return
+        ids, pred, radius = prediction if prediction is not None else self.predict(t)
+        if len(ids) == 0:
+            self._start(t, xyz)
+            return
+        edges = cKDTree(pred).sparse_distance_matrix(
+            cKDTree(xyz), float(radius.max()), output_type="ndarray"
+        )
+        i, j, d = edges["i"], edges["j"], edges["v"]
+        keep = d <= radius[i]
+        i, j, d = i[keep], j[keep], d[keep]
+        match = assign(i, j, d / radius[i], len(ids), len(xyz))
+        hit = match >= 0
+        self.pos[ids[hit], t] = xyz[match[hit]]
+        self.last[ids[hit]] = t
+        free = np.ones(len(xyz), bool)
+        free[match[hit]] = False
+        self._start(t, xyz[free])
+
+    def tracks(self) -> Tracks:
+        """The tracks of two or more frames (single detections are counted as unmatched)."""
+        s = self.s
+        pos, n_det = self.pos[: self.n].copy(), self.n_detected.copy()
+        return Tracks(pos, n_det, s.half_window, s.velocity_order).select(2)
+
+
+def link_tracks(
+    positions: Sequence[np.ndarray],
+    settings: TrackSettings | None = None,
+    *,
+    predictor: Predictor | Sequence[Predictor] | None = None,
+) -> Tracks:
+    """Tracks through the particle positions of a sequence.
+
+    Args:
+        positions: one (N_t, 3) array per frame, mm (N_t may differ from frame to frame).
+        settings: :class:`TrackSettings` (default: its defaults).
+        predictor: displacement (mm/frame) at (N, 3) mm points for particles seen once, e.g.
+            :func:`field_predictor` of the MART + PIV field; or one such callable per frame pair.
+            None: the displacement of the nearest established tracks.
+
+    Returns:
+        :class:`Tracks` of two or more frames (``n_detected`` counts every particle).
+    """
+    settings = settings or TrackSettings()
+    pts = []
+    for t, p in enumerate(positions):
+        a = np.asarray(p, float)
+        if a.ndim != 2 or a.shape[1] != 3 or not np.all(np.isfinite(a)):
+            raise ValueError(
+                f"positions of frame {t} must be a finite (N, 3) array (x, y, z mm), got "
+                f"shape {a.shape}"
+            )
+        pts.append(a)
+    if len(pts) < 2:
+        raise ValueError(f"tracking needs at least two frames, got {len(pts)}")
+    link = Linker(len(pts), settings, predictor)
+    for t, p in enumerate(pts):
+        link.step(t, p)
+    return link.tracks()

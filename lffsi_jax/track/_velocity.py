@@ -1,0 +1,105 @@
+"""Local polynomial fits of tracks with gaps (NaN): smoothed position, velocity and
+acceleration at any (fractional) frame, and the extrapolation that predicts a track's next
+position. Vectorised over tracks (NumPy, batched normal equations); no loop over particles."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def poly_fit(
+    tau: np.ndarray, pos: np.ndarray, mask: np.ndarray, degree: np.ndarray | int
+) -> np.ndarray:
+    """Least-squares polynomials ``p(τ) = Σ_k c_k τ^k`` of each track's window.
+
+    Args:
+        tau: (M, W) or (W,) frame offsets of the window samples from the evaluation point.
+        pos: (M, W, 3) positions, mm (values where ``mask`` is False are ignored).
+        mask: (M, W) bool, the samples present.
+        degree: per-track degree (M,) (or one int), at most ``count - 1`` (not checked).
+
+    Returns:
+        (M, D + 1, 3) coefficients c_k (D = max degree; c_k = 0 for k above a track's degree),
+        so c_0 is the position, c_1 the velocity (mm/frame) and 2 c_2 the acceleration at τ = 0.
+    """
+    m, w = mask.shape
+    deg = np.broadcast_to(np.asarray(degree, int), (m,))
+    d1 = int(deg.max(initial=0)) + 1
+    tau = np.broadcast_to(np.asarray(tau, float), (m, w))
+    wt = mask.astype(float)
+    k = np.arange(d1)
+    a = tau[..., None] ** k  # (M, W, D+1)
+    used = k[None, :] <= deg[:, None]  # (M, D+1)
+    a = np.where(used[:, None, :], a, 0.0)
+    ata = np.einsum("mwi,mw,mwj->mij", a, wt, a)
+    # unused powers: identity rows, so their coefficient solves to 0
+    ata += np.einsum("mi,ij->mij", ~used, np.eye(d1))
+    ata[:, 0, 0] += wt.sum(-1) == 0  # an empty window: c = 0 rather than a singular system
+    atb = np.einsum("mwi,mw,mwc->mic", a, wt, np.where(mask[..., None], pos, 0.0))
+    return np.linalg.solve(ata, atb)
+
+
+def local_fit(
+    position: np.ndarray,
+    centres: np.ndarray,
+    *,
+    half_window: int = 2,
+    order: int = 2,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Position, velocity and acceleration of every track at the (fractional) frames
+    ``centres`` from a polynomial of degree ``order`` fitted to the samples within
+    ``|frame - centre| ≤ half_window``.
+
+    Args:
+        position: (n_tracks, n_frames, 3) mm, NaN where absent.
+        centres: (C,) frames (e.g. ``arange(n_frames)``, or ``arange(n_frames - 1) + 0.5`` for
+            frame pairs).
+
+    Returns:
+        position (n_tracks, C, 3) mm, velocity mm/frame and acceleration mm/frame² (zero for
+        ``order < 2``); NaN where the window holds fewer than ``order + 1`` samples or the
+        track is absent at the frames next to the centre (no extrapolation).
+    """
+    position = np.asarray(position, float)
+    n, f = position.shape[:2]
+    centres = np.asarray(centres, float)
+    c = len(centres)
+    # the window's frames, gathered (C, W): floor(centre) - h … floor(centre) + h + 1
+    frames = np.floor(centres)[:, None].astype(int) + np.arange(-half_window, half_window + 2)
+    tau = frames - centres[:, None]
+    inside = (frames >= 0) & (frames < f) & (np.abs(tau) <= half_window + 1e-9)
+    win = position[:, np.clip(frames, 0, f - 1)]  # (n, C, W, 3)
+    mask = np.all(np.isfinite(win), axis=-1) & inside[None]
+    near = np.abs(tau) < 1.0 - 1e-9  # the frames next to the centre (itself if integral)
+    here = np.all(mask | ~near[None], axis=-1)
+    ok = here & (mask.sum(-1) >= order + 1)
+    w = frames.shape[1]
+    coef = poly_fit(
+        np.broadcast_to(tau[None], (n, c, w)).reshape(n * c, w),
+        win.reshape(n * c, w, 3),
+        (mask & ok[..., None]).reshape(n * c, w),
+        order,
+    ).reshape(n, c, order + 1, 3)
+    nan = np.where(ok[..., None], 1.0, np.nan)
+    acc = 2 * coef[:, :, 2] if order >= 2 else np.zeros_like(coef[:, :, 0])
+    return coef[:, :, 0] * nan, coef[:, :, 1] * nan, acc * nan
+
+
+def extrapolate(window: np.ndarray, ahead: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Predict each track ``ahead`` frames after the last sample of its window.
+
+    Args:
+        window: (M, W, 3) the last W frames of each track, mm, NaN where absent.
+        ahead: (M,) frames from the window's last frame to the predicted frame (≥ 1).
+        order: the polynomial degree, lowered per track to ``samples - 1``.
+
+    Returns:
+        (M, 3) predicted positions mm, and (M,) the samples behind each prediction.
+    """
+    w = window.shape[1]
+    mask = np.all(np.isfinite(window), axis=-1)
+    count = mask.sum(-1)
+    tau = (np.arange(w) - (w - 1))[None, :] - np.asarray(ahead, float)[:, None]
+    deg = np.clip(np.minimum(order, count - 1), 0, None)
+    coef = poly_fit(tau, window, mask, deg)
+    return coef[:, 0], count
