@@ -24,6 +24,7 @@ COMMANDS = {
     "perspectives": "perspectives",
     "calibrate": "calibrate",
     "surface": "surface",
+    "track": "track",
     "run": "run",
 }
 

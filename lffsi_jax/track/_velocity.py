@@ -34,7 +34,8 @@ def poly_fit(
     ata = np.einsum("mwi,mw,mwj->mij", a, wt, a)
     # unused powers: identity rows, so their coefficient solves to 0
     ata += np.einsum("mi,ij->mij", ~used, np.eye(d1))
-    ata[:, 0, 0] += wt.sum(-1) == 0  # an empty window: c = 0 rather than a singular system
+    # too few samples for the degree: c = 0 rather than a singular system (callers flag these)
+    ata += (wt.sum(-1) < deg + 1)[:, None, None] * np.eye(d1)
     atb = np.einsum("mwi,mw,mwc->mic", a, wt, np.where(mask[..., None], pos, 0.0))
     return np.linalg.solve(ata, atb)
 
