@@ -12,8 +12,8 @@ memory-mapped, so the resident memory of the process is bounded by the block req
 file counts towards RSS). Compressed TIFFs are decoded frame by frame (``read_pixels`` then decodes
 every frame: correct but slow; prefer uncompressed stacks for out-of-core work).
 
-Writers (:class:`StackWriter`) create a contiguous uncompressed multi-page TIFF (or ``.npy``) under a
-temporary name in the destination folder, accept frame blocks or pixel blocks, and only
+Writers (:class:`StackWriter`) create a contiguous uncompressed multi-page TIFF (or ``.npy``)
+under a temporary name in the destination folder, accept frame blocks or pixel blocks, and only
 ``commit()`` renames it into place: a failure leaves nothing half-written behind.
 """
 
@@ -261,8 +261,9 @@ def open_stack(path: str | Path | np.ndarray) -> Stack:
             shape, dt, loc, raw = _tiff_frames(f)
             if shape[0] != 1 or shape[1:] != first_shape[1:] or dt != dtype:
                 raise ValueError(
-                    f"{f}: frame of shape {shape[1:]} {dt} (x{shape[0]}) differs from {files[0].name}'s "
-                    f"{first_shape[1:]} {dtype}; all frames in {path} must be single 2D images of one shape"
+                    f"{f}: frame of shape {shape[1:]} {dt} (x{shape[0]}) differs from "
+                    f"{files[0].name}'s {first_shape[1:]} {dtype}; all frames in {path} must be "
+                    "single 2D images of one shape"
                 )
             locs += loc
             all_raw &= raw
