@@ -1,10 +1,11 @@
 """The tracking stage's driver: particle frames → particles fitted in 3D → tracks → bins.
 
 Per frame, in the manner of Shake-The-Box: the active tracks are predicted into the frame
-(:class:`Linker`), their particles refined there through the camera model first
-(``refine_particles``), then new particles are sought in the frame (``locate_particles`` on its
-MART volume) away from the known ones, and all of them are linked. One road for ``lffsi track``,
-``lffsi run`` and notebooks; the inputs mirror ``flow.reconstruct_pairs``.
+(:class:`Linker`); the particles of those seen in two or more frames are refined there through
+the camera model first (``refine_particles``); then new particles are sought in the frame's
+MART volume (``locate_particles``) away from the known ones, and all of them are linked. One
+road for ``lffsi track``, ``lffsi run`` and notebooks; the inputs mirror
+``flow.reconstruct_pairs``.
 """
 
 from __future__ import annotations
@@ -108,6 +109,18 @@ def _fresh(new: np.ndarray, known: np.ndarray, radius: float) -> np.ndarray:
     return new[d > radius]
 
 
+def _distinct(xyz: np.ndarray, moved: np.ndarray, radius: float) -> np.ndarray:
+    """Mask (N,) of refined particles to keep: of two closer than ``radius`` mm (two predictions
+    drawn onto one particle: fits that converge agree far better than a voxel) the one that
+    moved less from its prediction."""
+    keep = np.ones(len(xyz), bool)
+    if len(xyz) > 1:
+        pairs = cKDTree(xyz).query_pairs(radius, output_type="ndarray")
+        i, j = pairs[:, 0], pairs[:, 1]
+        keep[np.where(moved[i] > moved[j], i, j)] = False
+    return keep
+
+
 def reconstruct_tracks(
     views_of: Callable[[int], np.ndarray] | Sequence,
     n_frames: int,
@@ -155,10 +168,13 @@ def reconstruct_tracks(
         known, pred = np.zeros((0, 3)), None
         if t > 0:
             pred = link.predict(t)
-            if len(pred[0]):
-                fit = refine(views, uv, proj, pred[1], settings.locate)
+            est = ~pred[3]  # tracks of two or more frames: a polynomial prediction to refine
+            if est.any():
+                fit = refine(views, uv, proj, pred[1][est], settings.locate)
                 xyz, ok = np.asarray(fit.xyz, float), np.asarray(fit.valid, bool)
-                ok &= np.linalg.norm(xyz - pred[1], axis=1) <= pred[2]
+                moved = np.linalg.norm(xyz - pred[1][est], axis=1)
+                ok &= moved <= pred[2][est]
+                ok[ok] = _distinct(xyz[ok], moved[ok], 0.5 * fs.voxel_mm)
                 known = xyz[ok]
         found = locate(views, uv, proj, settings.locate, volume=vol, grid=grid)
         new = np.asarray(found.xyz, float)[np.asarray(found.valid, bool)]

@@ -135,9 +135,9 @@ class Linker:
             return p
         return p[min(t - 1, len(p) - 1)]
 
-    def predict(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def predict(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Active tracks at frame ``t``: (ids (M,), predicted positions (M, 3) mm, search
-        radii (M,) mm)."""
+        radii (M,) mm, young (M,) bool: seen once, so predicted by the flow only)."""
         s = self.s
         ids = np.flatnonzero(t - self.last[: self.n] <= s.max_gap + 1)
         lo = max(0, t - s.fit_frames - s.max_gap)
@@ -162,7 +162,7 @@ class Linker:
                     disp = np.median(d[nn.reshape(len(last), k)], axis=1)
             pred[young] = last + steps * disp
         radius = np.where(young, s.init_radius_mm, s.search_radius_mm)
-        return ids, pred, radius
+        return ids, pred, radius, young
 
     def step(self, t: int, xyz: np.ndarray, prediction=None) -> None:
         """Link the detections ``xyz`` (N, 3) mm of frame ``t`` (frames in order from 0)."""
@@ -171,7 +171,7 @@ class Linker:
         if t == 0 or self.n == 0 or len(xyz) == 0:
             self._start(t, xyz)
             return
-        ids, pred, radius = prediction if prediction is not None else self.predict(t)
+        ids, pred, radius, _ = prediction if prediction is not None else self.predict(t)
         if len(ids) == 0:
             self._start(t, xyz)
             return

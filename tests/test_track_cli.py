@@ -1,0 +1,119 @@
+"""``lffsi track`` and its driver on a tiny rendered case, with a stand-in for the one-frame
+particle fit (a perfect locator: the true particles of the frame) so that the linking,
+binning and files are checked against the truth; clear errors for bad input."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lffsi_jax.cli.main import main
+from lffsi_jax.flow import RayProjector, particle_views
+from lffsi_jax.io.camera_file import save_camera
+from lffsi_jax.optics import crop, imperx_b6620
+
+CAM = crop(imperx_b6620(), 32, 32)
+U = np.array([-4.0, 0.0, 4.0], np.float32)
+UV = np.stack(np.meshgrid(U, U, indexing="xy"), -1).reshape(-1, 2)
+SHIFT = np.array([0.15, -0.1, 0.05])  # mm/frame
+F = 5
+
+
+class _Fit:
+    """The agreed ``ParticleFit`` fields the driver reads."""
+
+    def __init__(self, xyz):
+        self.xyz, self.valid = xyz, np.ones(len(xyz), bool)
+
+
+class _LocateSettings:
+    min_separation_vox = 2
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    d = tmp_path_factory.mktemp("track")
+    save_camera(CAM, d / "camera.toml")
+    box = jnp.array([[-1.5, 1.0], [-1.0, 1.5], [-0.8, 0.6]])
+    p0 = (
+        box[None, :, 0]
+        + jax.random.uniform(jax.random.key(5), (40, 3)) * (box[:, 1] - box[:, 0])[None]
+    )
+    truth = np.asarray(p0, float)[:, None] + np.arange(F)[None, :, None] * SHIFT
+    views = np.stack(
+        [
+            np.asarray(particle_views(RayProjector(CAM), UV, (32, 32), jnp.asarray(truth[:, t])))
+            for t in range(F)
+        ]
+    )
+    np.save(d / "views.npy", views)
+    return d, truth, views
+
+
+@pytest.fixture
+def perfect_fit(case, monkeypatch):
+    """FIT's API replaced by the truth: locate returns the frame's particles, refine moves each
+    prediction to the nearest true particle."""
+    import lffsi_jax.track._driver as driver
+
+    _, truth, views = case
+    calls = {"refine": 0}
+
+    def frame_of(v):
+        return int(np.argmin([np.abs(v - w).max() for w in views]))
+
+    def locate(v, uv, projector, settings, *, volume=None, grid=None, xyz0=None):
+        assert volume is not None and volume.shape == grid.shape  # the MART volume
+        return _Fit(truth[:, frame_of(v)])
+
+    def refine(v, uv, projector, xyz0, settings, *, intensity0=None):
+        calls["refine"] += 1
+        p = truth[:, frame_of(v)]
+        return _Fit(p[np.argmin(np.linalg.norm(xyz0[:, None] - p[None], axis=-1), 1)])
+
+    monkeypatch.setattr(driver, "_fit_api", lambda: (locate, refine, _LocateSettings))
+    return calls
+
+
+ARGS = ["--volume", "-1.6", "1.6", "-1.6", "1.6", "-1.2", "1.2", "--voxel", "0.1"]
+ARGS += ["--windows", "16", "--overlaps", "8", "--iterations", "2", "--quiet"]
+
+
+def test_cli_track_tiny_case(case, perfect_fit, capsys):
+    import pyvista as pv
+
+    from lffsi_jax.io.tracks import read_tracks
+
+    d, truth, _ = case
+    out = d / "out"
+    argv = ["track", str(d / "views.npy"), "--camera", str(d / "camera.toml"), "--out", str(out)]
+    rc = main([*argv, *ARGS])
+    assert rc == 0, capsys.readouterr().err
+    assert "wrote 40 tracks" in capsys.readouterr().out
+    assert perfect_fit["refine"] == F - 2  # established tracks are refined from frame 2 on
+    tracks, bins = read_tracks(out / "tracks.nc")
+    assert tracks.n_tracks == len(truth) and np.all(tracks.lengths() == F)
+    first = tracks.position[:, 0]
+    who = np.argmin(np.linalg.norm(first[:, None] - truth[None, :, 0], axis=-1), 1)
+    np.testing.assert_allclose(tracks.position, truth[who], atol=1e-5)  # float32 on disk
+    filled = bins.count > 0
+    assert filled.sum() > 0 and bins.count.sum() <= len(truth) * (F - 1)
+    np.testing.assert_allclose(bins.velocity[filled], np.broadcast_to(SHIFT, (filled.sum(), 3)))
+    assert pv.read(out / "tracks.vtp").n_lines == len(truth)
+
+
+def test_cli_track_help_and_bad_inputs(case, perfect_fit, capsys, tmp_path):
+    with pytest.raises(SystemExit) as ex:
+        main(["track", "--help"])
+    assert ex.value.code == 0 and "tracks.nc" in capsys.readouterr().out
+    d, _, views = case
+    cam = ["--camera", str(d / "camera.toml"), "--out", str(tmp_path / "o")]
+    assert main(["track", str(tmp_path / "missing.npy"), *cam, *ARGS]) == 1
+    assert "no such file" in capsys.readouterr().err
+    assert main(["track", str(d / "views.npy"), *cam, *ARGS, "--search-radius", "-1"]) == 1
+    assert "--search-radius must be > 0" in capsys.readouterr().err
+    np.save(tmp_path / "one.npy", views[:1])
+    assert main(["track", str(tmp_path / "one.npy"), *cam, *ARGS]) == 1
+    assert "at least two frames" in capsys.readouterr().err
