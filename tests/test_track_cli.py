@@ -117,3 +117,18 @@ def test_cli_track_help_and_bad_inputs(case, perfect_fit, capsys, tmp_path):
     np.save(tmp_path / "one.npy", views[:1])
     assert main(["track", str(tmp_path / "one.npy"), *cam, *ARGS]) == 1
     assert "at least two frames" in capsys.readouterr().err
+
+
+def test_run_config_tracking_section(tmp_path):
+    from lffsi_jax.pipeline._config import load_run_config, track_settings
+
+    cfg, _, _ = load_run_config()
+    assert cfg.tracking.enabled is False  # off by default until the accuracy holds
+    (tmp_path / "on.toml").write_text("[tracking]\nenabled = true\nsearch_radius_mm = 0.2\n")
+    cfg, _, _ = load_run_config(tmp_path / "on.toml")
+    assert cfg.tracking.enabled and track_settings(cfg).search_radius_mm == 0.2
+    for bad, word in (("search_radius_mm = -1", "search_radius_mm"), ("radius = 1", "radius")):
+        (tmp_path / "bad.toml").write_text(f"[tracking]\n{bad}\n")
+        with pytest.raises(ValueError, match=word) as err:
+            load_run_config(tmp_path / "bad.toml")
+        assert "bad.toml" in str(err.value) and "tracking" in str(err.value)

@@ -168,6 +168,19 @@ class FsiCfg(_Strict):
     continuity: bool = False  # also estimate w = −∫ ∂u/∂x dz (∂v/∂y = 0)
 
 
+class TrackingCfg(_Strict):
+    """Particle tracking after the flow (``track.reconstruct_tracks``): off by default until its
+    accuracy holds (issue 16); writes ``tracks.nc`` and ``tracks.vtp`` into the run folder."""
+
+    enabled: bool = False
+    predictor: Literal["piv", "tracks"] = "piv"  # what starts new tracks: the run's PIV field
+    search_radius_mm: float = Field(default=0.3, gt=0)  # from a track's polynomial prediction
+    init_radius_mm: float = Field(default=0.8, gt=0)  # for tracks seen once
+    fit_frames: int = Field(default=4, ge=2)  # frames behind the prediction (Shake-The-Box: 4)
+    max_gap: int = Field(default=1, ge=0)  # missing frames bridged
+    min_length: int = Field(default=4, ge=2)  # shorter tracks: ghosts, left out of the bins
+
+
 class ComputeCfg(_Strict):
     """Where the per-frame tasks run: "local" (an embedded Dask LocalCluster of ``workers``
     processes), "synchronous" (this process) or a scheduler address "tcp://host:8786"."""
@@ -203,6 +216,7 @@ class RunConfig(_Strict):
     surface: SurfaceCfg = SurfaceCfg()
     flow: FlowCfg = FlowCfg()
     fsi: FsiCfg = FsiCfg()
+    tracking: TrackingCfg = TrackingCfg()
     compute: ComputeCfg = ComputeCfg()
     output: OutputCfg = OutputCfg()
 
@@ -285,6 +299,20 @@ def flow_settings(cfg: RunConfig, calibration):
         ):
             msg = msg.replace(key, name)
         raise ValueError(msg) from None
+
+
+def track_settings(cfg: RunConfig):
+    """The run's ``track.TrackSettings`` (linking) from ``[tracking]``."""
+    from lffsi_jax.track import TrackSettings
+
+    t = cfg.tracking
+    return TrackSettings(
+        search_radius_mm=t.search_radius_mm,
+        init_radius_mm=t.init_radius_mm,
+        fit_frames=t.fit_frames,
+        max_gap=t.max_gap,
+        min_length=t.min_length,
+    )
 
 
 def recompose_settings(cfg: RunConfig):

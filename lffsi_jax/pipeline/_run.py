@@ -257,6 +257,14 @@ def run_pipeline(
     run_tasks(ctx, todo, scheduler=scheduler, workers=workers, quiet=quiet)
     _span("frames", t)
 
+    if cfg.tracking.enabled:  # after the flow (its field starts new tracks)
+        from lffsi_jax.pipeline._tracking import track_stage
+
+        t = time.perf_counter()
+        h_track = stage_hash("tracks", keys, cfg.tracking.model_dump())
+        track_stage(cfg, ctx, cal, store, n, h_track, force, lambda m: _log(quiet, m))
+        _span("tracking", t)
+
     t = time.perf_counter()
     h_out = stage_hash(
         "outputs",
