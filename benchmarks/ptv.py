@@ -1,0 +1,228 @@
+"""Issue 16 acceptance: plenoptic particle tracking (PTV) against MART + PIV on the Section 5.2
+vortex ring (``studies.StudyConfig``: 120² lenslets, 81 views, 0.15 mm voxels; one seeding
+advected through ``--frames`` frames, no structure).
+
+    python benchmarks/ptv.py [--small] [--frames 8]
+
+Rows (std of the u, v, w error against the analytic ring, mm/frame | microlenses, on the
+interior PIV vectors of the same frame pairs; tracks: their bins with at least one point):
+
+* ideal: 3D PIV of Gaussian-particle volumes at the true positions (the paper's ideal solution);
+* MART + PIV: the views → MART → 3D PIV (``flow``);
+* tracks of the true positions: ``link_tracks`` + ``bin_tracks`` on the exact particles (what
+  the linking, the track fit and the binning alone leave);
+* PTV: ``track.reconstruct_tracks`` on the views (particle fit through the camera model, then
+  linking and binning), with the MART + PIV field as the predictor of new particles; needs the
+  one-frame fit (``track.locate_particles``), skipped with a note where it is missing.
+
+Goal (issue 16): w error std of PTV ≤ 0.5× MART + PIV's, u and v no worse.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def _errors(vel, points, ring, keep, pitch) -> dict:
+    """Std of (vel − ring) over the ``keep`` mask, mm/frame and microlenses."""
+    true = np.asarray(ring.velocity(points))
+    err = (np.asarray(vel) - true)[keep]
+    std = err.std(axis=0)
+    return {"std_mm": std, "std_microlens": std / pitch, "n": int(err.shape[0])}
+
+
+def _interior(shape) -> np.ndarray:
+    m = np.zeros(shape, bool)
+    m[1:-1, 1:-1, 1:-1] = True
+    return m
+
+
+def _row(name, r):
+    cells = [f"{a:.4f} \\| {b:.3f}" for a, b in zip(r["std_mm"], r["std_microlens"], strict=True)]
+    print(f"| {name} | {' | '.join(cells)} | {r['n']} |", flush=True)
+
+
+def main():
+    import jax
+    import jax.numpy as jnp
+    from _common import machine
+
+    import lffsi_jax.track as track
+    from lffsi_jax.flow import (
+        FlowSeries,
+        RayProjector,
+        VolumeGrid,
+        fit_geometry,
+        flow_settings,
+        mart,
+        particle_volume,
+        volume_piv,
+    )
+    from lffsi_jax.studies._vortex_ring import StudyConfig, _render, _trajectories
+    from lffsi_jax.synth import VortexRing
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--small", action="store_true", help="80² lenslets, 25 views, ±5×5×3 mm")
+    ap.add_argument("--frames", type=int, default=8, help="frames of the tracked sequence")
+    args = ap.parse_args()
+    cfg = StudyConfig(seeding=0, n_frames=args.frames, pairs=tuple(range(args.frames - 1)))
+    if args.small:
+        cfg = StudyConfig(
+            lenslets=80,
+            volume=(-5.0, 5.0, -5.0, 5.0, -3.0, 3.0),
+            views_per_side=5,
+            views_per_block=5,
+            ring_radius=2.5,
+            ring_core=1.0,
+            circulation=1.0,
+            windows=(24, 16),
+            overlaps=(12, 8),
+            seeding=0,
+            n_frames=args.frames,
+            pairs=tuple(range(args.frames - 1)),
+        )
+    print(machine())
+    print(f"config: {cfg}")
+    camera, uv = cfg.camera(), cfg.uv()
+    vs = (camera.lattice.n_t, camera.lattice.n_s)
+    grid = VolumeGrid.from_bounds(cfg.volume, cfg.voxel)
+    proj = RayProjector(camera)
+    ring = VortexRing(
+        (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), cfg.ring_radius, cfg.ring_core, cfg.circulation
+    )
+    box = np.asarray(cfg.volume, float).reshape(3, 2) + np.array([[-1.0, 1.0]] * 3)
+    n = round(cfg.density_mm3 * np.prod(box[:, 1] - box[:, 0]))
+    kp, kt = jax.random.split(jax.random.key(0))
+    pos = _trajectories(ring, kp, n, jnp.asarray(box), cfg.n_frames, 0).astype(jnp.float32)
+    peak = 1.0 / (2 * np.pi * cfg.sigma_px**2)
+    frames = jnp.arange(cfg.n_frames)
+    views = _render(
+        proj,
+        jnp.asarray(uv),
+        jnp.arange(len(uv)),
+        vs,
+        pos,
+        jnp.ones(pos.shape[:2]),
+        frames,
+        kt,
+        cfg.noise,
+        peak,
+        cfg.sigma_px,
+    )
+    thr = cfg.threshold * cfg.noise * peak
+    pitch = float(camera.object_pitch)
+    print(f"{n} particles, {cfg.n_frames} frames, grid {grid.shape}, {len(uv)} views of {vs}")
+
+    t = time.perf_counter()
+    geom = fit_geometry(proj, grid, uv, vs)
+    vols = [
+        mart(
+            geom,
+            jnp.maximum(views[f] - thr, 0.0),
+            iterations=cfg.iterations,
+            relaxation=cfg.relaxation,
+            views_per_block=cfg.views_per_block,
+        ).volume
+        for f in range(cfg.n_frames)
+    ]
+    fields = [volume_piv(vols[p], vols[p + 1], grid, cfg.windows, cfg.overlaps) for p in cfg.pairs]
+    t_piv = time.perf_counter() - t
+    ideal = [
+        volume_piv(
+            particle_volume(grid, pos[p]),
+            particle_volume(grid, pos[p + 1]),
+            grid,
+            cfg.windows,
+            cfg.overlaps,
+        )
+        for p in cfg.pairs
+    ]
+    f0 = fields[0]
+    pts = np.asarray(f0.points())
+    inner = _interior(pts.shape[:3])
+
+    def piv_errors(fs):
+        vel = np.stack([np.asarray(f.velocity) for f in fs])
+        keep = np.broadcast_to(inner, vel.shape[:4])
+        return _errors(vel, np.broadcast_to(pts, vel.shape), ring, keep, pitch)
+
+    rows = {"ideal": piv_errors(ideal), "MART + PIV": piv_errors(fields)}
+
+    def track_errors(bins):
+        keep = (bins.count > 0) & inner[None]
+        return _errors(bins.velocity, np.broadcast_to(pts, bins.velocity.shape), ring, keep, pitch)
+
+    b = np.asarray(grid.bounds())
+    inside = [np.asarray(p)[np.all((p >= b[:, 0]) & (p <= b[:, 1]), 1)] for p in np.asarray(pos)]
+    true_tracks = track.link_tracks(inside, track.TrackSettings())
+    rows["tracks of the true positions"] = track_errors(track.bin_tracks(true_tracks, f0))
+    stats = {"tracks of the true positions": true_tracks.statistics(4)}
+    t_ptv = None
+    if hasattr(track, "locate_particles"):
+        fs = flow_settings(
+            camera,
+            raw=False,
+            n_views=len(uv),
+            volume_mm=cfg.volume,
+            voxel_mm=cfg.voxel,
+            iterations=cfg.iterations,
+            relaxation=cfg.relaxation,
+            views_per_block=cfg.views_per_block,
+            windows=cfg.windows,
+            overlaps=cfg.overlaps,
+            threshold=thr,
+        )
+        settings = track.tracking_settings(camera, raw=False, n_views=len(uv), **vars_of(fs))
+        series = FlowSeries(fields, grid, fs)
+        t = time.perf_counter()
+        res = track.reconstruct_tracks(
+            lambda i: np.asarray(views[i]), cfg.n_frames, uv, camera, settings, flow=series
+        )
+        t_ptv = time.perf_counter() - t
+        rows["PTV (fit + tracks)"] = track_errors(res.bins)
+        stats["PTV (fit + tracks)"] = res.statistics
+        zerr = _position_errors(res.positions, np.asarray(pos), pitch)
+        print(f"PTV per-particle position error std (x, y, z), microlenses: {zerr}")
+    else:
+        print("PTV row skipped: lffsi_jax.track has no locate_particles (the fit is not merged)")
+    print(
+        f"\nstd of the velocity error, mm/frame | microlenses (1 microlens = {pitch:.3f} mm); "
+        f"{len(cfg.pairs)} pairs"
+    )
+    print("| case | u | v | w | vectors |\n|---|---|---|---|---|")
+    for name, r in rows.items():
+        _row(name, r)
+    ratio = rows.get("PTV (fit + tracks)", rows["tracks of the true positions"])["std_mm"]
+    ratio = ratio / rows["MART + PIV"]["std_mm"]
+    print(f"error std / MART + PIV's (u, v, w): {np.round(ratio, 3)}")
+    for name, s in stats.items():
+        print(
+            f"{name}: {s['n_tracks']} tracks, mean length {s['mean_length']:.2f} frames, "
+            f"unmatched {s['unmatched_fraction']:.3f}, ghosts {s['ghost_fraction']:.3f}"
+        )
+    print(f"wall: MART + PIV {t_piv:.0f} s" + (f", PTV {t_ptv:.0f} s" if t_ptv else ""))
+
+
+def vars_of(settings) -> dict:
+    """The fields of a ``FlowSettings`` as keyword overrides."""
+    return {k: getattr(settings, k) for k in settings.__dataclass_fields__}
+
+
+def _position_errors(found, truth, pitch) -> np.ndarray:
+    """Std of (found − nearest true particle) per axis over all frames, microlenses."""
+    from scipy.spatial import cKDTree
+
+    errs = []
+    for f, p in enumerate(found):
+        if len(p):
+            _, j = cKDTree(truth[f]).query(p)
+            errs.append(p - truth[f][j])
+    e = np.concatenate(errs) if errs else np.zeros((0, 3))
+    return np.round(e.std(axis=0) / pitch, 3)
+
+
+if __name__ == "__main__":
+    main()
