@@ -64,11 +64,11 @@ def perfect_fit(case, monkeypatch):
     def frame_of(v):
         return int(np.argmin([np.abs(v - w).max() for w in views]))
 
-    def locate(v, uv, projector, settings, *, volume=None, grid=None, xyz0=None):
+    def locate(v, uv, projector, settings, *, volume=None, grid=None, xyz0=None, resample=1):
         assert volume is not None and volume.shape == grid.shape  # the MART volume
         return _Fit(truth[:, frame_of(v)])
 
-    def refine(v, uv, projector, xyz0, settings, *, intensity0=None):
+    def refine(v, uv, projector, xyz0, settings, *, intensity0=None, resample=1):
         calls["refine"] += 1
         p = truth[:, frame_of(v)]
         return _Fit(p[np.argmin(np.linalg.norm(xyz0[:, None] - p[None], axis=-1), 1)])
@@ -132,3 +132,32 @@ def test_run_config_tracking_section(tmp_path):
         with pytest.raises(ValueError, match=word) as err:
             load_run_config(tmp_path / "bad.toml")
         assert "bad.toml" in str(err.value) and "tracking" in str(err.value)
+
+
+def test_driver_with_a_flow_predictor_bins_on_its_grid(case, perfect_fit):
+    from lffsi_jax.flow import VectorField
+    from lffsi_jax.track import TrackSettings, reconstruct_tracks, tracking_settings
+
+    _, truth, views = case
+    x, y, z = np.linspace(-1.2, 1.2, 4), np.linspace(-1.2, 1.2, 4), np.linspace(-0.8, 0.8, 3)
+    shape = (3, 4, 4)
+    field = VectorField(
+        x, y, z, np.broadcast_to(SHIFT, (*shape, 3)), np.ones(shape), np.ones(shape, bool)
+    )
+    s = tracking_settings(
+        CAM,
+        raw=False,
+        n_views=len(UV),
+        volume_mm=(-1.6, 1.6, -1.6, 1.6, -1.2, 1.2),
+        voxel_mm=0.1,
+        iterations=2,
+        windows=(16,),
+        overlaps=(8,),
+        link=TrackSettings(init_radius_mm=0.05),  # only a good predictor links frame 1
+    )
+    res = reconstruct_tracks(list(views), F, UV, CAM, s, flow=field)
+    assert res.tracks.n_tracks == len(truth) and np.all(res.tracks.lengths() == F)
+    np.testing.assert_allclose(res.bins.x, x)
+    filled = res.bins.count > 0
+    np.testing.assert_allclose(res.bins.velocity[filled], np.broadcast_to(SHIFT, (filled.sum(), 3)))
+    assert res.statistics["unmatched_fraction"] == 0 and len(res.positions) == F

@@ -150,7 +150,7 @@ def reconstruct_tracks(
     if first.ndim != 3:
         raise ValueError(f"{name}: each frame's views must be (K, n_t, n_s), got {first.shape}")
     fs = settings.flow
-    grid, geom, _ = flow_geometry(lines_of_sight, fs, uv, first.shape[1:])
+    grid, geom, resample = flow_geometry(lines_of_sight, fs, uv, first.shape[1:])
     proj = _projector(lines_of_sight)
     uv = np.asarray(uv, np.float32)
     bg = background(get, n_frames, fs.background)
@@ -170,13 +170,13 @@ def reconstruct_tracks(
             pred = link.predict(t)
             est = ~pred[3]  # tracks of two or more frames: a polynomial prediction to refine
             if est.any():
-                fit = refine(views, uv, proj, pred[1][est], settings.locate)
+                fit = refine(views, uv, proj, pred[1][est], settings.locate, resample=resample)
                 xyz, ok = np.asarray(fit.xyz, float), np.asarray(fit.valid, bool)
                 moved = np.linalg.norm(xyz - pred[1][est], axis=1)
                 ok &= moved <= pred[2][est]
                 ok[ok] = _distinct(xyz[ok], moved[ok], 0.5 * fs.voxel_mm)
                 known = xyz[ok]
-        found = locate(views, uv, proj, settings.locate, volume=vol, grid=grid)
+        found = locate(views, uv, proj, settings.locate, volume=vol, grid=grid, resample=resample)
         new = np.asarray(found.xyz, float)[np.asarray(found.valid, bool)]
         xyz = np.concatenate([known, _fresh(new, known, same)])
         positions.append(xyz)
