@@ -22,10 +22,10 @@ F = 5
 
 
 class _Fit:
-    """The agreed ``ParticleFit`` fields the driver reads."""
+    """The agreed ``ParticleFit`` fields the driver reads (JAX arrays, as the fit returns)."""
 
     def __init__(self, xyz):
-        self.xyz, self.valid = xyz, np.ones(len(xyz), bool)
+        self.xyz, self.valid = jnp.asarray(xyz, jnp.float32), jnp.ones(len(xyz), bool)
 
 
 class _LocateSettings:
@@ -100,7 +100,8 @@ def test_cli_track_tiny_case(case, perfect_fit, capsys):
     np.testing.assert_allclose(tracks.position, truth[who], atol=1e-5)  # float32 on disk
     filled = bins.count > 0
     assert filled.sum() > 0 and bins.count.sum() <= len(truth) * (F - 1)
-    np.testing.assert_allclose(bins.velocity[filled], np.broadcast_to(SHIFT, (filled.sum(), 3)))
+    want = np.broadcast_to(SHIFT, (filled.sum(), 3))
+    np.testing.assert_allclose(bins.velocity[filled], want, atol=1e-5)  # float32 positions
     assert pv.read(out / "tracks.vtp").n_lines == len(truth)
 
 
@@ -159,5 +160,6 @@ def test_driver_with_a_flow_predictor_bins_on_its_grid(case, perfect_fit):
     assert res.tracks.n_tracks == len(truth) and np.all(res.tracks.lengths() == F)
     np.testing.assert_allclose(res.bins.x, x)
     filled = res.bins.count > 0
-    np.testing.assert_allclose(res.bins.velocity[filled], np.broadcast_to(SHIFT, (filled.sum(), 3)))
+    want = np.broadcast_to(SHIFT, (filled.sum(), 3))
+    np.testing.assert_allclose(res.bins.velocity[filled], want, atol=1e-5)  # float32 fits
     assert res.statistics["unmatched_fraction"] == 0 and len(res.positions) == F

@@ -171,7 +171,7 @@ def reconstruct_tracks(
             est = ~pred[3]  # tracks of two or more frames: a polynomial prediction to refine
             if est.any():
                 fit = refine(views, uv, proj, pred[1][est], settings.locate, resample=resample)
-                xyz, ok = np.asarray(fit.xyz, float), np.asarray(fit.valid, bool)
+                xyz, ok = np.asarray(fit.xyz, float), np.array(fit.valid, bool)  # writable
                 moved = np.linalg.norm(xyz - pred[1][est], axis=1)
                 ok &= moved <= pred[2][est]
                 ok[ok] = _distinct(xyz[ok], moved[ok], 0.5 * fs.voxel_mm)
