@@ -41,9 +41,9 @@ def _fit_api():
 
 
 class TrackingSettings(eqx.Module):
-    """flow: the volume, voxel and MART of the detection volumes (``flow.FlowSettings``; its
-    background and threshold are removed from the views first); locate: the particle fit
-    (``LocateSettings``); link: :class:`TrackSettings`."""
+    """flow: the volume, voxel and MART of the detection volumes (``flow.FlowSettings``: its
+    background is removed from the views first, its threshold before MART only); locate: the
+    particle fit (``LocateSettings``); link: :class:`TrackSettings`."""
 
     flow: FlowSettings
     locate: object
@@ -156,6 +156,11 @@ def reconstruct_tracks(
     bg = background(get, n_frames, fs.background)
     locate, refine, _ = _fit_api()
     link = Linker(n_frames, settings.link, _predictor(flow))
+    lo, hi = np.asarray(grid.bounds(), float).T  # fits that leave the volume are dropped
+
+    def inside(xyz):
+        return np.all((xyz >= lo) & (xyz <= hi), axis=1)
+
     # a new particle this close to a refined one is the same particle
     same = float(settings.locate.min_separation_vox) * fs.voxel_mm
     positions = []
@@ -164,7 +169,9 @@ def reconstruct_tracks(
         raw = get(t)
         label = f"{name}: frame {t}"
         vol = reconstruct_volume(raw, geom, fs, background=bg, name=label)
-        views = np.maximum(np.asarray(raw, np.float32) - bg - fs.threshold, 0)
+        # the fit compares the views (static background removed, noise kept) with rendered
+        # particles; only MART gets them less the noise floor ``threshold``
+        views = np.asarray(raw, np.float32) - bg
         known, pred = np.zeros((0, 3)), None
         if t > 0:
             pred = link.predict(t)
@@ -173,11 +180,12 @@ def reconstruct_tracks(
                 fit = refine(views, uv, proj, pred[1][est], settings.locate, resample=resample)
                 xyz, ok = np.asarray(fit.xyz, float), np.array(fit.valid, bool)  # writable
                 moved = np.linalg.norm(xyz - pred[1][est], axis=1)
-                ok &= moved <= pred[2][est]
+                ok &= (moved <= pred[2][est]) & inside(xyz)
                 ok[ok] = _distinct(xyz[ok], moved[ok], 0.5 * fs.voxel_mm)
                 known = xyz[ok]
         found = locate(views, uv, proj, settings.locate, volume=vol, grid=grid, resample=resample)
-        new = np.asarray(found.xyz, float)[np.asarray(found.valid, bool)]
+        new = np.asarray(found.xyz, float)
+        new = new[np.asarray(found.valid, bool) & inside(new)]
         xyz = np.concatenate([known, _fresh(new, known, same)])
         positions.append(xyz)
         link.step(t, xyz, prediction=pred)
