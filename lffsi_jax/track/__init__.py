@@ -1,7 +1,11 @@
-"""Particle tracking (PTV): tracks over time, Eulerian bins of their velocities and the stage
-driver (the LINK half; the one-frame particle fit lives beside it)."""
+"""Particle tracking (PTV): 3D particle detection in MART volumes, position refinement by
+analysis-by-synthesis through the calibrated lines of sight, ghost culling by support across
+views (``detect_particles``, ``refine_particles``, ``locate_particles``); tracks over time
+(``link_tracks``, ``Tracks``), Eulerian bins of their velocities (``bin_tracks``) and the stage
+driver (``tracking_settings``, ``reconstruct_tracks``)."""
 
 from lffsi_jax.track._bin import TrackBins, bin_edges, bin_tracks
+from lffsi_jax.track._detect import detect_particles
 from lffsi_jax.track._driver import (
     TrackingSettings,
     TrackResult,
@@ -9,12 +13,17 @@ from lffsi_jax.track._driver import (
     reconstruct_tracks,
     tracking_settings,
 )
+from lffsi_jax.track._fit import ParticleFit, refine_particles
 from lffsi_jax.track._link import Linker, TrackSettings, assign, field_predictor, link_tracks
+from lffsi_jax.track._locate import locate_particles
+from lffsi_jax.track._settings import LocateSettings
 from lffsi_jax.track._tracks import Tracks
 from lffsi_jax.track._velocity import extrapolate, local_fit, poly_fit
 
 __all__ = [
     "Linker",
+    "LocateSettings",
+    "ParticleFit",
     "TrackBins",
     "TrackResult",
     "TrackSettings",
@@ -23,12 +32,15 @@ __all__ = [
     "assign",
     "bin_edges",
     "bin_tracks",
+    "detect_particles",
     "extrapolate",
     "field_predictor",
     "link_tracks",
     "local_fit",
+    "locate_particles",
     "piv_axes",
     "poly_fit",
     "reconstruct_tracks",
+    "refine_particles",
     "tracking_settings",
 ]
