@@ -138,7 +138,7 @@ def _corrupt(path, how: str, rng) -> None:
         path.write_text(json.dumps({"not": "a tiff"}))
 
 
-COMMANDS = ("surface", "flow", "separate", "perspectives")
+COMMANDS = ("surface", "flow", "separate", "perspectives", "track")
 
 
 @settings(max_examples=24)
@@ -173,6 +173,10 @@ def test_corrupted_frames_give_a_message_not_a_traceback(
         ],
         "separate": ["separate", str(bad), "--out", str(d / "o")],
         "perspectives": ["perspectives", str(bad), "--calibration", cal, "--out", str(d / "o")],
+        "track": [
+            *("track", str(bad), "--calibration", cal, "--out", str(d / "o"), "--quiet"),
+            *("--windows", "8", "--overlaps", "4"),
+        ],
     }[command]
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
