@@ -184,8 +184,12 @@ def main():
         t_ptv = time.perf_counter() - t
         rows["PTV (fit + tracks)"] = track_errors(res.bins)
         stats["PTV (fit + tracks)"] = res.statistics
-        zerr = _position_errors(res.positions, np.asarray(pos), pitch)
-        print(f"PTV per-particle position error std (x, y, z), microlenses: {zerr}")
+        std, med = _position_errors(res.positions, np.asarray(pos), pitch)
+        print(
+            f"PTV particles per frame {res.tracks.n_detected.tolist()} (true in the volume: "
+            f"{[len(p) for p in inside]}); position error to the nearest true particle "
+            f"(x, y, z), microlenses: std {std}, median |e| {med}"
+        )
     else:
         print("PTV row skipped: lffsi_jax.track has no locate_particles (the fit is not merged)")
     print(
@@ -211,8 +215,8 @@ def vars_of(settings) -> dict:
     return {k: getattr(settings, k) for k in settings.__dataclass_fields__}
 
 
-def _position_errors(found, truth, pitch) -> np.ndarray:
-    """Std of (found − nearest true particle) per axis over all frames, microlenses."""
+def _position_errors(found, truth, pitch) -> tuple[np.ndarray, np.ndarray]:
+    """Std and median |·| of (found − nearest true particle) per axis, microlenses."""
     from scipy.spatial import cKDTree
 
     errs = []
@@ -221,7 +225,7 @@ def _position_errors(found, truth, pitch) -> np.ndarray:
             _, j = cKDTree(truth[f]).query(p)
             errs.append(p - truth[f][j])
     e = np.concatenate(errs) if errs else np.zeros((0, 3))
-    return np.round(e.std(axis=0) / pitch, 3)
+    return np.round(e.std(axis=0) / pitch, 3), np.round(np.median(np.abs(e), 0) / pitch, 3)
 
 
 if __name__ == "__main__":
