@@ -139,7 +139,7 @@ def _corrupt(path, how: str, rng) -> None:
         path.write_text(json.dumps({"not": "a tiff"}))
 
 
-COMMANDS = ("surface", "flow", "separate", "perspectives")
+COMMANDS = ("surface", "flow", "separate", "perspectives", "track")
 
 
 @pytest.mark.parametrize("how", CORRUPTIONS)
@@ -171,6 +171,10 @@ def test_corrupted_frames_give_a_message_not_a_traceback(calibrated, tmp_path, c
         ],
         "separate": ["separate", str(bad), "--out", str(d / "o")],
         "perspectives": ["perspectives", str(bad), "--calibration", cal, "--out", str(d / "o")],
+        "track": [
+            *("track", str(bad), "--calibration", cal, "--out", str(d / "o"), "--quiet"),
+            *("--windows", "8", "--overlaps", "4"),
+        ],
     }[command]
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
