@@ -18,6 +18,7 @@ from lffsi_jax.flow import RayProjector, VolumeGrid, particle_views, particle_vo
 from lffsi_jax.optics import crop, imperx_b6620
 from lffsi_jax.track import LocateSettings, ParticleFit, locate_particles, refine_particles
 from lffsi_jax.track import _fit as fit_mod
+from lffsi_jax.track._colour import colour_groups
 from lffsi_jax.track._model import patch_pixels, project_views
 
 CAM = crop(imperx_b6620(), 32, 32)  # 0.154 mm lenslets in object space: views span ±2.5 mm
@@ -79,7 +80,7 @@ def test_covariance_matches_error_scatter(refine):
     z = []
     for k in range(30):
         v = VIEWS + noise * jax.random.normal(jax.random.key(k), VIEWS.shape)
-        f = refine(v, UV, PROJ, START, LocateSettings())
+        f = refine(v, UV, PROJ, START, LocateSettings(sweeps=2))  # isolated: 2 sweeps suffice
         z.append((np.asarray(f.xyz) - XYZ) / np.asarray(f.std()))
     z = np.concatenate(z)  # (180, 3)
     sd = z.std(axis=0)
@@ -119,6 +120,33 @@ def test_ghost_without_light_is_culled(refine):
     assert np.all(err <= np.array([2e-5, 2e-5, 5e-4])), err
 
 
+def test_duplicate_candidate_is_culled(refine):
+    """Two candidates on one particle (e.g. two maxima along an elongated MART particle): the
+    brighter takes its light, the other is invalid; the rest is unaffected."""
+    start = START.copy()
+    start[5] = XYZ[0] + np.float32([0.02, -0.02, 0.8])  # particle 5's own candidate is lost
+    views = particle_views(PROJ, UV, (32, 32), XYZ[:5], INTENSITY[:5], sigma_px=SIGMA, radius=4)
+    f = refine(views, UV, PROJ, start, LocateSettings())
+    valid = np.asarray(f.valid)
+    assert valid[:5].all() and not valid[5], valid
+    assert np.all(np.abs(np.asarray(f.xyz)[:5] - XYZ[:5]) <= np.array([2e-5, 2e-5, 5e-4]))
+
+
+def test_colour_groups_never_pair_overlapping_particles(rng):
+    st = rng.uniform(0, 30, (40, 1, 2)) + rng.uniform(-1, 1, (1, 9, 2))  # 40 particles, 9 views
+    order = rng.permutation(40)
+    groups = colour_groups(st, order, 4.0)
+    members = groups[groups < 40]
+    np.testing.assert_array_equal(np.sort(members), np.arange(40))  # each particle once
+    near = np.abs(st[:, None] - st[None]).max(-1).min(-1) <= 4.0  # overlap in some view
+    for g in groups:
+        m = g[g < 40]
+        assert not np.any(near[np.ix_(m, m)] & ~np.eye(len(m), dtype=bool))
+    assert groups.shape[0] % 8 == 0 and groups.shape[1] % 8 == 0
+    first = [g[g < 40][0] for g in groups if np.any(g < 40)]
+    assert first[0] == order[0]  # the brightest is fitted first
+
+
 def test_float_settings_do_not_recompile(refine):
     """New float values (σ start, support, light floor, sweeps) reuse the compiled fit (the
     module's guard raises on a retrace), and reach it."""
@@ -137,9 +165,10 @@ def test_residual_gradient_matches_finite_differences():
         pix = patch_pixels(st, 3)
         mask = jnp.ones(pix.shape[:2])
         data = jnp.asarray(np.asarray(VIEWS))[jnp.arange(25)[:, None], pix[..., 1], pix[..., 0]]
-        scale = jax.jit(lambda q: fit_mod._scales(PROJ, UV, q, 1))(p)
-        fn = fit_mod._residual_fn(PROJ, UV, 1, pix, mask, data, p, scale, 2.0, 0.7)
-        y = jnp.asarray([0.2, -0.3, 0.4, 1.1, 0.9], jnp.float64)
+        scale = jax.jit(lambda q: fit_mod._scales(PROJ, UV, q, 1, 2.0, 0.7))(p)
+        q = jnp.concatenate([p, jnp.asarray([2.0, 0.7])])
+        fn = fit_mod._residual_fn(PROJ, UV, 1, pix, mask, data, q, scale)
+        y = jnp.asarray([0.2, -0.3, 0.4, 0.1, -0.1], jnp.float64)
         jac = np.asarray(jax.jit(jax.jacfwd(fn))(y, None))
         h = 1e-5
         f = jax.jit(jax.vmap(fn, (0, None)))

@@ -4,9 +4,13 @@ perspective views on a fixed patch per view, through any ``flow.Projector`` (the
 model or a calibration's DLFC).
 
 Overlaps are handled Shake-The-Box style: in each of ``settings.sweeps`` sweeps every
-particle is fitted (all at once, vmapped) against the measured views minus the rendering of
-all *other* particles at their current parameters. The fit works in scaled parameters (one
-unit = one view pixel of image motion, per axis; intensity and σ relative to their start), so
+particle is fitted against the measured views minus the rendering of all *other* particles at
+their current parameters, one colour group at a time (``_colour.py``: particles of a group
+cannot overlap in any view and are fitted at once, vmapped; brightest first), which makes the
+sweeps a block coordinate descent on the joint misfit: duplicates and overlapping neighbours
+cannot oscillate, and a candidate whose light is taken by a brighter one fades and is culled.
+The fit works in scaled parameters (one
+unit = one view pixel of image motion, per axis; intensity and σ in units of their start), so
 the damping treats every parameter alike. The covariance of the position is
 ``(JᵀJ)⁻¹ · s²`` from the Jacobian at the solution, with ``s²`` the residual variance of the
 patch (``m − 5`` degrees of freedom), in mm².
@@ -22,10 +26,13 @@ import optimistix as optx
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from lffsi_jax.track._colour import colour_groups
 from lffsi_jax.track._model import gaussian, inside, patch_pixels, project_views, render, sample
 from lffsi_jax.track._settings import LocateSettings
 
 _RTOL = _ATOL = 1e-5  # LM stops when a step moves < 1e-5 px (scaled units) and f stalls
+SIGMA_RANGE = (0.4, 2.5)  # fitted image σ stays within these multiples of settings.sigma_px
+DUPLICATE_PX = 1.0  # two particles whose images lie closer than this in every view: one
 
 
 class ParticleFit(eqx.Module):
@@ -54,19 +61,23 @@ class ParticleFit(eqx.Module):
         return jnp.sqrt(jnp.diagonal(self.covariance, axis1=-2, axis2=-1))
 
 
-def _scales(projector, uv, xyz, resample):
-    """mm of motion per view pixel of image motion along x, y, z (RMS over the views)."""
+def _scales(projector, uv, xyz, resample, i_ref, s_ref):
+    """Parameter scales ``(5,)``: mm of motion per view pixel of image motion along x, y, z
+    (RMS over the views), the reference intensity and σ."""
     jac = jax.jacfwd(lambda p: project_views(projector, uv, p, resample))(xyz)  # (K, 2, 3)
-    return 1.0 / jnp.maximum(jnp.sqrt(jnp.mean(jnp.sum(jac**2, axis=1), axis=0)), 1e-6)
+    mm = 1.0 / jnp.maximum(jnp.sqrt(jnp.mean(jnp.sum(jac**2, axis=1), axis=0)), 1e-6)
+    return jnp.concatenate([mm, jnp.stack([i_ref, s_ref])])
 
 
-def _residual_fn(projector, uv, resample, pix, mask, data, xyz, scale, i0, s0):
-    """Scaled parameters ``y (5,)`` → patch residual (model − data) / peak, ``(K·W²,)``."""
-    peak = i0 / (2 * jnp.pi * s0**2)
+def _residual_fn(projector, uv, resample, pix, mask, data, q, scale):
+    """Scaled parameters ``y (5,)`` (the physical ones ``q + y · scale``: x, y, z mm, intensity,
+    σ px) → patch residual (model − data) / reference peak, ``(K·W²,)``."""
+    peak = scale[3] / (2 * jnp.pi * scale[4] ** 2)
 
     def fn(y, _):
-        st = project_views(projector, uv, xyz + y[:3] * scale, resample)
-        model = gaussian(pix, st[:, None, :], i0 * y[3], s0 * y[4])
+        p = q + y * scale
+        st = project_views(projector, uv, p[:3], resample)
+        model = gaussian(pix, st[:, None, :], p[3], p[4])
         return ((model - data) * mask).ravel() / peak
 
     return fn
@@ -84,73 +95,118 @@ def _all_st(projector, uv, xyz, resample):
     return jax.vmap(lambda p: project_views(projector, uv, p, resample))(xyz)
 
 
-def _sweep(state, views, uv, projector, scales, settings: LocateSettings, resample: int):
-    xyz, inten, sig = state
-    st = _all_st(projector, uv, xyz, resample)
-    total = render(st, inten, sig, views.shape[1:], settings.radius)
+def duplicates(st: Float[Array, "N K 2"], brightness: Float[Array, " N"]) -> Bool[Array, " N"]:
+    """True for the dimmer of any two particles whose images lie within ``DUPLICATE_PX`` of each
+    other in every view (the views cannot tell them apart: one particle seen twice, such as two
+    maxima along one elongated MART particle); ties: the later one."""
+    n = st.shape[0]
+    idx = jnp.arange(n)
+
+    def one(p):
+        d = jnp.max(jnp.abs(st - st[p][None]), axis=(1, 2))  # (N,) largest offset over views, px
+        brighter = (brightness > brightness[p]) | ((brightness == brightness[p]) & (idx < p))
+        return jnp.any((d < DUPLICATE_PX) & brighter & (idx != p))
+
+    return lax.map(one, idx)
+
+
+def _fit_group(q, idx, views, uv, projector, scales, settings: LocateSettings, resample, dup):
+    """Fit the particles ``idx (G,)`` (``N``: padding) of one colour against the views minus
+    all the other particles ``q (N, 5)``. A fit moves a particle's image by at most one view
+    pixel per axis (a trust region against runaway fits of ghosts); the intensity stays ≥ 0
+    and σ within ``SIGMA_RANGE`` × ``settings.sigma_px``; duplicates ``dup`` stay as they are."""
+    st = _all_st(projector, uv, q[:, :3], resample)
+    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius)
     solver = optx.LevenbergMarquardt(rtol=_RTOL, atol=_ATOL)
-    y0 = jnp.asarray([0.0, 0.0, 0.0, 1.0, 1.0], jnp.float32)
+    lo, hi = SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px
+    safe = jnp.minimum(idx, q.shape[0] - 1)
 
-    def one(p, st_p, i_p, s_p, scale):
-        pix, mask, data = _patches(views, total, st_p, i_p, s_p, settings.radius)
-        fn = _residual_fn(projector, uv, resample, pix, mask, data, p, scale, i_p, s_p)
+    def one(q_p, st_p, scale, skip):
+        pix, mask, data = _patches(views, total, st_p, q_p[3], q_p[4], settings.radius)
+        fn = _residual_fn(projector, uv, resample, pix, mask, data, q_p, scale)
+        y0 = jnp.zeros(5, jnp.float32)
         y = optx.least_squares(fn, solver, y0, max_steps=settings.iterations, throw=False).value
-        return p + y[:3] * scale, i_p * y[3], jnp.abs(s_p * y[4])
+        new = q_p + jnp.concatenate([jnp.clip(y[:3], -1.0, 1.0), y[3:]]) * scale
+        new = jnp.concatenate([new[:3], jnp.maximum(new[3:4], 0.0), jnp.clip(new[4:], lo, hi)])
+        return jnp.where(skip, q_p, new)
 
-    return jax.vmap(one)(xyz, st, inten, sig, scales)
+    new = jax.vmap(one)(q[safe], st[safe], scales[safe], dup[safe])
+    return q.at[idx].set(new, mode="drop")
 
 
-def _finish(state, views, uv, projector, scales, settings: LocateSettings, resample: int):
-    """Covariance, residual and support of the particles at their final parameters."""
-    xyz, inten, sig = state
-    st = _all_st(projector, uv, xyz, resample)
-    total = render(st, inten, sig, views.shape[1:], settings.radius)
+def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample: int, dup):
+    """Covariance, residual and support of the particles at their final parameters; duplicates
+    (``dup``, and those that converged onto a brighter particle) are invalid."""
+    st = _all_st(projector, uv, q[:, :3], resample)
+    dup = dup | duplicates(st, q[:, 3])
+    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius)
     vmax = jnp.max(views, axis=(1, 2))
     need = settings.views_needed(views.shape[0])
+    lo, hi = SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px
 
-    def one(p, st_p, i_p, s_p, scale):
-        pix, mask, data = _patches(views, total, st_p, i_p, s_p, settings.radius)
-        fn = _residual_fn(projector, uv, resample, pix, mask, data, p, scale, i_p, s_p)
-        y = jnp.asarray([0.0, 0.0, 0.0, 1.0, 1.0], jnp.float32)
+    def one(q_p, st_p, scale):
+        pix, mask, data = _patches(views, total, st_p, q_p[3], q_p[4], settings.radius)
+        fn = _residual_fn(projector, uv, resample, pix, mask, data, q_p, scale)
+        y = jnp.zeros(5, jnp.float32)
         r = fn(y, None)
         jac = jax.jacfwd(fn)(y, None)  # (m, 5), scaled units
         m = jnp.sum(mask)
         s2 = jnp.sum(r**2) / jnp.maximum(m - 5.0, 1.0)
-        cov_y = jnp.linalg.inv(jac.T @ jac)[:3, :3] * s2
-        cov = cov_y * scale[:, None] * scale[None, :]
-        peak = i_p / (2 * jnp.pi * s_p**2)
+        cov = jnp.linalg.inv(jac.T @ jac)[:3, :3] * s2 * scale[:3, None] * scale[None, :3]
+        peak = q_p[3] / (2 * jnp.pi * q_p[4] ** 2)
         own = data[:, data.shape[1] // 2]  # at the projection, the other particles removed
         ok = (mask[:, mask.shape[1] // 2] > 0) & (own >= settings.support * peak)
         ok = ok & (own >= settings.min_light * vmax)
         support = jnp.sum(ok.astype(jnp.int32))
-        rms = jnp.sqrt(jnp.sum(r**2) / jnp.maximum(m, 1.0)) * peak
-        finite = jnp.all(jnp.isfinite(p)) & jnp.all(jnp.isfinite(cov))
+        rms = (
+            jnp.sqrt(jnp.sum(r**2) / jnp.maximum(m, 1.0)) * scale[3] / (2 * jnp.pi * scale[4] ** 2)
+        )
+        finite = jnp.all(jnp.isfinite(q_p)) & jnp.all(jnp.isfinite(cov))
         bright = peak >= settings.min_light * jnp.max(vmax)
-        valid = (support >= need) & bright & finite & jnp.all(jnp.diagonal(cov) > 0)
+        free = (q_p[4] > lo * 1.001) & (q_p[4] < hi * 0.999)  # σ not stuck at a bound
+        valid = (support >= need) & bright & free & finite & jnp.all(jnp.diagonal(cov) > 0)
         return cov, rms, support, valid
 
-    cov, rms, support, valid = jax.vmap(one)(xyz, st, inten, sig, scales)
-    return ParticleFit(xyz, inten, sig, cov, rms, support, valid)
+    cov, rms, support, valid = jax.vmap(one)(q, st, scales)
+    return ParticleFit(q[:, :3], q[:, 3], q[:, 4], cov, rms, support, valid & ~dup)
 
 
 @eqx.filter_jit
-def _refine(views, uv, projector, xyz0, intensity0, settings: LocateSettings, resample: int):
-    scales = jax.vmap(lambda p: _scales(projector, uv, p, resample))(xyz0)
-    sig0 = jnp.broadcast_to(settings.sigma_px, xyz0.shape[:1])
-    if intensity0 is None:  # median over the views of the light at the projection × 2πσ²
-        st = _all_st(projector, uv, xyz0, resample)
+def _start(views, uv, projector, xyz0, intensity0, settings: LocateSettings, resample: int):
+    """Projections ``(N, K, 2)`` of the starting positions and the reference intensities: the
+    given ones, or the median over the views of the light at the projection × 2πσ²."""
+    st = _all_st(projector, uv, xyz0, resample)
+    area = 2 * jnp.pi * settings.sigma_px**2
+    if intensity0 is None:
         centre = jnp.round(st).astype(jnp.int32)[:, :, None, :]
         light = jax.vmap(lambda c: sample(views, c)[:, 0])(centre)  # (N, K)
-        floor = 1e-3 * jnp.max(views)
-        intensity0 = jnp.maximum(jnp.median(light, axis=1), floor) * 2 * jnp.pi * sig0**2
-    state = (xyz0, intensity0, sig0)
-    state = lax.fori_loop(
-        0,
-        settings.sweeps,
-        lambda _, s: _sweep(s, views, uv, projector, scales, settings, resample),
-        state,
+        intensity0 = jnp.median(light, axis=1) * area
+    return st, jnp.maximum(intensity0, 1e-2 * jnp.max(views) * area)
+
+
+@eqx.filter_jit
+def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resample: int):
+    """``settings.sweeps`` sweeps over the ``n_colours`` colour groups ``(C, G)``, then the
+    covariance, support and culling."""
+    scales = jax.vmap(lambda p, i: _scales(projector, uv, p, resample, i, settings.sigma_px))(
+        xyz0, i_ref
     )
-    return _finish(state, views, uv, projector, scales, settings, resample)
+    dup = duplicates(_all_st(projector, uv, xyz0, resample), i_ref)
+    sig0 = jnp.broadcast_to(settings.sigma_px, i_ref.shape)
+    q = jnp.concatenate([xyz0, jnp.where(dup, 0.0, i_ref)[:, None], sig0[:, None]], axis=1)
+
+    def sweep(_, q):
+        return lax.fori_loop(
+            0,
+            n_colours,
+            lambda c, q: _fit_group(
+                q, groups[c], views, uv, projector, scales, settings, resample, dup
+            ),
+            q,
+        )
+
+    q = lax.fori_loop(0, settings.sweeps, sweep, q)
+    return _finish(q, views, uv, projector, scales, settings, resample, dup)
 
 
 def _as(name, a, shape_desc, ok):
@@ -209,7 +265,12 @@ def refine_particles(
             np.zeros((0,), np.int32),
             np.zeros((0,), bool),
         )
+    v, uv, xyz0 = jnp.asarray(v), jnp.asarray(uv), jnp.asarray(xyz0)
     i0 = None if intensity0 is None else jnp.asarray(intensity0)
+    st, i_ref = _start(v, uv, projector, xyz0, i0, settings, int(resample))
+    order = np.argsort(-np.asarray(i_ref), kind="stable")
+    groups = colour_groups(np.asarray(st), order, 2 * settings.radius + 2)
+    n_colours = jnp.asarray(int(np.sum(np.any(groups < n, axis=1))), jnp.int32)
     return _refine(
-        jnp.asarray(v), jnp.asarray(uv), projector, jnp.asarray(xyz0), i0, settings, int(resample)
+        v, uv, projector, xyz0, i_ref, jnp.asarray(groups), n_colours, settings, int(resample)
     )
