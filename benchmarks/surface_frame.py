@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -23,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine
+from _common import machine, measure
 
 
 def _speckle_views(cam, uv, z, rng):
@@ -91,20 +90,14 @@ def main(argv=None):
     uv_j = jnp.asarray(uv, jnp.float32)
 
     def timed(fn, repeat=2):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        first = time.perf_counter() - t0
-        best = np.inf
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            out = jax.block_until_ready(fn())
-            best = min(best, time.perf_counter() - t0)
-        return first - best, best, out
+        """(compile s, median warm s, result) through the one timing helper."""
+        t, out = measure(fn, repeat=repeat)
+        return t.first - t.wall, t.wall, out
 
     c_dec, t_dec, _ = timed(lambda: lf.perspective_views(raw, grid, uv_j)[0])
     print(
-        f"sizes: raw {cam.width_px}×{cam.height_px}, {len(uv)} views of {cam.lattice.n_s}×{cam.lattice.n_t}, "
-        "windows 32/16/16 overlaps 16/8/8"
+        f"sizes: raw {cam.width_px}×{cam.height_px}, {len(uv)} views of "
+        f"{cam.lattice.n_s}×{cam.lattice.n_t}, windows 32/16/16 overlaps 16/8/8"
     )
     print(f"decode raw → 81 views:         {t_dec:8.2f} s   (compile {c_dec:.1f} s)")
     total = {"plain": t_dec}
@@ -118,8 +111,9 @@ def main(argv=None):
         v = np.asarray(pc.valid)
         err = np.asarray(pc.xyz)[v, 2] - 10.0
         print(
-            f"bundling ({name:5s}):              {t:8.2f} s   (compile {c:.1f} s); {v.sum()}/{v.size} valid points, "
-            f"z error mean {err.mean():+.3f} mm std {err.std():.3f} mm"
+            f"bundling ({name:5s}):              {t:8.2f} s   (compile {c:.1f} "
+            f"s); {v.sum()}/{v.size} valid points, z error mean "
+            f"{err.mean():+.3f} mm std {err.std():.3f} mm"
         )
         xyz = jnp.where(pc.valid[:, None], pc.xyz, jnp.nan)
         cs, ts, _ = timed(

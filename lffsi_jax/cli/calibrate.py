@@ -9,13 +9,14 @@ from pathlib import Path
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "calibrate",
-        help="fit the lenslet grid and the DLFC polynomial from a white image and dot-target images",
-        description="Fit the lenslet grid to the white image, decode every target image into perspective "
-        "views, detect and index the dots, fit the DLFC polynomial (s, t) = P(x, y, z, u, v) and write one "
-        "calibration file (.npz: grid, DLFC coefficients, per-depth/per-view RMS, camera, provenance). "
-        "Prints the reprojection RMS per depth in lenslets (perspective-view pixels) and writes "
-        "CAL.report/ next to --out CAL.npz (report.json, grid/dot-count/residual figures), also "
-        "when calibration fails.",
+        help="fit the lenslet grid and the DLFC polynomial from a white "
+        "image and dot-target images",
+        description="Fit the lenslet grid to the white image, decode every target image into "
+        "perspective views, detect and index the dots, fit the DLFC polynomial (s, t) = P(x, y, "
+        "z, u, v) and write one calibration file (.npz: grid, DLFC coefficients, "
+        "per-depth/per-view RMS, camera, provenance). Prints the reprojection RMS per depth in "
+        "lenslets (perspective-view pixels) and writes CAL.report/ next to --out CAL.npz "
+        "(report.json, grid/dot-count/residual figures), also when calibration fails.",
     )
     p.add_argument("--white", type=Path, required=True, help="white (flat-field) image, TIFF")
     p.add_argument("--dark", type=Path, default=None, help="dark image, TIFF (subtracted first)")
@@ -46,57 +47,27 @@ def add_parser(sub) -> None:
         "--uv-radius",
         type=float,
         default=None,
-        help="use integer perspectives with u²+v² ≤ R² px (default: min(5, 0.4 × microimage pitch))",
+        help="use integer perspectives with u²+v² ≤ R² px (default: "
+        "min(5, 0.4 × microimage pitch))",
     )
 
 
 def run(args: argparse.Namespace) -> int:
-    from lffsi_jax.calib import (
-        CalibrationError,
-        calibrate,
-        load_target,
-        provenance_inputs,
-        save_calibration,
-    )
-    from lffsi_jax.io.camera_file import load_camera
-    from lffsi_jax.io.tiff import read_tiff
-    from lffsi_jax.viz import calibration_report, report_folder
+    from lffsi_jax.pipeline._calibration import calibrate_files
+    from lffsi_jax.viz import report_folder
 
-    camera = load_camera(args.camera)
-    target = load_target(args.target)
-    white = read_tiff(args.white)
-    dark = None if args.dark is None else read_tiff(args.dark)
-    images = [read_tiff(f) for f in target.files]
-    folder = report_folder(args.out)
-    try:
-        result = calibrate(
-            white,
-            images,
-            target,
-            camera,
-            dark=dark,
-            order=args.order,
-            z_order=args.z_order,
-            uv_radius=args.uv_radius,
-            name=str(args.white),
-            view_kernel=args.view_kernel,
-        )
-    except CalibrationError as err:
-        if err.result is not None:
-            calibration_report(err.result, white, folder)
-            raise CalibrationError(f"{err} (report: {folder}/)") from None
-        raise
-    save_calibration(
+    result = calibrate_files(
+        args.camera,
+        args.target,
+        args.white,
         args.out,
-        grid=result.grid,
-        dlfc=result.dlfc,
-        report=result.report,
-        camera_toml=Path(args.camera).read_text(),
-        inputs=provenance_inputs(args.white, target, args.camera, args.dark),
-        view_kernel=result.view_kernel,
-        aperture_radius_px=result.aperture_radius_px,
+        dark=args.dark,
+        order=args.order,
+        z_order=args.z_order,
+        uv_radius=args.uv_radius,
+        view_kernel=args.view_kernel,
     )
-    calibration_report(result, white, folder)
+    folder = report_folder(args.out)
     print(result.summary())
     print(f"wrote {args.out}")
     print(f"report: {folder}/")

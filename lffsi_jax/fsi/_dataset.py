@@ -48,7 +48,7 @@ def surface_grid(points: Sequence[np.ndarray], spacing: float) -> tuple[np.ndarr
 
 
 def grid_heights(points: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Height map z(y, x) (mm) of valid points (m, 3) by linear interpolation (NaN outside their hull)."""
+    """Height map z(y, x) (mm) of valid points (m, 3), linearly interpolated (NaN off the hull)."""
     from scipy.interpolate import griddata
 
     if points.shape[0] < 3:
@@ -84,7 +84,8 @@ def recompose(
     n = len(surfaces)
     if n < 2 or len(flow.fields) != n - 1:
         raise ValueError(
-            f"recompose needs ≥ 2 surfaces and one flow field per pair, got {n} and {len(flow.fields)}"
+            "recompose needs ≥ 2 surfaces and one flow field per pair, got "
+            f"{n} and {len(flow.fields)}"
         )
     dt = 1.0 / frame_rate_hz
     pts = [_valid_points(pc) for pc in surfaces]
