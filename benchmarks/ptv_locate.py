@@ -17,8 +17,11 @@ and ±5 mm in depth at ``ppm`` particles per microlens. Cases:
   from the raw frame (``flow.raw_views``, view blur 0.8); fitted through the fitted DLFC.
 
 Matching: a located particle is the nearest true one within 2 lenslets laterally and 1.5 mm in
-depth. Coverage: the fraction of matched particles whose error lies within the fit's 1σ per
-axis (goal 68 ± 5 %). Found: matched true particles / true particles ≥ 4 lenslets inside.
+depth. Errors in microlenses (ml, object-space lenslets): σ = 1.4826 × median absolute
+deviation (robust), and RMS; the MART peak column is the same particles' detected seeds (the
+peer: what the voxel grid gives). Coverage: the fraction of matched particles whose error
+lies within the fit's 1σ per axis (goal 68 ± 5 %). Found: matched true particles / true
+particles ≥ 4 lenslets inside the views.
 """
 
 from __future__ import annotations
@@ -73,32 +76,35 @@ def evaluate(name, fit, seeds, truth, lenslet, inner):
     err = xyz[ok] - truth[m[ok]]
     seed_err = seeds[ok] - truth[m[ok]]
     std = np.asarray(fit.std())[ok]
+    robust = lambda e: 1.4826 * np.median(np.abs(e - np.median(e, axis=0)), axis=0)  # noqa: E731
+    near = np.abs(truth[m[ok], 2]) <= 10
     out = dict(
         case=name,
         candidates=len(xyz),
         valid=int(valid.sum()),
         found=len(set(m[ok]) & set(np.flatnonzero(inner))) / max(int(inner.sum()), 1),
         ghosts=float(np.mean(m[valid] < 0)) if valid.any() else float("nan"),
-        std_mm=err.std(axis=0),
         rms_mm=np.sqrt((err**2).mean(axis=0)),
-        seed_rms_mm=np.sqrt((seed_err**2).mean(axis=0)),
+        robust_mm=robust(err),
+        seed_robust_mm=robust(seed_err),
         coverage=np.mean(np.abs(err) <= std, axis=0),
-        z_ml_z10=np.sqrt(np.mean(err[np.abs(truth[m[ok], 2]) <= 10, 2] ** 2)) / lenslet,
+        z_robust_ml_z10=float(robust(err[near, 2:])[0]) / lenslet,
     )
     ml = lambda a: " ".join(f"{v / lenslet:.3f}" for v in a)  # noqa: E731
     print(
         f"| {name} | {out['candidates']} → {out['valid']} | {100 * out['found']:.0f} % | "
-        f"{100 * out['ghosts']:.0f} % | {ml(out['rms_mm'])} | {ml(out['seed_rms_mm'])} | "
-        f"{' '.join(f'{100 * c:.0f}' for c in out['coverage'])} | {out['z_ml_z10']:.3f} |",
+        f"{100 * out['ghosts']:.0f} % | {ml(out['robust_mm'])} | {ml(out['rms_mm'])} | "
+        f"{ml(out['seed_robust_mm'])} | {' '.join(f'{100 * c:.0f}' for c in out['coverage'])} | "
+        f"{out['z_robust_ml_z10']:.3f} |",
         flush=True,
     )
     return out
 
 
-def locate(views, uv, proj, grid, geom, settings, floor, resample=1):
+def locate(views, uv, proj, grid, geom, settings, floor, resample=1, block=5):
     """MART (of the views less ``floor``) → detection → refinement (of the views), timed
     (``measure``: one warm-up, one timed call)."""
-    ms = MARTSettings(iterations=8, relaxation=0.8, views_per_block=5)
+    ms = MARTSettings(iterations=8, relaxation=0.8, views_per_block=block)
     thresholded = jnp.maximum(views - floor, 0.0)
     t_mart, vol = measure(lambda: mart(geom, thresholded, settings=ms).volume, repeat=1)
     seeds = detect_particles(vol, grid, settings)
@@ -195,7 +201,10 @@ def dlfc_case(lenslets, ppm, key):
         dark = read_tiff(ds / "dark.tif").astype(np.float32)
         white = read_tiff(ds / "white.tif").astype(np.float32)
         fs = flow_settings(
-            cal, volume_mm=(-half - 0.5, half + 0.5, -half - 0.5, half + 0.5, -6, 6), voxel_mm=0.15
+            cal,
+            uv_radius=3.0,
+            volume_mm=(-half - 0.5, half + 0.5, -half - 0.5, half + 0.5, -6, 6),
+            voxel_mm=0.15,
         )
         raw = read_tiff(ds / "frames" / "frame_00000.tif").astype(np.float32)
         views = np.asarray(raw_views(raw, cal, fs, dark=dark, white=white))
@@ -207,7 +216,17 @@ def dlfc_case(lenslets, ppm, key):
     grid, geom, resample = flow_geometry(cal, fs, fs.uv, views.shape[1:])
     proj = CallableProjector(cal.dlfc, pointwise=True)
     settings = LocateSettings(threshold=0.05, sigma_px=1.0)
-    seeds, fit = locate(views, jnp.asarray(fs.uv), proj, grid, geom, settings, 3 * noise, resample)
+    seeds, fit = locate(
+        views,
+        jnp.asarray(fs.uv),
+        proj,
+        grid,
+        geom,
+        settings,
+        3 * noise,
+        resample,
+        fs.views_per_block,
+    )
     inner = np.all(np.abs(truth[:, :2]) <= half - 4 * lens, axis=1)
     return evaluate("dlfc", fit, seeds, truth, lens, inner)
 
@@ -221,8 +240,9 @@ def main(argv=None):
     print(machine())
     print(f"{args.lenslets}² lenslets, {args.ppm} ppm, 25 views")
     print(
-        "| case | candidates → valid | found | ghosts | RMS error x y z, microlenses | MART peak "
-        "x y z | 1σ coverage x y z, % | z RMS at abs(z) ≤ 10 mm, ml |\n|---|---|---|---|---|---|---|---|"
+        "| case | candidates → valid | found | ghosts | error σ (MAD) x y z, ml | RMS x y z, ml "
+        "| MART peak σ x y z, ml | 1σ coverage x y z, % | z σ at abs(z) ≤ 10 mm, ml |\n"
+        "|---|---|---|---|---|---|---|---|---|"
     )
     key = jax.random.key(0)
     out = []

@@ -41,8 +41,9 @@ class ParticleFit(eqx.Module):
     xyz: ``(N, 3)`` position, mm. intensity: ``(N,)`` integrated image intensity per view
     (view units × px²). sigma_px: ``(N,)`` image σ, view px. covariance: ``(N, 3, 3)`` of the
     position, mm². residual: ``(N,)`` RMS of the final patch residual, view units.
-    support: ``(N,)`` number of views with measured light at the projection. valid: ``(N,)``
-    support in ≥ the required views, positive intensity, finite position and covariance.
+    support: ``(N,)`` number of views with measured light (the other particles removed) at the
+    projection. valid: ``(N,)`` support in ≥ the required views, a fitted peak above the light
+    floor, σ inside its range, no brighter duplicate, finite position and covariance.
     """
 
     xyz: Float[Array, "N 3"]
