@@ -14,7 +14,8 @@ and ±5 mm in depth at ``ppm`` particles per microlens. Cases:
   lenslets and 2 % noise; fitted through the exact ray model;
 * ``dlfc``: a synthetic raw dataset (``synth.write_dataset``: ray-traced particles, 256 rays,
   sensor noise, a dot target), calibrated from the dots (``calib.calibrate``), views decoded
-  from the raw frame (``flow.raw_views``, view blur 0.8); fitted through the fitted DLFC.
+  from the raw frame (``flow.raw_views``; MART blurs them by 0.8 lenslets, the fit takes them
+  as decoded, σ start 0.6); fitted through the fitted DLFC.
 
 Matching: a located particle is the nearest true one within 2 lenslets laterally and 1.5 mm in
 depth. Errors in microlenses (ml, object-space lenslets): σ = 1.4826 × median absolute
@@ -101,10 +102,11 @@ def evaluate(name, fit, seeds, truth, lenslet, inner):
     return out
 
 
-def locate(views, uv, proj, grid, geom, settings, floor, resample=1, block=5):
-    """MART (of the views less ``floor``) → detection → refinement (of the views), timed
+def locate(views, uv, proj, grid, geom, settings, floor, resample=1, block=5, mart_blur=0.0):
+    """MART (of the views less ``floor``, blurred by ``mart_blur``) → detection → refinement
+    (of the views), timed
     (``measure``: one warm-up, one timed call)."""
-    ms = MARTSettings(iterations=8, relaxation=0.8, views_per_block=block)
+    ms = MARTSettings(iterations=8, relaxation=0.8, views_per_block=block, view_blur=mart_blur)
     thresholded = jnp.maximum(views - floor, 0.0)
     t_mart, vol = measure(lambda: mart(geom, thresholded, settings=ms).volume, repeat=1)
     seeds = detect_particles(vol, grid, settings)
@@ -210,12 +212,12 @@ def dlfc_case(lenslets, ppm, key):
         views = np.asarray(raw_views(raw, cal, fs, dark=dark, white=white))
         with xr.open_dataset(ds / "truth" / "truth.nc", engine="h5netcdf") as t:
             truth = np.asarray(t.particle_position.values[0], np.float32)
-    views = blur_views(jnp.asarray(views), 0.8)  # decoded views are lenslet-quantised
+    views = jnp.asarray(views)  # MART blurs them (0.8 lenslets); the fit takes them as decoded
     noise = np.median(np.abs(views - np.median(views))) / 0.6745
     views = views - np.median(views)
     grid, geom, resample = flow_geometry(cal, fs, fs.uv, views.shape[1:])
     proj = CallableProjector(cal.dlfc, pointwise=True)
-    settings = LocateSettings(threshold=0.05, sigma_px=1.0)
+    settings = LocateSettings(threshold=0.05, sigma_px=0.6)
     seeds, fit = locate(
         views,
         jnp.asarray(fs.uv),
@@ -226,6 +228,7 @@ def dlfc_case(lenslets, ppm, key):
         3 * noise,
         resample,
         fs.views_per_block,
+        0.8,
     )
     inner = np.all(np.abs(truth[:, :2]) <= half - 4 * lens, axis=1)
     return evaluate("dlfc", fit, seeds, truth, lens, inner)
