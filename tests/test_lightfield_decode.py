@@ -18,8 +18,8 @@ from lffsi_jax import optics, synth
 
 @pytest.mark.parametrize("kind", ["rectangular", "hexagonal"])
 def test_view_positions_match_project(kind):
-    """A spot's centroid in each perspective view lies where optics.project puts it (< 0.05 lenslet);
-    for the hexagonal lattice this checks the resampled (s, t) convention."""
+    """A spot's centroid in each perspective view lies where optics.project puts it (< 0.05
+    lenslet); for the hexagonal lattice this checks the resampled (s, t) convention."""
     cam = optics.crop(optics.imperx_b6620(kind), 14, 14)
     point = jnp.array([0.07, -0.04, 6.0])
     white = optics.render_surface(

@@ -132,7 +132,8 @@ def test_netcdf_zarr_and_vtk_match_the_run_arrays(tiny):
         and frames.done.values.all()
         and pairs.velocity.dims == ("pair", "z", "y", "x", "component")
     )
-    # flow vectors: the per-pair PIV results ×frame rate, NaN exactly where masked behind the surface
+    # flow vectors: the per-pair PIV results ×frame rate, NaN exactly where masked behind the
+    # surface
     fluid = ds.fluid.values[0].astype(bool)
     np.testing.assert_allclose(
         ds.u.values[0][fluid], 100.0 * pairs.velocity.values[0][..., 0][fluid], rtol=1e-6

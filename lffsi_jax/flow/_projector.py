@@ -149,7 +149,8 @@ def fit_geometry(
     """
     if int(resample) != resample or resample < 1:
         raise ValueError(
-            f"resample must be a positive integer (view samples per lenslet along s), got {resample}"
+            "resample must be a positive integer (view samples per lenslet along s), "
+            f"got {resample}"
         )
     uv = np.asarray(uv, dtype=np.float32).reshape(-1, 2)
     nz, ny, nx = grid.shape
@@ -251,8 +252,8 @@ def _check_coverage(lin, off, nx, ny, n_s, n_t, max_uncovered):
         )
         lo, hi = p.min(axis=(0, 1, 2)), p.max(axis=(0, 1, 2))
         raise ValueError(
-            f"the calibration / camera field of view does not cover the requested volume: {100 * frac:.0f} % "
-            f"of the voxels project outside every perspective view (views are {n_s}×{n_t} lenslets; the "
-            f"volume spans s ∈ [{lo[0]:.0f}, {hi[0]:.0f}], t ∈ [{lo[1]:.0f}, {hi[1]:.0f}]); shrink the "
-            "volume (--volume) or check the calibration"
+            "the calibration / camera field of view does not cover the requested volume: "
+            f"{100 * frac:.0f} % of the voxels project outside every perspective view (views are "
+            f"{n_s}×{n_t} lenslets; the volume spans s ∈ [{lo[0]:.0f}, {hi[0]:.0f}], "
+            f"t ∈ [{lo[1]:.0f}, {hi[1]:.0f}]); shrink the volume (--volume) or check the calibration"
         )
