@@ -255,5 +255,6 @@ def _check_coverage(lin, off, nx, ny, n_s, n_t, max_uncovered):
             "the calibration / camera field of view does not cover the requested volume: "
             f"{100 * frac:.0f} % of the voxels project outside every perspective view (views are "
             f"{n_s}×{n_t} lenslets; the volume spans s ∈ [{lo[0]:.0f}, {hi[0]:.0f}], "
-            f"t ∈ [{lo[1]:.0f}, {hi[1]:.0f}]); shrink the volume (--volume) or check the calibration"
+            f"t ∈ [{lo[1]:.0f}, {hi[1]:.0f}]); shrink the volume (--volume) or check the "
+            "calibration"
         )
