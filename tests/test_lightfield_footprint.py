@@ -19,7 +19,8 @@ from lffsi_jax.synth import Plate, UniformTexture
 
 def _reference_centroid(u, kernel, radius, frac, n=64):
     """Light centroid of one footprint, NumPy: explicit kernel weights over the pixels around
-    centre + u (Gaussian: only pixels centred within radius − ½ of the centre), each pixel's lit
+    centre + u (Gaussian: times a ramp from 1 at radius − 1.5 px to 0 at the radius, of the
+    distance of the pixel's centre from the microimage centre), each pixel's lit
     area and its centroid by n × n sub-pixel samples of the disk."""
     pos = np.asarray(frac, float) + np.asarray(u, float)  # centre at frac, sample at pos
     x0 = np.round(pos)
@@ -32,14 +33,15 @@ def _reference_centroid(u, kernel, radius, frac, n=64):
     num, den = np.zeros(2), 0.0
     for j, wy in zip(offs, w1[1], strict=True):
         for i, wx in zip(offs, w1[0], strict=True):
-            far = np.hypot(x0[0] + i - frac[0], x0[1] + j - frac[1]) > radius - 0.5
-            if wx * wy == 0 or (kernel == "gaussian" and far):
+            r = np.hypot(x0[0] + i - frac[0], x0[1] + j - frac[1])
+            taper = np.clip((radius - r) / 1.5, 0, 1) if kernel == "gaussian" else 1.0
+            if wx * wy * taper == 0:
                 continue
             xs = x0[0] + i + sub[None, :] - frac[0]
             ys = x0[1] + j + sub[:, None] - frac[1]
             lit = (xs**2 + ys**2 <= radius**2).astype(float)
-            den += wx * wy * lit.mean()
-            num += wx * wy * np.array([(lit * xs).mean(), (lit * ys).mean()])
+            den += wx * wy * taper * lit.mean()
+            num += wx * wy * taper * np.array([(lit * xs).mean(), (lit * ys).mean()])
     return num / den
 
 
@@ -82,14 +84,19 @@ class _Ramp(eqx.Module):
         return 1.0 + xi / 20.0
 
 
-def test_hex_gaussian_views_disparity_scale_after_footprint_correction():
+@pytest.fixture(scope="module")
+def hex_ramp():
+    """The hexagonal camera, its model grid, and a ramp and a flat plate at 15 mm (16 spp)."""
     cam = _hex_camera()
-    grid = _model_grid(cam)
-    z0 = 15.0
     key = jax.random.key(0)
     with jax.numpy_rank_promotion("allow"):
-        ramp = render_surface(cam, Plate(z0, _Ramp()), key, samples_per_pixel=16)
-        flat = render_surface(cam, Plate(z0, UniformTexture(1.0)), key, samples_per_pixel=16)
+        ramp = render_surface(cam, Plate(15.0, _Ramp()), key, samples_per_pixel=16)
+        flat = render_surface(cam, Plate(15.0, UniformTexture(1.0)), key, samples_per_pixel=16)
+    return cam, _model_grid(cam), ramp, flat, 15.0
+
+
+def test_hex_gaussian_views_disparity_scale_after_footprint_correction(hex_ramp):
+    cam, grid, ramp, flat, z0 = hex_ramp
     assert abs(float(cam.pixels_per_lenslet) - 11.5) < 1e-3
     uv = view_grid(4.6)
     ring = np.hypot(uv[:, 0], uv[:, 1]) > 4.0  # the outer views, whose footprint meets the edge
@@ -112,3 +119,35 @@ def test_hex_gaussian_views_disparity_scale_after_footprint_correction():
     # measured: old −1.9 % (|uv| 4) … −4.0 % (|uv| 4.5), new +0.15 … −0.23 %
     assert np.mean(old) < -0.01
     assert abs(np.mean(new)) < 0.002 and np.max(np.abs(new)) < 0.005
+
+
+def test_hex_gaussian_outer_views_look_from_one_place_in_every_lenslet(hex_ramp):
+    """The view position of the outer views must not jitter from lenslet to lenslet: a hard cut
+    of the Gaussian's taps at the microimage edge dropped or kept an edge pixel depending on the
+    fractional lenslet centre (11.5 px pitch: two phases along s, two more across rows), a
+    fixed-pattern disparity noise that no window averages away. On the ramp plate each view
+    pixel's disparity follows from its value; its scatter over the lenslets is that jitter (plus
+    the renderer's sampling noise, the scatter of the inner views)."""
+    cam, grid, ramp, flat, z0 = hex_ramp
+    uv = view_grid(4.6)
+    views, st = perspective_views(ramp, grid, uv, white=flat, kernel="gaussian", resample=1)
+    v = np.asarray(views)[:, 3:-3, 3:-3]
+    s = np.asarray(st)[3:-3, 3:-3, 0]
+    g = np.polyfit(s.ravel(), v[0].ravel(), 1)[0]
+    d = -(v - v[:1]).reshape(len(uv), -1) / g  # per-lenslet disparity along s, lenslets
+    p = jnp.asarray([0.0, 0.0, z0])
+    eff = np.asarray(footprint_uv(uv, "gaussian", aperture_radius(flat, grid), grid))
+    d_true = np.asarray(jax.vmap(lambda w: project(cam, p, w))(jnp.asarray(eff)))[:, 0]
+    d_true = d_true - float(project(cam, p, jnp.zeros(2))[0])  # where the footprints look from
+    du = float(project(cam, p, jnp.asarray([1.0, 0.0]))[0]) - float(
+        project(cam, p, jnp.zeros(2))[0]
+    )
+    r = np.hypot(uv[:, 0], uv[:, 1])
+    ring = (np.abs(r - 4.47) < 0.1) & (np.abs(uv[:, 0]) >= 4)
+    jitter = {q: float(np.median(np.std(d[np.abs(r - q) < 0.1], 1))) / abs(du) for q in (2, 4.47)}
+    print(f"view-position jitter over the lenslets, px: {jitter}")
+    # the views do see the plate's disparity (a constant view would have no jitter either)
+    np.testing.assert_allclose(np.median(d[ring], 1), d_true[ring], rtol=0.01)
+    # measured, px (|uv| = 2 / 4.47): hard cut 0.0168 / 0.0363, 1.5 px ramp 0.0168 / 0.0196;
+    # 0.0168 is the render's sampling noise. Bar: 0.026, 25 % above the ramp, 28 % below the cut
+    assert jitter[4.47] < 0.026

@@ -260,9 +260,10 @@ def perspective_views(
         kernel: ``"bilinear"`` interpolation at centre + (u, v), or ``"gaussian"``: a normalised
             Gaussian of σ = 0.7 px over the 7×7 pixels around it, the same angular footprint in
             every lenslet (module docstring; for disparity measurement: Fig. 4 pooled std at 0°
-            0.32 → 0.18 microlenses), its taps limited to the pixels centred within half the
-            pitch − ½ px of the lenslet's centre (none from the neighbouring microimage). Near
-            the microimage edge a view then looks from inside (u, v): ``footprint_uv``.
+            0.32 → 0.18 microlenses), its taps weighted down over the last 1.5 px before half
+            the pitch from the lenslet's centre (``_sample.taper_weight``; none from the
+            neighbouring microimage). Near the microimage edge a view then looks from inside
+            (u, v): ``footprint_uv``.
 
     Returns:
         ``views`` (k, T, S) with T = n_t, S = resample·n_s, and ``st`` (T, S, 2): view pixel

@@ -27,6 +27,22 @@ def bilinear(image: Float[Array, "H W"], px: Float[Array, "... 2"]) -> Float[Arr
     return top + fy * (bot - top)
 
 
+TAPER_PX = 1.5  # width of the tap-weight ramp at the microimage edge, px
+
+
+def taper_weight(r, radius):
+    """Weight of a Gaussian tap whose pixel centre lies ``r`` px from the microimage centre: 1
+    up to ``radius`` − 1 px, falling linearly to 0 at ``radius`` + ½ px.
+
+    A hard cut at ``radius`` includes or drops an edge pixel as the fractional part of the
+    lenslet centre changes, so the view position of an outer view jittered from lenslet to
+    lenslet: on an 11.5 px hexagonal microimage (cut 5.25 px) its light centroid had a std
+    over the lenslets of 0.096 px at |uv| = 4.47 px and 0.039 px at 4 px — a fixed-pattern
+    disparity noise of up to 0.1 lenslets per view at ±20 mm; with the 1.5 px ramp 0.007 /
+    0.008 px (RESULTS.md, "Hexagonal surface noise")."""
+    return jnp.clip((radius + 0.5 - r) / TAPER_PX, 0.0, 1.0)
+
+
 def gaussian(
     image: Float[Array, "H W"],
     px: Float[Array, "... 2"],
@@ -41,9 +57,9 @@ def gaussian(
     Unlike bilinear weights, whose spread and skew change with the fractional part of the
     position, the footprint is the same Gaussian (centred on the position) for every sample, up
     to truncation (``half`` = 3, σ ≤ 0.85 px: the nearer tail is cut at ≥ 3σ). With ``center``
-    (same shape as ``px``) and ``radius`` (px), taps whose pixel centre lies farther than
-    ``radius`` from ``center`` get no weight: a view sample near a microimage's edge then takes
-    no light from the neighbouring microimage."""
+    (same shape as ``px``) and ``radius`` (px), a tap whose pixel centre lies at distance r from
+    ``center`` is weighted by ``taper_weight(r, radius)``: none beyond ``radius`` + ½ px, so a
+    view sample near a microimage's edge takes no light from the neighbouring microimage."""
     h, w = image.shape
     pad = jnp.pad(image, half + 1)
     x = jnp.clip(px[..., 0], -1.0, w)
@@ -67,7 +83,7 @@ def gaussian(
     norm = jnp.zeros(x.shape, image.dtype)
     for j in range(n):
         for i in range(n):
-            wt = wx[..., i] * wy[..., j] * (dx[..., i] ** 2 + dy[..., j] ** 2 <= radius**2)
+            wt = wx[..., i] * wy[..., j] * taper_weight(jnp.hypot(dx[..., i], dy[..., j]), radius)
             acc = acc + wt * flat[base + (j - half) * stride + (i - half)]
             norm = norm + wt
     return acc / jnp.maximum(norm, 1e-30)
