@@ -90,7 +90,8 @@ def test_subpixel_views_match_scipy(rng):
 
 def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3, cut=np.inf):
     """Independent reference: an explicit loop over views, lenslets and the 7×7 taps (float64),
-    taps whose pixel centre lies farther than ``cut`` px from the lenslet centre left out."""
+    each tap's weight times a ramp of its pixel centre's distance r from the lenslet centre: 1
+    up to ``cut`` − 1 px, 0 from ``cut`` + ½ px on."""
     out = np.zeros((len(uv), *centers.shape[:2]))
     h, w = raw.shape
     for k, (u, v) in enumerate(uv):
@@ -101,9 +102,9 @@ def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3, cut=np.inf):
                 num = den = 0.0
                 for j in range(y0 - half, y0 + half + 1):
                     for i in range(x0 - half, x0 + half + 1):
-                        if np.hypot(i - centers[t, s_, 0], j - centers[t, s_, 1]) > cut:
-                            continue
-                        wgt = np.exp(-0.5 * ((i - x) ** 2 + (j - y) ** 2) / sigma**2)
+                        r = np.hypot(i - centers[t, s_, 0], j - centers[t, s_, 1])
+                        ramp = min(max((cut + 0.5 - r) / 1.5, 0.0), 1.0)
+                        wgt = ramp * np.exp(-0.5 * ((i - x) ** 2 + (j - y) ** 2) / sigma**2)
                         num += wgt * (raw[j, i] if 0 <= j < h and 0 <= i < w else 0.0)
                         den += wgt
                 out[k, t, s_] = num / den
@@ -112,7 +113,8 @@ def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3, cut=np.inf):
 
 def test_gaussian_views_match_loop_and_are_unbiased(rng):
     """``kernel="gaussian"``: the normalised σ 0.7 px Gaussian of the 7×7 pixels around centre +
-    (u, v) that lie within half the pitch − ½ px of the centre, against an explicit loop; near the
+    (u, v), tapered over the last 1.5 px before half the pitch from the lenslet centre (none from
+    the neighbour), against an explicit loop; near the
     centre, on a linear ramp it returns the ramp at the sample position
     (truncation bias < 0.002 px here, the point of the kernel: bilinear weights change their
     footprint with the fractional position, the Gaussian does not)."""

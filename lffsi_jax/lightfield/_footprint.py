@@ -3,12 +3,12 @@
 A view sample at centre + (u, v) is a weighted sum of pixels (``perspective_views``' kernel); each
 pixel holds the light of the aperture region it sees. Inside the microimage (the image of the
 main-lens aperture, a disk of radius R px) the footprint's light centroid is (u, v), but where the
-footprint reaches the disk's edge its outer taps are dark and the centroid moves inwards: for the
-σ 0.7 px Gaussian on an 11.5 px hexagonal microimage the views at |uv| = 4.5 px look from 0.988 of
-their nominal aperture position (the bilinear kernel 0.9993), which shrinks every disparity of the
-outer views and read as a 1 % depth-scale error when the DLFC was calibrated with the other
-kernel. :func:`footprint_uv` gives that centroid; :func:`aperture_radius` measures R from a white
-image.
+footprint reaches the disk's edge its outer taps are dark or tapered (``_sample.taper_weight``)
+and the centroid moves inwards: for the σ 0.7 px Gaussian on an 11.5 px hexagonal microimage the
+views at |uv| = 4.47 px look from 0.937 of their nominal aperture position (the bilinear kernel
+0.9995), which shrinks every disparity of the outer views and read as a 1 % depth-scale error
+when the DLFC was calibrated with the other kernel. :func:`footprint_uv` gives that centroid;
+:func:`aperture_radius` measures R from a white image.
 """
 
 from __future__ import annotations
