@@ -230,7 +230,8 @@ def main(argv=None):
                 if abs(z0) <= 5:
                     near[m].append(e)
                 print(
-                    f"  tilt {tilt:4.0f}° z0 {z0:+5.0f} mm {m:12s}: {n:3d} points, bias {np.mean(e) / ml:+.3f}, "
+                    f"  tilt {tilt:4.0f}° z0 {z0:+5.0f} mm {m:12s}: {n:3d} points, "
+                    f"bias {np.mean(e) / ml:+.3f}, "
                     f"std {np.std(e) / ml:.3f} microlenses",
                     flush=True,
                 )
@@ -261,7 +262,8 @@ def main(argv=None):
     )
     for tilt, m, s, sd, b, n, sc in rows:
         print(
-            f"{tilt:4.0f}  {m:12s}  {s:15.3f}  {sd:18.3f}  {PAPER[tilt]:.3f}  {b:+14.3f}   {n:6d}  {sc:+8.3f}"
+            f"{tilt:4.0f}  {m:12s}  {s:15.3f}  {sd:18.3f}  {PAPER[tilt]:.3f}  "
+            f"{b:+14.3f}   {n:6d}  {sc:+8.3f}"
         )
     return rows
 

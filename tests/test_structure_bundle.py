@@ -96,7 +96,8 @@ def test_bundling_recovers_plate_depth(plates):
         pc = reconstruct(vw, uv, cal.dlfc, jax.random.key(0), CONFIG)
         err, v = _errors(pc, z0, tilt)
         print(
-            f"plain z0={z0:+.0f} tilt={tilt:.0f}: {v.sum()}/{v.size} valid, bias {err.mean() / ml:+.3f}, "
+            f"plain z0={z0:+.0f} tilt={tilt:.0f}: {v.sum()}/{v.size} valid, "
+            f"bias {err.mean() / ml:+.3f}, "
             f"std {err.std() / ml:.3f} microlenses"
         )
         # never NaN points flagged valid

@@ -87,8 +87,9 @@ def test_icgn_matches_or_beats_correlation(rng):
     med_c, p90_c = np.nanpercentile(np.abs(err_c), [50, 90])
     med_i, p90_i = np.nanpercentile(np.abs(err_i), [50, 90])
     print(
-        f"|disparity error| median / p90 / RMS: correlation {med_c:.4f} / {p90_c:.4f} / {rms_c:.4f} px, "
-        f"IC-GN {med_i:.4f} / {p90_i:.4f} / {rms_i:.4f} px, converged {np.asarray(res.converged)[inner].mean():.2f}"
+        f"|disparity error| median / p90 / RMS: correlation {med_c:.4f} / {p90_c:.4f} / "
+        f"{rms_c:.4f} px, IC-GN {med_i:.4f} / {p90_i:.4f} / {rms_i:.4f} px, "
+        f"converged {np.asarray(res.converged)[inner].mean():.2f}"
     )
     assert np.asarray(res.converged)[inner].mean() > 0.9
     # typical (median) error: IC-GN ≲ 0.006 px on this noise-0.01 speckle, at most the
@@ -124,11 +125,13 @@ def test_border_mask_removes_edge_bias(rng):
     edge_off, inner_off = errs[False]
     edge_on, inner_on = errs[True]
     print(
-        f"median |error| px, right-edge / interior windows: mask off {edge_off:.4f} / {inner_off:.4f}, "
+        f"median |error| px, right-edge / interior windows: "
+        f"mask off {edge_off:.4f} / {inner_off:.4f}, "
         f"on {edge_on:.4f} / {inner_on:.4f}"
     )
     # interior windows are unaffected by the mask (every match inside); the edge windows (4.6 of
-    # 16 px outside) go from biased (0.135 px measured) to near interior accuracy (0.033 vs 0.011 px)
+    # 16 px outside) go from biased (0.135 px measured) to near interior accuracy (0.033 vs
+    # 0.011 px)
     assert abs(inner_on - inner_off) < 1e-3
     assert edge_on < 3 * inner_on + 0.01 and edge_on < 0.5 * edge_off
 
@@ -293,7 +296,8 @@ def test_centroid_location_absorbs_predictor_error(rng):
         ok = np.asarray(valid) & (np.asarray(tex) > 0.1)
         rms[name] = np.sqrt(np.mean((np.asarray(d) - truth(where))[ok] ** 2))
     print(
-        f"final-pass RMS error with a 0.1-px noisy predictor: centre {rms['centre']:.4f}, centroid {rms['centroid']:.4f} px"
+        f"final-pass RMS error with a 0.1-px noisy predictor: centre {rms['centre']:.4f}, "
+        f"centroid {rms['centroid']:.4f} px"
     )
     # measured over seeds: centre 0.041–0.049, centroid 0.032–0.039 px
     assert rms["centroid"] < 0.9 * rms["centre"] and rms["centroid"] < 0.05

@@ -8,8 +8,9 @@ from jaxtyping import Array, Float
 
 
 def bilinear(image: Float[Array, "H W"], px: Float[Array, "... 2"]) -> Float[Array, "..."]:
-    """Bilinear interpolation of ``image`` at pixel coordinates ``px`` (column, row); pixel (i, j)'s
-    centre is (j, i). Outside the image the value is 0 (beyond half a pixel past the edge pixels)."""
+    """Bilinear interpolation of ``image`` at pixel coordinates ``px`` (column, row); pixel
+    (i, j)'s centre is (j, i). Outside the image the value is 0 (beyond half a pixel past the edge
+    pixels)."""
     h, w = image.shape
     pad = jnp.pad(image, 1)  # zero border: positions up to one pixel outside fade to 0
     x = jnp.clip(px[..., 0] + 1.0, 0.0, w + 1.0)

@@ -134,7 +134,8 @@ def window_information(ref: Float[Array, "T S"], grid, weighting: str | None):
 
 
 def _at(field, points):
-    """Bilinear sample of a per-pixel (T, S, 2) field at (R, C, 2) points (row, col), edge-clamped."""
+    """Bilinear sample of a per-pixel (T, S, 2) field at (R, C, 2) points (row, col),
+    edge-clamped."""
     coords = jnp.moveaxis(points, -1, 0)
     return jnp.stack([warp(field[..., k], coords, 1) for k in range(field.shape[-1])], -1)
 

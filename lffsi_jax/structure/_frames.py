@@ -195,7 +195,8 @@ def reconstruct_frame(
     raw = np.asarray(raw)
     if raw.shape != tuple(calibration.grid.image_shape):
         raise ValueError(
-            f"{name}: image shape {raw.shape} differs from the calibration's {calibration.grid.image_shape} "
+            f"{name}: image shape {raw.shape} differs from the calibration's "
+            f"{calibration.grid.image_shape} "
             "(the calibration was made for another camera or crop)"
         )
     if not np.all(np.isfinite(raw)):

@@ -39,7 +39,8 @@ def plane_outlier_test(
     n = rows * cols
     if xyz.shape != (n, 3) or valid.shape != (n,):
         raise ValueError(
-            f"xyz must be ({n}, 3) and valid ({n},) for counts {counts}, got {xyz.shape}, {valid.shape}"
+            f"xyz must be ({n}, 3) and valid ({n},) for counts {counts}, "
+            f"got {xyz.shape}, {valid.shape}"
         )
     g = jnp.where(valid[:, None], xyz, jnp.nan).reshape(rows, cols, 3)
     g = jnp.pad(g, ((radius, radius), (radius, radius), (0, 0)), constant_values=jnp.nan)

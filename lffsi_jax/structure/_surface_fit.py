@@ -14,7 +14,8 @@ scattered into BᵀWB, the thin-plate operator's LᵀL from its columns) and sol
 about the plane fit (a 32×32 grid over 2 k points: ~0.1 s). Matrix-free alternative:
 ``optimistix.GaussNewton`` (one step gives the minimiser) with a normal-equations CG solve
 (lineax), for grids too large for an (nodes × nodes) matrix. Robust rounds: points whose
-residual exceeds ``robust_k`` × 1.4826 × MAD get zero weight and the fit is repeated (``fori_loop``).
+residual exceeds ``robust_k`` × 1.4826 × MAD get zero weight and the fit is repeated
+(``fori_loop``).
 """
 
 from __future__ import annotations
