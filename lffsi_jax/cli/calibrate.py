@@ -53,7 +53,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lffsi_jax.pipeline._calibration import calibrate_files
+    from lffsi_jax.pipeline import calibrate_files
     from lffsi_jax.viz import report_folder
 
     result = calibrate_files(
