@@ -28,10 +28,6 @@ class _Fit:
         self.xyz, self.valid = jnp.asarray(xyz, jnp.float32), jnp.ones(len(xyz), bool)
 
 
-class _LocateSettings:
-    min_separation_vox = 2
-
-
 @pytest.fixture(scope="module")
 def case(tmp_path_factory):
     d = tmp_path_factory.mktemp("track")
@@ -73,7 +69,8 @@ def perfect_fit(case, monkeypatch):
         p = truth[:, frame_of(v)]
         return _Fit(p[np.argmin(np.linalg.norm(xyz0[:, None] - p[None], axis=-1), 1)])
 
-    monkeypatch.setattr(driver, "_fit_api", lambda: (locate, refine, _LocateSettings))
+    monkeypatch.setattr(driver, "locate_particles", locate)
+    monkeypatch.setattr(driver, "refine_particles", refine)
     return calls
 
 

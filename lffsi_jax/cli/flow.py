@@ -174,12 +174,11 @@ FLAGS = {
 }
 
 
-def _settings(args, los, **kw):
-    """``flow.flow_settings`` with the library's setting names in errors turned into flags."""
-    import lffsi_jax.flow as flow
-
+def _settings(args, build, los, **kw):
+    """``build(los, **kw)`` (``flow.flow_settings`` or ``track.tracking_settings``) with the
+    library's setting names in errors turned into flags."""
     try:
-        return flow.flow_settings(los, **kw)
+        return build(los, **kw)
     except ValueError as err:
         msg = str(err)
         for key, flag in FLAGS.items():
@@ -188,11 +187,14 @@ def _settings(args, los, **kw):
         raise ValueError(f"{msg} ({source})") from None
 
 
-def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+def particle_inputs(args, build, flow_part=lambda s: s):
+    """What ``lffsi flow`` and ``lffsi track`` share: the particle frames, lines of sight and
+    settings of the MART/PIV flags. ``build(los, raw=..., [n_views=...], **flow_overrides)``
+    makes the command's settings, ``flow_part(settings)`` their ``flow.FlowSettings``.
 
+    Returns ``(settings, views_of, n_frames, uv, lines_of_sight)``.
+    """
     import lffsi_jax.flow as flow
-    from lffsi_jax.io.fields import write_flow
     from lffsi_jax.io.frames import ViewFrames, open_particle_frames, square_uv
 
     frames = open_particle_frames(args.frames)
@@ -212,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
         volume_mm=tuple(args.volume) if args.volume else None,
         voxel_mm=args.voxel,
         iterations=args.iterations,
-        relaxation=args.relaxation,
+        relaxation=getattr(args, "relaxation", None),
         views_per_block=args.views_per_block,
         view_blur=args.view_blur,
         windows=tuple(args.windows) if args.windows else None,
@@ -222,32 +224,39 @@ def run(args: argparse.Namespace) -> int:
         geometry_tol=args.geometry_tol,
         uv_radius=args.uv_radius,
     )
-    if raw:
-        if tuple(frames.shape[1:]) != tuple(cal.grid.image_shape):
-            raise ValueError(
-                f"{args.frames}: frames are {frames.shape[2]}×{frames.shape[1]} px but the "
-                f"calibration {args.calibration} is for "
-                f"{cal.grid.image_shape[1]}×{cal.grid.image_shape[0]} px"
-            )
-        settings = _settings(args, cal, raw=True, **overrides)
-        dark, white = (
-            _image(f, cal.grid.image_shape, n)
-            for f, n in ((args.dark, "dark"), (args.white, "white"))
-        )
-        uv, n = settings.uv, frames.n_frames
-
-        def views_of(i):
-            return flow.raw_views(
-                frames.read_frames(i, i + 1)[0], cal, settings, dark=dark, white=white
-            )
-    else:
+    if not raw:
         uv = (
             frames.uv
             if frames.uv is not None
             else square_uv(frames.shape[0], args.uv_radius or 4.0, str(args.frames))
         )
-        settings = _settings(args, los, raw=False, n_views=frames.shape[0], **overrides)
-        views_of, n = frames.read, frames.n
+        settings = _settings(args, build, los, raw=False, n_views=frames.shape[0], **overrides)
+        return settings, frames.read, frames.n, uv, los
+    if tuple(frames.shape[1:]) != tuple(cal.grid.image_shape):
+        raise ValueError(
+            f"{args.frames}: frames are {frames.shape[2]}×{frames.shape[1]} px but the "
+            f"calibration {args.calibration} is for "
+            f"{cal.grid.image_shape[1]}×{cal.grid.image_shape[0]} px"
+        )
+    settings = _settings(args, build, cal, raw=True, **overrides)
+    fs = flow_part(settings)
+    dark, white = (
+        _image(f, cal.grid.image_shape, n) for f, n in ((args.dark, "dark"), (args.white, "white"))
+    )
+
+    def views_of(i):
+        return flow.raw_views(frames.read_frames(i, i + 1)[0], cal, fs, dark=dark, white=white)
+
+    return settings, views_of, frames.n_frames, fs.uv, los
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    import lffsi_jax.flow as flow
+    from lffsi_jax.io.fields import write_flow
+
+    settings, views_of, n, uv, los = particle_inputs(args, flow.flow_settings)
     series = flow.reconstruct_pairs(
         views_of,
         n,

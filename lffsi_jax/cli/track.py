@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lffsi_jax.cli.flow import FLAGS, _image, _lines_of_sight
+from lffsi_jax.cli.flow import particle_inputs
 
 # track.TrackSettings field → argument (flag --search-radius etc.)
 TRACK_FLAGS = {
@@ -98,73 +98,17 @@ def _link_settings(args):
         raise ValueError(msg) from None
 
 
-def _settings(args, los, link, **kw):
-    """``track.tracking_settings`` with the library's setting names turned into flags."""
-    from lffsi_jax.track import tracking_settings
-
-    try:
-        return tracking_settings(los, link=link, **kw)
-    except ValueError as err:
-        msg = str(err)
-        for key, flag in FLAGS.items():
-            msg = msg.replace(key, flag)
-        raise ValueError(f"{msg} ({args.calibration or args.camera})") from None
-
-
 def run(args: argparse.Namespace) -> int:
+    import functools
+
     from tqdm import tqdm
 
     import lffsi_jax.flow as flow
-    from lffsi_jax.io.frames import ViewFrames, open_particle_frames, square_uv
     from lffsi_jax.io.tracks import write_tracks
-    from lffsi_jax.track import reconstruct_tracks
+    from lffsi_jax.track import reconstruct_tracks, tracking_settings
 
-    frames = open_particle_frames(args.frames)
-    los, cal = _lines_of_sight(args)
-    raw = not isinstance(frames, ViewFrames)
-    if not raw and (args.dark is not None or args.white is not None):
-        raise ValueError(f"{args.frames}: --dark/--white apply to raw TIFF frames only")
-    if raw and cal is None:
-        raise ValueError(f"{args.frames}: raw frames need --calibration (to decode them)")
-    link = _link_settings(args)
-    overrides = dict(
-        volume_mm=tuple(args.volume) if args.volume else None,
-        voxel_mm=args.voxel,
-        iterations=args.iterations,
-        views_per_block=args.views_per_block,
-        view_blur=args.view_blur,
-        windows=tuple(args.windows) if args.windows else None,
-        overlaps=tuple(args.overlaps) if args.overlaps else None,
-        background=args.background,
-        threshold=args.threshold,
-        geometry_tol=args.geometry_tol,
-        uv_radius=args.uv_radius,
-    )
-    if raw:
-        if tuple(frames.shape[1:]) != tuple(cal.grid.image_shape):
-            raise ValueError(
-                f"{args.frames}: frames are {frames.shape[2]}×{frames.shape[1]} px but the "
-                f"calibration {args.calibration} is for {cal.grid.image_shape[1]}×"
-                f"{cal.grid.image_shape[0]} px"
-            )
-        settings = _settings(args, cal, link, raw=True, **overrides)
-        dark, white = (
-            _image(f, cal.grid.image_shape, n)
-            for f, n in ((args.dark, "dark"), (args.white, "white"))
-        )
-        uv, n = settings.flow.uv, frames.n_frames
-
-        def views_of(i):
-            f = frames.read_frames(i, i + 1)[0]
-            return flow.raw_views(f, cal, settings.flow, dark=dark, white=white)
-    else:
-        uv = (
-            frames.uv
-            if frames.uv is not None
-            else square_uv(frames.shape[0], args.uv_radius or 4.0, str(args.frames))
-        )
-        settings = _settings(args, los, link, raw=False, n_views=frames.shape[0], **overrides)
-        views_of, n = frames.read, frames.n
+    build = functools.partial(tracking_settings, link=_link_settings(args))
+    settings, views_of, n, uv, los = particle_inputs(args, build, lambda s: s.flow)
     bar = lambda desc: lambda it: tqdm(it, desc=desc, disable=args.quiet)  # noqa: E731
     series = None
     if args.predictor == "piv":

@@ -28,16 +28,11 @@ from lffsi_jax.flow import (
 )
 from lffsi_jax.optics import Camera
 from lffsi_jax.track._bin import TrackBins, bin_tracks
+from lffsi_jax.track._fit import refine_particles
 from lffsi_jax.track._link import Linker, TrackSettings, field_predictor
+from lffsi_jax.track._locate import locate_particles
+from lffsi_jax.track._settings import LocateSettings
 from lffsi_jax.track._tracks import Tracks
-
-
-def _fit_api():
-    """The one-frame particle fit: (``locate_particles``, ``refine_particles``,
-    ``LocateSettings``) of ``lffsi_jax.track``."""
-    import lffsi_jax.track as t
-
-    return t.locate_particles, t.refine_particles, t.LocateSettings
 
 
 class TrackingSettings(eqx.Module):
@@ -62,7 +57,7 @@ def tracking_settings(
     """:class:`TrackingSettings` with the flow part from ``flow.flow_settings`` (the same
     defaults and checks as ``lffsi flow``) and the defaults of the fit and the linking."""
     fs = flow_settings(lines_of_sight, raw=raw, n_views=n_views, **flow_overrides)
-    locate = locate if locate is not None else _fit_api()[2]()
+    locate = locate if locate is not None else LocateSettings()
     return TrackingSettings(fs, locate, link or TrackSettings())
 
 
@@ -154,7 +149,6 @@ def reconstruct_tracks(
     proj = _projector(lines_of_sight)
     uv = np.asarray(uv, np.float32)
     bg = background(get, n_frames, fs.background)
-    locate, refine, _ = _fit_api()
     link = Linker(n_frames, settings.link, _predictor(flow))
     lo, hi = np.asarray(grid.bounds(), float).T  # fits that leave the volume are dropped
 
@@ -177,13 +171,17 @@ def reconstruct_tracks(
             pred = link.predict(t)
             est = ~pred[3]  # tracks of two or more frames: a polynomial prediction to refine
             if est.any():
-                fit = refine(views, uv, proj, pred[1][est], settings.locate, resample=resample)
+                fit = refine_particles(
+                    views, uv, proj, pred[1][est], settings.locate, resample=resample
+                )
                 xyz, ok = np.asarray(fit.xyz, float), np.array(fit.valid, bool)  # writable
                 moved = np.linalg.norm(xyz - pred[1][est], axis=1)
                 ok &= (moved <= pred[2][est]) & inside(xyz)
                 ok[ok] = _distinct(xyz[ok], moved[ok], 0.5 * fs.voxel_mm)
                 known = xyz[ok]
-        found = locate(views, uv, proj, settings.locate, volume=vol, grid=grid, resample=resample)
+        found = locate_particles(
+            views, uv, proj, settings.locate, volume=vol, grid=grid, resample=resample
+        )
         new = np.asarray(found.xyz, float)
         new = new[np.asarray(found.valid, bool) & inside(new)]
         xyz = np.concatenate([known, _fresh(new, known, same)])
