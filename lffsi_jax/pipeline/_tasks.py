@@ -71,6 +71,17 @@ def _frame(path: Path, k: int) -> np.ndarray:
         return np.asarray(st.read_frames(k, k + 1)[0], np.float32)
 
 
+def particle_views(ctx: Context, k: int):
+    """Perspective views (K, T, S) of frame ``k`` of the separated particle stack, its static
+    background removed and devignetted by the white (what MART and the tracking see)."""
+    from lffsi_jax.flow import raw_views
+
+    frame = _frame(ctx.particle_stack, k)
+    if ctx.background is not None:
+        frame = frame - _image(ctx, "background")
+    return raw_views(frame, _cal(ctx), ctx.flow, white=_image(ctx, "white"))
+
+
 def _fault(ctx: Context, stage: str, k: int) -> None:
     if ctx.hook is not None:
         ctx.hook(stage, k)
@@ -128,13 +139,10 @@ def geometry(ctx: Context):
 
 def volume_task(ctx: Context, k: int) -> int:
     """MART volume of frame ``k`` of the separated particle stack (``flow.reconstruct_volume``)."""
-    from lffsi_jax.flow import raw_views, reconstruct_volume
+    from lffsi_jax.flow import reconstruct_volume
 
     _, geom = geometry(ctx)
-    frame = _frame(ctx.particle_stack, k)
-    if ctx.background is not None:
-        frame = frame - _image(ctx, "background")
-    views = raw_views(frame, _cal(ctx), ctx.flow, white=_image(ctx, "white"))
+    views = particle_views(ctx, k)
     vol = reconstruct_volume(views, geom, ctx.flow, name=f"{ctx.particle_stack} (frame {k})")
     _fault(ctx, "volume", k)
     ctx.store.write("volume", k, {"intensity": np.asarray(vol)})
