@@ -100,6 +100,17 @@ def test_track_files_round_trip(rng, tmp_path):
     )
 
 
+def test_no_tracks_still_write_both_files(tmp_path):
+    import pyvista as pv
+
+    empty = Tracks(np.zeros((0, F, 3)), np.zeros(F, int))
+    bins = bin_tracks(empty, (np.linspace(-2, 2, 3), np.linspace(-1, 1, 2), np.zeros(1)))
+    write_tracks(tmp_path, empty, bins)
+    assert read_tracks(tmp_path / "tracks.nc")[0].position.shape == (0, F, 3)
+    assert pv.read(tmp_path / "tracks.vtp").n_points == 0
+    assert np.all(bins.count == 0)
+
+
 def test_reading_a_wrong_file_names_it(tmp_path):
     (tmp_path / "x.nc").write_bytes(b"not netcdf")
     with pytest.raises(ValueError, match=r"x\.nc"):

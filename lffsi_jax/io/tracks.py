@@ -95,6 +95,8 @@ def write_tracks_vtp(path: str | Path, tracks: Tracks) -> Path:
     lines[off] = nk
     rank = np.arange(nk.sum()) - np.repeat(np.cumsum(nk) - nk, nk)
     lines[np.repeat(off, nk) + 1 + rank] = np.repeat(sk, nk) + rank
+    if not present.any():  # no track: an empty PolyData (VTK refuses empty point arrays)
+        return atomic_write(path, lambda tmp: pv.PolyData().save(tmp), suffix=".vtp")
     poly = pv.PolyData(tracks.position[present].astype(np.float32))
     if lines.size:
         poly.lines = lines
