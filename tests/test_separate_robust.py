@@ -3,6 +3,8 @@ block-size invariance, quality against plain POD and the noise floor, settings v
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 import pytest
 import tifffile
@@ -150,7 +152,8 @@ def test_settings_validation_names_the_setting(kw, msg):
     with pytest.raises(ValueError, match=msg):
         SeparateSettings(**kw)
     with pytest.raises(ValueError, match="settings: expected a SeparateSettings"):
-        separate_stack(X, {"modes": 3})
+        # our message, not the test-time type checker's (jaxtyping hook wraps the function)
+        inspect.unwrap(separate_stack)(X, {"modes": 3})
 
 
 def test_cli_robust_default_writes_the_same_files(tmp_path, capsys):

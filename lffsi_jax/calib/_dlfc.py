@@ -21,7 +21,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 N_VARS = 5
 VARIABLES = ("x", "y", "z", "u", "v")
@@ -52,13 +52,13 @@ def exponents(order: int, z_order: int = 0) -> np.ndarray:
     return np.array(base + extra, dtype=np.int32)
 
 
-def powers(q: Float[Array, "... d"], order: int) -> Float[Array, "... d K+1"]:
+def powers(q: Float[ArrayLike, "... d"], order: int) -> Float[ArrayLike, "... d p"]:
     """q**0 … q**order by repeated products (exact derivatives at q = 0, unlike ``q ** k``)."""
     reps = jnp.broadcast_to(q[..., None], (*q.shape, order))
     return jnp.cumprod(jnp.concatenate([jnp.ones_like(q)[..., None], reps], axis=-1), axis=-1)
 
 
-def _basis(q: Float[Array, "5"], exps: np.ndarray, order: int) -> Float[Array, " n_terms"]:
+def _basis(q: Float[ArrayLike, "5"], exps: np.ndarray, order: int) -> Float[ArrayLike, " n_terms"]:
     """Monomials of normalised coordinates ``q`` for the exponent table ``exps``."""
     pw = powers(q, order)  # (5, K+1)
     return jnp.prod(pw[jnp.arange(N_VARS)[None, :], exps], axis=1)
@@ -80,9 +80,9 @@ class DLFC(eqx.Module):
         z_order: highest degree of the extra depth terms (0: none; see module doc) (static).
     """
 
-    coeffs: Float[Array, "n_terms 2"]
-    center: Float[Array, "5"]
-    half_range: Float[Array, "5"]
+    coeffs: Float[ArrayLike, "n_terms 2"]
+    center: Float[ArrayLike, "5"]
+    half_range: Float[ArrayLike, "5"]
     order: int = eqx.field(static=True)
     z_order: int = eqx.field(static=True, default=0)
 
@@ -96,13 +96,15 @@ class DLFC(eqx.Module):
         return max(self.order, self.z_order)
 
     def normalise(
-        self, xyz: Float[Array, "... 3"], uv: Float[Array, "... 2"]
-    ) -> Float[Array, "... 5"]:
+        self, xyz: Float[ArrayLike, "... 3"], uv: Float[ArrayLike, "... 2"]
+    ) -> Float[ArrayLike, "... 5"]:
         p = jnp.concatenate(_split(xyz, uv), axis=-1)
         lead = (1,) * (p.ndim - 1)
         return (p - self.center.reshape(*lead, 5)) / self.half_range.reshape(*lead, 5)
 
-    def __call__(self, xyz: Float[Array, "3"], uv: Float[Array, "2"]) -> Float[Array, "2"]:
+    def __call__(
+        self, xyz: Float[ArrayLike, "3"], uv: Float[ArrayLike, "2"]
+    ) -> Float[ArrayLike, "2"]:
         """(s, t) (lenslets) of one world point ``xyz`` (mm) in perspective ``uv`` (px)."""
         q = self.normalise(xyz, uv)
         return _basis(q, self.exponents, self.degree) @ self.coeffs
@@ -118,8 +120,8 @@ def _split(xyz, uv):
 
 @eqx.filter_jit
 def dlfc_map(
-    dlfc: DLFC, xyz: Float[Array, "... 3"], uv: Float[Array, "... 2"]
-) -> Float[Array, "... 2"]:
+    dlfc: DLFC, xyz: Float[ArrayLike, "... 3"], uv: Float[ArrayLike, "... 2"]
+) -> Float[ArrayLike, "... 2"]:
     """DLFC forward map over any batch shape (broadcast): world mm, view px → (s, t) lenslets."""
     xyz, uv = _split(xyz, uv)
     shape = xyz.shape[:-1]
@@ -174,9 +176,9 @@ def _padded(n: int) -> int:
 
 
 def fit_dlfc(
-    xyz: Float[Array, "n 3"],
-    uv: Float[Array, "n 2"],
-    st: Float[Array, "n 2"],
+    xyz: Float[ArrayLike, "n _3"],  # shape validated below, with a message
+    uv: Float[ArrayLike, "n 2"],
+    st: Float[ArrayLike, "n 2"],
     *,
     order: int = 3,
     z_order: int = 0,

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int
 
 from lffsi_jax.calib._dlfc import DLFC, powers
 
@@ -36,12 +36,12 @@ class Triangulation(NamedTuple):
     n_valid: (n,) number of valid views used. steps: (n,) LM iterations.
     """
 
-    xyz: Float[Array, "n 3"]
-    rms: Float[Array, " n"]
-    converged: Bool[Array, " n"]
-    sigma: Float[Array, "n 3"]
-    n_valid: Int[Array, " n"]
-    steps: Int[Array, " n"]
+    xyz: Float[ArrayLike, "n 3"]
+    rms: Float[ArrayLike, " n"]
+    converged: Bool[ArrayLike, " n"]
+    sigma: Float[ArrayLike, "n 3"]
+    n_valid: Int[ArrayLike, " n"]
+    steps: Int[ArrayLike, " n"]
 
 
 def _reduction(dlfc: DLFC):
@@ -52,7 +52,7 @@ def _reduction(dlfc: DLFC):
     return xyz_e, e[:, 3:], onehot
 
 
-def _view_coeffs(dlfc: DLFC, uv: Float[Array, "k 2"]) -> Float[Array, "m k 2"]:
+def _view_coeffs(dlfc: DLFC, uv: Float[ArrayLike, "k 2"]) -> Float[ArrayLike, "m k 2"]:
     """Coefficients of the per-view polynomials in normalised (x, y, z)."""
     _, uv_e, onehot = _reduction(dlfc)
     q = (uv - dlfc.center[None, 3:]) / dlfc.half_range[None, 3:]  # (k, 2)
@@ -61,7 +61,7 @@ def _view_coeffs(dlfc: DLFC, uv: Float[Array, "k 2"]) -> Float[Array, "m k 2"]:
     return jnp.einsum("jm,kj,jc->mkc", jnp.asarray(onehot, dtype=q.dtype), n, dlfc.coeffs)
 
 
-def _monomials(y: Float[Array, "3"], xyz_e: np.ndarray) -> Float[Array, " m"]:
+def _monomials(y: Float[ArrayLike, "3"], xyz_e: np.ndarray) -> Float[ArrayLike, " m"]:
     pw = powers(y, int(xyz_e.max()))  # (3, K+1)
     return pw[0, xyz_e[:, 0]] * pw[1, xyz_e[:, 1]] * pw[2, xyz_e[:, 2]]
 
@@ -188,9 +188,9 @@ def _statistics(coef, st, w, xyz_e, y, half, sigma_floor, focal_resolution):
 @eqx.filter_jit
 def triangulate(
     dlfc: DLFC,
-    st: Float[Array, "n k 2"],
-    uv: Float[Array, "k 2"] | Float[Array, "n k 2"],
-    valid: Bool[Array, "n k"] | None = None,
+    st: Float[ArrayLike, "n k 2"],
+    uv: Float[ArrayLike, "_k 2"] | Float[ArrayLike, "n _k 2"],  # k validated, with a message
+    valid: Bool[ArrayLike, "n k"] | None = None,
     *,
     max_steps: int = 64,
     rtol: float = 1e-6,

@@ -21,12 +21,13 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 ORDERS = (1, 3, 5)
 
@@ -100,7 +101,9 @@ def interp_matrix(
 
 
 @eqx.filter_jit
-def resample(field: Float[Array, "*grid c"], mats: list[np.ndarray]) -> Float[Array, "*out c"]:
+def resample(
+    field: Float[ArrayLike, "*grid c"], mats: Sequence[Float[ArrayLike, "_ _"]]
+) -> Float[ArrayLike, "*out c"]:
     """Separable resampling: ``mats[k]`` (``out_k × grid_k``) maps axis ``k`` of ``field``."""
     out = field
     for k, m in enumerate(mats):
@@ -142,7 +145,7 @@ def _prefilter_taps(n: int) -> np.ndarray:
 
 
 @eqx.filter_jit
-def spline_coefficients(image: Float[Array, "..."], order: int = 3) -> Float[Array, "..."]:
+def spline_coefficients(image: Float[ArrayLike, "..."], order: int = 3) -> Float[ArrayLike, "..."]:
     """B-spline coefficients of degree ``order`` (3 or 5) of ``image`` over all axes, mirror
     boundary (as SciPy's ``spline_filter(mode="mirror")``): the separable inverse of the sampled
     B-spline, truncated where its taps fall below 1e-7 (|k| <= 12 cubic, <= 19 quintic)."""
@@ -151,7 +154,7 @@ def spline_coefficients(image: Float[Array, "..."], order: int = 3) -> Float[Arr
     return _coefficients(image.astype(jnp.float32), order)
 
 
-def _weights(t: Float[Array, "..."], order: int) -> Float[Array, "... taps"]:
+def _weights(t: Float[ArrayLike, "..."], order: int) -> Float[ArrayLike, "... taps"]:
     _, polys = _tap_polys(order)
     out = []
     for poly in polys:
@@ -169,8 +172,8 @@ def tap_pad(order: int) -> int:
 
 
 def padded_source(
-    image: Float[Array, "..."], order: int, *, prefiltered: bool = False
-) -> Float[Array, "..."]:
+    image: Float[ArrayLike, "..."], order: int, *, prefiltered: bool = False
+) -> Float[ArrayLike, "..."]:
     """What ``warp`` samples: the image (order 1, edge-padded) or its B-spline coefficients
     (mirror-padded: the coefficients of the mirrored signal), padded by ``tap_pad(order)``.
 
@@ -210,8 +213,11 @@ def _coefficients(c, order: int, extra: int = 0):
 
 
 def sample_padded(
-    p: Float[Array, "..."], shape: tuple[int, ...], coords: Float[Array, "d ..."], order: int
-) -> Float[Array, "..."]:
+    p: Float[ArrayLike, "..."],
+    shape: tuple[int, ...],
+    coords: Float[ArrayLike, "d ..."] | Sequence[Float[ArrayLike, "..."]],
+    order: int,
+) -> Float[ArrayLike, "..."]:
     """``warp`` from ``padded_source(image, order)`` (``shape``: the unpadded image shape)."""
     ndim = len(shape)
     offs, _ = _tap_polys(order)
@@ -248,12 +254,12 @@ def sample_padded(
 
 @eqx.filter_jit
 def warp(
-    image: Float[Array, "..."],
-    coords: Float[Array, "d ..."],
+    image: Float[ArrayLike, "..."],
+    coords: Float[ArrayLike, "d ..."],
     order: int = 3,
     *,
     prefiltered: bool = False,
-) -> Float[Array, "..."]:
+) -> Float[ArrayLike, "..."]:
     """Sample ``image`` at fractional pixel coordinates ``coords`` (``(ndim, *out)``, array-axis
     order); coordinates are clamped to the image, so the border value continues beyond it.
 
@@ -279,14 +285,14 @@ def pixel_coords(shape: tuple[int, ...]) -> list[np.ndarray]:
 
 @eqx.filter_jit
 def deform_pair(
-    img_a: Float[Array, "*shape"],
-    img_b: Float[Array, "*shape"],
-    disp: Float[Array, "*shape ndim"],
+    img_a: Float[ArrayLike, "*shape"],
+    img_b: Float[ArrayLike, "*shape"],
+    disp: Float[ArrayLike, "*shape ndim"],
     *,
     order: int = 3,
     symmetric: bool = True,
     prefiltered: bool = False,
-) -> tuple[Float[Array, "*shape"], Float[Array, "*shape"]]:
+) -> tuple[Float[ArrayLike, "*shape"], Float[ArrayLike, "*shape"]]:
     """Deform the pair by the per-pixel predictor ``disp`` (px, array-axis order).
 
     symmetric: ``a'(x) = a(x - d/2)``, ``b'(x) = b(x + d/2)``; otherwise ``a' = a``,

@@ -14,7 +14,7 @@ import functools
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 WEIGHTINGS = (None, "blackman")
 
@@ -77,7 +77,7 @@ def pair_overlap(window: tuple[int, ...], weighting: str | None) -> np.ndarray:
     return _overlap(tuple(int(n) for n in window), weighting)
 
 
-def _prepare(win: Float[Array, "..."], ndim: int, weights):
+def _prepare(win: Float[ArrayLike, "..."], ndim: int, weights):
     axes = tuple(range(-ndim, 0))
     w = win - jnp.mean(win, axis=axes, keepdims=True)
     if weights is not None:
@@ -113,13 +113,13 @@ def correlate_raw(win_a, win_b, *, ndim: int = 2, weighting: str | None = None):
 
 @eqx.filter_jit
 def correlate_windows(
-    win_a: Float[Array, "*batch_a *window"],
-    win_b: Float[Array, "*batch_b *window"],
+    win_a: Float[ArrayLike, "*batch_a *window"],
+    win_b: Float[ArrayLike, "*batch_b *window"],
     *,
     ndim: int = 2,
     weighting: str | None = None,
     normalize: bool = True,
-) -> Float[Array, "*batch *window"]:
+) -> Float[ArrayLike, "*batch *window"]:
     """Cross-correlation maps of window pairs (the last ``ndim`` axes are the window).
 
     The leading (batch) axes broadcast, so one reference stack ``(n, *W)`` correlates against

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.correlate._deform import deform_padded, interp_matrix, padded_source, resample
 from lffsi_jax.correlate._fft import correlate_windows, pair_overlap
@@ -47,12 +47,12 @@ class PIVResult(eqx.Module):
     replaced: ``(*g,)`` the vector is an interpolated replacement (``~valid``).
     """
 
-    positions: Float[Array, "*g ndim"]
-    displacement: Float[Array, "*g ndim"]
-    snr: Float[Array, "*g"]
-    strength: Float[Array, "*g"]
-    valid: Bool[Array, "*g"]
-    replaced: Bool[Array, "*g"]
+    positions: Float[ArrayLike, "*g ndim"]
+    displacement: Float[ArrayLike, "*g ndim"]
+    snr: Float[ArrayLike, "*g"]
+    strength: Float[ArrayLike, "*g"]
+    valid: Bool[ArrayLike, "*g"]
+    replaced: Bool[ArrayLike, "*g"]
 
 
 def _unfused(fn, token, *args):
@@ -220,8 +220,8 @@ def _settings(settings, windows, overlaps, kw) -> PIVSettings:
 
 
 def piv(
-    img_a: Float[Array, "*shape"],
-    img_b: Float[Array, "*shape"],
+    img_a: Float[ArrayLike, "*shape"],
+    img_b: Float[ArrayLike, "*shape"],
     windows: tuple | None = None,
     overlaps: tuple | None = None,
     *,
@@ -269,8 +269,8 @@ def _piv_jit(img_a, img_b, s: PIVSettings) -> PIVResult:
 
 
 def piv2d(
-    img_a: Float[Array, "H W"],
-    img_b: Float[Array, "H W"],
+    img_a: Float[ArrayLike, "H W"],
+    img_b: Float[ArrayLike, "H W"],
     windows: tuple = (64, 32, 32),
     overlaps: tuple = (32, 16, 16),
     **kw,
@@ -282,8 +282,8 @@ def piv2d(
 
 
 def piv3d(
-    vol_a: Float[Array, "D H W"],
-    vol_b: Float[Array, "D H W"],
+    vol_a: Float[ArrayLike, "D H W"],
+    vol_b: Float[ArrayLike, "D H W"],
     windows: tuple | None = None,
     overlaps: tuple | None = None,
     *,
@@ -309,8 +309,8 @@ def piv3d(
 
 
 def piv_stack(
-    reference: Float[Array, "*shape"],
-    stack: Float[Array, "K ..."],
+    reference: Float[ArrayLike, "*shape"],
+    stack: Float[ArrayLike, "K ..."],
     windows: tuple | None = None,
     overlaps: tuple | None = None,
     *,

@@ -21,7 +21,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 SUBPIXEL = ("gauss3", "gauss9", "parabolic")
 
@@ -38,10 +38,10 @@ class Peaks(NamedTuple):
     valid: ``(*b,)`` bool, the peak is interior, positive and the fit finite.
     """
 
-    shift: Float[Array, "*b ndim"]
-    snr: Float[Array, "*b"]
-    strength: Float[Array, "*b"]
-    valid: Bool[Array, "*b"]
+    shift: Float[ArrayLike, "*b ndim"]
+    snr: Float[ArrayLike, "*b"]
+    strength: Float[ArrayLike, "*b"]
+    valid: Bool[ArrayLike, "*b"]
 
 
 @functools.cache
@@ -69,7 +69,9 @@ def _three_point(cm, c0, cp, method: str):
     return jnp.clip(jnp.where(pos, gauss, par), -0.5, 0.5)
 
 
-def _gauss9(nbhd: Float[Array, "*b 9"], fallback: Float[Array, "*b 2"]) -> Float[Array, "*b 2"]:
+def _gauss9(
+    nbhd: Float[ArrayLike, "*b 9"], fallback: Float[ArrayLike, "*b 2"]
+) -> Float[ArrayLike, "*b 2"]:
     pos = jnp.all(nbhd > 0, axis=-1)
     lv = jnp.log(jnp.where(nbhd > 0, nbhd, 1.0))
     a = jnp.einsum("pk,...k->...p", jnp.asarray(_gauss9_pinv()), lv)
@@ -87,12 +89,12 @@ def _gauss9(nbhd: Float[Array, "*b 9"], fallback: Float[Array, "*b 2"]) -> Float
 
 @eqx.filter_jit
 def find_peaks(
-    corr: Float[Array, "*b *window"],
+    corr: Float[ArrayLike, "*b *window"],
     *,
     ndim: int = 2,
     subpixel: str = "gauss3",
     exclusion: int = 2,
-    overlap: np.ndarray | None = None,
+    overlap: Float[ArrayLike, "*window"] | None = None,
 ) -> Peaks:
     """Locate the peak of each correlation map (zero shift at index ``W // 2``, see
     ``correlate_windows``); the last ``ndim`` axes are the map.

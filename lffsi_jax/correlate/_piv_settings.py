@@ -10,7 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.correlate._fft import WEIGHTINGS
 from lffsi_jax.correlate._peak import SUBPIXEL
@@ -19,7 +19,7 @@ TABLE2_WINDOWS = (64, 48, 32, 32)  # the paper's Table 2 3D passes, voxels
 TABLE2_OVERLAPS = (32, 24, 16, 16)
 
 
-def _float(name: str, value, ok, need: str) -> Float[Array, ""]:
+def _float(name: str, value, ok, need: str) -> Float[ArrayLike, ""]:
     if not isinstance(value, jax.core.Tracer):
         v = float(np.asarray(value))
         if not (np.isfinite(v) and ok(v)):
@@ -47,8 +47,8 @@ class PIVSettings(eqx.Module):
     ``piv2d``, off for ``piv3d``.
     """
 
-    median_eps: Float[Array, ""]
-    median_threshold: Float[Array, ""]
+    median_eps: Float[ArrayLike, ""]
+    median_threshold: Float[ArrayLike, ""]
     windows: tuple = eqx.field(static=True)
     overlaps: tuple = eqx.field(static=True)
     order: int | tuple[int, ...] | None = eqx.field(static=True)

@@ -15,7 +15,7 @@ import itertools
 import equinox as eqx
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float, ScalarLike
 
 
 @functools.cache
@@ -36,7 +36,7 @@ def _network(n: int) -> tuple[tuple[int, int], ...]:
 
 
 @eqx.filter_jit
-def nanmedian(x: Float[Array, "... m"]) -> Float[Array, "..."]:
+def nanmedian(x: Float[ArrayLike, "... m"]) -> Float[ArrayLike, "..."]:
     """Median over the last (short) axis ignoring NaNs (NaN where all are NaN).
 
     For up to 8 values (the 2D neighbourhood) a sorting network of elementwise min/max, fused
@@ -61,7 +61,7 @@ def nanmedian(x: Float[Array, "... m"]) -> Float[Array, "..."]:
     return jnp.where(count > 0, 0.5 * (vlo + vhi), jnp.nan)
 
 
-def neighbours(field: Float[Array, "*grid c"], ndim: int) -> Float[Array, "*grid c m"]:
+def neighbours(field: Float[ArrayLike, "*grid c"], ndim: int) -> Float[ArrayLike, "*grid c m"]:
     """The ``m = 3^ndim - 1`` neighbours of every grid point (NaN beyond the grid)."""
     pad = [(1, 1)] * ndim + [(0, 0)]
     p = jnp.pad(field, pad, constant_values=jnp.nan)
@@ -82,12 +82,12 @@ def _masked(field, valid):
 
 
 def normalized_median_test(
-    field: Float[Array, "*grid c"],
-    valid: Bool[Array, "*grid"] | None = None,
+    field: Float[ArrayLike, "*grid c"],
+    valid: Bool[ArrayLike, "*grid"] | None = None,
     *,
-    eps: float = 0.1,
-    threshold: float = 2.0,
-) -> tuple[Bool[Array, "*grid"], Float[Array, "*grid"]]:
+    eps: ScalarLike = 0.1,
+    threshold: ScalarLike = 2.0,
+) -> tuple[Bool[ArrayLike, "*grid"], Float[ArrayLike, "*grid"]]:
     """Outlier flags and normalised residuals of a vector field.
 
     field: ``(*grid, c)`` vectors on a regular ``ndim = field.ndim - 1`` grid (px); NaN or
@@ -120,11 +120,11 @@ def _median_test(field, valid, eps, threshold):
 
 @eqx.filter_jit
 def replace_outliers(
-    field: Float[Array, "*grid c"],
-    valid: Bool[Array, "*grid"],
+    field: Float[ArrayLike, "*grid c"],
+    valid: Bool[ArrayLike, "*grid"],
     *,
     n_iter: int = 4,
-) -> tuple[Float[Array, "*grid c"], Bool[Array, "*grid"]]:
+) -> tuple[Float[ArrayLike, "*grid c"], Bool[ArrayLike, "*grid"]]:
     """Replace invalid vectors by the median of their valid neighbours.
 
     Repeated ``n_iter`` times (a bounded ``fori_loop``) so clusters of outliers fill in from

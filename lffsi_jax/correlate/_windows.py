@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float, Int
+from jaxtyping import ArrayLike, Float, Int
 
 
 def as_tuple(value: int | tuple[int, ...], ndim: int, name: str) -> tuple[int, ...]:
@@ -105,7 +105,7 @@ def window_grid(
 
 
 @eqx.filter_jit
-def extract_windows(image: Float[Array, "..."], grid: WindowGrid) -> Float[Array, "..."]:
+def extract_windows(image: Float[ArrayLike, "..."], grid: WindowGrid) -> Float[ArrayLike, "..."]:
     """All windows of ``grid`` cut from ``image``: shape ``(*grid.counts, *grid.window)``.
 
     One XLA gather of whole windows (a batched ``dynamic_slice`` at the static grid origins);
@@ -123,8 +123,8 @@ def extract_windows(image: Float[Array, "..."], grid: WindowGrid) -> Float[Array
 
 @eqx.filter_jit
 def extract_at(
-    image: Float[Array, "*shape"], origins: Int[Array, "n ndim"], window: tuple[int, ...]
-) -> Float[Array, "n ..."]:
+    image: Float[ArrayLike, "*shape"], origins: Int[ArrayLike, "n ndim"], window: tuple[int, ...]
+) -> Float[ArrayLike, "n ..."]:
     """Windows of size ``window`` starting at ``origins`` (int, px): shape ``(n, *window)``.
 
     A batched ``dynamic_slice`` (one XLA gather); used for chunked processing (``lax.map``),

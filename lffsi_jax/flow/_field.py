@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.correlate import PIVSettings, piv3d
 from lffsi_jax.flow._volume import VolumeGrid
@@ -15,20 +15,20 @@ class VectorField(eqx.Module):
     """x ``(nx,)``, y ``(ny,)``, z ``(nz,)``: vector positions, mm; velocity ``(nz, ny, nx, 3)``:
     (u, v, w) displacement per frame, mm/frame; snr, valid ``(nz, ny, nx)``."""
 
-    x: Float[Array, " nx"]
-    y: Float[Array, " ny"]
-    z: Float[Array, " nz"]
-    velocity: Float[Array, "nz ny nx 3"]
-    snr: Float[Array, "nz ny nx"]
-    valid: Bool[Array, "nz ny nx"]
+    x: Float[ArrayLike, " nx"]
+    y: Float[ArrayLike, " ny"]
+    z: Float[ArrayLike, " nz"]
+    velocity: Float[ArrayLike, "nz ny nx 3"]
+    snr: Float[ArrayLike, "nz ny nx"]
+    valid: Bool[ArrayLike, "nz ny nx"]
 
-    def points(self) -> Float[Array, "nz ny nx 3"]:
+    def points(self) -> Float[ArrayLike, "nz ny nx 3"]:
         """(x, y, z) of every vector, mm."""
         z, y, x = jnp.meshgrid(self.z, self.y, self.x, indexing="ij")
         return jnp.stack([x, y, z], axis=-1)
 
     @property
-    def spacing(self) -> Float[Array, "3"]:
+    def spacing(self) -> Float[ArrayLike, "3"]:
         """Grid spacing (dx, dy, dz), mm."""
         d = lambda a: a[1] - a[0] if a.shape[0] > 1 else jnp.ones((), a.dtype)  # noqa: E731
         return jnp.stack([d(self.x), d(self.y), d(self.z)])
@@ -74,8 +74,8 @@ def field_from_piv(result, grid: VolumeGrid) -> VectorField:
 
 
 def volume_piv(
-    vol_a: Float[Array, "nz ny nx"],
-    vol_b: Float[Array, "nz ny nx"],
+    vol_a: Float[ArrayLike, "nz ny nx"],
+    vol_b: Float[ArrayLike, "nz ny nx"],
     grid: VolumeGrid,
     windows: tuple | None = None,
     overlaps: tuple | None = None,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.flow._volume import VolumeGrid
 
@@ -15,12 +15,12 @@ _OFFS = jnp.stack(jnp.meshgrid(*(jnp.arange(-1, 2),) * 3, indexing="ij"), -1).re
 
 def particle_volume(
     grid: VolumeGrid,
-    positions: Float[Array, "n 3"],
-    intensities: Float[Array, " n"] | None = None,
+    positions: Float[ArrayLike, "n 3"],
+    intensities: Float[ArrayLike, " n"] | None = None,
     *,
     sigma_vox: float = 0.6,
     chunk: int = 4096,
-) -> Float[Array, "nz ny nx"]:
+) -> Float[ArrayLike, "nz ny nx"]:
     """Volume ``(nz, ny, nx)`` with one Gaussian blob (σ = ``sigma_vox`` voxels, truncated to
     the 3×3×3 voxels around the nearest voxel, weights summing to the intensity) per particle
     at ``positions`` (x, y, z; mm). Particles outside the grid deposit only what falls inside.

@@ -17,7 +17,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.flow._mart_settings import MARTSettings, mart_settings
 from lffsi_jax.flow._project import back_slices, check_box, forward_views
@@ -30,8 +30,8 @@ class MARTResult(eqx.Module):
     projection error ‖A E − I‖/‖I‖ (exact after each iteration with ``exact_error``, else
     accumulated over the blocks of the sweep before their update)."""
 
-    volume: Float[Array, "nz ny nx"]
-    error: Float[Array, " iterations"]
+    volume: Float[ArrayLike, "nz ny nx"]
+    error: Float[ArrayLike, " iterations"]
 
 
 def _check_views(geom: ViewGeometry, views):
@@ -48,7 +48,7 @@ def _scale_to(geom, e, views):
 
 
 @eqx.filter_jit
-def mlos(geom: ViewGeometry, views: Float[Array, "K n_t n_s"]) -> Float[Array, "nz ny nx"]:
+def mlos(geom: ViewGeometry, views: Float[ArrayLike, "K n_t n_s"]) -> Float[ArrayLike, "nz ny nx"]:
     """Multiplicative line of sight: the geometric mean over the views that see a voxel of
     their normalised back-projected intensity ``Aᵀ_k I_k / Aᵀ_k 1``, scaled so that the total
     projected intensity matches the views. Zero wherever any view sees no light."""
@@ -71,12 +71,12 @@ def mlos(geom: ViewGeometry, views: Float[Array, "K n_t n_s"]) -> Float[Array, "
     return _scale_to(geom, e, views)
 
 
-def uniform_init(geom: ViewGeometry, views) -> Float[Array, "nz ny nx"]:
+def uniform_init(geom: ViewGeometry, views) -> Float[ArrayLike, "nz ny nx"]:
     """Constant volume whose total projected intensity matches the views."""
     return _scale_to(geom, jnp.ones(geom.vol_shape, jnp.float32), views.astype(jnp.float32))
 
 
-def projection_error(geom: ViewGeometry, volume, views) -> Float[Array, ""]:
+def projection_error(geom: ViewGeometry, volume, views) -> Float[ArrayLike, ""]:
     """Relative projection error ‖A E − I‖ / ‖I‖."""
     r = forward_views(geom, volume, geom.disparity) - views
     return jnp.sqrt(jnp.sum(r**2) / jnp.sum(views**2))
@@ -84,10 +84,10 @@ def projection_error(geom: ViewGeometry, volume, views) -> Float[Array, ""]:
 
 def mart(
     geom: ViewGeometry,
-    views: Float[Array, "K n_t n_s"],
+    views: Float[ArrayLike, "K n_t n_s"],
     *,
     settings: MARTSettings | None = None,
-    init: str | Float[Array, "nz ny nx"] = "mlos",
+    init: str | Float[ArrayLike, "nz ny nx"] = "mlos",
     **overrides,
 ) -> MARTResult:
     """MART reconstruction of the particle volume from perspective views.
@@ -149,7 +149,9 @@ def _mart(geom: ViewGeometry, views, s: MARTSettings, init) -> MARTResult:
     return MARTResult(e, err)
 
 
-def quality(reconstructed: Float[Array, "..."], truth: Float[Array, "..."]) -> Float[Array, ""]:
+def quality(
+    reconstructed: Float[ArrayLike, "..."], truth: Float[ArrayLike, "..."]
+) -> Float[ArrayLike, ""]:
     """Reconstruction quality Q = Σ E·T / √(Σ E² Σ T²) (Elsinga et al. 2006), 1 = perfect."""
     a = jnp.asarray(reconstructed, jnp.float32).ravel()
     b = jnp.asarray(truth, jnp.float32).ravel()

@@ -15,7 +15,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 BLUR_RADIUS = 4  # static blur taps either side: enough for σ < 1.125 lenslet (int(4σ + 0.5) ≤ 4)
 
@@ -25,7 +25,7 @@ def _concrete(x) -> float | None:
     return None if isinstance(x, jax.core.Tracer) else float(np.asarray(x))
 
 
-def f32(x) -> Float[Array, ""]:
+def f32(x) -> Float[ArrayLike, ""]:
     return jnp.asarray(x, jnp.float32).reshape(())
 
 
@@ -49,9 +49,9 @@ class MARTSettings(eqx.Module):
     blur_radius: taps either side of the blur kernel (static; raised to ``int(4σ + 0.5)``).
     """
 
-    relaxation: Float[Array, ""]
-    eps: Float[Array, ""]
-    view_blur: Float[Array, ""]
+    relaxation: Float[ArrayLike, ""]
+    eps: Float[ArrayLike, ""]
+    view_blur: Float[ArrayLike, ""]
     iterations: int = eqx.field(static=True)
     views_per_block: int = eqx.field(static=True)
     exact_error: bool = eqx.field(static=True)

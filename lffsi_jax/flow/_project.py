@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.flow._footprint import gather, splat
 from lffsi_jax.flow._projector import ViewGeometry, _canvas_shape, canvas_box
@@ -175,7 +175,7 @@ def _forward_block(geom: ViewGeometry, volume, disparity):
     return _box_to_views(canvases, geom)
 
 
-def forward_views(geom: ViewGeometry, volume, disparity) -> Float[Array, "B n_t n_s"]:
+def forward_views(geom: ViewGeometry, volume, disparity) -> Float[ArrayLike, "B n_t n_s"]:
     """Projection of ``volume (nz, ny, nx)`` into the views with ``disparity (B, nz, 2)``."""
     n_b = disparity.shape[0]
     t0, t1, s0, s1 = _box(geom)
@@ -248,8 +248,8 @@ def _box_shape(geom):
 
 
 def forward_project(
-    geom: ViewGeometry, volume: Float[Array, "nz ny nx"]
-) -> Float[Array, "K n_t n_s"]:
+    geom: ViewGeometry, volume: Float[ArrayLike, "nz ny nx"]
+) -> Float[ArrayLike, "K n_t n_s"]:
     """All perspective views ``P_{u,v}[t, s]`` of ``volume`` (intensity per voxel)."""
     if volume.shape != geom.vol_shape:
         raise ValueError(
@@ -264,7 +264,9 @@ def _forward_project(geom: ViewGeometry, volume):
     return forward_views(geom, volume.astype(jnp.float32), geom.disparity)
 
 
-def back_project(geom: ViewGeometry, views: Float[Array, "K n_t n_s"]) -> Float[Array, "nz ny nx"]:
+def back_project(
+    geom: ViewGeometry, views: Float[ArrayLike, "K n_t n_s"]
+) -> Float[ArrayLike, "nz ny nx"]:
     """Exact adjoint of ``forward_project``: views → volume."""
     if views.shape != (geom.n_views, *geom.view_shape):
         raise ValueError(

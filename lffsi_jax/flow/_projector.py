@@ -21,7 +21,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.optics import Camera, project
@@ -31,7 +31,9 @@ from lffsi_jax.optics import Camera, project
 class Projector(Protocol):
     """``(xyz: (n, 3) mm, uv: (2,) px from the microimage centre) -> st: (n, 2)`` lenslet units."""
 
-    def __call__(self, xyz: Float[Array, "n 3"], uv: Float[Array, "2"]) -> Float[Array, "n 2"]: ...
+    def __call__(
+        self, xyz: Float[ArrayLike, "n 3"], uv: Float[ArrayLike, "2"]
+    ) -> Float[ArrayLike, "n 2"]: ...
 
 
 class RayProjector(eqx.Module):
@@ -78,11 +80,11 @@ class ViewGeometry(eqx.Module):
         disparities (``_project.canvas_box``; None: the whole canvas); static.
     """
 
-    linear: Float[Array, "nz 2 2"]
-    q_offset: Float[Array, "nz 2"]
-    disparity: Float[Array, "K nz 2"]
-    uv: Float[Array, "K 2"]
-    residual: Float[Array, ""]
+    linear: Float[ArrayLike, "nz 2 2"]
+    q_offset: Float[ArrayLike, "nz 2"]
+    disparity: Float[ArrayLike, "K nz 2"]
+    uv: Float[ArrayLike, "K 2"]
+    residual: Float[ArrayLike, ""]
     view_shape: tuple[int, int] = eqx.field(static=True)
     q_shape: tuple[int, int] = eqx.field(static=True)
     vol_shape: tuple[int, int, int] = eqx.field(static=True)
@@ -94,7 +96,9 @@ class ViewGeometry(eqx.Module):
     def n_views(self) -> int:
         return self.disparity.shape[0]
 
-    def view_coords(self, k: int, ij: Float[Array, "n 2"], slice_index: int) -> Float[Array, "n 2"]:
+    def view_coords(
+        self, k: int, ij: Float[ArrayLike, "n 2"], slice_index: int
+    ) -> Float[ArrayLike, "n 2"]:
         """View-pixel (s, t) of voxel indices ``ij`` in slice ``slice_index`` of view ``k``."""
         q = ij @ self.linear[slice_index].T + self.q_offset[slice_index][None, :]
         return q + self.disparity[k, slice_index][None, :]
@@ -129,7 +133,7 @@ def _sample_ij(nx: int, ny: int, n: int = 5) -> np.ndarray:
 def fit_geometry(
     projector: Projector,
     grid: VolumeGrid,
-    uv: Float[Array, "K 2"],
+    uv: Float[ArrayLike, "K 2"],
     view_shape: tuple[int, int],
     *,
     tol: float = 0.05,

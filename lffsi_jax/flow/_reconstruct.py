@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._notice import compiling
 from lffsi_jax.calib import Calibration, view_grid
@@ -299,7 +299,7 @@ def flow_geometry(
 
 def raw_views(
     frame: np.ndarray, calibration: Calibration, settings: FlowSettings, *, dark=None, white=None
-) -> Float[Array, "K T S"]:
+) -> Float[ArrayLike, "K T S"]:
     """Particle perspective views (K, T, S) of one raw frame (H, W): the perspectives of
     ``settings.uv`` sampled bilinearly after ``dark`` subtraction and ``white`` devignetting."""
     d = None if dark is None else jnp.asarray(dark, jnp.float32)
@@ -333,13 +333,13 @@ def background(views_of: Callable[[int], np.ndarray], n: int, mode: str) -> np.n
 
 
 def reconstruct_volume(
-    views: Float[Array, "K T S"],
+    views: Float[ArrayLike, "K T S"],
     geometry: ViewGeometry,
     settings: FlowSettings,
     *,
     background: np.ndarray | float = 0.0,
     name: str = "frame",
-) -> Float[Array, "nz ny nx"]:
+) -> Float[ArrayLike, "nz ny nx"]:
     """MART volume (nz, ny, nx) of one frame's particle views, after removing ``background``
     and ``settings.threshold``. ValueError naming ``name`` for NaN/inf or empty views."""
     v = np.asarray(views, np.float32)

@@ -9,7 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.flow._mart_settings import BLUR_RADIUS
 from lffsi_jax.optics import Camera, rtm
@@ -41,7 +41,7 @@ def _gauss_1d(x, k, axis: int):
     return sum(k[i] * lax.slice_in_dim(xp, i, i + n, axis=axis) for i in range(2 * r + 1))
 
 
-def gauss_taps(sigma: Float[Array, ""], radius: int) -> Float[Array, " taps"]:
+def gauss_taps(sigma: Float[ArrayLike, ""], radius: int) -> Float[ArrayLike, " taps"]:
     """``2·radius + 1`` normalised Gaussian taps of σ = ``sigma`` px (traced), zero beyond SciPy's
     truncation ``int(4σ + 0.5)`` (as ``scipy.ndimage.gaussian_filter``); σ = 0: a unit impulse."""
     i = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
@@ -50,7 +50,7 @@ def gauss_taps(sigma: Float[Array, ""], radius: int) -> Float[Array, " taps"]:
     return k / jnp.sum(k)
 
 
-def blur_traced(views: Float[Array, "K n_t n_s"], sigma: Float[Array, ""], radius: int):
+def blur_traced(views: Float[ArrayLike, "K n_t n_s"], sigma: Float[ArrayLike, ""], radius: int):
     """Separable Gaussian blur of every view with a traced σ and a static tap radius."""
     k = gauss_taps(sigma, radius)
     return _gauss_1d(_gauss_1d(views.astype(jnp.float32), k, 1), k, 2)
@@ -61,7 +61,7 @@ def _blur(views, sigma, radius: int):
     return blur_traced(views, sigma, radius)
 
 
-def blur_views(views: Float[Array, "K n_t n_s"], sigma: float) -> Float[Array, "K n_t n_s"]:
+def blur_views(views: Float[ArrayLike, "K n_t n_s"], sigma: float) -> Float[ArrayLike, "K n_t n_s"]:
     """Separable Gaussian blur of σ = ``sigma`` view pixels (lenslets) of every view (σ traced:
     values below 1.125 share one compilation).
 
@@ -88,14 +88,14 @@ def _particle_views(
 
 def particle_views(
     projector,
-    uv: Float[Array, "K 2"],
+    uv: Float[ArrayLike, "K 2"],
     view_shape: tuple[int, int],
-    positions: Float[Array, "n 3"],
-    intensities: Float[Array, " n"] | None = None,
+    positions: Float[ArrayLike, "n 3"],
+    intensities: Float[ArrayLike, " n"] | None = None,
     *,
     sigma_px: float = 0.7,
     radius: int = 2,
-) -> Float[Array, "K n_t n_s"]:
+) -> Float[ArrayLike, "K n_t n_s"]:
     """Perspective views ``P_{u,v}[t, s]`` of point particles drawn as Gaussian blobs of σ =
     ``sigma_px`` lenslets (traced; peak-normalised to unit volume × intensity) at their
     projections, truncated ``radius`` px (static) around the nearest pixel."""
@@ -110,7 +110,9 @@ def particle_views(
     )
 
 
-def chief_ray(camera: Camera, st: Float[Array, "2"], uv: Float[Array, "2"]) -> Float[Array, "4"]:
+def chief_ray(
+    camera: Camera, st: Float[ArrayLike, "2"], uv: Float[ArrayLike, "2"]
+) -> Float[ArrayLike, "4"]:
     """World ray ``(x0, y0, tx, ty)`` seen by perspective ``uv`` at lenslet coordinates ``st``."""
     lat = camera.lattice
     local = jnp.stack(
@@ -125,7 +127,9 @@ def chief_ray(camera: Camera, st: Float[Array, "2"], uv: Float[Array, "2"]) -> F
 
 
 @eqx.filter_jit
-def surface_views(camera: Camera, surface, uv: Float[Array, "K 2"]) -> Float[Array, "K n_t n_s"]:
+def surface_views(
+    camera: Camera, surface, uv: Float[ArrayLike, "K 2"]
+) -> Float[ArrayLike, "K n_t n_s"]:
     """Perspective views of a textured surface (``intersect`` / ``radiance`` as in
     ``synth``), one chief ray per lenslet and perspective (no antialiasing)."""
     nt, ns = camera.lattice.n_t, camera.lattice.n_s

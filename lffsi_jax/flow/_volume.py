@@ -7,7 +7,7 @@ import math
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 
 class VolumeGrid(eqx.Module):
@@ -19,8 +19,8 @@ class VolumeGrid(eqx.Module):
         shape: ``(nz, ny, nx)`` (static).
     """
 
-    origin: Float[Array, "3"]
-    voxel: Float[Array, ""]
+    origin: Float[ArrayLike, "3"]
+    voxel: Float[ArrayLike, ""]
     shape: tuple[int, int, int] = eqx.field(static=True)
 
     def __init__(self, origin, voxel, shape):
@@ -51,12 +51,12 @@ class VolumeGrid(eqx.Module):
     def n_voxels(self) -> int:
         return math.prod(self.shape)
 
-    def axis(self, k: int) -> Float[Array, " n"]:
+    def axis(self, k: int) -> Float[ArrayLike, " n"]:
         """Voxel-centre coordinates along world axis ``k`` (0 = x, 1 = y, 2 = z), mm."""
         n = self.shape[2 - k]
         return self.origin[k] + self.voxel * jnp.arange(n, dtype=jnp.float32)
 
-    def bounds(self) -> Float[Array, "3 2"]:
+    def bounds(self) -> Float[ArrayLike, "3 2"]:
         """Outer faces of the grid, ``[[x0, x1], [y0, y1], [z0, z1]]``, mm."""
         n = jnp.asarray(self.shape[::-1], dtype=jnp.float32)
         lo = self.origin - 0.5 * self.voxel
@@ -65,17 +65,17 @@ class VolumeGrid(eqx.Module):
     def _bc(self, a, p):
         return a.reshape((1,) * (p.ndim - 1) + (3,))
 
-    def index_to_world(self, ijk: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    def index_to_world(self, ijk: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 3"]:
         """Fractional voxel index (i=x, j=y, l=z) → world (x, y, z), mm."""
         ijk = jnp.asarray(ijk, jnp.float32)
         return self._bc(self.origin, ijk) + self.voxel * ijk
 
-    def world_to_index(self, xyz: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    def world_to_index(self, xyz: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 3"]:
         """World (x, y, z), mm → fractional voxel index (i=x, j=y, l=z)."""
         xyz = jnp.asarray(xyz, jnp.float32)
         return (xyz - self._bc(self.origin, xyz)) / self.voxel
 
-    def centres(self) -> Float[Array, "nz ny nx 3"]:
+    def centres(self) -> Float[ArrayLike, "nz ny nx 3"]:
         """World coordinates (x, y, z) of every voxel centre, mm."""
         z, y, x = jnp.meshgrid(self.axis(2), self.axis(1), self.axis(0), indexing="ij")
         return jnp.stack([x, y, z], axis=-1)

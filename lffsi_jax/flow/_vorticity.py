@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 
 def velocity_gradient(
-    velocity: Float[Array, "nz ny nx 3"], spacing
-) -> Float[Array, "nz ny nx 3 3"]:
+    velocity: Float[ArrayLike, "nz ny nx 3"], spacing
+) -> Float[ArrayLike, "nz ny nx 3 3"]:
     """``G[..., a, b] = ∂u_a/∂x_b`` for ``velocity = (u, v, w)`` on a grid with axes (z, y, x).
 
     spacing: grid spacing, mm: one number or ``(dx, dy, dz)``. Second-order central
@@ -27,7 +27,7 @@ def velocity_gradient(
     return jnp.stack(d, axis=-1)
 
 
-def vorticity(velocity: Float[Array, "nz ny nx 3"], spacing) -> Float[Array, "nz ny nx 3"]:
+def vorticity(velocity: Float[ArrayLike, "*grid c"], spacing) -> Float[ArrayLike, "*grid c"]:
     """ω = ∇ × u, (ω_x, ω_y, ω_z); units velocity/mm (1/frame for mm/frame)."""
     g = velocity_gradient(velocity, spacing)
     return jnp.stack(

@@ -6,18 +6,18 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float, ScalarLike
 
 
 @partial(jax.jit, static_argnames="start")
 def continuity_w(
-    u: Float[Array, "nz ny nx"],
-    dx: float,
-    dz: float,
+    u: Float[ArrayLike, "nz ny nx"],
+    dx: ScalarLike,
+    dz: ScalarLike,
     *,
-    w0: Float[Array, "ny nx"] | float = 0.0,
+    w0: Float[ArrayLike, "ny nx"] | float = 0.0,
     start: str = "first",
-) -> Float[Array, "nz ny nx"]:
+) -> Float[ArrayLike, "nz ny nx"]:
     """w from incompressibility with ∂v/∂y assumed 0: ∂w/∂z = −∂u/∂x, integrated along z.
 
     u: streamwise velocity on a uniform grid (any unit per time); dx, dz: spacings, mm.

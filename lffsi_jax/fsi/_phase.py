@@ -6,13 +6,13 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import ArrayLike, Float, Int, ScalarLike
 
 
 @jax.jit
 def amplitude_spectrum(
-    trace: Float[Array, " T"], dt: float
-) -> tuple[Float[Array, " F"], Float[Array, " F"]]:
+    trace: Float[ArrayLike, " T"], dt: float
+) -> tuple[Float[ArrayLike, " F"], Float[ArrayLike, " F"]]:
     """One-sided amplitude spectrum of a time trace (mean removed, Hann window, amplitude
     normalised so a pure sinusoid of amplitude A peaks near A).
 
@@ -25,7 +25,7 @@ def amplitude_spectrum(
 
 
 @jax.jit
-def dominant_frequency(trace: Float[Array, " T"], dt: float) -> Float[Array, ""]:
+def dominant_frequency(trace: Float[ArrayLike, " T"], dt: ScalarLike) -> Float[ArrayLike, ""]:
     """Frequency (Hz) of the largest non-DC peak of the amplitude spectrum of ``trace``
     (samples every ``dt`` s), refined between bins by a parabola through the log amplitudes
     (exact for a Gaussian peak, the shape a Hann-windowed sinusoid nearly has); a peak next to
@@ -47,8 +47,8 @@ def dominant_frequency(trace: Float[Array, " T"], dt: float) -> Float[Array, ""]
 
 @jax.jit
 def phase_of(
-    trace: Float[Array, " T"], times: Float[Array, " T"], frequency: float
-) -> Float[Array, ""]:
+    trace: Float[ArrayLike, " T"], times: Float[ArrayLike, " T"], frequency: float
+) -> Float[ArrayLike, ""]:
     """Phase (cycles, in [0, 1)) at t = 0 of the fundamental ``frequency`` in ``trace``: the
     trace ≈ mean + A cos(2π(f t + φ)), so φ is where phase 0 (the trace's maximum) falls."""
     c = jnp.sum((trace - jnp.mean(trace)) * jnp.exp(-2j * jnp.pi * frequency * times))
@@ -57,8 +57,8 @@ def phase_of(
 
 @jax.jit
 def phase_bins(
-    times: Float[Array, " T"], frequency: float, n_bins: int, phase0: float = 0.0
-) -> Int[Array, " T"]:
+    times: Float[ArrayLike, " T"], frequency: ScalarLike, n_bins: int, phase0: ScalarLike = 0.0
+) -> Int[ArrayLike, " T"]:
     """Phase bin (0 … n_bins−1) of each time (s): phase = frac(f t + phase0), bins of width 1/n_bins
     centred on k/n_bins (bin 0 holds phases within ±½ bin of 0)."""
     phase = jnp.mod(frequency * times + phase0 + 0.5 / n_bins, 1.0)
@@ -67,8 +67,8 @@ def phase_bins(
 
 @partial(jax.jit, static_argnames="n_bins")
 def phase_average(
-    fields: Float[Array, "T ..."], bins: Int[Array, " T"], n_bins: int
-) -> tuple[Float[Array, "n_bins ..."], Int[Array, "n_bins ..."]]:
+    fields: Float[ArrayLike, "T ..."], bins: Int[ArrayLike, " T"], n_bins: int
+) -> tuple[Float[ArrayLike, "n_bins ..."], Int[ArrayLike, "n_bins ..."]]:
     """NaN-aware mean of ``fields`` over the frames of each phase bin; returns (mean, count).
     Bins with no finite sample are NaN."""
     if bins.shape != fields.shape[:1]:

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 
-def _frac_index(axis: Float[Array, " n"], q: Float[Array, "..."]) -> Float[Array, "..."]:
+def _frac_index(
+    axis: Float[ArrayLike, " n"], q: Float[ArrayLike, "..."]
+) -> Float[ArrayLike, "..."]:
     """Fractional index of ``q`` on a uniform, increasing ``axis``."""
     step = jnp.where(axis.shape[0] > 1, axis[-1] - axis[0], 1.0) / max(axis.shape[0] - 1, 1)
     return (q - axis[0]) / step
@@ -17,12 +19,12 @@ def _frac_index(axis: Float[Array, " n"], q: Float[Array, "..."]) -> Float[Array
 
 @jax.jit
 def height_at(
-    height: Float[Array, "ny nx"],
-    xs: Float[Array, " nx"],
-    ys: Float[Array, " ny"],
-    xq: Float[Array, " mx"],
-    yq: Float[Array, " my"],
-) -> Float[Array, "my mx"]:
+    height: Float[ArrayLike, "ny nx"],
+    xs: Float[ArrayLike, " nx"],
+    ys: Float[ArrayLike, " ny"],
+    xq: Float[ArrayLike, " mx"],
+    yq: Float[ArrayLike, " my"],
+) -> Float[ArrayLike, "my mx"]:
     """Surface height (mm) bilinearly interpolated from its grid (``xs``, ``ys``, mm, uniform) to
     the grid ``xq`` × ``yq`` (mm). NaN where the surface is unknown or outside its grid."""
     iy, ix = jnp.meshgrid(_frac_index(ys, yq), _frac_index(xs, xq), indexing="ij")
@@ -38,10 +40,10 @@ def height_at(
 
 @jax.jit
 def mask_behind(
-    velocity: Float[Array, "nz ny nx 3"],
-    z: Float[Array, " nz"],
-    height: Float[Array, "ny nx"],
-) -> tuple[Float[Array, "nz ny nx 3"], Bool[Array, "nz ny nx"]]:
+    velocity: Float[ArrayLike, "nz ny nx 3"],
+    z: Float[ArrayLike, " _nz"],  # length validated, with a message
+    height: Float[ArrayLike, "ny nx"],
+) -> tuple[Float[ArrayLike, "nz ny nx 3"], Bool[ArrayLike, "nz ny nx"]]:
     """Mask the flow behind the surface: vectors with z beyond the surface height at their
     (x, y) (``height`` on the flow's (y, x) grid, mm; NaN = no surface there) become NaN.
 
@@ -57,22 +59,22 @@ def mask_behind(
 
 @jax.jit
 def envelope(
-    heights: Float[Array, "T ..."],
-) -> tuple[Float[Array, "..."], Float[Array, "..."], Float[Array, "..."]]:
+    heights: Float[ArrayLike, "T ..."],
+) -> tuple[Float[ArrayLike, "..."], Float[ArrayLike, "..."], Float[ArrayLike, "..."]]:
     """Envelope of the surface motion over time: (lower, upper, mean) height, NaN-aware (mm)."""
     return jnp.nanmin(heights, axis=0), jnp.nanmax(heights, axis=0), jnp.nanmean(heights, axis=0)
 
 
 def time_trace(
-    heights: Float[Array, "T ny nx"],
-    xs: Float[Array, " nx"],
-    ys: Float[Array, " ny"],
+    heights: Float[ArrayLike, "T ny nx"],
+    xs: Float[ArrayLike, " nx"],
+    ys: Float[ArrayLike, " ny"],
     x_over_l: float,
     *,
     x_le: float,
     length: float,
     y: float = 0.0,
-) -> Float[Array, " T"]:
+) -> Float[ArrayLike, " T"]:
     """Height time trace (mm) at chordwise position ``x/L`` (x = ``x_le`` + ``x_over_l``·``length``,
     mm) and span position ``y`` (mm), bilinear in (x, y)."""
     x = jnp.asarray([x_le + x_over_l * length], jnp.float32)

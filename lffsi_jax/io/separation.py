@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.io._atomic import atomic_write
 
@@ -16,7 +17,9 @@ def spectrum_table(sigma: np.ndarray, fraction: np.ndarray) -> np.ndarray:
     return np.column_stack([np.arange(1, sigma.size + 1), sigma, fraction, np.cumsum(fraction)])
 
 
-def write_spectrum(out: Path, sigma: np.ndarray, fraction: np.ndarray) -> None:
+def write_spectrum(
+    out: Path, sigma: Float[ArrayLike, " k"], fraction: Float[ArrayLike, " k"]
+) -> None:
     """``out/spectrum.csv`` (header ``mode,sigma,energy_fraction,cumulative_energy``) + ``.npy``."""
     table = spectrum_table(sigma, fraction)
     atomic_write(

@@ -20,7 +20,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.lightfield._fill import fill_lenslets
 from lffsi_jax.lightfield._flat import flat_field
@@ -46,31 +46,35 @@ class LightField(eqx.Module):
         kind: lattice kind (static).
     """
 
-    data: Float[Array, "n_v n_u n_t n_s"]
-    u: Float[Array, " n_u"]
-    v: Float[Array, " n_v"]
-    st: Float[Array, "n_t n_s 2"]
-    valid: Bool[Array, "n_t n_s"]
+    data: Float[ArrayLike, "n_v n_u n_t n_s"]
+    u: Float[ArrayLike, " n_u"]
+    v: Float[ArrayLike, " n_v"]
+    st: Float[ArrayLike, "n_t n_s 2"]
+    valid: Bool[ArrayLike, "n_t n_s"]
     kind: str = eqx.field(static=True)
 
     @property
-    def uv(self) -> Float[Array, "k 2"]:
+    def uv(self) -> Float[ArrayLike, "k 2"]:
         """(u, v) of each view of ``views()``, v-major (u varies fastest), px."""
         vv, uu = jnp.meshgrid(self.v, self.u, indexing="ij")
         return jnp.stack([uu.reshape(-1), vv.reshape(-1)], axis=-1)
 
-    def views(self) -> Float[Array, "k n_t n_s"]:
+    def views(self) -> Float[ArrayLike, "k n_t n_s"]:
         """All perspective views as one stack, in the order of ``uv``."""
         return self.data.reshape(-1, *self.data.shape[2:])
 
-    def view(self, iu: int, iv: int) -> Float[Array, "n_t n_s"]:
+    def view(self, iu: int, iv: int) -> Float[ArrayLike, "n_t n_s"]:
         """Perspective view P_{u[iu], v[iv]}[t, s]."""
         return self.data[iv, iu]
 
 
 def sample(
-    image: Float[Array, "H W"], px: Float[Array, "... 2"], kernel: str, center=None, radius=None
-) -> Float[Array, "..."]:
+    image: Float[ArrayLike, "H W"],
+    px: Float[ArrayLike, "... 2"],
+    kernel: str,
+    center=None,
+    radius=None,
+) -> Float[ArrayLike, "..."]:
     """``image`` sampled at pixel positions ``px`` (column, row) with a ``KERNELS`` kernel; the
     Gaussian's taps stay within ``radius`` px of the microimage ``center`` (``gaussian``)."""
     sigma = KERNELS[kernel]
@@ -158,13 +162,13 @@ def _chunk_for(grid, k):
 
 
 def decode(
-    raw: Float[Array, "H W"],
+    raw: Float[ArrayLike, "H W"],
     grid: LensletGrid,
     *,
     n_uv: int = 9,
     uv_step: float = 1.0,
-    dark: Float[Array, "H W"] | None = None,
-    devignette_white: Float[Array, "H W"] | None = None,
+    dark: Float[ArrayLike, "H W"] | None = None,
+    devignette_white: Float[ArrayLike, "H W"] | None = None,
 ) -> LightField:
     """Decode a raw image into the light field on an ``n_uv × n_uv`` angular grid.
 
@@ -201,7 +205,7 @@ def decode(
     )
 
 
-def resample_rows(views: Float[Array, "k n_t n_s"], kind: str, resample: int):
+def resample_rows(views: Float[ArrayLike, "k n_t n_s"], kind: str, resample: int):
     """Resample native-lattice views onto the rectangular grid s_c = j/resample, t_c = i.
 
     Linear interpolation along each row between its lenslets (which sit at s + shift(t)), edge
@@ -239,15 +243,15 @@ def _views_kernel(
 
 
 def perspective_views(
-    raw: Float[Array, "H W"],
+    raw: Float[ArrayLike, "H W"],
     grid: LensletGrid,
-    uv: Float[Array, "k 2"],
+    uv: Float[ArrayLike, "..."],  # (k, 2), validated with a message
     *,
     resample: int | None = None,
-    dark: Float[Array, "H W"] | None = None,
-    white: Float[Array, "H W"] | None = None,
+    dark: Float[ArrayLike, "H W"] | None = None,
+    white: Float[ArrayLike, "H W"] | None = None,
     kernel: str = "bilinear",
-) -> tuple[Float[Array, "k T S"], Float[Array, "T S 2"]]:
+) -> tuple[Float[ArrayLike, "k T S"], Float[ArrayLike, "T S 2"]]:
     """Perspective views P_{u,v}[t, s] for arbitrary (sub-pixel) angular coordinates.
 
     Args:

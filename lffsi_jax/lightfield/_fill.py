@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 _RINGS = 3  # fill passes: clusters up to 2·_RINGS lenslets across are filled
 
 
-def _neighbour_sum(x: Float[Array, "k n_t n_s"]) -> Float[Array, "k n_t n_s"]:
+def _neighbour_sum(x: Float[ArrayLike, "k n_t n_s"]) -> Float[ArrayLike, "k n_t n_s"]:
     """Sum over the 3×3 lenslet neighbourhood (zero outside the array)."""
     n_t, n_s = x.shape[1:]
     p = jnp.pad(x, ((0, 0), (1, 1), (1, 1)))
@@ -23,8 +23,8 @@ def _neighbour_sum(x: Float[Array, "k n_t n_s"]) -> Float[Array, "k n_t n_s"]:
 
 
 def fill_lenslets(
-    views: Float[Array, "k n_t n_s"], bad: Bool[Array, "k n_t n_s"]
-) -> Float[Array, "k n_t n_s"]:
+    views: Float[ArrayLike, "k n_t n_s"], bad: Bool[ArrayLike, "k n_t n_s"]
+) -> Float[ArrayLike, "k n_t n_s"]:
     """``views`` with the ``bad`` samples replaced by the mean of their good 3×3 neighbours,
     repeated ``_RINGS`` times so filled samples feed the next ring; samples with no good
     neighbour within ``_RINGS`` lenslets keep their value."""

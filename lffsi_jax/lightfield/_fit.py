@@ -27,7 +27,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 from scipy import ndimage
 
 from lffsi_jax.lightfield._coarse import coarse_lattice, index_lattice
@@ -264,8 +264,8 @@ def _refine(img, flat, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, round
 
 
 def fit_grid(
-    white: Float[Array, "H W"],
-    dark: Float[Array, "H W"] | None = None,
+    white: Float[ArrayLike, "H W"],
+    dark: Float[ArrayLike, "_H _W"] | None = None,  # shape validated, with a message
     *,
     lattice: str = "auto",
     pitch_px: float | None = None,

@@ -12,7 +12,7 @@ microimages — and unlit pixels (white below 5 % of its mean) get weight 0.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.lightfield._sample import median3x3
 
@@ -22,7 +22,7 @@ LIT = 0.05  # pixels below this fraction of the white's mean: unlit
 _INTERIOR = 0.25  # microimage interior: 3×3 median above this fraction of its maximum
 
 
-def bad_pixels(white: Float[Array, "H W"]) -> Bool[Array, "H W"]:
+def bad_pixels(white: Float[ArrayLike, "H W"]) -> Bool[ArrayLike, "H W"]:
     """Bad-pixel map of a dark-subtracted white (H, W): pixels of the microimages' interiors
     (3×3 median ≥ ¼ of its maximum) below 0.2× or above 3× that median."""
     m = median3x3(white)
@@ -30,7 +30,9 @@ def bad_pixels(white: Float[Array, "H W"]) -> Bool[Array, "H W"]:
     return inner & ((white < BAD_LOW * m) | (white > BAD_HIGH * m))
 
 
-def flat_field(white: Float[Array, "H W"]) -> tuple[Float[Array, "H W"], Float[Array, "H W"]]:
+def flat_field(
+    white: Float[ArrayLike, "H W"],
+) -> tuple[Float[ArrayLike, "H W"], Float[ArrayLike, "H W"]]:
     """(correction, weight), both (H, W): a frame ``f`` (dark subtracted) flat-fielded per pixel
     is ``f · correction`` (= level / white, in counts of the white's mean lit level; 0 at bad and
     unlit pixels), and its view samples are ``sample(f · correction) / sample(weight)`` with

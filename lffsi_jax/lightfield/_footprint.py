@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.lightfield._grid import LensletGrid
 
@@ -50,8 +50,8 @@ def _centroids(uv, fractions, radius, cut, *, size, kernel, supersample):
 
 
 def footprint_uv(
-    uv: Float[Array, "k 2"], kernel: str, radius_px: float, grid: LensletGrid | None = None
-) -> Float[Array, "k 2"]:
+    uv: Float[ArrayLike, "k 2"], kernel: str, radius_px: float, grid: LensletGrid | None = None
+) -> Float[ArrayLike, "k 2"]:
     """Light centroid (px from the microimage centre) of each view's sampling footprint.
 
     Args:
@@ -98,7 +98,7 @@ def footprint_uv(
     )
 
 
-def aperture_radius(white: Float[Array, "H W"], grid: LensletGrid) -> float:
+def aperture_radius(white: Float[ArrayLike, "H W"], grid: LensletGrid) -> float:
     """Radius (px) of the lit microimage disk: √(A/π), A the median over the valid lenslets of a
     microimage's light divided by its centre value (dark-subtracted ``white``)."""
     w = np.asarray(white, np.float32)

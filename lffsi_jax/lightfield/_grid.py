@@ -24,7 +24,7 @@ from pathlib import Path
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int
 
 from lffsi_jax.io._atomic import atomic_write
 
@@ -59,12 +59,12 @@ class LensletGrid(eqx.Module):
 
     kind: str = eqx.field(static=True)
     image_shape: tuple[int, int] = eqx.field(static=True)
-    origin: Float[Array, "2"]
-    basis: Float[Array, "2 2"]
-    centers: Float[Array, "n_t n_s 2"]
-    valid: Bool[Array, "n_t n_s"]
-    residual: Float[Array, "n_t n_s 2"]
-    status: Int[Array, "n_t n_s"]
+    origin: Float[ArrayLike, "2"]
+    basis: Float[ArrayLike, "2 2"]
+    centers: Float[ArrayLike, "n_t n_s 2"]
+    valid: Bool[ArrayLike, "n_t n_s"]
+    residual: Float[ArrayLike, "n_t n_s 2"]
+    status: Int[ArrayLike, "n_t n_s"]
 
     def __init__(
         self,
@@ -116,12 +116,12 @@ class LensletGrid(eqx.Module):
         return self.centers.shape[1]
 
     @property
-    def pitch_px(self) -> Float[Array, ""]:
+    def pitch_px(self) -> Float[ArrayLike, ""]:
         """Microimage pitch along a row, px."""
         return jnp.linalg.norm(self.basis[0])
 
     @property
-    def row_spacing_px(self) -> Float[Array, ""]:
+    def row_spacing_px(self) -> Float[ArrayLike, ""]:
         """Distance between rows of microimages, px."""
         return (
             jnp.abs(self.basis[0, 0] * self.basis[1, 1] - self.basis[0, 1] * self.basis[1, 0])
@@ -129,7 +129,7 @@ class LensletGrid(eqx.Module):
         )
 
     @property
-    def rotation(self) -> Float[Array, ""]:
+    def rotation(self) -> Float[ArrayLike, ""]:
         """Angle of the lattice rows from the sensor's x (column) axis, rad (+ = towards +row)."""
         return jnp.arctan2(self.basis[0, 1], self.basis[0, 0])
 
@@ -139,28 +139,28 @@ class LensletGrid(eqx.Module):
         return {name: int(np.sum(codes == i)) for i, name in enumerate(STATUS)}
 
     # ---- coordinate conversions ------------------------------------------------------------
-    def continuous_index(self, s, t) -> Float[Array, "... 2"]:
+    def continuous_index(self, s, t) -> Float[ArrayLike, "... 2"]:
         """Continuous lenslet coordinates (s_c, t_c) of integer (or float) lenslet indices."""
         s, t = jnp.asarray(s, jnp.float32), jnp.asarray(t, jnp.float32)
         return jnp.stack([s + row_shift(self.kind, t), t], axis=-1)
 
-    def to_pixel(self, st: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    def to_pixel(self, st: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "... 2"]:
         """Continuous lenslet coordinates (s_c, t_c) → lattice-model pixel coords (column, row)."""
         st = jnp.asarray(st, jnp.float32)
         return st @ self.basis + jnp.reshape(self.origin, (1,) * (st.ndim - 1) + (2,))
 
-    def to_st(self, px: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    def to_st(self, px: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "... 2"]:
         """Pixel coordinates (column, row) → continuous lenslet coordinates (s_c, t_c)."""
         px = jnp.asarray(px, jnp.float32)
         return (px - jnp.reshape(self.origin, (1,) * (px.ndim - 1) + (2,))) @ jnp.linalg.inv(
             self.basis
         )
 
-    def lenslet_pixel(self, s, t) -> Float[Array, "... 2"]:
+    def lenslet_pixel(self, s, t) -> Float[ArrayLike, "... 2"]:
         """Lattice-model microimage centre of lenslet (s, t), px."""
         return self.to_pixel(self.continuous_index(s, t))
 
-    def nearest_lenslet(self, px: Float[Array, "... 2"]):
+    def nearest_lenslet(self, px: Float[ArrayLike, "... 2"]):
         """Integer (s, t) of the lenslet whose model centre is nearest ``px``,
         and whether it is in the grid."""
         st = self.to_st(px)
@@ -179,12 +179,12 @@ class LensletGrid(eqx.Module):
         inside = (s >= 0) & (s < self.n_s) & (t >= 0) & (t < self.n_t)
         return jnp.stack([s, t], axis=-1).astype(jnp.int32), inside
 
-    def st_coords(self) -> Float[Array, "n_t n_s 2"]:
+    def st_coords(self) -> Float[ArrayLike, "n_t n_s 2"]:
         """Continuous lenslet coordinates of every lenslet of the grid."""
         t, s = jnp.meshgrid(jnp.arange(self.n_t), jnp.arange(self.n_s), indexing="ij")
         return self.continuous_index(s, t)
 
-    def model_centers(self) -> Float[Array, "n_t n_s 2"]:
+    def model_centers(self) -> Float[ArrayLike, "n_t n_s 2"]:
         """Microimage centres regenerated from the lattice model (origin, basis), px."""
         return _model(self.kind, self.origin, self.basis, self.n_s, self.n_t)
 

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 
-def bilinear(image: Float[Array, "H W"], px: Float[Array, "... 2"]) -> Float[Array, "..."]:
+def bilinear(
+    image: Float[ArrayLike, "H W"], px: Float[ArrayLike, "... 2"]
+) -> Float[ArrayLike, "..."]:
     """Bilinear interpolation of ``image`` at pixel coordinates ``px`` (column, row); pixel
     (i, j)'s centre is (j, i). Outside the image the value is 0 (beyond half a pixel past the edge
     pixels)."""
@@ -45,13 +47,13 @@ def taper_weight(r, radius):
 
 
 def gaussian(
-    image: Float[Array, "H W"],
-    px: Float[Array, "... 2"],
+    image: Float[ArrayLike, "H W"],
+    px: Float[ArrayLike, "... 2"],
     sigma: float,
     half: int = 3,
-    center: Float[Array, "... 2"] | None = None,
+    center: Float[ArrayLike, "... 2"] | None = None,
     radius=None,
-) -> Float[Array, "..."]:
+) -> Float[ArrayLike, "..."]:
     """Normalised Gaussian-weighted mean (σ = ``sigma`` px) of the ``(2·half + 1)²`` pixels around
     the nearest pixel to each position ``px`` (column, row); out-of-image taps count as 0.
 
@@ -95,7 +97,7 @@ def _sort2(a, b):
 
 
 @jax.jit
-def median3x3(image: Float[Array, "H W"]) -> Float[Array, "H W"]:
+def median3x3(image: Float[ArrayLike, "H W"]) -> Float[ArrayLike, "H W"]:
     """3×3 median filter (edge-replicated border), by a 19-exchange median-of-9 network on
     shifted copies so XLA fuses it into one pass (removes hot and dead pixels)."""
     h, w = image.shape

@@ -8,7 +8,7 @@ dusty or dead lenslet stands out; a neighbourhood that is itself below the lit l
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int
 
 from lffsi_jax.lightfield._grid import STATUS
 
@@ -18,8 +18,8 @@ _REACH = 2  # neighbourhood half-width, lenslets
 
 
 def local_median(
-    light: Float[Array, "n_t n_s"], use: Bool[Array, "n_t n_s"]
-) -> Float[Array, "n_t n_s"]:
+    light: Float[ArrayLike, "n_t n_s"], use: Bool[ArrayLike, "n_t n_s"]
+) -> Float[ArrayLike, "n_t n_s"]:
     """Median of ``light`` over the ``use`` lenslets within ±2 lenslets (NaN where none)."""
     n_t, n_s = light.shape
     r = _REACH
@@ -35,8 +35,8 @@ def local_median(
 
 
 def lenslet_status(
-    light: Float[Array, "n_t n_s"], inside: Bool[Array, "n_t n_s"], lit_level
-) -> Int[Array, "n_t n_s"]:
+    light: Float[ArrayLike, "n_t n_s"], inside: Bool[ArrayLike, "n_t n_s"], lit_level
+) -> Int[ArrayLike, "n_t n_s"]:
     """Status codes: ``edge`` (microimage off the sensor: ``~inside``), ``dark`` (neighbourhood
     median below ``lit_level``, counts), ``missing`` / ``dim`` (light below 25 % / 75 % of the
     neighbourhood median), ``dark`` (below ``lit_level`` although the neighbourhood is lit),

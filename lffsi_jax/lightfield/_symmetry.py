@@ -20,7 +20,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.lightfield._sample import bilinear
 
@@ -64,12 +64,12 @@ def _symmetry_kernel(img, centres, radius, *, half, step, iters):
 
 
 def symmetry_centres(
-    img: Float[Array, "H W"],
-    centres: Float[Array, "n_t n_s 2"],
+    img: Float[ArrayLike, "H W"],
+    centres: Float[ArrayLike, "n_t n_s 2"],
     radius: float,
     *,
     iters: int = 6,
-) -> Float[Array, "n_t n_s 2"]:
+) -> Float[ArrayLike, "n_t n_s 2"]:
     """Point-symmetry centre of every microimage, started from ``centres`` (column, row), px.
 
     Args:

@@ -19,7 +19,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.optics import _rtm as rtm
 from lffsi_jax.optics._lattice import Lattice, along_last
@@ -54,24 +54,24 @@ class Camera(eqx.Module):
             (static; the renderers honour it).
     """
 
-    main_focal: Float[Array, ""]
-    magnification: Float[Array, ""]
-    aperture: Float[Array, ""]
+    main_focal: Float[ArrayLike, ""]
+    magnification: Float[ArrayLike, ""]
+    aperture: Float[ArrayLike, ""]
     lattice: Lattice
-    mla_focal: Float[Array, ""]
-    sensor_gap: Float[Array, ""]
-    pixel_pitch: Float[Array, ""]
-    sensor_offset: Float[Array, "2"]
-    relay: Float[Array, ""]
-    layers: Float[Array, "k 2"]
-    gap: Float[Array, ""]
-    n_object: Float[Array, ""]
-    stop_distance: Float[Array, ""]
-    stop_diameter: Float[Array, ""]
+    mla_focal: Float[ArrayLike, ""]
+    sensor_gap: Float[ArrayLike, ""]
+    pixel_pitch: Float[ArrayLike, ""]
+    sensor_offset: Float[ArrayLike, "2"]
+    relay: Float[ArrayLike, ""]
+    layers: Float[ArrayLike, "k 2"]
+    gap: Float[ArrayLike, ""]
+    n_object: Float[ArrayLike, ""]
+    stop_distance: Float[ArrayLike, ""]
+    stop_diameter: Float[ArrayLike, ""]
     width_px: int = eqx.field(static=True)
     height_px: int = eqx.field(static=True)
     bit_depth: int = eqx.field(static=True, default=12)
-    distortion: Float[Array, "2"] | None = None
+    distortion: Float[ArrayLike, "2"] | None = None
     natural_vignetting: bool = eqx.field(static=True, default=False)
 
     def __init__(
@@ -183,37 +183,37 @@ class Camera(eqx.Module):
 
     # ---- first-order quantities -------------------------------------------------------
     @property
-    def image_distance(self) -> Float[Array, ""]:
+    def image_distance(self) -> Float[ArrayLike, ""]:
         """Main lens → microlens array, s_i = F(1 − M), mm."""
         return self.main_focal * (1.0 - self.magnification)
 
     @property
-    def object_distance(self) -> Float[Array, ""]:
+    def object_distance(self) -> Float[ArrayLike, ""]:
         """Air-equivalent (reduced) distance lens → focal plane, s_o = F(1 − 1/M), mm."""
         return self.main_focal * (1.0 - 1.0 / self.magnification)
 
     @property
-    def f_number(self) -> Float[Array, ""]:
+    def f_number(self) -> Float[ArrayLike, ""]:
         """Main-lens f-number F/D."""
         return self.main_focal / self.aperture
 
     @property
-    def object_pitch(self) -> Float[Array, ""]:
+    def object_pitch(self) -> Float[ArrayLike, ""]:
         """One microlens in object space at the focal plane, pitch/|M| in mm (depth-error unit)."""
         return self.lattice.pitch / jnp.abs(self.magnification)
 
     @property
-    def object_medium_distance(self) -> Float[Array, ""]:
+    def object_medium_distance(self) -> Float[ArrayLike, ""]:
         """Physical distance from the last flat interface to the focal plane, mm."""
         reduced = self.gap + jnp.sum(self.layers[:, 0] / self.layers[:, 1])
         return self.n_object * (self.object_distance - reduced)
 
     @property
-    def microimage_scale(self) -> Float[Array, ""]:
+    def microimage_scale(self) -> Float[ArrayLike, ""]:
         """Microimage centre / microlens centre ratio, (s_i + gap)/s_i."""
         return (self.image_distance + self.sensor_gap) / self.image_distance
 
-    def object_to_lens(self, z: ArrayLike) -> Float[Array, "2 2"]:
+    def object_to_lens(self, z: ArrayLike) -> Float[ArrayLike, "2 2"]:
         """Ray-transfer matrix from depth ``z`` (object medium) to just before the main lens."""
         mats = [rtm.free_space(self.object_medium_distance + z)]
         n_prev = self.n_object
@@ -224,7 +224,7 @@ class Camera(eqx.Module):
         mats += [rtm.flat_interface(n_prev, 1.0), rtm.free_space(self.gap)]
         return rtm.compose(*mats)
 
-    def reduced_depth(self, z: ArrayLike) -> Float[Array, "..."]:
+    def reduced_depth(self, z: ArrayLike) -> Float[ArrayLike, "..."]:
         """Air-equivalent object distance of world depth ``z``: s_o + z/n_object, mm."""
         return self.object_distance + jnp.asarray(z) / self.n_object
 
@@ -245,7 +245,7 @@ class Camera(eqx.Module):
             / self.relay,
         )
 
-    def sensor_to_pixel(self, xy: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    def sensor_to_pixel(self, xy: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "... 2"]:
         """Microlens-focal-plane position (mm) → sensor pixel coordinates (column, row)."""
         centre = jnp.array(
             [(self.width_px - 1) / 2, (self.height_px - 1) / 2], dtype=self.pixel_pitch.dtype
@@ -254,7 +254,7 @@ class Camera(eqx.Module):
             self.relay * xy - along_last(self.sensor_offset, xy)
         ) / self.pixel_pitch + along_last(centre, xy)
 
-    def pixel_to_sensor(self, px: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    def pixel_to_sensor(self, px: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "... 2"]:
         """Sensor pixel coordinates (column, row) → microlens-focal-plane position, mm."""
         centre = jnp.array(
             [(self.width_px - 1) / 2, (self.height_px - 1) / 2], dtype=self.pixel_pitch.dtype
@@ -263,24 +263,24 @@ class Camera(eqx.Module):
             (px - along_last(centre, px)) * self.pixel_pitch + along_last(self.sensor_offset, px)
         ) / self.relay
 
-    def microimage_centers(self) -> Float[Array, "n_t n_s 2"]:
+    def microimage_centers(self) -> Float[ArrayLike, "n_t n_s 2"]:
         """Microimage centres in pixel coordinates (column, row): lenslet centres ×
         (s_i + gap)/s_i."""
         return self.sensor_to_pixel(self.lattice.centers() * self.microimage_scale)
 
     @property
-    def pixels_per_lenslet(self) -> Float[Array, ""]:
+    def pixels_per_lenslet(self) -> Float[ArrayLike, ""]:
         """Microimage pitch in sensor pixels."""
         return self.lattice.pitch * self.microimage_scale * self.relay / self.pixel_pitch
 
     # ---- perspectives and depth --------------------------------------------------------
-    def baseline(self, uv: ArrayLike) -> Float[Array, "... 2"]:
+    def baseline(self, uv: ArrayLike) -> Float[ArrayLike, "... 2"]:
         """Aperture displacement B = −s_i·h/f (mm) of perspective ``uv`` (pixels from the
         microimage centre)."""
         h = jnp.asarray(uv) * self.pixel_pitch / self.relay
         return -self.image_distance * h / self.sensor_gap
 
-    def disparity(self, z: ArrayLike, uv: ArrayLike) -> Float[Array, "... 2"]:
+    def disparity(self, z: ArrayLike, uv: ArrayLike) -> Float[ArrayLike, "... 2"]:
         """Disparity of a point at depth ``z`` (mm) in view ``uv`` relative to the centre view.
 
         d = B(1 − s_i/S_i') from the thin-lens relation (paper Eq. 2), in microlens units.
@@ -289,7 +289,7 @@ class Camera(eqx.Module):
         factor = 1.0 - self.image_distance / s_img
         return self.baseline(uv) * factor[..., None] / self.lattice.pitch
 
-    def depth_from_disparity(self, d: ArrayLike, baseline: ArrayLike) -> Float[Array, "..."]:
+    def depth_from_disparity(self, d: ArrayLike, baseline: ArrayLike) -> Float[ArrayLike, "..."]:
         """Invert Eq. 2: depth z (mm) from disparity ``d`` (microlens units) at aperture
         displacement ``baseline`` (mm)."""
         ratio = jnp.asarray(d) * self.lattice.pitch / jnp.asarray(baseline)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
 LATTICES = ("rectangular", "hexagonal")
 SQRT3_2 = 0.8660254037844386
@@ -40,11 +40,11 @@ class Lattice(eqx.Module):
     kind: str = eqx.field(static=True)
     n_s: int = eqx.field(static=True)
     n_t: int = eqx.field(static=True)
-    pitch: Float[Array, ""]
-    rotation: Float[Array, ""]
-    offset: Float[Array, "2"]
-    jitter: Float[Array, "n_t n_s 2"] | None = None
-    transmission: Float[Array, "n_t n_s"] | None = None
+    pitch: Float[ArrayLike, ""]
+    rotation: Float[ArrayLike, ""]
+    offset: Float[ArrayLike, "2"]
+    jitter: Float[ArrayLike, "n_t n_s 2"] | None = None
+    transmission: Float[ArrayLike, "n_t n_s"] | None = None
 
     def __init__(
         self,
@@ -80,7 +80,7 @@ class Lattice(eqx.Module):
                 )
 
     @property
-    def row_spacing(self) -> Float[Array, ""]:
+    def row_spacing(self) -> Float[ArrayLike, ""]:
         """Distance between rows, mm."""
         return self.pitch * (SQRT3_2 if self.kind == "hexagonal" else 1.0)
 
@@ -119,7 +119,7 @@ class Lattice(eqx.Module):
             y = y + self.lenslet_value(self.jitter[..., 1], s, t)
         return x, y
 
-    def lenslet_value(self, values: Float[Array, "n_t n_s"], s, t) -> Float[Array, "..."]:
+    def lenslet_value(self, values: Float[ArrayLike, "n_t n_s"], s, t) -> Float[ArrayLike, "..."]:
         """Per-lenslet ``values`` at lenslets (s, t) (rounded, clipped to the array)."""
         si = jnp.clip(jnp.round(s), 0, self.n_s - 1).astype(jnp.int32)
         ti = jnp.clip(jnp.round(t), 0, self.n_t - 1).astype(jnp.int32)
@@ -191,24 +191,24 @@ class Lattice(eqx.Module):
         return self.rotate_xy(lx, ly)
 
     # ---- vector API: trailing axis of size 2 ------------------------------------------------
-    def to_array_frame(self, local: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    def to_array_frame(self, local: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "... 2"]:
         """Rotate lattice-frame vectors into the array plane."""
         return jnp.stack(self.rotate_xy(local[..., 0], local[..., 1]), axis=-1)
 
-    def to_lattice_frame(self, v: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    def to_lattice_frame(self, v: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "... 2"]:
         """Inverse of ``to_array_frame``."""
         return jnp.stack(self.unrotate_xy(v[..., 0], v[..., 1]), axis=-1)
 
-    def position(self, s, t) -> Float[Array, "... 2"]:
+    def position(self, s, t) -> Float[ArrayLike, "... 2"]:
         """Array-plane position of lenslet (s, t), mm."""
         return jnp.stack(self.position_xy(s, t), axis=-1)
 
-    def centers(self) -> Float[Array, "n_t n_s 2"]:
+    def centers(self) -> Float[ArrayLike, "n_t n_s 2"]:
         """Centres of all lenslets, mm."""
         t, s = jnp.meshgrid(jnp.arange(self.n_t), jnp.arange(self.n_s), indexing="ij")
         return self.position(s, t)
 
-    def fractional_index(self, xy: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    def fractional_index(self, xy: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "... 2"]:
         """Continuous (s, t) coordinates of array-plane points ``xy`` (mm): x / pitch and
         y / row spacing in the lattice frame, with lenslet (0, 0) at (0, 0).
 
@@ -219,8 +219,8 @@ class Lattice(eqx.Module):
         return jnp.stack(self.fractional_xy(xy[..., 0], xy[..., 1]), axis=-1)
 
     def nearest(
-        self, xy: Float[Array, "... 2"]
-    ) -> tuple[Int[Array, "... 2"], Float[Array, "... 2"], Array]:
+        self, xy: Float[ArrayLike, "... 2"]
+    ) -> tuple[Int[ArrayLike, "... 2"], Float[ArrayLike, "... 2"], Array]:
         """Nearest lenslet to points ``xy`` (mm).
 
         Returns ``(index, centre, inside)``: integer ``(s, t)`` index, the lenslet centre in
@@ -230,7 +230,7 @@ class Lattice(eqx.Module):
         s, t, cx, cy, inside = self.nearest_xy(xy[..., 0], xy[..., 1])
         return jnp.stack([s, t], axis=-1).astype(jnp.int32), jnp.stack([cx, cy], axis=-1), inside
 
-    def cell_vertices(self) -> Float[Array, "k 2"]:
+    def cell_vertices(self) -> Float[ArrayLike, "k 2"]:
         """Vertices of the lenslet's Voronoi cell around its centre (lattice frame rotated), mm."""
         if self.kind == "rectangular":
             h = 0.5 * self.pitch
@@ -243,10 +243,10 @@ class Lattice(eqx.Module):
             v = r * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)
         return self.to_array_frame(v)
 
-    def sample_cell(self, uv: Float[Array, "... 3"]) -> Float[Array, "... 2"]:
+    def sample_cell(self, uv: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 2"]:
         """Vector form of ``sample_cell_xy``."""
         return jnp.stack(self.sample_cell_xy(uv[..., 0], uv[..., 1], uv[..., 2]), axis=-1)
 
-    def cell_area(self) -> Float[Array, ""]:
+    def cell_area(self) -> Float[ArrayLike, ""]:
         """Area of one cell, mm²."""
         return self.pitch * self.row_spacing

@@ -12,7 +12,7 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
 from lffsi_jax.optics._camera import Camera
 from lffsi_jax.optics._sampling import _GOLDEN_ANGLE, hash_uniform, quasi_random
@@ -27,8 +27,8 @@ SURFACE_SAMPLINGS = ("quasi", "random", "grid")
 
 
 def _splat_xy(
-    image: Float[Array, "H W"], col, row, value, kind: str, sigma: float
-) -> Float[Array, "H W"]:
+    image: Float[ArrayLike, "H W"], col, row, value, kind: str, sigma: float
+) -> Float[ArrayLike, "H W"]:
     """Deposit ``value`` at fractional pixel positions (col, row), all of shape (n,)."""
     h, w = image.shape
     if kind == "bilinear":
@@ -61,12 +61,12 @@ def _splat_xy(
 
 @functools.partial(jax.jit, static_argnames=("kind",))
 def splat(
-    image: Float[Array, "H W"],
-    px: Float[Array, "n 2"],
-    value: Float[Array, "n"],
+    image: Float[ArrayLike, "H W"],
+    px: Float[ArrayLike, "n 2"],
+    value: Float[ArrayLike, "n"],
     kind: str = "bilinear",
     sigma: float = 0.6,
-) -> Float[Array, "H W"]:
+) -> Float[ArrayLike, "H W"]:
     """Deposit ``value`` at fractional pixel positions ``px`` (column, row); energy-conserving
     inside the image, deposits that fall outside are dropped."""
     return _splat_xy(image, px[:, 0], px[:, 1], value, kind, sigma)
@@ -75,8 +75,8 @@ def splat(
 @eqx.filter_jit
 def render_particles(
     camera: Camera,
-    positions: Float[Array, "n 3"],
-    intensities: Float[Array, "n"],
+    positions: Float[ArrayLike, "n 3"],
+    intensities: Float[ArrayLike, "n"],
     key: PRNGKeyArray,
     *,
     rays_per_particle: int = 64,
@@ -85,7 +85,7 @@ def render_particles(
     kernel_sigma_px: float = 0.6,
     sampling: str = "stratified",
     diameter_mm: float = 0.0,
-) -> Float[Array, "H W"]:
+) -> Float[ArrayLike, "H W"]:
     """Raw image of point-like particles.
 
     Args:
@@ -171,7 +171,7 @@ def render_surface(
     rows_per_chunk: int = 16,
     jitter: bool = True,
     sampling: str = "quasi",
-) -> Float[Array, "H W"]:
+) -> Float[ArrayLike, "H W"]:
     """Raw image of a textured surface (any object with elementwise ``intersect_xy(x0, y0, tx, ty)
     -> (z, hit)`` and ``radiance_xy(x, y)``, e.g. ``synth.Plate``), by tracing pixel rays backwards.
 
@@ -225,7 +225,7 @@ def render_surface(
     return img.reshape(n_chunks * rows_per_chunk, w)[:h]
 
 
-def _surface_pattern(sampling: str, n: int) -> Float[Array, "n 5"]:
+def _surface_pattern(sampling: str, n: int) -> Float[ArrayLike, "n 5"]:
     """The per-pixel base pattern of ``render_surface`` (see its ``sampling``)."""
     if sampling not in SURFACE_SAMPLINGS:
         raise ValueError(

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
 _GOLDEN_ANGLE = jnp.pi * (3.0 - jnp.sqrt(5.0))
 
 
 def disc_samples(
     key: PRNGKeyArray, n: int, radius, sampling: str = "stratified"
-) -> Float[Array, "n 2"]:
+) -> Float[ArrayLike, "n 2"]:
     """``n`` points uniform over a disc of ``radius`` (mm).
 
     ``"stratified"``: a sunflower (Fibonacci) pattern with a random rotation and radial
@@ -31,7 +31,7 @@ def disc_samples(
     return jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi)], axis=-1)
 
 
-def quasi_random(n: int, dim: int) -> Float[Array, "n dim"]:
+def quasi_random(n: int, dim: int) -> Float[ArrayLike, "n dim"]:
     """Additive-recurrence low-discrepancy points in [0, 1)^dim (Roberts' R_d sequence)."""
     phi = 2.0
     for _ in range(64):  # root of x^(d+1) = x + 1
@@ -40,7 +40,7 @@ def quasi_random(n: int, dim: int) -> Float[Array, "n dim"]:
     return jnp.mod(0.5 + jnp.arange(1, n + 1)[:, None] * alpha[None, :], 1.0)
 
 
-def hash_uniform(i, j, seed, salt: int) -> Float[Array, "..."]:
+def hash_uniform(i, j, seed, salt: int) -> Float[ArrayLike, "..."]:
     """Deterministic uniform [0, 1) from integer indices ``i, j`` and a ``seed`` (PCG-style
     integer hash): cheap per-pixel randomness without a PRNG key per pixel."""
     x = (jnp.asarray(i).astype(jnp.uint32) * jnp.uint32(0x8DA6B343)) ^ (

@@ -14,7 +14,7 @@ renderers multiply in.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.optics._camera import Camera
 
@@ -169,15 +169,17 @@ def project_xy(camera: Camera, px, py, pz, u, v):
 
 # ---- vector API --------------------------------------------------------------------------
 def ray_through(
-    camera: Camera, point: Float[Array, "3"], aperture_xy: Float[Array, "2"]
-) -> Float[Array, "4"]:
+    camera: Camera, point: Float[ArrayLike, "3"], aperture_xy: Float[ArrayLike, "2"]
+) -> Float[ArrayLike, "4"]:
     """World ray from ``point`` (x, y, z; mm) that reaches the main lens at ``aperture_xy`` (mm)."""
     return jnp.stack(
         ray_through_xy(camera, point[0], point[1], point[2], aperture_xy[0], aperture_xy[1])
     )
 
 
-def trace(camera: Camera, ray: Float[Array, "4"]) -> tuple[Float[Array, "2"], Bool[Array, ""]]:
+def trace(
+    camera: Camera, ray: Float[ArrayLike, "4"]
+) -> tuple[Float[ArrayLike, "2"], Bool[ArrayLike, ""]]:
     """Trace a world ray to the sensor.
 
     Returns the hit in sensor pixel coordinates (column, row) and whether the ray gets
@@ -189,8 +191,8 @@ def trace(camera: Camera, ray: Float[Array, "4"]) -> tuple[Float[Array, "2"], Bo
 
 
 def pixel_ray(
-    camera: Camera, pixel: Float[Array, "2"], cell_uv: Float[Array, "3"]
-) -> tuple[Float[Array, "4"], Bool[Array, ""]]:
+    camera: Camera, pixel: Float[ArrayLike, "2"], cell_uv: Float[ArrayLike, "3"]
+) -> tuple[Float[ArrayLike, "4"], Bool[ArrayLike, ""]]:
     """World ray that leaves sensor position ``pixel`` (column, row; fractional) backwards
     through the point of its lenslet's cell given by the uniform variates ``cell_uv``.
 
@@ -201,12 +203,14 @@ def pixel_ray(
     return jnp.stack(ray), ok
 
 
-def ray_at(ray: Float[Array, "4"], z) -> Float[Array, "2"]:
+def ray_at(ray: Float[ArrayLike, "4"], z) -> Float[ArrayLike, "2"]:
     """Transverse position (mm) of a world ray at depth ``z`` (mm)."""
     return ray[:2] + ray[2:] * z
 
 
-def project(camera: Camera, point: Float[Array, "3"], uv: Float[Array, "2"]) -> Float[Array, "2"]:
+def project(
+    camera: Camera, point: Float[ArrayLike, "3"], uv: Float[ArrayLike, "2"]
+) -> Float[ArrayLike, "2"]:
     """Where perspective view ``uv`` (pixels from the microimage centre) sees ``point`` (mm):
     continuous lenslet coordinates (s, t) of its chief ray on the microlens array.
 

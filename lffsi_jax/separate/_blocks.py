@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 
 def check_matrix(x, name: str = "X") -> None:
@@ -24,7 +24,7 @@ def check_matrix(x, name: str = "X") -> None:
         )
 
 
-def fold_blocks(fn: Callable, init, x: Float[Array, "n p"], block_size: int | None):
+def fold_blocks(fn: Callable, init, x: Float[ArrayLike, "n p"], block_size: int | None):
     """``carry = fn(carry, x[:, p0:p1])`` over consecutive column blocks of ``block_size``.
 
     ``block_size=None`` (or ≥ n_pixels) is one call on the whole matrix. Full blocks run in a

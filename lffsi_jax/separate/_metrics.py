@@ -18,7 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 
 def _check(true, est, name):
@@ -28,24 +28,26 @@ def _check(true, est, name):
         )
 
 
-def mse(true: Float[Array, "... H W"], est: Float[Array, "... H W"]) -> Float[Array, "..."]:
+def mse(
+    true: Float[ArrayLike, "... H W"], est: Float[ArrayLike, "... H W"]
+) -> Float[ArrayLike, "..."]:
     """Mean squared error per image."""
     _check(true, est, "mse")
     d = jnp.asarray(true, jnp.float32) - jnp.asarray(est, jnp.float32)
     return jnp.mean(d * d, axis=(-2, -1))
 
 
-def psnr(true, est, data_range: float) -> Float[Array, "..."]:
+def psnr(true, est, data_range: float) -> Float[ArrayLike, "..."]:
     """Standard PSNR in dB, ``10·log10(data_range² / MSE)`` (inf for identical images)."""
     return 10.0 * jnp.log10(jnp.float32(data_range) ** 2 / mse(true, est))
 
 
-def psnr_eq4(true, est, data_range: float) -> Float[Array, "..."]:
+def psnr_eq4(true, est, data_range: float) -> Float[ArrayLike, "..."]:
     """The paper's Eq. 4 as printed: ``10·log10(data_range² / √MSE)`` (not the standard PSNR)."""
     return 10.0 * jnp.log10(jnp.float32(data_range) ** 2 / jnp.sqrt(mse(true, est)))
 
 
-def q_star(true, est) -> Float[Array, "..."]:
+def q_star(true, est) -> Float[ArrayLike, "..."]:
     """Reconstruction quality (normalised correlation, Eq. 6) per image; 1 for ``est ∝ true``."""
     _check(true, est, "q_star")
     a, b = jnp.asarray(true, jnp.float32), jnp.asarray(est, jnp.float32)
@@ -64,7 +66,7 @@ def _kernel(gaussian: bool, win_size: int, sigma: float) -> tuple[np.ndarray, in
     return np.full(win_size, 1.0 / win_size), win_size
 
 
-def _filter2(img: Float[Array, "H W"], w: Array) -> Float[Array, "H W"]:
+def _filter2(img: Float[ArrayLike, "H W"], w: Array) -> Float[ArrayLike, "H W"]:
     """Separable correlation with scipy's 'reflect' (= NumPy 'symmetric') boundary."""
     r = (w.shape[0] - 1) // 2
     p = jnp.pad(img, r, mode="symmetric")
@@ -75,8 +77,8 @@ def _filter2(img: Float[Array, "H W"], w: Array) -> Float[Array, "H W"]:
 
 @eqx.filter_jit
 def ssim(
-    true: Float[Array, "... H W"],
-    est: Float[Array, "... H W"],
+    true: Float[ArrayLike, "... H W"],
+    est: Float[ArrayLike, "... H W"],
     data_range: float,
     *,
     gaussian_weights: bool = False,
@@ -85,7 +87,7 @@ def ssim(
     use_sample_covariance: bool = True,
     k1: float = 0.01,
     k2: float = 0.03,
-) -> Float[Array, "..."]:
+) -> Float[ArrayLike, "..."]:
     """Mean SSIM per image, as ``skimage.metrics.structural_similarity(true, est, data_range=...,
     gaussian_weights=..., use_sample_covariance=...)``; Wang et al. (2004) use
     ``gaussian_weights=True, use_sample_covariance=False``."""

@@ -4,22 +4,22 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 
 class POD(eqx.Module):
     """Truncated or full POD of a snapshot matrix ``X`` ``(n_frames, n_pixels)`` (``X = U S Vᵀ``).
 
-    ``sigma``: ``Float[Array, "r"]`` singular values, descending (intensity·√pixels units).
-    ``temporal``: ``Float[Array, "n_frames r"]`` orthonormal temporal modes ``U``.
+    ``sigma``: ``Float[ArrayLike, "r"]`` singular values, descending (intensity·√pixels units).
+    ``temporal``: ``Float[ArrayLike, "n_frames r"]`` orthonormal temporal modes ``U``.
     ``energy``: scalar ``‖X‖_F²``, so ``1 - Σσ²/energy`` is the energy outside the ``r`` modes.
     ``n_pixels``: pixels per frame (static), needed by the random-matrix mode criterion.
     ``method``: ``"snapshots"`` or ``"rsvd"`` (static).
     """
 
-    sigma: Float[Array, " r"]
-    temporal: Float[Array, "n r"]
-    energy: Float[Array, ""]
+    sigma: Float[ArrayLike, " r"]
+    temporal: Float[ArrayLike, "n r"]
+    energy: Float[ArrayLike, ""]
     n_pixels: int = eqx.field(static=True)
     method: str = eqx.field(static=True)
 
@@ -31,7 +31,7 @@ class POD(eqx.Module):
     def rank(self) -> int:
         return self.sigma.shape[0]
 
-    def energy_fraction(self) -> Float[Array, " r"]:
+    def energy_fraction(self) -> Float[ArrayLike, " r"]:
         """Fraction of ``‖X‖_F²`` in each mode."""
         return self.sigma**2 / jnp.maximum(self.energy, jnp.finfo(self.sigma.dtype).tiny)
 

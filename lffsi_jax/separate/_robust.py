@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float, Real
 
 MAD_TO_SIGMA = 1.4826  # σ of a Gaussian = 1.4826 × its median absolute deviation
 
@@ -47,7 +47,7 @@ def _residual(xb, u, yb):
     return low, r, _median(r)
 
 
-def clean_block(xb: Float[Array, "n b"], us: Float[Array, "j n k"]) -> np.ndarray:
+def clean_block(xb: Float[ArrayLike, "n b"], us: Float[ArrayLike, "j n k"]) -> np.ndarray:
     """Particle-free frames ``Y⁽ʲ⁾`` ``(n, b)`` of a pixel block ``X_b`` given the mode sets
     ``U⁽⁰⁾…U⁽ʲ⁻¹⁾`` stacked as ``(j, n, k)`` (``j = 0``: ``X_b`` itself)."""
     xb = np.asarray(xb, np.float32)
@@ -58,7 +58,7 @@ def clean_block(xb: Float[Array, "n b"], us: Float[Array, "j n k"]) -> np.ndarra
     return yb
 
 
-def robust_split_block(xb: Float[Array, "n b"], us: Float[Array, "j n k"], threshold: float):
+def robust_split_block(xb: Real[ArrayLike, "n b"], us: Float[ArrayLike, "j n k"], threshold: float):
     """Streaming step: ``(surface_b, particles_b)`` of a pixel block ``(n, b)`` from the mode sets
     ``(j + 1, n, k)`` (the last one separates) and ``threshold`` (units of the per-pixel noise σ);
     see the module docstring."""

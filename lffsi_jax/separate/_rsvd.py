@@ -20,7 +20,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
 from lffsi_jax.separate._blocks import check_matrix, fold_blocks, kahan_add
 from lffsi_jax.separate._result import POD
@@ -62,18 +62,20 @@ def project_init(width: int):
 
 
 @jax.jit
-def orthonormalise(z: Float[Array, "n l"]) -> Float[Array, "n l"]:
+def orthonormalise(z: Float[ArrayLike, "n l"]) -> Float[ArrayLike, "n l"]:
     """Orthonormal basis of ``span(z)`` (reduced QR)."""
     return jnp.linalg.qr(z)[0]
 
 
-def start_basis(key: PRNGKeyArray, n: int, width: int) -> Float[Array, "n l"]:
+def start_basis(key: PRNGKeyArray, n: int, width: int) -> Float[ArrayLike, "n l"]:
     """Orthonormalised ``n×l`` Gaussian test matrix ``G`` (the only random draw)."""
     return orthonormalise(jax.random.normal(key, (n, width), jnp.float32))
 
 
 @eqx.filter_jit
-def ritz(q: Float[Array, "n l"], t: Float[Array, "l l"], energy, n_pixels: int, rank: int) -> POD:
+def ritz(
+    q: Float[ArrayLike, "n l"], t: Float[ArrayLike, "l l"], energy, n_pixels: int, rank: int
+) -> POD:
     """Rayleigh–Ritz: ``POD`` of rank ``rank`` from the basis ``Q`` and ``T = Qᵀ X Xᵀ Q``."""
     lam, w = jnp.linalg.eigh(0.5 * (t + t.T))
     lam, w = lam[::-1][:rank], w[:, ::-1][:, :rank]
@@ -93,7 +95,7 @@ def sketch_width(rank: int, oversample: int, n: int) -> int:
 
 @eqx.filter_jit
 def rsvd(
-    x: Float[Array, "n p"],
+    x: Float[ArrayLike, "n p"],
     rank: int,
     key: PRNGKeyArray,
     *,

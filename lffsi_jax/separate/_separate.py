@@ -5,7 +5,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 
 def _split(xb, u):
@@ -25,8 +25,8 @@ given the surface temporal modes ``U_k`` ``(n, k)``: ``S = U_k U_kᵀ X_b``,
 
 @eqx.filter_jit
 def separate(
-    x: Float[Array, "n ..."], temporal: Float[Array, "n k"], *, renormalise: bool = False
-) -> tuple[Float[Array, "n ..."], Float[Array, "n ..."]]:
+    x: Float[ArrayLike, "n ..."], temporal: Float[ArrayLike, "n k"], *, renormalise: bool = False
+) -> tuple[Float[ArrayLike, "n ..."], Float[ArrayLike, "n ..."]]:
     """Split frames (raw plenoptic ``(n, H, W)``, perspective views ``(n, V, H, W)``, or any
     ``(n, ...)``) into surface and particle images with the surface temporal modes ``U_k``.
 

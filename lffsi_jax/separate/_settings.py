@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import typing
+
 import equinox as eqx
 
 from lffsi_jax.separate._pod import METHODS
@@ -23,6 +25,9 @@ def _choice(name: str, value, options) -> str:
     return value
 
 
+# every field is validated by __check_init__ with a message naming it (config files and notebooks
+# pass anything), so the test-time annotation checker stays out of the way
+@typing.no_type_check
 class SeparateSettings(eqx.Module):
     """How :func:`separate_stack` splits frames into surface and particle stacks.
 

@@ -17,7 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.separate._blocks import check_matrix, fold_blocks, kahan_add
 from lffsi_jax.separate._result import POD
@@ -55,7 +55,7 @@ def gram_matrix(acc) -> np.ndarray:
 
 
 @eqx.filter_jit
-def gram_accumulate(x: Float[Array, "n p"], block_size: int | None = None):
+def gram_accumulate(x: Float[ArrayLike, "n p"], block_size: int | None = None):
     """Centred correlation accumulator of ``X`` over column blocks of ``block_size`` pixels."""
     check_matrix(x)
     return fold_blocks(_gram_update, gram_init(x.shape[0]), x, block_size)
@@ -91,7 +91,7 @@ def pod_from_gram(c, n_pixels: int, rank: int | None = None) -> POD:
 
 
 def snapshots(
-    x: Float[Array, "n p"], *, rank: int | None = None, block_size: int | None = None
+    x: Float[ArrayLike, "n p"], *, rank: int | None = None, block_size: int | None = None
 ) -> POD:
     """Full (or ``rank``-truncated) POD of ``X`` ``(n_frames, n_pixels)``, method of snapshots.
 

@@ -11,7 +11,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
 from lffsi_jax.calib import DLFC, triangulate
 from lffsi_jax.correlate import window_grid
@@ -66,29 +66,29 @@ class BundleConfig(eqx.Module):
 
     windows: tuple = (32, 16, 16)
     overlaps: tuple = (16, 8, 8)
-    snr_threshold: Float[Array, ""] = _traced(4.0)
+    snr_threshold: Float[ArrayLike, ""] = _traced(4.0)
     snr_exclusion: int = 4
-    ransac_threshold: Float[Array, ""] = _traced(0.2)
+    ransac_threshold: Float[ArrayLike, ""] = _traced(0.2)
     n_hypotheses: int = 32
     min_inliers: int = 8
-    min_inlier_fraction: Float[Array, ""] = _traced(0.5)
+    min_inlier_fraction: Float[ArrayLike, ""] = _traced(0.5)
     icgn: bool = False
     icgn_iterations: int = 20
     icgn_shape: str = "affine"
     resample_s: int = 1
-    aspect: Float[Array, ""] = _traced(1.0)
+    aspect: Float[ArrayLike, ""] = _traced(1.0)
     batch_size: int | None = None
-    focal_resolution: Float[Array, ""] = _traced(0.5)
+    focal_resolution: Float[ArrayLike, ""] = _traced(0.5)
     unbias: bool = True
-    min_texture: Float[Array, ""] = _traced(0.1)
-    outlier_threshold: Float[Array, ""] = _traced(2.0)
-    outlier_eps: Float[Array, ""] = _traced(0.02)
+    min_texture: Float[ArrayLike, ""] = _traced(0.1)
+    outlier_threshold: Float[ArrayLike, ""] = _traced(2.0)
+    outlier_eps: Float[ArrayLike, ""] = _traced(0.02)
     locate: str = "centroid"
 
 
 def bundle_points(
     dis: Disparities,
-    uv: Float[Array, "K 2"],
+    uv: Float[ArrayLike, "K 2"],
     dlfc: DLFC,
     key: PRNGKeyArray,
     config: BundleConfig | None = None,
@@ -201,8 +201,8 @@ def _reconstruct(views, ref_idx, others, uv_others, dlfc, key, config: BundleCon
 
 
 def reconstruct(
-    views: Float[Array, "k T S"],
-    uv: Float[Array, "k 2"],
+    views: Float[ArrayLike, "k T S"],
+    uv: Float[ArrayLike, "k 2"],
     dlfc: DLFC,
     key: PRNGKeyArray,
     config: BundleConfig | None = None,

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 
 def mean_gaussian_curvature(
     fx, fy, fxx, fxy, fyy
-) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+) -> tuple[Float[ArrayLike, "..."], Float[ArrayLike, "..."]]:
     """(H, K): mean and Gaussian curvature from the first and second derivatives of f (any
     broadcast shape; 1/mm and 1/mm² for mm)."""
     e, f, g = 1 + fx * fx, fx * fy, 1 + fy * fy
@@ -28,22 +28,24 @@ def mean_gaussian_curvature(
     return (e * n - 2 * f * m + g * l_) / (2 * det), (l_ * n - m * m) / det
 
 
-def principal_curvatures(fx, fy, fxx, fxy, fyy) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
+def principal_curvatures(
+    fx, fy, fxx, fxy, fyy
+) -> tuple[Float[ArrayLike, "..."], Float[ArrayLike, "..."]]:
     """(κ₁, κ₂), κ₁ ≥ κ₂, from the first and second derivatives of f (any broadcast shape)."""
     h, k = mean_gaussian_curvature(fx, fy, fxx, fxy, fyy)
     root = jnp.sqrt(jnp.maximum(h * h - k, 0.0))
     return h + root, h - root
 
 
-def max_principal_curvature(k1, k2) -> Float[Array, "..."]:
+def max_principal_curvature(k1, k2) -> Float[ArrayLike, "..."]:
     """The principal curvature of larger magnitude (signed)."""
     return jnp.where(jnp.abs(k1) >= jnp.abs(k2), k1, k2)
 
 
 @eqx.filter_jit
 def height_curvature(
-    z: Float[Array, "*batch ny nx"], dx: float, dy: float
-) -> dict[str, Float[Array, "*batch ny nx"]]:
+    z: Float[ArrayLike, "*batch ny nx"], dx: float, dy: float
+) -> dict[str, Float[ArrayLike, "*batch ny nx"]]:
     """Curvatures of a gridded height field (rows along y, spacing ``dy``; columns along x,
     spacing ``dx``; mm) by second-order central differences (first-order one-sided on the outer
     nodes). Leading axes (e.g. frames) are batched; NaN nodes (no surface) make their

@@ -43,7 +43,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.correlate import (
     correlate_windows,
@@ -75,12 +75,12 @@ class Disparities(NamedTuple):
     counts: the window grid shape (rows, cols), static.
     """
 
-    st: Float[Array, "n 2"]
-    disparity: Float[Array, "n K 2"]
-    snr: Float[Array, "n K"]
-    strength: Float[Array, "n K"]
-    valid: Bool[Array, "n K"]
-    texture: Float[Array, " n"]
+    st: Float[ArrayLike, "n 2"]
+    disparity: Float[ArrayLike, "n K 2"]
+    snr: Float[ArrayLike, "n K"]
+    strength: Float[ArrayLike, "n K"]
+    valid: Bool[ArrayLike, "n K"]
+    texture: Float[ArrayLike, " n"]
     counts: tuple
 
 
@@ -93,7 +93,7 @@ def _fill_outside(win, inside):
     return jnp.where(inside, win, mean)
 
 
-def window_information(ref: Float[Array, "T S"], grid, weighting: str | None):
+def window_information(ref: Float[ArrayLike, "T S"], grid, weighting: str | None):
     """Information centroid and texture of every window of ``ref`` (module doc, 4., 5.).
 
     With the per-pixel weights W = w² (w: the correlation weighting) and central-difference
@@ -185,8 +185,8 @@ def _final_pass(
 
 
 def measure_disparities(
-    reference: Float[Array, "T S"],
-    views: Float[Array, "K T S"],
+    reference: Float[ArrayLike, "T S"],
+    views: Float[ArrayLike, "K T S"],
     *,
     windows: tuple = (64, 32, 32),
     overlaps: tuple = (32, 16, 16),
@@ -281,6 +281,6 @@ def measure_disparities(
     )
 
 
-def view_pixels(st: Float[Array, "... 2"], resample_s: int = 1) -> Float[Array, "... 2"]:
+def view_pixels(st: Float[ArrayLike, "... 2"], resample_s: int = 1) -> Float[ArrayLike, "... 2"]:
     """Continuous lenslet coords (s, t) → view pixel coords (row, col)."""
     return jnp.stack([st[..., 1], st[..., 0] * resample_s], -1)

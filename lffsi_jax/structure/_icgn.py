@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.correlate import extract_windows, spline_coefficients, warp
 
@@ -35,13 +35,15 @@ class ICGNResult(NamedTuple):
     """disp: (n, K, 2) refined displacement (row, col), px. zncc: (n, K) zero-normalised
     correlation at the solution (1 = identical). converged: (n, K). iterations: (n, K)."""
 
-    disp: Float[Array, "n K 2"]
-    zncc: Float[Array, "n K"]
-    converged: Bool[Array, "n K"]
-    iterations: Float[Array, "n K"]
+    disp: Float[ArrayLike, "n K 2"]
+    zncc: Float[ArrayLike, "n K"]
+    converged: Bool[ArrayLike, "n K"]
+    iterations: Float[ArrayLike, "n K"]
 
 
-def _gradient(img: Float[Array, "H W"]) -> tuple[Float[Array, "H W"], Float[Array, "H W"]]:
+def _gradient(
+    img: Float[ArrayLike, "H W"],
+) -> tuple[Float[ArrayLike, "H W"], Float[ArrayLike, "H W"]]:
     """4th-order central differences (2nd order at the two outer pixels), px⁻¹."""
 
     def d(x, axis):
@@ -104,9 +106,9 @@ def _solve_one(coef, centre, p0, f, fn, jac, hinv, xi, *, max_iter, tol, half):
 
 
 def icgn_refine(
-    reference: Float[Array, "T S"],
-    views: Float[Array, "K T S"],
-    init: Float[Array, "n K 2"],
+    reference: Float[ArrayLike, "T S"],
+    views: Float[ArrayLike, "K T S"],
+    init: Float[ArrayLike, "n K 2"],
     grid,
     *,
     max_iter: int = 20,

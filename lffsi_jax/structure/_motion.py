@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 
 @eqx.filter_jit
-def surface_velocity(heights: Float[Array, "n_t ..."], dt) -> Float[Array, "n_t ..."]:
+def surface_velocity(heights: Float[ArrayLike, "n_t ..."], dt) -> Float[ArrayLike, "n_t ..."]:
     """dz/dt of surfaces sampled at equal time steps ``dt`` (s): second-order central
     differences inside and second-order one-sided differences at the two ends (mm/s for
     heights in mm); with only 2 surfaces, the first-order difference for both. NaN heights give

@@ -13,19 +13,19 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 
 @eqx.filter_jit
 def plane_outlier_test(
-    xyz: Float[Array, "n 3"],
-    valid: Bool[Array, " n"],
+    xyz: Float[ArrayLike, "n 3"],
+    valid: Bool[ArrayLike, " n"],
     counts: tuple,
     *,
-    eps: Float[Array, " n"] | float,
+    eps: Float[ArrayLike, " n"] | float,
     threshold: float = 2.0,
     radius: int = 2,
-) -> tuple[Bool[Array, " n"], Float[Array, " n"]]:
+) -> tuple[Bool[ArrayLike, " n"], Float[ArrayLike, " n"]]:
     """Outlier flags and normalised residuals of the points' depths.
 
     xyz: (n, 3) points, mm, in window-grid order (``counts`` = (rows, cols), n = rows·cols).

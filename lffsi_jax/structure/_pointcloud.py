@@ -5,7 +5,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 
 class PointCloud(eqx.Module):
@@ -28,14 +28,14 @@ class PointCloud(eqx.Module):
     counts: window grid shape (rows, cols) the points came from (static).
     """
 
-    xyz: Float[Array, "n 3"]
-    residual: Float[Array, " n"]
-    confidence: Float[Array, " n"]
-    sigma: Float[Array, "n 3"]
-    valid: Bool[Array, " n"]
-    st: Float[Array, "n 2"]
-    slope: Float[Array, " n"]
-    inlier_fraction: Float[Array, " n"]
+    xyz: Float[ArrayLike, "n 3"]
+    residual: Float[ArrayLike, " n"]
+    confidence: Float[ArrayLike, " n"]
+    sigma: Float[ArrayLike, "n 3"]
+    valid: Bool[ArrayLike, " n"]
+    st: Float[ArrayLike, "n 2"]
+    slope: Float[ArrayLike, " n"]
+    inlier_fraction: Float[ArrayLike, " n"]
     counts: tuple = eqx.field(static=True, default=(0, 0))
 
     @property

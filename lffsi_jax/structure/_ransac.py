@@ -18,7 +18,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, PRNGKeyArray
+from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 
 
 class LineFit(NamedTuple):
@@ -31,12 +31,12 @@ class LineFit(NamedTuple):
     ``min_inliers`` inliers with a finite slope.
     """
 
-    slope: Float[Array, ""]
-    inliers: Bool[Array, " k"]
-    n_inliers: Float[Array, ""]
-    fraction: Float[Array, ""]
-    rms: Float[Array, ""]
-    ok: Bool[Array, ""]
+    slope: Float[ArrayLike, ""]
+    inliers: Bool[ArrayLike, " k"]
+    n_inliers: Float[ArrayLike, ""]
+    fraction: Float[ArrayLike, ""]
+    rms: Float[ArrayLike, ""]
+    ok: Bool[ArrayLike, ""]
 
 
 def _ls_slope(d, b, w):
@@ -51,9 +51,9 @@ def _residual(d, b, m):
 
 @eqx.filter_jit
 def ransac_slope(
-    d: Float[Array, "k 2"],
-    b: Float[Array, "k 2"],
-    valid: Bool[Array, " k"],
+    d: Float[ArrayLike, "k 2"],
+    b: Float[ArrayLike, "k 2"],
+    valid: Bool[ArrayLike, " k"],
     key: PRNGKeyArray,
     *,
     threshold: float = 0.2,

@@ -27,7 +27,7 @@ import jax.scipy.linalg as jsl
 import lineax as lx
 import optimistix as optx
 from jax import lax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 
 class HeightGrid(eqx.Module):
@@ -38,17 +38,17 @@ class HeightGrid(eqx.Module):
     outlier: (n,) bool, the points rejected by the robust rounds (same order as the input).
     """
 
-    x: Float[Array, " nx"]
-    y: Float[Array, " ny"]
-    z: Float[Array, "ny nx"]
-    support: Bool[Array, "ny nx"]
-    outlier: Bool[Array, " n"]
+    x: Float[ArrayLike, " nx"]
+    y: Float[ArrayLike, " ny"]
+    z: Float[ArrayLike, "ny nx"]
+    support: Bool[ArrayLike, "ny nx"]
+    outlier: Bool[ArrayLike, " n"]
 
     @property
-    def spacing(self) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    def spacing(self) -> tuple[Float[ArrayLike, ""], Float[ArrayLike, ""]]:
         return self.x[1] - self.x[0], self.y[1] - self.y[0]
 
-    def __call__(self, xy: Float[Array, "... 2"]) -> Float[Array, "..."]:
+    def __call__(self, xy: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "..."]:
         """Bilinear height at points ``xy`` (mm), constant beyond the grid."""
         return _bilinear(self.z, self.x, self.y, xy)
 
@@ -78,12 +78,12 @@ def _thin_plate(z, hx, hy):
 class Polynomial(eqx.Module):
     """Bivariate polynomial z = Σ c_ij q_x^i q_y^j of normalised q = (xy − centre)/scale."""
 
-    coef: Float[Array, " m"]
-    centre: Float[Array, "2"]
-    scale: Float[Array, ""]
+    coef: Float[ArrayLike, " m"]
+    centre: Float[ArrayLike, "2"]
+    scale: Float[ArrayLike, ""]
     order: int = eqx.field(static=True)
 
-    def __call__(self, xy: Float[Array, "... 2"]) -> Float[Array, "..."]:
+    def __call__(self, xy: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "..."]:
         """Height (mm) at ``xy`` (mm)."""
         return _poly_terms(xy, self.order, self.centre, self.scale) @ self.coef
 
@@ -98,8 +98,8 @@ def _poly_terms(xy, order, centre, scale):
 
 @eqx.filter_jit
 def fit_polynomial(
-    xyz: Float[Array, "n 3"],
-    weight: Float[Array, " n"],
+    xyz: Float[ArrayLike, "n 3"],
+    weight: Float[ArrayLike, " n"],
     order: int = 2,
     *,
     n_robust: int = 3,
@@ -138,8 +138,8 @@ def _inlier(r, usable, current, k):
 
 @eqx.filter_jit
 def fit_smooth_surface(
-    xyz: Float[Array, "n 3"],
-    weight: Float[Array, " n"],
+    xyz: Float[ArrayLike, "n 3"],
+    weight: Float[ArrayLike, " n"],
     shape: tuple[int, int] = (32, 32),
     lam: float = 1.0,
     *,

@@ -8,10 +8,12 @@ displacements in mm per frame.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
 from lffsi_jax.optics._lattice import along_last
 
@@ -21,7 +23,9 @@ def particle_count(density_ppm: float, n_lenslets: int) -> int:
     return int(round(density_ppm * n_lenslets))
 
 
-def random_particles(key: PRNGKeyArray, n: int, volume: Float[Array, "3 2"]) -> Float[Array, "n 3"]:
+def random_particles(
+    key: PRNGKeyArray, n: int, volume: Float[ArrayLike, "3 2"] | Sequence[tuple[float, float]]
+) -> Float[ArrayLike, "n 3"]:
     """``n`` positions uniform in the box ``volume = [[x0, x1], [y0, y1], [z0, z1]]`` (mm)."""
     vol = jnp.asarray(volume, dtype=float)
     u = jax.random.uniform(key, (n, 3))
@@ -77,11 +81,11 @@ class VortexRing(eqx.Module):
         circulation: Γ, mm²/frame (peak swirl ≈ 0.32·Γ/σ mm/frame at r ≈ 1.12σ from the core).
     """
 
-    center: Float[Array, "3"]
-    axis: Float[Array, "3"]
-    radius: Float[Array, ""]
-    core: Float[Array, ""]
-    circulation: Float[Array, ""]
+    center: Float[ArrayLike, "3"]
+    axis: Float[ArrayLike, "3"]
+    radius: Float[ArrayLike, ""]
+    core: Float[ArrayLike, ""]
+    circulation: Float[ArrayLike, ""]
 
     def __init__(
         self, center=(0.0, 0.0, 0.0), axis=(1.0, 0.0, 0.0), radius=8.0, core=2.5, circulation=20.0
@@ -91,7 +95,7 @@ class VortexRing(eqx.Module):
         self.center, self.axis = f(center), a / jnp.linalg.norm(a)
         self.radius, self.core, self.circulation = f(radius), f(core), f(circulation)
 
-    def velocity(self, p: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    def velocity(self, p: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 3"]:
         """Displacement field (mm/frame) at points ``p`` (mm)."""
         axis = along_last(self.axis, p)
         d = p - along_last(self.center, p)
@@ -111,19 +115,19 @@ class UniformFlow(eqx.Module):
     """The same displacement everywhere (mm/frame), shape (3,): a uniform shift, the simplest
     flow whose truth needs no model (every PIV vector should read it)."""
 
-    displacement: Float[Array, "3"]
+    displacement: Float[ArrayLike, "3"]
 
     def __init__(self, displacement=(0.3, 0.0, 0.0)):
         self.displacement = jnp.asarray(displacement, dtype=float)
 
-    def velocity(self, p: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    def velocity(self, p: Float[ArrayLike, "... 3"]) -> Float[ArrayLike, "... 3"]:
         """Displacement field (mm/frame) at points ``p`` (mm)."""
         return jnp.broadcast_to(self.displacement, p.shape)
 
 
 def advect(
-    flow, points: Float[Array, "n 3"], dt: float = 1.0, substeps: int = 4
-) -> Float[Array, "n 3"]:
+    flow, points: Float[ArrayLike, "n 3"], dt: float = 1.0, substeps: int = 4
+) -> Float[ArrayLike, "n 3"]:
     """Move ``points`` through the steady field ``flow.velocity`` over ``dt`` frames (RK4)."""
     h = dt / substeps
 
@@ -138,7 +142,9 @@ def advect(
     return out
 
 
-def wrap_into(points: Float[Array, "n 3"], volume: Float[Array, "3 2"]) -> Float[Array, "n 3"]:
+def wrap_into(
+    points: Float[ArrayLike, "n 3"], volume: Float[ArrayLike, "3 2"] | Sequence[tuple[float, float]]
+) -> Float[ArrayLike, "n 3"]:
     """Periodically wrap points back into the seeding box (keeps the density constant)."""
     vol = jnp.asarray(volume, dtype=float)
     lo, size = vol[None, :, 0], vol[None, :, 1] - vol[None, :, 0]

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
 from lffsi_jax.optics import Camera, render_particles, render_surface
 
 
-def visible_particles(surface, positions: Float[Array, "n 3"]) -> Float[Array, "n"]:
+def visible_particles(surface, positions: Float[ArrayLike, "n 3"]) -> Float[ArrayLike, "n"]:
     """1 for particles in front of the surface (or off it), 0 for those hidden behind it."""
     if surface is None:
         return jnp.ones(positions.shape[0])
@@ -21,7 +21,7 @@ def render_components(
     camera: Camera,
     key: PRNGKeyArray,
     *,
-    particles: Float[Array, "n 3"] | None = None,
+    particles: Float[ArrayLike, "n 3"] | None = None,
     particle_counts: float = 20000.0,
     surface=None,
     surface_counts: float = 2000.0,
@@ -31,7 +31,7 @@ def render_components(
     kernel: str = "bilinear",
     particle_sampling: str = "stratified",
     surface_sampling: str = "quasi",
-) -> tuple[Float[Array, "H W"], Float[Array, "H W"]]:
+) -> tuple[Float[ArrayLike, "H W"], Float[ArrayLike, "H W"]]:
     """Noise-free particle image and surface image (sensor counts) of one frame.
 
     Particles hidden behind the surface are not drawn; a particle's total light is

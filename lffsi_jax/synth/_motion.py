@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import ArrayLike, Float
 
 
 def sinusoidal(
     t: ArrayLike, z_min: float, z_max: float, frequency: float, phase: float = 0.0
-) -> Float[Array, "..."]:
+) -> Float[ArrayLike, "..."]:
     """Oscillation between ``z_min`` and ``z_max`` (mm) at ``frequency`` (Hz), starting at z_min."""
     t = jnp.asarray(t, dtype=float)
     mid, amp = 0.5 * (z_min + z_max), 0.5 * (z_max - z_min)
@@ -17,7 +17,7 @@ def sinusoidal(
 
 def trapezoidal(
     t: ArrayLike, z_min: float, z_max: float, v_max: float = 10.0, a_max: float = 35.0
-) -> Float[Array, "..."]:
+) -> Float[ArrayLike, "..."]:
     """Back-and-forth stage move between ``z_min`` and ``z_max`` (mm) with a trapezoidal
     velocity profile: peak velocity ``v_max`` (mm/s), acceleration ``a_max`` (mm/s²).
 

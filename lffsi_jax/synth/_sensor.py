@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 _PATTERN_SALT = 0x5E25  # seed stream of the fixed pattern, apart from the readout noise
 
@@ -82,7 +82,7 @@ def sensor_pattern(
 
 
 def sensor_readout(
-    image: Float[Array, "H W"],
+    image: Float[ArrayLike, "H W"],
     rng: np.random.Generator,
     *,
     bit_depth: int = 12,

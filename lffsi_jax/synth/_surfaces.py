@@ -13,7 +13,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 
 class _HeightSurface(eqx.Module):
@@ -52,20 +52,22 @@ class _HeightSurface(eqx.Module):
         return self.texture(jnp.stack([xi, eta], axis=-1))
 
     # ---- vector API ------------------------------------------------------------------------
-    def height(self, xy: Float[Array, "... 2"]) -> Float[Array, "..."]:
+    def height(self, xy: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "..."]:
         return self.height_xy(xy[..., 0], xy[..., 1])
 
-    def surface_coords(self, xy: Float[Array, "... 2"]) -> Float[Array, "... 2"]:
+    def surface_coords(self, xy: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "... 2"]:
         return jnp.stack(self.surface_coords_xy(xy[..., 0], xy[..., 1]), axis=-1)
 
-    def covers(self, xy: Float[Array, "... 2"]) -> Bool[Array, "..."]:
+    def covers(self, xy: Float[ArrayLike, "... 2"]) -> Bool[ArrayLike, "..."]:
         return self.covers_xy(xy[..., 0], xy[..., 1])
 
-    def intersect(self, ray: Float[Array, "4"]) -> tuple[Float[Array, ""], Bool[Array, ""]]:
+    def intersect(
+        self, ray: Float[ArrayLike, "4"]
+    ) -> tuple[Float[ArrayLike, ""], Bool[ArrayLike, ""]]:
         """Depth where the world ray (x0, y0, tx, ty) meets the surface, and a hit flag."""
         return self.intersect_xy(ray[0], ray[1], ray[2], ray[3])
 
-    def radiance(self, ray: Float[Array, "4"], z: Float[Array, ""]) -> Float[Array, ""]:
+    def radiance(self, ray: Float[ArrayLike, "4"], z: Float[ArrayLike, ""]) -> Float[ArrayLike, ""]:
         return self.radiance_xy(ray[0] + ray[2] * z, ray[1] + ray[3] * z)
 
 
@@ -83,10 +85,10 @@ class Plate(_HeightSurface):
 
     newton_steps: ClassVar[int] = 2  # the height is linear: one step is exact, one more polishes
 
-    z0: Float[Array, ""]
-    tilt: Float[Array, ""]
-    tilt_y: Float[Array, ""]
-    half_size: Float[Array, ""]
+    z0: Float[ArrayLike, ""]
+    tilt: Float[ArrayLike, ""]
+    tilt_y: Float[ArrayLike, ""]
+    half_size: Float[ArrayLike, ""]
     texture: eqx.Module
 
     def __init__(self, z0, texture, *, tilt_deg=0.0, tilt_y_deg=0.0, half_size=jnp.inf):
@@ -116,15 +118,15 @@ class Flag(_HeightSurface):
     frequency, time.
     """
 
-    z0: Float[Array, ""]
-    x_le: Float[Array, ""]
-    length: Float[Array, ""]
-    y_c: Float[Array, ""]
-    width: Float[Array, ""]
-    amplitude: Float[Array, ""]
-    wavelength: Float[Array, ""]
-    frequency: Float[Array, ""]
-    time: Float[Array, ""]
+    z0: Float[ArrayLike, ""]
+    x_le: Float[ArrayLike, ""]
+    length: Float[ArrayLike, ""]
+    y_c: Float[ArrayLike, ""]
+    width: Float[ArrayLike, ""]
+    amplitude: Float[ArrayLike, ""]
+    wavelength: Float[ArrayLike, ""]
+    frequency: Float[ArrayLike, ""]
+    time: Float[ArrayLike, ""]
     texture: eqx.Module
 
     def __init__(
@@ -170,7 +172,7 @@ class Flag(_HeightSurface):
         return (xr >= 0) & (xr <= self.length) & (jnp.abs(y - self.y_c) <= 0.5 * self.width)
 
 
-def plate_normal(plate: Plate) -> Float[Array, "3"]:
+def plate_normal(plate: Plate) -> Float[ArrayLike, "3"]:
     """Unit normal of a plate (pointing towards the camera, −z)."""
     n = jnp.stack([jnp.tan(plate.tilt), jnp.tan(plate.tilt_y), -jnp.ones_like(plate.tilt)])
     return n / jnp.linalg.norm(n)

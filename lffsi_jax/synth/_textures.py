@@ -10,7 +10,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.optics._sampling import hash_uniform as _hash_uniform
 
@@ -31,13 +31,13 @@ class SpeckleTexture(eqx.Module):
         seed: pattern seed (static: a different seed is a different pattern).
     """
 
-    cell: Float[Array, ""]
-    d_min: Float[Array, ""]
-    d_max: Float[Array, ""]
-    fill: Float[Array, ""]
-    background: Float[Array, ""]
-    foreground: Float[Array, ""]
-    edge: Float[Array, ""]
+    cell: Float[ArrayLike, ""]
+    d_min: Float[ArrayLike, ""]
+    d_max: Float[ArrayLike, ""]
+    fill: Float[ArrayLike, ""]
+    background: Float[ArrayLike, ""]
+    foreground: Float[ArrayLike, ""]
+    edge: Float[ArrayLike, ""]
     seed: int = eqx.field(static=True)
 
     def __init__(
@@ -81,7 +81,7 @@ class SpeckleTexture(eqx.Module):
                 )
         return self.background + (self.foreground - self.background) * cover
 
-    def __call__(self, xi: Float[Array, "... 2"]) -> Float[Array, "..."]:
+    def __call__(self, xi: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "..."]:
         return self.value_xy(xi[..., 0], xi[..., 1])
 
 
@@ -96,14 +96,14 @@ class DotGridTexture(eqx.Module):
     ``foreground``.
     """
 
-    pitch: Float[Array, ""]
-    diameter: Float[Array, ""]
-    background: Float[Array, ""]
-    foreground: Float[Array, ""]
-    edge: Float[Array, ""]
-    rotation: Float[Array, ""]
-    half_size: Float[Array, ""]
-    missing: Float[Array, ""]
+    pitch: Float[ArrayLike, ""]
+    diameter: Float[ArrayLike, ""]
+    background: Float[ArrayLike, ""]
+    foreground: Float[ArrayLike, ""]
+    edge: Float[ArrayLike, ""]
+    rotation: Float[ArrayLike, ""]
+    half_size: Float[ArrayLike, ""]
+    missing: Float[ArrayLike, ""]
     seed: int = eqx.field(static=True)
 
     def __init__(
@@ -138,14 +138,14 @@ class DotGridTexture(eqx.Module):
         disc = jnp.where(present, _soft_disc(r, 0.5 * self.diameter, self.edge), 0.0)
         return self.background + (self.foreground - self.background) * disc
 
-    def __call__(self, xi: Float[Array, "... 2"]) -> Float[Array, "..."]:
+    def __call__(self, xi: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "..."]:
         return self.value_xy(xi[..., 0], xi[..., 1])
 
 
 class UniformTexture(eqx.Module):
     """Constant radiance (white/flat-field target)."""
 
-    value: Float[Array, ""]
+    value: Float[ArrayLike, ""]
 
     def __init__(self, value=1.0):
         self.value = jnp.asarray(value, dtype=float)
@@ -153,5 +153,5 @@ class UniformTexture(eqx.Module):
     def value_xy(self, xi, eta):
         return jnp.broadcast_to(self.value, jnp.shape(xi)).astype(self.value.dtype)
 
-    def __call__(self, xi: Float[Array, "... 2"]) -> Float[Array, "..."]:
+    def __call__(self, xi: Float[ArrayLike, "... 2"]) -> Float[ArrayLike, "..."]:
         return jnp.broadcast_to(self.value, xi.shape[:-1])

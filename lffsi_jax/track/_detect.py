@@ -8,7 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Float
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.flow import VolumeGrid
 from lffsi_jax.track._settings import LocateSettings
@@ -64,7 +64,7 @@ def _suppress(idx: np.ndarray, shape, m: int) -> np.ndarray:
 
 
 def detect_particles(
-    volume: Float[Array, "nz ny nx"], grid: VolumeGrid, settings: LocateSettings
+    volume: Float[ArrayLike, "nz ny nx"], grid: VolumeGrid, settings: LocateSettings
 ) -> np.ndarray:
     """Candidate particle positions ``(N, 3)`` (x, y, z) mm, brightest first: the local maxima
     of ``volume`` above ``settings.threshold`` × its maximum, at least

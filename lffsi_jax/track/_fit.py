@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from jax import lax
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int
 
 from lffsi_jax.track._colour import colour_groups
 from lffsi_jax.track._model import gaussian, inside, patch_pixels, project_views, render, sample
@@ -46,18 +46,18 @@ class ParticleFit(eqx.Module):
     floor, σ inside its range, no brighter duplicate, finite position and covariance.
     """
 
-    xyz: Float[Array, "N 3"]
-    intensity: Float[Array, " N"]
-    sigma_px: Float[Array, " N"]
-    covariance: Float[Array, "N 3 3"]
-    residual: Float[Array, " N"]
-    support: Int[Array, " N"]
-    valid: Bool[Array, " N"]
+    xyz: Float[ArrayLike, "N 3"]
+    intensity: Float[ArrayLike, " N"]
+    sigma_px: Float[ArrayLike, " N"]
+    covariance: Float[ArrayLike, "N 3 3"]
+    residual: Float[ArrayLike, " N"]
+    support: Int[ArrayLike, " N"]
+    valid: Bool[ArrayLike, " N"]
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
 
-    def std(self) -> Float[Array, "N 3"]:
+    def std(self) -> Float[ArrayLike, "N 3"]:
         """1σ uncertainty of x, y, z, mm."""
         return jnp.sqrt(jnp.diagonal(self.covariance, axis1=-2, axis2=-1))
 
@@ -96,7 +96,9 @@ def _all_st(projector, uv, xyz, resample):
     return jax.vmap(lambda p: project_views(projector, uv, p, resample))(xyz)
 
 
-def duplicates(st: Float[Array, "N K 2"], brightness: Float[Array, " N"]) -> Bool[Array, " N"]:
+def duplicates(
+    st: Float[ArrayLike, "N K 2"], brightness: Float[ArrayLike, " N"]
+) -> Bool[ArrayLike, " N"]:
     """True for the dimmer of any two particles whose images lie within ``DUPLICATE_PX`` of each
     other in every view (the views cannot tell them apart: one particle seen twice, such as two
     maxima along one elongated MART particle); ties: the later one."""
@@ -220,13 +222,13 @@ def _as(name, a, shape_desc, ok):
 
 
 def refine_particles(
-    views: Float[Array, "K T S"],
-    uv: Float[Array, "K 2"],
+    views: Float[ArrayLike, "K T S"],
+    uv: Float[ArrayLike, "K 2"],
     projector,
-    xyz0: Float[Array, "N 3"],
+    xyz0: Float[ArrayLike, "N 3"],
     settings: LocateSettings,
     *,
-    intensity0: Float[Array, " N"] | None = None,
+    intensity0: Float[ArrayLike, " N"] | None = None,
     resample: int = 1,
 ) -> ParticleFit:
     """Fit every particle's position (mm), intensity and image σ to the measured views.

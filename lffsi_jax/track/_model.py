@@ -10,40 +10,44 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import ArrayLike, Float, Int
 
 
-def project_views(projector, uv, xyz: Float[Array, "3"], resample: int) -> Float[Array, "K 2"]:
+def project_views(
+    projector, uv, xyz: Float[ArrayLike, "3"], resample: int
+) -> Float[ArrayLike, "K 2"]:
     """View-pixel ``(column, row)`` of one point ``xyz`` (mm) in every view ``uv (K, 2)``."""
     st = jax.vmap(lambda u: projector(xyz[None, :], u)[0])(uv)
     return st * jnp.asarray([resample, 1.0], jnp.float32)[None, :]
 
 
-def offsets(radius: int) -> Int[Array, "W2 2"]:
+def offsets(radius: int) -> Int[ArrayLike, "W2 2"]:
     """Integer ``(column, row)`` offsets of a patch, ``((2R + 1)², 2)``."""
     o = jnp.arange(-radius, radius + 1)
     return jnp.stack(jnp.meshgrid(o, o, indexing="xy"), -1).reshape(-1, 2)
 
 
-def patch_pixels(st: Float[Array, "K 2"], radius: int) -> Int[Array, "K W2 2"]:
+def patch_pixels(st: Float[ArrayLike, "K 2"], radius: int) -> Int[ArrayLike, "K W2 2"]:
     """Pixels ``(column, row)`` of the patches around the nearest pixels of ``st``."""
     return jnp.round(st).astype(jnp.int32)[:, None, :] + offsets(radius)[None]
 
 
-def gaussian(pix, st, intensity, sigma) -> Float[Array, "..."]:
+def gaussian(pix, st, intensity, sigma) -> Float[ArrayLike, "..."]:
     """Particle image at integer pixels ``pix (..., 2)`` for a projection ``st (..., 2)``."""
     d2 = jnp.sum((pix.astype(jnp.float32) - st) ** 2, axis=-1)
     return intensity / (2 * jnp.pi * sigma**2) * jnp.exp(-0.5 * d2 / sigma**2)
 
 
-def inside(pix, view_shape: tuple[int, int]) -> Float[Array, "..."]:
+def inside(pix, view_shape: tuple[int, int]) -> Float[ArrayLike, "..."]:
     """1 where ``pix (..., 2)`` lies in a view ``(n_t, n_s)``, else 0."""
     ok = (pix[..., 0] >= 0) & (pix[..., 0] < view_shape[1])
     ok = ok & (pix[..., 1] >= 0) & (pix[..., 1] < view_shape[0])
     return ok.astype(jnp.float32)
 
 
-def sample(views: Float[Array, "K T S"], pix: Int[Array, "K m 2"]) -> Float[Array, "K m"]:
+def sample(
+    views: Float[ArrayLike, "K T S"], pix: Int[ArrayLike, "K m 2"]
+) -> Float[ArrayLike, "K m"]:
     """Values of ``views`` at pixels ``pix`` (0 outside the views)."""
     k, nt, ns = views.shape
     t = jnp.clip(pix[..., 1], 0, nt - 1)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import ArrayLike, Float, Int
 
 from lffsi_jax.flow._mart_settings import check, f32
 
@@ -33,11 +33,11 @@ class LocateSettings(eqx.Module):
         0: half the views, rounded up).
     """
 
-    threshold: Float[Array, ""]
-    sigma_px: Float[Array, ""]
-    support: Float[Array, ""]
-    min_light: Float[Array, ""]
-    sweeps: Int[Array, ""]
+    threshold: Float[ArrayLike, ""]
+    sigma_px: Float[ArrayLike, ""]
+    support: Float[ArrayLike, ""]
+    min_light: Float[ArrayLike, ""]
+    sweeps: Int[ArrayLike, ""]
     min_separation_vox: int = eqx.field(static=True)
     radius: int = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
