@@ -27,6 +27,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.calib._dlfc import DLFC, FitReport, exponents
 from lffsi_jax.io._atomic import atomic_write
 
@@ -64,7 +65,7 @@ def save_calibration(
     camera_toml: str,
     inputs: dict[str, str | Path],
     view_kernel: str = "bilinear",
-    aperture_radius_px: float | None = None,
+    aperture_radius_px: FloatLike | None = None,
 ) -> Path:
     """Write the calibration file atomically; ``inputs`` maps a role/name to a file to checksum;
     ``view_kernel``: how the target views were sampled; ``aperture_radius_px``: the lit

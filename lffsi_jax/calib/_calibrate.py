@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.calib._diagnose import failure_message, first_reason, result_json
 from lffsi_jax.calib._dlfc import DLFC, FitReport, IllConditionedFit, default_z_order, fit_dlfc
 from lffsi_jax.calib._pipeline import (
@@ -137,7 +138,7 @@ def calibrate(
     dark: np.ndarray | None = None,
     order: int = 3,
     z_order: int | None = None,
-    uv_radius: float | None = None,
+    uv_radius: FloatLike | None = None,
     name: str = "white image",
     min_dots: int = 5,
     view_kernel: str = "bilinear",

@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
+
 N_VARS = 5
 VARIABLES = ("x", "y", "z", "u", "v")
 
@@ -182,7 +184,7 @@ def fit_dlfc(
     *,
     order: int = 3,
     z_order: int = 0,
-    max_condition: float = 1e8,
+    max_condition: FloatLike = 1e8,
 ) -> tuple[DLFC, FitReport]:
     """Fit the DLFC polynomial to correspondences (x, y, z; u, v) → (s, t).
 

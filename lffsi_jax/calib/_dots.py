@@ -15,6 +15,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from lffsi_jax._types import FloatLike
+
 _PLANE = np.zeros((3, 3, 3), bool)  # in-plane 4-connectivity of a (k, T, S) stack
 _PLANE[1] = ndimage.generate_binary_structure(2, 1)
 _RING = np.zeros((3, 3, 3), bool)  # the 8 in-plane neighbours
@@ -53,11 +55,11 @@ def detect_dots(
     *,
     lit: np.ndarray | None = None,
     dark_dots: bool = False,
-    min_area: float = 3.0,
-    max_area_ratio: float = 6.0,
-    min_contrast: float = 5.0,
+    min_area: FloatLike = 3.0,
+    max_area_ratio: FloatLike = 6.0,
+    min_contrast: FloatLike = 5.0,
     grow: int = 2,
-    spike: float = 0.2,
+    spike: FloatLike = 0.2,
 ) -> Dots:
     """Sub-pixel dot centroids in every view at once.
 
@@ -189,11 +191,11 @@ def _spans(ij, quadratic) -> bool:
 def index_grid(
     st: np.ndarray,
     origin_guess: np.ndarray,
-    sign: float,
+    sign: FloatLike,
     *,
-    aspect: float = 1.0,
+    aspect: FloatLike = 1.0,
     rounds: int = 4,
-    tolerance: float = 0.3,
+    tolerance: FloatLike = 0.3,
 ) -> GridIndex:
     """Integer grid indices (i, j) of the dots of one view.
 

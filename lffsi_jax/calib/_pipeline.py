@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.calib._dots import detect_dots, index_grid
 from lffsi_jax.optics import Camera, project
 
@@ -35,7 +36,7 @@ class Correspondences(NamedTuple):
         )
 
 
-def view_grid(radius: float) -> np.ndarray:
+def view_grid(radius: FloatLike) -> np.ndarray:
     """Integer perspectives (u, v) with u² + v² ≤ radius² (px), centre first; radius 5 gives 81."""
     r = math.floor(radius)
     uv = np.array(
@@ -50,7 +51,7 @@ def view_grid(radius: float) -> np.ndarray:
     return uv[np.argsort(np.hypot(uv[:, 0], uv[:, 1]), kind="stable")]
 
 
-def axis_shift(camera: Camera, z_mm: float, uv: np.ndarray) -> np.ndarray:
+def axis_shift(camera: Camera, z_mm: FloatLike, uv: np.ndarray) -> np.ndarray:
     """Predicted (s, t) of the on-axis point at depth z, each view minus view (0, 0), lenslets."""
     z, uv = jnp.asarray(z_mm, jnp.float32), jnp.asarray(uv, jnp.float32)
     return np.asarray(_axis_shift(camera, z, uv))
@@ -100,17 +101,17 @@ def view_correspondences(
     views: np.ndarray,
     st_coords: np.ndarray,
     uv: np.ndarray,
-    z_mm: float,
+    z_mm: FloatLike,
     *,
-    pitch_mm: float,
+    pitch_mm: FloatLike,
     axis_st: np.ndarray,
     shifts: np.ndarray,
-    sign: float,
-    aspect: float = 1.0,
+    sign: FloatLike,
+    aspect: FloatLike = 1.0,
     lit: np.ndarray | None = None,
     dark_dots: bool = False,
     min_dots: int = 5,
-    min_contrast: float = 5.0,
+    min_contrast: FloatLike = 5.0,
 ) -> tuple[Correspondences, ViewDiagnostics]:
     """Correspondences of one target position, and why each dropped view was dropped.
 
@@ -170,14 +171,14 @@ def depth_correspondences(
     views: np.ndarray,
     st_coords: np.ndarray,
     uv: np.ndarray,
-    z_mm: float,
+    z_mm: FloatLike,
     *,
-    pitch_mm: float,
+    pitch_mm: FloatLike,
     axis_st: np.ndarray,
     shifts: np.ndarray,
-    sign: float,
+    sign: FloatLike,
     dark_dots: bool = False,
-    aspect: float = 1.0,
+    aspect: FloatLike = 1.0,
     min_dots: int = 5,
     name: str = "target image",
     lit: np.ndarray | None = None,

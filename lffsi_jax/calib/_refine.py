@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.optics import Camera, project
 
 # name -> (getter, scale kind): "rel" = relative change, or an absolute unit
@@ -60,11 +61,11 @@ def refine_camera(
     st,
     *,
     params: tuple[str, ...] = DEFAULT,
-    microimage_pitch_px: float | None = None,
-    pitch_weight: float = 100.0,
+    microimage_pitch_px: FloatLike | None = None,
+    pitch_weight: FloatLike = 100.0,
     max_steps: int = 100,
-    rtol: float = 1e-10,
-    atol: float = 1e-10,
+    rtol: FloatLike = 1e-10,
+    atol: FloatLike = 1e-10,
 ) -> Refinement:
     """Refine ``params`` of ``camera`` so that ``project`` reproduces the observations.
 

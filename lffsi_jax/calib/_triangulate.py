@@ -24,6 +24,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import ArrayLike, Bool, Float, Int
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.calib._dlfc import DLFC, powers
 
 
@@ -193,10 +194,10 @@ def triangulate(
     valid: Bool[ArrayLike, "n k"] | None = None,
     *,
     max_steps: int = 64,
-    rtol: float = 1e-6,
-    atol: float = 1e-6,
-    sigma_floor: float = 0.0,
-    focal_resolution: float = 0.5,
+    rtol: FloatLike = 1e-6,
+    atol: FloatLike = 1e-6,
+    sigma_floor: FloatLike = 0.0,
+    focal_resolution: FloatLike = 0.5,
     method: str = "lm",
 ) -> Triangulation:
     """Triangulate n points, each seen at ``st[i, k]`` (lenslets) in perspective ``uv[k]`` (px).

@@ -29,6 +29,8 @@ import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
+
 ORDERS = (1, 3, 5)
 
 
@@ -47,7 +49,7 @@ def _keys(t, xp=np):  # used for the (smooth) predictor field
 
 
 def interp_matrix(
-    src: np.ndarray, dst: np.ndarray, order: int = 1, extend: float = 1.0
+    src: np.ndarray, dst: np.ndarray, order: int = 1, extend: FloatLike = 1.0
 ) -> np.ndarray:
     """1D interpolation matrix ``M`` (``len(dst) × len(src)``, float32): ``M @ f(src) ≈ f(dst)``.
 

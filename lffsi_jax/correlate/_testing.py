@@ -15,11 +15,13 @@ from collections.abc import Callable
 import numpy as np
 from scipy.special import erf
 
+from lffsi_jax._types import FloatLike
+
 
 def render(
     shape: tuple[int, ...],
     positions: np.ndarray,
-    diameter: float = 2.0,
+    diameter: FloatLike = 2.0,
     intensity: float | np.ndarray = 1.0,
 ) -> np.ndarray:
     """Image/volume of Gaussian particles at ``positions`` (``(n, ndim)`` px, array-axis order)."""
@@ -59,9 +61,9 @@ def particle_pair(
     displacement: Callable[[np.ndarray], np.ndarray] | np.ndarray,
     rng: np.random.Generator,
     *,
-    diameter: float = 2.0,
-    density: float = 0.05,
-    noise: float = 0.0,
+    diameter: FloatLike = 2.0,
+    density: FloatLike = 0.05,
+    noise: FloatLike = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A PIV pair: ``density`` particles per pixel (voxel), uniformly placed, moved by
     ``displacement`` (a constant ``(ndim,)`` vector in px, or a function mapping ``(n, ndim)``
@@ -84,7 +86,7 @@ def particle_pair(
     return a, b
 
 
-def sine_field(amplitude: float = 2.0, wavelength: float = 128.0):
+def sine_field(amplitude: FloatLike = 2.0, wavelength: FloatLike = 128.0):
     """Smooth 2D test field: ``u_y = A sin(2π x / λ)``, ``u_x = A cos(2π y / λ)`` (px)."""
 
     def f(p: np.ndarray) -> np.ndarray:
@@ -95,7 +97,7 @@ def sine_field(amplitude: float = 2.0, wavelength: float = 128.0):
     return f
 
 
-def lamb_oseen(centre: tuple[float, float], core: float = 24.0, peak: float = 3.0):
+def lamb_oseen(centre: tuple[float, float], core: FloatLike = 24.0, peak: FloatLike = 3.0):
     """2D Lamb–Oseen vortex displacement (px) about ``centre`` (row, col): tangential
     ``u(r) = (Γ/2π) (1 - exp(-r²/core²)) / r``, scaled so that its maximum, at r ≈ 1.12 core,
     is ``peak``."""

@@ -15,7 +15,9 @@ import itertools
 import equinox as eqx
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import ArrayLike, Bool, Float, ScalarLike
+from jaxtyping import ArrayLike, Bool, Float
+
+from lffsi_jax._types import FloatLike
 
 
 @functools.cache
@@ -85,8 +87,8 @@ def normalized_median_test(
     field: Float[ArrayLike, "*grid c"],
     valid: Bool[ArrayLike, "*grid"] | None = None,
     *,
-    eps: ScalarLike = 0.1,
-    threshold: ScalarLike = 2.0,
+    eps: FloatLike = 0.1,
+    threshold: FloatLike = 2.0,
 ) -> tuple[Bool[ArrayLike, "*grid"], Float[ArrayLike, "*grid"]]:
     """Outlier flags and normalised residuals of a vector field.
 

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.flow._volume import VolumeGrid
 
 _OFFS = jnp.stack(jnp.meshgrid(*(jnp.arange(-1, 2),) * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -18,7 +19,7 @@ def particle_volume(
     positions: Float[ArrayLike, "n 3"],
     intensities: Float[ArrayLike, " n"] | None = None,
     *,
-    sigma_vox: float = 0.6,
+    sigma_vox: FloatLike = 0.6,
     chunk: int = 4096,
 ) -> Float[ArrayLike, "nz ny nx"]:
     """Volume ``(nz, ny, nx)`` with one Gaussian blob (σ = ``sigma_vox`` voxels, truncated to

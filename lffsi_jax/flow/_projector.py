@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.optics import Camera, project
 
@@ -136,8 +137,8 @@ def fit_geometry(
     uv: Float[ArrayLike, "K 2"],
     view_shape: tuple[int, int],
     *,
-    tol: float = 0.05,
-    max_uncovered: float = 0.05,
+    tol: FloatLike = 0.05,
+    max_uncovered: FloatLike = 0.05,
     resample: int = 1,
 ) -> ViewGeometry:
     """Sample ``projector`` over ``grid`` for the perspectives ``uv`` and factor it.

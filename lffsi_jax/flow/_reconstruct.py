@@ -24,6 +24,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._notice import compiling
+from lffsi_jax._types import FloatLike
 from lffsi_jax.calib import Calibration, view_grid
 from lffsi_jax.correlate import TABLE2_OVERLAPS, TABLE2_WINDOWS, PIVSettings
 from lffsi_jax.flow._field import VectorField, volume_piv
@@ -133,7 +134,7 @@ def object_lenslet_mm(calibration: Calibration) -> float:
     return float(2 * h / np.hypot(*(st[1] - st[0])))
 
 
-def _round_down(x: float) -> float:
+def _round_down(x: FloatLike) -> float:
     """``x`` rounded down to two significant digits (0.154 → 0.15)."""
     scale = 10.0 ** (math.floor(math.log10(x)) - 1)
     return math.floor(x / scale + 1e-9) * scale

@@ -5,6 +5,7 @@ from __future__ import annotations
 import equinox as eqx
 import numpy as np
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.flow._vorticity import to_physical, vorticity
 
@@ -22,7 +23,7 @@ class FlowSeries(eqx.Module):
     view_resample: int = 1
     geometry_residual_px: float = 0.0
 
-    def to_xarray(self, frame_rate_hz: float | None = None):
+    def to_xarray(self, frame_rate_hz: FloatLike | None = None):
         """``flow.nc``'s Dataset: ``u``, ``v``, ``w`` (pair, z, y, x) in mm/frame (and
         ``*_physical`` in mm/s with ``frame_rate_hz``), ``vorticity`` (…, component) 1/frame,
         ``valid``, ``snr``; coordinates x, y, z (mm), pair and frame_a."""

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.flow._mart_settings import BLUR_RADIUS
 from lffsi_jax.optics import Camera, rtm
 
@@ -61,7 +62,9 @@ def _blur(views, sigma, radius: int):
     return blur_traced(views, sigma, radius)
 
 
-def blur_views(views: Float[ArrayLike, "K n_t n_s"], sigma: float) -> Float[ArrayLike, "K n_t n_s"]:
+def blur_views(
+    views: Float[ArrayLike, "K n_t n_s"], sigma: FloatLike
+) -> Float[ArrayLike, "K n_t n_s"]:
     """Separable Gaussian blur of σ = ``sigma`` view pixels (lenslets) of every view (σ traced:
     values below 1.125 share one compilation).
 
@@ -93,7 +96,7 @@ def particle_views(
     positions: Float[ArrayLike, "n 3"],
     intensities: Float[ArrayLike, " n"] | None = None,
     *,
-    sigma_px: float = 0.7,
+    sigma_px: FloatLike = 0.7,
     radius: int = 2,
 ) -> Float[ArrayLike, "K n_t n_s"]:
     """Perspective views ``P_{u,v}[t, s]`` of point particles drawn as Gaussian blobs of σ =

@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
+
 
 class VolumeGrid(eqx.Module):
     """Cubic voxels; arrays on the grid are ``(nz, ny, nx)`` (axis order z, y, x).
@@ -34,7 +36,7 @@ class VolumeGrid(eqx.Module):
         self.shape = shape
 
     @classmethod
-    def from_bounds(cls, bounds, voxel: float) -> VolumeGrid:
+    def from_bounds(cls, bounds, voxel: FloatLike) -> VolumeGrid:
         """Grid covering ``bounds = (x0, x1, y0, y1, z0, z1)`` (mm) with voxels of ``voxel`` mm;
         the voxel count per axis is ``round((hi - lo) / voxel)`` and the grid is centred."""
         b = np.asarray(bounds, dtype=float).reshape(3, 2)

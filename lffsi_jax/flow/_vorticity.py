@@ -5,9 +5,12 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
+
 
 def velocity_gradient(
-    velocity: Float[ArrayLike, "nz ny nx 3"], spacing
+    velocity: Float[ArrayLike, "..."],  # (nz, ny, nx, 3), validated with a message
+    spacing,
 ) -> Float[ArrayLike, "nz ny nx 3 3"]:
     """``G[..., a, b] = ∂u_a/∂x_b`` for ``velocity = (u, v, w)`` on a grid with axes (z, y, x).
 
@@ -27,7 +30,7 @@ def velocity_gradient(
     return jnp.stack(d, axis=-1)
 
 
-def vorticity(velocity: Float[ArrayLike, "*grid c"], spacing) -> Float[ArrayLike, "*grid c"]:
+def vorticity(velocity: Float[ArrayLike, "..."], spacing) -> Float[ArrayLike, "nz ny nx 3"]:
     """ω = ∇ × u, (ω_x, ω_y, ω_z); units velocity/mm (1/frame for mm/frame)."""
     g = velocity_gradient(velocity, spacing)
     return jnp.stack(
@@ -36,7 +39,7 @@ def vorticity(velocity: Float[ArrayLike, "*grid c"], spacing) -> Float[ArrayLike
     )
 
 
-def to_physical(per_frame, frame_rate_hz: float | None):
+def to_physical(per_frame, frame_rate_hz: FloatLike | None):
     """mm/frame → mm/s (or 1/frame → 1/s) when the frame rate is known; unchanged otherwise."""
     if frame_rate_hz is None:
         return per_frame

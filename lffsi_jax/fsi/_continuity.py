@@ -6,14 +6,16 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import ArrayLike, Float, ScalarLike
+from jaxtyping import ArrayLike, Float
+
+from lffsi_jax._types import FloatLike
 
 
 @partial(jax.jit, static_argnames="start")
 def continuity_w(
     u: Float[ArrayLike, "nz ny nx"],
-    dx: ScalarLike,
-    dz: ScalarLike,
+    dx: FloatLike,
+    dz: FloatLike,
     *,
     w0: Float[ArrayLike, "ny nx"] | float = 0.0,
     start: str = "first",

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.fsi._continuity import continuity_w
 from lffsi_jax.fsi._phase import dominant_frequency, phase_average, phase_bins, phase_of
 from lffsi_jax.fsi._recompose import envelope, height_at, mask_behind, time_trace
@@ -37,7 +38,7 @@ class RecomposeSettings(eqx.Module):
             )
 
 
-def surface_grid(points: Sequence[np.ndarray], spacing: float) -> tuple[np.ndarray, np.ndarray]:
+def surface_grid(points: Sequence[np.ndarray], spacing: FloatLike) -> tuple[np.ndarray, np.ndarray]:
     """(xs, ys) of a grid with ``spacing`` mm covering the valid points of every frame."""
     pts = np.concatenate(points) if points else np.zeros((0, 3))
     if pts.shape[0] < 3:
@@ -57,7 +58,7 @@ def grid_heights(points: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarr
     return griddata(points[:, :2], points[:, 2], (gx, gy), method="linear").astype(np.float32)
 
 
-def curvature_maps(h: np.ndarray, dx: float, dy: float) -> dict[str, np.ndarray]:
+def curvature_maps(h: np.ndarray, dx: FloatLike, dy: FloatLike) -> dict[str, np.ndarray]:
     """Curvatures of height maps z(…, y, x) (mm) by ``structure.height_curvature``: ``mean`` H
     (1/mm), ``gauss`` K (1/mm²), ``k1`` ≥ ``k2`` and ``k_max`` (signed, larger magnitude), float32;
     all NaN for grids under 3×3 nodes."""
@@ -76,7 +77,7 @@ def _valid_points(pc: PointCloud) -> np.ndarray:
 
 
 def recompose(
-    surfaces: Sequence[PointCloud], flow, settings: RecomposeSettings, frame_rate_hz: float
+    surfaces: Sequence[PointCloud], flow, settings: RecomposeSettings, frame_rate_hz: FloatLike
 ) -> xr.Dataset:
     """One Dataset of the run's surfaces (one :class:`~lffsi_jax.structure.PointCloud` per
     frame) and flow (a ``flow.FlowSeries``, one field per consecutive pair), velocities in

@@ -6,12 +6,14 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import ArrayLike, Float, Int, ScalarLike
+from jaxtyping import ArrayLike, Float, Int
+
+from lffsi_jax._types import FloatLike
 
 
 @jax.jit
 def amplitude_spectrum(
-    trace: Float[ArrayLike, " T"], dt: float
+    trace: Float[ArrayLike, " T"], dt: FloatLike
 ) -> tuple[Float[ArrayLike, " F"], Float[ArrayLike, " F"]]:
     """One-sided amplitude spectrum of a time trace (mean removed, Hann window, amplitude
     normalised so a pure sinusoid of amplitude A peaks near A).
@@ -25,7 +27,7 @@ def amplitude_spectrum(
 
 
 @jax.jit
-def dominant_frequency(trace: Float[ArrayLike, " T"], dt: ScalarLike) -> Float[ArrayLike, ""]:
+def dominant_frequency(trace: Float[ArrayLike, " T"], dt: FloatLike) -> Float[ArrayLike, ""]:
     """Frequency (Hz) of the largest non-DC peak of the amplitude spectrum of ``trace``
     (samples every ``dt`` s), refined between bins by a parabola through the log amplitudes
     (exact for a Gaussian peak, the shape a Hann-windowed sinusoid nearly has); a peak next to
@@ -47,7 +49,7 @@ def dominant_frequency(trace: Float[ArrayLike, " T"], dt: ScalarLike) -> Float[A
 
 @jax.jit
 def phase_of(
-    trace: Float[ArrayLike, " T"], times: Float[ArrayLike, " T"], frequency: float
+    trace: Float[ArrayLike, " T"], times: Float[ArrayLike, " T"], frequency: FloatLike
 ) -> Float[ArrayLike, ""]:
     """Phase (cycles, in [0, 1)) at t = 0 of the fundamental ``frequency`` in ``trace``: the
     trace ≈ mean + A cos(2π(f t + φ)), so φ is where phase 0 (the trace's maximum) falls."""
@@ -57,7 +59,7 @@ def phase_of(
 
 @jax.jit
 def phase_bins(
-    times: Float[ArrayLike, " T"], frequency: ScalarLike, n_bins: int, phase0: ScalarLike = 0.0
+    times: Float[ArrayLike, " T"], frequency: FloatLike, n_bins: int, phase0: FloatLike = 0.0
 ) -> Int[ArrayLike, " T"]:
     """Phase bin (0 … n_bins−1) of each time (s): phase = frac(f t + phase0), bins of width 1/n_bins
     centred on k/n_bins (bin 0 holds phases within ±½ bin of 0)."""

@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Bool, Float
 
+from lffsi_jax._types import FloatLike
+
 
 def _frac_index(
     axis: Float[ArrayLike, " n"], q: Float[ArrayLike, "..."]
@@ -69,11 +71,11 @@ def time_trace(
     heights: Float[ArrayLike, "T ny nx"],
     xs: Float[ArrayLike, " nx"],
     ys: Float[ArrayLike, " ny"],
-    x_over_l: float,
+    x_over_l: FloatLike,
     *,
-    x_le: float,
-    length: float,
-    y: float = 0.0,
+    x_le: FloatLike,
+    length: FloatLike,
+    y: FloatLike = 0.0,
 ) -> Float[ArrayLike, " T"]:
     """Height time trace (mm) at chordwise position ``x/L`` (x = ``x_le`` + ``x_over_l``·``length``,
     mm) and span position ``y`` (mm), bilinear in (x, y)."""

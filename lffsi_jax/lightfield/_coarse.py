@@ -14,6 +14,8 @@ import math
 import numpy as np
 from scipy import ndimage
 
+from lffsi_jax._types import FloatLike
+
 _MAX_CROP = 1024
 _SIGNIFICANCE = 200.0  # lattice peak / median spectral power: noise alone gives ≲ 20
 
@@ -32,7 +34,7 @@ def _peak_subbin(p: np.ndarray, iy: int, ix: int) -> tuple[float, float]:
     return iy + dy, ix + dx
 
 
-def reciprocal_peaks(white: np.ndarray, pitch_px: float | None, name: str):
+def reciprocal_peaks(white: np.ndarray, pitch_px: FloatLike | None, name: str):
     """Significant spectral peaks of the central crop: (k (m, 2) cycles/px as (kx, ky), power (m,),
     crop origin (2,) px, crop) sorted by |k|."""
     h, w = white.shape
@@ -125,7 +127,7 @@ def _lattice_vectors(a1, a2, kind):
     return e_s, d - 0.5 * e_s
 
 
-def coarse_lattice(white: np.ndarray, lattice: str, pitch_px: float | None, name: str):
+def coarse_lattice(white: np.ndarray, lattice: str, pitch_px: FloatLike | None, name: str):
     """(kind, origin (2,), basis (2, 2)) of a lattice point near the crop centre, px."""
     ks, ps, corner, crop = reciprocal_peaks(white, pitch_px, name)
     k1, k2, kind = _choose_basis(ks, ps, lattice, name)

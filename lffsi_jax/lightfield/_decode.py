@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.lightfield._fill import fill_lenslets
 from lffsi_jax.lightfield._flat import flat_field
 from lffsi_jax.lightfield._grid import STATUS, LensletGrid, row_shift
@@ -166,7 +167,7 @@ def decode(
     grid: LensletGrid,
     *,
     n_uv: int = 9,
-    uv_step: float = 1.0,
+    uv_step: FloatLike = 1.0,
     dark: Float[ArrayLike, "H W"] | None = None,
     devignette_white: Float[ArrayLike, "H W"] | None = None,
 ) -> LightField:

@@ -30,6 +30,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 from scipy import ndimage
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.lightfield._coarse import coarse_lattice, index_lattice
 from lffsi_jax.lightfield._grid import LATTICE_KINDS, STATUS, LensletGrid, _model, row_shift
 from lffsi_jax.lightfield._sample import median3x3
@@ -268,8 +269,8 @@ def fit_grid(
     dark: Float[ArrayLike, "_H _W"] | None = None,  # shape validated, with a message
     *,
     lattice: str = "auto",
-    pitch_px: float | None = None,
-    min_fill: float = 0.5,
+    pitch_px: FloatLike | None = None,
+    min_fill: FloatLike = 0.5,
     per_lens: bool = False,
     rounds: int = 3,
     name: str = "white image",

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.lightfield._grid import LensletGrid
 
 _HALF = 4  # px beyond the disk that a local image keeps (the widest kernel reaches 3.5 px)
@@ -50,7 +51,7 @@ def _centroids(uv, fractions, radius, cut, *, size, kernel, supersample):
 
 
 def footprint_uv(
-    uv: Float[ArrayLike, "k 2"], kernel: str, radius_px: float, grid: LensletGrid | None = None
+    uv: Float[ArrayLike, "k 2"], kernel: str, radius_px: FloatLike, grid: LensletGrid | None = None
 ) -> Float[ArrayLike, "k 2"]:
     """Light centroid (px from the microimage centre) of each view's sampling footprint.
 

@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
+
 
 def bilinear(
     image: Float[ArrayLike, "H W"], px: Float[ArrayLike, "... 2"]
@@ -49,7 +51,7 @@ def taper_weight(r, radius):
 def gaussian(
     image: Float[ArrayLike, "H W"],
     px: Float[ArrayLike, "... 2"],
-    sigma: float,
+    sigma: FloatLike,
     half: int = 3,
     center: Float[ArrayLike, "... 2"] | None = None,
     radius=None,

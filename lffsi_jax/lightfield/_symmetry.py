@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.lightfield._sample import bilinear
 
 _MAX_SHIFT = 0.25  # a refined centre stays within this many pitches (2·radius) of its start
@@ -66,7 +67,7 @@ def _symmetry_kernel(img, centres, radius, *, half, step, iters):
 def symmetry_centres(
     img: Float[ArrayLike, "H W"],
     centres: Float[ArrayLike, "n_t n_s 2"],
-    radius: float,
+    radius: FloatLike,
     *,
     iters: int = 6,
 ) -> Float[ArrayLike, "n_t n_s 2"]:

@@ -6,6 +6,7 @@ import math
 
 import jax.numpy as jnp
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.optics._camera import Camera
 from lffsi_jax.optics._lattice import Lattice
 
@@ -28,7 +29,7 @@ def imperx_b6620(lattice: str = "rectangular") -> Camera:
     return Camera(f_main, mag, Lattice(lattice, n_s, n_t, pitch), f_ml, pp, w, h, bit_depth=12)
 
 
-def phantom_veo4k(magnification: float = -0.5) -> Camera:
+def phantom_veo4k(magnification: FloatLike = -0.5) -> Camera:
     """Table 4 camera: Phantom VEO4K (4096×2304, 6.7 µm) behind a 70/50 relay, hexagonal
     248×151 lenslets of 0.077 mm / 0.308 mm, 60 mm main lens at M = −0.5 or −0.62."""
     lat = Lattice("hexagonal", 248, 151, 0.077)

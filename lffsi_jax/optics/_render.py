@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.optics._camera import Camera
 from lffsi_jax.optics._sampling import _GOLDEN_ANGLE, hash_uniform, quasi_random
 from lffsi_jax.optics._trace import (
@@ -27,7 +28,7 @@ SURFACE_SAMPLINGS = ("quasi", "random", "grid")
 
 
 def _splat_xy(
-    image: Float[ArrayLike, "H W"], col, row, value, kind: str, sigma: float
+    image: Float[ArrayLike, "H W"], col, row, value, kind: str, sigma: FloatLike
 ) -> Float[ArrayLike, "H W"]:
     """Deposit ``value`` at fractional pixel positions (col, row), all of shape (n,)."""
     h, w = image.shape
@@ -65,7 +66,7 @@ def splat(
     px: Float[ArrayLike, "n 2"],
     value: Float[ArrayLike, "n"],
     kind: str = "bilinear",
-    sigma: float = 0.6,
+    sigma: FloatLike = 0.6,
 ) -> Float[ArrayLike, "H W"]:
     """Deposit ``value`` at fractional pixel positions ``px`` (column, row); energy-conserving
     inside the image, deposits that fall outside are dropped."""
@@ -82,9 +83,9 @@ def render_particles(
     rays_per_particle: int = 64,
     chunk: int = 512,
     kernel: str = "bilinear",
-    kernel_sigma_px: float = 0.6,
+    kernel_sigma_px: FloatLike = 0.6,
     sampling: str = "stratified",
-    diameter_mm: float = 0.0,
+    diameter_mm: FloatLike = 0.0,
 ) -> Float[ArrayLike, "H W"]:
     """Raw image of point-like particles.
 

@@ -20,6 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
+
 
 def _check(true, est, name):
     if true.shape != est.shape or true.ndim < 2:
@@ -37,12 +39,12 @@ def mse(
     return jnp.mean(d * d, axis=(-2, -1))
 
 
-def psnr(true, est, data_range: float) -> Float[ArrayLike, "..."]:
+def psnr(true, est, data_range: FloatLike) -> Float[ArrayLike, "..."]:
     """Standard PSNR in dB, ``10·log10(data_range² / MSE)`` (inf for identical images)."""
     return 10.0 * jnp.log10(jnp.float32(data_range) ** 2 / mse(true, est))
 
 
-def psnr_eq4(true, est, data_range: float) -> Float[ArrayLike, "..."]:
+def psnr_eq4(true, est, data_range: FloatLike) -> Float[ArrayLike, "..."]:
     """The paper's Eq. 4 as printed: ``10·log10(data_range² / √MSE)`` (not the standard PSNR)."""
     return 10.0 * jnp.log10(jnp.float32(data_range) ** 2 / jnp.sqrt(mse(true, est)))
 
@@ -55,7 +57,7 @@ def q_star(true, est) -> Float[ArrayLike, "..."]:
     return num / jnp.sqrt(jnp.sum(a * a, axis=(-2, -1)) * jnp.sum(b * b, axis=(-2, -1)))
 
 
-def _kernel(gaussian: bool, win_size: int, sigma: float) -> tuple[np.ndarray, int]:
+def _kernel(gaussian: bool, win_size: int, sigma: FloatLike) -> tuple[np.ndarray, int]:
     if gaussian:
         radius = int(3.5 * sigma + 0.5)  # scipy.ndimage.gaussian_filter with truncate=3.5
         x = np.arange(-radius, radius + 1, dtype=np.float64)
@@ -79,14 +81,14 @@ def _filter2(img: Float[ArrayLike, "H W"], w: Array) -> Float[ArrayLike, "H W"]:
 def ssim(
     true: Float[ArrayLike, "... H W"],
     est: Float[ArrayLike, "... H W"],
-    data_range: float,
+    data_range: FloatLike,
     *,
     gaussian_weights: bool = False,
     win_size: int = 7,
-    sigma: float = 1.5,
+    sigma: FloatLike = 1.5,
     use_sample_covariance: bool = True,
-    k1: float = 0.01,
-    k2: float = 0.03,
+    k1: FloatLike = 0.01,
+    k2: FloatLike = 0.03,
 ) -> Float[ArrayLike, "..."]:
     """Mean SSIM per image, as ``skimage.metrics.structural_similarity(true, est, data_range=...,
     gaussian_weights=..., use_sample_covariance=...)``; Wang et al. (2004) use

@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float, Real
 
+from lffsi_jax._types import FloatLike
+
 MAD_TO_SIGMA = 1.4826  # σ of a Gaussian = 1.4826 × its median absolute deviation
 
 
@@ -58,7 +60,9 @@ def clean_block(xb: Float[ArrayLike, "n b"], us: Float[ArrayLike, "j n k"]) -> n
     return yb
 
 
-def robust_split_block(xb: Real[ArrayLike, "n b"], us: Float[ArrayLike, "j n k"], threshold: float):
+def robust_split_block(
+    xb: Real[ArrayLike, "n b"], us: Float[ArrayLike, "j n k"], threshold: FloatLike
+):
     """Streaming step: ``(surface_b, particles_b)`` of a pixel block ``(n, b)`` from the mode sets
     ``(j + 1, n, k)`` (the last one separates) and ``threshold`` (units of the per-pixel noise σ);
     see the module docstring."""

@@ -34,12 +34,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.separate._result import POD
 
 RULES = ("mendez", "knee", "energy")
 
 
-def gavish_donoho_omega(beta: float) -> float:
+def gavish_donoho_omega(beta: FloatLike) -> float:
     """``ω(β)`` of the optimal hard singular-value threshold for unknown noise
     (β = short side / long side)."""
     return 0.56 * beta**3 - 0.95 * beta**2 + 1.82 * beta + 1.43
@@ -73,14 +74,14 @@ def _knee(pod: POD) -> int:
     return int(np.argmax(1.0 - x - y))  # index of the first bulk mode = number of modes before it
 
 
-def _energy(pod: POD, energy: float) -> int:
+def _energy(pod: POD, energy: FloatLike) -> int:
     if not 0.0 < energy <= 1.0:
         raise ValueError(f"energy must be in (0, 1], got {energy}")
     cum = np.cumsum(np.asarray(pod.energy_fraction(), np.float64))
     return int(np.searchsorted(cum, energy * (1 - 1e-12)) + 1)
 
 
-def select_modes(pod: POD, rule: str = "knee", *, energy: float = 0.99) -> int:
+def select_modes(pod: POD, rule: str = "knee", *, energy: FloatLike = 0.99) -> int:
     """Number of surface modes ``k`` (``1 ≤ k ≤ rank``; ``k < n_frames`` so particles remain)."""
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")

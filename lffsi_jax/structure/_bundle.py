@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.calib import DLFC, triangulate
 from lffsi_jax.correlate import window_grid
 from lffsi_jax.structure._disparity import Disparities, measure_disparities
@@ -26,7 +27,7 @@ def _f32(x):
     return jnp.asarray(x, jnp.float32)
 
 
-def _traced(default: float):
+def _traced(default: FloatLike):
     """A float setting held as a float32 array leaf: changing it does not recompile."""
     return eqx.field(default=default, converter=_f32)
 

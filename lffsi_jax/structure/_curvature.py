@@ -15,6 +15,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
+
 
 def mean_gaussian_curvature(
     fx, fy, fxx, fxy, fyy
@@ -44,7 +46,7 @@ def max_principal_curvature(k1, k2) -> Float[ArrayLike, "..."]:
 
 @eqx.filter_jit
 def height_curvature(
-    z: Float[ArrayLike, "*batch ny nx"], dx: float, dy: float
+    z: Float[ArrayLike, "*batch ny nx"], dx: FloatLike, dy: FloatLike
 ) -> dict[str, Float[ArrayLike, "*batch ny nx"]]:
     """Curvatures of a gridded height field (rows along y, spacing ``dy``; columns along x,
     spacing ``dx``; mm) by second-order central differences (first-order one-sided on the outer

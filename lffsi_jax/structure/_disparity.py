@@ -45,6 +45,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Bool, Float
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.correlate import (
     correlate_windows,
     deform_pair,
@@ -199,7 +200,7 @@ def measure_disparities(
     final_passes: int = 1,
     locate: str = "centroid",
     mask_outside: bool = True,
-    min_inside: float = 0.5,
+    min_inside: FloatLike = 0.5,
     batch_size: int | None = None,
 ) -> Disparities:
     """Disparity of every window of ``reference`` in each of ``views`` (see module doc).

@@ -20,6 +20,7 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from lffsi_jax._notice import compiling
+from lffsi_jax._types import FloatLike
 from lffsi_jax.calib import Calibration, view_grid
 from lffsi_jax.lightfield import KERNELS, footprint_uv, perspective_views
 from lffsi_jax.structure._bundle import BundleConfig, reconstruct
@@ -120,10 +121,10 @@ def _windows(view_shape, windows=None, overlaps=None):
 def surface_settings(
     calibration: Calibration,
     *,
-    uv_radius: float | None = None,
+    uv_radius: FloatLike | None = None,
     view_kernel: str = "gaussian",
     z_range_mm=None,
-    max_sigma_z_mm: float = 1.0,
+    max_sigma_z_mm: FloatLike = 1.0,
     **bundle,
 ) -> SurfaceSettings:
     """:class:`SurfaceSettings` with the defaults that follow from the calibration.
@@ -260,7 +261,7 @@ def reconstruct_frames(
 
 
 def fit_surface(
-    pc: PointCloud, nodes: int = 32, smooth: float = 1.0
+    pc: PointCloud, nodes: int = 32, smooth: FloatLike = 1.0
 ) -> tuple[HeightGrid, dict] | None:
     """Smoothness-regularised height grid (``nodes`` × ``nodes``, smoothness λ mm²) over the
     valid points, weighted by confidence, and its curvatures (``height_curvature``); None with

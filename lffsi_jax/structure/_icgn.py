@@ -28,6 +28,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Bool, Float
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.correlate import extract_windows, spline_coefficients, warp
 
 
@@ -112,9 +113,9 @@ def icgn_refine(
     grid,
     *,
     max_iter: int = 20,
-    tol: float = 1e-3,
-    min_zncc: float = 0.5,
-    max_change: float = 0.5,
+    tol: FloatLike = 1e-3,
+    min_zncc: FloatLike = 0.5,
+    max_change: FloatLike = 0.5,
     shape: str = "affine",
     batch_size: int | None = None,
 ) -> ICGNResult:

@@ -15,6 +15,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Bool, Float
 
+from lffsi_jax._types import FloatLike
+
 
 @eqx.filter_jit
 def plane_outlier_test(
@@ -23,7 +25,7 @@ def plane_outlier_test(
     counts: tuple,
     *,
     eps: Float[ArrayLike, " n"] | float,
-    threshold: float = 2.0,
+    threshold: FloatLike = 2.0,
     radius: int = 2,
 ) -> tuple[Bool[ArrayLike, " n"], Float[ArrayLike, " n"]]:
     """Outlier flags and normalised residuals of the points' depths.

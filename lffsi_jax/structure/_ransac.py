@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 
+from lffsi_jax._types import FloatLike
+
 
 class LineFit(NamedTuple):
     """Result of :func:`ransac_slope` (leading batch shape ``*b`` when vmapped).
@@ -56,7 +58,7 @@ def ransac_slope(
     valid: Bool[ArrayLike, " k"],
     key: PRNGKeyArray,
     *,
-    threshold: float = 0.2,
+    threshold: FloatLike = 0.2,
     n_hypotheses: int = 32,
     min_inliers: int = 3,
 ) -> LineFit:

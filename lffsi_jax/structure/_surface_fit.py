@@ -29,6 +29,8 @@ import optimistix as optx
 from jax import lax
 from jaxtyping import ArrayLike, Bool, Float
 
+from lffsi_jax._types import FloatLike
+
 
 class HeightGrid(eqx.Module):
     """A height field z(x, y) on a regular grid.
@@ -103,7 +105,7 @@ def fit_polynomial(
     order: int = 2,
     *,
     n_robust: int = 3,
-    robust_k: float = 3.0,
+    robust_k: FloatLike = 3.0,
 ):
     """Weighted least-squares bivariate polynomial z = Σ c_ij x^i y^j (total degree ≤ ``order``)
     with robust rounds; returns ``(Polynomial, outlier)``: the fitted surface (callable on
@@ -141,13 +143,13 @@ def fit_smooth_surface(
     xyz: Float[ArrayLike, "n 3"],
     weight: Float[ArrayLike, " n"],
     shape: tuple[int, int] = (32, 32),
-    lam: float = 1.0,
+    lam: FloatLike = 1.0,
     *,
     n_robust: int = 3,
-    robust_k: float = 3.0,
+    robust_k: FloatLike = 3.0,
     dense: bool = True,
     cg_steps: int = 2000,
-    cg_tol: float = 1e-4,
+    cg_tol: FloatLike = 1e-4,
 ) -> HeightGrid:
     """Smoothness-regularised height grid over the points (see the module doc).
 

@@ -11,6 +11,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.io._validation import load_toml, validate
 from lffsi_jax.optics import PRESETS, Camera, crop
 from lffsi_jax.synth._imperfect import imperfect_camera
@@ -230,7 +231,7 @@ def _nominal_camera(cfg: SynthConfig, base: Path | None) -> Camera:
     return cam
 
 
-def _with_stop(cam: Camera, distance: float, diameter: float) -> Camera:
+def _with_stop(cam: Camera, distance: FloatLike, diameter: FloatLike) -> Camera:
     import equinox as eqx
     import jax.numpy as jnp
 

@@ -31,6 +31,7 @@ import tomli_w
 import xarray as xr
 from tqdm.auto import tqdm
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax._version import __version__
 from lffsi_jax.io._atomic import atomic_write, atomic_write_bytes
 from lffsi_jax.io.camera_file import save_camera
@@ -53,7 +54,7 @@ from lffsi_jax.synth._textures import DotGridTexture, SpeckleTexture, UniformTex
 from lffsi_jax.synth._truth import realism_truth
 
 
-def surface_depth(cfg: SynthConfig, t: float) -> float:
+def surface_depth(cfg: SynthConfig, t: FloatLike) -> float:
     """Plate depth (mm) at time ``t`` (s)."""
     s = cfg.surface
     if s.motion == "sinusoidal":
@@ -63,7 +64,7 @@ def surface_depth(cfg: SynthConfig, t: float) -> float:
     return s.z_mm
 
 
-def build_surface(cfg: SynthConfig, camera: Camera, t: float):
+def build_surface(cfg: SynthConfig, camera: Camera, t: FloatLike):
     """The surface at time ``t`` (s), or None."""
     s = cfg.surface
     if s.kind == "none":

@@ -15,10 +15,11 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.optics._lattice import along_last
 
 
-def particle_count(density_ppm: float, n_lenslets: int) -> int:
+def particle_count(density_ppm: FloatLike, n_lenslets: int) -> int:
     """Particles for a seeding density in particles per microlens (ppm) over the array."""
     return int(round(density_ppm * n_lenslets))
 
@@ -126,7 +127,7 @@ class UniformFlow(eqx.Module):
 
 
 def advect(
-    flow, points: Float[ArrayLike, "n 3"], dt: float = 1.0, substeps: int = 4
+    flow, points: Float[ArrayLike, "n 3"], dt: FloatLike = 1.0, substeps: int = 4
 ) -> Float[ArrayLike, "n 3"]:
     """Move ``points`` through the steady field ``flow.velocity`` over ``dt`` frames (RK4)."""
     h = dt / substeps

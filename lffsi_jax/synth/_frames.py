@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.optics import Camera, render_particles, render_surface
 
 
@@ -22,12 +23,12 @@ def render_components(
     key: PRNGKeyArray,
     *,
     particles: Float[ArrayLike, "n 3"] | None = None,
-    particle_counts: float = 20000.0,
+    particle_counts: FloatLike = 20000.0,
     surface=None,
-    surface_counts: float = 2000.0,
+    surface_counts: FloatLike = 2000.0,
     rays_per_particle: int = 64,
     samples_per_pixel: int = 16,
-    particle_diameter_mm: float = 0.0,
+    particle_diameter_mm: FloatLike = 0.0,
     kernel: str = "bilinear",
     particle_sampling: str = "stratified",
     surface_sampling: str = "quasi",

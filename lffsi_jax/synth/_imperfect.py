@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.optics import Camera, Lattice
 
 _SALT = 0x1E45  # seed stream of the lenslet imperfections, apart from everything else
@@ -59,7 +60,7 @@ def imperfect_camera(camera: Camera, c, seed: int) -> Camera:
     return camera.replace(**changes) if changes else camera
 
 
-def _check_monotone(camera: Camera, k1: float, k2: float) -> None:
+def _check_monotone(camera: Camera, k1: FloatLike, k2: FloatLike) -> None:
     """The distorted radius must grow with the radius over the sensor (else no inverse)."""
     corners = np.array(
         [

@@ -5,9 +5,11 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
+
 
 def sinusoidal(
-    t: ArrayLike, z_min: float, z_max: float, frequency: float, phase: float = 0.0
+    t: ArrayLike, z_min: FloatLike, z_max: FloatLike, frequency: FloatLike, phase: FloatLike = 0.0
 ) -> Float[ArrayLike, "..."]:
     """Oscillation between ``z_min`` and ``z_max`` (mm) at ``frequency`` (Hz), starting at z_min."""
     t = jnp.asarray(t, dtype=float)
@@ -16,7 +18,11 @@ def sinusoidal(
 
 
 def trapezoidal(
-    t: ArrayLike, z_min: float, z_max: float, v_max: float = 10.0, a_max: float = 35.0
+    t: ArrayLike,
+    z_min: FloatLike,
+    z_max: FloatLike,
+    v_max: FloatLike = 10.0,
+    a_max: FloatLike = 35.0,
 ) -> Float[ArrayLike, "..."]:
     """Back-and-forth stage move between ``z_min`` and ``z_max`` (mm) with a trapezoidal
     velocity profile: peak velocity ``v_max`` (mm/s), acceleration ``a_max`` (mm/s²).
@@ -49,7 +55,7 @@ def trapezoidal(
 
 
 def trapezoidal_period(
-    z_min: float, z_max: float, v_max: float = 10.0, a_max: float = 35.0
+    z_min: FloatLike, z_max: FloatLike, v_max: FloatLike = 10.0, a_max: FloatLike = 35.0
 ) -> float:
     """Period (s) of the out-and-back trapezoidal move."""
     stroke = z_max - z_min

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import FloatLike
+
 _PATTERN_SALT = 0x5E25  # seed stream of the fixed pattern, apart from the readout noise
 
 
@@ -36,12 +38,12 @@ def sensor_pattern(
     shape: tuple[int, int],
     seed: int,
     *,
-    prnu: float = 0.0,
-    dsnu: float = 0.0,
-    column: float = 0.0,
-    row: float = 0.0,
-    hot_fraction: float = 0.0,
-    dead_fraction: float = 0.0,
+    prnu: FloatLike = 0.0,
+    dsnu: FloatLike = 0.0,
+    column: FloatLike = 0.0,
+    row: FloatLike = 0.0,
+    hot_fraction: FloatLike = 0.0,
+    dead_fraction: FloatLike = 0.0,
 ) -> SensorPattern | None:
     """Draw a sensor's fixed pattern (reproducible from ``seed``); ``None`` if every term is 0.
 
@@ -86,10 +88,10 @@ def sensor_readout(
     rng: np.random.Generator,
     *,
     bit_depth: int = 12,
-    read_noise: float = 2.0,
-    electrons_per_count: float = 1.0,
-    offset: float = 0.0,
-    gain: float = 1.0,
+    read_noise: FloatLike = 2.0,
+    electrons_per_count: FloatLike = 1.0,
+    offset: FloatLike = 0.0,
+    gain: FloatLike = 1.0,
     saturation: int | None = None,
     pattern: SensorPattern | None = None,
 ) -> np.ndarray:

@@ -16,6 +16,7 @@ import equinox as eqx
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lffsi_jax._types import FloatLike
 from lffsi_jax.correlate import window_grid
 from lffsi_jax.flow import (
     CallableProjector,
@@ -96,7 +97,7 @@ def _predictor(flow):
     return field_predictor(flow)
 
 
-def _fresh(new: np.ndarray, known: np.ndarray, radius: float) -> np.ndarray:
+def _fresh(new: np.ndarray, known: np.ndarray, radius: FloatLike) -> np.ndarray:
     """The rows of ``new`` farther than ``radius`` mm from every ``known`` particle."""
     if len(known) == 0 or len(new) == 0:
         return new
@@ -104,7 +105,7 @@ def _fresh(new: np.ndarray, known: np.ndarray, radius: float) -> np.ndarray:
     return new[d > radius]
 
 
-def _distinct(xyz: np.ndarray, moved: np.ndarray, radius: float) -> np.ndarray:
+def _distinct(xyz: np.ndarray, moved: np.ndarray, radius: FloatLike) -> np.ndarray:
     """Mask (N,) of refined particles to keep: of two closer than ``radius`` mm (two predictions
     drawn onto one particle: fits that converge agree far better than a voxel) the one that
     moved less from its prediction."""
