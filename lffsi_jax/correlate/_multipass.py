@@ -270,7 +270,7 @@ def _piv_jit(img_a, img_b, s: PIVSettings) -> PIVResult:
 
 def piv2d(
     img_a: Float[ArrayLike, "H W"],
-    img_b: Float[ArrayLike, "H W"],
+    img_b: Float[ArrayLike, "_H _W"],  # shape validated, with a message
     windows: tuple = (64, 32, 32),
     overlaps: tuple = (32, 16, 16),
     **kw,
@@ -283,7 +283,7 @@ def piv2d(
 
 def piv3d(
     vol_a: Float[ArrayLike, "D H W"],
-    vol_b: Float[ArrayLike, "D H W"],
+    vol_b: Float[ArrayLike, "_D _H _W"],  # shape validated, with a message
     windows: tuple | None = None,
     overlaps: tuple | None = None,
     *,

@@ -59,7 +59,10 @@ def phase_of(
 
 @jax.jit
 def phase_bins(
-    times: Float[ArrayLike, " T"], frequency: FloatLike, n_bins: int, phase0: FloatLike = 0.0
+    times: Float[ArrayLike, " T"],
+    frequency: FloatLike,
+    n_bins: int | Int[ArrayLike, ""],
+    phase0: FloatLike = 0.0,
 ) -> Int[ArrayLike, " T"]:
     """Phase bin (0 … n_bins−1) of each time (s): phase = frac(f t + phase0), bins of width 1/n_bins
     centred on k/n_bins (bin 0 holds phases within ±½ bin of 0)."""

@@ -11,7 +11,9 @@ from jaxtyping import ArrayLike, Float
 from lffsi_jax.io._atomic import atomic_write
 
 
-def spectrum_table(sigma: np.ndarray, fraction: np.ndarray) -> np.ndarray:
+def spectrum_table(
+    sigma: Float[ArrayLike, " k"], fraction: Float[ArrayLike, " k"]
+) -> Float[np.ndarray, "k 4"]:
     """``(r, 4)``: mode (from 1), σ, energy fraction, cumulative energy fraction."""
     sigma, fraction = np.asarray(sigma, np.float64), np.asarray(fraction, np.float64)
     return np.column_stack([np.arange(1, sigma.size + 1), sigma, fraction, np.cumsum(fraction)])

@@ -24,7 +24,7 @@ def plane_outlier_test(
     valid: Bool[ArrayLike, " n"],
     counts: tuple,
     *,
-    eps: Float[ArrayLike, " n"] | float,
+    eps: Float[ArrayLike, " n"] | FloatLike,
     threshold: FloatLike = 2.0,
     radius: int = 2,
 ) -> tuple[Bool[ArrayLike, " n"], Float[ArrayLike, " n"]]:
