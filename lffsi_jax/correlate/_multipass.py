@@ -221,7 +221,7 @@ def _settings(settings, windows, overlaps, kw) -> PIVSettings:
 
 def piv(
     img_a: Float[ArrayLike, "*shape"],
-    img_b: Float[ArrayLike, "*shape"],
+    img_b: Float[ArrayLike, "*_shape"],  # shape validated, with a message
     windows: tuple | None = None,
     overlaps: tuple | None = None,
     *,
