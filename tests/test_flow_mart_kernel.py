@@ -23,7 +23,9 @@ from lffsi_jax.flow import (
     forward_project,
     mart,
     particle_volume,
+    uniform_init,
 )
+from lffsi_jax.flow._uniform import uniform_sum
 from lffsi_jax.optics import crop, imperx_b6620
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -119,3 +121,25 @@ def test_moved_disparity_is_refused():
     moved = eqx.tree_at(lambda g: g.disparity, geom, geom.disparity - 6.0)
     with pytest.raises(ValueError, match="rebuild the geometry"):
         forward_project(moved, jnp.ones(geom.vol_shape))
+
+
+def test_uniform_sum_equals_projection_of_ones():
+    # the banded splat's geometry (every voxel in every view) and, on the dense splat, a volume
+    # wider and deeper than the views see, so that the sum is not K · n_voxels
+    wide = fit_geometry(
+        RayProjector(CAM),
+        VolumeGrid.from_bounds((-2.4, 2.4, -1.8, 1.8, -4.0, 4.0), 0.15),
+        UV,
+        (24, 32),
+        max_uncovered=0.5,
+    )
+    for geom in (GEOMS["banded"], wide):
+        ones = jnp.ones(geom.vol_shape, jnp.float32)
+        want = np.asarray(forward_project(geom, ones), np.float64).sum()  # the kernel's A 1
+        got = float(jax.jit(uniform_sum)(geom))
+        # same weights summed in another order, float32: ≈ 1e-8 measured
+        assert abs(got / want - 1) < 1e-6, (got, want)
+    assert want < 0.99 * geom.n_views * ones.size  # the wide case does lose light at the edges
+    views = forward_project(wide, jax.random.uniform(jax.random.key(3), wide.vol_shape))
+    e0 = uniform_init(wide, views)
+    np.testing.assert_allclose(np.asarray(e0), float(jnp.sum(views)) / want, rtol=1e-6)

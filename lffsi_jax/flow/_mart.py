@@ -22,6 +22,7 @@ from jaxtyping import Array, Float
 from lffsi_jax.flow._mart_settings import MARTSettings, mart_settings
 from lffsi_jax.flow._project import back_slices, check_box, forward_views
 from lffsi_jax.flow._projector import ViewGeometry
+from lffsi_jax.flow._uniform import uniform_sum
 from lffsi_jax.flow._views import blur_traced
 
 
@@ -72,8 +73,10 @@ def mlos(geom: ViewGeometry, views: Float[Array, "K n_t n_s"]) -> Float[Array, "
 
 
 def uniform_init(geom: ViewGeometry, views) -> Float[Array, "nz ny nx"]:
-    """Constant volume whose total projected intensity matches the views."""
-    return _scale_to(geom, jnp.ones(geom.vol_shape, jnp.float32), views.astype(jnp.float32))
+    """Constant volume whose total projected intensity matches the views (``Σ A 1`` in closed
+    form, ``_uniform.py``: no projection of the views)."""
+    c = jnp.sum(views.astype(jnp.float32)) / jnp.maximum(uniform_sum(geom), 1e-30)
+    return jnp.full(geom.vol_shape, c, jnp.float32)
 
 
 def projection_error(geom: ViewGeometry, volume, views) -> Float[Array, ""]:
