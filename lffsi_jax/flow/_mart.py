@@ -129,22 +129,24 @@ def _mart(geom: ViewGeometry, views, s: MARTSettings, init) -> MARTResult:
     else:
         e0 = jnp.maximum(init.astype(jnp.float32), 0.0)
     n_blocks = k // s.views_per_block
-    order = jnp.arange(k).reshape(s.views_per_block, n_blocks).T  # (n_blocks, B), strided
-    blk_views, blk_disp = views[order], geom.disparity[order]
+    # block b holds the views b, b + n_blocks, …: strided reads of (B, n_blocks, …), no copy
+    blk_views = views.reshape(s.views_per_block, n_blocks, *geom.view_shape)
+    blk_disp = geom.disparity.reshape(s.views_per_block, n_blocks, *geom.disparity.shape[1:])
     e_abs = s.eps * jnp.mean(views)
     norm = jnp.sum(views**2)
     mu = s.relaxation / s.views_per_block
 
-    def block(carry, xs):
+    def block(carry, b):
         e, sq = carry
-        img, d = xs
+        img = lax.dynamic_index_in_dim(blk_views, b, axis=1, keepdims=False)
+        d = lax.dynamic_index_in_dim(blk_disp, b, axis=1, keepdims=False)
         proj = forward_views(geom, e, d)
         logr = jnp.log((img + e_abs) / (proj + e_abs))
         e = back_slices(geom, logr, d, fn=lambda v, b: v * jnp.exp(mu * b), volume=e)
         return (e, sq + jnp.sum((proj - img) ** 2)), None
 
     def sweep(e, _):
-        (e, sq), _ = lax.scan(block, (e, jnp.zeros((), jnp.float32)), (blk_views, blk_disp))
+        (e, sq), _ = lax.scan(block, (e, jnp.zeros((), jnp.float32)), jnp.arange(n_blocks))
         err = projection_error(geom, e, views) if s.exact_error else jnp.sqrt(sq / norm)
         return e, err
 
