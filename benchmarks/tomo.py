@@ -12,7 +12,9 @@ sparse, paper size ≤ 3× the memory-traffic bound, peak RSS ≤ 4 GB (issue 15
 
 Bound (issue 15.1): a bilinear update of a view-pixel footprint moves 6 B on average (forward:
 read + write the canvas, 8 B; back: read it, 4 B), and a sweep makes ``2·nz·K·Hq·Wq`` of them
-(``Hq × Wq`` the slice footprint); the timed call adds the uniform start's projection (1.5×).
+(``Hq × Wq`` the slice footprint). The uniform start needs ``Σ I`` and ``Σ A 1``; ``Σ A 1`` is
+now a closed form (``flow/_uniform.py``), so the timed call's bound adds one read of the views
+(4 B per view pixel), no longer a projection (1.5×, the bound of the earlier runs).
 Bound = bytes / ``_common.bandwidth()`` measured in the same process.
 """
 
@@ -33,17 +35,29 @@ from _common import bandwidth, machine, measure, report
 
 
 def traffic_bound(geom, iterations: int = 1, init: bool = True) -> tuple[float, float]:
-    """(bytes, seconds) of the issue-15.1 memory-traffic bound of a timed MART call."""
+    """(bytes, seconds) of the issue-15.1 memory-traffic bound of a timed MART call (``init``:
+    the uniform start, one read of the views)."""
     nz = geom.vol_shape[0]
-    updates = (
-        nz
-        * geom.n_views
-        * geom.q_shape[0]
-        * geom.q_shape[1]
-        * (2 * iterations + (1 if init else 0))
-    )
-    nbytes = 6.0 * updates
+    updates = nz * geom.n_views * geom.q_shape[0] * geom.q_shape[1] * 2 * iterations
+    nbytes = 6.0 * updates + (4.0 * geom.n_views * np.prod(geom.view_shape) if init else 0.0)
     return nbytes, nbytes / bandwidth()
+
+
+def uniform_start(geom, views) -> dict:
+    """The uniform start's scale: ours (``Σ A 1`` in closed form) against projecting the volume
+    of ones through the kernel (the earlier way), timed alike; their relative difference."""
+    import jax
+    import jax.numpy as jnp
+
+    from lffsi_jax.flow import forward_project, uniform_init
+
+    ones = jnp.ones(geom.vol_shape, jnp.float32)
+    ours, e0 = measure(jax.jit(lambda v: uniform_init(geom, v)), views, repeat=2)
+    proj, a1 = measure(jax.jit(lambda v: jnp.sum(forward_project(geom, ones))), views, repeat=1)
+    report("uniform start", ours, proj, peer_name="projecting the volume of ones")
+    rel = abs(float(jnp.sum(views)) / float(a1) / float(e0[0, 0, 0]) - 1)
+    print(f"uniform start: |closed form / projection − 1| = {rel:.1e}")
+    return {"ours_s": ours.wall, "projection_s": proj.wall, "rel_diff": rel}
 
 
 def peak_rss_mb() -> float:
@@ -197,6 +211,7 @@ def small(args):
     print(f"volume {shape[::-1]} voxels (x, y, z), {n_side**2} views of {lens[0]}×{lens[1]}")
     base_rss = rss_mb()
     _, grid, geom, views = setup(lens, shape, n_side, n_particles=int(0.05 * lens[0] * lens[1]))
+    res["uniform_start"] = uniform_start(geom, views)
     for b in sorted({1, block, n_side**2}):
         t, c = time_ours(geom, views, b)
         res[f"ours_s_per_iter_block{b}"] = t
@@ -291,6 +306,7 @@ def paper(args):
     block = 9
     if args.slab:
         res["phases"] = phases(geom, views, block)
+        res["uniform_start"] = uniform_start(geom, views)
     kernels = {
         "ours": lambda: (
             mart(geom, views, iterations=1, views_per_block=block, init="uniform").volume
@@ -309,7 +325,7 @@ def paper(args):
         res[f"{name}_first_call_s"] = first
         res[f"{name}_peak_rss_mb"] = peak_rss_mb()
         print(
-            f"{name}: one MART iteration ({block} views/block, uniform init incl. one projection): "
+            f"{name}: one MART iteration ({block} views/block, uniform init): "
             f"{res[f'{name}_iteration_s']:.2f} s (first call incl. compile {first:.1f} s); peak "
             f"RSS so far "
             f"{res[f'{name}_peak_rss_mb']:.0f} MB",
@@ -317,10 +333,12 @@ def paper(args):
         )
     nbytes, bound = traffic_bound(geom)
     res["bound_s"], res["bound_bytes"] = bound, nbytes
+    res["load"] = os.getloadavg()
     print(
         f"memory-traffic bound {nbytes / 1e9:.1f} GB / {nbytes / bound / 1e9:.1f} GB/s = "
         f"{bound:.2f} s → ours "
-        f"{res['ours_iteration_s'] / bound:.1f}× the bound"
+        f"{res['ours_iteration_s'] / bound:.1f}× the bound; load average "
+        + ", ".join(f"{v:.1f}" for v in res["load"])
     )
     if args.slab:
         old = out["issue-14 kernel"]
