@@ -143,3 +143,20 @@ def test_uniform_sum_equals_projection_of_ones():
     views = forward_project(wide, jax.random.uniform(jax.random.key(3), wide.vol_shape))
     e0 = uniform_init(wide, views)
     np.testing.assert_allclose(np.asarray(e0), float(jnp.sum(views)) / want, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "w, n, a, b",
+    [(65, 128, 0.5, 0.2), (65, 128, -0.5, 63.9), (140, 100, 1.38, 0.0), (140, 100, -1.2, 139.0)],
+)
+def test_banded_gather_matches_dense_matrices(w, n, a, b):
+    # the block-banded gather (voxels finer / coarser than the grid, flipped axes, voxels
+    # clipped at the grid's edge) against the dense products with the interpolation matrices
+    q = jax.random.uniform(jax.random.key(5), (w, w))
+    lin, off = jnp.array([[a, 0.0], [0.0, a]]), jnp.array([b, b])
+    assert footprint.banded((n, n), (3, 3))
+    got = footprint.gather(q, lin, off, n, n, (3, 3))
+    tx, ty = footprint._axis_matrices(lin, off, n, n, q.shape)
+    want = (ty.T @ q) @ tx
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+    assert float(jnp.std(got)) > 0.05  # not a constant (each voxel reads its own cells)
