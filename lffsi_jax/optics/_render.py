@@ -24,6 +24,7 @@ from lffsi_jax.optics._trace import (
 )
 
 SURFACE_SAMPLINGS = ("quasi", "random", "grid")
+_OFF_IMAGE = -4.0  # column of blocked rays: every bilinear/3×3 tap falls outside
 
 
 def _splat_xy(
@@ -93,7 +94,8 @@ def render_particles(
         intensities: total light of each particle reaching the full aperture (image units).
         key: PRNG key seeding the aperture samples (hashed per particle and ray).
         rays_per_particle: rays over the main-lens aperture per particle.
-        chunk: particles traced per scan step (bounds memory).
+        chunk: at most this many particles traced per scan step (bounds memory; n ≥ 3 particles
+            are split into ≥ 3 steps, whose sums differ from one step's only by float rounding).
         kernel: sensor deposit, ``"bilinear"`` or ``"gaussian"`` (3×3, σ = ``kernel_sigma_px``).
         sampling: aperture pattern, ``"stratified"`` or ``"random"``.
         diameter_mm: Gaussian particle extent (4σ) in object space; 0 = point.
@@ -104,7 +106,8 @@ def render_particles(
         lenslet transmission, when the camera has them).
     """
     n = positions.shape[0]
-    chunk = max(1, min(chunk, n))
+    # ≥ 3 chunks (when n ≥ 3): the pipelined scan below needs ≥ 2 steps, or XLA inlines it
+    chunk = max(1, min(chunk, -(-n // 3)))
     n_chunks = max(1, -(-n // chunk))
     pad = n_chunks * chunk - n
     pos = jnp.pad(positions, ((0, pad), (0, 0))).reshape(n_chunks, chunk, 3)
@@ -144,21 +147,34 @@ def render_particles(
             ray = jax.vmap(ray_through_xy, (None, 0, 0, 0, 0, 0))(camera, ox, oy, oz, ax, ay)
         else:
             ray = ray_through_xy(camera, p[0], p[1], p[2], ax, ay)
-        return trace_weighted_xy(camera, *ray)
+        col, row, ok, weight = trace_weighted_xy(camera, *ray)
+        # one complex output: XLA:CPU then evaluates the trace once per ray into one buffer;
+        # separate outputs are separate fusions, each re-tracing the ray (and, fused into the
+        # scatter's indices and updates, once per deposit). Blocked rays go off the image.
+        hit = jax.lax.complex(jnp.where(ok, col, _OFF_IMAGE), row)
+        return hit, weight
 
-    def step(img, xs):
+    def trace_chunk(xs):
+        """Sensor hits (complex col + i·row, shape (chunk·rays,)) and deposits of one chunk."""
         p, v, i = xs
-        col, row, ok, weight = jax.vmap(one_particle)(p, i)
-        w = jnp.where(ok, (v / rays_per_particle)[:, None], 0.0)
+        hit, weight = jax.vmap(one_particle)(p, i)
+        w = jnp.broadcast_to((v / rays_per_particle)[:, None], hit.shape)
         if weight is not None:  # cos⁴ vignetting, lenslet transmission
             w = w * weight
-        return _splat_xy(
-            img, col.reshape(-1), row.reshape(-1), w.reshape(-1), kernel, kernel_sigma_px
-        ), None
+        return hit.reshape(-1), w.reshape(-1)
+
+    def deposit(img, traced):
+        hit, w = traced
+        return _splat_xy(img, jnp.real(hit), jnp.imag(hit), w, kernel, kernel_sigma_px)
+
+    def step(carry, xs):  # pipelined: splat chunk k - 1 (a loop carry), trace chunk k
+        img, traced = carry
+        return (deposit(img, traced), trace_chunk(xs)), None
 
     img0 = jnp.zeros((camera.height_px, camera.width_px), dtype=positions.dtype)
-    img, _ = jax.lax.scan(step, img0, (pos, val, index))
-    return img
+    first = trace_chunk((pos[0], val[0], index[0]))
+    (img, last), _ = jax.lax.scan(step, (img0, first), (pos[1:], val[1:], index[1:]))
+    return deposit(img, last)
 
 
 @eqx.filter_jit
