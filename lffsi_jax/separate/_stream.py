@@ -124,7 +124,7 @@ def _pod_passes(
     acc = project_init(width)
     for _, _, xb in passes.run("ritz" + tag):
         acc = project_update(acc, tf(xb), q)
-    (t, _), e = acc
+    t, e = acc
     return ritz(q, t, e, stack.n_pixels, rank)
 
 
