@@ -63,6 +63,18 @@ def test_rsvd_matches_dense_svd(key, rng):
     assert max_angle(res.temporal, u_ref[:, : K + 1]) < 1e-3
 
 
+def test_rsvd_small_sigma_survive_a_bright_mean(key, rng):
+    # a mean image 100× the modes (σ₅/σ₁ ≈ 4e-4): the float32 Gram X Xᵀ loses the small σ to
+    # ~ε·(σ₁/σ_i)² (NumPy's float32 snapshots: ~1e-2, checked so the case is not vacuous); rSVD's
+    # products carry ~ε·σ₁/σ_i and the float64 Ritz eigenproblem adds nothing (measured ~1e-6)
+    x, _, _ = low_rank_plus_noise(rng, mean=100.0)
+    s_ref = np.linalg.svd(x.astype(np.float64), compute_uv=False)[: K + 1]
+    peer = np.sqrt(np.maximum(np.linalg.eigh(x @ x.T)[0][::-1][: K + 1], 0))
+    assert np.max(np.abs(peer / s_ref - 1)) > 1e-3
+    res = rsvd(x, K + 1, key, oversample=10, power_iters=2)
+    np.testing.assert_allclose(np.asarray(res.sigma), s_ref, rtol=1e-5)
+
+
 def test_rsvd_full_rank_is_exact(key, rng):
     x = rng.standard_normal((12, 300)).astype(np.float32)
     res = rsvd(x, 12, key, oversample=0, power_iters=0)
