@@ -99,10 +99,29 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def load_aligned(path: str) -> np.ndarray:
+    """The .npy matrix read straight into a 64-byte-aligned buffer (``np.load`` gives 16-byte
+    alignment, and JAX on CPU copies a misaligned host array at each jitted use: measured
+    +1.0 GB for 0.5 GB of data, against +0.08 GB aligned). The same array for every method."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        shape, fortran, dtype = (
+            np.lib.format.read_array_header_1_0(f)
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0(f)
+        )
+        count = int(np.prod(shape))
+        buf = np.empty(count + 64 // dtype.itemsize, dtype)  # a float32 view of bytes is copied
+        start = (-buf.ctypes.data % 64) // dtype.itemsize
+        x = buf[start : start + count]
+        f.readinto(memoryview(x))
+    return x.reshape(shape, order="F" if fortran else "C")
+
+
 def child(method: str, path: str, k: int) -> dict:
     """Time one method with ``_common.measure`` (1 warm-up, 3 timed calls, median): the same for
     ours and every peer; rSVD peers use our oversampling and power iterations."""
-    x = np.load(path)
+    x = load_aligned(path)
     rss_data = peak_rss_mb()
     from _common import measure
 
@@ -113,12 +132,20 @@ def child(method: str, path: str, k: int) -> dict:
 
         from lffsi_jax.separate import rsvd, snapshots
 
-        xj = jnp.asarray(x)
-        del x
-        if method.startswith("ours_rsvd"):
-            q = int(method.split("_q")[1]) if "_q" in method else POWER_ITERS
+        q = int(method.split("_q")[1]) if "_q" in method else POWER_ITERS
+        if method.startswith("ours_stream"):  # host blocks through the out-of-core passes
+            from lffsi_jax.separate import pod_stream
+
+            stack = x.reshape(x.shape[0], 1, -1)  # (frames, 1, pixels): no device copy of X
+            kw = dict(rank=k, method="rsvd", oversample=OVERSAMPLE, power_iters=q, progress=False)
+            f = lambda: pod_stream(stack, key=jax.random.key(0), **kw).sigma  # noqa: E731
+        elif method.startswith("ours_rsvd"):
+            xj = jnp.asarray(x)  # a device copy of X (JAX on CPU copies the host array)
+            del x
             f = lambda: rsvd(xj, k, jax.random.key(0), oversample=OVERSAMPLE, power_iters=q).sigma  # noqa: E731
         else:
+            xj = jnp.asarray(x)
+            del x
             f = lambda: snapshots(xj, block_size=8192).sigma  # noqa: E731
     elif method == "numpy_svd":
         f = lambda: np.linalg.svd(x, full_matrices=False, compute_uv=True)[1]  # noqa: E731
@@ -318,6 +345,7 @@ def main() -> None:
         "--k", type=int, default=9, help="top-k compared (the data have 9 signal modes)"
     )
     ap.add_argument("--skip-dense", action="store_true", help="skip numpy.linalg.svd")
+    ap.add_argument("--methods", nargs="*", default=None, help="run only these methods")
     ap.add_argument(
         "--ooc", type=float, default=0.0, help="also separate an out-of-core stack of this many GB"
     )
@@ -340,12 +368,14 @@ def main() -> None:
         "ours_rsvd",
         "ours_rsvd_q4",
         "ours_snapshots",
+        "ours_stream_q4",
         "numpy_snapshots",
         "sklearn_randomized",
         "sklearn_randomized_q4",
     ]
     if not a.skip_dense:
         methods.append("numpy_svd")
+    methods = a.methods or methods
     md = [
         f"machine: {machine()}; bandwidth {bw:.1f} GB/s, GEMM {gflops:.0f} GFLOP/s; "
         f"ours_rsvd: oversample {OVERSAMPLE}, power_iters {POWER_ITERS} ({POWER_ITERS + 2} passes)"
