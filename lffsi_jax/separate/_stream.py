@@ -86,6 +86,15 @@ def _frame_energy_check(stack: Stack, energy: np.ndarray) -> None:
         )
 
 
+def _step(update, acc, *args):
+    """``update(acc, *args)`` after the previous update has finished: JAX dispatches
+    asynchronously, so without this wait the host runs ahead and every block of a pass sits in
+    memory at once (measured: 1.7 GB over 0.5 GB of data); now at most two blocks do."""
+    new = update(acc, *args)
+    jax.block_until_ready(acc)
+    return new
+
+
 def _pod_passes(
     stack, passes, method, rank, key, oversample, power_iters, transform=None, check=True
 ) -> POD:
@@ -109,7 +118,7 @@ def _pod_passes(
     if method == "snapshots":
         acc = gram_init(n)
         for _, _, xb in passes.run("correlation" + tag):
-            acc = gram_update(acc, first(xb))
+            acc = _step(gram_update, acc, first(xb))
         done_first()
         return pod_from_gram(gram_matrix(acc), stack.n_pixels, rank)
     width = sketch_width(rank, oversample, n)
@@ -117,13 +126,13 @@ def _pod_passes(
     for it in range(power_iters + 1):
         acc = power_init(n, width)
         for _, _, xb in passes.run(f"power {it + 1}" + tag):
-            acc = power_update(acc, first(xb) if it == 0 else tf(xb), q)
+            acc = _step(power_update, acc, first(xb) if it == 0 else tf(xb), q)
         if it == 0:
             done_first()
         q = orthonormalise(acc[0])
     acc = project_init(width)
     for _, _, xb in passes.run("ritz" + tag):
-        acc = project_update(acc, tf(xb), q)
+        acc = _step(project_update, acc, tf(xb), q)
     t, e = acc
     return ritz(q, t, e, stack.n_pixels, rank)
 
