@@ -160,3 +160,89 @@ def test_driver_with_a_flow_predictor_bins_on_its_grid(case, perfect_fit):
     want = np.broadcast_to(SHIFT, (filled.sum(), 3))
     np.testing.assert_allclose(res.bins.velocity[filled], want, atol=1e-5)  # float32 fits
     assert res.statistics["unmatched_fraction"] == 0 and len(res.positions) == F
+
+
+def test_run_config_locate_keys_reach_the_fit(tmp_path):
+    from lffsi_jax.pipeline._config import load_run_config, locate_settings
+
+    cfg, _, _ = load_run_config()
+    s = locate_settings(cfg)
+    assert s.pixel_area and s.covariance == "views"  # raw views: each view pixel is a lenslet
+    text = "[tracking]\nsigma_px = 0.5\nradius = 2\nsweeps = 3\npixel_area = false\n"
+    (tmp_path / "on.toml").write_text(text)
+    cfg, _, _ = load_run_config(tmp_path / "on.toml")
+    s = locate_settings(cfg)
+    assert float(s.sigma_px) == 0.5 and s.radius == 2 and int(s.sweeps) == 3
+    assert not s.pixel_area
+    for bad in ("sigma_px = 0", "threshold = 1.5", "min_views = -1", "covariance = 'x'"):
+        (tmp_path / "bad.toml").write_text(f"[tracking]\n{bad}\n")
+        with pytest.raises(ValueError, match=bad.split()[0]):
+            load_run_config(tmp_path / "bad.toml")
+
+
+def _settings():
+    from lffsi_jax.track import tracking_settings
+
+    return tracking_settings(
+        CAM,
+        raw=False,
+        n_views=len(UV),
+        volume_mm=(-1.6, 1.6, -1.6, 1.6, -1.2, 1.2),
+        voxel_mm=0.1,
+        iterations=2,
+        windows=(16,),
+        overlaps=(8,),
+    )
+
+
+def test_driver_uses_given_volumes(case, perfect_fit, monkeypatch):
+    """With ``volumes_of`` (a run's stored MART volumes) no volume is reconstructed; a volume
+    on another grid is refused naming the frame."""
+    import lffsi_jax.track._driver as driver
+    from lffsi_jax.track import reconstruct_tracks
+
+    _, truth, views = case
+    s = _settings()
+    shape = s.flow.grid().shape
+    seen = []
+
+    def no_mart(*a, **k):
+        raise AssertionError("reconstruct_volume called although volumes were given")
+
+    monkeypatch.setattr(driver, "reconstruct_volume", no_mart)
+
+    def vol(t):
+        seen.append(t)
+        return np.ones(shape, np.float32)
+
+    res = reconstruct_tracks(list(views), F, UV, CAM, s, volumes_of=vol)
+    assert seen == list(range(F)) and res.tracks.n_tracks == len(truth)
+    with pytest.raises(ValueError, match=r"frame 0.*volume has shape"):
+        reconstruct_tracks(list(views), F, UV, CAM, s, volumes_of=[np.ones((2, 2, 2))] * F)
+
+
+def test_tracks_sit_beside_the_piv_field_in_results(case, perfect_fit):
+    """``io.tracks.add_tracks``: the tracks and bins join a results.nc-like Dataset on its own
+    x, y, z and pair axes, values unchanged; bins on another grid are refused."""
+    import xarray as xr
+
+    from lffsi_jax.io.tracks import add_tracks
+    from lffsi_jax.track import reconstruct_tracks
+
+    _, _, views = case
+    res = reconstruct_tracks(list(views), F, UV, CAM, _settings())
+    b = res.bins
+    u = np.zeros((F - 1, b.z.size, b.y.size, b.x.size), np.float32)
+    ds = xr.Dataset(
+        {"u": (("pair", "z", "y", "x"), u)},
+        coords={"x": b.x, "y": b.y, "z": b.z, "pair": np.arange(F - 1), "frame": np.arange(F)},
+    )
+    out = add_tracks(ds, res.tracks, b)
+    np.testing.assert_array_equal(out.track_count.values, b.count)
+    np.testing.assert_allclose(out.track_w.values, b.velocity[..., 2].astype(np.float32))
+    np.testing.assert_allclose(out.track_position.values, res.tracks.position, atol=1e-6)
+    assert out.track_position.dims == ("track", "frame", "xyz") and "u" in out
+    with pytest.raises(ValueError, match="x axis"):
+        add_tracks(ds.assign_coords(x=b.x + 0.5), res.tracks, b)
+    with pytest.raises(ValueError, match="frame pairs"):
+        add_tracks(ds.isel(pair=slice(0, 2)), res.tracks, b)

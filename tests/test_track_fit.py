@@ -156,9 +156,10 @@ def test_float_settings_do_not_recompile(refine):
     assert np.asarray(b.support).min() < np.asarray(a.support).min()  # support 0.9 is stricter
 
 
-def test_residual_gradient_matches_finite_differences():
+@pytest.mark.parametrize("area", [False, True])
+def test_residual_gradient_matches_finite_differences(area):
     """The fit's residual (scaled position, intensity, σ → patch residual) differentiated by
-    JAX against central differences, in float64."""
+    JAX against central differences, in float64, for both pixel models."""
     with jax.enable_x64(True):
         p = jnp.asarray(XYZ[4], jnp.float64)
         st = jax.jit(lambda q: project_views(PROJ, UV, q, 1))(p)
@@ -167,7 +168,7 @@ def test_residual_gradient_matches_finite_differences():
         data = jnp.asarray(np.asarray(VIEWS))[jnp.arange(25)[:, None], pix[..., 1], pix[..., 0]]
         scale = jax.jit(lambda q: fit_mod._scales(PROJ, UV, q, 1, 2.0, 0.7))(p)
         q = jnp.concatenate([p, jnp.asarray([2.0, 0.7])])
-        fn = fit_mod._residual_fn(PROJ, UV, 1, pix, mask, data, q, scale)
+        fn = fit_mod._residual_fn(PROJ, UV, 1, pix, mask, data, q, scale, area)
         y = jnp.asarray([0.2, -0.3, 0.4, 0.1, -0.1], jnp.float64)
         jac = np.asarray(jax.jit(jax.jacfwd(fn))(y, None))
         h = 1e-5

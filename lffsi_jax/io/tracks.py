@@ -5,6 +5,7 @@
   bins ``u``, ``v``, ``w`` ``(pair, z, y, x)`` in mm/frame with ``count``, on coordinates
   ``x``, ``y``, ``z`` (mm) and ``pair``/``frame_a`` like ``flow.nc``; ``n_detected (frame)``;
   the track statistics as attributes.
+* ``results.nc`` of ``lffsi run`` holds them too, beside the PIV field (:func:`add_tracks`).
 * ``tracks.vtp``: one VTK polyline per track through its points, with point data
   ``velocity``, ``acceleration``, ``track`` and ``frame`` (opens in ParaView).
 """
@@ -51,6 +52,30 @@ def tracks_dataset(tracks: Tracks, bins: TrackBins, *, attrs: dict | None = None
     a.update(attrs or {})
     a = {k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in a.items()}
     return xr.Dataset(data, coords=coords, attrs=a)
+
+
+def add_tracks(ds, tracks: Tracks, bins: TrackBins):
+    """``ds`` (a ``results.nc`` Dataset: the PIV field on ``pair, z, y, x``) with the tracks and
+    their bins beside the field: ``track_position``, ``track_velocity (track, frame, xyz)`` mm,
+    mm/frame; ``track_u``, ``track_v``, ``track_w``, ``track_count (pair, z, y, x)``.
+
+    Raises ValueError when the bins' grid or pairs differ from the field's."""
+    for c, a in zip("xyz", (bins.x, bins.y, bins.z), strict=True):
+        if c not in ds.coords or ds[c].size != a.size or not np.allclose(ds[c].values, a):
+            raise ValueError(
+                f"the track bins' {c} axis ({a.size} centres) is not the PIV field's: bin the "
+                "tracks on the run's flow grid (track.bin_tracks(tracks, field))"
+            )
+    if ds.sizes.get("pair") != bins.count.shape[0]:
+        raise ValueError(
+            f"the track bins hold {bins.count.shape[0]} frame pairs, the PIV field "
+            f"{ds.sizes.get('pair')}: track the same frames as the flow"
+        )
+    tr = tracks_dataset(tracks, bins)
+    out = ds.assign_coords(track=tr.track.values, xyz=tr.xyz.values)
+    for name in ("position", "velocity", "u", "v", "w", "count"):
+        out[f"track_{name}"] = (tr[name].dims, tr[name].values, tr[name].attrs)
+    return out
 
 
 def read_tracks(path: str | Path) -> tuple[Tracks, TrackBins]:

@@ -179,6 +179,18 @@ class TrackingCfg(_Strict):
     fit_frames: int = Field(default=4, ge=2)  # frames behind the prediction (Shake-The-Box: 4)
     max_gap: int = Field(default=1, ge=0)  # missing frames bridged
     min_length: int = Field(default=4, ge=2)  # shorter tracks: ghosts, left out of the bins
+    # the particle fit (``track.LocateSettings``); defaults for views decoded from raw frames
+    threshold: float = Field(default=0.1, gt=0, lt=1)  # MART maxima above this × the maximum
+    sigma_px: float = Field(default=0.4, gt=0)  # starting particle-image σ, view px
+    support: float = Field(default=0.3, gt=0, le=1)  # a view's light / fitted peak to support
+    min_light: float = Field(default=0.02, ge=0, lt=1)  # noise floor, fraction of a view's max
+    min_separation_vox: int = Field(default=2, ge=1)  # detected maxima at least this far apart
+    radius: int = Field(default=3, ge=1)  # half-size of the fitted patch, view px
+    iterations: int = Field(default=20, ge=1)  # Levenberg–Marquardt steps per sweep
+    sweeps: int = Field(default=8, ge=1)  # fits of every particle against the others
+    min_views: int = Field(default=0, ge=0)  # support needed (0: half the views)
+    pixel_area: bool = True  # model each view pixel as one lenslet's integrated light
+    covariance: Literal["views", "noise"] = "views"  # 1σ with model mismatch, or noise only
 
 
 class ComputeCfg(_Strict):
@@ -299,6 +311,16 @@ def flow_settings(cfg: RunConfig, calibration):
         ):
             msg = msg.replace(key, name)
         raise ValueError(msg) from None
+
+
+def locate_settings(cfg: RunConfig):
+    """The run's ``track.LocateSettings`` (the particle fit) from ``[tracking]``."""
+    from lffsi_jax.track import LocateSettings
+
+    t = cfg.tracking
+    keys = ("threshold", "sigma_px", "support", "min_light", "min_separation_vox", "radius")
+    keys += ("iterations", "sweeps", "min_views", "pixel_area", "covariance")
+    return LocateSettings(**{k: getattr(t, k) for k in keys})
 
 
 def track_settings(cfg: RunConfig):

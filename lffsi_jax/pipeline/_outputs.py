@@ -144,6 +144,10 @@ def recompose_and_write(
     )
     from lffsi_jax.io.fields import write_netcdf
 
+    if cfg.tracking.enabled:  # the tracks and their bins beside the PIV field
+        from lffsi_jax.io.tracks import add_tracks, read_tracks
+
+        ds = add_tracks(ds, *read_tracks(out / "tracks.nc"))
     path = write_netcdf(out / "results.nc", ds)
     if cfg.output.vtk:
         write_vtk(ds, out / "vtk")

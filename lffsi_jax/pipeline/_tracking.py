@@ -7,23 +7,24 @@ from __future__ import annotations
 from pathlib import Path
 
 from lffsi_jax.pipeline import _files as F
-from lffsi_jax.pipeline._config import RunConfig, track_settings
+from lffsi_jax.pipeline._config import RunConfig, locate_settings, track_settings
 
 
 def track_stage(cfg: RunConfig, ctx, cal, store, n: int, key: str, force: bool, log) -> Path:
     """Tracks of the run's particle frames (``ctx``: the per-frame tasks' context, whose
-    background is removed from each raw frame first, as for MART); returns ``tracks.nc``."""
+    background is removed from each raw frame first, as for MART), new particles sought in the
+    MART volumes the run stored; returns ``tracks.nc``."""
     from lffsi_jax.io.tracks import write_tracks
     from lffsi_jax.pipeline._outputs import flow_of
     from lffsi_jax.pipeline._tasks import particle_views
-    from lffsi_jax.track import LocateSettings, TrackingSettings, reconstruct_tracks
+    from lffsi_jax.track import TrackingSettings, reconstruct_tracks
 
     path = Path(ctx.out) / "tracks.nc"
     if not force and F.is_done(path, key):
         return path
     log("tracking particles (PTV)")
     flw = ctx.flow
-    settings = TrackingSettings(flw, LocateSettings(), track_settings(cfg))
+    settings = TrackingSettings(flw, locate_settings(cfg), track_settings(cfg))
     series = flow_of(store, n, flw) if cfg.tracking.predictor == "piv" else None
     res = reconstruct_tracks(
         lambda k: particle_views(ctx, k),
@@ -32,6 +33,7 @@ def track_stage(cfg: RunConfig, ctx, cal, store, n: int, key: str, force: bool, 
         cal,
         settings,
         flow=series,
+        volumes_of=lambda k: store.read("volume", k)["intensity"],  # the run's MART volumes
         name=str(ctx.particle_stack),
     )
     write_tracks(ctx.out, res.tracks, res.bins, vtk=cfg.output.vtk, attrs=res.statistics)

@@ -124,6 +124,7 @@ def reconstruct_tracks(
     settings: TrackingSettings,
     *,
     flow=None,
+    volumes_of: Callable[[int], np.ndarray] | Sequence | None = None,
     progress: Callable | None = None,
     name: str = "frames",
 ) -> TrackResult:
@@ -136,11 +137,15 @@ def reconstruct_tracks(
         settings: :class:`TrackingSettings` (see :func:`tracking_settings`).
         flow: optional MART + PIV ``flow.FlowSeries`` (or one ``VectorField``) of the same
             frames: its displacement predicts new particles, and the bins take its grid.
+        volumes_of: optional frame index → the frame's MART volume (nz, ny, nx) on the grid of
+            ``settings.flow`` (or a sequence of them), e.g. the volumes a run stored; None:
+            each frame's volume is reconstructed here.
         progress: optional wrapper of the frame iterator (e.g. ``tqdm``).
     """
     if n_frames < 2:
         raise ValueError(f"{name}: tracking needs at least two frames, got {n_frames}")
     get = views_of if callable(views_of) else (lambda i: views_of[i])
+    vol_of = volumes_of if volumes_of is None or callable(volumes_of) else volumes_of.__getitem__
     first = np.asarray(get(0))
     if first.ndim != 3:
         raise ValueError(f"{name}: each frame's views must be (K, n_t, n_s), got {first.shape}")
@@ -162,7 +167,15 @@ def reconstruct_tracks(
     for t in progress(frames) if progress else frames:
         raw = get(t)
         label = f"{name}: frame {t}"
-        vol = reconstruct_volume(raw, geom, fs, background=bg, name=label)
+        if vol_of is None:
+            vol = reconstruct_volume(raw, geom, fs, background=bg, name=label)
+        else:
+            vol = np.asarray(vol_of(t), np.float32)
+            if vol.shape != grid.shape:
+                raise ValueError(
+                    f"{label}: its volume has shape {vol.shape}, the flow settings' grid "
+                    f"{grid.shape} (nz, ny, nx); pass the volumes reconstructed with them"
+                )
         # the fit compares the views (static background removed, noise kept) with rendered
         # particles; only MART gets them less the noise floor ``threshold``
         views = np.asarray(raw, np.float32) - bg

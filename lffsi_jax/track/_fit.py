@@ -11,9 +11,9 @@ sweeps a block coordinate descent on the joint misfit: duplicates and overlappin
 cannot oscillate, and a candidate whose light is taken by a brighter one fades and is culled.
 The fit works in scaled parameters (one
 unit = one view pixel of image motion, per axis; intensity and σ in units of their start), so
-the damping treats every parameter alike. The covariance of the position is
-``(JᵀJ)⁻¹ · s²`` from the Jacobian at the solution, with ``s²`` the residual variance of the
-patch (``m − 5`` degrees of freedom), in mm².
+the damping treats every parameter alike. The covariance of the position comes
+from the Jacobian and the residual at the solution (:func:`covariance`: by default
+cluster-robust over the views, so it holds model mismatch, not only pixel noise), in mm².
 """
 
 from __future__ import annotations
@@ -27,7 +27,15 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from lffsi_jax.track._colour import colour_groups
-from lffsi_jax.track._model import gaussian, inside, patch_pixels, project_views, render, sample
+from lffsi_jax.track._model import (
+    gaussian,
+    inside,
+    patch_pixels,
+    peak,
+    project_views,
+    render,
+    sample,
+)
 from lffsi_jax.track._settings import LocateSettings
 
 _RTOL = _ATOL = 1e-5  # LM stops when a step moves < 1e-5 px (scaled units) and f stalls
@@ -70,25 +78,25 @@ def _scales(projector, uv, xyz, resample, i_ref, s_ref):
     return jnp.concatenate([mm, jnp.stack([i_ref, s_ref])])
 
 
-def _residual_fn(projector, uv, resample, pix, mask, data, q, scale):
+def _residual_fn(projector, uv, resample, pix, mask, data, q, scale, area: bool):
     """Scaled parameters ``y (5,)`` (the physical ones ``q + y · scale``: x, y, z mm, intensity,
     σ px) → patch residual (model − data) / reference peak, ``(K·W²,)``."""
-    peak = scale[3] / (2 * jnp.pi * scale[4] ** 2)
+    ref = peak(scale[3], scale[4], area)
 
     def fn(y, _):
         p = q + y * scale
         st = project_views(projector, uv, p[:3], resample)
-        model = gaussian(pix, st[:, None, :], p[3], p[4])
-        return ((model - data) * mask).ravel() / peak
+        model = gaussian(pix, st[:, None, :], p[3], p[4], area)
+        return ((model - data) * mask).ravel() / ref
 
     return fn
 
 
-def _patches(views, total, st, inten, sig, radius):
+def _patches(views, total, st, inten, sig, radius, area: bool):
     """Pixels, in-view mask and data (measured minus the other particles) of one particle."""
     pix = patch_pixels(st, radius)
     mask = inside(pix, views.shape[1:])
-    own = gaussian(pix, st[:, None, :], inten, sig) * mask
+    own = gaussian(pix, st[:, None, :], inten, sig, area) * mask
     return pix, mask, sample(views, pix) - sample(total, pix) + own
 
 
@@ -111,20 +119,44 @@ def duplicates(st: Float[Array, "N K 2"], brightness: Float[Array, " N"]) -> Boo
     return lax.map(one, idx)
 
 
+def covariance(
+    jac: Float[Array, "m 5"], r: Float[Array, " m"], mask: Float[Array, "K W2"], kind: str
+) -> Float[Array, "5 5"]:
+    """Parameter covariance from the Jacobian ``jac`` and residual ``r`` of a patch fit (``m =
+    K·W²`` pixels, ``mask`` 1 inside the views): ``"noise"``: ``(JᵀJ)⁻¹ s²`` with ``s²`` the
+    residual variance (``m − 5`` degrees of freedom) — pixel noise only; ``"views"``: the
+    cluster-robust sandwich ``A⁻¹ (Σ_k g_k g_kᵀ) A⁻¹ · K/(K − 5)`` with ``A = JᵀJ`` and
+    ``g_k = J_kᵀ r_k`` the score of view ``k`` (``K``: views holding the patch), which also holds
+    what is correlated within a view — model mismatch (blur, calibration, lenslet
+    quantisation) and the other particles' leftover light — and equals the first under pure
+    pixel noise on average."""
+    a_inv = jnp.linalg.inv(jac.T @ jac)
+    if kind == "noise":
+        m = jnp.sum(mask)
+        return a_inv * jnp.sum(r**2) / jnp.maximum(m - 5.0, 1.0)
+    k = mask.shape[0]
+    g = jnp.einsum("kwp,kw->kp", jac.reshape(k, -1, 5), r.reshape(k, -1))  # (K, 5) scores
+    n = jnp.sum(jnp.any(mask > 0, axis=1))
+    b = g.T @ g * n / jnp.maximum(n - 5.0, 1.0)
+    return a_inv @ b @ a_inv
+
+
 def _fit_group(q, idx, views, uv, projector, scales, settings: LocateSettings, resample, dup):
     """Fit the particles ``idx (G,)`` (``N``: padding) of one colour against the views minus
     all the other particles ``q (N, 5)``. A fit moves a particle's image by at most one view
     pixel per axis (a trust region against runaway fits of ghosts); the intensity stays ≥ 0
     and σ within ``SIGMA_RANGE`` × ``settings.sigma_px``; duplicates ``dup`` stay as they are."""
     st = _all_st(projector, uv, q[:, :3], resample)
-    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius)
+    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
     solver = optx.LevenbergMarquardt(rtol=_RTOL, atol=_ATOL)
     lo, hi = SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px
     safe = jnp.minimum(idx, q.shape[0] - 1)
 
     def one(q_p, st_p, scale, skip):
-        pix, mask, data = _patches(views, total, st_p, q_p[3], q_p[4], settings.radius)
-        fn = _residual_fn(projector, uv, resample, pix, mask, data, q_p, scale)
+        pix, mask, data = _patches(
+            views, total, st_p, q_p[3], q_p[4], settings.radius, settings.pixel_area
+        )
+        fn = _residual_fn(projector, uv, resample, pix, mask, data, q_p, scale, settings.pixel_area)
         y0 = jnp.zeros(5, jnp.float32)
         y = optx.least_squares(fn, solver, y0, max_steps=settings.iterations, throw=False).value
         new = q_p + jnp.concatenate([jnp.clip(y[:3], -1.0, 1.0), y[3:]]) * scale
@@ -140,31 +172,35 @@ def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample:
     (``dup``, and those that converged onto a brighter particle) are invalid."""
     st = _all_st(projector, uv, q[:, :3], resample)
     dup = dup | duplicates(st, q[:, 3])
-    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius)
+    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
     vmax = jnp.max(views, axis=(1, 2))
     need = settings.views_needed(views.shape[0])
     lo, hi = SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px
 
     def one(q_p, st_p, scale):
-        pix, mask, data = _patches(views, total, st_p, q_p[3], q_p[4], settings.radius)
-        fn = _residual_fn(projector, uv, resample, pix, mask, data, q_p, scale)
+        pix, mask, data = _patches(
+            views, total, st_p, q_p[3], q_p[4], settings.radius, settings.pixel_area
+        )
+        fn = _residual_fn(projector, uv, resample, pix, mask, data, q_p, scale, settings.pixel_area)
         y = jnp.zeros(5, jnp.float32)
         r = fn(y, None)
         jac = jax.jacfwd(fn)(y, None)  # (m, 5), scaled units
         m = jnp.sum(mask)
-        s2 = jnp.sum(r**2) / jnp.maximum(m - 5.0, 1.0)
-        cov = jnp.linalg.inv(jac.T @ jac)[:3, :3] * s2 * scale[:3, None] * scale[None, :3]
-        peak = q_p[3] / (2 * jnp.pi * q_p[4] ** 2)
+        cov = covariance(jac, r, mask, settings.covariance)[:3, :3]
+        cov = cov * scale[:3, None] * scale[None, :3]
+        top = peak(q_p[3], q_p[4], settings.pixel_area)
         own = data[:, data.shape[1] // 2]  # at the projection, the other particles removed
-        ok = (mask[:, mask.shape[1] // 2] > 0) & (own >= settings.support * peak)
+        ok = (mask[:, mask.shape[1] // 2] > 0) & (own >= settings.support * top)
         ok = ok & (own >= settings.min_light * vmax)
         support = jnp.sum(ok.astype(jnp.int32))
-        rms = (
-            jnp.sqrt(jnp.sum(r**2) / jnp.maximum(m, 1.0)) * scale[3] / (2 * jnp.pi * scale[4] ** 2)
+        rms = jnp.sqrt(jnp.sum(r**2) / jnp.maximum(m, 1.0)) * peak(
+            scale[3], scale[4], settings.pixel_area
         )
         finite = jnp.all(jnp.isfinite(q_p)) & jnp.all(jnp.isfinite(cov))
-        bright = peak >= settings.min_light * jnp.max(vmax)
-        free = (q_p[4] > lo * 1.001) & (q_p[4] < hi * 0.999)  # σ not stuck at a bound
+        bright = top >= settings.min_light * jnp.max(vmax)
+        # σ not stuck at a bound (area model: at the lower one the image is one lenslet's box,
+        # an in-focus particle, not a failed fit)
+        free = ((q_p[4] > lo * 1.001) | settings.pixel_area) & (q_p[4] < hi * 0.999)
         valid = (support >= need) & bright & free & finite & jnp.all(jnp.diagonal(cov) > 0)
         return cov, rms, support, valid
 
@@ -177,7 +213,7 @@ def _start(views, uv, projector, xyz0, intensity0, settings: LocateSettings, res
     """Projections ``(N, K, 2)`` of the starting positions and the reference intensities: the
     given ones, or the median over the views of the light at the projection × 2πσ²."""
     st = _all_st(projector, uv, xyz0, resample)
-    area = 2 * jnp.pi * settings.sigma_px**2
+    area = 1.0 / peak(1.0, settings.sigma_px, settings.pixel_area)  # intensity / peak value
     if intensity0 is None:
         centre = jnp.round(st).astype(jnp.int32)[:, :, None, :]
         light = jax.vmap(lambda c: sample(views, c)[:, 0])(centre)  # (N, K)

@@ -3,13 +3,16 @@ projections of 3D points through any ``flow.Projector``, sampled on fixed patche
 
 A particle of intensity ``I`` and image σ (view px) seen at ``(s, t)`` lights view pixel
 ``c = (column, row)`` with ``I / (2π σ²) · exp(−|c − (r·s, t)|² / 2σ²)`` (unit volume × I, as
-``flow.particle_views``; ``r``: view samples per lenslet along s). A patch is the
-``(2R + 1)²`` pixels around the nearest pixel of a projection (static shape)."""
+``flow.particle_views``; ``r``: view samples per lenslet along s), or, with ``area``, with
+the Gaussian's integral over the pixel ``c ± ½`` (a decoded raw view: each view pixel is the
+light one lenslet gathers, so a particle's image is lenslet-quantised, not point-sampled).
+A patch is the ``(2R + 1)²`` pixels around the nearest pixel of a projection (static shape)."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.scipy.special import erf
 from jaxtyping import Array, Float, Int
 
 
@@ -30,10 +33,24 @@ def patch_pixels(st: Float[Array, "K 2"], radius: int) -> Int[Array, "K W2 2"]:
     return jnp.round(st).astype(jnp.int32)[:, None, :] + offsets(radius)[None]
 
 
-def gaussian(pix, st, intensity, sigma) -> Float[Array, "..."]:
-    """Particle image at integer pixels ``pix (..., 2)`` for a projection ``st (..., 2)``."""
-    d2 = jnp.sum((pix.astype(jnp.float32) - st) ** 2, axis=-1)
+def gaussian(pix, st, intensity, sigma, area: bool = False) -> Float[Array, "..."]:
+    """Particle image at integer pixels ``pix (..., 2)`` for a projection ``st (..., 2)``:
+    point-sampled, or (``area``) integrated over each pixel."""
+    d = pix.astype(jnp.float32) - st
+    if area:
+        k = 1.0 / (jnp.sqrt(2.0) * jnp.asarray(sigma))
+        k = k[..., None] if k.ndim else k
+        box = 0.5 * (erf((d + 0.5) * k) - erf((d - 0.5) * k))
+        return intensity * jnp.prod(box, axis=-1)
+    d2 = jnp.sum(d**2, axis=-1)
     return intensity / (2 * jnp.pi * sigma**2) * jnp.exp(-0.5 * d2 / sigma**2)
+
+
+def peak(intensity, sigma, area: bool = False):
+    """Value of a particle image at a pixel centred on its projection (see :func:`gaussian`)."""
+    if area:
+        return intensity * erf(0.5 / (jnp.sqrt(2.0) * sigma)) ** 2
+    return intensity / (2 * jnp.pi * sigma**2)
 
 
 def inside(pix, view_shape: tuple[int, int]) -> Float[Array, "..."]:
@@ -52,13 +69,14 @@ def sample(views: Float[Array, "K T S"], pix: Int[Array, "K m 2"]) -> Float[Arra
     return val * inside(pix, (nt, ns))
 
 
-def render(st, intensity, sigma, view_shape: tuple[int, int], radius: int):
+def render(st, intensity, sigma, view_shape: tuple[int, int], radius: int, area: bool = False):
     """Views ``(K, n_t, n_s)`` of particles at view pixels ``st (N, K, 2)`` with ``intensity``
-    and ``sigma`` ``(N,)``, each drawn on its patch (truncated beyond it)."""
+    and ``sigma`` ``(N,)``, each drawn on its patch (truncated beyond it; ``area``: see
+    :func:`gaussian`)."""
     nt, ns = view_shape
     k = st.shape[1]
     pix = jax.vmap(lambda p: patch_pixels(p, radius))(st)  # (N, K, W2, 2)
-    val = gaussian(pix, st[:, :, None, :], intensity[:, None, None], sigma[:, None, None])
+    val = gaussian(pix, st[:, :, None, :], intensity[:, None, None], sigma[:, None, None], area)
     ok = inside(pix, view_shape) > 0
     view = jnp.broadcast_to(jnp.arange(k)[None, :, None], pix.shape[:3])
     flat = jnp.where(ok, (view * nt + pix[..., 1]) * ns + pix[..., 0], k * nt * ns)

@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 from lffsi_jax.flow._mart_settings import check, f32
 
 OWNER = "locate settings"
+COVARIANCES = ("views", "noise")
 
 
 class LocateSettings(eqx.Module):
@@ -31,6 +33,12 @@ class LocateSettings(eqx.Module):
         a new count does not recompile).
     min_views: ghost culling: a particle needs support in at least this many views (static;
         0: half the views, rounded up).
+    pixel_area: the model integrates each particle image over the view pixel (True: views
+        decoded from raw frames, where a view pixel is one lenslet's light) instead of sampling
+        it at the pixel centre (False: point-sampled views such as ``flow.particle_views``);
+        static.
+    covariance: ``"views"`` (default: cluster-robust over the views, holds model mismatch and
+        neighbours' leftover light) or ``"noise"`` (``(JᵀJ)⁻¹ s²``, pixel noise only); static.
     """
 
     threshold: Float[Array, ""]
@@ -42,6 +50,8 @@ class LocateSettings(eqx.Module):
     radius: int = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
     min_views: int = eqx.field(static=True)
+    pixel_area: bool = eqx.field(static=True)
+    covariance: str = eqx.field(static=True)
 
     def __init__(
         self,
@@ -55,6 +65,8 @@ class LocateSettings(eqx.Module):
         iterations: int = 20,
         sweeps=8,
         min_views: int = 0,
+        pixel_area: bool = False,
+        covariance: str = "views",
     ):
         check("threshold", threshold, lambda v: 0 < v < 1, "in (0, 1)", OWNER)
         check("sigma_px", sigma_px, lambda v: v > 0, "> 0 lenslets", OWNER)
@@ -75,6 +87,14 @@ class LocateSettings(eqx.Module):
         self.min_separation_vox, self.radius = int(min_separation_vox), int(radius)
         self.sweeps = jnp.asarray(sweeps, jnp.int32).reshape(())
         self.iterations, self.min_views = int(iterations), int(min_views)
+        if not isinstance(pixel_area, (bool, np.bool_)):
+            raise ValueError(f"{OWNER}: pixel_area must be True or False, got {pixel_area!r}")
+        self.pixel_area = bool(pixel_area)
+        if covariance not in COVARIANCES:
+            raise ValueError(
+                f"{OWNER}: covariance must be one of {COVARIANCES}, got {covariance!r}"
+            )
+        self.covariance = covariance
 
     def views_needed(self, n_views: int) -> int:
         """``min_views``, or (0) the default: half the views, rounded up."""
