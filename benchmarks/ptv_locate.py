@@ -15,14 +15,15 @@ and ±5 mm in depth at ``ppm`` particles per microlens. Cases:
 * ``dlfc``: a synthetic raw dataset (``synth.write_dataset``: ray-traced particles, 256 rays,
   sensor noise, a dot target), calibrated from the dots (``calib.calibrate``), views decoded
   from the raw frame (``flow.raw_views``; MART blurs them by 0.8 lenslets, the fit takes them
-  as decoded, σ start 0.6); fitted through the fitted DLFC.
+  as decoded, σ start 0.3, with the pixel-area model: each view pixel is one lenslet's light);
+  fitted through the fitted DLFC.
 
 Matching: a located particle is the nearest true one within 2 lenslets laterally and 1.5 mm in
 depth. Errors in microlenses (ml, object-space lenslets): σ = 1.4826 × median absolute
 deviation (robust), and RMS; the MART peak column is the same particles' detected seeds (the
 peer: what the voxel grid gives). Coverage: the fraction of matched particles whose error
-lies within the fit's 1σ per axis (goal 68 ± 5 %). Found: matched true particles / true
-particles ≥ 4 lenslets inside the views.
+lies within the fit's 1σ per axis (goal 68 ± 5 %; the default view-clustered covariance).
+Found: matched true particles / true particles ≥ 4 lenslets inside the views.
 """
 
 from __future__ import annotations
@@ -217,7 +218,8 @@ def dlfc_case(lenslets, ppm, key):
     views = views - np.median(views)
     grid, geom, resample = flow_geometry(cal, fs, fs.uv, views.shape[1:])
     proj = CallableProjector(cal.dlfc, pointwise=True)
-    settings = LocateSettings(threshold=0.05, sigma_px=0.6)
+    # decoded views are lenslet-quantised: the pixel-area model (lffsi run's default)
+    settings = LocateSettings(threshold=0.05, sigma_px=0.3, pixel_area=True)
     seeds, fit = locate(
         views,
         jnp.asarray(fs.uv),

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lffsi_jax.flow import RayProjector, blur_views, particle_views
+from lffsi_jax.flow import RayProjector
 from lffsi_jax.optics import crop, imperx_b6620
 from lffsi_jax.track import LocateSettings, refine_particles
 from lffsi_jax.track._model import gaussian, peak, project_views
@@ -61,20 +61,23 @@ def _scene(n, seed):
     return np.asarray(pts, np.float32)
 
 
-def _quantised_views(xyz, sigma, sub=8):
-    """Views whose pixels integrate a Gaussian of ``sigma`` over the pixel (sub × sub samples
-    of the point-sampled ``flow.particle_views`` at sub-pixel shifts of the projection)."""
-    o = ((np.arange(sub) + 0.5) / sub - 0.5).astype(np.float32)
-    total = 0.0
-    for ds in o:
-        for dt in o:
-            shift = jnp.asarray([ds, dt], jnp.float32)
-
-            def proj(p, u, shift=shift):
-                return PROJ(p, u) + shift
-
-            total = total + particle_views(proj, UV, (32, 32), xyz, sigma_px=sigma, radius=4)
-    return total / sub**2
+def _quantised_views(xyz, sigma, sub=8, radius=4):
+    """Views whose pixels integrate a unit Gaussian of ``sigma`` over the pixel (midpoint rule,
+    sub × sub samples; drawn within ``radius`` px of each projection)."""
+    st_ = np.asarray(jax.vmap(lambda p: project_views(PROJ, UV, p, 1))(jnp.asarray(xyz)))
+    o = (np.arange(sub) + 0.5) / sub - 0.5
+    r = np.arange(-radius, radius + 1)
+    views = np.zeros((len(UV), 32, 32))
+    for n, k in np.ndindex(st_.shape[:2]):
+        c = np.round(st_[n, k]).astype(int)
+        cs, ct = c[0] + r, c[1] + r
+        # per axis: mean over sub-pixel samples of the 1D Gaussian, (2R + 1,) each
+        gs = np.exp(-0.5 * ((cs[:, None] + o[None] - st_[n, k, 0]) / sigma) ** 2).mean(1)
+        gt = np.exp(-0.5 * ((ct[:, None] + o[None] - st_[n, k, 1]) / sigma) ** 2).mean(1)
+        img = np.outer(gt, gs) / (2 * np.pi * sigma**2)
+        ok_t, ok_s = (ct >= 0) & (ct < 32), (cs >= 0) & (cs < 32)
+        views[k][np.ix_(ct[ok_t], cs[ok_s])] += img[np.ix_(ok_t, ok_s)]
+    return jnp.asarray(views, jnp.float32)
 
 
 @pytest.fixture(scope="module")
@@ -91,8 +94,44 @@ def test_lenslet_quantised_views_need_the_area_model(quantised):
     xyz, views, start = quantised
     area = refine_particles(views, UV, PROJ, start, LocateSettings(sigma_px=0.3, pixel_area=True))
     point = refine_particles(views, UV, PROJ, start, LocateSettings(sigma_px=0.3))
-    ea = np.abs(np.asarray(area.xyz) - xyz) / LENS
-    ep = np.abs(np.asarray(point.xyz) - xyz) / LENS
-    print("area", np.median(ea, 0), np.asarray(area.valid).sum(), "point", np.median(ep, 0),
-          np.asarray(point.valid).sum())
-    assert False
+    ea = np.median(np.abs(np.asarray(area.xyz) - xyz), 0) / LENS
+    ep = np.median(np.abs(np.asarray(point.xyz) - xyz), 0) / LENS
+    # measured (σ 0.15 lenslet-quantised images, 1 % noise, 12 particles): area model median
+    # |error| 0.009 / 0.007 / 0.19 microlenses (x, y, z), all valid; the point-sampled model
+    # 0.046 / 0.020 / 1.50 (the calibrated raw views' failure, ptv_locate's 3.0 ml σ)
+    assert ea[2] < 0.4 and ep[2] > 3 * ea[2], (ea, ep)
+    assert np.all(ea[:2] < 0.03) and np.asarray(area.valid).all(), ea
+
+
+def test_view_clustered_covariance_covers_correlated_errors(rng):
+    """A linear least-squares patch fit (the fit's Gauss–Newton step at its solution) whose
+    residual holds pixel noise plus an error shared by each view's pixels (model mismatch):
+    the view-clustered covariance's 1σ covers 68 % of the parameter errors, the noise-only
+    ``(JᵀJ)⁻¹ s²`` far fewer; under pure noise both cover 68 %."""
+    from lffsi_jax.track._fit import covariance
+
+    k, w = 25, 49
+    mask = jnp.ones((k, w))
+    cov_fn = jax.jit(jax.vmap(covariance, (0, 0, None, None)), static_argnums=3)
+    base = rng.normal(size=(k, w, 5))
+    trials = 400
+    jac = base[None] * (1 + 0.2 * rng.normal(size=(trials, k, 1, 5)))  # (T, K, W, 5)
+    noise = 0.05 * rng.normal(size=(trials, k, w))
+    # model mismatch: each view's image displaced by its own small error δ_k (calibration,
+    # blur asymmetry), a residual J_k δ_k correlated over the view's pixels
+    shared = np.einsum("tkwp,tkp->tkw", jac, 0.05 * rng.normal(size=(trials, k, 5)))
+    j = jac.reshape(trials, k * w, 5)
+    for e, want_noise in ((noise, (0.6, 0.76)), (noise + shared, (0.0, 0.45))):
+        e = e.reshape(trials, -1)
+        # θ̂ − θ of y = Jθ + e; residual at the solution r = e − J(θ̂ − θ)
+        a, b = np.einsum("tmp,tmq->tpq", j, j), np.einsum("tmp,tm->tp", j, e)
+        err = np.linalg.solve(a, b[..., None])[..., 0]
+        r = e - np.einsum("tmp,tp->tm", j, err)
+        args = (jnp.asarray(j, jnp.float32), jnp.asarray(r, jnp.float32), mask)
+        views = np.sqrt(np.diagonal(np.asarray(cov_fn(*args, "views")), axis1=1, axis2=2))
+        pix = np.sqrt(np.diagonal(np.asarray(cov_fn(*args, "noise")), axis1=1, axis2=2))
+        cv, cn = np.mean(np.abs(err) <= views), np.mean(np.abs(err) <= pix)
+        # 2000 samples: standard error of a coverage 0.01; t-like tails of a 25-cluster
+        # estimate take ≈ 2 points off 68 %
+        assert 0.6 < cv < 0.76, (cv, cn)
+        assert want_noise[0] < cn < want_noise[1], (cv, cn)

@@ -125,7 +125,7 @@ def test_run_config_tracking_section(tmp_path):
     (tmp_path / "on.toml").write_text("[tracking]\nenabled = true\nsearch_radius_mm = 0.2\n")
     cfg, _, _ = load_run_config(tmp_path / "on.toml")
     assert cfg.tracking.enabled and track_settings(cfg).search_radius_mm == 0.2
-    for bad, word in (("search_radius_mm = -1", "search_radius_mm"), ("radius = 1", "radius")):
+    for bad, word in (("search_radius_mm = -1", "search_radius_mm"), ("radius = 0", "radius")):
         (tmp_path / "bad.toml").write_text(f"[tracking]\n{bad}\n")
         with pytest.raises(ValueError, match=word) as err:
             load_run_config(tmp_path / "bad.toml")
@@ -230,7 +230,9 @@ def test_tracks_sit_beside_the_piv_field_in_results(case, perfect_fit):
     from lffsi_jax.track import reconstruct_tracks
 
     _, _, views = case
-    res = reconstruct_tracks(list(views), F, UV, CAM, _settings())
+    s = _settings()
+    flat = np.ones(s.flow.grid().shape, np.float32)  # the stand-in locator needs no MART
+    res = reconstruct_tracks(list(views), F, UV, CAM, s, volumes_of=lambda t: flat)
     b = res.bins
     u = np.zeros((F - 1, b.z.size, b.y.size, b.x.size), np.float32)
     ds = xr.Dataset(
