@@ -2,6 +2,7 @@
 refined by analysis-by-synthesis (``track.locate_particles``), against the MART peaks alone.
 
     python benchmarks/ptv_locate.py [--lenslets 80] [--ppm 0.05] [--cases exact crime dlfc]
+        [--dlfc-model area|point]
 
 The Section 5.2 camera (Imperx B6620 + Table 1 optics) cropped to ``lenslets²``, 5 × 5
 perspectives over u, v ∈ [−4, 4] px, particles uniform in a box of ±0.4 of the field laterally
@@ -151,7 +152,7 @@ def synthetic(case, lenslets, ppm, key):
     return evaluate(case, fit, seeds, truth, lens, inner)
 
 
-def dlfc_case(lenslets, ppm, key):
+def dlfc_case(lenslets, ppm, key, model="area"):
     """Raw synthetic dataset → calibration from dots → raw views → MART → fit via DLFC."""
     import xarray as xr
 
@@ -218,8 +219,10 @@ def dlfc_case(lenslets, ppm, key):
     views = views - np.median(views)
     grid, geom, resample = flow_geometry(cal, fs, fs.uv, views.shape[1:])
     proj = CallableProjector(cal.dlfc, pointwise=True)
-    # decoded views are lenslet-quantised: the pixel-area model (lffsi run's default)
-    settings = LocateSettings(threshold=0.05, sigma_px=0.3, pixel_area=True)
+    if model == "area":  # decoded views are lenslet-quantised (lffsi run's default)
+        settings = LocateSettings(threshold=0.05, sigma_px=0.3, pixel_area=True)
+    else:  # before: point-sampled Gaussians, σ start 0.6, noise-only covariance
+        settings = LocateSettings(threshold=0.05, sigma_px=0.6, covariance="noise")
     seeds, fit = locate(
         views,
         jnp.asarray(fs.uv),
@@ -241,6 +244,12 @@ def main(argv=None):
     ap.add_argument("--lenslets", type=int, default=80)
     ap.add_argument("--ppm", type=float, default=0.05)
     ap.add_argument("--cases", nargs="+", default=["exact", "crime", "dlfc"])
+    ap.add_argument(
+        "--dlfc-model",
+        choices=["area", "point"],
+        default="area",
+        help="dlfc case: the pixel-area model (default) or the earlier point-sampled one",
+    )
     args = ap.parse_args(argv)
     print(machine())
     print(f"{args.lenslets}² lenslets, {args.ppm} ppm, 25 views")
@@ -253,7 +262,7 @@ def main(argv=None):
     out = []
     for case in args.cases:
         if case == "dlfc":
-            out.append(dlfc_case(args.lenslets, args.ppm, key))
+            out.append(dlfc_case(args.lenslets, args.ppm, key, args.dlfc_model))
         else:
             out.append(synthetic(case, args.lenslets, args.ppm, key))
     return out
