@@ -164,10 +164,14 @@ def test_driver_with_a_flow_predictor_bins_on_its_grid(case, perfect_fit):
 
 def test_run_config_locate_keys_reach_the_fit(tmp_path):
     from lffsi_jax.pipeline._config import load_run_config, locate_settings
+    from lffsi_jax.track import tracking_settings
 
     cfg, _, _ = load_run_config()
     s = locate_settings(cfg)
     assert s.pixel_area and s.covariance == "views"  # raw views: each view pixel is a lenslet
+    same = tracking_settings(CAM, volume_mm=(-1, 1, -1, 1, -1, 1), voxel_mm=0.1).locate
+    assert same.pixel_area and float(same.sigma_px) == float(s.sigma_px)  # lffsi track: as run
+    assert not _settings().locate.pixel_area  # given (point-sampled) views
     text = "[tracking]\nsigma_px = 0.5\nradius = 2\nsweeps = 3\npixel_area = false\n"
     (tmp_path / "on.toml").write_text(text)
     cfg, _, _ = load_run_config(tmp_path / "on.toml")

@@ -55,9 +55,12 @@ def tracking_settings(
     **flow_overrides,
 ) -> TrackingSettings:
     """:class:`TrackingSettings` with the flow part from ``flow.flow_settings`` (the same
-    defaults and checks as ``lffsi flow``) and the defaults of the fit and the linking."""
+    defaults and checks as ``lffsi flow``) and the defaults of the fit and the linking; the fit
+    of views decoded from raw frames (``raw``) models each view pixel as one lenslet's light
+    (``LocateSettings(pixel_area=True, sigma_px=0.4)``, as ``lffsi run``'s ``[tracking]``)."""
     fs = flow_settings(lines_of_sight, raw=raw, n_views=n_views, **flow_overrides)
-    locate = locate if locate is not None else LocateSettings()
+    if locate is None:
+        locate = LocateSettings(pixel_area=True, sigma_px=0.4) if raw else LocateSettings()
     return TrackingSettings(fs, locate, link or TrackSettings())
 
 
