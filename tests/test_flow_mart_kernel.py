@@ -23,7 +23,9 @@ from lffsi_jax.flow import (
     forward_project,
     mart,
     particle_volume,
+    uniform_init,
 )
+from lffsi_jax.flow._uniform import uniform_sum
 from lffsi_jax.optics import crop, imperx_b6620
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -119,3 +121,42 @@ def test_moved_disparity_is_refused():
     moved = eqx.tree_at(lambda g: g.disparity, geom, geom.disparity - 6.0)
     with pytest.raises(ValueError, match="rebuild the geometry"):
         forward_project(moved, jnp.ones(geom.vol_shape))
+
+
+def test_uniform_sum_equals_projection_of_ones():
+    # the banded splat's geometry (every voxel in every view) and, on the dense splat, a volume
+    # wider and deeper than the views see, so that the sum is not K · n_voxels
+    wide = fit_geometry(
+        RayProjector(CAM),
+        VolumeGrid.from_bounds((-2.4, 2.4, -1.8, 1.8, -4.0, 4.0), 0.15),
+        UV,
+        (24, 32),
+        max_uncovered=0.5,
+    )
+    for geom in (GEOMS["banded"], wide):
+        ones = jnp.ones(geom.vol_shape, jnp.float32)
+        want = np.asarray(forward_project(geom, ones), np.float64).sum()  # the kernel's A 1
+        got = float(jax.jit(uniform_sum)(geom))
+        # same weights summed in another order, float32: ≈ 1e-8 measured
+        assert abs(got / want - 1) < 1e-6, (got, want)
+    assert want < 0.99 * geom.n_views * ones.size  # the wide case does lose light at the edges
+    views = forward_project(wide, jax.random.uniform(jax.random.key(3), wide.vol_shape))
+    e0 = uniform_init(wide, views)
+    np.testing.assert_allclose(np.asarray(e0), float(jnp.sum(views)) / want, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "w, n, a, b",
+    [(65, 128, 0.5, 0.2), (65, 128, -0.5, 63.9), (140, 100, 1.38, 0.0), (140, 100, -1.2, 139.0)],
+)
+def test_banded_gather_matches_dense_matrices(w, n, a, b):
+    # the block-banded gather (voxels finer / coarser than the grid, flipped axes, voxels
+    # clipped at the grid's edge) against the dense products with the interpolation matrices
+    q = jax.random.uniform(jax.random.key(5), (w, w))
+    lin, off = jnp.array([[a, 0.0], [0.0, a]]), jnp.array([b, b])
+    assert footprint.banded((n, n), (3, 3))
+    got = footprint.gather(q, lin, off, n, n, (3, 3))
+    tx, ty = footprint._axis_matrices(lin, off, n, n, q.shape)
+    want = (ty.T @ q) @ tx
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+    assert float(jnp.std(got)) > 0.05  # not a constant (each voxel reads its own cells)
