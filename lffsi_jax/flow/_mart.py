@@ -72,17 +72,11 @@ def mlos(geom: ViewGeometry, views: Float[ArrayLike, "K n_t n_s"]) -> Float[Arra
     return _scale_to(geom, e, views)
 
 
-<<<<<<< HEAD
-def uniform_init(geom: ViewGeometry, views) -> Float[ArrayLike, "nz ny nx"]:
-    """Constant volume whose total projected intensity matches the views."""
-    return _scale_to(geom, jnp.ones(geom.vol_shape, jnp.float32), views.astype(jnp.float32))
-=======
 def uniform_init(geom: ViewGeometry, views) -> Float[ArrayLike, "nz ny nx"]:
     """Constant volume whose total projected intensity matches the views (``Σ A 1`` in closed
     form, ``_uniform.py``: no projection of the views)."""
     c = jnp.sum(views.astype(jnp.float32)) / jnp.maximum(uniform_sum(geom), 1e-30)
     return jnp.full(geom.vol_shape, c, jnp.float32)
->>>>>>> main
 
 
 def projection_error(geom: ViewGeometry, volume, views) -> Float[ArrayLike, ""]:

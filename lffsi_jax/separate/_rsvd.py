@@ -20,12 +20,8 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-<<<<<<< HEAD
-from jaxtyping import ArrayLike, Float, PRNGKeyArray
-=======
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
->>>>>>> main
+from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
 from lffsi_jax.separate._blocks import check_matrix, fold_blocks, kahan_add
 from lffsi_jax.separate._result import POD
@@ -83,14 +79,6 @@ def start_basis(key: PRNGKeyArray, n: int, width: int) -> Float[ArrayLike, "n l"
     return orthonormalise(jax.random.normal(key, (n, width), jnp.float32))
 
 
-<<<<<<< HEAD
-@eqx.filter_jit
-def ritz(
-    q: Float[ArrayLike, "n l"], t: Float[ArrayLike, "l l"], energy, n_pixels: int, rank: int
-) -> POD:
-    """Rayleigh–Ritz: ``POD`` of rank ``rank`` from the basis ``Q`` and ``T = Qᵀ X Xᵀ Q``."""
-    lam, w = jnp.linalg.eigh(0.5 * (t + t.T))
-=======
 def ritz(q: Float[ArrayLike, "n l"], t, energy, n_pixels: int, rank: int) -> POD:
     """Rayleigh–Ritz: ``POD`` of rank ``rank`` from the basis ``Q`` and ``T = Qᵀ X Xᵀ Q``
     (an ``(l, l)`` array or a :func:`project_update` ``(sum, compensation)`` pair).
@@ -101,7 +89,6 @@ def ritz(q: Float[ArrayLike, "n l"], t, energy, n_pixels: int, rank: int) -> POD
         t = np.asarray(t[0], np.float64) - np.asarray(t[1], np.float64)
     t = np.asarray(t, np.float64)
     lam, w = np.linalg.eigh(0.5 * (t + t.T))
->>>>>>> main
     lam, w = lam[::-1][:rank], w[:, ::-1][:, :rank]
     u = np.asarray(q, np.float64) @ w
     u = u * np.where(u.sum(axis=0) < 0, -1.0, 1.0)[None, :]
@@ -125,23 +112,8 @@ def sketch_width(rank: int, oversample: int, n: int) -> int:
 
 
 @eqx.filter_jit
-<<<<<<< HEAD
-def rsvd(
-    x: Float[ArrayLike, "n p"],
-    rank: int,
-    key: PRNGKeyArray,
-    *,
-    oversample: int = 10,
-    power_iters: int = 2,
-    block_size: int | None = None,
-) -> POD:
-    """Top-``rank`` POD of ``X`` ``(n_frames, n_pixels)`` by randomized SVD in ``power_iters + 2``
-    passes over the data (``block_size`` pixels per block; None: whole-matrix products)."""
-    check_matrix(x)
-=======
 def _passes(x, key, width: int, power_iters: int, block_size: int | None):
     """The ``power_iters + 2`` passes: (basis ``Q``, ``(T, compensation)``, ``‖X‖²``)."""
->>>>>>> main
     n = x.shape[0]
 
     def power(_, q):

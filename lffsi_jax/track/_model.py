@@ -12,12 +12,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-<<<<<<< HEAD
-from jaxtyping import ArrayLike, Float, Int
-=======
 from jax.scipy.special import erf
-from jaxtyping import Array, Float, Int
->>>>>>> main
+from jaxtyping import ArrayLike, Float, Int
 
 
 def project_views(
@@ -39,15 +35,6 @@ def patch_pixels(st: Float[ArrayLike, "K 2"], radius: int) -> Int[ArrayLike, "K 
     return jnp.round(st).astype(jnp.int32)[:, None, :] + offsets(radius)[None]
 
 
-<<<<<<< HEAD
-def gaussian(pix, st, intensity, sigma) -> Float[ArrayLike, "..."]:
-    """Particle image at integer pixels ``pix (..., 2)`` for a projection ``st (..., 2)``."""
-    d2 = jnp.sum((pix.astype(jnp.float32) - st) ** 2, axis=-1)
-    return intensity / (2 * jnp.pi * sigma**2) * jnp.exp(-0.5 * d2 / sigma**2)
-
-
-def inside(pix, view_shape: tuple[int, int]) -> Float[ArrayLike, "..."]:
-=======
 def gaussian(pix, st, intensity, sigma, area: bool = False) -> Float[ArrayLike, "..."]:
     """Particle image at integer pixels ``pix (..., 2)`` for a projection ``st (..., 2)``:
     point-sampled, or (``area``) integrated over each pixel."""
@@ -69,7 +56,6 @@ def peak(intensity, sigma, area: bool = False):
 
 
 def inside(pix, view_shape: tuple[int, int]) -> Float[ArrayLike, "..."]:
->>>>>>> main
     """1 where ``pix (..., 2)`` lies in a view ``(n_t, n_s)``, else 0."""
     ok = (pix[..., 0] >= 0) & (pix[..., 0] < view_shape[1])
     ok = ok & (pix[..., 1] >= 0) & (pix[..., 1] < view_shape[0])
