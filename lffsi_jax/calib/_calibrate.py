@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.calib._diagnose import failure_message, first_reason, result_json
 from lffsi_jax.calib._dlfc import DLFC, FitReport, IllConditionedFit, default_z_order, fit_dlfc
 from lffsi_jax.calib._pipeline import (
@@ -62,8 +62,8 @@ class CalibrationResult(NamedTuple):
     dlfc: DLFC | None
     report: FitReport | None
     correspondences: Correspondences
-    outliers: np.ndarray
-    uv: np.ndarray
+    outliers: NumArray
+    uv: NumArray
     radius: float
     order: int
     z_order: int
@@ -130,12 +130,12 @@ class CalibrationError(ValueError):
 
 
 def calibrate(
-    white: np.ndarray,
+    white: NumArray,
     target_images: Sequence[np.ndarray],
     target: Target,
     camera: Camera,
     *,
-    dark: np.ndarray | None = None,
+    dark: NumArray | None = None,
     order: int = 3,
     z_order: int | None = None,
     uv_radius: FloatLike | None = None,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.calib._pipeline import ViewDiagnostics
 
 
@@ -13,7 +14,7 @@ def _dropped_view(diag: ViewDiagnostics) -> int:
     return next((i for i, r in enumerate(diag.reason) if r), 0)
 
 
-def first_reason(diag: ViewDiagnostics, uv: np.ndarray) -> str:
+def first_reason(diag: ViewDiagnostics, uv: NumArray) -> str:
     """'REASON in view (u, v)' of the most central dropped view."""
     i = _dropped_view(diag)
     u, v = (int(round(q)) for q in uv[i])

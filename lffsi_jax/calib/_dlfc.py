@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 
 N_VARS = 5
 VARIABLES = ("x", "y", "z", "u", "v")
@@ -60,7 +60,7 @@ def powers(q: Float[ArrayLike, "... d"], order: int) -> Float[ArrayLike, "... d 
     return jnp.cumprod(jnp.concatenate([jnp.ones_like(q)[..., None], reps], axis=-1), axis=-1)
 
 
-def _basis(q: Float[ArrayLike, "5"], exps: np.ndarray, order: int) -> Float[ArrayLike, " n_terms"]:
+def _basis(q: Float[ArrayLike, "5"], exps: NumArray, order: int) -> Float[ArrayLike, " n_terms"]:
     """Monomials of normalised coordinates ``q`` for the exponent table ``exps``."""
     pw = powers(q, order)  # (5, K+1)
     return jnp.prod(pw[jnp.arange(N_VARS)[None, :], exps], axis=1)
@@ -140,12 +140,12 @@ class FitReport(NamedTuple):
     rms: float
     max_error: float
     condition_number: float
-    depths: np.ndarray  # (n_depths,) mm
-    rms_per_depth: np.ndarray  # (n_depths,)
-    points_per_depth: np.ndarray  # (n_depths,)
-    views: np.ndarray  # (n_views, 2) px
-    rms_per_view: np.ndarray  # (n_views,)
-    residuals: np.ndarray  # (n, 2) fitted − measured
+    depths: NumArray  # (n_depths,) mm
+    rms_per_depth: NumArray  # (n_depths,)
+    points_per_depth: NumArray  # (n_depths,)
+    views: NumArray  # (n_views, 2) px
+    rms_per_view: NumArray  # (n_views,)
+    residuals: NumArray  # (n, 2) fitted − measured
 
 
 class IllConditionedFit(ValueError):

@@ -15,7 +15,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 
 _PLANE = np.zeros((3, 3, 3), bool)  # in-plane 4-connectivity of a (k, T, S) stack
 _PLANE[1] = ndimage.generate_binary_structure(2, 1)
@@ -28,10 +28,10 @@ class Dots(NamedTuple):
     """Blobs found in a view stack: view index (m,), centroid (m, 2) in (s, t) lenslets, area
     (m,) px, and per view the dot/background contrast in units of the noise (k,)."""
 
-    view: np.ndarray
-    st: np.ndarray
-    area: np.ndarray
-    contrast: np.ndarray
+    view: NumArray
+    st: NumArray
+    area: NumArray
+    contrast: NumArray
 
 
 def _level(v, lit, q):
@@ -50,10 +50,10 @@ def _noise(v, lit, bg, fg):
 
 
 def detect_dots(
-    views: np.ndarray,
-    st_coords: np.ndarray,
+    views: NumArray,
+    st_coords: NumArray,
     *,
-    lit: np.ndarray | None = None,
+    lit: NumArray | None = None,
     dark_dots: bool = False,
     min_area: FloatLike = 3.0,
     max_area_ratio: FloatLike = 6.0,
@@ -142,9 +142,9 @@ class GridIndex(NamedTuple):
     (0, 0) lies (fitted), ``offset``: distance guess → node (0, 0) in cells, ``cell``: spacing
     in metric lenslets."""
 
-    ij: np.ndarray
-    ok: np.ndarray
-    origin: np.ndarray
+    ij: NumArray
+    ok: NumArray
+    origin: NumArray
     offset: float
     cell: float
 
@@ -189,8 +189,8 @@ def _spans(ij, quadratic) -> bool:
 
 
 def index_grid(
-    st: np.ndarray,
-    origin_guess: np.ndarray,
+    st: NumArray,
+    origin_guess: NumArray,
     sign: FloatLike,
     *,
     aspect: FloatLike = 1.0,

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.calib._dots import detect_dots, index_grid
 from lffsi_jax.optics import Camera, project
 
@@ -24,9 +24,9 @@ from lffsi_jax.optics import Camera, project
 class Correspondences(NamedTuple):
     """Calibration data: world xyz (n, 3) mm, perspective uv (n, 2) px, image st (n, 2) lenslets."""
 
-    xyz: np.ndarray
-    uv: np.ndarray
-    st: np.ndarray
+    xyz: NumArray
+    uv: NumArray
+    st: NumArray
 
     @staticmethod
     def concat(items) -> Correspondences:
@@ -51,7 +51,7 @@ def view_grid(radius: FloatLike) -> np.ndarray:
     return uv[np.argsort(np.hypot(uv[:, 0], uv[:, 1]), kind="stable")]
 
 
-def axis_shift(camera: Camera, z_mm: FloatLike, uv: np.ndarray) -> np.ndarray:
+def axis_shift(camera: Camera, z_mm: FloatLike, uv: NumArray) -> np.ndarray:
     """Predicted (s, t) of the on-axis point at depth z, each view minus view (0, 0), lenslets."""
     z, uv = jnp.asarray(z_mm, jnp.float32), jnp.asarray(uv, jnp.float32)
     return np.asarray(_axis_shift(camera, z, uv))
@@ -69,7 +69,7 @@ class ViewGeometry(NamedTuple):
     axis in view (0, 0), lenslets; ``sign`` of the magnification (the image of +x points along
     sign·s); ``aspect`` = row spacing / pitch (1 rectangular, √3/2 hexagonal)."""
 
-    axis_st: np.ndarray
+    axis_st: NumArray
     sign: float
     aspect: float
 
@@ -91,24 +91,24 @@ class ViewDiagnostics(NamedTuple):
     ``contrast`` (k,) dot/background contrast in noise units, ``reason`` (k,) why a view was
     dropped ("" where used)."""
 
-    dots: np.ndarray
-    used: np.ndarray
-    contrast: np.ndarray
+    dots: NumArray
+    used: NumArray
+    contrast: NumArray
     reason: tuple[str, ...]
 
 
 def view_correspondences(
-    views: np.ndarray,
-    st_coords: np.ndarray,
-    uv: np.ndarray,
+    views: NumArray,
+    st_coords: NumArray,
+    uv: NumArray,
     z_mm: FloatLike,
     *,
     pitch_mm: FloatLike,
-    axis_st: np.ndarray,
-    shifts: np.ndarray,
+    axis_st: NumArray,
+    shifts: NumArray,
     sign: FloatLike,
     aspect: FloatLike = 1.0,
-    lit: np.ndarray | None = None,
+    lit: NumArray | None = None,
     dark_dots: bool = False,
     min_dots: int = 5,
     min_contrast: FloatLike = 5.0,
@@ -168,20 +168,20 @@ def _empty() -> Correspondences:
 
 
 def depth_correspondences(
-    views: np.ndarray,
-    st_coords: np.ndarray,
-    uv: np.ndarray,
+    views: NumArray,
+    st_coords: NumArray,
+    uv: NumArray,
     z_mm: FloatLike,
     *,
     pitch_mm: FloatLike,
-    axis_st: np.ndarray,
-    shifts: np.ndarray,
+    axis_st: NumArray,
+    shifts: NumArray,
     sign: FloatLike,
     dark_dots: bool = False,
     aspect: FloatLike = 1.0,
     min_dots: int = 5,
     name: str = "target image",
-    lit: np.ndarray | None = None,
+    lit: NumArray | None = None,
 ) -> Correspondences:
     """:func:`view_correspondences` without the diagnostics.
 
@@ -212,7 +212,7 @@ def depth_correspondences(
 
 
 def group_by_point(
-    corr: Correspondences, uv: np.ndarray
+    corr: Correspondences, uv: NumArray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Observations per world point for :func:`triangulate`.
 

@@ -24,7 +24,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import ArrayLike, Bool, Float, Int
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.calib._dlfc import DLFC, powers
 
 
@@ -62,7 +62,7 @@ def _view_coeffs(dlfc: DLFC, uv: Float[ArrayLike, "k 2"]) -> Float[ArrayLike, "m
     return jnp.einsum("jm,kj,jc->mkc", jnp.asarray(onehot, dtype=q.dtype), n, dlfc.coeffs)
 
 
-def _monomials(y: Float[ArrayLike, "3"], xyz_e: np.ndarray) -> Float[ArrayLike, " m"]:
+def _monomials(y: Float[ArrayLike, "3"], xyz_e: NumArray) -> Float[ArrayLike, " m"]:
     pw = powers(y, int(xyz_e.max()))  # (3, K+1)
     return pw[0, xyz_e[:, 0]] * pw[1, xyz_e[:, 1]] * pw[2, xyz_e[:, 2]]
 

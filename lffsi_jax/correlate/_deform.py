@@ -29,7 +29,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 
 ORDERS = (1, 3, 5)
 
@@ -49,7 +49,7 @@ def _keys(t, xp=np):  # used for the (smooth) predictor field
 
 
 def interp_matrix(
-    src: np.ndarray, dst: np.ndarray, order: int = 1, extend: FloatLike = 1.0
+    src: NumArray, dst: NumArray, order: int = 1, extend: FloatLike = 1.0
 ) -> np.ndarray:
     """1D interpolation matrix ``M`` (``len(dst) × len(src)``, float32): ``M @ f(src) ≈ f(dst)``.
 
@@ -113,7 +113,7 @@ def resample(
     return out
 
 
-def _beta(n: int, x: np.ndarray) -> np.ndarray:
+def _beta(n: int, x: NumArray) -> np.ndarray:
     """Centred B-spline of degree ``n`` (float64, truncated-power form)."""
     from math import comb, factorial
 

@@ -23,6 +23,8 @@ import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Bool, Float
 
+from lffsi_jax._types import NumArray
+
 SUBPIXEL = ("gauss3", "gauss9", "parabolic")
 
 
@@ -52,7 +54,7 @@ def _gauss9_pinv() -> np.ndarray:
     return np.linalg.pinv(design).astype(np.float32)  # (6, 9)
 
 
-def _row(values: np.ndarray, nbatch: int):
+def _row(values: NumArray, nbatch: int):
     return jnp.asarray(values, jnp.int32).reshape((1,) * nbatch + (-1,))
 
 

@@ -15,14 +15,14 @@ from collections.abc import Callable
 import numpy as np
 from scipy.special import erf
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 
 
 def render(
     shape: tuple[int, ...],
-    positions: np.ndarray,
+    positions: NumArray,
     diameter: FloatLike = 2.0,
-    intensity: float | np.ndarray = 1.0,
+    intensity: float | NumArray = 1.0,
 ) -> np.ndarray:
     """Image/volume of Gaussian particles at ``positions`` (``(n, ndim)`` px, array-axis order)."""
     shape = tuple(int(s) for s in shape)
@@ -58,7 +58,7 @@ def render(
 
 def particle_pair(
     shape: tuple[int, ...],
-    displacement: Callable[[np.ndarray], np.ndarray] | np.ndarray,
+    displacement: Callable[[np.ndarray], NumArray] | NumArray,
     rng: np.random.Generator,
     *,
     diameter: FloatLike = 2.0,
@@ -89,7 +89,7 @@ def particle_pair(
 def sine_field(amplitude: FloatLike = 2.0, wavelength: FloatLike = 128.0):
     """Smooth 2D test field: ``u_y = A sin(2π x / λ)``, ``u_x = A cos(2π y / λ)`` (px)."""
 
-    def f(p: np.ndarray) -> np.ndarray:
+    def f(p: NumArray) -> np.ndarray:
         y, x = p[..., 0], p[..., 1]
         k = 2.0 * np.pi / wavelength
         return np.stack([amplitude * np.sin(k * x), amplitude * np.cos(k * y)], -1)
@@ -104,7 +104,7 @@ def lamb_oseen(centre: tuple[float, float], core: FloatLike = 24.0, peak: FloatL
     cy, cx = centre
     circ = peak * core / 0.638  # Γ/2π; max of (1 - e^{-s²})/s is 0.638 at s = 1.121
 
-    def f(p: np.ndarray) -> np.ndarray:
+    def f(p: NumArray) -> np.ndarray:
         dy, dx = p[..., 0] - cy, p[..., 1] - cx
         r2 = np.maximum(dy * dy + dx * dx, 1e-12)
         g = circ * (1.0 - np.exp(-r2 / core**2)) / r2

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.optics import Camera, project
 
@@ -110,7 +110,7 @@ def _canvas_shape(q_shape, view_shape):
 
 
 def canvas_box(
-    disparity: np.ndarray, q_shape, view_shape, margin: int = 2
+    disparity: NumArray, q_shape, view_shape, margin: int = 2
 ) -> tuple[int, int, int, int]:
     """``(t0, t1, s0, s1)``: the part of the full canvas (view padded by ``Hq + 1``, ``Wq + 1``)
     that the footprints of ``disparity (K, nz, 2)`` reach, widened by ``margin`` px."""

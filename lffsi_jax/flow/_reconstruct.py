@@ -24,7 +24,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._notice import compiling
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.calib import Calibration, view_grid
 from lffsi_jax.correlate import TABLE2_OVERLAPS, TABLE2_WINDOWS, PIVSettings
 from lffsi_jax.flow._field import VectorField, volume_piv
@@ -299,7 +299,7 @@ def flow_geometry(
 
 
 def raw_views(
-    frame: np.ndarray, calibration: Calibration, settings: FlowSettings, *, dark=None, white=None
+    frame: NumArray, calibration: Calibration, settings: FlowSettings, *, dark=None, white=None
 ) -> Float[ArrayLike, "K T S"]:
     """Particle perspective views (K, T, S) of one raw frame (H, W): the perspectives of
     ``settings.uv`` sampled bilinearly after ``dark`` subtraction and ``white`` devignetting."""
@@ -315,7 +315,7 @@ def raw_views(
     return views
 
 
-def background(views_of: Callable[[int], np.ndarray], n: int, mode: str) -> np.ndarray | float:
+def background(views_of: Callable[[int], NumArray], n: int, mode: str) -> np.ndarray | float:
     """Static background per view pixel over ``n`` frames: ``"min"`` (streamed), ``"median"``
     (of at most MEDIAN_FRAMES evenly spaced frames), or 0 for ``"none"``."""
     if mode not in BACKGROUNDS:
@@ -338,7 +338,7 @@ def reconstruct_volume(
     geometry: ViewGeometry,
     settings: FlowSettings,
     *,
-    background: np.ndarray | float = 0.0,
+    background: NumArray | float = 0.0,
     name: str = "frame",
 ) -> Float[ArrayLike, "nz ny nx"]:
     """MART volume (nz, ny, nx) of one frame's particle views, after removing ``background``
@@ -378,7 +378,7 @@ def ideal_field(pos_a, pos_b, settings: FlowSettings) -> VectorField:
 
 
 def reconstruct_pairs(
-    views_of: Callable[[int], np.ndarray] | Sequence,
+    views_of: Callable[[int], NumArray] | Sequence,
     n_frames: int,
     uv,
     lines_of_sight: Calibration | Camera,

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.fsi._continuity import continuity_w
 from lffsi_jax.fsi._phase import dominant_frequency, phase_average, phase_bins, phase_of
 from lffsi_jax.fsi._recompose import envelope, height_at, mask_behind, time_trace
@@ -48,7 +48,7 @@ def surface_grid(points: Sequence[np.ndarray], spacing: FloatLike) -> tuple[np.n
     return np.arange(x0, hi[0] + 1e-9, spacing), np.arange(y0, hi[1] + 1e-9, spacing)
 
 
-def grid_heights(points: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+def grid_heights(points: NumArray, xs: NumArray, ys: NumArray) -> np.ndarray:
     """Height map z(y, x) (mm) of valid points (m, 3), linearly interpolated (NaN off the hull)."""
     from scipy.interpolate import griddata
 
@@ -58,7 +58,7 @@ def grid_heights(points: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarr
     return griddata(points[:, :2], points[:, 2], (gx, gy), method="linear").astype(np.float32)
 
 
-def curvature_maps(h: np.ndarray, dx: FloatLike, dy: FloatLike) -> dict[str, np.ndarray]:
+def curvature_maps(h: NumArray, dx: FloatLike, dy: FloatLike) -> dict[str, np.ndarray]:
     """Curvatures of height maps z(…, y, x) (mm) by ``structure.height_curvature``: ``mean`` H
     (1/mm), ``gauss`` K (1/mm²), ``k1`` ≥ ``k2`` and ``k_max`` (signed, larger magnitude), float32;
     all NaN for grids under 3×3 nodes."""

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.io._atomic import atomic_write
 
 
@@ -18,7 +19,7 @@ def write_netcdf(path: str | Path, ds) -> Path:
     return atomic_write(path, lambda tmp: ds.to_netcdf(tmp, engine="h5netcdf"))
 
 
-def write_vti(path: str | Path, x, y, z, point_data: dict[str, np.ndarray]) -> Path:
+def write_vti(path: str | Path, x, y, z, point_data: dict[str, NumArray]) -> Path:
     """Image data on the uniform grid ``x`` (nx,), ``y`` (ny,), ``z`` (nz,) mm with point data
     arrays of shape (nz, ny, nx) or (nz, ny, nx, 3)."""
     import pyvista as pv

@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.io.stacks import Stack, open_stack
 
 
@@ -27,10 +28,10 @@ class ViewFrames(NamedTuple):
     """Perspective views on disk: ``read(i)`` → (K, n_t, n_s) float32, ``n`` frames, the
     ``shape`` (K, n_t, n_s) and the perspectives ``uv`` (K, 2) px (None: not in the file)."""
 
-    read: Callable[[int], np.ndarray]
+    read: Callable[[int], NumArray]
     n: int
     shape: tuple[int, int, int]
-    uv: np.ndarray | None
+    uv: NumArray | None
     name: str
 
 

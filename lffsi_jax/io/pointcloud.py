@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.io._atomic import atomic_write
 
 HEADER = "x_mm,y_mm,z_mm,residual,confidence"
@@ -118,7 +119,7 @@ def write_surface(path, x, y, z, *, curvature: dict | None = None, support=None)
     return _atomic(path, lambda tmp: grid.save(tmp, binary=True), ".vts")
 
 
-def write_height_vtp(path, xs, ys, height, point_data: dict[str, np.ndarray] | None = None) -> Path:
+def write_height_vtp(path, xs, ys, height, point_data: dict[str, NumArray] | None = None) -> Path:
     """A height map z(y, x) (mm, NaN where unknown) on the grid ``xs`` × ``ys`` (mm) as VTK
     PolyData: the finite nodes, triangulated (Delaunay in x, y) when there are at least 3, with
     the same-shaped ``point_data`` arrays sampled at those nodes."""

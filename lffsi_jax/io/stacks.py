@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
+from lffsi_jax._types import NumArray
+
 TIFF_SUFFIXES = (".tif", ".tiff")
 
 
@@ -84,7 +86,7 @@ def _check_range(a: int, b: int, n: int, what: str, name: str) -> tuple[int, int
 class ArrayStack(Stack):
     """An in-memory (or memory-mapped) ``(n_frames, H, W)`` array."""
 
-    def __init__(self, array: np.ndarray, name: str = "<array>"):
+    def __init__(self, array: NumArray, name: str = "<array>"):
         array = np.asarray(array) if not isinstance(array, np.memmap) else array
         if array.ndim == 2:
             array = array[None]
@@ -116,7 +118,7 @@ class RawFramesStack(Stack):
             fd = self._fds[file] = os.open(file, os.O_RDONLY)
         return fd
 
-    def _read(self, file: str, offset: int, out: np.ndarray) -> None:
+    def _read(self, file: str, offset: int, out: NumArray) -> None:
         view = memoryview(out.reshape(-1).view(np.uint8))
         got = os.preadv(self._fd(file), [view], offset)
         if got != out.nbytes:
@@ -202,7 +204,7 @@ def _tiff_frames(file: Path) -> tuple[tuple[int, ...], np.dtype, list, bool]:
         raise ValueError(f"{file}: cannot read as TIFF ({err})") from None
 
 
-def open_stack(path: str | Path | np.ndarray) -> Stack:
+def open_stack(path: str | Path | NumArray) -> Stack:
     """Open a stack: folder of 2D TIFFs (sorted by name), multi-page TIFF, ``.npy``, Zarr array
     (a ``.zarr`` folder holding one array), or an in-memory array. Errors name the path."""
     if isinstance(path, np.ndarray):
@@ -316,13 +318,13 @@ class StackWriter:
         self._fd = os.open(tmp, os.O_WRONLY)
         self.n_pixels = self.shape[1] * self.shape[2]
 
-    def _pwrite(self, data: np.ndarray, offset: int) -> None:
+    def _pwrite(self, data: NumArray, offset: int) -> None:
         buf = memoryview(np.ascontiguousarray(data, self.dtype).reshape(-1).view(np.uint8))
         while len(buf):
             n = os.pwrite(self._fd, buf, offset)
             buf, offset = buf[n:], offset + n
 
-    def write_frames(self, i0: int, frames: np.ndarray) -> None:
+    def write_frames(self, i0: int, frames: NumArray) -> None:
         """Write ``frames`` ``(n, H, W)`` at frame index ``i0``."""
         frames = np.asarray(frames)
         if frames.shape[1:] != self.shape[1:] or not 0 <= i0 <= i0 + len(frames) <= self.shape[0]:
@@ -331,7 +333,7 @@ class StackWriter:
             )
         self._pwrite(frames, self._offset + i0 * self.n_pixels * self.dtype.itemsize)
 
-    def write_pixels(self, p0: int, block: np.ndarray) -> None:
+    def write_pixels(self, p0: int, block: NumArray) -> None:
         """Write ``block`` ``(n_frames, b)`` at flat pixel ``p0`` of every frame."""
         block = np.ascontiguousarray(block, self.dtype)
         if (
@@ -370,7 +372,7 @@ class StackWriter:
             self.abort()
 
 
-def write_stack(path: str | Path, data: np.ndarray) -> Path:
+def write_stack(path: str | Path, data: NumArray) -> Path:
     """Write a whole ``(n_frames, H, W)`` array atomically as a multi-page TIFF or ``.npy``."""
     data = np.asarray(data)
     if data.ndim == 2:

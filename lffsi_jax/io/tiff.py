@@ -7,10 +7,11 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.io._atomic import atomic_write
 
 
-def write_tiff(path: str | Path, image: np.ndarray) -> None:
+def write_tiff(path: str | Path, image: NumArray) -> None:
     """Write ``image`` to ``path`` atomically (temporary file in the same folder, then rename)."""
     atomic_write(path, lambda tmp: tifffile.imwrite(tmp, np.asarray(image)))
 

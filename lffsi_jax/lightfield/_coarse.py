@@ -14,13 +14,13 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 
 _MAX_CROP = 1024
 _SIGNIFICANCE = 200.0  # lattice peak / median spectral power: noise alone gives ≲ 20
 
 
-def _peak_subbin(p: np.ndarray, iy: int, ix: int) -> tuple[float, float]:
+def _peak_subbin(p: NumArray, iy: int, ix: int) -> tuple[float, float]:
     """Sub-bin peak position by a parabola through the log power along each axis."""
 
     def vertex(a, b, c):
@@ -34,7 +34,7 @@ def _peak_subbin(p: np.ndarray, iy: int, ix: int) -> tuple[float, float]:
     return iy + dy, ix + dx
 
 
-def reciprocal_peaks(white: np.ndarray, pitch_px: FloatLike | None, name: str):
+def reciprocal_peaks(white: NumArray, pitch_px: FloatLike | None, name: str):
     """Significant spectral peaks of the central crop: (k (m, 2) cycles/px as (kx, ky), power (m,),
     crop origin (2,) px, crop) sorted by |k|."""
     h, w = white.shape
@@ -127,7 +127,7 @@ def _lattice_vectors(a1, a2, kind):
     return e_s, d - 0.5 * e_s
 
 
-def coarse_lattice(white: np.ndarray, lattice: str, pitch_px: FloatLike | None, name: str):
+def coarse_lattice(white: NumArray, lattice: str, pitch_px: FloatLike | None, name: str):
     """(kind, origin (2,), basis (2, 2)) of a lattice point near the crop centre, px."""
     ks, ps, corner, crop = reciprocal_peaks(white, pitch_px, name)
     k1, k2, kind = _choose_basis(ks, ps, lattice, name)

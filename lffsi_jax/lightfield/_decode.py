@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.lightfield._fill import fill_lenslets
 from lffsi_jax.lightfield._flat import flat_field
 from lffsi_jax.lightfield._grid import STATUS, LensletGrid, row_shift
@@ -302,7 +302,7 @@ def perspective_views(
     )
 
 
-def views_numpy_reference(raw: np.ndarray, centers: np.ndarray, uv: np.ndarray) -> np.ndarray:
+def views_numpy_reference(raw: NumArray, centers: NumArray, uv: NumArray) -> np.ndarray:
     """Straightforward SciPy decoding (``scipy.ndimage.map_coordinates`` per view, order 1, zero
     outside), the independent reference for tests and benchmarks; (k, n_t, n_s)."""
     from scipy import ndimage

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from lffsi_jax._types import NumArray
+
 # per stage: array name → (item dims, dtype); the item axis ("frame" or "pair") comes first
 LAYOUT = {
     "surface": (
@@ -95,7 +97,7 @@ class ItemStore:
         """(n_items,) bool: the items whose results are complete."""
         return np.asarray(self._root("r")[stage]["done"][...], bool)
 
-    def write(self, stage: str, k: int, arrays: dict[str, np.ndarray]) -> None:
+    def write(self, stage: str, k: int, arrays: dict[str, NumArray]) -> None:
         """Item ``k``'s arrays (shapes without the item axis), then its done flag."""
         g = self._root()[stage]
         for name, a in arrays.items():

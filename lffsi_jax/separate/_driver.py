@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.io.stacks import Stack, StackWriter, open_stack
 from lffsi_jax.separate._result import POD
 from lffsi_jax.separate._robust import clean_block, robust_split_block
@@ -42,8 +43,8 @@ class Separation:
     pod: POD
     k: int
     rule: str | None
-    surface: Path | np.ndarray
-    particles: Path | np.ndarray
+    surface: Path | NumArray
+    particles: Path | NumArray
     block_size: int
     particle_scale: float
     settings: SeparateSettings
@@ -51,7 +52,7 @@ class Separation:
     seconds: float
 
 
-def _to_dtype(a: np.ndarray, dtype: np.dtype) -> np.ndarray:
+def _to_dtype(a: NumArray, dtype: np.dtype) -> np.ndarray:
     if np.issubdtype(dtype, np.integer):
         info = np.iinfo(dtype)
         return np.clip(np.rint(a), max(info.min, 0), info.max).astype(dtype)
@@ -84,7 +85,7 @@ def _writers(out_dir, shape, dtype, names):
 
 
 def separate_stack(
-    stack: Stack | str | Path | np.ndarray,
+    stack: Stack | str | Path | NumArray,
     settings: SeparateSettings | None = None,
     out_dir: str | Path | None = None,
     *,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.separate._result import POD
 from lffsi_jax.separate._rsvd import rsvd
 from lffsi_jax.separate._snapshots import snapshots
@@ -30,7 +31,7 @@ def choose_method(
     return "snapshots" if n_frames <= (2 * power_iters + 3) * width else "rsvd"
 
 
-def check_frames(x: np.ndarray, name: str = "stack") -> None:
+def check_frames(x: NumArray, name: str = "stack") -> None:
     """Value checks at the boundary: ≥ 2 frames, finite, no all-zero frame; errors name ``name``."""
     if x.ndim < 2:
         raise ValueError(f"{name}: expected (n_frames, ...) frames, got shape {x.shape}")

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float, Real
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 
 MAD_TO_SIGMA = 1.4826  # σ of a Gaussian = 1.4826 × its median absolute deviation
 
@@ -36,7 +36,7 @@ def _project(u, yb):
     return jnp.dot(u, a, preferred_element_type=jnp.float32)
 
 
-def _median(a: np.ndarray) -> np.ndarray:
+def _median(a: NumArray) -> np.ndarray:
     """Per-pixel temporal median on the host: NumPy's introselect is 5–25× faster than XLA's CPU
     sort (60×150k block: 0.5 s against 2.8 s)."""
     return np.median(a, axis=0)

@@ -13,6 +13,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.io.stacks import Stack, open_stack
 from lffsi_jax.separate._pod import DEFAULT_MAX_MODES, METHODS, choose_method
 from lffsi_jax.separate._result import POD
@@ -75,7 +76,7 @@ def _check_stack(stack: Stack, rank: int | None) -> None:
         )
 
 
-def _frame_energy_check(stack: Stack, energy: np.ndarray) -> None:
+def _frame_energy_check(stack: Stack, energy: NumArray) -> None:
     bad = np.flatnonzero(~np.isfinite(energy))
     if bad.size:
         raise ValueError(f"{stack.name}: frames {bad[:10].tolist()} hold NaN or inf values")

@@ -20,7 +20,7 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from lffsi_jax._notice import compiling
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.calib import Calibration, view_grid
 from lffsi_jax.lightfield import KERNELS, footprint_uv, perspective_views
 from lffsi_jax.structure._bundle import BundleConfig, reconstruct
@@ -50,7 +50,7 @@ class SurfaceSettings(eqx.Module):
     view_kernel: str = "gaussian"
     z_range_mm: tuple[float, float] | None = None
     max_sigma_z_mm: float = 1.0
-    bundle_uv: np.ndarray | None = None
+    bundle_uv: NumArray | None = None
 
     def __check_init__(self):
         if not self.uv_radius >= 1:
@@ -77,7 +77,7 @@ class SurfaceSettings(eqx.Module):
         return view_grid(self.uv_radius)
 
 
-def bundle_uv(calibration: Calibration, uv: np.ndarray, kernel: str) -> np.ndarray:
+def bundle_uv(calibration: Calibration, uv: NumArray, kernel: str) -> np.ndarray:
     """(K, 2) positions (px) of views sampled at ``uv`` by ``kernel``, in the DLFC's (u, v).
 
     A view looks from the light centroid of its footprint (``lightfield.footprint_uv``), which
@@ -163,7 +163,7 @@ def surface_settings(
 
 
 def frame_views(
-    raw: np.ndarray, calibration: Calibration, settings: SurfaceSettings, *, dark=None, white=None
+    raw: NumArray, calibration: Calibration, settings: SurfaceSettings, *, dark=None, white=None
 ):
     """Perspective views (K, T, S) of one raw frame (H, W), sampled by ``settings.view_kernel``
     after ``dark`` subtraction and ``white`` devignetting."""
@@ -182,7 +182,7 @@ def frame_views(
 
 
 def reconstruct_frame(
-    raw: np.ndarray,
+    raw: NumArray,
     calibration: Calibration,
     settings: SurfaceSettings,
     key: PRNGKeyArray,
@@ -231,7 +231,7 @@ def frame_key(seed: int, index: int) -> PRNGKeyArray:
 
 
 def reconstruct_frames(
-    frames: Callable[[int], np.ndarray] | Sequence,
+    frames: Callable[[int], NumArray] | Sequence,
     n_frames: int,
     calibration: Calibration,
     settings: SurfaceSettings,

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 
 _PATTERN_SALT = 0x5E25  # seed stream of the fixed pattern, apart from the readout noise
 
@@ -28,10 +28,10 @@ class SensorPattern:
         dead: pixels that read 0 (bool).
     """
 
-    gain: np.ndarray | None = None
-    offset: np.ndarray | None = None
-    hot: np.ndarray | None = None
-    dead: np.ndarray | None = None
+    gain: NumArray | None = None
+    offset: NumArray | None = None
+    hot: NumArray | None = None
+    dead: NumArray | None = None
 
 
 def sensor_pattern(
@@ -123,7 +123,7 @@ def sensor_readout(
     return img
 
 
-def dark_subtracted(raw: np.ndarray, dark: np.ndarray, dtype: str) -> np.ndarray:
+def dark_subtracted(raw: NumArray, dark: NumArray, dtype: str) -> np.ndarray:
     """``raw − dark`` per pixel as ``dtype`` (``"float32"`` or ``"int16"``): zero-mean in the
     background, negatives kept (12-bit and deeper differences fit int16 up to ±32767)."""
     diff = raw.astype(np.int32) - dark.astype(np.int32)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import equinox as eqx
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.track._tracks import Tracks
 
 
@@ -14,11 +15,11 @@ class TrackBins(eqx.Module):
     velocity (n_pairs, nz, ny, nx, 3): mean (u, v, w) of the track points of the pair
     (t, t + 1) in each bin, mm/frame, NaN where empty; count (n_pairs, nz, ny, nx)."""
 
-    x: np.ndarray
-    y: np.ndarray
-    z: np.ndarray
-    velocity: np.ndarray
-    count: np.ndarray
+    x: NumArray
+    y: NumArray
+    z: NumArray
+    velocity: NumArray
+    count: NumArray
 
     def ensemble(self) -> tuple[np.ndarray, np.ndarray]:
         """Velocity (nz, ny, nx, 3) mm/frame and count (nz, ny, nx) over all pairs together."""
@@ -28,7 +29,7 @@ class TrackBins(eqx.Module):
             return np.where(c[..., None] > 0, s / c[..., None], np.nan), c
 
 
-def bin_edges(centres: np.ndarray) -> np.ndarray:
+def bin_edges(centres: NumArray) -> np.ndarray:
     """(n + 1,) faces of the cells around sorted ``centres`` (n,): the midpoints, and half a
     spacing beyond the ends (a single centre: ±0.5 mm)."""
     c = np.asarray(centres, float)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 
 _ROWS = 256  # particles per block of the pairwise distance computation
 
@@ -16,7 +16,7 @@ def _round_up(n: int, m: int) -> int:
     return max(m, -(-n // m) * m)
 
 
-def colour_groups(st: np.ndarray, order: np.ndarray, gap: FloatLike, pad: int = 8) -> np.ndarray:
+def colour_groups(st: NumArray, order: NumArray, gap: FloatLike, pad: int = 8) -> np.ndarray:
     """Greedy colouring in ``order`` (brightest first) of particles seen at view pixels
     ``st (N, K, 2)``: two particles conflict when, in some view, their images lie within
     ``gap`` px per axis. Returns ``(C, G)`` particle indices per colour (rows in fitting order,

@@ -10,6 +10,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.flow import VolumeGrid
 from lffsi_jax.track._settings import LocateSettings
 
@@ -33,7 +34,7 @@ def _gauss3(lo, c, hi):
     return np.clip(off, -0.5, 0.5)
 
 
-def subvoxel_peaks(volume: np.ndarray, idx: np.ndarray) -> np.ndarray:
+def subvoxel_peaks(volume: NumArray, idx: NumArray) -> np.ndarray:
     """Fractional voxel indices ``(N, 3)`` as (i=x, j=y, l=z) of the maxima at integer
     ``idx (N, 3)`` (l, j, i): a three-point Gaussian fit along each axis (no shift at faces)."""
     v = np.asarray(volume, np.float64)
@@ -49,7 +50,7 @@ def subvoxel_peaks(volume: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return out[:, ::-1]
 
 
-def _suppress(idx: np.ndarray, shape, m: int) -> np.ndarray:
+def _suppress(idx: NumArray, shape, m: int) -> np.ndarray:
     """Greedy non-maximum suppression of maxima ``idx (N, 3)`` sorted brightest first: keep
     one unless a kept one lies within ``m`` voxels per axis (equal maxima of a plateau)."""
     taken = np.zeros(shape, bool)

@@ -16,7 +16,7 @@ import equinox as eqx
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.correlate import window_grid
 from lffsi_jax.flow import (
     CallableProjector,
@@ -100,7 +100,7 @@ def _predictor(flow):
     return field_predictor(flow)
 
 
-def _fresh(new: np.ndarray, known: np.ndarray, radius: FloatLike) -> np.ndarray:
+def _fresh(new: NumArray, known: NumArray, radius: FloatLike) -> np.ndarray:
     """The rows of ``new`` farther than ``radius`` mm from every ``known`` particle."""
     if len(known) == 0 or len(new) == 0:
         return new
@@ -108,7 +108,7 @@ def _fresh(new: np.ndarray, known: np.ndarray, radius: FloatLike) -> np.ndarray:
     return new[d > radius]
 
 
-def _distinct(xyz: np.ndarray, moved: np.ndarray, radius: FloatLike) -> np.ndarray:
+def _distinct(xyz: NumArray, moved: NumArray, radius: FloatLike) -> np.ndarray:
     """Mask (N,) of refined particles to keep: of two closer than ``radius`` mm (two predictions
     drawn onto one particle: fits that converge agree far better than a voxel) the one that
     moved less from its prediction."""
@@ -121,14 +121,14 @@ def _distinct(xyz: np.ndarray, moved: np.ndarray, radius: FloatLike) -> np.ndarr
 
 
 def reconstruct_tracks(
-    views_of: Callable[[int], np.ndarray] | Sequence,
+    views_of: Callable[[int], NumArray] | Sequence,
     n_frames: int,
     uv,
     lines_of_sight,
     settings: TrackingSettings,
     *,
     flow=None,
-    volumes_of: Callable[[int], np.ndarray] | Sequence | None = None,
+    volumes_of: Callable[[int], NumArray] | Sequence | None = None,
     progress: Callable | None = None,
     name: str = "frames",
 ) -> TrackResult:

@@ -18,6 +18,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.track._tracks import Tracks
 from lffsi_jax.track._velocity import extrapolate
 
@@ -78,7 +79,7 @@ def field_predictor(field) -> Predictor:
     interp = RegularGridInterpolator(axes, vel, bounds_error=False, fill_value=None)
     lo, hi = np.array([a[0] for a in axes]), np.array([a[-1] for a in axes])
 
-    def predict(xyz: np.ndarray) -> np.ndarray:
+    def predict(xyz: NumArray) -> np.ndarray:
         return interp(np.clip(np.asarray(xyz, float)[:, ::-1], lo, hi))
 
     return predict
@@ -119,7 +120,7 @@ class Linker:
         self.n = 0
         self.n_detected = np.zeros(self.n_frames, int)
 
-    def _start(self, t: int, xyz: np.ndarray) -> None:
+    def _start(self, t: int, xyz: NumArray) -> None:
         k = len(xyz)
         while self.n + k > len(self.pos):
             grow = len(self.pos)
@@ -164,7 +165,7 @@ class Linker:
         radius = np.where(young, s.init_radius_mm, s.search_radius_mm)
         return ids, pred, radius, young
 
-    def step(self, t: int, xyz: np.ndarray, prediction=None) -> None:
+    def step(self, t: int, xyz: NumArray, prediction=None) -> None:
         """Link the detections ``xyz`` (N, 3) mm of frame ``t`` (frames in order from 0)."""
         xyz = np.asarray(xyz, float).reshape(-1, 3)
         self.n_detected[t] = len(xyz)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import equinox as eqx
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.track._velocity import local_fit
 
 
@@ -17,8 +18,8 @@ class Tracks(eqx.Module):
     half_window, order: the local polynomial fit behind :meth:`velocity` (frames, degree).
     """
 
-    position: np.ndarray
-    n_detected: np.ndarray
+    position: NumArray
+    n_detected: NumArray
     half_window: int = eqx.field(static=True, default=2)
     order: int = eqx.field(static=True, default=2)
 

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from lffsi_jax._types import NumArray
 
-def poly_fit(
-    tau: np.ndarray, pos: np.ndarray, mask: np.ndarray, degree: np.ndarray | int
-) -> np.ndarray:
+
+def poly_fit(tau: NumArray, pos: NumArray, mask: NumArray, degree: NumArray | int) -> np.ndarray:
     """Least-squares polynomials ``p(τ) = Σ_k c_k τ^k`` of each track's window.
 
     Args:
@@ -41,8 +41,8 @@ def poly_fit(
 
 
 def local_fit(
-    position: np.ndarray,
-    centres: np.ndarray,
+    position: NumArray,
+    centres: NumArray,
     *,
     half_window: int = 2,
     order: int = 2,
@@ -86,7 +86,7 @@ def local_fit(
     return coef[:, :, 0] * nan, coef[:, :, 1] * nan, acc * nan
 
 
-def extrapolate(window: np.ndarray, ahead: np.ndarray, order: int) -> tuple[np.ndarray, np.ndarray]:
+def extrapolate(window: NumArray, ahead: NumArray, order: int) -> tuple[np.ndarray, np.ndarray]:
     """Predict each track ``ahead`` frames after the last sample of its window.
 
     Args:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.io._atomic import atomic_write_bytes
 from lffsi_jax.viz._figures import _plt, _save
 
@@ -22,7 +23,7 @@ def report_folder(calibration_file: str | Path) -> Path:
     return p.with_name(p.stem + ".report")
 
 
-def calibration_report(result, white: np.ndarray | None, folder: str | Path) -> list[Path]:
+def calibration_report(result, white: NumArray | None, folder: str | Path) -> list[Path]:
     """Write the report of a ``calib.CalibrationResult`` (complete or partial) into ``folder``.
 
     Args:
@@ -59,7 +60,7 @@ def _panels(n: int, size: float = 3.2):
     return fig, axes
 
 
-def _grid_fit(result, white: np.ndarray, path: Path) -> Path:
+def _grid_fit(result, white: NumArray, path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5, 5))
     h, w = white.shape

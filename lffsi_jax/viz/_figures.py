@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lffsi_jax._types import NumArray
 from lffsi_jax.io._atomic import atomic_write as atomic
 
 
@@ -26,7 +27,7 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def pod_spectrum(sigma: np.ndarray, k: int, path: Path) -> Path:
+def pod_spectrum(sigma: NumArray, k: int, path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.5, 3.2))
     ax.semilogy(np.arange(1, sigma.size + 1), np.maximum(sigma, 1e-30), ".-")
@@ -37,7 +38,7 @@ def pod_spectrum(sigma: np.ndarray, k: int, path: Path) -> Path:
     return _save(fig, path)
 
 
-def depth_error(z_true: np.ndarray, err_mm: np.ndarray, object_pitch: float, path: Path) -> Path:
+def depth_error(z_true: NumArray, err_mm: NumArray, object_pitch: float, path: Path) -> Path:
     """Depth error (microlenses) against true depth (mm), one dot per surface point."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.5, 3.2))
