@@ -52,6 +52,28 @@ def pytest_sessionfinish(session, exitstatus):
         shutil.rmtree(_CREATED_CACHE, ignore_errors=True)
 
 
+# The slowest modules (seconds of CPU on one core, measured single-process under load 12-16 and
+# scaled by CPU/wall: structure_bundle 205, pipeline_run 183, from_python 117, surface_one_road
+# 104, gpu_dry_run 58), scheduled first so that no xdist worker starts one of them last.
+_SLOW_FIRST = (
+    "test_structure_bundle.py",
+    "test_pipeline_run.py",
+    "test_from_python.py",
+    "test_surface_one_road.py",
+    "test_gpu_dry_run.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Each module is one xdist work unit (``--dist loadgroup``): its module-scoped fixtures and
+    compilations are made on one worker, not on both; the slowest modules go first."""
+    for item in items:
+        if next(item.iter_markers("xdist_group"), None) is None:
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
+    rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 settings.register_profile(
     "lffsi",
     deadline=None,
