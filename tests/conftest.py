@@ -12,6 +12,21 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
+
+def _faster_xla_compiles() -> None:
+    """XLA's CPU backend at optimisation level 1 (default 3) in this process and those the tests
+    start (``XLA_FLAGS``, read when JAX first makes a backend, after this import; a level given
+    in ``XLA_FLAGS`` is kept). The suite's time is mostly compilation: the README tour's surface
+    frame compiled in 37.6 s of CPU instead of 47.8 s and ran as fast (1.7 s); its flow pair
+    took 23.7 s instead of 30.3 s on its first call, 2.6 s instead of 6.6 s on its second
+    (measured under load 12-16)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=1".strip()
+
+
+_faster_xla_compiles()
+
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
