@@ -16,10 +16,10 @@ from hypothesis import HealthCheck, settings
 def _faster_xla_compiles() -> None:
     """XLA's CPU backend at optimisation level 1 (default 3) in this process and those the tests
     start (``XLA_FLAGS``, read when JAX first makes a backend, after this import; a level given
-    in ``XLA_FLAGS`` is kept). The suite's time is mostly compilation: the README tour's surface
-    frame compiled in 37.6 s of CPU instead of 47.8 s and ran as fast (1.7 s); its flow pair
-    took 23.7 s instead of 30.3 s on its first call, 2.6 s instead of 6.6 s on its second
-    (measured under load 12-16)."""
+    in ``XLA_FLAGS`` is kept). The suite's time is mostly compilation; side by side (load 10-20),
+    the README tour's surface frame compiled in 40.6 s of CPU instead of 45.2 s and ran as fast
+    (1.4 s), its flow pair took 23.7 s instead of 29.5 s on its first call and 2.9 s instead of
+    5.9 s on its second, ``test_flow_mart.py`` 42.1 s instead of 45.1 s."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=1".strip()
