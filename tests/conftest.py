@@ -12,6 +12,21 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
+
+def _faster_xla_compiles() -> None:
+    """XLA's CPU backend at optimisation level 1 (default 3) in this process and those the tests
+    start (``XLA_FLAGS``, read when JAX first makes a backend, after this import; a level given
+    in ``XLA_FLAGS`` is kept). The suite's time is mostly compilation; side by side (load 10-20),
+    the README tour's surface frame compiled in 40.6 s of CPU instead of 45.2 s and ran as fast
+    (1.4 s), its flow pair took 23.7 s instead of 29.5 s on its first call and 2.9 s instead of
+    5.9 s on its second, ``test_flow_mart.py`` 42.1 s instead of 45.1 s."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=1".strip()
+
+
+_faster_xla_compiles()
+
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
@@ -50,6 +65,28 @@ _CREATED_CACHE = _compilation_cache()
 def pytest_sessionfinish(session, exitstatus):
     if _CREATED_CACHE is not None:
         shutil.rmtree(_CREATED_CACHE, ignore_errors=True)
+
+
+# The slowest modules (seconds of CPU on one core, measured single-process under load 12-16 and
+# scaled by CPU/wall: structure_bundle 205, pipeline_run 183, from_python 117, surface_one_road
+# 104, gpu_dry_run 58), scheduled first so that no xdist worker starts one of them last.
+_SLOW_FIRST = (
+    "test_structure_bundle.py",
+    "test_pipeline_run.py",
+    "test_from_python.py",
+    "test_surface_one_road.py",
+    "test_gpu_dry_run.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Each module is one xdist work unit (``--dist loadgroup``): its module-scoped fixtures and
+    compilations are made on one worker, not on both; the slowest modules go first."""
+    for item in items:
+        if next(item.iter_markers("xdist_group"), None) is None:
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
+    rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 settings.register_profile(
