@@ -1,7 +1,8 @@
 """The paper's Fig. 4 study with our renderer: speckle plate (dots 5–9 microlenses) at depths
 −20 … +20 mm and tilts 0°, 15°, 30°, 45°, Table 1 camera (cropped), 81 perspectives
 (|uv| ≤ 5 px), windows [32, 16, 16] / overlaps [16, 8, 8] on native views (= the paper's
-[64, 32, 32] / [32, 16, 16] on 2× resampled 942×628 views), SNR 4, RANSAC 0.2 microlens.
+[64, 32, 32] / [32, 16, 16] on 2× resampled 942×628 views; hexagonal: w rows × 2w columns on
+the half-pitch views, ``surface_settings``), SNR 4, RANSAC 0.2 microlens.
 The DLFC calibration is fitted by ``lffsi calibrate`` from rendered dot-target images at
 −20 … 20 mm every 5 mm (16 spp, sensor noise); the plates are rendered with 32 spp, other keys,
 Poisson noise (2000 counts peak) and read noise.
@@ -175,7 +176,7 @@ def main(argv=None):
     tilts = [0.0, 15.0, 30.0, 45.0]
     methods = args.methods.split(",")
     hexagonal = args.lattice == "hexagonal"
-    windows, overlaps = (32, 16, 16), (16, 8, 8)
+    windows, overlaps = None, None  # surface_settings: [32, 16, 16] rect, w × 2w hex
     print(machine())
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

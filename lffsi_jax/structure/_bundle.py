@@ -36,8 +36,9 @@ class BundleConfig(eqx.Module):
     tuples (shapes, loop counts, choices) are static; the float thresholds are float32 array
     leaves, so ``reconstruct`` with another threshold reuses its compilation.
 
-    windows, overlaps: correlation passes, view px (paper: (64, 32, 32), (32, 16, 16) on
-        942×628 views; half that on native 471×313 views).
+    windows, overlaps: correlation passes, view px, each an int (square) or (rows, cols)
+        (paper: (64, 32, 32), (32, 16, 16) on 942×628 views; half that on native 471×313
+        views; ``surface_settings``: w rows × 2w columns on half-pitch hexagonal views).
     snr_threshold: minimum peak ratio of a disparity (paper: 4).
     snr_exclusion: half-width of the main-peak box for the peak ratio, px (≈ speckle radius).
     ransac_threshold: inlier distance from the line through the origin, microlens units (0.2).
@@ -222,10 +223,11 @@ def reconstruct(
     if views.ndim != 3:
         raise ValueError(f"views must be (k, T, S), got shape {views.shape}")
     ref_idx, others = split_reference(views, uv)
-    if min(views.shape[1:]) < max(config.windows):
+    big = [max(np.broadcast_to(w, (2,))[k] for w in config.windows) for k in range(2)]
+    if views.shape[1] < big[0] or views.shape[2] < big[1]:
         raise ValueError(
-            f"views of {views.shape[2]}×{views.shape[1]} are smaller than the first window "
-            f"{max(config.windows)} px; use smaller windows (BundleConfig.windows) or larger views"
+            f"views of {views.shape[2]}×{views.shape[1]} are smaller than the largest window "
+            f"{big[1]}×{big[0]} px; use smaller windows (BundleConfig.windows) or larger views"
         )
     uv_o = jnp.asarray(np.asarray(uv, np.float32)[others])
     return _reconstruct(views, ref_idx, jnp.asarray(others), uv_o, dlfc, key, config)

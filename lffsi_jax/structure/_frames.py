@@ -96,20 +96,37 @@ def bundle_uv(calibration: Calibration, uv: np.ndarray, kernel: str) -> np.ndarr
     return np.where(nz, uv * ours / np.where(nz, theirs, 1.0), uv).astype(np.float32)
 
 
-def _windows(view_shape, windows=None, overlaps=None):
-    """Correlation windows: (32, 16, 16) (the paper's (64, 32, 32) at native resolution),
-    halved until they fit the views; overlaps half the windows."""
+def _pair(w) -> tuple[int, int]:
+    """A window (or overlap) entry, an int (square) or (rows, cols), as (rows, cols) px."""
+    w = tuple(int(x) for x in np.atleast_1d(w))
+    if len(w) not in (1, 2):
+        raise ValueError(f"a window entry is an int or (rows, cols), got {w}")
+    return (w[0], w[0]) if len(w) == 1 else w
+
+
+def _windows(view_shape, windows=None, overlaps=None, resample_s=1):
+    """Correlation windows: (32, 16, 16) rows (the paper's (64, 32, 32) at native resolution),
+    halved until they fit the views; overlaps half the windows.
+
+    The default windows span as many lenslets along s as rows: ``resample_s``·w columns
+    (hexagonal: w rows × 2w columns on half-pitch views; a square w-px window there covers
+    0.43× the lenslets of the rectangular camera's). Given windows are used as given (an int
+    is a square of view px, a pair is (rows, cols)).
+    """
     if windows is None:
         windows = (32, 16, 16)
-        while max(windows) > min(view_shape) and min(windows) > 8:
+        too_big = lambda w: w > view_shape[0] or resample_s * w > view_shape[1]  # noqa: E731
+        while too_big(max(windows)) and min(windows) > 8:
             windows = tuple(w // 2 for w in windows)
-    windows = tuple(int(w) for w in windows)
-    overlaps = (
-        tuple(w // 2 for w in windows) if overlaps is None else tuple(int(o) for o in overlaps)
-    )
+        if resample_s > 1:
+            windows = tuple((w, resample_s * w) for w in windows)
+    windows = tuple(int(w) if np.ndim(w) == 0 else _pair(w) for w in windows)
+    if overlaps is None:
+        overlaps = tuple(w // 2 if np.ndim(w) == 0 else (w[0] // 2, w[1] // 2) for w in windows)
+    overlaps = tuple(int(o) if np.ndim(o) == 0 else _pair(o) for o in overlaps)
     if len(overlaps) != len(windows):
         raise ValueError(f"overlaps {overlaps} need one entry per window {windows}")
-    if max(windows) > min(view_shape):
+    if any(not _pair(w)[k] <= view_shape[k] for w in windows for k in range(2)):
         raise ValueError(
             f"windows {windows} do not fit the {view_shape[1]}×{view_shape[0]} perspective views; "
             "use smaller windows"
@@ -146,9 +163,9 @@ def surface_settings(
     resample = bundle.setdefault("resample_s", 2 if hexagonal else 1)
     bundle.setdefault("aspect", HEX_ASPECT if hexagonal else 1.0)
     view_shape = (grid.n_t, resample * grid.n_s)
-    w, o = _windows(view_shape, bundle.get("windows"), bundle.get("overlaps"))
+    w, o = _windows(view_shape, bundle.get("windows"), bundle.get("overlaps"), resample)
     bundle.update(windows=w, overlaps=o)
-    bundle.setdefault("snr_exclusion", max(2, w[-1] // 4))
+    bundle.setdefault("snr_exclusion", max(2, _pair(w[-1])[0] // 4))
     k = len(view_grid(uv_radius)) - 1
     bundle["min_inliers"] = min(bundle.get("min_inliers", BundleConfig.min_inliers), k)
     return SurfaceSettings(
