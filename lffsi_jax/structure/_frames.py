@@ -106,12 +106,14 @@ def _pair(w) -> tuple[int, int]:
 
 def _windows(view_shape, windows=None, overlaps=None, resample_s=1):
     """Correlation windows: (32, 16, 16) rows (the paper's (64, 32, 32) at native resolution),
-    halved until they fit the views; overlaps half the windows.
+    halved until they fit the views; overlaps: a step of half the window's rows on both axes.
 
     The default windows span as many lenslets along s as rows: ``resample_s``·w columns
     (hexagonal: w rows × 2w columns on half-pitch views; a square w-px window there covers
-    0.43× the lenslets of the rectangular camera's). Given windows are used as given (an int
-    is a square of view px, a pair is (rows, cols)).
+    0.43× the lenslets of the rectangular camera's), still w/2 view px apart along s (a step
+    of w lenslets gave 2× fewer points and, at ±20 mm, a coarser predictor: depth bias up to
+    +0.9 microlenses, RESULTS.md). Given windows are used as given (an int is a square of view
+    px, a pair is (rows, cols)); rectangular cameras: unchanged.
     """
     if windows is None:
         windows = (32, 16, 16)
@@ -122,7 +124,9 @@ def _windows(view_shape, windows=None, overlaps=None, resample_s=1):
             windows = tuple((w, resample_s * w) for w in windows)
     windows = tuple(int(w) if np.ndim(w) == 0 else _pair(w) for w in windows)
     if overlaps is None:
-        overlaps = tuple(w // 2 if np.ndim(w) == 0 else (w[0] // 2, w[1] // 2) for w in windows)
+        overlaps = tuple(
+            w // 2 if np.ndim(w) == 0 else (w[0] // 2, w[1] - w[0] // 2) for w in windows
+        )
     overlaps = tuple(int(o) if np.ndim(o) == 0 else _pair(o) for o in overlaps)
     if len(overlaps) != len(windows):
         raise ValueError(f"overlaps {overlaps} need one entry per window {windows}")
