@@ -121,7 +121,7 @@ def test_hex_windows_per_view_disparity_error(hex_plate):
     cam, cal, views, radius = hex_plate
     err, n = _per_view_error(cam, cal, views, radius)
     print(f"hex w × 2w windows: median per-view |error| {err:.4f} lenslets over {n} disparities")
-    assert n > 600  # the windows do measure (of 15 windows × 68 views)
-    # measured (lenslets): w × 2w 0.0373 over 927; the old square (32, 16, 16) windows 0.0622
-    # over 1926. Bar 25 % above the new, 25 % below the old; zero disparities give ~1
+    assert n > 1000  # the windows do measure (of 25 windows × 68 views)
+    # measured (lenslets): w × 2w 0.0372 over 1608; the old square (32, 16, 16) windows 0.0622
+    # over 1926. Bar 26 % above the new, 24 % below the old (true disparities: up to ~2.8)
     assert err < 0.047
