@@ -151,9 +151,10 @@ def surface_settings(
 
     uv_radius: default the calibration's own perspectives (``report/views``), else 5 px.
     bundle: :class:`BundleConfig` fields; not given (or None): windows that fit the views
-        (see ``_windows``), overlaps half the windows, the peak-ratio exclusion a quarter of
-        the final window (≥ 2 px), at most K − 1 RANSAC inliers, and for a hexagonal lattice
-        views resampled at half pitch along s (``resample_s = 2``) with ``aspect = √3/2``.
+        (see ``_windows``), overlaps a step of half the window rows, the peak-ratio exclusion
+        a quarter of the final window's rows (≥ 2 px), at most K − 1 RANSAC inliers, and for
+        a hexagonal lattice views resampled at half pitch along s (``resample_s = 2``) with
+        ``aspect = √3/2`` and windows of w rows × 2w columns.
     """
     bundle = {k: v for k, v in bundle.items() if v is not None}
     unknown = set(bundle) - set(BundleConfig.__dataclass_fields__)
