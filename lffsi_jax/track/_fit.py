@@ -261,13 +261,13 @@ def _as(name, a, shape_desc, ok):
 
 
 def refine_particles(
-    views: Float[ArrayLike, "K T S"],
-    uv: Float[ArrayLike, "K 2"],
+    views: Float[ArrayLike, "..."],  # (K, T, S); shapes validated below, with messages
+    uv: Float[ArrayLike, "_K 2"],
     projector,
-    xyz0: Float[ArrayLike, "N 3"],
+    xyz0: Float[ArrayLike, "_N _3"],
     settings: LocateSettings,
     *,
-    intensity0: Float[ArrayLike, " N"] | None = None,
+    intensity0: Float[ArrayLike, " _N"] | None = None,
     resample: int = 1,
 ) -> ParticleFit:
     """Fit every particle's position (mm), intensity and image σ to the measured views.
