@@ -134,7 +134,7 @@ def test_run_config_tracking_section(tmp_path):
 
 def test_driver_with_a_flow_predictor_bins_on_its_grid(case, perfect_fit):
     from lffsi_jax.flow import VectorField
-    from lffsi_jax.track import TrackSettings, reconstruct_tracks, tracking_settings
+    from lffsi_jax.track import TrackSettings, reconstruct_tracks
 
     _, truth, views = case
     x, y, z = np.linspace(-1.2, 1.2, 4), np.linspace(-1.2, 1.2, 4), np.linspace(-0.8, 0.8, 3)
@@ -142,17 +142,7 @@ def test_driver_with_a_flow_predictor_bins_on_its_grid(case, perfect_fit):
     field = VectorField(
         x, y, z, np.broadcast_to(SHIFT, (*shape, 3)), np.ones(shape), np.ones(shape, bool)
     )
-    s = tracking_settings(
-        CAM,
-        raw=False,
-        n_views=len(UV),
-        volume_mm=(-1.6, 1.6, -1.6, 1.6, -1.2, 1.2),
-        voxel_mm=0.1,
-        iterations=2,
-        windows=(16,),
-        overlaps=(8,),
-        link=TrackSettings(init_radius_mm=0.05),  # only a good predictor links frame 1
-    )
+    s = _settings(link=TrackSettings(init_radius_mm=0.05))  # only a good predictor links frame 1
     res = reconstruct_tracks(list(views), F, UV, CAM, s, flow=field)
     assert res.tracks.n_tracks == len(truth) and np.all(res.tracks.lengths() == F)
     np.testing.assert_allclose(res.bins.x, x)
@@ -184,7 +174,7 @@ def test_run_config_locate_keys_reach_the_fit(tmp_path):
             load_run_config(tmp_path / "bad.toml")
 
 
-def _settings():
+def _settings(**kw):
     from lffsi_jax.track import tracking_settings
 
     return tracking_settings(
@@ -196,6 +186,7 @@ def _settings():
         iterations=2,
         windows=(16,),
         overlaps=(8,),
+        **kw,
     )
 
 
