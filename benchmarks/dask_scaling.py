@@ -26,6 +26,34 @@ from _common import machine  # noqa: E402
 from lffsi_jax.pipeline import builtin_config, load_run_config, run_pipeline  # noqa: E402
 
 
+def scaling(config: Path | None, workers=(1, 2), frames: int | None = None) -> list:
+    """[(name, wall s, workers or None)] of the task stage: synchronous, then each LocalCluster."""
+    cfg, base, text = load_run_config(config or builtin_config("default_run.toml"))
+    if frames:
+        cfg = cfg.model_copy(update={"input": cfg.input.model_copy(update={"n_frames": frames})})
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        res = run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="synchronous")
+        span = res["spans"]["frames"]
+        rows.append(("synchronous (this process)", span[1] - span[0], None))
+        for w in workers:
+            shutil.rmtree(out / "results.zarr")
+            (out / ".report.md.done").unlink(missing_ok=True)
+            res = run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="local", workers=w)
+            span = res["spans"]["frames"]
+            rows.append((f"LocalCluster, {w} worker{'s' if w > 1 else ''}", span[1] - span[0], w))
+    return rows
+
+
+def parallel_fraction(rows: list) -> float:
+    """Amdahl's p from the 1-worker and the largest-worker rows of :func:`scaling`."""
+    one = next(t for _, t, n in rows if n == 1)
+    t, n = max(((t, n) for _, t, n in rows if n and n > 1), key=lambda r: r[1])
+    s = one / t
+    return (1 - 1 / s) / (1 - 1 / n)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("config", nargs="?", type=Path, default=None)
@@ -34,29 +62,8 @@ def main() -> None:
         "--frames", type=int, default=None, help="override the synthetic case's frame count"
     )
     args = ap.parse_args()
-    cfg, base, text = load_run_config(args.config or builtin_config("default_run.toml"))
-    if args.frames:
-        cfg = cfg.model_copy(
-            update={"input": cfg.input.model_copy(update={"n_frames": args.frames})}
-        )
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "run"
-        res = run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="synchronous")
-        rows.append(
-            ("synchronous (this process)", res["spans"]["frames"][1] - res["spans"]["frames"][0])
-        )
-        for w in args.workers:
-            shutil.rmtree(out / "results.zarr")
-            (out / ".report.md.done").unlink(missing_ok=True)
-            res = run_pipeline(cfg, base, text, out=out, quiet=True, scheduler="local", workers=w)
-            rows.append(
-                (
-                    f"LocalCluster, {w} worker{'s' if w > 1 else ''}",
-                    res["spans"]["frames"][1] - res["spans"]["frames"][0],
-                )
-            )
-    one = dict(rows).get("LocalCluster, 1 worker")
+    rows = scaling(args.config, args.workers, args.frames)
+    one = next((t for _, t, n in rows if n == 1), None)
     lines = [
         "## Dask scaling of the per-frame tasks (benchmarks/dask_scaling.py)",
         "",
@@ -68,8 +75,7 @@ def main() -> None:
         "| tasks on | wall s | speed-up over 1 worker | parallel fraction p |",
         "|---|---:|---:|---:|",
     ]
-    for name, t in rows:
-        n = int(name.split(",")[1].split()[0]) if "worker" in name else None
+    for name, t, n in rows:
         s = one / t if one else float("nan")
         p = (1 - 1 / s) / (1 - 1 / n) if n and n > 1 else float("nan")
         lines.append(f"| {name} | {t:.1f} | {s:.2f} | {p:.2f} |")

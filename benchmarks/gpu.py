@@ -53,14 +53,16 @@ def device_bandwidth(n_bytes: int) -> float:
     return 2 * x.nbytes / best
 
 
-def line(task: str, seconds: float, nbytes: float, rate: float, extra: str = "") -> None:
+def line(task: str, seconds: float, nbytes: float, rate: float, extra: str = "") -> dict:
+    """Print one task's line; return {"task", "seconds", "bytes", "bound"} (s, bytes, s)."""
     bound = nbytes / rate
     print(
         f"{task}: {seconds:.4g} s; bound {bound:.3g} s → {seconds / bound:.1f}×{extra}", flush=True
     )
+    return {"task": task, "seconds": seconds, "bytes": nbytes, "bound": bound}
 
 
-def bench_mart(tiny: bool, rate: float, memory: int) -> None:
+def bench_mart(tiny: bool, rate: float, memory: int) -> dict:
     from tomo import setup, traffic_bound
 
     import lffsi_jax.flow._project as project
@@ -80,7 +82,7 @@ def bench_mart(tiny: bool, rate: float, memory: int) -> None:
         repeat=1 if not tiny else 2,
     )
     nbytes, _ = traffic_bound(geom)
-    line(
+    return line(
         f"mart {geom.vol_shape[::-1]} voxels, {geom.n_views} views of "
         f"{geom.view_shape[1]}×{geom.view_shape[0]}, one iteration + uniform init",
         t.wall,
@@ -90,7 +92,7 @@ def bench_mart(tiny: bool, rate: float, memory: int) -> None:
     )
 
 
-def bench_piv(tiny: bool, rate: float, memory: int) -> None:
+def bench_piv(tiny: bool, rate: float, memory: int) -> dict:
     from lffsi_jax.correlate import PIVSettings, window_grid
     from lffsi_jax.flow import VolumeGrid, particle_volume, volume_piv
 
@@ -113,7 +115,7 @@ def bench_piv(tiny: bool, rate: float, memory: int) -> None:
     t, f = measure(lambda: volume_piv(va, vb, grid, settings=s).velocity)
     err = np.asarray(f) - shift
     nbytes = sum(2 * 3 * 4 * g.n_windows * int(np.prod(g.window)) for g in grids)
-    line(
+    return line(
         f"piv3d {shape[::-1]} voxels, windows {windows}",
         t.wall,
         nbytes,
@@ -123,7 +125,7 @@ def bench_piv(tiny: bool, rate: float, memory: int) -> None:
     )
 
 
-def bench_surface(tiny: bool, rate: float) -> None:
+def bench_surface(tiny: bool, rate: float) -> dict:
     from lffsi_jax import lightfield as lf
     from lffsi_jax import optics
     from lffsi_jax.calib import Calibration, default_z_order, fit_dlfc, view_grid
@@ -162,7 +164,7 @@ def bench_surface(tiny: bool, rate: float) -> None:
         repeat=1 if not tiny else 2,
     )
     nbytes = 4 * raw.size + 4 * len(uv) * cam.lattice.n_s * cam.lattice.n_t
-    line(
+    return line(
         f"surface frame {cam.width_px}×{cam.height_px} px raw → {len(uv)} views of "
         f"{cam.lattice.n_s}×{cam.lattice.n_t} → points",
         t.wall,
