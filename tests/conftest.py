@@ -67,26 +67,41 @@ def pytest_sessionfinish(session, exitstatus):
         shutil.rmtree(_CREATED_CACHE, ignore_errors=True)
 
 
-# The slowest modules (seconds of CPU on one core, measured single-process under load 12-16 and
-# scaled by CPU/wall: structure_bundle 205, pipeline_run 183, from_python 117, surface_one_road
-# 104, gpu_dry_run 58), scheduled first so that no xdist worker starts one of them last.
-_SLOW_FIRST = (
-    "test_structure_bundle.py",
-    "test_pipeline_run.py",
-    "test_from_python.py",
-    "test_surface_one_road.py",
-    "test_gpu_dry_run.py",
-)
+# Seconds per module on one idle core (estimates from the slowest tests of the `.ci/run` of
+# 2026-12-24 03:40 UTC; modules under 20 s left out). The units are sent longest first
+# (``--no-loadscope-reorder`` keeps this order: by default xdist ≥ 3.5 sends the modules with the
+# most tests first, which put the one-test GPU dry run and the two-test one-road module last).
+_SECONDS = {
+    "test_pipeline_run.py": 160,
+    "test_structure_bundle.py": 110,
+    "test_from_python.py": 85,
+    "test_surface_one_road.py": 75,
+    "test_flow_raw.py": 60,
+    "test_calib_robust.py": 55,
+    "test_flow_mart_kernel.py": 45,
+    "test_structure_traces.py": 40,
+    "test_flow_traces.py": 40,
+    "test_gpu_dry_run.py": 35,
+    "test_flow_hex.py": 33,
+    "test_structure_hex_windows.py": 30,
+    "test_flow_mart.py": 29,
+    "test_track_fit.py": 25,
+    "test_structure_kernels.py": 25,
+    "test_track_area.py": 22,
+    "test_optics_render.py": 22,
+    "test_lightfield_grid.py": 20,
+    "test_synth.py": 20,
+}
 
 
 def pytest_collection_modifyitems(config, items):
     """Each module is one xdist work unit (``--dist loadgroup``): its module-scoped fixtures and
-    compilations are made on one worker, not on both; the slowest modules go first."""
+    compilations are made on one worker, not on both; the units go longest first (``_SECONDS``;
+    the others after them in collection order), so that no worker starts a long one last."""
     for item in items:
         if next(item.iter_markers("xdist_group"), None) is None:
             item.add_marker(pytest.mark.xdist_group(item.path.stem))
-    rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+    items.sort(key=lambda item: -_SECONDS.get(item.path.name, 0))  # stable: modules stay whole
 
 
 settings.register_profile(
