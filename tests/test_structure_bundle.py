@@ -83,17 +83,25 @@ def plates(dataset):
     return cam, cal, uv, out
 
 
+@pytest.fixture(scope="module")
+def plain(plates):
+    """Point clouds of the four plates with ``CONFIG`` (one compilation, shared by the tests)."""
+    _, cal, uv, views = plates
+    return {
+        zt: reconstruct(vw, uv, cal.dlfc, jax.random.key(0), CONFIG) for zt, vw in views.items()
+    }
+
+
 def _errors(pc, z0, tilt):
     v = np.asarray(pc.valid)
     p = np.asarray(pc.xyz)[v]
     return p[:, 2] - (z0 + p[:, 0] * np.tan(np.deg2rad(tilt))), v
 
 
-def test_bundling_recovers_plate_depth(plates):
-    cam, cal, uv, views = plates
+def test_bundling_recovers_plate_depth(plates, plain):
+    cam = plates[0]
     ml = float(cam.object_pitch)
-    for (z0, tilt), vw in views.items():
-        pc = reconstruct(vw, uv, cal.dlfc, jax.random.key(0), CONFIG)
+    for (z0, tilt), pc in plain.items():
         err, v = _errors(pc, z0, tilt)
         print(
             f"plain z0={z0:+.0f} tilt={tilt:.0f}: {v.sum()}/{v.size} valid, "
@@ -111,17 +119,17 @@ def test_bundling_recovers_plate_depth(plates):
         assert abs(err.mean()) < 0.6 * ml and err.std() < 0.4 * ml
 
 
-def test_plain_and_icgn_depth_accuracy(plates):
+def test_plain_and_icgn_depth_accuracy(plates, plain):
     cam, cal, uv, views = plates
     ml = float(cam.object_pitch)
-    plain, icgn = [], []
+    cfg = BundleConfig(windows=CONFIG.windows, overlaps=CONFIG.overlaps, icgn=True)
+    rms = {"plain": [], "icgn": []}
     for (z0, tilt), vw in views.items():
-        for cfg, acc in (
-            (CONFIG, plain),
-            (BundleConfig(windows=CONFIG.windows, overlaps=CONFIG.overlaps, icgn=True), icgn),
-        ):
-            err, _ = _errors(reconstruct(vw, uv, cal.dlfc, jax.random.key(0), cfg), z0, tilt)
-            acc.append(np.sqrt(np.mean(err**2)) / ml)
+        icgn_pc = reconstruct(vw, uv, cal.dlfc, jax.random.key(0), cfg)
+        for name, pc in (("plain", plain[(z0, tilt)]), ("icgn", icgn_pc)):
+            err, _ = _errors(pc, z0, tilt)
+            rms[name].append(np.sqrt(np.mean(err**2)) / ml)
+    plain, icgn = rms["plain"], rms["icgn"]
     print("RMS depth error, microlenses: plain", np.round(plain, 3), "ICGN", np.round(icgn, 3))
     # Measured (session 4): plain 0.29–0.36, ICGN 0.22–0.58 microlenses RMS (the calibration's
     # ±0.3 depth bias is part of it); without the window-overlap correction of the peak fit the
@@ -236,19 +244,21 @@ def test_focal_plane_frame_is_flagged(dataset, plates, tmp_path):
     assert 0 < z.size < 40 and np.all(np.abs(z) < 0.1)
 
 
-def test_unbias_option_reaches_the_peak_fit(plates):
+def test_unbias_option_reaches_the_peak_fit(plates, plain):
     """``BundleConfig.unbias=False`` turns the window-overlap correction off: the 2–3 % disparity
     underestimate of the plain multipass correlation returns (RMS 1.9–2.7 microlenses at
     −10 / +12 mm, measured in session 2), against 0.26–0.57 with it (the default)."""
     cam, cal, uv, views = plates
     ml = float(cam.object_pitch)
+    biased = BundleConfig(windows=CONFIG.windows, overlaps=CONFIG.overlaps, unbias=False)
+    assert CONFIG.unbias  # the shared ``plain`` clouds are the unbiased ones
     for z0 in (-10.0, 12.0):
         rms = {}
-        for unbias in (True, False):
-            cfg = BundleConfig(windows=CONFIG.windows, overlaps=CONFIG.overlaps, unbias=unbias)
-            err, _ = _errors(
-                reconstruct(views[(z0, 0.0)], uv, cal.dlfc, jax.random.key(0), cfg), z0, 0.0
-            )
+        for unbias, pc in (
+            (True, plain[(z0, 0.0)]),
+            (False, reconstruct(views[(z0, 0.0)], uv, cal.dlfc, jax.random.key(0), biased)),
+        ):
+            err, _ = _errors(pc, z0, 0.0)
             rms[unbias] = np.sqrt(np.mean(err**2)) / ml
         assert rms[True] < 0.8 < 1.2 < rms[False], rms
 
