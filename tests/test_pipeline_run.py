@@ -293,10 +293,12 @@ def test_surface_cli_names_one_folder_per_page_of_a_multipage_tiff(tiny, tmp_pat
     singles.mkdir()
     for k, page in enumerate(pages):
         tifffile.imwrite(singles / f"surface_{k:05d}.tif", page)
-    # the run's views and windows ([views] uv_radius 2, the default windows): the same static
-    # settings, so reconstruct_frame reuses the run's compilation; a coarse fitted surface
+    # the run's views, windows, dark and white ([views] uv_radius 2, the default windows): the
+    # same static settings and inputs, so the views and the bundling reuse the run's
+    # compilations; a coarse fitted surface
     opts = ["--calibration", str(out / "calibration.npz"), "--snr", "1.5", "--uv-radius", "2"]
-    opts += ["--grid", "4"]
+    opts += ["--grid", "4", "--dark", str(out / "data" / "dark.tif")]
+    opts += ["--white", str(out / "data" / "white.tif")]
     assert main(["surface", str(stack), "--out", str(tmp_path / "a"), *opts]) == 0
     assert main(["surface", str(singles), "--out", str(tmp_path / "b"), *opts]) == 0
     names = sorted(p.name for p in (tmp_path / "a").iterdir())
