@@ -67,8 +67,9 @@ def pytest_sessionfinish(session, exitstatus):
         shutil.rmtree(_CREATED_CACHE, ignore_errors=True)
 
 
-# Seconds per module on one idle core (estimates from the slowest tests of the `.ci/run` of
-# 2026-12-24 03:40 UTC; modules under 20 s left out). The units are sent longest first
+# Seconds per module on one idle core, estimated from the 20 slowest tests of the `.ci/run` of
+# 2026-12-24 03:40 UTC and the per-module table of benchmarks/RESULTS.md ("Test-suite speed,
+# part 2"); modules under ≈ 20 s left out. The units are sent longest first
 # (``--no-loadscope-reorder`` keeps this order: by default xdist ≥ 3.5 sends the modules with the
 # most tests first, which put the one-test GPU dry run and the two-test one-road module last).
 _SECONDS = {
@@ -79,10 +80,10 @@ _SECONDS = {
     "test_flow_raw.py": 60,
     "test_calib_robust.py": 55,
     "test_flow_mart_kernel.py": 45,
-    "test_structure_traces.py": 40,
     "test_flow_traces.py": 40,
     "test_gpu_dry_run.py": 35,
     "test_flow_hex.py": 33,
+    "test_structure_traces.py": 30,
     "test_structure_hex_windows.py": 30,
     "test_flow_mart.py": 29,
     "test_track_fit.py": 25,
