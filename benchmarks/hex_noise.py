@@ -87,6 +87,8 @@ def main(argv=None):
             resample_s=cfg.resample_s,
             snr_exclusion=cfg.snr_exclusion,
             final_passes=args.final_passes,
+            uv=jnp.asarray(b) if cfg.sweep else None,
+            aspect=cfg.aspect,
         )
         pc = bundle_points(dis, jnp.asarray(b), cal.dlfc, jax.random.key(0), cfg)
         v = np.asarray(pc.valid)

@@ -189,14 +189,15 @@ def _check(img_a, img_b, windows, overlaps, ndim):
     return [window_grid(img_a.shape, w, o) for w, o in zip(windows, overlaps, strict=True)]
 
 
-def _piv(img_a, img_b, grids, token, s: PIVSettings):
+def _piv(img_a, img_b, grids, token, s: PIVSettings, predictor=None):
     a = img_a.astype(jnp.float32)
     b = img_b.astype(jnp.float32)
     orders = _per_pass(s.order, len(grids), a.ndim)
     unbias = True if s.unbias is None else s.unbias
     # Deformation samples the original images every pass: spline coefficients once per order.
-    srcs = {o: (padded_source(a, o), padded_source(b, o)) for o in set(orders[1:])}
-    prev, prev_grid = None, None
+    deformed = orders if predictor is not None else orders[1:]
+    srcs = {o: (padded_source(a, o), padded_source(b, o)) for o in set(deformed)}
+    prev, prev_grid = (None, None) if predictor is None else (predictor, grids[0])
     for i, grid in enumerate(grids):
         prev, pk, valid = _one_pass(
             a, b, srcs.get(orders[i]), token, prev, prev_grid, grid, orders[i], s, unbias
@@ -316,12 +317,17 @@ def piv_stack(
     *,
     batch_size: int | None = None,
     settings: PIVSettings | None = None,
+    predictor: Float[ArrayLike, "K *_g ndim"] | None = None,  # shape validated, with a message
     **kw,
 ) -> PIVResult:
     """PIV of one reference image against each of ``K`` images (e.g. the centre perspective
     against every other perspective): every field of the result gains a leading ``K`` axis.
 
     batch_size: pairs processed at once (``lax.map``) to bound memory; ``None``: all K.
+    predictor: optional ``(K, *g, ndim)`` displacement per pair on the first pass's window grid
+        ``g``, px; the first pass then deforms the images by it like a later pass (e.g. a
+        predictor from a multi-view search, for displacements beyond a quarter of the first
+        window); ``None``: the first pass correlates the raw images.
     settings and other keywords as for ``piv``.
     """
     if stack.ndim != reference.ndim + 1 or stack.shape[1:] != reference.shape:
@@ -329,14 +335,29 @@ def piv_stack(
             f"stack must be (K, *reference.shape) = (K, {reference.shape}), got {stack.shape}"
         )
     s = _settings(settings, windows, overlaps, kw)
-    _check(reference, stack[0], s.windows, s.overlaps, reference.ndim)
+    grids = _check(reference, stack[0], s.windows, s.overlaps, reference.ndim)
+    want = (stack.shape[0], *grids[0].counts, reference.ndim)
+    if predictor is not None and tuple(predictor.shape) != want:
+        raise ValueError(
+            f"predictor must be (K, *first-pass grid, ndim) = {want}, got {predictor.shape}"
+        )
     return _piv_stack(
-        reference, stack, s, stack.shape[0] if batch_size is None else int(batch_size)
+        reference,
+        stack,
+        s,
+        stack.shape[0] if batch_size is None else int(batch_size),
+        None if predictor is None else jnp.asarray(predictor, jnp.float32),
     )
 
 
 @eqx.filter_jit
-def _piv_stack(reference, stack, s: PIVSettings, batch_size: int) -> PIVResult:
+def _piv_stack(reference, stack, s: PIVSettings, batch_size: int, predictor=None) -> PIVResult:
     grids = _check(reference, stack[0], s.windows, s.overlaps, reference.ndim)
     token = reference.reshape(-1)[0]  # unbatched, see _unfused
-    return lax.map(lambda b: _piv(reference, b, grids, token, s), stack, batch_size=batch_size)
+    if predictor is None:
+        return lax.map(lambda b: _piv(reference, b, grids, token, s), stack, batch_size=batch_size)
+    return lax.map(
+        lambda x: _piv(reference, x[0], grids, token, s, x[1]),
+        (stack, predictor),
+        batch_size=batch_size,
+    )

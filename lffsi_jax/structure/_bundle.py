@@ -64,6 +64,9 @@ class BundleConfig(eqx.Module):
     locate: where a window's bundle is located, ``"centroid"`` (its information centroid) or
         ``"centre"`` (``measure_disparities``); with ``icgn`` always the centre, where the
         IC-GN subset measures.
+    sweep: start the first pass from a sweep of the disparity slope over all views
+        (``measure_disparities(uv=)``), for disparities beyond a quarter of the first window
+        (``surface_settings``: on for hexagonal cameras).
     """
 
     windows: tuple = (32, 16, 16)
@@ -86,6 +89,7 @@ class BundleConfig(eqx.Module):
     outlier_threshold: Float[ArrayLike, ""] = _traced(2.0)
     outlier_eps: Float[ArrayLike, ""] = _traced(0.02)
     locate: str = "centroid"
+    sweep: bool = False
 
 
 def bundle_points(
@@ -184,6 +188,8 @@ def _reconstruct(views, ref_idx, others, uv_others, dlfc, key, config: BundleCon
         batch_size=config.batch_size,
         unbias=config.unbias,
         locate="centre" if config.icgn else config.locate,
+        uv=uv_others if config.sweep else None,
+        aspect=config.aspect,
     )
     if config.icgn:
         grid = window_grid(ref.shape, config.windows[-1], config.overlaps[-1])

@@ -59,6 +59,7 @@ from lffsi_jax.correlate import (
     window_grid,
     window_weights,
 )
+from lffsi_jax.structure._sweep import slope_sweep
 
 
 class Disparities(NamedTuple):
@@ -202,6 +203,8 @@ def measure_disparities(
     mask_outside: bool = True,
     min_inside: FloatLike = 0.5,
     batch_size: int | None = None,
+    uv: Float[ArrayLike, "K 2"] | None = None,
+    aspect: FloatLike = 1.0,
 ) -> Disparities:
     """Disparity of every window of ``reference`` in each of ``views`` (see module doc).
 
@@ -225,6 +228,9 @@ def measure_disparities(
             outside the view (see module doc, 3.); min_inside: the smallest share of a
             window's pixels that must remain, else its disparity is flagged invalid.
         batch_size: views processed at once (``lax.map``), to bound memory; None: all.
+        uv, aspect: where the views look from (K, 2) px, and the lattice row spacing / pitch:
+            given ``uv``, the first pass starts from the predictor of a sweep of the disparity
+            slope over all views (``_sweep.slope_sweep``); None: from zero displacement.
     """
     if views.ndim != 3 or views.shape[1:] != reference.shape:
         raise ValueError(
@@ -237,7 +243,15 @@ def measure_disparities(
     if locate not in ("centroid", "centre"):
         raise ValueError(f"locate must be 'centroid' or 'centre', got {locate!r}")
     opts = dict(weighting=weighting, subpixel=subpixel, exclusion=snr_exclusion, unbias=unbias)
-    pred = piv_stack(ref, stack, tuple(windows), tuple(overlaps), batch_size=batch_size, **opts)
+    first = None
+    if uv is not None:
+        grid0 = window_grid(ref.shape, windows[0], overlaps[0])
+        first = slope_sweep(
+            ref, stack, uv, grid0, aspect=aspect, resample_s=resample_s, weighting=weighting
+        )
+    pred = piv_stack(
+        ref, stack, tuple(windows), tuple(overlaps), batch_size=batch_size, predictor=first, **opts
+    )
     grid = window_grid(ref.shape, windows[-1], overlaps[-1])
     k = stack.shape[0]
     centroid, texture = window_information(ref, grid, weighting)
