@@ -35,7 +35,8 @@ def _sample(corr, pts):
     x = jnp.clip(pts[:, 1], 0.0, w - 1.0)
     y0 = jnp.clip(jnp.floor(y).astype(jnp.int32), 0, h - 2)
     x0 = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, w - 2)
-    fy, fx = y - y0, x - x0
+    lead = (1,) * (corr.ndim - 2)
+    fy, fx = (y - y0).reshape(*lead, -1), (x - x0).reshape(*lead, -1)
     c00, c01 = corr[..., y0, x0], corr[..., y0, x0 + 1]
     c10, c11 = corr[..., y0 + 1, x0], corr[..., y0 + 1, x0 + 1]
     return (1 - fy) * ((1 - fx) * c00 + fx * c01) + fy * ((1 - fx) * c10 + fx * c11)
@@ -72,13 +73,14 @@ def slope_sweep(
     m = jnp.linspace(-1.0, 1.0, n) * m_max
     ref_w = extract_windows(jnp.asarray(reference, jnp.float32), grid)
     overlap = jnp.maximum(jnp.asarray(pair_overlap(grid.window, weighting)), MIN_OVERLAP)
+    overlap = overlap.reshape(1, 1, h, w)
     centre = jnp.asarray([h // 2, w // 2], jnp.float32)
 
     def add(score, xs):
         view, c = xs
         corr = correlate_windows(ref_w, extract_windows(view, grid), weighting=weighting)
         corr = corr / overlap  # the pull towards zero shift, large at these shifts
-        return score + _sample(corr, centre + m[:, None] * c[None, :]), None
+        return score + _sample(corr, centre[None, :] + m[:, None] * c[None, :]), None
 
     score0 = jnp.zeros((*grid.counts, n), jnp.float32)
     score, _ = lax.scan(add, score0, (jnp.asarray(views, jnp.float32), coef))
