@@ -8,12 +8,13 @@ The DLFC calibration is fitted by ``lffsi calibrate`` from rendered dot-target i
 Poisson noise (2000 counts peak) and read noise.
 
     python benchmarks/fig4.py [--small] [--lattice hexagonal --pixels-per-lenslet 11.5]
-        [--methods plain] [--kernel gaussian|bilinear]
+        [--methods plain] [--kernel gaussian|bilinear] [--sweep]
 
 ``--lattice hexagonal``: the Phantom-like camera (60 mm, M −0.5, hexagonal lenslets; with
 ``--pixels-per-lenslet`` that many px per microimage), views at half pitch along s, t in rows
-(``surface_settings``). Also prints the depth-scale error: the slope of the depth error against
-the true depth over the plates with |z0| ≤ 15 mm.
+(``surface_settings``). ``--sweep``: the first pass starts from the slope sweep over all
+views (``BundleConfig.sweep``). Also prints the depth-scale error: the slope of the depth error
+against the true depth over the plates with |z0| ≤ 15 mm.
 
 Prints the std of the depth error (microlenses = 0.154 mm) per tilt beside the paper's
 0.123 / 0.238 / 0.270 / 0.347 (over all points of all depths, bias included, and the mean of the
@@ -121,7 +122,20 @@ def plate_views(
     return perspective_views(raw, grid, uv, kernel=kernel)[0]
 
 
-def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0, kernel="gaussian"):
+def errors(
+    cal,
+    views,
+    uv,
+    z0,
+    tilt,
+    method,
+    key,
+    windows,
+    overlaps,
+    lam=10.0,
+    kernel="gaussian",
+    sweep=False,
+):
     """Depth errors (mm) at the valid points, and the point count, for one method (settings of
     ``surface_settings``: for a hexagonal camera half-pitch views; views placed by ``kernel``)."""
     from lffsi_jax.structure import fit_smooth_surface, reconstruct, surface_settings
@@ -136,6 +150,7 @@ def errors(cal, views, uv, z0, tilt, method, key, windows, overlaps, lam=10.0, k
         icgn_shape="translation" if "icgn-t" in method else "affine",
         min_inliers=8,
         snr_exclusion=4,
+        sweep=sweep,
     )
     pc = reconstruct(views, st.bundle_uv, cal.dlfc, key, st.bundle)
     v = np.asarray(pc.valid)
@@ -162,6 +177,9 @@ def main(argv=None):
     ap.add_argument("--methods", default="plain,plain+smooth,icgn,icgn+smooth")
     ap.add_argument(
         "--kernel", choices=("gaussian", "bilinear"), default="gaussian", help="view kernel"
+    )
+    ap.add_argument(
+        "--sweep", action="store_true", help="first pass from the slope sweep (BundleConfig.sweep)"
     )
     args = ap.parse_args(argv)
     from lffsi_jax.calib import load_calibration, view_grid
@@ -222,6 +240,7 @@ def main(argv=None):
                     windows,
                     overlaps,
                     kernel=args.kernel,
+                    sweep=args.sweep,
                 )
                 errs[m].append(e)
                 truths[m].append(tr)

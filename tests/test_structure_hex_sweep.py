@@ -86,7 +86,7 @@ def _far_plate_views(z0=-20.0):
     raw = rng.poisson(np.asarray(img)).astype(np.float32)
     raw = raw + rng.normal(0, 2.0, raw.shape).astype(np.float32)
     views = perspective_views(raw, grid, view_grid(4.6), kernel="gaussian")[0]
-    return cam, surface_settings(cal, uv_radius=4.6), views
+    return cam, surface_settings(cal, uv_radius=4.6, sweep=True), views
 
 
 def test_far_plate_predictor_hexagonal():
@@ -95,7 +95,7 @@ def test_far_plate_predictor_hexagonal():
     z0 = -20.0
     cam, s, views = _far_plate_views(z0)
     cfg = s.bundle
-    assert cfg.sweep  # the hexagonal default
+    assert cfg.sweep
     ref, others = split_reference(views, s.uv)
     b = np.asarray(s.bundle_uv)[others]
     grid = window_grid(views.shape[1:], cfg.windows[0], cfg.overlaps[0])  # (1, 2) windows

@@ -66,7 +66,7 @@ class BundleConfig(eqx.Module):
         IC-GN subset measures.
     sweep: start the first pass from a sweep of the disparity slope over all views
         (``measure_disparities(uv=)``), for disparities beyond a quarter of the first window
-        (``surface_settings``: on for hexagonal cameras).
+        (off by default; RESULTS.md, "Far plates on hexagonal cameras").
     """
 
     windows: tuple = (32, 16, 16)

@@ -155,9 +155,8 @@ def surface_settings(
         (see ``_windows``), overlaps a step of half the window rows, the peak-ratio exclusion
         a quarter of the final window's rows (≥ 2 px), at most K − 1 RANSAC inliers, and for
         a hexagonal lattice views resampled at half pitch along s (``resample_s = 2``) with
-        ``aspect = √3/2``, windows of w rows × 2w columns and a first pass that starts from
-        the slope sweep over all views (``sweep``: on its 40-row views the outer views of the
-        ±20 mm plates move a quarter of the first window).
+        ``aspect = √3/2`` and windows of w rows × 2w columns. ``sweep=True`` starts the first
+        pass from the slope sweep over all views (off by default: RESULTS.md, "Far plates").
     """
     bundle = {k: v for k, v in bundle.items() if v is not None}
     unknown = set(bundle) - set(BundleConfig.__dataclass_fields__)
@@ -170,7 +169,6 @@ def surface_settings(
     hexagonal = grid.kind == "hexagonal"
     resample = bundle.setdefault("resample_s", 2 if hexagonal else 1)
     bundle.setdefault("aspect", HEX_ASPECT if hexagonal else 1.0)
-    bundle.setdefault("sweep", hexagonal)
     view_shape = (grid.n_t, resample * grid.n_s)
     w, o = _windows(view_shape, bundle.get("windows"), bundle.get("overlaps"), resample)
     bundle.update(windows=w, overlaps=o)
