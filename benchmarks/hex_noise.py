@@ -3,7 +3,7 @@ against the DLFC's disparity of the true plate point, split per window into a pa
 its views (e = a·(u, v), a disparity scale error = a depth error) and the rest.
 
     python benchmarks/hex_noise.py [--lattice hexagonal|rectangular] [--depths -10,10]
-        [--kernel gaussian|bilinear] [--final-passes 1]
+        [--kernel gaussian|bilinear] [--final-passes 1] [--sweep]
 
 Camera, calibration and plates as in ``fig4.py --small`` (56×40 lenslets; hexagonal: 11.5 px per
 lenslet), 0° plates. Prints per depth: points, depth-error std (microlenses), the per-view median
@@ -56,6 +56,7 @@ def main(argv=None):
     ap.add_argument("--depths", default="-10,10", help="plate depths, mm")
     ap.add_argument("--kernel", choices=("gaussian", "bilinear"), default="gaussian")
     ap.add_argument("--final-passes", type=int, default=1)
+    ap.add_argument("--sweep", action="store_true", help="first pass from the slope sweep")
     args = ap.parse_args(argv)
     hexagonal = args.lattice == "hexagonal"
     print(machine())
@@ -71,7 +72,9 @@ def main(argv=None):
         cam, cal = load_camera(ds / "camera.toml"), load_calibration(ds / "cal.npz")
     ml = float(cam.object_pitch)
     radius = float(np.max(np.hypot(*np.asarray(cal.report["views"]).T))) if hexagonal else 5.0
-    st = surface_settings(cal, uv_radius=radius, view_kernel=args.kernel, min_inliers=8)
+    st = surface_settings(
+        cal, uv_radius=radius, view_kernel=args.kernel, min_inliers=8, sweep=args.sweep
+    )
     cfg = st.bundle
     uv = view_grid(radius)
     ref, others = split_reference(np.zeros((len(uv), 1, 1)), st.uv)
