@@ -8,11 +8,11 @@ puts it, and keeps the m of the largest sum; the predictor of view k is then m·
 Why: the first pass of window-deformation PIV correlates undeformed windows, so it finds a
 view's displacement only while it is well inside the window (a quarter of it, less with the
 Blackman weighting). On the 40-row half-pitch views of a hexagonal camera the outer views of a
-plate at −20 mm are displaced by 7 rows and 12 columns on the (32, 64) first-pass windows: 64 %
-of their first-pass vectors were more than 2 px off (RESULTS.md, "Far plates"), and the later
-passes do not recover them. In the sum over views the right slope collects the peak of every
-view while a wrong one collects noise, so the maximum stays where it belongs far beyond the
-range of a single view's peak.
+plate at −20 mm are displaced by 7 rows and 12 columns on the (32, 64) first-pass windows: 75 %
+of their first-pass vectors were more than 2 px off (64 % of all views; RESULTS.md, "Far plates
+on hexagonal cameras"), and after the later passes still 25 % of all. In the sum over views the
+right slope collects the peak of every view while a wrong one collects noise, so the maximum
+stays where it belongs far beyond the range of a single view's peak.
 """
 
 from __future__ import annotations
