@@ -155,7 +155,8 @@ def surface_settings(
         (see ``_windows``), overlaps a step of half the window rows, the peak-ratio exclusion
         a quarter of the final window's rows (≥ 2 px), at most K − 1 RANSAC inliers, and for
         a hexagonal lattice views resampled at half pitch along s (``resample_s = 2``) with
-        ``aspect = √3/2`` and windows of w rows × 2w columns.
+        ``aspect = √3/2`` and windows of w rows × 2w columns. ``sweep=True`` starts the first
+        pass from the slope sweep over all views (off by default: RESULTS.md, "Far plates").
     """
     bundle = {k: v for k, v in bundle.items() if v is not None}
     unknown = set(bundle) - set(BundleConfig.__dataclass_fields__)
