@@ -63,6 +63,22 @@ def test_short_tracks_are_left_out(rng):
     np.testing.assert_array_equal(a.count, b.count)
 
 
+def test_a_bridged_four_frame_track_fills_a_bin():
+    # the pattern `lffsi run` gave (5 frames, one gap bridged): 4 frames long, three samples,
+    # only frames 3, 4 adjacent; a quadratic needs three samples within ±2 frames of 3.5, so
+    # before the fit lowered its degree this track left no bin point (0 filled bins)
+    v = np.array([0.3, -0.1, 0.05])
+    pos = np.full((1, 5, 3), np.nan)
+    for t in (1, 3, 4):
+        pos[0, t] = [0.1, 0.2, 0.0] + t * v
+    tracks = Tracks(pos, np.ones(5, int))
+    assert tracks.statistics(4)["n_long_tracks"] == 1
+    grid = (np.linspace(-1.5, 1.5, 4),) * 3
+    bins = bin_tracks(tracks, grid, min_length=4)
+    assert bins.count.sum() == 1 and bins.count[3].sum() == 1  # the pair (3, 4)
+    np.testing.assert_allclose(bins.velocity[3][bins.count[3] > 0][0], v, atol=1e-12)
+
+
 def test_bad_grid_is_refused(rng):
     tracks, _ = _tracks(rng, n=5)
     with pytest.raises(ValueError, match="x, y, z"):

@@ -205,12 +205,15 @@ def test_extrapolation_of_a_quadratic_is_exact(rng):
 
 def test_fit_is_nan_where_it_cannot_be_made():
     p = np.full((1, 6, 3), np.nan)
-    p[0, :2] = [[0, 0, 0], [1, 0, 0]]  # two samples: too few for a quadratic
-    vel = local_fit(p, np.arange(6.0))[1]
-    assert np.all(np.isnan(vel))
+    p[0, :2] = [[0, 0, 0], [1, 0, 0]]  # two samples: too few for a quadratic, a line
+    _, vel, acc = local_fit(p, np.arange(6.0))
+    np.testing.assert_allclose(vel[0, :2], [[1, 0, 0]] * 2)
+    assert np.all(np.isnan(acc))  # a line has no acceleration to report
     vel = local_fit(p, np.arange(6.0), order=1, half_window=1)[1]
     np.testing.assert_allclose(vel[0, :2], [[1, 0, 0]] * 2)
     assert np.all(np.isnan(vel[0, 2:]))  # absent frames: no extrapolation
+    p[0, 1] = np.nan  # one sample: no fit at all
+    assert np.all(np.isnan(local_fit(p, np.arange(6.0))[1]))
 
 
 def test_statistics_of_ghosts_and_unmatched(rng):

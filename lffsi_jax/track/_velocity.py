@@ -49,7 +49,8 @@ def local_fit(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position, velocity and acceleration of every track at the (fractional) frames
     ``centres`` from a polynomial of degree ``order`` fitted to the samples within
-    ``|frame - centre| ≤ half_window``.
+    ``|frame - centre| ≤ half_window``, lowered to ``samples - 1`` where the window holds fewer
+    (a track bridged over a gap: a line through its two samples next to the centre).
 
     Args:
         position: (n_tracks, n_frames, 3) mm, NaN where absent.
@@ -58,8 +59,9 @@ def local_fit(
 
     Returns:
         position (n_tracks, C, 3) mm, velocity mm/frame and acceleration mm/frame² (zero for
-        ``order < 2``); NaN where the window holds fewer than ``order + 1`` samples or the
-        track is absent at the frames next to the centre (no extrapolation).
+        ``order < 2``, NaN where the degree was lowered below 2); NaN where the window holds
+        fewer than 2 samples or the track is absent at the frames next to the centre (no
+        extrapolation).
     """
     position = np.asarray(position, float)
     n, f = position.shape[:2]
@@ -73,16 +75,23 @@ def local_fit(
     mask = np.all(np.isfinite(win), axis=-1) & inside[None]
     near = np.abs(tau) < 1.0 - 1e-9  # the frames next to the centre (itself if integral)
     here = np.all(mask | ~near[None], axis=-1)
-    ok = here & (mask.sum(-1) >= order + 1)
+    count = mask.sum(-1)
+    ok = here & (count >= 2)
+    deg = np.clip(np.minimum(order, count - 1), 0, None)  # (n, C)
     w = frames.shape[1]
     coef = poly_fit(
         np.broadcast_to(tau[None], (n, c, w)).reshape(n * c, w),
         win.reshape(n * c, w, 3),
         (mask & ok[..., None]).reshape(n * c, w),
-        order,
-    ).reshape(n, c, order + 1, 3)
+        deg.reshape(n * c),
+    )
+    coef = np.pad(coef, ((0, 0), (0, order + 1 - coef.shape[1]), (0, 0)))  # degrees lowered
+    coef = coef.reshape(n, c, order + 1, 3)
     nan = np.where(ok[..., None], 1.0, np.nan)
-    acc = 2 * coef[:, :, 2] if order >= 2 else np.zeros_like(coef[:, :, 0])
+    if order >= 2:
+        acc = 2 * coef[:, :, 2] * np.where((deg >= 2)[..., None], 1.0, np.nan)
+    else:
+        acc = np.zeros_like(coef[:, :, 0])
     return coef[:, :, 0] * nan, coef[:, :, 1] * nan, acc * nan
 
 
