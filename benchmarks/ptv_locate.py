@@ -17,7 +17,8 @@ and ±5 mm in depth at ``ppm`` particles per microlens. Cases:
   sensor noise, a dot target), calibrated from the dots (``calib.calibrate``), views decoded
   from the raw frame (``flow.raw_views``; MART blurs them by 0.8 lenslets, the fit takes them
   as decoded, σ start 0.3, with the pixel-area model: each view pixel is one lenslet's light);
-  fitted through the fitted DLFC.
+  fitted through the fitted DLFC, from a depth search (48 samples over ±3 mm: the raw road's
+  default, ``track.tracking_settings``; ``--search 0 3`` for none).
 
 Matching: a located particle is the nearest true one within 2 lenslets laterally and 1.5 mm in
 depth. Errors in microlenses (ml, object-space lenslets): σ = 1.4826 × median absolute
@@ -120,7 +121,7 @@ def locate(views, uv, proj, grid, geom, settings, floor, resample=1, block=5, ma
     return seeds, fit
 
 
-def synthetic(case, lenslets, ppm, key):
+def synthetic(case, lenslets, ppm, key, search):
     cam = crop(imperx_b6620(), lenslets, lenslets)
     proj, uv, lens = RayProjector(cam), uv_grid(), float(cam.object_pitch)
     half = 0.4 * lenslets * lens
@@ -146,13 +147,13 @@ def synthetic(case, lenslets, ppm, key):
     floor = 3 * noise * peak  # MART gets the views less a noise floor; the fit the raw views
     grid = VolumeGrid.from_bounds((-half - 0.5, half + 0.5, -half - 0.5, half + 0.5, -6, 6), 0.15)
     geom = fit_geometry(proj, grid, uv, shape)
-    settings = LocateSettings(threshold=0.05, sigma_px=SIGMA)
+    settings = LocateSettings(threshold=0.05, sigma_px=SIGMA, **search)
     seeds, fit = locate(views, uv, proj, grid, geom, settings, floor)
     inner = np.all(np.abs(truth[:, :2]) <= half - 4 * lens, axis=1)
     return evaluate(case, fit, seeds, truth, lens, inner)
 
 
-def dlfc_case(lenslets, ppm, key, model="area"):
+def dlfc_case(lenslets, ppm, key, search, model="area"):
     """Raw synthetic dataset → calibration from dots → raw views → MART → fit via DLFC."""
     import xarray as xr
 
@@ -220,9 +221,11 @@ def dlfc_case(lenslets, ppm, key, model="area"):
     grid, geom, resample = flow_geometry(cal, fs, fs.uv, views.shape[1:])
     proj = CallableProjector(cal.dlfc, pointwise=True)
     if model == "area":  # decoded views are lenslet-quantised (lffsi run's default)
-        settings = LocateSettings(threshold=0.05, sigma_px=0.3, pixel_area=True)
+        # the raw road's depth search (``tracking_settings``), unless --search says otherwise
+        search = search or dict(search_samples=48, search_mm=3.0)
+        settings = LocateSettings(threshold=0.05, sigma_px=0.3, pixel_area=True, **search)
     else:  # before: point-sampled Gaussians, σ start 0.6, noise-only covariance
-        settings = LocateSettings(threshold=0.05, sigma_px=0.6, covariance="noise")
+        settings = LocateSettings(threshold=0.05, sigma_px=0.6, covariance="noise", **search)
     seeds, fit = locate(
         views,
         jnp.asarray(fs.uv),
@@ -250,7 +253,18 @@ def main(argv=None):
         default="area",
         help="dlfc case: the pixel-area model (default) or the earlier point-sampled one",
     )
+    ap.add_argument(
+        "--search",
+        nargs=2,
+        type=float,
+        metavar=("SAMPLES", "MM"),
+        help="depth search before the fit: samples (0: none) and half-range, mm (default: "
+        "LocateSettings' defaults)",
+    )
     args = ap.parse_args(argv)
+    search = {}
+    if args.search:
+        search = dict(search_samples=int(args.search[0]), search_mm=args.search[1])
     print(machine())
     print(f"{args.lenslets}² lenslets, {args.ppm} ppm, 25 views")
     print(
@@ -262,9 +276,9 @@ def main(argv=None):
     out = []
     for case in args.cases:
         if case == "dlfc":
-            out.append(dlfc_case(args.lenslets, args.ppm, key, args.dlfc_model))
+            out.append(dlfc_case(args.lenslets, args.ppm, key, search, args.dlfc_model))
         else:
-            out.append(synthetic(case, args.lenslets, args.ppm, key))
+            out.append(synthetic(case, args.lenslets, args.ppm, key, search))
     return out
 
 

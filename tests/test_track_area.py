@@ -2,7 +2,8 @@
 run``'s raw views): a particle image integrated over each view pixel against quadrature, and
 the fit on lenslet-quantised views (what views decoded from raw frames hold: each view pixel
 is one lenslet's light, so an in-focus particle is a one-pixel box), where the point-sampled
-model loses the depth; the view-clustered covariance's coverage under model mismatch."""
+model loses the depth; the depth search's start from seeds far off in depth; the
+view-clustered covariance's coverage under model mismatch."""
 
 from __future__ import annotations
 
@@ -101,6 +102,26 @@ def test_lenslet_quantised_views_need_the_area_model(quantised):
     # 0.046 / 0.020 / 1.50 (the calibrated raw views' failure, ptv_locate's 3.0 ml σ)
     assert ea[2] < 0.4 and ep[2] > 3 * ea[2], (ea, ep)
     assert np.all(ea[:2] < 0.03) and np.asarray(area.valid).all(), ea
+
+
+def test_depth_search_recovers_depth_far_off(quantised):
+    # seeds 16 microlenses (2.5 mm) off in depth, alternately in front and behind (MART's
+    # elongation: its seeds lie ≈ 10 ml off on calibrated raw views), 0.2 ml off laterally
+    xyz, views, _ = quantised
+    sign = np.where(np.arange(len(xyz)) % 2, 1.0, -1.0)
+    lateral = np.random.default_rng(4).normal(0, 0.2 * LENS, (len(xyz), 2))
+    start = (xyz + np.c_[lateral, 16 * LENS * sign]).astype(np.float32)
+    s = dict(sigma_px=0.3, pixel_area=True)
+    plain = refine_particles(views, UV, PROJ, start, LocateSettings(**s))
+    found = refine_particles(
+        views, UV, PROJ, start, LocateSettings(search_samples=32, search_mm=3.0, **s)
+    )
+    ep = np.abs(np.asarray(plain.xyz) - xyz)[:, 2] / LENS
+    es = np.abs(np.asarray(found.xyz) - xyz)[:, 2] / LENS
+    # measured: the local fit alone ends 9.3 ml off for one of the 12 (the others ≤ 1.2 ml,
+    # median 0.19); from the search every one ends ≤ 1.3 ml off (median 0.24)
+    assert ep.max() > 4.0, ep
+    assert es.max() < 2.0 and np.median(es) < 0.4, es
 
 
 def test_view_clustered_covariance_covers_correlated_errors(rng):

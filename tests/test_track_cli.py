@@ -161,14 +161,19 @@ def test_run_config_locate_keys_reach_the_fit(tmp_path):
     assert s.pixel_area and s.covariance == "views"  # raw views: each view pixel is a lenslet
     same = tracking_settings(CAM, volume_mm=(-1, 1, -1, 1, -1, 1), voxel_mm=0.1).locate
     assert same.pixel_area and float(same.sigma_px) == float(s.sigma_px)  # lffsi track: as run
+    # raw views start from the depth search, as lffsi run's default
+    assert s.search_samples == same.search_samples > 0
+    assert float(s.search_mm) == float(same.search_mm) == 3.0
     assert not _settings().locate.pixel_area  # given (point-sampled) views
     text = "[tracking]\nsigma_px = 0.5\nradius = 2\nsweeps = 3\npixel_area = false\n"
+    text += "search_samples = 0\nsearch_mm = 1.5\n"
     (tmp_path / "on.toml").write_text(text)
     cfg, _, _ = load_run_config(tmp_path / "on.toml")
     s = locate_settings(cfg)
     assert float(s.sigma_px) == 0.5 and s.radius == 2 and int(s.sweeps) == 3
-    assert not s.pixel_area
-    for bad in ("sigma_px = 0", "threshold = 1.5", "min_views = -1", "covariance = 'x'"):
+    assert not s.pixel_area and s.search_samples == 0 and float(s.search_mm) == 1.5
+    bads = ("sigma_px = 0", "threshold = 1.5", "min_views = -1", "covariance = 'x'")
+    for bad in (*bads, "search_mm = 0", "search_samples = -1"):
         (tmp_path / "bad.toml").write_text(f"[tracking]\n{bad}\n")
         with pytest.raises(ValueError, match=bad.split()[0]):
             load_run_config(tmp_path / "bad.toml")

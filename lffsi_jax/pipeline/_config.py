@@ -191,6 +191,8 @@ class TrackingCfg(_Strict):
     min_views: int = Field(default=0, ge=0)  # support needed (0: half the views)
     pixel_area: bool = True  # model each view pixel as one lenslet's integrated light
     covariance: Literal["views", "noise"] = "views"  # 1σ with model mismatch, or noise only
+    search_samples: int = Field(default=48, ge=0)  # depth search before the fit (0: none)
+    search_mm: float = Field(default=3.0, gt=0)  # its half-range along the line of sight, mm
 
 
 class ComputeCfg(_Strict):
@@ -320,6 +322,7 @@ def locate_settings(cfg: RunConfig):
     t = cfg.tracking
     keys = ("threshold", "sigma_px", "support", "min_light", "min_separation_vox", "radius")
     keys += ("iterations", "sweeps", "min_views", "pixel_area", "covariance")
+    keys += ("search_samples", "search_mm")
     return LocateSettings(**{k: getattr(t, k) for k in keys})
 
 

@@ -58,10 +58,12 @@ def tracking_settings(
     """:class:`TrackingSettings` with the flow part from ``flow.flow_settings`` (the same
     defaults and checks as ``lffsi flow``) and the defaults of the fit and the linking; the fit
     of views decoded from raw frames (``raw``) models each view pixel as one lenslet's light
-    (``LocateSettings(pixel_area=True, sigma_px=0.4)``, as ``lffsi run``'s ``[tracking]``)."""
+    and starts from a depth search (``LocateSettings(pixel_area=True, sigma_px=0.4,
+    search_samples=48, search_mm=3)``, as ``lffsi run``'s ``[tracking]``)."""
     fs = flow_settings(lines_of_sight, raw=raw, n_views=n_views, **flow_overrides)
     if locate is None:
-        locate = LocateSettings(pixel_area=True, sigma_px=0.4) if raw else LocateSettings()
+        raw_fit = dict(pixel_area=True, sigma_px=0.4, search_samples=48, search_mm=3.0)
+        locate = LocateSettings(**raw_fit) if raw else LocateSettings()
     return TrackingSettings(fs, locate, link or TrackSettings())
 
 

@@ -36,6 +36,7 @@ from lffsi_jax.track._model import (
     render,
     sample,
 )
+from lffsi_jax.track._search import depth_search, own_image
 from lffsi_jax.track._settings import LocateSettings
 
 _RTOL = _ATOL = 1e-5  # LM stops when a step moves < 1e-5 px (scaled units) and f stalls
@@ -146,11 +147,13 @@ def covariance(
     return a_inv @ b @ a_inv
 
 
-def _fit_group(q, idx, views, uv, projector, scales, settings: LocateSettings, resample, dup):
+def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, search=None):
     """Fit the particles ``idx (G,)`` (``N``: padding) of one colour against the views minus
-    all the other particles ``q (N, 5)``. A fit moves a particle's image by at most one view
-    pixel per axis (a trust region against runaway fits of ghosts); the intensity stays ≥ 0
-    and σ within ``SIGMA_RANGE`` × ``settings.sigma_px``; duplicates ``dup`` stay as they are."""
+    all the other particles ``q (N, 5)``; ``search``: the centre view's index to start each fit
+    from the depth search along its line of sight there (``_search.py``), or None. A fit moves a
+    particle's image by at most one view pixel per axis from its start (a trust region against
+    runaway fits of ghosts); the intensity stays ≥ 0 and σ within ``SIGMA_RANGE`` ×
+    ``settings.sigma_px``; duplicates ``dup`` stay as they are."""
     st = _all_st(projector, uv, q[:, :3], resample)
     total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
     solver = optx.LevenbergMarquardt(rtol=_RTOL, atol=_ATOL)
@@ -158,13 +161,22 @@ def _fit_group(q, idx, views, uv, projector, scales, settings: LocateSettings, r
     safe = jnp.minimum(idx, q.shape[0] - 1)
 
     def one(q_p, st_p, scale, skip):
-        pix, mask, data = _patches(
-            views, total, st_p, q_p[3], q_p[4], settings.radius, settings.pixel_area
+        if search is None:
+            pix, mask, data = _patches(
+                views, total, st_p, q_p[3], q_p[4], settings.radius, settings.pixel_area
+            )
+            start = q_p
+        else:  # the patch around the searched start, the particle's current image put back
+            start = depth_search(projector, uv, search, q_p, views - total, settings, resample)
+            pix = patch_pixels(project_views(projector, uv, start[:3], resample), settings.radius)
+            mask = inside(pix, views.shape[1:])
+            data = sample(views - total, pix) + own_image(pix, st_p, q_p, settings) * mask
+        fn = _residual_fn(
+            projector, uv, resample, pix, mask, data, start, scale, settings.pixel_area
         )
-        fn = _residual_fn(projector, uv, resample, pix, mask, data, q_p, scale, settings.pixel_area)
         y0 = jnp.zeros(5, jnp.float32)
         y = optx.least_squares(fn, solver, y0, max_steps=settings.iterations, throw=False).value
-        new = q_p + jnp.concatenate([jnp.clip(y[:3], -1.0, 1.0), y[3:]]) * scale
+        new = start + jnp.concatenate([jnp.clip(y[:3], -1.0, 1.0), y[3:]]) * scale
         new = jnp.concatenate([new[:3], jnp.maximum(new[3:4], 0.0), jnp.clip(new[4:], lo, hi)])
         return jnp.where(skip, q_p, new)
 
@@ -227,9 +239,10 @@ def _start(views, uv, projector, xyz0, intensity0, settings: LocateSettings, res
 
 
 @eqx.filter_jit
-def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resample: int):
-    """``settings.sweeps`` sweeps over the ``n_colours`` colour groups ``(C, G)``, then the
-    covariance, support and culling."""
+def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resample, centre):
+    """``settings.sweeps`` sweeps over the ``n_colours`` colour groups ``(C, G)`` (the first
+    from the depth search, when ``settings.search_samples`` > 0: ``centre`` is the centre
+    view's index), then the covariance, support and culling."""
     scales = jax.vmap(lambda p, i: _scales(projector, uv, p, resample, i, settings.sigma_px))(
         xyz0, i_ref
     )
@@ -237,17 +250,20 @@ def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resa
     sig0 = jnp.broadcast_to(settings.sigma_px, i_ref.shape)
     q = jnp.concatenate([xyz0, jnp.where(dup, 0.0, i_ref)[:, None], sig0[:, None]], axis=1)
 
-    def sweep(_, q):
+    def sweep(_, q, search=None):
         return lax.fori_loop(
             0,
             n_colours,
             lambda c, q: _fit_group(
-                q, groups[c], views, uv, projector, scales, settings, resample, dup
+                q, groups[c], views, uv, projector, scales, settings, resample, dup, search
             ),
             q,
         )
 
-    q = lax.fori_loop(0, settings.sweeps, sweep, q)
+    first = 0
+    if settings.search_samples > 0:
+        q, first = sweep(0, q, centre), 1
+    q = lax.fori_loop(first, settings.sweeps, sweep, q)
     return _finish(q, views, uv, projector, scales, settings, resample, dup)
 
 
@@ -313,6 +329,7 @@ def refine_particles(
     order = np.argsort(-np.asarray(i_ref), kind="stable")
     groups = colour_groups(np.asarray(st), order, 2 * settings.radius + 2)
     n_colours = jnp.asarray(int(np.sum(np.any(groups < n, axis=1))), jnp.int32)
-    return _refine(
-        v, uv, projector, xyz0, i_ref, jnp.asarray(groups), n_colours, settings, int(resample)
-    )
+    centre = int(np.argmin(np.sum(np.asarray(uv) ** 2, axis=1)))  # the view nearest u = v = 0
+    groups = jnp.asarray(groups)
+    r = int(resample)
+    return _refine(v, uv, projector, xyz0, i_ref, groups, n_colours, settings, r, centre)

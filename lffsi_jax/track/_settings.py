@@ -13,6 +13,7 @@ from lffsi_jax.flow._mart_settings import check, f32
 
 OWNER = "locate settings"
 COVARIANCES = ("views", "noise")
+SEARCH_MM, SEARCH_SAMPLES = 3.0, 0
 
 
 class LocateSettings(eqx.Module):
@@ -37,6 +38,10 @@ class LocateSettings(eqx.Module):
         decoded from raw frames, where a view pixel is one lenslet's light) instead of sampling
         it at the pixel centre (False: point-sampled views such as ``flow.particle_views``);
         static.
+    search_mm: half-range of the depth search along each particle's centre-view line of sight
+        before the fit (``_search.py``), mm, > 0 (traced).
+    search_samples: samples of that search, coarse and again fine (static; 0: no search, the
+        fit starts at the given positions).
     covariance: ``"views"`` (default: cluster-robust over the views, holds model mismatch and
         neighbours' leftover light) or ``"noise"`` (``(JᵀJ)⁻¹ s²``, pixel noise only); static.
     """
@@ -46,12 +51,14 @@ class LocateSettings(eqx.Module):
     support: Float[ArrayLike, ""]
     min_light: Float[ArrayLike, ""]
     sweeps: Int[ArrayLike, ""]
+    search_mm: Float[ArrayLike, ""]
     min_separation_vox: int = eqx.field(static=True)
     radius: int = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
     min_views: int = eqx.field(static=True)
     pixel_area: bool = eqx.field(static=True)
     covariance: str = eqx.field(static=True)
+    search_samples: int = eqx.field(static=True)
 
     def __init__(
         self,
@@ -67,17 +74,21 @@ class LocateSettings(eqx.Module):
         min_views: int = 0,
         pixel_area: bool = False,
         covariance: str = "views",
+        search_mm=SEARCH_MM,
+        search_samples: int = SEARCH_SAMPLES,
     ):
         check("threshold", threshold, lambda v: 0 < v < 1, "in (0, 1)", OWNER)
         check("sigma_px", sigma_px, lambda v: v > 0, "> 0 lenslets", OWNER)
         check("support", support, lambda v: 0 < v <= 1, "in (0, 1]", OWNER)
         check("min_light", min_light, lambda v: 0 <= v < 1, "in [0, 1)", OWNER)
+        check("search_mm", search_mm, lambda v: v > 0, "> 0 mm", OWNER)
         check("sweeps", sweeps, lambda v: v >= 1 and v == int(v), "an integer ≥ 1", OWNER)
         ints = (
             ("min_separation_vox", min_separation_vox, 1),
             ("radius", radius, 1),
             ("iterations", iterations, 1),
             ("min_views", min_views, 0),
+            ("search_samples", search_samples, 0),
         )
         for name, n, lo in ints:
             if int(n) != n or n < lo:
@@ -87,6 +98,7 @@ class LocateSettings(eqx.Module):
         self.min_separation_vox, self.radius = int(min_separation_vox), int(radius)
         self.sweeps = jnp.asarray(sweeps, jnp.int32).reshape(())
         self.iterations, self.min_views = int(iterations), int(min_views)
+        self.search_mm, self.search_samples = f32(search_mm), int(search_samples)
         if not isinstance(pixel_area, (bool, np.bool_)):
             raise ValueError(f"{OWNER}: pixel_area must be True or False, got {pixel_area!r}")
         self.pixel_area = bool(pixel_area)
