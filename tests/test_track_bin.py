@@ -79,6 +79,21 @@ def test_a_bridged_four_frame_track_fills_a_bin():
     np.testing.assert_allclose(bins.velocity[3][bins.count[3] > 0][0], v, atol=1e-12)
 
 
+def test_outer_cells_reach_the_volume():
+    # lffsi run's bridged track lay at y = -1.59 mm: outside the cells around its PIV vectors
+    # (y -0.9, 0, 0.9: faces ±1.35) but inside the volume (±1.8) their windows cover
+    pos = np.full((1, 5, 3), np.nan)
+    pos[0, 3:] = [[-1.58, -1.60, -0.98], [-1.15, -1.59, -0.78]]
+    tracks = Tracks(pos, np.ones(5, int))
+    grid = (np.array([-1.35, -0.45, 0.45, 1.35]), np.array([-0.9, 0.0, 0.9]), np.array([0.0]))
+    assert bin_tracks(tracks, grid).count.sum() == 0
+    box = [[-2.4, 2.4], [-1.8, 1.8], [-2.0, 2.0]]
+    bins = bin_tracks(tracks, grid, bounds=box)
+    assert bins.count[3, 0, 0, 0] == 1 and bins.count.sum() == 1  # the corner cell
+    np.testing.assert_allclose(bin_edges(grid[1], (-1.8, 1.8)), [-1.8, -0.45, 0.45, 1.8])
+    np.testing.assert_allclose(bin_edges(grid[1], (-1.0, 1.0)), [-1.35, -0.45, 0.45, 1.35])
+
+
 def test_bad_grid_is_refused(rng):
     tracks, _ = _tracks(rng, n=5)
     with pytest.raises(ValueError, match="x, y, z"):

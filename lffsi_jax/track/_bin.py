@@ -29,16 +29,21 @@ class TrackBins(eqx.Module):
             return np.where(c[..., None] > 0, s / c[..., None], np.nan), c
 
 
-def bin_edges(centres: NumArray) -> np.ndarray:
+def bin_edges(centres: NumArray, span: tuple[float, float] | NumArray | None = None) -> np.ndarray:
     """(n + 1,) faces of the cells around sorted ``centres`` (n,): the midpoints, and half a
-    spacing beyond the ends (a single centre: ±0.5 mm)."""
+    spacing beyond the ends (a single centre: ±0.5 mm), or out to ``span = (lo, hi)`` mm where
+    that lies farther (the volume the PIV windows cover)."""
     c = np.asarray(centres, float)
     if c.size == 1:
-        return np.array([c[0] - 0.5, c[0] + 0.5])
-    if np.any(np.diff(c) <= 0):
-        raise ValueError(f"bin centres must increase strictly, got {c}")
-    mid = 0.5 * (c[1:] + c[:-1])
-    return np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]])
+        e = np.array([c[0] - 0.5, c[0] + 0.5])
+    else:
+        if np.any(np.diff(c) <= 0):
+            raise ValueError(f"bin centres must increase strictly, got {c}")
+        mid = 0.5 * (c[1:] + c[:-1])
+        e = np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]])
+    if span is not None:
+        e[0], e[-1] = min(e[0], float(span[0])), max(e[-1], float(span[1]))
+    return e
 
 
 def _axes(grid):
@@ -54,7 +59,7 @@ def _axes(grid):
     return x, y, z
 
 
-def bin_tracks(tracks: Tracks, grid, *, min_length: int = 2) -> TrackBins:
+def bin_tracks(tracks: Tracks, grid, *, min_length: int = 2, bounds=None) -> TrackBins:
     """Mean track velocity per bin and frame pair on the PIV grid.
 
     Args:
@@ -63,6 +68,9 @@ def bin_tracks(tracks: Tracks, grid, *, min_length: int = 2) -> TrackBins:
         grid: anything with x, y, z vector coordinates (mm): a ``flow.VectorField``, a
             ``flow.nc`` Dataset, or a tuple ``(x, y, z)``; the bins are the cells around them.
         min_length: only tracks at least this many frames long (shorter ones: likely ghosts).
+        bounds: optional ``[[x0, x1], [y0, y1], [z0, z1]]`` mm, the volume: the outer cells
+            reach its faces (a PIV vector stands for its whole window, which reaches them; the
+            half spacing beyond the outer vectors alone leaves the volume's shell unbinned).
 
     Returns:
         :class:`TrackBins` (points outside the grid's cells are dropped).
@@ -74,8 +82,9 @@ def bin_tracks(tracks: Tracks, grid, *, min_length: int = 2) -> TrackBins:
     shape = (z.size, y.size, x.size)
     ok = np.all(np.isfinite(pos), -1) & np.all(np.isfinite(vel), -1)
     idx = []
+    span = np.asarray(bounds, float).reshape(3, 2) if bounds is not None else [None] * 3
     for k, centres in enumerate((x, y, z)):
-        e = bin_edges(centres)
+        e = bin_edges(centres, span[k])
         i = np.searchsorted(e, pos[..., k], side="right") - 1
         i = np.where(pos[..., k] == e[-1], e.size - 2, i)  # the last face belongs to the grid
         ok &= (i >= 0) & (i < centres.size)

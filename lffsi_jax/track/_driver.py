@@ -211,6 +211,6 @@ def reconstruct_tracks(
         axes = piv_axes(fs)
     else:
         axes = flow.fields[0] if hasattr(flow, "fields") else flow
-    bins = bin_tracks(tracks, axes, min_length=settings.link.min_length)
+    bins = bin_tracks(tracks, axes, min_length=settings.link.min_length, bounds=np.c_[lo, hi])
     stats = tracks.statistics(settings.link.min_length)
     return TrackResult(tracks, bins, positions, stats, settings)
