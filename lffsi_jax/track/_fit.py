@@ -9,6 +9,8 @@ their current parameters, one colour group at a time (``_colour.py``: particles 
 cannot overlap in any view and are fitted at once, vmapped; brightest first), which makes the
 sweeps a block coordinate descent on the joint misfit: duplicates and overlapping neighbours
 cannot oscillate, and a candidate whose light is taken by a brighter one fades and is culled.
+With ``settings.search_samples`` > 0 the first sweep starts each fit from a depth search along
+the particle's centre-view line of sight (``_search.py``).
 The fit works in scaled parameters (one
 unit = one view pixel of image motion, per axis; intensity and σ in units of their start), so
 the damping treats every parameter alike. The covariance of the position comes
