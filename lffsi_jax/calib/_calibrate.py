@@ -16,6 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from lffsi_jax._types import FloatLike, NumArray
+from lffsi_jax.calib._centres import PER_LENS_PX, lens_offset_px, per_lens_grid
 from lffsi_jax.calib._diagnose import failure_message, first_reason, result_json
 from lffsi_jax.calib._dlfc import DLFC, FitReport, IllConditionedFit, default_z_order, fit_dlfc
 from lffsi_jax.calib._pipeline import (
@@ -30,6 +31,7 @@ from lffsi_jax.calib._target import Target
 from lffsi_jax.lightfield import KERNELS, aperture_radius, fit_grid, perspective_views
 from lffsi_jax.optics import Camera
 
+CENTRES = ("auto", "lattice", "per lens")
 _WHITE_FLOOR = 0.05  # lit: white-image views above this fraction of their mean (as the decoder)
 _OUTLIER = (6.0, 0.25)  # outliers: error > max(factor × median error, floor lenslets)
 
@@ -55,7 +57,11 @@ class CalibrationResult(NamedTuple):
         :class:`FitReport` (over the inliers). correspondences: all observations (n, ·);
         outliers: (n,) bool, those left out of the final fit. uv: (k, 2) perspectives, px;
         radius: their radius, px. order, z_order: DLFC degrees. depths: a
-        :class:`DepthReport` per target position. message: "" or the error.
+        :class:`DepthReport` per target position. message: "" or the error. view_kernel,
+        aperture_radius_px: how the views were sampled. centres: ``"lattice"`` or ``"per
+        lens"``, the microimage centres decoded with; lens_offset_px: RMS per axis of the
+        measured centres about the lattice model (``_centres``); tried: (centres, RMS) of each
+        set of centres fitted.
     """
 
     grid: object
@@ -71,6 +77,9 @@ class CalibrationResult(NamedTuple):
     message: str = ""
     view_kernel: str = "bilinear"
     aperture_radius_px: float | None = None
+    centres: str = "lattice"
+    lens_offset_px: float = 0.0
+    tried: tuple = ()
 
     def calibration(self, camera_toml: str = "", provenance: dict | None = None):
         """The result as the stages use it: the :class:`Calibration` that ``save_calibration``
@@ -97,7 +106,9 @@ class CalibrationResult(NamedTuple):
             f"lenslet grid: {g.n_s} × {g.n_t} {g.kind}, pitch {float(g.pitch_px):.3f} px; "
             f"{len(self.uv)} perspectives (|uv| ≤ {self.radius:g} px); DLFC order {self.order}"
             f"{f' + depth terms to {self.z_order}' if self.z_order else ''}, "
-            f"condition number {r.condition_number:.3g}",
+            f"condition number {r.condition_number:.3g}; {self.view_kernel} views at "
+            f"{self.centres} centres (measured centres {self.lens_offset_px:.3f} px RMS off the "
+            "lattice)",
             "reprojection RMS (lenslets = perspective-view pixels):",
             "    z_mm    points    rms",
         ]
@@ -112,6 +123,12 @@ class CalibrationResult(NamedTuple):
                     f"z = {d.z_mm:+.3f} mm: {int((d.views.used == 0).sum())} of {len(self.uv)} "
                     f"views dropped ({first_reason(d.views, self.uv)})"
                 )
+        if len(self.tried) > 1:
+            lines.append(
+                "RMS with "
+                + ", ".join(f"{c} centres {e:.4f}" for c, e in self.tried)
+                + f"; used {self.centres}"
+            )
         if self.outliers.any():
             lines.append(f"{int(self.outliers.sum())} outlier correspondences left out of the fit")
         return "\n".join(lines)
@@ -142,6 +159,7 @@ def calibrate(
     name: str = "white image",
     min_dots: int = 5,
     view_kernel: str = "bilinear",
+    centres: str = "auto",
 ) -> CalibrationResult:
     """Fit the lenslet grid to ``white`` and the DLFC polynomial to the dot-target images.
 
@@ -154,13 +172,23 @@ def calibrate(
             u² + v² ≤ R² px (default min(5, 0.4 × microimage pitch)). name: the white image's
             name in messages. min_dots: fewest dots a view must show. view_kernel: how the
             target views are sampled (``lightfield.KERNELS``; stored in the calibration, which
-            the surface stage uses to place its own views).
+            the surface stage uses to place its own views). ``"gaussian"`` averages ~6 pixels
+            per view sample where bilinear takes 1–4: on the 14 px-per-lenslet Table-1 camera
+            the dot centroids' noise, which is the reprojection RMS, drops by 30 % (hexagonal
+            0.052 → 0.037); on 10.5 px microimages its taper reaches the views and nothing is
+            gained (RESULTS.md, "Calibration RMS decomposed").
+
+    ``centres``: the microimage centres decoded with, ``"lattice"`` (the lattice model's),
+    ``"per lens"`` (each lens's own) or ``"auto"``: per lens where the measured centres leave
+    the model by more than 0.1 px RMS and fit the dots better (``_centres``).
 
     Raises:
         CalibrationError (a ValueError) with the partial result.
     """
     if view_kernel not in KERNELS:
         raise CalibrationError(f"view_kernel must be one of {tuple(KERNELS)}, got {view_kernel!r}")
+    if centres not in CENTRES:
+        raise CalibrationError(f"centres must be one of {CENTRES}, got {centres!r}")
     white = _image(white, name)
     dark = None if dark is None else _image(dark, "dark image", white.shape)
     empty = Correspondences(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
@@ -178,6 +206,7 @@ def calibrate(
             DepthReport(str(f), z, None, 0, "not reached")
             for f, z in zip(target.files, target.z_mm, strict=True)
         ),
+        view_kernel=view_kernel,
     )
     if len(target_images) != len(target.files):
         raise CalibrationError(
@@ -201,13 +230,39 @@ def calibrate(
         raise CalibrationError(
             f"uv_radius must be at least 1 px, got {radius}", partial._replace(grid=grid)
         )
-    uv = view_grid(radius)
+    partial = partial._replace(uv=view_grid(radius), radius=radius)
+    offset = lens_offset_px(grid)
+    tried = {
+        "lattice": ("lattice",),
+        "per lens": ("per lens",),
+        "auto": ("lattice", "per lens") if offset > PER_LENS_PX else ("lattice",),
+    }[centres]
+    grids = [(c, grid if c == "lattice" else per_lens_grid(grid)) for c in tried]
+    fits, first_error = [], None
+    for which, g in grids:  # per-lens centres only if they fit the dots better (_centres)
+        try:
+            res = _measure(
+                g, partial, white, dark, target_images, target, camera, min_dots, z_order
+            )
+        except CalibrationError as err:
+            first_error = first_error or err
+            continue
+        fits.append(res._replace(centres=which, lens_offset_px=offset))
+    if not fits:
+        raise first_error
+    tried = tuple((r.centres, float(r.report.rms)) for r in fits)
+    return min(fits, key=lambda r: r.report.rms)._replace(tried=tried)
+
+
+def _measure(grid, partial, white, dark, images, target, camera, min_dots, z_order):
+    """Decode every target image on ``grid``, find and index its dots, fit the DLFC."""
+    uv, kernel = partial.uv, partial.view_kernel
     geo = view_geometry(camera, grid)
     wv = np.asarray(perspective_views(white, grid, uv, dark=dark)[0])
     lit = wv > _WHITE_FLOOR * wv.mean()
     depths, corr = [], []
-    for f, z, img in zip(target.files, target.z_mm, target_images, strict=True):
-        views, st = perspective_views(img, grid, uv, dark=dark, white=white, kernel=view_kernel)
+    for f, z, img in zip(target.files, target.z_mm, images, strict=True):
+        views, st = perspective_views(img, grid, uv, dark=dark, white=white, kernel=kernel)
         c, diag = view_correspondences(
             np.asarray(views),
             np.asarray(st),
@@ -230,13 +285,11 @@ def calibrate(
         grid=grid,
         correspondences=c,
         outliers=np.zeros(len(c.xyz), bool),
-        uv=uv,
-        radius=radius,
         depths=tuple(depths),
-        view_kernel=view_kernel,
         aperture_radius_px=float(aperture_radius(white if dark is None else white - dark, grid)),
     )
     n_used = len({d.z_mm for d in depths if not d.dropped})
+    order = partial.order
     z_order = default_z_order(order, n_used) if z_order is None else int(z_order)
     result = result._replace(z_order=z_order)
     need = max(order, z_order) + 1

@@ -49,6 +49,20 @@ def _noise(v, lit, bg, fg):
     return np.maximum(np.nan_to_num(sigma), 1e-3 * np.abs(np.nan_to_num(fg - bg))) + 1e-6
 
 
+def _local_background(v, lit, grown, idx, bg, kk):
+    """(k, T, S) background under each blob of ``grown`` (labels ``idx``): the median of the
+    lit pixels in the 2-px ring around it; the view's level ``bg`` where the ring is empty."""
+    outer = grown
+    for _ in range(2):
+        outer = np.where(outer > 0, outer, ndimage.grey_dilation(outer, footprint=_PLANE))
+    ring = np.where((grown == 0) & lit, outer, 0)
+    view = np.rint(ndimage.mean(kk, grown, idx)).astype(int)
+    local = np.asarray(ndimage.median(v, ring, idx), np.float64)
+    fallback = np.asarray(bg, np.float64).reshape(-1)[view]
+    level = np.concatenate([[0.0], np.where(np.isfinite(local), local, fallback)])
+    return level[grown]
+
+
 def detect_dots(
     views: NumArray,
     st_coords: NumArray,
@@ -68,7 +82,9 @@ def detect_dots(
     ``spike`` × the
     contrast and 6 noise σ: hot or dead pixels) are clipped to their neighbours first. Pixels
     above halfway between background and dot level form the blobs (4-connected per view); the
-    centroid weights are the background-subtracted values over each blob grown by ``grow`` px.
+    centroid weights are the values over each blob grown by ``grow`` px less the blob's own
+    background (the median of the lit ring 1–2 px beyond: a card smaller than the view, or
+    uneven light, leaves no pedestal under a dot's window).
     Dropped: blobs within 2 px of an unlit pixel or the view border, blobs under ``min_area``
     px or over ``max_area_ratio`` × the view's median blob area (card edges, merged dots), and
     every blob of a view whose contrast is below ``min_contrast`` × the noise.
@@ -110,9 +126,9 @@ def detect_dots(
     grown = labels
     for _ in range(grow):
         grown = np.where(grown > 0, grown, ndimage.grey_dilation(grown, footprint=_PLANE))
-    w = np.clip(v - bg, 0, None) * (grown > 0) * lit
     idx = np.arange(1, n + 1)
     kk, ii, jj = np.indices(v.shape, dtype=np.float64)
+    w = np.clip(v - _local_background(v, lit, grown, idx, bg, kk), 0, None) * (grown > 0) * lit
     sw = ndimage.sum_labels(w, grown, idx)
     ci = ndimage.sum_labels(w * ii, grown, idx) / np.maximum(sw, 1e-12)
     cj = ndimage.sum_labels(w * jj, grown, idx) / np.maximum(sw, 1e-12)

@@ -1,0 +1,157 @@
+"""The calibration's view sampling and microimage centres (RESULTS.md, "Calibration RMS
+decomposed"): the reprojection RMS is the dot centroids' noise, which the Gaussian view kernel
+lowers by averaging ~6 pixels per view sample (bilinear: 1–4); a jittered lenslet array is
+decoded at each lens's own centre. References: ``optics.project`` of the rendering camera (the
+fitted DLFC must reproduce it) and, for the centres, the lattice model plus its residual.
+
+Scenes: the Table-1 camera at 10.5 px per lenslet, 26×24 (hexagonal) / 26×20 (rectangular)
+lenslets, 0.6 mm dot pitch, 5 depths in ±10 mm, 8 rays per pixel, read and shot noise.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lffsi_jax import optics as o
+from lffsi_jax import synth
+from lffsi_jax.calib import Target, calibrate, detect_dots, dlfc_map
+from lffsi_jax.calib._centres import lens_offset_px, per_lens_grid
+from lffsi_jax.lightfield import STATUS, LensletGrid
+
+PITCH, DIAM, DEPTHS, SPP = 0.6, 0.35, (-10.0, -5.0, 0.0, 5.0, 10.0), 8
+
+
+def _camera(kind, crop, jitter=0.0):
+    full = o.imperx_b6620(kind)
+    full = full.replace(pixel_pitch=full.lattice.pitch * full.microimage_scale * full.relay / 10.5)
+    cam = o.crop(full, *crop)
+    if jitter:
+        lat = cam.lattice
+        z = np.random.default_rng(5).standard_normal((lat.n_t, lat.n_s, 2))
+        lat = o.Lattice(
+            lat.kind,
+            lat.n_s,
+            lat.n_t,
+            lat.pitch,
+            lat.rotation,
+            lat.offset,
+            jitter=np.clip(z, -3, 3) * jitter * float(lat.pitch),
+        )
+        return cam, cam.replace(lattice=lat)
+    return cam, cam
+
+
+def _scene(kind, crop, jitter=0.0):
+    """(nominal camera, white, target images, target) with sensor noise."""
+    nominal, cam = _camera(kind, crop, jitter)
+    key, rng = jax.random.key(3), np.random.default_rng(0)
+    read = lambda im: synth.sensor_readout(im, rng, offset=10.0, read_noise=2.0)  # noqa: E731
+    white = 3000.0 * o.render_surface(
+        cam, synth.Plate(0.0, synth.UniformTexture()), key, samples_per_pixel=16
+    )
+    dots = synth.DotGridTexture(PITCH, DIAM)
+    images = [
+        read(
+            2500.0
+            * np.asarray(
+                o.render_surface(
+                    cam, synth.Plate(z, dots), jax.random.fold_in(key, i), samples_per_pixel=SPP
+                )
+            )
+        )
+        for i, z in enumerate(DEPTHS)
+    ]
+    files = tuple(Path(f"calib/z{z:+.3f}.tif") for z in DEPTHS)
+    target = Target(PITCH, DIAM, False, files, DEPTHS, Path("target.toml"))
+    dark = read(np.zeros_like(np.asarray(white)))
+    return nominal, cam, read(np.asarray(white)), images, target, dark
+
+
+def _model_rms(res, cam) -> float:
+    """Fitted DLFC − ``optics.project`` over the observed points, lenslets (a whole-lenslet
+    renumbering of the grid removed)."""
+    c = res.correspondences
+    pred = np.asarray(dlfc_map(res.dlfc, c.xyz, c.uv))
+    true = np.asarray(
+        jax.vmap(o.project, (None, 0, 0))(
+            cam, jnp.asarray(c.xyz, jnp.float32), jnp.asarray(c.uv, jnp.float32)
+        )
+    )
+    d = pred - true
+    return float(np.sqrt(np.mean(np.sum((d - np.rint(d.mean(0))) ** 2, -1))))
+
+
+def test_jittered_lenslets_are_decoded_at_their_own_centres():
+    """2 % lenslet jitter: the lattice-model centres sample every lens at the wrong (u, v)."""
+    nominal, cam, white, images, target, dark = _scene("rectangular", (26, 20), jitter=0.02)
+    res = calibrate(white, images, target, nominal, dark=dark)
+    print(res.summary(), "\nDLFC − project", _model_rms(res, cam))
+    rms = dict(res.tried)
+    assert res.centres == "per lens" and res.lens_offset_px > 0.1
+    # measured: lattice 0.051, per lens 0.038 (the noise floor of this scene, as without jitter)
+    assert rms["lattice"] > 0.045 and res.report.rms < 0.042
+    assert res.report.rms == rms["per lens"] and _model_rms(res, cam) < 0.03
+
+
+def _dot_views(offsets, card, pedestal):
+    """One 48×48 view: Gaussian dots (σ 1.2 px, peak 1000) 8 px apart at sub-pixel
+    ``offsets``, on a card of ``pedestal`` counts over rows/columns ``card`` (black beyond)."""
+    ii, jj = np.mgrid[0:48, 0:48].astype(float)
+    img = np.zeros((48, 48))
+    lo, hi = card
+    img[lo:hi, lo:hi] = pedestal
+    centres = []
+    for n, (a, b) in enumerate(offsets):
+        ci, cj = 20 + 8 * (n // 2) + a, 20 + 8 * (n % 2) + b
+        img += 1000.0 * np.exp(-0.5 * ((ii - ci) ** 2 + (jj - cj) ** 2) / 1.2**2)
+        centres.append((cj, ci))
+    t, s_ = np.mgrid[0:48, 0:48].astype(float)
+    return img[None], np.stack([s_, t], -1), np.array(centres)
+
+
+@settings(deadline=None, max_examples=15)
+@given(off=st.lists(st.tuples(st.floats(-0.5, 0.5), st.floats(-0.5, 0.5)), min_size=4, max_size=4))
+def test_dot_centroids_take_their_own_background(off):
+    """A card smaller than the view: the view's median is the black beyond the card, so a
+    view-wide background leaves the card's light under every dot's window, pulling each
+    centroid towards its window's centre (measured on 30 draws: up to 0.19 px with the view's
+    level, 0.028 px with each blob's own: what is left is the tails the window cuts)."""
+    views, st_coords, truth = _dot_views(off, (12, 36), pedestal=150.0)
+    dots = detect_dots(views, st_coords, min_contrast=3.0)
+    assert len(dots.view) == 4
+    d = np.linalg.norm(dots.st[:, None] - truth[None], axis=-1)
+    assert np.all(d.min(1) < 0.05)
+    flat, _, _ = _dot_views(off, (0, 48), pedestal=150.0)  # full card: the same centroids
+    same = detect_dots(flat, st_coords, min_contrast=3.0)
+    np.testing.assert_allclose(np.sort(same.st, 0), np.sort(dots.st, 0), atol=1e-3)
+
+
+@settings(deadline=None, max_examples=10)
+@given(seed=st.integers(0, 2**31 - 1), kind=st.sampled_from(["rectangular", "hexagonal"]))
+def test_per_lens_grid_is_model_plus_residual_on_ok_lenslets(seed, kind):
+    rng = np.random.default_rng(seed)
+    res = rng.normal(0, 0.3, (6, 7, 2))
+    status = np.where(rng.random((6, 7)) < 0.2, STATUS.index("dim"), STATUS.index("ok"))
+    g = LensletGrid(
+        kind,
+        (120, 140),
+        (10.0, 12.0),
+        [[14.0, 0.2], [-0.1, 12.1]],
+        n_s=7,
+        n_t=6,
+        residual=res,
+        status=status,
+    )
+    ok = status == STATUS.index("ok")
+    p = per_lens_grid(g)
+    model = np.asarray(g.model_centers())
+    want = np.where(ok[..., None], model + res, model)
+    np.testing.assert_allclose(np.asarray(p.centers), want, atol=1e-4)
+    assert abs(lens_offset_px(g) - np.sqrt(np.mean(res[ok] ** 2))) < 1e-5
+    assert lens_offset_px(p) == lens_offset_px(g)  # the residual stays the white's measurement
