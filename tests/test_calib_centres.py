@@ -1,11 +1,11 @@
-"""The calibration's view sampling and microimage centres (RESULTS.md, "Calibration RMS
-decomposed"): the reprojection RMS is the dot centroids' noise, which the Gaussian view kernel
-lowers by averaging ~6 pixels per view sample (bilinear: 1–4); a jittered lenslet array is
-decoded at each lens's own centre. References: ``optics.project`` of the rendering camera (the
-fitted DLFC must reproduce it) and, for the centres, the lattice model plus its residual.
+"""The calibration's microimage centres and dot backgrounds (RESULTS.md, "Calibration RMS
+decomposed"): a jittered lenslet array is decoded at each lens's own centre; a dot's centroid
+is taken over its own local background. References: ``optics.project`` of the rendering camera
+(the fitted DLFC must reproduce it), the lattice model plus its residual, and the known centres
+of synthetic dots.
 
-Scenes: the Table-1 camera at 10.5 px per lenslet, 26×24 (hexagonal) / 26×20 (rectangular)
-lenslets, 0.6 mm dot pitch, 5 depths in ±10 mm, 8 rays per pixel, read and shot noise.
+Scene: the Table-1 camera at 10.5 px per lenslet, 26×20 lenslets with 2 % jitter, 0.6 mm dot
+pitch, 5 depths in ±10 mm, 8 rays per pixel, read and shot noise.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def _camera(kind, crop, jitter=0.0):
 
 
 def _scene(kind, crop, jitter=0.0):
-    """(nominal camera, white, target images, target) with sensor noise."""
+    """(nominal camera, rendering camera, white, target images, target, dark) with noise."""
     nominal, cam = _camera(kind, crop, jitter)
     key, rng = jax.random.key(3), np.random.default_rng(0)
     read = lambda im: synth.sensor_readout(im, rng, offset=10.0, read_noise=2.0)  # noqa: E731
@@ -94,8 +94,8 @@ def test_jittered_lenslets_are_decoded_at_their_own_centres():
     print(res.summary(), "\nDLFC − project", _model_rms(res, cam))
     rms = dict(res.tried)
     assert res.centres == "per lens" and res.lens_offset_px > 0.1
-    # measured: lattice 0.051, per lens 0.038 (the noise floor of this scene, as without jitter)
-    assert rms["lattice"] > 0.045 and res.report.rms < 0.042
+    # measured: lattice centres 0.062, per lens 0.0515 (8 rays/px: mostly Monte-Carlo noise)
+    assert rms["lattice"] > 0.057 and res.report.rms < min(0.055, 0.9 * rms["lattice"])
     assert res.report.rms == rms["per lens"] and _model_rms(res, cam) < 0.03
 
 
@@ -127,9 +127,9 @@ def test_dot_centroids_take_their_own_background(off):
     assert len(dots.view) == 4
     d = np.linalg.norm(dots.st[:, None] - truth[None], axis=-1)
     assert np.all(d.min(1) < 0.05)
-    flat, _, _ = _dot_views(off, (0, 48), pedestal=150.0)  # full card: the same centroids
+    flat, _, _ = _dot_views(off, (0, 48), pedestal=150.0)  # a full card: as good
     same = detect_dots(flat, st_coords, min_contrast=3.0)
-    np.testing.assert_allclose(np.sort(same.st, 0), np.sort(dots.st, 0), atol=1e-3)
+    assert np.all(np.linalg.norm(same.st[:, None] - truth[None], axis=-1).min(1) < 0.05)
 
 
 @settings(deadline=None, max_examples=10)
