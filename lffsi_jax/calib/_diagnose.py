@@ -110,6 +110,9 @@ def result_json(r) -> dict:
             "n_t": int(g.n_t),
             "pitch_px": float(g.pitch_px),
             "rotation_deg": float(np.rad2deg(float(g.rotation))),
+            "centres": r.centres,
+            "lens_offset_px": _num(r.lens_offset_px),
+            "rms_by_centres": {c: _num(e) for c, e in r.tried},
         },
         "perspectives": {"radius_px": r.radius, "uv": np.asarray(r.uv).tolist()},
         "dlfc": None
