@@ -6,7 +6,12 @@ are not symmetric about the point (edges, corners, gaps, and points located at t
 windows' information centroids, which are not on a regular grid): on an inclined plate it
 flags good points by the dozen. Here each point's depth is compared with the least-squares
 plane z = a + b (x − x₀) + c (y − y₀) through its valid neighbours in the surrounding 5×5
-windows, normalised by the median absolute residual of those neighbours plus ``eps``.
+windows, normalised by the median absolute residual of those neighbours plus ``eps``, times
+√(1 + h): h = [(AᵀA)⁻¹]₀₀ is the leverage of the point for the plane fit A (the variance of the
+plane's prediction there over that of one depth), so a point at a corner or beside a gap, whose
+plane is extrapolated from neighbours on one side, is tested against the prediction's own
+uncertainty. Without it, one noisy neighbour tilting a sparse neighbourhood flagged the good
+corner points (a 4 × 6 window grid with 13 valid points: 3 of them, RESULTS.md).
 """
 
 from __future__ import annotations
@@ -34,8 +39,9 @@ def plane_outlier_test(
     valid: (n,) the points that take part; the others neither predict nor are tested.
     eps: the depth noise level, mm (scalar or per point, e.g. the triangulation σ_z).
     radius: neighbourhood half-width in windows (2: the 24 surrounding windows).
-    Returns ``(outlier, residual)``: points with fewer than 4 valid neighbours, or collinear
-    ones, are not tested (not outliers, residual NaN).
+    Returns ``(outlier, residual)``, residual = |z − plane| / ((spread + eps)·√(1 + h)); points
+    with fewer than 4 valid neighbours, or collinear ones, are not tested (not outliers,
+    residual NaN).
     """
     rows, cols = counts
     n = rows * cols
@@ -68,12 +74,15 @@ def plane_outlier_test(
     scale = jnp.maximum(jnp.max(jnp.abs(ata), axis=(-2, -1), keepdims=True), 1e-30)
     det = jnp.linalg.det(ata / scale)
     usable = (jnp.sum(ok, -1) >= 4) & (det > 1e-9)
-    coef = jnp.linalg.solve(jnp.where(usable[..., None, None], ata, jnp.eye(3)), atz[..., None])[
-        ..., 0
-    ]
+    e0 = jnp.broadcast_to(jnp.eye(3, dtype=xyz.dtype)[:, 0], atz.shape)
+    sol = jnp.linalg.solve(
+        jnp.where(usable[..., None, None], ata, jnp.eye(3)), jnp.stack([atz, e0], -1)
+    )
+    coef, leverage = sol[..., 0], sol[..., 0, 1]  # plane; [(AᵀA)⁻¹]₀₀
     fit = coef[..., 0:1] + coef[..., 1:2] * dx + coef[..., 2:3] * dy
     spread = jnp.nanmedian(jnp.where(ok, jnp.abs(z - fit), jnp.nan), axis=-1)
     eps = jnp.broadcast_to(jnp.asarray(eps, xyz.dtype), (n,)).reshape(rows, cols)
-    res = jnp.abs(centre[..., 2] - coef[..., 0]) / (spread + eps)
+    tol = (spread + eps) * jnp.sqrt(1.0 + jnp.maximum(leverage, 0.0))
+    res = jnp.abs(centre[..., 2] - coef[..., 0]) / tol
     res = jnp.where(usable & valid.reshape(rows, cols), res, jnp.nan).reshape(n)
     return jnp.where(jnp.isfinite(res), res > threshold, False), res
