@@ -141,3 +141,27 @@ def test_fill_is_exact_on_a_linear_ramp(a, b, shape, seed):
         bad[0, 1 + pick[1] // (n_s - 2), 1 + pick[1] % (n_s - 2)] = False  # keep them isolated
     out = np.asarray(jax.jit(fill_lenslets)(jnp.asarray(np.where(bad, -99.0, v)), jnp.asarray(bad)))
     np.testing.assert_allclose(out, v, atol=1e-4)
+
+
+@given(
+    line=st.sampled_from([(0, 1), (1, 0), (1, 1), (1, -1)]),
+    level=st.floats(0, 100),
+    step=st.floats(50, 1000),
+    seed=st.integers(0, 99),
+)
+def test_fill_follows_an_edge(line, level, step, seed):
+    """A bad sample on a straight edge (a speckle's rim at lenslet scale) along a row, a column
+    or a diagonal is filled from its own side: within 1 % of the step. The 3×3 mean the fill
+    replaced mixes both sides (3/8 to 5/8 of the step off)."""
+    n_t, n_s = 7, 8
+    t, s = np.mgrid[:n_t, :n_s]
+    rng = np.random.default_rng(seed)
+    t0, s0 = int(rng.integers(2, n_t - 2)), int(rng.integers(2, n_s - 2))
+    dt, ds = line
+    side = ds * (t - t0) - dt * (s - s0)  # 0 on the edge's line through (t0, s0)
+    v = np.where(side >= 0, level + step, level)[None].astype(np.float32)
+    bad = np.zeros((1, n_t, n_s), bool)
+    bad[0, t0, s0] = True
+    out = np.asarray(jax.jit(fill_lenslets)(jnp.asarray(np.where(bad, 0.0, v)), jnp.asarray(bad)))
+    assert abs(out[0, t0, s0] - v[0, t0, s0]) < 0.01 * step
+    np.testing.assert_array_equal(out[~bad], v[~bad])
