@@ -2,6 +2,7 @@
 does not make by default, each cell passing a stated accuracy or stopping with a named message.
 
     python benchmarks/robustness.py [--lattice rect hex] [--conditions NAME ...] [--stages ...]
+        [--noise-seeds N]
 
 Rows are conditions (synth config overrides: black level, dark subtraction, clipping, hot and
 dead pixels, fixed pattern, vignetting, distortion, microlens-array imperfections, ray sampling,
@@ -15,8 +16,11 @@ target variants), columns the stages:
   and ``structure.fit_surface`` (what ``lffsi surface`` writes) with that calibration;
   depth-error std in microlenses of the points and of the fitted surface at the points, per
   plate; the cell's value is the points' worst std / the paper's Fig. 4 value at that tilt
-  (bar: ≤ 1; the fitted surface's 32×32 nodes over ~100 points vary by ±50 % between runs, so
-  it is printed, not judged).
+  (bar: ≤ 1; the fitted surface's 32×32 nodes over the ~12 points of a 56×42 crop vary by
+  ±50 % between runs, so it is printed, not judged). The truth is in the calibration's frame,
+  the target's (``plate_truth``: with the grid rotated in its plane or the card tilted, the
+  world axes follow the card). ``--noise-seeds n`` repeats each plate with n draws of its
+  readout noise and rays (``sequence.noise_seed``): mean ± half the range.
 - ``flow``: a uniform shift (0.30, −0.15, 0.15) mm/frame and a vortex ring, two frames each,
   through ``flow.reconstruct_pairs``; error std per component in microlenses (bar 0.5).
 
@@ -28,6 +32,7 @@ that is not a ``ValueError`` is printed as ``RAW <type>`` — a bug.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import tempfile
 import time
@@ -194,55 +199,82 @@ def calibrate_stage(ds: Path) -> tuple:
     return ("pass" if rms < BARS["calibrate"] else "FAIL"), rms, f"dots z {np.std(dz):.2f} ml"
 
 
-def surface_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
-    from lffsi_jax.calib import load_calibration
-    from lffsi_jax.flow import object_lenslet_mm
+def plate_truth(p: np.ndarray, z0: float, tilt: float, target: dict) -> np.ndarray:
+    """The true depth Z (mm) of a plate (camera frame: z = z0 + x tan(tilt)) at the world
+    points ``p`` (m, 3), in the calibration's frame: the target's (X, Y along its grid, which
+    ``target.rotation_deg`` turns in the card plane; Z = the card's stated depth, the card tilted
+    by ``target.tilt_deg`` about y). Camera x of a world point: card coordinates (ξ, η) = the
+    grid axes turned back, x = ξ cos θ; the target's Z is z − x tan θ."""
+    phi = np.deg2rad(target.get("rotation_deg", 0.0))
+    theta = np.deg2rad(target.get("tilt_deg", 0.0))
+    xi = np.cos(phi) * p[:, 0] - np.sin(phi) * p[:, 1]
+    x = xi * np.cos(theta)
+    return z0 + x * (np.tan(np.deg2rad(tilt)) - np.tan(theta))
+
+
+def _plate_std(cal, ml, z0, tilt, target, ds) -> tuple[float, float]:
+    """(points, fitted) depth-error std (microlenses) of one plate data set."""
     from lffsi_jax.io.tiff import read_tiff
     from lffsi_jax.structure import fit_surface, reconstruct_frame, surface_settings
+
+    raw = read_tiff(ds / "frames" / "frame_00000.tif").astype(np.float32)
+    dark = read_tiff(ds / "dark.tif").astype(np.float32)
+    white = read_tiff(ds / "white.tif").astype(np.float32)
+    pc = reconstruct_frame(
+        raw,
+        cal,
+        surface_settings(cal),
+        jax.random.key(0),
+        dark=dark,
+        white=white,
+        name=str(ds / "frames" / "frame_00000.tif"),
+    )
+    v = np.asarray(pc.valid)
+    if v.sum() < 10:
+        raise Stop(f"plate {tilt:.0f}° at {z0:+.0f} mm: only {int(v.sum())} valid points")
+    p = np.asarray(pc.xyz)[v]
+    plane = plate_truth(p, z0, tilt, target)
+    points = float(np.std(p[:, 2] - plane)) / ml
+    hg, _ = fit_surface(pc)  # the fitted surface ``lffsi surface`` writes (smoothness-regularised)
+    fitted = float(np.std(np.asarray(hg(jax.numpy.asarray(p[:, :2]))) - plane)) / ml
+    return points, fitted
+
+
+def surface_stage(
+    lattice, crop, condition, cal_path: Path, tmp: Path, target=None, seeds=(None,)
+) -> tuple:
+    """Both plates with each noise seed (None: the data set's own draw; an int: another draw of
+    the readout noise and rays, ``sequence.noise_seed``): the cell is the worst plate's mean
+    points std / paper; each plate prints mean ± half the range over seeds (points/fitted)."""
+    from lffsi_jax.calib import load_calibration
+    from lffsi_jax.flow import object_lenslet_mm
 
     cal = load_calibration(cal_path)
     ml = object_lenslet_mm(cal)
     worst, parts = 0.0, []
     for z0, tilt in PLATES:
-        ds = _write(
-            _config(
-                lattice,
-                crop,
-                condition,
-                surface={
-                    "kind": "plate",
-                    "motion": "static",
-                    "z_mm": z0,
-                    "tilt_deg": tilt,
-                    "samples_per_pixel": 16,
-                },
-            ),
-            tmp / f"plate_{z0:+.0f}_{tilt:.0f}",
-        )
-        raw = read_tiff(ds / "frames" / "frame_00000.tif").astype(np.float32)
-        dark = read_tiff(ds / "dark.tif").astype(np.float32)
-        white = read_tiff(ds / "white.tif").astype(np.float32)
-        pc = reconstruct_frame(
-            raw,
-            cal,
-            surface_settings(cal),
-            jax.random.key(0),
-            dark=dark,
-            white=white,
-            name=str(ds / "frames" / "frame_00000.tif"),
-        )
-        v = np.asarray(pc.valid)
-        if v.sum() < 10:
-            raise Stop(f"plate {tilt:.0f}° at {z0:+.0f} mm: only {int(v.sum())} valid points")
-        p = np.asarray(pc.xyz)[v]
-        plane = z0 + p[:, 0] * np.tan(np.deg2rad(tilt))
-        points = float(np.std(p[:, 2] - plane)) / ml
-        hg, _ = fit_surface(
-            pc
-        )  # the fitted surface ``lffsi surface`` writes (smoothness-regularised)
-        fitted = float(np.std(np.asarray(hg(jax.numpy.asarray(p[:, :2]))) - plane)) / ml
-        worst = max(worst, points / FIG4[tilt])
-        parts.append(f"{points:.3f}/{fitted:.3f}")
+        runs = []
+        for seed in seeds:
+            seq = {"n_frames": 1, "seed": 3} | ({} if seed is None else {"noise_seed": seed})
+            plate = {"kind": "plate", "motion": "static", "z_mm": z0, "tilt_deg": tilt}
+            ds = _write(
+                _config(
+                    lattice,
+                    crop,
+                    condition,
+                    sequence=seq,
+                    surface=plate | {"samples_per_pixel": 16},
+                ),
+                tmp / f"plate_{z0:+.0f}_{tilt:.0f}_{seed}",
+            )
+            runs.append(_plate_std(cal, ml, z0, tilt, target or {}, ds))
+        pts, fit = np.asarray(runs).T
+        worst = max(worst, float(pts.mean()) / FIG4[tilt])
+        if len(runs) == 1:
+            parts.append(f"{pts[0]:.3f}/{fit[0]:.3f}")
+        else:
+            half = lambda a: 0.5 * float(a.max() - a.min())  # noqa: E731
+            parts.append(f"{pts.mean():.3f}±{half(pts):.3f}/{fit.mean():.3f}±{half(fit):.3f}")
     return ("pass" if worst <= 1.0 else "FAIL"), worst, ", ".join(parts)
 
 
@@ -343,7 +375,7 @@ def flow_stage(lattice, crop, condition, cal_path: Path, tmp: Path) -> tuple:
     return ("pass" if worst < BARS["flow"] else "FAIL"), worst, detail
 
 
-def run_cell(name: str, lattice: str, crop, stages, tmp: Path) -> dict:
+def run_cell(name: str, lattice: str, crop, stages, tmp: Path, seeds=(None,)) -> dict:
     cond = dict(CONDITIONS[name])
     only = cond.pop("stages", None)
     todo = [s for s in stages if only is None or s in only]
@@ -368,7 +400,8 @@ def run_cell(name: str, lattice: str, crop, stages, tmp: Path) -> dict:
     out["calibrate"] = _guard(lambda: calibrate_stage(ds))
     times.append(time.perf_counter() - t0 - sum(times))
     have_cal = (ds / "cal.npz").exists() and out["calibrate"][0] in ("pass", "FAIL")
-    for stage, fn in (("surface", surface_stage), ("flow", flow_stage)):
+    surface = functools.partial(surface_stage, target=target_cond, seeds=seeds)
+    for stage, fn in (("surface", surface), ("flow", flow_stage)):
         if stage not in todo:
             out[stage] = ("n/a", np.nan, "")
         elif stage in stages:
@@ -402,6 +435,13 @@ def main(argv=None) -> list:
         default=["calibrate", "surface", "flow"],
     )
     ap.add_argument("--crop", type=int, nargs=2, default=(56, 42), help="lenslets (n_s, n_t)")
+    ap.add_argument(
+        "--noise-seeds",
+        type=int,
+        default=1,
+        help="surface: draws of the plates' readout noise and rays per plate (1: the data set's "
+        "own; n: it and noise seeds 1 … n−1); the cell is the mean, ± half the range",
+    )
     args = ap.parse_args(argv)
     names = args.conditions or list(CONDITIONS)
     unknown = set(names) - set(CONDITIONS)
@@ -424,7 +464,8 @@ def main(argv=None) -> list:
     for lat in args.lattice:
         for name in names:
             with tempfile.TemporaryDirectory() as tmp:
-                r = run_cell(name, LATTICES[lat], args.crop, args.stages, Path(tmp))
+                seeds = (None, *range(1, args.noise_seeds))
+                r = run_cell(name, LATTICES[lat], args.crop, args.stages, Path(tmp), seeds)
             rows.append((lat, name, r))
             print(
                 f"| {lat} | {name} | "

@@ -44,6 +44,9 @@ class SequenceCfg(_Strict):
     n_frames: int = Field(default=10, ge=1)
     frame_rate_hz: float = Field(default=100.0, gt=0)
     seed: int = 0
+    # another draw of the readout noise and the rays of every image (white, dark, target,
+    # frames), the scene, camera and fixed pattern still those of ``seed``; None: ``seed``'s
+    noise_seed: int | None = None
 
 
 class ParticlesCfg(_Strict):

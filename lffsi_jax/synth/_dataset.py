@@ -250,9 +250,12 @@ def write_dataset(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     camera = build_camera(cfg, base)
-    key = jax.random.key(cfg.sequence.seed)
+    seq = cfg.sequence
+    key = jax.random.key(seq.seed)
     k_part, k_white, k_target, k_frames = jax.random.split(key, 4)
-    rng = np.random.default_rng(cfg.sequence.seed)
+    rng = np.random.default_rng(seq.seed if seq.noise_seed is None else [seq.seed, seq.noise_seed])
+    if seq.noise_seed is not None:  # other noise and rays, the same particles
+        k_white, k_target, k_frames = jax.random.split(jax.random.fold_in(key, seq.noise_seed), 3)
     written = camera if cfg.output.camera == "true" else build_camera(cfg, base, nominal=True)
     save_camera(written, out / "camera.toml")
     atomic_write_bytes(
