@@ -49,3 +49,35 @@ def test_sparse_plate_still_flags_a_real_outlier():
     xyz[16, 2] += 1.0
     out, _ = _test(xyz, valid)
     assert set(np.where(out)[0]) == {16}
+
+
+def _dark(tmp_path, noise_seed):
+    from lffsi_jax.io.tiff import read_tiff
+    from lffsi_jax.synth import SynthConfig, write_dataset
+
+    cfg = {
+        "camera": {"preset": "imperx_b6620", "lattice": "rectangular", "crop": [4, 4]},
+        "sequence": {"n_frames": 1, "seed": 3, "noise_seed": noise_seed},
+        "particles": None,
+        "flow": {"kind": "none"},
+        "surface": {"kind": "none"},
+        "target": {"enabled": False},
+        "output": {"components": False},
+        "sensor": {"read_noise_counts": 2.0, "dsnu_counts": 6.0, "white_samples_per_pixel": 1},
+    }
+    out = tmp_path / f"noise_{noise_seed}"
+    write_dataset(SynthConfig.model_validate(cfg), out, progress=False)
+    return read_tiff(out / "dark.tif").astype(np.float64)
+
+
+def test_noise_seed_redraws_the_noise_not_the_fixed_pattern(tmp_path):
+    """Two dark frames of one data set with noise seeds None and 1: their difference holds the
+    read noise only (variance 2·(2² + 1/12) counts², rounding included), the fixed pattern of
+    σ 6 counts (``dsnu_counts``, drawn from ``seed``) cancels; the same noise seed twice gives
+    the same frame."""
+    a, b = _dark(tmp_path, None), _dark(tmp_path, 1)
+    var = np.var(a - b) / 2
+    expect = 2.0**2 + 1 / 12
+    assert abs(var / expect - 1) < 5 * np.sqrt(2 / a.size), var  # variance sampling error, 5σ
+    assert np.var(a) > 5 * expect  # the pattern is there (6² ≫ 2²)
+    np.testing.assert_array_equal(_dark(tmp_path, 1), b)
