@@ -97,7 +97,9 @@ def main(argv=None) -> None:
         ("3D PIV pair (64→48→32→32)", piv["seconds"], piv),
     ]
     total = sum(s for _, s, _ in stages)
-    pp = 1.0 if np.isnan(p) else p
+    # Amdahl's model only for a measured 0 ≤ p ≤ 1 (else, e.g. 2 workers on 2 cores slower than
+    # one: each compiles its own programs on the cores XLA already uses, p = 1: ideal columns)
+    pp = p if 0.0 <= p <= 1.0 else 1.0
     cols = [n for n in args.workers if n > 1]
     head = " | ".join(f"{n} workers, h" for n in cols)
     n = args.frames
@@ -108,7 +110,7 @@ def main(argv=None) -> None:
         p_stage = 0.0 if task is None else pp  # POD is one streamed pass, not per-frame tasks
         scaled = " | ".join(f"{hours * ((1 - p_stage) + p_stage / n):.2f}" for n in cols)
         if task is None:
-            gpu_h = "(disk-bound)"
+            gpu_h = "–"
         else:
             scale = (it if "MART" in name else 1) * task["bytes"] / args.gpu_bandwidth
             gpu_h = f"{scale * task['seconds'] / task['bound'] * args.frames / 3600:.3f}"
@@ -117,7 +119,7 @@ def main(argv=None) -> None:
     pod_h = pod_s * args.frames / 3600
     scaled = " | ".join(f"{pod_h + (hours - pod_h) * ((1 - pp) + pp / n):.2f}" for n in cols)
     print(f"| **all stages** | {total:.3g} | {hours:.2f} | {scaled} | |")
-    print(f"\nparallel fraction p = {p:.2f} (1 → 2 Dask workers, built-in case)")
+    print(f"\nparallel fraction p = {p:.2f} (1 → 2 Dask workers, built-in case); model: {pp:.2f}")
 
 
 if __name__ == "__main__":
