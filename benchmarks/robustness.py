@@ -26,7 +26,9 @@ target variants), columns the stages:
 
 A cell reads ``pass <number>``, ``FAIL <number>`` (ran, missed the bar) or ``stop: <message>``
 (a clear error from the library: acceptable only where the condition is hopeless); an exception
-that is not a ``ValueError`` is printed as ``RAW <type>`` — a bug.
+that is not a ``ValueError`` is printed as ``RAW <type>`` — a bug. A surface FAIL names why:
+``unresolved`` (over the bar by less than the noise draws resolve, ``plate_verdict``) or its
+measured cause (``CAUSES``, each asserted by tests/test_robust_causes.py).
 """
 
 from __future__ import annotations
@@ -70,6 +72,10 @@ CONDITIONS: dict[str, dict] = {
     "cos⁴ vignetting": {"camera": {"natural_vignetting": True}},
     "gain 1.5 (white clipped)": {"sensor": {"gain": 1.5}},
     "radial distortion": {"camera": {"distortion_k1": 2e-3}},
+    "radial distortion, calibrate --order 4": {
+        "camera": {"distortion_k1": 2e-3},
+        "calibrate": {"order": 4},
+    },
     "MLA rotation 0.4°": {"camera": {"mla_rotation_deg": 0.4}},
     "13.7 px per lenslet": {"camera": {"pixels_per_lenslet": 13.7}},
     "lenslet jitter 2 %": {"camera": {"lenslet_jitter": 0.02}},
@@ -152,10 +158,11 @@ def _guard(fn):
         return "RAW", np.nan, f"{type(err).__name__}: {tb[:160]}"
 
 
-def calibrate_stage(ds: Path) -> tuple:
-    """``calib.calibrate`` + ``save_calibration`` (what ``lffsi calibrate`` runs), then the dots
-    triangulated back through the fitted DLFC: reprojection RMS (lenslets) and the dots' depth
-    error std (microlenses)."""
+def calibrate_stage(ds: Path, **options) -> tuple:
+    """``calib.calibrate`` + ``save_calibration`` (what ``lffsi calibrate`` runs; ``options``: a
+    condition's ``calibrate`` keywords, e.g. ``order=4``, the README's remedy for a distorting
+    lens), then the dots triangulated back through the fitted DLFC: reprojection RMS (lenslets)
+    and the dots' depth error std (microlenses)."""
     import jax.numpy as jnp
 
     from lffsi_jax import calib
@@ -171,6 +178,7 @@ def calibrate_stage(ds: Path) -> tuple:
         load_camera(ds / "camera.toml"),
         dark=dark,
         name=str(ds / "white.tif"),
+        **options,
     )
     calib.save_calibration(
         ds / "cal.npz",
@@ -240,18 +248,49 @@ def _plate_std(cal, ml, z0, tilt, target, ds) -> tuple[float, float]:
     return points, fitted
 
 
+def plate_verdict(draws, bar: float) -> tuple[str, str]:
+    """Judge one plate's points std over noise draws (microlenses) against ``bar``: ``pass``
+    when their mean is at or below it; ``FAIL`` when the mean is above the bar by more than two
+    standard errors of the mean over the draws (a measured fail); else ``FAIL`` with the named
+    message :data:`UNRESOLVED` (above the bar, but by less than the draws resolve: with 10–14
+    points per plate one draw's std varies by ~20 %, and the default's own 0° plate reads
+    0.121 ± 0.021 over 5 draws against the bar 0.123)."""
+    d = np.asarray(draws, float)
+    if d.mean() <= bar:
+        return "pass", ""
+    sem = d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else np.inf
+    return ("FAIL", "") if d.mean() - bar > 2.0 * sem else ("FAIL", UNRESOLVED)
+
+
+UNRESOLVED = "unresolved: over the bar by < 2 standard errors of the draws"
+# Cells that miss the bar for a measured cause (RESULTS.md, "Rect surface column, third pass");
+# each is asserted by tests/test_robust_causes.py.
+CAUSES = {
+    ("rectangular", "radial distortion"): (
+        "cause: the cubic DLFC does not follow the lens distortion (exact projections: "
+        "model error 3× order 4's); calibrate --order 4 (next row)"
+    ),
+    ("rectangular", "random ray sampling"): (
+        "cause: the renderer's 16 random rays per pixel carry 1.7× the Monte-Carlo noise of "
+        "its quasi-random pattern, as much as the sensor noise: a noisier image, not a camera"
+    ),
+}
+
+
 def surface_stage(
-    lattice, crop, condition, cal_path: Path, tmp: Path, target=None, seeds=(None,)
+    lattice, crop, condition, cal_path: Path, tmp: Path, target=None, seeds=(None,), name=""
 ) -> tuple:
     """Both plates with each noise seed (None: the data set's own draw; an int: another draw of
     the readout noise and rays, ``sequence.noise_seed``): the cell is the worst plate's mean
-    points std / paper; each plate prints mean ± half the range over seeds (points/fitted)."""
+    points std / paper, judged by :func:`plate_verdict` (a measured fail names its cause from
+    :data:`CAUSES` where one is known); each plate prints mean ± half the range over seeds
+    (points/fitted)."""
     from lffsi_jax.calib import load_calibration
     from lffsi_jax.flow import object_lenslet_mm
 
     cal = load_calibration(cal_path)
     ml = object_lenslet_mm(cal)
-    worst, parts = 0.0, []
+    worst, parts, status, notes = 0.0, [], "pass", set()
     for z0, tilt in PLATES:
         runs = []
         for seed in seeds:
@@ -270,12 +309,17 @@ def surface_stage(
             runs.append(_plate_std(cal, ml, z0, tilt, target or {}, ds))
         pts, fit = np.asarray(runs).T
         worst = max(worst, float(pts.mean()) / FIG4[tilt])
+        verdict, note = plate_verdict(pts, FIG4[tilt])
+        if verdict == "FAIL":
+            status = "FAIL"
+            notes.add(note or CAUSES.get((lattice, name), "cause not named yet"))
         if len(runs) == 1:
             parts.append(f"{pts[0]:.3f}/{fit[0]:.3f}")
         else:
             half = lambda a: 0.5 * float(a.max() - a.min())  # noqa: E731
             parts.append(f"{pts.mean():.3f}±{half(pts):.3f}/{fit.mean():.3f}±{half(fit):.3f}")
-    return ("pass" if worst <= 1.0 else "FAIL"), worst, ", ".join(parts)
+    detail = ", ".join(parts) + "".join(f"; {n}" for n in sorted(notes) if n)
+    return status, worst, detail
 
 
 def _flow_error(lattice, crop, condition, cal, tmp: Path, flow: dict, name: str) -> np.ndarray:
@@ -380,6 +424,7 @@ def run_cell(name: str, lattice: str, crop, stages, tmp: Path, seeds=(None,)) ->
     only = cond.pop("stages", None)
     todo = [s for s in stages if only is None or s in only]
     target_cond = cond.pop("target", {})
+    cal_options = cond.pop("calibrate", {})
     out = {}
     t0 = time.perf_counter()
     ds = tmp / "calib"
@@ -397,10 +442,10 @@ def run_cell(name: str, lattice: str, crop, stages, tmp: Path, seeds=(None,)) ->
     if made[0] != "pass":
         return {s: ("synth: " + made[0], np.nan, made[2]) for s in stages} | {"seconds": "0"}
     times = [time.perf_counter() - t0]
-    out["calibrate"] = _guard(lambda: calibrate_stage(ds))
+    out["calibrate"] = _guard(lambda: calibrate_stage(ds, **cal_options))
     times.append(time.perf_counter() - t0 - sum(times))
     have_cal = (ds / "cal.npz").exists() and out["calibrate"][0] in ("pass", "FAIL")
-    surface = functools.partial(surface_stage, target=target_cond, seeds=seeds)
+    surface = functools.partial(surface_stage, target=target_cond, seeds=seeds, name=name)
     for stage, fn in (("surface", surface), ("flow", flow_stage)):
         if stage not in todo:
             out[stage] = ("n/a", np.nan, "")

@@ -1,0 +1,139 @@
+"""The named outcomes of the robustness matrix's rect surface column (issue 13; RESULTS.md, "Rect
+surface column, third pass"): every surface cell that misses the bar says why, and each named
+cause is asserted here against an independent reference — the plate verdict over noise draws
+(``benchmarks/robustness.py``'s ``plate_verdict``), the renderer's random ray sampling against a
+many-ray render, and the cubic DLFC against exact projections of a distorting main lens.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lffsi_jax import optics as o
+from lffsi_jax.calib import dlfc_map, view_grid
+from lffsi_jax.calib._dlfc import fit_dlfc
+from lffsi_jax.synth import SynthConfig, build_camera
+from lffsi_jax.synth._dataset import build_surface
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import robustness as rob
+
+# 0° plate at −8 mm, points' std per noise draw (microlenses), 5 draws (RESULTS.md, third pass)
+DEFAULT_0 = [0.1123, 0.1107, 0.1099, 0.1202, 0.1518]
+PRNU_0 = [0.1658, 0.2710, 0.0792, 0.1886, 0.1222]
+DISTORTION_0 = [0.316, 0.350, 0.376]  # order-3 calibration, 3 draws (0.346 ± 0.030)
+
+
+def test_plate_verdict_names_what_the_draws_do_not_resolve():
+    bar = rob.FIG4[0.0]
+    assert rob.plate_verdict(DEFAULT_0, bar) == ("pass", "")  # mean 0.121
+    assert rob.plate_verdict(PRNU_0, bar) == ("FAIL", rob.UNRESOLVED)  # 0.165, sem 0.032
+    assert rob.plate_verdict(DISTORTION_0, bar) == ("FAIL", "")  # measured: its cause is named
+    assert rob.plate_verdict([0.2], bar) == ("FAIL", rob.UNRESOLVED)  # one draw resolves nothing
+    assert rob._cell(("FAIL", 1.3, "0.165±0.096/0.13; " + rob.UNRESOLVED)).endswith("draws)")
+
+
+@settings(deadline=None, max_examples=30)
+@given(
+    draws=st.lists(st.floats(0.05, 0.4), min_size=2, max_size=6),
+    shift=st.floats(0.0, 0.3),
+)
+def test_plate_verdict_is_monotone_in_the_error(draws, shift):
+    """A larger error never judges better: pass < unresolved FAIL < measured FAIL."""
+    rank = {("pass", ""): 0, ("FAIL", rob.UNRESOLVED): 1, ("FAIL", ""): 2}
+    a = rank[rob.plate_verdict(draws, 0.123)]
+    b = rank[rob.plate_verdict(np.asarray(draws) + shift, 0.123)]
+    assert b >= a
+
+
+def test_random_ray_sampling_is_a_noisier_image():
+    """The "random ray sampling" cell: 16 independent uniform rays per pixel against the
+    default quasi-random pattern, each against a 128-ray render of the same plate (0° at −8 mm,
+    the matrix's speckle, 6×5 lenslets): the random rays' Monte-Carlo error is ≥ 1.4× the
+    quasi pattern's and as large as the sensor's noise (read 2 counts + shot, 2000 counts per
+    unit radiance) — the condition is a noisier image, not a camera the pipeline mis-handles.
+    Measured on 12×10 lenslets: 0.0080 / 0.0046 (1.7×), sensor 0.0072 (radiance units)."""
+    cfg = SynthConfig.model_validate(
+        rob._config(
+            "rectangular",
+            (6, 5),
+            {},
+            surface={"kind": "plate", "motion": "static", "z_mm": -8.0, "tilt_deg": 0.0},
+        )
+    )
+    cam = build_camera(cfg)
+    surface = build_surface(cfg, cam, 0.0)
+    ref = np.asarray(o.render_surface(cam, surface, jax.random.key(1), samples_per_pixel=128))
+    lit = ref > 0.05 * ref.max()
+
+    def mc_error(sampling):
+        return np.mean(
+            [
+                np.sqrt(
+                    np.mean(
+                        (
+                            np.asarray(
+                                o.render_surface(
+                                    cam,
+                                    surface,
+                                    jax.random.key(10 + i),
+                                    samples_per_pixel=16,
+                                    sampling=sampling,
+                                )
+                            )
+                            - ref
+                        )[lit]
+                        ** 2
+                    )
+                )
+                for i in range(2)
+            ]
+        )
+
+    quasi, random = mc_error("quasi"), mc_error("random")
+    counts = cfg.surface.counts
+    sensor = np.sqrt(np.mean(2.0**2 + counts * ref[lit])) / counts
+    print(f"MC error: quasi {quasi:.4f}, random {random:.4f}; sensor noise {sensor:.4f}")
+    assert random > 1.4 * quasi
+    assert random > 0.8 * sensor > 0.8 * quasi
+
+
+def _fits(k1):
+    """(order-3 + z⁵, order-4) DLFC fit RMS (lenslets) to exact ``optics.project`` of dots on
+    the 56×42 Table-1 crop at the matrix's 7 depths, views |uv| ≤ 3 px."""
+    cfg = SynthConfig.model_validate(
+        rob._config("rectangular", (56, 42), {"camera": {"distortion_k1": k1}})
+    )
+    cam = build_camera(cfg)
+    uv = np.asarray(view_grid(3.0))
+    gx, gy = np.meshgrid(np.arange(-3.6, 3.7, 0.9), np.arange(-2.7, 2.8, 0.9))
+    xy = np.stack([gx.ravel(), gy.ravel()], -1)
+    xyz = np.concatenate([np.c_[xy, np.full(len(xy), z)] for z in range(-15, 16, 5)])
+    x, u = np.repeat(xyz, len(uv), 0), np.tile(uv, (len(xyz), 1))
+    s = np.asarray(
+        jax.vmap(o.project, (None, 0, 0))(cam, jnp.asarray(x, jnp.float32), jnp.asarray(u))
+    )
+    ok = np.all(np.isfinite(s), 1)
+    out = []
+    for order, z_order in ((3, 5), (4, 0)):
+        model, _ = fit_dlfc(x[ok], u[ok], s[ok], order=order, z_order=z_order)
+        e = np.asarray(dlfc_map(model, x[ok], u[ok])) - s[ok]
+        out.append(float(np.sqrt(np.mean(np.sum(e**2, -1)))))
+    return out
+
+
+def test_cubic_dlfc_misses_radial_distortion():
+    """The "radial distortion" cell (k1 = 2e-3 mm⁻², order-3 calibration): the cubic DLFC
+    cannot represent the distorting lens's projection, order 4 can (the README's remedy,
+    ``calibrate --order 4``); without distortion both reproduce it."""
+    cubic, quartic = _fits(2e-3)
+    plain3, plain4 = _fits(0.0)
+    print(f"k1 2e-3: order 3 {cubic:.4f}, order 4 {quartic:.4f}; k1 0: {plain3:.4f}, {plain4:.4f}")
+    assert cubic > 3.0 * quartic and cubic > 3.0 * plain3
