@@ -267,8 +267,8 @@ UNRESOLVED = "unresolved: over the bar by < 2 standard errors of the draws"
 # each is asserted by tests/test_robust_causes.py.
 CAUSES = {
     ("rectangular", "radial distortion"): (
-        "cause: the cubic DLFC does not follow the lens distortion (exact projections: "
-        "model error 3× order 4's); calibrate --order 4 (next row)"
+        "cause: the cubic DLFC does not follow the lens distortion (exact projections: model "
+        "error 0.011 lenslets, order 4 0.001); calibrate --order 4 (next row)"
     ),
     ("rectangular", "random ray sampling"): (
         "cause: the renderer's 16 random rays per pixel carry 1.7× the Monte-Carlo noise of "

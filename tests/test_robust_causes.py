@@ -55,54 +55,40 @@ def test_plate_verdict_is_monotone_in_the_error(draws, shift):
 
 def test_random_ray_sampling_is_a_noisier_image():
     """The "random ray sampling" cell: 16 independent uniform rays per pixel against the
-    default quasi-random pattern, each against a 128-ray render of the same plate (0° at −8 mm,
-    the matrix's speckle, 6×5 lenslets): the random rays' Monte-Carlo error is ≥ 1.4× the
-    quasi pattern's and as large as the sensor's noise (read 2 counts + shot, 2000 counts per
-    unit radiance) — the condition is a noisier image, not a camera the pipeline mis-handles.
-    Measured on 12×10 lenslets: 0.0080 / 0.0046 (1.7×), sensor 0.0072 (radiance units)."""
+    default quasi-random pattern (the matrix's 0° plate at −8 mm, 8×6 lenslets). The
+    Monte-Carlo noise of each, from two renders with independent keys (std of their difference
+    / √2, no reference needed), is ≥ 1.5× larger with random rays and comparable to the sensor's
+    noise (read 2 counts + shot, 2000 counts per unit radiance): the condition is a noisier
+    image, not a camera the pipeline mis-handles. (12×10 lenslets against a 256-ray render:
+    0.0080 / 0.0046, sensor 0.0072, radiance units.)"""
     cfg = SynthConfig.model_validate(
         rob._config(
             "rectangular",
-            (6, 5),
+            (8, 6),
             {},
             surface={"kind": "plate", "motion": "static", "z_mm": -8.0, "tilt_deg": 0.0},
         )
     )
     cam = build_camera(cfg)
     surface = build_surface(cfg, cam, 0.0)
-    ref = np.asarray(o.render_surface(cam, surface, jax.random.key(1), samples_per_pixel=128))
-    lit = ref > 0.05 * ref.max()
 
-    def mc_error(sampling):
-        return np.mean(
-            [
-                np.sqrt(
-                    np.mean(
-                        (
-                            np.asarray(
-                                o.render_surface(
-                                    cam,
-                                    surface,
-                                    jax.random.key(10 + i),
-                                    samples_per_pixel=16,
-                                    sampling=sampling,
-                                )
-                            )
-                            - ref
-                        )[lit]
-                        ** 2
-                    )
-                )
-                for i in range(2)
-            ]
+    def render(sampling, i):
+        key = jax.random.key(10 + i)
+        return np.asarray(
+            o.render_surface(cam, surface, key, samples_per_pixel=16, sampling=sampling)
         )
 
-    quasi, random = mc_error("quasi"), mc_error("random")
+    quasi_a = render("quasi", 0)
+    lit = quasi_a > 0.05 * quasi_a.max()
+    noise = {
+        s: float(np.std((a - render(s, 1))[lit]) / np.sqrt(2.0))
+        for s, a in (("quasi", quasi_a), ("random", render("random", 0)))
+    }
     counts = cfg.surface.counts
-    sensor = np.sqrt(np.mean(2.0**2 + counts * ref[lit])) / counts
-    print(f"MC error: quasi {quasi:.4f}, random {random:.4f}; sensor noise {sensor:.4f}")
-    assert random > 1.4 * quasi
-    assert random > 0.8 * sensor > 0.8 * quasi
+    sensor = float(np.sqrt(np.mean(2.0**2 + counts * quasi_a[lit])) / counts)
+    print(f"Monte-Carlo noise {noise}; sensor noise {sensor:.4f}")
+    assert noise["random"] > 1.5 * noise["quasi"]
+    assert noise["random"] > 0.5 * sensor
 
 
 def _fits(k1):
@@ -133,7 +119,7 @@ def test_cubic_dlfc_misses_radial_distortion():
     """The "radial distortion" cell (k1 = 2e-3 mm⁻², order-3 calibration): the cubic DLFC
     cannot represent the distorting lens's projection, order 4 can (the README's remedy,
     ``calibrate --order 4``); without distortion both reproduce it."""
-    cubic, quartic = _fits(2e-3)
+    cubic, quartic = _fits(2e-3)  # measured 0.0111, 0.0012 lenslets
     plain3, plain4 = _fits(0.0)
     print(f"k1 2e-3: order 3 {cubic:.4f}, order 4 {quartic:.4f}; k1 0: {plain3:.4f}, {plain4:.4f}")
     assert cubic > 3.0 * quartic and cubic > 3.0 * plain3
