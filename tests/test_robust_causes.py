@@ -123,3 +123,33 @@ def test_cubic_dlfc_misses_radial_distortion():
     plain3, plain4 = _fits(0.0)
     print(f"k1 2e-3: order 3 {cubic:.4f}, order 4 {quartic:.4f}; k1 0: {plain3:.4f}, {plain4:.4f}")
     assert cubic > 3.0 * quartic and cubic > 3.0 * plain3
+
+
+def test_surface_cell_names_its_failure(monkeypatch, tmp_path):
+    """``surface_stage`` turns the draws into the cell: a measured fail carries the condition's
+    named cause, an unresolved one the ``UNRESOLVED`` message (plates and calibration stubbed:
+    the draws are those measured)."""
+    import lffsi_jax.calib
+    import lffsi_jax.flow
+
+    monkeypatch.setattr(lffsi_jax.calib, "load_calibration", lambda p: None)
+    monkeypatch.setattr(lffsi_jax.flow, "object_lenslet_mm", lambda c: 1.0)
+    monkeypatch.setattr(rob, "_write", lambda cfg, out: out)
+    for name, zero, cause in (
+        ("radial distortion", DISTORTION_0, rob.CAUSES[("rectangular", "radial distortion")]),
+        ("PRNU 2 % + row/column pattern", PRNU_0, rob.UNRESOLVED),
+        ("default (black level 10)", DEFAULT_0, None),
+    ):
+        draws = iter(zero + [0.15] * len(zero))  # the 30° plate passes
+
+        def plate(cal, ml, z0, tilt, target, ds, draws=draws):
+            return next(draws), 0.1
+
+        monkeypatch.setattr(rob, "_plate_std", plate)
+        seeds = (None, *range(1, len(zero)))
+        status, worst, detail = rob.surface_stage(
+            "rectangular", (56, 42), {}, tmp_path, tmp_path, seeds=seeds, name=name
+        )
+        assert worst == np.mean(zero) / rob.FIG4[0.0]
+        assert status == ("pass" if cause is None else "FAIL")
+        assert (cause is None and ";" not in detail) or detail.endswith(f"; {cause}")
