@@ -271,8 +271,8 @@ CAUSES = {
         "error 0.011 lenslets, order 4 0.001); calibrate --order 4 (next row)"
     ),
     ("rectangular", "random ray sampling"): (
-        "cause: the renderer's 16 random rays per pixel carry 1.7× the Monte-Carlo noise of "
-        "its quasi-random pattern, as much as the sensor noise: a noisier image, not a camera"
+        "cause: the renderer's 16 random rays per pixel carry 1.5–1.8× the Monte-Carlo noise "
+        "of its quasi-random pattern, 0.7–1.1× the sensor's: a noisier image, not a camera"
     ),
 }
 
