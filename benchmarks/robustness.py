@@ -485,7 +485,8 @@ def main(argv=None) -> list:
         type=int,
         default=1,
         help="surface: draws of the plates' readout noise and rays per plate (1: the data set's "
-        "own; n: it and noise seeds 1 … n−1); the cell is the mean, ± half the range",
+        "own; n: it and noise seeds 1 … n−1); the cell is the mean, ± half the range, judged by "
+        "plate_verdict (5 draws: the default's 0° plate 0.121 ± 0.021, sem 0.008)",
     )
     args = ap.parse_args(argv)
     names = args.conditions or list(CONDITIONS)
