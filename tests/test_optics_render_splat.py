@@ -55,3 +55,50 @@ def test_render_matches_unfused_reference(n, chunk, rng):
     # float32 rounding: a column near 170 px carries ~1.5e-5 px of rounding, which moves
     # ≤ 1.5e-5 × (value/RAYS ≤ 0.07) of a deposit; a few rays share a pixel; 1e-5 covers it
     np.testing.assert_allclose(img, ref, atol=1e-5)
+
+
+def _splat_reference(h, w, px, value, kind, sigma):
+    """Deposit by deposit, float64 ``np.add.at``: the bilinear 2×2 or Gaussian 3×3 taps."""
+    img = np.zeros((h, w))
+    col, row = np.asarray(px, np.float64).T
+    value = np.asarray(value, np.float64)
+    if kind == "bilinear":
+        c0, r0 = np.floor(col), np.floor(row)
+        taps = [
+            (dc, dr, np.abs(1 - dc - (col - c0)) * np.abs(1 - dr - (row - r0)))
+            for dr in (0, 1)
+            for dc in (0, 1)
+        ]
+    else:
+        c0, r0 = np.round(col), np.round(row)
+        raw = [
+            (dc, dr, np.exp(-0.5 * ((c0 + dc - col) ** 2 + (r0 + dr - row) ** 2) / sigma**2))
+            for dr in (-1, 0, 1)
+            for dc in (-1, 0, 1)
+        ]
+        norm = sum(r for _, _, r in raw)
+        taps = [(dc, dr, r / norm) for dc, dr, r in raw]
+    for dc, dr, wt in taps:
+        cc, rr = (c0 + dc).astype(int), (r0 + dr).astype(int)
+        m = (cc >= 0) & (cc < w) & (rr >= 0) & (rr < h)
+        np.add.at(img, (rr[m], cc[m]), (value * wt)[m])
+    return img
+
+
+@pytest.mark.parametrize("kind", ["bilinear", "gaussian"])
+def test_window_splat_matches_scalar_deposits(kind, rng):
+    # positions straddle every edge and fall off the image (dropped), plus far-off blocked rays
+    h, w, n = 23, 31, 4000
+    px = np.column_stack([rng.uniform(-3, w + 2, n), rng.uniform(-3, h + 2, n)])
+    px[:50] = (-4.0, 5.0)  # a blocked ray's column: every tap off the image
+    value = rng.uniform(0.5, 2.0, n)
+    base = rng.uniform(0, 1, (h, w))  # deposits add to an existing image
+    got = np.asarray(
+        o.splat(jnp.asarray(base, jnp.float32), jnp.asarray(px, jnp.float32), value, kind)
+    )
+    ref = base + _splat_reference(h, w, px.astype(np.float32), value, kind, 0.6)
+    assert np.abs(ref - base).max() > 1.0  # deposits landed: not the unprocessed input
+    # float32 sums of ~4000·4/713 ≈ 20 deposits per pixel of ≤ 2: rounding ≈ 1e-6 relative
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+    inside = (px[:, 0] > 1) & (px[:, 0] < w - 2) & (px[:, 1] > 1) & (px[:, 1] < h - 2)
+    assert got.sum() - base.sum() >= value[inside].sum() - 1e-2  # energy of inner deposits kept
