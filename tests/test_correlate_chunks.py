@@ -5,8 +5,14 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from lffsi_jax.correlate import piv3d, window_grid
-from lffsi_jax.correlate._multipass import auto_window_batch
+from lffsi_jax.correlate import (
+    correlate_windows,
+    extract_windows,
+    find_peaks,
+    piv3d,
+    window_grid,
+)
+from lffsi_jax.correlate._multipass import _peaks_on_grid, auto_window_batch
 from lffsi_jax.correlate._testing import particle_pair
 
 
@@ -31,3 +37,20 @@ def test_chunked_3d_piv_equals_whole_grid(rng):
     err = np.asarray(chunked.displacement).reshape(-1, 3) - shift
     # a trivial field (zeros, the unprocessed predictor) fails this: the shift is > 0.6 voxel
     assert np.sqrt(np.mean(err**2)) < 0.1
+
+
+def test_grid_peaks_equal_the_public_kernels(rng):
+    # chunks of unnormalised maps (only the peak values scaled) against whole-grid window
+    # stacks through correlate_windows (normalised maps) and find_peaks
+    a, b = particle_pair((48, 48, 40), np.array([0.7, 1.9, -1.2]), rng, density=0.02)
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    grid = window_grid(a.shape, 16, 8)
+    got = _peaks_on_grid(a, b, grid, 3, None, "gauss3", None, 2, False)
+    ref = find_peaks(
+        correlate_windows(extract_windows(a, grid), extract_windows(b, grid), ndim=3), ndim=3
+    )
+    np.testing.assert_array_equal(got.valid, ref.valid)
+    assert bool(ref.valid.mean() > 0.9)
+    # float32 rounding of the normalisation: a few ulps of the peak values and the 3-point fit
+    for f in ("shift", "snr", "strength"):
+        np.testing.assert_allclose(getattr(got, f), getattr(ref, f), rtol=1e-5, atol=1e-5)

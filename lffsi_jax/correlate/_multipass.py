@@ -26,9 +26,9 @@ from jax import lax
 from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.correlate._deform import deform_padded, interp_matrix, padded_source, resample
-from lffsi_jax.correlate._fft import correlate_windows, pair_overlap
+from lffsi_jax.correlate._fft import correlate_raw, pair_overlap
 from lffsi_jax.correlate._gridcorr import grid_peaks
-from lffsi_jax.correlate._peak import Peaks, find_peaks
+from lffsi_jax.correlate._peak import Peaks, locate_peaks
 from lffsi_jax.correlate._piv_settings import PIVSettings, piv_settings
 from lffsi_jax.correlate._validate import normalized_median_test, replace_outliers
 from lffsi_jax.correlate._windows import WindowGrid, extract_windows, window_grid
@@ -85,9 +85,11 @@ def _peaks_on_grid(
 ) -> Peaks:
     overlap = pair_overlap(grid.window, weighting) if unbias else None
 
-    def peaks_of(wa, wb):
-        corr = correlate_windows(wa, wb, ndim=ndim, weighting=weighting)
-        return find_peaks(corr, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
+    def peaks_of(wa, wb):  # maps left unnormalised: only the peak values are scaled
+        corr, scale = correlate_raw(wa, wb, ndim=ndim, weighting=weighting)
+        return locate_peaks(
+            corr, scale, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap
+        )
 
     if ndim == 2 and window_batch is None:
         return grid_peaks(
