@@ -114,9 +114,10 @@ def scipy_multipass(a: np.ndarray, b: np.ndarray, windows, overlaps, orders) -> 
     return prev
 
 
-def transform_rate(window: tuple[int, ...], n: int) -> float:
-    """Forward ``rfftn`` of ``window``-sized float32 arrays per second (XLA, chunks as in
-    ``piv3d``; the inverse costs about the same), median of 3 after a warm-up."""
+def transform_rate(window: tuple[int, ...], n: int) -> tuple[float, float]:
+    """Forward ``rfftn`` of ``window``-sized float32 arrays per second of wall and of CPU time
+    (XLA, chunks as in ``piv3d``; the inverse costs about the same), median of 3 after a
+    warm-up. On a shared machine the CPU rate is the one to compare CPU times with."""
     x = jnp.asarray(np.random.default_rng(1).random((n, *window), np.float32))
     batch = min(n, auto_window_batch(window))
     f = jax.jit(
@@ -125,7 +126,7 @@ def transform_rate(window: tuple[int, ...], n: int) -> float:
         )
     )
     t, _ = measure(f, x[: n // batch * batch])
-    return n // batch * batch / t.wall
+    return n // batch * batch / t.wall, n // batch * batch / t.cpu
 
 
 def bench_pairs(n: int, rng) -> None:
@@ -145,11 +146,11 @@ def bench_pairs(n: int, rng) -> None:
             batch_size=batch,
         )
     )
-    rate = transform_rate((32, 32, 32), n)
+    rate, cpu_rate = transform_rate((32, 32, 32), n)
     ours, res = measure(f, ja, jb)
     ours_c, res_c = measure(chunked, ja, jb)
     peer, ref = measure(scipy_batch, wa, wb)
-    bound = 3 * n / rate
+    bound, cpu_bound = 3 * n / rate, 3 * n / cpu_rate
     for name, t in (("whole stack", ours), (f"chunks of {batch}", ours_c)):
         report(
             f"{n} window pairs of 32³ (correlate + subpixel peak), ours {name}",
@@ -162,7 +163,9 @@ def bench_pairs(n: int, rng) -> None:
         )
     print(
         f"FFT bound: 3 transforms of 32³ per pair at {rate:.4g} rfftn/s (XLA, measured alone) = "
-        f"{rate / 3:.4g} pairs/s; the peer runs at {peer.wall / bound:.2f}× the bound"
+        f"{rate / 3:.4g} pairs/s; the peer runs at {peer.wall / bound:.2f}× the bound. CPU "
+        f"time: bound {cpu_bound:.3g} s, ours {ours.cpu / cpu_bound:.2f}× (whole stack), "
+        f"{ours_c.cpu / cpu_bound:.2f}× (chunks), the peer {peer.cpu / cpu_bound:.2f}×"
     )
     for r in (res, res_c):
         print(f"max |ours - scipy| shift {np.nanmax(np.abs(np.asarray(r.shift) - ref)):.2e} voxel")
@@ -180,13 +183,19 @@ def bench_multipass(shape: tuple[int, ...], rng) -> None:
     ours, res = measure(lambda: piv3d(ja, jb, windows, overlaps))
     old, res_old = measure(lambda: piv3d(ja, jb, windows, overlaps, window_batch=whole))
     peer, ref = measure(scipy_multipass, a, b, windows, overlaps, orders)
-    bound = 0.0
+    bound = cpu_bound = 0.0
     for g in grids:  # 3 transforms per window pair, at the rate measured for its size
-        bound += 3 * g.n_windows / transform_rate(g.window, min(g.n_windows, 256))
+        rate, cpu_rate = transform_rate(g.window, min(g.n_windows, 256))
+        bound, cpu_bound = bound + 3 * g.n_windows / rate, cpu_bound + 3 * g.n_windows / cpu_rate
     label = f"piv3d {shape} voxels, windows {windows}, {np.prod(grids[-1].counts)} vectors"
     report(f"{label}: ours (chunks)", ours, peer, peer_name="SciPy multipass", bound_s=bound)
     report(f"{label}: ours whole-grid stacks", old, peer, peer_name="SciPy multipass")
     print(f"chunks vs whole-grid: {old.wall / ours.wall:.2f}× wall, {old.cpu / ours.cpu:.2f}× cpu")
+    print(
+        f"FFT bound in CPU time (3 transforms per window pair): {cpu_bound:.3g} s; ours "
+        f"{ours.cpu / cpu_bound:.2f}×, whole-grid {old.cpu / cpu_bound:.2f}×, SciPy "
+        f"{peer.cpu / cpu_bound:.2f}×"
+    )
     d = float(np.nanmax(np.abs(np.asarray(res.displacement) - np.asarray(res_old.displacement))))
     print(f"max |chunks - whole-grid| displacement {d:.2e} voxel")
     for name, disp in (("ours", res.displacement), ("SciPy", ref)):
