@@ -28,79 +28,37 @@ SURFACE_SAMPLINGS = ("quasi", "random", "grid")
 _OFF_IMAGE = -4.0  # column of blocked rays: every bilinear/3×3 tap falls outside
 
 
-def _footprint(kind: str) -> int:
-    """Side (px) of one deposit's square footprint: 2 (bilinear) or 3 (gaussian)."""
-    if kind not in ("bilinear", "gaussian"):
-        raise ValueError(f"splat must be 'bilinear' or 'gaussian', got {kind!r}")
-    return 2 if kind == "bilinear" else 3
-
-
-def _canvas_shape(h: int, w: int, kind: str) -> tuple[int, int]:
-    """The padded canvas ``_splat_canvas`` deposits into: the image with ``k - 1`` px on every
-    side (footprints overlapping the edge) and ``k`` dump rows below (deposits off the image)."""
-    k = _footprint(kind)
-    return h + 3 * k - 2, w + 2 * k - 2
-
-
-def _crop(canvas, h: int, w: int, kind: str):
-    m = _footprint(kind) - 1
-    return canvas[m : m + h, m : m + w]
-
-
-def _splat_canvas(canvas, h: int, w: int, col, row, value, kind: str, sigma: FloatLike):
-    """Deposit ``value`` at fractional pixel positions (col, row) of an ``h × w`` image, all of
-    shape (n,), into its padded canvas (``_canvas_shape``): one scatter of a k × k window per
-    deposit (2.5× faster on CPU than k² scalar scatters of the same weights)."""
-    k = _footprint(kind)
-    if kind == "bilinear":
-        c0, r0 = jnp.floor(col), jnp.floor(row)
-        fc, fr = col - c0, row - r0
-        wr, wc = (1 - fr, fr), (1 - fc, fc)
-        wts = jnp.stack([jnp.stack([a * b for b in wc], -1) for a in wr], -2)
-        start_c, start_r = c0, r0
-    else:
-        c0, r0 = jnp.round(col), jnp.round(row)
-        d = (-1, 0, 1)
-        raw = jnp.stack(
-            [
-                jnp.stack(
-                    [
-                        jnp.exp(-0.5 * ((c0 + dc - col) ** 2 + (r0 + dr - row) ** 2) / sigma**2)
-                        for dc in d
-                    ],
-                    -1,
-                )
-                for dr in d
-            ],
-            -2,
-        )
-        wts = raw / jnp.sum(raw, axis=(-2, -1), keepdims=True)
-        start_c, start_r = c0 - 1, r0 - 1
-    # window starts in canvas coordinates; windows that miss the image go to the dump rows
-    ci = start_c.astype(jnp.int32) + (k - 1)
-    ri = start_r.astype(jnp.int32) + (k - 1)
-    hits = (ci >= 0) & (ci <= w + k - 2) & (ri >= 0) & (ri <= h + k - 2)
-    idx = jnp.stack([jnp.where(hits, ri, h + 2 * k - 2), jnp.where(hits, ci, 0)], -1)
-    dnums = jax.lax.ScatterDimensionNumbers(
-        update_window_dims=(1, 2), inserted_window_dims=(), scatter_dims_to_operand_dims=(0, 1)
-    )
-    return jax.lax.scatter_add(
-        canvas,
-        idx,
-        wts * value[:, None, None],
-        dnums,
-        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
-    )
-
-
 def _splat_xy(
     image: Float[ArrayLike, "H W"], col, row, value, kind: str, sigma: FloatLike
 ) -> Float[ArrayLike, "H W"]:
     """Deposit ``value`` at fractional pixel positions (col, row), all of shape (n,)."""
     h, w = image.shape
-    m = _footprint(kind) - 1
-    canvas = jnp.pad(image, ((m, 2 * m + 1), (m, m)))
-    return _crop(_splat_canvas(canvas, h, w, col, row, value, kind, sigma), h, w, kind)
+    if kind == "bilinear":
+        c0, r0 = jnp.floor(col), jnp.floor(row)
+        fc, fr = col - c0, row - r0
+        offs = ((0, 0), (1, 0), (0, 1), (1, 1))
+        wts = ((1 - fc) * (1 - fr), fc * (1 - fr), (1 - fc) * fr, fc * fr)
+    elif kind == "gaussian":
+        c0, r0 = jnp.round(col), jnp.round(row)
+        offs = tuple((dc, dr) for dr in (-1, 0, 1) for dc in (-1, 0, 1))
+        raw = [
+            jnp.exp(-0.5 * ((c0 + dc - col) ** 2 + (r0 + dr - row) ** 2) / sigma**2)
+            for dc, dr in offs
+        ]
+        norm = sum(raw)
+        wts = tuple(r / norm for r in raw)
+    else:
+        raise ValueError(f"splat must be 'bilinear' or 'gaussian', got {kind!r}")
+    ci = c0.astype(jnp.int32)
+    ri = r0.astype(jnp.int32)
+    idx, vals = [], []
+    for (dc, dr), wt in zip(offs, wts, strict=True):
+        cc, rr = ci + dc, ri + dr
+        inside = (cc >= 0) & (cc < w) & (rr >= 0) & (rr < h)
+        idx.append(jnp.where(inside, rr * w + cc, h * w))
+        vals.append(wt * value)
+    flat = image.reshape(-1).at[jnp.concatenate(idx)].add(jnp.concatenate(vals), mode="drop")
+    return flat.reshape(h, w)
 
 
 @functools.partial(jax.jit, static_argnames=("kind",))
@@ -206,22 +164,18 @@ def render_particles(
             w = w * weight
         return hit.reshape(-1), w.reshape(-1)
 
-    h, w = camera.height_px, camera.width_px
-
-    def deposit(canvas, traced):
-        hit, wt = traced
-        return _splat_canvas(
-            canvas, h, w, jnp.real(hit), jnp.imag(hit), wt, kernel, kernel_sigma_px
-        )
+    def deposit(img, traced):
+        hit, w = traced
+        return _splat_xy(img, jnp.real(hit), jnp.imag(hit), w, kernel, kernel_sigma_px)
 
     def step(carry, xs):  # pipelined: splat chunk k - 1 (a loop carry), trace chunk k
         img, traced = carry
         return (deposit(img, traced), trace_chunk(xs)), None
 
-    canvas = jnp.zeros(_canvas_shape(h, w, kernel), dtype=positions.dtype)
+    img0 = jnp.zeros((camera.height_px, camera.width_px), dtype=positions.dtype)
     first = trace_chunk((pos[0], val[0], index[0]))
-    (canvas, last), _ = jax.lax.scan(step, (canvas, first), (pos[1:], val[1:], index[1:]))
-    return _crop(deposit(canvas, last), h, w, kernel)
+    (img, last), _ = jax.lax.scan(step, (img0, first), (pos[1:], val[1:], index[1:]))
+    return deposit(img, last)
 
 
 @eqx.filter_jit
