@@ -1,7 +1,8 @@
 """3D PIV correlation: batched window pairs per second vs batched SciPy FFT correlation, and
 piv3d end to end.
 
-Usage: python benchmarks/piv3d.py [--small] [--multipass ZxYxX] [--skip-pairs]
+Usage: python benchmarks/piv3d.py [--small] [--skip-pairs] [--multipass ZxYxX [--skip-peer]
+[--repeat N]]
 
 Window pairs of 32³ voxels: ours = one jitted call (batched rfftn/irfftn, normalisation,
 integer peak + 3-point Gaussian per axis, peak ratio); peer = the same with ``scipy.fft`` on all
@@ -171,7 +172,7 @@ def bench_pairs(n: int, rng) -> None:
         print(f"max |ours - scipy| shift {np.nanmax(np.abs(np.asarray(r.shift) - ref)):.2e} voxel")
 
 
-def bench_multipass(shape: tuple[int, ...], rng) -> None:
+def bench_multipass(shape: tuple[int, ...], rng, *, peer: bool = True, repeat: int = 3) -> None:
     """The paper's Table 2 passes on one volume pair: ours (chunks), ours whole-grid, SciPy."""
     windows, overlaps = (64, 48, 32, 32), (32, 24, 16, 16)
     orders = (1, 1, 1, 3)  # piv3d's default per pass (the first pass is not deformed)
@@ -180,9 +181,15 @@ def bench_multipass(shape: tuple[int, ...], rng) -> None:
     ja, jb = jnp.asarray(a), jnp.asarray(b)
     grids = [window_grid(shape, w, o) for w, o in zip(windows, overlaps, strict=True)]
     whole = max(g.n_windows for g in grids)
-    ours, res = measure(lambda: piv3d(ja, jb, windows, overlaps))
-    old, res_old = measure(lambda: piv3d(ja, jb, windows, overlaps, window_batch=whole))
-    peer, ref = measure(scipy_multipass, a, b, windows, overlaps, orders)
+    ours, res = measure(lambda: piv3d(ja, jb, windows, overlaps), repeat=repeat)
+    old, res_old = measure(
+        lambda: piv3d(ja, jb, windows, overlaps, window_batch=whole), repeat=repeat
+    )
+    peer, ref = (
+        measure(scipy_multipass, a, b, windows, overlaps, orders, repeat=repeat)
+        if peer
+        else (None, None)
+    )
     bound = cpu_bound = 0.0
     for g in grids:  # 3 transforms per window pair, at the rate measured for its size
         rate, cpu_rate = transform_rate(g.window, min(g.n_windows, 256))
@@ -193,12 +200,14 @@ def bench_multipass(shape: tuple[int, ...], rng) -> None:
     print(f"chunks vs whole-grid: {old.wall / ours.wall:.2f}× wall, {old.cpu / ours.cpu:.2f}× cpu")
     print(
         f"FFT bound in CPU time (3 transforms per window pair): {cpu_bound:.3g} s; ours "
-        f"{ours.cpu / cpu_bound:.2f}×, whole-grid {old.cpu / cpu_bound:.2f}×, SciPy "
-        f"{peer.cpu / cpu_bound:.2f}×"
+        f"{ours.cpu / cpu_bound:.2f}×, whole-grid {old.cpu / cpu_bound:.2f}×"
+        + ("" if peer is None else f", SciPy {peer.cpu / cpu_bound:.2f}×")
     )
     d = float(np.nanmax(np.abs(np.asarray(res.displacement) - np.asarray(res_old.displacement))))
     print(f"max |chunks - whole-grid| displacement {d:.2e} voxel")
     for name, disp in (("ours", res.displacement), ("SciPy", ref)):
+        if disp is None:
+            continue
         err = np.asarray(disp).reshape(-1, 3) - shift
         print(f"RMS error {name} {np.sqrt(np.mean(err**2)):.4f} voxel")
 
@@ -210,6 +219,8 @@ def main() -> None:
     ap.add_argument(
         "--multipass", default=None, help="ZxYxX: Table 2 passes on a volume pair of this shape"
     )
+    ap.add_argument("--skip-peer", action="store_true", help="--multipass without SciPy")
+    ap.add_argument("--repeat", type=int, default=3, help="--multipass: timed calls (median)")
     args = ap.parse_args()
     print(machine())
     rng = np.random.default_rng(0)
@@ -230,7 +241,8 @@ def main() -> None:
         )
         print(f"RMS error {np.sqrt(np.mean(err**2)):.4f} voxel, bias {np.round(err.mean(0), 4)}")
     if args.multipass:
-        bench_multipass(tuple(int(v) for v in args.multipass.split("x")), rng)
+        shape = tuple(int(v) for v in args.multipass.split("x"))
+        bench_multipass(shape, rng, peer=not args.skip_peer, repeat=args.repeat)
 
 
 if __name__ == "__main__":

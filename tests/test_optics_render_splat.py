@@ -1,5 +1,6 @@
 """render_particles' pipelined trace + splat against an unfused reference: the same rays traced
-by the packed ``o.trace`` (its own jit) and splatted in float64 by ``np.add.at``."""
+by the packed ``o.trace`` (its own jit) and splatted in float64 by ``np.add.at``; ``splat`` of
+both kernels against float64 deposits."""
 
 import jax
 import jax.numpy as jnp
