@@ -73,8 +73,9 @@ CHUNK_VOXELS = 1 << 19  # 3D windows per chunk on CPU: both windows, spectra, ma
 def auto_window_batch(window: tuple[int, ...]) -> int:
     """Windows per chunk when ``window_batch`` is ``None`` (3D): on CPU about ``CHUNK_VOXELS``
     window voxels (32³: 16 windows, 48³: 4, 64³: 2), so each chunk's cut, FFTs and peak search
-    stay in cache (1.5-2× less CPU time per pass than whole-grid stacks streamed through
-    memory; identical results); other backends: every window at once."""
+    stay in cache (measured: 1.7-1.8× less CPU time per 32³ or 48³ pass than whole-grid stacks
+    streamed through memory, 1.15× for Table 2's four passes with their deformations; the
+    same results to float rounding); other backends: every window at once."""
     if jax.default_backend() != "cpu":
         return np.iinfo(np.int32).max
     return max(1, CHUNK_VOXELS // int(np.prod(window)))
