@@ -87,7 +87,7 @@ def _splat_reference(h, w, px, value, kind, sigma):
 
 
 @pytest.mark.parametrize("kind", ["bilinear", "gaussian"])
-def test_window_splat_matches_scalar_deposits(kind, rng):
+def test_splat_matches_float64_deposits(kind, rng):
     # positions straddle every edge and fall off the image (dropped), plus far-off blocked rays
     h, w, n = 23, 31, 4000
     px = np.column_stack([rng.uniform(-3, w + 2, n), rng.uniform(-3, h + 2, n)])
