@@ -26,9 +26,9 @@ from jax import lax
 from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.correlate._deform import deform_padded, interp_matrix, padded_source, resample
-from lffsi_jax.correlate._fft import correlate_windows, pair_overlap
+from lffsi_jax.correlate._fft import correlate_raw, pair_overlap
 from lffsi_jax.correlate._gridcorr import grid_peaks
-from lffsi_jax.correlate._peak import Peaks, find_peaks
+from lffsi_jax.correlate._peak import Peaks, locate_peaks
 from lffsi_jax.correlate._piv_settings import PIVSettings, piv_settings
 from lffsi_jax.correlate._validate import normalized_median_test, replace_outliers
 from lffsi_jax.correlate._windows import WindowGrid, extract_windows, window_grid
@@ -67,20 +67,38 @@ def _unfused(fn, token, *args):
     return lax.cond(token == token, fn, fn, *args)
 
 
+CHUNK_VOXELS = 1 << 19  # 3D windows per chunk on CPU: both windows, spectra, map ≈ 10 MB
+
+
+def auto_window_batch(window: tuple[int, ...]) -> int:
+    """Windows per chunk when ``window_batch`` is ``None`` (3D): on CPU about ``CHUNK_VOXELS``
+    window voxels (32³: 16 windows, 48³: 4, 64³: 2), so each chunk's cut, FFTs and peak search
+    stay in cache (measured: 1.7-1.8× less CPU time per 32³ or 48³ pass than whole-grid stacks
+    streamed through memory, 1.15× for Table 2's four passes with their deformations; the
+    same results to float rounding); other backends: every window at once."""
+    if jax.default_backend() != "cpu":
+        return np.iinfo(np.int32).max
+    return max(1, CHUNK_VOXELS // int(np.prod(window)))
+
+
 def _peaks_on_grid(
     a, b, grid: WindowGrid, ndim, weighting, subpixel, window_batch, exclusion, unbias
 ) -> Peaks:
     overlap = pair_overlap(grid.window, weighting) if unbias else None
 
-    def peaks_of(wa, wb):
-        corr = correlate_windows(wa, wb, ndim=ndim, weighting=weighting)
-        return find_peaks(corr, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
+    def peaks_of(wa, wb):  # maps left unnormalised: only the peak values are scaled
+        corr, scale = correlate_raw(wa, wb, ndim=ndim, weighting=weighting)
+        return locate_peaks(
+            corr, scale, ndim=ndim, subpixel=subpixel, exclusion=exclusion, overlap=overlap
+        )
 
     if ndim == 2 and window_batch is None:
         return grid_peaks(
             a, b, grid, weighting=weighting, subpixel=subpixel, exclusion=exclusion, overlap=overlap
         )
-    if window_batch is None or window_batch >= grid.n_windows:
+    if window_batch is None:
+        window_batch = auto_window_batch(grid.window)
+    if window_batch >= grid.n_windows:
         return peaks_of(extract_windows(a, grid), extract_windows(b, grid))
     origins = jnp.asarray(grid.origins())
     res = lax.map(
@@ -251,7 +269,8 @@ def piv(
     median_eps, median_threshold: normalised median test parameters (px, -); traced.
     replace_iter: sweeps of neighbour-median replacement.
     window_batch: windows per chunk (``lax.map``) to bound memory; ``None``: automatic (2D:
-        chunks of about a million window pixels, kept in cache; 3D: all at once).
+        chunks of about a million window pixels, kept in cache; 3D on CPU: chunks of about
+        half a million voxels, ``auto_window_batch``; 3D on other backends: all at once).
     exclusion: half-width (px) of the main-peak box ignored when searching the second peak
         (peak-ratio SNR); about the particle/speckle image radius.
     unbias: divide the window-overlap factor (``pair_overlap``) out of the peak fit, removing
