@@ -34,15 +34,7 @@ def _camera(kind, crop, jitter=0.0):
     if jitter:
         lat = cam.lattice
         z = np.random.default_rng(5).standard_normal((lat.n_t, lat.n_s, 2))
-        lat = o.Lattice(
-            lat.kind,
-            lat.n_s,
-            lat.n_t,
-            lat.pitch,
-            lat.rotation,
-            lat.offset,
-            jitter=np.clip(z, -3, 3) * jitter * float(lat.pitch),
-        )
+        lat = lat.replace(jitter=np.clip(z, -3, 3) * jitter * float(lat.pitch))
         return cam, cam.replace(lattice=lat)
     return cam, cam
 

@@ -33,6 +33,20 @@ def as_f64(tree):
     return jax.tree.map(lambda x: x.astype(jnp.float64) if eqx.is_inexact_array(x) else x, tree)
 
 
+def test_lattice_replace_changes_only_what_is_given():
+    lat = o.Lattice("hexagonal", 5, 4, 0.077, rotation=0.01, offset=(0.1, -0.2))
+    jit = np.full((4, 5, 2), 0.003, np.float32)
+    new = lat.replace(jitter=jit)
+    assert new.jitter is not None and np.array_equal(np.asarray(new.jitter), jit)
+    assert lat.jitter is None  # the original is unchanged
+    for name in ("kind", "n_s", "n_t", "pitch", "rotation", "offset", "transmission"):
+        assert np.array_equal(np.asarray(getattr(new, name)), np.asarray(getattr(lat, name)))
+    with pytest.raises(ValueError, match="jitter must have shape"):
+        lat.replace(jitter=np.zeros((5, 4, 2)))  # the constructor's checks run again
+    with pytest.raises(ValueError, match=r"unknown argument.*'pitches'"):
+        lat.replace(pitches=0.1)
+
+
 def test_neutral_imperfections_change_nothing(key):
     """Zero distortion and unit transmission given explicitly render like a perfect camera (the
     default None costs nothing; explicit neutral arrays take the other code path); zero jitter
@@ -43,16 +57,7 @@ def test_neutral_imperfections_change_nothing(key):
     def with_lattice(**kw):
         return cam.replace(
             distortion=(0.0, 0.0),
-            lattice=o.Lattice(
-                lat.kind,
-                lat.n_s,
-                lat.n_t,
-                lat.pitch,
-                lat.rotation,
-                lat.offset,
-                transmission=np.ones((lat.n_t, lat.n_s)),
-                **kw,
-            ),
+            lattice=lat.replace(transmission=np.ones((lat.n_t, lat.n_s)), **kw),
         )
 
     a = np.asarray(white(cam, key))
@@ -104,7 +109,7 @@ def test_pixel_ray_inverts_trace_with_distortion_and_jitter(seed, kind):
     jit = 0.04 * float(lat.pitch) * rng.standard_normal((lat.n_t, lat.n_s, 2))
     cam = base.replace(
         distortion=(K1, K2),
-        lattice=o.Lattice(kind, lat.n_s, lat.n_t, lat.pitch, lat.rotation, lat.offset, jitter=jit),
+        lattice=lat.replace(jitter=jit),
     )
     n = 256
     col = jnp.asarray(rng.uniform(0, cam.width_px - 1, n), jnp.float32)
@@ -228,11 +233,7 @@ def test_lenslet_transmission_and_jitter_in_white_images(kind, key):
     tr = ((t_idx % 2 == 0) & (s_idx % 2 == 0)).astype(float)
     tr[4, 4], tr[6, 6] = 0.4, 0.0  # one dim, one missing
     jit = 0.04 * float(lat.pitch) * np.random.default_rng(2).standard_normal((lat.n_t, lat.n_s, 2))
-    cam = base.replace(
-        lattice=o.Lattice(
-            kind, lat.n_s, lat.n_t, lat.pitch, lat.rotation, lat.offset, jitter=jit, transmission=tr
-        )
-    )
+    cam = base.replace(lattice=lat.replace(jitter=jit, transmission=tr))
     img = np.asarray(white(cam, key))
     true, nominal = np.asarray(cam.microimage_centers()), np.asarray(base.microimage_centers())
     rows, cols = np.indices(img.shape)

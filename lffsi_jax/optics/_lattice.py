@@ -79,6 +79,27 @@ class Lattice(eqx.Module):
                     f"rows first), got {value.shape}"
                 )
 
+    def replace(self, **changes) -> Lattice:
+        """The same lattice with some constructor arguments changed (e.g. ``jitter``,
+        ``transmission``, ``rotation``); the shapes are checked again."""
+        args = dict(
+            kind=self.kind,
+            n_s=self.n_s,
+            n_t=self.n_t,
+            pitch=self.pitch,
+            rotation=self.rotation,
+            offset=self.offset,
+            jitter=self.jitter,
+            transmission=self.transmission,
+        )
+        unknown = set(changes) - set(args)
+        if unknown:
+            raise ValueError(
+                f"Lattice.replace: unknown argument(s) {sorted(unknown)}; use {sorted(args)}"
+            )
+        args.update(changes)
+        return Lattice(**args)
+
     @property
     def row_spacing(self) -> Float[ArrayLike, ""]:
         """Distance between rows, mm."""
