@@ -1,10 +1,17 @@
-"""Shared test fixtures that are not pytest fixtures: small analytic scene objects."""
+"""Shared test fixtures that are not pytest fixtures: small analytic scene objects, the lattice
+model grid of a camera and a rendered hexagonal speckle plate."""
 
 from __future__ import annotations
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from lffsi_jax.calib import view_grid
+from lffsi_jax.lightfield import LensletGrid, perspective_views
+from lffsi_jax.optics import crop, phantom_veo4k, render_surface
+from lffsi_jax.synth import Plate, SpeckleTexture
 
 
 class Blob(eqx.Module):
@@ -16,3 +23,42 @@ class Blob(eqx.Module):
     def __call__(self, xi):
         d = xi - jnp.reshape(self.centre, (1,) * (xi.ndim - 1) + (2,))
         return jnp.exp(-0.5 * jnp.sum(d * d, axis=-1) / self.sigma**2)
+
+
+def model_grid(cam) -> LensletGrid:
+    """The lattice-model lenslet grid of ``cam`` (``fit_grid``'s result on an ideal white image)."""
+    c = np.asarray(cam.microimage_centers(), np.float64)
+    e_s = c[0, 1] - c[0, 0]
+    hexagonal = cam.lattice.kind == "hexagonal"
+    e_t = c[1, 0] - c[0, 0] - (0.5 * e_s if hexagonal else 0.0)  # rows 0 / 1 sit at s − ¼ / s + ¼
+    origin = c[0, 0] + (0.25 * e_s if hexagonal else 0.0)
+    return LensletGrid(
+        cam.lattice.kind, (cam.height_px, cam.width_px), origin, np.stack([e_s, e_t]), c
+    )
+
+
+def hex_camera(n_s: int, n_t: int):
+    """A Phantom-like hexagonal camera with 11.5 px per lenslet, ``n_s × n_t`` lenslets."""
+    cam = phantom_veo4k(-0.5)
+    return crop(
+        cam.replace(pixel_pitch=cam.lattice.pitch * cam.microimage_scale * cam.relay / 11.5),
+        n_s,
+        n_t,
+    )
+
+
+def hex_plate(z0: float, key, rays: int, *, lenslets=(32, 48), seed: int = 1, radius=4.6):
+    """A 0° speckle plate (dots of 5–9 microlenses, fill 0.6) at ``z0`` mm seen by
+    ``hex_camera(*lenslets)``: ``rays`` rays per px (``key``), Poisson noise at 2000 counts plus
+    2 counts read noise (NumPy ``seed``), decoded into Gaussian views (|uv| ≤ ``radius`` px, 69
+    at 4.6). Returns (camera, its ``model_grid``, views as ``perspective_views`` gives them)."""
+    cam = hex_camera(*lenslets)
+    grid = model_grid(cam)
+    ml = float(cam.object_pitch)
+    tex = SpeckleTexture(5 * ml, 9 * ml, fill=0.6, seed=11)
+    with jax.numpy_rank_promotion("allow"):
+        img = 2000.0 * render_surface(cam, Plate(z0, tex), key, samples_per_pixel=rays)
+    rng = np.random.default_rng(seed)
+    raw = rng.poisson(np.asarray(img)).astype(np.float32)
+    raw = raw + rng.normal(0, 2.0, raw.shape).astype(np.float32)
+    return cam, grid, perspective_views(raw, grid, view_grid(radius), kernel="gaussian")[0]
