@@ -48,14 +48,23 @@ def _compilation_cache() -> str | None:
     """One on-disk JAX compilation cache per test run, shared by the xdist workers and the
     processes the tests start (Dask workers, ``benchmarks/gpu.py --tiny``, notebook kernels),
     which inherit it through ``JAX_COMPILATION_CACHE_DIR``: a program that one process compiled
-    (over 1 s, JAX's default threshold) is loaded by the others, not compiled again. Returns the
-    folder this process created (removed at the end of the run), None when it was inherited or
-    given (set ``JAX_COMPILATION_CACHE_DIR`` to keep a cache across runs)."""
+    is loaded by the others, not compiled again. Every program is kept, not only those over 1 s
+    (JAX's default, ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``, inherited too): the Dask
+    workers of ``test_pipeline_run.py`` otherwise compile again the hundreds of small programs
+    the synchronous run compiled (measured, one process: the Dask test 75.1 → 49.6 s of CPU; the
+    synchronous run, which writes them, 100.6 → 100.0 s). Returns the folder this process
+    created (removed at the end of the run), None when it was inherited or given (set
+    ``JAX_COMPILATION_CACHE_DIR`` to keep a cache across runs)."""
     created = None
     if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         created = tempfile.mkdtemp(prefix="lffsi-test-jax-cache-")
         os.environ["JAX_COMPILATION_CACHE_DIR"] = created
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+    )
     return created
 
 
