@@ -26,12 +26,15 @@ _FLOATS = dict(
 
 
 def _calibration():
-    cam = crop(imperx_b6620(), 24, 20)
+    """A cubic DLFC (no depth terms) of the 40×32-lenslet crop with 13 views (|uv| ≤ 2 px): the
+    static settings and shapes of ``tests/test_pipeline_run.py``'s ``lffsi run`` surface frames,
+    so the suite compiles that bundling program once (the JAX compilation cache of the run)."""
+    cam = crop(imperx_b6620(), 40, 32)
     uv = view_grid(2.0)
     g = np.stack(
         np.meshgrid(
-            np.linspace(-1.5, 1.5, 4),
-            np.linspace(-1.2, 1.2, 4),
+            np.linspace(-2.5, 2.5, 4),
+            np.linspace(-2.0, 2.0, 4),
             np.linspace(-10, 10, 6),
             indexing="ij",
         ),
@@ -60,9 +63,8 @@ def test_other_float_settings_do_not_retrace(monkeypatch, rng):
     counted = eqx.debug.assert_max_traces(_bundle.bundle_points, max_traces=1)
     monkeypatch.setattr(_bundle, "bundle_points", counted)  # runs once per trace of _reconstruct
     raw = rng.poisson(200.0, cal.grid.image_shape).astype(np.float32)
-    small = dict(windows=(16, 8), overlaps=(8, 4))  # two passes: less to compile
-    a = surface_settings(cal, **small)
-    b = surface_settings(cal, **small, **_FLOATS)
+    a = surface_settings(cal)
+    b = surface_settings(cal, **_FLOATS)
     key = jax.random.key(0)
     pa = reconstruct_frame(raw, cal, a, key)
     pb = reconstruct_frame(raw, cal, b, key)  # a retrace would raise in assert_max_traces
