@@ -9,29 +9,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import tifffile
+from _helpers import model_grid
 
 from lffsi_jax.calib import fit_dlfc, load_calibration, save_calibration, view_grid
 from lffsi_jax.cli.main import main
 from lffsi_jax.io.camera_file import save_camera
 from lffsi_jax.io.pointcloud import read_points_csv
-from lffsi_jax.lightfield import LensletGrid
 from lffsi_jax.optics import crop, imperx_b6620, project, render_surface
 from lffsi_jax.pipeline import RunConfig
 from lffsi_jax.pipeline._config import surface_settings
 from lffsi_jax.structure import reconstruct_frame
 from lffsi_jax.synth import Plate, SpeckleTexture
-
-
-def _model_grid(cam) -> LensletGrid:
-    """The lattice-model lenslet grid of ``cam`` (``fit_grid``'s result on an ideal white image)."""
-    c = np.asarray(cam.microimage_centers(), np.float64)
-    e_s = c[0, 1] - c[0, 0]
-    hexagonal = cam.lattice.kind == "hexagonal"
-    e_t = c[1, 0] - c[0, 0] - (0.5 * e_s if hexagonal else 0.0)  # rows 0 / 1 sit at s − ¼ / s + ¼
-    origin = c[0, 0] + (0.25 * e_s if hexagonal else 0.0)
-    return LensletGrid(
-        cam.lattice.kind, (cam.height_px, cam.width_px), origin, np.stack([e_s, e_t]), c
-    )
 
 
 @pytest.fixture(scope="module", params=["rectangular", "hexagonal"])
@@ -60,7 +48,7 @@ def case(request, tmp_path_factory):
     model, report = fit_dlfc(xyz, uvs, st, order=3, z_order=5)
     save_calibration(
         d / "cal.npz",
-        grid=_model_grid(cam),
+        grid=model_grid(cam),
         dlfc=model,
         report=report,
         camera_toml=(d / "camera.toml").read_text(),
