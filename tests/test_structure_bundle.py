@@ -23,7 +23,10 @@ from lffsi_jax.synth import Plate, SpeckleTexture
 from lffsi_jax.synth._config import SynthConfig
 from lffsi_jax.synth._dataset import write_dataset
 
-CROP = (56, 40)  # lenslets: 40×56 views hold 4×6 windows of 16 px at 50 % overlap
+# lenslets: 42×56 views hold 4×6 windows of 16 px at 50 % overlap. The crop, the 81 views and a
+# 7-depth target (a cubic DLFC with degree-5 depth terms) are the README tour's: its surface frame
+# and the plain clouds here are one bundling program, compiled once per suite run (the cache).
+CROP = (56, 42)
 CONFIG = BundleConfig(windows=(32, 16, 16), overlaps=(16, 8, 8))
 
 
@@ -37,7 +40,10 @@ def dataset(tmp_path_factory) -> Path:
             "particles": None,
             "flow": {"kind": "none"},
             "surface": {"kind": "plate", "motion": "static", "z_mm": -10.0, "samples_per_pixel": 8},
-            "target": {"depths_mm": [-20.0, -10.0, 0.0, 10.0, 20.0], "samples_per_pixel": 16},
+            "target": {
+                "depths_mm": [-20.0, -15.0, -10.0, 0.0, 10.0, 15.0, 20.0],
+                "samples_per_pixel": 16,
+            },
             "output": {"components": False},
         }
     )
@@ -113,9 +119,10 @@ def test_bundling_recovers_plate_depth(plates, plain):
             np.isnan(np.asarray(pc.xyz)[~v])
         )
         assert v.sum() >= 8
-        # Measured (session 4, 48×32-lenslet crop, 24 windows): 9–12 valid, bias −0.29 … +0.30
-        # microlenses (the 5-depth calibration's own depth error), std 0.15–0.22. Session 2 allowed
-        # bias 3 and std 1.5 (disparities 2–3 % short, no centroid location / texture check).
+        # Measured (session 5, 56×42-lenslet crop, 7-depth calibration, 24 windows): 12–13 valid,
+        # bias −0.16 … +0.07 microlenses, std 0.15–0.33 (session 4, 48×32 lenslets, 5 depths: 9–12
+        # valid, bias −0.29 … +0.30, std 0.15–0.22). Session 2 allowed bias 3 and std 1.5
+        # (disparities 2–3 % short, no centroid location / texture check).
         assert abs(err.mean()) < 0.6 * ml and err.std() < 0.4 * ml
 
 
@@ -131,9 +138,10 @@ def test_plain_and_icgn_depth_accuracy(plates, plain):
             rms[name].append(np.sqrt(np.mean(err**2)) / ml)
     plain, icgn = rms["plain"], rms["icgn"]
     print("RMS depth error, microlenses: plain", np.round(plain, 3), "ICGN", np.round(icgn, 3))
-    # Measured (session 4): plain 0.29–0.36, ICGN 0.22–0.58 microlenses RMS (the calibration's
-    # ±0.3 depth bias is part of it); without the window-overlap correction of the peak fit the
-    # plain method read every disparity 2–3 % short (RMS 1.9–2.7 microlenses here).
+    # Measured (session 5): plain 0.17–0.37, ICGN 0.25–0.60 microlenses RMS (session 4, 5-depth
+    # calibration: 0.29–0.36 and 0.22–0.58, its ±0.3 depth bias part of it); without the
+    # window-overlap correction of the peak fit the plain method read every disparity 2–3 % short
+    # (RMS 1.9–2.7 microlenses here).
     assert max(plain) < 0.5 and max(icgn) < 0.8
 
 
