@@ -76,7 +76,7 @@ def crop(camera: Camera, n_s: int, n_t: int, center: tuple[int, int] = (0, 0)) -
         name: None if v is None else v[t0 : t0 + n_t, s0 : s0 + n_s]
         for name, v in (("jitter", lat.jitter), ("transmission", lat.transmission))
     }
-    new_lat = Lattice(lat.kind, n_s, n_t, lat.pitch, lat.rotation, lat.offset + shift, **per_lens)
+    new_lat = lat.replace(n_s=n_s, n_t=n_t, offset=lat.offset + shift, **per_lens)
     scale = float(camera.microimage_scale * camera.relay / camera.pixel_pitch)
     extra = 0.5 if lat.kind == "hexagonal" else 0.0
     w = int(math.ceil((n_s + extra) * float(lat.pitch) * scale))

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from lffsi_jax._types import FloatLike
-from lffsi_jax.optics import Camera, Lattice
+from lffsi_jax.optics import Camera
 
 _SALT = 0x1E45  # seed stream of the lenslet imperfections, apart from everything else
 
@@ -42,13 +42,8 @@ def imperfect_camera(camera: Camera, c, seed: int) -> Camera:
         transmission = transmission.reshape(lat.n_t, lat.n_s)
     changes = {}
     if jitter is not None or transmission is not None or c.mla_rotation_deg:
-        changes["lattice"] = Lattice(
-            lat.kind,
-            lat.n_s,
-            lat.n_t,
-            lat.pitch,
-            lat.rotation + math.radians(c.mla_rotation_deg),
-            lat.offset,
+        changes["lattice"] = lat.replace(
+            rotation=lat.rotation + math.radians(c.mla_rotation_deg),
             jitter=jitter,
             transmission=transmission,
         )
