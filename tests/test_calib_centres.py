@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from lffsi_jax import optics as o
 from lffsi_jax import synth
 from lffsi_jax.calib import Target, calibrate, detect_dots, dlfc_map
-from lffsi_jax.calib._centres import lens_offset_px, per_lens_grid
+from lffsi_jax.calib._centres import PER_LENS_PX, lens_offset_px, per_lens_grid
 from lffsi_jax.lightfield import STATUS, LensletGrid
 
 PITCH, DIAM, DEPTHS, SPP = 0.6, 0.35, (-10.0, -5.0, 0.0, 5.0, 10.0), 8
@@ -155,3 +155,35 @@ def test_per_lens_grid_is_model_plus_residual_on_ok_lenslets(seed, kind):
     np.testing.assert_allclose(np.asarray(p.centers), want, atol=1e-4)
     assert abs(lens_offset_px(g) - np.sqrt(np.mean(res[ok] ** 2))) < 1e-5
     assert lens_offset_px(p) == lens_offset_px(g)  # the residual stays the white's measurement
+
+
+def test_hexagonal_per_lens_centres_have_no_pixel_phase_bias():
+    """Per-lens (point-symmetry) centres of a regular hexagonal array against the rendering
+    camera's microimage centres. The symmetry window used to be half a row spacing (√3/2 of
+    half the pitch): it stopped short of the microimages' top and bottom, and the pixel phase
+    pulled y by up to ±0.24 px (measured here 0.146 / 0.182 px RMS in x / y); with half the
+    nearest-neighbour distance 0.080 / 0.050 (the lattice model 0.032 / 0.015), and the
+    measured centres stay within ``PER_LENS_PX`` of the model, so ``calibrate(centres="auto")``
+    decodes once."""
+    cfg = synth.SynthConfig.model_validate(
+        {"camera": {"preset": "imperx_b6620", "lattice": "hexagonal", "crop": [20, 16]}}
+    )
+    cam = synth.build_camera(cfg)
+    img = o.render_surface(
+        cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1), samples_per_pixel=16
+    )
+    raw = synth.sensor_readout(
+        3000.0 * np.asarray(img), np.random.default_rng(0), read_noise=2.0, offset=10.0
+    ).astype(np.float32)
+    from lffsi_jax.lightfield import fit_grid
+
+    grid = fit_grid(raw, np.full_like(raw, 10.0))
+    ok = np.asarray(grid.status) == STATUS.index("ok")
+    own = (np.asarray(grid.model_centers()) + np.asarray(grid.residual))[ok]
+    truth = np.asarray(cam.microimage_centers()).reshape(-1, 2)
+    near = np.linalg.norm(own[:, None] - truth[None], axis=-1)
+    assert ok.sum() > 200 and near.min(1).max() < 0.6
+    err = own - truth[near.argmin(1)]
+    rms = np.sqrt(np.mean((err - err.mean(0)) ** 2, 0))
+    assert rms[1] < 0.08 and rms[0] < 0.11, rms
+    assert lens_offset_px(grid) < PER_LENS_PX

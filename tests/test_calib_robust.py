@@ -261,6 +261,22 @@ def test_cli_writes_the_report(scenes, tmp_path):
         assert (tmp_path / "cal.report" / name).stat().st_size > 1000
 
 
+def test_cli_centres_flag(scenes, tmp_path):
+    """``--centres per-lens`` reaches ``calibrate(centres="per lens")`` (the summary names the
+    centres used); a bad value is a named argparse error (exit 2), not a traceback."""
+    images, _ = _readout(scenes["rectangular"]["bright"], "zero")
+    argv = _files(tmp_path, scenes, images)
+    out = io.StringIO()
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(out):
+        rc = cli.main([*argv, "--centres", "per-lens"])
+    assert rc == 0 and "per lens centres" in out.getvalue(), out.getvalue()
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as exc:
+        cli.main([*argv, "--centres", "own"])
+    assert exc.value.code == 2 and "--centres" in err.getvalue(), err.getvalue()
+    assert "invalid choice" in err.getvalue() and "per-lens" in err.getvalue()
+
+
 IMAGE_DAMAGE = ("truncate", "garbage", "nan", "wrong_shape", "empty", "uniform", "zeros", "noise")
 FILE_DAMAGE = (
     "no_key",

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+CENTRES = ("auto", "lattice", "per-lens")  # → calib.calibrate(centres="auto"|"lattice"|"per lens")
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
@@ -44,6 +46,14 @@ def add_parser(sub) -> None:
         "in the calibration, which `lffsi surface` uses to place its own views)",
     )
     p.add_argument(
+        "--centres",
+        choices=CENTRES,
+        default="auto",
+        help="microimage centres the target views are decoded at: the lattice model's, each "
+        "lens's own (per-lens), or auto (default): per lens where the measured centres leave "
+        "the model by > 0.1 px RMS (a jittered array) and fit the dots better",
+    )
+    p.add_argument(
         "--uv-radius",
         type=float,
         default=None,
@@ -66,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
         z_order=args.z_order,
         uv_radius=args.uv_radius,
         view_kernel=args.view_kernel,
+        centres=args.centres.replace("-", " "),
     )
     folder = report_folder(args.out)
     print(result.summary())

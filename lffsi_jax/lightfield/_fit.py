@@ -353,7 +353,11 @@ def fit_grid(
             "image"
         )
     e_s = float(np.linalg.norm(basis[0]))
-    cell = 0.5 * min(e_s, abs(float(np.linalg.det(basis))) / e_s)  # half the pitch / row spacing
+    # the window is the lenslet's own cell: half the nearest-neighbour distance (a hexagonal
+    # row spacing is √3/2 of it: a window of half a row spacing stops short of the microimage's
+    # top and bottom, and the pixel phase biased y by ±0.2 px; RESULTS.md "third pass")
+    rows = abs(float(np.linalg.det(basis))) / e_s
+    cell = 0.5 * (e_s if kind == "hexagonal" else min(e_s, rows))
     meas = symmetry_centres(flat, model, cell)
     residual = jnp.where(valid[..., None], meas - model, 0.0)
     own = valid & lit & (status == STATUS.index("ok"))

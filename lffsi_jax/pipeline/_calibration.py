@@ -18,10 +18,12 @@ def calibrate_files(
     z_order: int | None = None,
     uv_radius: float | None = None,
     view_kernel: str = "bilinear",
+    centres: str = "auto",
 ):
     """Fit the lenslet grid and the DLFC from the files ``camera`` (camera.toml), ``target``
     (target TOML), ``white`` and ``dark`` (TIFF); write ``out`` (.npz, atomically) and
-    ``report_folder(out)``. Returns the ``calib.CalibrationResult``.
+    ``report_folder(out)``. Returns the ``calib.CalibrationResult``. ``view_kernel``,
+    ``centres``: as ``calib.calibrate``.
 
     Raises ``calib.CalibrationError`` naming the report folder when the fit fails.
     """
@@ -50,6 +52,7 @@ def calibrate_files(
             uv_radius=uv_radius,
             name=str(white),
             view_kernel=view_kernel,
+            centres=centres,
         )
     except CalibrationError as err:
         if err.result is None:
