@@ -261,20 +261,36 @@ def test_cli_writes_the_report(scenes, tmp_path):
         assert (tmp_path / "cal.report" / name).stat().st_size > 1000
 
 
-def test_cli_centres_flag(scenes, tmp_path):
-    """``--centres per-lens`` reaches ``calibrate(centres="per lens")`` (the summary names the
-    centres used); a bad value is a named argparse error (exit 2), not a traceback."""
-    images, _ = _readout(scenes["rectangular"]["bright"], "zero")
-    argv = _files(tmp_path, scenes, images)
-    out = io.StringIO()
-    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(out):
-        rc = cli.main([*argv, "--centres", "per-lens"])
-    assert rc == 0 and "per lens centres" in out.getvalue(), out.getvalue()
+@pytest.mark.parametrize(
+    "flag, want", [(None, "auto"), ("lattice", "lattice"), ("per-lens", "per lens")]
+)
+def test_cli_centres_flag(flag, want, monkeypatch, tmp_path):
+    """``lffsi calibrate --centres`` reaches ``calibrate(centres=...)`` (default auto); a bad
+    value is a named argparse error (exit 2) listing the choices, not a traceback."""
+    import lffsi_jax.pipeline as pipeline
+
+    seen = {}
+
+    class _Result:
+        def summary(self):
+            return "ok"
+
+    def fake(*args, **kw):
+        seen.update(kw)
+        return _Result()
+
+    monkeypatch.setattr(pipeline, "calibrate_files", fake)
+    argv = ["calibrate", "--white", "w.tif", "--target", "t.toml", "--camera", "c.toml"]
+    argv += ["--out", str(tmp_path / "cal.npz")] + ([] if flag is None else ["--centres", flag])
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert cli.main(argv) == 0
+    assert seen["centres"] == want
     err = io.StringIO()
     with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as exc:
         cli.main([*argv, "--centres", "own"])
-    assert exc.value.code == 2 and "--centres" in err.getvalue(), err.getvalue()
-    assert "invalid choice" in err.getvalue() and "per-lens" in err.getvalue()
+    msg = err.getvalue()
+    assert exc.value.code == 2 and "--centres" in msg and "invalid choice" in msg, msg
+    assert "per-lens" in msg and "Traceback" not in msg
 
 
 IMAGE_DAMAGE = ("truncate", "garbage", "nan", "wrong_shape", "empty", "uniform", "zeros", "noise")
