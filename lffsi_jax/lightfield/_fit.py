@@ -355,7 +355,8 @@ def fit_grid(
     e_s = float(np.linalg.norm(basis[0]))
     # the window is the lenslet's own cell: half the nearest-neighbour distance (a hexagonal
     # row spacing is √3/2 of it: a window of half a row spacing stops short of the microimage's
-    # top and bottom, and the pixel phase biased y by ±0.2 px; RESULTS.md "third pass")
+    # top and bottom; the pixel phase then biased y by ±0.2 px: RESULTS.md, "Calibration
+    # column, third pass")
     rows = abs(float(np.linalg.det(basis))) / e_s
     cell = 0.5 * (e_s if kind == "hexagonal" else min(e_s, rows))
     meas = symmetry_centres(flat, model, cell)
