@@ -22,9 +22,18 @@ from jax import lax
 from jaxtyping import Array, ArrayLike, Float
 
 from lffsi_jax._types import FloatLike
-from lffsi_jax.correlate import WindowGrid, correlate_windows, extract_windows, pair_overlap
+from lffsi_jax.correlate import (
+    WindowGrid,
+    correlate_windows,
+    extract_at,
+    extract_windows,
+    find_peaks,
+    pair_overlap,
+)
 
 MIN_OVERLAP = 0.1  # the window-overlap factor divided out, at least (noise gain ≤ 10×)
+GATE = 1.5  # px: a view's fine-stage peak farther than this from m0·c_k is not used
+MIN_VIEWS = 8  # fewer gated views than this: the coarse slope is kept
 
 
 def _sample(corr, pts):
@@ -61,7 +70,14 @@ def slope_sweep(
     uv: (K, 2) where the views look from, px (``bundle_uv``); aspect: lattice row spacing /
     pitch (t counted in rows: Δt = m·v / aspect rows); resample_s: view px per lenslet along s
     (Δs = m·u·resample_s px). The slopes searched put every view inside its map, in steps of at
-    most half a px at the outermost view, refined by a parabola through the best three.
+    most half a px at the outermost view, refined by a parabola through the best three (m0).
+
+    Then a fine stage: every view's windows offset by the whole px of m0·(u_k, v_k), the pixels
+    whose match lies outside the view dropped from both windows, each view's own peak (Gaussian
+    fit, within ``GATE`` px of m0's), and the least-squares slope through them. On undeformed
+    windows the coarse m0 alone was short by 2.3 % at −20 mm (exact hexagonal camera, 0° plate;
+    per window −5.8 … +0.2 %), the fine slope by 0.5 % (−2.2 … +0.05 %): RESULTS.md, "Hexagonal
+    surfaces, third pass".
     """
     uv = jnp.asarray(uv, jnp.float32)
     coef = jnp.stack([uv[:, 1] / aspect, uv[:, 0] * resample_s], -1)  # px per unit slope
@@ -70,23 +86,75 @@ def slope_sweep(
     half = jnp.asarray([h // 2 - 1, w // 2 - 1], jnp.float32)
     m_max = jnp.min(half / jnp.maximum(reach, 1e-6))
     n = 2 * max(h, w) + 1  # static; step ≤ (W/2) / (n/2) ≤ ½ px at the outermost view
-    m = jnp.linspace(-1.0, 1.0, n) * m_max
-    ref_w = extract_windows(jnp.asarray(reference, jnp.float32), grid)
+    step = 2.0 * m_max / (n - 1)
+    ref = jnp.asarray(reference, jnp.float32)
+    views = jnp.asarray(views, jnp.float32)
+    ref_w = extract_windows(ref, grid)
     overlap = jnp.maximum(jnp.asarray(pair_overlap(grid.window, weighting)), MIN_OVERLAP)
     overlap = overlap.reshape(1, 1, h, w)
     centre = jnp.asarray([h // 2, w // 2], jnp.float32)
+    m = jnp.linspace(-1.0, 1.0, n) * m_max  # (n,)
 
-    def add(score, xs):
+    def coarse(score, xs):
         view, c = xs
         corr = correlate_windows(ref_w, extract_windows(view, grid), weighting=weighting)
         corr = corr / overlap  # the pull towards zero shift, large at these shifts
         return score + _sample(corr, centre[None, :] + m[:, None] * c[None, :]), None
 
-    score0 = jnp.zeros((*grid.counts, n), jnp.float32)
-    score, _ = lax.scan(add, score0, (jnp.asarray(views, jnp.float32), coef))
+    score, _ = lax.scan(coarse, jnp.zeros((*grid.counts, n), jnp.float32), (views, coef))
+    m0 = _refined_max(score) * step - m_max  # (R, C)
+    # Fine stage: each view's windows offset by the whole px of m0·c_k, so that its match sits
+    # within ½ px (+ the error of m0) of the map centre, where neither the window edge nor the
+    # weighting pulls it; pixels whose match lies outside the view are dropped from both
+    # windows (as in the final pass: the 32-row windows of 40-row views cannot be offset by the
+    # outer views' 7 rows otherwise). Each view's own peak there (Gaussian fit), gated to GATE
+    # px of m0·c_k, and the least-squares slope through them.
+    origins = jnp.asarray(grid.origins(), jnp.int32).reshape(*grid.counts, 2)
+    pad = (h // 2, w // 2)  # ≥ the largest shift searched (m_max·reach)
+    size = jnp.asarray(grid.shape, jnp.int32)
+    iota = jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1)  # (h, w, 2)
+    unbias = jnp.asarray(pair_overlap(grid.window, weighting))
+
+    def refine(sums, xs):
+        view, c = xs
+        shift = jnp.round(m0[..., None] * c).astype(jnp.int32)  # (R, C, 2)
+        o = origins + shift
+        padded = jnp.pad(view, ((pad[0], pad[0]), (pad[1], pad[1])), mode="edge")
+        at = (o + jnp.asarray(pad, jnp.int32)).reshape(-1, 2)
+        win = extract_at(padded, at, grid.window).reshape(*grid.counts, h, w)
+        pix = o[..., None, None, :] + iota  # (R, C, h, w, 2) view px of the window's pixels
+        inside = jnp.all((pix >= 0) & (pix < size), -1)
+        corr = correlate_windows(
+            fill_outside(ref_w, inside), fill_outside(win, inside), weighting=weighting
+        )
+        pk = find_peaks(corr, subpixel="gauss9", overlap=unbias)
+        d = pk.shift + shift  # (R, C, 2) px
+        ok = pk.valid & jnp.all(jnp.abs(d - m0[..., None] * c) <= GATE, -1)
+        dc = jnp.where(ok, jnp.sum(jnp.where(ok[..., None], d, 0.0) * c, -1), 0.0)
+        return (sums[0] + dc, sums[1] + jnp.where(ok, jnp.sum(c * c), 0.0), sums[2] + ok), None
+
+    zero = jnp.zeros(grid.counts, jnp.float32)
+    (dc, cc, count), _ = lax.scan(refine, (zero, zero, zero), (views, coef))
+    enough = count >= jnp.minimum(MIN_VIEWS, views.shape[0])
+    best = jnp.where(enough, dc / jnp.where(enough, cc, 1.0), m0)
+    return best[None, ..., None] * coef[:, None, None, :]
+
+
+def fill_outside(win, inside):
+    """Masked pixels of each window set to the mean of its inside pixels: after the
+    correlation's own mean subtraction they are exactly 0, i.e. they drop out of the map."""
+    axes = (-2, -1)
+    n = jnp.sum(inside, axis=axes, keepdims=True)
+    mean = jnp.sum(jnp.where(inside, win, 0.0), axis=axes, keepdims=True) / jnp.maximum(n, 1.0)
+    return jnp.where(inside, win, mean)
+
+
+def _refined_max(score):
+    """Index (float) of the largest of ``score`` (..., n) along the last axis, refined by a
+    parabola through the best three (an end point is moved one inwards)."""
+    n = score.shape[-1]
     j = jnp.clip(jnp.argmax(score, axis=-1), 1, n - 2)
     sm, s0, sp = (jnp.take_along_axis(score, (j + d)[..., None], -1)[..., 0] for d in (-1, 0, 1))
     den = sm - 2.0 * s0 + sp
     frac = jnp.where(den < 0, 0.5 * (sm - sp) / jnp.where(den < 0, den, -1.0), 0.0)
-    best = (j + jnp.clip(frac, -0.5, 0.5)) * (2.0 * m_max / (n - 1)) - m_max  # (R, C)
-    return best[None, ..., None] * coef[:, None, None, :]
+    return j + jnp.clip(frac, -0.5, 0.5)
