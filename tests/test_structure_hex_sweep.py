@@ -115,21 +115,19 @@ def test_far_plate_predictor_hexagonal():
     opts = dict(weighting="blackman", subpixel="gauss9", exclusion=cfg.snr_exclusion)
     w, o = cfg.windows[:1], cfg.overlaps[:1]
     k = len(others)
+    sweep = slope_sweep(
+        views[ref], views[others], b, grid, aspect=cfg.aspect, resample_s=cfg.resample_s
+    )
+    # The sweep's slope against the truth per window: a disparity scale error, i.e. a depth
+    # error (1 % at −20 mm ≈ 1.2 microlenses through the exact DLFC; RESULTS.md, "Hexagonal
+    # surfaces, third pass"). Measured: the coarse sweep alone (before the fine stage)
+    # −1.16 / −3.86 %, median |error| 0.077 px; with it +0.29 / −0.66 %, 0.019 px.
+    p = np.moveaxis(np.asarray(sweep).reshape(k, -1, 2), 0, 1)
+    scale = np.sum(p * truth, (1, 2)) / np.sum(truth * truth, (1, 2)) - 1.0
+    assert np.all(np.abs(scale) < 0.015), scale
+    assert np.median(np.abs(p - truth)) < 0.04
     lost = {}
-    for name, first in (
-        ("zero", None),
-        (
-            "sweep",
-            slope_sweep(
-                views[ref],
-                views[others],
-                b,
-                grid,
-                aspect=cfg.aspect,
-                resample_s=cfg.resample_s,
-            ),
-        ),
-    ):
+    for name, first in (("zero", None), ("sweep", sweep)):
         r = piv_stack(views[ref], views[others], w, o, predictor=first, **opts)
         e = np.abs(np.moveaxis(np.asarray(r.displacement).reshape(k, -1, 2), 0, 1) - truth)
         lost[name] = float(np.mean(np.any(e > 2.0, -1)))

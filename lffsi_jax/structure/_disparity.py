@@ -59,7 +59,7 @@ from lffsi_jax.correlate import (
     window_grid,
     window_weights,
 )
-from lffsi_jax.structure._sweep import slope_sweep
+from lffsi_jax.structure._sweep import fill_outside, slope_sweep
 
 
 class Disparities(NamedTuple):
@@ -84,15 +84,6 @@ class Disparities(NamedTuple):
     valid: Bool[ArrayLike, "n K"]
     texture: Float[ArrayLike, " n"]
     counts: tuple
-
-
-def _fill_outside(win, inside):
-    """Masked pixels of each window set to the mean of its inside pixels: after the
-    correlation's own mean subtraction they are exactly 0, i.e. they drop out of the map."""
-    axes = (-2, -1)
-    n = jnp.sum(inside, axis=axes, keepdims=True)
-    mean = jnp.sum(jnp.where(inside, win, 0.0), axis=axes, keepdims=True) / jnp.maximum(n, 1.0)
-    return jnp.where(inside, win, mean)
 
 
 def window_information(ref: Float[ArrayLike, "T S"], grid, weighting: str | None):
@@ -163,7 +154,7 @@ def _final_pass(
     (``window_information``); None: the window centres (= ``disp`` itself).
 
     mask_outside: pixels whose deformed sample lies outside ``view`` (the border is clamped,
-    so they repeat the edge) are removed from both windows of the pair (``_fill_outside``);
+    so they repeat the edge) are removed from both windows of the pair (``fill_outside``);
     windows with less than ``min_inside`` of their pixels inside are flagged invalid.
     """
     to_px = [interp_matrix(grid.centres(k), np.arange(grid.shape[k]), 3) for k in range(2)]
@@ -177,7 +168,7 @@ def _final_pass(
             x = lax.broadcasted_iota(jnp.float32, ref.shape, k) + d_px[..., k]
             inside = inside & (x >= 0.0) & (x <= ref.shape[k] - 1.0)
         win_in = extract_windows(inside.astype(jnp.float32), grid) > 0.5
-        wa, wb = _fill_outside(wa, win_in), _fill_outside(wb, win_in)
+        wa, wb = fill_outside(wa, win_in), fill_outside(wb, win_in)
         inside_frac = jnp.mean(win_in, axis=(-2, -1))
     corr = correlate_windows(wa, wb, weighting=weighting)
     overlap = pair_overlap(grid.window, weighting) if unbias else None
