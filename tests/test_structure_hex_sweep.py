@@ -56,9 +56,9 @@ def test_sweep_finds_far_plate_disparities(m, seed):
         slope_sweep(ref, views, UV, grid, aspect=HEX_ASPECT, resample_s=2, weighting="blackman")
     )
     err = np.abs(pred - d[:, None, None, :])
-    # ½ px: the slope steps are ≤ ½ px at the outermost view before the parabolic refinement;
-    # measured max 0.05–0.2 px
-    assert err.max() < 0.5, (m, err.max())
+    # measured max: coarse sweep alone (slope steps ≤ ½ px at the outermost view, parabola)
+    # 0.05–0.2 px; with the fine stage (window-offset, edge-masked peaks) 0.004–0.03 px
+    assert err.max() < 0.1, (m, err.max())
 
 
 def _far_plate_views(z0=-20.0):

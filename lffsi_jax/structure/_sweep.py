@@ -111,16 +111,19 @@ def slope_sweep(
     # px of m0·c_k, and the least-squares slope through them.
     origins = jnp.asarray(grid.origins(), jnp.int32).reshape(*grid.counts, 2)
     pad = (h // 2, w // 2)  # ≥ the largest shift searched (m_max·reach)
-    size = jnp.asarray(grid.shape, jnp.int32)
-    iota = jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1)  # (h, w, 2)
+    size = jnp.asarray(grid.shape, jnp.int32).reshape(1, 1, 1, 1, 2)
+    iota = jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1)[None, None]
+    offset = jnp.asarray(pad, jnp.int32).reshape(1, 1, 2)
     unbias = jnp.asarray(pair_overlap(grid.window, weighting))
 
     def refine(sums, xs):
         view, c = xs
-        shift = jnp.round(m0[..., None] * c).astype(jnp.int32)  # (R, C, 2)
+        c = c.reshape(1, 1, 2)
+        pred = m0[..., None] * c  # (R, C, 2) px
+        shift = jnp.round(pred).astype(jnp.int32)
         o = origins + shift
         padded = jnp.pad(view, ((pad[0], pad[0]), (pad[1], pad[1])), mode="edge")
-        at = (o + jnp.asarray(pad, jnp.int32)).reshape(-1, 2)
+        at = (o + offset).reshape(-1, 2)
         win = extract_at(padded, at, grid.window).reshape(*grid.counts, h, w)
         pix = o[..., None, None, :] + iota  # (R, C, h, w, 2) view px of the window's pixels
         inside = jnp.all((pix >= 0) & (pix < size), -1)
@@ -129,7 +132,7 @@ def slope_sweep(
         )
         pk = find_peaks(corr, subpixel="gauss9", overlap=unbias)
         d = pk.shift + shift  # (R, C, 2) px
-        ok = pk.valid & jnp.all(jnp.abs(d - m0[..., None] * c) <= GATE, -1)
+        ok = pk.valid & jnp.all(jnp.abs(d - pred) <= GATE, -1)
         dc = jnp.where(ok, jnp.sum(jnp.where(ok[..., None], d, 0.0) * c, -1), 0.0)
         return (sums[0] + dc, sums[1] + jnp.where(ok, jnp.sum(c * c), 0.0), sums[2] + ok), None
 
