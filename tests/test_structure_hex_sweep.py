@@ -10,17 +10,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _helpers import hex_plate
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lffsi_jax.calib import Calibration, view_grid
 from lffsi_jax.correlate import piv_stack, window_grid
-from lffsi_jax.lightfield import LensletGrid, perspective_views
-from lffsi_jax.optics import crop, phantom_veo4k, project, render_surface
+from lffsi_jax.optics import project
 from lffsi_jax.structure import split_reference, surface_settings
 from lffsi_jax.structure._frames import HEX_ASPECT
 from lffsi_jax.structure._sweep import slope_sweep
-from lffsi_jax.synth import Plate, SpeckleTexture
 
 SHAPE = (40, 112)  # rows (t), cols (s at half pitch): the hex Fig. 4 crop's views
 WINDOWS, OVERLAPS = ((32, 64),), ((16, 48),)
@@ -65,27 +64,10 @@ def _far_plate_views(z0=-20.0):
     """Gaussian views (69, |uv| ≤ 4.6 px) of a 0° speckle plate at ``z0`` seen by the exact
     Phantom-like hexagonal camera (11.5 px per lenslet, 40×40 lenslets: the 40 rows of the hex
     Fig. 4 crop), 4 rays per px, Poisson noise at 2000 counts plus 2 counts read noise; settings."""
-    cam = phantom_veo4k(-0.5)
-    cam = crop(
-        cam.replace(pixel_pitch=cam.lattice.pitch * cam.microimage_scale * cam.relay / 11.5), 40, 40
-    )
-    c = np.asarray(cam.microimage_centers(), np.float64)
-    e_s = c[0, 1] - c[0, 0]
-    e_t = c[1, 0] - c[0, 0] - 0.5 * e_s  # rows 0 / 1 sit at s − ¼ / s + ¼
-    grid = LensletGrid(
-        "hexagonal", (cam.height_px, cam.width_px), c[0, 0] + 0.25 * e_s, np.stack([e_s, e_t]), c
-    )
+    cam, grid, views = hex_plate(z0, jax.random.key(3), 4, lenslets=(40, 40), seed=2)
     cal = Calibration(
         grid, None, {"views": view_grid(4.6)}, "", {}, "bilinear", 0.5 * float(grid.pitch_px)
     )
-    ml = float(cam.object_pitch)
-    tex = SpeckleTexture(5 * ml, 9 * ml, fill=0.6, seed=11)
-    with jax.numpy_rank_promotion("allow"):
-        img = 2000.0 * render_surface(cam, Plate(z0, tex), jax.random.key(3), samples_per_pixel=4)
-    rng = np.random.default_rng(2)
-    raw = rng.poisson(np.asarray(img)).astype(np.float32)
-    raw = raw + rng.normal(0, 2.0, raw.shape).astype(np.float32)
-    views = perspective_views(raw, grid, view_grid(4.6), kernel="gaussian")[0]
     return cam, surface_settings(cal, uv_radius=4.6, sweep=True), views
 
 

@@ -6,17 +6,17 @@ per lenslet, against the exact camera's disparity of each window's plate point."
 
 from __future__ import annotations
 
+import _helpers
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from lffsi_jax.calib import Calibration, view_grid
-from lffsi_jax.lightfield import LensletGrid, perspective_views
-from lffsi_jax.optics import crop, imperx_b6620, phantom_veo4k, project, render_surface
+from lffsi_jax.lightfield import LensletGrid
+from lffsi_jax.optics import crop, imperx_b6620, phantom_veo4k, project
 from lffsi_jax.structure import measure_disparities, split_reference, surface_settings
 from lffsi_jax.structure._frames import _windows
-from lffsi_jax.synth import Plate, SpeckleTexture
 
 Z0 = 10.0  # mm
 
@@ -72,18 +72,8 @@ def test_default_windows_span_the_same_lenslets(kind):
 def hex_plate():
     """Gaussian views (69, |uv| ≤ 4.6 px) of a speckle plate at +10 mm, 8 rays per px, Poisson
     noise at 2000 counts plus 2 counts read noise; the calibration; the camera."""
-    cam = _camera()
-    radius = 4.6
-    cal = _calibration(cam, radius)
-    ml = float(cam.object_pitch)
-    tex = SpeckleTexture(5 * ml, 9 * ml, fill=0.6, seed=11)
-    with jax.numpy_rank_promotion("allow"):
-        img = 2000.0 * render_surface(cam, Plate(Z0, tex), jax.random.key(60), samples_per_pixel=8)
-    rng = np.random.default_rng(1)
-    raw = rng.poisson(np.asarray(img)).astype(np.float32)
-    raw = raw + rng.normal(0, 2.0, raw.shape).astype(np.float32)
-    views = perspective_views(raw, cal.grid, view_grid(radius), kernel="gaussian")[0]
-    return cam, cal, views, radius
+    cam, _, views = _helpers.hex_plate(Z0, jax.random.key(60), 8)
+    return cam, _calibration(cam, 4.6), views, 4.6
 
 
 def _per_view_error(cam, cal, views, radius, **windows):
