@@ -110,7 +110,9 @@ def bench_piv(tiny: bool, rate: float, memory: int) -> dict:
         w**3 for w in windows
     )  # both windows, spectra, map: ≈ 4 float32 copies each
     batch = max(1, int(memory // 8 // per_window))
-    batch = None if batch >= max(g.n_windows for g in grids) else batch
+    # on CPU None picks cache-sized chunks (correlate.auto_window_batch); elsewhere memory decides
+    cpu = jax.default_backend() == "cpu"
+    batch = None if cpu or batch >= max(g.n_windows for g in grids) else batch
     s = PIVSettings(windows=windows, overlaps=overlaps, unbias=False, window_batch=batch)
     t, f = measure(lambda: volume_piv(va, vb, grid, settings=s).velocity)
     err = np.asarray(f) - shift
