@@ -28,8 +28,10 @@ import optimistix as optx
 from jax import lax
 from jaxtyping import ArrayLike, Bool, Float, Int
 
+from lffsi_jax.track._cluster import clusters
 from lffsi_jax.track._colour import colour_groups
 from lffsi_jax.track._covariance import covariance
+from lffsi_jax.track._joint import fit_cluster
 from lffsi_jax.track._model import (
     gaussian,
     inside,
@@ -162,6 +164,22 @@ def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, se
     return q.at[idx].set(new, mode="drop")
 
 
+def _fit_clusters(q, idx, views, uv, projector, scales, settings, resample, dup):
+    """Fit the clusters ``idx (G, M)`` (``N``: padding) of one colour jointly
+    (``_joint.py``) against the views minus all particles outside them."""
+    st = _all_st(projector, uv, q[:, :3], resample)
+    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
+    bounds = (SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px)
+
+    def one(members):
+        return fit_cluster(
+            q, members, views, total, st, uv, projector, scales, dup, settings, resample, bounds
+        )
+
+    new = jax.vmap(one)(idx)  # (G, M, 5)
+    return q.at[idx.ravel()].set(new.reshape(-1, 5), mode="drop")
+
+
 def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample: int, dup):
     """Covariance, residual and support of the particles at their final parameters; duplicates
     (``dup``, and those that converged onto a brighter particle) are invalid."""
@@ -217,10 +235,14 @@ def _start(views, uv, projector, xyz0, intensity0, settings: LocateSettings, res
 
 
 @eqx.filter_jit
-def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resample, centre):
+def _refine(
+    views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resample, centre, joint=None
+):
     """``settings.sweeps`` sweeps over the ``n_colours`` colour groups ``(C, G)`` (the first
     from the depth search, when ``settings.search_samples`` > 0: ``centre`` is the centre
-    view's index), then the covariance, support and culling."""
+    view's index), then the covariance, support and culling. ``joint``: None, or (singles
+    ``(C1, G1)``, their count, clusters ``(C2, G2, M)``, their count): every sweep after the
+    search fits the singles one by one and the clusters jointly (``_joint.py``)."""
     scales = jax.vmap(lambda p, i: _scales(projector, uv, p, resample, i, settings.sigma_px))(
         xyz0, i_ref
     )
@@ -228,12 +250,26 @@ def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resa
     sig0 = jnp.broadcast_to(settings.sigma_px, i_ref.shape)
     q = jnp.concatenate([xyz0, jnp.where(dup, 0.0, i_ref)[:, None], sig0[:, None]], axis=1)
 
-    def sweep(_, q, search=None):
+    def singles(q, idx, count, search=None):
         return lax.fori_loop(
             0,
-            n_colours,
+            count,
             lambda c, q: _fit_group(
-                q, groups[c], views, uv, projector, scales, settings, resample, dup, search
+                q, idx[c], views, uv, projector, scales, settings, resample, dup, search
+            ),
+            q,
+        )
+
+    def sweep(_, q, search=None):
+        if joint is None or search is not None:
+            return singles(q, groups, n_colours, search)
+        one, n_one, many, n_many = joint
+        q = singles(q, one, n_one)
+        return lax.fori_loop(
+            0,
+            n_many,
+            lambda c, q: _fit_clusters(
+                q, many[c], views, uv, projector, scales, settings, resample, dup
             ),
             q,
         )
@@ -243,6 +279,11 @@ def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resa
         q, first = sweep(0, q, centre), 1
     q = lax.fori_loop(first, settings.sweeps, sweep, q)
     return _finish(q, views, uv, projector, scales, settings, resample, dup)
+
+
+def _rows(groups: np.ndarray, n: int):
+    """Number of colour groups (rows) holding a particle (index < ``n``), int32."""
+    return jnp.asarray(int(np.sum(np.any(groups.reshape(len(groups), -1) < n, axis=1))), jnp.int32)
 
 
 def _as(name, a, shape_desc, ok):
@@ -306,8 +347,13 @@ def refine_particles(
     st, i_ref = _start(v, uv, projector, xyz0, i0, settings, int(resample))
     order = np.argsort(-np.asarray(i_ref), kind="stable")
     groups = colour_groups(np.asarray(st), order, 2 * settings.radius + 2)
-    n_colours = jnp.asarray(int(np.sum(np.any(groups < n, axis=1))), jnp.int32)
+    n_colours = _rows(groups, n)
     centre = int(np.argmin(np.sum(np.asarray(uv) ** 2, axis=1)))  # the view nearest u = v = 0
+    joint = None
+    if settings.cluster > 1:
+        r2 = 2 * settings.radius
+        one, many = clusters(np.asarray(st), order, r2, r2 + 2, settings.cluster)
+        joint = (jnp.asarray(one), _rows(one, n), jnp.asarray(many), _rows(many, n))
     groups = jnp.asarray(groups)
     r = int(resample)
-    return _refine(v, uv, projector, xyz0, i_ref, groups, n_colours, settings, r, centre)
+    return _refine(v, uv, projector, xyz0, i_ref, groups, n_colours, settings, r, centre, joint)

@@ -14,6 +14,7 @@ from lffsi_jax.flow._mart_settings import check, f32
 OWNER = "locate settings"
 COVARIANCES = ("views", "noise")
 SEARCH_MM, SEARCH_SAMPLES = 3.0, 0
+CLUSTER = 1
 
 
 class LocateSettings(eqx.Module):
@@ -42,6 +43,9 @@ class LocateSettings(eqx.Module):
         before the fit (``_search.py``), mm, > 0 (traced).
     search_samples: samples of that search, coarse and again fine (static; 0: no search, the
         fit starts at the given positions).
+    cluster: most particles fitted jointly in one cluster of overlapping ones (their patches
+        overlap in some view; ``_joint.py``) in the sweeps after the depth search (static; 1:
+        every particle alone, colour-group sweeps only).
     covariance: ``"views"`` (default: cluster-robust over the views, holds model mismatch and
         neighbours' leftover light) or ``"noise"`` (``(JᵀJ)⁻¹ s²``, pixel noise only); static.
     """
@@ -59,6 +63,7 @@ class LocateSettings(eqx.Module):
     pixel_area: bool = eqx.field(static=True)
     covariance: str = eqx.field(static=True)
     search_samples: int = eqx.field(static=True)
+    cluster: int = eqx.field(static=True)
 
     def __init__(
         self,
@@ -76,6 +81,7 @@ class LocateSettings(eqx.Module):
         covariance: str = "views",
         search_mm=SEARCH_MM,
         search_samples: int = SEARCH_SAMPLES,
+        cluster: int = CLUSTER,
     ):
         check("threshold", threshold, lambda v: 0 < v < 1, "in (0, 1)", OWNER)
         check("sigma_px", sigma_px, lambda v: v > 0, "> 0 lenslets", OWNER)
@@ -89,6 +95,7 @@ class LocateSettings(eqx.Module):
             ("iterations", iterations, 1),
             ("min_views", min_views, 0),
             ("search_samples", search_samples, 0),
+            ("cluster", cluster, 1),
         )
         for name, n, lo in ints:
             if int(n) != n or n < lo:
@@ -99,6 +106,7 @@ class LocateSettings(eqx.Module):
         self.sweeps = jnp.asarray(sweeps, jnp.int32).reshape(())
         self.iterations, self.min_views = int(iterations), int(min_views)
         self.search_mm, self.search_samples = f32(search_mm), int(search_samples)
+        self.cluster = int(cluster)
         if not isinstance(pixel_area, (bool, np.bool_)):
             raise ValueError(f"{OWNER}: pixel_area must be True or False, got {pixel_area!r}")
         self.pixel_area = bool(pixel_area)
