@@ -2,7 +2,7 @@
 refined by analysis-by-synthesis (``track.locate_particles``), against the MART peaks alone.
 
     python benchmarks/ptv_locate.py [--lenslets 80] [--ppm 0.05] [--cases exact crime dlfc]
-        [--dlfc-model area|point]
+        [--dlfc-model area|point] [--search SAMPLES MM] [--cluster 4] [--truth-start]
 
 The Section 5.2 camera (Imperx B6620 + Table 1 optics) cropped to ``lenslets²``, 5 × 5
 perspectives over u, v ∈ [−4, 4] px, particles uniform in a box of ±0.4 of the field laterally
@@ -105,14 +105,16 @@ def evaluate(name, fit, seeds, truth, lenslet, inner):
     return out
 
 
-def locate(views, uv, proj, grid, geom, settings, floor, resample=1, block=5, mart_blur=0.0):
+def locate(
+    views, uv, proj, grid, geom, settings, floor, resample=1, block=5, mart_blur=0.0, start=None
+):
     """MART (of the views less ``floor``, blurred by ``mart_blur``) → detection → refinement
-    (of the views), timed
-    (``measure``: one warm-up, one timed call)."""
+    (of the views), timed (``measure``: one warm-up, one timed call); ``start``: fit from these
+    positions (the truth) instead of the detected seeds."""
     ms = MARTSettings(iterations=8, relaxation=0.8, views_per_block=block, view_blur=mart_blur)
     thresholded = jnp.maximum(views - floor, 0.0)
     t_mart, vol = measure(lambda: mart(geom, thresholded, settings=ms).volume, repeat=1)
-    seeds = detect_particles(vol, grid, settings)
+    seeds = detect_particles(vol, grid, settings) if start is None else np.asarray(start)
     t_fit, fit = measure(
         lambda: refine_particles(views, uv, proj, seeds, settings, resample=resample), repeat=1
     )
@@ -121,7 +123,7 @@ def locate(views, uv, proj, grid, geom, settings, floor, resample=1, block=5, ma
     return seeds, fit
 
 
-def synthetic(case, lenslets, ppm, key, search):
+def synthetic(case, lenslets, ppm, key, search, truth_start=False):
     cam = crop(imperx_b6620(), lenslets, lenslets)
     proj, uv, lens = RayProjector(cam), uv_grid(), float(cam.object_pitch)
     half = 0.4 * lenslets * lens
@@ -148,12 +150,13 @@ def synthetic(case, lenslets, ppm, key, search):
     grid = VolumeGrid.from_bounds((-half - 0.5, half + 0.5, -half - 0.5, half + 0.5, -6, 6), 0.15)
     geom = fit_geometry(proj, grid, uv, shape)
     settings = LocateSettings(threshold=0.05, sigma_px=SIGMA, **search)
-    seeds, fit = locate(views, uv, proj, grid, geom, settings, floor)
+    start = truth if truth_start else None
+    seeds, fit = locate(views, uv, proj, grid, geom, settings, floor, start=start)
     inner = np.all(np.abs(truth[:, :2]) <= half - 4 * lens, axis=1)
     return evaluate(case, fit, seeds, truth, lens, inner)
 
 
-def dlfc_case(lenslets, ppm, key, search, model="area"):
+def dlfc_case(lenslets, ppm, key, search, model="area", truth_start=False):
     """Raw synthetic dataset → calibration from dots → raw views → MART → fit via DLFC."""
     import xarray as xr
 
@@ -222,7 +225,8 @@ def dlfc_case(lenslets, ppm, key, search, model="area"):
     proj = CallableProjector(cal.dlfc, pointwise=True)
     if model == "area":  # decoded views are lenslet-quantised (lffsi run's default)
         # the raw road's depth search (``tracking_settings``), unless --search says otherwise
-        search = search or dict(search_samples=48, search_mm=3.0)
+        if "search_samples" not in search:
+            search = dict(search, search_samples=48, search_mm=3.0)
         settings = LocateSettings(threshold=0.05, sigma_px=0.3, pixel_area=True, **search)
     else:  # before: point-sampled Gaussians, σ start 0.6, noise-only covariance
         settings = LocateSettings(threshold=0.05, sigma_px=0.6, covariance="noise", **search)
@@ -237,6 +241,7 @@ def dlfc_case(lenslets, ppm, key, search, model="area"):
         resample,
         fs.views_per_block,
         0.8,
+        truth if truth_start else None,
     )
     inner = np.all(np.abs(truth[:, :2]) <= half - 4 * lens, axis=1)
     return evaluate("dlfc", fit, seeds, truth, lens, inner)
@@ -261,12 +266,23 @@ def main(argv=None):
         help="depth search before the fit: samples (0: none) and half-range, mm (default: "
         "LocateSettings' defaults)",
     )
+    ap.add_argument(
+        "--cluster",
+        type=int,
+        default=1,
+        help="most particles fitted jointly per cluster of overlapping ones (1: one by one)",
+    )
+    ap.add_argument(
+        "--truth-start",
+        action="store_true",
+        help="start the fit at the true positions instead of the MART seeds",
+    )
     args = ap.parse_args(argv)
-    search = {}
+    search = dict(cluster=args.cluster)
     if args.search:
-        search = dict(search_samples=int(args.search[0]), search_mm=args.search[1])
+        search.update(search_samples=int(args.search[0]), search_mm=args.search[1])
     print(machine())
-    print(f"{args.lenslets}² lenslets, {args.ppm} ppm, 25 views")
+    print(f"{args.lenslets}² lenslets, {args.ppm} ppm, 25 views, cluster {args.cluster}")
     print(
         "| case | candidates → valid | found | ghosts | error σ (MAD) x y z, ml | RMS x y z, ml "
         "| MART peak σ x y z, ml | 1σ coverage x y z, % | z σ at abs(z) ≤ 10 mm, ml |\n"
@@ -276,9 +292,11 @@ def main(argv=None):
     out = []
     for case in args.cases:
         if case == "dlfc":
-            out.append(dlfc_case(args.lenslets, args.ppm, key, search, args.dlfc_model))
+            out.append(
+                dlfc_case(args.lenslets, args.ppm, key, search, args.dlfc_model, args.truth_start)
+            )
         else:
-            out.append(synthetic(case, args.lenslets, args.ppm, key, search))
+            out.append(synthetic(case, args.lenslets, args.ppm, key, search, args.truth_start))
     return out
 
 

@@ -9,25 +9,31 @@ from jaxtyping import ArrayLike, Float
 
 
 def covariance(
-    jac: Float[ArrayLike, "m 5"],
+    jac: Float[ArrayLike, "m P"],
     r: Float[ArrayLike, " m"],
     mask: Float[ArrayLike, "K W2"],
     kind: str,
-) -> Float[ArrayLike, "5 5"]:
+    pin: Float[ArrayLike, " P"] | None = None,
+) -> Float[ArrayLike, "P P"]:
     """Parameter covariance from the Jacobian ``jac`` and residual ``r`` of a patch fit (``m =
-    K·W²`` pixels, ``mask`` 1 inside the views): ``"noise"``: ``(JᵀJ)⁻¹ s²`` with ``s²`` the
-    residual variance (``m − 5`` degrees of freedom) — pixel noise only; ``"views"``: the
-    cluster-robust sandwich ``A⁻¹ (Σ_k g_k g_kᵀ) A⁻¹ · K/(K − 5)`` with ``A = JᵀJ`` and
+    K·W²`` pixels, view by view, ``mask`` 1 inside the views; ``P`` parameters, ``pin`` 1 for
+    those not fitted, whose zero columns are pinned and not counted): ``"noise"``:
+    ``(JᵀJ)⁻¹ s²`` with ``s²`` the residual variance (``m − P`` degrees of freedom) — pixel
+    noise only; ``"views"``: the
+    cluster-robust sandwich ``A⁻¹ (Σ_k g_k g_kᵀ) A⁻¹ · K/(K − P)`` with ``A = JᵀJ`` and
     ``g_k = J_kᵀ r_k`` the score of view ``k`` (``K``: views holding the patch), which also holds
     what is correlated within a view — model mismatch (blur, calibration, lenslet
     quantisation) and the other particles' leftover light — and equals the first under pure
     pixel noise on average."""
-    a_inv = jnp.linalg.inv(jac.T @ jac)
+    n_p = jac.shape[1]
+    pin = jnp.zeros(n_p, jnp.float32) if pin is None else pin
+    p = n_p - jnp.sum(pin)
+    a_inv = jnp.linalg.inv(jac.T @ jac + jnp.diag(pin))
     if kind == "noise":
         m = jnp.sum(mask)
-        return a_inv * jnp.sum(r**2) / jnp.maximum(m - 5.0, 1.0)
+        return a_inv * jnp.sum(r**2) / jnp.maximum(m - p, 1.0)
     k = mask.shape[0]
-    g = jnp.einsum("kwp,kw->kp", jac.reshape(k, -1, 5), r.reshape(k, -1))  # (K, 5) scores
+    g = jnp.einsum("kwp,kw->kp", jac.reshape(k, -1, n_p), r.reshape(k, -1))  # (K, P) scores
     n = jnp.sum(jnp.any(mask > 0, axis=1))
-    b = g.T @ g * n / jnp.maximum(n - 5.0, 1.0)
+    b = g.T @ g * n / jnp.maximum(n - p, 1.0)
     return a_inv @ b @ a_inv

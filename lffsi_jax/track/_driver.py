@@ -213,4 +213,5 @@ def reconstruct_tracks(
         axes = flow.fields[0] if hasattr(flow, "fields") else flow
     bins = bin_tracks(tracks, axes, min_length=settings.link.min_length, bounds=np.c_[lo, hi])
     stats = tracks.statistics(settings.link.min_length)
+    stats["dropped_points"] = int(link.n_dropped)
     return TrackResult(tracks, bins, positions, stats, settings)

@@ -31,7 +31,7 @@ from jaxtyping import ArrayLike, Bool, Float, Int
 from lffsi_jax.track._cluster import clusters
 from lffsi_jax.track._colour import colour_groups
 from lffsi_jax.track._covariance import covariance
-from lffsi_jax.track._joint import fit_cluster
+from lffsi_jax.track._joint import cluster_covariance, fit_clusters
 from lffsi_jax.track._model import (
     gaussian,
     inside,
@@ -45,7 +45,6 @@ from lffsi_jax.track._search import depth_search, own_image
 from lffsi_jax.track._settings import LocateSettings
 
 _RTOL = _ATOL = 1e-5  # LM stops when a step moves < 1e-5 px (scaled units) and f stalls
-SIGMA_RANGE = (0.4, 2.5)  # fitted image σ stays within these multiples of settings.sigma_px
 DUPLICATE_PX = 1.0  # two particles whose images lie closer than this in every view: one
 
 
@@ -137,7 +136,7 @@ def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, se
     st = _all_st(projector, uv, q[:, :3], resample)
     total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
     solver = optx.LevenbergMarquardt(rtol=_RTOL, atol=_ATOL)
-    lo, hi = SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px
+    lo, hi = settings.sigma_bounds()
     safe = jnp.minimum(idx, q.shape[0] - 1)
 
     def one(q_p, st_p, scale, skip):
@@ -164,31 +163,16 @@ def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, se
     return q.at[idx].set(new, mode="drop")
 
 
-def _fit_clusters(q, idx, views, uv, projector, scales, settings, resample, dup):
-    """Fit the clusters ``idx (G, M)`` (``N``: padding) of one colour jointly
-    (``_joint.py``) against the views minus all particles outside them."""
-    st = _all_st(projector, uv, q[:, :3], resample)
-    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
-    bounds = (SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px)
-
-    def one(members):
-        return fit_cluster(
-            q, members, views, total, st, uv, projector, scales, dup, settings, resample, bounds
-        )
-
-    new = jax.vmap(one)(idx)  # (G, M, 5)
-    return q.at[idx.ravel()].set(new.reshape(-1, 5), mode="drop")
-
-
-def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample: int, dup):
-    """Covariance, residual and support of the particles at their final parameters; duplicates
-    (``dup``, and those that converged onto a brighter particle) are invalid."""
+def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample, dup, many):
+    """Covariance, residual and support of the particles at their final parameters (the members
+    of the clusters ``many (C, G, M)``, or None: their block of the joint covariance);
+    duplicates (``dup``, and those that converged onto a brighter particle) are invalid."""
     st = _all_st(projector, uv, q[:, :3], resample)
     dup = dup | duplicates(st, q[:, 3])
     total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
     vmax = jnp.max(views, axis=(1, 2))
     need = settings.views_needed(views.shape[0])
-    lo, hi = SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px
+    lo, hi = settings.sigma_bounds()
 
     def one(q_p, st_p, scale):
         pix, mask, data = _patches(
@@ -209,15 +193,20 @@ def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample:
         rms = jnp.sqrt(jnp.sum(r**2) / jnp.maximum(m, 1.0)) * peak(
             scale[3], scale[4], settings.pixel_area
         )
-        finite = jnp.all(jnp.isfinite(q_p)) & jnp.all(jnp.isfinite(cov))
         bright = top >= settings.min_light * jnp.max(vmax)
         # σ not stuck at a bound (area model: at the lower one the image is one lenslet's box,
         # an in-focus particle, not a failed fit)
         free = ((q_p[4] > lo * 1.001) | settings.pixel_area) & (q_p[4] < hi * 0.999)
-        valid = (support >= need) & bright & free & finite & jnp.all(jnp.diagonal(cov) > 0)
+        valid = (support >= need) & bright & free & jnp.all(jnp.isfinite(q_p))
         return cov, rms, support, valid
 
     cov, rms, support, valid = jax.vmap(one)(q, st, scales)
+    if many is not None:
+        cov = cluster_covariance(
+            q, cov, many, views, uv, projector, scales, settings, resample, dup
+        )
+    diag = jnp.diagonal(cov, axis1=-2, axis2=-1)
+    valid = valid & jnp.all(jnp.isfinite(cov), axis=(1, 2)) & jnp.all(diag > 0, axis=1)
     return ParticleFit(q[:, :3], q[:, 3], q[:, 4], cov, rms, support, valid & ~dup)
 
 
@@ -268,7 +257,7 @@ def _refine(
         return lax.fori_loop(
             0,
             n_many,
-            lambda c, q: _fit_clusters(
+            lambda c, q: fit_clusters(
                 q, many[c], views, uv, projector, scales, settings, resample, dup
             ),
             q,
@@ -278,7 +267,8 @@ def _refine(
     if settings.search_samples > 0:
         q, first = sweep(0, q, centre), 1
     q = lax.fori_loop(first, settings.sweeps, sweep, q)
-    return _finish(q, views, uv, projector, scales, settings, resample, dup)
+    many = None if joint is None else joint[2]
+    return _finish(q, views, uv, projector, scales, settings, resample, dup, many)
 
 
 def _rows(groups: np.ndarray, n: int):
@@ -352,7 +342,8 @@ def refine_particles(
     joint = None
     if settings.cluster > 1:
         r2 = 2 * settings.radius
-        one, many = clusters(np.asarray(st), order, r2, r2 + 2, settings.cluster)
+        overlap = float(settings.cluster_px)
+        one, many = clusters(np.asarray(st), order, overlap, r2 + 2, settings.cluster)
         joint = (jnp.asarray(one), _rows(one, n), jnp.asarray(many), _rows(many, n))
     groups = jnp.asarray(groups)
     r = int(resample)

@@ -1,12 +1,14 @@
-"""Joint fit of a cluster of overlapping particles (``_cluster.py``): the positions,
-intensities and image σ of all its members (at most ``M``, padded and masked: static shapes)
-are fitted together by one Levenberg–Marquardt on the union of their patches (a pixel two
-patches share counted once), against the views less every particle outside the cluster, with
-the model the sum of the members' images. Where the one-by-one sweeps only converge at ≈ 0.8×
+"""Joint fit of clusters of overlapping particles (``_cluster.py``): the positions,
+intensities and image σ of all members of a cluster (at most ``M``, padded and masked: static
+shapes) are fitted together by one Levenberg–Marquardt on the union of their patches (a pixel
+two patches share counted once), against the views less every particle outside the cluster,
+with the model the sum of the members' images. Where the one-by-one sweeps converge at ≈ 0.8×
 per sweep on two overlapping particles (each fit sees the other's current error as data), the
 joint fit resolves their shared light in one step. Vmapped over the clusters of a colour group,
 inside the jitted refinement (``_fit.py``); the same scaled parameters, step limit and bounds
-as the single fit."""
+as the single fit. The covariance of a member is its block of the cluster's joint covariance:
+the marginal one, which holds the trade of light between overlapping neighbours that a
+particle's own fit (the others held fixed) cannot see."""
 
 from __future__ import annotations
 
@@ -15,7 +17,16 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import ArrayLike, Bool, Float, Int
 
-from lffsi_jax.track._model import gaussian, inside, patch_pixels, peak, project_views, sample
+from lffsi_jax.track._covariance import covariance
+from lffsi_jax.track._model import (
+    gaussian,
+    inside,
+    patch_pixels,
+    peak,
+    project_views,
+    render,
+    sample,
+)
 from lffsi_jax.track._search import own_image
 
 _RTOL = _ATOL = 1e-5  # as the single fit (``_fit.py``)
@@ -33,23 +44,9 @@ def _union_mask(pix, st, live, radius: int, view_shape):
     return inside(pix, view_shape) * (~seen & live[:, None, None])
 
 
-def fit_cluster(
-    q: Float[ArrayLike, "N 5"],
-    members: Int[ArrayLike, " M"],
-    views: Float[ArrayLike, "K T S"],
-    total: Float[ArrayLike, "K T S"],
-    st_all: Float[ArrayLike, "N K 2"],
-    uv: Float[ArrayLike, "K 2"],
-    projector,
-    scales: Float[ArrayLike, "N 5"],
-    frozen: Bool[ArrayLike, " N"],
-    settings,
-    resample: int,
-    bounds: tuple,
-) -> Float[ArrayLike, "M 5"]:
-    """New parameters ``(M, 5)`` (x, y, z mm, intensity, σ px) of one cluster ``members``
-    (``N``: padding); ``q``: all particles' parameters, ``total``: their rendering, ``st_all``
-    their projections; ``frozen``: duplicates, kept as they are; ``bounds``: σ's (lo, hi)."""
+def _problem(q, members, views, total, st_all, uv, projector, scales, frozen, settings, resample):
+    """The scaled residual ``fn (y (M, 5)) -> (M·K·W²,)`` of one cluster (as
+    ``_fit._residual_fn``), its members' parameters, scales, fitted mask and pixel mask."""
     n = q.shape[0]
     live = members < n
     safe = jnp.minimum(members, n - 1)
@@ -77,15 +74,93 @@ def fit_cluster(
             p[:, 4][None, :, None, None],
             area,
         )  # (M pixel owner, M' member, K, W2)
-        model = jnp.sum(img, axis=1)
-        return ((model - data) * mask).ravel() / ref
+        return ((jnp.sum(img, axis=1) - data) * mask).ravel() / ref
 
-    y0 = jnp.zeros_like(q_c)
+    return fn, q_c, sc, fit, mask
+
+
+def _fit_one(q, members, views, total, st_all, uv, projector, scales, frozen, settings, resample):
+    """New parameters ``(M, 5)`` of one cluster ``members`` (``N``: padding)."""
+    fn, q_c, sc, fit, _ = _problem(
+        q, members, views, total, st_all, uv, projector, scales, frozen, settings, resample
+    )
     solver = optx.LevenbergMarquardt(rtol=_RTOL, atol=_ATOL)
+    y0 = jnp.zeros_like(q_c)
     y = optx.least_squares(fn, solver, y0, max_steps=settings.iterations, throw=False).value
     new = q_c + jnp.concatenate([jnp.clip(y[:, :3], -1.0, 1.0), y[:, 3:]], axis=1) * sc
-    lo, hi = bounds
+    lo, hi = settings.sigma_bounds()
     new = jnp.concatenate(
         [new[:, :3], jnp.maximum(new[:, 3:4], 0.0), jnp.clip(new[:, 4:], lo, hi)], axis=1
     )
     return jnp.where(fit[:, None], new, q_c)
+
+
+def _state(q, views, uv, projector, settings, resample):
+    st = jax.vmap(lambda p: project_views(projector, uv, p, resample))(q[:, :3])
+    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
+    return st, total
+
+
+def fit_clusters(
+    q: Float[ArrayLike, "N 5"],
+    idx: Int[ArrayLike, "G M"],
+    views: Float[ArrayLike, "K T S"],
+    uv: Float[ArrayLike, "K 2"],
+    projector,
+    scales: Float[ArrayLike, "N 5"],
+    settings,
+    resample: int,
+    frozen: Bool[ArrayLike, " N"],
+) -> Float[ArrayLike, "N 5"]:
+    """All particles' parameters ``q`` (x, y, z mm, intensity, σ px) with the clusters ``idx``
+    (``N``: padding) of one colour fitted jointly against the views minus all particles outside
+    them; ``frozen`` (duplicates) stay as they are."""
+    st, total = _state(q, views, uv, projector, settings, resample)
+
+    def one(members):
+        return _fit_one(
+            q, members, views, total, st, uv, projector, scales, frozen, settings, resample
+        )
+
+    new = jax.vmap(one)(idx)  # (G, M, 5)
+    return q.at[idx.ravel()].set(new.reshape(-1, 5), mode="drop")
+
+
+def cluster_covariance(
+    q: Float[ArrayLike, "N 5"],
+    cov: Float[ArrayLike, "N 3 3"],
+    idx: Int[ArrayLike, "C G M"],
+    views: Float[ArrayLike, "K T S"],
+    uv: Float[ArrayLike, "K 2"],
+    projector,
+    scales: Float[ArrayLike, "N 5"],
+    settings,
+    resample: int,
+    frozen: Bool[ArrayLike, " N"],
+) -> Float[ArrayLike, "N 3 3"]:
+    """``cov`` (mm²) with each fitted cluster member's position covariance replaced by its block
+    of the cluster's joint covariance (``_covariance.covariance`` of the joint Jacobian, views
+    as clusters), at the final parameters ``q``."""
+    st, total = _state(q, views, uv, projector, settings, resample)
+
+    def one(members):
+        fn, q_c, sc, fit, mask = _problem(
+            q, members, views, total, st, uv, projector, scales, frozen, settings, resample
+        )
+        m, k = mask.shape[0], mask.shape[1]
+        y = jnp.zeros_like(q_c)
+        r = fn(y, None).reshape(m, k, -1)
+        jac = jax.jacfwd(fn)(y, None).reshape(m, k, -1, 5 * m)  # scaled units
+        # views first, as ``covariance`` expects; the unfitted parameters' columns pinned
+        jac = jnp.moveaxis(jac, 1, 0).reshape(-1, 5 * m)
+        r = jnp.moveaxis(r, 1, 0).reshape(-1)
+        pin = jnp.repeat(~fit, 5).astype(jnp.float32)
+        full = covariance(
+            jac, r, jnp.moveaxis(mask, 1, 0).reshape(k, -1), settings.covariance, pin=pin
+        )
+        blocks = jnp.stack([full[5 * i : 5 * i + 3, 5 * i : 5 * i + 3] for i in range(m)])
+        return blocks * sc[:, :3, None] * sc[:, None, :3], fit
+
+    blocks, fit = jax.vmap(jax.vmap(one))(idx)  # (C, G, M, 3, 3), (C, G, M)
+    target = jnp.where(fit, idx, q.shape[0]).ravel()
+    return cov.at[target].set(blocks.reshape(-1, 3, 3), mode="drop")

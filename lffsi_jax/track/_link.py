@@ -19,6 +19,7 @@ from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
 
 from lffsi_jax._types import NumArray
+from lffsi_jax.track._consistency import drop_outliers
 from lffsi_jax.track._tracks import Tracks
 from lffsi_jax.track._velocity import extrapolate
 
@@ -36,6 +37,9 @@ class TrackSettings(eqx.Module):
     min_length: tracks shorter than this are counted as ghosts and left out of the bins.
     neighbours: established tracks whose displacement moves a new particle (no predictor).
     half_window, velocity_order: the local fit of velocity and acceleration (±frames, degree).
+    outlier_sigma: temporal consistency: a point farther than this many times the per-frame
+        scatter from its track's polynomial (degree ``order``, over the whole track) is dropped
+        (``_consistency.py``); 0: none dropped.
     """
 
     search_radius_mm: float = 0.3
@@ -47,6 +51,7 @@ class TrackSettings(eqx.Module):
     neighbours: int = 8
     half_window: int = 2
     velocity_order: int = 2
+    outlier_sigma: float = 0.0
 
     def __check_init__(self):
         checks = (
@@ -57,6 +62,7 @@ class TrackSettings(eqx.Module):
             (self.max_gap >= 0, "max_gap must be ≥ 0 frames"),
             (self.min_length >= 2, "min_length must be ≥ 2 frames"),
             (self.neighbours >= 1, "neighbours must be ≥ 1"),
+            (self.outlier_sigma >= 0, "outlier_sigma must be ≥ 0 (0: off)"),
             (self.half_window >= 1, "half_window must be ≥ 1 frame"),
             (
                 1 <= self.velocity_order <= 2 * self.half_window,
@@ -119,6 +125,7 @@ class Linker:
         self.last = np.zeros(64, int)
         self.n = 0
         self.n_detected = np.zeros(self.n_frames, int)
+        self.n_dropped = 0  # points dropped by the temporal consistency check
 
     def _start(self, t: int, xyz: NumArray) -> None:
         k = len(xyz)
@@ -194,6 +201,7 @@ class Linker:
         """The tracks of two or more frames (single detections are counted as unmatched)."""
         s = self.s
         pos, n_det = self.pos[: self.n].copy(), self.n_detected.copy()
+        pos, self.n_dropped = drop_outliers(pos, s.order, s.outlier_sigma)
         return Tracks(pos, n_det, s.half_window, s.velocity_order).select(2)
 
 

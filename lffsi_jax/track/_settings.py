@@ -15,6 +15,7 @@ OWNER = "locate settings"
 COVARIANCES = ("views", "noise")
 SEARCH_MM, SEARCH_SAMPLES = 3.0, 0
 CLUSTER = 1
+SIGMA_RANGE = (0.4, 2.5)  # fitted image σ stays within these multiples of sigma_px
 
 
 class LocateSettings(eqx.Module):
@@ -43,9 +44,12 @@ class LocateSettings(eqx.Module):
         before the fit (``_search.py``), mm, > 0 (traced).
     search_samples: samples of that search, coarse and again fine (static; 0: no search, the
         fit starts at the given positions).
-    cluster: most particles fitted jointly in one cluster of overlapping ones (their patches
-        overlap in some view; ``_joint.py``) in the sweeps after the depth search (static; 1:
-        every particle alone, colour-group sweeps only).
+    cluster: most particles fitted jointly in one cluster of overlapping ones (``_joint.py``)
+        in the sweeps after the depth search, their covariance the cluster's joint one
+        (static; 1: every particle alone, colour-group sweeps only).
+    cluster_px: two particles overlap (join a cluster) when their images lie within this many
+        view px per axis in some view, ≥ 0 (traced; default ``2 × radius``: their patches
+        overlap; 0: no clusters).
     covariance: ``"views"`` (default: cluster-robust over the views, holds model mismatch and
         neighbours' leftover light) or ``"noise"`` (``(JᵀJ)⁻¹ s²``, pixel noise only); static.
     """
@@ -56,6 +60,7 @@ class LocateSettings(eqx.Module):
     min_light: Float[ArrayLike, ""]
     sweeps: Int[ArrayLike, ""]
     search_mm: Float[ArrayLike, ""]
+    cluster_px: Float[ArrayLike, ""]
     min_separation_vox: int = eqx.field(static=True)
     radius: int = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
@@ -82,6 +87,7 @@ class LocateSettings(eqx.Module):
         search_mm=SEARCH_MM,
         search_samples: int = SEARCH_SAMPLES,
         cluster: int = CLUSTER,
+        cluster_px=None,
     ):
         check("threshold", threshold, lambda v: 0 < v < 1, "in (0, 1)", OWNER)
         check("sigma_px", sigma_px, lambda v: v > 0, "> 0 lenslets", OWNER)
@@ -107,6 +113,9 @@ class LocateSettings(eqx.Module):
         self.iterations, self.min_views = int(iterations), int(min_views)
         self.search_mm, self.search_samples = f32(search_mm), int(search_samples)
         self.cluster = int(cluster)
+        cluster_px = 2.0 * self.radius if cluster_px is None else cluster_px
+        check("cluster_px", cluster_px, lambda v: v >= 0, "≥ 0 view px", OWNER)
+        self.cluster_px = f32(cluster_px)
         if not isinstance(pixel_area, (bool, np.bool_)):
             raise ValueError(f"{OWNER}: pixel_area must be True or False, got {pixel_area!r}")
         self.pixel_area = bool(pixel_area)
@@ -115,6 +124,10 @@ class LocateSettings(eqx.Module):
                 f"{OWNER}: covariance must be one of {COVARIANCES}, got {covariance!r}"
             )
         self.covariance = covariance
+
+    def sigma_bounds(self) -> tuple:
+        """Lower and upper bound of a fitted image σ, view px (``SIGMA_RANGE`` × ``sigma_px``)."""
+        return SIGMA_RANGE[0] * self.sigma_px, SIGMA_RANGE[1] * self.sigma_px
 
     def views_needed(self, n_views: int) -> int:
         """``min_views``, or (0) the default: half the views, rounded up."""
