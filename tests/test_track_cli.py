@@ -153,7 +153,7 @@ def test_driver_with_a_flow_predictor_bins_on_its_grid(case, perfect_fit):
 
 
 def test_run_config_locate_keys_reach_the_fit(tmp_path):
-    from lffsi_jax.pipeline._config import load_run_config, locate_settings
+    from lffsi_jax.pipeline._config import load_run_config, locate_settings, track_settings
     from lffsi_jax.track import tracking_settings
 
     cfg, _, _ = load_run_config()
@@ -166,14 +166,18 @@ def test_run_config_locate_keys_reach_the_fit(tmp_path):
     assert float(s.search_mm) == float(same.search_mm) == 3.0
     assert not _settings().locate.pixel_area  # given (point-sampled) views
     text = "[tracking]\nsigma_px = 0.5\nradius = 2\nsweeps = 3\npixel_area = false\n"
-    text += "search_samples = 0\nsearch_mm = 1.5\n"
+    text += "search_samples = 0\nsearch_mm = 1.5\ncluster = 3\ncluster_px = 4.5\n"
+    text += "outlier_sigma = 3.5\n"
+    assert s.cluster == 1 and track_settings(cfg).outlier_sigma == 0  # off by default
     (tmp_path / "on.toml").write_text(text)
     cfg, _, _ = load_run_config(tmp_path / "on.toml")
     s = locate_settings(cfg)
     assert float(s.sigma_px) == 0.5 and s.radius == 2 and int(s.sweeps) == 3
     assert not s.pixel_area and s.search_samples == 0 and float(s.search_mm) == 1.5
+    assert s.cluster == 3 and float(s.cluster_px) == 4.5
+    assert track_settings(cfg).outlier_sigma == 3.5
     bads = ("sigma_px = 0", "threshold = 1.5", "min_views = -1", "covariance = 'x'")
-    for bad in (*bads, "search_mm = 0", "search_samples = -1"):
+    for bad in (*bads, "search_mm = 0", "search_samples = -1", "cluster = 0", "cluster_px = -1"):
         (tmp_path / "bad.toml").write_text(f"[tracking]\n{bad}\n")
         with pytest.raises(ValueError, match=bad.split()[0]):
             load_run_config(tmp_path / "bad.toml")

@@ -193,6 +193,9 @@ class TrackingCfg(_Strict):
     covariance: Literal["views", "noise"] = "views"  # 1σ with model mismatch, or noise only
     search_samples: int = Field(default=48, ge=0)  # depth search before the fit (0: none)
     search_mm: float = Field(default=3.0, gt=0)  # its half-range along the line of sight, mm
+    cluster: int = Field(default=1, ge=1)  # most overlapping particles fitted jointly (1: alone)
+    cluster_px: float = Field(default=6.0, ge=0)  # images this close (view px) overlap
+    outlier_sigma: float = Field(default=0.0, ge=0)  # drop track points this many σ off (0: off)
 
 
 class ComputeCfg(_Strict):
@@ -322,7 +325,7 @@ def locate_settings(cfg: RunConfig):
     t = cfg.tracking
     keys = ("threshold", "sigma_px", "support", "min_light", "min_separation_vox", "radius")
     keys += ("iterations", "sweeps", "min_views", "pixel_area", "covariance")
-    keys += ("search_samples", "search_mm")
+    keys += ("search_samples", "search_mm", "cluster", "cluster_px")
     return LocateSettings(**{k: getattr(t, k) for k in keys})
 
 
@@ -337,6 +340,7 @@ def track_settings(cfg: RunConfig):
         fit_frames=t.fit_frames,
         max_gap=t.max_gap,
         min_length=t.min_length,
+        outlier_sigma=t.outlier_sigma,
     )
 
 
