@@ -10,7 +10,9 @@ cannot overlap in any view and are fitted at once, vmapped; brightest first), wh
 sweeps a block coordinate descent on the joint misfit: duplicates and overlapping neighbours
 cannot oscillate, and a candidate whose light is taken by a brighter one fades and is culled.
 With ``settings.search_samples`` > 0 the first sweep starts each fit from a depth search along
-the particle's centre-view line of sight (``_search.py``).
+the particle's centre-view line of sight (``_search.py``). With ``settings.cluster`` > 1 the
+later sweeps fit clusters of overlapping particles jointly (``_cluster.py``, ``_joint.py``),
+the others alone.
 The fit works in scaled parameters (one
 unit = one view pixel of image motion, per axis; intensity and σ in units of their start), so
 the damping treats every parameter alike. The covariance of the position comes
@@ -26,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from jax import lax
-from jaxtyping import ArrayLike, Bool, Float, Int
+from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.track._cluster import clusters
 from lffsi_jax.track._colour import colour_groups
@@ -41,38 +43,11 @@ from lffsi_jax.track._model import (
     render,
     sample,
 )
+from lffsi_jax.track._particles import ParticleFit, checked, duplicates, rows
 from lffsi_jax.track._search import depth_search, own_image
 from lffsi_jax.track._settings import LocateSettings
 
 _RTOL = _ATOL = 1e-5  # LM stops when a step moves < 1e-5 px (scaled units) and f stalls
-DUPLICATE_PX = 1.0  # two particles whose images lie closer than this in every view: one
-
-
-class ParticleFit(eqx.Module):
-    """Fitted particles of one frame.
-
-    xyz: ``(N, 3)`` position, mm. intensity: ``(N,)`` integrated image intensity per view
-    (view units × px²). sigma_px: ``(N,)`` image σ, view px. covariance: ``(N, 3, 3)`` of the
-    position, mm². residual: ``(N,)`` RMS of the final patch residual, view units.
-    support: ``(N,)`` number of views with measured light (the other particles removed) at the
-    projection. valid: ``(N,)`` support in ≥ the required views, a fitted peak above the light
-    floor, σ inside its range, no brighter duplicate, finite position and covariance.
-    """
-
-    xyz: Float[ArrayLike, "N 3"]
-    intensity: Float[ArrayLike, " N"]
-    sigma_px: Float[ArrayLike, " N"]
-    covariance: Float[ArrayLike, "N 3 3"]
-    residual: Float[ArrayLike, " N"]
-    support: Int[ArrayLike, " N"]
-    valid: Bool[ArrayLike, " N"]
-
-    def __len__(self) -> int:
-        return int(self.xyz.shape[0])
-
-    def std(self) -> Float[ArrayLike, "N 3"]:
-        """1σ uncertainty of x, y, z, mm."""
-        return jnp.sqrt(jnp.diagonal(self.covariance, axis1=-2, axis2=-1))
 
 
 def _scales(projector, uv, xyz, resample, i_ref, s_ref):
@@ -107,23 +82,6 @@ def _patches(views, total, st, inten, sig, radius, area: bool):
 
 def _all_st(projector, uv, xyz, resample):
     return jax.vmap(lambda p: project_views(projector, uv, p, resample))(xyz)
-
-
-def duplicates(
-    st: Float[ArrayLike, "N K 2"], brightness: Float[ArrayLike, " N"]
-) -> Bool[ArrayLike, " N"]:
-    """True for the dimmer of any two particles whose images lie within ``DUPLICATE_PX`` of each
-    other in every view (the views cannot tell them apart: one particle seen twice, such as two
-    maxima along one elongated MART particle); ties: the later one."""
-    n = st.shape[0]
-    idx = jnp.arange(n)
-
-    def one(p):
-        d = jnp.max(jnp.abs(st - st[p][None]), axis=(1, 2))  # (N,) largest offset over views, px
-        brighter = (brightness > brightness[p]) | ((brightness == brightness[p]) & (idx < p))
-        return jnp.any((d < DUPLICATE_PX) & brighter & (idx != p))
-
-    return lax.map(one, idx)
 
 
 def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, search=None):
@@ -271,20 +229,6 @@ def _refine(
     return _finish(q, views, uv, projector, scales, settings, resample, dup, many)
 
 
-def _rows(groups: np.ndarray, n: int):
-    """Number of colour groups (rows) holding a particle (index < ``n``), int32."""
-    return jnp.asarray(int(np.sum(np.any(groups.reshape(len(groups), -1) < n, axis=1))), jnp.int32)
-
-
-def _as(name, a, shape_desc, ok):
-    a = np.asarray(a, np.float32)
-    if not ok(a):
-        raise ValueError(f"refine_particles: {name} must be {shape_desc}, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"refine_particles: {name} holds NaN or inf values")
-    return a
-
-
 def refine_particles(
     views: Float[ArrayLike, "..."],  # (K, T, S); shapes validated below, with messages
     uv: Float[ArrayLike, "_K 2"],
@@ -308,13 +252,13 @@ def refine_particles(
 
     Raises ValueError naming the argument for mismatched shapes or NaN / inf inputs.
     """
-    v = _as("views", views, "(K, n_t, n_s)", lambda a: a.ndim == 3)
+    v = checked("views", views, "(K, n_t, n_s)", lambda a: a.ndim == 3)
     k = v.shape[0]
-    uv = _as("uv", uv, f"(K, 2) with K = {k} views", lambda a: a.shape == (k, 2))
-    xyz0 = _as("xyz0", xyz0, "(N, 3) mm", lambda a: a.ndim == 2 and a.shape[1] == 3)
+    uv = checked("uv", uv, f"(K, 2) with K = {k} views", lambda a: a.shape == (k, 2))
+    xyz0 = checked("xyz0", xyz0, "(N, 3) mm", lambda a: a.ndim == 2 and a.shape[1] == 3)
     n = xyz0.shape[0]
     if intensity0 is not None:
-        intensity0 = _as("intensity0", intensity0, f"({n},)", lambda a: a.shape == (n,))
+        intensity0 = checked("intensity0", intensity0, f"({n},)", lambda a: a.shape == (n,))
     if not isinstance(settings, LocateSettings):
         raise ValueError(
             f"refine_particles: settings must be a LocateSettings, got {type(settings).__name__}"
@@ -337,14 +281,14 @@ def refine_particles(
     st, i_ref = _start(v, uv, projector, xyz0, i0, settings, int(resample))
     order = np.argsort(-np.asarray(i_ref), kind="stable")
     groups = colour_groups(np.asarray(st), order, 2 * settings.radius + 2)
-    n_colours = _rows(groups, n)
+    n_colours = rows(groups, n)
     centre = int(np.argmin(np.sum(np.asarray(uv) ** 2, axis=1)))  # the view nearest u = v = 0
     joint = None
     if settings.cluster > 1:
         r2 = 2 * settings.radius
         overlap = float(settings.cluster_px)
         one, many = clusters(np.asarray(st), order, overlap, r2 + 2, settings.cluster)
-        joint = (jnp.asarray(one), _rows(one, n), jnp.asarray(many), _rows(many, n))
+        joint = (jnp.asarray(one), rows(one, n), jnp.asarray(many), rows(many, n))
     groups = jnp.asarray(groups)
     r = int(resample)
     return _refine(v, uv, projector, xyz0, i_ref, groups, n_colours, settings, r, centre, joint)
