@@ -2,7 +2,7 @@
 vortex ring (``studies.StudyConfig``: 120² lenslets, 81 views, 0.15 mm voxels; one seeding
 advected through ``--frames`` frames, no structure).
 
-    python benchmarks/ptv.py [--small] [--frames 8]
+    python benchmarks/ptv.py [--small] [--frames 8] [--cluster 4] [--outlier-sigma 4]
 
 Rows (std of the u, v, w error against the analytic ring, mm/frame | microlenses, on the
 interior PIV vectors of the same frame pairs; tracks: their bins with at least one point):
@@ -67,6 +67,15 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true", help="80² lenslets, 25 views, ±5×5×3 mm")
     ap.add_argument("--frames", type=int, default=8, help="frames of the tracked sequence")
+    ap.add_argument(
+        "--cluster", type=int, default=1, help="most particles fitted jointly (1: one by one)"
+    )
+    ap.add_argument(
+        "--outlier-sigma",
+        type=float,
+        default=0.0,
+        help="drop track points this many σ off their track's polynomial (0: off)",
+    )
     args = ap.parse_args()
     cfg = StudyConfig(seeding=0, n_frames=args.frames, pairs=tuple(range(args.frames - 1)))
     if args.small:
@@ -175,7 +184,14 @@ def main():
             overlaps=cfg.overlaps,
             threshold=thr,
         )
-        settings = track.tracking_settings(camera, raw=False, n_views=len(uv), **vars_of(fs))
+        settings = track.tracking_settings(
+            camera,
+            raw=False,
+            n_views=len(uv),
+            locate=track.LocateSettings(cluster=args.cluster),
+            link=track.TrackSettings(outlier_sigma=args.outlier_sigma),
+            **vars_of(fs),
+        )
         series = FlowSeries(fields, grid, fs)
         t = time.perf_counter()
         res = track.reconstruct_tracks(
