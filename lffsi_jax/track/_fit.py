@@ -10,7 +10,9 @@ cannot overlap in any view and are fitted at once, vmapped; brightest first), wh
 sweeps a block coordinate descent on the joint misfit: duplicates and overlapping neighbours
 cannot oscillate, and a candidate whose light is taken by a brighter one fades and is culled.
 With ``settings.search_samples`` > 0 the first sweep starts each fit from a depth search along
-the particle's centre-view line of sight (``_search.py``).
+the particle's centre-view line of sight (``_search.py``). With ``settings.cluster`` > 1 the
+later sweeps fit clusters of overlapping particles jointly (``_cluster.py``, ``_joint.py``),
+the others alone.
 The fit works in scaled parameters (one
 unit = one view pixel of image motion, per axis; intensity and σ in units of their start), so
 the damping treats every parameter alike. The covariance of the position comes
@@ -26,10 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from jax import lax
-from jaxtyping import ArrayLike, Bool, Float, Int
+from jaxtyping import ArrayLike, Float
 
+from lffsi_jax.track._cluster import clusters
 from lffsi_jax.track._colour import colour_groups
 from lffsi_jax.track._covariance import covariance
+from lffsi_jax.track._joint import cluster_covariance, fit_clusters
 from lffsi_jax.track._model import (
     gaussian,
     inside,
@@ -39,39 +43,11 @@ from lffsi_jax.track._model import (
     render,
     sample,
 )
+from lffsi_jax.track._particles import ParticleFit, checked, duplicates, rows
 from lffsi_jax.track._search import depth_search, own_image
 from lffsi_jax.track._settings import LocateSettings
 
 _RTOL = _ATOL = 1e-5  # LM stops when a step moves < 1e-5 px (scaled units) and f stalls
-SIGMA_RANGE = (0.4, 2.5)  # fitted image σ stays within these multiples of settings.sigma_px
-DUPLICATE_PX = 1.0  # two particles whose images lie closer than this in every view: one
-
-
-class ParticleFit(eqx.Module):
-    """Fitted particles of one frame.
-
-    xyz: ``(N, 3)`` position, mm. intensity: ``(N,)`` integrated image intensity per view
-    (view units × px²). sigma_px: ``(N,)`` image σ, view px. covariance: ``(N, 3, 3)`` of the
-    position, mm². residual: ``(N,)`` RMS of the final patch residual, view units.
-    support: ``(N,)`` number of views with measured light (the other particles removed) at the
-    projection. valid: ``(N,)`` support in ≥ the required views, a fitted peak above the light
-    floor, σ inside its range, no brighter duplicate, finite position and covariance.
-    """
-
-    xyz: Float[ArrayLike, "N 3"]
-    intensity: Float[ArrayLike, " N"]
-    sigma_px: Float[ArrayLike, " N"]
-    covariance: Float[ArrayLike, "N 3 3"]
-    residual: Float[ArrayLike, " N"]
-    support: Int[ArrayLike, " N"]
-    valid: Bool[ArrayLike, " N"]
-
-    def __len__(self) -> int:
-        return int(self.xyz.shape[0])
-
-    def std(self) -> Float[ArrayLike, "N 3"]:
-        """1σ uncertainty of x, y, z, mm."""
-        return jnp.sqrt(jnp.diagonal(self.covariance, axis1=-2, axis2=-1))
 
 
 def _scales(projector, uv, xyz, resample, i_ref, s_ref):
@@ -108,23 +84,6 @@ def _all_st(projector, uv, xyz, resample):
     return jax.vmap(lambda p: project_views(projector, uv, p, resample))(xyz)
 
 
-def duplicates(
-    st: Float[ArrayLike, "N K 2"], brightness: Float[ArrayLike, " N"]
-) -> Bool[ArrayLike, " N"]:
-    """True for the dimmer of any two particles whose images lie within ``DUPLICATE_PX`` of each
-    other in every view (the views cannot tell them apart: one particle seen twice, such as two
-    maxima along one elongated MART particle); ties: the later one."""
-    n = st.shape[0]
-    idx = jnp.arange(n)
-
-    def one(p):
-        d = jnp.max(jnp.abs(st - st[p][None]), axis=(1, 2))  # (N,) largest offset over views, px
-        brighter = (brightness > brightness[p]) | ((brightness == brightness[p]) & (idx < p))
-        return jnp.any((d < DUPLICATE_PX) & brighter & (idx != p))
-
-    return lax.map(one, idx)
-
-
 def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, search=None):
     """Fit the particles ``idx (G,)`` (``N``: padding) of one colour against the views minus
     all the other particles ``q (N, 5)``; ``search``: the centre view's index to start each fit
@@ -135,7 +94,7 @@ def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, se
     st = _all_st(projector, uv, q[:, :3], resample)
     total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
     solver = optx.LevenbergMarquardt(rtol=_RTOL, atol=_ATOL)
-    lo, hi = SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px
+    lo, hi = settings.sigma_bounds()
     safe = jnp.minimum(idx, q.shape[0] - 1)
 
     def one(q_p, st_p, scale, skip):
@@ -162,15 +121,16 @@ def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, se
     return q.at[idx].set(new, mode="drop")
 
 
-def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample: int, dup):
-    """Covariance, residual and support of the particles at their final parameters; duplicates
-    (``dup``, and those that converged onto a brighter particle) are invalid."""
+def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample, dup, many):
+    """Covariance, residual and support of the particles at their final parameters (the members
+    of the clusters ``many (C, G, M)``, or None: their block of the joint covariance);
+    duplicates (``dup``, and those that converged onto a brighter particle) are invalid."""
     st = _all_st(projector, uv, q[:, :3], resample)
     dup = dup | duplicates(st, q[:, 3])
     total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
     vmax = jnp.max(views, axis=(1, 2))
     need = settings.views_needed(views.shape[0])
-    lo, hi = SIGMA_RANGE[0] * settings.sigma_px, SIGMA_RANGE[1] * settings.sigma_px
+    lo, hi = settings.sigma_bounds()
 
     def one(q_p, st_p, scale):
         pix, mask, data = _patches(
@@ -191,15 +151,20 @@ def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample:
         rms = jnp.sqrt(jnp.sum(r**2) / jnp.maximum(m, 1.0)) * peak(
             scale[3], scale[4], settings.pixel_area
         )
-        finite = jnp.all(jnp.isfinite(q_p)) & jnp.all(jnp.isfinite(cov))
         bright = top >= settings.min_light * jnp.max(vmax)
         # σ not stuck at a bound (area model: at the lower one the image is one lenslet's box,
         # an in-focus particle, not a failed fit)
         free = ((q_p[4] > lo * 1.001) | settings.pixel_area) & (q_p[4] < hi * 0.999)
-        valid = (support >= need) & bright & free & finite & jnp.all(jnp.diagonal(cov) > 0)
+        valid = (support >= need) & bright & free & jnp.all(jnp.isfinite(q_p))
         return cov, rms, support, valid
 
     cov, rms, support, valid = jax.vmap(one)(q, st, scales)
+    if many is not None:
+        cov = cluster_covariance(
+            q, cov, many, views, uv, projector, scales, settings, resample, dup
+        )
+    diag = jnp.diagonal(cov, axis1=-2, axis2=-1)
+    valid = valid & jnp.all(jnp.isfinite(cov), axis=(1, 2)) & jnp.all(diag > 0, axis=1)
     return ParticleFit(q[:, :3], q[:, 3], q[:, 4], cov, rms, support, valid & ~dup)
 
 
@@ -217,10 +182,14 @@ def _start(views, uv, projector, xyz0, intensity0, settings: LocateSettings, res
 
 
 @eqx.filter_jit
-def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resample, centre):
+def _refine(
+    views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resample, centre, joint=None
+):
     """``settings.sweeps`` sweeps over the ``n_colours`` colour groups ``(C, G)`` (the first
     from the depth search, when ``settings.search_samples`` > 0: ``centre`` is the centre
-    view's index), then the covariance, support and culling."""
+    view's index), then the covariance, support and culling. ``joint``: None, or (singles
+    ``(C1, G1)``, their count, clusters ``(C2, G2, M)``, their count): every sweep after the
+    search fits the singles one by one and the clusters jointly (``_joint.py``)."""
     scales = jax.vmap(lambda p, i: _scales(projector, uv, p, resample, i, settings.sigma_px))(
         xyz0, i_ref
     )
@@ -228,12 +197,26 @@ def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resa
     sig0 = jnp.broadcast_to(settings.sigma_px, i_ref.shape)
     q = jnp.concatenate([xyz0, jnp.where(dup, 0.0, i_ref)[:, None], sig0[:, None]], axis=1)
 
-    def sweep(_, q, search=None):
+    def singles(q, idx, count, search=None):
         return lax.fori_loop(
             0,
-            n_colours,
+            count,
             lambda c, q: _fit_group(
-                q, groups[c], views, uv, projector, scales, settings, resample, dup, search
+                q, idx[c], views, uv, projector, scales, settings, resample, dup, search
+            ),
+            q,
+        )
+
+    def sweep(_, q, search=None):
+        if joint is None or search is not None:
+            return singles(q, groups, n_colours, search)
+        one, n_one, many, n_many = joint
+        q = singles(q, one, n_one)
+        return lax.fori_loop(
+            0,
+            n_many,
+            lambda c, q: fit_clusters(
+                q, many[c], views, uv, projector, scales, settings, resample, dup
             ),
             q,
         )
@@ -242,16 +225,8 @@ def _refine(views, uv, projector, xyz0, i_ref, groups, n_colours, settings, resa
     if settings.search_samples > 0:
         q, first = sweep(0, q, centre), 1
     q = lax.fori_loop(first, settings.sweeps, sweep, q)
-    return _finish(q, views, uv, projector, scales, settings, resample, dup)
-
-
-def _as(name, a, shape_desc, ok):
-    a = np.asarray(a, np.float32)
-    if not ok(a):
-        raise ValueError(f"refine_particles: {name} must be {shape_desc}, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"refine_particles: {name} holds NaN or inf values")
-    return a
+    many = None if joint is None else joint[2]
+    return _finish(q, views, uv, projector, scales, settings, resample, dup, many)
 
 
 def refine_particles(
@@ -277,13 +252,13 @@ def refine_particles(
 
     Raises ValueError naming the argument for mismatched shapes or NaN / inf inputs.
     """
-    v = _as("views", views, "(K, n_t, n_s)", lambda a: a.ndim == 3)
+    v = checked("views", views, "(K, n_t, n_s)", lambda a: a.ndim == 3)
     k = v.shape[0]
-    uv = _as("uv", uv, f"(K, 2) with K = {k} views", lambda a: a.shape == (k, 2))
-    xyz0 = _as("xyz0", xyz0, "(N, 3) mm", lambda a: a.ndim == 2 and a.shape[1] == 3)
+    uv = checked("uv", uv, f"(K, 2) with K = {k} views", lambda a: a.shape == (k, 2))
+    xyz0 = checked("xyz0", xyz0, "(N, 3) mm", lambda a: a.ndim == 2 and a.shape[1] == 3)
     n = xyz0.shape[0]
     if intensity0 is not None:
-        intensity0 = _as("intensity0", intensity0, f"({n},)", lambda a: a.shape == (n,))
+        intensity0 = checked("intensity0", intensity0, f"({n},)", lambda a: a.shape == (n,))
     if not isinstance(settings, LocateSettings):
         raise ValueError(
             f"refine_particles: settings must be a LocateSettings, got {type(settings).__name__}"
@@ -306,8 +281,14 @@ def refine_particles(
     st, i_ref = _start(v, uv, projector, xyz0, i0, settings, int(resample))
     order = np.argsort(-np.asarray(i_ref), kind="stable")
     groups = colour_groups(np.asarray(st), order, 2 * settings.radius + 2)
-    n_colours = jnp.asarray(int(np.sum(np.any(groups < n, axis=1))), jnp.int32)
+    n_colours = rows(groups, n)
     centre = int(np.argmin(np.sum(np.asarray(uv) ** 2, axis=1)))  # the view nearest u = v = 0
+    joint = None
+    if settings.cluster > 1:
+        r2 = 2 * settings.radius
+        overlap = float(settings.cluster_px)
+        one, many = clusters(np.asarray(st), order, overlap, r2 + 2, settings.cluster)
+        joint = (jnp.asarray(one), rows(one, n), jnp.asarray(many), rows(many, n))
     groups = jnp.asarray(groups)
     r = int(resample)
-    return _refine(v, uv, projector, xyz0, i_ref, groups, n_colours, settings, r, centre)
+    return _refine(v, uv, projector, xyz0, i_ref, groups, n_colours, settings, r, centre, joint)
