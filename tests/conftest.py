@@ -89,6 +89,10 @@ _SECONDS = {
     "test_flow_raw.py": 60,
     "test_calib_robust.py": 55,
     "test_flow_mart_kernel.py": 45,
+    "test_calib_centres.py": 45,
+    "test_structure_hex_sweep.py": 40,
+    "test_track_joint.py": 35,
+    "test_correlate_chunks.py": 30,
     "test_flow_traces.py": 40,
     "test_gpu_dry_run.py": 35,
     "test_flow_hex.py": 33,
@@ -101,6 +105,8 @@ _SECONDS = {
     "test_optics_render.py": 22,
     "test_lightfield_grid.py": 20,
     "test_synth.py": 20,
+    "test_robust_causes.py": 15,
+    "test_track_consistency.py": 10,
 }
 
 
