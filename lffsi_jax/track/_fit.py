@@ -40,8 +40,8 @@ from lffsi_jax.track._model import (
     patch_pixels,
     peak,
     project_views,
-    render,
     sample,
+    scene,
 )
 from lffsi_jax.track._particles import ParticleFit, checked, duplicates, rows
 from lffsi_jax.track._search import depth_search, own_image
@@ -91,8 +91,7 @@ def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, se
     particle's image by at most one view pixel per axis from its start (a trust region against
     runaway fits of ghosts); the intensity stays ≥ 0 and σ within ``SIGMA_RANGE`` ×
     ``settings.sigma_px``; duplicates ``dup`` stay as they are."""
-    st = _all_st(projector, uv, q[:, :3], resample)
-    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
+    st, total = scene(q, views, uv, projector, settings, resample)
     solver = optx.LevenbergMarquardt(rtol=_RTOL, atol=_ATOL)
     lo, hi = settings.sigma_bounds()
     safe = jnp.minimum(idx, q.shape[0] - 1)
@@ -125,9 +124,8 @@ def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample,
     """Covariance, residual and support of the particles at their final parameters (the members
     of the clusters ``many (C, G, M)``, or None: their block of the joint covariance);
     duplicates (``dup``, and those that converged onto a brighter particle) are invalid."""
-    st = _all_st(projector, uv, q[:, :3], resample)
+    st, total = scene(q, views, uv, projector, settings, resample)
     dup = dup | duplicates(st, q[:, 3])
-    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
     vmax = jnp.max(views, axis=(1, 2))
     need = settings.views_needed(views.shape[0])
     lo, hi = settings.sigma_bounds()

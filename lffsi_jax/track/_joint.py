@@ -24,8 +24,8 @@ from lffsi_jax.track._model import (
     patch_pixels,
     peak,
     project_views,
-    render,
     sample,
+    scene,
 )
 from lffsi_jax.track._search import own_image
 
@@ -95,12 +95,6 @@ def _fit_one(q, members, views, total, st_all, uv, projector, scales, frozen, se
     return jnp.where(fit[:, None], new, q_c)
 
 
-def _state(q, views, uv, projector, settings, resample):
-    st = jax.vmap(lambda p: project_views(projector, uv, p, resample))(q[:, :3])
-    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
-    return st, total
-
-
 def fit_clusters(
     q: Float[ArrayLike, "N 5"],
     idx: Int[ArrayLike, "G M"],
@@ -115,7 +109,7 @@ def fit_clusters(
     """All particles' parameters ``q`` (x, y, z mm, intensity, σ px) with the clusters ``idx``
     (``N``: padding) of one colour fitted jointly against the views minus all particles outside
     them; ``frozen`` (duplicates) stay as they are."""
-    st, total = _state(q, views, uv, projector, settings, resample)
+    st, total = scene(q, views, uv, projector, settings, resample)
 
     def one(members):
         return _fit_one(
@@ -141,7 +135,7 @@ def cluster_covariance(
     """``cov`` (mm²) with each fitted cluster member's position covariance replaced by its block
     of the cluster's joint covariance (``_covariance.covariance`` of the joint Jacobian, views
     as clusters), at the final parameters ``q``."""
-    st, total = _state(q, views, uv, projector, settings, resample)
+    st, total = scene(q, views, uv, projector, settings, resample)
 
     def one(members):
         fn, q_c, sc, fit, mask = _problem(

@@ -86,3 +86,12 @@ def render(st, intensity, sigma, view_shape: tuple[int, int], radius: int, area:
     flat = jnp.where(ok, (view * nt + pix[..., 1]) * ns + pix[..., 0], k * nt * ns)
     out = jnp.zeros(k * nt * ns, jnp.float32).at[flat.ravel()].add(val.ravel(), mode="drop")
     return out.reshape(k, nt, ns)
+
+
+def scene(q, views, uv, projector, settings, resample: int):
+    """View pixels ``st (N, K, 2)`` of the particles ``q (N, 5)`` (x, y, z mm, intensity, σ px)
+    and their summed image ``(K, n_t, n_s)`` on the grid of ``views`` (patches of
+    ``settings.radius``, ``settings.pixel_area``)."""
+    st = jax.vmap(lambda p: project_views(projector, uv, p, resample))(q[:, :3])
+    total = render(st, q[:, 3], q[:, 4], views.shape[1:], settings.radius, settings.pixel_area)
+    return st, total
