@@ -37,21 +37,8 @@ def main():
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.small:
-        cfg = StudyConfig(
-            lenslets=80,
-            volume=(-5.0, 5.0, -5.0, 5.0, -3.0, 3.0),
-            views_per_side=5,
-            views_per_block=5,
-            pod_views=5,
-            ring_radius=2.5,
-            ring_core=1.0,
-            circulation=1.0,
-            n_frames=120,
-            plate_period=24,
-            pairs=(50, 60),
-            windows=(24, 16),
-            overlaps=(12, 8),
-            plate_z=(4.0, 6.0),
+        cfg = StudyConfig.small(
+            pod_views=5, n_frames=120, plate_period=24, pairs=(50, 60), plate_z=(4.0, 6.0)
         )
     else:
         cfg = StudyConfig()

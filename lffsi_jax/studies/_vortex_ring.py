@@ -98,6 +98,23 @@ class StudyConfig:
     pod_rule: str | int = "knee"  # rule for separate.select_modes, or a fixed surface-mode count
     pod_views: int = 9  # views per block of the streamed POD passes
 
+    @classmethod
+    def small(cls, **overrides) -> StudyConfig:
+        """The ``--small`` case of the ring benchmarks: 80² lenslets, 5 × 5 views, a ±5 × 5 × 3
+        mm volume and a ring of radius 2.5 mm; ``overrides`` set any other field."""
+        kw = dict(
+            lenslets=80,
+            volume=(-5.0, 5.0, -5.0, 5.0, -3.0, 3.0),
+            views_per_side=5,
+            views_per_block=5,
+            ring_radius=2.5,
+            ring_core=1.0,
+            circulation=1.0,
+            windows=(24, 16),
+            overlaps=(12, 8),
+        )
+        return cls(**(kw | overrides))
+
     def camera(self) -> Camera:
         return crop(imperx_b6620(), self.lenslets, self.lenslets)
 
