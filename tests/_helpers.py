@@ -62,3 +62,24 @@ def hex_plate(z0: float, key, rays: int, *, lenslets=(32, 48), seed: int = 1, ra
     raw = rng.poisson(np.asarray(img)).astype(np.float32)
     raw = raw + rng.normal(0, 2.0, raw.shape).astype(np.float32)
     return cam, grid, perspective_views(raw, grid, view_grid(radius), kernel="gaussian")[0]
+
+
+# `lffsi flow` flags of the tiny two-frame CLI cases (3.2 × 3.2 × 2.4 mm at 0.1 mm, 16³ windows)
+FLOW_ARGS = [
+    "--volume",
+    "-1.6",
+    "1.6",
+    "-1.6",
+    "1.6",
+    "-1.2",
+    "1.2",
+    "--voxel",
+    "0.1",
+    "--windows",
+    "16",
+    "--overlaps",
+    "8",
+    "--iterations",
+    "4",
+    "--quiet",
+]

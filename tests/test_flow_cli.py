@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _helpers import FLOW_ARGS
 
 from lffsi_jax.cli.main import main
 from lffsi_jax.flow import RayProjector, particle_views
@@ -35,26 +36,6 @@ def case(tmp_path_factory):
     return d
 
 
-ARGS = [
-    "--volume",
-    "-1.6",
-    "1.6",
-    "-1.6",
-    "1.6",
-    "-1.2",
-    "1.2",
-    "--voxel",
-    "0.1",
-    "--windows",
-    "16",
-    "--overlaps",
-    "8",
-    "--iterations",
-    "4",
-    "--quiet",
-]
-
-
 @pytest.mark.slow  # ~35 s: compiling correlate.piv3d dominates
 def test_cli_flow_tiny_case(case, capsys):
     import pyvista as pv
@@ -72,7 +53,7 @@ def test_cli_flow_tiny_case(case, capsys):
             "--frame-rate",
             "50",
             "--save-volumes",
-            *ARGS,
+            *FLOW_ARGS,
         ]
     )
     assert rc == 0, capsys.readouterr().err
@@ -94,22 +75,22 @@ def test_cli_flow_tiny_case(case, capsys):
 
 def test_cli_flow_bad_inputs(case, capsys, tmp_path):
     cam = ["--camera", str(case / "camera.toml"), "--out", str(tmp_path / "o")]
-    assert main(["flow", str(tmp_path / "missing.npy"), *cam, *ARGS]) == 1
+    assert main(["flow", str(tmp_path / "missing.npy"), *cam, *FLOW_ARGS]) == 1
     assert "no such file" in capsys.readouterr().err
     views = np.load(case / "views.npy")
     np.save(tmp_path / "empty.npy", np.stack([views[0], np.zeros_like(views[1])]))
-    assert main(["flow", str(tmp_path / "empty.npy"), *cam, *ARGS]) == 1
+    assert main(["flow", str(tmp_path / "empty.npy"), *cam, *FLOW_ARGS]) == 1
     assert "empty particle image" in capsys.readouterr().err
     folder = tmp_path / "frames"
     folder.mkdir()
     np.save(folder / "f0.npy", views[0])
     np.save(folder / "f1.npy", views[1][:, :30])
-    assert main(["flow", str(folder), *cam, *ARGS]) == 1
+    assert main(["flow", str(folder), *cam, *FLOW_ARGS]) == 1
     assert "differs from" in capsys.readouterr().err
-    far = ARGS.copy()
+    far = FLOW_ARGS.copy()
     far[1:3] = ["20", "23"]
     assert main(["flow", str(case / "views.npy"), *cam, *far]) == 1
     assert "does not cover the requested volume" in capsys.readouterr().err
     np.save(tmp_path / "one.npy", views[:1])
-    assert main(["flow", str(tmp_path / "one.npy"), *cam, *ARGS]) == 1
+    assert main(["flow", str(tmp_path / "one.npy"), *cam, *FLOW_ARGS]) == 1
     assert "at least two frames" in capsys.readouterr().err

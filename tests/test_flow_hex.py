@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _helpers import Blob
+from _helpers import FLOW_ARGS, Blob
 
 from lffsi_jax import lightfield as lf
 from lffsi_jax import optics, synth
@@ -132,22 +132,7 @@ def test_cli_flow_hex_resampled_views(tmp_path, capsys):
             str(tmp_path / "camera.toml"),
             "--out",
             str(tmp_path / "out"),
-            "--volume",
-            "-1.6",
-            "1.6",
-            "-1.6",
-            "1.6",
-            "-1.2",
-            "1.2",
-            "--voxel",
-            "0.1",
-            "--windows",
-            "16",
-            "--overlaps",
-            "8",
-            "--iterations",
-            "4",
-            "--quiet",
+            *FLOW_ARGS,
         ]
     )
     assert rc == 0, capsys.readouterr().err

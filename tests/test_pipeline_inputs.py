@@ -149,3 +149,26 @@ def test_bad_surface_depth_range_names_the_key(data, capsys):
     rc, err = _run(data, capsys)
     assert rc == 1 and "surface.z_range_mm" in err and "lower < upper" in err
     _untouched(data)
+
+
+@pytest.mark.parametrize("section", ["surface", "flow"])
+def test_windows_without_one_overlap_per_pass_names_the_section(data, capsys, section):
+    (data / "run.toml").write_text(f"[{section}]\nwindows = [32, 16]\noverlaps = [16]\n")
+    rc, err = _run(data, capsys)
+    assert rc == 1 and section in err and "one value per pass" in err
+    _untouched(data)
+
+
+def test_dry_run_checks_and_describes_without_writing(data, capsys):
+    args = ["run", str(data / "run.toml"), "--out", str(data / "out"), "--dry-run"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "real data: 3 frames" in out and "(all checked)" in out and str(data / "out") in out
+    _untouched(data)
+    (data / "frames" / "f1.tif").write_bytes(b"not a tiff")  # a dry run still checks the inputs
+    assert main(args) == 1
+    assert "f1.tif" in capsys.readouterr().err
+    _untouched(data)
+    assert main(["run", "--dry-run", "--out", str(data / "out")]) == 0  # the built-in default
+    assert "synthetic data:" in capsys.readouterr().out
+    _untouched(data)

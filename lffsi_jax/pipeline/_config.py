@@ -27,6 +27,20 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class _Passes(_Strict):
+    """A section with per-pass ``windows`` and ``overlaps`` lists (surface, flow)."""
+
+    @model_validator(mode="after")
+    def _passes(self):
+        if (
+            self.windows is not None
+            and self.overlaps is not None
+            and len(self.windows) != len(self.overlaps)
+        ):
+            raise ValueError("windows and overlaps need one value per pass each")
+        return self
+
+
 class InputCfg(_Strict):
     """Either ``synthetic`` (a ``lffsi synth`` TOML, relative to this config) or real data paths."""
 
@@ -76,7 +90,7 @@ class ViewsCfg(_Strict):
     uv_radius: float | None = Field(default=None, ge=1)
 
 
-class SurfaceCfg(_Strict):
+class SurfaceCfg(_Passes):
     windows: list[int] | None = (
         None  # disparity windows per pass, px (default: the library's, fitting the views)
     )
@@ -106,16 +120,6 @@ class SurfaceCfg(_Strict):
         default=1.0, gt=0
     )  # drop points with a larger 1σ depth uncertainty
 
-    @model_validator(mode="after")
-    def _passes(self):
-        if (
-            self.windows is not None
-            and self.overlaps is not None
-            and len(self.windows) != len(self.overlaps)
-        ):
-            raise ValueError("windows and overlaps need one value per pass each")
-        return self
-
     @field_validator("z_range_mm")
     @classmethod
     def _ordered(cls, v):
@@ -124,7 +128,7 @@ class SurfaceCfg(_Strict):
         return v
 
 
-class FlowCfg(_Strict):
+class FlowCfg(_Passes):
     """None: the library's default (``flow.flow_settings``: what follows from the calibration)."""
 
     volume_mm: tuple[float, float, float, float, float, float] | None = None  # x0 x1 y0 y1 z0 z1
@@ -149,16 +153,6 @@ class FlowCfg(_Strict):
         None  # Table 2: 64 48 32 32 voxels, halved until they fit the volume
     )
     overlaps: list[int] | None = None  # Table 2: 32 24 16 16
-
-    @model_validator(mode="after")
-    def _passes(self):
-        if (
-            self.windows is not None
-            and self.overlaps is not None
-            and len(self.windows) != len(self.overlaps)
-        ):
-            raise ValueError("windows and overlaps need one value per pass each")
-        return self
 
 
 class FsiCfg(_Strict):

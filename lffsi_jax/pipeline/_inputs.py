@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from lffsi_jax.pipeline import _files as F
-from lffsi_jax.pipeline._config import RunConfig, builtin_config, resolve, stage_hash
+from lffsi_jax.pipeline._config import InputCfg, RunConfig, builtin_config, resolve, stage_hash
 
 
 class Inputs:
@@ -89,19 +89,25 @@ def check_inputs(inp: Inputs) -> None:
         )
 
 
+def _real_inputs(i: InputCfg, base: Path) -> Inputs:
+    """The ``[input]`` section's real-data paths, resolved against ``base`` and checked."""
+    inp = Inputs(
+        resolve(base, i.frames),
+        resolve(base, i.white),
+        resolve(base, i.dark),
+        resolve(base, i.target),
+        resolve(base, i.camera),
+        i.frame_rate_hz or 1.0,
+    )
+    check_inputs(inp)
+    return inp
+
+
 def resolve_inputs(cfg: RunConfig, base: Path, out: Path, *, force: bool, quiet: bool) -> Inputs:
     """Real-data inputs, or the synthetic data set (written into ``out/data`` when needed)."""
     i = cfg.input
     if i.frames is not None:
-        inp = Inputs(
-            resolve(base, i.frames),
-            resolve(base, i.white),
-            resolve(base, i.dark),
-            resolve(base, i.target),
-            resolve(base, i.camera),
-            i.frame_rate_hz or 1.0,
-        )
-        check_inputs(inp)
+        inp = _real_inputs(i, base)
         return inp
     from lffsi_jax.synth import load_synth_config, write_dataset
 
@@ -146,15 +152,7 @@ def describe_run(
     lines = [f"config: {source or builtin_config('default_run.toml')} (valid)"]
     i = cfg.input
     if i.frames is not None:
-        inp = Inputs(
-            resolve(base, i.frames),
-            resolve(base, i.white),
-            resolve(base, i.dark),
-            resolve(base, i.target),
-            resolve(base, i.camera),
-            i.frame_rate_hz or 1.0,
-        )
-        check_inputs(inp)
+        inp = _real_inputs(i, base)
         lines += [
             f"real data: {len(frame_files(inp.frames))} frames in {inp.frames}, white {inp.white}, "
             f"dark {inp.dark}, target {inp.target}, camera {inp.camera} (all checked)"
