@@ -78,9 +78,36 @@ def measure(fn, *args, warmup: int = 1, repeat: int = 3) -> tuple[Timing, object
         cpus.append(time.process_time() - c0)
     if warmup == 0:
         first = walls[0]
+    return _timing(first, walls, cpus), out
+
+
+def _timing(first: float, walls: list[float], cpus: list[float]) -> Timing:
     return Timing(
         first, statistics.median(walls), statistics.median(cpus), min(walls), max(walls), len(walls)
-    ), out
+    )
+
+
+def measure_interleaved(*calls, warmup: int = 1, repeat: int = 3) -> list[tuple[Timing, object]]:
+    """Time several callables alternately: each ``call`` is ``(fn, *args)``; after ``warmup``
+    rounds (every callable once per round; the first reported as ``first``), ``repeat`` timed
+    rounds call each once in turn, so ours and the peer see the same load. Returns one
+    (Timing, last result) per call, medians of wall and CPU time. ``repeat`` is raised to 3."""
+    n = len(calls)
+    first, outs = [float("nan")] * n, [None] * n
+    walls, cpus = [[] for _ in calls], [[] for _ in calls]
+    for r in range(max(warmup, 0)):
+        for i, (fn, *args) in enumerate(calls):
+            t0 = time.perf_counter()
+            outs[i] = jax.block_until_ready(fn(*args))
+            if r == 0:
+                first[i] = time.perf_counter() - t0
+    for _ in range(max(repeat, 3)):
+        for i, (fn, *args) in enumerate(calls):
+            c0, t0 = time.process_time(), time.perf_counter()
+            outs[i] = jax.block_until_ready(fn(*args))
+            walls[i].append(time.perf_counter() - t0)
+            cpus[i].append(time.process_time() - c0)
+    return [(_timing(first[i], walls[i], cpus[i]), outs[i]) for i in range(n)]
 
 
 def timed(fn, *args, repeat: int = 3):

@@ -1,7 +1,8 @@
 """Forward-model throughput: rays traced per second (particle rendering) and pixel samples per
 second (surface rendering), ours (JAX, jitted, vmapped, chunked) vs a plain NumPy implementation
 of the same ray trace (benchmarks/numpy_trace.py) in the same process. Both sides are timed by
-``_common.measure`` (one warm-up, median of 3 warm runs).
+``_common.measure_interleaved`` (one warm-up each, then ours and NumPy alternately, median of 3
+warm runs each).
 
     python benchmarks/forward.py [--small] [--large]   (--large: also the 3298×2190 surface)
 """
@@ -13,7 +14,7 @@ import argparse
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import machine, measure, report
+from _common import machine, measure_interleaved, report
 from numpy_trace import render_plate_numpy, trace_points
 
 from lffsi_jax import optics as o
@@ -68,11 +69,10 @@ def bench_particles(cam, n, rays):
     )
     pj = jnp.asarray(pts, jnp.float32)
     fn = lambda: o.render_particles(cam, pj, jnp.ones(n), key, rays_per_particle=rays, chunk=1024)  # noqa: E731
-    ours, _ = measure(fn)
     ap = np.asarray(
         jax.vmap(lambda k: o.disc_samples(k, rays, 0.5 * cam.aperture))(jax.random.split(key, n))
     )
-    peer, _ = measure(numpy_render, cam, pts, ap)
+    (ours, _), (peer, _) = measure_interleaved((fn,), (numpy_render, cam, pts, ap))
     total = n * rays
     report(
         f"particles {cam.width_px}×{cam.height_px}, {n} particles × {rays} rays",
@@ -91,7 +91,6 @@ def bench_surface(cam, spp):
     tex = synth.DotGridTexture(1.0, 0.45)
     plate = synth.Plate(10.0, tex, tilt_deg=15.0)
     fn = lambda: o.render_surface(cam, plate, key, samples_per_pixel=spp)  # noqa: E731
-    ours_t, ours = measure(fn)
 
     def np_tex(xi, eta):
         d2 = (xi - np.rint(xi)) ** 2 + (eta - np.rint(eta)) ** 2
@@ -119,7 +118,7 @@ def bench_surface(cam, spp):
             sensor_offset=np.asarray(cam.sensor_offset),
         )
 
-    peer_t, ref = measure(peer)
+    (ours_t, ours), (peer_t, ref) = measure_interleaved((fn,), (peer,))
     total = cam.width_px * cam.height_px * spp
     agree = np.corrcoef(np.asarray(ours).ravel(), ref.ravel())[0, 1]
     report(

@@ -28,37 +28,59 @@ SURFACE_SAMPLINGS = ("quasi", "random", "grid")
 _OFF_IMAGE = -4.0  # column of blocked rays: every bilinear/3×3 tap falls outside
 
 
+_TRACE_RAYS = 1 << 20  # rays traced per group of chunks (12 MB of hits and weights)
+_PAD = 3  # image border of the splat's canvas: a 2×2 or 3×3 window at a valid start stays in it
+
+
 def _splat_xy(
     image: Float[ArrayLike, "H W"], col, row, value, kind: str, sigma: FloatLike
 ) -> Float[ArrayLike, "H W"]:
     """Deposit ``value`` at fractional pixel positions (col, row), all of shape (n,)."""
     h, w = image.shape
+    canvas = _splat_padded(jnp.pad(image, _PAD), col, row, value, kind, sigma)
+    return canvas[_PAD : _PAD + h, _PAD : _PAD + w]
+
+
+def _splat_padded(
+    canvas: Float[ArrayLike, "Hp Wp"], col, row, value, kind: str, sigma: FloatLike
+) -> Float[ArrayLike, "Hp Wp"]:
+    """``_splat_xy`` on the image padded by ``_PAD`` pixels (the canvas).
+
+    One window scatter (a 2×2 or 3×3 window of weights per deposit): one index pair per
+    deposit instead of one per tap, and no bounds checks (``promise_in_bounds``): a window that
+    misses the image, or a NaN position, goes to the corner of the padding; cropping the
+    padding drops the taps off the image.
+    """
+    h, w = canvas.shape[0] - 2 * _PAD, canvas.shape[1] - 2 * _PAD
     if kind == "bilinear":
         c0, r0 = jnp.floor(col), jnp.floor(row)
         fc, fr = col - c0, row - r0
-        offs = ((0, 0), (1, 0), (0, 1), (1, 1))
-        wts = ((1 - fc) * (1 - fr), fc * (1 - fr), (1 - fc) * fr, fc * fr)
+        wc, wr = (1 - fc, fc), (1 - fr, fr)
     elif kind == "gaussian":
         c0, r0 = jnp.round(col), jnp.round(row)
-        offs = tuple((dc, dr) for dr in (-1, 0, 1) for dc in (-1, 0, 1))
-        raw = [
-            jnp.exp(-0.5 * ((c0 + dc - col) ** 2 + (r0 + dr - row) ** 2) / sigma**2)
-            for dc, dr in offs
-        ]
-        norm = sum(raw)
-        wts = tuple(r / norm for r in raw)
+        wc = [jnp.exp(-0.5 * (c0 + d - col) ** 2 / sigma**2) for d in (-1, 0, 1)]
+        wr = [jnp.exp(-0.5 * (r0 + d - row) ** 2 / sigma**2) for d in (-1, 0, 1)]
+        norm = sum(wc) * sum(wr)  # the 3×3 Gaussian is separable: weights wr ⊗ wc / Σ
+        wc = [c / norm for c in wc]
+        c0, r0 = c0 - 1, r0 - 1
     else:
         raise ValueError(f"splat must be 'bilinear' or 'gaussian', got {kind!r}")
-    ci = c0.astype(jnp.int32)
-    ri = r0.astype(jnp.int32)
-    idx, vals = [], []
-    for (dc, dr), wt in zip(offs, wts, strict=True):
-        cc, rr = ci + dc, ri + dr
-        inside = (cc >= 0) & (cc < w) & (rr >= 0) & (rr < h)
-        idx.append(jnp.where(inside, rr * w + cc, h * w))
-        vals.append(wt * value)
-    flat = image.reshape(-1).at[jnp.concatenate(idx)].add(jnp.concatenate(vals), mode="drop")
-    return flat.reshape(h, w)
+    k = len(wc)
+    # window start in the padded canvas; float tests, so NaN and huge positions go to (0, 0)
+    ok = (c0 > -k) & (c0 < w) & (r0 > -k) & (r0 < h)
+    start = jnp.stack(
+        [
+            jnp.where(ok, r0 + _PAD, 0.0).astype(jnp.int32),
+            jnp.where(ok, c0 + _PAD, 0.0).astype(jnp.int32),
+        ],
+        axis=-1,
+    )
+    wc = jnp.stack(wc, axis=-1) * value[:, None]
+    win = jnp.stack(wr, axis=-1)[:, :, None] * wc[:, None, :]  # (n, k rows, k cols)
+    dims = jax.lax.ScatterDimensionNumbers(
+        update_window_dims=(1, 2), inserted_window_dims=(), scatter_dims_to_operand_dims=(0, 1)
+    )
+    return jax.lax.scatter_add(canvas, start, win, dims, mode="promise_in_bounds")
 
 
 @functools.partial(jax.jit, static_argnames=("kind",))
@@ -95,8 +117,9 @@ def render_particles(
         intensities: total light of each particle reaching the full aperture (image units).
         key: PRNG key seeding the aperture samples (hashed per particle and ray).
         rays_per_particle: rays over the main-lens aperture per particle.
-        chunk: at most this many particles traced per scan step (bounds memory; n ≥ 3 particles
-            are split into ≥ 3 steps, whose sums differ from one step's only by float rounding).
+        chunk: particles splatted per scan step; the trace runs on groups of chunks of
+            ≤ 2²⁰ rays (memory ≈ 12 B per ray of a group). Sums over other chunkings differ
+            only by float rounding.
         kernel: sensor deposit, ``"bilinear"`` or ``"gaussian"`` (3×3, σ = ``kernel_sigma_px``).
         sampling: aperture pattern, ``"stratified"`` or ``"random"``.
         diameter_mm: Gaussian particle extent (4σ) in object space; 0 = point.
@@ -107,13 +130,22 @@ def render_particles(
         lenslet transmission, when the camera has them).
     """
     n = positions.shape[0]
-    # ≥ 3 chunks (when n ≥ 3): the pipelined scan below needs ≥ 2 steps, or XLA inlines it
-    chunk = max(1, min(chunk, -(-n // 3)))
-    n_chunks = max(1, -(-n // chunk))
-    pad = n_chunks * chunk - n
-    pos = jnp.pad(positions, ((0, pad), (0, 0))).reshape(n_chunks, chunk, 3)
-    val = jnp.pad(intensities, (0, pad)).reshape(n_chunks, chunk)
-    index = jnp.arange(n_chunks * chunk).reshape(n_chunks, chunk)
+    # chunks of `chunk` particles, traced `group` chunks at a time (one vmapped fusion whose
+    # output is materialised before the splat, so each ray is traced once) and splatted one
+    # chunk per step of an inner scan
+    chunk = max(1, min(chunk, n))
+    group = max(1, min(-(-n // chunk), _TRACE_RAYS // (chunk * rays_per_particle)))
+    n_groups = max(1, -(-n // (chunk * group)))
+    pad = n_groups * group * chunk - n
+    # particles in raster order of their position (bands of 8 lenslets): each splat step then
+    # deposits into a few rows of the image (cache); the hashed rays follow the particle's
+    # index, so only the order of the sums changes
+    band = jnp.floor(positions[:, 1] / (8.0 * camera.object_pitch))
+    order = jnp.lexsort((positions[:, 0], band))
+    shape = (n_groups, group, chunk)
+    pos = jnp.pad(positions[order], ((0, pad), (0, 0))).reshape(*shape, 3)
+    val = jnp.pad(intensities[order], (0, pad)).reshape(shape)
+    index = jnp.pad(order, (0, pad)).reshape(shape)
     seed = jax.random.bits(key, (), jnp.uint32)
     ray_index = jnp.arange(rays_per_particle)
     radius = 0.5 * camera.aperture
@@ -162,20 +194,20 @@ def render_particles(
         w = jnp.broadcast_to((v / rays_per_particle)[:, None], hit.shape)
         if weight is not None:  # cos⁴ vignetting, lenslet transmission
             w = w * weight
-        return hit.reshape(-1), w.reshape(-1)
+        return hit, w  # (chunk, rays): flattened by the splat (a flat output here is 3× slower)
 
-    def deposit(img, traced):
-        hit, w = traced
-        return _splat_xy(img, jnp.real(hit), jnp.imag(hit), w, kernel, kernel_sigma_px)
+    def deposit(canvas, traced):
+        hit, w = traced[0].reshape(-1), traced[1].reshape(-1)
+        return _splat_padded(canvas, jnp.real(hit), jnp.imag(hit), w, kernel, kernel_sigma_px)
 
-    def step(carry, xs):  # pipelined: splat chunk k - 1 (a loop carry), trace chunk k
-        img, traced = carry
-        return (deposit(img, traced), trace_chunk(xs)), None
+    def group_step(canvas, xs):
+        traced = jax.vmap(trace_chunk)(xs)  # (group, chunk · rays): materialised, then splatted
+        return jax.lax.scan(lambda c, t: (deposit(c, t), None), canvas, traced)[0], None
 
-    img0 = jnp.zeros((camera.height_px, camera.width_px), dtype=positions.dtype)
-    first = trace_chunk((pos[0], val[0], index[0]))
-    (img, last), _ = jax.lax.scan(step, (img0, first), (pos[1:], val[1:], index[1:]))
-    return deposit(img, last)
+    h, w = camera.height_px, camera.width_px
+    canvas = jnp.zeros((h + 2 * _PAD, w + 2 * _PAD), dtype=positions.dtype)
+    canvas, _ = jax.lax.scan(group_step, canvas, (pos, val, index))
+    return canvas[_PAD : _PAD + h, _PAD : _PAD + w]
 
 
 @eqx.filter_jit

@@ -25,8 +25,11 @@ def _apply(m, x, th):
 
 def ray_through_xy(camera: Camera, px, py, pz, ax, ay):
     """World ray (x0, y0, tx, ty) from the point (px, py, pz) meeting the main lens at (ax, ay)."""
-    m = camera.object_to_lens(pz)
-    tx, ty = -(ax - m[0, 0] * px) / m[0, 1], -(ay - m[0, 0] * py) / m[0, 1]
+    # object_to_lens(pz) = object_to_lens(0) · free_space(pz): one 2×2 product per camera, not
+    # per point (a batched matrix product per particle is slow inside XLA:CPU loops)
+    m = camera.object_to_lens(0.0)
+    m00, m01 = m[0, 0], m[0, 0] * pz + m[0, 1]
+    tx, ty = -(ax - m00 * px) / m01, -(ay - m00 * py) / m01
     return px - tx * pz, py - ty * pz, tx, ty
 
 
