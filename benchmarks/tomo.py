@@ -3,7 +3,7 @@ kernel (``mart_reference.py``) and a SciPy sparse-matrix MART with precomputed b
 weights, on the same volume and views; then one MART iteration at the paper's size
 (400×400×240 voxels, 81 views of 942×628) in a fresh process, beside the memory-traffic bound.
 
-    python benchmarks/tomo.py [--small] [--skip-paper] [--slab 24]
+    python benchmarks/tomo.py [--small] [--skip-paper] [--quick] [--slab 24]
         [--out benchmarks/results/tomo.json]
 
 Reference (issue 6): 128×128×64 voxels, 81 views of 64×64: sparse ≈ 0.34 s/iteration, 3.5 GB
@@ -31,7 +31,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import bandwidth, machine, measure, report
+from _common import bandwidth, machine, measure, measure_interleaved, report
 
 
 def traffic_bound(geom, iterations: int = 1, init: bool = True) -> tuple[float, float]:
@@ -200,6 +200,37 @@ def sparse_mart_iteration(mats, e, views, mu, eps):
     return e
 
 
+def interleaved_iteration(geom, views, mats, block, eps, repeat=3):
+    """One MART iteration (``block`` views per update, from the same start volume), ours and
+    SciPy sparse called alternately (``_common.measure_interleaved``: median of ``repeat``
+    each, wall and CPU), so a load change on the shared machine hits both alike."""
+    import jax.numpy as jnp
+
+    from lffsi_jax.flow import mart
+
+    start = mart(geom, views, iterations=1, views_per_block=block, init="uniform").volume
+    e0 = np.asarray(start).reshape(-1)
+
+    def ours():
+        return mart(geom, views, iterations=1, views_per_block=block, init=start).volume
+
+    v = np.asarray(views)
+    (t_ours, a), (t_sparse, b) = measure_interleaved(
+        (ours,), (lambda: sparse_mart_iteration(mats, e0.copy(), v, 0.8, eps),), repeat=repeat
+    )
+    report(
+        f"one MART iteration ({block} views/block), interleaved",
+        t_ours,
+        t_sparse,
+        peer_name="SciPy sparse",
+    )
+    a = np.asarray(a).reshape(-1)
+    rel = float(np.linalg.norm(a - b) / np.linalg.norm(b))
+    print(f"(ours vs SciPy sparse after the iteration: rel. diff. {rel:.1e})")
+    jnp.zeros(1)
+    return t_ours, t_sparse
+
+
 def small(args):
     import jax.numpy as jnp
 
@@ -210,22 +241,23 @@ def small(args):
     print(res["machine"])
     print(f"volume {shape[::-1]} voxels (x, y, z), {n_side**2} views of {lens[0]}×{lens[1]}")
     base_rss = rss_mb()
-    _, grid, geom, views = setup(lens, shape, n_side, n_particles=int(0.05 * lens[0] * lens[1]))
+    _, _, geom, views = setup(lens, shape, n_side, n_particles=int(0.05 * lens[0] * lens[1]))
     res["uniform_start"] = uniform_start(geom, views)
-    for b in sorted({1, block, n_side**2}):
+    for b in [block] if args.quick else sorted({1, block, n_side**2}):
         t, c = time_ours(geom, views, b)
         res[f"ours_s_per_iter_block{b}"] = t
         res[f"ours_compile_s_block{b}"] = c
         print(f"ours (matrix-free, {b} views/block): {t:.3f} s/iteration (compile {c:.1f} s)")
-    t, c = time_ours(geom, views, block, kernel="reference")
-    res[f"reference_s_per_iter_block{block}"] = t
-    print(
-        f"issue-14 kernel (mart_reference.py, {block} views/block): {t:.3f} s/iteration "
-        f"(compile {c:.1f} s); "
-        f"ours is {t / res[f'ours_s_per_iter_block{block}']:.2f}× faster"
-    )
-    res["rel_diff_vs_reference"] = compare_kernels(geom, views, block, 8)
-    print(f"8 iterations: ‖ours − issue-14‖/‖issue-14‖ = {res['rel_diff_vs_reference']:.2e}")
+    if not args.quick:
+        t, c = time_ours(geom, views, block, kernel="reference")
+        res[f"reference_s_per_iter_block{block}"] = t
+        print(
+            f"issue-14 kernel (mart_reference.py, {block} views/block): {t:.3f} s/iteration "
+            f"(compile {c:.1f} s); "
+            f"ours is {t / res[f'ours_s_per_iter_block{block}']:.2f}× faster"
+        )
+        res["rel_diff_vs_reference"] = compare_kernels(geom, views, block, 8)
+        print(f"8 iterations: ‖ours − issue-14‖/‖issue-14‖ = {res['rel_diff_vs_reference']:.2e}")
     _, bound = traffic_bound(geom, iterations=1, init=False)
     res["bound_s_per_iter"] = bound
     print(
@@ -246,15 +278,18 @@ def small(args):
     res["sparse_weights_mb"] = nbytes / 2**20
     res["sparse_weights_with_transpose_mb"] = (nbytes + nbytes_t) / 2**20
     res["sparse_rss_increase_mb"] = rss_mb() - before
-    e = np.full(grid.n_voxels, float(np.asarray(views).mean()), np.float32)
     v = np.asarray(views)
     eps = 1e-6 * float(v.mean())
-    sparse_mart_iteration(mats, e, v, 0.8, eps)  # warm-up
-    t = time.perf_counter()
-    n_it = 2
-    for _ in range(n_it):
-        sparse_mart_iteration(mats, e, v, 0.8, eps)
-    res["sparse_s_per_iter"] = (time.perf_counter() - t) / n_it
+    t_ours, t_sparse = interleaved_iteration(geom, views, mats, block, eps)
+    res["sparse_s_per_iter"] = t_sparse.wall
+    res["interleaved"] = {
+        "ours_wall_s": t_ours.wall,
+        "ours_cpu_s": t_ours.cpu,
+        "sparse_wall_s": t_sparse.wall,
+        "sparse_cpu_s": t_sparse.cpu,
+        "ratio_wall": t_sparse.wall / t_ours.wall,
+        "ratio_cpu": t_sparse.cpu / t_ours.cpu,
+    }
     print(
         f"scipy sparse ({block} views/block, {sum(m.nnz for _, m, _ in mats) / 1e6:.0f} M "
         f"weights, build "
@@ -262,15 +297,18 @@ def small(args):
         f"{nbytes / 2**20:.0f} MB "
         f"(+ transpose {nbytes_t / 2**20:.0f} MB)"
     )
-    speed = res["sparse_s_per_iter"] / res[f"ours_s_per_iter_block{block}"]
-    res["speedup_reference_vs_sparse"] = (
-        res["sparse_s_per_iter"] / res[f"reference_s_per_iter_block{block}"]
-    )
+    speed = res["interleaved"]["ratio_wall"]  # same-load ratio (the (8 − 2)-iteration time of
+    # ours is above, run before the sparse build)
+    if not args.quick:
+        res["speedup_reference_vs_sparse"] = (
+            res["sparse_s_per_iter"] / res[f"reference_s_per_iter_block{block}"]
+        )
     mem = nbytes / ours_state
     res["speedup_same_blocks"] = speed
     res["memory_ratio_weights_vs_our_state"] = mem
     print(
-        f"ratio at {block} views/block: {speed:.2f}× faster; stored weights / our state (volume "
+        f"ratio at {block} views/block (interleaved): {speed:.2f}× faster wall, "
+        f"{res['interleaved']['ratio_cpu']:.2f}× cpu; stored weights / our state (volume "
         f"×3 + views ×2) "
         f"= {mem:.0f}×"
     )
@@ -413,6 +451,11 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true", help="quick run (64×64×32 voxels, 25 views)")
     ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="reference case: only the default block size, no issue-14 kernel",
+    )
     ap.add_argument(
         "--paper-only", action="store_true", help="only the paper-size run (in this process)"
     )

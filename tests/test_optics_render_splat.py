@@ -103,3 +103,22 @@ def test_splat_matches_float64_deposits(kind, rng):
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
     inside = (px[:, 0] > 1) & (px[:, 0] < w - 2) & (px[:, 1] > 1) & (px[:, 1] < h - 2)
     assert got.sum() - base.sum() >= value[inside].sum() - 1e-2  # energy of inner deposits kept
+
+
+def test_render_groups_of_chunks_match_unfused_reference(rng, monkeypatch):
+    # several trace groups of several chunks each (the last group padded), particles spread over
+    # the field so the raster ordering permutes them: the same image as the reference
+    from lffsi_jax.optics import _render
+
+    monkeypatch.setattr(_render, "_TRACE_RAYS", 2 * 2 * RAYS)  # groups of 2 chunks of 2
+    cam = o.crop(o.imperx_b6620(), 12, 10)
+    n = 7
+    half = 0.4 * np.array([cam.width_px, cam.height_px]) * float(cam.pixel_pitch)
+    x, y = rng.uniform(-half[0], half[0], n), rng.uniform(-half[1], half[1], n)
+    pts = jnp.asarray(np.column_stack([x, y, rng.uniform(-10, 10, n)]), jnp.float32)
+    values = jnp.asarray(rng.uniform(0.5, 2.0, n), jnp.float32)
+    key = jax.random.key(4)
+    img = np.asarray(o.render_particles(cam, pts, values, key, rays_per_particle=RAYS, chunk=2))
+    ref = reference_image(cam, pts, values, key)
+    assert ref.sum() > 0.5 * float(values.sum())  # the particles are in view: not vacuous
+    np.testing.assert_allclose(img, ref, atol=1e-5)  # float32 rounding, as above
