@@ -226,7 +226,9 @@ def interleaved_iteration(geom, views, mats, block, eps, repeat=3):
     )
     a = np.asarray(a).reshape(-1)
     rel = float(np.linalg.norm(a - b) / np.linalg.norm(b))
-    print(f"(ours vs SciPy sparse after the iteration: rel. diff. {rel:.1e})")
+    # not a correctness check: the sparse weights are one bilinear kernel per voxel and view,
+    # ours a bilinear splat onto the footprint grid followed by a bilinear shift
+    print(f"(ours vs SciPy sparse after the iteration, different weights: rel. diff. {rel:.1e})")
     jnp.zeros(1)
     return t_ours, t_sparse
 

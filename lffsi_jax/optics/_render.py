@@ -188,7 +188,7 @@ def render_particles(
         return hit, weight
 
     def trace_chunk(xs):
-        """Sensor hits (complex col + i·row, shape (chunk·rays,)) and deposits of one chunk."""
+        """Sensor hits (complex col + i·row) and deposits of one chunk, both (chunk, rays)."""
         p, v, i = xs
         hit, weight = jax.vmap(one_particle)(p, i)
         w = jnp.broadcast_to((v / rays_per_particle)[:, None], hit.shape)
