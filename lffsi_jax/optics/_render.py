@@ -108,7 +108,7 @@ def render_particles(
     kernel: str = "bilinear",
     kernel_sigma_px: FloatLike = 0.6,
     sampling: str = "stratified",
-    diameter_mm: FloatLike = 0.0,
+    diameter_mm: float = 0.0,
 ) -> Float[ArrayLike, "H W"]:
     """Raw image of point-like particles.
 
@@ -122,7 +122,8 @@ def render_particles(
             only by float rounding.
         kernel: sensor deposit, ``"bilinear"`` or ``"gaussian"`` (3×3, σ = ``kernel_sigma_px``).
         sampling: aperture pattern, ``"stratified"`` or ``"random"``.
-        diameter_mm: Gaussian particle extent (4σ) in object space; 0 = point.
+        diameter_mm: Gaussian particle extent (4σ) in object space; 0 = point (a Python
+            float: it selects the point-source program).
 
     Returns:
         float image (height_px, width_px); energy per particle = intensity × (fraction of rays

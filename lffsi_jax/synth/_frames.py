@@ -28,7 +28,7 @@ def render_components(
     surface_counts: FloatLike = 2000.0,
     rays_per_particle: int = 64,
     samples_per_pixel: int = 16,
-    particle_diameter_mm: FloatLike = 0.0,
+    particle_diameter_mm: float = 0.0,
     kernel: str = "bilinear",
     particle_sampling: str = "stratified",
     surface_sampling: str = "quasi",
