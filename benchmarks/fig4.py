@@ -8,13 +8,16 @@ The DLFC calibration is fitted by ``lffsi calibrate`` from rendered dot-target i
 Poisson noise (2000 counts peak) and read noise.
 
     python benchmarks/fig4.py [--small] [--lattice hexagonal --pixels-per-lenslet 11.5]
-        [--methods plain] [--kernel gaussian|bilinear] [--sweep]
+        [--methods plain] [--kernel gaussian|bilinear] [--sweep] [--keep DIR]
 
 ``--lattice hexagonal``: the Phantom-like camera (60 mm, M −0.5, hexagonal lenslets; with
 ``--pixels-per-lenslet`` that many px per microimage), views at half pitch along s, t in rows
 (``surface_settings``). ``--sweep``: the first pass starts from the slope sweep over all
-views (``BundleConfig.sweep``). Also prints the depth-scale error: the slope of the depth error
-against the true depth over the plates with |z0| ≤ 15 mm.
+views (``BundleConfig.sweep``). ``--keep DIR``: write the data set and calibration
+(``camera.toml``, ``cal.npz``, ...) and every plate's views (``views/t{tilt}_z{z0}.npy``, with
+``views/uv.npy``) into DIR and keep them (default: a deleted temporary folder). Also prints
+the depth-scale error: the slope of the depth error against the true depth over the plates
+with |z0| ≤ 15 mm.
 
 Prints the std of the depth error (microlenses = 0.154 mm) per tilt beside the paper's
 0.123 / 0.238 / 0.270 / 0.347 (over all points of all depths, bias included, and the mean of the
@@ -181,6 +184,7 @@ def main(argv=None):
     ap.add_argument(
         "--sweep", action="store_true", help="first pass from the slope sweep (BundleConfig.sweep)"
     )
+    ap.add_argument("--keep", default=None, help="keep data set, calibration and views in DIR")
     args = ap.parse_args(argv)
     from lffsi_jax.calib import load_calibration, view_grid
     from lffsi_jax.io.camera_file import load_camera
@@ -196,11 +200,14 @@ def main(argv=None):
     hexagonal = args.lattice == "hexagonal"
     windows, overlaps = None, None  # surface_settings: [32, 16, 16] rect, w × 2w hex
     print(machine())
+    keep = None if args.keep is None else Path(args.keep)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
+        if keep is not None:
+            keep.mkdir(parents=True, exist_ok=True)
         ds = calibrated_dataset(
             crop,
-            Path(tmp),
+            Path(tmp) if keep is None else keep,
             depths=[float(z) for z in range(-20, 21, 5)],
             order=args.order,
             preset="phantom_veo4k" if hexagonal else "imperx_b6620",
@@ -216,6 +223,9 @@ def main(argv=None):
     uv = view_grid(
         5 if not hexagonal else float(np.max(np.hypot(*np.asarray(cal.report["views"]).T)))
     )
+    if keep is not None:
+        (keep / "views").mkdir(exist_ok=True)
+        np.save(keep / "views" / "uv.npy", np.asarray(uv))
     rng = np.random.default_rng(1)
     rows = []
     for ti, tilt in enumerate(tilts):
@@ -228,6 +238,8 @@ def main(argv=None):
             vw = plate_views(
                 cam, cal.grid, uv, z0, tilt, jax.random.key(1000 * ti + di), rng, kernel=args.kernel
             )
+            if keep is not None:
+                np.save(keep / "views" / f"t{tilt:02.0f}_z{z0:+03.0f}.npy", np.asarray(vw))
             for m in methods:
                 e, n, tr = errors(
                     cal,
