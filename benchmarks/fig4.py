@@ -184,7 +184,9 @@ def main(argv=None):
     ap.add_argument(
         "--sweep", action="store_true", help="first pass from the slope sweep (BundleConfig.sweep)"
     )
-    ap.add_argument("--keep", default=None, help="keep data set, calibration and views in DIR")
+    ap.add_argument(
+        "--keep", default=None, metavar="DIR", help="keep data set, calibration and views in DIR"
+    )
     args = ap.parse_args(argv)
     from lffsi_jax.calib import load_calibration, view_grid
     from lffsi_jax.io.camera_file import load_camera

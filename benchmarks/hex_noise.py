@@ -134,7 +134,9 @@ def main(argv=None):
     ap.add_argument("--kernel", choices=("gaussian", "bilinear"), default="gaussian")
     ap.add_argument("--final-passes", type=int, default=1)
     ap.add_argument("--sweep", action="store_true", help="first pass from the slope sweep")
-    ap.add_argument("--bundle-check", default=None, help="a fig4.py --keep folder (see doc)")
+    ap.add_argument(
+        "--bundle-check", default=None, metavar="DIR", help="a fig4.py --keep folder (see doc)"
+    )
     args = ap.parse_args(argv)
     if args.bundle_check is not None:
         print(machine())
