@@ -49,18 +49,38 @@ def _noise(v, lit, bg, fg):
     return np.maximum(np.nan_to_num(sigma), 1e-3 * np.abs(np.nan_to_num(fg - bg))) + 1e-6
 
 
-def _local_background(v, lit, grown, idx, bg, kk):
-    """(k, T, S) background under each blob of ``grown`` (labels ``idx``): the median of the
-    lit pixels in the 2-px ring around it; the view's level ``bg`` where the ring is empty."""
-    outer = grown
-    for _ in range(2):
-        outer = np.where(outer > 0, outer, ndimage.grey_dilation(outer, footprint=_PLANE))
-    ring = np.where((grown == 0) & lit, outer, 0)
-    view = np.rint(ndimage.mean(kk, grown, idx)).astype(int)
+def _windows(blobs, labels, st_coords, aspect, grow, ring):
+    """Each blob's window and background ring, measured in lenslets, not view pixels.
+
+    (k, T, S) label maps: ``window``, every pixel within ``grow`` lenslets of its nearest blob;
+    ``around``, the pixels ``grow`` … ``grow + ring`` lenslets from it. Distances are metric
+    (the view's s step and its t step × ``aspect``): on a hexagonal view, resampled at half a
+    pitch along s, a count of pixels would make the window half as wide in s as in t (it was:
+    1 lenslet in s, 1.7 in t, and the s error 7 % above the t error in pitch units; RESULTS.md
+    "Calibration column, fourth pass"). Where two windows would overlap, each pixel belongs to
+    the nearer blob (not to the higher label, which cut one side of every contested window).
+    """
+    o = np.asarray(st_coords[0, 0], np.float64)
+    ds = np.asarray(st_coords[0, 1], np.float64) - o if blobs.shape[2] > 1 else np.ones(2)
+    dt = np.asarray(st_coords[1, 0], np.float64) - o if blobs.shape[1] > 1 else np.ones(2)
+    step = (np.hypot(dt[0], aspect * dt[1]), np.hypot(ds[0], aspect * ds[1]))
+    far = 2.0 * (grow + ring) + 1.0  # views never share a window
+    dist, (iv, it, js) = ndimage.distance_transform_edt(
+        ~blobs, sampling=(far, *step), return_indices=True
+    )
+    near = labels[iv, it, js]
+    return np.where(dist <= grow, near, 0), np.where((dist > grow) & (dist <= grow + ring), near, 0)
+
+
+def _local_background(v, lit, window, around, idx, bg, kk):
+    """(k, T, S) background under each blob's ``window``: the median of the lit pixels of its
+    ring ``around``; the view's level ``bg`` where the ring has none."""
+    ring = np.where(lit, around, 0)
+    view = np.rint(ndimage.mean(kk, window, idx)).astype(int)
     local = np.asarray(ndimage.median(v, ring, idx), np.float64)
     fallback = np.asarray(bg, np.float64).reshape(-1)[view]
     level = np.concatenate([[0.0], np.where(np.isfinite(local), local, fallback)])
-    return level[grown]
+    return level[window]
 
 
 def detect_dots(
@@ -72,7 +92,9 @@ def detect_dots(
     min_area: FloatLike = 3.0,
     max_area_ratio: FloatLike = 6.0,
     min_contrast: FloatLike = 5.0,
-    grow: int = 2,
+    grow: FloatLike = 2.0,
+    ring: FloatLike = 2.0,
+    aspect: FloatLike = 1.0,
     spike: FloatLike = 0.2,
 ) -> Dots:
     """Sub-pixel dot centroids in every view at once.
@@ -82,9 +104,10 @@ def detect_dots(
     ``spike`` × the
     contrast and 6 noise σ: hot or dead pixels) are clipped to their neighbours first. Pixels
     above halfway between background and dot level form the blobs (4-connected per view); the
-    centroid weights are the values over each blob grown by ``grow`` px less the blob's own
-    background (the median of the lit ring 1–2 px beyond: a card smaller than the view, or
-    uneven light, leaves no pedestal under a dot's window).
+    centroid weights are the values within ``grow`` lenslets of each blob (pixels between two
+    blobs go to the nearer) less the blob's own background (the median of the lit ring up to
+    ``ring`` lenslets beyond: a card smaller than the view, or uneven light, leaves no pedestal
+    under a dot's window).
     Dropped: blobs within 2 px of an unlit pixel or the view border, blobs under ``min_area``
     px or over ``max_area_ratio`` × the view's median blob area (card edges, merged dots), and
     every blob of a view whose contrast is below ``min_contrast`` × the noise.
@@ -95,6 +118,8 @@ def detect_dots(
         lit: (k, T, S) bool, True where the microimages are lit (e.g. the white image's views
             above 5 % of their mean); None: every finite pixel.
         dark_dots: dark dots on a bright card (the image is negated).
+        aspect: row spacing / pitch (√3/2 hexagonal): the metric size of one t unit in s units,
+            which the window and ring are measured in.
     """
     v = np.asarray(views, np.float32)
     if v.ndim != 3 or np.shape(st_coords) != (*v.shape[1:], 2):
@@ -120,15 +145,15 @@ def detect_dots(
     contrast = np.nan_to_num(((fg - bg) / noise).reshape(k))
     good = (contrast > min_contrast).reshape(k, 1, 1)
     bg, fg = np.nan_to_num(bg), np.nan_to_num(fg)
-    labels, n = ndimage.label((v > bg + 0.5 * (fg - bg)) & lit & good, structure=_PLANE)
+    blobs = (v > bg + 0.5 * (fg - bg)) & lit & good
+    labels, n = ndimage.label(blobs, structure=_PLANE)
     if n == 0:
         return Dots(np.zeros(0, int), np.zeros((0, 2)), np.zeros(0), contrast)
-    grown = labels
-    for _ in range(grow):
-        grown = np.where(grown > 0, grown, ndimage.grey_dilation(grown, footprint=_PLANE))
+    grown, around = _windows(blobs, labels, st_coords, float(aspect), float(grow), float(ring))
     idx = np.arange(1, n + 1)
     kk, ii, jj = np.indices(v.shape, dtype=np.float64)
-    w = np.clip(v - _local_background(v, lit, grown, idx, bg, kk), 0, None) * (grown > 0) * lit
+    level = _local_background(v, lit, grown, around, idx, bg, kk)
+    w = np.clip(v - level, 0, None) * (grown > 0) * lit
     sw = ndimage.sum_labels(w, grown, idx)
     ci = ndimage.sum_labels(w * ii, grown, idx) / np.maximum(sw, 1e-12)
     cj = ndimage.sum_labels(w * jj, grown, idx) / np.maximum(sw, 1e-12)

@@ -123,7 +123,9 @@ def view_correspondences(
             on-axis point in each view (:func:`axis_shift`).
     """
     k = len(uv)
-    dots = detect_dots(views, st_coords, lit=lit, dark_dots=dark_dots, min_contrast=min_contrast)
+    dots = detect_dots(
+        views, st_coords, lit=lit, dark_dots=dark_dots, min_contrast=min_contrast, aspect=aspect
+    )
     counts = np.bincount(dots.view, minlength=k)
     used = np.zeros(k, int)
     reason = [""] * k
