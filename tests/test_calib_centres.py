@@ -179,3 +179,35 @@ def test_hexagonal_per_lens_centres_have_no_pixel_phase_bias():
     rms = np.sqrt(np.mean((err - err.mean(0)) ** 2, 0))
     assert rms[1] < 0.08 and rms[0] < 0.11, rms
     assert lens_offset_px(grid) < PER_LENS_PX
+
+
+def _hex_dot_views(rng):
+    """A hexagonal array's view resampled at half a pitch along s (``perspective_views``):
+    s = j / 2, t = i (rows √3/2 of a pitch apart); 9 Gaussian dots (σ 1 lenslet, round in the
+    metric) at random sub-sample positions; noise-free."""
+    aspect = np.sqrt(3.0) / 2.0
+    t, j = np.mgrid[0:40, 0:96].astype(float)
+    s = j / 2.0
+    img, truth = np.full((40, 96), 10.0), []
+    for a in range(3):
+        for b in range(3):
+            cs, ct = 8 + 12 * b + rng.uniform(-0.5, 0.5), 8 + 12 * a + rng.uniform(-0.5, 0.5)
+            img += 1000.0 * np.exp(-0.5 * ((s - cs) ** 2 + ((t - ct) * aspect) ** 2))
+            truth.append((cs, ct))
+    return img[None], np.stack([s, t], -1), np.array(truth), aspect
+
+
+@settings(deadline=None, max_examples=8)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_dot_window_is_measured_in_lenslets_on_hexagonal_views(seed):
+    """The centroid window reaches ``grow`` lenslets beyond the blob in s and in t. Counted in
+    view pixels it reached 1 lenslet in s (half-pitch samples) but 1.7 in t, cut the dots'
+    tails in s, and the centroids locked to the samples: noise-free errors up to 0.040 / 0.032
+    lenslets in s / t, 0.015 / 0.012 RMS (measured on 360 dots); in lenslets ≤ 0.011,
+    0.003 / 0.005 RMS."""
+    views, st_coords, truth, aspect = _hex_dot_views(np.random.default_rng(seed))
+    dots = detect_dots(views, st_coords, min_contrast=3.0, aspect=aspect)
+    assert len(dots.view) == 9
+    d = np.linalg.norm(dots.st[:, None] - truth[None], axis=-1)
+    err = dots.st - truth[d.argmin(1)]
+    assert np.abs(err).max() < 0.02 and np.sqrt(np.mean(err**2)) < 0.008, err

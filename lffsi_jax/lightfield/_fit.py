@@ -11,8 +11,10 @@
 4. Validity: the microimage disc (radius pitch/2) lies on the sensor (0.5 px tolerance) and holds
    at least ``min_fill`` of the light of a typical (90th-percentile) lenslet. Status
    (``_status``): ok / dim / missing against the lenslet's neighbourhood, edge, dark.
-5. Per-lenslet centres by point symmetry in each lenslet's own cell (``_symmetry``); the grid's
-   ``residual`` is that centre − the lattice model.
+5. Per-lenslet centres by point symmetry in each lenslet's own cell (``_symmetry``), then, for a
+   hexagonal array, whose microimages touch and overlap their neighbours, by the joint disc
+   model of each lenslet and its six neighbours (``_discs``); the grid's ``residual`` is that
+   centre − the lattice model.
 
 The grid's ``centers`` are the affine lattice model by default: exact for a precise microlens
 array and unbiased for vignetted lenslets, whose measured centres are pulled by the cut. With
@@ -32,6 +34,7 @@ from scipy import ndimage
 
 from lffsi_jax._types import FloatLike
 from lffsi_jax.lightfield._coarse import coarse_lattice, index_lattice
+from lffsi_jax.lightfield._discs import disc_centres
 from lffsi_jax.lightfield._grid import LATTICE_KINDS, STATUS, LensletGrid, _model, row_shift
 from lffsi_jax.lightfield._sample import median3x3
 from lffsi_jax.lightfield._status import lenslet_status
@@ -360,6 +363,9 @@ def fit_grid(
     rows = abs(float(np.linalg.det(basis))) / e_s
     cell = 0.5 * (e_s if kind == "hexagonal" else min(e_s, rows))
     meas = symmetry_centres(flat, model, cell)
+    if kind == "hexagonal":  # the overlaps of neighbouring discs bias the symmetry (``_discs``)
+        bare = _flat_field(jnp.maximum(jnp.asarray(white - dark), 0.0), pitch)  # no median
+        meas = disc_centres(bare, meas, valid & lit, e_s)[0]
     residual = jnp.where(valid[..., None], meas - model, 0.0)
     own = valid & lit & (status == STATUS.index("ok"))
     centers = jnp.where(own[..., None], meas, model) if per_lens else model
