@@ -6,9 +6,9 @@ Table-1 crops). An irregular array (lenslet pitch jitter) puts each microimage u
 tenths of a pixel off the model; decoding at the model centres then samples every lenslet at
 the wrong (u, v), a disparity error that grows with |z| (2 % jitter: reprojection RMS 0.096
 lenslets with the model centres, 0.048 with the per-lens centres). Per-lens centres carry
-their own measurement error, though (regular hexagonal array: 0.06 / 0.04 px RMS in x / y
-against the truth, the model 0.01; on a 2 % jittered hexagonal array 0.16–0.18 px: the
-measured offsets are 1.44× the true ones, RESULTS.md "Calibration column, third pass"), so
+their own measurement error, though (regular hexagonal array: 0.015 / 0.017 px RMS in x / y
+against the truth, the model 0.009 / 0.004; a 2 % jittered hexagonal array 0.023 px, with the
+joint disc model of ``lightfield._discs``, RESULTS.md "Calibration column, fourth pass"), so
 :func:`calib.calibrate` tries them only when the measured centres leave the model by more than
 :data:`PER_LENS_PX` and keeps them only when they fit the dots better.
 """

@@ -56,13 +56,13 @@ def _windows(blobs, labels, st_coords, aspect, grow, ring):
     ``around``, the pixels ``grow`` … ``grow + ring`` lenslets from it. Distances are metric
     (the view's s step and its t step × ``aspect``): on a hexagonal view, resampled at half a
     pitch along s, a count of pixels would make the window half as wide in s as in t (it was:
-    1 lenslet in s, 1.7 in t, and the s error 7 % above the t error in pitch units; RESULTS.md
+    1 lenslet in s, 1.7 in t, and the s error 4 % above the t error in pitch units; RESULTS.md
     "Calibration column, fourth pass"). Where two windows would overlap, each pixel belongs to
     the nearer blob (not to the higher label, which cut one side of every contested window).
     """
     o = np.asarray(st_coords[0, 0], np.float64)
-    ds = np.asarray(st_coords[0, 1], np.float64) - o if blobs.shape[2] > 1 else np.ones(2)
-    dt = np.asarray(st_coords[1, 0], np.float64) - o if blobs.shape[1] > 1 else np.ones(2)
+    ds = np.asarray(st_coords[0, 1], np.float64) - o if blobs.shape[2] > 1 else np.array([1.0, 0])
+    dt = np.asarray(st_coords[1, 0], np.float64) - o if blobs.shape[1] > 1 else np.array([0, 1.0])
     step = (np.hypot(dt[0], aspect * dt[1]), np.hypot(ds[0], aspect * ds[1]))
     far = 2.0 * (grow + ring) + 1.0  # views never share a window
     dist, (iv, it, js) = ndimage.distance_transform_edt(

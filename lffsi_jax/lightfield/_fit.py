@@ -18,7 +18,7 @@
 
 The grid's ``centers`` are the affine lattice model by default: exact for a precise microlens
 array and unbiased for vignetted lenslets, whose measured centres are pulled by the cut. With
-``per_lens=True`` valid, fully lit ``ok`` lenslets get their own (symmetry) centre instead.
+``per_lens=True`` valid, fully lit ``ok`` lenslets get their own (measured) centre instead.
 """
 
 from __future__ import annotations
@@ -286,8 +286,8 @@ def fit_grid(
         lattice: ``"auto"``, ``"rectangular"`` or ``"hexagonal"``.
         pitch_px: expected microimage pitch (restricts the spectral search to 0.75–1.3× of it).
         min_fill: a valid lenslet's disc holds at least this fraction of a typical lenslet's light.
-        per_lens: return each valid, fully lit ``ok`` lenslet's own (point-symmetry) centre
-            instead of the lattice model's.
+        per_lens: return each valid, fully lit ``ok`` lenslet's own centre (point symmetry;
+            hexagonal: the joint disc model) instead of the lattice model's.
         rounds: measure–fit rounds.
         name: what to call the image in error messages (e.g. its file name).
 
