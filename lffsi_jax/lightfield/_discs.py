@@ -61,11 +61,16 @@ def _window(img, c, off, reach):
     return p, jnp.where(on, vals, 0.0), on & near
 
 
+def _neighbours(p, cn, an, okn, radius, sigma):
+    """The six neighbours' discs at pixel centres ``p`` (m, 2)."""
+    d = jnp.linalg.norm(p[None] - cn[:, None], axis=-1)  # (6, m)
+    return jnp.sum(jnp.where(okn[:, None], an[:, None] * _disc(d, radius, sigma), 0.0), 0)
+
+
 def _model(p, c, a, cn, an, okn, radius, sigma):
     """Own disc + the neighbours' at pixel centres ``p`` (m, 2)."""
     own = a * _disc(jnp.linalg.norm(p - c[None], axis=-1), radius, sigma)
-    d = jnp.linalg.norm(p[None] - cn[:, None], axis=-1)  # (6, m)
-    return own + jnp.sum(jnp.where(okn[:, None], an[:, None] * _disc(d, radius, sigma), 0.0), 0)
+    return own + _neighbours(p, cn, an, okn, radius, sigma)
 
 
 def _huber(r, mask):
@@ -77,9 +82,10 @@ def _huber(r, mask):
 def _lens_step(img, off, c, a, cn, an, okn, radius, sigma, max_shift, c0):
     """Two Gauss–Newton steps on (c, a) of one lenslet, neighbours fixed."""
     p, vals, mask = _window(img, c, off, radius + 2.0)
+    rest = vals - _neighbours(p, cn, an, okn, radius, sigma)  # fixed this round
 
     def res(q):
-        return _model(p, q[:2], q[2], cn, an, okn, radius, sigma) - vals
+        return q[2] * _disc(jnp.linalg.norm(p - q[None, :2], axis=-1), radius, sigma) - rest
 
     q = jnp.concatenate([c, a[None]])
     for _ in range(2):
