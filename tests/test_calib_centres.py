@@ -154,9 +154,9 @@ def test_hexagonal_per_lens_centres_have_no_pixel_phase_bias():
     camera's microimage centres. The symmetry window used to be half a row spacing (√3/2 of
     half the pitch): it stopped short of the microimages' top and bottom, and the pixel phase
     pulled y by up to ±0.24 px (measured here 0.146 / 0.182 px RMS in x / y); with half the
-    nearest-neighbour distance 0.080 / 0.050 (the lattice model 0.032 / 0.015), and the
-    measured centres stay within ``PER_LENS_PX`` of the model, so ``calibrate(centres="auto")``
-    decodes once."""
+    nearest-neighbour distance 0.080 / 0.050; with the joint disc model (``lightfield._discs``)
+    0.020 / 0.024 (the lattice model 0.032 / 0.015), and the measured centres stay within
+    ``PER_LENS_PX`` of the model, so ``calibrate(centres="auto")`` decodes once."""
     cfg = synth.SynthConfig.model_validate(
         {"camera": {"preset": "imperx_b6620", "lattice": "hexagonal", "crop": [20, 16]}}
     )
@@ -177,7 +177,7 @@ def test_hexagonal_per_lens_centres_have_no_pixel_phase_bias():
     assert ok.sum() > 200 and near.min(1).max() < 0.6
     err = own - truth[near.argmin(1)]
     rms = np.sqrt(np.mean((err - err.mean(0)) ** 2, 0))
-    assert rms[1] < 0.08 and rms[0] < 0.11, rms
+    assert rms[1] < 0.04 and rms[0] < 0.04, rms
     assert lens_offset_px(grid) < PER_LENS_PX
 
 
