@@ -87,13 +87,14 @@ def _lens_step(img, off, c, a, cn, an, okn, radius, sigma, max_shift, c0):
     def res(q):
         return q[2] * _disc(jnp.linalg.norm(p - q[None, :2], axis=-1), radius, sigma) - rest
 
-    q = jnp.concatenate([c, a[None]])
-    for _ in range(2):
+    def step(_, q):
         r = res(q)
         w = _huber(r, mask)
         jac = jax.jacfwd(res)(q) * w[:, None]
         lhs = jac.T @ jac + (1e-6 * jnp.trace(jac.T @ jac) + 1e-12) * jnp.eye(3)
-        q = q - jnp.clip(jnp.linalg.solve(lhs, jac.T @ (r * w)), -1.0, 1.0)
+        return q - jnp.clip(jnp.linalg.solve(lhs, jac.T @ (r * w)), -1.0, 1.0)
+
+    q = jax.lax.fori_loop(0, 2, step, jnp.concatenate([c, a[None]]))
     return c0 + jnp.clip(q[:2] - c0, -max_shift, max_shift), q[2]
 
 
