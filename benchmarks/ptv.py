@@ -46,6 +46,7 @@ def _row(name, r):
 
 
 def main():
+    import _ptv_diagnose as diagnose
     import jax
     import jax.numpy as jnp
     from _common import machine
@@ -76,6 +77,8 @@ def main():
         default=0.0,
         help="drop track points this many σ off their track's polynomial (0: off)",
     )
+    ap.add_argument("--keep", help="save the PTV particles and tracks to this folder (npz)")
+    ap.add_argument("--reuse", help="read them from a --keep folder instead of fitting again")
     args = ap.parse_args()
     cfg = StudyConfig(seeding=0, n_frames=args.frames, pairs=tuple(range(args.frames - 1)))
     if args.small:
@@ -194,11 +197,28 @@ def main():
         )
         series = FlowSeries(fields, grid, fs)
         t = time.perf_counter()
-        res = track.reconstruct_tracks(
-            lambda i: np.asarray(views[i]), cfg.n_frames, uv, camera, settings, flow=series
-        )
-        t_ptv = time.perf_counter() - t
-        rows["PTV (fit + tracks)"] = track_errors(res.bins)
+        if args.reuse:
+            res = _load(args.reuse, settings)
+            t_ptv = res.statistics["wall_s"]
+        else:
+            res = track.reconstruct_tracks(
+                lambda i: np.asarray(views[i]), cfg.n_frames, uv, camera, settings, flow=series
+            )
+            t_ptv = time.perf_counter() - t
+            if args.keep:
+                _save(args.keep, res, t_ptv)
+        bins = res.bins
+        if bins is None:  # reused tracks: binned by the current code
+            bins = track.bin_tracks(res.tracks, f0, min_length=settings.link.min_length, bounds=b)
+        rows["PTV (fit + tracks)"] = track_errors(bins)
+        ml = settings.link.min_length
+
+        def w_std(sub):
+            return track_errors(track.bin_tracks(sub, f0, min_length=ml, bounds=b))["std_mm"]
+
+        truth = np.asarray(pos, float)
+        diagnose.particle_report(res.fits, truth, pitch)
+        diagnose.report(res.tracks, truth, pitch, ml, w_std)
         stats["PTV (fit + tracks)"] = res.statistics
         std, med = _position_errors(res.positions, np.asarray(pos), pitch)
         print(
@@ -224,6 +244,50 @@ def main():
             f"unmatched {s['unmatched_fraction']:.3f}, ghosts {s['ghost_fraction']:.3f}"
         )
     print(f"wall: MART + PIV {t_piv:.0f} s" + (f", PTV {t_ptv:.0f} s" if t_ptv else ""))
+
+
+def _save(folder, res, wall) -> None:
+    """The PTV particles (per frame: position, intensity, σ, covariance, support) and tracks."""
+    from pathlib import Path
+
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    per = {}
+    for t, f in enumerate(res.fits):
+        for k in ("xyz", "intensity", "sigma_px", "covariance", "support"):
+            per[f"{k}_{t}"] = np.asarray(getattr(f, k))
+    np.savez(
+        f"{folder}/ptv.npz",
+        track_position=res.tracks.position,
+        n_detected=res.tracks.n_detected,
+        n_frames=len(res.fits),
+        wall_s=wall,
+        dropped=res.statistics.get("dropped_points", 0),
+        **per,
+    )
+
+
+def _load(folder, settings):
+    """A ``TrackResult`` from :func:`_save`'s file (bins rebuilt by the caller's ``bin_tracks``
+    on the current code)."""
+    import lffsi_jax.track as track
+    from lffsi_jax.track._particles import ParticleFit
+
+    d = np.load(f"{folder}/ptv.npz")
+    fits = []
+    for t in range(int(d["n_frames"])):
+        a = [d[f"{k}_{t}"] for k in ("xyz", "intensity", "sigma_px", "covariance", "support")]
+        a += [np.zeros_like(a[1]), np.ones(len(a[0]), bool)]
+        fits.append(ParticleFit(a[0], a[1], a[2], a[3], a[5], a[4], a[6]))
+    s = settings.link
+    tracks = track.Tracks(d["track_position"], d["n_detected"], s.half_window, s.velocity_order)
+    return track.TrackResult(
+        tracks,
+        None,
+        [np.asarray(f.xyz, float) for f in fits],
+        fits,
+        {**tracks.statistics(s.min_length), "wall_s": float(d["wall_s"])},
+        settings,
+    )
 
 
 def vars_of(settings) -> dict:

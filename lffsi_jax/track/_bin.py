@@ -1,5 +1,6 @@
-"""Eulerian bins of track velocities on the PIV grid: per frame pair, the mean velocity of the
-track points in each bin (the cell around a PIV vector) and their count."""
+"""Eulerian bins of track velocities on the PIV grid: per frame pair, the (weighted) mean or
+median velocity of the track points in each bin (the cell around a PIV vector), their count,
+and a gate on each track's quality."""
 
 from __future__ import annotations
 
@@ -7,19 +8,30 @@ import equinox as eqx
 import numpy as np
 
 from lffsi_jax._types import NumArray
+from lffsi_jax.track._bin_stats import (
+    STATISTICS,
+    WEIGHTS,
+    mean_sigma,
+    weighted_mean,
+    weighted_median,
+)
+from lffsi_jax.track._consistency import quality
 from lffsi_jax.track._tracks import Tracks
 
 
 class TrackBins(eqx.Module):
     """x (nx,), y (ny,), z (nz,): bin centres (the PIV vector positions), mm;
-    velocity (n_pairs, nz, ny, nx, 3): mean (u, v, w) of the track points of the pair
-    (t, t + 1) in each bin, mm/frame, NaN where empty; count (n_pairs, nz, ny, nx)."""
+    velocity (n_pairs, nz, ny, nx, 3): the (weighted) mean or median (u, v, w) of the track
+    points of the pair (t, t + 1) in each bin, mm/frame, NaN where empty; count (n_pairs, nz,
+    ny, nx); sigma: optional 1σ of each mean (the same shape as velocity), propagated from
+    the tracks' position uncertainty, mm/frame (None: tracks without one, or the median)."""
 
     x: NumArray
     y: NumArray
     z: NumArray
     velocity: NumArray
     count: NumArray
+    sigma: NumArray | None = None
 
     def ensemble(self) -> tuple[np.ndarray, np.ndarray]:
         """Velocity (nz, ny, nx, 3) mm/frame and count (nz, ny, nx) over all pairs together."""
@@ -59,8 +71,17 @@ def _axes(grid):
     return x, y, z
 
 
-def bin_tracks(tracks: Tracks, grid, *, min_length: int = 2, bounds=None) -> TrackBins:
-    """Mean track velocity per bin and frame pair on the PIV grid.
+def bin_tracks(
+    tracks: Tracks,
+    grid,
+    *,
+    min_length: int = 2,
+    bounds=None,
+    weights: str = "equal",
+    statistic: str = "mean",
+    max_chi2: float = 0.0,
+) -> TrackBins:
+    """Track velocity per bin and frame pair on the PIV grid: the mean (or median) of its points.
 
     Args:
         tracks: the tracks; each pair (t, t + 1) takes the points of the tracks present in both
@@ -71,16 +92,35 @@ def bin_tracks(tracks: Tracks, grid, *, min_length: int = 2, bounds=None) -> Tra
         bounds: optional ``[[x0, x1], [y0, y1], [z0, z1]]`` mm, the volume: the outer cells
             reach its faces (a PIV vector stands for its whole window, which reaches them; the
             half spacing beyond the outer vectors alone leaves the volume's shell unbinned).
+        weights: ``"equal"`` (every point alike) or ``"inverse_variance"`` (each point by
+            1 / the variance of its velocity, propagated from ``tracks.sigma`` through the
+            track fit: ``Tracks.pair_variance``).
+        statistic: ``"mean"`` or ``"median"`` (weighted, robust to one wrong track among
+            three or more).
+        max_chi2: track-quality gate: tracks whose reduced χ² against their own uncertainty
+            (``track_chi2``, rescaled by its median over all tracks) exceeds this are left out;
+            0: none (needs ``tracks.sigma``).
 
     Returns:
         :class:`TrackBins` (points outside the grid's cells are dropped).
     """
+    if weights not in WEIGHTS:
+        raise ValueError(f"bin_tracks: weights must be one of {WEIGHTS}, got {weights!r}")
+    if statistic not in STATISTICS:
+        raise ValueError(f"bin_tracks: statistic must be one of {STATISTICS}, got {statistic!r}")
+    if not max_chi2 >= 0:
+        raise ValueError(f"bin_tracks: max_chi2 must be ≥ 0 (0: no gate), got {max_chi2}")
     x, y, z = _axes(grid)
     tr = tracks.select(min_length)
+    if max_chi2 > 0:
+        tr = tr.subset(~(quality(tr) > max_chi2))  # tracks without redundancy stay
     pos, vel = tr.pair_points()  # (n, P, 3)
+    var = tr.pair_variance() if (weights != "equal" or tr.sigma is not None) else None
     n_pairs = tracks.n_frames - 1
     shape = (z.size, y.size, x.size)
     ok = np.all(np.isfinite(pos), -1) & np.all(np.isfinite(vel), -1)
+    if weights != "equal":
+        ok &= np.all(np.isfinite(var) & (var > 0), -1)
     idx = []
     span = np.asarray(bounds, float).reshape(3, 2) if bounds is not None else [None] * 3
     for k, centres in enumerate((x, y, z)):
@@ -93,9 +133,22 @@ def bin_tracks(tracks: Tracks, grid, *, min_length: int = 2, bounds=None) -> Tra
     flat = np.ravel_multi_index((pair[ok], idx[2][ok], idx[1][ok], idx[0][ok]), (n_pairs, *shape))
     size = n_pairs * int(np.prod(shape))
     count = np.bincount(flat, minlength=size)
-    sums = np.stack([np.bincount(flat, vel[ok][:, c], minlength=size) for c in range(3)], -1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(count[:, None] > 0, sums / count[:, None], np.nan)
+    v = vel[ok]
+    w = np.ones_like(v) if weights == "equal" else 1.0 / var[ok]
+    sigma = None
+    if statistic == "median":
+        value = weighted_median(flat, v, w, size)
+    else:
+        value, sigma = weighted_mean(flat, v, w, size)
+        if weights == "equal":
+            sigma = None if var is None else mean_sigma(flat, var[ok], size)
+    if sigma is not None:
+        sigma = sigma.reshape(n_pairs, *shape, 3)
     return TrackBins(
-        x, y, z, mean.reshape(n_pairs, *shape, 3), count.reshape(n_pairs, *shape).astype(np.int32)
+        x,
+        y,
+        z,
+        value.reshape(n_pairs, *shape, 3),
+        count.reshape(n_pairs, *shape).astype(np.int32),
+        sigma,
     )

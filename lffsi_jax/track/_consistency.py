@@ -68,3 +68,29 @@ def drop_outliers(position: NumArray, order: int, k: float) -> tuple[np.ndarray,
         dropped += int(bad.sum())
         res = track_residuals(pos, order)
     return pos, dropped
+
+
+def track_chi2(position: NumArray, sigma: NumArray, order: int) -> np.ndarray:
+    """Reduced χ² ``(n_tracks,)`` of each track's polynomial of degree ``order`` over all its
+    frames against the points' own 1σ ``sigma (n_tracks, n_frames, 3)`` mm: the mean over its
+    points and axes of ``(r / √(1 − h) / σ)²`` (expectation 1 when the errors are the stated
+    ones); NaN where the track holds fewer than ``order + 2`` points."""
+    z = track_residuals(position, order) / np.asarray(sigma, float)
+    z2 = z.reshape(len(z), -1) ** 2
+    ok = np.isfinite(z2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ok.any(1), np.where(ok, z2, 0.0).sum(1) / ok.sum(1), np.nan)
+
+
+def quality(tracks) -> np.ndarray:
+    """``track_chi2`` of ``tracks`` (a ``Tracks`` with ``sigma``) over its median across the
+    tracks (so a common mis-scale of the fit's covariance cancels): ≈ 1 for a typical track,
+    large for one that jumps (a swap, a ghost point); NaN without redundancy."""
+    if tracks.sigma is None:
+        raise ValueError(
+            "the track-quality gate needs the tracks' position uncertainty (sigma): link "
+            "them with sigmas= (link_tracks) or from reconstruct_tracks, or set max_chi2 = 0"
+        )
+    chi2 = track_chi2(tracks.position, tracks.sigma, tracks.order)
+    fin = chi2[np.isfinite(chi2)]
+    return chi2 / np.median(fin) if fin.size else chi2

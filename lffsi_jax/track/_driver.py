@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
+import jax
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -32,6 +33,7 @@ from lffsi_jax.track._bin import TrackBins, bin_tracks
 from lffsi_jax.track._fit import refine_particles
 from lffsi_jax.track._link import Linker, TrackSettings, field_predictor
 from lffsi_jax.track._locate import locate_particles
+from lffsi_jax.track._particles import ParticleFit
 from lffsi_jax.track._settings import LocateSettings
 from lffsi_jax.track._tracks import Tracks
 
@@ -69,11 +71,13 @@ def tracking_settings(
 
 class TrackResult(eqx.Module):
     """tracks: :class:`Tracks` (two or more frames); bins: :class:`TrackBins` on the PIV grid;
-    positions: the particles of each frame (N_t, 3) mm; statistics: ``Tracks.statistics``."""
+    positions: the particles of each frame (N_t, 3) mm; fits: their ``ParticleFit`` per frame
+    (intensity, σ, covariance, support of the same rows); statistics: ``Tracks.statistics``."""
 
     tracks: Tracks
     bins: TrackBins
     positions: list
+    fits: list
     statistics: dict
     settings: TrackingSettings
 
@@ -103,11 +107,11 @@ def _predictor(flow):
 
 
 def _fresh(new: NumArray, known: NumArray, radius: FloatLike) -> np.ndarray:
-    """The rows of ``new`` farther than ``radius`` mm from every ``known`` particle."""
+    """Mask (N,) of the rows of ``new`` farther than ``radius`` mm from every ``known`` one."""
     if len(known) == 0 or len(new) == 0:
-        return new
+        return np.ones(len(new), bool)
     d, _ = cKDTree(known).query(new, k=1)
-    return new[d > radius]
+    return d > radius
 
 
 def _distinct(xyz: NumArray, moved: NumArray, radius: FloatLike) -> np.ndarray:
@@ -120,6 +124,15 @@ def _distinct(xyz: NumArray, moved: NumArray, radius: FloatLike) -> np.ndarray:
         i, j = pairs[:, 0], pairs[:, 1]
         keep[np.where(moved[i] > moved[j], i, j)] = False
     return keep
+
+
+def _take(fit: ParticleFit, keep: NumArray) -> ParticleFit:
+    """The rows ``keep`` (mask or indices) of a ``ParticleFit``, as NumPy arrays."""
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], fit)
+
+
+def _join(a: ParticleFit, b: ParticleFit) -> ParticleFit:
+    return jax.tree_util.tree_map(lambda x, y: np.concatenate([x, y]), a, b)
 
 
 def reconstruct_tracks(
@@ -168,7 +181,7 @@ def reconstruct_tracks(
 
     # a new particle this close to a refined one is the same particle
     same = float(settings.locate.min_separation_vox) * fs.voxel_mm
-    positions = []
+    positions, fits = [], []
     frames = range(n_frames)
     for t in progress(frames) if progress else frames:
         raw = get(t)
@@ -185,7 +198,7 @@ def reconstruct_tracks(
         # the fit compares the views (static background removed, noise kept) with rendered
         # particles; only MART gets them less the noise floor ``threshold``
         views = np.asarray(raw, np.float32) - bg
-        known, pred = np.zeros((0, 3)), None
+        known, pred = None, None
         if t > 0:
             pred = link.predict(t)
             est = ~pred[3]  # tracks of two or more frames: a polynomial prediction to refine
@@ -197,15 +210,20 @@ def reconstruct_tracks(
                 moved = np.linalg.norm(xyz - pred[1][est], axis=1)
                 ok &= (moved <= pred[2][est]) & inside(xyz)
                 ok[ok] = _distinct(xyz[ok], moved[ok], 0.5 * fs.voxel_mm)
-                known = xyz[ok]
+                known = _take(fit, ok)
         found = locate_particles(
             views, uv, proj, settings.locate, volume=vol, grid=grid, resample=resample
         )
         new = np.asarray(found.xyz, float)
-        new = new[np.asarray(found.valid, bool) & inside(new)]
-        xyz = np.concatenate([known, _fresh(new, known, same)])
+        keep = np.asarray(found.valid, bool) & inside(new)
+        if known is not None:
+            keep[keep] = _fresh(new[keep], np.asarray(known.xyz, float), same)
+        kept = _take(found, keep) if known is None else _join(known, _take(found, keep))
+        fits.append(kept)
+        xyz = np.asarray(kept.xyz, float)
         positions.append(xyz)
-        link.step(t, xyz, prediction=pred)
+        std = np.sqrt(np.diagonal(np.asarray(kept.covariance, float), axis1=1, axis2=2))
+        link.step(t, xyz, prediction=pred, sigma=std)
     tracks = link.tracks()
     if flow is None:
         axes = piv_axes(fs)
@@ -214,4 +232,4 @@ def reconstruct_tracks(
     bins = bin_tracks(tracks, axes, min_length=settings.link.min_length, bounds=np.c_[lo, hi])
     stats = tracks.statistics(settings.link.min_length)
     stats["dropped_points"] = int(link.n_dropped)
-    return TrackResult(tracks, bins, positions, stats, settings)
+    return TrackResult(tracks, bins, positions, fits, stats, settings)

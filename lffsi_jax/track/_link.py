@@ -122,18 +122,20 @@ class Linker:
     def __init__(self, n_frames: int, settings: TrackSettings, predictor=None):
         self.s, self.n_frames, self.predictor = settings, int(n_frames), predictor
         self.pos = np.full((64, self.n_frames, 3), np.nan)
+        self.sig = np.full((64, self.n_frames, 3), np.nan)  # 1σ of each position, mm
         self.last = np.zeros(64, int)
         self.n = 0
         self.n_detected = np.zeros(self.n_frames, int)
         self.n_dropped = 0  # points dropped by the temporal consistency check
 
-    def _start(self, t: int, xyz: NumArray) -> None:
+    def _start(self, t: int, xyz: NumArray, sig: NumArray) -> None:
         k = len(xyz)
         while self.n + k > len(self.pos):
-            grow = len(self.pos)
-            self.pos = np.concatenate([self.pos, np.full((grow, self.n_frames, 3), np.nan)])
-            self.last = np.concatenate([self.last, np.zeros(grow, int)])
+            grow = np.full((len(self.pos), self.n_frames, 3), np.nan)
+            self.pos, self.sig = np.concatenate([self.pos, grow]), np.concatenate([self.sig, grow])
+            self.last = np.concatenate([self.last, np.zeros(len(grow), int)])
         self.pos[self.n : self.n + k, t] = xyz
+        self.sig[self.n : self.n + k, t] = sig
         self.last[self.n : self.n + k] = t
         self.n += k
 
@@ -172,16 +174,18 @@ class Linker:
         radius = np.where(young, s.init_radius_mm, s.search_radius_mm)
         return ids, pred, radius, young
 
-    def step(self, t: int, xyz: NumArray, prediction=None) -> None:
-        """Link the detections ``xyz`` (N, 3) mm of frame ``t`` (frames in order from 0)."""
+    def step(self, t: int, xyz: NumArray, prediction=None, sigma: NumArray | None = None) -> None:
+        """Link the detections ``xyz`` (N, 3) mm of frame ``t`` (frames in order from 0), with
+        their optional 1σ ``sigma`` (N, 3) mm."""
         xyz = np.asarray(xyz, float).reshape(-1, 3)
+        sig = np.full_like(xyz, np.nan) if sigma is None else np.asarray(sigma, float)
         self.n_detected[t] = len(xyz)
         if t == 0 or self.n == 0 or len(xyz) == 0:
-            self._start(t, xyz)
+            self._start(t, xyz, sig)
             return
         ids, pred, radius, _ = prediction if prediction is not None else self.predict(t)
         if len(ids) == 0:
-            self._start(t, xyz)
+            self._start(t, xyz, sig)
             return
         edges = cKDTree(pred).sparse_distance_matrix(
             cKDTree(xyz), float(radius.max()), output_type="ndarray"
@@ -192,17 +196,20 @@ class Linker:
         match = assign(i, j, d / radius[i], len(ids), len(xyz))
         hit = match >= 0
         self.pos[ids[hit], t] = xyz[match[hit]]
+        self.sig[ids[hit], t] = sig[match[hit]]
         self.last[ids[hit]] = t
         free = np.ones(len(xyz), bool)
         free[match[hit]] = False
-        self._start(t, xyz[free])
+        self._start(t, xyz[free], sig[free])
 
     def tracks(self) -> Tracks:
         """The tracks of two or more frames (single detections are counted as unmatched)."""
         s = self.s
         pos, n_det = self.pos[: self.n].copy(), self.n_detected.copy()
         pos, self.n_dropped = drop_outliers(pos, s.order, s.outlier_sigma)
-        return Tracks(pos, n_det, s.half_window, s.velocity_order).select(2)
+        sig = np.where(np.isfinite(pos), self.sig[: self.n], np.nan)
+        sig = sig if np.isfinite(sig).any() else None
+        return Tracks(pos, n_det, s.half_window, s.velocity_order, sig).select(2)
 
 
 def link_tracks(
@@ -210,6 +217,7 @@ def link_tracks(
     settings: TrackSettings | None = None,
     *,
     predictor: Predictor | Sequence[Predictor] | None = None,
+    sigmas: Sequence[np.ndarray] | None = None,
 ) -> Tracks:
     """Tracks through the particle positions of a sequence.
 
@@ -219,6 +227,7 @@ def link_tracks(
         predictor: displacement (mm/frame) at (N, 3) mm points for particles seen once, e.g.
             :func:`field_predictor` of the MART + PIV field; or one such callable per frame pair.
             None: the displacement of the nearest established tracks.
+        sigmas: optional 1σ (N_t, 3) mm of each frame's positions (kept in ``Tracks.sigma``).
 
     Returns:
         :class:`Tracks` of two or more frames (``n_detected`` counts every particle).
@@ -235,7 +244,9 @@ def link_tracks(
         pts.append(a)
     if len(pts) < 2:
         raise ValueError(f"tracking needs at least two frames, got {len(pts)}")
+    if sigmas is not None and [np.shape(s) for s in sigmas] != [p.shape for p in pts]:
+        raise ValueError("sigmas must hold one (N_t, 3) array per frame, shaped as positions")
     link = Linker(len(pts), settings, predictor)
     for t, p in enumerate(pts):
-        link.step(t, p)
+        link.step(t, p, sigma=None if sigmas is None else sigmas[t])
     return link.tracks()

@@ -7,7 +7,7 @@ import equinox as eqx
 import numpy as np
 
 from lffsi_jax._types import NumArray
-from lffsi_jax.track._velocity import local_fit
+from lffsi_jax.track._velocity import local_fit, velocity_variance
 
 
 class Tracks(eqx.Module):
@@ -16,12 +16,15 @@ class Tracks(eqx.Module):
     position: (n_tracks, n_frames, 3) mm, NaN where a track is absent.
     n_detected: (n_frames,) particles found per frame (linked or not).
     half_window, order: the local polynomial fit behind :meth:`velocity` (frames, degree).
+    sigma: optional (n_tracks, n_frames, 3) 1σ uncertainty of each position (the particle fit's),
+        mm, NaN where absent; None: unknown.
     """
 
     position: NumArray
     n_detected: NumArray
     half_window: int = eqx.field(static=True, default=2)
     order: int = eqx.field(static=True, default=2)
+    sigma: NumArray | None = None
 
     def __check_init__(self):
         p = self.position
@@ -31,6 +34,10 @@ class Tracks(eqx.Module):
             raise ValueError(
                 f"n_detected must hold one count per frame ({p.shape[1]}), "
                 f"got {self.n_detected.shape}"
+            )
+        if self.sigma is not None and self.sigma.shape != p.shape:
+            raise ValueError(
+                f"track sigma must have the positions' shape {p.shape}, got {self.sigma.shape}"
             )
 
     @property
@@ -83,14 +90,30 @@ class Tracks(eqx.Module):
         )
         return p, v
 
+    def pair_variance(self) -> np.ndarray:
+        """(n_tracks, n_frames - 1, 3) variance (mm/frame)² of the :meth:`pair_points`
+        velocities, propagated from :attr:`sigma` (ValueError where it is None)."""
+        if self.sigma is None:
+            raise ValueError(
+                "these tracks carry no position uncertainty (sigma): link them with sigmas= "
+                "(link_tracks) or from reconstruct_tracks, or bin with weights='equal'"
+            )
+        return velocity_variance(
+            self.position,
+            self.sigma,
+            np.arange(self.n_frames - 1) + 0.5,
+            half_window=self.half_window,
+            order=self.order,
+        )
+
     def select(self, min_length: int) -> Tracks:
         """The tracks at least ``min_length`` frames long."""
-        return Tracks(
-            self.position[self.lengths() >= min_length],
-            self.n_detected,
-            self.half_window,
-            self.order,
-        )
+        return self.subset(self.lengths() >= min_length)
+
+    def subset(self, keep: NumArray) -> Tracks:
+        """The tracks ``keep`` (mask or indices over tracks)."""
+        sig = None if self.sigma is None else self.sigma[keep]
+        return Tracks(self.position[keep], self.n_detected, self.half_window, self.order, sig)
 
     def statistics(self, min_length: int) -> dict:
         """Track counts and lengths; ``unmatched_fraction``: detections in no track of two or more

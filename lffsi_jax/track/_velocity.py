@@ -14,13 +14,15 @@ def poly_fit(tau: NumArray, pos: NumArray, mask: NumArray, degree: NumArray | in
 
     Args:
         tau: (M, W) or (W,) frame offsets of the window samples from the evaluation point.
-        pos: (M, W, 3) positions, mm (values where ``mask`` is False are ignored).
+        pos: (M, W, 3) positions, mm (values where ``mask`` is False are ignored; any number
+            of columns may stand in for the 3).
         mask: (M, W) bool, the samples present.
         degree: per-track degree (M,) (or one int), at most ``count - 1`` (not checked).
 
     Returns:
-        (M, D + 1, 3) coefficients c_k (D = max degree; c_k = 0 for k above a track's degree),
-        so c_0 is the position, c_1 the velocity (mm/frame) and 2 c_2 the acceleration at τ = 0.
+        (M, D + 1, 3) coefficients c_k, one column per column of ``pos`` (D = max degree;
+        c_k = 0 for k above a track's degree), so c_0 is the position, c_1 the velocity
+        (mm/frame) and 2 c_2 the acceleration at τ = 0.
     """
     m, w = mask.shape
     deg = np.broadcast_to(np.asarray(degree, int), (m,))
@@ -38,6 +40,29 @@ def poly_fit(tau: NumArray, pos: NumArray, mask: NumArray, degree: NumArray | in
     ata += (wt.sum(-1) < deg + 1)[:, None, None] * np.eye(d1)
     atb = np.einsum("mwi,mw,mwc->mic", a, wt, np.where(mask[..., None], pos, 0.0))
     return np.linalg.solve(ata, atb)
+
+
+def _windows(position: NumArray, centres: NumArray, half_window: int, order: int):
+    """The samples of each track's window around ``centres``: offsets ``tau (n·C, W)``, positions
+    ``(n·C, W, 3)``, mask ``(n·C, W)`` (present, in the window, and the window fit ``ok``),
+    ``ok (n, C)`` and per-window degree ``(n, C)`` (see :func:`local_fit`)."""
+    n, f = position.shape[:2]
+    c = len(centres)
+    # the window's frames, gathered (C, W): floor(centre) - h … floor(centre) + h + 1
+    frames = np.floor(centres)[:, None].astype(int) + np.arange(-half_window, half_window + 2)
+    tau = frames - centres[:, None]
+    inside = (frames >= 0) & (frames < f) & (np.abs(tau) <= half_window + 1e-9)
+    win = position[:, np.clip(frames, 0, f - 1)]  # (n, C, W, 3)
+    mask = np.all(np.isfinite(win), axis=-1) & inside[None]
+    near = np.abs(tau) < 1.0 - 1e-9  # the frames next to the centre (itself if integral)
+    here = np.all(mask | ~near[None], axis=-1)
+    count = mask.sum(-1)
+    ok = here & (count >= 2)
+    deg = np.clip(np.minimum(order, count - 1), 0, None)  # (n, C)
+    w = frames.shape[1]
+    tau = np.broadcast_to(tau[None], (n, c, w)).reshape(n * c, w)
+    mask = (mask & ok[..., None]).reshape(n * c, w)
+    return tau, win.reshape(n * c, w, 3), mask, ok, deg, frames
 
 
 def local_fit(
@@ -64,27 +89,11 @@ def local_fit(
         extrapolation).
     """
     position = np.asarray(position, float)
-    n, f = position.shape[:2]
+    n = position.shape[0]
     centres = np.asarray(centres, float)
     c = len(centres)
-    # the window's frames, gathered (C, W): floor(centre) - h … floor(centre) + h + 1
-    frames = np.floor(centres)[:, None].astype(int) + np.arange(-half_window, half_window + 2)
-    tau = frames - centres[:, None]
-    inside = (frames >= 0) & (frames < f) & (np.abs(tau) <= half_window + 1e-9)
-    win = position[:, np.clip(frames, 0, f - 1)]  # (n, C, W, 3)
-    mask = np.all(np.isfinite(win), axis=-1) & inside[None]
-    near = np.abs(tau) < 1.0 - 1e-9  # the frames next to the centre (itself if integral)
-    here = np.all(mask | ~near[None], axis=-1)
-    count = mask.sum(-1)
-    ok = here & (count >= 2)
-    deg = np.clip(np.minimum(order, count - 1), 0, None)  # (n, C)
-    w = frames.shape[1]
-    coef = poly_fit(
-        np.broadcast_to(tau[None], (n, c, w)).reshape(n * c, w),
-        win.reshape(n * c, w, 3),
-        (mask & ok[..., None]).reshape(n * c, w),
-        deg.reshape(n * c),
-    )
+    tau, win, mask, ok, deg, _ = _windows(position, centres, half_window, order)
+    coef = poly_fit(tau, win, mask, deg.reshape(n * c))
     coef = np.pad(coef, ((0, 0), (0, order + 1 - coef.shape[1]), (0, 0)))  # degrees lowered
     coef = coef.reshape(n, c, order + 1, 3)
     nan = np.where(ok[..., None], 1.0, np.nan)
@@ -93,6 +102,35 @@ def local_fit(
     else:
         acc = np.zeros_like(coef[:, :, 0])
     return coef[:, :, 0] * nan, coef[:, :, 1] * nan, acc * nan
+
+
+def velocity_variance(
+    position: NumArray,
+    sigma: NumArray,
+    centres: NumArray,
+    *,
+    half_window: int = 2,
+    order: int = 2,
+) -> np.ndarray:
+    """Variance (n_tracks, C, 3) (mm/frame)² of :func:`local_fit`'s velocity, propagated from
+    independent position errors of 1σ ``sigma`` (n_tracks, n_frames, 3) mm: the velocity is
+    the linear map ``v = Σ_w L_w p_w`` of its window's samples (``L``: the second row of the
+    least-squares solve), so its variance is ``Σ_w L_w² σ_w²``; NaN where the fit is."""
+    position = np.asarray(position, float)
+    n = position.shape[0]
+    centres = np.asarray(centres, float)
+    c = len(centres)
+    tau, _, mask, ok, deg, frames = _windows(position, centres, half_window, order)
+    sig = np.asarray(sigma, float)[:, np.clip(frames, 0, position.shape[1] - 1)]
+    sig = sig.reshape(n * c, -1, 3)
+    m, w = mask.shape
+    # L: the response of c_1 to a unit sample in each window slot (poly_fit is linear, and
+    # solves for any number of columns at once)
+    unit = np.broadcast_to(np.eye(w), (m, w, w))
+    lmap = poly_fit(tau, unit, mask, deg.reshape(m))  # (m, D + 1, w)
+    lw = np.where(mask, lmap[:, 1, :], 0.0) if lmap.shape[1] > 1 else np.zeros((m, w))
+    var = np.einsum("mw,mwc->mc", lw**2, np.where(mask[..., None], sig**2, 0.0))
+    return np.where(ok[..., None], var.reshape(n, c, 3), np.nan)
 
 
 def extrapolate(window: NumArray, ahead: NumArray, order: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,98 @@
+"""Where the w error of the tracked ring comes from (``ptv.py``): every track point is labelled by
+its nearest true particle within half a microlens laterally, and the tracks are classed as
+clean (one identity throughout), swapped (identities change) or ghost-containing (a point with
+no true particle near it). Truth enters only here, never the tracking."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+CLASSES = ("clean", "swapped", "ghost")
+
+
+def labels(points: np.ndarray, truth: np.ndarray, lateral_mm: float) -> np.ndarray:
+    """(N,) index of the true particle (of ``truth (M, 3)``) nearest in 3D among those within
+    ``lateral_mm`` laterally of each of ``points (N, 3)`` mm, or -1 (NaN rows: -2)."""
+    out = np.full(len(points), -2)
+    ok = np.all(np.isfinite(points), axis=1)
+    near = cKDTree(truth[:, :2]).query_ball_point(points[ok, :2], lateral_mm)
+    lab = []
+    for p, cand in zip(points[ok], near, strict=True):
+        cand = np.asarray(cand, int)
+        if cand.size == 0:
+            lab.append(-1)
+        else:
+            lab.append(int(cand[np.argmin(np.linalg.norm(truth[cand] - p, axis=1))]))
+    out[ok] = lab
+    return out
+
+
+def track_labels(position: np.ndarray, truth: np.ndarray, lateral_mm: float) -> np.ndarray:
+    """(n_tracks, n_frames) labels of every track point (see :func:`labels`)."""
+    return np.stack(
+        [labels(position[:, t], truth[t], lateral_mm) for t in range(position.shape[1])], 1
+    )
+
+
+def classify(lab: np.ndarray) -> np.ndarray:
+    """(n_tracks,) class index into ``CLASSES`` of tracks with labels ``(n_tracks, n_frames)``."""
+    present = lab > -2
+    ghost = np.any(lab == -1, axis=1)
+    first = np.where(present, lab, -3).max(axis=1)
+    swapped = np.any(present & (lab != first[:, None]), axis=1) & ~ghost
+    return np.where(ghost, 2, np.where(swapped, 1, 0))
+
+
+def z_errors(position: np.ndarray, lab: np.ndarray, truth: np.ndarray, keep: np.ndarray):
+    """z error (mm) of the points of the tracks ``keep`` (n_tracks,) against their label."""
+    e = []
+    for t in range(position.shape[1]):
+        m = keep & (lab[:, t] >= 0)
+        e.append(position[m, t, 2] - truth[t][lab[m, t], 2])
+    return np.concatenate(e)
+
+
+def report(tracks, truth, pitch, min_length, w_std) -> dict:
+    """Print the per-class counts, the clean points' z error (ml) and the w error std of the
+    bins of all tracks against clean-only tracks; ``w_std(Tracks) -> (3,) std mm/frame``."""
+    import lffsi_jax.track as track
+
+    lab = track_labels(tracks.position, truth, 0.5 * pitch)
+    cls = classify(lab)
+    long = tracks.lengths() >= min_length
+    counts = {
+        c: (int(np.sum(cls == i)), int(np.sum((cls == i) & long))) for i, c in enumerate(CLASSES)
+    }
+    print("track classes (all | ≥ min_length):", counts)
+    ez = z_errors(tracks.position, lab, truth, cls == 0) / pitch
+    print(
+        f"clean points' z error, ml: std {ez.std():.3f}, median |e| {np.median(np.abs(ez)):.3f}"
+        f", n {ez.size}"
+    )
+    out = {"counts": counts, "z_clean_std_ml": float(ez.std())}
+    for name, keep in (("all", np.ones_like(long)), ("clean", cls == 0), ("no ghost", cls < 2)):
+        sub = track.Tracks(
+            tracks.position[keep], tracks.n_detected, tracks.half_window, tracks.order
+        )
+        out[name] = w_std(sub)
+        print(f"bins of {name} tracks: error std u, v, w mm/frame {np.round(out[name], 4)}")
+    return out
+
+
+def particle_report(fits, truth, pitch) -> None:
+    """Print, per frame's kept particles (``ParticleFit`` rows), how many have no true particle
+    within half a microlens laterally (ghosts) and the support (views) of ghosts and of real."""
+    sup_g, sup_r, n_g, n = [], [], 0, 0
+    for t, f in enumerate(fits):
+        lab = labels(np.asarray(f.xyz, float), truth[t], 0.5 * pitch)
+        s = np.asarray(f.support)
+        sup_g.append(s[lab == -1])
+        sup_r.append(s[lab >= 0])
+        n_g, n = n_g + int(np.sum(lab == -1)), n + len(lab)
+    g, r = np.concatenate(sup_g), np.concatenate(sup_r)
+    print(f"particles: {n}, ghosts (no truth within 0.5 ml laterally) {n_g} ({n_g / n:.1%})")
+    for name, s in (("ghosts", g), ("real", r)):
+        if s.size:
+            q = np.percentile(s, [10, 50, 90])
+            print(f"  support of {name}: 10/50/90 % {q} views")
