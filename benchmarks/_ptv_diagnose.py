@@ -96,3 +96,26 @@ def particle_report(fits, truth, pitch) -> None:
         if s.size:
             q = np.percentile(s, [10, 50, 90])
             print(f"  support of {name}: 10/50/90 % {q} views")
+
+
+VARIANTS = (
+    ("mean", "equal", 0.0),
+    ("mean", "inverse_variance", 0.0),
+    ("median", "equal", 0.0),
+    ("median", "inverse_variance", 0.0),
+    ("mean", "equal", 4.0),
+    ("mean", "inverse_variance", 4.0),
+    ("median", "inverse_variance", 4.0),
+)
+
+
+def bin_variants(tracks, std_of) -> None:
+    """Print the error std of the bins of each (statistic, weights, max_chi2) in ``VARIANTS``;
+    ``std_of(**bin_tracks options) -> ((3,) std mm/frame, bins used)``."""
+    print("| statistic | weights | max_chi2 | u | v | w | bins |\n|---|---|---|---|---|---|---|")
+    for stat, w, gate in VARIANTS:
+        if tracks.sigma is None and (w != "equal" or gate > 0):
+            continue
+        std, n = std_of(statistic=stat, weights=w, max_chi2=gate)
+        cells = " | ".join(f"{x:.4f}" for x in std)
+        print(f"| {stat} | {w} | {gate:g} | {cells} | {n} |")

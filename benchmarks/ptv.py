@@ -77,6 +77,12 @@ def main():
         default=0.0,
         help="drop track points this many σ off their track's polynomial (0: off)",
     )
+    ap.add_argument(
+        "--max-sigma-ratio",
+        type=float,
+        default=0.0,
+        help="link no particle whose 1σ exceeds this × its frame's median (0: off)",
+    )
     ap.add_argument("--keep", help="save the PTV particles and tracks to this folder (npz)")
     ap.add_argument("--reuse", help="read them from a --keep folder instead of fitting again")
     args = ap.parse_args()
@@ -192,13 +198,15 @@ def main():
             raw=False,
             n_views=len(uv),
             locate=track.LocateSettings(cluster=args.cluster),
-            link=track.TrackSettings(outlier_sigma=args.outlier_sigma),
+            link=track.TrackSettings(
+                outlier_sigma=args.outlier_sigma, max_sigma_ratio=args.max_sigma_ratio
+            ),
             **vars_of(fs),
         )
         series = FlowSeries(fields, grid, fs)
         t = time.perf_counter()
         if args.reuse:
-            res = _load(args.reuse, settings)
+            res = _load(args.reuse, settings, series)
             t_ptv = res.statistics["wall_s"]
         else:
             res = track.reconstruct_tracks(
@@ -219,6 +227,12 @@ def main():
         truth = np.asarray(pos, float)
         diagnose.particle_report(res.fits, truth, pitch)
         diagnose.report(res.tracks, truth, pitch, ml, w_std)
+
+        def std_of(**kw):
+            r = track_errors(track.bin_tracks(res.tracks, f0, min_length=ml, bounds=b, **kw))
+            return r["std_mm"], r["n"]
+
+        diagnose.bin_variants(res.tracks, std_of)
         stats["PTV (fit + tracks)"] = res.statistics
         std, med = _position_errors(res.positions, np.asarray(pos), pitch)
         print(
@@ -266,9 +280,9 @@ def _save(folder, res, wall) -> None:
     )
 
 
-def _load(folder, settings):
-    """A ``TrackResult`` from :func:`_save`'s file (bins rebuilt by the caller's ``bin_tracks``
-    on the current code)."""
+def _load(folder, settings, series):
+    """A ``TrackResult`` from :func:`_save`'s file: the stored particles relinked by the current
+    ``link_tracks`` with the same predictor (bins rebuilt by the caller's ``bin_tracks``)."""
     import lffsi_jax.track as track
     from lffsi_jax.track._particles import ParticleFit
 
@@ -279,7 +293,14 @@ def _load(folder, settings):
         a += [np.zeros_like(a[1]), np.ones(len(a[0]), bool)]
         fits.append(ParticleFit(a[0], a[1], a[2], a[3], a[5], a[4], a[6]))
     s = settings.link
-    tracks = track.Tracks(d["track_position"], d["n_detected"], s.half_window, s.velocity_order)
+    pts = [np.asarray(f.xyz, float) for f in fits]
+    std = [np.sqrt(np.diagonal(np.asarray(f.covariance, float), axis1=1, axis2=2)) for f in fits]
+    pred = [track.field_predictor(f) for f in series.fields]
+    tracks = track.link_tracks(pts, s, predictor=pred, sigmas=std)
+    same = tracks.position.shape == d["track_position"].shape and np.allclose(
+        tracks.position, d["track_position"], equal_nan=True
+    )
+    print(f"relinked the stored particles: {'the same' if same else 'NOT the same'} tracks")
     return track.TrackResult(
         tracks,
         None,

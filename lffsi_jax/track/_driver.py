@@ -1,9 +1,10 @@
 """The tracking stage's driver: particle frames → particles fitted in 3D → tracks → bins.
 
-Per frame, in the manner of Shake-The-Box: the active tracks are predicted into the frame
-(:class:`Linker`); the particles of those seen in two or more frames are refined there through
-the camera model first (``refine_particles``); then new particles are sought in the frame's
-MART volume (``locate_particles``) away from the known ones, and all of them are linked. One
+Per frame, in the manner of Shake-The-Box (``_shake.py``): the active tracks are predicted
+into the frame (:class:`Linker`); the particles of those seen in two or more frames are
+refined there through the camera model first (``refine_particles``); then new particles are
+sought in the MART volume of the views less the known ones, fitted together with them, and
+all of them are linked. One
 road for ``lffsi track``, ``lffsi run`` and notebooks; the inputs mirror
 ``flow.reconstruct_pairs``.
 """
@@ -13,11 +14,9 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
-import jax
 import numpy as np
-from scipy.spatial import cKDTree
 
-from lffsi_jax._types import FloatLike, NumArray
+from lffsi_jax._types import NumArray
 from lffsi_jax.correlate import window_grid
 from lffsi_jax.flow import (
     CallableProjector,
@@ -30,22 +29,23 @@ from lffsi_jax.flow import (
 )
 from lffsi_jax.optics import Camera
 from lffsi_jax.track._bin import TrackBins, bin_tracks
-from lffsi_jax.track._fit import refine_particles
 from lffsi_jax.track._link import Linker, TrackSettings, field_predictor
-from lffsi_jax.track._locate import locate_particles
-from lffsi_jax.track._particles import ParticleFit
 from lffsi_jax.track._settings import LocateSettings
+from lffsi_jax.track._shake import shake_frame
 from lffsi_jax.track._tracks import Tracks
 
 
 class TrackingSettings(eqx.Module):
     """flow: the volume, voxel and MART of the detection volumes (``flow.FlowSettings``: its
     background is removed from the views first, its threshold before MART only); locate: the
-    particle fit (``LocateSettings``); link: :class:`TrackSettings`."""
+    particle fit (``LocateSettings``); link: :class:`TrackSettings`; shake: new particles are
+    sought in the MART volume of the views less the known ones and fitted together with them
+    (``_shake.py``; False: in each frame's own volume, fitted apart), static."""
 
     flow: FlowSettings
     locate: object
     link: TrackSettings
+    shake: bool = eqx.field(static=True, default=True)
 
 
 def tracking_settings(
@@ -55,6 +55,7 @@ def tracking_settings(
     n_views: int | None = None,
     locate=None,
     link: TrackSettings | None = None,
+    shake: bool = True,
     **flow_overrides,
 ) -> TrackingSettings:
     """:class:`TrackingSettings` with the flow part from ``flow.flow_settings`` (the same
@@ -66,7 +67,7 @@ def tracking_settings(
     if locate is None:
         raw_fit = dict(pixel_area=True, sigma_px=0.4, search_samples=48, search_mm=3.0)
         locate = LocateSettings(**raw_fit) if raw else LocateSettings()
-    return TrackingSettings(fs, locate, link or TrackSettings())
+    return TrackingSettings(fs, locate, link or TrackSettings(), bool(shake))
 
 
 class TrackResult(eqx.Module):
@@ -104,35 +105,6 @@ def _predictor(flow):
     if hasattr(flow, "fields"):
         return [field_predictor(f) for f in flow.fields]
     return field_predictor(flow)
-
-
-def _fresh(new: NumArray, known: NumArray, radius: FloatLike) -> np.ndarray:
-    """Mask (N,) of the rows of ``new`` farther than ``radius`` mm from every ``known`` one."""
-    if len(known) == 0 or len(new) == 0:
-        return np.ones(len(new), bool)
-    d, _ = cKDTree(known).query(new, k=1)
-    return d > radius
-
-
-def _distinct(xyz: NumArray, moved: NumArray, radius: FloatLike) -> np.ndarray:
-    """Mask (N,) of refined particles to keep: of two closer than ``radius`` mm (two predictions
-    drawn onto one particle: fits that converge agree far better than a voxel) the one that
-    moved less from its prediction."""
-    keep = np.ones(len(xyz), bool)
-    if len(xyz) > 1:
-        pairs = cKDTree(xyz).query_pairs(radius, output_type="ndarray")
-        i, j = pairs[:, 0], pairs[:, 1]
-        keep[np.where(moved[i] > moved[j], i, j)] = False
-    return keep
-
-
-def _take(fit: ParticleFit, keep: NumArray) -> ParticleFit:
-    """The rows ``keep`` (mask or indices) of a ``ParticleFit``, as NumPy arrays."""
-    return jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], fit)
-
-
-def _join(a: ParticleFit, b: ParticleFit) -> ParticleFit:
-    return jax.tree_util.tree_map(lambda x, y: np.concatenate([x, y]), a, b)
 
 
 def reconstruct_tracks(
@@ -181,44 +153,54 @@ def reconstruct_tracks(
 
     # a new particle this close to a refined one is the same particle
     same = float(settings.locate.min_separation_vox) * fs.voxel_mm
+
+    def frame_volume(raw, t, label):
+        if vol_of is None:
+            return reconstruct_volume(raw, geom, fs, background=bg, name=label)
+        vol = np.asarray(vol_of(t), np.float32)
+        if vol.shape != grid.shape:
+            raise ValueError(
+                f"{label}: its volume has shape {vol.shape}, the flow settings' grid "
+                f"{grid.shape} (nz, ny, nx); pass the volumes reconstructed with them"
+            )
+        return vol
+
     positions, fits = [], []
     frames = range(n_frames)
     for t in progress(frames) if progress else frames:
         raw = get(t)
         label = f"{name}: frame {t}"
-        if vol_of is None:
-            vol = reconstruct_volume(raw, geom, fs, background=bg, name=label)
-        else:
-            vol = np.asarray(vol_of(t), np.float32)
-            if vol.shape != grid.shape:
-                raise ValueError(
-                    f"{label}: its volume has shape {vol.shape}, the flow settings' grid "
-                    f"{grid.shape} (nz, ny, nx); pass the volumes reconstructed with them"
-                )
         # the fit compares the views (static background removed, noise kept) with rendered
         # particles; only MART gets them less the noise floor ``threshold``
         views = np.asarray(raw, np.float32) - bg
-        known, pred = None, None
+        pred, m_xyz, m_rad = None, np.zeros((0, 3), np.float32), np.zeros(0)
         if t > 0:
             pred = link.predict(t)
             est = ~pred[3]  # tracks of two or more frames: a polynomial prediction to refine
-            if est.any():
-                fit = refine_particles(
-                    views, uv, proj, pred[1][est], settings.locate, resample=resample
-                )
-                xyz, ok = np.asarray(fit.xyz, float), np.array(fit.valid, bool)  # writable
-                moved = np.linalg.norm(xyz - pred[1][est], axis=1)
-                ok &= (moved <= pred[2][est]) & inside(xyz)
-                ok[ok] = _distinct(xyz[ok], moved[ok], 0.5 * fs.voxel_mm)
-                known = _take(fit, ok)
-        found = locate_particles(
-            views, uv, proj, settings.locate, volume=vol, grid=grid, resample=resample
+            m_xyz, m_rad = pred[1][est].astype(np.float32), pred[2][est]
+
+        def volume_of(residual, raw=raw, t=t, label=label):
+            if residual is None:
+                return frame_volume(raw, t, label)
+            if not residual.max() > fs.threshold:  # the known particles explain every view
+                return None
+            return reconstruct_volume(residual, geom, fs, name=f"{label} (residual views)")
+
+        kept = shake_frame(
+            views,
+            uv,
+            proj,
+            settings.locate,
+            m_xyz,
+            m_rad,
+            volume_of=volume_of,
+            grid=grid,
+            inside=inside,
+            same=same,
+            sep=0.5 * fs.voxel_mm,
+            joint=settings.shake,
+            resample=resample,
         )
-        new = np.asarray(found.xyz, float)
-        keep = np.asarray(found.valid, bool) & inside(new)
-        if known is not None:
-            keep[keep] = _fresh(new[keep], np.asarray(known.xyz, float), same)
-        kept = _take(found, keep) if known is None else _join(known, _take(found, keep))
         fits.append(kept)
         xyz = np.asarray(kept.xyz, float)
         positions.append(xyz)

@@ -40,6 +40,10 @@ class TrackSettings(eqx.Module):
     outlier_sigma: temporal consistency: a point farther than this many times the per-frame
         scatter from its track's polynomial (degree ``order``, over the whole track) is dropped
         (``_consistency.py``); 0: none dropped.
+    max_sigma_ratio: precision gate: a particle whose fitted 1σ along some axis exceeds this
+        many times the median 1σ of its frame's particles along that axis is not linked (a fit
+        its views barely constrain: in the ring, mostly a depth several microlenses off);
+        0: off (also where no 1σ is given).
     """
 
     search_radius_mm: float = 0.3
@@ -52,6 +56,7 @@ class TrackSettings(eqx.Module):
     half_window: int = 2
     velocity_order: int = 2
     outlier_sigma: float = 0.0
+    max_sigma_ratio: float = 0.0
 
     def __check_init__(self):
         checks = (
@@ -63,6 +68,7 @@ class TrackSettings(eqx.Module):
             (self.min_length >= 2, "min_length must be ≥ 2 frames"),
             (self.neighbours >= 1, "neighbours must be ≥ 1"),
             (self.outlier_sigma >= 0, "outlier_sigma must be ≥ 0 (0: off)"),
+            (self.max_sigma_ratio >= 0, "max_sigma_ratio must be ≥ 0 (0: off)"),
             (self.half_window >= 1, "half_window must be ≥ 1 frame"),
             (
                 1 <= self.velocity_order <= 2 * self.half_window,
@@ -113,6 +119,16 @@ def assign(cost_rows, cost_cols, cost, n_rows: int, n_cols: int) -> np.ndarray:
     out[row] = col
     out = out[:n_rows]
     return np.where(out < n_cols, out, -1)
+
+
+def precise(sigma: NumArray, ratio: float) -> np.ndarray:
+    """Mask (N,) of the particles whose 1σ ``sigma (N, 3)`` mm stays within ``ratio`` × the
+    median over the particles, per axis (all where ``ratio`` is 0 or no σ is finite)."""
+    sig = np.asarray(sigma, float)
+    if ratio <= 0 or not np.isfinite(sig).any():
+        return np.ones(len(sig), bool)
+    med = np.nanmedian(sig, axis=0)
+    return ~np.any(sig > ratio * med, axis=1)
 
 
 class Linker:
@@ -179,6 +195,8 @@ class Linker:
         their optional 1σ ``sigma`` (N, 3) mm."""
         xyz = np.asarray(xyz, float).reshape(-1, 3)
         sig = np.full_like(xyz, np.nan) if sigma is None else np.asarray(sigma, float)
+        keep = precise(sig, self.s.max_sigma_ratio)
+        xyz, sig = xyz[keep], sig[keep]
         self.n_detected[t] = len(xyz)
         if t == 0 or self.n == 0 or len(xyz) == 0:
             self._start(t, xyz, sig)
