@@ -130,7 +130,7 @@ def shake_frame(
         views, uv, projector, np.concatenate([kx, cand]), settings, resample=resample
     )
     m = len(kx)
-    fk, fn = take(both, slice(0, m)), take(both, slice(m, None))
+    fk, fn = take(both, np.arange(m)), take(both, np.arange(m, len(both)))
     ok_k = _known(fk, pred, radius, inside, sep)
     xn = np.asarray(fn.xyz, float)
     ok_n = np.asarray(fn.valid, bool) & inside(xn)
