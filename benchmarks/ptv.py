@@ -3,6 +3,11 @@ vortex ring (``studies.StudyConfig``: 120² lenslets, 81 views, 0.15 mm voxels; 
 advected through ``--frames`` frames, no structure).
 
     python benchmarks/ptv.py [--small] [--frames 8] [--cluster 4] [--outlier-sigma 4]
+        [--max-sigma-ratio 2] [--search 48] [--no-shake] [--keep DIR | --reuse DIR]
+
+``--keep DIR`` stores the PTV particles and tracks; ``--reuse DIR`` relinks the stored
+particles with the current linking and bins instead of fitting again (the MART + PIV rows are
+recomputed). The truth enters only the error rows and the diagnosis (``_ptv_diagnose.py``).
 
 Rows (std of the u, v, w error against the analytic ring, mm/frame | microlenses, on the
 interior PIV vectors of the same frame pairs; tracks: their bins with at least one point):
@@ -82,6 +87,14 @@ def main():
         type=float,
         default=0.0,
         help="link no particle whose 1σ exceeds this × its frame's median (0: off)",
+    )
+    ap.add_argument(
+        "--search", type=int, default=0, help="depth-search samples before the fit (0: none)"
+    )
+    ap.add_argument(
+        "--no-shake",
+        action="store_true",
+        help="new particles from each frame's own volume, fitted apart from the known ones",
     )
     ap.add_argument("--keep", help="save the PTV particles and tracks to this folder (npz)")
     ap.add_argument("--reuse", help="read them from a --keep folder instead of fitting again")
@@ -197,7 +210,8 @@ def main():
             camera,
             raw=False,
             n_views=len(uv),
-            locate=track.LocateSettings(cluster=args.cluster),
+            locate=track.LocateSettings(cluster=args.cluster, search_samples=args.search),
+            shake=not args.no_shake,
             link=track.TrackSettings(
                 outlier_sigma=args.outlier_sigma, max_sigma_ratio=args.max_sigma_ratio
             ),

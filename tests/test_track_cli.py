@@ -21,11 +21,15 @@ SHIFT = np.array([0.15, -0.1, 0.05])  # mm/frame
 F = 5
 
 
-class _Fit:
-    """The agreed ``ParticleFit`` fields the driver reads (JAX arrays, as the fit returns)."""
+def _Fit(xyz):
+    """A ``ParticleFit`` at ``xyz`` (JAX arrays, as the fit returns): valid, 1 µm 1σ."""
+    from lffsi_jax.track import ParticleFit
 
-    def __init__(self, xyz):
-        self.xyz, self.valid = jnp.asarray(xyz, jnp.float32), jnp.ones(len(xyz), bool)
+    n = len(xyz)
+    one = jnp.ones(n, jnp.float32)
+    cov = jnp.broadcast_to(1e-6 * jnp.eye(3), (n, 3, 3))
+    sup = jnp.full(n, len(UV), jnp.int32)
+    return ParticleFit(jnp.asarray(xyz, jnp.float32), one, 0.7 * one, cov, 0 * one, sup, one > 0)
 
 
 @pytest.fixture(scope="module")
@@ -50,9 +54,10 @@ def case(tmp_path_factory):
 
 @pytest.fixture
 def perfect_fit(case, monkeypatch):
-    """FIT's API replaced by the truth: locate returns the frame's particles, refine moves each
-    prediction to the nearest true particle."""
-    import lffsi_jax.track._driver as driver
+    """FIT's API replaced by the truth: detection marks "the frame's particles" (a row far away),
+    which the fit turns into the frame's true particles; refine moves each other start to the
+    nearest true particle (``calls``: refinements of known particles)."""
+    import lffsi_jax.track._shake as shake
 
     _, truth, views = case
     calls = {"refine": 0}
@@ -60,17 +65,20 @@ def perfect_fit(case, monkeypatch):
     def frame_of(v):
         return int(np.argmin([np.abs(v - w).max() for w in views]))
 
-    def locate(v, uv, projector, settings, *, volume=None, grid=None, xyz0=None, resample=1):
-        assert volume is not None and volume.shape == grid.shape  # the MART volume
-        return _Fit(truth[:, frame_of(v)])
+    def detect(volume, grid, settings):
+        assert volume.shape == grid.shape  # the MART volume
+        return np.full((1, 3), 1e6, np.float32)
 
     def refine(v, uv, projector, xyz0, settings, *, intensity0=None, resample=1):
-        calls["refine"] += 1
         p = truth[:, frame_of(v)]
-        return _Fit(p[np.argmin(np.linalg.norm(xyz0[:, None] - p[None], axis=-1), 1)])
+        start = np.asarray(xyz0, float)
+        known = start[np.all(np.abs(start) < 1e5, axis=1)]
+        calls["refine"] += len(known) == len(start)
+        near = p[np.argmin(np.linalg.norm(known[:, None] - p[None], axis=-1), 1)]
+        return _Fit(np.concatenate([near, p]) if len(known) < len(start) else near)
 
-    monkeypatch.setattr(driver, "locate_particles", locate)
-    monkeypatch.setattr(driver, "refine_particles", refine)
+    monkeypatch.setattr(shake, "detect_particles", detect)
+    monkeypatch.setattr(shake, "refine_particles", refine)
     return calls
 
 
@@ -200,13 +208,14 @@ def _settings(**kw):
 
 
 def test_driver_uses_given_volumes(case, perfect_fit, monkeypatch):
-    """With ``volumes_of`` (a run's stored MART volumes) no volume is reconstructed; a volume
-    on another grid is refused naming the frame."""
+    """With ``volumes_of`` (a run's stored MART volumes) no frame's volume is reconstructed
+    (``shake = False``: with it, the residual views' volumes are); a volume on another grid is
+    refused naming the frame."""
     import lffsi_jax.track._driver as driver
     from lffsi_jax.track import reconstruct_tracks
 
     _, truth, views = case
-    s = _settings()
+    s = _settings(shake=False)
     shape = s.flow.grid().shape
     seen = []
 

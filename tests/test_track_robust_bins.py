@@ -131,3 +131,23 @@ def test_precision_gate_and_bad_options():
         bin_tracks(tracks, GRID, statistic="mode")
     with pytest.raises(ValueError, match="sigma"):
         bin_tracks(Tracks(tracks.position, tracks.n_detected), GRID, weights="inverse_variance")
+
+
+def test_run_config_keys_reach_the_linking_and_bins(tmp_path):
+    from lffsi_jax.pipeline._config import load_run_config, track_settings
+
+    cfg, _, _ = load_run_config()
+    s, d = track_settings(cfg), TrackSettings()
+    assert cfg.tracking.shake is True  # the Shake-The-Box frame: the driver's default
+    for k in ("max_sigma_ratio", "bin_weights", "bin_statistic", "max_chi2"):
+        assert getattr(s, k) == getattr(d, k), k  # run and library defaults agree
+    text = "[tracking]\nshake = false\nmax_sigma_ratio = 2.5\nbin_weights = 'inverse_variance'\n"
+    text += "bin_statistic = 'median'\nmax_chi2 = 6.0\n"
+    (tmp_path / "on.toml").write_text(text)
+    cfg, _, _ = load_run_config(tmp_path / "on.toml")
+    s = track_settings(cfg)
+    assert cfg.tracking.shake is False and s.max_sigma_ratio == 2.5 and s.max_chi2 == 6.0
+    assert s.bin_weights == "inverse_variance" and s.bin_statistic == "median"
+    (tmp_path / "bad.toml").write_text("[tracking]\nbin_statistic = 'mode'\n")
+    with pytest.raises(ValueError, match="bin_statistic"):
+        load_run_config(tmp_path / "bad.toml")

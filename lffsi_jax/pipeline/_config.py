@@ -196,6 +196,11 @@ class TrackingCfg(_Strict):
     cluster: int = Field(default=1, ge=1)  # most overlapping particles fitted jointly (1: alone)
     cluster_px: float = Field(default=6.0, ge=0)  # images this close (view px) overlap
     outlier_sigma: float = Field(default=0.0, ge=0)  # drop track points this many σ off (0: off)
+    shake: bool = True  # new particles from the views less the known ones, fitted with them
+    max_sigma_ratio: float = Field(default=0.0, ge=0)  # link no fit this × its frame's median 1σ
+    bin_weights: Literal["equal", "inverse_variance"] = "equal"  # track points in a bin
+    bin_statistic: Literal["mean", "median"] = "mean"  # of a bin's track points
+    max_chi2: float = Field(default=0.0, ge=0)  # bin no track whose χ² exceeds this × the median
 
 
 class ComputeCfg(_Strict):
@@ -341,6 +346,10 @@ def track_settings(cfg: RunConfig):
         max_gap=t.max_gap,
         min_length=t.min_length,
         outlier_sigma=t.outlier_sigma,
+        max_sigma_ratio=t.max_sigma_ratio,
+        bin_weights=t.bin_weights,
+        bin_statistic=t.bin_statistic,
+        max_chi2=t.max_chi2,
     )
 
 

@@ -24,7 +24,7 @@ def track_stage(cfg: RunConfig, ctx, cal, store, n: int, key: str, force: bool, 
         return path
     log("tracking particles (PTV)")
     flw = ctx.flow
-    settings = TrackingSettings(flw, locate_settings(cfg), track_settings(cfg))
+    settings = TrackingSettings(flw, locate_settings(cfg), track_settings(cfg), cfg.tracking.shake)
     series = flow_of(store, n, flw) if cfg.tracking.predictor == "piv" else None
     res = reconstruct_tracks(
         lambda k: particle_views(ctx, k),

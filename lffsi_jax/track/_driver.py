@@ -211,7 +211,16 @@ def reconstruct_tracks(
         axes = piv_axes(fs)
     else:
         axes = flow.fields[0] if hasattr(flow, "fields") else flow
-    bins = bin_tracks(tracks, axes, min_length=settings.link.min_length, bounds=np.c_[lo, hi])
+    ls = settings.link
+    bins = bin_tracks(
+        tracks,
+        axes,
+        min_length=ls.min_length,
+        bounds=np.c_[lo, hi],
+        weights=ls.bin_weights,
+        statistic=ls.bin_statistic,
+        max_chi2=ls.max_chi2,
+    )
     stats = tracks.statistics(settings.link.min_length)
     stats["dropped_points"] = int(link.n_dropped)
     return TrackResult(tracks, bins, positions, fits, stats, settings)

@@ -19,6 +19,7 @@ from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
 
 from lffsi_jax._types import NumArray
+from lffsi_jax.track._bin_stats import STATISTICS, WEIGHTS
 from lffsi_jax.track._consistency import drop_outliers
 from lffsi_jax.track._tracks import Tracks
 from lffsi_jax.track._velocity import extrapolate
@@ -44,6 +45,9 @@ class TrackSettings(eqx.Module):
         many times the median 1σ of its frame's particles along that axis is not linked (a fit
         its views barely constrain: in the ring, mostly a depth several microlenses off);
         0: off (also where no 1σ is given).
+    bin_weights, bin_statistic, max_chi2: the Eulerian bins (``bin_tracks``' ``weights``,
+        ``statistic``, ``max_chi2``): ``"equal"`` or ``"inverse_variance"``; ``"mean"`` or
+        ``"median"``; the track-quality gate (0: off).
     """
 
     search_radius_mm: float = 0.3
@@ -57,6 +61,9 @@ class TrackSettings(eqx.Module):
     velocity_order: int = 2
     outlier_sigma: float = 0.0
     max_sigma_ratio: float = 0.0
+    bin_weights: str = "equal"
+    bin_statistic: str = "mean"
+    max_chi2: float = 0.0
 
     def __check_init__(self):
         checks = (
@@ -69,6 +76,9 @@ class TrackSettings(eqx.Module):
             (self.neighbours >= 1, "neighbours must be ≥ 1"),
             (self.outlier_sigma >= 0, "outlier_sigma must be ≥ 0 (0: off)"),
             (self.max_sigma_ratio >= 0, "max_sigma_ratio must be ≥ 0 (0: off)"),
+            (self.bin_weights in WEIGHTS, f"bin_weights must be one of {WEIGHTS}"),
+            (self.bin_statistic in STATISTICS, f"bin_statistic must be one of {STATISTICS}"),
+            (self.max_chi2 >= 0, "max_chi2 must be ≥ 0 (0: off)"),
             (self.half_window >= 1, "half_window must be ≥ 1 frame"),
             (
                 1 <= self.velocity_order <= 2 * self.half_window,
