@@ -151,3 +151,15 @@ def test_run_config_keys_reach_the_linking_and_bins(tmp_path):
     (tmp_path / "bad.toml").write_text("[tracking]\nbin_statistic = 'mode'\n")
     with pytest.raises(ValueError, match="bin_statistic"):
         load_run_config(tmp_path / "bad.toml")
+
+
+def test_sigma_round_trips_through_tracks_nc(tmp_path):
+    from lffsi_jax.io.tracks import read_tracks, write_tracks
+
+    tracks, _, _ = _bin_scene()
+    bins = bin_tracks(tracks, GRID, weights="inverse_variance")
+    write_tracks(tmp_path, tracks, bins, vtk=False)
+    back, bback = read_tracks(tmp_path / "tracks.nc")
+    np.testing.assert_allclose(back.sigma, tracks.sigma, rtol=1e-6)  # float32 on disk
+    np.testing.assert_allclose(bback.sigma, bins.sigma, rtol=1e-6, equal_nan=True)
+    np.testing.assert_allclose(bback.velocity, bins.velocity, rtol=1e-6, equal_nan=True)

@@ -1,8 +1,10 @@
 """Particle tracks on disk (``lffsi track``, ``lffsi run``), written atomically.
 
 * ``tracks.nc`` (xarray, h5netcdf): ``position``, ``velocity``, ``acceleration``
-  ``(track, frame, xyz)`` in mm, mm/frame, mm/frame² (NaN where a track is absent); the Eulerian
-  bins ``u``, ``v``, ``w`` ``(pair, z, y, x)`` in mm/frame with ``count``, on coordinates
+  ``(track, frame, xyz)`` in mm, mm/frame, mm/frame² (NaN where a track is absent), and
+  ``position_sigma`` (the fit's 1σ, mm) where known; the Eulerian
+  bins ``u``, ``v``, ``w`` ``(pair, z, y, x)`` in mm/frame with ``count`` (and ``u_sigma``,
+  ``v_sigma``, ``w_sigma``: the 1σ of each mean, where known), on coordinates
   ``x``, ``y``, ``z`` (mm) and ``pair``/``frame_a`` like ``flow.nc``; ``n_detected (frame)``;
   the track statistics as attributes.
 * ``results.nc`` of ``lffsi run`` holds them too, beside the PIV field (:func:`add_tracks`).
@@ -19,6 +21,9 @@ import numpy as np
 
 from lffsi_jax.io._atomic import atomic_write
 from lffsi_jax.track import TrackBins, Tracks
+
+_SIGMA_POS = {"units": "mm", "long_name": "1σ of the position (the particle fit's)"}
+_SIGMA_BIN = {"units": "mm/frame", "long_name": "1σ of the bin's mean, from the positions' 1σ"}
 
 
 def tracks_dataset(tracks: Tracks, bins: TrackBins, *, attrs: dict | None = None):
@@ -37,6 +42,10 @@ def tracks_dataset(tracks: Tracks, bins: TrackBins, *, attrs: dict | None = None
     }
     for i, c in enumerate("uvw"):
         data[c] = (bdims, bins.velocity[..., i].astype(np.float32), {"units": "mm/frame"})
+        if bins.sigma is not None:
+            data[f"{c}_sigma"] = (bdims, bins.sigma[..., i].astype(np.float32), _SIGMA_BIN)
+    if tracks.sigma is not None:
+        data["position_sigma"] = (tdims, tracks.sigma.astype(np.float32), _SIGMA_POS)
     n_pairs = bins.count.shape[0]
     coords = {
         "x": ("x", bins.x, {"units": "mm"}),
@@ -93,14 +102,19 @@ def read_tracks(path: str | Path) -> tuple[Tracks, TrackBins]:
     missing = {"position", "n_detected", "u", "v", "w", "count"} - set(ds.data_vars)
     if missing:
         raise ValueError(f"{path}: not a tracks.nc file (no {sorted(missing)})")
+    sig = ds.position_sigma.values.astype(float) if "position_sigma" in ds else None
     tracks = Tracks(
         ds.position.values.astype(float),
         ds.n_detected.values.astype(int),
         int(ds.attrs.get("half_window", 2)),
         int(ds.attrs.get("order", 2)),
+        sig,
     )
     vel = np.stack([ds[c].values for c in "uvw"], -1)
-    bins = TrackBins(ds.x.values, ds.y.values, ds.z.values, vel, ds["count"].values)
+    bsig = None
+    if all(f"{c}_sigma" in ds for c in "uvw"):
+        bsig = np.stack([ds[f"{c}_sigma"].values for c in "uvw"], -1).astype(float)
+    bins = TrackBins(ds.x.values, ds.y.values, ds.z.values, vel, ds["count"].values, bsig)
     return tracks, bins
 
 
