@@ -89,6 +89,12 @@ def main():
         help="link no particle whose 1σ exceeds this × its frame's median (0: off)",
     )
     ap.add_argument(
+        "--max-intensity-ratio",
+        type=float,
+        default=0.0,
+        help="drop fits brighter than this × the frame's median (merged pairs; 0: off)",
+    )
+    ap.add_argument(
         "--search", type=int, default=0, help="depth-search samples before the fit (0: none)"
     )
     ap.add_argument(
@@ -210,7 +216,11 @@ def main():
             camera,
             raw=False,
             n_views=len(uv),
-            locate=track.LocateSettings(cluster=args.cluster, search_samples=args.search),
+            locate=track.LocateSettings(
+                cluster=args.cluster,
+                search_samples=args.search,
+                max_intensity_ratio=args.max_intensity_ratio,
+            ),
             shake=not args.no_shake,
             link=track.TrackSettings(
                 outlier_sigma=args.outlier_sigma, max_sigma_ratio=args.max_sigma_ratio

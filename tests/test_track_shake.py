@@ -110,3 +110,27 @@ def test_shake_frame_finds_the_new_particle_not_the_ghost():
     assert len(xyz) == 5, xyz
     np.testing.assert_allclose(xyz[:4], REAL[[0, 1, 3, 4]], atol=1e-2)
     np.testing.assert_allclose(xyz[4], REAL[2], atol=1e-2)
+
+
+def test_merged_pair_is_culled_by_its_intensity():
+    """Two particles 0.15 mm apart in depth on one line of sight are fitted as one (its light
+    twice a particle's); ``unmerged`` at 1.5 × the frame's median drops it, keeps the others."""
+    from lffsi_jax.track._shake import unmerged
+
+    pair = np.array([[-1.2, 1.1, -1.0], [-1.2, 1.1, -0.85]], np.float32)
+    real = np.concatenate([REAL[[0, 2, 4]], np.float32([[0.6, -0.6, 0.0]]), pair])
+    views = particle_views(PROJ, UV, (32, 32), real, np.full(6, 2.0, np.float32), sigma_px=0.8)
+    start = real + np.float32([0.01, -0.01, 0.1])
+    start[5] = start[4] + np.float32([0.0, 0.0, 0.01])  # both starts on the pair: one merged fit
+    fit = refine_particles(views, UV, PROJ, start, LocateSettings())
+    valid = np.asarray(fit.valid)
+    inten = np.asarray(fit.intensity)
+    assert valid[:4].all() and valid[4:].sum() == 1, valid  # one of the pair's starts survives
+    merged = 4 + int(np.argmax(valid[4:]))
+    assert inten[merged] > 1.7 * np.median(inten[:4]), inten  # measured ≈ 2×: the pair's light
+    keep = unmerged(inten[valid], 1.5)
+    assert keep.sum() == 4 and not keep[-1]
+    assert unmerged(inten[valid], 0.0).all()  # off
+    np.testing.assert_array_equal(
+        unmerged(np.array([1.0, 1.1, 0.9, 2.2, 1.0]), 1.5), [1, 1, 1, 0, 1]
+    )

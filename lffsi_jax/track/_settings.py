@@ -52,6 +52,10 @@ class LocateSettings(eqx.Module):
         overlap; 0: no clusters).
     covariance: ``"views"`` (default: cluster-robust over the views, holds model mismatch and
         neighbours' leftover light) or ``"noise"`` (``(JᵀJ)⁻¹ s²``, pixel noise only); static.
+    max_intensity_ratio: merged-particle cull of the tracking driver (``shake_frame``): a fit
+        whose intensity exceeds this × the median of its frame's kept particles is dropped
+        (two overlapping particles fitted as one carry twice the light, at an in-between
+        depth; 1.5: midway between one and two), ≥ 0 (traced; 0: off).
     """
 
     threshold: Float[ArrayLike, ""]
@@ -61,6 +65,7 @@ class LocateSettings(eqx.Module):
     sweeps: Int[ArrayLike, ""]
     search_mm: Float[ArrayLike, ""]
     cluster_px: Float[ArrayLike, ""]
+    max_intensity_ratio: Float[ArrayLike, ""]
     min_separation_vox: int = eqx.field(static=True)
     radius: int = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
@@ -88,6 +93,7 @@ class LocateSettings(eqx.Module):
         search_samples: int = SEARCH_SAMPLES,
         cluster: int = CLUSTER,
         cluster_px=None,
+        max_intensity_ratio=0.0,
     ):
         check("threshold", threshold, lambda v: 0 < v < 1, "in (0, 1)", OWNER)
         check("sigma_px", sigma_px, lambda v: v > 0, "> 0 lenslets", OWNER)
@@ -116,6 +122,8 @@ class LocateSettings(eqx.Module):
         cluster_px = 2.0 * self.radius if cluster_px is None else cluster_px
         check("cluster_px", cluster_px, lambda v: v >= 0, "≥ 0 view px", OWNER)
         self.cluster_px = f32(cluster_px)
+        check("max_intensity_ratio", max_intensity_ratio, lambda v: v >= 0, "≥ 0 (0: off)", OWNER)
+        self.max_intensity_ratio = f32(max_intensity_ratio)
         if not isinstance(pixel_area, (bool, np.bool_)):
             raise ValueError(f"{OWNER}: pixel_area must be True or False, got {pixel_area!r}")
         self.pixel_area = bool(pixel_area)

@@ -61,6 +61,17 @@ def residual_views(views, uv, projector, fit: ParticleFit, settings: LocateSetti
     return views - scene(q, views, uv, projector, settings, resample)[1]
 
 
+def unmerged(intensity: NumArray, ratio: FloatLike) -> np.ndarray:
+    """Mask (N,) of the fits whose ``intensity`` stays within ``ratio`` × the median of all of
+    them (all where ``ratio`` is 0): a brighter one is two overlapping particles fitted as
+    one."""
+    i = np.asarray(intensity, float)
+    r = float(ratio)
+    if r <= 0 or len(i) == 0:
+        return np.ones(len(i), bool)
+    return i <= r * np.median(i)
+
+
 def _known(fit: ParticleFit, pred: NumArray, radius: NumArray, inside, sep: float) -> np.ndarray:
     """Mask of the refined predictions to keep: valid, within their search radius of the
     prediction, inside the volume, and one per particle (:func:`distinct`)."""
@@ -100,7 +111,44 @@ def shake_frame(
             a known one is that one. sep: two known closer than this (mm) are one.
         joint: seek new candidates in the residual views and fit them with the known ones
             (Shake-The-Box); False: in the frame's own volume, fitted apart from the known.
+
+    Fits brighter than ``settings.max_intensity_ratio`` × the frame's median are dropped
+    (:func:`unmerged`).
     """
+    kept = _particles(
+        views,
+        uv,
+        projector,
+        settings,
+        pred,
+        radius,
+        volume_of,
+        grid,
+        inside,
+        same,
+        sep,
+        joint,
+        resample,
+    )
+    return take(kept, unmerged(kept.intensity, settings.max_intensity_ratio))
+
+
+def _particles(
+    views,
+    uv,
+    projector,
+    settings,
+    pred,
+    radius,
+    volume_of,
+    grid,
+    inside,
+    same,
+    sep,
+    joint,
+    resample,
+) -> ParticleFit:
+    """:func:`shake_frame` before the merged-particle cull."""
     known = None
     if len(pred):
         fit = refine_particles(views, uv, projector, pred, settings, resample=resample)
