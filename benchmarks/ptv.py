@@ -91,7 +91,7 @@ def main():
     ap.add_argument(
         "--max-intensity-ratio",
         type=float,
-        default=0.0,
+        default=1.5,
         help="drop fits brighter than this × the frame's median (merged pairs; 0: off)",
     )
     ap.add_argument(

@@ -139,6 +139,12 @@ def test_run_config_keys_reach_the_linking_and_bins(tmp_path):
     cfg, _, _ = load_run_config()
     s, d = track_settings(cfg), TrackSettings()
     assert cfg.tracking.shake is True  # the Shake-The-Box frame: the driver's default
+    from lffsi_jax.pipeline._config import locate_settings
+    from lffsi_jax.track import tracking_settings
+
+    lib = tracking_settings(None, raw=True, n_views=9, volume_mm=(-1, 1, -1, 1, -1, 1))
+    assert float(locate_settings(cfg).max_intensity_ratio) == 1.5  # the merged-particle cull
+    assert float(lib.locate.max_intensity_ratio) == 1.5 and lib.shake
     for k in ("max_sigma_ratio", "bin_weights", "bin_statistic", "max_chi2"):
         assert getattr(s, k) == getattr(d, k), k  # run and library defaults agree
     text = "[tracking]\nshake = false\nmax_sigma_ratio = 2.5\nbin_weights = 'inverse_variance'\n"

@@ -196,7 +196,7 @@ class TrackingCfg(_Strict):
     cluster: int = Field(default=1, ge=1)  # most overlapping particles fitted jointly (1: alone)
     cluster_px: float = Field(default=6.0, ge=0)  # images this close (view px) overlap
     outlier_sigma: float = Field(default=0.0, ge=0)  # drop track points this many σ off (0: off)
-    max_intensity_ratio: float = Field(default=0.0, ge=0)  # drop fits this × the median (merged)
+    max_intensity_ratio: float = Field(default=1.5, ge=0)  # drop fits this × the median (merged)
     shake: bool = True  # new particles from the views less the known ones, fitted with them
     max_sigma_ratio: float = Field(default=0.0, ge=0)  # link no fit this × its frame's median 1σ
     bin_weights: Literal["equal", "inverse_variance"] = "equal"  # track points in a bin

@@ -30,7 +30,7 @@ from lffsi_jax.flow import (
 from lffsi_jax.optics import Camera
 from lffsi_jax.track._bin import TrackBins, bin_tracks
 from lffsi_jax.track._link import Linker, TrackSettings, field_predictor
-from lffsi_jax.track._settings import LocateSettings
+from lffsi_jax.track._settings import MERGED, LocateSettings
 from lffsi_jax.track._shake import shake_frame
 from lffsi_jax.track._tracks import Tracks
 
@@ -62,11 +62,13 @@ def tracking_settings(
     defaults and checks as ``lffsi flow``) and the defaults of the fit and the linking; the fit
     of views decoded from raw frames (``raw``) models each view pixel as one lenslet's light
     and starts from a depth search (``LocateSettings(pixel_area=True, sigma_px=0.4,
-    search_samples=48, search_mm=3)``, as ``lffsi run``'s ``[tracking]``)."""
+    search_samples=48, search_mm=3)``, as ``lffsi run``'s ``[tracking]``); either drops fits
+    brighter than 1.5 × the frame's median (``max_intensity_ratio``: merged pairs)."""
     fs = flow_settings(lines_of_sight, raw=raw, n_views=n_views, **flow_overrides)
     if locate is None:
         raw_fit = dict(pixel_area=True, sigma_px=0.4, search_samples=48, search_mm=3.0)
-        locate = LocateSettings(**raw_fit) if raw else LocateSettings()
+        locate = LocateSettings(**raw_fit, max_intensity_ratio=MERGED) if raw else None
+        locate = locate or LocateSettings(max_intensity_ratio=MERGED)
     return TrackingSettings(fs, locate, link or TrackSettings(), bool(shake))
 
 

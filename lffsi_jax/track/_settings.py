@@ -15,6 +15,7 @@ OWNER = "locate settings"
 COVARIANCES = ("views", "noise")
 SEARCH_MM, SEARCH_SAMPLES = 3.0, 0
 CLUSTER = 1
+MERGED = 1.5  # the tracking driver's merged-particle cull: midway between one and two particles
 SIGMA_RANGE = (0.4, 2.5)  # fitted image σ stays within these multiples of sigma_px
 
 
@@ -55,7 +56,8 @@ class LocateSettings(eqx.Module):
     max_intensity_ratio: merged-particle cull of the tracking driver (``shake_frame``): a fit
         whose intensity exceeds this × the median of its frame's kept particles is dropped
         (two overlapping particles fitted as one carry twice the light, at an in-between
-        depth; 1.5: midway between one and two), ≥ 0 (traced; 0: off).
+        depth; 1.5: midway between one and two), ≥ 0 (traced; 0: off, the default here;
+        ``tracking_settings`` and ``[tracking]`` default to ``MERGED`` = 1.5).
     """
 
     threshold: Float[ArrayLike, ""]
