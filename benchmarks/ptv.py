@@ -3,6 +3,11 @@ vortex ring (``studies.StudyConfig``: 120² lenslets, 81 views, 0.15 mm voxels; 
 advected through ``--frames`` frames, no structure).
 
     python benchmarks/ptv.py [--small] [--frames 8] [--cluster 4] [--outlier-sigma 4]
+        [--max-sigma-ratio 2] [--search 48] [--no-shake] [--keep DIR | --reuse DIR]
+
+``--keep DIR`` stores the PTV particles and tracks; ``--reuse DIR`` relinks the stored
+particles with the current linking and bins instead of fitting again (the MART + PIV rows are
+recomputed). The truth enters only the error rows and the diagnosis (``_ptv_diagnose.py``).
 
 Rows (std of the u, v, w error against the analytic ring, mm/frame | microlenses, on the
 interior PIV vectors of the same frame pairs; tracks: their bins with at least one point):
@@ -46,6 +51,7 @@ def _row(name, r):
 
 
 def main():
+    import _ptv_diagnose as diagnose
     import jax
     import jax.numpy as jnp
     from _common import machine
@@ -76,6 +82,28 @@ def main():
         default=0.0,
         help="drop track points this many σ off their track's polynomial (0: off)",
     )
+    ap.add_argument(
+        "--max-sigma-ratio",
+        type=float,
+        default=0.0,
+        help="link no particle whose 1σ exceeds this × its frame's median (0: off)",
+    )
+    ap.add_argument(
+        "--max-intensity-ratio",
+        type=float,
+        default=1.5,
+        help="drop fits brighter than this × the frame's median (merged pairs; 0: off)",
+    )
+    ap.add_argument(
+        "--search", type=int, default=0, help="depth-search samples before the fit (0: none)"
+    )
+    ap.add_argument(
+        "--no-shake",
+        action="store_true",
+        help="new particles from each frame's own volume, fitted apart from the known ones",
+    )
+    ap.add_argument("--keep", help="save the PTV particles and tracks to this folder (npz)")
+    ap.add_argument("--reuse", help="read them from a --keep folder instead of fitting again")
     args = ap.parse_args()
     cfg = StudyConfig(seeding=0, n_frames=args.frames, pairs=tuple(range(args.frames - 1)))
     if args.small:
@@ -188,17 +216,47 @@ def main():
             camera,
             raw=False,
             n_views=len(uv),
-            locate=track.LocateSettings(cluster=args.cluster),
-            link=track.TrackSettings(outlier_sigma=args.outlier_sigma),
+            locate=track.LocateSettings(
+                cluster=args.cluster,
+                search_samples=args.search,
+                max_intensity_ratio=args.max_intensity_ratio,
+            ),
+            shake=not args.no_shake,
+            link=track.TrackSettings(
+                outlier_sigma=args.outlier_sigma, max_sigma_ratio=args.max_sigma_ratio
+            ),
             **vars_of(fs),
         )
         series = FlowSeries(fields, grid, fs)
         t = time.perf_counter()
-        res = track.reconstruct_tracks(
-            lambda i: np.asarray(views[i]), cfg.n_frames, uv, camera, settings, flow=series
-        )
-        t_ptv = time.perf_counter() - t
-        rows["PTV (fit + tracks)"] = track_errors(res.bins)
+        if args.reuse:
+            res = _load(args.reuse, settings, series)
+            t_ptv = res.statistics["wall_s"]
+        else:
+            res = track.reconstruct_tracks(
+                lambda i: np.asarray(views[i]), cfg.n_frames, uv, camera, settings, flow=series
+            )
+            t_ptv = time.perf_counter() - t
+            if args.keep:
+                _save(args.keep, res, t_ptv)
+        bins = res.bins
+        if bins is None:  # reused tracks: binned by the current code
+            bins = track.bin_tracks(res.tracks, f0, min_length=settings.link.min_length, bounds=b)
+        rows["PTV (fit + tracks)"] = track_errors(bins)
+        ml = settings.link.min_length
+
+        def w_std(sub):
+            return track_errors(track.bin_tracks(sub, f0, min_length=ml, bounds=b))["std_mm"]
+
+        truth = np.asarray(pos, float)
+        diagnose.particle_report(res.fits, truth, pitch)
+        diagnose.report(res.tracks, truth, pitch, ml, w_std)
+
+        def std_of(**kw):
+            r = track_errors(track.bin_tracks(res.tracks, f0, min_length=ml, bounds=b, **kw))
+            return r["std_mm"], r["n"]
+
+        diagnose.bin_variants(res.tracks, std_of)
         stats["PTV (fit + tracks)"] = res.statistics
         std, med = _position_errors(res.positions, np.asarray(pos), pitch)
         print(
@@ -224,6 +282,57 @@ def main():
             f"unmatched {s['unmatched_fraction']:.3f}, ghosts {s['ghost_fraction']:.3f}"
         )
     print(f"wall: MART + PIV {t_piv:.0f} s" + (f", PTV {t_ptv:.0f} s" if t_ptv else ""))
+
+
+def _save(folder, res, wall) -> None:
+    """The PTV particles (per frame: position, intensity, σ, covariance, support) and tracks."""
+    from pathlib import Path
+
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    per = {}
+    for t, f in enumerate(res.fits):
+        for k in ("xyz", "intensity", "sigma_px", "covariance", "support"):
+            per[f"{k}_{t}"] = np.asarray(getattr(f, k))
+    np.savez(
+        f"{folder}/ptv.npz",
+        track_position=res.tracks.position,
+        n_detected=res.tracks.n_detected,
+        n_frames=len(res.fits),
+        wall_s=wall,
+        dropped=res.statistics.get("dropped_points", 0),
+        **per,
+    )
+
+
+def _load(folder, settings, series):
+    """A ``TrackResult`` from :func:`_save`'s file: the stored particles relinked by the current
+    ``link_tracks`` with the same predictor (bins rebuilt by the caller's ``bin_tracks``)."""
+    import lffsi_jax.track as track
+    from lffsi_jax.track._particles import ParticleFit
+
+    d = np.load(f"{folder}/ptv.npz")
+    fits = []
+    for t in range(int(d["n_frames"])):
+        a = [d[f"{k}_{t}"] for k in ("xyz", "intensity", "sigma_px", "covariance", "support")]
+        a += [np.zeros_like(a[1]), np.ones(len(a[0]), bool)]
+        fits.append(ParticleFit(a[0], a[1], a[2], a[3], a[5], a[4], a[6]))
+    s = settings.link
+    pts = [np.asarray(f.xyz, float) for f in fits]
+    std = [np.sqrt(np.diagonal(np.asarray(f.covariance, float), axis1=1, axis2=2)) for f in fits]
+    pred = [track.field_predictor(f) for f in series.fields]
+    tracks = track.link_tracks(pts, s, predictor=pred, sigmas=std)
+    same = tracks.position.shape == d["track_position"].shape and np.allclose(
+        tracks.position, d["track_position"], equal_nan=True
+    )
+    print(f"relinked the stored particles: {'the same' if same else 'NOT the same'} tracks")
+    return track.TrackResult(
+        tracks,
+        None,
+        [np.asarray(f.xyz, float) for f in fits],
+        fits,
+        {**tracks.statistics(s.min_length), "wall_s": float(d["wall_s"])},
+        settings,
+    )
 
 
 def vars_of(settings) -> dict:

@@ -19,6 +19,7 @@ from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
 
 from lffsi_jax._types import NumArray
+from lffsi_jax.track._bin_stats import STATISTICS, WEIGHTS
 from lffsi_jax.track._consistency import drop_outliers
 from lffsi_jax.track._tracks import Tracks
 from lffsi_jax.track._velocity import extrapolate
@@ -40,6 +41,13 @@ class TrackSettings(eqx.Module):
     outlier_sigma: temporal consistency: a point farther than this many times the per-frame
         scatter from its track's polynomial (degree ``order``, over the whole track) is dropped
         (``_consistency.py``); 0: none dropped.
+    max_sigma_ratio: precision gate: a particle whose fitted 1σ along some axis exceeds this
+        many times the median 1σ of its frame's particles along that axis is not linked (a fit
+        its views barely constrain: in the ring, mostly a depth several microlenses off);
+        0: off (also where no 1σ is given).
+    bin_weights, bin_statistic, max_chi2: the Eulerian bins (``bin_tracks``' ``weights``,
+        ``statistic``, ``max_chi2``): ``"equal"`` or ``"inverse_variance"``; ``"mean"`` or
+        ``"median"``; the track-quality gate (0: off).
     """
 
     search_radius_mm: float = 0.3
@@ -52,6 +60,10 @@ class TrackSettings(eqx.Module):
     half_window: int = 2
     velocity_order: int = 2
     outlier_sigma: float = 0.0
+    max_sigma_ratio: float = 0.0
+    bin_weights: str = "equal"
+    bin_statistic: str = "mean"
+    max_chi2: float = 0.0
 
     def __check_init__(self):
         checks = (
@@ -63,6 +75,10 @@ class TrackSettings(eqx.Module):
             (self.min_length >= 2, "min_length must be ≥ 2 frames"),
             (self.neighbours >= 1, "neighbours must be ≥ 1"),
             (self.outlier_sigma >= 0, "outlier_sigma must be ≥ 0 (0: off)"),
+            (self.max_sigma_ratio >= 0, "max_sigma_ratio must be ≥ 0 (0: off)"),
+            (self.bin_weights in WEIGHTS, f"bin_weights must be one of {WEIGHTS}"),
+            (self.bin_statistic in STATISTICS, f"bin_statistic must be one of {STATISTICS}"),
+            (self.max_chi2 >= 0, "max_chi2 must be ≥ 0 (0: off)"),
             (self.half_window >= 1, "half_window must be ≥ 1 frame"),
             (
                 1 <= self.velocity_order <= 2 * self.half_window,
@@ -115,6 +131,16 @@ def assign(cost_rows, cost_cols, cost, n_rows: int, n_cols: int) -> np.ndarray:
     return np.where(out < n_cols, out, -1)
 
 
+def precise(sigma: NumArray, ratio: float) -> np.ndarray:
+    """Mask (N,) of the particles whose 1σ ``sigma (N, 3)`` mm stays within ``ratio`` × the
+    median over the particles, per axis (all where ``ratio`` is 0 or no σ is finite)."""
+    sig = np.asarray(sigma, float)
+    if ratio <= 0 or not np.isfinite(sig).any():
+        return np.ones(len(sig), bool)
+    med = np.nanmedian(sig, axis=0)
+    return ~np.any(sig > ratio * med, axis=1)
+
+
 class Linker:
     """Incremental Shake-The-Box linking over ``n_frames`` frames (the driver predicts with
     :meth:`predict`, refines the predictions in the new frame, then calls :meth:`step`)."""
@@ -122,18 +148,20 @@ class Linker:
     def __init__(self, n_frames: int, settings: TrackSettings, predictor=None):
         self.s, self.n_frames, self.predictor = settings, int(n_frames), predictor
         self.pos = np.full((64, self.n_frames, 3), np.nan)
+        self.sig = np.full((64, self.n_frames, 3), np.nan)  # 1σ of each position, mm
         self.last = np.zeros(64, int)
         self.n = 0
         self.n_detected = np.zeros(self.n_frames, int)
         self.n_dropped = 0  # points dropped by the temporal consistency check
 
-    def _start(self, t: int, xyz: NumArray) -> None:
+    def _start(self, t: int, xyz: NumArray, sig: NumArray) -> None:
         k = len(xyz)
         while self.n + k > len(self.pos):
-            grow = len(self.pos)
-            self.pos = np.concatenate([self.pos, np.full((grow, self.n_frames, 3), np.nan)])
-            self.last = np.concatenate([self.last, np.zeros(grow, int)])
+            grow = np.full((len(self.pos), self.n_frames, 3), np.nan)
+            self.pos, self.sig = np.concatenate([self.pos, grow]), np.concatenate([self.sig, grow])
+            self.last = np.concatenate([self.last, np.zeros(len(grow), int)])
         self.pos[self.n : self.n + k, t] = xyz
+        self.sig[self.n : self.n + k, t] = sig
         self.last[self.n : self.n + k] = t
         self.n += k
 
@@ -172,16 +200,20 @@ class Linker:
         radius = np.where(young, s.init_radius_mm, s.search_radius_mm)
         return ids, pred, radius, young
 
-    def step(self, t: int, xyz: NumArray, prediction=None) -> None:
-        """Link the detections ``xyz`` (N, 3) mm of frame ``t`` (frames in order from 0)."""
+    def step(self, t: int, xyz: NumArray, prediction=None, sigma: NumArray | None = None) -> None:
+        """Link the detections ``xyz`` (N, 3) mm of frame ``t`` (frames in order from 0), with
+        their optional 1σ ``sigma`` (N, 3) mm."""
         xyz = np.asarray(xyz, float).reshape(-1, 3)
+        sig = np.full_like(xyz, np.nan) if sigma is None else np.asarray(sigma, float)
+        keep = precise(sig, self.s.max_sigma_ratio)
+        xyz, sig = xyz[keep], sig[keep]
         self.n_detected[t] = len(xyz)
         if t == 0 or self.n == 0 or len(xyz) == 0:
-            self._start(t, xyz)
+            self._start(t, xyz, sig)
             return
         ids, pred, radius, _ = prediction if prediction is not None else self.predict(t)
         if len(ids) == 0:
-            self._start(t, xyz)
+            self._start(t, xyz, sig)
             return
         edges = cKDTree(pred).sparse_distance_matrix(
             cKDTree(xyz), float(radius.max()), output_type="ndarray"
@@ -192,17 +224,20 @@ class Linker:
         match = assign(i, j, d / radius[i], len(ids), len(xyz))
         hit = match >= 0
         self.pos[ids[hit], t] = xyz[match[hit]]
+        self.sig[ids[hit], t] = sig[match[hit]]
         self.last[ids[hit]] = t
         free = np.ones(len(xyz), bool)
         free[match[hit]] = False
-        self._start(t, xyz[free])
+        self._start(t, xyz[free], sig[free])
 
     def tracks(self) -> Tracks:
         """The tracks of two or more frames (single detections are counted as unmatched)."""
         s = self.s
         pos, n_det = self.pos[: self.n].copy(), self.n_detected.copy()
         pos, self.n_dropped = drop_outliers(pos, s.order, s.outlier_sigma)
-        return Tracks(pos, n_det, s.half_window, s.velocity_order).select(2)
+        sig = np.where(np.isfinite(pos), self.sig[: self.n], np.nan)
+        sig = sig if np.isfinite(sig).any() else None
+        return Tracks(pos, n_det, s.half_window, s.velocity_order, sig).select(2)
 
 
 def link_tracks(
@@ -210,6 +245,7 @@ def link_tracks(
     settings: TrackSettings | None = None,
     *,
     predictor: Predictor | Sequence[Predictor] | None = None,
+    sigmas: Sequence[np.ndarray] | None = None,
 ) -> Tracks:
     """Tracks through the particle positions of a sequence.
 
@@ -219,6 +255,7 @@ def link_tracks(
         predictor: displacement (mm/frame) at (N, 3) mm points for particles seen once, e.g.
             :func:`field_predictor` of the MART + PIV field; or one such callable per frame pair.
             None: the displacement of the nearest established tracks.
+        sigmas: optional 1σ (N_t, 3) mm of each frame's positions (kept in ``Tracks.sigma``).
 
     Returns:
         :class:`Tracks` of two or more frames (``n_detected`` counts every particle).
@@ -235,7 +272,9 @@ def link_tracks(
         pts.append(a)
     if len(pts) < 2:
         raise ValueError(f"tracking needs at least two frames, got {len(pts)}")
+    if sigmas is not None and [np.shape(s) for s in sigmas] != [p.shape for p in pts]:
+        raise ValueError("sigmas must hold one (N_t, 3) array per frame, shaped as positions")
     link = Linker(len(pts), settings, predictor)
     for t, p in enumerate(pts):
-        link.step(t, p)
+        link.step(t, p, sigma=None if sigmas is None else sigmas[t])
     return link.tracks()
