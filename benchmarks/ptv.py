@@ -105,22 +105,8 @@ def main():
     ap.add_argument("--keep", help="save the PTV particles and tracks to this folder (npz)")
     ap.add_argument("--reuse", help="read them from a --keep folder instead of fitting again")
     args = ap.parse_args()
-    cfg = StudyConfig(seeding=0, n_frames=args.frames, pairs=tuple(range(args.frames - 1)))
-    if args.small:
-        cfg = StudyConfig(
-            lenslets=80,
-            volume=(-5.0, 5.0, -5.0, 5.0, -3.0, 3.0),
-            views_per_side=5,
-            views_per_block=5,
-            ring_radius=2.5,
-            ring_core=1.0,
-            circulation=1.0,
-            windows=(24, 16),
-            overlaps=(12, 8),
-            seeding=0,
-            n_frames=args.frames,
-            pairs=tuple(range(args.frames - 1)),
-        )
+    run = dict(seeding=0, n_frames=args.frames, pairs=tuple(range(args.frames - 1)))
+    cfg = StudyConfig.small(**run) if args.small else StudyConfig(**run)
     print(machine())
     print(f"config: {cfg}")
     camera, uv = cfg.camera(), cfg.uv()
