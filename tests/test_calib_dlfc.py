@@ -131,3 +131,24 @@ def test_calibration_file_round_trip_with_depth_terms(rng, tmp_path):
     np.savez(tmp_path / "bad.npz", **bad)
     with pytest.raises(ValueError, match=r"bad\.npz: dlfc/exponents or dlfc/coeffs do not match"):
         load_calibration(tmp_path / "bad.npz")
+
+
+def test_hexagonal_report_is_a_length_in_pitches(rng):
+    """On hexagonal views t counts lenslet rows (√3/2 pitch): the report's errors scale Δt by
+    the aspect; the fitted model is the same (s and t have separate coefficients)."""
+    xyz, uv = _samples(rng, 800, np.linspace(-20, 20, 7))
+    p = np.concatenate([xyz, uv], 1)
+    q = (p - 0.5 * (p.min(0) + p.max(0))) / (0.5 * (p.max(0) - p.min(0)))
+    e = exponents(3)
+    st_ = np.prod(q[:, None, :] ** e[None], axis=2) @ rng.normal(0, 5, (e.shape[0], 2))
+    noisy = st_ + rng.normal(0, [0.02, 0.05], st_.shape)  # t noisier than s
+    rect_model, rect = fit_dlfc(xyz, uv, noisy, order=3)
+    aspect = np.sqrt(3) / 2
+    hex_model, hexr = fit_dlfc(xyz, uv, noisy, order=3, aspect=aspect)
+    np.testing.assert_array_equal(np.asarray(hex_model.coeffs), np.asarray(rect_model.coeffs))
+    r = rect.residuals
+    assert rect.rms == pytest.approx(np.sqrt(np.mean(r[:, 0] ** 2 + r[:, 1] ** 2)), rel=1e-9)
+    want = np.sqrt(np.mean(r[:, 0] ** 2 + (aspect * r[:, 1]) ** 2))
+    assert hexr.rms == pytest.approx(want, rel=1e-9) and hexr.rms < 0.95 * rect.rms
+    np.testing.assert_allclose(hexr.errors(), np.hypot(r[:, 0], aspect * r[:, 1]))
+    assert hexr.max_error == pytest.approx(hexr.errors().max(), rel=1e-9)

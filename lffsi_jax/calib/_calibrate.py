@@ -185,7 +185,7 @@ def _measure(grid, partial, white, dark, images, target, camera, min_dots, z_ord
     if n_used < need and any(d.dropped for d in depths):  # else fit_dlfc says what is missing
         msg = failure_message(target, depths, uv, n_used, need, order, z_order)
         raise CalibrationError(msg, result._replace(message=msg))
-    return _fit(result, target)
+    return _fit(result, target, geo.aspect)
 
 
 def provenance_inputs(white, target: Target, camera, dark=None) -> dict:
@@ -199,15 +199,20 @@ def provenance_inputs(white, target: Target, camera, dark=None) -> dict:
     return out if dark is None else {**out, "dark": dark}
 
 
-def _fit(result: CalibrationResult, target: Target) -> CalibrationResult:
+def _fit(result: CalibrationResult, target: Target, aspect: float) -> CalibrationResult:
     c = result.correspondences
     keep = np.ones(len(c.xyz), bool)
     try:
         for _ in range(2):
             model, report = fit_dlfc(
-                c.xyz[keep], c.uv[keep], c.st[keep], order=result.order, z_order=result.z_order
+                c.xyz[keep],
+                c.uv[keep],
+                c.st[keep],
+                order=result.order,
+                z_order=result.z_order,
+                aspect=aspect,
             )
-            err = np.linalg.norm(report.residuals, axis=1)
+            err = report.errors()
             bad = err > max(_OUTLIER[0] * np.median(err), _OUTLIER[1])
             if not bad.any():
                 break

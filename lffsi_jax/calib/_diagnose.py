@@ -68,7 +68,7 @@ def result_json(r) -> dict:
     c = r.correspondences
     err = np.full(len(c.xyz), np.nan)
     if rep is not None:
-        err[inl] = np.linalg.norm(rep.residuals, axis=1)
+        err[inl] = rep.errors()
     out_depths = []
     for d in r.depths:
         at = np.isclose(c.xyz[:, 2], d.z_mm)

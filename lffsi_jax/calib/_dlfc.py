@@ -134,8 +134,9 @@ def dlfc_map(
 
 
 class FitReport(NamedTuple):
-    """Reprojection errors of a DLFC fit: RMS of the 2D error |Δ(s, t)|, in lenslets
-    (= perspective-view pixels)."""
+    """Reprojection errors of a DLFC fit: RMS of the 2D error as a length in lenslet pitches,
+    |(Δs, aspect·Δt)| (``aspect`` = row spacing / pitch: 1 rectangular, √3/2 hexagonal, where
+    t counts lenslet rows). ``residuals`` stay in view units (s, t)."""
 
     rms: float
     max_error: float
@@ -145,7 +146,12 @@ class FitReport(NamedTuple):
     points_per_depth: NumArray  # (n_depths,)
     views: NumArray  # (n_views, 2) px
     rms_per_view: NumArray  # (n_views,)
-    residuals: NumArray  # (n, 2) fitted − measured
+    residuals: NumArray  # (n, 2) fitted − measured, (s, t) view units
+    aspect: float = 1.0
+
+    def errors(self) -> NumArray:
+        """(n,) length of each residual, lenslet pitches."""
+        return np.hypot(self.residuals[:, 0], self.aspect * self.residuals[:, 1])
 
 
 class IllConditionedFit(ValueError):
@@ -185,6 +191,7 @@ def fit_dlfc(
     order: int = 3,
     z_order: int = 0,
     max_condition: FloatLike = 1e8,
+    aspect: float = 1.0,
 ) -> tuple[DLFC, FitReport]:
     """Fit the DLFC polynomial to correspondences (x, y, z; u, v) → (s, t).
 
@@ -194,6 +201,9 @@ def fit_dlfc(
         order: total polynomial order K (the paper: 3 or 4).
         z_order: extra depth terms up to this degree (0: none; e.g. 5 with K = 3).
         max_condition: largest accepted condition number of the column-scaled design matrix.
+        aspect: row spacing / pitch of the lenslet array (√3/2 hexagonal): the report's errors
+            are lengths in pitches, Δt scaled by it (the fit is the same: s and t have separate
+            coefficients).
 
     Returns:
         the model (float32 coefficients unless x64 is on) and a :class:`FitReport`.
@@ -251,11 +261,11 @@ def fit_dlfc(
     model = DLFC(
         jnp.asarray(coef), jnp.asarray(center), jnp.asarray(half), int(order), int(z_order)
     )
-    return model, _report(xyz, uv, res, cond)
+    return model, _report(xyz, uv, res, cond, float(aspect))
 
 
-def _report(xyz, uv, res, cond) -> FitReport:
-    err2 = np.sum(res**2, axis=1)
+def _report(xyz, uv, res, cond, aspect) -> FitReport:
+    err2 = res[:, 0] ** 2 + (aspect * res[:, 1]) ** 2
     depths, di = np.unique(np.round(xyz[:, 2], 6), return_inverse=True)
     views, vi = np.unique(np.round(uv, 6), axis=0, return_inverse=True)
     vi = vi.reshape(-1)
@@ -272,4 +282,5 @@ def _report(xyz, uv, res, cond) -> FitReport:
         views=views,
         rms_per_view=per(vi, views.shape[0]),
         residuals=res,
+        aspect=aspect,
     )

@@ -85,7 +85,9 @@ class CalibrationResult(NamedTuple):
             f"condition number {r.condition_number:.3g}; {self.view_kernel} views at "
             f"{self.centres} centres (measured centres {self.lens_offset_px:.3f} px RMS off the "
             "lattice)",
-            "reprojection RMS (lenslets = perspective-view pixels):",
+            "reprojection RMS (lenslet pitches"
+            + (f"; Δt, in lenslet rows, × {r.aspect:.4g}" if r.aspect != 1 else "")
+            + "):",
             "    z_mm    points    rms",
         ]
         for z, n, e in zip(r.depths, r.points_per_depth, r.rms_per_depth, strict=True):

@@ -17,7 +17,7 @@ def add_parser(sub) -> None:
         "perspective views, detect and index the dots, fit the DLFC polynomial (s, t) = P(x, y, "
         "z, u, v) and write one calibration file (.npz: grid, DLFC coefficients, "
         "per-depth/per-view RMS, camera, provenance). Prints the reprojection RMS per depth in "
-        "lenslets (perspective-view pixels) and writes CAL.report/ next to --out CAL.npz "
+        "lenslet pitches and writes CAL.report/ next to --out CAL.npz "
         "(report.json, grid/dot-count/residual figures), also when calibration fails.",
     )
     p.add_argument("--white", type=Path, required=True, help="white (flat-field) image, TIFF")

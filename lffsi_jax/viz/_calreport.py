@@ -116,7 +116,7 @@ def _residuals(result, path: Path) -> Path:
     c, rep = result.correspondences, result.report
     inl = ~result.outliers
     st, z = c.st[inl], c.xyz[inl, 2]
-    err = np.linalg.norm(rep.residuals, axis=1)
+    err = rep.errors()
     fig, axes = _panels(len(rep.depths))
     vmax = max(float(np.percentile(err, 99)), 1e-3)
     sc = None
