@@ -1,5 +1,6 @@
-"""Float settings of the surface reconstruction are traced: ``reconstruct`` and
-``reconstruct_frame`` with other thresholds reuse their compilation (one trace)."""
+"""Float settings (and the ``unbias`` switch) of the surface reconstruction are traced:
+``reconstruct`` and ``reconstruct_frame`` with other thresholds, or with the window-overlap
+correction off, reuse their compilation (one trace)."""
 
 from __future__ import annotations
 
@@ -64,7 +65,7 @@ def test_other_float_settings_do_not_retrace(monkeypatch, rng):
     monkeypatch.setattr(_bundle, "bundle_points", counted)  # runs once per trace of _reconstruct
     raw = rng.poisson(200.0, cal.grid.image_shape).astype(np.float32)
     a = surface_settings(cal)
-    b = surface_settings(cal, **_FLOATS)
+    b = surface_settings(cal, **_FLOATS, unbias=False)
     key = jax.random.key(0)
     pa = reconstruct_frame(raw, cal, a, key)
     pb = reconstruct_frame(raw, cal, b, key)  # a retrace would raise in assert_max_traces
@@ -76,3 +77,6 @@ def test_other_float_settings_do_not_retrace(monkeypatch, rng):
         leaf = getattr(b.bundle, name)
         assert isinstance(leaf, jax.Array) and leaf.dtype == jnp.float32
         assert abs(float(leaf) - value) < 1e-6
+    for bundle, on in ((a.bundle, True), (b.bundle, False)):  # a bool array leaf
+        assert isinstance(bundle.unbias, jax.Array) and bundle.unbias.dtype == jnp.bool_
+        assert bool(bundle.unbias) is on

@@ -11,7 +11,7 @@ from lffsi_jax.correlate._deform import (
 )
 from lffsi_jax.correlate._fft import correlate_windows, pair_overlap, window_weights
 from lffsi_jax.correlate._multipass import PIVResult, piv, piv2d, piv3d, piv_stack
-from lffsi_jax.correlate._peak import Peaks, find_peaks
+from lffsi_jax.correlate._peak import Peaks, find_peaks, unbias_overlap
 from lffsi_jax.correlate._piv_settings import TABLE2_OVERLAPS, TABLE2_WINDOWS, PIVSettings
 from lffsi_jax.correlate._validate import normalized_median_test, replace_outliers
 from lffsi_jax.correlate._windows import WindowGrid, extract_at, extract_windows, window_grid
@@ -38,6 +38,7 @@ __all__ = [
     "replace_outliers",
     "resample",
     "spline_coefficients",
+    "unbias_overlap",
     "warp",
     "window_grid",
     "window_weights",

@@ -28,7 +28,7 @@ from jaxtyping import ArrayLike, Bool, Float
 from lffsi_jax.correlate._deform import deform_padded, interp_matrix, padded_source, resample
 from lffsi_jax.correlate._fft import correlate_raw, pair_overlap
 from lffsi_jax.correlate._gridcorr import grid_peaks
-from lffsi_jax.correlate._peak import Peaks, locate_peaks
+from lffsi_jax.correlate._peak import Peaks, locate_peaks, unbias_overlap
 from lffsi_jax.correlate._piv_settings import PIVSettings, piv_settings
 from lffsi_jax.correlate._validate import normalized_median_test, replace_outliers
 from lffsi_jax.correlate._windows import WindowGrid, extract_windows, window_grid
@@ -84,7 +84,7 @@ def auto_window_batch(window: tuple[int, ...]) -> int:
 def _peaks_on_grid(
     a, b, grid: WindowGrid, ndim, weighting, subpixel, window_batch, exclusion, unbias
 ) -> Peaks:
-    overlap = pair_overlap(grid.window, weighting) if unbias else None
+    overlap = unbias_overlap(pair_overlap(grid.window, weighting), unbias)
 
     def peaks_of(wa, wb):  # maps left unnormalised: only the peak values are scaled
         corr, scale = correlate_raw(wa, wb, ndim=ndim, weighting=weighting)
@@ -136,7 +136,7 @@ def _component_first(field, mats):
     return [resample(field[..., c : c + 1], mats)[..., 0] for c in range(field.shape[-1])]
 
 
-def _one_pass(a, b, src, token, prev, prev_grid, grid, order, s: PIVSettings, unbias: bool):
+def _one_pass(a, b, src, token, prev, prev_grid, grid, order, s: PIVSettings, unbias):
     ndim = a.ndim
     predictor_order, smooth, symmetric = s.predictor_order, s.smooth, s.symmetric
     if prev is None:

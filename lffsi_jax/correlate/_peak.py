@@ -112,6 +112,19 @@ def find_peaks(
     )
 
 
+def unbias_overlap(overlap: NumArray, unbias: bool | Bool[ArrayLike, ""]):
+    """The ``overlap`` argument of ``locate_peaks`` under an ``unbias`` switch.
+
+    A Python bool chooses at trace time: the map, or None (two programs). A bool array (traced
+    or not) gives the map where on and ones where off: dividing by 1 is exact, and on unit values
+    the step to the larger corrected neighbour is a no-op (the raw maximum is the largest), so
+    one program serves both settings with the same results as the static choice, bit for bit.
+    """
+    if isinstance(unbias, bool | np.bool_):
+        return np.asarray(overlap, np.float32) if unbias else None
+    return jnp.where(jnp.asarray(unbias, bool), jnp.asarray(overlap, jnp.float32), 1.0)
+
+
 def _is_local_max(corr, ndim: int):
     """Map pixels not below any of their 3^ndim neighbours (outside the map counts as -inf);
     separable 3-px maximum filter, 2 maxima per axis."""

@@ -10,7 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import ArrayLike, Float
+from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax.correlate._fft import WEIGHTINGS
 from lffsi_jax.correlate._peak import SUBPIXEL
@@ -37,14 +37,30 @@ def _passes(name: str, value) -> tuple:
     return out
 
 
+def _switch(value):
+    """None, a Python bool, or (arrays, tracers) a scalar bool array leaf."""
+    if value is None or isinstance(value, bool | np.bool_):
+        return None if value is None else bool(value)
+    if isinstance(value, int | float):
+        return bool(value)
+    value = jnp.asarray(value)
+    if value.shape != () or value.dtype != jnp.bool_:
+        raise ValueError(
+            f"PIV settings: unbias must be a bool or a scalar bool array, got {value.dtype}"
+            f"{list(value.shape)}"
+        )
+    return value
+
+
 class PIVSettings(eqx.Module):
     """Settings of :func:`~lffsi_jax.correlate.piv` (defaults: the paper's Table 2 3D passes).
 
     windows, overlaps: one entry per pass, each an int or an ``ndim`` tuple, px (static).
     median_eps, median_threshold: normalised median test ε (px, > 0) and threshold (> 0), traced.
     order, predictor_order, smooth, symmetric, weighting, subpixel, replace_iter, window_batch,
-    exclusion, unbias: as documented in ``piv`` (static). ``unbias=None``: on for ``piv`` and
-    ``piv2d``, off for ``piv3d``.
+    exclusion: as documented in ``piv`` (static).
+    unbias: as in ``piv``; a bool (static) or a bool array (traced: on and off share one
+    program). ``None``: on for ``piv`` and ``piv2d``, off for ``piv3d``.
     """
 
     median_eps: Float[ArrayLike, ""]
@@ -60,7 +76,7 @@ class PIVSettings(eqx.Module):
     replace_iter: int = eqx.field(static=True)
     window_batch: int | None = eqx.field(static=True)
     exclusion: int = eqx.field(static=True)
-    unbias: bool | None = eqx.field(static=True)
+    unbias: bool | Bool[ArrayLike, ""] | None
 
     def __init__(
         self,
@@ -78,7 +94,7 @@ class PIVSettings(eqx.Module):
         replace_iter: int = 4,
         window_batch: int | None = None,
         exclusion: int = 2,
-        unbias: bool | None = None,
+        unbias: bool | Bool[ArrayLike, "*_s"] | None = None,  # validated, with a message
     ):
         self.windows, self.overlaps = _passes("windows", windows), _passes("overlaps", overlaps)
         if len(self.windows) != len(self.overlaps):
@@ -116,7 +132,7 @@ class PIVSettings(eqx.Module):
         self.weighting, self.subpixel, self.replace_iter = weighting, subpixel, int(replace_iter)
         self.window_batch = None if window_batch is None else int(window_batch)
         self.exclusion = int(exclusion)
-        self.unbias = None if unbias is None else bool(unbias)
+        self.unbias = _switch(unbias)
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(PIVSettings))

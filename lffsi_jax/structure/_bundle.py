@@ -11,7 +11,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import ArrayLike, Float, PRNGKeyArray
+from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 
 from lffsi_jax._types import FloatLike
 from lffsi_jax.calib import DLFC, triangulate
@@ -32,10 +32,16 @@ def _traced(default: FloatLike):
     return eqx.field(default=default, converter=_f32)
 
 
+def _switch(default: bool):
+    """A bool setting held as a bool array leaf: on and off share one compilation."""
+    return eqx.field(default=default, converter=lambda x: jnp.asarray(x, bool))
+
+
 class BundleConfig(eqx.Module):
     """Settings of the surface reconstruction (the object is the config). Ints, strings and
-    tuples (shapes, loop counts, choices) are static; the float thresholds are float32 array
-    leaves, so ``reconstruct`` with another threshold reuses its compilation.
+    tuples (shapes, loop counts, choices) are static; the float thresholds (and ``unbias``) are
+    float32 (bool) array leaves, so ``reconstruct`` with another threshold reuses its
+    compilation.
 
     windows, overlaps: correlation passes, view px, each an int (square) or (rows, cols)
         (paper: (64, 32, 32), (32, 16, 16) on 942×628 views; half that on native 471×313
@@ -54,7 +60,8 @@ class BundleConfig(eqx.Module):
         so Δt·aspect is the disparity in microlens units, proportional to v like Δs to u.
     batch_size: views per chunk (memory).
     focal_resolution: see ``calib.triangulate`` (σ_z term near the focal plane), lenslets.
-    unbias: divide the window-overlap factor out of the peak fits (``measure_disparities``).
+    unbias: divide the window-overlap factor out of the peak fits (``measure_disparities``);
+        traced, so both settings share one program.
     min_texture: the smallest window texture (``Disparities.texture``: smallest structure-tensor
         eigenvalue of the reference window relative to the frame's mean, ~1 typical); windows
         below are dropped (0 disables).
@@ -84,7 +91,7 @@ class BundleConfig(eqx.Module):
     aspect: Float[ArrayLike, ""] = _traced(1.0)
     batch_size: int | None = None
     focal_resolution: Float[ArrayLike, ""] = _traced(0.5)
-    unbias: bool = True
+    unbias: Bool[ArrayLike, ""] = _switch(True)
     min_texture: Float[ArrayLike, ""] = _traced(0.1)
     outlier_threshold: Float[ArrayLike, ""] = _traced(2.0)
     outlier_eps: Float[ArrayLike, ""] = _traced(0.02)

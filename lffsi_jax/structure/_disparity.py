@@ -55,6 +55,7 @@ from lffsi_jax.correlate import (
     pair_overlap,
     piv_stack,
     resample,
+    unbias_overlap,
     warp,
     window_grid,
     window_weights,
@@ -171,7 +172,7 @@ def _final_pass(
         wa, wb = fill_outside(wa, win_in), fill_outside(wb, win_in)
         inside_frac = jnp.mean(win_in, axis=(-2, -1))
     corr = correlate_windows(wa, wb, weighting=weighting)
-    overlap = pair_overlap(grid.window, weighting) if unbias else None
+    overlap = unbias_overlap(pair_overlap(grid.window, weighting), unbias)
     pk = find_peaks(corr, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
     base = disp if at is None else _at(d_px, at)
     return base + pk.shift, pk.snr, pk.strength, pk.valid & (inside_frac >= min_inside)
@@ -188,7 +189,7 @@ def measure_disparities(
     subpixel: str = "gauss9",
     snr_exclusion: int = 4,
     order: int = 3,
-    unbias: bool = True,
+    unbias: bool | Bool[ArrayLike, ""] = True,
     final_passes: int = 1,
     locate: str = "centroid",
     mask_outside: bool = True,
@@ -209,7 +210,8 @@ def measure_disparities(
         snr_exclusion: half-width (px) of the box around the main peak excluded when searching
             the second peak; about the speckle radius in view pixels.
         order: B-spline order of the final pass's deformation (1, 3 or 5).
-        unbias: divide the window-overlap factor out of every peak fit (``correlate.piv``).
+        unbias: divide the window-overlap factor out of every peak fit (``correlate.piv``); a
+            bool chooses the program, a bool array is traced (one program for both).
         final_passes: reference-fixed passes (each re-deforms by the previous result; with
             ``locate="centroid"`` only the last one reads the predictor at the centroids).
         locate: ``"centroid"``: each window's disparities belong to the point seen at its
