@@ -45,6 +45,22 @@ def test_ransac_recovers_slope_with_outliers(slope, n_out, seed):
     assert abs(float(fit.fraction) - inl.sum() / valid.sum()) < 1e-6  # of the usable (valid) views
 
 
+def test_ransac_draw_is_jax_categorical(rng):
+    """The flat Gumbel draw (fast to compile) picks the hypotheses of ``jax.random.categorical``
+    bit for bit, vmapped over windows, with unusable views (-inf) and none usable (all 0)."""
+    from lffsi_jax.structure._ransac import _draw
+
+    logits = np.where(rng.random((40, 12)) < 0.3, -np.inf, 0.0).astype(np.float32)
+    logits[0] = 0.0
+    logits = jnp.asarray(logits)
+    keys = jax.random.split(jax.random.key(3), 40)
+    ours = jax.vmap(lambda k, lg: _draw(k, lg, 32))(keys, logits)
+    ref = jax.vmap(lambda k, lg: jax.random.categorical(k, lg, shape=(32,)))(keys, logits)
+    np.testing.assert_array_equal(np.asarray(ours), np.asarray(ref))
+    assert np.all(np.take_along_axis(np.asarray(logits), np.asarray(ours), 1) == 0)  # usable
+    assert len(np.unique(np.asarray(ours)[0])) > 6  # spread over the views, not one index
+
+
 def test_ransac_flags_empty_and_nan():
     d = jnp.full((80, 2), jnp.nan)
     fit = ransac_slope(d, UV, jnp.ones(80, bool), jax.random.key(0))

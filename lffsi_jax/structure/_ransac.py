@@ -52,6 +52,15 @@ def _residual(d, b, m):
 
 
 @eqx.filter_jit
+def _draw(key: PRNGKeyArray, logits: Float[ArrayLike, " k"], n: int):
+    """``jax.random.categorical(key, logits, shape=(n,))`` bit for bit (argmax of Gumbel noise
+    plus the logits), with the noise drawn as one flat vector: vmapped over windows, the 2-D
+    draw compiles ~8× slower on XLA CPU (4.0 vs 0.5 s of CPU at 32 × 12), the same bits."""
+    k = logits.shape[0]
+    u = jax.random.uniform(key, (n * k,), minval=jnp.finfo(jnp.float32).tiny, maxval=1.0)
+    return jnp.argmax(-jnp.log(-jnp.log(u.reshape(n, k))) + logits[None, :], axis=-1)
+
+
 def ransac_slope(
     d: Float[ArrayLike, "k 2"],
     b: Float[ArrayLike, "k 2"],
@@ -82,7 +91,7 @@ def ransac_slope(
     logits = jnp.where(usable, 0.0, -jnp.inf)
     # all views unusable: draw uniformly (the fit is flagged below)
     logits = jnp.where(jnp.any(usable), logits, 0.0)
-    picks = jax.random.categorical(key, logits, shape=(n_hypotheses,))
+    picks = _draw(key, logits, n_hypotheses)
     bb = jnp.sum(b * b, -1)
     slopes = jnp.sum(d[picks] * b[picks], -1) / jnp.where(bb[picks] > 0, bb[picks], 1.0)
 
