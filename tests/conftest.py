@@ -83,7 +83,7 @@ def pytest_sessionfinish(session, exitstatus):
 # most tests first, which put the one-test GPU dry run and the two-test one-road module last).
 _SECONDS = {
     "test_pipeline_run.py": 160,
-    "test_structure_bundle.py": 110,
+    "test_structure_bundle.py": 95,
     "test_from_python.py": 85,
     "test_surface_one_road.py": 75,
     "test_flow_raw.py": 60,
@@ -97,6 +97,7 @@ _SECONDS = {
     "test_gpu_dry_run.py": 35,
     "test_flow_hex.py": 33,
     "test_structure_traces.py": 30,
+    "test_correlate_unbias.py": 20,
     "test_structure_hex_windows.py": 30,
     "test_flow_mart.py": 29,
     "test_track_fit.py": 25,
