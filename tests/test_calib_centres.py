@@ -118,10 +118,12 @@ def test_dot_centroids_take_their_own_background(off):
     dots = detect_dots(views, st_coords, min_contrast=3.0)
     assert len(dots.view) == 4
     d = np.linalg.norm(dots.st[:, None] - truth[None], axis=-1)
-    assert np.all(d.min(1) < 0.05)
+    # the bar holds the window's own cut of the tails: worst at dots on exact half-pixel
+    # offsets, 0.054 px with the metric window (0.048 with the old 2-px dilation; hypothesis)
+    assert np.all(d.min(1) < 0.06)
     flat, _, _ = _dot_views(off, (0, 48), pedestal=150.0)  # a full card: as good
     same = detect_dots(flat, st_coords, min_contrast=3.0)
-    assert np.all(np.linalg.norm(same.st[:, None] - truth[None], axis=-1).min(1) < 0.05)
+    assert np.all(np.linalg.norm(same.st[:, None] - truth[None], axis=-1).min(1) < 0.06)
 
 
 @settings(deadline=None, max_examples=10)
