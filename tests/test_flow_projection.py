@@ -157,9 +157,19 @@ def test_dlfc_adapter_pointwise_and_batched():
 
 
 def test_nonaffine_calibration_is_rejected():
-    fn = lambda p, uv: jnp.stack([16 + 3 * p[0] + 0.5 * p[0] ** 2, 12 + 3 * p[1] + 0.1 * uv[1]])  # noqa: E731
-    with pytest.raises(ValueError, match="not affine per depth slice"):
+    # a bend that changes with depth: no warp of the views (shared by all slices) removes it
+    fn = lambda p, uv: jnp.stack(  # noqa: E731
+        [16 + 3 * p[0] + 0.5 * p[0] ** 2 * p[2], 12 + 3 * p[1] + 0.1 * uv[1]]
+    )
+    with pytest.raises(ValueError, match=r"not affine per depth slice.*after a cubic warp"):
         fit_geometry(CallableProjector(fn, pointwise=True), GRID, UV, (24, 32))
+    # a depth-independent bend is a warp of the views: rectified (tests/test_flow_rectify.py)
+    bend = lambda p, uv: jnp.stack([16 + 3 * p[0] + 0.5 * p[0] ** 2, 12 + 3 * p[1] + 0.1 * uv[1]])  # noqa: E731
+    proj = CallableProjector(bend, pointwise=True)
+    with pytest.raises(ValueError, match="linear part: largest deviation"):
+        fit_geometry(proj, GRID, UV, (24, 32), rectify=False)
+    geo = fit_geometry(proj, GRID, UV, (24, 32))
+    assert geo.warp is not None and float(geo.residual) < 1e-3
 
 
 def test_volume_outside_field_of_view_is_rejected():

@@ -28,6 +28,7 @@ from lffsi_jax.flow._reconstruct import (
     reconstruct_volume,
     view_resample,
 )
+from lffsi_jax.flow._rectify import ViewWarp, rectify_views
 from lffsi_jax.flow._series import FlowSeries
 from lffsi_jax.flow._views import blur_views, chief_ray, particle_views, surface_views
 from lffsi_jax.flow._volume import VolumeGrid
@@ -43,6 +44,7 @@ __all__ = [
     "RayProjector",
     "VectorField",
     "ViewGeometry",
+    "ViewWarp",
     "VolumeGrid",
     "back_project",
     "background",
@@ -66,6 +68,7 @@ __all__ = [
     "raw_views",
     "reconstruct_pairs",
     "reconstruct_volume",
+    "rectify_views",
     "surface_views",
     "to_physical",
     "uniform_init",

@@ -8,9 +8,10 @@ calibration polynomial such as DLFC (``CallableProjector`` around any ``(xyz, uv
 factors it as ``[s, t]_k = L_z @ [i, j] + o_{k,z}``: a linear map per slice shared by all
 views (magnification, rotation) plus a per-view, per-slice offset (disparity). For the
 paraxial ray model this is exact; for a polynomial calibration the largest deviation is
-measured and must stay under ``tol`` px. The factorisation is what makes projection cheap:
-the voxels of a slice are splatted once onto a view-aligned grid and every view is a subpixel
-shift of it (see ``_project.py``).
+measured and must stay under ``tol`` px, after a smooth per-view warp when the affine map
+alone does not (main-lens distortion: ``_rectify.py``). The factorisation is what makes
+projection cheap: the voxels of a slice are splatted once onto a view-aligned grid and every
+view is a subpixel shift of it (see ``_project.py``).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._types import FloatLike, NumArray
+from lffsi_jax.flow._rectify import ViewWarp, fit_warp
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.optics import Camera, project
 
@@ -77,6 +79,8 @@ class ViewGeometry(eqx.Module):
     taps: ``(along s, along t)`` most voxels depositing on one footprint pixel per axis
         (``⌊2/|L_z|⌋ + 2`` over the slices) for the separable splat, or None (scatter); static.
         Set by ``fit_geometry``; rebuild the geometry when ``linear`` changes.
+    warp: the views' smooth warp when the lines of sight are affine only after it
+        (``_rectify.py``: MART runs on ``rectify_views(views, warp)``), else None.
     canvas_box: ``(t0, t1, s0, s1)`` part of the projection canvas the footprints reach at these
         disparities (``_project.canvas_box``; None: the whole canvas); static.
     """
@@ -92,6 +96,7 @@ class ViewGeometry(eqx.Module):
     separable: bool = eqx.field(static=True, default=False)
     taps: tuple[int, int] | None = eqx.field(static=True, default=None)
     canvas_box: tuple[int, int, int, int] | None = eqx.field(static=True, default=None)
+    warp: ViewWarp | None = None
 
     @property
     def n_views(self) -> int:
@@ -140,6 +145,7 @@ def fit_geometry(
     tol: FloatLike = 0.05,
     max_uncovered: FloatLike = 0.05,
     resample: int = 1,
+    rectify: bool = True,
 ) -> ViewGeometry:
     """Sample ``projector`` over ``grid`` for the perspectives ``uv`` and factor it.
 
@@ -151,6 +157,9 @@ def fit_geometry(
         resample=r)`` (r = 2 by default for a hexagonal lattice) hold lenslet coordinate
         ``(s, t)`` at view pixel ``(column, row) = (r·s, t)``; the projector's ``(s, t)`` is
         scaled accordingly.
+    rectify: when the affine factorisation deviates more than ``tol``, fit a cubic warp of each
+        view shared by all slices (``_rectify.fit_warp``, main-lens distortion) and keep the
+        geometry if what is left is under ``tol``.
     """
     if int(resample) != resample or resample < 1:
         raise ValueError(
@@ -158,37 +167,21 @@ def fit_geometry(
             f"got {resample}"
         )
     uv = np.asarray(uv, dtype=np.float32).reshape(-1, 2)
-    nz, ny, nx = grid.shape
+    _, ny, nx = grid.shape
     n_t, n_s = (int(v) for v in view_shape)
-    ij = _sample_ij(nx, ny)
-
-    pts = np.concatenate(
-        [
-            np.broadcast_to(ij, (nz, *ij.shape)),
-            np.broadcast_to(np.arange(nz)[:, None, None], (nz, ij.shape[0], 1)),
-        ],
-        axis=-1,
-    ).reshape(-1, 3)
-    xyz = grid.index_to_world(jnp.asarray(pts, jnp.float32))
-    st = jax.jit(jax.vmap(lambda u: projector(xyz, u)))(jnp.asarray(uv))
-    st = np.asarray(st, dtype=np.float64).reshape(len(uv), nz, ij.shape[0], 2) * np.array(
-        [resample, 1.0]
-    )
-    if not np.all(np.isfinite(st)):
-        raise ValueError(
-            "the projector returned non-finite (s, t) for part of the volume: the "
-            "calibration does not cover the requested volume"
-        )
-    design = np.concatenate([ij, np.ones((ij.shape[0], 1))], axis=1)  # (m, 3)
-    coef = np.einsum("pm,kzmc->kzpc", np.linalg.pinv(design), st)  # (K, nz, 3, 2)
-    lin = coef[:, :, :2, :].mean(axis=0).transpose(0, 2, 1)  # (nz, 2, 2): [s,t] = lin @ [i,j]
-    base = np.einsum("zcd,md->zmc", lin, ij)  # (nz, m, 2)
-    off = (st - base[None]).mean(axis=2)  # (K, nz, 2)
-    residual = float(np.max(np.abs(st - base[None] - off[:, :, None, :])))
+    ij, st = _samples(projector, grid, uv, resample, 5)
+    lin, off, residual = _factor(st, ij)
+    warp = None
+    if residual > tol and rectify:
+        ij, st = _samples(projector, grid, uv, resample, 9)
+        target, warp, left = fit_warp(st, lambda x: _predict(*_factor(x, ij)[:2], ij))
+        lin, off, _ = _factor(target, ij)
+        residual, affine = left, residual
     if residual > tol:
+        what = "" if warp is None else f" after a cubic warp of each view (affine: {affine:.3f})"
         raise ValueError(
             f"the projector is not affine per depth slice with a view-independent linear "
-            f"part: largest deviation {residual:.3f} px > tol={tol} px; use smaller "
+            f"part{what}: largest deviation {residual:.3f} px > tol={tol} px; use smaller "
             "volumes/voxel slabs or raise tol"
         )
     corners = np.array([[0, 0], [nx - 1, 0], [0, ny - 1], [nx - 1, ny - 1]], float)
@@ -221,7 +214,47 @@ def fit_geometry(
         separable,
         taps,
         box,
+        warp,
     )
+
+
+def _samples(projector, grid: VolumeGrid, uv: NumArray, resample: int, n: int):
+    """Lateral sample indices ``ij (m, 2)`` (an ``n × n`` grid per slice) and the projector's
+    view-pixel positions ``st (K, nz, m, 2)`` of them in every slice, raising when non-finite."""
+    nz, ny, nx = grid.shape
+    ij = _sample_ij(nx, ny, n)
+    pts = np.concatenate(
+        [
+            np.broadcast_to(ij, (nz, *ij.shape)),
+            np.broadcast_to(np.arange(nz)[:, None, None], (nz, ij.shape[0], 1)),
+        ],
+        axis=-1,
+    ).reshape(-1, 3)
+    xyz = grid.index_to_world(jnp.asarray(pts, jnp.float32))
+    st = jax.jit(jax.vmap(lambda u: projector(xyz, u)))(jnp.asarray(uv))
+    st = np.asarray(st, dtype=np.float64).reshape(len(uv), nz, ij.shape[0], 2) * np.array(
+        [resample, 1.0]
+    )
+    if not np.all(np.isfinite(st)):
+        raise ValueError(
+            "the projector returned non-finite (s, t) for part of the volume: the "
+            "calibration does not cover the requested volume"
+        )
+    return ij, st
+
+
+def _factor(st: NumArray, ij: NumArray) -> tuple[NumArray, NumArray, float]:
+    """``st (K, nz, m, 2)`` ≈ ``lin_z @ ij + off_{k,z}``: ``lin (nz, 2, 2)``, ``off (K, nz, 2)``
+    and the largest deviation, px."""
+    design = np.concatenate([ij, np.ones((ij.shape[0], 1))], axis=1)  # (m, 3)
+    coef = np.einsum("pm,kzmc->kzpc", np.linalg.pinv(design), st)  # (K, nz, 3, 2)
+    lin = coef[:, :, :2, :].mean(axis=0).transpose(0, 2, 1)  # (nz, 2, 2): [s,t] = lin @ [i,j]
+    off = (st - np.einsum("zcd,md->zmc", lin, ij)[None]).mean(axis=2)  # (K, nz, 2)
+    return lin, off, float(np.max(np.abs(st - _predict(lin, off, ij))))
+
+
+def _predict(lin: NumArray, off: NumArray, ij: NumArray) -> NumArray:
+    return np.einsum("zcd,md->zmc", lin, ij)[None] + off[:, :, None, :]
 
 
 def coverage(geom: ViewGeometry, n: int = 24) -> np.ndarray:
