@@ -6,12 +6,14 @@ import jax
 import numpy as np
 
 from lffsi_jax._types import NumArray
+from lffsi_jax.io.stacks import ArrayStack
 from lffsi_jax.separate._result import POD
 from lffsi_jax.separate._rsvd import rsvd
 from lffsi_jax.separate._snapshots import snapshots
 
 METHODS = ("auto", "snapshots", "rsvd")
 DEFAULT_MAX_MODES = 40  # modes computed by rSVD when the mode count is chosen automatically
+HOST_STREAM_BYTES = 256 * 2**20  # NumPy stacks whose float32 copy is larger stream in blocks
 
 
 def choose_method(
@@ -62,9 +64,28 @@ def pod(
 ) -> POD:
     """POD of frames ``x`` ``(n_frames, ...)`` (raw frames, perspective-view stacks: any trailing
     shape is flattened to pixels). ``rank=None``: all modes with snapshots, ``DEFAULT_MAX_MODES``
-    with rSVD. ``method="auto"`` picks by FLOPs (:func:`choose_method`); ``rsvd`` needs ``key``."""
+    with rSVD. ``method="auto"`` picks by FLOPs (:func:`choose_method`); ``rsvd`` needs ``key``.
+
+    A NumPy (or memory-mapped) stack whose float32 copy exceeds ``HOST_STREAM_BYTES`` is not
+    copied to the device: the same passes read it in pixel blocks (:func:`pod_stream`), so the
+    memory held is a few blocks (``rank`` < n_frames there)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    n = x.shape[0] if x.ndim else 0
+    big = isinstance(x, np.ndarray) and x.ndim >= 2 and 4 * x.size > HOST_STREAM_BYTES
+    if big and (rank or 0) < n:
+        from lffsi_jax.separate._stream import pod_stream  # here: _stream imports this module
+
+        stack = ArrayStack(x.reshape(n, 1, -1), name="stack")
+        return pod_stream(
+            stack,
+            rank=rank,
+            method=method,
+            key=key,
+            oversample=oversample,
+            power_iters=power_iters,
+            progress=False,
+        )
     if check:
         check_frames(np.asarray(x))
     n = x.shape[0]
