@@ -177,6 +177,19 @@ def test_cli_end_to_end(dataset, tmp_path, capsys):
     )
 
 
+def test_cli_order_auto_reports_the_held_out_rms(dataset, tmp_path, capsys):
+    import json
+
+    out = tmp_path / "cal.npz"
+    assert _cli(dataset, dataset / "target.toml", out, "--order", "auto") == 0
+    text = capsys.readouterr().out
+    assert "order auto, held-out RMS of the dots: order 3" in text
+    doc = json.loads((tmp_path / "cal.report/report.json").read_text())
+    cv = {int(k): v for k, v in doc["dlfc"]["held_out_rms_by_order"].items()}
+    assert set(cv) == {3, 4} and all(0 < e < 0.06 for e in cv.values())
+    assert load_calibration(out).dlfc.order == min(cv, key=cv.get)  # the lower held-out RMS
+
+
 def test_cli_bad_inputs(dataset, tmp_path, capsys):
     doc = {
         "target": {"kind": "dot_grid", "pitch_mm": 1.0},

@@ -18,6 +18,7 @@ from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.calib._centres import PER_LENS_PX, lens_offset_px, per_lens_grid
 from lffsi_jax.calib._diagnose import failure_message, first_reason
 from lffsi_jax.calib._dlfc import IllConditionedFit, default_z_order, fit_dlfc
+from lffsi_jax.calib._order import choose_order
 from lffsi_jax.calib._pipeline import (
     Correspondences,
     axis_shift,
@@ -42,7 +43,7 @@ def calibrate(
     camera: Camera,
     *,
     dark: NumArray | None = None,
-    order: int = 3,
+    order: int | str = 3,
     z_order: int | None = None,
     uv_radius: FloatLike | None = None,
     name: str = "white image",
@@ -57,7 +58,9 @@ def calibrate(
             position of ``target`` (``load_target``), in its order. camera: the nominal camera
             (lattice kind, magnification sign, parallax of the axis). dark: (H, W) dark image
             subtracted from every image. order, z_order: DLFC degrees (z_order None:
-            ``default_z_order`` of the usable depths). uv_radius: perspectives with
+            ``default_z_order`` of the usable depths); ``order="auto"``: 3 or 4, whichever
+            predicts held-out dots better (``_order.choose_order``; a distorting main lens
+            needs 4). uv_radius: perspectives with
             u² + v² ≤ R² px (default min(5, 0.4 × microimage pitch)). name: the white image's
             name in messages. min_dots: fewest dots a view must show. view_kernel: how the
             target views are sampled (``lightfield.KERNELS``; stored in the calibration, which
@@ -76,6 +79,10 @@ def calibrate(
     """
     if view_kernel not in KERNELS:
         raise CalibrationError(f"view_kernel must be one of {tuple(KERNELS)}, got {view_kernel!r}")
+    auto = order == "auto"
+    if not auto and not isinstance(order, int):
+        raise CalibrationError(f"order must be an int (3 or 4) or 'auto', got {order!r}")
+    order = 3 if auto else order
     if centres not in CENTRES:
         raise CalibrationError(f"centres must be one of {CENTRES}, got {centres!r}")
     white = _image(white, name)
@@ -140,7 +147,19 @@ def calibrate(
     if not fits:
         raise first_error
     tried = tuple((r.centres, float(r.report.rms)) for r in fits)
-    return min(fits, key=lambda r: r.report.rms)._replace(tried=tried)
+    best = min(fits, key=lambda r: r.report.rms)._replace(tried=tried)
+    return _auto_order(best, target, z_order) if auto else best
+
+
+def _auto_order(result: CalibrationResult, target: Target, z_order) -> CalibrationResult:
+    """``result`` refitted at the order of the lower held-out RMS over its inlier dots."""
+    keep, c, aspect = ~result.outliers, result.correspondences, result.report.aspect
+    order, zo, table = choose_order(
+        c.xyz[keep], c.uv[keep], c.st[keep], aspect=aspect, z_order=z_order
+    )
+    if (order, zo) != (result.order, result.z_order):
+        result = _fit(result._replace(order=order, z_order=zo), target, aspect)
+    return result._replace(order_cv=table)
 
 
 def _measure(grid, partial, white, dark, images, target, camera, min_dots, z_order):

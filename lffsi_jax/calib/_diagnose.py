@@ -125,6 +125,7 @@ def result_json(r) -> dict:
             "max_error": rep.max_error,
             "points": int(inl.sum()),
             "outliers": int(r.outliers.sum()),
+            "held_out_rms_by_order": {str(o): _num(e) for o, e in r.order_cv},
         },
         "depths": out_depths,
     }

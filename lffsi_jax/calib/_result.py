@@ -37,7 +37,8 @@ class CalibrationResult(NamedTuple):
         aperture_radius_px: how the views were sampled. centres: ``"lattice"`` or ``"per
         lens"``, the microimage centres decoded with; lens_offset_px: RMS per axis of the
         measured centres about the lattice model (``_centres``); tried: (centres, RMS) of each
-        set of centres fitted.
+        set of centres fitted; order_cv: ((order, held-out RMS), ...) when the order was
+        chosen (``order="auto"``), else ().
     """
 
     grid: object
@@ -56,6 +57,7 @@ class CalibrationResult(NamedTuple):
     centres: str = "lattice"
     lens_offset_px: float = 0.0
     tried: tuple = ()
+    order_cv: tuple = ()
 
     def calibration(self, camera_toml: str = "", provenance: dict | None = None):
         """The result as the stages use it: the :class:`Calibration` that ``save_calibration``
@@ -106,6 +108,12 @@ class CalibrationResult(NamedTuple):
                 "RMS with "
                 + ", ".join(f"{c} centres {e:.4f}" for c, e in self.tried)
                 + f"; used {self.centres}"
+            )
+        if self.order_cv:
+            lines.append(
+                "order auto, held-out RMS of the dots: "
+                + ", ".join(f"order {o} {e:.4f}" for o, e in self.order_cv)
+                + f"; used {self.order}"
             )
         if self.outliers.any():
             lines.append(f"{int(self.outliers.sum())} outlier correspondences left out of the fit")

@@ -8,6 +8,11 @@ from pathlib import Path
 CENTRES = ("auto", "lattice", "per-lens")  # → calib.calibrate(centres="auto"|"lattice"|"per lens")
 
 
+def order(text: str) -> int | str:
+    """``--order`` value: an int, or ``auto``."""
+    return text if text == "auto" else int(text)
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "calibrate",
@@ -28,7 +33,12 @@ def add_parser(sub) -> None:
     p.add_argument("--camera", type=Path, required=True, help="camera.toml")
     p.add_argument("--out", type=Path, required=True, help="calibration file to write (.npz)")
     p.add_argument(
-        "--order", type=int, choices=(3, 4), default=3, help="DLFC polynomial order (default 3)"
+        "--order",
+        type=order,
+        choices=(3, 4, "auto"),
+        default=3,
+        help="DLFC polynomial order (default 3); auto: 3 or 4, whichever predicts held-out dots "
+        "better (a distorting main lens needs 4)",
     )
     p.add_argument(
         "--z-order",
