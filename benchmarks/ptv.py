@@ -3,7 +3,7 @@ vortex ring (``studies.StudyConfig``: 120² lenslets, 81 views, 0.15 mm voxels; 
 advected through ``--frames`` frames, no structure).
 
     python benchmarks/ptv.py [--small] [--frames 8] [--cluster 4] [--outlier-sigma 4]
-        [--max-sigma-ratio 2] [--search 48] [--no-shake] [--keep DIR | --reuse DIR]
+        [--max-sigma-ratio 2] [--split] [--search 48] [--no-shake] [--keep DIR | --reuse DIR]
 
 ``--keep DIR`` stores the PTV particles and tracks; ``--reuse DIR`` relinks the stored
 particles with the current linking and bins instead of fitting again (the MART + PIV rows are
@@ -93,6 +93,11 @@ def main():
         type=float,
         default=1.5,
         help="drop fits brighter than this × the frame's median (merged pairs; 0: off)",
+    )
+    ap.add_argument(
+        "--split",
+        action="store_true",
+        help="split a fit the cull flags into two particles where the views show two",
     )
     ap.add_argument(
         "--search", type=int, default=0, help="depth-search samples before the fit (0: none)"
@@ -206,6 +211,7 @@ def main():
                 cluster=args.cluster,
                 search_samples=args.search,
                 max_intensity_ratio=args.max_intensity_ratio,
+                split=args.split,
             ),
             shake=not args.no_shake,
             link=track.TrackSettings(

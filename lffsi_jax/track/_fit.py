@@ -120,12 +120,16 @@ def _fit_group(q, idx, views, uv, projector, scales, settings, resample, dup, se
     return q.at[idx].set(new, mode="drop")
 
 
-def _finish(q, views, uv, projector, scales, settings: LocateSettings, resample, dup, many):
+def _finish(
+    q, views, uv, projector, scales, settings: LocateSettings, resample, dup, many, cull=True
+):
     """Covariance, residual and support of the particles at their final parameters (the members
     of the clusters ``many (C, G, M)``, or None: their block of the joint covariance);
-    duplicates (``dup``, and those that converged onto a brighter particle) are invalid."""
+    duplicates (``dup``, and with ``cull`` those that converged onto a brighter particle) are
+    invalid."""
     st, total = scene(q, views, uv, projector, settings, resample)
-    dup = dup | duplicates(st, q[:, 3])
+    if cull:
+        dup = dup | duplicates(st, q[:, 3])
     vmax = jnp.max(views, axis=(1, 2))
     need = settings.views_needed(views.shape[0])
     lo, hi = settings.sigma_bounds()

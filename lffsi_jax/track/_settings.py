@@ -58,6 +58,9 @@ class LocateSettings(eqx.Module):
         (two overlapping particles fitted as one carry twice the light, at an in-between
         depth; 1.5: midway between one and two), ≥ 0 (traced; 0: off, the default here;
         ``tracking_settings`` and ``[tracking]`` default to ``MERGED`` = 1.5).
+    split: a fit that cull flags becomes two particles when a joint fit of two halves passes
+        an F-test against it and both halves look like one particle (``_split.py``); else it
+        is dropped (static; False: always dropped).
     """
 
     threshold: Float[ArrayLike, ""]
@@ -76,6 +79,7 @@ class LocateSettings(eqx.Module):
     covariance: str = eqx.field(static=True)
     search_samples: int = eqx.field(static=True)
     cluster: int = eqx.field(static=True)
+    split: bool = eqx.field(static=True)
 
     def __init__(
         self,
@@ -96,6 +100,7 @@ class LocateSettings(eqx.Module):
         cluster: int = CLUSTER,
         cluster_px=None,
         max_intensity_ratio=0.0,
+        split: bool = False,
     ):
         check("threshold", threshold, lambda v: 0 < v < 1, "in (0, 1)", OWNER)
         check("sigma_px", sigma_px, lambda v: v > 0, "> 0 lenslets", OWNER)
@@ -129,6 +134,9 @@ class LocateSettings(eqx.Module):
         if not isinstance(pixel_area, (bool, np.bool_)):
             raise ValueError(f"{OWNER}: pixel_area must be True or False, got {pixel_area!r}")
         self.pixel_area = bool(pixel_area)
+        if not isinstance(split, (bool, np.bool_)):
+            raise ValueError(f"{OWNER}: split must be True or False, got {split!r}")
+        self.split = bool(split)
         if covariance not in COVARIANCES:
             raise ValueError(
                 f"{OWNER}: covariance must be one of {COVARIANCES}, got {covariance!r}"

@@ -20,6 +20,7 @@ from lffsi_jax.track._fit import refine_particles
 from lffsi_jax.track._model import scene
 from lffsi_jax.track._particles import ParticleFit
 from lffsi_jax.track._settings import LocateSettings
+from lffsi_jax.track._split import split_merged
 
 
 def take(fit: ParticleFit, keep: NumArray) -> ParticleFit:
@@ -113,7 +114,8 @@ def shake_frame(
             (Shake-The-Box); False: in the frame's own volume, fitted apart from the known.
 
     Fits brighter than ``settings.max_intensity_ratio`` × the frame's median are dropped
-    (:func:`unmerged`).
+    (:func:`unmerged`), or with ``settings.split`` split into two particles where the views
+    show two (``_split.split_merged``; the halves follow the other rows).
     """
     kept = _particles(
         views,
@@ -130,7 +132,21 @@ def shake_frame(
         joint,
         resample,
     )
-    return take(kept, unmerged(kept.intensity, settings.max_intensity_ratio))
+    keep = unmerged(kept.intensity, settings.max_intensity_ratio)
+    if not settings.split or keep.all() or not keep.any():
+        return take(kept, keep)
+    ref = float(np.median(np.asarray(kept.intensity)[keep]))
+    halves, _ = split_merged(
+        views,
+        uv,
+        projector,
+        kept,
+        np.flatnonzero(~keep),
+        settings,
+        reference=ref,
+        resample=resample,
+    )
+    return join(take(kept, keep), take(halves, inside(np.asarray(halves.xyz, float))))
 
 
 def _particles(
