@@ -261,3 +261,38 @@ def test_tracks_sit_beside_the_piv_field_in_results(case, perfect_fit):
         add_tracks(ds.assign_coords(x=b.x + 0.5), res.tracks, b)
     with pytest.raises(ValueError, match="frame pairs"):
         add_tracks(ds.isel(pair=slice(0, 2)), res.tracks, b)
+
+
+def test_cli_track_fit_link_and_bin_flags(case, capsys, tmp_path):
+    """The ``[tracking]`` keys that were config-only reach the settings through their flags
+    (extend only: the old flags unchanged); defaults are the library's; a bad value names its
+    flag."""
+    import argparse
+
+    from lffsi_jax.cli import track as cli
+    from lffsi_jax.track import TrackSettings
+
+    parser = argparse.ArgumentParser()
+    cli.add_parser(parser.add_subparsers())
+    base = ["track", "v.npy", "--camera", "c.toml", "--out", "o"]
+    vol = dict(raw=False, n_views=len(UV), volume_mm=(-1, 1, -1, 1, -1, 1), voxel_mm=0.1)
+    lib = _settings()
+    s = cli._build(parser.parse_args(base))(CAM, **vol)
+    assert s.shake and s.locate.split and float(s.locate.max_intensity_ratio) == 1.5
+    assert s.shake == lib.shake and s.locate.split == lib.locate.split
+    for key in cli.TRACK_FLAGS:
+        assert getattr(s.link, key) == getattr(TrackSettings(), key), key
+    flags = ["--no-shake", "--max-intensity-ratio", "2.5", "--no-split", "--outlier-sigma", "3"]
+    flags += ["--max-sigma-ratio", "2", "--bin-weights", "inverse_variance"]
+    flags += ["--bin-statistic", "median", "--max-chi2", "6", "--search-radius", "0.2"]
+    s = cli._build(parser.parse_args([*base, *flags]))(CAM, **vol)
+    assert not s.shake and not s.locate.split and float(s.locate.max_intensity_ratio) == 2.5
+    ls = s.link
+    assert (ls.outlier_sigma, ls.max_sigma_ratio, ls.max_chi2) == (3.0, 2.0, 6.0)
+    assert ls.bin_weights == "inverse_variance" and ls.bin_statistic == "median"
+    assert ls.search_radius_mm == 0.2 and not s.locate.pixel_area  # given views: point model
+    d, _, _ = case
+    cam = ["--camera", str(d / "camera.toml"), "--out", str(tmp_path / "o")]
+    for flag, value in (("--max-intensity-ratio", "-1"), ("--max-chi2", "-2")):
+        assert main(["track", str(d / "views.npy"), *cam, *ARGS, flag, value]) == 1
+        assert flag in capsys.readouterr().err

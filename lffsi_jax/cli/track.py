@@ -29,7 +29,14 @@ TRACK_FLAGS = {
     "max_gap": "max_gap",
     "min_length": "min_length",
     "fit_frames": "fit_frames",
+    "outlier_sigma": "outlier_sigma",
+    "max_sigma_ratio": "max_sigma_ratio",
+    "bin_weights": "bin_weights",
+    "bin_statistic": "bin_statistic",
+    "max_chi2": "max_chi2",
 }
+# track.LocateSettings field → argument
+LOCATE_FLAGS = {"max_intensity_ratio": "max_intensity_ratio", "split": "split"}
 
 
 def add_parser(sub) -> None:
@@ -77,6 +84,54 @@ def add_parser(sub) -> None:
         "--min-length", type=int, default=None, help="shorter tracks: ghosts (default 4 frames)"
     )
     p.add_argument(
+        "--shake",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="new particles from the views less the known ones, fitted with them (default on)",
+    )
+    p.add_argument(
+        "--max-intensity-ratio",
+        type=float,
+        default=None,
+        help="flag fits brighter than this × the frame's median, merged pairs (default 1.5)",
+    )
+    p.add_argument(
+        "--split",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="split a flagged fit in two where the views show two, else drop it (default on)",
+    )
+    p.add_argument(
+        "--outlier-sigma",
+        type=float,
+        default=None,
+        help="drop track points this many σ off their track's polynomial (default 0: off)",
+    )
+    p.add_argument(
+        "--max-sigma-ratio",
+        type=float,
+        default=None,
+        help="link no fit whose 1σ exceeds this × its frame's median (default 0: off)",
+    )
+    p.add_argument(
+        "--bin-weights",
+        choices=("equal", "inverse_variance"),
+        default=None,
+        help="weights of the track points in a bin (default equal)",
+    )
+    p.add_argument(
+        "--bin-statistic",
+        choices=("mean", "median"),
+        default=None,
+        help="a bin's value of its track points (default mean)",
+    )
+    p.add_argument(
+        "--max-chi2",
+        type=float,
+        default=None,
+        help="bin no track whose χ² exceeds this × the median track's (default 0: off)",
+    )
+    p.add_argument(
         "--predictor",
         choices=("tracks", "piv"),
         default="tracks",
@@ -85,30 +140,50 @@ def add_parser(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _given(args, flags: dict) -> dict:
+    return {k: getattr(args, d) for k, d in flags.items() if getattr(args, d) is not None}
+
+
+def _flagged(err: ValueError, flags: dict) -> ValueError:
+    """``err`` with the library's setting names turned into the flags ``flags`` name."""
+    msg = str(err).split(" (got ")[0]
+    for key, dest in flags.items():
+        msg = msg.replace(key, "--" + dest.replace("_", "-"))
+    return ValueError(msg)
+
+
 def _link_settings(args):
     from lffsi_jax.track import TrackSettings
 
-    given = {k: getattr(args, d) for k, d in TRACK_FLAGS.items() if getattr(args, d) is not None}
     try:
-        return TrackSettings(**given)
+        return TrackSettings(**_given(args, TRACK_FLAGS))
     except ValueError as err:
-        msg = str(err).split(" (got ")[0]
-        for key, dest in TRACK_FLAGS.items():
-            msg = msg.replace(key, "--" + dest.replace("_", "-"))
-        raise ValueError(msg) from None
+        raise _flagged(err, TRACK_FLAGS) from None
+
+
+def _build(args):
+    """``track.tracking_settings`` with the linking, Shake-The-Box and fit flags."""
+    from lffsi_jax.track import tracking_settings
+
+    link, fit = _link_settings(args), _given(args, LOCATE_FLAGS)
+
+    def build(los, **kw):
+        try:
+            return tracking_settings(los, link=link, shake=args.shake, locate_overrides=fit, **kw)
+        except ValueError as err:
+            raise _flagged(err, LOCATE_FLAGS) from None
+
+    return build
 
 
 def run(args: argparse.Namespace) -> int:
-    import functools
-
     from tqdm import tqdm
 
     import lffsi_jax.flow as flow
     from lffsi_jax.io.tracks import write_tracks
-    from lffsi_jax.track import reconstruct_tracks, tracking_settings
+    from lffsi_jax.track import reconstruct_tracks
 
-    build = functools.partial(tracking_settings, link=_link_settings(args))
-    settings, views_of, n, uv, los = particle_inputs(args, build, lambda s: s.flow)
+    settings, views_of, n, uv, los = particle_inputs(args, _build(args), lambda s: s.flow)
     bar = lambda desc: lambda it: tqdm(it, desc=desc, disable=args.quiet)  # noqa: E731
     series = None
     if args.predictor == "piv":

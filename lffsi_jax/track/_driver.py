@@ -30,7 +30,7 @@ from lffsi_jax.flow import (
 from lffsi_jax.optics import Camera
 from lffsi_jax.track._bin import TrackBins, bin_tracks
 from lffsi_jax.track._link import Linker, TrackSettings, field_predictor
-from lffsi_jax.track._settings import MERGED, LocateSettings
+from lffsi_jax.track._settings import MERGED, SPLIT, LocateSettings
 from lffsi_jax.track._shake import shake_frame
 from lffsi_jax.track._tracks import Tracks
 
@@ -56,19 +56,26 @@ def tracking_settings(
     locate=None,
     link: TrackSettings | None = None,
     shake: bool = True,
+    locate_overrides: dict | None = None,
     **flow_overrides,
 ) -> TrackingSettings:
     """:class:`TrackingSettings` with the flow part from ``flow.flow_settings`` (the same
     defaults and checks as ``lffsi flow``) and the defaults of the fit and the linking; the fit
     of views decoded from raw frames (``raw``) models each view pixel as one lenslet's light
     and starts from a depth search (``LocateSettings(pixel_area=True, sigma_px=0.4,
-    search_samples=48, search_mm=3)``, as ``lffsi run``'s ``[tracking]``); either drops fits
-    brighter than 1.5 × the frame's median (``max_intensity_ratio``: merged pairs)."""
+    search_samples=48, search_mm=3)``, as ``lffsi run``'s ``[tracking]``); either flags fits
+    brighter than 1.5 × the frame's median (``max_intensity_ratio``: merged pairs) and splits
+    them where the views show two particles (``split``, ``SPLIT``), else drops them.
+    ``locate_overrides``: ``LocateSettings`` fields that replace those defaults (not with
+    ``locate``)."""
     fs = flow_settings(lines_of_sight, raw=raw, n_views=n_views, **flow_overrides)
     if locate is None:
-        raw_fit = dict(pixel_area=True, sigma_px=0.4, search_samples=48, search_mm=3.0)
-        locate = LocateSettings(**raw_fit, max_intensity_ratio=MERGED) if raw else None
-        locate = locate or LocateSettings(max_intensity_ratio=MERGED)
+        fit = dict(max_intensity_ratio=MERGED, split=SPLIT)
+        if raw:
+            fit |= dict(pixel_area=True, sigma_px=0.4, search_samples=48, search_mm=3.0)
+        locate = LocateSettings(**(fit | (locate_overrides or {})))
+    elif locate_overrides:
+        raise ValueError("tracking settings: give either locate or locate_overrides, not both")
     return TrackingSettings(fs, locate, link or TrackSettings(), bool(shake))
 
 
