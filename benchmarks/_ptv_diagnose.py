@@ -119,3 +119,37 @@ def bin_variants(tracks, std_of) -> None:
         std, n = std_of(statistic=stat, weights=w, max_chi2=gate)
         cells = " | ".join(f"{x:.4f}" for x in std)
         print(f"| {stat} | {w} | {gate:g} | {cells} | {n} |")
+
+
+def position_report(fits, truth, pitch, z_max: float = 10.0) -> dict:
+    """Print the kept particles' position error against their labelled true particle (within
+    half a microlens laterally): per axis the robust σ (1.4826 × MAD), std and median |e| in
+    microlenses, the z σ at |z| ≤ ``z_max`` mm, and the fraction of errors within the fit's own
+    1σ (the goal: 68 ± 5 %)."""
+    err, std, z = [], [], []
+    for t, f in enumerate(fits):
+        xyz = np.asarray(f.xyz, float)
+        lab = labels(xyz, truth[t], 0.5 * pitch)
+        ok = lab >= 0
+        err.append(xyz[ok] - truth[t][lab[ok]])
+        std.append(np.sqrt(np.diagonal(np.asarray(f.covariance, float), axis1=1, axis2=2))[ok])
+        z.append(truth[t][lab[ok], 2])
+    e, s, z = np.concatenate(err) / pitch, np.concatenate(std) / pitch, np.concatenate(z)
+    mad = 1.4826 * np.median(np.abs(e - np.median(e, 0)), 0)
+    near = np.abs(z) <= z_max
+    ez = e[near, 2]
+    cover = np.mean(np.abs(e) <= s, axis=0)
+    out = {
+        "matched": len(e),
+        "sigma_ml": mad,
+        "std_ml": e.std(0),
+        "z_sigma_near_ml": 1.4826 * np.median(np.abs(ez - np.median(ez))),
+        "coverage": cover,
+    }
+    print(
+        f"matched particles {len(e)}: error σ (MAD) x y z {np.round(mad, 3)} ml, std "
+        f"{np.round(e.std(0), 3)}, median |e| {np.round(np.median(np.abs(e), 0), 3)}; z σ at "
+        f"|z| ≤ {z_max:g} mm {out['z_sigma_near_ml']:.3f} ml ({near.sum()} particles); 1σ "
+        f"coverage x y z {np.round(100 * cover, 1)} %"
+    )
+    return out

@@ -242,6 +242,7 @@ def main():
 
         truth = np.asarray(pos, float)
         diagnose.particle_report(res.fits, truth, pitch)
+        diagnose.position_report(res.fits, truth, pitch)
         diagnose.report(res.tracks, truth, pitch, ml, w_std)
 
         def std_of(**kw):
