@@ -278,15 +278,15 @@ def test_cli_track_fit_link_and_bin_flags(case, capsys, tmp_path):
     vol = dict(raw=False, n_views=len(UV), volume_mm=(-1, 1, -1, 1, -1, 1), voxel_mm=0.1)
     lib = _settings()
     s = cli._build(parser.parse_args(base))(CAM, **vol)
-    assert s.shake and s.locate.split and float(s.locate.max_intensity_ratio) == 1.5
+    assert s.shake and not s.locate.split and float(s.locate.max_intensity_ratio) == 1.5
     assert s.shake == lib.shake and s.locate.split == lib.locate.split
     for key in cli.TRACK_FLAGS:
         assert getattr(s.link, key) == getattr(TrackSettings(), key), key
-    flags = ["--no-shake", "--max-intensity-ratio", "2.5", "--no-split", "--outlier-sigma", "3"]
+    flags = ["--no-shake", "--max-intensity-ratio", "2.5", "--split", "--outlier-sigma", "3"]
     flags += ["--max-sigma-ratio", "2", "--bin-weights", "inverse_variance"]
     flags += ["--bin-statistic", "median", "--max-chi2", "6", "--search-radius", "0.2"]
     s = cli._build(parser.parse_args([*base, *flags]))(CAM, **vol)
-    assert not s.shake and not s.locate.split and float(s.locate.max_intensity_ratio) == 2.5
+    assert not s.shake and s.locate.split and float(s.locate.max_intensity_ratio) == 2.5
     ls = s.link
     assert (ls.outlier_sigma, ls.max_sigma_ratio, ls.max_chi2) == (3.0, 2.0, 6.0)
     assert ls.bin_weights == "inverse_variance" and ls.bin_statistic == "median"

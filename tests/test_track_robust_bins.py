@@ -145,16 +145,16 @@ def test_run_config_keys_reach_the_linking_and_bins(tmp_path):
     lib = tracking_settings(None, raw=True, n_views=9, volume_mm=(-1, 1, -1, 1, -1, 1))
     assert float(locate_settings(cfg).max_intensity_ratio) == 1.5  # the merged-particle cull
     assert float(lib.locate.max_intensity_ratio) == 1.5 and lib.shake
-    assert locate_settings(cfg).split == lib.locate.split is True  # merged fits split in two
+    assert locate_settings(cfg).split == lib.locate.split is False  # merged fits: dropped
     for k in ("max_sigma_ratio", "bin_weights", "bin_statistic", "max_chi2"):
         assert getattr(s, k) == getattr(d, k), k  # run and library defaults agree
     text = "[tracking]\nshake = false\nmax_sigma_ratio = 2.5\nbin_weights = 'inverse_variance'\n"
-    text += "bin_statistic = 'median'\nmax_chi2 = 6.0\nsplit = false\n"
+    text += "bin_statistic = 'median'\nmax_chi2 = 6.0\nsplit = true\n"
     (tmp_path / "on.toml").write_text(text)
     cfg, _, _ = load_run_config(tmp_path / "on.toml")
     s = track_settings(cfg)
     assert cfg.tracking.shake is False and s.max_sigma_ratio == 2.5 and s.max_chi2 == 6.0
-    assert not locate_settings(cfg).split
+    assert locate_settings(cfg).split
     assert s.bin_weights == "inverse_variance" and s.bin_statistic == "median"
     (tmp_path / "bad.toml").write_text("[tracking]\nbin_statistic = 'mode'\n")
     with pytest.raises(ValueError, match="bin_statistic"):

@@ -95,6 +95,7 @@ def test_split_recovers_a_pair_on_one_line_of_sight_and_keeps_a_single():
 
 def test_f_test_against_hand_values():
     # rss drops 10× on 1225 pixels: split; a drop by the 5 parameters' own noise: not
-    assert accepted([1.0], [0.1], [1225])[0]
+    a = np.array
+    assert accepted(a([1.0]), a([0.1]), a([1225]))[0]
     s2 = 1e-4  # pixel noise variance: the pair fits 5 more noise dimensions, rss1 − rss2 ≈ 5 s²
-    assert not accepted([1215 * s2 + 5 * s2], [1215 * s2], [1225])[0]
+    assert not accepted(a([1215 * s2 + 5 * s2]), a([1215 * s2]), a([1225]))[0]

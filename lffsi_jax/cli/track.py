@@ -99,7 +99,7 @@ def add_parser(sub) -> None:
         "--split",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="split a flagged fit in two where the views show two, else drop it (default on)",
+        help="split a flagged fit in two where the views show two, else drop it (default off)",
     )
     p.add_argument(
         "--outlier-sigma",

@@ -191,7 +191,7 @@ class TrackingCfg(_Strict):
     cluster_px: float = Field(default=6.0, ge=0)  # images this close (view px) overlap
     outlier_sigma: float = Field(default=0.0, ge=0)  # drop track points this many σ off (0: off)
     max_intensity_ratio: float = Field(default=1.5, ge=0)  # drop fits this × the median (merged)
-    split: bool = True  # ... or split them in two where a joint fit of two passes an F-test
+    split: bool = False  # ... or split them in two where a joint fit of two passes an F-test
     shake: bool = True  # new particles from the views less the known ones, fitted with them
     max_sigma_ratio: float = Field(default=0.0, ge=0)  # link no fit this × its frame's median 1σ
     bin_weights: Literal["equal", "inverse_variance"] = "equal"  # track points in a bin

@@ -63,9 +63,9 @@ def tracking_settings(
     defaults and checks as ``lffsi flow``) and the defaults of the fit and the linking; the fit
     of views decoded from raw frames (``raw``) models each view pixel as one lenslet's light
     and starts from a depth search (``LocateSettings(pixel_area=True, sigma_px=0.4,
-    search_samples=48, search_mm=3)``, as ``lffsi run``'s ``[tracking]``); either flags fits
-    brighter than 1.5 × the frame's median (``max_intensity_ratio``: merged pairs) and splits
-    them where the views show two particles (``split``, ``SPLIT``), else drops them.
+    search_samples=48, search_mm=3)``, as ``lffsi run``'s ``[tracking]``); either drops fits
+    brighter than 1.5 × the frame's median (``max_intensity_ratio``: merged pairs), or, with
+    ``split=True`` (``SPLIT``: off), splits them where the views show two particles.
     ``locate_overrides``: ``LocateSettings`` fields that replace those defaults (not with
     ``locate``)."""
     fs = flow_settings(lines_of_sight, raw=raw, n_views=n_views, **flow_overrides)

@@ -16,7 +16,7 @@ COVARIANCES = ("views", "noise")
 SEARCH_MM, SEARCH_SAMPLES = 3.0, 0
 CLUSTER = 1
 MERGED = 1.5  # the tracking driver's merged-particle cull: midway between one and two particles
-SPLIT = True  # the tracking driver splits the fits that cull flags (``_split.py``)
+SPLIT = False  # the tracking driver drops the fits the cull flags (True: splits them)
 SIGMA_RANGE = (0.4, 2.5)  # fitted image σ stays within these multiples of sigma_px
 
 
@@ -61,8 +61,8 @@ class LocateSettings(eqx.Module):
         ``tracking_settings`` and ``[tracking]`` default to ``MERGED`` = 1.5).
     split: a fit that cull flags becomes two particles when a joint fit of two halves passes
         an F-test against it and both halves look like one particle (``_split.py``); else it
-        is dropped (static; False: always dropped, the default here; ``tracking_settings``
-        and ``[tracking]`` default to ``SPLIT``).
+        is dropped (static; False, the default here, in ``tracking_settings`` (``SPLIT``) and
+        ``[tracking]``: always dropped).
     """
 
     threshold: Float[ArrayLike, ""]
