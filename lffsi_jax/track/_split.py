@@ -19,6 +19,7 @@ from jaxtyping import ArrayLike, Float, Int
 from scipy.stats import f as f_dist
 
 from lffsi_jax._types import FloatLike, NumArray
+from lffsi_jax.track._colour import _round_up
 from lffsi_jax.track._fit import _finish, _scales
 from lffsi_jax.track._joint import fit_clusters
 from lffsi_jax.track._model import inside, patch_pixels, project_views, sample, scene
@@ -30,10 +31,6 @@ SPLIT_P = 1e-3  # false-split rate of the F-test under pure pixel noise
 EXTRA = 5  # parameters a second particle adds: x, y, z, intensity, σ
 PASSES = 3  # joint fits of the pairs (each sees the other pairs' last state)
 _PAD_ROWS, _PAD_PAIRS = 64, 16  # row counts rounded up to these (fewer recompilations)
-
-
-def _round_up(n: int, k: int) -> int:
-    return max(k, -(-n // k) * k)
 
 
 def _directions(projector, uv, centre, xyz, resample):
