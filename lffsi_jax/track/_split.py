@@ -174,7 +174,7 @@ def split_merged(
         int(resample),
     )
     split = accepted(rss1[:nf], rss2[:nf], m[:nf])
-    halves = take_rows(res, pairs[:nf].ravel())
+    halves = jax.tree_util.tree_map(lambda a: np.asarray(a)[pairs[:nf].ravel()], res)
     ratio = max(float(settings.max_intensity_ratio), 1.5)
     inten = np.asarray(halves.intensity).reshape(nf, 2)
     ref = float(reference)
@@ -182,7 +182,7 @@ def split_merged(
     single &= np.asarray(halves.valid).reshape(nf, 2)
     split &= single.all(axis=1)
     keep = np.repeat(split, 2)
-    return jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], halves), split
+    return jax.tree_util.tree_map(lambda a: a[keep], halves), split
 
 
 def accepted(rss1: NumArray, rss2: NumArray, m: NumArray, p: float = SPLIT_P) -> np.ndarray:
@@ -192,11 +192,6 @@ def accepted(rss1: NumArray, rss2: NumArray, m: NumArray, p: float = SPLIT_P) ->
     dof = np.maximum(m - 2 * EXTRA, 1.0)
     stat = (rss1 - rss2) / EXTRA / np.maximum(rss2 / dof, 1e-30)
     return stat > f_dist.isf(p, EXTRA, dof)
-
-
-def take_rows(fit: ParticleFit, rows: NumArray) -> ParticleFit:
-    """The rows ``rows`` of a ``ParticleFit``, as NumPy arrays."""
-    return jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], fit)
 
 
 def _empty() -> ParticleFit:
