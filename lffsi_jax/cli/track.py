@@ -7,7 +7,10 @@ of ``.npy``). Per frame, the known tracks are predicted into it by a polynomial 
 last ``--fit-frames`` frames and their particles refined there through the camera model; new
 particles are then sought in the frame's MART volume, fitted likewise, and all are linked to the
 tracks one-to-one within ``--search-radius`` (Shake-The-Box). ``--predictor piv`` first runs
-``lffsi flow``'s MART + PIV and uses its displacement to start new tracks.
+``lffsi flow``'s MART + PIV and uses its displacement to start new tracks. The merged-particle
+cull and split, the temporal check and the bins take ``lffsi run``'s ``[tracking]`` keys as
+flags (``--max-intensity-ratio``, ``--split``, ``--outlier-sigma``, ``--max-sigma-ratio``,
+``--bin-weights``, ``--bin-statistic``, ``--max-chi2``; ``--no-shake``).
 
 Writes ``DIR/tracks.nc`` (``position``, ``velocity``, ``acceleration`` (track, frame, xyz) in
 mm, mm/frame, mm/frame², NaN where a track is absent; ``u``, ``v``, ``w`` in mm/frame and
