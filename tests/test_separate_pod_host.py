@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 import lffsi_jax.separate._pod as pod_module
-import lffsi_jax.separate._stream as stream_module
 from lffsi_jax.separate import pod
 
 
@@ -29,10 +28,8 @@ def test_large_numpy_stack_streams_with_the_in_memory_modes(monkeypatch, method)
     kw = {"method": method, "rank": 4, "key": key, "power_iters": 4}
     ref = pod(jnp.asarray(x), **kw)  # a device array: the in-memory passes
     calls = []
-    real = stream_module.pod_stream
-    monkeypatch.setattr(
-        stream_module, "pod_stream", lambda *a, **k: calls.append(1) or real(*a, **k)
-    )
+    real = pod_module.pod_stream
+    monkeypatch.setattr(pod_module, "pod_stream", lambda *a, **k: calls.append(1) or real(*a, **k))
     monkeypatch.setattr(pod_module, "HOST_STREAM_BYTES", 0)
     got = pod(x, **kw)
     assert calls == [1]

@@ -3,8 +3,9 @@ automatic mode count, robust separation, separation-quality metrics, the out-of-
 :func:`separate_stack` with its :class:`SeparateSettings`."""
 
 from lffsi_jax.separate._driver import Separation, separate_stack, separate_stream
+from lffsi_jax.separate._methods import DEFAULT_MAX_MODES, METHODS, choose_method
 from lffsi_jax.separate._metrics import mse, psnr, psnr_eq4, q_star, ssim
-from lffsi_jax.separate._pod import DEFAULT_MAX_MODES, METHODS, check_frames, choose_method, pod
+from lffsi_jax.separate._pod import check_frames, pod
 from lffsi_jax.separate._result import POD
 from lffsi_jax.separate._robust import clean_block, robust_split_block
 from lffsi_jax.separate._rsvd import rsvd

@@ -7,30 +7,13 @@ import numpy as np
 
 from lffsi_jax._types import NumArray
 from lffsi_jax.io.stacks import ArrayStack
+from lffsi_jax.separate._methods import DEFAULT_MAX_MODES, METHODS, choose_method
 from lffsi_jax.separate._result import POD
 from lffsi_jax.separate._rsvd import rsvd
 from lffsi_jax.separate._snapshots import snapshots
+from lffsi_jax.separate._stream import pod_stream
 
-METHODS = ("auto", "snapshots", "rsvd")
-DEFAULT_MAX_MODES = 40  # modes computed by rSVD when the mode count is chosen automatically
 HOST_STREAM_BYTES = 256 * 2**20  # NumPy stacks whose float32 copy is larger stream in blocks
-
-
-def choose_method(
-    n_frames: int, rank: int | None, *, oversample: int = 10, power_iters: int = 2
-) -> str:
-    """``"snapshots"`` or ``"rsvd"``, whichever makes fewer FLOPs.
-
-    Snapshots: ``2 n² p`` (one pass; all ``n`` modes). rSVD: ``(4(q+1) + 2)·n·p·l`` with
-    ``l = rank + oversample`` (``q + 2`` passes; top ``rank`` modes). Snapshots wins for
-    ``n ≤ (2q + 3)·l``, i.e. short sequences. ``rank=None`` (mode count chosen later) is costed
-    as ``DEFAULT_MAX_MODES`` modes.
-    """
-    rank = min(DEFAULT_MAX_MODES, n_frames - 1) if rank is None else rank
-    width = min(rank + oversample, n_frames)
-    if width >= n_frames:
-        return "snapshots"
-    return "snapshots" if n_frames <= (2 * power_iters + 3) * width else "rsvd"
 
 
 def check_frames(x: NumArray, name: str = "stack") -> None:
@@ -74,8 +57,6 @@ def pod(
     n = x.shape[0] if x.ndim else 0
     big = isinstance(x, np.ndarray) and x.ndim >= 2 and 4 * x.size > HOST_STREAM_BYTES
     if big and (rank or 0) < n:
-        from lffsi_jax.separate._stream import pod_stream  # here: _stream imports this module
-
         stack = ArrayStack(x.reshape(n, 1, -1), name="stack")
         return pod_stream(
             stack,

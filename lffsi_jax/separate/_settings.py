@@ -6,7 +6,7 @@ import typing
 
 import equinox as eqx
 
-from lffsi_jax.separate._pod import METHODS
+from lffsi_jax.separate._methods import METHODS
 from lffsi_jax.separate._select import RULES
 
 ALGORITHMS = ("robust", "pod")

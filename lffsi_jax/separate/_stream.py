@@ -15,7 +15,7 @@ from tqdm.auto import tqdm
 
 from lffsi_jax._types import NumArray
 from lffsi_jax.io.stacks import Stack, open_stack
-from lffsi_jax.separate._pod import DEFAULT_MAX_MODES, METHODS, choose_method
+from lffsi_jax.separate._methods import DEFAULT_MAX_MODES, METHODS, choose_method
 from lffsi_jax.separate._result import POD
 from lffsi_jax.separate._rsvd import (
     orthonormalise,
