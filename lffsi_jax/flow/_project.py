@@ -35,6 +35,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax.flow import _batched as batched
 from lffsi_jax.flow._footprint import gather, splat
 from lffsi_jax.flow._projector import ViewGeometry, _canvas_shape, canvas_box
 
@@ -64,11 +65,18 @@ def _taps(w, get):
     return w[0] * get(1, 1) + w[1] * get(1, 0) + w[2] * get(0, 1) + w[3] * get(0, 0)
 
 
+def _fractions(disparity, geom):
+    """Per slice and view, the shift fractions ``(nz, B, 2)`` and box window starts
+    ``(nz, B, 2)`` int32 of ``disparity (B, nz, 2)``."""
+    f, ts, ss = jax.vmap(lambda d: _starts(d, geom))(jnp.swapaxes(disparity, 0, 1))
+    return f, jnp.stack([ts, ss], axis=-1).astype(jnp.int32)
+
+
 def _plan(disparity, geom):
     """Per slice and view, the shift weights ``(nz, B, 4)`` and box window starts
     ``(nz, B, 2)`` int32 of ``disparity (B, nz, 2)``, computed once outside the slice loop."""
-    f, ts, ss = jax.vmap(lambda d: _starts(d, geom))(jnp.swapaxes(disparity, 0, 1))
-    return jnp.stack(_weights(f), axis=-1), jnp.stack([ts, ss], axis=-1).astype(jnp.int32)
+    f, st = _fractions(disparity, geom)
+    return jnp.stack(_weights(f), axis=-1), st
 
 
 def _box(geom: ViewGeometry):
@@ -87,6 +95,23 @@ def check_box(geom: ViewGeometry) -> None:
         raise ValueError(
             "the geometry's disparities moved beyond the canvas box fit_geometry computed; "
             "rebuild the geometry with fit_geometry (or dataclasses.replace(canvas_box=None))"
+        )
+    if geom.plan is not None and not batched.covers(
+        geom.plan,
+        batched.batch_plan(
+            geom.linear,
+            geom.q_offset,
+            geom.disparity,
+            geom.q_shape,
+            geom.vol_shape,
+            geom.view_shape,
+            b,
+        ),
+    ):
+        raise ValueError(
+            "the geometry's linear map, offsets or disparities moved beyond the batched "
+            "projection's plan fit_geometry computed; rebuild the geometry with fit_geometry "
+            "(or dataclasses.replace(plan=None))"
         )
 
 
@@ -175,15 +200,29 @@ def _forward_block(geom: ViewGeometry, volume, disparity):
     return _box_to_views(canvases, geom)
 
 
+def _forward_batched(geom: ViewGeometry, volume, disparity):
+    """``_forward_block`` on the batched path (``_batched.py``): a few large fusions."""
+    f, st = _fractions(disparity, geom)
+    return _box_to_views(batched.forward_block(geom, volume, f, st, _box_shape(geom)), geom)
+
+
+def _view_px(geom: ViewGeometry) -> int:
+    """Elements held per view of a pass: the box canvas, or the batched path's shift taps."""
+    px = int(np.prod(_box_shape(geom)))
+    if geom.plan is None:
+        return px
+    return max(px, geom.plan.shift[0] * geom.plan.shift[1] * geom.q_shape[0] * geom.q_shape[1])
+
+
 def forward_views(geom: ViewGeometry, volume, disparity) -> Float[ArrayLike, "B n_t n_s"]:
     """Projection of ``volume (nz, ny, nx)`` into the views with ``disparity (B, nz, 2)``."""
     n_b = disparity.shape[0]
-    t0, t1, s0, s1 = _box(geom)
-    n, c = _passes(n_b, (t1 - t0) * (s1 - s0))
+    block = _forward_block if geom.plan is None else _forward_batched
+    n, c = _passes(n_b, _view_px(geom))
     if n == 1:
-        return _forward_block(geom, volume, disparity)
+        return block(geom, volume, disparity)
     d = jnp.concatenate([disparity, jnp.repeat(disparity[-1:], n * c - n_b, axis=0)])
-    out = lax.map(lambda dc: _forward_block(geom, volume, dc), d.reshape(n, c, *d.shape[1:]))
+    out = lax.map(lambda dc: block(geom, volume, dc), d.reshape(n, c, *d.shape[1:]))
     return out.reshape(n * c, *geom.view_shape)[:n_b]
 
 
@@ -224,18 +263,26 @@ def _back_block(geom: ViewGeometry, views, disparity, fn=None, volume=None):
     return vol
 
 
+def _back_batched(geom: ViewGeometry, views, disparity, fn=None, volume=None):
+    """``_back_block`` on the batched path (``_batched.py``): a few large fusions."""
+    f, st = _fractions(disparity, geom)
+    b = batched.back_block(geom, _views_to_box(views, geom), f, st)
+    return b if fn is None else fn(volume, b)
+
+
 def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
     """Adjoint of ``forward_views`` summed over the ``B`` views; with ``fn`` and ``volume``,
     returns ``fn(volume_slice, back_slice)`` per slice instead (fused updates)."""
     n_b = views.shape[0]
-    n, c = _passes(n_b, int(np.prod(_box_shape(geom))))
+    block = _back_block if geom.plan is None else _back_batched
+    n, c = _passes(n_b, _view_px(geom))
     if n == 1:
-        return _back_block(geom, views, disparity, fn, volume)
+        return block(geom, views, disparity, fn, volume)
     pad = n * c - n_b  # zero views add nothing
     v = jnp.concatenate([views, jnp.zeros((pad, *views.shape[1:]), views.dtype)])
     d = jnp.concatenate([disparity, jnp.repeat(disparity[-1:], pad, axis=0)])
     b, _ = lax.scan(
-        lambda acc, xs: (acc + _back_block(geom, *xs), None),
+        lambda acc, xs: (acc + block(geom, *xs), None),
         jnp.zeros(geom.vol_shape, views.dtype),
         (v.reshape(n, c, *v.shape[1:]), d.reshape(n, c, *d.shape[1:])),
     )

@@ -24,6 +24,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._types import FloatLike, NumArray
+from lffsi_jax.flow._batched import BatchPlan, batch_plan, pays
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.optics import Camera, project
 
@@ -79,6 +80,8 @@ class ViewGeometry(eqx.Module):
         Set by ``fit_geometry``; rebuild the geometry when ``linear`` changes.
     canvas_box: ``(t0, t1, s0, s1)`` part of the projection canvas the footprints reach at these
         disparities (``_project.canvas_box``; None: the whole canvas); static.
+    plan: static layout of the batched projection of a small separable geometry
+        (``_batched.BatchPlan``; None: the slice loop); static.
     """
 
     linear: Float[ArrayLike, "nz 2 2"]
@@ -92,6 +95,7 @@ class ViewGeometry(eqx.Module):
     separable: bool = eqx.field(static=True, default=False)
     taps: tuple[int, int] | None = eqx.field(static=True, default=None)
     canvas_box: tuple[int, int, int, int] | None = eqx.field(static=True, default=None)
+    plan: BatchPlan | None = eqx.field(static=True, default=None)
 
     @property
     def n_views(self) -> int:
@@ -209,6 +213,7 @@ def fit_geometry(
     )
     disp = off - q_off[None]
     box = canvas_box(disp.astype(np.float32), q_shape, (n_t, n_s))
+    plan = batch_plan(lin, q_off, disp, q_shape, grid.shape, (n_t, n_s), box) if separable else None
     return ViewGeometry(
         f32(lin),
         f32(q_off),
@@ -221,6 +226,7 @@ def fit_geometry(
         separable,
         taps,
         box,
+        plan if plan is not None and pays(plan, q_shape) else None,
     )
 
 
