@@ -22,32 +22,96 @@ from __future__ import annotations
 
 import dataclasses
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
 from lffsi_jax.flow._footprint import _deposit
 
-CELLS = 22  # footprint cells per block of the batched splat's banded products
-VOXELS = 32  # voxels per block of the batched gather's banded products
 MAX_FOOTPRINT = 1 << 14  # footprint cells (Hq·Wq) at most for the batched path
 MAX_SHIFT_TAPS = 16  # R_t·R_s at most for the batched path
+MAX_TAPS = 24  # input taps per output of a batched splat / gather at most
+MAX_PHASES = 6
+
+
+@dataclasses.dataclass(frozen=True)
+class Resample:
+    """Static windows of a 1-D resampling ``out[o] = Σ_j W[z, o, j] · in[idx(o, j)]``: output
+    ``o = phases·m + p`` reads ``K`` inputs from ``step·m + starts[p]`` of the input, reversed
+    first when ``flip``, padded by ``pad``; ``n_out`` outputs of ``n_in`` inputs."""
+
+    flip: bool
+    phases: int
+    step: int
+    starts: tuple[int, ...]
+    taps: int
+    pad: tuple[int, int]
+    n_in: int
+    n_out: int
+
+    @property
+    def rows(self) -> int:
+        return -(-self.n_out // self.phases)
+
+    def index(self) -> np.ndarray:
+        """``(rows, phases, taps)`` unpadded input index of every tap (may lie outside)."""
+        m = np.arange(self.rows)[:, None, None]
+        j = np.arange(self.taps)[None, None, :]
+        i = self.step * m + np.asarray(self.starts)[None, :, None] - self.pad[0] + j
+        return self.n_in - 1 - i if self.flip else i
 
 
 @dataclasses.dataclass(frozen=True)
 class BatchPlan:
     """Static layout of the batched projection (set by ``fit_geometry``).
 
-    splat: per axis ``(x, y)``, ``(starts, span)``: block ``b`` of ``CELLS`` footprint cells reads
-        the voxels ``[starts[b], starts[b] + span)``.
-    gather: per axis ``(x, y)``, ``(starts, span)``: block ``b`` of ``VOXELS`` voxels reads the
-        cells ``[starts[b], starts[b] + span)``.
+    splat: per axis ``(x, y)``, the voxels → footprint cells :class:`Resample` (None: no fit).
+    gather: per axis ``(x, y)``, the footprint cells → voxels :class:`Resample`.
     shift: ``(R_t, R_s)`` shift taps of one view over all its slices.
     """
 
-    splat: tuple[tuple[tuple[int, ...], int], tuple[tuple[int, ...], int]]
-    gather: tuple[tuple[tuple[int, ...], int], tuple[tuple[int, ...], int]]
+    splat: tuple[Resample | None, Resample | None]
+    gather: tuple[Resample | None, Resample | None]
     shift: tuple[int, int]
+
+
+def _fit(lo: np.ndarray, hi: np.ndarray, n_in: int) -> Resample | None:
+    """The fewest taps covering the inputs ``[lo[o], hi[o]]`` each output needs (``lo > hi``:
+    none), over 1 … MAX_PHASES phases."""
+    n_out = lo.size
+    ok = lo <= hi
+    o = np.nonzero(ok)[0]
+    if o.size < 2:
+        return None
+    flip = bool(lo[o[-1]] < lo[o[0]])
+    if flip:
+        lo, hi = n_in - 1 - hi, n_in - 1 - lo
+    slope = (lo[o[-1]] - lo[o[0]]) / max(o[-1] - o[0], 1)
+    best = None
+    for phases in range(1, MAX_PHASES + 1):
+        step = int(round(slope * phases))
+        if step < 1:
+            continue
+        m, p = o // phases, o % phases
+        starts = np.zeros(phases, np.int64)
+        taps = 1
+        for q in range(phases):
+            sel = p == q
+            if not sel.any():
+                continue
+            starts[q] = np.min(lo[o][sel] - step * m[sel]) - 1  # ±1 for float32 rounding
+            taps = max(taps, int(np.max(hi[o][sel] - step * m[sel] - starts[q])) + 2)
+        if best is None or taps * phases < best[0]:
+            best = (taps * phases, phases, step, starts, taps)
+    if best is None:
+        return None
+    _, phases, step, starts, taps = best
+    rows = -(-n_out // phases)
+    lo_pad = max(0, -int(starts.min()))
+    hi_pad = max(0, step * (rows - 1) + int(starts.max()) + taps - n_in)
+    starts = tuple(int(v) + lo_pad for v in starts)
+    return Resample(flip, phases, step, starts, taps, (lo_pad, hi_pad), n_in, n_out)
 
 
 def _cells(a, b, n: int, w: int) -> np.ndarray:
@@ -57,22 +121,16 @@ def _cells(a, b, n: int, w: int) -> np.ndarray:
     return np.clip(np.floor(c), 0, w - 2).astype(np.int64)
 
 
-def _windows(lo: list[int], hi: list[int], n: int) -> tuple[tuple[int, ...], int]:
-    """Windows of one common span over ``[lo_b, hi_b]`` (±1 for rounding), inside ``[0, n)``."""
-    span = min(n, max(h - lo_b for lo_b, h in zip(lo, hi, strict=True)) + 3)
-    return tuple(int(np.clip(v - 1, 0, n - span)) for v in lo), int(span)
-
-
-def _axis_windows(c0: np.ndarray, n: int, w: int):
-    """(splat windows, gather windows) of one axis from its deposit cells ``c0 (nz, n)``."""
-    lo, hi = [], []
-    for b in range(-(-w // CELLS)):  # voxels whose two cells c0, c0 + 1 touch the block
-        hit = np.nonzero(((c0 + 1 >= b * CELLS) & (c0 < (b + 1) * CELLS)).any(axis=0))[0]
-        lo.append(int(hit.min()) if hit.size else 0)
-        hi.append(int(hit.max()) if hit.size else 0)
-    splat = _windows(lo, hi, n)
-    blocks = [c0[:, b * VOXELS : (b + 1) * VOXELS] for b in range(-(-n // VOXELS))]
-    gather = _windows([int(c.min()) for c in blocks], [int(c.max()) + 1 for c in blocks], w)
+def _axis_plans(c0: np.ndarray, n: int, w: int):
+    """(splat, gather) resamplings of one axis from its deposit cells ``c0 (nz, n)``."""
+    big = np.iinfo(np.int64).max
+    lo, hi = np.full(w, big), np.full(w, -1)
+    i = np.broadcast_to(np.arange(n), c0.shape)
+    for c in (c0, c0 + 1):  # the voxels depositing on each cell, over all slices
+        np.minimum.at(lo, c.ravel(), i.ravel())
+        np.maximum.at(hi, c.ravel(), i.ravel())
+    splat = _fit(np.where(hi >= 0, lo, 1), np.where(hi >= 0, hi, 0), n)
+    gather = _fit(c0.min(axis=0), c0.max(axis=0) + 1, w)  # the cells each voxel reads
     return splat, gather
 
 
@@ -102,76 +160,107 @@ def batch_plan(lin, q_offset, disparity, q_shape, vol_shape, view_shape, box) ->
     _, ny, nx = vol_shape
     lin, q_offset = np.asarray(lin), np.asarray(q_offset)
     starts = window_starts(disparity, q_shape, view_shape, box)
-    x = _axis_windows(_cells(lin[:, 0, 0], q_offset[:, 0], nx, q_shape[1]), nx, q_shape[1])
-    y = _axis_windows(_cells(lin[:, 1, 1], q_offset[:, 1], ny, q_shape[0]), ny, q_shape[0])
+    x = _axis_plans(_cells(lin[:, 0, 0], q_offset[:, 0], nx, q_shape[1]), nx, q_shape[1])
+    y = _axis_plans(_cells(lin[:, 1, 1], q_offset[:, 1], ny, q_shape[0]), ny, q_shape[0])
     return BatchPlan((x[0], y[0]), (x[1], y[1]), shift_taps(starts))
 
 
 def pays(plan: BatchPlan, q_shape) -> bool:
-    """The batched path is taken: a small footprint and few shift taps."""
-    return q_shape[0] * q_shape[1] <= MAX_FOOTPRINT and plan.shift[0] * plan.shift[1] <= (
-        MAX_SHIFT_TAPS
+    """The batched path is taken: a small footprint, few shift taps, few resampling taps."""
+    rs = plan.splat + plan.gather
+    return (
+        q_shape[0] * q_shape[1] <= MAX_FOOTPRINT
+        and plan.shift[0] * plan.shift[1] <= MAX_SHIFT_TAPS
+        and all(r is not None and r.taps * r.phases <= MAX_TAPS for r in rs)
     )
 
 
 def covers(plan: BatchPlan, need: BatchPlan) -> bool:
-    """Every window of ``need`` lies inside the same window of ``plan``, and its taps fit."""
-
-    def inside(have, want):
-        (s0, n0), (s1, n1) = have, want
-        return all(a <= b and b + n1 <= a + n0 for a, b in zip(s0, s1, strict=True))
-
-    windows = zip(plan.splat + plan.gather, need.splat + need.gather, strict=True)
+    """``plan`` serves a geometry that needs ``need``: the same resamplings, enough taps."""
     taps = all(a >= b for a, b in zip(plan.shift, need.shift, strict=True))
-    return taps and all(inside(h, w) for h, w in windows)
+    return taps and plan.splat == need.splat and plan.gather == need.gather
 
 
-def _band(a, b, n: int, w: int, starts, span: int, splat: bool):
-    """Weights of the banded products of one axis for all slices, ``(nz, nb, span, block)``:
-    splat (``splat``): voxel ``starts[b] + l`` into cell ``b·CELLS + c``; gather: cell
-    ``starts[b] + l`` into voxel ``b·VOXELS + v``. ``a, b (nz,)``: the axis' map per slice."""
+def _weights(r: Resample, a, b, n: int, w: int, splat: bool):
+    """``(nz, rows, phases, taps)`` weights of ``r`` for every slice of an axis whose voxel
+    ``i`` lies at ``a·i + b`` on ``w`` cells (``a, b (nz,)``): splat (``splat``, voxels → cells)
+    or gather (cells → voxels), the weights of ``_footprint._deposit``."""
+    idx = jnp.asarray(r.index(), jnp.float32)[None]
+    out = np.arange(r.rows)[:, None] * r.phases + np.arange(r.phases)[None, :]
+    out = jnp.asarray(out, jnp.float32)[None, :, :, None]
     a, b = a[:, None, None, None], b[:, None, None, None]
-    lo = jnp.asarray(starts, jnp.float32)[None, :, None, None]
-    own = jnp.arange(CELLS if splat else VOXELS, dtype=jnp.float32)[None, None, None, :]
-    first = jnp.arange(len(starts), dtype=jnp.float32)[None, :, None, None] * own.shape[-1]
-    win = lo + jnp.arange(span, dtype=jnp.float32)[None, None, :, None]
-    vox, cell = (win, first + own) if splat else (first + own, win)
+    vox, cell = (idx, out) if splat else (out, idx)
     c0, f = _deposit(a, b, n, w, vox)
-    return jnp.where(c0 == cell, 1 - f, 0.0) + jnp.where(c0 + 1 == cell, f, 0.0)
+    wts = jnp.where(c0 == cell, 1 - f, 0.0) + jnp.where(c0 + 1 == cell, f, 0.0)
+    return jnp.where((idx >= 0) & (idx < n), wts, 0.0) if splat else wts
 
 
-def _along_x(x, wts, starts, span, n_out):
-    """``x (nz, m, n) → (nz, m, n_out)``: each block's static window times its weights."""
-    slabs = jnp.stack([x[..., s : s + span] for s in starts], axis=2)  # (nz, m, nb, span)
-    out = jnp.einsum("zmbl,zblc->zmbc", slabs, wts)
-    return out.reshape(*out.shape[:2], -1)[..., :n_out]
+def _apply(u, r: Resample, wts, axis: int):
+    """Resample ``u (nz, ·, ·)`` along ``axis`` (1 or 2): ``taps`` strided static slices per
+    phase, weighted and summed in one fusion, the phases interleaved."""
+    u = jnp.flip(u, axis) if r.flip else u
+    pad = [(0, 0)] * 3
+    pad[axis] = r.pad
+    u = jnp.pad(u, pad)
+    end = r.step * (r.rows - 1) + 1
+    phases = []
+    for p in range(r.phases):
+        acc = 0.0
+        for j in range(r.taps):
+            s = r.starts[p] + j
+            w = wts[:, :, p, j]
+            w = w[:, None, :] if axis == 2 else w[:, :, None]
+            acc = acc + w * lax.slice_in_dim(u, s, s + end, stride=r.step, axis=axis)
+        phases.append(acc)
+    # phases stacked on a new leading axis, then interleaved: stacked next to ``axis``, XLA:CPU
+    # fuses the interleave into a consumer's loop and that loop runs 3× slower (measured)
+    out = phases[0] if r.phases == 1 else jnp.moveaxis(jnp.stack(phases), 0, axis + 1)
+    shape = list(u.shape)
+    shape[axis] = r.rows * r.phases
+    return lax.slice_in_dim(out.reshape(shape), 0, r.n_out, axis=axis)
 
 
-def _along_y(x, wts, starts, span, n_out):
-    """``x (nz, n, m) → (nz, n_out, m)``, as ``_along_x`` along the middle axis."""
-    slabs = jnp.stack([x[:, s : s + span] for s in starts], axis=1)  # (nz, nb, span, m)
-    out = jnp.einsum("zblm,zblc->zbcm", slabs, wts)
-    return out.reshape(out.shape[0], -1, out.shape[-1])[:, :n_out]
+class BatchWeights(eqx.Module):
+    """The resampling weights of a geometry's plan (``prepare``): splat ``(x, y)`` and gather
+    ``(x, y)``, each ``(nz, rows, phases, taps)``."""
+
+    splat: tuple
+    gather: tuple
+
+
+def weights(geom) -> BatchWeights:
+    """The weights of ``geom.plan`` for its ``linear`` and ``q_offset``."""
+    (hq, wq), (_, ny, nx) = geom.q_shape, geom.vol_shape
+    lin, off = geom.linear, geom.q_offset
+    axes = ((lin[:, 0, 0], off[:, 0], nx, wq), (lin[:, 1, 1], off[:, 1], ny, hq))
+    return BatchWeights(
+        tuple(_weights(r, *ax, True) for r, ax in zip(geom.plan.splat, axes, strict=True)),
+        tuple(_weights(r, *ax, False) for r, ax in zip(geom.plan.gather, axes, strict=True)),
+    )
+
+
+def prepare(geom):
+    """``geom`` carrying its batched weights: call once outside the loops of a jitted function,
+    so XLA holds them in memory instead of recomputing them inside every consumer's fusion."""
+    if geom.plan is None or geom.weights is not None:
+        return geom
+    return dataclasses.replace(geom, weights=weights(geom))
+
+
+def _held(geom) -> BatchWeights:
+    return weights(geom) if geom.weights is None else geom.weights
 
 
 def splat_all(geom, volume):
     """Footprints ``(nz, Hq, Wq)`` of all slices of ``volume (nz, ny, nx)``."""
-    (sx, nsx), (sy, nsy) = geom.plan.splat
-    (hq, wq), (_, ny, nx) = geom.q_shape, geom.vol_shape
-    lin, off = geom.linear, geom.q_offset
-    wx = _band(lin[:, 0, 0], off[:, 0], nx, wq, sx, nsx, True)
-    wy = _band(lin[:, 1, 1], off[:, 1], ny, hq, sy, nsy, True)
-    return _along_y(_along_x(volume, wx, sx, nsx, wq), wy, sy, nsy, hq)
+    (rx, ry), (wx, wy) = geom.plan.splat, _held(geom).splat
+    return _apply(_apply(volume, rx, wx, 2), ry, wy, 1)
 
 
 def gather_all(geom, q):
     """Adjoint of ``splat_all``: footprints ``(nz, Hq, Wq)`` → volume ``(nz, ny, nx)``."""
-    (sx, nsx), (sy, nsy) = geom.plan.gather
-    (hq, wq), (_, ny, nx) = geom.q_shape, geom.vol_shape
-    lin, off = geom.linear, geom.q_offset
-    wy = _band(lin[:, 1, 1], off[:, 1], ny, hq, sy, nsy, False)
-    wx = _band(lin[:, 0, 0], off[:, 0], nx, wq, sx, nsx, False)
-    return _along_x(_along_y(q, wy, sy, nsy, ny), wx, sx, nsx, nx)
+    (rx, ry), (wx, wy) = geom.plan.gather, _held(geom).gather
+    return _apply(_apply(q, rx, wx, 2), ry, wy, 1)
 
 
 def _shift_weights(geom, f, st, box):

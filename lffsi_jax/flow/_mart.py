@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax.flow._batched import prepare
 from lffsi_jax.flow._mart_settings import MARTSettings, mart_settings
 from lffsi_jax.flow._project import back_slices, check_box, forward_views
 from lffsi_jax.flow._projector import ViewGeometry
@@ -54,6 +55,7 @@ def mlos(geom: ViewGeometry, views: Float[ArrayLike, "K n_t n_s"]) -> Float[Arra
     their normalised back-projected intensity ``Aᵀ_k I_k / Aᵀ_k 1``, scaled so that the total
     projected intensity matches the views. Zero wherever any view sees no light."""
     _check_views(geom, views)
+    geom = prepare(geom)
     views = views.astype(jnp.float32)
     ones = jnp.ones((1, *geom.view_shape), jnp.float32)
 
@@ -120,6 +122,7 @@ def mart(
 @eqx.filter_jit
 def _mart(geom: ViewGeometry, views, s: MARTSettings, init) -> MARTResult:
     k = geom.n_views
+    geom = prepare(geom)  # the batched path's weights, computed once outside the loops
     views = views.astype(jnp.float32)
     views = lax.cond(
         s.view_blur > 0, lambda v: blur_traced(v, s.view_blur, s.blur_radius), lambda v: v, views

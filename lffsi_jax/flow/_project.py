@@ -308,6 +308,7 @@ def forward_project(
 
 @eqx.filter_jit
 def _forward_project(geom: ViewGeometry, volume):
+    geom = batched.prepare(geom)
     return forward_views(geom, volume.astype(jnp.float32), geom.disparity)
 
 
@@ -325,4 +326,5 @@ def back_project(
 
 @eqx.filter_jit
 def _back_project(geom: ViewGeometry, views):
+    geom = batched.prepare(geom)
     return back_slices(geom, views.astype(jnp.float32), geom.disparity)

@@ -24,7 +24,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._types import FloatLike, NumArray
-from lffsi_jax.flow._batched import BatchPlan, batch_plan, pays
+from lffsi_jax.flow._batched import BatchPlan, BatchWeights, batch_plan, pays
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.optics import Camera, project
 
@@ -82,6 +82,8 @@ class ViewGeometry(eqx.Module):
         disparities (``_project.canvas_box``; None: the whole canvas); static.
     plan: static layout of the batched projection of a small separable geometry
         (``_batched.BatchPlan``; None: the slice loop); static.
+    weights: the plan's resampling weights, held by the jitted drivers (``_batched.prepare``);
+        None: computed where needed.
     """
 
     linear: Float[ArrayLike, "nz 2 2"]
@@ -96,6 +98,7 @@ class ViewGeometry(eqx.Module):
     taps: tuple[int, int] | None = eqx.field(static=True, default=None)
     canvas_box: tuple[int, int, int, int] | None = eqx.field(static=True, default=None)
     plan: BatchPlan | None = eqx.field(static=True, default=None)
+    weights: BatchWeights | None = None
 
     @property
     def n_views(self) -> int:
