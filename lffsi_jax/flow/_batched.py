@@ -247,6 +247,9 @@ def prepare(geom):
     return dataclasses.replace(geom, weights=weights(geom))
 
 
+prepared = eqx.filter_jit(prepare)  # for the un-jitted entry points: weights as jit inputs
+
+
 def _held(geom) -> BatchWeights:
     return weights(geom) if geom.weights is None else geom.weights
 
@@ -268,7 +271,7 @@ def _shift_weights(geom, f, st, box):
     ``f, st (nz, B, 2)`` (fractions, window starts; ``_project._starts``) relative to it."""
     rt, rs = geom.plan.shift
     top = jnp.array([box[0] - geom.q_shape[0] - rt + 1, box[1] - geom.q_shape[1] - rs + 1])
-    base = jnp.minimum(jnp.min(st, axis=0), top)  # (B, 2), so the window stays in the box
+    base = jnp.minimum(jnp.min(st, axis=0), top[None])  # (B, 2): the window stays in the box
     rho = st - base[None]  # (nz, B, 2), within [0, R − 2]
 
     def taps(rho, f, n):
@@ -289,8 +292,10 @@ def forward_block(geom, volume, f, st, box):
     base, m = _shift_weights(geom, f, st, box)
     n_b = base.shape[0]
     y = (m @ splat_all(geom, volume).reshape(volume.shape[0], -1)).reshape(n_b, rt, rs, hq, wq)
+    y = jnp.pad(y, ((0, 0), (0, 0), (0, 0), (rt - 1, rt - 1), (rs - 1, rs - 1)))
+    size = (hq + rt - 1, wq + rs - 1)  # the window: tap (r, c) of Y sits at offset (r, c)
     win = sum(
-        jnp.pad(y[:, r, c], ((0, 0), (r, rt - 1 - r), (c, rs - 1 - c)))
+        y[:, r, c, rt - 1 - r : rt - 1 - r + size[0], rs - 1 - c : rs - 1 - c + size[1]]
         for r in range(rt)
         for c in range(rs)
     )

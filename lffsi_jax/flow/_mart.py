@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
-from lffsi_jax.flow._batched import prepare
+from lffsi_jax.flow._batched import prepare, prepared
 from lffsi_jax.flow._mart_settings import MARTSettings, mart_settings
 from lffsi_jax.flow._project import back_slices, check_box, forward_views
 from lffsi_jax.flow._projector import ViewGeometry
@@ -116,13 +116,12 @@ def mart(
             raise ValueError(f"init must be 'mlos', 'uniform' or a volume, got {init!r}")
     elif init.shape != geom.vol_shape:
         raise ValueError(f"init volume shape {init.shape} must be {geom.vol_shape}")
-    return _mart(geom, views, s, init)
+    return _mart(prepared(geom), views, s, init)
 
 
 @eqx.filter_jit
 def _mart(geom: ViewGeometry, views, s: MARTSettings, init) -> MARTResult:
     k = geom.n_views
-    geom = prepare(geom)  # the batched path's weights, computed once outside the loops
     views = views.astype(jnp.float32)
     views = lax.cond(
         s.view_blur > 0, lambda v: blur_traced(v, s.view_blur, s.blur_radius), lambda v: v, views

@@ -303,12 +303,11 @@ def forward_project(
             f"volume shape {volume.shape} does not match the geometry's {geom.vol_shape}"
         )
     check_box(geom)
-    return _forward_project(geom, volume)
+    return _forward_project(batched.prepared(geom), volume)
 
 
 @eqx.filter_jit
 def _forward_project(geom: ViewGeometry, volume):
-    geom = batched.prepare(geom)
     return forward_views(geom, volume.astype(jnp.float32), geom.disparity)
 
 
@@ -321,10 +320,9 @@ def back_project(
             f"views shape {views.shape} must be (K, n_t, n_s) = {(geom.n_views, *geom.view_shape)}"
         )
     check_box(geom)
-    return _back_project(geom, views)
+    return _back_project(batched.prepared(geom), views)
 
 
 @eqx.filter_jit
 def _back_project(geom: ViewGeometry, views):
-    geom = batched.prepare(geom)
     return back_slices(geom, views.astype(jnp.float32), geom.disparity)
