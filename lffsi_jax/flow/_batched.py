@@ -3,9 +3,10 @@
 The slice loop of ``_project.py`` costs ≈ 25 XLA thunks per (slice, block) step, which at a
 small volume (128×128×64, 9 views) is all of its time. Here all slices of a block go at once:
 
-* splat and gather of every slice are block-banded batched products over the depth axis, with
-  static windows (``BatchPlan.splat`` / ``gather``: the voxels, resp. footprint cells, each block
-  of cells, resp. voxels, can reach at the fitted ``linear`` and ``q_offset``);
+* splat and gather of every slice are static-window resamplings of all slices at once
+  (``_resample.py``; ``BatchPlan.splat`` / ``gather``: per axis the windows of inputs every
+  output can read at the fitted ``linear`` and ``q_offset``), a weighted sum of strided static
+  slices per axis;
 * a view's window start ``st_{k,z}`` (``_project._starts``) varies over its slices by at most
   ``R − 2`` px per axis (``BatchPlan.shift``): with a per-view base ``b_k``, its bilinear shift
   of slice ``z`` is ``R_t × R_s`` taps ``V_t[k,z,r] · V_s[k,z,c]`` at offsets ``(r, c)`` from
@@ -15,7 +16,10 @@ small volume (128×128×64, 9 views) is all of its time. Here all slices of a bl
 
 The weights, clips and window starts are those of the slice loop, so both paths agree to float32
 rounding (the sums run in another order). ``fit_geometry`` sets the plan when it pays (a small
-footprint and few shift taps); otherwise ``ViewGeometry.plan`` is None and the slice loop runs.
+footprint, few shift and resampling taps); otherwise ``ViewGeometry.plan`` is None and the slice
+loop runs (the paper's size: its memory-bound path). The resampling weights are computed once
+per jitted call (``prepare``) and held as inputs of the loops: computed inside a consumer,
+XLA:CPU fuses them into every element's taps (5× slower, measured).
 """
 
 from __future__ import annotations
@@ -23,115 +27,30 @@ from __future__ import annotations
 import dataclasses
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from lffsi_jax.flow._footprint import _deposit
+from lffsi_jax.flow import _resample as resample
 
 MAX_FOOTPRINT = 1 << 14  # footprint cells (Hq·Wq) at most for the batched path
 MAX_SHIFT_TAPS = 16  # R_t·R_s at most for the batched path
 MAX_TAPS = 24  # input taps per output of a batched splat / gather at most
-MAX_PHASES = 6
-
-
-@dataclasses.dataclass(frozen=True)
-class Resample:
-    """Static windows of a 1-D resampling ``out[o] = Σ_j W[z, o, j] · in[idx(o, j)]``: output
-    ``o = phases·m + p`` reads ``K`` inputs from ``step·m + starts[p]`` of the input, reversed
-    first when ``flip``, padded by ``pad``; ``n_out`` outputs of ``n_in`` inputs."""
-
-    flip: bool
-    phases: int
-    step: int
-    starts: tuple[int, ...]
-    taps: int
-    pad: tuple[int, int]
-    n_in: int
-    n_out: int
-
-    @property
-    def rows(self) -> int:
-        return -(-self.n_out // self.phases)
-
-    def index(self) -> np.ndarray:
-        """``(rows, phases, taps)`` unpadded input index of every tap (may lie outside)."""
-        m = np.arange(self.rows)[:, None, None]
-        j = np.arange(self.taps)[None, None, :]
-        i = self.step * m + np.asarray(self.starts)[None, :, None] - self.pad[0] + j
-        return self.n_in - 1 - i if self.flip else i
 
 
 @dataclasses.dataclass(frozen=True)
 class BatchPlan:
     """Static layout of the batched projection (set by ``fit_geometry``).
 
-    splat: per axis ``(x, y)``, the voxels → footprint cells :class:`Resample` (None: no fit).
-    gather: per axis ``(x, y)``, the footprint cells → voxels :class:`Resample`.
+    splat: per axis ``(x, y)``, the voxels → cells ``_resample.Resample`` (None: none fits).
+    gather: per axis ``(x, y)``, the cells → voxels ``_resample.Resample``.
     shift: ``(R_t, R_s)`` shift taps of one view over all its slices.
     """
 
-    splat: tuple[Resample | None, Resample | None]
-    gather: tuple[Resample | None, Resample | None]
+    splat: tuple[resample.Resample | None, resample.Resample | None]
+    gather: tuple[resample.Resample | None, resample.Resample | None]
     shift: tuple[int, int]
-
-
-def _fit(lo: np.ndarray, hi: np.ndarray, n_in: int) -> Resample | None:
-    """The fewest taps covering the inputs ``[lo[o], hi[o]]`` each output needs (``lo > hi``:
-    none), over 1 … MAX_PHASES phases."""
-    n_out = lo.size
-    ok = lo <= hi
-    o = np.nonzero(ok)[0]
-    if o.size < 2:
-        return None
-    flip = bool(lo[o[-1]] < lo[o[0]])
-    if flip:
-        lo, hi = n_in - 1 - hi, n_in - 1 - lo
-    slope = (lo[o[-1]] - lo[o[0]]) / max(o[-1] - o[0], 1)
-    best = None
-    for phases in range(1, MAX_PHASES + 1):
-        step = int(round(slope * phases))
-        if step < 1:
-            continue
-        m, p = o // phases, o % phases
-        starts = np.zeros(phases, np.int64)
-        taps = 1
-        for q in range(phases):
-            sel = p == q
-            if not sel.any():
-                continue
-            starts[q] = np.min(lo[o][sel] - step * m[sel]) - 1  # ±1 for float32 rounding
-            taps = max(taps, int(np.max(hi[o][sel] - step * m[sel] - starts[q])) + 2)
-        if best is None or taps * phases < best[0]:
-            best = (taps * phases, phases, step, starts, taps)
-    if best is None:
-        return None
-    _, phases, step, starts, taps = best
-    rows = -(-n_out // phases)
-    lo_pad = max(0, -int(starts.min()))
-    hi_pad = max(0, step * (rows - 1) + int(starts.max()) + taps - n_in)
-    starts = tuple(int(v) + lo_pad for v in starts)
-    return Resample(flip, phases, step, starts, taps, (lo_pad, hi_pad), n_in, n_out)
-
-
-def _cells(a, b, n: int, w: int) -> np.ndarray:
-    """``(nz, n)`` deposit cells ``c0`` of every slice's voxels (``_deposit`` in float32)."""
-    i = np.arange(n, dtype=np.float32)
-    c = np.clip(a.astype(np.float32)[:, None] * i + b.astype(np.float32)[:, None], 0.0, w - 1.0)
-    return np.clip(np.floor(c), 0, w - 2).astype(np.int64)
-
-
-def _axis_plans(c0: np.ndarray, n: int, w: int):
-    """(splat, gather) resamplings of one axis from its deposit cells ``c0 (nz, n)``."""
-    big = np.iinfo(np.int64).max
-    lo, hi = np.full(w, big), np.full(w, -1)
-    i = np.broadcast_to(np.arange(n), c0.shape)
-    for c in (c0, c0 + 1):  # the voxels depositing on each cell, over all slices
-        np.minimum.at(lo, c.ravel(), i.ravel())
-        np.maximum.at(hi, c.ravel(), i.ravel())
-    splat = _fit(np.where(hi >= 0, lo, 1), np.where(hi >= 0, hi, 0), n)
-    gather = _fit(c0.min(axis=0), c0.max(axis=0) + 1, w)  # the cells each voxel reads
-    return splat, gather
 
 
 def window_starts(disparity, q_shape, view_shape, box) -> np.ndarray:
@@ -160,8 +79,12 @@ def batch_plan(lin, q_offset, disparity, q_shape, vol_shape, view_shape, box) ->
     _, ny, nx = vol_shape
     lin, q_offset = np.asarray(lin), np.asarray(q_offset)
     starts = window_starts(disparity, q_shape, view_shape, box)
-    x = _axis_plans(_cells(lin[:, 0, 0], q_offset[:, 0], nx, q_shape[1]), nx, q_shape[1])
-    y = _axis_plans(_cells(lin[:, 1, 1], q_offset[:, 1], ny, q_shape[0]), ny, q_shape[0])
+    x = resample.axis_plans(
+        resample.cells(lin[:, 0, 0], q_offset[:, 0], nx, q_shape[1]), nx, q_shape[1]
+    )
+    y = resample.axis_plans(
+        resample.cells(lin[:, 1, 1], q_offset[:, 1], ny, q_shape[0]), ny, q_shape[0]
+    )
     return BatchPlan((x[0], y[0]), (x[1], y[1]), shift_taps(starts))
 
 
@@ -175,49 +98,33 @@ def pays(plan: BatchPlan, q_shape) -> bool:
     )
 
 
+def check_plan(geom, box) -> None:
+    """ValueError when the (concrete) geometry needs another plan than the one it carries."""
+    if geom.plan is None or any(
+        isinstance(a, jax.core.Tracer) for a in (geom.linear, geom.q_offset, geom.disparity)
+    ):
+        return
+    need = batch_plan(
+        geom.linear,
+        geom.q_offset,
+        geom.disparity,
+        geom.q_shape,
+        geom.vol_shape,
+        geom.view_shape,
+        box,
+    )
+    if not covers(geom.plan, need):
+        raise ValueError(
+            "the geometry's linear map, offsets or disparities moved beyond the batched "
+            "projection's plan fit_geometry computed; rebuild the geometry with fit_geometry "
+            "(or dataclasses.replace(plan=None))"
+        )
+
+
 def covers(plan: BatchPlan, need: BatchPlan) -> bool:
     """``plan`` serves a geometry that needs ``need``: the same resamplings, enough taps."""
     taps = all(a >= b for a, b in zip(plan.shift, need.shift, strict=True))
     return taps and plan.splat == need.splat and plan.gather == need.gather
-
-
-def _weights(r: Resample, a, b, n: int, w: int, splat: bool):
-    """``(nz, rows, phases, taps)`` weights of ``r`` for every slice of an axis whose voxel
-    ``i`` lies at ``a·i + b`` on ``w`` cells (``a, b (nz,)``): splat (``splat``, voxels → cells)
-    or gather (cells → voxels), the weights of ``_footprint._deposit``."""
-    idx = jnp.asarray(r.index(), jnp.float32)[None]
-    out = np.arange(r.rows)[:, None] * r.phases + np.arange(r.phases)[None, :]
-    out = jnp.asarray(out, jnp.float32)[None, :, :, None]
-    a, b = a[:, None, None, None], b[:, None, None, None]
-    vox, cell = (idx, out) if splat else (out, idx)
-    c0, f = _deposit(a, b, n, w, vox)
-    wts = jnp.where(c0 == cell, 1 - f, 0.0) + jnp.where(c0 + 1 == cell, f, 0.0)
-    return jnp.where((idx >= 0) & (idx < n), wts, 0.0) if splat else wts
-
-
-def _apply(u, r: Resample, wts, axis: int):
-    """Resample ``u (nz, ·, ·)`` along ``axis`` (1 or 2): ``taps`` strided static slices per
-    phase, weighted and summed in one fusion, the phases interleaved."""
-    u = jnp.flip(u, axis) if r.flip else u
-    pad = [(0, 0)] * 3
-    pad[axis] = r.pad
-    u = jnp.pad(u, pad)
-    end = r.step * (r.rows - 1) + 1
-    phases = []
-    for p in range(r.phases):
-        acc = 0.0
-        for j in range(r.taps):
-            s = r.starts[p] + j
-            w = wts[:, :, p, j]
-            w = w[:, None, :] if axis == 2 else w[:, :, None]
-            acc = acc + w * lax.slice_in_dim(u, s, s + end, stride=r.step, axis=axis)
-        phases.append(acc)
-    # phases stacked on a new leading axis, then interleaved: stacked next to ``axis``, XLA:CPU
-    # fuses the interleave into a consumer's loop and that loop runs 3× slower (measured)
-    out = phases[0] if r.phases == 1 else jnp.moveaxis(jnp.stack(phases), 0, axis + 1)
-    shape = list(u.shape)
-    shape[axis] = r.rows * r.phases
-    return lax.slice_in_dim(out.reshape(shape), 0, r.n_out, axis=axis)
 
 
 class BatchWeights(eqx.Module):
@@ -234,8 +141,10 @@ def weights(geom) -> BatchWeights:
     lin, off = geom.linear, geom.q_offset
     axes = ((lin[:, 0, 0], off[:, 0], nx, wq), (lin[:, 1, 1], off[:, 1], ny, hq))
     return BatchWeights(
-        tuple(_weights(r, *ax, True) for r, ax in zip(geom.plan.splat, axes, strict=True)),
-        tuple(_weights(r, *ax, False) for r, ax in zip(geom.plan.gather, axes, strict=True)),
+        tuple(resample.weights(r, *ax, True) for r, ax in zip(geom.plan.splat, axes, strict=True)),
+        tuple(
+            resample.weights(r, *ax, False) for r, ax in zip(geom.plan.gather, axes, strict=True)
+        ),
     )
 
 
@@ -257,13 +166,13 @@ def _held(geom) -> BatchWeights:
 def splat_all(geom, volume):
     """Footprints ``(nz, Hq, Wq)`` of all slices of ``volume (nz, ny, nx)``."""
     (rx, ry), (wx, wy) = geom.plan.splat, _held(geom).splat
-    return _apply(_apply(volume, rx, wx, 2), ry, wy, 1)
+    return resample.apply(resample.apply(volume, rx, wx, 2), ry, wy, 1)
 
 
 def gather_all(geom, q):
     """Adjoint of ``splat_all``: footprints ``(nz, Hq, Wq)`` → volume ``(nz, ny, nx)``."""
     (rx, ry), (wx, wy) = geom.plan.gather, _held(geom).gather
-    return _apply(_apply(q, rx, wx, 2), ry, wy, 1)
+    return resample.apply(resample.apply(q, rx, wx, 2), ry, wy, 1)
 
 
 def _shift_weights(geom, f, st, box):

@@ -23,7 +23,9 @@ splat and its adjoint are in ``_footprint.py``):
   step ``z + 1`` consumes, so XLA materialises it once instead of fusing the splat (forward) or
   the view sum (back) into each of its consumers' elements;
 * many views (initialisation, exact error, ``back_project``) go in passes of ≤ ``MAX_VIEWS``
-  views whose canvases stay within ``CANVAS_BYTES``.
+  views whose canvases stay within ``CANVAS_BYTES``;
+* a small geometry with a batched plan (``ViewGeometry.plan``, set by ``fit_geometry``) runs all
+  slices of a block at once instead (``_batched.py``), with the same weights.
 """
 
 from __future__ import annotations
@@ -96,23 +98,7 @@ def check_box(geom: ViewGeometry) -> None:
             "the geometry's disparities moved beyond the canvas box fit_geometry computed; "
             "rebuild the geometry with fit_geometry (or dataclasses.replace(canvas_box=None))"
         )
-    if geom.plan is not None and not batched.covers(
-        geom.plan,
-        batched.batch_plan(
-            geom.linear,
-            geom.q_offset,
-            geom.disparity,
-            geom.q_shape,
-            geom.vol_shape,
-            geom.view_shape,
-            b,
-        ),
-    ):
-        raise ValueError(
-            "the geometry's linear map, offsets or disparities moved beyond the batched "
-            "projection's plan fit_geometry computed; rebuild the geometry with fit_geometry "
-            "(or dataclasses.replace(plan=None))"
-        )
+    batched.check_plan(geom, b)
 
 
 def _views_to_box(views, geom):
