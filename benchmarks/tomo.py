@@ -21,6 +21,7 @@ Bound = bytes / ``_common.bandwidth()`` measured in the same process.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -200,6 +201,11 @@ def sparse_mart_iteration(mats, e, views, mu, eps):
     return e
 
 
+def rel_diff(a, b) -> float:
+    a, b = np.asarray(a, np.float64).reshape(-1), np.asarray(b, np.float64).reshape(-1)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
 def interleaved_iteration(geom, views, mats, block, eps, repeat=3):
     """One MART iteration (``block`` views per update, from the same start volume), ours and
     SciPy sparse called alternately (``_common.measure_interleaved``: median of ``repeat``
@@ -211,21 +217,28 @@ def interleaved_iteration(geom, views, mats, block, eps, repeat=3):
     start = mart(geom, views, iterations=1, views_per_block=block, init="uniform").volume
     e0 = np.asarray(start).reshape(-1)
 
-    def ours():
-        return mart(geom, views, iterations=1, views_per_block=block, init=start).volume
+    def ours(g=geom):
+        return mart(g, views, iterations=1, views_per_block=block, init=start).volume
 
     v = np.asarray(views)
-    (t_ours, a), (t_sparse, b) = measure_interleaved(
-        (ours,), (lambda: sparse_mart_iteration(mats, e0.copy(), v, 0.8, eps),), repeat=repeat
-    )
+    loop = dataclasses.replace(geom, plan=None)  # the slice loop (the fifth pass's kernel)
+    calls = [(ours,), (lambda: sparse_mart_iteration(mats, e0.copy(), v, 0.8, eps),)]
+    if geom.plan is not None:
+        calls.append((lambda: ours(loop),))
+    timed = measure_interleaved(*calls, repeat=repeat)
+    (t_ours, a), (t_sparse, b) = timed[:2]
     report(
         f"one MART iteration ({block} views/block), interleaved",
         t_ours,
         t_sparse,
         peer_name="SciPy sparse",
     )
+    if geom.plan is not None:
+        t_loop, c = timed[2]
+        report("  batched path vs slice loop", t_ours, t_loop, peer_name="slice loop")
+        print(f"  batched vs slice loop volumes: rel. diff. {rel_diff(a, c):.1e}")
     a = np.asarray(a).reshape(-1)
-    rel = float(np.linalg.norm(a - b) / np.linalg.norm(b))
+    rel = rel_diff(a, b)
     # not a correctness check: the sparse weights are one bilinear kernel per voxel and view,
     # ours a bilinear splat onto the footprint grid followed by a bilinear shift
     print(f"(ours vs SciPy sparse after the iteration, different weights: rel. diff. {rel:.1e})")
@@ -244,6 +257,8 @@ def small(args):
     print(f"volume {shape[::-1]} voxels (x, y, z), {n_side**2} views of {lens[0]}×{lens[1]}")
     base_rss = rss_mb()
     _, _, geom, views = setup(lens, shape, n_side, n_particles=int(0.05 * lens[0] * lens[1]))
+    path = "batched (all slices at once)" if geom.plan is not None else "slice loop"
+    print(f"projection path: {path}; plan {geom.plan}")
     res["uniform_start"] = uniform_start(geom, views)
     for b in [block] if args.quick else sorted({1, block, n_side**2}):
         t, c = time_ours(geom, views, b)
