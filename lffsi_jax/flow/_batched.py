@@ -156,7 +156,13 @@ def prepare(geom):
     return dataclasses.replace(geom, weights=weights(geom))
 
 
-prepared = eqx.filter_jit(prepare)  # for the un-jitted entry points: weights as jit inputs
+_prepare = eqx.filter_jit(prepare)
+
+
+def prepared(geom):
+    """``prepare`` for the un-jitted entry points (its own jitted call: the weights reach the
+    driver as inputs); no call without a plan."""
+    return geom if geom.plan is None or geom.weights is not None else _prepare(geom)
 
 
 def _held(geom) -> BatchWeights:
