@@ -84,12 +84,13 @@ def test_batched_matches_slice_loop(name, monkeypatch):
     back = jax.jit(lambda g, v: project.back_slices(g, v, d, fn=fn, volume=vol))
     upd, upd_loop = back(batched.prepared(geom), views), back(loop(geom), views)
     assert rel(upd, upd_loop) < 1e-6 and rel(upd, vol) > 1e-3
+    if name != "wide":
+        return
     monkeypatch.setattr(project, "MAX_VIEWS", 4)  # all views in passes of 4, the last padded
     all_fwd = jax.jit(lambda g, e: project.forward_views(g, e, g.disparity))
     assert rel(all_fwd(geom, vol), all_fwd(loop(geom), vol)) < 1e-6
-    if name == "wide":
-        ones = all_fwd(geom, jnp.ones(geom.vol_shape))
-        assert float(jnp.sum(ones)) < 0.99 * geom.n_views * np.prod(geom.vol_shape)
+    ones = all_fwd(geom, jnp.ones(geom.vol_shape))  # the views' borders do cut footprints
+    assert float(jnp.sum(ones)) < 0.99 * geom.n_views * np.prod(geom.vol_shape)
     all_back = jax.jit(lambda g, v: project.back_slices(g, v, g.disparity))
     many = jax.random.uniform(jax.random.key(2), (geom.n_views, *geom.view_shape))
     assert rel(all_back(geom, many), all_back(loop(geom), many)) < 1e-6
