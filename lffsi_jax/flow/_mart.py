@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
+from lffsi_jax.flow._batched import prepare, prepared
 from lffsi_jax.flow._mart_settings import MARTSettings, mart_settings
 from lffsi_jax.flow._project import back_slices, check_box, forward_views
 from lffsi_jax.flow._projector import ViewGeometry
@@ -54,6 +55,7 @@ def mlos(geom: ViewGeometry, views: Float[ArrayLike, "K n_t n_s"]) -> Float[Arra
     their normalised back-projected intensity ``Aᵀ_k I_k / Aᵀ_k 1``, scaled so that the total
     projected intensity matches the views. Zero wherever any view sees no light."""
     _check_views(geom, views)
+    geom = prepare(geom)
     views = views.astype(jnp.float32)
     ones = jnp.ones((1, *geom.view_shape), jnp.float32)
 
@@ -114,7 +116,7 @@ def mart(
             raise ValueError(f"init must be 'mlos', 'uniform' or a volume, got {init!r}")
     elif init.shape != geom.vol_shape:
         raise ValueError(f"init volume shape {init.shape} must be {geom.vol_shape}")
-    return _mart(geom, views, s, init)
+    return _mart(prepared(geom), views, s, init)
 
 
 @eqx.filter_jit

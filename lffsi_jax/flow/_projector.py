@@ -25,6 +25,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._types import FloatLike, NumArray
+from lffsi_jax.flow._batched import BatchPlan, BatchWeights, batch_plan, pays
 from lffsi_jax.flow._rectify import ViewWarp, fit_warp
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.optics import Camera, project
@@ -83,6 +84,10 @@ class ViewGeometry(eqx.Module):
         (``_rectify.py``: MART runs on ``rectify_views(views, warp)``), else None.
     canvas_box: ``(t0, t1, s0, s1)`` part of the projection canvas the footprints reach at these
         disparities (``_project.canvas_box``; None: the whole canvas); static.
+    plan: static layout of the batched projection of a small separable geometry
+        (``_batched.BatchPlan``; None: the slice loop); static.
+    weights: the plan's resampling weights, held by the jitted drivers (``_batched.prepare``);
+        None: computed where needed.
     """
 
     linear: Float[ArrayLike, "nz 2 2"]
@@ -97,6 +102,8 @@ class ViewGeometry(eqx.Module):
     taps: tuple[int, int] | None = eqx.field(static=True, default=None)
     canvas_box: tuple[int, int, int, int] | None = eqx.field(static=True, default=None)
     warp: ViewWarp | None = None
+    plan: BatchPlan | None = eqx.field(static=True, default=None)
+    weights: BatchWeights | None = None
 
     @property
     def n_views(self) -> int:
@@ -202,6 +209,7 @@ def fit_geometry(
     )
     disp = off - q_off[None]
     box = canvas_box(disp.astype(np.float32), q_shape, (n_t, n_s))
+    plan = batch_plan(lin, q_off, disp, q_shape, grid.shape, (n_t, n_s), box) if separable else None
     return ViewGeometry(
         f32(lin),
         f32(q_off),
@@ -215,6 +223,7 @@ def fit_geometry(
         taps,
         box,
         warp,
+        plan if plan is not None and pays(plan, q_shape) else None,
     )
 
 
