@@ -23,6 +23,9 @@ Prints the std of the depth error (microlenses = 0.154 mm) per tilt beside the p
 0.123 / 0.238 / 0.270 / 0.347 (over all points of all depths, bias included, and the mean of the
 per-depth stds), the bias near the focal plane (|z0| ≤ 5 mm), for plain / ICGN /
 ICGN + smoothness-regularised fit (error of the fitted surface at the valid points).
+Methods ending in ``-field`` / ``-affine`` set the final pass's predictor
+(``BundleConfig.final_predictor``; default: ``affine`` on hexagonal, ``field`` on rectangular
+cameras), e.g. ``--methods plain,plain-field`` compares both on the same plates.
 """
 
 from __future__ import annotations
@@ -154,6 +157,7 @@ def errors(
         min_inliers=8,
         snr_exclusion=4,
         sweep=sweep,
+        final_predictor=next((p for p in ("field", "affine") if method.endswith("-" + p)), None),
     )
     pc = reconstruct(views, st.bundle_uv, cal.dlfc, key, st.bundle)
     v = np.asarray(pc.valid)

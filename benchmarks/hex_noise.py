@@ -3,7 +3,7 @@ against the DLFC's disparity of the true plate point, split per window into a pa
 its views (e = a·(u, v), a disparity scale error = a depth error) and the rest.
 
     python benchmarks/hex_noise.py [--lattice hexagonal|rectangular] [--depths=-10,10]
-        [--kernel gaussian|bilinear] [--final-passes 1] [--sweep]
+        [--kernel gaussian|bilinear] [--final-passes 1] [--sweep] [--predictor field|affine]
     python benchmarks/hex_noise.py --bundle-check DIR [--depths=-20,-10,10,20]
 
 Camera, calibration and plates as in ``fig4.py --small`` (56×40 lenslets; hexagonal: 11.5 px per
@@ -127,6 +127,7 @@ def main(argv=None):
         split_reference,
         surface_settings,
     )
+    from lffsi_jax.structure._bundle import final_predictor
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--lattice", choices=("rectangular", "hexagonal"), default="hexagonal")
@@ -134,6 +135,12 @@ def main(argv=None):
     ap.add_argument("--kernel", choices=("gaussian", "bilinear"), default="gaussian")
     ap.add_argument("--final-passes", type=int, default=1)
     ap.add_argument("--sweep", action="store_true", help="first pass from the slope sweep")
+    ap.add_argument(
+        "--predictor",
+        choices=("field", "affine"),
+        default=None,
+        help="final pass (BundleConfig.final_predictor; default: the lattice's)",
+    )
     ap.add_argument(
         "--bundle-check", default=None, metavar="DIR", help="a fig4.py --keep folder (see doc)"
     )
@@ -175,6 +182,7 @@ def main(argv=None):
             final_passes=args.final_passes,
             uv=jnp.asarray(b) if cfg.sweep else None,
             aspect=cfg.aspect,
+            predictor=args.predictor or final_predictor(cfg),
         )
         pc = bundle_points(dis, jnp.asarray(b), cal.dlfc, jax.random.key(0), cfg)
         v = np.asarray(pc.valid)

@@ -74,6 +74,11 @@ class BundleConfig(eqx.Module):
     sweep: start the first pass from a sweep of the disparity slope over all views
         (``measure_disparities(uv=)``), for disparities beyond a quarter of the first window
         (off by default; RESULTS.md, "Far plates on hexagonal cameras").
+    final_predictor: how the final pass moves each view, ``"field"`` (the predictor field
+        interpolated between the windows) or ``"affine"`` (each window by its own affine
+        predictor; ``measure_disparities(predictor=)``); None: ``"affine"`` on half-pitch
+        (``resample_s`` > 1, hexagonal) views, ``"field"`` otherwise (RESULTS.md, "Hexagonal
+        surfaces, fifth pass").
     """
 
     windows: tuple = (32, 16, 16)
@@ -97,6 +102,7 @@ class BundleConfig(eqx.Module):
     outlier_eps: Float[ArrayLike, ""] = _traced(0.02)
     locate: str = "centroid"
     sweep: bool = False
+    final_predictor: str | None = None
 
 
 def bundle_points(
@@ -165,6 +171,13 @@ def bundle_points(
     )
 
 
+def final_predictor(config: BundleConfig) -> str:
+    """The final pass's predictor mode of ``config`` (``BundleConfig.final_predictor``)."""
+    if config.final_predictor is not None:
+        return config.final_predictor
+    return "affine" if config.resample_s > 1 else "field"
+
+
 def split_reference(views, uv):
     """Index of the centre view (u = v = 0) and the others; raises if it is missing."""
     uv = np.asarray(uv, np.float64)
@@ -197,6 +210,7 @@ def _reconstruct(views, ref_idx, others, uv_others, dlfc, key, config: BundleCon
         locate="centre" if config.icgn else config.locate,
         uv=uv_others if config.sweep else None,
         aspect=config.aspect,
+        predictor=final_predictor(config),
     )
     if config.icgn:
         grid = window_grid(ref.shape, config.windows[-1], config.overlaps[-1])

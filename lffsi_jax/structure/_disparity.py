@@ -32,6 +32,20 @@
    across the edge; the smallest eigenvalue of the weighted structure tensor does
    (``texture``; the "sum of squared subset intensity gradients" of DIC, Pan et al. 2008,
    per direction). ``bundle_points`` drops windows below ``BundleConfig.min_texture``.
+6. How the final pass moves the view (``predictor``). ``"field"``: by the predictor field
+   interpolated (Keys cubic) between the window centres, so a window's pixels move with its
+   neighbours' predictors too; where one of them is off (a textureless patch, a peak lost in
+   an earlier pass: 1–2.6 px along s in the outer views of a noise-free hexagonal plate) the
+   window's content is deformed non-uniformly and its peak takes a share of that error.
+   ``"affine"``: each window of the view moves by its own affine map, its predictor read at
+   its located point plus one gradient per view: the median over the windows of the minmod
+   differences to the neighbours (the smaller where the two agree in sign, else 0), so wrong
+   neighbours enter neither. The measured disparity is that predictor plus the peak shift;
+   a gradient error only widens the peak (to first order the peak measures the residual at
+   the information centroid). A translation alone widens the peak of tilted plates (45°:
+   depth std 0.23 → 0.31 microlenses), per-window minmod gradients take up the outliers
+   again (0°: 0.17 against 0.11). Hexagonal plates: RESULTS.md, "Hexagonal surfaces, fifth
+   pass".
 
 Units: view pixels (array order row, col) inside, microlens units (s, t) outside.
 """
@@ -134,6 +148,53 @@ def _at(field, points):
     return jnp.stack([warp(field[..., k], coords, 1) for k in range(field.shape[-1])], -1)
 
 
+def _minmod_gradient(disp, step):
+    """Per window, d disp / d(row, col) (R, C, 2, 2): of the one-sided differences to the two
+    neighbours along each axis, the smaller one where they agree in sign, else 0 (an outlier
+    neighbour does not enter); the end windows use their one neighbour."""
+    out = []
+    for k in range(2):
+        d = jnp.moveaxis(disp, k, 0)
+        if d.shape[0] < 2:
+            out.append(jnp.zeros_like(disp))
+            continue
+        fwd = jnp.concatenate([d[1:] - d[:-1], d[-1:] - d[-2:-1]], 0) / step[k]
+        bwd = jnp.concatenate([d[1:2] - d[:1], d[1:] - d[:-1]], 0) / step[k]
+        g = jnp.where(fwd * bwd > 0, jnp.sign(fwd) * jnp.minimum(jnp.abs(fwd), jnp.abs(bwd)), 0.0)
+        out.append(jnp.moveaxis(g, 0, k))
+    return jnp.stack(out, -1)
+
+
+def _affine_windows(ref, view, shift, gradient, at, grid, order):
+    """Reference windows, and each window of ``view`` sampled (B-spline of ``order``) at its
+    pixels x + ``shift`` + ``gradient`` · (x − ``at``), with its own shift (R, C, 2), gradient
+    (R, C, 2, 2) and point ``at`` (R, C, 2), px: (wa, wb, inside), (R, C, wy, wx) each;
+    inside: the view sample lies within the view."""
+    o = np.asarray(grid.origins(), np.float32).reshape(*grid.counts, 2)
+    full = (*grid.counts, *grid.window)
+    pix = [
+        jnp.broadcast_to(
+            o[..., k, None, None]
+            + np.arange(grid.window[k], dtype=np.float32).reshape((-1, 1) if k == 0 else (1, -1)),
+            full,
+        )
+        for k in range(2)
+    ]
+    coords = []
+    for k in range(2):
+        c = pix[k] + shift[..., k, None, None]
+        for j in range(2):
+            c = c + gradient[..., k, j, None, None] * (pix[j] - at[..., j, None, None])
+        coords.append(c)
+    coords = jnp.stack(coords, 0)
+    inside = jnp.all(
+        (coords >= 0.0)
+        & (coords <= jnp.asarray(ref.shape, jnp.float32)[:, None, None, None, None] - 1.0),
+        0,
+    )
+    return extract_windows(ref, grid), warp(view, coords, order), inside
+
+
 def _final_pass(
     ref,
     view,
@@ -148,6 +209,7 @@ def _final_pass(
     mask_outside,
     min_inside,
     at=None,
+    predictor="field",
 ):
     """Deform ``view`` only, by the predictor ``disp`` (grid, px), and re-correlate.
 
@@ -160,21 +222,27 @@ def _final_pass(
     """
     to_px = [interp_matrix(grid.centres(k), np.arange(grid.shape[k]), 3) for k in range(2)]
     d_px = resample(disp, to_px)
-    a, b = deform_pair(ref, view, d_px, order=order, symmetric=False)
-    wa, wb = extract_windows(a, grid), extract_windows(b, grid)
-    inside_frac = jnp.ones(grid.counts, jnp.float32)
-    if mask_outside:
+    base = disp if at is None else _at(d_px, at)
+    if predictor == "affine":
+        pos = jnp.asarray(grid.positions(), jnp.float32) if at is None else at
+        grad = jnp.median(_minmod_gradient(disp, grid.step).reshape(-1, 2, 2), 0)
+        grad = jnp.broadcast_to(grad, (*grid.counts, 2, 2))
+        wa, wb, win_in = _affine_windows(ref, view, base, grad, pos, grid, order)
+    else:
+        a, b = deform_pair(ref, view, d_px, order=order, symmetric=False)
+        wa, wb = extract_windows(a, grid), extract_windows(b, grid)
         inside = jnp.ones(ref.shape, bool)
         for k in range(2):
             x = lax.broadcasted_iota(jnp.float32, ref.shape, k) + d_px[..., k]
             inside = inside & (x >= 0.0) & (x <= ref.shape[k] - 1.0)
         win_in = extract_windows(inside.astype(jnp.float32), grid) > 0.5
+    inside_frac = jnp.ones(grid.counts, jnp.float32)
+    if mask_outside:
         wa, wb = fill_outside(wa, win_in), fill_outside(wb, win_in)
         inside_frac = jnp.mean(win_in, axis=(-2, -1))
     corr = correlate_windows(wa, wb, weighting=weighting)
     overlap = unbias_overlap(pair_overlap(grid.window, weighting), unbias)
     pk = find_peaks(corr, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
-    base = disp if at is None else _at(d_px, at)
     return base + pk.shift, pk.snr, pk.strength, pk.valid & (inside_frac >= min_inside)
 
 
@@ -197,6 +265,7 @@ def measure_disparities(
     batch_size: int | None = None,
     uv: Float[ArrayLike, "K 2"] | None = None,
     aspect: FloatLike = 1.0,
+    predictor: str = "field",
 ) -> Disparities:
     """Disparity of every window of ``reference`` in each of ``views`` (see module doc).
 
@@ -224,6 +293,8 @@ def measure_disparities(
         uv, aspect: where the views look from (K, 2) px, and the lattice row spacing / pitch:
             given ``uv``, the first pass starts from the predictor of a sweep of the disparity
             slope over all views (``_sweep.slope_sweep``); None: from zero displacement.
+        predictor: how the final pass moves the view, ``"field"`` (the interpolated predictor
+            field) or ``"affine"`` (each window by its own affine predictor; module doc, 6.).
     """
     if views.ndim != 3 or views.shape[1:] != reference.shape:
         raise ValueError(
@@ -233,6 +304,8 @@ def measure_disparities(
     stack = views.astype(jnp.float32)
     if final_passes < 1:
         raise ValueError(f"final_passes must be >= 1, got {final_passes}")
+    if predictor not in ("field", "affine"):
+        raise ValueError(f"predictor must be 'field' or 'affine', got {predictor!r}")
     if locate not in ("centroid", "centre"):
         raise ValueError(f"locate must be 'centroid' or 'centre', got {locate!r}")
     opts = dict(weighting=weighting, subpixel=subpixel, exclusion=snr_exclusion, unbias=unbias)
@@ -262,6 +335,7 @@ def measure_disparities(
                 mask_outside=mask_outside,
                 min_inside=min_inside,
                 at=at if i == final_passes - 1 else None,
+                predictor=predictor,
                 **opts,
             )
             d = jnp.where(valid[..., None], d_new, d)
