@@ -85,9 +85,9 @@ def test_affine_predictor_ignores_wrong_neighbours(g):
     )
     assert np.isfinite(new).sum() >= 40  # of 44 windows
     # measured (px), flat / tilted: affine median 0.0011 / 0.0010, near the outliers max
-    # 0.059 / 0.135; field 0.0088 / 0.0118 and 0.48 / 0.49. Bars between them.
+    # 0.042 / 0.032; field 0.0088 / 0.0118 and 0.48 / 0.49. Bars between them.
     assert np.nanmedian(new) < 0.004
-    assert np.nanmax(new[near]) < 0.25
+    assert np.nanmax(new[near]) < 0.15
     assert np.nanmedian(old) > 0.006 and np.nanmax(old[near]) > 0.3  # the old pass fails both
 
 
