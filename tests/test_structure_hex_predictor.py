@@ -6,6 +6,9 @@ blobs and its exact affine warp), against the true disparity at each window's lo
 
 from __future__ import annotations
 
+from functools import cache, partial
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -43,6 +46,25 @@ def _pair(d0, g, seed=0):
     return f(r, q).astype(np.float32), f(x[..., 0], x[..., 1]).astype(np.float32)
 
 
+@cache
+def _pass(predictor):
+    """The final pass of ``measure_disparities``' defaults on ``GRID``, jitted once per mode."""
+    return jax.jit(
+        partial(
+            _final_pass,
+            grid=GRID,
+            order=3,
+            weighting="blackman",
+            subpixel="gauss9",
+            exclusion=4,
+            unbias=True,
+            mask_outside=True,
+            min_inside=0.5,
+            predictor=predictor,
+        )
+    )
+
+
 def _errors(d0, g, predictor, outliers=True, seed=0):
     """|measured − true| (px) of the final pass at every valid window, (R, C) (NaN invalid)."""
     ref, view = _pair(d0, g, seed)
@@ -51,20 +73,8 @@ def _errors(d0, g, predictor, outliers=True, seed=0):
         disp[1, 5, 1] += 2.0
         disp[2, 7, 0] -= 1.2
     at, _ = window_information(jnp.asarray(ref), GRID, "blackman")
-    d, _, _, ok = _final_pass(
-        jnp.asarray(ref),
-        jnp.asarray(view),
-        jnp.asarray(disp, jnp.float32),
-        GRID,
-        order=3,
-        weighting="blackman",
-        subpixel="gauss9",
-        exclusion=4,
-        unbias=True,
-        mask_outside=True,
-        min_inside=0.5,
-        at=at,
-        predictor=predictor,
+    d, _, _, ok = _pass(predictor)(
+        jnp.asarray(ref), jnp.asarray(view), jnp.asarray(disp, jnp.float32), at=at
     )
     true = d0 + np.asarray(at, np.float64) @ g.T
     e = np.linalg.norm(np.asarray(d, np.float64) - true, axis=-1)
