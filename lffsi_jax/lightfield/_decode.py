@@ -27,6 +27,7 @@ from lffsi_jax.lightfield._fill import fill_lenslets
 from lffsi_jax.lightfield._flat import flat_field
 from lffsi_jax.lightfield._grid import STATUS, LensletGrid, row_shift
 from lffsi_jax.lightfield._sample import bilinear, gaussian
+from lffsi_jax.lightfield._tapered import patch_reach, tapered_views
 
 _WHITE_FLOOR = 0.05  # devignetting: samples with less of their footprint lit and good → 0
 
@@ -86,16 +87,18 @@ def sample(
     )
 
 
-def _sample_views(raw, centers, uv, chunk, kernel="bilinear"):
-    """(k, n_t, n_s) samples of ``raw`` at centers + uv by ``kernel``, ``chunk`` views at a time."""
+def _sample_views(raw, centers, uv, chunk, kernel="bilinear", reach=None):
+    """(k, n_t, n_s) samples of ``raw`` at centers + uv by ``kernel``, ``chunk`` views at a time;
+    the Gaussian with a static patch ``reach`` (``_tapered.patch_reach``) as matrix products."""
     k = uv.shape[0]
+    radius = (
+        0.5 * jnp.linalg.norm(centers[0, 1] - centers[0, 0]) - 0.5 if centers.shape[1] > 1 else None
+    )
+    if KERNELS[kernel] > 0 and radius is not None and reach is not None:
+        return tapered_views(raw, centers, uv, KERNELS[kernel], radius, reach)
     n_chunks = -(-k // chunk)
     pad = jnp.concatenate([uv, jnp.zeros((n_chunks * chunk - k, 2), uv.dtype)]).reshape(
         n_chunks, chunk, 2
-    )
-
-    radius = (
-        0.5 * jnp.linalg.norm(centers[0, 1] - centers[0, 0]) - 0.5 if centers.shape[1] > 1 else None
     )
     c = jnp.broadcast_to(centers[None], (chunk, *centers.shape))
 
@@ -112,17 +115,27 @@ def _sample_views(raw, centers, uv, chunk, kernel="bilinear"):
     return out.reshape(n_chunks * chunk, *centers.shape[:2])[:k]
 
 
-@partial(jax.jit, static_argnames=("chunk", "kernel"))
-def _decode_kernel(raw, dark, white, centers, uv, chunk, kernel="bilinear", status=None):
+def _reach(grid: LensletGrid, kernel: str) -> int | None:
+    """The Gaussian's static patch half-size for ``grid`` (``_tapered.patch_reach``); None for
+    the bilinear kernel, a single-column grid, or centres that are traced (the gather path)."""
+    if KERNELS[kernel] == 0 or grid.n_s < 2 or isinstance(grid.centers, jax.core.Tracer):
+        return None
+    return patch_reach(np.asarray(grid.centers[:1, :2]))
+
+
+@partial(jax.jit, static_argnames=("chunk", "kernel", "reach"))
+def _decode_kernel(
+    raw, dark, white, centers, uv, chunk, kernel="bilinear", status=None, reach=None
+):
     """(k, n_t, n_s) samples; with ``white``: flat-fielded per pixel, devignetted, and the
     samples of unlit lenslets (< 5 % of the footprint lit and good, or ``status`` ``missing``;
     not ``edge``) filled from their neighbours (``_fill``)."""
     img = raw.astype(jnp.float32) - dark
     if white is None:
-        return _sample_views(img, centers, uv, chunk, kernel)
+        return _sample_views(img, centers, uv, chunk, kernel, reach)
     correction, weight = flat_field(white)  # per-pixel gain and bad pixels (``_flat``)
-    vals = _sample_views(img * correction, centers, uv, chunk, kernel)
-    wv = _sample_views(weight, centers, uv, chunk, kernel)  # footprint's good fraction
+    vals = _sample_views(img * correction, centers, uv, chunk, kernel, reach)
+    wv = _sample_views(weight, centers, uv, chunk, kernel, reach)  # footprint's good fraction
     lit = wv > _WHITE_FLOOR
     vals = jnp.where(lit, vals / jnp.maximum(wv, 1e-12), 0.0)
     if status is None:
@@ -228,11 +241,22 @@ def resample_rows(views: Float[ArrayLike, "k n_t n_s"], kind: str, resample: int
     return out, jnp.stack([ss, tt], axis=-1)
 
 
-@partial(jax.jit, static_argnames=("kind", "resample", "chunk", "kernel"))
+@partial(jax.jit, static_argnames=("kind", "resample", "chunk", "kernel", "reach"))
 def _views_kernel(
-    raw, dark, white, centers, uv, *, kind, resample, chunk, kernel="bilinear", status=None
+    raw,
+    dark,
+    white,
+    centers,
+    uv,
+    *,
+    kind,
+    resample,
+    chunk,
+    kernel="bilinear",
+    status=None,
+    reach=None,
 ):
-    vals = _decode_kernel(raw, dark, white, centers, uv, chunk, kernel, status)
+    vals = _decode_kernel(raw, dark, white, centers, uv, chunk, kernel, status, reach)
     if kind == "rectangular" and resample == 1:
         t, s = jnp.meshgrid(
             jnp.arange(centers.shape[0], dtype=jnp.float32),
@@ -299,6 +323,7 @@ def perspective_views(
         chunk=_chunk_for(grid, uv.shape[0]),
         kernel=kernel,
         status=grid.status,
+        reach=_reach(grid, kernel),
     )
 
 
