@@ -128,46 +128,19 @@ def bench_piv(tiny: bool, rate: float, memory: int) -> dict:
 
 
 def bench_surface(tiny: bool, rate: float) -> dict:
-    from lffsi_jax import lightfield as lf
-    from lffsi_jax import optics
-    from lffsi_jax.calib import Calibration, default_z_order, fit_dlfc, view_grid
-    from lffsi_jax.structure import reconstruct_frame, surface_settings
+    from surface_frame import table1_case
 
-    cam = optics.imperx_b6620()
-    if tiny:
-        cam = optics.crop(cam, 48, 32)
-    uv = view_grid(2 if tiny else 5)
-    g = np.linspace(-0.45, 0.45, 5)
-    w, h = cam.lattice.n_s * float(cam.object_pitch), cam.lattice.n_t * float(cam.object_pitch)
-    pts = np.array([(x * w, y * h, z) for z in np.linspace(-20, 20, 9) for x in g for y in g])
-    xyz, uvv = np.repeat(pts, len(uv), 0), np.tile(uv, (len(pts), 1))
-    st = jax.vmap(optics.project, (None, 0, 0))(
-        cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uvv, jnp.float32)
-    )
-    dlfc = fit_dlfc(xyz, uvv, np.asarray(st), order=3, z_order=default_z_order(3, 9))[0]
-    with jax.numpy_rank_promotion("allow"):
-        centres = cam.microimage_centers()
-    grid = lf.LensletGrid(
-        "rectangular",
-        (cam.height_px, cam.width_px),
-        centres[0, 0],
-        np.diag([float(cam.pixels_per_lenslet)] * 2),
-        centres,
-    )
-    cal = Calibration(grid, dlfc, {"views": uv}, "", {})
-    settings = surface_settings(
-        cal, **(dict(windows=(16,), overlaps=(8,), n_hypotheses=8) if tiny else {})
-    )
-    raw = (
-        np.random.default_rng(0).uniform(0, 4095, (cam.height_px, cam.width_px)).astype(np.float32)
-    )
+    from lffsi_jax.structure import reconstruct_frame
+
+    cam, cal, settings, raw = table1_case(tiny)
     t, _ = measure(
         lambda: reconstruct_frame(raw, cal, settings, jax.random.key(0)).xyz,
         repeat=1 if not tiny else 2,
     )
-    nbytes = 4 * raw.size + 4 * len(uv) * cam.lattice.n_s * cam.lattice.n_t
+    n_views = len(settings.uv)
+    nbytes = raw.nbytes + 4 * n_views * cam.lattice.n_s * cam.lattice.n_t
     return line(
-        f"surface frame {cam.width_px}×{cam.height_px} px raw → {len(uv)} views of "
+        f"surface frame {cam.width_px}×{cam.height_px} px raw → {n_views} views of "
         f"{cam.lattice.n_s}×{cam.lattice.n_t} → points",
         t.wall,
         nbytes,

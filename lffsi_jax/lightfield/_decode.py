@@ -155,7 +155,6 @@ def _prepare(raw, grid: LensletGrid, dark, white):
     d = jnp.zeros((), jnp.float32) if dark is None else jnp.asarray(dark, jnp.float32)
     if d.ndim and d.shape != raw.shape:
         raise ValueError(f"dark image shape {d.shape} differs from the raw image's {raw.shape}")
-    d = jnp.broadcast_to(d, raw.shape)
     w = None
     if white is not None:
         w = jnp.asarray(white, jnp.float32)

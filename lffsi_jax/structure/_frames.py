@@ -189,11 +189,12 @@ def frame_views(
     raw: NumArray, calibration: Calibration, settings: SurfaceSettings, *, dark=None, white=None
 ):
     """Perspective views (K, T, S) of one raw frame (H, W), sampled by ``settings.view_kernel``
-    after ``dark`` subtraction and ``white`` devignetting."""
+    after ``dark`` subtraction and ``white`` devignetting. The frame goes to the device in its
+    own dtype (camera counts: uint16, half the bytes of float32) and is converted there."""
     d = None if dark is None else jnp.asarray(dark, jnp.float32)
     w = None if white is None else jnp.asarray(white, jnp.float32)
     views, _ = perspective_views(
-        jnp.asarray(raw, jnp.float32),
+        jnp.asarray(raw),
         calibration.grid,
         jnp.asarray(settings.uv, jnp.float32),
         resample=settings.bundle.resample_s,
@@ -216,14 +217,15 @@ def reconstruct_frame(
 ) -> PointCloud:
     """Point cloud of one raw frame: views → disparity bundling → inverse-DLFC triangulation,
     then the depth checks of ``settings`` (``valid`` is False for dropped points)."""
-    raw = np.asarray(raw)
+    xp = jnp if isinstance(raw, jax.Array) else np  # a device frame stays on the device
+    raw = xp.asarray(raw)
     if raw.shape != tuple(calibration.grid.image_shape):
         raise ValueError(
             f"{name}: image shape {raw.shape} differs from the calibration's "
             f"{calibration.grid.image_shape} "
             "(the calibration was made for another camera or crop)"
         )
-    if not np.all(np.isfinite(raw)):
+    if raw.dtype.kind in "fc" and not bool(xp.all(xp.isfinite(raw))):
         raise ValueError(
             f"{name}: the frame holds NaN or inf pixels; give raw camera frames (integer counts)"
         )
