@@ -20,7 +20,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import ArrayLike, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float, Real
 
 from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.lightfield._fill import fill_lenslets
@@ -175,7 +175,7 @@ def _chunk_for(grid, k):
 
 
 def decode(
-    raw: Float[ArrayLike, "H W"],
+    raw: Real[ArrayLike, "H W"],
     grid: LensletGrid,
     *,
     n_uv: int = 9,
@@ -267,7 +267,7 @@ def _views_kernel(
 
 
 def perspective_views(
-    raw: Float[ArrayLike, "H W"],
+    raw: Real[ArrayLike, "H W"],
     grid: LensletGrid,
     uv: Float[ArrayLike, "..."],  # (k, 2), validated with a message
     *,
@@ -279,7 +279,7 @@ def perspective_views(
     """Perspective views P_{u,v}[t, s] for arbitrary (sub-pixel) angular coordinates.
 
     Args:
-        raw: raw image, shape ``grid.image_shape``.
+        raw: raw image (any real dtype: camera counts or float), shape ``grid.image_shape``.
         grid: the lenslet grid.
         uv: (k, 2) angular coordinates (u, v), px from the microimage centre.
         resample: output samples per lenslet along s (default 1 for rectangular, 2 for
