@@ -95,9 +95,8 @@ def table1_case(tiny: bool = False):
 
 def _transfers(fn) -> str:
     """Host↔device transfers of one call of ``fn``, from ``jax.transfer_guard("log")``'s
-    lines on stderr: their count and the distinct shapes."""
+    lines on stderr: their counts."""
     import os
-    import re
     import tempfile
 
     with tempfile.TemporaryFile(mode="w+") as f:
@@ -111,9 +110,8 @@ def _transfers(fn) -> str:
             os.close(saved)
         f.seek(0)
         text = f.read()
-    n = text.count("-to-")  # "host-to-device transfer:", "device-to-host transfer:"
-    what = sorted(set(re.findall(r"aval=ShapedArray\(([^)]*)\)", text)))
-    return f"{n} transfers, of: " + "; ".join(what)
+    h2d, d2h = text.count("host-to-device transfer"), text.count("device-to-host transfer")
+    return f"{h2d} host-to-device and {d2h} device-to-host transfers"
 
 
 def profile(tiny: bool = False) -> dict:
