@@ -277,3 +277,42 @@ def test_default_config_builds_the_unperturbed_camera():
     assert not true.natural_vignetting
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), true, nominal))
     assert float(o.crop(o.imperx_b6620(), 14, 10).pixel_pitch) == float(true.pixel_pitch)
+
+
+def test_lenslet_gain_scales_each_lens_and_keeps_the_other_draws():
+    """``[camera] lenslet_gain_std``: transmission × (1 + σ z), z truncated at 3σ, from its own
+    seed stream (jitter, missing and dim lenslets draw as without it), reproducible; the rendered
+    white's light per microimage follows it (uniform plate, 4 rays/px: correlation > 0.95; the
+    gains' own spread, 8 %, is 4× the render's per-lens noise)."""
+    base = {"lenslet_jitter": 0.02, "missing_lenslets": 2, "dim_lenslets": 3}
+    plain = synth.build_camera(tiny(camera=base)).lattice
+    lat = synth.build_camera(tiny(camera={**base, "lenslet_gain_std": 0.08})).lattice
+    again = synth.build_camera(tiny(camera={**base, "lenslet_gain_std": 0.08})).lattice
+    np.testing.assert_array_equal(lat.transmission, again.transmission)
+    np.testing.assert_array_equal(lat.jitter, plain.jitter)
+    tr, tr0 = np.asarray(lat.transmission), np.asarray(plain.transmission)
+    assert ((tr == 0) == (tr0 == 0)).all() and (tr0 == 0).sum() == 2
+    gain = tr[tr0 > 0] / tr0[tr0 > 0]
+    # 140 lenses: the std's standard error ≈ 6 %; 3σ truncation bounds every gain
+    assert abs(gain.mean() - 1) < 0.03 and 0.06 < gain.std() < 0.1
+    assert gain.min() >= 1 - 0.24 - 1e-6 and gain.max() <= 1 + 0.24 + 1e-6
+    with pytest.raises(ValueError, match="lenslet_gain_std"):
+        tiny(camera={"lenslet_gain_std": -0.1})
+    cam = synth.build_camera(tiny(camera={"lenslet_gain_std": 0.08}))
+    img = np.asarray(
+        o.render_surface(
+            cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1), samples_per_pixel=4
+        )
+    )
+    centres = np.asarray(cam.microimage_centers()).reshape(-1, 2)
+    rows, cols = np.indices(img.shape)
+    r = 0.35 * float(cam.pixels_per_lenslet)
+    light, inside = [], []
+    for cx, cy in centres:
+        disc = (cols - cx) ** 2 + (rows - cy) ** 2 < r * r
+        light.append(img[disc].mean() if disc.any() else np.nan)
+        inside.append(r < cx < img.shape[1] - r and r < cy < img.shape[0] - r)
+    light, inside = np.asarray(light), np.asarray(inside)
+    g = np.asarray(cam.lattice.transmission).reshape(-1)
+    assert inside.sum() > 60
+    assert np.corrcoef(light[inside], g[inside])[0, 1] > 0.95

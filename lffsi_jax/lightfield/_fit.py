@@ -7,7 +7,9 @@
    local Fourier components at the lattice's fundamentals (separable Hann window of two pitches
    by two rows, so neighbours and the mean level do not leak in; unbiased for sharp-edged discs,
    unlike a plain centroid), then a robust affine lattice fit (least squares with iterative
-   4·MAD outlier rejection) to the fully lit lenslets surrounded by neighbours.
+   4·MAD outlier rejection) to the fully lit lenslets surrounded by neighbours (``_fully_lit``:
+   light against the median of its ±2-lenslet neighbourhood, with a tolerance that grows with
+   the array's own per-lens brightness spread).
 4. Validity: the microimage disc (radius pitch/2) lies on the sensor (0.5 px tolerance) and holds
    at least ``min_fill`` of the light of a typical (90th-percentile) lenslet. Status
    (``_status``): ok / dim / missing against the lenslet's neighbourhood, edge, dark.
@@ -37,7 +39,7 @@ from lffsi_jax.lightfield._coarse import coarse_lattice, index_lattice
 from lffsi_jax.lightfield._discs import disc_centres
 from lffsi_jax.lightfield._grid import LATTICE_KINDS, STATUS, LensletGrid, _model, row_shift
 from lffsi_jax.lightfield._sample import median3x3
-from lffsi_jax.lightfield._status import lenslet_status
+from lffsi_jax.lightfield._status import lenslet_status, local_median
 from lffsi_jax.lightfield._symmetry import symmetry_centres
 
 _REJECT_STEPS = 5
@@ -74,7 +76,8 @@ def _flat_field(img, pitch):
     return jnp.asarray(np.where(lit, a / np.where(lit, mean, 1.0), 0.0), jnp.float32)
 
 
-_FIT_FILL = 0.95  # lattice-fit lenslets: light ≥ this fraction of the brightest within 2 lenslets
+_FIT_CUT = 0.05  # lattice-fit lenslets: light ≥ (1 − this) × their neighbourhood's median …
+_FIT_SIGMAS = 3.0  # … or ≥ 1 − this × the robust σ of light / median over the array, if wider
 
 # reciprocal lattice vectors in lattice units (k·q, q = (s_c, t_c)): the first three shells
 _HARMONICS = {
@@ -173,6 +176,20 @@ def _masked_median(x, mask):
     return jnp.nanmedian(jnp.where(mask, x, jnp.nan))
 
 
+def _fully_lit(smooth, valid):
+    """Lenslets whose (tapered) light is not cut: ``smooth`` (n_t, n_s) ≥ (1 − tol) × the median
+    of the ``valid`` lenslets within ±2 lenslets. A cut microimage (vignetting edge) biases the
+    lock-in phase; a lens that is uniformly dimmer does not. Real arrays vary several per cent
+    from lens to lens (transmission), so ``tol`` is the larger of ``_FIT_CUT`` and
+    ``_FIT_SIGMAS`` × the robust σ (1.4826 MAD) of light / neighbourhood median over the array:
+    a fixed fraction of the brightest neighbour (the rule before) kept no lens at a 5 % spread."""
+    rel = smooth / local_median(smooth, valid)
+    med = _masked_median(rel, valid)
+    spread = 1.4826 * _masked_median(jnp.abs(rel - med), valid)
+    tol = jnp.maximum(_FIT_CUT, _FIT_SIGMAS * spread)
+    return valid & (rel >= 1.0 - tol)
+
+
 def _affine_fit(st, xy, mask):
     """Robust least squares xy ≈ origin + st @ basis over ``mask``.
 
@@ -239,12 +256,9 @@ def _refine(img, flat, origin, basis, min_fill, *, kind, n_s, n_t, hx, hy, round
         valid = inside & (light >= min_fill * ref)
         # lenslets next to an invalid one see a lopsided neighbourhood: measure, don't fit
         # and vignetted ones (cut microimages) bias the phase: fit only fully lit lenslets (light
-        # ≥ _FIT_FILL of the local maximum over the 3×3 lenslet neighbourhood, so a smooth natural
-        # fall-off keeps them while a vignetting edge does not)
-        local = jax.lax.reduce_window(
-            jnp.where(inside, smooth, 0.0), -jnp.inf, jax.lax.max, (5, 5), (1, 1), "SAME"
-        )
-        lit = valid & (smooth >= _FIT_FILL * local) & (ring > 0)
+        # against the neighbourhood's median, so a smooth natural fall-off keeps them while a
+        # vignetting edge does not, and a per-lens brightness spread widens the tolerance)
+        lit = _fully_lit(smooth, valid) & (ring > 0)
         core = lit & _all_neighbours(lit, kind)
         origin, basis, inl = _affine_fit(st, meas.reshape(-1, 2), core.reshape(-1))
         status = lenslet_status(light, inside, min_fill * ref)

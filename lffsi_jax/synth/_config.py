@@ -35,6 +35,9 @@ class CameraCfg(_Strict):
     missing_lenslets: int = Field(default=0, ge=0)  # lenslets with transmission 0
     dim_lenslets: int = Field(default=0, ge=0)  # lenslets with transmission dim_transmission
     dim_transmission: float = Field(default=0.5, gt=0, lt=1)
+    # per-lens transmission × (1 + σ z), z standard normal truncated at 3σ (a real array varies
+    # by several per cent from lens to lens: coating, vignetting, dust); 0: every lens alike
+    lenslet_gain_std: float = Field(default=0.0, ge=0, le=0.3)
     distortion_k1: float = 0.0  # mm⁻²: r → r(1 + k1 r² + k2 r⁴) at the microlens array, r in mm
     distortion_k2: float = 0.0  # mm⁻⁴
     natural_vignetting: bool = False  # cos⁴ fall-off of every ray behind the main lens

@@ -19,7 +19,9 @@ def imperfect_camera(camera: Camera, c, seed: int) -> Camera:
     object when there are none (the default data set renders exactly as before).
 
     Jitter: independent Gaussian displacement of every lenslet, σ = ``c.lenslet_jitter`` pitch
-    per axis, truncated at 3σ. Missing and dim lenslets: distinct random lenslets.
+    per axis, truncated at 3σ. Missing and dim lenslets: distinct random lenslets. Gain: every
+    lenslet's transmission × (1 + ``c.lenslet_gain_std`` z), z standard normal truncated at 3σ,
+    from its own seed stream (the other imperfections draw as without it).
     """
     lat = camera.lattice
     n, n_off = lat.n_s * lat.n_t, c.missing_lenslets + c.dim_lenslets
@@ -40,6 +42,10 @@ def imperfect_camera(camera: Camera, c, seed: int) -> Camera:
         transmission[pick[: c.missing_lenslets]] = 0.0
         transmission[pick[c.missing_lenslets :]] = c.dim_transmission
         transmission = transmission.reshape(lat.n_t, lat.n_s)
+    if c.lenslet_gain_std:
+        z = np.random.default_rng([_SALT, seed, 2]).standard_normal((lat.n_t, lat.n_s))
+        gain = 1.0 + c.lenslet_gain_std * np.clip(z, -3.0, 3.0)
+        transmission = gain if transmission is None else transmission * gain
     changes = {}
     if jitter is not None or transmission is not None or c.mla_rotation_deg:
         changes["lattice"] = lat.replace(

@@ -28,6 +28,7 @@ def realism_truth(cfg, camera: Camera, pattern) -> tuple[dict, dict]:
         "true_pixels_per_lenslet": float(camera.pixels_per_lenslet),
         "true_mla_rotation_deg": math.degrees(float(lat.rotation)),
         "true_lenslet_jitter_pitch": cfg.camera.lenslet_jitter,
+        "true_lenslet_gain_std": cfg.camera.lenslet_gain_std,
         "true_distortion_k1_per_mm2": 0.0
         if camera.distortion is None
         else float(camera.distortion[0]),
