@@ -80,6 +80,7 @@ CONDITIONS: dict[str, dict] = {
     "13.7 px per lenslet": {"camera": {"pixels_per_lenslet": 13.7}},
     "lenslet jitter 2 %": {"camera": {"lenslet_jitter": 0.02}},
     "missing + dim lenslets": {"camera": {"missing_lenslets": 6, "dim_lenslets": 12}},
+    "per-lens gain 5 %": {"camera": {"lenslet_gain_std": 0.05}},
     "random ray sampling": {"surface": {"sampling": "random"}, "particles": {"sampling": "random"}},
     # target variants: only the calibration sees them (the surface shows what a bad fit costs)
     "black card, black level 0": {

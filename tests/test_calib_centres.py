@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.special import erfc
 
 from lffsi_jax import optics as o
 from lffsi_jax import synth
@@ -213,3 +214,43 @@ def test_dot_window_is_measured_in_lenslets_on_hexagonal_views(seed):
     d = np.linalg.norm(dots.st[:, None] - truth[None], axis=-1)
     err = dots.st - truth[d.argmin(1)]
     assert np.abs(err).max() < 0.02 and np.sqrt(np.mean(err**2)) < 0.008, err
+
+
+def _noisy_disc_views(rng, dark, n_views=24):
+    """``n_views`` 48×48 views of 9 blurred discs each (radius 2 px, edge σ 0.8 px) at random
+    sub-pixel positions, dots at 125 counts on a 2500-count card (``dark``) or the reverse, shot
+    noise (Poisson) + read noise 2. Returns views, their (s, t) coordinates and the true centres
+    (view, s, t)."""
+    t, s = np.mgrid[0:48, 0:48].astype(float)
+    views, truth = [], []
+    card, dot = (2500.0, 125.0) if dark else (125.0, 2500.0)
+    for k in range(n_views):
+        prof = np.zeros((48, 48))
+        for a in range(3):
+            for b in range(3):
+                cs, ct = 12 + 12 * b + rng.uniform(-0.5, 0.5), 12 + 12 * a + rng.uniform(-0.5, 0.5)
+                prof += 0.5 * erfc((np.hypot(s - cs, t - ct) - 2.0) / (np.sqrt(2) * 0.8))
+                truth.append((k, cs, ct))
+        views.append(rng.poisson(card + (dot - card) * prof) + rng.normal(0, 2.0, prof.shape))
+    return np.array(views, np.float32), np.stack([s, t], -1), np.array(truth)
+
+
+@settings(deadline=None, max_examples=3)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_dark_dots_weigh_the_cards_noise_down(seed):
+    """Dark dots on a bright card: every window pixel carries the card's shot noise (σ ≈ 50
+    counts, against ≈ 11 under bright dots on a dark card). Plain background-subtracted weights
+    gave 0.0167 / 0.0173 px RMS (s / t) on 648 dots (bright dots 0.0095 / 0.0102); dark-dot
+    weights d² / (d + 3σ) 0.0134 / 0.0140. Bars: dark < 0.0155 px per axis (the RMS of 216 dots
+    scatters ±5 %); bright dots keep the plain weights, < 0.0105."""
+    rng = np.random.default_rng(seed)
+    for dark, bar in ((True, 0.0155), (False, 0.0105)):
+        views, st_coords, truth = _noisy_disc_views(rng, dark)
+        dots = detect_dots(views, st_coords, dark_dots=dark, min_contrast=3.0)
+        assert len(dots.view) == len(truth)
+        err = []
+        for k, p in zip(dots.view, dots.st, strict=True):
+            mine = truth[truth[:, 0] == k][:, 1:]
+            err.append(p - mine[np.argmin(np.linalg.norm(mine - p, axis=1))])
+        rms = np.sqrt(np.mean(np.square(err), 0))
+        assert np.all(rms < bar), (dark, rms)

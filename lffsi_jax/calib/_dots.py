@@ -19,6 +19,12 @@ from lffsi_jax._types import FloatLike, NumArray
 
 _PLANE = np.zeros((3, 3, 3), bool)  # in-plane 4-connectivity of a (k, T, S) stack
 _PLANE[1] = ndimage.generate_binary_structure(2, 1)
+# dark dots: centroid weight of a pixel with signal d above its blob's background d²/(d + _SOFT σ),
+# σ the view's noise. The bright card's shot noise is in every window pixel; a pixel within a few
+# σ of the card (pure noise, mostly) then weighs ~d²/3σ, not d (RESULTS.md, "Calibration column,
+# fifth pass": hex 0.0514 → 0.0483 lenslets, noise-free 0.0462; rect 0.0503 → 0.0492). Bright
+# dots keep d: on a dark card it gained nothing on hex views and cost rect 0.0451 → 0.0466.
+_SOFT = 3.0
 _RING = np.zeros((3, 3, 3), bool)  # the 8 in-plane neighbours
 _RING[1] = True
 _RING[1, 1, 1] = False
@@ -107,7 +113,8 @@ def detect_dots(
     centroid weights are the values within ``grow`` lenslets of each blob (pixels between two
     blobs go to the nearer) less the blob's own background (the median of the lit ring up to
     ``ring`` lenslets beyond: a card smaller than the view, or uneven light, leaves no pedestal
-    under a dot's window).
+    under a dot's window), d; for dark dots d² / (d + 3σ) (their windows hold the bright card's
+    shot noise; a pixel of pure noise then weighs little).
     Dropped: blobs within 2 px of an unlit pixel or the view border, blobs under ``min_area``
     px or over ``max_area_ratio`` × the view's median blob area (card edges, merged dots), and
     every blob of a view whose contrast is below ``min_contrast`` × the noise.
@@ -153,7 +160,8 @@ def detect_dots(
     idx = np.arange(1, n + 1)
     kk, ii, jj = np.indices(v.shape, dtype=np.float64)
     level = _local_background(v, lit, grown, around, idx, bg, kk)
-    w = np.clip(v - level, 0, None) * (grown > 0) * lit
+    sig = np.clip(v - level, 0, None) * (grown > 0) * lit
+    w = sig * sig / (sig + _SOFT * noise) if dark_dots else sig
     sw = ndimage.sum_labels(w, grown, idx)
     ci = ndimage.sum_labels(w * ii, grown, idx) / np.maximum(sw, 1e-12)
     cj = ndimage.sum_labels(w * jj, grown, idx) / np.maximum(sw, 1e-12)
