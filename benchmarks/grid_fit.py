@@ -3,9 +3,10 @@ estimate (microimage blobs → intensity-weighted centroids → nearest-neighbou
 ``tests/_grid_reference.py``) on the napari-LF sea urchin and plenoptomos letters whites — time
 (same method for both) and agreement (pitch, rotation, per-microimage distance) — plus the
 neighbouring-view NCC of the decoded views, and the per-lens jitter recovery on the synth
-realism ``[camera] lenslet_jitter`` whites.
+realism ``[camera] lenslet_jitter`` (and ``lenslet_gain_std``) whites, rectangular and hexagonal
+(the disc model), timed beside the blob peer.
 
-    python benchmarks/grid_fit.py [--no-jitter]
+    python benchmarks/grid_fit.py [--no-jitter] [--no-real]
 """
 
 from __future__ import annotations
@@ -88,10 +89,12 @@ def bench_real(case, pitch_guess):
     )
 
 
-def jitter_slope(sigma, crop):
-    cfg = synth.SynthConfig.model_validate(
-        {"camera": {"crop": list(crop), "lenslet_jitter": sigma}}
-    )
+def jitter_slope(sigma, crop, kind="rectangular", gain_std=0.0):
+    """Per-lens centres of a synth realism white (``[camera] lenslet_jitter``, ``lenslet_gain_std``)
+    against the true ones: slope and correlation of the offsets from the best affine lattice, RMS
+    error; ``fit_grid`` timed beside the blob peer (same ``measure``)."""
+    camera = {"crop": list(crop), "lattice": kind, "lenslet_jitter": sigma}
+    cfg = synth.SynthConfig.model_validate({"camera": camera | {"lenslet_gain_std": gain_std}})
     cam = synth.build_camera(cfg)
     img = optics.render_surface(
         cam, synth.Plate(0.0, synth.UniformTexture()), jax.random.key(1), samples_per_pixel=16
@@ -99,7 +102,16 @@ def jitter_slope(sigma, crop):
     raw = synth.sensor_readout(
         3000.0 * np.asarray(img), np.random.default_rng(0), read_noise=3.0, offset=10.0
     ).astype(np.float32)
-    grid = lf.fit_grid(raw, np.full_like(raw, 10.0))
+    dark = np.full_like(raw, 10.0)
+    t_ours, grid = measure(lambda: lf.fit_grid(raw, dark), warmup=1, repeat=2)
+    pitch = float(cam.pixels_per_lenslet)
+    t_peer, _ = measure(lambda: lattice_from_points(blob_centres(raw - dark, pitch)), repeat=2)
+    report(
+        f"{kind} jitter {sigma}, gain {gain_std}, {crop[0]}×{crop[1]} lenslets",
+        t_ours,
+        t_peer,
+        peer_name="skimage blobs + lattice",
+    )
     truth = np.asarray(cam.microimage_centers()).reshape(-1, 2)
     ok = (np.asarray(grid.status) == lf.STATUS.index("ok")).reshape(-1)
     own = (np.asarray(grid.model_centers()) + np.asarray(grid.residual)).reshape(-1, 2)[ok]
@@ -108,24 +120,38 @@ def jitter_slope(sigma, crop):
     t_off = truth[j] - a @ np.linalg.lstsq(a, truth[j], rcond=None)[0]
     m_off = own - a @ np.linalg.lstsq(a, own, rcond=None)[0]
     slope = np.sum(m_off * t_off) / np.sum(t_off**2)
+    model = np.asarray(grid.model_centers()).reshape(-1, 2)[ok]
     print(
-        f"jitter σ {sigma} pitch, {crop[0]}×{crop[1]} lenslets: slope {slope:.3f}, correlation "
-        f"{np.corrcoef(m_off.ravel(), t_off.ravel())[0, 1]:.3f}, RMS error "
-        f"{np.sqrt(np.mean((m_off - t_off) ** 2)):.3f} px against "
-        f"{np.sqrt(np.mean(t_off**2)):.3f} px true, {ok.sum()} lenslets"
+        f"  slope {slope:.3f}, correlation {np.corrcoef(m_off.ravel(), t_off.ravel())[0, 1]:.3f}, "
+        f"RMS error {np.sqrt(np.mean((m_off - t_off) ** 2)):.3f} px against "
+        f"{np.sqrt(np.mean(t_off**2)):.3f} px true; per-lens − true "
+        f"{np.sqrt(np.mean((own - truth[j]) ** 2)):.3f} px, lattice model − true "
+        f"{np.sqrt(np.mean((model - truth[j]) ** 2)):.3f} px; {ok.sum()} lenslets"
     )
+
+
+SYNTHETIC = (  # (σ jitter, crop, kind, per-lens gain σ)
+    (0.03, (14, 10), "rectangular", 0.0),
+    (0.06, (14, 10), "rectangular", 0.0),
+    (0.06, (40, 30), "rectangular", 0.0),
+    (0.02, (40, 30), "rectangular", 0.05),
+    (0.02, (40, 30), "hexagonal", 0.0),
+    (0.02, (40, 30), "hexagonal", 0.05),
+)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-jitter", action="store_true", help="skip the synthetic jitter cases")
+    ap.add_argument("--no-real", action="store_true", help="skip the real whites")
     args = ap.parse_args()
     print(machine())
-    bench_real("urchin", 17.2)
-    bench_real("letters", 48.0)
+    if not args.no_real:
+        bench_real("urchin", 17.2)
+        bench_real("letters", 48.0)
     if not args.no_jitter:
-        for sigma, crop in ((0.03, (14, 10)), (0.06, (14, 10)), (0.06, (40, 30))):
-            jitter_slope(sigma, crop)
+        for case in SYNTHETIC:
+            jitter_slope(*case)
 
 
 if __name__ == "__main__":
