@@ -105,12 +105,13 @@ def jitter_slope(sigma, crop, kind="rectangular", gain_std=0.0):
     dark = np.full_like(raw, 10.0)
     t_ours, grid = measure(lambda: lf.fit_grid(raw, dark), warmup=1, repeat=2)
     pitch = float(cam.pixels_per_lenslet)
-    t_peer, _ = measure(lambda: lattice_from_points(blob_centres(raw - dark, pitch)), repeat=2)
+    # the peer's blobs only (touching synthetic microimages leave few whole blobs for a lattice)
+    t_peer, pts = measure(lambda: blob_centres(raw - dark, pitch), repeat=2)
     report(
         f"{kind} jitter {sigma}, gain {gain_std}, {crop[0]}×{crop[1]} lenslets",
         t_ours,
         t_peer,
-        peer_name="skimage blobs + lattice",
+        peer_name=f"skimage blobs ({len(pts)} found)",
     )
     truth = np.asarray(cam.microimage_centers()).reshape(-1, 2)
     ok = (np.asarray(grid.status) == lf.STATUS.index("ok")).reshape(-1)
