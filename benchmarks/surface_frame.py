@@ -52,38 +52,51 @@ def _speckle_views(cam, uv, z, rng):
     ).astype(np.float32)
 
 
-def table1_case(tiny: bool = False):
-    """(camera, calibration, settings, raw) of one Table-1 surface frame: rectangular grid of
-    the true microimage centres, the DLFC fitted to ``optics.project`` (timing only), the
-    calibration's default settings, a random float32 raw of 6600×4400 px (``tiny``: a 48×32
-    lenslet crop, 13 views and one 16-px pass)."""
-    from lffsi_jax import lightfield as lf
+def _exact_dlfc(cam, uv, n: int):
+    """DLFC (order 3, depth terms) fitted to ``optics.project`` of an ``n × n`` point grid over
+    the field at 9 depths in ``uv`` (timing only)."""
     from lffsi_jax import optics
-    from lffsi_jax.calib import Calibration, default_z_order, fit_dlfc, view_grid
-    from lffsi_jax.structure import surface_settings
+    from lffsi_jax.calib import default_z_order, fit_dlfc
 
-    cam = optics.imperx_b6620()
-    if tiny:
-        cam = optics.crop(cam, 48, 32)
-    uv = view_grid(2 if tiny else 5)
-    g = np.linspace(-0.45, 0.45, 5)
+    g = np.linspace(-0.45, 0.45, n)
     w, h = cam.lattice.n_s * float(cam.object_pitch), cam.lattice.n_t * float(cam.object_pitch)
     pts = np.array([(x * w, y * h, z) for z in np.linspace(-20, 20, 9) for x in g for y in g])
     xyz, uvv = np.repeat(pts, len(uv), 0), np.tile(uv, (len(pts), 1))
     st = jax.vmap(optics.project, (None, 0, 0))(
         cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uvv, jnp.float32)
     )
-    dlfc = fit_dlfc(xyz, uvv, np.asarray(st), order=3, z_order=default_z_order(3, 9))[0]
+    return fit_dlfc(xyz, uvv, np.asarray(st), order=3, z_order=default_z_order(3, 9))[0]
+
+
+def _exact_grid(cam):
+    """Rectangular lenslet grid at the camera's true microimage centres."""
+    from lffsi_jax import lightfield as lf
+
     with jax.numpy_rank_promotion("allow"):
         centres = cam.microimage_centers()
-    grid = lf.LensletGrid(
+    return lf.LensletGrid(
         "rectangular",
         (cam.height_px, cam.width_px),
         centres[0, 0],
         np.diag([float(cam.pixels_per_lenslet)] * 2),
         centres,
     )
-    cal = Calibration(grid, dlfc, {"views": uv}, "", {})
+
+
+def table1_case(tiny: bool = False):
+    """(camera, calibration, settings, raw) of one Table-1 surface frame: rectangular grid of
+    the true microimage centres, the DLFC fitted to ``optics.project`` (timing only), the
+    calibration's default settings, a random float32 raw of 6600×4400 px (``tiny``: a 48×32
+    lenslet crop, 13 views and one 16-px pass)."""
+    from lffsi_jax import optics
+    from lffsi_jax.calib import Calibration, view_grid
+    from lffsi_jax.structure import surface_settings
+
+    cam = optics.imperx_b6620()
+    if tiny:
+        cam = optics.crop(cam, 48, 32)
+    uv = view_grid(2 if tiny else 5)
+    cal = Calibration(_exact_grid(cam), _exact_dlfc(cam, uv, 5), {"views": uv}, "", {})
     settings = surface_settings(
         cal, **(dict(windows=(16,), overlaps=(8,), n_hypotheses=8) if tiny else {})
     )
@@ -259,7 +272,7 @@ def main(argv=None):
         return
     from lffsi_jax import lightfield as lf
     from lffsi_jax import optics
-    from lffsi_jax.calib import default_z_order, fit_dlfc, view_grid
+    from lffsi_jax.calib import view_grid
     from lffsi_jax.structure import BundleConfig, fit_smooth_surface, reconstruct
 
     print(machine())
@@ -269,29 +282,7 @@ def main(argv=None):
     uv = view_grid(5)
     rng = np.random.default_rng(0)
     views = jnp.asarray(_speckle_views(cam, uv, 10.0, rng))
-    # DLFC from the exact model (timing only)
-    g = np.linspace(-0.45, 0.45, 7)
-    w, h = cam.lattice.n_s * float(cam.object_pitch), cam.lattice.n_t * float(cam.object_pitch)
-    pts = np.array([(x * w, y * h, z) for z in np.linspace(-20, 20, 9) for x in g for y in g])
-    xyz, uvv = np.repeat(pts, len(uv), 0), np.tile(uv, (len(pts), 1))
-    st = np.asarray(
-        jax.vmap(optics.project, (None, 0, 0))(
-            cam, jnp.asarray(xyz, jnp.float32), jnp.asarray(uvv, jnp.float32)
-        )
-    )
-    dlfc = fit_dlfc(xyz, uvv, st, order=3, z_order=default_z_order(3, 9))[
-        0
-    ]  # depth terms: 9 depths
-
-    with jax.numpy_rank_promotion("allow"):
-        centres = cam.microimage_centers()
-    grid = lf.LensletGrid(
-        "rectangular",
-        (cam.height_px, cam.width_px),
-        centres[0, 0],
-        np.diag([float(cam.pixels_per_lenslet)] * 2),
-        centres,
-    )
+    dlfc, grid = _exact_dlfc(cam, uv, 7), _exact_grid(cam)  # the exact model (timing only)
     raw = jnp.asarray(rng.uniform(0, 4095, (cam.height_px, cam.width_px)).astype(np.float32))
     uv_j = jnp.asarray(uv, jnp.float32)
 
