@@ -52,9 +52,7 @@ def _row(name, r):
 
 def main():
     import _ptv_diagnose as diagnose
-    import jax
     import jax.numpy as jnp
-    from _common import machine
 
     import lffsi_jax.track as track
     from lffsi_jax.flow import (
@@ -67,7 +65,6 @@ def main():
         particle_volume,
         volume_piv,
     )
-    from lffsi_jax.studies._vortex_ring import StudyConfig, _render, _trajectories
     from lffsi_jax.synth import VortexRing
 
     ap = argparse.ArgumentParser()
@@ -110,36 +107,15 @@ def main():
     ap.add_argument("--keep", help="save the PTV particles and tracks to this folder (npz)")
     ap.add_argument("--reuse", help="read them from a --keep folder instead of fitting again")
     args = ap.parse_args()
-    run = dict(seeding=0, n_frames=args.frames, pairs=tuple(range(args.frames - 1)))
-    cfg = StudyConfig.small(**run) if args.small else StudyConfig(**run)
-    print(machine())
-    print(f"config: {cfg}")
-    camera, uv = cfg.camera(), cfg.uv()
+    cfg, camera, uv, pos, views = ring_case(args.small, args.frames)
     vs = (camera.lattice.n_t, camera.lattice.n_s)
     grid = VolumeGrid.from_bounds(cfg.volume, cfg.voxel)
     proj = RayProjector(camera)
     ring = VortexRing(
         (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), cfg.ring_radius, cfg.ring_core, cfg.circulation
     )
-    box = np.asarray(cfg.volume, float).reshape(3, 2) + np.array([[-1.0, 1.0]] * 3)
-    n = round(cfg.density_mm3 * np.prod(box[:, 1] - box[:, 0]))
-    kp, kt = jax.random.split(jax.random.key(0))
-    pos = _trajectories(ring, kp, n, jnp.asarray(box), cfg.n_frames, 0).astype(jnp.float32)
+    n = pos.shape[1]
     peak = 1.0 / (2 * np.pi * cfg.sigma_px**2)
-    frames = jnp.arange(cfg.n_frames)
-    views = _render(
-        proj,
-        jnp.asarray(uv),
-        jnp.arange(len(uv)),
-        vs,
-        pos,
-        jnp.ones(pos.shape[:2]),
-        frames,
-        kt,
-        cfg.noise,
-        peak,
-        cfg.sigma_px,
-    )
     thr = cfg.threshold * cfg.noise * peak
     pitch = float(camera.object_pitch)
     print(f"{n} particles, {cfg.n_frames} frames, grid {grid.shape}, {len(uv)} views of {vs}")
@@ -326,6 +302,47 @@ def _load(folder, settings, series):
         {**tracks.statistics(s.min_length), "wall_s": float(d["wall_s"])},
         settings,
     )
+
+
+def ring_case(small: bool, frames: int):
+    """The study's config, camera, perspectives, true positions ``(frames, n, 3)`` mm and noisy
+    views ``(frames, K, n_t, n_s)`` of the vortex ring (seeding 0, the same seeds every run)."""
+    import jax
+    import jax.numpy as jnp
+    from _common import machine
+
+    from lffsi_jax.flow import RayProjector
+    from lffsi_jax.studies._vortex_ring import StudyConfig, _render, _trajectories
+    from lffsi_jax.synth import VortexRing
+
+    run = dict(seeding=0, n_frames=frames, pairs=tuple(range(frames - 1)))
+    cfg = StudyConfig.small(**run) if small else StudyConfig(**run)
+    print(machine())
+    print(f"config: {cfg}")
+    camera, uv = cfg.camera(), cfg.uv()
+    vs = (camera.lattice.n_t, camera.lattice.n_s)
+    ring = VortexRing(
+        (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), cfg.ring_radius, cfg.ring_core, cfg.circulation
+    )
+    box = np.asarray(cfg.volume, float).reshape(3, 2) + np.array([[-1.0, 1.0]] * 3)
+    n = round(cfg.density_mm3 * np.prod(box[:, 1] - box[:, 0]))
+    kp, kt = jax.random.split(jax.random.key(0))
+    pos = _trajectories(ring, kp, n, jnp.asarray(box), cfg.n_frames, 0).astype(jnp.float32)
+    peak = 1.0 / (2 * np.pi * cfg.sigma_px**2)
+    views = _render(
+        RayProjector(camera),
+        jnp.asarray(uv),
+        jnp.arange(len(uv)),
+        vs,
+        pos,
+        jnp.ones(pos.shape[:2]),
+        jnp.arange(cfg.n_frames),
+        kt,
+        cfg.noise,
+        peak,
+        cfg.sigma_px,
+    )
+    return cfg, camera, uv, pos, views
 
 
 def vars_of(settings) -> dict:

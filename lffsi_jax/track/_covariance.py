@@ -37,3 +37,25 @@ def covariance(
     n = jnp.sum(jnp.any(mask > 0, axis=1))
     b = g.T @ g * n / jnp.maximum(n - p, 1.0)
     return a_inv @ b @ a_inv
+
+
+def noise_level(residual: Float[ArrayLike, "K T S"]) -> Float[ArrayLike, ""]:
+    """Pixel noise σ of a frame, view units: 1.4826 × the median absolute deviation of its
+    residual views ``(K, n_t, n_s)`` (measured minus all fitted particles) — robust to the
+    pixels near particles, where the residual also holds model error, while they are fewer
+    than half."""
+    r = jnp.ravel(residual)
+    return 1.4826 * jnp.median(jnp.abs(r - jnp.median(r)))
+
+
+def chi2_scale(
+    rss: Float[ArrayLike, ""],
+    dof: Float[ArrayLike, ""],
+    noise: Float[ArrayLike, ""],
+) -> Float[ArrayLike, ""]:
+    """Factor ``max(χ²_ν, 1)`` on a fit's covariance, ``χ²_ν = rss / (noise² · dof)``: the
+    reduced χ² of its residual sum of squares ``rss`` (view units²) over ``dof`` = pixels −
+    fitted parameters against the pixel ``noise`` σ; above 1 the residual carries model error
+    (a neighbour's leftover light, blur mismatch) the Jacobian does not see."""
+    chi2 = rss / jnp.maximum(noise**2 * jnp.maximum(dof, 1.0), 1e-30)
+    return jnp.maximum(chi2, 1.0)

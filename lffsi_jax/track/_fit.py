@@ -17,7 +17,10 @@ The fit works in scaled parameters (one
 unit = one view pixel of image motion, per axis; intensity and σ in units of their start), so
 the damping treats every parameter alike. The covariance of the position comes
 from the Jacobian and the residual at the solution (:func:`covariance`: by default
-cluster-robust over the views, so it holds model mismatch, not only pixel noise), in mm².
+cluster-robust over the views, so it holds model mismatch, not only pixel noise), in mm², times
+the fit's reduced χ² where it exceeds 1 (``chi2_scale``: its patch residual against the frame's
+robust pixel noise, ``noise_level`` of the views less all fitted particles), which holds the
+light of neighbours the scene lacks.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from jaxtyping import ArrayLike, Float
 
 from lffsi_jax.track._cluster import clusters
 from lffsi_jax.track._colour import colour_groups
-from lffsi_jax.track._covariance import covariance
+from lffsi_jax.track._covariance import chi2_scale, covariance, noise_level
 from lffsi_jax.track._joint import cluster_covariance, fit_clusters
 from lffsi_jax.track._model import (
     gaussian,
@@ -133,6 +136,7 @@ def _finish(
     vmax = jnp.max(views, axis=(1, 2))
     need = settings.views_needed(views.shape[0])
     lo, hi = settings.sigma_bounds()
+    noise = noise_level(views - total)
 
     def one(q_p, st_p, scale):
         pix, mask, data = _patches(
@@ -143,16 +147,17 @@ def _finish(
         r = fn(y, None)
         jac = jax.jacfwd(fn)(y, None)  # (m, 5), scaled units
         m = jnp.sum(mask)
+        ref = peak(scale[3], scale[4], settings.pixel_area)
         cov = covariance(jac, r, mask, settings.covariance)[:3, :3]
         cov = cov * scale[:3, None] * scale[None, :3]
+        if settings.covariance == "views":  # ``"noise"``: s² already holds the residual
+            cov = cov * chi2_scale(jnp.sum(r**2) * ref**2, m - 5.0, noise)
         top = peak(q_p[3], q_p[4], settings.pixel_area)
         own = data[:, data.shape[1] // 2]  # at the projection, the other particles removed
         ok = (mask[:, mask.shape[1] // 2] > 0) & (own >= settings.support * top)
         ok = ok & (own >= settings.min_light * vmax)
         support = jnp.sum(ok.astype(jnp.int32))
-        rms = jnp.sqrt(jnp.sum(r**2) / jnp.maximum(m, 1.0)) * peak(
-            scale[3], scale[4], settings.pixel_area
-        )
+        rms = jnp.sqrt(jnp.sum(r**2) / jnp.maximum(m, 1.0)) * ref
         bright = top >= settings.min_light * jnp.max(vmax)
         # σ not stuck at a bound (area model: at the lower one the image is one lenslet's box,
         # an in-focus particle, not a failed fit)
@@ -163,7 +168,7 @@ def _finish(
     cov, rms, support, valid = jax.vmap(one)(q, st, scales)
     if many is not None:
         cov = cluster_covariance(
-            q, cov, many, views, uv, projector, scales, settings, resample, dup
+            q, cov, many, views, uv, projector, scales, settings, resample, dup, noise
         )
     diag = jnp.diagonal(cov, axis1=-2, axis2=-1)
     valid = valid & jnp.all(jnp.isfinite(cov), axis=(1, 2)) & jnp.all(diag > 0, axis=1)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import ArrayLike, Bool, Float, Int
 
-from lffsi_jax.track._covariance import covariance
+from lffsi_jax.track._covariance import chi2_scale, covariance
 from lffsi_jax.track._model import (
     gaussian,
     inside,
@@ -131,10 +131,12 @@ def cluster_covariance(
     settings,
     resample: int,
     frozen: Bool[ArrayLike, " N"],
+    noise: Float[ArrayLike, ""],
 ) -> Float[ArrayLike, "N 3 3"]:
     """``cov`` (mm²) with each fitted cluster member's position covariance replaced by its block
     of the cluster's joint covariance (``_covariance.covariance`` of the joint Jacobian, views
-    as clusters), at the final parameters ``q``."""
+    as clusters), at the final parameters ``q``, times the cluster's reduced χ² against the
+    pixel ``noise`` σ where above 1 (``_covariance.chi2_scale``)."""
     st, total = scene(q, views, uv, projector, settings, resample)
 
     def one(members):
@@ -153,7 +155,13 @@ def cluster_covariance(
             jac, r, jnp.moveaxis(mask, 1, 0).reshape(k, -1), settings.covariance, pin=pin
         )
         blocks = jnp.stack([full[5 * i : 5 * i + 3, 5 * i : 5 * i + 3] for i in range(m)])
-        return blocks * sc[:, :3, None] * sc[:, None, :3], fit
+        live = members < q.shape[0]
+        ref = jnp.sum(jnp.where(live, peak(sc[:, 3], sc[:, 4], settings.pixel_area), 0.0))
+        ref = ref / jnp.maximum(jnp.sum(live), 1)  # as ``_problem``'s residual scale
+        dof = jnp.sum(mask) - 5.0 * jnp.sum(fit)
+        chi2 = chi2_scale(jnp.sum(r**2) * ref**2, dof, noise)
+        chi2 = chi2 if settings.covariance == "views" else 1.0  # ``"noise"``: s² holds it
+        return blocks * sc[:, :3, None] * sc[:, None, :3] * chi2, fit
 
     blocks, fit = jax.vmap(jax.vmap(one))(idx)  # (C, G, M, 3, 3), (C, G, M)
     target = jnp.where(fit, idx, q.shape[0]).ravel()
