@@ -72,8 +72,10 @@ def main():
         e = xyz[ok] - truth[lab[ok]]
         s = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))[ok]
         same = np.median(np.abs(np.asarray(cov_now)[:, 2, 2] / cov[:, 2, 2] - 1))
-        print(f"frame {t}: noise σ known {known:.5f}, estimated {est:.5f}; z variance of the "
-              f"refit / stored: median |ratio − 1| {same:.3f}")
+        print(
+            f"frame {t}: noise σ known {known:.5f}, estimated {est:.5f}; z variance of the "
+            f"refit / stored: median |ratio − 1| {same:.3f}"
+        )
         sn = np.sqrt(np.diagonal(cov_noise, axis1=1, axis2=2))[ok]
         sv = np.sqrt(np.diagonal(np.asarray(cov_now), axis1=1, axis2=2))[ok]
         chi_k, chi_e = rss[ok] / dof / known**2, rss[ok] / dof / est**2
@@ -81,17 +83,22 @@ def main():
     c = np.concatenate(cols)
     e, s, chi_k, chi_e, near = c[:, :3], c[:, 3:6], c[:, 6], c[:, 7], c[:, 8]
     r_noise, r_views = c[:, 9:12], c[:, 12:15]
-    print(f"matched {len(c)}; reduced χ² (known noise) 10/50/90 % "
-          f"{np.round(np.percentile(chi_k, [10, 50, 90]), 2)}, (estimated) "
-          f"{np.round(np.percentile(chi_e, [10, 50, 90]), 2)}")
+    print(
+        f"matched {len(c)}; reduced χ² (known noise) 10/50/90 % "
+        f"{np.round(np.percentile(chi_k, [10, 50, 90]), 2)}, (estimated) "
+        f"{np.round(np.percentile(chi_e, [10, 50, 90]), 2)}"
+    )
 
     def cover(sel, scale):
         scale = scale if scale.ndim == 2 else scale[:, None]
         return np.round(100 * np.mean(np.abs(e[sel]) <= s[sel] * scale[sel], 0), 1)
 
     one = np.ones(len(c))
-    rows = [("stored (views)", one), ("× max(χ²,1), known noise", np.sqrt(np.maximum(chi_k, 1))),
-            ("× max(χ²,1), estimated noise", np.sqrt(np.maximum(chi_e, 1)))]
+    rows = [
+        ("stored (views)", one),
+        ("× max(χ²,1), known noise", np.sqrt(np.maximum(chi_k, 1))),
+        ("× max(χ²,1), estimated noise", np.sqrt(np.maximum(chi_e, 1))),
+    ]
     rows += [("refit (views)", r_views), ("refit, s²(JᵀJ)⁻¹ (noise kind)", r_noise)]
     rows += [("refit, max(views, noise kind)", np.maximum(r_views, r_noise))]
     print("| 1σ | coverage x y z % | median |e_z|/σ_z |\n|---|---|---|")
@@ -108,8 +115,9 @@ def main():
     for lo, hi in ((0, 2), (2, 4), (4, 7), (7, np.inf)):
         sel = (near >= lo) & (near < hi)
         if sel.any():
-            print(f"| nearest {lo:g}–{hi:g} px | {sel.sum()} | {cover(sel, one)} | "
-                  f"{cover(sel, k)} |")
+            print(
+                f"| nearest {lo:g}–{hi:g} px | {sel.sum()} | {cover(sel, one)} | {cover(sel, k)} |"
+            )
 
 
 if __name__ == "__main__":
