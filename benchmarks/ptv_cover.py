@@ -99,7 +99,8 @@ def main():
         ("× max(χ²,1), known noise", np.sqrt(np.maximum(chi_k, 1))),
         ("× max(χ²,1), estimated noise", np.sqrt(np.maximum(chi_e, 1))),
     ]
-    rows += [("refit (views)", r_views), ("refit, s²(JᵀJ)⁻¹ (noise kind)", r_noise)]
+    rows += [("refit (views × max(χ²,1): the library)", r_views)]
+    rows += [("refit, s²(JᵀJ)⁻¹ (noise kind)", r_noise)]
     rows += [("refit, max(views, noise kind)", np.maximum(r_views, r_noise))]
     print("| 1σ | coverage x y z % | median |e_z|/σ_z |\n|---|---|---|")
     for name, k in rows:
