@@ -8,6 +8,13 @@ CPU that traffic, not the arithmetic, sets the time (measured 1.5–2× slower).
 spectra and maps stay in cache. The correlation maps are left unnormalised: the normalisation
 (a positive factor per window) is applied to the peak values only, the subpixel fits being
 ratio-invariant. Results equal the unchunked path to float32 rounding.
+
+Under ``vmap`` (e.g. ``piv_stack`` over views, ``lax.map(batch_size=)``) the correlation and
+peak fit of each mapped pair run one after another (``batch_invariant``): a batched FFT's
+rounding depends on how many transforms it holds and where a map sits among them (1 ulp), and
+the peak search's integer maximum, neighbour step and fit fallback turn that into different
+disparities (up to 0.0016 px in one pass of a 60×40-lenslet speckle pair). Each call then sees
+the same shapes whatever the batch, so results do not depend on the batch size, bit for bit.
 """
 
 from __future__ import annotations
@@ -15,13 +22,31 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
+from jax import custom_batching, lax
 
 from lffsi_jax.correlate._fft import correlate_raw
 from lffsi_jax.correlate._peak import Peaks, locate_peaks
 from lffsi_jax.correlate._windows import WindowGrid
 
 _CHUNK = 1 << 20  # window pixels per chunk and image (4 MB); measured best for 16-64 px windows
+
+
+def batch_invariant(fn):
+    """``fn`` (positional array arguments, a pytree of arrays out), whose ``vmap`` maps the
+    calls one after another (``lax.map``) instead of batching them, so every call sees the
+    shapes of an unbatched one and gives the same bits whatever the batch (module doc)."""
+    f = custom_batching.custom_vmap(fn)
+
+    @f.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        def one(xs):
+            it = iter(xs)
+            return f(*(next(it) if b else a for a, b in zip(args, in_batched, strict=True)))
+
+        out = lax.map(one, [a for a, b in zip(args, in_batched, strict=True) if b])
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f
 
 
 def grid_peaks(a, b, grid: WindowGrid, *, weighting, subpixel, exclusion, overlap) -> Peaks:
@@ -32,13 +57,24 @@ def grid_peaks(a, b, grid: WindowGrid, *, weighting, subpixel, exclusion, overla
     n_chunks = -(-n // max(1, _CHUNK // (wy * wx)))
     batch = -(-n // n_chunks)  # equal chunks: the overlap of the last one is < n_chunks windows
 
+    @batch_invariant
+    def peaks(wa, wb, *ov):
+        corr, scale = correlate_raw(wa, wb, ndim=2, weighting=weighting)
+        return locate_peaks(
+            corr,
+            scale,
+            ndim=2,
+            subpixel=subpixel,
+            exclusion=exclusion,
+            overlap=ov[0] if ov else None,
+        )
+
+    ov = () if overlap is None else (jnp.asarray(overlap, jnp.float32),)
+
     def chunk(o):
         wa = jax.vmap(lambda o: lax.dynamic_slice(a, (o[0], o[1]), (wy, wx)))(o)
         wb = jax.vmap(lambda o: lax.dynamic_slice(b, (o[0], o[1]), (wy, wx)))(o)
-        corr, scale = correlate_raw(wa, wb, ndim=2, weighting=weighting)
-        return locate_peaks(
-            corr, scale, ndim=2, subpixel=subpixel, exclusion=exclusion, overlap=overlap
-        )
+        return peaks(wa, wb, *ov)
 
     # chunk k holds windows k*batch ... (the last one is moved back to end at the last window)
     first = np.minimum(np.arange(n_chunks) * batch, n - batch)

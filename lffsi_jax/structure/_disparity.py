@@ -74,6 +74,7 @@ from lffsi_jax.correlate import (
     window_grid,
     window_weights,
 )
+from lffsi_jax.correlate._gridcorr import batch_invariant
 from lffsi_jax.structure._sweep import fill_outside, slope_sweep
 
 
@@ -240,9 +241,17 @@ def _final_pass(
     if mask_outside:
         wa, wb = fill_outside(wa, win_in), fill_outside(wb, win_in)
         inside_frac = jnp.mean(win_in, axis=(-2, -1))
-    corr = correlate_windows(wa, wb, weighting=weighting)
     overlap = unbias_overlap(pair_overlap(grid.window, weighting), unbias)
-    pk = find_peaks(corr, subpixel=subpixel, exclusion=exclusion, overlap=overlap)
+    ov = () if overlap is None else (jnp.asarray(overlap, jnp.float32),)
+
+    @batch_invariant  # the same bits for every batch_size (correlate._gridcorr)
+    def peaks(wa, wb, *ov):
+        corr = correlate_windows(wa, wb, weighting=weighting)
+        return find_peaks(
+            corr, subpixel=subpixel, exclusion=exclusion, overlap=ov[0] if ov else None
+        )
+
+    pk = peaks(wa, wb, *ov)
     return base + pk.shift, pk.snr, pk.strength, pk.valid & (inside_frac >= min_inside)
 
 
@@ -289,7 +298,8 @@ def measure_disparities(
         mask_outside: in the final pass, drop from both windows the pixels whose match lies
             outside the view (see module doc, 3.); min_inside: the smallest share of a
             window's pixels that must remain, else its disparity is flagged invalid.
-        batch_size: views processed at once (``lax.map``), to bound memory; None: all.
+        batch_size: views processed at once (``lax.map``), to bound memory; None: all. The
+            results do not depend on it (the correlations run per view, ``batch_invariant``).
         uv, aspect: where the views look from (K, 2) px, and the lattice row spacing / pitch:
             given ``uv``, the first pass starts from the predictor of a sweep of the disparity
             slope over all views (``_sweep.slope_sweep``); None: from zero displacement.
@@ -315,16 +325,29 @@ def measure_disparities(
         first = slope_sweep(
             ref, stack, uv, grid0, aspect=aspect, resample_s=resample_s, weighting=weighting
         )
-    pred = piv_stack(
-        ref, stack, tuple(windows), tuple(overlaps), batch_size=batch_size, predictor=first, **opts
-    )
     grid = window_grid(ref.shape, windows[-1], overlaps[-1])
     k = stack.shape[0]
     centroid, texture = window_information(ref, grid, weighting)
     at = centroid if locate == "centroid" else None
+    traced_unbias = not isinstance(unbias, bool | np.bool_)
+    # Arrays every view reads, passed explicitly (batch_invariant takes no closed-over arrays).
+    consts = [ref, jnp.asarray(min_inside, jnp.float32)]
+    consts += [centroid] if at is not None else []
+    consts += [jnp.asarray(unbias, bool)] if traced_unbias else []
 
-    def final(xs):
-        view, d = xs
+    @batch_invariant  # one view at a time under any vmap: the same bits for every batch_size
+    def one_view(view, first_k, ref, min_in, *rest):
+        rest = list(rest)
+        at_k = rest.pop(0) if at is not None else None
+        o = dict(opts, unbias=rest.pop(0)) if traced_unbias else opts
+        d = piv_stack(
+            ref,
+            view[None],
+            tuple(windows),
+            tuple(overlaps),
+            predictor=None if first is None else first_k[None],
+            **o,
+        ).displacement[0]
         for i in range(final_passes):
             d_new, snr, strength, valid = _final_pass(
                 ref,
@@ -333,16 +356,19 @@ def measure_disparities(
                 grid,
                 order=order,
                 mask_outside=mask_outside,
-                min_inside=min_inside,
-                at=at if i == final_passes - 1 else None,
+                min_inside=min_in,
+                at=at_k if i == final_passes - 1 else None,
                 predictor=predictor,
-                **opts,
+                **o,
             )
             d = jnp.where(valid[..., None], d_new, d)
         return d_new, snr, strength, valid
 
+    firsts = jnp.zeros((k,), jnp.float32) if first is None else first
     disp, snr, strength, valid = lax.map(
-        final, (stack, pred.displacement), batch_size=k if batch_size is None else batch_size
+        lambda xs: one_view(*xs, *consts),
+        (stack, firsts),
+        batch_size=k if batch_size is None else batch_size,
     )
     n = grid.n_windows
     pos = (jnp.asarray(grid.positions(), jnp.float32) if at is None else at).reshape(
