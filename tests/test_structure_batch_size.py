@@ -3,8 +3,8 @@
 Batched FFTs and matrix products round differently with the number of transforms they hold
 and a map's place among them (1 ulp), and the peak search (integer maximum, neighbour step,
 fit fallback) and the median test turn that into different disparities: before the fix,
-``measure_disparities`` with ``batch_size`` 1, 2, 3 or None differed here by up to ~1e-5 px
-(0.0016 px in one pass of a 60×40-lenslet speckle pair). Now every view runs as one unbatched
+``measure_disparities`` with ``batch_size`` 1, 2, 3 or None differed here (the SNR by 1e-3;
+the disparities of 80 pairs of 120×160 px by 5.6e-4 px). Now every view runs as one unbatched
 call, so all batch sizes agree to float32 rounding.
 """
 

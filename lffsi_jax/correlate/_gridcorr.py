@@ -13,8 +13,8 @@ Under ``vmap`` (e.g. ``piv_stack`` over views, ``lax.map(batch_size=)``) the cor
 peak fit of each mapped pair run one after another (``batch_invariant``): a batched FFT's
 rounding depends on how many transforms it holds and where a map sits among them (1 ulp), and
 the peak search's integer maximum, neighbour step and fit fallback turn that into different
-disparities (up to 0.0016 px in one pass of a 60×40-lenslet speckle pair). Each call then sees
-the same shapes whatever the batch, so results do not depend on the batch size, bit for bit.
+results (one 16-px pass of 60×40-lenslet speckle views: shifts by 4e-6 px, SNR by 2e-3). Each
+call then sees the shapes of an unbatched one, so results do not depend on the batch size.
 """
 
 from __future__ import annotations
