@@ -96,6 +96,8 @@ _SECONDS = {
     "test_surface_speed_frame.py": 40,
     "test_flow_mart_batched.py": 40,
     "test_lightfield_grid_discs.py": 35,
+    "test_structure_batch_size.py": 40,
+    "test_track_cover.py": 30,
     "test_structure_hex_sweep.py": 40,
     "test_track_joint.py": 35,
     "test_correlate_chunks.py": 30,
