@@ -10,7 +10,7 @@ import numpy as np
 
 from lffsi_jax.calib import view_grid
 from lffsi_jax.lightfield import LensletGrid, perspective_views
-from lffsi_jax.optics import crop, phantom_veo4k, render_surface
+from lffsi_jax.optics import crop, imperx_b6620, phantom_veo4k, render_surface
 from lffsi_jax.synth import Plate, SpeckleTexture
 
 
@@ -83,3 +83,23 @@ FLOW_ARGS = [
     "4",
     "--quiet",
 ]
+
+
+# the particle-fit scene of test_track_fit / test_track_cover: a 32² crop of the Table-1 camera
+# (0.154 mm lenslets in object space: views span ±2.5 mm), 25 views, six particles ≥ 4 lenslets
+# apart laterally over ±2.8 mm in depth
+TRACK_CAM = crop(imperx_b6620(), 32, 32)
+_U = np.arange(-4.0, 5.0, 2.0, dtype=np.float32)
+TRACK_UV = np.stack(np.meshgrid(_U, _U, indexing="xy"), -1).reshape(-1, 2)
+TRACK_XYZ = np.array(
+    [
+        [-1.213, -0.587, -2.468],
+        [0.041, -0.622, 1.037],
+        [1.187, -0.574, 2.812],
+        [-1.226, 0.618, 0.429],
+        [0.033, 0.652, -1.276],
+        [1.219, 0.583, -0.161],
+    ],
+    np.float32,
+)
+TRACK_INTENSITY = np.array([2.0, 1.5, 2.5, 1.8, 2.2, 3.0], np.float32)

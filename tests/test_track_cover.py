@@ -11,29 +11,15 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _helpers import TRACK_CAM, TRACK_INTENSITY, TRACK_UV, TRACK_XYZ
 
 from lffsi_jax.flow import RayProjector, particle_views
-from lffsi_jax.optics import crop, imperx_b6620
 from lffsi_jax.track import LocateSettings, refine_particles
 from lffsi_jax.track import _fit as fit_mod
 from lffsi_jax.track._covariance import chi2_scale, noise_level
 
-CAM = crop(imperx_b6620(), 32, 32)
+CAM, UV, XYZ, INTENSITY = TRACK_CAM, TRACK_UV, TRACK_XYZ, TRACK_INTENSITY
 PROJ = RayProjector(CAM)
-U = np.arange(-4.0, 5.0, 2.0, dtype=np.float32)
-UV = np.stack(np.meshgrid(U, U, indexing="xy"), -1).reshape(-1, 2)  # 25 views
-XYZ = np.array(
-    [
-        [-1.213, -0.587, -2.468],
-        [0.041, -0.622, 1.037],
-        [1.187, -0.574, 2.812],
-        [-1.226, 0.618, 0.429],
-        [0.033, 0.652, -1.276],
-        [1.219, 0.583, -0.161],
-    ],
-    np.float32,
-)
-INTENSITY = np.array([2.0, 1.5, 2.5, 1.8, 2.2, 3.0], np.float32)
 DRAWS, UNFOUND = 10, 12
 
 

@@ -13,31 +13,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _helpers import TRACK_CAM, TRACK_INTENSITY, TRACK_UV, TRACK_XYZ
 
 from lffsi_jax.flow import RayProjector, VolumeGrid, particle_views, particle_volume
-from lffsi_jax.optics import crop, imperx_b6620
 from lffsi_jax.track import LocateSettings, ParticleFit, locate_particles, refine_particles
 from lffsi_jax.track import _fit as fit_mod
 from lffsi_jax.track._colour import colour_groups
 from lffsi_jax.track._model import patch_pixels, project_views
 
-CAM = crop(imperx_b6620(), 32, 32)  # 0.154 mm lenslets in object space: views span ±2.5 mm
+CAM, UV, XYZ, INTENSITY = TRACK_CAM, TRACK_UV, TRACK_XYZ, TRACK_INTENSITY
 PROJ = RayProjector(CAM)
-U = np.arange(-4.0, 5.0, 2.0, dtype=np.float32)
-UV = np.stack(np.meshgrid(U, U, indexing="xy"), -1).reshape(-1, 2)  # 25 views
-# six particles ≥ 4 lenslets apart laterally, over ±2.8 mm in depth
-XYZ = np.array(
-    [
-        [-1.213, -0.587, -2.468],
-        [0.041, -0.622, 1.037],
-        [1.187, -0.574, 2.812],
-        [-1.226, 0.618, 0.429],
-        [0.033, 0.652, -1.276],
-        [1.219, 0.583, -0.161],
-    ],
-    np.float32,
-)
-INTENSITY = np.array([2.0, 1.5, 2.5, 1.8, 2.2, 3.0], np.float32)
 SIGMA = 0.8  # image σ of the rendered views, lenslets (the fit starts at 0.7)
 # the render's truncation (radius 4) lies outside the fit's patch (radius 3): no model mismatch
 VIEWS = particle_views(PROJ, UV, (32, 32), XYZ, INTENSITY, sigma_px=SIGMA, radius=4)
