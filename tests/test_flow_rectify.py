@@ -100,7 +100,7 @@ def test_mart_on_rectified_views_recovers_the_undistorted_quality(geometry):
         return float((v * ref).sum() / np.sqrt((v * v).sum() * (ref * ref).sum()))
 
     views = particle_views(RayProjector(CAM), SET.uv, (40, 40), pos)
-    rectified = quality(geometry, jnp.maximum(rectify_views(views, geometry.warp), 0.0))
+    rectified = quality(geometry, views)  # mart rectifies through geometry.warp
     affine = fit_geometry(RayProjector(CAM), GRID, SET.uv, (40, 40), rectify=False, tol=0.5)
     unrectified = quality(affine, views)
     clean = quality(

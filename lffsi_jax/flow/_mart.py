@@ -23,6 +23,7 @@ from lffsi_jax.flow._batched import prepare, prepared
 from lffsi_jax.flow._mart_settings import MARTSettings, mart_settings
 from lffsi_jax.flow._project import back_slices, check_box, forward_views
 from lffsi_jax.flow._projector import ViewGeometry
+from lffsi_jax.flow._rectify import rectify_views
 from lffsi_jax.flow._uniform import uniform_sum
 from lffsi_jax.flow._views import blur_traced
 
@@ -123,6 +124,8 @@ def mart(
 def _mart(geom: ViewGeometry, views, s: MARTSettings, init) -> MARTResult:
     k = geom.n_views
     views = views.astype(jnp.float32)
+    if geom.warp is not None:  # a distorting lens: the views on the affine grid (_rectify.py)
+        views = jnp.maximum(rectify_views(views, geom.warp), 0.0)
     views = lax.cond(
         s.view_blur > 0, lambda v: blur_traced(v, s.view_blur, s.blur_radius), lambda v: v, views
     )

@@ -31,7 +31,6 @@ from lffsi_jax.flow._field import VectorField, volume_piv
 from lffsi_jax.flow._mart import mart
 from lffsi_jax.flow._mart_settings import MARTSettings
 from lffsi_jax.flow._projector import CallableProjector, RayProjector, ViewGeometry, fit_geometry
-from lffsi_jax.flow._rectify import rectify_views
 from lffsi_jax.flow._series import FlowSeries
 from lffsi_jax.flow._volume import VolumeGrid
 from lffsi_jax.lightfield import perspective_views
@@ -356,11 +355,7 @@ def reconstruct_volume(
             f"threshold {settings.threshold:g} (nothing above the background)"
         )
     compiling("MART", f"{geometry.n_views} views, a {geometry.vol_shape[::-1]}-voxel volume")
-    if geometry.warp is None:
-        v = jnp.asarray(v)
-    else:  # distorted lines of sight: the views on the affine grid (cubic overshoot clipped)
-        v = jnp.maximum(rectify_views(v, geometry.warp), 0.0)
-    return mart(geometry, v, settings=settings.mart_settings()).volume
+    return mart(geometry, jnp.asarray(v), settings=settings.mart_settings()).volume
 
 
 def pair_field(vol_a, vol_b, grid: VolumeGrid, settings: FlowSettings) -> VectorField:

@@ -69,7 +69,6 @@ def pod(
         )
     if check:
         check_frames(np.asarray(x))
-    n = x.shape[0]
     if rank is not None and not 1 <= rank <= n:
         raise ValueError(f"rank={rank} modes requested but the stack has only {n} frames")
     flat = jax.numpy.asarray(x, jax.numpy.float32).reshape(n, -1)

@@ -42,7 +42,6 @@ from lffsi_jax.flow import (
     particle_views,
     particle_volume,
     quality,
-    rectify_views,
     surface_views,
     volume_piv,
 )
@@ -227,8 +226,6 @@ def run_study(
         views = jnp.maximum(
             views - cfg.threshold * cfg.noise * peak, 0.0
         )  # same for both MART cases
-        if geom.warp is not None:  # a distorting camera: MART's views on the affine grid
-            views = jnp.maximum(rectify_views(views, geom.warp), 0.0)
         return mart(
             geom,
             views,
