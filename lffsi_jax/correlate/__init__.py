@@ -10,6 +10,7 @@ from lffsi_jax.correlate._deform import (
     warp,
 )
 from lffsi_jax.correlate._fft import correlate_windows, pair_overlap, window_weights
+from lffsi_jax.correlate._gridcorr import batch_invariant
 from lffsi_jax.correlate._multipass import PIVResult, piv, piv2d, piv3d, piv_stack
 from lffsi_jax.correlate._peak import Peaks, find_peaks, unbias_overlap
 from lffsi_jax.correlate._piv_settings import TABLE2_OVERLAPS, TABLE2_WINDOWS, PIVSettings
@@ -23,6 +24,7 @@ __all__ = [
     "PIVSettings",
     "Peaks",
     "WindowGrid",
+    "batch_invariant",
     "correlate_windows",
     "deform_pair",
     "extract_at",

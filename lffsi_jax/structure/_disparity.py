@@ -61,6 +61,7 @@ from jaxtyping import ArrayLike, Bool, Float
 
 from lffsi_jax._types import FloatLike
 from lffsi_jax.correlate import (
+    batch_invariant,
     correlate_windows,
     deform_pair,
     extract_windows,
@@ -74,7 +75,6 @@ from lffsi_jax.correlate import (
     window_grid,
     window_weights,
 )
-from lffsi_jax.correlate._gridcorr import batch_invariant
 from lffsi_jax.structure._sweep import fill_outside, slope_sweep
 
 
