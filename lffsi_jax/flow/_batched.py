@@ -43,11 +43,13 @@ MAX_TAPS = 24  # input taps per output of a batched splat / gather at most
 class BatchPlan:
     """Static layout of the batched projection (set by ``fit_geometry``).
 
-    splat: per axis ``(x, y)``, the voxels → cells ``_resample.Resample`` (None: none fits).
-    gather: per axis ``(x, y)``, the cells → voxels ``_resample.Resample``.
+    layout: per axis ``(x, y)``, the voxels' ``_resample.Layout`` (None: none fits).
+    splat: per axis ``(x, y)``, the layout → cells ``_resample.Resample``.
+    gather: per axis ``(x, y)``, the cells → layout ``_resample.Resample``.
     shift: ``(R_t, R_s)`` shift taps of one view over all its slices.
     """
 
+    layout: tuple[resample.Layout | None, resample.Layout | None]
     splat: tuple[resample.Resample | None, resample.Resample | None]
     gather: tuple[resample.Resample | None, resample.Resample | None]
     shift: tuple[int, int]
@@ -79,20 +81,20 @@ def batch_plan(lin, q_offset, disparity, q_shape, vol_shape, view_shape, box) ->
     _, ny, nx = vol_shape
     lin, q_offset = np.asarray(lin), np.asarray(q_offset)
     starts = window_starts(disparity, q_shape, view_shape, box)
-    x = resample.axis_plans(
-        resample.cells(lin[:, 0, 0], q_offset[:, 0], nx, q_shape[1]), nx, q_shape[1]
+    x, y = (
+        resample.axis_plans(resample.cells(lin[:, a, a], q_offset[:, a], n, w), n, w)
+        or (None, None, None)
+        for a, n, w in ((0, nx, q_shape[1]), (1, ny, q_shape[0]))
     )
-    y = resample.axis_plans(
-        resample.cells(lin[:, 1, 1], q_offset[:, 1], ny, q_shape[0]), ny, q_shape[0]
-    )
-    return BatchPlan((x[0], y[0]), (x[1], y[1]), shift_taps(starts))
+    return BatchPlan(*zip(x, y, strict=True), shift_taps(starts))
 
 
 def pays(plan: BatchPlan, q_shape) -> bool:
     """The batched path is taken: a small footprint, few shift taps, few resampling taps."""
     rs = plan.splat + plan.gather
     return (
-        q_shape[0] * q_shape[1] <= MAX_FOOTPRINT
+        None not in plan.layout
+        and q_shape[0] * q_shape[1] <= MAX_FOOTPRINT
         and plan.shift[0] * plan.shift[1] <= MAX_SHIFT_TAPS
         and all(r is not None and r.taps * r.phases <= MAX_TAPS for r in rs)
     )
@@ -124,12 +126,13 @@ def check_plan(geom, box) -> None:
 def covers(plan: BatchPlan, need: BatchPlan) -> bool:
     """``plan`` serves a geometry that needs ``need``: the same resamplings, enough taps."""
     taps = all(a >= b for a, b in zip(plan.shift, need.shift, strict=True))
-    return taps and plan.splat == need.splat and plan.gather == need.gather
+    same = (plan.layout, plan.splat, plan.gather) == (need.layout, need.splat, need.gather)
+    return taps and same
 
 
 class BatchWeights(eqx.Module):
     """The resampling weights of a geometry's plan (``prepare``): splat ``(x, y)`` and gather
-    ``(x, y)``, each ``(nz, rows, phases, taps)``."""
+    ``(x, y)``, each ``(phases, taps, nz, rows)``."""
 
     splat: tuple
     gather: tuple
@@ -137,15 +140,17 @@ class BatchWeights(eqx.Module):
 
 def weights(geom) -> BatchWeights:
     """The weights of ``geom.plan`` for its ``linear`` and ``q_offset``."""
-    (hq, wq), (_, ny, nx) = geom.q_shape, geom.vol_shape
+    (hq, wq), plan = geom.q_shape, geom.plan
     lin, off = geom.linear, geom.q_offset
-    axes = ((lin[:, 0, 0], off[:, 0], nx, wq), (lin[:, 1, 1], off[:, 1], ny, hq))
-    return BatchWeights(
-        tuple(resample.weights(r, *ax, True) for r, ax in zip(geom.plan.splat, axes, strict=True)),
-        tuple(
-            resample.weights(r, *ax, False) for r, ax in zip(geom.plan.gather, axes, strict=True)
-        ),
-    )
+    axes = ((lin[:, 0, 0], off[:, 0], wq), (lin[:, 1, 1], off[:, 1], hq))
+
+    def of(rs, splat):
+        return tuple(
+            resample.weights(lay, r, *ax, splat)
+            for lay, r, ax in zip(plan.layout, rs, axes, strict=True)
+        )
+
+    return BatchWeights(of(plan.splat, True), of(plan.gather, False))
 
 
 def prepare(geom):
@@ -169,16 +174,51 @@ def _held(geom) -> BatchWeights:
     return weights(geom) if geom.weights is None else geom.weights
 
 
+def layout_shape(geom) -> tuple[int, int, int, int, int]:
+    """``(Px, Py, nz, Ry, Rx)``: the shape of a volume in the plan's layout."""
+    lx, ly = geom.plan.layout
+    return lx.planes, ly.planes, geom.vol_shape[0], ly.rows, lx.rows
+
+
+def to_layout(geom, volume):
+    """``volume (nz, ny, nx)`` → the plan's layout ``(Px, Py, nz, Ry, Rx)`` (zero padding)."""
+    lx, ly = geom.plan.layout
+    v = volume
+    for lay, axis in ((lx, 2), (ly, 1)):
+        v = jnp.flip(v, axis) if lay.flip else v
+        pad = [(0, 0)] * 3
+        pad[axis] = (lay.lo, lay.planes * lay.rows - lay.n - lay.lo)
+        v = jnp.pad(v, pad)
+    v = v.reshape(v.shape[0], ly.rows, ly.planes, lx.rows, lx.planes)
+    return v.transpose(4, 2, 0, 1, 3)
+
+
+def from_layout(geom, v):
+    """Inverse of ``to_layout``: ``(Px, Py, nz, Ry, Rx)`` → ``(nz, ny, nx)``."""
+    lx, ly = geom.plan.layout
+    nz = v.shape[2]
+    v = v.transpose(2, 3, 1, 4, 0).reshape(nz, ly.rows * ly.planes, lx.rows * lx.planes)
+    for lay, axis in ((lx, 2), (ly, 1)):
+        v = lax.slice_in_dim(v, lay.lo, lay.lo + lay.n, axis=axis)
+        v = jnp.flip(v, axis) if lay.flip else v
+    return v
+
+
 def splat_all(geom, volume):
-    """Footprints ``(nz, Hq, Wq)`` of all slices of ``volume (nz, ny, nx)``."""
-    (rx, ry), (wx, wy) = geom.plan.splat, _held(geom).splat
-    return resample.apply(resample.apply(volume, rx, wx, 2), ry, wy, 1)
+    """Footprints ``(nz, Hq, Wq)`` of all slices of the layout ``volume (Px, Py, nz, Ry, Rx)``."""
+    (lx, ly), (rx, ry), (wx, wy) = geom.plan.layout, geom.plan.splat, _held(geom).splat
+    x = resample.splat(volume, lx, rx, wx, 1, 3)  # (Py, nz, Ry, Wq)
+    # one row of padding: XLA:CPU then materialises the x stage instead of fusing it into every
+    # tap of the y stage (10× its work, measured)
+    x = jnp.pad(x, ((0, 0), (0, 0), (0, 1), (0, 0)))
+    return resample.splat(x, ly, ry, wy, 0, 1)
 
 
 def gather_all(geom, q):
-    """Adjoint of ``splat_all``: footprints ``(nz, Hq, Wq)`` → volume ``(nz, ny, nx)``."""
-    (rx, ry), (wx, wy) = geom.plan.gather, _held(geom).gather
-    return resample.apply(resample.apply(q, rx, wx, 2), ry, wy, 1)
+    """Adjoint of ``splat_all``: footprints ``(nz, Hq, Wq)`` → layout ``(Px, Py, nz, Ry, Rx)``."""
+    (lx, ly), (rx, ry), (wx, wy) = geom.plan.layout, geom.plan.gather, _held(geom).gather
+    y = resample.gather(q, ly, ry, wy, 0, 1)  # (Py, nz, Ry, Wq)
+    return resample.gather(y, lx, rx, wx, 1, 3)
 
 
 def _shift_weights(geom, f, st, box):
@@ -201,12 +241,14 @@ def _shift_weights(geom, f, st, box):
 
 
 def forward_block(geom, volume, f, st, box):
-    """Canvases ``(B, box_t, box_s)`` of ``volume``; ``f, st (nz, B, 2)`` as ``_shift_weights``."""
+    """Canvases ``(B, box_t, box_s)`` of the layout ``volume``; ``f, st (nz, B, 2)`` as
+    ``_shift_weights``."""
     rt, rs = geom.plan.shift
     hq, wq = geom.q_shape
     base, m = _shift_weights(geom, f, st, box)
     n_b = base.shape[0]
-    y = (m @ splat_all(geom, volume).reshape(volume.shape[0], -1)).reshape(n_b, rt, rs, hq, wq)
+    q = splat_all(geom, volume)
+    y = (m @ q.reshape(q.shape[0], -1)).reshape(n_b, rt, rs, hq, wq)
     y = jnp.pad(y, ((0, 0), (0, 0), (0, 0), (rt - 1, rt - 1), (rs - 1, rs - 1)))
     size = (hq + rt - 1, wq + rs - 1)  # the window: tap (r, c) of Y sits at offset (r, c)
     win = sum(
@@ -221,7 +263,8 @@ def forward_block(geom, volume, f, st, box):
 
 
 def back_block(geom, canvases, f, st):
-    """Adjoint of ``forward_block`` summed over the views: canvases → ``(nz, ny, nx)``."""
+    """Adjoint of ``forward_block`` summed over the views: canvases → the layout
+    ``(Px, Py, nz, Ry, Rx)``."""
     rt, rs = geom.plan.shift
     hq, wq = geom.q_shape
     base, m = _shift_weights(geom, f, st, canvases.shape[1:])

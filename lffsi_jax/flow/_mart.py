@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
-from lffsi_jax.flow._batched import prepare, prepared
+from lffsi_jax.flow._batched import from_layout, prepare, prepared, to_layout
 from lffsi_jax.flow._mart_settings import MARTSettings, mart_settings
 from lffsi_jax.flow._project import back_slices, check_box, forward_views
 from lffsi_jax.flow._projector import ViewGeometry
@@ -82,9 +82,10 @@ def uniform_init(geom: ViewGeometry, views) -> Float[ArrayLike, "nz ny nx"]:
     return jnp.full(geom.vol_shape, c, jnp.float32)
 
 
-def projection_error(geom: ViewGeometry, volume, views) -> Float[ArrayLike, ""]:
-    """Relative projection error ‖A E − I‖ / ‖I‖."""
-    r = forward_views(geom, volume, geom.disparity) - views
+def projection_error(geom: ViewGeometry, volume, views, layout=False) -> Float[ArrayLike, ""]:
+    """Relative projection error ‖A E − I‖ / ‖I‖ (``layout``: ``volume`` in the batched plan's
+    layout)."""
+    r = forward_views(geom, volume, geom.disparity, layout) - views
     return jnp.sqrt(jnp.sum(r**2) / jnp.sum(views**2))
 
 
@@ -133,6 +134,8 @@ def _mart(geom: ViewGeometry, views, s: MARTSettings, init) -> MARTResult:
         e0 = mlos(geom, views) if init == "mlos" else uniform_init(geom, views)
     else:
         e0 = jnp.maximum(init.astype(jnp.float32), 0.0)
+    lay = geom.plan is not None  # the batched path: the volume in its layout for the sweeps
+    e0 = to_layout(geom, e0) if lay else e0
     n_blocks = k // s.views_per_block
     # block b holds the views b, b + n_blocks, …: strided reads of (B, n_blocks, …), no copy
     blk_views = views.reshape(s.views_per_block, n_blocks, *geom.view_shape)
@@ -145,18 +148,18 @@ def _mart(geom: ViewGeometry, views, s: MARTSettings, init) -> MARTResult:
         e, sq = carry
         img = lax.dynamic_index_in_dim(blk_views, b, axis=1, keepdims=False)
         d = lax.dynamic_index_in_dim(blk_disp, b, axis=1, keepdims=False)
-        proj = forward_views(geom, e, d)
+        proj = forward_views(geom, e, d, lay)
         logr = jnp.log((img + e_abs) / (proj + e_abs))
-        e = back_slices(geom, logr, d, fn=lambda v, b: v * jnp.exp(mu * b), volume=e)
+        e = back_slices(geom, logr, d, fn=lambda v, b: v * jnp.exp(mu * b), volume=e, layout=lay)
         return (e, sq + jnp.sum((proj - img) ** 2)), None
 
     def sweep(e, _):
         (e, sq), _ = lax.scan(block, (e, jnp.zeros((), jnp.float32)), jnp.arange(n_blocks))
-        err = projection_error(geom, e, views) if s.exact_error else jnp.sqrt(sq / norm)
+        err = projection_error(geom, e, views, lay) if s.exact_error else jnp.sqrt(sq / norm)
         return e, err
 
     e, err = lax.scan(sweep, e0, None, length=s.iterations)
-    return MARTResult(e, err)
+    return MARTResult(from_layout(geom, e) if lay else e, err)
 
 
 def quality(

@@ -200,10 +200,15 @@ def _view_px(geom: ViewGeometry) -> int:
     return max(px, geom.plan.shift[0] * geom.plan.shift[1] * geom.q_shape[0] * geom.q_shape[1])
 
 
-def forward_views(geom: ViewGeometry, volume, disparity) -> Float[ArrayLike, "B n_t n_s"]:
-    """Projection of ``volume (nz, ny, nx)`` into the views with ``disparity (B, nz, 2)``."""
+def forward_views(
+    geom: ViewGeometry, volume, disparity, layout: bool = False
+) -> Float[ArrayLike, "B n_t n_s"]:
+    """Projection of ``volume (nz, ny, nx)`` into the views with ``disparity (B, nz, 2)``
+    (``layout``: the volume is held in the batched plan's layout, ``_batched.to_layout``)."""
     n_b = disparity.shape[0]
     block = _forward_block if geom.plan is None else _forward_batched
+    if geom.plan is not None and not layout:
+        volume = batched.to_layout(geom, volume)
     n, c = _passes(n_b, _view_px(geom))
     if n == 1:
         return block(geom, volume, disparity)
@@ -256,9 +261,15 @@ def _back_batched(geom: ViewGeometry, views, disparity, fn=None, volume=None):
     return b if fn is None else fn(volume, b)
 
 
-def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
+def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None, layout=False):
     """Adjoint of ``forward_views`` summed over the ``B`` views; with ``fn`` and ``volume``,
-    returns ``fn(volume_slice, back_slice)`` per slice instead (fused updates)."""
+    returns ``fn(volume_slice, back_slice)`` per slice instead (fused updates). ``layout``:
+    ``volume`` and the result are held in the batched plan's layout (``_batched.to_layout``)."""
+    if geom.plan is not None and not layout:
+        if volume is not None:
+            volume = batched.to_layout(geom, volume)
+        out = back_slices(geom, views, disparity, fn, volume, layout=True)
+        return batched.from_layout(geom, out)
     n_b = views.shape[0]
     block = _back_block if geom.plan is None else _back_batched
     n, c = _passes(n_b, _view_px(geom))
@@ -267,9 +278,10 @@ def back_slices(geom: ViewGeometry, views, disparity, fn=None, volume=None):
     pad = n * c - n_b  # zero views add nothing
     v = jnp.concatenate([views, jnp.zeros((pad, *views.shape[1:]), views.dtype)])
     d = jnp.concatenate([disparity, jnp.repeat(disparity[-1:], pad, axis=0)])
+    shape = geom.vol_shape if geom.plan is None else batched.layout_shape(geom)
     b, _ = lax.scan(
         lambda acc, xs: (acc + block(geom, *xs), None),
-        jnp.zeros(geom.vol_shape, views.dtype),
+        jnp.zeros(shape, views.dtype),
         (v.reshape(n, c, *v.shape[1:]), d.reshape(n, c, *d.shape[1:])),
     )
     return b if fn is None else fn(volume, b)

@@ -1,11 +1,16 @@
 """Static-window 1-D resampling of all depth slices at once: the splat (voxels → footprint cells)
-and its adjoint the gather (cells → voxels) of ``_batched.py`` (issue 15.1, sixth pass).
+and its adjoint the gather (cells → voxels) of ``_batched.py`` (issue 15.1, sixth and seventh
+passes).
 
-Output ``o`` of an axis reads ``taps`` inputs from a window that moves by a static ``step`` per
-output (in ``phases`` interleaved sets, the input reversed first on a flipped axis), the same for
-every slice, so every tap is one strided static slice of the input and one axis' resampling of
-all slices is a single weighted sum (a loop fusion, no gather). The windows come from the
-fitted ``linear`` and ``q_offset`` (``axis_plans``); the weights are those of
+The voxels of an axis are held in a :class:`Layout`: reversed when the axis is flipped (so
+cells grow with the layout index), padded, and de-interleaved into ``planes`` planes of ``rows``
+(layout index ``planes·m + p`` is row ``m`` of plane ``p``). Output ``o`` of a resampling reads
+``taps`` inputs from a window that moves by a static ``step`` per output (in ``phases``
+interleaved sets), the same for every slice, so every tap is one static slice of the input and
+one axis' resampling of all slices is a single weighted sum (a loop fusion, no gather). When the
+splat's step equals the planes (``planes > 1``), its taps are contiguous slices of one plane and
+the gather's phases are the planes themselves (no strided reads, no interleave). The windows
+come from the fitted ``linear`` and ``q_offset`` (``axis_plans``); the weights are those of
 ``_footprint._deposit``, so the result equals the dense interpolation matrices' product.
 """
 
@@ -23,12 +28,30 @@ MAX_PHASES = 6  # interleaved window sets tried per axis
 
 
 @dataclasses.dataclass(frozen=True)
-class Resample:
-    """Static windows of a 1-D resampling ``out[o] = Σ_j W[z, o, j] · in[idx(o, j)]``: output
-    ``o = phases·m + p`` reads ``K`` inputs from ``step·m + starts[p]`` of the input, reversed
-    first when ``flip``, padded by ``pad``; ``n_out`` outputs of ``n_in`` inputs."""
+class Layout:
+    """Voxels ``i < n`` of an axis at layout index ``(n − 1 − i if flip else i) + lo``, held as
+    ``planes`` planes of ``rows`` (index ``planes·m + p``: row ``m`` of plane ``p``)."""
 
     flip: bool
+    lo: int
+    planes: int
+    rows: int
+    n: int
+
+    def voxel(self, k: np.ndarray) -> np.ndarray:
+        """Voxel index of layout indices ``k`` (−1: padding)."""
+        i = np.asarray(k) - self.lo
+        i = np.where((i >= 0) & (i < self.n), i, -1)
+        return np.where(i >= 0, self.n - 1 - i, -1) if self.flip else i
+
+
+@dataclasses.dataclass(frozen=True)
+class Resample:
+    """Static windows of a 1-D resampling ``out[o] = Σ_j W[z, o, j] · in[idx(o, j)]``: output
+    ``o = phases·m + p`` reads ``taps`` inputs from ``step·m + starts[p]`` of the input padded by
+    ``pad``; ``n_out`` outputs of ``n_in`` inputs (a splat's inputs and a gather's outputs are
+    layout indices)."""
+
     phases: int
     step: int
     starts: tuple[int, ...]
@@ -45,46 +68,42 @@ class Resample:
         """``(rows, phases, taps)`` unpadded input index of every tap (may lie outside)."""
         m = np.arange(self.rows)[:, None, None]
         j = np.arange(self.taps)[None, None, :]
-        i = self.step * m + np.asarray(self.starts)[None, :, None] - self.pad[0] + j
-        return self.n_in - 1 - i if self.flip else i
+        return self.step * m + np.asarray(self.starts)[None, :, None] - self.pad[0] + j
+
+    def out(self) -> np.ndarray:
+        """``(rows, phases, 1)`` output index of every tap."""
+        return (np.arange(self.rows)[:, None] * self.phases + np.arange(self.phases))[..., None]
 
 
-def _fit(lo: np.ndarray, hi: np.ndarray, n_in: int) -> Resample | None:
-    """The fewest taps covering the inputs ``[lo[o], hi[o]]`` each output needs (``lo > hi``:
-    none), over 1 … MAX_PHASES phases."""
-    n_out = lo.size
-    ok = lo <= hi
-    o = np.nonzero(ok)[0]
+def _fit(lo, hi, n_in: int, phases=None) -> Resample | None:
+    """The fewest taps covering the (increasing) inputs ``[lo[o], hi[o]]`` each output needs
+    (``lo > hi``: none), over 1 … MAX_PHASES phases (or exactly ``phases``)."""
+    o = np.nonzero(lo <= hi)[0]
     if o.size < 2:
         return None
-    flip = bool(lo[o[-1]] < lo[o[0]])
-    if flip:
-        lo, hi = n_in - 1 - hi, n_in - 1 - lo
     slope = (lo[o[-1]] - lo[o[0]]) / max(o[-1] - o[0], 1)
     best = None
-    for phases in range(1, MAX_PHASES + 1):
-        step = int(round(slope * phases))
+    for ph in range(1, MAX_PHASES + 1) if phases is None else [phases]:
+        step = int(round(slope * ph))
         if step < 1:
             continue
-        m, p = o // phases, o % phases
-        starts = np.zeros(phases, np.int64)
-        taps = 1
-        for q in range(phases):
+        m, p = o // ph, o % ph
+        starts, taps = np.zeros(ph, np.int64), 1
+        for q in range(ph):
             sel = p == q
-            if not sel.any():
-                continue
-            starts[q] = np.min(lo[o][sel] - step * m[sel]) - 1  # ±1 for float32 rounding
-            taps = max(taps, int(np.max(hi[o][sel] - step * m[sel] - starts[q])) + 2)
-        if best is None or taps * phases < best[0]:
-            best = (taps * phases, phases, step, starts, taps)
+            if sel.any():
+                starts[q] = np.min(lo[o][sel] - step * m[sel]) - 1  # ±1 for float32 rounding
+                taps = max(taps, int(np.max(hi[o][sel] - step * m[sel] - starts[q])) + 2)
+        if best is None or taps * ph < best[0]:
+            best = (taps * ph, ph, step, starts, taps)
     if best is None:
         return None
-    _, phases, step, starts, taps = best
-    rows = -(-n_out // phases)
-    lo_pad = max(0, -int(starts.min()))
-    hi_pad = max(0, step * (rows - 1) + int(starts.max()) + taps - n_in)
-    starts = tuple(int(v) + lo_pad for v in starts)
-    return Resample(flip, phases, step, starts, taps, (lo_pad, hi_pad), n_in, n_out)
+    _, ph, step, starts, taps = best
+    rows = -(-lo.size // ph)
+    pad_lo = max(0, -int(starts.min()))
+    pad_hi = max(0, step * (rows - 1) + int(starts.max()) + taps - n_in)
+    starts = tuple(int(v) + pad_lo for v in starts)
+    return Resample(ph, step, starts, taps, (pad_lo, pad_hi), n_in, lo.size)
 
 
 def cells(a, b, n: int, w: int) -> np.ndarray:
@@ -94,53 +113,122 @@ def cells(a, b, n: int, w: int) -> np.ndarray:
     return np.clip(np.floor(c), 0, w - 2).astype(np.int64)
 
 
-def axis_plans(c0: np.ndarray, n: int, w: int):
-    """(splat, gather) resamplings of one axis from its deposit cells ``c0 (nz, n)``."""
+def _splat_windows(c0: np.ndarray, w: int):
+    """``(lo, hi)`` per cell: the first and last (layout-ordered) voxel depositing on it."""
     big = np.iinfo(np.int64).max
     lo, hi = np.full(w, big), np.full(w, -1)
-    i = np.broadcast_to(np.arange(n), c0.shape)
+    i = np.broadcast_to(np.arange(c0.shape[1]), c0.shape)
     for c in (c0, c0 + 1):  # the voxels depositing on each cell, over all slices
         np.minimum.at(lo, c.ravel(), i.ravel())
         np.maximum.at(hi, c.ravel(), i.ravel())
-    splat = _fit(np.where(hi >= 0, lo, 1), np.where(hi >= 0, hi, 0), n)
-    gather = _fit(c0.min(axis=0), c0.max(axis=0) + 1, w)  # the cells each voxel reads
-    return splat, gather
+    return np.where(hi >= 0, lo, 1), np.where(hi >= 0, hi, 0)
 
 
-def weights(r: Resample, a, b, n: int, w: int, splat: bool):
-    """``(nz, rows, phases, taps)`` weights of ``r`` for every slice of an axis whose voxel
-    ``i`` lies at ``a·i + b`` on ``w`` cells (``a, b (nz,)``): splat (``splat``, voxels → cells)
-    or gather (cells → voxels), the weights of ``_footprint._deposit``."""
-    idx = jnp.asarray(r.index(), jnp.float32)[None]
-    out = np.arange(r.rows)[:, None] * r.phases + np.arange(r.phases)[None, :]
-    out = jnp.asarray(out, jnp.float32)[None, :, :, None]
+def _plans(c0: np.ndarray, n: int, w: int, flip: bool, planes: int):
+    """(layout, splat, gather) of one axis with ``planes`` planes, or None when none fits."""
+    lo, hi = _splat_windows(c0, w)
+    splat = _fit(lo, hi, n, phases=1 if planes > 1 else None)
+    if splat is None or (planes > 1 and splat.step != planes):
+        return None
+    front = splat.pad[0]
+    reach = splat.step * (splat.rows - 1) + max(splat.starts) + splat.taps  # layout inputs read
+    rows = -(-max(reach, front + n) // planes)
+    layout = Layout(flip, front, planes, rows, n)
+    splat = dataclasses.replace(splat, pad=(0, 0), n_in=planes * rows)
+    # the cells each layout position reads (none at the padding)
+    need_lo = np.full(planes * rows, 1)
+    need_hi = np.zeros(planes * rows, np.int64)
+    need_lo[front : front + n], need_hi[front : front + n] = c0.min(0), c0.max(0) + 1
+    gather = _fit(need_lo, need_hi, w, phases=planes if planes > 1 else None)
+    if gather is None or (planes > 1 and gather.phases != planes):
+        return None
+    return layout, splat, gather
+
+
+def axis_plans(c0: np.ndarray, n: int, w: int):
+    """(layout, splat, gather) of one axis from its deposit cells ``c0 (nz, n)``: de-interleaved
+    planes when the splat's step allows it, else one plane (strided taps); None: none fits."""
+    flip = bool(np.sum(c0[:, -1] - c0[:, 0]) < 0)  # cells fall as the voxel index grows
+    c0 = c0[:, ::-1] if flip else c0
+    lo, hi = _splat_windows(c0, w)
+    free = _fit(lo, hi, n)
+    if free is not None and free.phases == 1 and 1 < free.step <= MAX_PHASES:
+        fitted = _plans(c0, n, w, flip, free.step)
+        if fitted is not None:
+            return fitted
+    return _plans(c0, n, w, flip, 1)
+
+
+def weights(lay: Layout, r: Resample, a, b, w: int, splat: bool):
+    """``(phases, taps, nz, rows)`` weights of ``r`` for every slice of an axis whose voxel
+    ``i`` lies at ``a·i + b`` on ``w`` cells (``a, b (nz,)``): splat (``splat``, layout → cells)
+    or gather (cells → layout), the weights of ``_footprint._deposit``; zero at the padding."""
+    k, o = r.index(), np.broadcast_to(r.out(), (r.rows, r.phases, r.taps))
+    vox, cell = (lay.voxel(k), o) if splat else (lay.voxel(o), k)
     a, b = a[:, None, None, None], b[:, None, None, None]
-    vox, cell = (idx, out) if splat else (out, idx)
-    c0, f = _deposit(a, b, n, w, vox)
+    c0, f = _deposit(a, b, lay.n, w, jnp.asarray(vox, jnp.float32)[None])
+    cell = jnp.asarray(cell, jnp.float32)[None]
     wts = jnp.where(c0 == cell, 1 - f, 0.0) + jnp.where(c0 + 1 == cell, f, 0.0)
-    return jnp.where((idx >= 0) & (idx < n), wts, 0.0) if splat else wts
+    wts = jnp.where(jnp.asarray(vox >= 0)[None], wts, 0.0)
+    return jnp.transpose(wts, (2, 3, 0, 1))  # each tap's (nz, rows) contiguous: vector loads
 
 
-def apply(u, r: Resample, wts, axis: int):
-    """Resample ``u (nz, ·, ·)`` along ``axis`` (1 or 2): ``taps`` strided static slices per
-    phase, weighted and summed in one fusion, the phases interleaved."""
-    u = jnp.flip(u, axis) if r.flip else u
-    pad = [(0, 0)] * 3
+def _weight(wts, p: int, j: int, ndim: int, z_axis: int, axis: int):
+    """Tap ``(p, j)`` of ``wts (phases, taps, nz, rows)`` broadcast to an ``ndim`` array whose
+    slices lie on ``z_axis`` and rows on ``axis``."""
+    shape = [1] * ndim
+    shape[z_axis], shape[axis] = wts.shape[2:]
+    return wts[p, j].reshape(shape)
+
+
+def _interleave(phases, axis: int, n_out: int):
+    """Phase results stacked on a new leading axis, then interleaved along ``axis`` (stacked
+    next to ``axis``, XLA:CPU fuses the interleave into a consumer's loop, 3× slower)."""
+    if len(phases) == 1:
+        out = phases[0]
+    else:
+        out = jnp.moveaxis(jnp.stack(phases), 0, axis + 1)
+        shape = list(phases[0].shape)
+        shape[axis] *= len(phases)
+        out = out.reshape(shape)
+    return lax.slice_in_dim(out, 0, n_out, axis=axis)
+
+
+def splat(u, lay: Layout, r: Resample, wts, z_axis: int, axis: int):
+    """Resample ``u (planes, …)`` (the layout's planes leading, their rows on ``axis + 1``) to
+    ``n_out`` cells on ``axis`` of the result (``u`` without its planes axis)."""
+    nd = u.ndim - 1
+    phases = []
+    for p in range(r.phases):
+        acc = 0.0
+        for j in range(r.taps):
+            s = r.starts[p] + j
+            if lay.planes > 1:  # step == planes: a contiguous slice of plane s mod planes
+                x = lax.slice_in_dim(
+                    u[s % lay.planes], s // lay.planes, s // lay.planes + r.rows, 1, axis
+                )
+            else:
+                x = lax.slice_in_dim(u[0], s, s + r.step * (r.rows - 1) + 1, r.step, axis)
+            acc = acc + _weight(wts, p, j, nd, z_axis, axis) * x
+        phases.append(acc)
+    return _interleave(phases, axis, r.n_out)
+
+
+def gather(q, lay: Layout, r: Resample, wts, z_axis: int, axis: int):
+    """Adjoint of ``splat``: cells on ``axis`` of ``q`` → the layout's planes (leading) of
+    ``rows`` on ``axis + 1``."""
+    pad = [(0, 0)] * q.ndim
     pad[axis] = r.pad
-    u = jnp.pad(u, pad)
+    q = jnp.pad(q, pad)
     end = r.step * (r.rows - 1) + 1
     phases = []
     for p in range(r.phases):
         acc = 0.0
         for j in range(r.taps):
             s = r.starts[p] + j
-            w = wts[:, :, p, j]
-            w = w[:, None, :] if axis == 2 else w[:, :, None]
-            acc = acc + w * lax.slice_in_dim(u, s, s + end, stride=r.step, axis=axis)
+            x = lax.slice_in_dim(q, s, s + end, r.step, axis)
+            acc = acc + _weight(wts, p, j, q.ndim, z_axis, axis) * x
         phases.append(acc)
-    # phases stacked on a new leading axis, then interleaved: stacked next to ``axis``, XLA:CPU
-    # fuses the interleave into a consumer's loop and that loop runs 3× slower (measured)
-    out = phases[0] if r.phases == 1 else jnp.moveaxis(jnp.stack(phases), 0, axis + 1)
-    shape = list(u.shape)
-    shape[axis] = r.rows * r.phases
-    return lax.slice_in_dim(out.reshape(shape), 0, r.n_out, axis=axis)
+    if lay.planes > 1:  # the phases are the planes
+        return jnp.stack(phases)
+    return _interleave(phases, axis, lay.rows)[None]
