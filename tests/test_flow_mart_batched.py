@@ -1,6 +1,7 @@
 """The batched projection of small geometries (``flow/_batched.py``, ``flow/_resample.py``, issue
-15.1 sixth pass) against the slice loop (the same geometry with ``plan=None``) and the
-static-window resampling against the dense interpolation matrices."""
+15.1 sixth and seventh passes: the volume in a de-interleaved layout) against the slice loop (the
+same geometry with ``plan=None``) and the static-window resampling against the dense
+interpolation matrices."""
 
 from __future__ import annotations
 
@@ -48,6 +49,15 @@ GEOMS = {
         (24, 32),
         max_uncovered=0.5,
     ),
+    # voxels 2× finer than the cells (the layout's 2 planes, 2 gather phases) on a volume wider
+    # than the views see: clipped window starts and light lost at the edges
+    "edges": fit_geometry(
+        RayProjector(CAM),
+        VolumeGrid.from_bounds((-2.4, 2.4, -1.8, 1.8, -1.5, 1.5), 0.075),
+        UV,
+        (24, 32),
+        max_uncovered=0.5,
+    ),
 }
 
 
@@ -68,7 +78,9 @@ def test_batched_matches_slice_loop(name, monkeypatch):
         np.swapaxes(np.asarray(starts), 0, 1),
         batched.window_starts(geom.disparity, geom.q_shape, geom.view_shape, geom.canvas_box),
     )
-    if name == "wide":  # edges: footprints cut by the views' borders, light lost there
+    planes = [lay.planes for lay in geom.plan.layout]
+    assert planes == {"fine": [3, 3], "wide": [1, 1], "edges": [2, 2]}[name]  # both layouts
+    if name != "fine":  # edges: footprints cut by the views' borders, light lost there
         lead = np.array(geom.q_shape) + 1 - np.array(geom.canvas_box[::2])  # view row 0 in box
         assert (np.asarray(starts) < lead).any()
     vol = jax.random.uniform(jax.random.key(4), geom.vol_shape) ** 8  # sparse, all > 0
@@ -78,11 +90,21 @@ def test_batched_matches_slice_loop(name, monkeypatch):
     got = fwd(batched.prepared(geom), vol)
     # float32 sums of the same products in another order: ≈ 1e-7 relative measured
     assert rel(got, want) < 1e-6
-    assert rel(fwd(geom, vol), want) < 1e-6  # weights computed in place (not prepared)
+    # MART's volume in the layout (weights computed in place, not prepared): junk in the
+    # padding never reaches a view
+    inside = batched.to_layout(geom, jnp.ones(geom.vol_shape)) > 0
+    junk = jnp.where(inside, batched.to_layout(geom, vol), 1e3)
+    fwd_lay = jax.jit(lambda g, e: project.forward_views(g, e, d, layout=True))
+    assert rel(fwd_lay(geom, junk), want) < 1e-6
     views = jax.random.uniform(jax.random.key(1), want.shape)
     fn = lambda e, b: e * jnp.exp(0.3 * b)  # noqa: E731  (the fused MART update)
-    back = jax.jit(lambda g, v: project.back_slices(g, v, d, fn=fn, volume=vol))
-    upd, upd_loop = back(batched.prepared(geom), views), back(loop(geom), views)
+    back = jax.jit(lambda g, v, e: project.back_slices(g, v, d, fn=fn, volume=e))
+    upd_loop = back(loop(geom), views, vol)
+    lay_back = jax.jit(lambda g, v, e: project.back_slices(g, v, d, fn=fn, volume=e, layout=True))
+    upd = lay_back(batched.prepared(geom), views, junk)
+    # the update leaves the padding as it was (the gather writes zeros there)
+    np.testing.assert_array_equal(np.asarray(jnp.where(inside, 0.0, upd - junk)), 0.0)
+    upd = batched.from_layout(geom, upd)
     assert rel(upd, upd_loop) < 1e-6 and rel(upd, vol) > 1e-3
     if name != "wide":
         return
@@ -96,12 +118,29 @@ def test_batched_matches_slice_loop(name, monkeypatch):
     assert rel(all_back(geom, many), all_back(loop(geom), many)) < 1e-6
 
 
-def test_mart_batched_matches_slice_loop():
-    geom = GEOMS["wide"]
-    pos = jax.random.uniform(jax.random.key(7), (60, 3), minval=-1.0, maxval=1.0) * jnp.array(
-        [[2.2, 1.6, 3.6]]
+def test_layout_round_trip():
+    geom = GEOMS["edges"]
+    vol = jax.random.uniform(jax.random.key(3), geom.vol_shape)
+    lay = batched.to_layout(geom, vol)
+    assert lay.shape == batched.layout_shape(geom) and lay.size > vol.size
+    np.testing.assert_array_equal(np.asarray(batched.from_layout(geom, lay)), np.asarray(vol))
+    assert float(jnp.sum(lay)) == pytest.approx(float(jnp.sum(vol)), rel=1e-6)  # zero padding
+    lx, _ = geom.plan.layout  # x reversed: voxel 0 sits at the end of the padded axis
+    np.testing.assert_array_equal(
+        np.asarray(lay[(lx.lo + lx.n - 1) % 2, :, :, :, (lx.lo + lx.n - 1) // 2]),
+        np.asarray(resample.to_planes(vol[..., 0], geom.plan.layout[1], 1)),
     )
-    grid = VolumeGrid.from_bounds((-2.4, 2.4, -1.8, 1.8, -4.0, 4.0), 0.15)
+
+
+@pytest.mark.parametrize(
+    "name, bounds",
+    [("wide", (-2.4, 2.4, -1.8, 1.8, -4.0, 4.0)), ("edges", (-2.4, 2.4, -1.8, 1.8, -1.5, 1.5))],
+)
+def test_mart_batched_matches_slice_loop(name, bounds):
+    geom = GEOMS[name]
+    half = jnp.array([bounds[1::2]]) * 0.92
+    pos = jax.random.uniform(jax.random.key(7), (60, 3), minval=-1.0, maxval=1.0) * half
+    grid = VolumeGrid.from_bounds(bounds, {"wide": 0.15, "edges": 0.075}[name])
     views = forward_project(loop(geom), particle_volume(grid, pos))
     new = mart(geom, views, iterations=8, views_per_block=5, init="uniform")
     old = mart(loop(geom), views, iterations=8, views_per_block=5, init="uniform")
@@ -131,7 +170,9 @@ def test_resample_matches_dense_matrices(a, n, jitter, axis):
     w = int(np.ceil(abs(a) * 1.02 * (n - 1) + jitter)) + 2
     az = np.float32(a) * np.array([1.0, 1.01, 1.02], np.float32)
     bz = np.where(az < 0, -az * (n - 1), 0.0).astype(np.float32) + np.float32(jitter)
-    splat, gather = resample.axis_plans(resample.cells(az, bz, n, w), n, w)
+    lay, splat, gather = resample.axis_plans(resample.cells(az, bz, n, w), n, w)
+    # |L| ≈ 1/2 and 1/3: de-interleaved planes (contiguous taps); else one plane, strided taps
+    assert lay.planes == {0.49: 2, 0.33: 3}.get(abs(a), 1)
     dense = jnp.stack(
         [
             footprint._interp_matrix(jnp.float32(s) * jnp.arange(n) + o, w)
@@ -140,12 +181,16 @@ def test_resample_matches_dense_matrices(a, n, jitter, axis):
     )  # (3, w, n)
     u = jax.random.uniform(jax.random.key(n), (3, 5, n) if axis == 2 else (3, n, 5))
     q = jax.random.uniform(jax.random.key(w), (3, 5, w) if axis == 2 else (3, w, 5))
-    run = jax.jit(  # one compilation per example (the windows are static)
-        lambda x, a, b, r, fwd: resample.apply(x, r, resample.weights(r, a, b, n, w, fwd), axis),
-        static_argnums=(3, 4),
-    )
-    got = run(u, jnp.asarray(az), jnp.asarray(bz), splat, True)
-    back = run(q, jnp.asarray(az), jnp.asarray(bz), gather, False)
+
+    @jax.jit  # one compilation per example (the windows are static)
+    def run(u, q, a, b):
+        wts = resample.weights(lay, splat, a, b, w, True)
+        got = resample.splat(resample.to_planes(u, lay, axis), lay, splat, wts, 0, axis)
+        wts = resample.weights(lay, gather, a, b, w, False)
+        back = resample.gather(q, lay, gather, wts, 0, axis)
+        return got, resample.from_planes(back, lay, axis), back
+
+    got, back, planes = run(u, q, jnp.asarray(az), jnp.asarray(bz))
     if axis == 2:
         want, want_back = jnp.einsum("zmn,zcn->zmc", u, dense), jnp.einsum("zmc,zcn->zmn", q, dense)
     else:
@@ -156,3 +201,6 @@ def test_resample_matches_dense_matrices(a, n, jitter, axis):
     np.testing.assert_allclose(np.asarray(back), np.asarray(want_back), rtol=1e-5, atol=2e-5)
     assert rel(got, want) < 1e-5 and rel(back, want_back) < 1e-5
     assert float(jnp.std(got)) > 0.01 and float(jnp.std(back)) > 0.01  # not constants
+    # the gather writes nothing to the layout's padding
+    inside = resample.to_planes(jnp.ones_like(want_back), lay, axis) > 0
+    assert float(jnp.max(jnp.abs(jnp.where(inside, 0.0, planes)))) == 0.0

@@ -183,25 +183,13 @@ def layout_shape(geom) -> tuple[int, int, int, int, int]:
 def to_layout(geom, volume):
     """``volume (nz, ny, nx)`` → the plan's layout ``(Px, Py, nz, Ry, Rx)`` (zero padding)."""
     lx, ly = geom.plan.layout
-    v = volume
-    for lay, axis in ((lx, 2), (ly, 1)):
-        v = jnp.flip(v, axis) if lay.flip else v
-        pad = [(0, 0)] * 3
-        pad[axis] = (lay.lo, lay.planes * lay.rows - lay.n - lay.lo)
-        v = jnp.pad(v, pad)
-    v = v.reshape(v.shape[0], ly.rows, ly.planes, lx.rows, lx.planes)
-    return v.transpose(4, 2, 0, 1, 3)
+    return resample.to_planes(resample.to_planes(volume, ly, 1), lx, 3)
 
 
 def from_layout(geom, v):
     """Inverse of ``to_layout``: ``(Px, Py, nz, Ry, Rx)`` → ``(nz, ny, nx)``."""
     lx, ly = geom.plan.layout
-    nz = v.shape[2]
-    v = v.transpose(2, 3, 1, 4, 0).reshape(nz, ly.rows * ly.planes, lx.rows * lx.planes)
-    for lay, axis in ((lx, 2), (ly, 1)):
-        v = lax.slice_in_dim(v, lay.lo, lay.lo + lay.n, axis=axis)
-        v = jnp.flip(v, axis) if lay.flip else v
-    return v
+    return resample.from_planes(resample.from_planes(v, lx, 3), ly, 1)
 
 
 def splat_all(geom, volume):

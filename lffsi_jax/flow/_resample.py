@@ -45,6 +45,26 @@ class Layout:
         return np.where(i >= 0, self.n - 1 - i, -1) if self.flip else i
 
 
+def to_planes(u, lay: Layout, axis: int):
+    """``u`` with ``lay.n`` voxels on ``axis`` → the layout: ``(planes, …)`` with its rows on
+    ``axis + 1`` (reversed, zero-padded, de-interleaved)."""
+    u = jnp.flip(u, axis) if lay.flip else u
+    pad = [(0, 0)] * u.ndim
+    pad[axis] = (lay.lo, lay.planes * lay.rows - lay.n - lay.lo)
+    u = jnp.pad(u, pad)
+    u = u.reshape(*u.shape[:axis], lay.rows, lay.planes, *u.shape[axis + 1 :])
+    return jnp.moveaxis(u, axis + 1, 0)
+
+
+def from_planes(v, lay: Layout, axis: int):
+    """Inverse of ``to_planes``: ``(planes, …)`` with rows on ``axis + 1`` → ``lay.n`` voxels on
+    ``axis``."""
+    v = jnp.moveaxis(v, 0, axis + 1)
+    v = v.reshape(*v.shape[:axis], lay.rows * lay.planes, *v.shape[axis + 2 :])
+    v = lax.slice_in_dim(v, lay.lo, lay.lo + lay.n, axis=axis)
+    return jnp.flip(v, axis) if lay.flip else v
+
+
 @dataclasses.dataclass(frozen=True)
 class Resample:
     """Static windows of a 1-D resampling ``out[o] = Σ_j W[z, o, j] · in[idx(o, j)]``: output
