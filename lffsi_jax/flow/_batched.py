@@ -1,12 +1,16 @@
-"""Projection of a small separable geometry as a few large fusions (issue 15.1, sixth pass).
+"""Projection of a small separable geometry as a few large fusions (issue 15.1, sixth and seventh
+passes).
 
 The slice loop of ``_project.py`` costs ≈ 25 XLA thunks per (slice, block) step, which at a
 small volume (128×128×64, 9 views) is all of its time. Here all slices of a block go at once:
 
+* the volume is held in the plan's layout (``BatchPlan.layout``, ``to_layout``: per axis
+  reversed, padded and de-interleaved into planes, ``(Px, Py, nz, Ry, Rx)``); MART converts once
+  per call, not per block;
 * splat and gather of every slice are static-window resamplings of all slices at once
   (``_resample.py``; ``BatchPlan.splat`` / ``gather``: per axis the windows of inputs every
-  output can read at the fitted ``linear`` and ``q_offset``), a weighted sum of strided static
-  slices per axis;
+  output can read at the fitted ``linear`` and ``q_offset``), a weighted sum of static slices
+  per axis: contiguous slices of one plane, and the gather's phases are the planes;
 * a view's window start ``st_{k,z}`` (``_project._starts``) varies over its slices by at most
   ``R − 2`` px per axis (``BatchPlan.shift``): with a per-view base ``b_k``, its bilinear shift
   of slice ``z`` is ``R_t × R_s`` taps ``V_t[k,z,r] · V_s[k,z,c]`` at offsets ``(r, c)`` from

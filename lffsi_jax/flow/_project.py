@@ -25,7 +25,8 @@ splat and its adjoint are in ``_footprint.py``):
 * many views (initialisation, exact error, ``back_project``) go in passes of ≤ ``MAX_VIEWS``
   views whose canvases stay within ``CANVAS_BYTES``;
 * a small geometry with a batched plan (``ViewGeometry.plan``, set by ``fit_geometry``) runs all
-  slices of a block at once instead (``_batched.py``), with the same weights.
+  slices of a block at once instead (``_batched.py``), with the same weights, on a volume held
+  in the plan's de-interleaved layout (``layout=True``: the caller holds it so, as MART does).
 """
 
 from __future__ import annotations
