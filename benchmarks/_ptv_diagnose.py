@@ -56,7 +56,6 @@ def z_errors(position: np.ndarray, lab: np.ndarray, truth: np.ndarray, keep: np.
 def report(tracks, truth, pitch, min_length, w_std) -> dict:
     """Print the per-class counts, the clean points' z error (ml) and the w error std of the
     bins of all tracks against clean-only tracks; ``w_std(Tracks) -> (3,) std mm/frame``."""
-    import lffsi_jax.track as track
 
     lab = track_labels(tracks.position, truth, 0.5 * pitch)
     cls = classify(lab)
@@ -72,10 +71,7 @@ def report(tracks, truth, pitch, min_length, w_std) -> dict:
     )
     out = {"counts": counts, "z_clean_std_ml": float(ez.std())}
     for name, keep in (("all", np.ones_like(long)), ("clean", cls == 0), ("no ghost", cls < 2)):
-        sub = track.Tracks(
-            tracks.position[keep], tracks.n_detected, tracks.half_window, tracks.order
-        )
-        out[name] = w_std(sub)
+        out[name] = w_std(tracks.subset(keep))
         print(f"bins of {name} tracks: error std u, v, w mm/frame {np.round(out[name], 4)}")
     return out
 
@@ -99,26 +95,30 @@ def particle_report(fits, truth, pitch) -> None:
 
 
 VARIANTS = (
-    ("mean", "equal", 0.0),
-    ("mean", "inverse_variance", 0.0),
-    ("median", "equal", 0.0),
-    ("median", "inverse_variance", 0.0),
-    ("mean", "equal", 4.0),
-    ("mean", "inverse_variance", 4.0),
-    ("median", "inverse_variance", 4.0),
+    ("mean", "equal", 0.0, 0.0),
+    ("mean", "equal", 0.0, 2.0),
+    ("mean", "equal", 0.0, 3.0),
+    ("mean", "inverse_variance", 0.0, 0.0),
+    ("mean", "inverse_variance", 0.0, 2.0),
+    ("median", "equal", 0.0, 0.0),
+    ("median", "inverse_variance", 0.0, 0.0),
+    ("mean", "equal", 4.0, 0.0),
+    ("mean", "inverse_variance", 4.0, 0.0),
+    ("median", "inverse_variance", 4.0, 0.0),
 )
 
 
 def bin_variants(tracks, std_of) -> None:
-    """Print the error std of the bins of each (statistic, weights, max_chi2) in ``VARIANTS``;
-    ``std_of(**bin_tracks options) -> ((3,) std mm/frame, bins used)``."""
-    print("| statistic | weights | max_chi2 | u | v | w | bins |\n|---|---|---|---|---|---|---|")
-    for stat, w, gate in VARIANTS:
+    """Print the error std of the bins of each (statistic, weights, max_chi2, median_test) in
+    ``VARIANTS``; ``std_of(**bin_tracks options) -> ((3,) std mm/frame, bins used)``."""
+    print("| statistic | weights | max_chi2 | median_test | u | v | w | bins |")
+    print("|---|---|---|---|---|---|---|---|")
+    for stat, w, gate, mt in VARIANTS:
         if tracks.sigma is None and (w != "equal" or gate > 0):
             continue
-        std, n = std_of(statistic=stat, weights=w, max_chi2=gate)
+        std, n = std_of(statistic=stat, weights=w, max_chi2=gate, median_test=mt)
         cells = " | ".join(f"{x:.4f}" for x in std)
-        print(f"| {stat} | {w} | {gate:g} | {cells} | {n} |")
+        print(f"| {stat} | {w} | {gate:g} | {mt:g} | {cells} | {n} |")
 
 
 def position_report(fits, truth, pitch, z_max: float = 10.0) -> dict:

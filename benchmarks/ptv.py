@@ -4,6 +4,7 @@ advected through ``--frames`` frames, no structure).
 
     python benchmarks/ptv.py [--small] [--frames 8] [--cluster 4] [--outlier-sigma 4]
         [--max-sigma-ratio 2] [--split] [--search 48] [--no-shake] [--keep DIR | --reuse DIR]
+        [--no-robust-depth] [--median-test 2]
 
 ``--keep DIR`` stores the PTV particles and tracks; ``--reuse DIR`` relinks the stored
 particles with the current linking and bins instead of fitting again (the MART + PIV rows are
@@ -95,6 +96,17 @@ def main():
         "--split",
         action="store_true",
         help="split a fit the cull flags into two particles where the views show two",
+    )
+    ap.add_argument(
+        "--no-robust-depth",
+        action="store_true",
+        help="velocities from the plain local fits (no robust fit of the tracks' depth)",
+    )
+    ap.add_argument(
+        "--median-test",
+        type=float,
+        default=2.0,
+        help="bin no point failing the normalised median test by this (0: off)",
     )
     ap.add_argument(
         "--search", type=int, default=0, help="depth-search samples before the fit (0: none)"
@@ -191,7 +203,10 @@ def main():
             ),
             shake=not args.no_shake,
             link=track.TrackSettings(
-                outlier_sigma=args.outlier_sigma, max_sigma_ratio=args.max_sigma_ratio
+                outlier_sigma=args.outlier_sigma,
+                max_sigma_ratio=args.max_sigma_ratio,
+                robust_depth=not args.no_robust_depth,
+                median_test=args.median_test,
             ),
             **vars_of(fs),
         )
@@ -208,13 +223,14 @@ def main():
             if args.keep:
                 _save(args.keep, res, t_ptv)
         bins = res.bins
+        ml, mt = settings.link.min_length, settings.link.median_test
         if bins is None:  # reused tracks: binned by the current code
-            bins = track.bin_tracks(res.tracks, f0, min_length=settings.link.min_length, bounds=b)
+            bins = track.bin_tracks(res.tracks, f0, min_length=ml, bounds=b, median_test=mt)
         rows["PTV (fit + tracks)"] = track_errors(bins)
-        ml = settings.link.min_length
 
         def w_std(sub):
-            return track_errors(track.bin_tracks(sub, f0, min_length=ml, bounds=b))["std_mm"]
+            bins = track.bin_tracks(sub, f0, min_length=ml, bounds=b, median_test=mt)
+            return track_errors(bins)["std_mm"]
 
         truth = np.asarray(pos, float)
         diagnose.particle_report(res.fits, truth, pitch)

@@ -10,7 +10,8 @@ tracks one-to-one within ``--search-radius`` (Shake-The-Box). ``--predictor piv`
 ``lffsi flow``'s MART + PIV and uses its displacement to start new tracks. The merged-particle
 cull and split, the temporal check and the bins take ``lffsi run``'s ``[tracking]`` keys as
 flags (``--max-intensity-ratio``, ``--split``, ``--outlier-sigma``, ``--max-sigma-ratio``,
-``--bin-weights``, ``--bin-statistic``, ``--max-chi2``; ``--no-shake``).
+``--bin-weights``, ``--bin-statistic``, ``--max-chi2``, ``--robust-depth``, ``--median-test``;
+``--no-shake``).
 
 Writes ``DIR/tracks.nc`` (``position``, ``velocity``, ``acceleration`` (track, frame, xyz) in
 mm, mm/frame, mm/frame², NaN where a track is absent; ``u``, ``v``, ``w`` in mm/frame and
@@ -37,6 +38,8 @@ TRACK_FLAGS = {
     "bin_weights": "bin_weights",
     "bin_statistic": "bin_statistic",
     "max_chi2": "max_chi2",
+    "robust_depth": "robust_depth",
+    "median_test": "median_test",
 }
 # track.LocateSettings field → argument
 LOCATE_FLAGS = {"max_intensity_ratio": "max_intensity_ratio", "split": "split"}
@@ -133,6 +136,18 @@ def add_parser(sub) -> None:
         type=float,
         default=None,
         help="bin no track whose χ² exceeds this × the median track's (default 0: off)",
+    )
+    p.add_argument(
+        "--robust-depth",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="velocities from a robust fit of each track's depth (default on)",
+    )
+    p.add_argument(
+        "--median-test",
+        type=float,
+        default=None,
+        help="bin no point failing the normalised median test by this (default 2; 0: off)",
     )
     p.add_argument(
         "--predictor",

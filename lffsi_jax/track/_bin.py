@@ -16,6 +16,7 @@ from lffsi_jax.track._bin_stats import (
     weighted_median,
 )
 from lffsi_jax.track._consistency import quality
+from lffsi_jax.track._median_test import median_outliers
 from lffsi_jax.track._tracks import Tracks
 
 
@@ -80,6 +81,7 @@ def bin_tracks(
     weights: str = "equal",
     statistic: str = "mean",
     max_chi2: float = 0.0,
+    median_test: float = 0.0,
 ) -> TrackBins:
     """Track velocity per bin and frame pair on the PIV grid: the mean (or median) of its points.
 
@@ -100,6 +102,10 @@ def bin_tracks(
         max_chi2: track-quality gate: tracks whose reduced χ² against their own uncertainty
             (``track_chi2``, rescaled by its median over all tracks) exceeds this are left out;
             0: none (needs ``tracks.sigma``).
+        median_test: normalised median test of each pair's points against their 8 nearest
+            of the same pair (``_median_test.median_outliers``, ε the median 1σ of the pair
+            velocities per component, 0 without ``tracks.sigma``): a point failing it on some
+            component by more than this is not binned; 0: off.
 
     Returns:
         :class:`TrackBins` (points outside the grid's cells are dropped).
@@ -110,6 +116,8 @@ def bin_tracks(
         raise ValueError(f"bin_tracks: statistic must be one of {STATISTICS}, got {statistic!r}")
     if not max_chi2 >= 0:
         raise ValueError(f"bin_tracks: max_chi2 must be ≥ 0 (0: no gate), got {max_chi2}")
+    if not median_test >= 0:
+        raise ValueError(f"bin_tracks: median_test must be ≥ 0 (0: off), got {median_test}")
     x, y, z = _axes(grid)
     tr = tracks.select(min_length)
     if max_chi2 > 0:
@@ -121,6 +129,11 @@ def bin_tracks(
     ok = np.all(np.isfinite(pos), -1) & np.all(np.isfinite(vel), -1)
     if weights != "equal":
         ok &= np.all(np.isfinite(var) & (var > 0), -1)
+    if median_test > 0:
+        eps = 0.0
+        if var is not None and np.isfinite(var).any():
+            eps = np.nan_to_num(np.nanmedian(np.sqrt(var), axis=(0, 1)))
+        ok &= ~median_outliers(pos, vel, median_test, eps)
     idx = []
     span = np.asarray(bounds, float).reshape(3, 2) if bounds is not None else [None] * 3
     for k, centres in enumerate((x, y, z)):

@@ -229,6 +229,7 @@ def reconstruct_tracks(
         weights=ls.bin_weights,
         statistic=ls.bin_statistic,
         max_chi2=ls.max_chi2,
+        median_test=ls.median_test,
     )
     stats = tracks.statistics(settings.link.min_length)
     stats["dropped_points"] = int(link.n_dropped)

@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 from lffsi_jax._types import NumArray
 from lffsi_jax.track._bin_stats import STATISTICS, WEIGHTS
 from lffsi_jax.track._consistency import drop_outliers
+from lffsi_jax.track._robust import depth_weights
 from lffsi_jax.track._tracks import Tracks
 from lffsi_jax.track._velocity import extrapolate
 
@@ -48,6 +49,12 @@ class TrackSettings(eqx.Module):
     bin_weights, bin_statistic, max_chi2: the Eulerian bins (``bin_tracks``' ``weights``,
         ``statistic``, ``max_chi2``): ``"equal"`` or ``"inverse_variance"``; ``"mean"`` or
         ``"median"``; the track-quality gate (0: off).
+    robust_depth: the local velocity fits weight each point by a robust (Huber, then Tukey)
+        fit of its track's depth over all its frames, scaled by its own 1σ and the track's own
+        scatter (``_robust.py``): a point far off its track's depth counts little or nothing.
+    median_test: the bins leave out a pair point whose velocity fails the normalised median
+        test against its 8 nearest points of the same pair by more than this on some
+        component (``_median_test.py``; 2: the test's usual level); 0: off.
     """
 
     search_radius_mm: float = 0.3
@@ -64,6 +71,8 @@ class TrackSettings(eqx.Module):
     bin_weights: str = "equal"
     bin_statistic: str = "mean"
     max_chi2: float = 0.0
+    robust_depth: bool = True
+    median_test: float = 2.0
 
     def __check_init__(self):
         checks = (
@@ -79,6 +88,8 @@ class TrackSettings(eqx.Module):
             (self.bin_weights in WEIGHTS, f"bin_weights must be one of {WEIGHTS}"),
             (self.bin_statistic in STATISTICS, f"bin_statistic must be one of {STATISTICS}"),
             (self.max_chi2 >= 0, "max_chi2 must be ≥ 0 (0: off)"),
+            (isinstance(self.robust_depth, (bool, np.bool_)), "robust_depth must be a bool"),
+            (self.median_test >= 0, "median_test must be ≥ 0 (0: off)"),
             (self.half_window >= 1, "half_window must be ≥ 1 frame"),
             (
                 1 <= self.velocity_order <= 2 * self.half_window,
@@ -237,7 +248,8 @@ class Linker:
         pos, self.n_dropped = drop_outliers(pos, s.order, s.outlier_sigma)
         sig = np.where(np.isfinite(pos), self.sig[: self.n], np.nan)
         sig = sig if np.isfinite(sig).any() else None
-        return Tracks(pos, n_det, s.half_window, s.velocity_order, sig).select(2)
+        wt = depth_weights(pos, sig, s.order) if s.robust_depth else None
+        return Tracks(pos, n_det, s.half_window, s.velocity_order, sig, wt).select(2)
 
 
 def link_tracks(

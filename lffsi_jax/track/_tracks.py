@@ -18,6 +18,8 @@ class Tracks(eqx.Module):
     half_window, order: the local polynomial fit behind :meth:`velocity` (frames, degree).
     sigma: optional (n_tracks, n_frames, 3) 1σ uncertainty of each position (the particle fit's),
         mm, NaN where absent; None: unknown.
+    weight: optional (n_tracks, n_frames) sample weights of the local fits in [0, 1] (a robust
+        track fit's, ``_robust.depth_weights``: 0 leaves a point out); None: all 1.
     """
 
     position: NumArray
@@ -25,6 +27,7 @@ class Tracks(eqx.Module):
     half_window: int = eqx.field(static=True, default=2)
     order: int = eqx.field(static=True, default=2)
     sigma: NumArray | None = None
+    weight: NumArray | None = None
 
     def __check_init__(self):
         p = self.position
@@ -38,6 +41,10 @@ class Tracks(eqx.Module):
         if self.sigma is not None and self.sigma.shape != p.shape:
             raise ValueError(
                 f"track sigma must have the positions' shape {p.shape}, got {self.sigma.shape}"
+            )
+        if self.weight is not None and self.weight.shape != p.shape[:2]:
+            raise ValueError(
+                f"track weights must be (n_tracks, n_frames) {p.shape[:2]}, got {self.weight.shape}"
             )
 
     @property
@@ -68,6 +75,7 @@ class Tracks(eqx.Module):
             np.arange(self.n_frames),
             half_window=self.half_window,
             order=self.order,
+            weight=self.weight,
         )
 
     def velocity(self) -> np.ndarray:
@@ -87,6 +95,7 @@ class Tracks(eqx.Module):
             np.arange(self.n_frames - 1) + 0.5,
             half_window=self.half_window,
             order=self.order,
+            weight=self.weight,
         )
         return p, v
 
@@ -104,6 +113,7 @@ class Tracks(eqx.Module):
             np.arange(self.n_frames - 1) + 0.5,
             half_window=self.half_window,
             order=self.order,
+            weight=self.weight,
         )
 
     def select(self, min_length: int) -> Tracks:
@@ -113,7 +123,8 @@ class Tracks(eqx.Module):
     def subset(self, keep: NumArray) -> Tracks:
         """The tracks ``keep`` (mask or indices over tracks)."""
         sig = None if self.sigma is None else self.sigma[keep]
-        return Tracks(self.position[keep], self.n_detected, self.half_window, self.order, sig)
+        wt = None if self.weight is None else self.weight[keep]
+        return Tracks(self.position[keep], self.n_detected, self.half_window, self.order, sig, wt)
 
     def statistics(self, min_length: int) -> dict:
         """Track counts and lengths; ``unmatched_fraction``: detections in no track of two or more

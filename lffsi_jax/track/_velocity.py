@@ -9,8 +9,14 @@ import numpy as np
 from lffsi_jax._types import NumArray
 
 
-def poly_fit(tau: NumArray, pos: NumArray, mask: NumArray, degree: NumArray | int) -> np.ndarray:
-    """Least-squares polynomials ``p(τ) = Σ_k c_k τ^k`` of each track's window.
+def poly_fit(
+    tau: NumArray,
+    pos: NumArray,
+    mask: NumArray,
+    degree: NumArray | int,
+    weight: NumArray | None = None,
+) -> np.ndarray:
+    """(Weighted) least-squares polynomials ``p(τ) = Σ_k c_k τ^k`` of each track's window.
 
     Args:
         tau: (M, W) or (W,) frame offsets of the window samples from the evaluation point.
@@ -18,6 +24,7 @@ def poly_fit(tau: NumArray, pos: NumArray, mask: NumArray, degree: NumArray | in
             of columns may stand in for the 3).
         mask: (M, W) bool, the samples present.
         degree: per-track degree (M,) (or one int), at most ``count - 1`` (not checked).
+        weight: optional (M, W) sample weights ≥ 0 (None: all 1), shared by the columns.
 
     Returns:
         (M, D + 1, 3) coefficients c_k, one column per column of ``pos`` (D = max degree;
@@ -28,7 +35,7 @@ def poly_fit(tau: NumArray, pos: NumArray, mask: NumArray, degree: NumArray | in
     deg = np.broadcast_to(np.asarray(degree, int), (m,))
     d1 = int(deg.max(initial=0)) + 1
     tau = np.broadcast_to(np.asarray(tau, float), (m, w))
-    wt = mask.astype(float)
+    wt = mask.astype(float) if weight is None else np.where(mask, weight, 0.0)
     k = np.arange(d1)
     a = tau[..., None] ** k  # (M, W, D+1)
     used = k[None, :] <= deg[:, None]  # (M, D+1)
@@ -37,32 +44,38 @@ def poly_fit(tau: NumArray, pos: NumArray, mask: NumArray, degree: NumArray | in
     # unused powers: identity rows, so their coefficient solves to 0
     ata += np.einsum("mi,ij->mij", ~used, np.eye(d1))
     # too few samples for the degree: c = 0 rather than a singular system (callers flag these)
-    ata += (wt.sum(-1) < deg + 1)[:, None, None] * np.eye(d1)
+    ata += ((wt > 0).sum(-1) < deg + 1)[:, None, None] * np.eye(d1)
     atb = np.einsum("mwi,mw,mwc->mic", a, wt, np.where(mask[..., None], pos, 0.0))
     return np.linalg.solve(ata, atb)
 
 
-def _windows(position: NumArray, centres: NumArray, half_window: int, order: int):
+def _windows(position: NumArray, centres: NumArray, half_window: int, order: int, weight=None):
     """The samples of each track's window around ``centres``: offsets ``tau (n·C, W)``, positions
-    ``(n·C, W, 3)``, mask ``(n·C, W)`` (present, in the window, and the window fit ``ok``),
-    ``ok (n, C)`` and per-window degree ``(n, C)`` (see :func:`local_fit`)."""
+    ``(n·C, W, 3)``, mask ``(n·C, W)`` (present with a weight > 0, in the window, and the window
+    fit ``ok``), ``ok (n, C)``, per-window degree ``(n, C)`` (see :func:`local_fit`), the
+    window's frames ``(C, W)`` and its sample weights ``(n·C, W)`` (``weight (n, f)``; None:
+    1)."""
     n, f = position.shape[:2]
     c = len(centres)
     # the window's frames, gathered (C, W): floor(centre) - h … floor(centre) + h + 1
     frames = np.floor(centres)[:, None].astype(int) + np.arange(-half_window, half_window + 2)
     tau = frames - centres[:, None]
     inside = (frames >= 0) & (frames < f) & (np.abs(tau) <= half_window + 1e-9)
-    win = position[:, np.clip(frames, 0, f - 1)]  # (n, C, W, 3)
-    mask = np.all(np.isfinite(win), axis=-1) & inside[None]
+    cols = np.clip(frames, 0, f - 1)
+    win = position[:, cols]  # (n, C, W, 3)
+    present = np.all(np.isfinite(win), axis=-1) & inside[None]
+    wt = np.ones(present.shape) if weight is None else np.asarray(weight, float)[:, cols]
+    mask = present & (wt > 0)
     near = np.abs(tau) < 1.0 - 1e-9  # the frames next to the centre (itself if integral)
-    here = np.all(mask | ~near[None], axis=-1)
+    here = np.all(present | ~near[None], axis=-1)
     count = mask.sum(-1)
     ok = here & (count >= 2)
     deg = np.clip(np.minimum(order, count - 1), 0, None)  # (n, C)
     w = frames.shape[1]
     tau = np.broadcast_to(tau[None], (n, c, w)).reshape(n * c, w)
     mask = (mask & ok[..., None]).reshape(n * c, w)
-    return tau, win.reshape(n * c, w, 3), mask, ok, deg, frames
+    wt = np.where(mask, wt.reshape(n * c, w), 0.0)
+    return tau, win.reshape(n * c, w, 3), mask, ok, deg, frames, wt
 
 
 def local_fit(
@@ -71,6 +84,7 @@ def local_fit(
     *,
     half_window: int = 2,
     order: int = 2,
+    weight: NumArray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position, velocity and acceleration of every track at the (fractional) frames
     ``centres`` from a polynomial of degree ``order`` fitted to the samples within
@@ -81,6 +95,9 @@ def local_fit(
         position: (n_tracks, n_frames, 3) mm, NaN where absent.
         centres: (C,) frames (e.g. ``arange(n_frames)``, or ``arange(n_frames - 1) + 0.5`` for
             frame pairs).
+        weight: optional (n_tracks, n_frames) sample weights ≥ 0 (e.g. a robust fit's,
+            :func:`~lffsi_jax.track._robust.depth_weights`); a sample of weight 0 counts as
+            absent from the fit (not from the presence test next to the centre). None: all 1.
 
     Returns:
         position (n_tracks, C, 3) mm, velocity mm/frame and acceleration mm/frame² (zero for
@@ -92,8 +109,8 @@ def local_fit(
     n = position.shape[0]
     centres = np.asarray(centres, float)
     c = len(centres)
-    tau, win, mask, ok, deg, _ = _windows(position, centres, half_window, order)
-    coef = poly_fit(tau, win, mask, deg.reshape(n * c))
+    tau, win, mask, ok, deg, _, wt = _windows(position, centres, half_window, order, weight)
+    coef = poly_fit(tau, win, mask, deg.reshape(n * c), wt)
     coef = np.pad(coef, ((0, 0), (0, order + 1 - coef.shape[1]), (0, 0)))  # degrees lowered
     coef = coef.reshape(n, c, order + 1, 3)
     nan = np.where(ok[..., None], 1.0, np.nan)
@@ -111,23 +128,25 @@ def velocity_variance(
     *,
     half_window: int = 2,
     order: int = 2,
+    weight: NumArray | None = None,
 ) -> np.ndarray:
     """Variance (n_tracks, C, 3) (mm/frame)² of :func:`local_fit`'s velocity, propagated from
     independent position errors of 1σ ``sigma`` (n_tracks, n_frames, 3) mm: the velocity is
     the linear map ``v = Σ_w L_w p_w`` of its window's samples (``L``: the second row of the
-    least-squares solve), so its variance is ``Σ_w L_w² σ_w²``; NaN where the fit is."""
+    least-squares solve, with the sample ``weight`` held fixed), so its variance is
+    ``Σ_w L_w² σ_w²``; NaN where the fit is."""
     position = np.asarray(position, float)
     n = position.shape[0]
     centres = np.asarray(centres, float)
     c = len(centres)
-    tau, _, mask, ok, deg, frames = _windows(position, centres, half_window, order)
+    tau, _, mask, ok, deg, frames, wt = _windows(position, centres, half_window, order, weight)
     sig = np.asarray(sigma, float)[:, np.clip(frames, 0, position.shape[1] - 1)]
     sig = sig.reshape(n * c, -1, 3)
     m, w = mask.shape
     # L: the response of c_1 to a unit sample in each window slot (poly_fit is linear, and
     # solves for any number of columns at once)
     unit = np.broadcast_to(np.eye(w), (m, w, w))
-    lmap = poly_fit(tau, unit, mask, deg.reshape(m))  # (m, D + 1, w)
+    lmap = poly_fit(tau, unit, mask, deg.reshape(m), wt)  # (m, D + 1, w)
     lw = np.where(mask, lmap[:, 1, :], 0.0) if lmap.shape[1] > 1 else np.zeros((m, w))
     var = np.einsum("mw,mwc->mc", lw**2, np.where(mask[..., None], sig**2, 0.0))
     return np.where(ok[..., None], var.reshape(n, c, 3), np.nan)
