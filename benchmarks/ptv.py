@@ -4,7 +4,7 @@ advected through ``--frames`` frames, no structure).
 
     python benchmarks/ptv.py [--small] [--frames 8] [--cluster 4] [--outlier-sigma 4]
         [--max-sigma-ratio 2] [--split] [--search 48] [--no-shake] [--keep DIR | --reuse DIR]
-        [--no-robust-depth] [--median-test 2]
+        [--robust-depth] [--median-test 2]
 
 ``--keep DIR`` stores the PTV particles and tracks; ``--reuse DIR`` relinks the stored
 particles with the current linking and bins instead of fitting again (the MART + PIV rows are
@@ -98,9 +98,9 @@ def main():
         help="split a fit the cull flags into two particles where the views show two",
     )
     ap.add_argument(
-        "--no-robust-depth",
+        "--robust-depth",
         action="store_true",
-        help="velocities from the plain local fits (no robust fit of the tracks' depth)",
+        help="velocities from local fits weighted by a robust fit of each track's depth",
     )
     ap.add_argument(
         "--median-test",
@@ -205,7 +205,7 @@ def main():
             link=track.TrackSettings(
                 outlier_sigma=args.outlier_sigma,
                 max_sigma_ratio=args.max_sigma_ratio,
-                robust_depth=not args.no_robust_depth,
+                robust_depth=args.robust_depth,
                 median_test=args.median_test,
             ),
             **vars_of(fs),

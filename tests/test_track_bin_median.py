@@ -90,22 +90,22 @@ def test_median_test_and_robust_depth_settings(tmp_path):
     from lffsi_jax.pipeline._config import load_run_config, track_settings
 
     d = TrackSettings()
-    assert d.robust_depth is True and d.median_test == 2.0  # the measured defaults
+    assert d.robust_depth is False and d.median_test == 2.0  # the measured defaults
     cfg, _, _ = load_run_config()
     s = track_settings(cfg)
     assert (s.robust_depth, s.median_test) == (d.robust_depth, d.median_test)
-    (tmp_path / "off.toml").write_text("[tracking]\nrobust_depth = false\nmedian_test = 0.0\n")
-    cfg, _, _ = load_run_config(tmp_path / "off.toml")
+    (tmp_path / "on.toml").write_text("[tracking]\nrobust_depth = true\nmedian_test = 0.0\n")
+    cfg, _, _ = load_run_config(tmp_path / "on.toml")
     s = track_settings(cfg)
-    assert s.robust_depth is False and s.median_test == 0.0
+    assert s.robust_depth is True and s.median_test == 0.0
     with pytest.raises(ValueError, match="median_test"):
         TrackSettings(median_test=-2.0)
     parser = argparse.ArgumentParser()
     cli.add_parser(parser.add_subparsers())
     base = ["track", "v.npy", "--camera", "c.toml", "--out", "o"]
     s = cli._link_settings(parser.parse_args(base))
-    assert s.robust_depth is True and s.median_test == 2.0
-    s = cli._link_settings(parser.parse_args([*base, "--no-robust-depth", "--median-test", "3"]))
-    assert s.robust_depth is False and s.median_test == 3.0
+    assert s.robust_depth is False and s.median_test == 2.0
+    s = cli._link_settings(parser.parse_args([*base, "--robust-depth", "--median-test", "3"]))
+    assert s.robust_depth is True and s.median_test == 3.0
     with pytest.raises(ValueError, match="--median-test"):
         cli._link_settings(parser.parse_args([*base, "--median-test", "-1"]))

@@ -99,9 +99,9 @@ def test_linking_carries_the_robust_weights(rng):
     pos = pos * np.array([0.2, 0.2, 1.0]) + np.arange(5)[:, None, None] * np.array([1, 0, 0])
     frames = [pos[:, t] for t in range(F)]
     sig = [np.full((5, 3), SIG) for _ in range(F)]
-    on = link_tracks(frames, TrackSettings(), sigmas=sig)
+    on = link_tracks(frames, TrackSettings(robust_depth=True), sigmas=sig)
     assert on.weight is not None and on.weight.shape == on.position.shape[:2]
-    assert link_tracks(frames, TrackSettings(robust_depth=False), sigmas=sig).weight is None
+    assert link_tracks(frames, TrackSettings(), sigmas=sig).weight is None  # off by default
     assert on.subset(np.array([0, 1])).weight.shape == (2, F)
     with pytest.raises((ValueError, TypeError), match=r"robust_depth|TrackSettings"):
         TrackSettings(robust_depth="yes")  # the annotation hook (TypeError) or the check

@@ -141,7 +141,7 @@ def add_parser(sub) -> None:
         "--robust-depth",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="velocities from a robust fit of each track's depth (default on)",
+        help="velocities from a robust fit of each track's depth (default off)",
     )
     p.add_argument(
         "--median-test",

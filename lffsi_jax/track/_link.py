@@ -51,7 +51,8 @@ class TrackSettings(eqx.Module):
         ``"median"``; the track-quality gate (0: off).
     robust_depth: the local velocity fits weight each point by a robust (Huber, then Tukey)
         fit of its track's depth over all its frames, scaled by its own 1σ and the track's own
-        scatter (``_robust.py``): a point far off its track's depth counts little or nothing.
+        scatter (``_robust.py``): a point far off its track's depth counts little or nothing
+        (off: on the ring the depth errors drift along a track rather than jump, RESULTS.md).
     median_test: the bins leave out a pair point whose velocity fails the normalised median
         test against its 8 nearest points of the same pair by more than this on some
         component (``_median_test.py``; 2: the test's usual level); 0: off.
@@ -71,7 +72,7 @@ class TrackSettings(eqx.Module):
     bin_weights: str = "equal"
     bin_statistic: str = "mean"
     max_chi2: float = 0.0
-    robust_depth: bool = True
+    robust_depth: bool = False
     median_test: float = 2.0
 
     def __check_init__(self):
