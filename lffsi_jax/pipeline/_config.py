@@ -184,7 +184,8 @@ class TrackingCfg(_Strict):
     sweeps: int = Field(default=8, ge=1)  # fits of every particle against the others
     min_views: int = Field(default=0, ge=0)  # support needed (0: half the views)
     pixel_area: bool = True  # model each view pixel as one lenslet's integrated light
-    covariance: Literal["views", "noise"] = "views"  # 1σ with model mismatch, or noise only
+    # 1σ: "views" (with model mismatch), "noise" (noise only), "sandwich", "cr3", "neighbours"
+    covariance: Literal["views", "noise", "sandwich", "cr3", "neighbours"] = "views"
     search_samples: int = Field(default=48, ge=0)  # depth search before the fit (0: none)
     search_mm: float = Field(default=3.0, gt=0)  # its half-range along the line of sight, mm
     cluster: int = Field(default=1, ge=1)  # most overlapping particles fitted jointly (1: alone)

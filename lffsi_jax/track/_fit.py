@@ -46,6 +46,13 @@ from lffsi_jax.track._model import (
     sample,
     scene,
 )
+from lffsi_jax.track._neighbours import (
+    REACH,
+    depth_range,
+    neighbour_covariance,
+    neighbour_grid,
+    patch_images,
+)
 from lffsi_jax.track._particles import ParticleFit, checked, duplicates, rows
 from lffsi_jax.track._search import depth_search, own_image
 from lffsi_jax.track._settings import LocateSettings
@@ -137,6 +144,7 @@ def _finish(
     need = settings.views_needed(views.shape[0])
     lo, hi = settings.sigma_bounds()
     noise = noise_level(views - total)
+    area = settings.pixel_area
 
     def one(q_p, st_p, scale):
         pix, mask, data = _patches(
@@ -148,7 +156,13 @@ def _finish(
         jac = jax.jacfwd(fn)(y, None)  # (m, 5), scaled units
         m = jnp.sum(mask)
         ref = peak(scale[3], scale[4], settings.pixel_area)
-        cov = covariance(jac, r, mask, settings.covariance)[:3, :3]
+        if settings.covariance == "neighbours":  # unmodelled particles around it
+            lim = depth_range(q[:, 2], q[:, 3], q_p[2], scale[2])
+            xi = neighbour_grid(q_p[:3], scale[:2], lim, settings.radius + REACH)
+            img = patch_images(projector, uv, resample, pix, mask, q_p[4], ref, area)
+            cov = neighbour_covariance(jac, r, m, xi, img, noise / ref)[:3, :3]
+        else:
+            cov = covariance(jac, r, mask, settings.covariance)[:3, :3]
         cov = cov * scale[:3, None] * scale[None, :3]
         if settings.covariance == "views":  # ``"noise"``: s² already holds the residual
             cov = cov * chi2_scale(jnp.sum(r**2) * ref**2, m - 5.0, noise)

@@ -27,6 +27,13 @@ from lffsi_jax.track._model import (
     sample,
     scene,
 )
+from lffsi_jax.track._neighbours import (
+    REACH,
+    depth_range,
+    neighbour_covariance,
+    neighbour_grid,
+    patch_images,
+)
 from lffsi_jax.track._search import own_image
 
 _RTOL = _ATOL = 1e-5  # as the single fit (``_fit.py``)
@@ -76,12 +83,12 @@ def _problem(q, members, views, total, st_all, uv, projector, scales, frozen, se
         )  # (M pixel owner, M' member, K, W2)
         return ((jnp.sum(img, axis=1) - data) * mask).ravel() / ref
 
-    return fn, q_c, sc, fit, mask
+    return fn, q_c, sc, fit, mask, pix
 
 
 def _fit_one(q, members, views, total, st_all, uv, projector, scales, frozen, settings, resample):
     """New parameters ``(M, 5)`` of one cluster ``members`` (``N``: padding)."""
-    fn, q_c, sc, fit, _ = _problem(
+    fn, q_c, sc, fit, _, _ = _problem(
         q, members, views, total, st_all, uv, projector, scales, frozen, settings, resample
     )
     solver = optx.LevenbergMarquardt(rtol=_RTOL, atol=_ATOL)
@@ -140,7 +147,7 @@ def cluster_covariance(
     st, total = scene(q, views, uv, projector, settings, resample)
 
     def one(members):
-        fn, q_c, sc, fit, mask = _problem(
+        fn, q_c, sc, fit, mask, pix = _problem(
             q, members, views, total, st, uv, projector, scales, frozen, settings, resample
         )
         m, k = mask.shape[0], mask.shape[1]
@@ -151,16 +158,27 @@ def cluster_covariance(
         jac = jnp.moveaxis(jac, 1, 0).reshape(-1, 5 * m)
         r = jnp.moveaxis(r, 1, 0).reshape(-1)
         pin = jnp.repeat(~fit, 5).astype(jnp.float32)
-        full = covariance(
-            jac, r, jnp.moveaxis(mask, 1, 0).reshape(k, -1), settings.covariance, pin=pin
-        )
-        blocks = jnp.stack([full[5 * i : 5 * i + 3, 5 * i : 5 * i + 3] for i in range(m)])
         live = members < q.shape[0]
         ref = jnp.sum(jnp.where(live, peak(sc[:, 3], sc[:, 4], settings.pixel_area), 0.0))
         ref = ref / jnp.maximum(jnp.sum(live), 1)  # as ``_problem``'s residual scale
+        kind = settings.covariance
+        if kind == "neighbours":  # unmodelled particles around the cluster's mean position
+            w = live.astype(jnp.float32) / jnp.maximum(jnp.sum(live), 1)
+            mean = jnp.sum(q_c * w[:, None], axis=0)
+            sc_m = jnp.sum(sc * w[:, None], axis=0)
+            lim = depth_range(q[:, 2], q[:, 3], mean[2], sc_m[2])
+            xi = neighbour_grid(mean[:3], sc_m[:2], lim, 2 * settings.radius + REACH)
+            img = patch_images(
+                projector, uv, resample, pix, mask, mean[4], ref, settings.pixel_area
+            )
+            full = neighbour_covariance(jac, r, jnp.sum(mask), xi, img, noise / ref, pin=pin)
+        else:
+            mask_v = jnp.moveaxis(mask, 1, 0).reshape(k, -1)
+            full = covariance(jac, r, mask_v, kind, pin=pin)
+        blocks = jnp.stack([full[5 * i : 5 * i + 3, 5 * i : 5 * i + 3] for i in range(m)])
         dof = jnp.sum(mask) - 5.0 * jnp.sum(fit)
         chi2 = chi2_scale(jnp.sum(r**2) * ref**2, dof, noise)
-        chi2 = chi2 if settings.covariance == "views" else 1.0  # ``"noise"``: s² holds it
+        chi2 = chi2 if kind == "views" else 1.0  # the other kinds hold the residual as they are
         return blocks * sc[:, :3, None] * sc[:, None, :3] * chi2, fit
 
     blocks, fit = jax.vmap(jax.vmap(one))(idx)  # (C, G, M, 3, 3), (C, G, M)

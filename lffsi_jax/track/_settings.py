@@ -12,7 +12,7 @@ from jaxtyping import ArrayLike, Float, Int
 from lffsi_jax.flow._mart_settings import check, f32
 
 OWNER = "locate settings"
-COVARIANCES = ("views", "noise")
+COVARIANCES = ("views", "noise", "sandwich", "cr3", "neighbours")
 SEARCH_MM, SEARCH_SAMPLES = 3.0, 0
 CLUSTER = 1
 MERGED = 1.5  # the tracking driver's merged-particle cull: midway between one and two particles
@@ -52,8 +52,12 @@ class LocateSettings(eqx.Module):
     cluster_px: two particles overlap (join a cluster) when their images lie within this many
         view px per axis in some view, ≥ 0 (traced; default ``2 × radius``: their patches
         overlap; 0: no clusters).
-    covariance: ``"views"`` (default: cluster-robust over the views, holds model mismatch and
-        neighbours' leftover light) or ``"noise"`` (``(JᵀJ)⁻¹ s²``, pixel noise only); static.
+    covariance: the per-particle covariance (``_covariance.py``, ``_neighbours.py``), static:
+        ``"views"`` (cluster-robust over the views, CR1, × the fit's reduced χ² where above 1),
+        ``"sandwich"`` (CR1 alone: model mismatch independent between views), ``"cr3"`` (the
+        leverage-corrected jackknife over views), ``"noise"`` (``(JᵀJ)⁻¹ s²``, pixel noise
+        only) or ``"neighbours"`` (pixel noise plus the light of unmodelled particles, coherent
+        across the views, its level from the fit's residual).
     max_intensity_ratio: merged-particle cull of the tracking driver (``shake_frame``): a fit
         whose intensity exceeds this × the median of its frame's kept particles is dropped
         (two overlapping particles fitted as one carry twice the light, at an in-between
