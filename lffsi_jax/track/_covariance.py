@@ -43,7 +43,7 @@ def covariance(
     g = jnp.einsum("kwp,kw->kp", jk, r.reshape(k, -1))  # (K, P) scores
     n = jnp.sum(jnp.any(mask > 0, axis=1))
     if kind == "cr3":
-        lev = jnp.eye(n_p) - jnp.einsum("kwp,kwq,qr->kpr", jk, jk, a_inv)  # I − A_k A⁻¹
+        lev = jnp.eye(n_p)[None] - jnp.einsum("kwp,kwq,qr->kpr", jk, jk, a_inv)  # I − A_k A⁻¹
         g = jnp.linalg.solve(lev, g[:, :, None])[:, :, 0]
         b = g.T @ g * (n - 1.0) / jnp.maximum(n, 1.0)
     else:
