@@ -79,6 +79,10 @@ class BundleConfig(eqx.Module):
         predictor; ``measure_disparities(predictor=)``); None: ``"affine"`` on half-pitch
         (``resample_s`` > 1, hexagonal) views, ``"field"`` otherwise (RESULTS.md, "Hexagonal
         surfaces, fifth pass").
+    view_box: ((r0, r1), (c0, c1)) the view pixels whose sampling footprint lies on the sensor
+        in every view (``surface_settings``: ``_coverage.view_box``); outside it the views are
+        held constant and the final pass treats it as outside (``measure_disparities(box=)``);
+        None: the whole view.
     """
 
     windows: tuple = (32, 16, 16)
@@ -103,6 +107,7 @@ class BundleConfig(eqx.Module):
     locate: str = "centroid"
     sweep: bool = False
     final_predictor: str | None = None
+    view_box: tuple | None = None
 
 
 def bundle_points(
@@ -211,6 +216,7 @@ def _reconstruct(views, ref_idx, others, uv_others, dlfc, key, config: BundleCon
         uv=uv_others if config.sweep else None,
         aspect=config.aspect,
         predictor=final_predictor(config),
+        box=config.view_box,
     )
     if config.icgn:
         grid = window_grid(ref.shape, config.windows[-1], config.overlaps[-1])

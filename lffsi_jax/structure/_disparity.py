@@ -16,6 +16,9 @@
    towards the predictor by a share that grows with the disparity, i.e. with |uv| — a
    per-window *scale* error of the bundle (Fig. 4 at +20 mm, all windows: per-window slope std
    0.0058 → 0.0044, the interior windows' level). Those pixels are removed from both windows.
+   So are those outside ``box``, the view pixels that lenslets hanging off the sensor darken
+   (``_coverage``: held constant there, the same in every view, they pulled the windows beside
+   them towards zero disparity).
 4. Where a disparity is located (``locate="centroid"``). A window's correlation peak is the
    displacement of its *texture*, not of its centre: to first order the residual displacement
    (true − predictor) at the information centroid x̄ = Σ w²|∇I|² x / Σ w²|∇I|² of the
@@ -75,6 +78,7 @@ from lffsi_jax.correlate import (
     window_weights,
 )
 from lffsi_jax.correlate._gridcorr import batch_invariant
+from lffsi_jax.structure._coverage import box_bounds, hold_box
 from lffsi_jax.structure._sweep import fill_outside, slope_sweep
 
 
@@ -166,11 +170,12 @@ def _minmod_gradient(disp, step):
     return jnp.stack(out, -1)
 
 
-def _affine_windows(ref, view, shift, gradient, at, grid, order):
+def _affine_windows(ref, view, shift, gradient, at, grid, order, box=None):
     """Reference windows, and each window of ``view`` sampled (B-spline of ``order``) at its
     pixels x + ``shift`` + ``gradient`` · (x − ``at``), with its own shift (R, C, 2), gradient
     (R, C, 2, 2) and point ``at`` (R, C, 2), px: (wa, wb, inside), (R, C, wy, wx) each;
-    inside: the view sample lies within the view."""
+    inside: the view sample lies within the view (and, given ``box``, it and the reference
+    pixel within the box)."""
     o = np.asarray(grid.origins(), np.float32).reshape(*grid.counts, 2)
     full = (*grid.counts, *grid.window)
     pix = [
@@ -188,11 +193,16 @@ def _affine_windows(ref, view, shift, gradient, at, grid, order):
             c = c + gradient[..., k, j, None, None] * (pix[j] - at[..., j, None, None])
         coords.append(c)
     coords = jnp.stack(coords, 0)
-    inside = jnp.all(
-        (coords >= 0.0)
-        & (coords <= jnp.asarray(ref.shape, jnp.float32)[:, None, None, None, None] - 1.0),
-        0,
-    )
+    if box is None:
+        inside = jnp.all(
+            (coords >= 0.0)
+            & (coords <= jnp.asarray(ref.shape, jnp.float32)[:, None, None, None, None] - 1.0),
+            0,
+        )
+    else:
+        lo, hi = (b[:, None, None, None, None] for b in box_bounds(ref.shape, box))
+        px = jnp.stack(pix, 0)
+        inside = jnp.all((coords >= lo) & (coords <= hi) & (px >= lo) & (px <= hi), 0)
     return extract_windows(ref, grid), warp(view, coords, order), inside
 
 
@@ -211,6 +221,7 @@ def _final_pass(
     min_inside,
     at=None,
     predictor="field",
+    box=None,
 ):
     """Deform ``view`` only, by the predictor ``disp`` (grid, px), and re-correlate.
 
@@ -219,7 +230,9 @@ def _final_pass(
 
     mask_outside: pixels whose deformed sample lies outside ``view`` (the border is clamped,
     so they repeat the edge) are removed from both windows of the pair (``fill_outside``);
-    windows with less than ``min_inside`` of their pixels inside are flagged invalid.
+    windows with less than ``min_inside`` of their pixels inside are flagged invalid. ``box``
+    ((r0, r1), (c0, c1)): the covered view pixels (``_coverage.view_box``); reference pixels
+    and view samples outside it count as outside.
     """
     to_px = [interp_matrix(grid.centres(k), np.arange(grid.shape[k]), 3) for k in range(2)]
     d_px = resample(disp, to_px)
@@ -228,14 +241,18 @@ def _final_pass(
         pos = jnp.asarray(grid.positions(), jnp.float32) if at is None else at
         grad = jnp.median(_minmod_gradient(disp, grid.step).reshape(-1, 2, 2), 0)
         grad = jnp.broadcast_to(grad, (*grid.counts, 2, 2))
-        wa, wb, win_in = _affine_windows(ref, view, base, grad, pos, grid, order)
+        wa, wb, win_in = _affine_windows(ref, view, base, grad, pos, grid, order, box)
     else:
         a, b = deform_pair(ref, view, d_px, order=order, symmetric=False)
         wa, wb = extract_windows(a, grid), extract_windows(b, grid)
         inside = jnp.ones(ref.shape, bool)
+        lo, hi = box_bounds(ref.shape, box)
         for k in range(2):
-            x = lax.broadcasted_iota(jnp.float32, ref.shape, k) + d_px[..., k]
-            inside = inside & (x >= 0.0) & (x <= ref.shape[k] - 1.0)
+            x0 = lax.broadcasted_iota(jnp.float32, ref.shape, k)
+            x = x0 + d_px[..., k]
+            inside = inside & (x >= lo[k]) & (x <= hi[k])
+            if box is not None:
+                inside = inside & (x0 >= lo[k]) & (x0 <= hi[k])
         win_in = extract_windows(inside.astype(jnp.float32), grid) > 0.5
     inside_frac = jnp.ones(grid.counts, jnp.float32)
     if mask_outside:
@@ -275,6 +292,7 @@ def measure_disparities(
     uv: Float[ArrayLike, "K 2"] | None = None,
     aspect: FloatLike = 1.0,
     predictor: str = "field",
+    box: tuple | None = None,
 ) -> Disparities:
     """Disparity of every window of ``reference`` in each of ``views`` (see module doc).
 
@@ -305,6 +323,9 @@ def measure_disparities(
             slope over all views (``_sweep.slope_sweep``); None: from zero displacement.
         predictor: how the final pass moves the view, ``"field"`` (the interpolated predictor
             field) or ``"affine"`` (each window by its own affine predictor; module doc, 6.).
+        box: ((r0, r1), (c0, c1)) the view pixels the sensor covers in every view
+            (``_coverage.view_box``); outside it the views are held at the nearest pixel inside
+            (no texture) and the final pass treats it as outside the view; None: all of it.
     """
     if views.ndim != 3 or views.shape[1:] != reference.shape:
         raise ValueError(
@@ -312,6 +333,8 @@ def measure_disparities(
         )
     ref = reference.astype(jnp.float32)
     stack = views.astype(jnp.float32)
+    if box is not None:
+        ref, stack = hold_box(ref, box), hold_box(stack, box)
     if final_passes < 1:
         raise ValueError(f"final_passes must be >= 1, got {final_passes}")
     if predictor not in ("field", "affine"):
@@ -359,6 +382,7 @@ def measure_disparities(
                 min_inside=min_in,
                 at=at_k if i == final_passes - 1 else None,
                 predictor=predictor,
+                box=box,
                 **o,
             )
             d = jnp.where(valid[..., None], d_new, d)

@@ -24,6 +24,7 @@ from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.calib import Calibration, view_grid
 from lffsi_jax.lightfield import KERNELS, footprint_uv, perspective_views
 from lffsi_jax.structure._bundle import BundleConfig, reconstruct
+from lffsi_jax.structure._coverage import view_box
 from lffsi_jax.structure._curvature import height_curvature
 from lffsi_jax.structure._pointcloud import PointCloud
 from lffsi_jax.structure._surface_fit import HeightGrid, fit_smooth_surface
@@ -155,8 +156,11 @@ def surface_settings(
         (see ``_windows``), overlaps a step of half the window rows, the peak-ratio exclusion
         a quarter of the final window's rows (≥ 2 px), at most K − 1 RANSAC inliers, and for
         a hexagonal lattice views resampled at half pitch along s (``resample_s = 2``) with
-        ``aspect = √3/2`` and windows of w rows × 2w columns. ``sweep=True`` starts the first
-        pass from the slope sweep over all views (off by default: RESULTS.md, "Far plates").
+        ``aspect = √3/2`` and windows of w rows × 2w columns, and the view pixels whose
+        sampling footprint lies on the sensor in every view (``view_box``; None where that is
+        all of them, as on a grid whose lenslets all sit inside the sensor). ``sweep=True``
+        starts the first pass from the slope sweep over all views (off by default: RESULTS.md,
+        "Far plates").
     """
     bundle = {k: v for k, v in bundle.items() if v is not None}
     unknown = set(bundle) - set(BundleConfig.__dataclass_fields__)
@@ -175,6 +179,8 @@ def surface_settings(
     bundle.setdefault("snr_exclusion", max(2, _pair(w[-1])[0] // 4))
     k = len(view_grid(uv_radius)) - 1
     bundle["min_inliers"] = min(bundle.get("min_inliers", BundleConfig.min_inliers), k)
+    if "view_box" not in bundle:
+        bundle["view_box"] = view_box(grid, view_grid(uv_radius), view_kernel, resample)
     return SurfaceSettings(
         BundleConfig(**bundle),
         float(uv_radius),
