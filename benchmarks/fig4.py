@@ -8,7 +8,7 @@ The DLFC calibration is fitted by ``lffsi calibrate`` from rendered dot-target i
 Poisson noise (2000 counts peak) and read noise.
 
     python benchmarks/fig4.py [--small] [--lattice hexagonal --pixels-per-lenslet 11.5]
-        [--methods plain] [--kernel gaussian|bilinear] [--sweep] [--keep DIR]
+        [--methods plain] [--kernel gaussian|bilinear] [--sweep] [--keep DIR] [--tilts 15,45]
 
 ``--lattice hexagonal``: the Phantom-like camera (60 mm, M −0.5, hexagonal lenslets; with
 ``--pixels-per-lenslet`` that many px per microimage), views at half pitch along s, t in rows
@@ -25,7 +25,10 @@ per-depth stds), the bias near the focal plane (|z0| ≤ 5 mm), for plain / ICGN
 ICGN + smoothness-regularised fit (error of the fitted surface at the valid points).
 Methods ending in ``-field`` / ``-affine`` set the final pass's predictor
 (``BundleConfig.final_predictor``; default: ``affine`` on hexagonal, ``field`` on rectangular
-cameras), e.g. ``--methods plain,plain-field`` compares both on the same plates.
+cameras), e.g. ``--methods plain,plain-field`` compares both on the same plates; ``-nobox``
+correlates the whole views, also the pixels off the sensor (``BundleConfig.view_box``, what
+``surface`` did before it; RESULTS.md, "Hexagonal 0° plates"). ``--tilts``: a subset (the
+plates' noise draws then differ from the full run's).
 """
 
 from __future__ import annotations
@@ -158,6 +161,7 @@ def errors(
         snr_exclusion=4,
         sweep=sweep,
         final_predictor=next((p for p in ("field", "affine") if method.endswith("-" + p)), None),
+        view_box=((0, views.shape[1]), (0, views.shape[2])) if method.endswith("-nobox") else None,
     )
     pc = reconstruct(views, st.bundle_uv, cal.dlfc, key, st.bundle)
     v = np.asarray(pc.valid)
@@ -191,6 +195,7 @@ def main(argv=None):
     ap.add_argument(
         "--keep", default=None, metavar="DIR", help="keep data set, calibration and views in DIR"
     )
+    ap.add_argument("--tilts", default="0,15,30,45", help="plate tilts, degrees")
     args = ap.parse_args(argv)
     from lffsi_jax.calib import load_calibration, view_grid
     from lffsi_jax.io.camera_file import load_camera
@@ -201,7 +206,7 @@ def main(argv=None):
         if args.small
         else [float(z) for z in range(-20, 21, 5)]
     )
-    tilts = [0.0, 15.0, 30.0, 45.0]
+    tilts = [float(t) for t in args.tilts.split(",")]
     methods = args.methods.split(",")
     hexagonal = args.lattice == "hexagonal"
     windows, overlaps = None, None  # surface_settings: [32, 16, 16] rect, w × 2w hex
@@ -234,7 +239,7 @@ def main(argv=None):
         np.save(keep / "views" / "uv.npy", np.asarray(uv))
     rng = np.random.default_rng(1)
     rows = []
-    for ti, tilt in enumerate(tilts):
+    for tilt in tilts:
         errs = {m: [] for m in methods}
         near = {m: [] for m in methods}
         per_depth = {m: [] for m in methods}
@@ -242,7 +247,14 @@ def main(argv=None):
         truths = {m: [] for m in methods}
         for di, z0 in enumerate(depths):
             vw = plate_views(
-                cam, cal.grid, uv, z0, tilt, jax.random.key(1000 * ti + di), rng, kernel=args.kernel
+                cam,
+                cal.grid,
+                uv,
+                z0,
+                tilt,
+                jax.random.key(1000 * round(tilt / 15) + di),
+                rng,
+                kernel=args.kernel,
             )
             if keep is not None:
                 np.save(keep / "views" / f"t{tilt:02.0f}_z{z0:+03.0f}.npy", np.asarray(vw))
