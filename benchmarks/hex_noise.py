@@ -183,6 +183,7 @@ def main(argv=None):
             uv=jnp.asarray(b) if cfg.sweep else None,
             aspect=cfg.aspect,
             predictor=args.predictor or final_predictor(cfg),
+            box=cfg.view_box,
         )
         pc = bundle_points(dis, jnp.asarray(b), cal.dlfc, jax.random.key(0), cfg)
         v = np.asarray(pc.valid)
