@@ -100,6 +100,7 @@ _SECONDS = {
     "test_track_cover.py": 60,
     "test_track_covariance.py": 30,
     "test_structure_hex_sweep.py": 40,
+    "test_structure_hex_coverage.py": 30,
     "test_track_joint.py": 35,
     "test_correlate_chunks.py": 30,
     "test_flow_traces.py": 40,

@@ -19,6 +19,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._types import NumArray
+from lffsi_jax.lightfield import perspective_views
 
 COVERED = 0.99  # the smallest share of a sample's footprint on the sensor that counts as covered
 MARGIN_PX = 4.0  # farther than this inside the sensor a footprint is covered (kernel reach < 4)
@@ -31,8 +32,6 @@ def view_box(grid, uv: NumArray, kernel: str, resample: int) -> tuple | None:
     every pixel (nothing to hold). Coverage is the views of an all-ones image (the same decoder,
     so the same footprints); the box is peeled from the border, the worst border line first.
     Raises ValueError where no view pixel is covered."""
-    from lffsi_jax.lightfield import perspective_views
-
     uv = np.asarray(uv, np.float32)
     centres = np.asarray(grid.centers, np.float64)
     h, w = grid.image_shape
