@@ -71,7 +71,9 @@ def order_row(lattice: str, name: str, crop, tmp: Path) -> dict:
     images = [read_tiff(f) for f in tgt.files]
     args = (read_tiff(ds / "white.tif"), images, tgt, load_camera(ds / "camera.toml"))
     t0 = time.perf_counter()
-    res3 = calib.calibrate(*args, dark=read_tiff(ds / "dark.tif"), name=str(ds / "white.tif"))
+    res3 = calib.calibrate(
+        *args, dark=read_tiff(ds / "dark.tif"), name=str(ds / "white.tif"), order=3
+    )
     t3 = time.perf_counter() - t0
     t0 = time.perf_counter()
     auto = _auto_order(res3, tgt, None)

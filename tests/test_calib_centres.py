@@ -83,7 +83,7 @@ def _model_rms(res, cam) -> float:
 def test_jittered_lenslets_are_decoded_at_their_own_centres():
     """2 % lenslet jitter: the lattice-model centres sample every lens at the wrong (u, v)."""
     nominal, cam, white, images, target, dark = _scene("rectangular", (26, 20), jitter=0.02)
-    res = calibrate(white, images, target, nominal, dark=dark)
+    res = calibrate(white, images, target, nominal, dark=dark, order=3)  # tried: order 3
     print(res.summary(), "\nDLFC − project", _model_rms(res, cam))
     rms = dict(res.tried)
     assert res.centres == "per lens" and res.lens_offset_px > 0.1

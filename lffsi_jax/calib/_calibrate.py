@@ -43,7 +43,7 @@ def calibrate(
     camera: Camera,
     *,
     dark: NumArray | None = None,
-    order: int | str = 3,
+    order: int | str = "auto",
     z_order: int | None = None,
     uv_radius: FloatLike | None = None,
     name: str = "white image",
@@ -58,9 +58,9 @@ def calibrate(
             position of ``target`` (``load_target``), in its order. camera: the nominal camera
             (lattice kind, magnification sign, parallax of the axis). dark: (H, W) dark image
             subtracted from every image. order, z_order: DLFC degrees (z_order None:
-            ``default_z_order`` of the usable depths); ``order="auto"``: 3 or 4, whichever
-            predicts held-out dots better (``_order.choose_order``; a distorting main lens
-            needs 4). uv_radius: perspectives with
+            ``default_z_order`` of the usable depths); ``order="auto"`` (default): 3 or 4,
+            whichever predicts held-out dots better (``_order.choose_order``; a distorting
+            main lens needs 4). uv_radius: perspectives with
             u² + v² ≤ R² px (default min(5, 0.4 × microimage pitch)). name: the white image's
             name in messages. min_dots: fewest dots a view must show. view_kernel: how the
             target views are sampled (``lightfield.KERNELS``; stored in the calibration, which

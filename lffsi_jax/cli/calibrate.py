@@ -36,9 +36,9 @@ def add_parser(sub) -> None:
         "--order",
         type=order,
         choices=(3, 4, "auto"),
-        default=3,
-        help="DLFC polynomial order (default 3); auto: 3 or 4, whichever predicts held-out dots "
-        "better (a distorting main lens needs 4)",
+        default="auto",
+        help="DLFC polynomial order: 3, 4 or auto (default): 3 or 4, whichever predicts "
+        "held-out dots better (5 folds of whole dots; a distorting main lens needs 4)",
     )
     p.add_argument(
         "--z-order",

@@ -14,7 +14,7 @@ def calibrate_files(
     out: Path,
     *,
     dark: Path | None = None,
-    order: int | str = 3,
+    order: int | str = "auto",
     z_order: int | None = None,
     uv_radius: float | None = None,
     view_kernel: str = "bilinear",

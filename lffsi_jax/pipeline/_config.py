@@ -67,7 +67,7 @@ class InputCfg(_Strict):
 
 
 class CalibrationCfg(_Strict):
-    order: Literal[3, 4, "auto"] = 3  # DLFC polynomial order (auto: by held-out dots)
+    order: Literal[3, 4, "auto"] = "auto"  # DLFC polynomial order (auto: by held-out dots)
     z_order: int | None = Field(
         default=None, ge=0
     )  # extra depth terms (None: `lffsi calibrate`'s default)
