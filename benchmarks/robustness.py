@@ -71,7 +71,8 @@ CONDITIONS: dict[str, dict] = {
     },
     "cos⁴ vignetting": {"camera": {"natural_vignetting": True}},
     "gain 1.5 (white clipped)": {"sensor": {"gain": 1.5}},
-    "radial distortion": {"camera": {"distortion_k1": 2e-3}},
+    # the order-3 failure the cause names (the default `order="auto"` picks 4 here)
+    "radial distortion": {"camera": {"distortion_k1": 2e-3}, "calibrate": {"order": 3}},
     "radial distortion, calibrate --order 4": {
         "camera": {"distortion_k1": 2e-3},
         "calibrate": {"order": 4},
