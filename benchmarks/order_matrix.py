@@ -23,36 +23,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import jax.numpy as jnp
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine
-from robustness import CONDITIONS, LATTICES, _config, _merge, _write
+from robustness import CONDITIONS, LATTICES, _config, _merge, _write, dots_z
 
 DEPTHS = [-15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0]  # the matrix's calibration target, mm
-
-
-def dots_z(res) -> float:
-    """Depth-error std (microlenses) of the inlier dots triangulated back through ``res.dlfc``
-    (as ``robustness.calibrate_stage``)."""
-    from lffsi_jax import calib
-    from lffsi_jax.flow import object_lenslet_mm
-
-    keep, c = ~res.outliers, res.correspondences
-    xyz, st, valid = calib.group_by_point(
-        calib.Correspondences(c.xyz[keep], c.uv[keep], c.st[keep]), res.uv
-    )
-    tri = calib.triangulate(
-        res.dlfc,
-        jnp.asarray(np.nan_to_num(st), jnp.float32),
-        jnp.asarray(res.uv, jnp.float32),
-        jnp.asarray(valid),
-    )
-    ok = np.asarray(tri.converged) & (valid.sum(1) >= 3)
-    return float(
-        np.std((np.asarray(tri.xyz)[ok, 2] - xyz[ok, 2]) / object_lenslet_mm(res.calibration()))
-    )
 
 
 def order_row(lattice: str, name: str, crop, tmp: Path) -> dict:
@@ -97,13 +72,25 @@ def _line(lat: str, name: str, r: dict) -> str:
     )
 
 
+def _distinct_data() -> list:
+    """The conditions whose data differ: a row that only changes the ``calibrate`` keywords of
+    another (e.g. "radial distortion, calibrate --order 4") is the same data set."""
+    seen, names = set(), []
+    for name, cond in CONDITIONS.items():
+        key = repr(sorted((k, repr(v)) for k, v in cond.items() if k != "calibrate"))
+        if key not in seen:
+            seen.add(key)
+            names.append(name)
+    return names
+
+
 def main(argv=None) -> list:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lattice", nargs="+", choices=sorted(LATTICES), default=["rect", "hex"])
     ap.add_argument("--conditions", nargs="+", default=None, help="condition names (default: all)")
     ap.add_argument("--crop", type=int, nargs=2, default=(56, 42), help="lenslets (n_s, n_t)")
     args = ap.parse_args(argv)
-    names = args.conditions or [n for n in CONDITIONS if "calibrate" not in CONDITIONS[n]]
+    names = args.conditions or _distinct_data()
     unknown = set(names) - set(CONDITIONS)
     if unknown:
         ap.error(f"unknown conditions {sorted(unknown)}; choose from {list(CONDITIONS)}")

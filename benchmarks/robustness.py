@@ -160,15 +160,36 @@ def _guard(fn):
         return "RAW", np.nan, f"{type(err).__name__}: {tb[:160]}"
 
 
+def dots_z(res) -> float:
+    """Depth-error std (microlenses) of the inlier dots of a calibration result ``res``
+    triangulated back through its fitted DLFC."""
+    import jax.numpy as jnp
+
+    from lffsi_jax import calib
+    from lffsi_jax.flow import object_lenslet_mm
+
+    keep, c = ~res.outliers, res.correspondences
+    xyz, st, valid = calib.group_by_point(
+        calib.Correspondences(c.xyz[keep], c.uv[keep], c.st[keep]), res.uv
+    )
+    tri = calib.triangulate(
+        res.dlfc,
+        jnp.asarray(np.nan_to_num(st), jnp.float32),
+        jnp.asarray(res.uv, jnp.float32),
+        jnp.asarray(valid),
+    )
+    ok = np.asarray(tri.converged) & (valid.sum(1) >= 3)
+    dz = (np.asarray(tri.xyz)[ok, 2] - xyz[ok, 2]) / object_lenslet_mm(res.calibration())
+    return float(np.std(dz))
+
+
 def calibrate_stage(ds: Path, **options) -> tuple:
     """``calib.calibrate`` + ``save_calibration`` (what ``lffsi calibrate`` runs; ``options``: a
     condition's ``calibrate`` keywords, e.g. ``order=4``, the README's remedy for a distorting
     lens), then the dots triangulated back through the fitted DLFC: reprojection RMS (lenslets)
     and the dots' depth error std (microlenses)."""
-    import jax.numpy as jnp
 
     from lffsi_jax import calib
-    from lffsi_jax.flow import object_lenslet_mm
     from lffsi_jax.io import load_camera, read_tiff
 
     target = calib.load_target(ds / "target.toml")
@@ -192,21 +213,9 @@ def calibrate_stage(ds: Path, **options) -> tuple:
         view_kernel=res.view_kernel,
         aperture_radius_px=res.aperture_radius_px,
     )
-    keep = ~res.outliers
-    c = res.correspondences
-    xyz, st, valid = calib.group_by_point(
-        calib.Correspondences(c.xyz[keep], c.uv[keep], c.st[keep]), res.uv
-    )
-    tri = calib.triangulate(
-        res.dlfc,
-        jnp.asarray(np.nan_to_num(st), jnp.float32),
-        jnp.asarray(res.uv, jnp.float32),
-        jnp.asarray(valid),
-    )
-    ok = np.asarray(tri.converged) & (valid.sum(1) >= 3)
-    dz = (np.asarray(tri.xyz)[ok, 2] - xyz[ok, 2]) / object_lenslet_mm(res.calibration())
+    dz = dots_z(res)
     rms = float(res.report.rms)
-    return ("pass" if rms < BARS["calibrate"] else "FAIL"), rms, f"dots z {np.std(dz):.2f} ml"
+    return ("pass" if rms < BARS["calibrate"] else "FAIL"), rms, f"dots z {dz:.2f} ml"
 
 
 def plate_truth(p: np.ndarray, z0: float, tilt: float, target: dict) -> np.ndarray:
