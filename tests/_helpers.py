@@ -103,3 +103,22 @@ TRACK_XYZ = np.array(
     np.float32,
 )
 TRACK_INTENSITY = np.array([2.0, 1.5, 2.5, 1.8, 2.2, 3.0], np.float32)
+
+
+def capture_calibrate_files(monkeypatch) -> dict:
+    """Replace ``pipeline.calibrate_files`` (what ``lffsi calibrate`` calls) by a stub whose
+    keyword arguments land in the returned dict; the stub's result prints "ok"."""
+    import lffsi_jax.pipeline as pipeline
+
+    seen = {}
+
+    class _Result:
+        def summary(self):
+            return "ok"
+
+    def fake(*args, **kw):
+        seen.update(kw)
+        return _Result()
+
+    monkeypatch.setattr(pipeline, "calibrate_files", fake)
+    return seen

@@ -9,6 +9,7 @@ import inspect
 import io
 
 import pytest
+from _helpers import capture_calibrate_files
 
 from lffsi_jax.calib import calibrate
 from lffsi_jax.cli.main import build_parser, main
@@ -19,22 +20,10 @@ ARGV = ["calibrate", "--white", "w.tif", "--target", "t.toml", "--camera", "c.to
 
 
 def test_every_road_defaults_to_auto(monkeypatch, tmp_path):
-    import lffsi_jax.pipeline as pipeline
-
     for fn in (calibrate, calibrate_files):
         assert inspect.signature(fn).parameters["order"].default == "auto", fn.__name__
     assert CalibrationCfg().order == "auto"
-    seen = {}
-
-    class _Result:
-        def summary(self):
-            return "ok"
-
-    def fake(*args, **kw):
-        seen.update(kw)
-        return _Result()
-
-    monkeypatch.setattr(pipeline, "calibrate_files", fake)  # `lffsi calibrate` reaches it
+    seen = capture_calibrate_files(monkeypatch)  # what `lffsi calibrate` passes on
     with contextlib.redirect_stdout(io.StringIO()):
         assert main([*ARGV, "--out", str(tmp_path / "cal.npz")]) == 0
     assert seen["order"] == "auto"

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 import tifffile
 import tomli_w
+from _helpers import capture_calibrate_files
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -267,19 +268,7 @@ def test_cli_writes_the_report(scenes, tmp_path):
 def test_cli_centres_flag(flag, want, monkeypatch, tmp_path):
     """``lffsi calibrate --centres`` reaches ``calibrate(centres=...)`` (default auto); a bad
     value is a named argparse error (exit 2) listing the choices, not a traceback."""
-    import lffsi_jax.pipeline as pipeline
-
-    seen = {}
-
-    class _Result:
-        def summary(self):
-            return "ok"
-
-    def fake(*args, **kw):
-        seen.update(kw)
-        return _Result()
-
-    monkeypatch.setattr(pipeline, "calibrate_files", fake)
+    seen = capture_calibrate_files(monkeypatch)
     argv = ["calibrate", "--white", "w.tif", "--target", "t.toml", "--camera", "c.toml"]
     argv += ["--out", str(tmp_path / "cal.npz")] + ([] if flag is None else ["--centres", flag])
     with contextlib.redirect_stdout(io.StringIO()):
