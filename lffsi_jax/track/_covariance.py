@@ -64,10 +64,14 @@ def chi2_scale(
     rss: Float[ArrayLike, ""],
     dof: Float[ArrayLike, ""],
     noise: Float[ArrayLike, ""],
+    kind: str = "views",
 ) -> Float[ArrayLike, ""]:
-    """Factor ``max(χ²_ν, 1)`` on a fit's covariance, ``χ²_ν = rss / (noise² · dof)``: the
-    reduced χ² of its residual sum of squares ``rss`` (view units²) over ``dof`` = pixels −
-    fitted parameters against the pixel ``noise`` σ; above 1 the residual carries model error
-    (a neighbour's leftover light, blur mismatch) the Jacobian does not see."""
+    """Factor ``max(χ²_ν, 1)`` on a fit's covariance of ``kind`` ``"views"``, ``χ²_ν = rss /
+    (noise² · dof)``: the reduced χ² of its residual sum of squares ``rss`` (view units²) over
+    ``dof`` = pixels − fitted parameters against the pixel ``noise`` σ; above 1 the residual
+    carries model error (a neighbour's leftover light, blur mismatch) the Jacobian does not
+    see. 1 for the other kinds, which hold the residual as they are."""
+    if kind != "views":
+        return jnp.float32(1.0)
     chi2 = rss / jnp.maximum(noise**2 * jnp.maximum(dof, 1.0), 1e-30)
     return jnp.maximum(chi2, 1.0)

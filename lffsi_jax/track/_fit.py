@@ -164,8 +164,7 @@ def _finish(
         else:
             cov = covariance(jac, r, mask, settings.covariance)[:3, :3]
         cov = cov * scale[:3, None] * scale[None, :3]
-        if settings.covariance == "views":  # the other kinds hold the residual as they are
-            cov = cov * chi2_scale(jnp.sum(r**2) * ref**2, m - 5.0, noise)
+        cov = cov * chi2_scale(jnp.sum(r**2) * ref**2, m - 5.0, noise, settings.covariance)
         top = peak(q_p[3], q_p[4], settings.pixel_area)
         own = data[:, data.shape[1] // 2]  # at the projection, the other particles removed
         ok = (mask[:, mask.shape[1] // 2] > 0) & (own >= settings.support * top)

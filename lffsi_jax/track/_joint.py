@@ -177,8 +177,7 @@ def cluster_covariance(
             full = covariance(jac, r, mask_v, kind, pin=pin)
         blocks = jnp.stack([full[5 * i : 5 * i + 3, 5 * i : 5 * i + 3] for i in range(m)])
         dof = jnp.sum(mask) - 5.0 * jnp.sum(fit)
-        chi2 = chi2_scale(jnp.sum(r**2) * ref**2, dof, noise)
-        chi2 = chi2 if kind == "views" else 1.0  # the other kinds hold the residual as they are
+        chi2 = chi2_scale(jnp.sum(r**2) * ref**2, dof, noise, kind)
         return blocks * sc[:, :3, None] * sc[:, None, :3] * chi2, fit
 
     blocks, fit = jax.vmap(jax.vmap(one))(idx)  # (C, G, M, 3, 3), (C, G, M)
