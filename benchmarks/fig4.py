@@ -24,11 +24,11 @@ Prints the std of the depth error (microlenses = 0.154 mm) per tilt beside the p
 per-depth stds), the bias near the focal plane (|z0| ≤ 5 mm), for plain / ICGN /
 ICGN + smoothness-regularised fit (error of the fitted surface at the valid points).
 Methods ending in ``-field`` / ``-affine`` set the final pass's predictor
-(``BundleConfig.final_predictor``; default: ``affine`` on hexagonal, ``field`` on rectangular
-cameras), e.g. ``--methods plain,plain-field`` compares both on the same plates; ``-nobox``
-correlates the whole views, also the pixels off the sensor (``BundleConfig.view_box``, what
-``surface`` did before it; RESULTS.md, "Hexagonal 0° plates"). ``--tilts``: a subset (the
-plates' noise draws then differ from the full run's).
+(``BundleConfig.final_predictor``; default: ``affine`` on every lattice, on rectangular
+cameras since RESULTS.md "Rect 0° plates"), e.g. ``--methods plain,plain-field`` compares both
+on the same plates; ``-nobox`` correlates the whole views, also the pixels off the sensor
+(``BundleConfig.view_box``, what ``surface`` did before it; RESULTS.md, "Hexagonal 0° plates").
+``--tilts``: a subset (the plates' noise draws then differ from the full run's).
 """
 
 from __future__ import annotations

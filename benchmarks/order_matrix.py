@@ -8,10 +8,10 @@ Per row: the order auto picks, the 5-fold held-out-dot RMS of orders 3 and 4 (le
 pitches), the fit RMS and the dots' depth-error std (triangulated back through the DLFC,
 microlenses) at the chosen order and at order 3, and the calibrate seconds of order 3 and of
 auto. ``calibrate(order="auto")`` is ``calibrate(order=3)`` followed by
-``calib._calibrate._auto_order`` (private; called here so that one order-3 calibration serves
-both columns): auto's seconds are order 3's plus the selection's (10 cross-validation fits and
-the refit at 4 where chosen). Wall seconds of one call each (the first row's include
-compilation). Conditions that only change ``calibrate``'s keywords (the ``--order 4`` row) are
+``calib.select_order`` (called here so that one order-3 calibration serves both columns):
+auto's seconds are order 3's plus the selection's (10 cross-validation fits and the refit at 4
+where chosen). Wall seconds of one call each (the first row's include compilation).
+Conditions that only change ``calibrate``'s keywords (the ``--order 4`` row) are
 the same data as another row and are skipped.
 """
 
@@ -33,7 +33,6 @@ DEPTHS = [-15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0]  # the matrix's calibration 
 def order_row(lattice: str, name: str, crop, tmp: Path) -> dict:
     """Synthesise one condition's target set, calibrate at order 3, then select as auto does."""
     from lffsi_jax import calib
-    from lffsi_jax.calib._calibrate import _auto_order
     from lffsi_jax.io import load_camera, read_tiff
 
     cond = dict(CONDITIONS[name])
@@ -51,7 +50,7 @@ def order_row(lattice: str, name: str, crop, tmp: Path) -> dict:
     )
     t3 = time.perf_counter() - t0
     t0 = time.perf_counter()
-    auto = _auto_order(res3, tgt, None)
+    auto = calib.select_order(res3, tgt)
     t_sel = time.perf_counter() - t0
     z3 = dots_z(res3)
     picked = auto.order

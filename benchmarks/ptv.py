@@ -4,7 +4,7 @@ advected through ``--frames`` frames, no structure).
 
     python benchmarks/ptv.py [--small] [--frames 8] [--cluster 4] [--outlier-sigma 4]
         [--max-sigma-ratio 2] [--split] [--search 48] [--no-shake] [--keep DIR | --reuse DIR]
-        [--robust-depth] [--median-test 2]
+        [--robust-depth] [--median-test 2] [--bin-statistic mean|median|linear]
 
 ``--keep DIR`` stores the PTV particles and tracks; ``--reuse DIR`` relinks the stored
 particles with the current linking and bins instead of fitting again (the MART + PIV rows are
@@ -21,7 +21,8 @@ interior PIV vectors of the same frame pairs; tracks: their bins with at least o
   linking and binning), with the MART + PIV field as the predictor of new particles; needs the
   one-frame fit (``track.locate_particles``), skipped with a note where it is missing.
 
-Goal (issue 16): w error std of PTV ≤ 0.5× MART + PIV's, u and v no worse.
+Goal (issue 16): w error std of PTV ≤ 0.5× MART + PIV's, u and v no worse; the ratio is also
+printed against MART + PIV's error at the same vectors the PTV bins fill (like with like).
 """
 
 from __future__ import annotations
@@ -72,6 +73,13 @@ def main():
     ap.add_argument("--small", action="store_true", help="80² lenslets, 25 views, ±5×5×3 mm")
     ap.add_argument("--frames", type=int, default=8, help="frames of the tracked sequence")
     ap.add_argument(
+        "--ppm",
+        type=float,
+        default=None,
+        help="seeding as particles per microlens of the image (the paper's ring: 0.054; "
+        "default: the study's 0.4 particles per mm³, 0.11 ppm at the default size)",
+    )
+    ap.add_argument(
         "--cluster", type=int, default=1, help="most particles fitted jointly (1: one by one)"
     )
     ap.add_argument(
@@ -109,6 +117,13 @@ def main():
         help="bin no point failing the normalised median test by this (0: off)",
     )
     ap.add_argument(
+        "--bin-statistic",
+        choices=("mean", "median", "linear"),
+        default=None,
+        help="a bin's value of its track points (default: TrackSettings'; linear: a local "
+        "linear fit at its centre); the PTV and the true-position tracks alike",
+    )
+    ap.add_argument(
         "--search", type=int, default=0, help="depth-search samples before the fit (0: none)"
     )
     ap.add_argument(
@@ -119,7 +134,7 @@ def main():
     ap.add_argument("--keep", help="save the PTV particles and tracks to this folder (npz)")
     ap.add_argument("--reuse", help="read them from a --keep folder instead of fitting again")
     args = ap.parse_args()
-    cfg, camera, uv, pos, views = ring_case(args.small, args.frames)
+    cfg, camera, uv, pos, views = ring_case(args.small, args.frames, args.ppm)
     vs = (camera.lattice.n_t, camera.lattice.n_s)
     grid = VolumeGrid.from_bounds(cfg.volume, cfg.voxel)
     proj = RayProjector(camera)
@@ -130,7 +145,10 @@ def main():
     peak = 1.0 / (2 * np.pi * cfg.sigma_px**2)
     thr = cfg.threshold * cfg.noise * peak
     pitch = float(camera.object_pitch)
-    print(f"{n} particles, {cfg.n_frames} frames, grid {grid.shape}, {len(uv)} views of {vs}")
+    print(
+        f"{n} particles ({n / cfg.lenslets**2:.3f} ppm), {cfg.n_frames} frames, "
+        f"grid {grid.shape}, {len(uv)} views of {vs}"
+    )
 
     t = time.perf_counter()
     geom = fit_geometry(proj, grid, uv, vs)
@@ -160,9 +178,9 @@ def main():
     pts = np.asarray(f0.points())
     inner = _interior(pts.shape[:3])
 
-    def piv_errors(fs):
+    def piv_errors(fs, keep=None):
         vel = np.stack([np.asarray(f.velocity) for f in fs])
-        keep = np.broadcast_to(inner, vel.shape[:4])
+        keep = np.broadcast_to(inner, vel.shape[:4]) if keep is None else keep
         return _errors(vel, np.broadcast_to(pts, vel.shape), ring, keep, pitch)
 
     rows = {"ideal": piv_errors(ideal), "MART + PIV": piv_errors(fields)}
@@ -174,7 +192,10 @@ def main():
     b = np.asarray(grid.bounds())
     inside = [np.asarray(p)[np.all((p >= b[:, 0]) & (p <= b[:, 1]), 1)] for p in np.asarray(pos)]
     true_tracks = track.link_tracks(inside, track.TrackSettings())
-    rows["tracks of the true positions"] = track_errors(track.bin_tracks(true_tracks, f0))
+    stat = args.bin_statistic or track.TrackSettings().bin_statistic
+    rows["tracks of the true positions"] = track_errors(
+        track.bin_tracks(true_tracks, f0, statistic=stat)
+    )
     stats = {"tracks of the true positions": true_tracks.statistics(4)}
     t_ptv = None
     if hasattr(track, "locate_particles"):
@@ -207,6 +228,7 @@ def main():
                 max_sigma_ratio=args.max_sigma_ratio,
                 robust_depth=args.robust_depth,
                 median_test=args.median_test,
+                bin_statistic=stat,
             ),
             **vars_of(fs),
         )
@@ -225,11 +247,16 @@ def main():
         bins = res.bins
         ml, mt = settings.link.min_length, settings.link.median_test
         if bins is None:  # reused tracks: binned by the current code
-            bins = track.bin_tracks(res.tracks, f0, min_length=ml, bounds=b, median_test=mt)
+            bins = track.bin_tracks(
+                res.tracks, f0, min_length=ml, bounds=b, median_test=mt, statistic=stat
+            )
         rows["PTV (fit + tracks)"] = track_errors(bins)
+        same = piv_errors(fields, (bins.count > 0) & inner[None])  # like with like
 
         def w_std(sub):
-            bins = track.bin_tracks(sub, f0, min_length=ml, bounds=b, median_test=mt)
+            bins = track.bin_tracks(
+                sub, f0, min_length=ml, bounds=b, median_test=mt, statistic=stat
+            )
             return track_errors(bins)["std_mm"]
 
         truth = np.asarray(pos, float)
@@ -261,6 +288,12 @@ def main():
     ratio = rows.get("PTV (fit + tracks)", rows["tracks of the true positions"])["std_mm"]
     ratio = ratio / rows["MART + PIV"]["std_mm"]
     print(f"error std / MART + PIV's (u, v, w): {np.round(ratio, 3)}")
+    if "PTV (fit + tracks)" in rows and same["n"]:
+        ratio = rows["PTV (fit + tracks)"]["std_mm"] / same["std_mm"]
+        print(
+            f"… / MART + PIV's at the same {same['n']} vectors (u, v, w): {np.round(ratio, 3)} "
+            f"(MART + PIV there: {np.round(same['std_mm'], 4)} mm/frame)"
+        )
     for name, s in stats.items():
         print(
             f"{name}: {s['n_tracks']} tracks, mean length {s['mean_length']:.2f} frames, "
@@ -320,9 +353,11 @@ def _load(folder, settings, series):
     )
 
 
-def ring_case(small: bool, frames: int):
+def ring_case(small: bool, frames: int, ppm: float | None = None):
     """The study's config, camera, perspectives, true positions ``(frames, n, 3)`` mm and noisy
-    views ``(frames, K, n_t, n_s)`` of the vortex ring (seeding 0, the same seeds every run)."""
+    views ``(frames, K, n_t, n_s)`` of the vortex ring (seeding 0, the same seeds every run);
+    ``ppm``: particles per microlens of the image (those seeded in the volume and the 1 mm
+    shell around it, all of which the views see), None: the study's density."""
     import jax
     import jax.numpy as jnp
     from _common import machine
@@ -333,6 +368,10 @@ def ring_case(small: bool, frames: int):
 
     run = dict(seeding=0, n_frames=frames, pairs=tuple(range(frames - 1)))
     cfg = StudyConfig.small(**run) if small else StudyConfig(**run)
+    if ppm is not None:
+        shell = np.asarray(cfg.volume, float).reshape(3, 2) + np.array([[-1.0, 1.0]] * 3)
+        run["density_mm3"] = ppm * cfg.lenslets**2 / np.prod(shell[:, 1] - shell[:, 0])
+        cfg = StudyConfig.small(**run) if small else StudyConfig(**run)
     print(machine())
     print(f"config: {cfg}")
     camera, uv = cfg.camera(), cfg.uv()

@@ -264,8 +264,9 @@ def plate_verdict(draws, bar: float) -> tuple[str, str]:
     when their mean is at or below it; ``FAIL`` when the mean is above the bar by more than two
     standard errors of the mean over the draws (a measured fail); else ``FAIL`` with the named
     message :data:`UNRESOLVED` (above the bar, but by less than the draws resolve: with 10–14
-    points per plate one draw's std varies by ~20 %, and the default's own 0° plate reads
-    0.121 ± 0.021 over 5 draws against the bar 0.123)."""
+    points per plate one draw's std varies by ~20 %; the default's own 0° plate read 0.121 ±
+    0.021 over 5 draws against the bar 0.123, 0.093 ± 0.026 since the affine final pass on
+    rectangular views, RESULTS.md "Rect 0° plates")."""
     d = np.asarray(draws, float)
     if d.mean() <= bar:
         return "pass", ""
@@ -280,6 +281,11 @@ CAUSES = {
     ("rectangular", "radial distortion"): (
         "cause: the cubic DLFC does not follow the lens distortion (exact projections: model "
         "error 0.011 lenslets, order 4 0.001); calibrate --order 4 (next row)"
+    ),
+    ("hexagonal", "card smaller than the view"): (
+        "cause: the DLFC fitted to the ±2 mm card's dots extrapolates beyond it (the plate "
+        "frames through the default's calibration: 0.078 / 0.073); calibrate on a card that "
+        "fills the view"
     ),
     ("rectangular", "random ray sampling"): (
         "cause: the renderer's 16 random rays per pixel carry 1.5–1.8× the Monte-Carlo noise "
@@ -497,7 +503,7 @@ def main(argv=None) -> list:
         default=1,
         help="surface: draws of the plates' readout noise and rays per plate (1: the data set's "
         "own; n: it and noise seeds 1 … n−1); the cell is the mean, ± half the range, judged by "
-        "plate_verdict (5 draws: the default's 0° plate 0.121 ± 0.021, sem 0.008)",
+        "plate_verdict (5 draws: the default's 0° plate 0.093 ± 0.026, sem 0.010)",
     )
     args = ap.parse_args(argv)
     names = args.conditions or list(CONDITIONS)

@@ -3,6 +3,8 @@ model grid of a camera and a rendered hexagonal speckle plate."""
 
 from __future__ import annotations
 
+from functools import cache, partial
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -122,3 +124,32 @@ def capture_calibrate_files(monkeypatch) -> dict:
 
     monkeypatch.setattr(pipeline, "calibrate_files", fake)
     return seen
+
+
+# ``measure_disparities``' final-pass defaults (``structure._disparity._final_pass`` keywords)
+FINAL_PASS = dict(
+    order=3,
+    weighting="blackman",
+    subpixel="gauss9",
+    exclusion=4,
+    unbias=True,
+    mask_outside=True,
+    min_inside=0.5,
+)
+
+
+@cache
+def final_pass(shape: tuple, window, overlap, predictor: str):
+    """``structure._disparity._final_pass`` with ``measure_disparities``' defaults on the window
+    grid ``window_grid(shape, window, overlap)``, jitted once per grid and predictor mode."""
+    from lffsi_jax.correlate import window_grid
+    from lffsi_jax.structure._disparity import _final_pass
+
+    return jax.jit(
+        partial(
+            _final_pass,
+            grid=window_grid(shape, window, overlap),
+            predictor=predictor,
+            **FINAL_PASS,
+        )
+    )

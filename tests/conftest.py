@@ -93,6 +93,7 @@ _SECONDS = {
     "test_track_split.py": 45,
     "test_flow_rectify.py": 40,
     "test_structure_hex_predictor.py": 45,
+    "test_structure_rect_predictor.py": 40,
     "test_surface_speed_frame.py": 40,
     "test_flow_mart_batched.py": 40,
     "test_lightfield_grid_discs.py": 35,

@@ -11,7 +11,7 @@ import pytest
 
 from lffsi_jax.calib import view_grid
 from lffsi_jax.calib._dlfc import fit_dlfc
-from lffsi_jax.calib._order import choose_order, held_out_rms
+from lffsi_jax.calib._order import choose_order, held_out_rms, spans_field
 from lffsi_jax.optics import crop, imperx_b6620, project
 
 BASE = crop(imperx_b6620(), 56, 42)
@@ -61,3 +61,21 @@ def test_held_out_rms_reports_an_undeterminable_fold():
     xyz, uv, st = _dots(BASE)
     two = np.isin(xyz[:, 2], (-5.0, 5.0))  # 2 depths cannot fix a cubic in z
     assert held_out_rms(xyz[two], uv[two], st[two], order=3, z_order=0) == float("inf")
+
+
+def test_a_card_smaller_than_the_view_keeps_the_lowest_order():
+    """The held-out dots all lie on the card, so they cannot see a quartic's extrapolation
+    beyond it: where the dots span under ``SPAN`` of the lenslet grid, auto keeps order 3 even
+    where the card's own held-out dots choose 4 (k1 = 5e-3 mm⁻²: cubic 0.0439, quartic 0.0434
+    on the central 60 % of the grid; without ``field`` the quartic wins)."""
+    cam = BASE.replace(distortion=(5e-3, 0.0))
+    xyz, uv, st = _dots(cam)
+    field = (cam.lattice.n_s, cam.lattice.n_t)
+    assert spans_field(st, field) and choose_order(xyz, uv, st, field=field)[0] == 4
+    mid = np.asarray(field, float) / 2
+    card = np.all(np.abs(st - mid) < 0.3 * np.asarray(field, float), axis=1)
+    xyz, uv, st = xyz[card], uv[card], st[card]
+    assert not spans_field(st, field)
+    assert choose_order(xyz, uv, st)[0] == 4  # what the held-out dots alone would pick
+    order, z_order, table = choose_order(xyz, uv, st, field=field)
+    assert order == 3 and z_order == 5 and {o for o, _ in table} == {3, 4}

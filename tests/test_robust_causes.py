@@ -2,7 +2,8 @@
 surface column, third pass"): every surface cell that misses the bar says why, and each named
 cause is asserted here against an independent reference — the plate verdict over noise draws
 (``benchmarks/robustness.py``'s ``plate_verdict``), the renderer's random ray sampling against a
-many-ray render, and the cubic DLFC against exact projections of a distorting main lens.
+many-ray render, the cubic DLFC against exact projections of a distorting main lens, and a DLFC
+fitted to a small card's dots against one fitted over the whole field.
 """
 
 from __future__ import annotations
@@ -91,15 +92,14 @@ def test_random_ray_sampling_is_a_noisier_image():
     assert noise["random"] > 0.5 * sensor
 
 
-def _fits(k1):
-    """(order-3 + z⁵, order-4) DLFC fit RMS (lenslets) to exact ``optics.project`` of dots on
-    the 56×42 Table-1 crop at the matrix's 7 depths, views |uv| ≤ 3 px."""
-    cfg = SynthConfig.model_validate(
-        rob._config("rectangular", (56, 42), {"camera": {"distortion_k1": k1}})
-    )
-    cam = build_camera(cfg)
+def _projections(k1=0.0, step=0.9):
+    """Dots every ``step`` mm over the 56×42 Table-1 crop's field at the matrix's 7 depths,
+    views |uv| ≤ 3 px: world ``x (n, 3)`` mm, views ``u (n, 2)`` px and their exact
+    ``optics.project`` ``s (n, 2)`` lenslets (finite rows only), lens distortion ``k1``."""
+    condition = {"camera": {"distortion_k1": k1}} if k1 else {}
+    cam = build_camera(SynthConfig.model_validate(rob._config("rectangular", (56, 42), condition)))
     uv = np.asarray(view_grid(3.0))
-    gx, gy = np.meshgrid(np.arange(-3.6, 3.7, 0.9), np.arange(-2.7, 2.8, 0.9))
+    gx, gy = np.meshgrid(np.arange(-3.6, 3.7, step), np.arange(-2.7, 2.8, step))
     xy = np.stack([gx.ravel(), gy.ravel()], -1)
     xyz = np.concatenate([np.c_[xy, np.full(len(xy), z)] for z in range(-15, 16, 5)])
     x, u = np.repeat(xyz, len(uv), 0), np.tile(uv, (len(xyz), 1))
@@ -107,10 +107,17 @@ def _fits(k1):
         jax.vmap(o.project, (None, 0, 0))(cam, jnp.asarray(x, jnp.float32), jnp.asarray(u))
     )
     ok = np.all(np.isfinite(s), 1)
+    return x[ok], u[ok], s[ok]
+
+
+def _fits(k1):
+    """(order-3 + z⁵, order-4) DLFC fit RMS (lenslets) to the exact projections
+    (:func:`_projections`) of a lens with distortion ``k1``."""
+    x, u, s = _projections(k1)
     out = []
     for order, z_order in ((3, 5), (4, 0)):
-        model, _ = fit_dlfc(x[ok], u[ok], s[ok], order=order, z_order=z_order)
-        e = np.asarray(dlfc_map(model, x[ok], u[ok])) - s[ok]
+        model, _ = fit_dlfc(x, u, s, order=order, z_order=z_order)
+        e = np.asarray(dlfc_map(model, x, u)) - s
         out.append(float(np.sqrt(np.mean(np.sum(e**2, -1)))))
     return out
 
@@ -153,3 +160,30 @@ def test_surface_cell_names_its_failure(monkeypatch, tmp_path):
         assert worst == np.mean(zero) / rob.FIG4[0.0]
         assert status == ("pass" if cause is None else "FAIL")
         assert (cause is None and ";" not in detail) or detail.endswith(f"; {cause}")
+
+
+def _card_fits(noise=0.03, seed=0):
+    """Model error (lenslets, RMS) on and beyond a ±2 mm card of a cubic + z⁵ DLFC fitted to
+    noisy exact projections of the card's dots alone, and of one fitted to dots over the whole
+    field (the matrix's 7 depths, views |uv| ≤ 3 px, dot noise 0.03 lenslets)."""
+    x, u, s = _projections(step=0.45)
+    measured = s + np.random.default_rng(seed).normal(0.0, noise, s.shape)
+    card = np.all(np.abs(x[:, :2]) <= 2.0, 1)
+    out = {}
+    for name, use in (("card", card), ("field", np.ones(len(x), bool))):
+        model, _ = fit_dlfc(x[use], u[use], measured[use], order=3, z_order=5)
+        e2 = np.sum((np.asarray(dlfc_map(model, x, u)) - s) ** 2, -1)
+        out[name] = (float(np.sqrt(e2[card].mean())), float(np.sqrt(e2[~card].mean())))
+    return out
+
+
+def test_a_small_card_extrapolates_beyond_its_dots():
+    """The "card smaller than the view" cells (hex 0° 0.133, through the default's calibration
+    0.078): a DLFC fitted to a ±2 mm card's dots holds on the card but carries its dots' noise,
+    amplified, beyond it, where a plate in the 8.6 × 6.5 mm field is measured; fitted to dots
+    over the whole field it does not."""
+    fits = _card_fits()  # measured: card (0.0025, 0.0087), field (0.0014, 0.0018) lenslets
+    print(fits)
+    (card_on, card_off), (field_on, field_off) = fits["card"], fits["field"]
+    assert card_off > 3.0 * field_off and card_off > 2.5 * card_on
+    assert card_on < 2.5 * field_on  # on the card itself the two agree to the noise

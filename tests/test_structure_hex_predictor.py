@@ -6,19 +6,17 @@ blobs and its exact affine warp), against the true disparity at each window's lo
 
 from __future__ import annotations
 
-from functools import cache, partial
-
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _helpers import final_pass
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lffsi_jax.correlate import window_grid
 from lffsi_jax.structure import BundleConfig, measure_disparities
 from lffsi_jax.structure._bundle import final_predictor
-from lffsi_jax.structure._disparity import _final_pass, window_information
+from lffsi_jax.structure._disparity import window_information
 
 SHAPE = (40, 112)  # the hexagonal Fig. 4 views (rows, cols)
 GRID = window_grid(SHAPE, (16, 32), (8, 24))  # its final pass: 4 × 11 windows
@@ -46,23 +44,9 @@ def _pair(d0, g, seed=0):
     return f(r, q).astype(np.float32), f(x[..., 0], x[..., 1]).astype(np.float32)
 
 
-@cache
 def _pass(predictor):
     """The final pass of ``measure_disparities``' defaults on ``GRID``, jitted once per mode."""
-    return jax.jit(
-        partial(
-            _final_pass,
-            grid=GRID,
-            order=3,
-            weighting="blackman",
-            subpixel="gauss9",
-            exclusion=4,
-            unbias=True,
-            mask_outside=True,
-            min_inside=0.5,
-            predictor=predictor,
-        )
-    )
+    return final_pass(SHAPE, (16, 32), (8, 24), predictor)
 
 
 def _errors(d0, g, predictor, outliers=True, seed=0):
@@ -119,7 +103,7 @@ def test_affine_predictor_recovers_affine_disparity(d0, g, seed):
 
 def test_default_by_lattice_and_bad_value():
     assert final_predictor(BundleConfig(resample_s=2)) == "affine"  # half-pitch hexagonal
-    assert final_predictor(BundleConfig()) == "field"  # rectangular: unchanged
+    assert final_predictor(BundleConfig()) == "affine"  # rectangular too ("Rect 0° plates")
     assert final_predictor(BundleConfig(resample_s=2, final_predictor="field")) == "field"
     ref = jnp.zeros(SHAPE)
     with pytest.raises(ValueError, match="predictor must be 'field' or 'affine'"):

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _helpers import FINAL_PASS
 from hypothesis import given
 from hypothesis import strategies as st
 from scipy import ndimage
@@ -297,15 +298,7 @@ def test_centroid_location_absorbs_predictor_error(rng):
     pos = grid.positions()
     pred = jnp.asarray(truth(pos) + rng.normal(0, 0.1, (*grid.counts, 2)), jnp.float32)
     cen, tex = window_information(ref, grid, "blackman")
-    opts = dict(
-        order=3,
-        weighting="blackman",
-        subpixel="gauss9",
-        exclusion=4,
-        unbias=True,
-        mask_outside=True,
-        min_inside=0.5,
-    )
+    opts = FINAL_PASS
     rms = {}
     for name, at, where in (("centre", None, pos), ("centroid", cen, np.asarray(cen))):
         d, _, _, valid = _final_pass(ref, view, pred, grid, at=at, **opts)

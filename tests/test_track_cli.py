@@ -291,6 +291,9 @@ def test_cli_track_fit_link_and_bin_flags(case, capsys, tmp_path):
     assert (ls.outlier_sigma, ls.max_sigma_ratio, ls.max_chi2) == (3.0, 2.0, 6.0)
     assert ls.bin_weights == "inverse_variance" and ls.bin_statistic == "median"
     assert ls.search_radius_mm == 0.2 and not s.locate.pixel_area  # given views: point model
+    assert s.locate.covariance == lib.locate.covariance
+    s = cli._build(parser.parse_args([*base, "--covariance", "neighbours"]))(CAM, **vol)
+    assert s.locate.covariance == "neighbours"
     d, _, _ = case
     cam = ["--camera", str(d / "camera.toml"), "--out", str(tmp_path / "o")]
     for flag, value in (("--max-intensity-ratio", "-1"), ("--max-chi2", "-2")):

@@ -8,6 +8,7 @@ from lffsi_jax.calib._calibrate import (
     DepthReport,
     calibrate,
     provenance_inputs,
+    select_order,
 )
 from lffsi_jax.calib._dlfc import (
     DLFC,
@@ -66,6 +67,7 @@ __all__ = [
     "provenance_inputs",
     "refine_camera",
     "save_calibration",
+    "select_order",
     "triangulate",
     "view_correspondences",
     "view_geometry",

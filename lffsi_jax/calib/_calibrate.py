@@ -148,14 +148,20 @@ def calibrate(
         raise first_error
     tried = tuple((r.centres, float(r.report.rms)) for r in fits)
     best = min(fits, key=lambda r: r.report.rms)._replace(tried=tried)
-    return _auto_order(best, target, z_order) if auto else best
+    return select_order(best, target, z_order) if auto else best
 
 
-def _auto_order(result: CalibrationResult, target: Target, z_order) -> CalibrationResult:
-    """``result`` refitted at the order of the lower held-out RMS over its inlier dots."""
+def select_order(
+    result: CalibrationResult, target: Target, z_order: int | None = None
+) -> CalibrationResult:
+    """``result`` refitted at the order of the lower held-out RMS over its inlier dots (the
+    lowest order where they do not span the lenslet grid: ``choose_order``'s ``field``), with
+    the held-out table in ``order_cv``: what ``calibrate(order="auto")`` does after its fit at
+    order 3. ``z_order``: as ``calibrate``'s (None: each order's default)."""
     keep, c, aspect = ~result.outliers, result.correspondences, result.report.aspect
+    n_t, n_s = np.shape(result.grid.centers)[:2]
     order, zo, table = choose_order(
-        c.xyz[keep], c.uv[keep], c.st[keep], aspect=aspect, z_order=z_order
+        c.xyz[keep], c.uv[keep], c.st[keep], aspect=aspect, z_order=z_order, field=(n_s, n_t)
     )
     if (order, zo) != (result.order, result.z_order):
         result = _fit(result._replace(order=order, z_order=zo), target, aspect)

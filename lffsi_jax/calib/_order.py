@@ -25,6 +25,9 @@ from lffsi_jax.calib._dlfc import (
 
 CANDIDATES = (3, 4)  # DLFC orders tried by order="auto"
 FOLDS = 5
+# a higher order only where the dots span this much of the lenslet grid along both axes
+# (measured: full cards 0.76–0.88 on the test and matrix crops, the matrix's ±2 mm card 0.67)
+SPAN = 0.72
 
 
 def held_out_rms(
@@ -64,12 +67,31 @@ def held_out_rms(
     return float(np.sqrt(err2.mean()))
 
 
+def spans_field(st: NumArray, field: tuple[int, int] | None) -> bool:
+    """Whether the dots' image positions ``st (n, 2)`` lenslets span at least :data:`SPAN` of
+    the lenslet grid ``field = (n_s, n_t)`` along both axes (None: assumed)."""
+    if field is None or len(st) == 0:
+        return field is None
+    extent = np.ptp(np.asarray(st, float), axis=0)
+    return bool(np.all(extent >= SPAN * (np.asarray(field, float) - 1.0)))
+
+
 def choose_order(
-    xyz: NumArray, uv: NumArray, st: NumArray, *, aspect: float = 1.0, z_order: int | None = None
+    xyz: NumArray,
+    uv: NumArray,
+    st: NumArray,
+    *,
+    aspect: float = 1.0,
+    z_order: int | None = None,
+    field: tuple[int, int] | None = None,
 ) -> tuple[int, int, tuple[tuple[int, float], ...]]:
     """``(order, z_order, ((order, held-out RMS), ...))`` over :data:`CANDIDATES`: the order with
     the lowest held-out RMS (ties: the lower order). ``z_order`` None: ``default_z_order`` of
-    each order and the depths present; else used for the orders it is valid for."""
+    each order and the depths present; else used for the orders it is valid for. ``field``:
+    the lenslet grid ``(n_s, n_t)``; where the dots do not span it (:func:`spans_field`: a card
+    smaller than the view) the lowest order is kept, since the held-out dots all lie on the
+    card and cannot see how a higher order extrapolates beyond it (robustness matrix: a ±2 mm
+    card's quartic DLFC puts the plates beyond it 0.18 microlenses off, the cubic 0.08)."""
     n_depths = np.unique(np.round(np.asarray(xyz)[:, 2], 6)).size
     table, degrees = [], {}
     for order in CANDIDATES:
@@ -78,4 +100,6 @@ def choose_order(
         degrees[order] = zo
         table.append((order, held_out_rms(xyz, uv, st, order=order, z_order=zo, aspect=aspect)))
     best = min(table, key=lambda t: (t[1], t[0]))[0]
+    if not spans_field(st, field):
+        best = CANDIDATES[0]
     return best, degrees[best], tuple(table)

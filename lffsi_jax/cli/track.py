@@ -25,6 +25,7 @@ import argparse
 from pathlib import Path
 
 from lffsi_jax.cli.flow import particle_inputs
+from lffsi_jax.track._settings import COVARIANCES
 
 # track.TrackSettings field → argument (flag --search-radius etc.)
 TRACK_FLAGS = {
@@ -42,7 +43,11 @@ TRACK_FLAGS = {
     "median_test": "median_test",
 }
 # track.LocateSettings field → argument
-LOCATE_FLAGS = {"max_intensity_ratio": "max_intensity_ratio", "split": "split"}
+LOCATE_FLAGS = {
+    "max_intensity_ratio": "max_intensity_ratio",
+    "split": "split",
+    "covariance": "covariance",
+}
 
 
 def add_parser(sub) -> None:
@@ -108,6 +113,13 @@ def add_parser(sub) -> None:
         help="split a flagged fit in two where the views show two, else drop it (default off)",
     )
     p.add_argument(
+        "--covariance",
+        choices=COVARIANCES,
+        default=None,
+        help="each particle's 1σ: cluster-robust over the views × the fit's χ² (default "
+        "views), or noise, sandwich, cr3, neighbours (README, lffsi track)",
+    )
+    p.add_argument(
         "--outlier-sigma",
         type=float,
         default=None,
@@ -127,9 +139,10 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--bin-statistic",
-        choices=("mean", "median"),
+        choices=("mean", "median", "linear"),
         default=None,
-        help="a bin's value of its track points (default mean)",
+        help="a bin's value of its track points (default linear: a local linear fit of the "
+        "points around its centre, evaluated there)",
     )
     p.add_argument(
         "--max-chi2",

@@ -4,7 +4,8 @@
   ``(track, frame, xyz)`` in mm, mm/frame, mm/frame² (NaN where a track is absent), and
   ``position_sigma`` (the fit's 1σ, mm) where known; the Eulerian
   bins ``u``, ``v``, ``w`` ``(pair, z, y, x)`` in mm/frame with ``count`` (and ``u_sigma``,
-  ``v_sigma``, ``w_sigma``: the 1σ of each mean, where known), on coordinates
+  ``v_sigma``, ``w_sigma``: the 1σ of each value, where known; ``support``: the points of a
+  linear bin's fit, 0 where it fell back to its own mean, where binned so), on coordinates
   ``x``, ``y``, ``z`` (mm) and ``pair``/``frame_a`` like ``flow.nc``; ``n_detected (frame)``;
   the track statistics as attributes.
 * ``results.nc`` of ``lffsi run`` holds them too, beside the PIV field (:func:`add_tracks`).
@@ -23,7 +24,8 @@ from lffsi_jax.io._atomic import atomic_write
 from lffsi_jax.track import TrackBins, Tracks
 
 _SIGMA_POS = {"units": "mm", "long_name": "1σ of the position (the particle fit's)"}
-_SIGMA_BIN = {"units": "mm/frame", "long_name": "1σ of the bin's mean, from the positions' 1σ"}
+_SIGMA_BIN = {"units": "mm/frame", "long_name": "1σ of the bin's value, from the positions' 1σ"}
+_SUPPORT = {"long_name": "track points in the bin's linear fit (0: the bin's own mean)"}
 
 
 def tracks_dataset(tracks: Tracks, bins: TrackBins, *, attrs: dict | None = None):
@@ -44,6 +46,8 @@ def tracks_dataset(tracks: Tracks, bins: TrackBins, *, attrs: dict | None = None
         data[c] = (bdims, bins.velocity[..., i].astype(np.float32), {"units": "mm/frame"})
         if bins.sigma is not None:
             data[f"{c}_sigma"] = (bdims, bins.sigma[..., i].astype(np.float32), _SIGMA_BIN)
+    if bins.support is not None:
+        data["support"] = (bdims, bins.support.astype(np.int32), _SUPPORT)
     if tracks.sigma is not None:
         data["position_sigma"] = (tdims, tracks.sigma.astype(np.float32), _SIGMA_POS)
     n_pairs = bins.count.shape[0]
@@ -114,7 +118,8 @@ def read_tracks(path: str | Path) -> tuple[Tracks, TrackBins]:
     bsig = None
     if all(f"{c}_sigma" in ds for c in "uvw"):
         bsig = np.stack([ds[f"{c}_sigma"].values for c in "uvw"], -1).astype(float)
-    bins = TrackBins(ds.x.values, ds.y.values, ds.z.values, vel, ds["count"].values, bsig)
+    sup = ds["support"].values if "support" in ds else None
+    bins = TrackBins(ds.x.values, ds.y.values, ds.z.values, vel, ds["count"].values, bsig, sup)
     return tracks, bins
 
 

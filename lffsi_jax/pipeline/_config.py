@@ -196,7 +196,7 @@ class TrackingCfg(_Strict):
     shake: bool = True  # new particles from the views less the known ones, fitted with them
     max_sigma_ratio: float = Field(default=0.0, ge=0)  # link no fit this × its frame's median 1σ
     bin_weights: Literal["equal", "inverse_variance"] = "equal"  # track points in a bin
-    bin_statistic: Literal["mean", "median"] = "mean"  # of a bin's track points
+    bin_statistic: Literal["mean", "median", "linear"] = "linear"  # of a bin's points (fit at c)
     max_chi2: float = Field(default=0.0, ge=0)  # bin no track whose χ² exceeds this × the median
     robust_depth: bool = False  # velocities from a robust (Tukey) fit of each track's depth
     median_test: float = Field(default=2.0, ge=0)  # bin no point failing the median test (0: off)

@@ -76,9 +76,10 @@ class BundleConfig(eqx.Module):
         (off by default; RESULTS.md, "Far plates on hexagonal cameras").
     final_predictor: how the final pass moves each view, ``"field"`` (the predictor field
         interpolated between the windows) or ``"affine"`` (each window by its own affine
-        predictor; ``measure_disparities(predictor=)``); None: ``"affine"`` on half-pitch
-        (``resample_s`` > 1, hexagonal) views, ``"field"`` otherwise (RESULTS.md, "Hexagonal
-        surfaces, fifth pass").
+        predictor; ``measure_disparities(predictor=)``); None: ``"affine"`` on every lattice
+        (RESULTS.md, "Hexagonal surfaces, fifth pass"; on rectangular views since "Rect 0°
+        plates": the field carried the wrong predictors of textureless windows into their
+        textured neighbours).
     view_box: ((r0, r1), (c0, c1)) the view pixels whose sampling footprint lies on the sensor
         in every view (``surface_settings``: ``_coverage.view_box``); outside it the views are
         held constant and the final pass treats it as outside (``measure_disparities(box=)``);
@@ -177,10 +178,9 @@ def bundle_points(
 
 
 def final_predictor(config: BundleConfig) -> str:
-    """The final pass's predictor mode of ``config`` (``BundleConfig.final_predictor``)."""
-    if config.final_predictor is not None:
-        return config.final_predictor
-    return "affine" if config.resample_s > 1 else "field"
+    """The final pass's predictor mode of ``config`` (``BundleConfig.final_predictor``; None:
+    ``"affine"``)."""
+    return "affine" if config.final_predictor is None else config.final_predictor
 
 
 def split_reference(views, uv):

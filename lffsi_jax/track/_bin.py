@@ -1,5 +1,6 @@
 """Eulerian bins of track velocities on the PIV grid: per frame pair, the (weighted) mean or
-median velocity of the track points in each bin (the cell around a PIV vector), their count,
+median velocity of the track points in each bin (the cell around a PIV vector), or a local
+linear fit of the points around its centre evaluated there (``_bin_linear.py``), their count,
 and a gate on each track's quality."""
 
 from __future__ import annotations
@@ -8,6 +9,7 @@ import equinox as eqx
 import numpy as np
 
 from lffsi_jax._types import NumArray
+from lffsi_jax.track._bin_linear import cell_size, linear_bins
 from lffsi_jax.track._bin_stats import (
     STATISTICS,
     WEIGHTS,
@@ -22,10 +24,13 @@ from lffsi_jax.track._tracks import Tracks
 
 class TrackBins(eqx.Module):
     """x (nx,), y (ny,), z (nz,): bin centres (the PIV vector positions), mm;
-    velocity (n_pairs, nz, ny, nx, 3): the (weighted) mean or median (u, v, w) of the track
-    points of the pair (t, t + 1) in each bin, mm/frame, NaN where empty; count (n_pairs, nz,
-    ny, nx); sigma: optional 1σ of each mean (the same shape as velocity), propagated from
-    the tracks' position uncertainty, mm/frame (None: tracks without one, or the median)."""
+    velocity (n_pairs, nz, ny, nx, 3): the (weighted) mean, median or local linear fit (u, v,
+    w) of the track points of the pair (t, t + 1) in each bin, mm/frame, NaN where empty; count
+    (n_pairs, nz, ny, nx): the bin's own points; sigma: optional 1σ of each value (the same
+    shape as velocity), propagated from the tracks' position uncertainty, mm/frame (None:
+    tracks without one, or the median); support: optional (the linear fit's) points in each
+    bin's fitted support (n_pairs, nz, ny, nx), 0 where the bin fell back to its own mean on
+    some component (None: another statistic)."""
 
     x: NumArray
     y: NumArray
@@ -33,6 +38,7 @@ class TrackBins(eqx.Module):
     velocity: NumArray
     count: NumArray
     sigma: NumArray | None = None
+    support: NumArray | None = None
 
     def ensemble(self) -> tuple[np.ndarray, np.ndarray]:
         """Velocity (nz, ny, nx, 3) mm/frame and count (nz, ny, nx) over all pairs together."""
@@ -97,8 +103,12 @@ def bin_tracks(
         weights: ``"equal"`` (every point alike) or ``"inverse_variance"`` (each point by
             1 / the variance of its velocity, propagated from ``tracks.sigma`` through the
             track fit: ``Tracks.pair_variance``).
-        statistic: ``"mean"`` or ``"median"`` (weighted, robust to one wrong track among
-            three or more).
+        statistic: ``"mean"``, ``"median"`` (weighted, robust to one wrong track among
+            three or more) or ``"linear"``: the weighted least-squares fit ``a + G·(x − c)``
+            per component of the pair's points around the bin centre ``c`` (tricube weights
+            out to its 12 nearest points, 1.5–2 cells, × ``weights``), its value ``a`` at
+            ``c``, in each occupied bin; the bin's own mean where that support is too thin
+            (``_bin_linear.py``).
         max_chi2: track-quality gate: tracks whose reduced χ² against their own uncertainty
             (``track_chi2``, rescaled by its median over all tracks) exceeds this are left out;
             0: none (needs ``tracks.sigma``).
@@ -148,13 +158,27 @@ def bin_tracks(
     count = np.bincount(flat, minlength=size)
     v = vel[ok]
     w = np.ones_like(v) if weights == "equal" else 1.0 / var[ok]
-    sigma = None
+    sigma = support = None
     if statistic == "median":
         value = weighted_median(flat, v, w, size)
     else:
         value, sigma = weighted_mean(flat, v, w, size)
         if weights == "equal":
             sigma = None if var is None else mean_sigma(flat, var[ok], size)
+    if statistic == "linear":
+        value, sigma, support = _linear(
+            pos[ok],
+            v,
+            w,
+            None if var is None else var[ok],
+            pair[ok],
+            count,
+            value,
+            sigma,
+            (n_pairs, *shape),
+            (x, y, z),
+        )
+        support = support.reshape(n_pairs, *shape)
     if sigma is not None:
         sigma = sigma.reshape(n_pairs, *shape, 3)
     return TrackBins(
@@ -164,4 +188,24 @@ def bin_tracks(
         value.reshape(n_pairs, *shape, 3),
         count.reshape(n_pairs, *shape).astype(np.int32),
         sigma,
+        support,
     )
+
+
+def _linear(pos, vel, w, var, pair, count, mean, mean_sig, shape, axes):
+    """The ``"linear"`` statistic at the occupied bins, their own ``mean`` (size, 3) (and its
+    1σ ``mean_sig``) where the fit falls back; also the support count (size,) int32."""
+    occ = np.flatnonzero(count > 0)
+    p, iz, iy, ix = np.unravel_index(occ, shape)
+    centres = np.stack([axes[0][ix], axes[1][iy], axes[2][iz]], -1)
+    spacing = np.array([cell_size(a) for a in axes])
+    fit, fit_sig, n = linear_bins(pos, vel, w, var, pair, p, centres, spacing)
+    value, ok = mean.copy(), np.isfinite(fit)
+    value[occ] = np.where(ok, fit, mean[occ])
+    support = np.zeros(count.size, np.int32)
+    support[occ] = np.where(ok.all(1), n, 0)
+    sigma = None
+    if mean_sig is not None and fit_sig is not None:
+        sigma = mean_sig.copy()
+        sigma[occ] = np.where(ok, fit_sig, mean_sig[occ])
+    return value, sigma, support

@@ -8,7 +8,7 @@ import numpy as np
 
 from lffsi_jax._types import NumArray
 
-STATISTICS = ("mean", "median")
+STATISTICS = ("mean", "median", "linear")
 WEIGHTS = ("equal", "inverse_variance")
 
 

@@ -47,8 +47,10 @@ class TrackSettings(eqx.Module):
         its views barely constrain: in the ring, mostly a depth several microlenses off);
         0: off (also where no 1σ is given).
     bin_weights, bin_statistic, max_chi2: the Eulerian bins (``bin_tracks``' ``weights``,
-        ``statistic``, ``max_chi2``): ``"equal"`` or ``"inverse_variance"``; ``"mean"`` or
-        ``"median"``; the track-quality gate (0: off).
+        ``statistic``, ``max_chi2``): ``"equal"`` or ``"inverse_variance"``; ``"mean"``,
+        ``"median"`` or ``"linear"`` (a local linear fit at the bin centre, the default: it
+        removes the gradient × offset bias of a bin's mean; RESULTS.md, "Linear bins"); the
+        track-quality gate (0: off).
     robust_depth: the local velocity fits weight each point by a robust (Huber, then Tukey)
         fit of its track's depth over all its frames, scaled by its own 1σ and the track's own
         scatter (``_robust.py``): a point far off its track's depth counts little or nothing
@@ -70,7 +72,7 @@ class TrackSettings(eqx.Module):
     outlier_sigma: float = 0.0
     max_sigma_ratio: float = 0.0
     bin_weights: str = "equal"
-    bin_statistic: str = "mean"
+    bin_statistic: str = "linear"
     max_chi2: float = 0.0
     robust_depth: bool = False
     median_test: float = 2.0
