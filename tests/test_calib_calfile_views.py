@@ -1,4 +1,5 @@
-"""The calibration file's view keys: the target views' kernel and the lit microimage radius."""
+"""The calibration file's view keys: the target views' kernel, the lit microimage radius and
+the measured positions of the other kernel's views (``views/uv/KERNEL``)."""
 
 from __future__ import annotations
 
@@ -33,6 +34,24 @@ def test_view_keys_round_trip_and_old_files_read_as_bilinear(tmp_path):
     np.savez(tmp_path / "old.npz", **old)  # a file from before the keys existed
     cal = load_calibration(tmp_path / "old.npz")
     assert cal.view_kernel == "bilinear" and cal.aperture_radius_px is None
+    assert not cal.view_positions  # old files: none measured (the surface models them)
+
+
+def test_measured_view_positions_round_trip_and_place_the_surface_views(tmp_path):
+    from lffsi_jax.calib import view_grid
+    from lffsi_jax.structure import bundle_uv
+
+    views = np.asarray(load_calibration(_save(tmp_path / "v.npz")).report["views"])
+    pos = views * 0.97
+    pos[np.all(views == 0, axis=1)] = 0.0
+    cal = load_calibration(_save(tmp_path / "a.npz", view_positions={"gaussian": pos}))
+    np.testing.assert_array_equal(cal.view_positions["gaussian"], pos)
+    uv = view_grid(3)  # all among the file's views
+    got = bundle_uv(cal, uv, "gaussian")
+    want = pos[[int(np.argmin(np.abs(views - q).sum(1))) for q in uv]]
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert np.abs(got - uv).max() > 0.05  # not the nominal positions
+    np.testing.assert_array_equal(bundle_uv(cal, uv, "bilinear"), uv)  # the file's own kernel
 
 
 @pytest.mark.parametrize(
@@ -40,11 +59,13 @@ def test_view_keys_round_trip_and_old_files_read_as_bilinear(tmp_path):
     [
         ("views/kernel", "box", "views/kernel"),
         ("views/aperture_radius_px", -1.0, "aperture_radius_px"),
+        ("views/uv/gaussian", np.zeros((3, 2)), "views/uv/gaussian"),
+        ("views/uv/box", None, "views/uv/box"),
     ],
 )
 def test_bad_view_keys_name_the_file_and_key(tmp_path, key, value, match):
     z = dict(np.load(_save(tmp_path / "a.npz", aperture_radius_px=5.0)))
-    z[key] = np.array(value)
+    z[key] = z["report/views"] if value is None else np.array(value)
     np.savez(tmp_path / "bad.npz", **z)
     with pytest.raises(ValueError, match=f"bad.npz.*{match}"):
         load_calibration(tmp_path / "bad.npz")

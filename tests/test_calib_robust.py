@@ -32,6 +32,7 @@ from lffsi_jax import synth
 from lffsi_jax.calib import CalibrationError, Target, calibrate, dlfc_map
 from lffsi_jax.cli import main as cli
 from lffsi_jax.io.camera_file import save_camera
+from lffsi_jax.lightfield import footprint_uv
 
 CROPS, PITCH, DIAM = {"rectangular": (30, 24), "hexagonal": (30, 28)}, 0.75, 0.4
 DEPTHS = (-10.0, -5.0, 0.0, 5.0, 10.0)
@@ -135,6 +136,26 @@ def _check(res, cam, min_points: int):
     assert res.report.depths.tolist() == list(DEPTHS) and np.all(
         res.report.points_per_depth >= min_points
     )
+    _check_view_positions(res)
+
+
+def _check_view_positions(res):
+    """Where the Gaussian views look from, measured on the dots (``_view_positions``), against
+    the independent footprint model of the white's disk (``lightfield.footprint_uv``): the
+    outer views' radial shrink agrees to 1 % of their radius; both are ≥ 2 % (so nominal
+    positions, the trivial answer, fail)."""
+    views = np.asarray(res.report.views)
+    pos = dict(res.view_positions)["gaussian"]
+    assert np.isfinite(pos).all(axis=1).mean() > 0.9
+    r = np.hypot(*views.T)
+    outer = (r > 0.85 * r.max()) & np.isfinite(pos).all(axis=1)
+    model = np.asarray(footprint_uv(views, "gaussian", res.aperture_radius_px, res.grid))
+    shrink = {
+        k: 1 - np.hypot(*p[outer].T) / r[outer] for k, p in (("measured", pos), ("model", model))
+    }
+    print({k: np.round(v, 4).tolist() for k, v in shrink.items()})
+    assert np.abs(shrink["measured"] - shrink["model"]).max() < 0.01
+    assert shrink["model"].min() > 0.02 and shrink["measured"].min() > 0.02
 
 
 @pytest.mark.parametrize(

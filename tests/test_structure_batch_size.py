@@ -56,7 +56,9 @@ def test_disparities_independent_of_batch_size(pair, batch):
         np.testing.assert_allclose(
             np.asarray(getattr(part, name)),
             np.asarray(getattr(full, name)),
-            rtol=2e-6,
+            # the SNR divides by a second peak ~1/150 of the first: its ulps grow as much
+            # (7e-6 relative measured on a loaded machine)
+            rtol=2e-5 if name == "snr" else 2e-6,
             atol=1e-6,
             err_msg=name,
         )

@@ -9,8 +9,10 @@ files written before it existed); ``report/depths`` (mm), ``report/rms_per_depth
 ``views/kernel`` (the view-sampling kernel the target views were decoded with,
 ``lightfield.KERNELS``; "bilinear" in files written before it existed),
 ``views/aperture_radius_px`` (radius of the lit microimage disk in the white image, px; absent
-in older files); ``camera_toml`` (text); ``provenance/software``, ``provenance/created``
-(ISO 8601 UTC), ``provenance/inputs`` (JSON: file name → SHA-256).
+in older files), ``views/uv/KERNEL`` (report/views' shape: where the views decoded with that
+other kernel look from in the DLFC's (u, v), px, NaN where not measured; absent in older
+files: the surface stage then models it); ``camera_toml`` (text); ``provenance/software``,
+``provenance/created`` (ISO 8601 UTC), ``provenance/inputs`` (JSON: file name → SHA-256).
 Written atomically; no pickles.
 """
 
@@ -36,8 +38,10 @@ FORMAT = "lffsi_jax.calibration/1"
 
 class Calibration(NamedTuple):
     """A loaded calibration: grid (``LensletGrid``), DLFC model, fit summary, camera TOML text,
-    provenance, the kernel its target views were sampled with (``lightfield.KERNELS``) and the
-    radius of the lit microimage disk (px; None: not measured, files before it existed)."""
+    provenance, the kernel its target views were sampled with (``lightfield.KERNELS``), the
+    radius of the lit microimage disk (px; None: not measured, files before it existed) and
+    ``view_positions``: kernel → (k, 2) where that kernel's views of ``report["views"]`` look
+    from in the DLFC's (u, v), px (NaN: not measured; None or missing kernel: not measured)."""
 
     grid: object
     dlfc: DLFC
@@ -46,6 +50,7 @@ class Calibration(NamedTuple):
     provenance: dict
     view_kernel: str = "bilinear"
     aperture_radius_px: float | None = None
+    view_positions: dict | None = None
 
 
 def sha256(path: str | Path) -> str:
@@ -66,10 +71,12 @@ def save_calibration(
     inputs: dict[str, str | Path],
     view_kernel: str = "bilinear",
     aperture_radius_px: FloatLike | None = None,
+    view_positions: dict | None = None,
 ) -> Path:
     """Write the calibration file atomically; ``inputs`` maps a role/name to a file to checksum;
     ``view_kernel``: how the target views were sampled; ``aperture_radius_px``: the lit
-    microimage disk's radius (``lightfield.aperture_radius``)."""
+    microimage disk's radius (``lightfield.aperture_radius``); ``view_positions``: kernel →
+    (k, 2) measured view positions (``CalibrationResult.view_positions``)."""
     from lffsi_jax._version import __version__
     from lffsi_jax.lightfield import grid_to_arrays
 
@@ -89,6 +96,10 @@ def save_calibration(
             if aperture_radius_px is None
             else {"views/aperture_radius_px": np.array(float(aperture_radius_px))}
         ),
+        **{
+            f"views/uv/{k}": np.asarray(v, np.float64)
+            for k, v in dict(view_positions or {}).items()
+        },
         "camera_toml": np.array(camera_toml),
         "provenance/software": np.array(f"lffsi_jax {__version__}"),
         "provenance/created": np.array(
@@ -190,4 +201,15 @@ def _read(z, path: Path) -> Calibration:
             raise ValueError(
                 f"{path}: views/aperture_radius_px = {radius} is not a positive radius"
             )
-        return Calibration(grid, dlfc, report, str(z["camera_toml"]), prov, kernel, radius)
+        positions = {}
+        for k in (f for f in z.files if f.startswith("views/uv/")):
+            name, pos = k.split("/", 2)[2], z[k]
+            if name not in KERNELS or pos.shape != np.shape(report.get("views", ())):
+                raise ValueError(
+                    f"{path}: {k} must be a kernel of {tuple(KERNELS)} with one (u, v) per "
+                    f"report/views row, got shape {pos.shape}; rerun `lffsi calibrate`"
+                )
+            positions[name] = pos
+        return Calibration(
+            grid, dlfc, report, str(z["camera_toml"]), prov, kernel, radius, positions
+        )

@@ -28,6 +28,7 @@ from lffsi_jax.calib._pipeline import (
 )
 from lffsi_jax.calib._result import CalibrationError, CalibrationResult, DepthReport
 from lffsi_jax.calib._target import Target
+from lffsi_jax.calib._view_positions import fit_view_positions
 from lffsi_jax.lightfield import KERNELS, aperture_radius, fit_grid, perspective_views
 from lffsi_jax.optics import Camera
 
@@ -50,6 +51,7 @@ def calibrate(
     min_dots: int = 5,
     view_kernel: str = "bilinear",
     centres: str = "auto",
+    view_positions: bool = True,
 ) -> CalibrationResult:
     """Fit the lenslet grid to ``white`` and the DLFC polynomial to the dot-target images.
 
@@ -69,6 +71,10 @@ def calibrate(
             the dot centroids' noise, which is the reprojection RMS, drops by 30 % (hexagonal
             0.052 → 0.037); on 10.5 px microimages its taper reaches the views and nothing is
             gained (RESULTS.md, "Calibration RMS decomposed").
+
+    ``view_positions``: also decode the target with the other kernels and measure where their
+    views look from in the DLFC's (u, v) (``_view_positions``; what the surface stage places
+    its Gaussian views by); False: the surface stage models it (``lightfield.footprint_uv``).
 
     ``centres``: the microimage centres decoded with, ``"lattice"`` (the lattice model's),
     ``"per lens"`` (each lens's own) or ``"auto"``: per lens where the measured centres leave
@@ -148,7 +154,10 @@ def calibrate(
         raise first_error
     tried = tuple((r.centres, float(r.report.rms)) for r in fits)
     best = min(fits, key=lambda r: r.report.rms)._replace(tried=tried)
-    return select_order(best, target, z_order) if auto else best
+    best = select_order(best, target, z_order) if auto else best
+    if not view_positions:
+        return best
+    return _measure_view_positions(best, white, dark, target_images, target, camera, min_dots)
 
 
 def select_order(
@@ -168,9 +177,9 @@ def select_order(
     return result._replace(order_cv=table)
 
 
-def _measure(grid, partial, white, dark, images, target, camera, min_dots, z_order):
-    """Decode every target image on ``grid``, find and index its dots, fit the DLFC."""
-    uv, kernel = partial.uv, partial.view_kernel
+def _correspondences(grid, uv, kernel, white, dark, images, target, camera, min_dots):
+    """Every target image decoded on ``grid`` with ``kernel``, its dots found and indexed:
+    the per-depth reports and all correspondences."""
     geo = view_geometry(camera, grid)
     wv = np.asarray(perspective_views(white, grid, uv, dark=dark)[0])
     lit = wv > _WHITE_FLOOR * wv.mean()
@@ -194,7 +203,30 @@ def _measure(grid, partial, white, dark, images, target, camera, min_dots, z_ord
         dropped = "" if c.xyz.shape[0] else f"no usable view ({first_reason(diag, uv)})"
         depths.append(DepthReport(str(f), float(z), diag, int(c.xyz.shape[0]), dropped))
         corr.append(c)
-    c = Correspondences.concat(corr)
+    return depths, Correspondences.concat(corr)
+
+
+def _measure_view_positions(result, white, dark, images, target, camera, min_dots):
+    """``result`` with ``view_positions``: for each kernel other than its own, where that
+    kernel's views of ``report.views`` look from in the DLFC's (u, v) (``_view_positions``)."""
+    out = []
+    for kernel in KERNELS:
+        if kernel == result.view_kernel:
+            continue
+        _, c = _correspondences(
+            result.grid, result.uv, kernel, white, dark, images, target, camera, min_dots
+        )
+        views = np.asarray(result.report.views)  # the file's report/views: those fitted
+        pos, _ = fit_view_positions(result.dlfc, c, views, aspect=result.report.aspect)
+        out.append((kernel, pos))
+    return result._replace(view_positions=tuple(out))
+
+
+def _measure(grid, partial, white, dark, images, target, camera, min_dots, z_order):
+    """Decode every target image on ``grid``, find and index its dots, fit the DLFC."""
+    depths, c = _correspondences(
+        grid, partial.uv, partial.view_kernel, white, dark, images, target, camera, min_dots
+    )
     result = partial._replace(
         grid=grid,
         correspondences=c,
@@ -208,9 +240,9 @@ def _measure(grid, partial, white, dark, images, target, camera, min_dots, z_ord
     result = result._replace(z_order=z_order)
     need = max(order, z_order) + 1
     if n_used < need and any(d.dropped for d in depths):  # else fit_dlfc says what is missing
-        msg = failure_message(target, depths, uv, n_used, need, order, z_order)
+        msg = failure_message(target, depths, partial.uv, n_used, need, order, z_order)
         raise CalibrationError(msg, result._replace(message=msg))
-    return _fit(result, target, geo.aspect)
+    return _fit(result, target, view_geometry(camera, grid).aspect)
 
 
 def provenance_inputs(white, target: Target, camera, dark=None) -> dict:

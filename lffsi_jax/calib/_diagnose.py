@@ -114,7 +114,14 @@ def result_json(r) -> dict:
             "lens_offset_px": _num(r.lens_offset_px),
             "rms_by_centres": {c: _num(e) for c, e in r.tried},
         },
-        "perspectives": {"radius_px": r.radius, "uv": np.asarray(r.uv).tolist()},
+        "perspectives": {
+            "radius_px": r.radius,
+            "uv": np.asarray(r.uv).tolist(),
+            "kernel": r.view_kernel,
+            "measured_uv": {  # where the other kernels' views look from (report/views order)
+                k: [[_num(a), _num(b)] for a, b in np.asarray(p)] for k, p in r.view_positions
+            },
+        },
         "dlfc": None
         if rep is None
         else {

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
+
 from lffsi_jax._types import NumArray
 from lffsi_jax.calib._diagnose import first_reason, result_json
 from lffsi_jax.calib._dlfc import DLFC, FitReport
@@ -38,7 +40,9 @@ class CalibrationResult(NamedTuple):
         lens"``, the microimage centres decoded with; lens_offset_px: RMS per axis of the
         measured centres about the lattice model (``_centres``); tried: (centres, RMS) of each
         set of centres fitted; order_cv: ((order, held-out RMS), ...) when the order was
-        chosen (``order="auto"``), else ().
+        chosen (``order="auto"``), else (); view_positions: ((kernel, (k, 2) px), ...) where
+        the views of each other kernel look from in the DLFC's (u, v), NaN where not measured
+        (``_view_positions``).
     """
 
     grid: object
@@ -58,6 +62,7 @@ class CalibrationResult(NamedTuple):
     lens_offset_px: float = 0.0
     tried: tuple = ()
     order_cv: tuple = ()
+    view_positions: tuple = ()
 
     def calibration(self, camera_toml: str = "", provenance: dict | None = None):
         """The result as the stages use it: the :class:`Calibration` that ``save_calibration``
@@ -75,6 +80,7 @@ class CalibrationResult(NamedTuple):
             dict(provenance or {}),
             self.view_kernel,
             self.aperture_radius_px,
+            dict(self.view_positions),
         )
 
     def summary(self) -> str:
@@ -115,6 +121,8 @@ class CalibrationResult(NamedTuple):
                 + ", ".join(f"order {o} {e:.4f}" for o, e in self.order_cv)
                 + f"; used {self.order}"
             )
+        for kernel, pos in self.view_positions:
+            lines.append(_positions_line(kernel, np.asarray(r.views), np.asarray(pos)))
         if self.outliers.any():
             lines.append(f"{int(self.outliers.sum())} outlier correspondences left out of the fit")
         return "\n".join(lines)
@@ -122,6 +130,22 @@ class CalibrationResult(NamedTuple):
     def to_json(self) -> dict:
         """The report as JSON-ready data (``CAL.report/report.json``)."""
         return result_json(self)
+
+
+def _positions_line(kernel: str, views: np.ndarray, pos: np.ndarray) -> str:
+    """One summary line: how far inside their nominal (u, v) the outer views of ``kernel``
+    look from (measured on the dots)."""
+    r = np.hypot(views[:, 0], views[:, 1])
+    ok = np.isfinite(pos).all(axis=1)
+    outer = ok & (r > 0.85 * r.max(initial=0.0))
+    if not outer.any():
+        return f"{kernel} views: where they look from was not measured (too few dots)"
+    ratio = np.hypot(pos[outer, 0], pos[outer, 1]) / r[outer]
+    return (
+        f"{kernel} views look from {100 * ratio.mean():.1f} % of their nominal (u, v) at "
+        f"|uv| ≥ {0.85 * r.max():.1f} px (measured on the dots, {int(ok.sum())} of "
+        f"{len(views)} views; the surface stage places its {kernel} views there)"
+    )
 
 
 class CalibrationError(ValueError):

@@ -68,6 +68,7 @@ def calibrate_files(
         inputs=provenance_inputs(white, tgt, camera, dark),
         view_kernel=result.view_kernel,
         aperture_radius_px=result.aperture_radius_px,
+        view_positions=dict(result.view_positions),
     )
     calibration_report(result, white_img, folder)
     return result
