@@ -28,7 +28,10 @@ Methods ending in ``-field`` / ``-affine`` set the final pass's predictor
 cameras since RESULTS.md "Rect 0° plates"), e.g. ``--methods plain,plain-field`` compares both
 on the same plates; ``-nobox`` correlates the whole views, also the pixels off the sensor
 (``BundleConfig.view_box``, what ``surface`` did before it; RESULTS.md, "Hexagonal 0° plates").
-``--tilts``: a subset (the plates' noise draws then differ from the full run's).
+``-measured`` / ``-model``: where the Gaussian views look from, the calibration's dots or the
+footprint model (``surface_settings(view_positions=)``; default: measured on rectangular
+cameras, the model on hexagonal ones). ``--tilts``: a subset (the plates' noise draws then
+differ from the full run's).
 """
 
 from __future__ import annotations
@@ -161,6 +164,7 @@ def errors(
         snr_exclusion=4,
         sweep=sweep,
         final_predictor=next((p for p in ("field", "affine") if method.endswith("-" + p)), None),
+        view_positions=next((p for p in ("measured", "model") if method.endswith("-" + p)), None),
         view_box=((0, views.shape[1]), (0, views.shape[2])) if method.endswith("-nobox") else None,
     )
     pc = reconstruct(views, st.bundle_uv, cal.dlfc, key, st.bundle)

@@ -47,11 +47,16 @@ def test_measured_view_positions_round_trip_and_place_the_surface_views(tmp_path
     cal = load_calibration(_save(tmp_path / "a.npz", view_positions={"gaussian": pos}))
     np.testing.assert_array_equal(cal.view_positions["gaussian"], pos)
     uv = view_grid(3)  # all among the file's views
-    got = bundle_uv(cal, uv, "gaussian")
+    got = bundle_uv(cal, uv, "gaussian", "measured")
     want = pos[[int(np.argmin(np.abs(views - q).sum(1))) for q in uv]]
     np.testing.assert_allclose(got, want, rtol=1e-6)
     assert np.abs(got - uv).max() > 0.05  # not the nominal positions
     np.testing.assert_array_equal(bundle_uv(cal, uv, "bilinear"), uv)  # the file's own kernel
+    # this grid is hexagonal: by default the footprint model places the views (_frames)
+    model = bundle_uv(cal, uv, "gaussian")
+    assert np.abs(model - got).max() > 1e-3 and np.abs(model - uv).max() > 1e-3
+    with pytest.raises(ValueError, match="view positions"):
+        bundle_uv(cal, uv, "gaussian", "guess")
 
 
 @pytest.mark.parametrize(

@@ -30,27 +30,31 @@ _OUTLIER = (4.0, 0.1)  # left out: residual > max(factor × median, floor lensle
 
 @partial(jax.jit, static_argnames="iterations")
 def _gauss_newton(dlfc, xyz, st, view, weight, uv0, aspect, iterations: int = _ITERATIONS):
-    """(K, 2) positions minimising Σ weight · |(Δs, aspect · Δt)|² per view, and the (n,)
-    residual lengths (lenslet pitches) at them."""
+    """Per view (u, v) and a constant image offset (Δs, Δt) minimising
+    Σ weight · |(DLFC(x, u, v) + offset − st) ⊙ (1, aspect)|²: (K, 2) positions, (K, 2)
+    offsets (lenslets), the (n,) residual lengths (pitches)."""
     k = uv0.shape[0]
     scale = jnp.stack([jnp.ones_like(aspect), aspect])
 
-    def residuals(uv):
-        r = jax.vmap(lambda p, u, s: (dlfc(p, u) - s) * scale)(xyz, uv[view], st)
-        jac = jax.vmap(jax.jacfwd(lambda u, p: dlfc(p, u) * scale))(uv[view], xyz)
-        return r, jac
+    def residuals(par):
+        uv, off = par[:, :2], par[:, 2:]
+        r = jax.vmap(lambda p, u, o, s: (dlfc(p, u) + o - s) * scale)(xyz, uv[view], off[view], st)
+        j_uv = jax.vmap(jax.jacfwd(lambda u, p: dlfc(p, u) * scale))(uv[view], xyz)
+        j_off = jnp.broadcast_to(jnp.diag(scale), j_uv.shape)
+        return r, jnp.concatenate([j_uv, j_off], axis=-1)  # (n, 2), (n, 2, 4)
 
-    def step(_, uv):
-        r, jac = residuals(uv)
+    def step(_, par):
+        r, jac = residuals(par)
         jtj = jnp.einsum("nij,nik,n->njk", jac, jac, weight)
         jtr = jnp.einsum("nij,ni,n->nj", jac, r, weight)
-        a = jax.ops.segment_sum(jtj, view, k) + 1e-9 * jnp.eye(2)[None]
+        a = jax.ops.segment_sum(jtj, view, k) + 1e-9 * jnp.eye(4)[None]
         b = jax.ops.segment_sum(jtr, view, k)
-        return uv - jnp.linalg.solve(a, b[..., None])[..., 0]
+        return par - jnp.linalg.solve(a, b[..., None])[..., 0]
 
-    uv = jax.lax.fori_loop(0, iterations, step, uv0)
-    r, _ = residuals(uv)
-    return uv, jnp.linalg.norm(r, axis=-1)
+    par0 = jnp.concatenate([uv0, jnp.zeros_like(uv0)], axis=-1)
+    par = jax.lax.fori_loop(0, iterations, step, par0)
+    r, _ = residuals(par)
+    return par[:, :2], par[:, 2:], jnp.linalg.norm(r, axis=-1)
 
 
 def fit_view_positions(
@@ -83,7 +87,7 @@ def fit_view_positions(
     )
     weight = np.ones(len(view), np.float32)
     for _ in range(2):  # the second pass without the first's gross outliers
-        pos, err = _gauss_newton(
+        pos, _, err = _gauss_newton(
             dlfc, *args, jnp.asarray(weight, dtype), jnp.asarray(uv, dtype), jnp.asarray(aspect)
         )
         err = np.asarray(err)

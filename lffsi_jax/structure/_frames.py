@@ -78,12 +78,27 @@ class SurfaceSettings(eqx.Module):
         return view_grid(self.uv_radius)
 
 
-def bundle_uv(calibration: Calibration, uv: NumArray, kernel: str) -> np.ndarray:
+VIEW_POSITIONS = ("measured", "model")
+
+
+def default_view_positions(kind: str) -> str:
+    """Where :func:`bundle_uv` takes the views' positions from by default: ``"measured"`` on
+    rectangular lattices, ``"model"`` on hexagonal ones. Fig. 4 decides (RESULTS.md, "Fig. 4
+    drift"): on the 96×64 Table-1 crop the measured positions take the 0° plates from 0.130 to
+    0.095 microlenses and the depth-scale error from +0.08 % to −0.01 %; on the 11.5 px
+    hexagonal crop they give −0.24 … −0.30 % where the model gives −0.09 … +0.08 %."""
+    return "model" if kind == "hexagonal" else "measured"
+
+
+def bundle_uv(
+    calibration: Calibration, uv: NumArray, kernel: str, source: str | None = None
+) -> np.ndarray:
     """(K, 2) positions (px) of views sampled at ``uv`` by ``kernel``, in the DLFC's (u, v).
 
     A view looks from the light centroid of its footprint, which near the microimage edge lies
     inside ``uv``, the more the wider the kernel; the DLFC's (u, v) are those of the
-    calibration's views (``calibration.view_kernel``). Where the calibration measured where
+    calibration's views (``calibration.view_kernel``). ``source`` ``"measured"`` (None: the
+    lattice's :func:`default_view_positions`): where the calibration measured where
     ``kernel``'s views look from (``calibration.view_positions``, from its own dots) and holds
     every view of ``uv``, those positions. Else modelled (``lightfield.footprint_uv``): each
     view's (u, v) scaled per axis by its centroid over the centroid the calibration's kernel
@@ -94,7 +109,10 @@ def bundle_uv(calibration: Calibration, uv: NumArray, kernel: str) -> np.ndarray
     radius = calibration.aperture_radius_px or 0.5 * float(calibration.grid.pitch_px)
     if kernel == calibration.view_kernel:
         return uv
-    measured = _measured_uv(calibration, uv, kernel)
+    source = default_view_positions(calibration.grid.kind) if source is None else source
+    if source not in VIEW_POSITIONS:
+        raise ValueError(f"view positions must be one of {VIEW_POSITIONS}, got {source!r}")
+    measured = _measured_uv(calibration, uv, kernel) if source == "measured" else None
     if measured is not None:
         return measured
     ours = np.asarray(footprint_uv(uv, kernel, radius, calibration.grid))
@@ -167,6 +185,7 @@ def surface_settings(
     view_kernel: str = "gaussian",
     z_range_mm=None,
     max_sigma_z_mm: FloatLike = 1.0,
+    view_positions: str | None = None,
     **bundle,
 ) -> SurfaceSettings:
     """:class:`SurfaceSettings` with the defaults that follow from the calibration.
@@ -181,6 +200,8 @@ def surface_settings(
         all of them, as on a grid whose lenslets all sit inside the sensor). ``sweep=True``
         starts the first pass from the slope sweep over all views (off by default: RESULTS.md,
         "Far plates").
+    view_positions: where the views look from, ``"measured"`` (the calibration's dots) or
+        ``"model"`` (their footprint); None: :func:`default_view_positions` (:func:`bundle_uv`).
     """
     bundle = {k: v for k, v in bundle.items() if v is not None}
     unknown = set(bundle) - set(BundleConfig.__dataclass_fields__)
@@ -207,7 +228,7 @@ def surface_settings(
         view_kernel,
         None if z_range_mm is None else tuple(map(float, z_range_mm)),
         float(max_sigma_z_mm),
-        bundle_uv(calibration, view_grid(uv_radius), view_kernel),
+        bundle_uv(calibration, view_grid(uv_radius), view_kernel, view_positions),
     )
 
 
