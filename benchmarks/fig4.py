@@ -30,8 +30,9 @@ on the same plates; ``-nobox`` correlates the whole views, also the pixels off t
 (``BundleConfig.view_box``, what ``surface`` did before it; RESULTS.md, "Hexagonal 0° plates").
 ``-measured`` / ``-model``: where the Gaussian views look from, the calibration's dots or the
 footprint model (``surface_settings(view_positions=)``; default: measured on rectangular
-cameras, the model on hexagonal ones). ``--tilts``: a subset (the plates' noise draws then
-differ from the full run's).
+cameras, the model on hexagonal ones). ``--calibration-kernel gaussian``: the target decoded
+with the surface's kernel (no view correction needed). ``--tilts``: a subset (the plates'
+noise draws then differ from the full run's).
 """
 
 from __future__ import annotations
@@ -62,8 +63,10 @@ def calibrated_dataset(
     depths=(-20.0, -10.0, 0.0, 10.0, 20.0),
     order=3,
     pixels_per_lenslet=None,
+    view_kernel="bilinear",
 ):
-    """A synthetic data set (white, dark, dot targets at −20 … 20 mm) and its calibration."""
+    """A synthetic data set (white, dark, dot targets at −20 … 20 mm) and its calibration
+    (target views decoded with ``view_kernel``)."""
     from lffsi_jax.cli.main import main
     from lffsi_jax.synth._config import SynthConfig
     from lffsi_jax.synth._dataset import write_dataset
@@ -108,6 +111,8 @@ def calibrated_dataset(
                 str(out / "cal.npz"),
                 "--order",
                 str(order),
+                "--view-kernel",
+                view_kernel,
             ]
         )
         == 0
@@ -200,6 +205,12 @@ def main(argv=None):
         "--keep", default=None, metavar="DIR", help="keep data set, calibration and views in DIR"
     )
     ap.add_argument("--tilts", default="0,15,30,45", help="plate tilts, degrees")
+    ap.add_argument(
+        "--calibration-kernel",
+        choices=("bilinear", "gaussian"),
+        default="bilinear",
+        help="lffsi calibrate --view-kernel (default bilinear, its default)",
+    )
     args = ap.parse_args(argv)
     from lffsi_jax.calib import load_calibration, view_grid
     from lffsi_jax.io.camera_file import load_camera
@@ -228,6 +239,7 @@ def main(argv=None):
             preset="phantom_veo4k" if hexagonal else "imperx_b6620",
             magnification=-0.5 if hexagonal else None,
             pixels_per_lenslet=args.pixels_per_lenslet,
+            view_kernel=args.calibration_kernel,
         )
         cam, cal = load_camera(ds / "camera.toml"), load_calibration(ds / "cal.npz")
         print(
