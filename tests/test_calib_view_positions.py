@@ -97,3 +97,23 @@ def test_any_offset_of_every_view_is_measured(dlfc, shift, seed):
     true[0] = 0.0
     pos, _ = fit_view_positions(dlfc, _dots(dlfc, true, rng, noise=0.002, bad=0.0), UV)
     assert np.abs(pos - true).max() < 0.005  # 5σ of this noise
+
+
+def test_a_failed_measurement_is_not_a_failed_calibration(dlfc, monkeypatch):
+    """When the other kernel's views cannot be measured the calibration keeps NaN positions
+    (the surface stage then models them), it does not fail."""
+    from lffsi_jax.calib import _calibrate
+    from lffsi_jax.calib._dlfc import FitReport
+
+    def broken(*args, **kw):
+        raise ValueError("no dots")
+
+    monkeypatch.setattr(_calibrate, "_correspondences", broken)
+    report = FitReport(0.0, 0.0, 1.0, DEPTHS, DEPTHS, DEPTHS, UV, UV[:, 0], UV, 1.0)
+    empty = Correspondences(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
+    result = _calibrate.CalibrationResult(
+        None, dlfc, report, empty, np.zeros(0, bool), UV, 3.0, 3, 4, ()
+    )
+    out = _calibrate._measure_view_positions(result, None, None, [], None, None, 5)
+    ((kernel, pos),) = out.view_positions
+    assert kernel == "gaussian" and pos.shape == UV.shape and np.isnan(pos).all()

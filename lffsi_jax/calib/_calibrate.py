@@ -213,11 +213,14 @@ def _measure_view_positions(result, white, dark, images, target, camera, min_dot
     for kernel in KERNELS:
         if kernel == result.view_kernel:
             continue
-        _, c = _correspondences(
-            result.grid, result.uv, kernel, white, dark, images, target, camera, min_dots
-        )
         views = np.asarray(result.report.views)  # the file's report/views: those fitted
-        pos, _ = fit_view_positions(result.dlfc, c, views, aspect=result.report.aspect)
+        try:
+            _, c = _correspondences(
+                result.grid, result.uv, kernel, white, dark, images, target, camera, min_dots
+            )
+            pos, _ = fit_view_positions(result.dlfc, c, views, aspect=result.report.aspect)
+        except ValueError:  # not measurable: the surface stage models it (bundle_uv)
+            pos = np.full(views.shape, np.nan)
         out.append((kernel, pos))
     return result._replace(view_positions=tuple(out))
 
