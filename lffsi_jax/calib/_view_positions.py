@@ -4,11 +4,12 @@ The DLFC's (u, v) are those of the views the target was decoded with (``view_ker
 kernel's views (the Gaussian's, which the surface stage samples) look from elsewhere: near the
 microimage edge their taps are tapered and their light centroid moves inwards. The footprint
 model (``lightfield.footprint_uv``) predicts that from an ideal disk; on the Table-1 camera it
-shrinks the outer views 4× more than the dots say (RESULTS.md, "Fig. 4 drift"), which read as
-a depth-scale error of the plates. Here the same target images are decoded with the other
-kernel, their dots found and indexed as for the fit, and each view's (u, v) is the position at
-which the fitted DLFC reproduces them best: a 2-parameter Gauss-Newton fit per view, every
-view at once (``jax.ops.segment_sum`` of the normal equations), robust to misindexed dots.
+puts the |uv| = 5 px views at 4.904 px where the dots say 4.919 (RESULTS.md, "Fig. 4 drift
+found"), and that 0.3 % of baseline read as a +0.08 % depth-scale error of the plates. Here the
+same target images are decoded with the other kernel, their dots found and indexed as for the
+fit, and each view's (u, v) is where the fitted DLFC reproduces them best, with a constant image
+offset per view beside it: a 4-parameter Gauss-Newton fit per view, every view at once
+(``jax.ops.segment_sum`` of the normal equations), robust to misindexed dots.
 """
 
 from __future__ import annotations
