@@ -30,9 +30,11 @@ on the same plates; ``-nobox`` correlates the whole views, also the pixels off t
 (``BundleConfig.view_box``, what ``surface`` did before it; RESULTS.md, "Hexagonal 0° plates").
 ``-measured`` / ``-model``: where the Gaussian views look from, the calibration's dots or the
 footprint model (``surface_settings(view_positions=)``; default: measured on rectangular
-cameras, the model on hexagonal ones). ``--calibration-kernel gaussian``: the target decoded
-with the surface's kernel (no view correction needed). ``--tilts``: a subset (the plates'
-noise draws then differ from the full run's).
+cameras, the model on hexagonal ones). ``--white``: the plate views flat-fielded by the data set's
+white, as ``lffsi surface --white`` and ``lffsi run`` decode them (and as the calibration decodes
+its target). ``--calibration-kernel gaussian``: the target decoded with the surface's kernel (no
+view correction needed). ``--tilts``: a subset (the plates' noise draws then differ from the full
+run's).
 """
 
 from __future__ import annotations
@@ -121,7 +123,19 @@ def calibrated_dataset(
 
 
 def plate_views(
-    cam, grid, uv, z0, tilt, key, rng, *, spp=32, seed=11, counts=2000.0, kernel="gaussian"
+    cam,
+    grid,
+    uv,
+    z0,
+    tilt,
+    key,
+    rng,
+    *,
+    spp=32,
+    seed=11,
+    counts=2000.0,
+    kernel="gaussian",
+    white=None,
 ):
     from lffsi_jax.lightfield import perspective_views
     from lffsi_jax.optics import render_surface
@@ -136,7 +150,7 @@ def plate_views(
     raw = rng.poisson(np.asarray(img)).astype(np.float32) + rng.normal(0, 2.0, img.shape).astype(
         np.float32
     )
-    return perspective_views(raw, grid, uv, kernel=kernel)[0]
+    return perspective_views(raw, grid, uv, kernel=kernel, white=white)[0]
 
 
 def errors(
@@ -206,6 +220,11 @@ def main(argv=None):
     )
     ap.add_argument("--tilts", default="0,15,30,45", help="plate tilts, degrees")
     ap.add_argument(
+        "--white",
+        action="store_true",
+        help="flat-field the plate views with the data set's white (as lffsi surface --white)",
+    )
+    ap.add_argument(
         "--calibration-kernel",
         choices=("bilinear", "gaussian"),
         default="bilinear",
@@ -242,6 +261,11 @@ def main(argv=None):
             view_kernel=args.calibration_kernel,
         )
         cam, cal = load_camera(ds / "camera.toml"), load_calibration(ds / "cal.npz")
+        white = None
+        if args.white:
+            from lffsi_jax.io.tiff import read_tiff
+
+            white = read_tiff(ds / "white.tif").astype(np.float32) - read_tiff(ds / "dark.tif")
         print(
             f"calibration ({crop[0]}×{crop[1]} lenslets): {time.perf_counter() - t0:.0f} s, "
             f"reprojection RMS {float(cal.report['rms']):.4f} lenslets"
@@ -271,6 +295,7 @@ def main(argv=None):
                 jax.random.key(1000 * round(tilt / 15) + di),
                 rng,
                 kernel=args.kernel,
+                white=white,
             )
             if keep is not None:
                 np.save(keep / "views" / f"t{tilt:02.0f}_z{z0:+03.0f}.npy", np.asarray(vw))
