@@ -1,7 +1,7 @@
 """Linear Eulerian bins (``bin_tracks(statistic="linear")``, ``_bin_linear.py``): exact on a
 linear field where the mean is biased, Galilean and translation invariance (hypothesis), the
-fallback to the bin's own mean, weights and the propagated 1σ against Monte Carlo, the
-settings, the CLI flag and ``tracks.nc``."""
+fallback to the support's tricube-weighted mean (degree 0) and its 1σ, weights and the
+propagated 1σ against Monte Carlo, the settings, the CLI flag and ``tracks.nc``."""
 
 from __future__ import annotations
 
@@ -84,7 +84,16 @@ def _one_bin_grid():
     return (np.arange(5.0), np.array([0.0]), np.array([0.0]))  # cells 1 mm; bin 0: x ∈ ±0.5
 
 
-def test_thin_supports_fall_back_to_the_bins_own_mean(rng):
+def _kernel_mean(mid, vel, var, centre, cells=1.0):
+    """Reference degree-0 LOESS at ``centre``: the tricube-weighted mean of the points (and its
+    1σ from their variances) out to 1.1 × the 12th-nearest distance, clipped to 1.5–2 cells."""
+    d = np.linalg.norm((mid - centre) / cells, axis=1)
+    radius = np.clip(1.1 * np.sort(d)[min(12, len(d)) - 1], 1.5, 2.0)
+    k = (1.0 - np.minimum(d / radius, 1.0) ** 3) ** 3
+    return (k @ vel) / k.sum(), np.sqrt(k**2 @ var) / k.sum()
+
+
+def test_thin_supports_fall_back_to_the_supports_weighted_mean(rng):
     grid = _one_bin_grid()
     cases = {
         "too few points": rng.uniform([-0.4, -0.4, -0.4], [0.4, 0.4, 0.4], (4, 3)),
@@ -93,11 +102,25 @@ def test_thin_supports_fall_back_to_the_bins_own_mean(rng):
     }
     for name, mid in cases.items():
         vel = V0 + mid @ G.T
-        lin = bin_tracks(_pairs(mid, vel), grid, statistic="linear")
-        mean = bin_tracks(_pairs(mid, vel), grid)
-        assert lin.count[0, 0, 0, 0] == len(mid) and lin.support[0, 0, 0, 0] == 0, name
-        np.testing.assert_allclose(lin.velocity, mean.velocity, atol=1e-15, err_msg=name)
-        assert np.abs(lin.velocity[0, 0, 0, 0] - V0).max() > 1e-3, name  # the biased mean
+        sig = rng.uniform(0.01, 0.03, mid.shape)  # mm, each frame: var(velocity) = 2 σ²
+        lin = bin_tracks(_pairs(mid, vel, sig), grid, statistic="linear")
+        own = (mid[:, 0] < 0.5).sum()
+        assert lin.count[0, 0, 0, 0] == own and lin.support[0, 0, 0, 0] == 0, name
+        want, want_sig = _kernel_mean(mid, vel, 2 * sig**2, np.zeros(3))
+        np.testing.assert_allclose(lin.velocity[0, 0, 0, 0], want, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(lin.sigma[0, 0, 0, 0], want_sig, rtol=1e-9, err_msg=name)
+        assert np.abs(lin.velocity[0, 0, 0, 0] - V0).max() > 1e-3, name  # still biased
+    # one point in bin 2 (x ∈ 1.5…2.5), off its centre, and a neighbour in bin 1 on the other
+    # side: the support's mean halves the bin's own point's gradient bias
+    mid = np.array([[2.3, 0.0, 0.0], [1.45, 0.05, 0.0]])
+    lin = bin_tracks(_pairs(mid, V0 + mid @ G.T), grid, statistic="linear")
+    own = bin_tracks(_pairs(mid, V0 + mid @ G.T), grid)
+    truth = V0 + np.array([2.0, 0.0, 0.0]) @ G.T
+    np.testing.assert_allclose(
+        lin.velocity[0, 0, 0, 2], _kernel_mean(mid, V0 + mid @ G.T, 0 * mid, [2.0, 0, 0])[0]
+    )
+    bias, own_bias = (np.abs(b.velocity[0, 0, 0, 2] - truth).max() for b in (lin, own))
+    assert own_bias > 0.02 and bias < 0.5 * own_bias
     # the same number of points spread around the centre is fitted, exactly
     mid = rng.uniform([-0.45] * 3, [0.45] * 3, (10, 3))
     lin = bin_tracks(_pairs(mid, V0 + mid @ G.T), grid, statistic="linear")

@@ -25,7 +25,7 @@ from lffsi_jax.track import TrackBins, Tracks
 
 _SIGMA_POS = {"units": "mm", "long_name": "1σ of the position (the particle fit's)"}
 _SIGMA_BIN = {"units": "mm/frame", "long_name": "1σ of the bin's value, from the positions' 1σ"}
-_SUPPORT = {"long_name": "track points in the bin's linear fit (0: the bin's own mean)"}
+_SUPPORT = {"long_name": "track points in the bin's linear fit (0: the support's weighted mean)"}
 
 
 def tracks_dataset(tracks: Tracks, bins: TrackBins, *, attrs: dict | None = None):

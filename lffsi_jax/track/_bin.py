@@ -29,8 +29,8 @@ class TrackBins(eqx.Module):
     (n_pairs, nz, ny, nx): the bin's own points; sigma: optional 1σ of each value (the same
     shape as velocity), propagated from the tracks' position uncertainty, mm/frame (None:
     tracks without one, or the median); support: optional (the linear fit's) points in each
-    bin's fitted support (n_pairs, nz, ny, nx), 0 where the bin fell back to its own mean on
-    some component (None: another statistic)."""
+    bin's fitted support (n_pairs, nz, ny, nx), 0 where the fit fell back to the support's
+    weighted mean on some component (None: another statistic)."""
 
     x: NumArray
     y: NumArray
@@ -107,8 +107,8 @@ def bin_tracks(
             three or more) or ``"linear"``: the weighted least-squares fit ``a + G·(x − c)``
             per component of the pair's points around the bin centre ``c`` (tricube weights
             out to its 12 nearest points, 1.5–2 cells, × ``weights``), its value ``a`` at
-            ``c``, in each occupied bin; the bin's own mean where that support is too thin
-            (``_bin_linear.py``).
+            ``c``, in each occupied bin; the same support's weighted mean where it is too
+            thin for a gradient (``_bin_linear.py``).
         max_chi2: track-quality gate: tracks whose reduced χ² against their own uncertainty
             (``track_chi2``, rescaled by its median over all tracks) exceeds this are left out;
             0: none (needs ``tracks.sigma``).
@@ -194,7 +194,8 @@ def bin_tracks(
 
 def _linear(pos, vel, w, var, pair, count, mean, mean_sig, shape, axes):
     """The ``"linear"`` statistic at the occupied bins, their own ``mean`` (size, 3) (and its
-    1σ ``mean_sig``) where the fit falls back; also the support count (size,) int32."""
+    1σ ``mean_sig``) where not even the support's weighted mean is defined; also the support
+    count (size,) int32."""
     occ = np.flatnonzero(count > 0)
     p, iz, iy, ix = np.unravel_index(occ, shape)
     centres = np.stack([axes[0][ix], axes[1][iy], axes[2][iz]], -1)

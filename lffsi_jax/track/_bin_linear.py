@@ -13,13 +13,18 @@ so that the bins resolve what the PIV vectors beside them resolve (a wider suppo
 PTV bins' w error by averaging more points, at the cost of resolution and of u on the ring's
 curved core; RESULTS.md, "Linear bins" and "The acceptance case").
 
-A bin falls back to the (weighted) mean of its own points, per component, where its support is
-too thin for a gradient: fewer than ``MIN_POINTS`` points, a weighted spread along some direction
-below ``MIN_SPREAD`` cells (points on a plane or a line), or ``c`` farther out of the support's
-cloud than the edge of a uniform spread (the fit's variance inflation at ``c`` over the weighted
-mean's, ``1 + μᵀ Σ⁻¹ μ``, above ``MAX_INFLATION`` = 4; μ the cloud's weighted centroid off ``c``,
-Σ its weighted covariance): there the fit extrapolates. The mean, not NaN, so that a bin is
-reported wherever the mean reports one, by the statistic the fit replaces."""
+A bin falls back to degree 0, per component, where its support is too thin for a gradient:
+fewer than ``MIN_POINTS`` points, a weighted spread along some direction below ``MIN_SPREAD``
+cells (points on a plane or a line), or ``c`` farther out of the support's cloud than the edge of
+a uniform spread (the fit's variance inflation at ``c`` over the weighted mean's,
+``1 + μᵀ Σ⁻¹ μ``, above ``MAX_INFLATION`` = 4; μ the cloud's weighted centroid off ``c``, Σ its
+weighted covariance): there the fit extrapolates. Degree 0 is the same support's tricube-weighted
+mean (LOESS lowering its degree where the design is singular), not the bin's own points alone:
+where tracks are sparse most bins hold one point, whose velocity carries the field's gradient ×
+its offset from ``c``, and the neighbours within the same support average that offset out
+(RESULTS.md, "Depth velocity at 16 frames"). The caller keeps the bin's own mean only where even
+that is undefined (an outer cell stretched to the volume's face can hold points beyond the
+support)"""
 
 from __future__ import annotations
 
@@ -71,9 +76,11 @@ def linear_bins(
             (``neighbours`` 0: ``support``).
 
     Returns:
-        value (k, 3) mm/frame, NaN where the support cannot carry a fit (the caller falls back);
+        value (k, 3) mm/frame: the fit, or the support's weighted mean where the support cannot
+        carry a gradient (NaN where it holds no point);
         sigma (k, 3) mm/frame, its 1σ propagated from ``variance`` (None without it);
-        n (k,) points of positive weight in each bin's support.
+        n (k,) points of positive weight in each bin's support, 0 where some component fell
+        back to degree 0.
     """
     h = np.asarray(spacing, float)
     rows, cols, dist = [np.zeros(0, int)], [np.zeros(0, int)], [np.zeros(0)]
@@ -108,14 +115,19 @@ def linear_bins(
     good = _well_posed(a) & (n >= MIN_POINTS)[:, None]
     a_safe = np.where(good[..., None, None], a, np.eye(q))
     g = np.linalg.solve(a_safe, np.broadcast_to(np.eye(q)[0], (k, 3, q))[..., None])[..., 0]
-    value = np.where(good, np.einsum("kci,kci->kc", g, b), np.nan)  # a = e₀ᵀ A⁻¹ b
+    sw = a[..., 0, 0]  # (k, 3) the support's weight
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(sw > 0, b[..., 0] / sw, np.nan)  # degree 0: the weighted mean
+    value = np.where(good, np.einsum("kci,kci->kc", g, b), mean)  # a = e₀ᵀ A⁻¹ b
     sigma = None
     if variance is not None:
         w2v = (w**2 * variance[j])[:, :, None] * xx[:, None, :]
         bv = (s @ w2v.reshape(r.size, 3 * q * q)).reshape(k, 3, q, q)
         var = np.einsum("kci,kcij,kcj->kc", g, bv, g)  # e₀ᵀ A⁻¹ B A⁻¹ e₀
-        sigma = np.where(good, np.sqrt(np.maximum(var, 0.0)), np.nan)
-    return value, sigma, n
+        with np.errstate(invalid="ignore", divide="ignore"):
+            var = np.where(good, var, bv[..., 0, 0] / sw**2)  # degree 0: Σ w² σ² / (Σ w)²
+        sigma = np.where(np.isfinite(value), np.sqrt(np.maximum(var, 0.0)), np.nan)
+    return value, sigma, np.where(good.all(1), n, 0)
 
 
 def _well_posed(a: np.ndarray) -> np.ndarray:
