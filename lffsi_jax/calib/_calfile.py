@@ -29,8 +29,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from lffsi_jax._types import FloatLike
+from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.calib._dlfc import DLFC, FitReport, exponents
+from lffsi_jax.calib._pipeline import view_rows
 from lffsi_jax.io._atomic import atomic_write
 
 FORMAT = "lffsi_jax.calibration/1"
@@ -51,6 +52,17 @@ class Calibration(NamedTuple):
     view_kernel: str = "bilinear"
     aperture_radius_px: float | None = None
     view_positions: dict | None = None
+
+    def measured_uv(self, kernel: str, uv: NumArray) -> np.ndarray | None:
+        """(n, 2) float32 px: where ``kernel``'s views ``uv`` (n, 2) px look from, as measured
+        (:attr:`view_positions`, in the order of ``uv``); None unless every one was measured."""
+        pos = (self.view_positions or {}).get(kernel)
+        views = np.asarray(self.report.get("views", np.zeros((0, 2))))
+        if pos is None or views.shape != np.shape(pos):
+            return None
+        idx, found = view_rows(uv, views)
+        got = np.asarray(pos)[idx] if found.all() else np.full(np.shape(uv), np.nan)
+        return got.astype(np.float32) if np.isfinite(got).all() else None
 
 
 def sha256(path: str | Path) -> str:

@@ -213,6 +213,18 @@ def depth_correspondences(
     return corr
 
 
+def view_rows(uv: NumArray, views: NumArray) -> tuple[np.ndarray, np.ndarray]:
+    """For each perspective of ``uv`` (n, 2) px, the row of ``views`` (k, 2) px it is (within
+    1e-6 px) and whether it is one of them: (n,) int, (n,) bool."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    views = np.asarray(views, np.float64).reshape(-1, 2)
+    if not (len(uv) and len(views)):
+        return np.zeros(len(uv), int), np.zeros(len(uv), bool)
+    d = np.abs(uv[:, None, :] - views[None]).sum(-1)
+    idx = np.argmin(d, axis=1)
+    return idx, d[np.arange(len(idx)), idx] < 1e-6
+
+
 def group_by_point(
     corr: Correspondences, uv: NumArray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -222,9 +234,8 @@ def group_by_point(
     k views ``uv`` (m, k, 2) lenslets (NaN where unseen) and the mask (m, k).
     """
     pts, pi = np.unique(np.round(corr.xyz, 9), axis=0, return_inverse=True)
-    d = np.abs(np.asarray(corr.uv)[:, None, :] - np.asarray(uv)[None]).sum(-1)
-    vi = np.argmin(d, axis=1)
-    if not np.all(d[np.arange(len(vi)), vi] < 1e-6):
+    vi, found = view_rows(corr.uv, uv)
+    if not found.all():
         raise ValueError("every observation's uv must be one of the given views")
     st = np.full((len(pts), len(uv), 2), np.nan)
     st[pi.reshape(-1), vi] = corr.st

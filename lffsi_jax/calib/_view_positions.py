@@ -22,7 +22,7 @@ import numpy as np
 
 from lffsi_jax._types import FloatLike, NumArray
 from lffsi_jax.calib._dlfc import DLFC
-from lffsi_jax.calib._pipeline import Correspondences
+from lffsi_jax.calib._pipeline import Correspondences, view_rows
 
 MIN_DOTS = 20  # a view with fewer measured dots keeps no measured position
 _ITERATIONS = 4  # Gauss-Newton steps (the DLFC is near-linear in (u, v): 2 converge)
@@ -74,9 +74,7 @@ def fit_view_positions(
         ``MIN_DOTS`` dots. counts (K,): the inlier dots per view.
     """
     uv = np.asarray(uv, np.float64)
-    d = np.abs(np.asarray(corr.uv)[:, None, :] - uv[None]).sum(-1)
-    view = np.argmin(d, axis=1) if d.size else np.zeros(0, int)
-    ours = d[np.arange(len(view)), view] < 1e-6  # dots of views not in ``uv`` are left out
+    view, ours = view_rows(corr.uv, uv)  # dots of views not in ``uv`` are left out
     view = view[ours]
     if view.size == 0:
         return np.full(uv.shape, np.nan), np.zeros(len(uv), int)

@@ -99,7 +99,7 @@ def bundle_uv(
     inside ``uv``, the more the wider the kernel; the DLFC's (u, v) are those of the
     calibration's views (``calibration.view_kernel``). ``source`` ``"measured"`` (None: the
     lattice's :func:`default_view_positions`): where the calibration measured where
-    ``kernel``'s views look from (``calibration.view_positions``, from its own dots) and holds
+    ``kernel``'s views look from (``calibration.measured_uv``, from its own dots) and holds
     every view of ``uv``, those positions. Else modelled (``lightfield.footprint_uv``): each
     view's (u, v) scaled per axis by its centroid over the centroid the calibration's kernel
     gives there, on the calibration's disk (``aperture_radius_px``, or half the microimage
@@ -112,28 +112,13 @@ def bundle_uv(
     source = default_view_positions(calibration.grid.kind) if source is None else source
     if source not in VIEW_POSITIONS:
         raise ValueError(f"view positions must be one of {VIEW_POSITIONS}, got {source!r}")
-    measured = _measured_uv(calibration, uv, kernel) if source == "measured" else None
+    measured = calibration.measured_uv(kernel, uv) if source == "measured" else None
     if measured is not None:
         return measured
     ours = np.asarray(footprint_uv(uv, kernel, radius, calibration.grid))
     theirs = np.asarray(footprint_uv(uv, calibration.view_kernel, radius, calibration.grid))
     nz = np.abs(theirs) > 1e-6
     return np.where(nz, uv * ours / np.where(nz, theirs, 1.0), uv).astype(np.float32)
-
-
-def _measured_uv(calibration: Calibration, uv: np.ndarray, kernel: str) -> np.ndarray | None:
-    """The calibration's measured positions of ``kernel``'s views ``uv`` (float32, in the
-    order of ``uv``), or None unless it measured every one of them."""
-    pos = (calibration.view_positions or {}).get(kernel)
-    views = np.asarray(calibration.report.get("views", np.zeros((0, 2))))
-    if pos is None or views.shape != np.shape(pos) or not len(views):
-        return None
-    d = np.abs(uv[:, None, :] - views[None]).sum(-1)
-    idx = np.argmin(d, axis=1)
-    got = np.asarray(pos)[idx]
-    if not (np.all(d[np.arange(len(uv)), idx] < 1e-6) and np.isfinite(got).all()):
-        return None
-    return got.astype(np.float32)
 
 
 def _pair(w) -> tuple[int, int]:
