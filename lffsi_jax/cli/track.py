@@ -25,7 +25,7 @@ import argparse
 from pathlib import Path
 
 from lffsi_jax.cli.flow import particle_inputs
-from lffsi_jax.track._settings import COVARIANCES
+from lffsi_jax.track import COVARIANCES
 
 # track.TrackSettings field → argument (flag --search-radius etc.)
 TRACK_FLAGS = {

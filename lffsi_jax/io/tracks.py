@@ -5,9 +5,9 @@
   ``position_sigma`` (the fit's 1σ, mm) where known; the Eulerian
   bins ``u``, ``v``, ``w`` ``(pair, z, y, x)`` in mm/frame with ``count`` (and ``u_sigma``,
   ``v_sigma``, ``w_sigma``: the 1σ of each value, where known; ``support``: the points of a
-  linear bin's fit, 0 where it fell back to its own mean, where binned so), on coordinates
-  ``x``, ``y``, ``z`` (mm) and ``pair``/``frame_a`` like ``flow.nc``; ``n_detected (frame)``;
-  the track statistics as attributes.
+  linear bin's fit, 0 where it fell back to its support's weighted mean, where binned so), on
+  coordinates ``x``, ``y``, ``z`` (mm) and ``pair``/``frame_a`` like ``flow.nc``;
+  ``n_detected (frame)``; the track statistics as attributes.
 * ``results.nc`` of ``lffsi run`` holds them too, beside the PIV field (:func:`add_tracks`).
 * ``tracks.vtp``: one VTK polyline per track through its points, with point data
   ``velocity``, ``acceleration``, ``track`` and ``frame`` (opens in ParaView).

@@ -16,11 +16,12 @@ from lffsi_jax.track._driver import (
 from lffsi_jax.track._fit import ParticleFit, refine_particles
 from lffsi_jax.track._link import Linker, TrackSettings, assign, field_predictor, link_tracks
 from lffsi_jax.track._locate import locate_particles
-from lffsi_jax.track._settings import LocateSettings
+from lffsi_jax.track._settings import COVARIANCES, LocateSettings
 from lffsi_jax.track._tracks import Tracks
 from lffsi_jax.track._velocity import extrapolate, local_fit, poly_fit
 
 __all__ = [
+    "COVARIANCES",
     "Linker",
     "LocateSettings",
     "ParticleFit",

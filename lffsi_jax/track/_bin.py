@@ -204,7 +204,7 @@ def _linear(pos, vel, w, var, pair, count, mean, mean_sig, shape, axes):
     value, ok = mean.copy(), np.isfinite(fit)
     value[occ] = np.where(ok, fit, mean[occ])
     support = np.zeros(count.size, np.int32)
-    support[occ] = np.where(ok.all(1), n, 0)
+    support[occ] = n  # 0 where some component fell back
     sigma = None
     if mean_sig is not None and fit_sig is not None:
         sigma = mean_sig.copy()
