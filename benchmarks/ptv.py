@@ -5,6 +5,7 @@ advected through ``--frames`` frames, no structure).
     python benchmarks/ptv.py [--small] [--frames 8] [--cluster 4] [--outlier-sigma 4]
         [--max-sigma-ratio 2] [--split] [--search 48] [--no-shake] [--keep DIR | --reuse DIR]
         [--robust-depth] [--median-test 2] [--bin-statistic mean|median|linear]
+        [--bin-guide none|uv|uvw]
 
 ``--keep DIR`` stores the PTV particles and tracks; ``--reuse DIR`` relinks the stored
 particles with the current linking and bins instead of fitting again (the MART + PIV rows are
@@ -18,8 +19,11 @@ interior PIV vectors of the same frame pairs; tracks: their bins with at least o
 * tracks of the true positions: ``link_tracks`` + ``bin_tracks`` on the exact particles (what
   the linking, the track fit and the binning alone leave);
 * PTV: ``track.reconstruct_tracks`` on the views (particle fit through the camera model, then
-  linking and binning), with the MART + PIV field as the predictor of new particles; needs the
-  one-frame fit (``track.locate_particles``), skipped with a note where it is missing.
+  linking and binning), with the MART + PIV field as the predictor of new particles and as the
+  guide of the bins' ``--bin-guide`` components (each point's velocity carried to its bin centre
+  by the field; ``track._bin_guide``); needs the one-frame fit (``track.locate_particles``),
+  skipped with a note where it is missing;
+* PTV, tracks alone: the same tracks binned without the guide.
 
 Goal (issue 16): w error std of PTV ≤ 0.5× MART + PIV's, u and v no worse; the ratio is also
 printed against MART + PIV's error at the same vectors the PTV bins fill (like with like).
@@ -124,6 +128,13 @@ def main():
         "linear fit at its centre); the PTV and the true-position tracks alike",
     )
     ap.add_argument(
+        "--bin-guide",
+        choices=("none", "uv", "uvw"),
+        default=None,
+        help="the bins' components the MART + PIV field carries from each point to its centre "
+        "(default: TrackSettings'); the 'tracks alone' row is printed beside it",
+    )
+    ap.add_argument(
         "--search", type=int, default=0, help="depth-search samples before the fit (0: none)"
     )
     ap.add_argument(
@@ -193,8 +204,9 @@ def main():
     inside = [np.asarray(p)[np.all((p >= b[:, 0]) & (p <= b[:, 1]), 1)] for p in np.asarray(pos)]
     true_tracks = track.link_tracks(inside, track.TrackSettings())
     stat = args.bin_statistic or track.TrackSettings().bin_statistic
+    guided = args.bin_guide or track.TrackSettings().bin_guide
     rows["tracks of the true positions"] = track_errors(
-        track.bin_tracks(true_tracks, f0, statistic=stat)
+        track.bin_tracks(true_tracks, f0, statistic=stat, guide=fields, guided=guided)
     )
     stats = {"tracks of the true positions": true_tracks.statistics(4)}
     t_ptv = None
@@ -229,6 +241,7 @@ def main():
                 robust_depth=args.robust_depth,
                 median_test=args.median_test,
                 bin_statistic=stat,
+                bin_guide=guided,
             ),
             **vars_of(fs),
         )
@@ -246,17 +259,17 @@ def main():
                 _save(args.keep, res, t_ptv)
         bins = res.bins
         ml, mt = settings.link.min_length, settings.link.median_test
+        opts = dict(min_length=ml, bounds=b, median_test=mt, statistic=stat)
         if bins is None:  # reused tracks: binned by the current code
-            bins = track.bin_tracks(
-                res.tracks, f0, min_length=ml, bounds=b, median_test=mt, statistic=stat
-            )
+            bins = track.bin_tracks(res.tracks, f0, guide=fields, guided=guided, **opts)
         rows["PTV (fit + tracks)"] = track_errors(bins)
+        if guided != "none":
+            alone = track.bin_tracks(res.tracks, f0, **opts)
+            rows["PTV, tracks alone (--bin-guide none)"] = track_errors(alone)
         same = piv_errors(fields, (bins.count > 0) & inner[None])  # like with like
 
         def w_std(sub):
-            bins = track.bin_tracks(
-                sub, f0, min_length=ml, bounds=b, median_test=mt, statistic=stat
-            )
+            bins = track.bin_tracks(sub, f0, guide=fields, guided=guided, **opts)
             return track_errors(bins)["std_mm"]
 
         truth = np.asarray(pos, float)
@@ -265,7 +278,11 @@ def main():
         diagnose.report(res.tracks, truth, pitch, ml, w_std)
 
         def std_of(**kw):
-            r = track_errors(track.bin_tracks(res.tracks, f0, min_length=ml, bounds=b, **kw))
+            r = track_errors(
+                track.bin_tracks(
+                    res.tracks, f0, min_length=ml, bounds=b, guide=fields, guided=guided, **kw
+                )
+            )
             return r["std_mm"], r["n"]
 
         diagnose.bin_variants(res.tracks, std_of)
@@ -294,6 +311,13 @@ def main():
             f"… / MART + PIV's at the same {same['n']} vectors (u, v, w): {np.round(ratio, 3)} "
             f"(MART + PIV there: {np.round(same['std_mm'], 4)} mm/frame)"
         )
+        alone = rows.get("PTV, tracks alone (--bin-guide none)")
+        if alone is not None:
+            print(
+                f"tracks alone / MART + PIV's (u, v, w): all vectors "
+                f"{np.round(alone['std_mm'] / rows['MART + PIV']['std_mm'], 3)}, at the same "
+                f"vectors {np.round(alone['std_mm'] / same['std_mm'], 3)}"
+            )
     for name, s in stats.items():
         print(
             f"{name}: {s['n_tracks']} tracks, mean length {s['mean_length']:.2f} frames, "

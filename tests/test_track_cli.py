@@ -157,6 +157,7 @@ def test_driver_with_a_flow_predictor_bins_on_its_grid(case, perfect_fit):
     filled = res.bins.count > 0
     want = np.broadcast_to(SHIFT, (filled.sum(), 3))
     np.testing.assert_allclose(res.bins.velocity[filled], want, atol=1e-5)  # float32 fits
+    assert res.bins.guided == "uv"  # the flow guides u and v to the bin centres
     assert res.statistics["unmatched_fraction"] == 0 and len(res.positions) == F
 
 

@@ -10,8 +10,10 @@ tracks one-to-one within ``--search-radius`` (Shake-The-Box). ``--predictor piv`
 ``lffsi flow``'s MART + PIV and uses its displacement to start new tracks. The merged-particle
 cull and split, the temporal check and the bins take ``lffsi run``'s ``[tracking]`` keys as
 flags (``--max-intensity-ratio``, ``--split``, ``--outlier-sigma``, ``--max-sigma-ratio``,
-``--bin-weights``, ``--bin-statistic``, ``--max-chi2``, ``--robust-depth``, ``--median-test``;
-``--no-shake``).
+``--bin-weights``, ``--bin-statistic``, ``--max-chi2``, ``--robust-depth``, ``--median-test``,
+``--bin-guide``; ``--no-shake``). With ``--predictor piv`` the MART + PIV field also carries each
+track point's u and v to its bin centre (``--bin-guide uv``, the default; ``none``: the tracks
+alone).
 
 Writes ``DIR/tracks.nc`` (``position``, ``velocity``, ``acceleration`` (track, frame, xyz) in
 mm, mm/frame, mm/frame², NaN where a track is absent; ``u``, ``v``, ``w`` in mm/frame and
@@ -41,6 +43,7 @@ TRACK_FLAGS = {
     "max_chi2": "max_chi2",
     "robust_depth": "robust_depth",
     "median_test": "median_test",
+    "bin_guide": "bin_guide",
 }
 # track.LocateSettings field → argument
 LOCATE_FLAGS = {
@@ -163,6 +166,13 @@ def add_parser(sub) -> None:
         help="bin no point failing the normalised median test by this (default 2; 0: off)",
     )
     p.add_argument(
+        "--bin-guide",
+        choices=("none", "uv", "uvw"),
+        default=None,
+        help="with --predictor piv: the components whose bins the PIV field carries from each "
+        "track point to the bin centre (default uv; none: the tracks alone)",
+    )
+    p.add_argument(
         "--predictor",
         choices=("tracks", "piv"),
         default="tracks",
@@ -214,6 +224,10 @@ def run(args: argparse.Namespace) -> int:
     from lffsi_jax.io.tracks import write_tracks
     from lffsi_jax.track import reconstruct_tracks
 
+    if args.bin_guide not in (None, "none") and args.predictor != "piv":
+        raise ValueError(
+            f"--bin-guide {args.bin_guide} needs the PIV field it guides by: add --predictor piv"
+        )
     settings, views_of, n, uv, los = particle_inputs(args, _build(args), lambda s: s.flow)
     bar = lambda desc: lambda it: tqdm(it, desc=desc, disable=args.quiet)  # noqa: E731
     series = None

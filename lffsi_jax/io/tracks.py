@@ -7,7 +7,8 @@
   ``v_sigma``, ``w_sigma``: the 1σ of each value, where known; ``support``: the points of a
   linear bin's fit, 0 where it fell back to its support's weighted mean, where binned so), on
   coordinates ``x``, ``y``, ``z`` (mm) and ``pair``/``frame_a`` like ``flow.nc``;
-  ``n_detected (frame)``; the track statistics as attributes.
+  ``n_detected (frame)``; the track statistics as attributes, and ``bin_guide``: the components
+  whose bins the PIV field guided (``"none"``, ``"uv"``, ``"uvw"``).
 * ``results.nc`` of ``lffsi run`` holds them too, beside the PIV field (:func:`add_tracks`).
 * ``tracks.vtp``: one VTK polyline per track through its points, with point data
   ``velocity``, ``acceleration``, ``track`` and ``frame`` (opens in ParaView).
@@ -61,7 +62,7 @@ def tracks_dataset(tracks: Tracks, bins: TrackBins, *, attrs: dict | None = None
         "track": np.arange(tracks.n_tracks),
         "xyz": ["x", "y", "z"],
     }
-    a = {"half_window": tracks.half_window, "order": tracks.order}
+    a = {"half_window": tracks.half_window, "order": tracks.order, "bin_guide": bins.guided}
     a.update(attrs or {})
     a = {k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in a.items()}
     return xr.Dataset(data, coords=coords, attrs=a)
@@ -119,7 +120,10 @@ def read_tracks(path: str | Path) -> tuple[Tracks, TrackBins]:
     if all(f"{c}_sigma" in ds for c in "uvw"):
         bsig = np.stack([ds[f"{c}_sigma"].values for c in "uvw"], -1).astype(float)
     sup = ds["support"].values if "support" in ds else None
-    bins = TrackBins(ds.x.values, ds.y.values, ds.z.values, vel, ds["count"].values, bsig, sup)
+    guided = str(ds.attrs.get("bin_guide", "none"))
+    bins = TrackBins(
+        ds.x.values, ds.y.values, ds.z.values, vel, ds["count"].values, bsig, sup, guided
+    )
     return tracks, bins
 
 

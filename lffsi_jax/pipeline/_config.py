@@ -200,6 +200,8 @@ class TrackingCfg(_Strict):
     max_chi2: float = Field(default=0.0, ge=0)  # bin no track whose χ² exceeds this × the median
     robust_depth: bool = False  # velocities from a robust (Tukey) fit of each track's depth
     median_test: float = Field(default=2.0, ge=0)  # bin no point failing the median test (0: off)
+    # with predictor = "piv": the components whose bins the PIV field carries to the centre
+    bin_guide: Literal["none", "uv", "uvw"] = "uv"
 
 
 class ComputeCfg(_Strict):
@@ -352,6 +354,7 @@ def track_settings(cfg: RunConfig):
         max_chi2=t.max_chi2,
         robust_depth=t.robust_depth,
         median_test=t.median_test,
+        bin_guide=t.bin_guide,
     )
 
 

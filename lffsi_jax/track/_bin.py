@@ -9,6 +9,7 @@ import equinox as eqx
 import numpy as np
 
 from lffsi_jax._types import NumArray
+from lffsi_jax.track._bin_guide import guide_at, guide_field, guide_mask
 from lffsi_jax.track._bin_linear import cell_size, linear_bins
 from lffsi_jax.track._bin_stats import (
     STATISTICS,
@@ -30,7 +31,8 @@ class TrackBins(eqx.Module):
     shape as velocity), propagated from the tracks' position uncertainty, mm/frame (None:
     tracks without one, or the median); support: optional (the linear fit's) points in each
     bin's fitted support (n_pairs, nz, ny, nx), 0 where the fit fell back to the support's
-    weighted mean on some component (None: another statistic)."""
+    weighted mean on some component (None: another statistic); guided: the components whose
+    bins the PIV field guided (``"none"``, ``"uv"``, ``"uvw"``; ``_bin_guide.py``)."""
 
     x: NumArray
     y: NumArray
@@ -39,6 +41,7 @@ class TrackBins(eqx.Module):
     count: NumArray
     sigma: NumArray | None = None
     support: NumArray | None = None
+    guided: str = eqx.field(static=True, default="none")
 
     def ensemble(self) -> tuple[np.ndarray, np.ndarray]:
         """Velocity (nz, ny, nx, 3) mm/frame and count (nz, ny, nx) over all pairs together."""
@@ -88,6 +91,8 @@ def bin_tracks(
     statistic: str = "mean",
     max_chi2: float = 0.0,
     median_test: float = 0.0,
+    guide=None,
+    guided: str = "uv",
 ) -> TrackBins:
     """Track velocity per bin and frame pair on the PIV grid: the mean (or median) of its points.
 
@@ -115,7 +120,14 @@ def bin_tracks(
         median_test: normalised median test of each pair's points against their 8 nearest
             of the same pair (``_median_test.median_outliers``, ε the median 1σ of the pair
             velocities per component, 0 without ``tracks.sigma``): a point failing it on some
-            component by more than this is not binned; 0: off.
+            component by more than this is not binned; 0: off. The test sees the points' own
+            velocities, guided or not.
+        guide: optional MART + PIV field of the same frame pairs on this grid (a
+            ``flow.FlowSeries``, its ``VectorField`` list, or (n_pairs, nz, ny, nx, 3) mm/frame):
+            the ``guided`` components bin the points' residuals against it (trilinear at each
+            point) and add it back at the centre (``_bin_guide.py``); the 1σ stays the tracks'.
+        guided: the components the guide guides: ``"uv"`` (PIV's resolved in-plane ones),
+            ``"uvw"`` or ``"none"``.
 
     Returns:
         :class:`TrackBins` (points outside the grid's cells are dropped).
@@ -128,6 +140,7 @@ def bin_tracks(
         raise ValueError(f"bin_tracks: max_chi2 must be ≥ 0 (0: no gate), got {max_chi2}")
     if not median_test >= 0:
         raise ValueError(f"bin_tracks: median_test must be ≥ 0 (0: off), got {median_test}")
+    mask = guide_mask(guided) if guide is not None else np.zeros(3, bool)
     x, y, z = _axes(grid)
     tr = tracks.select(min_length)
     if max_chi2 > 0:
@@ -156,7 +169,10 @@ def bin_tracks(
     flat = np.ravel_multi_index((pair[ok], idx[2][ok], idx[1][ok], idx[0][ok]), (n_pairs, *shape))
     size = n_pairs * int(np.prod(shape))
     count = np.bincount(flat, minlength=size)
+    g = guide_field(guide, n_pairs, shape) if mask.any() else None
     v = vel[ok]
+    if g is not None:  # the residuals against the guide, where it guides
+        v = v - mask * guide_at(g, (x, y, z), pair[ok], pos[ok])
     w = np.ones_like(v) if weights == "equal" else 1.0 / var[ok]
     sigma = support = None
     if statistic == "median":
@@ -179,6 +195,8 @@ def bin_tracks(
             (x, y, z),
         )
         support = support.reshape(n_pairs, *shape)
+    if g is not None:
+        value = value + mask * g.reshape(-1, 3)
     if sigma is not None:
         sigma = sigma.reshape(n_pairs, *shape, 3)
     return TrackBins(
@@ -189,6 +207,7 @@ def bin_tracks(
         count.reshape(n_pairs, *shape).astype(np.int32),
         sigma,
         support,
+        "".join(c for c, m in zip("uvw", mask, strict=True) if m) or "none",
     )
 
 

@@ -136,7 +136,8 @@ def reconstruct_tracks(
         lines_of_sight: the calibration (DLFC) or an exact camera model.
         settings: :class:`TrackingSettings` (see :func:`tracking_settings`).
         flow: optional MART + PIV ``flow.FlowSeries`` (or one ``VectorField``) of the same
-            frames: its displacement predicts new particles, and the bins take its grid.
+            frames: its displacement predicts new particles, the bins take its grid, and it
+            guides the bins' ``settings.link.bin_guide`` components (``bin_tracks``' ``guide``).
         volumes_of: optional frame index → the frame's MART volume (nz, ny, nx) on the grid of
             ``settings.flow`` (or a sequence of them), e.g. the volumes a run stored; None:
             each frame's volume is reconstructed here.
@@ -230,6 +231,8 @@ def reconstruct_tracks(
         statistic=ls.bin_statistic,
         max_chi2=ls.max_chi2,
         median_test=ls.median_test,
+        guide=flow,
+        guided=ls.bin_guide,
     )
     stats = tracks.statistics(settings.link.min_length)
     stats["dropped_points"] = int(link.n_dropped)

@@ -19,6 +19,7 @@ from scipy.sparse.csgraph import min_weight_full_bipartite_matching
 from scipy.spatial import cKDTree
 
 from lffsi_jax._types import NumArray
+from lffsi_jax.track._bin_guide import GUIDES
 from lffsi_jax.track._bin_stats import STATISTICS, WEIGHTS
 from lffsi_jax.track._consistency import drop_outliers
 from lffsi_jax.track._robust import depth_weights
@@ -58,6 +59,10 @@ class TrackSettings(eqx.Module):
     median_test: the bins leave out a pair point whose velocity fails the normalised median
         test against its 8 nearest points of the same pair by more than this on some
         component (``_median_test.py``; 2: the test's usual level); 0: off.
+    bin_guide: where a MART + PIV field is given (``reconstruct_tracks(flow=…)``), the
+        components whose bins it guides from each point to its bin centre (``bin_tracks``'
+        ``guided``, ``_bin_guide.py``): ``"uv"`` (the in-plane ones PIV resolves, the default),
+        ``"uvw"`` or ``"none"`` (the tracks alone).
     """
 
     search_radius_mm: float = 0.3
@@ -76,6 +81,7 @@ class TrackSettings(eqx.Module):
     max_chi2: float = 0.0
     robust_depth: bool = False
     median_test: float = 2.0
+    bin_guide: str = "uv"
 
     def __check_init__(self):
         checks = (
@@ -93,6 +99,7 @@ class TrackSettings(eqx.Module):
             (self.max_chi2 >= 0, "max_chi2 must be ≥ 0 (0: off)"),
             (isinstance(self.robust_depth, (bool, np.bool_)), "robust_depth must be a bool"),
             (self.median_test >= 0, "median_test must be ≥ 0 (0: off)"),
+            (self.bin_guide in GUIDES, f"bin_guide must be one of {GUIDES}"),
             (self.half_window >= 1, "half_window must be ≥ 1 frame"),
             (
                 1 <= self.velocity_order <= 2 * self.half_window,
