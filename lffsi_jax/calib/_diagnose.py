@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from lffsi_jax._types import NumArray
-from lffsi_jax.calib._pipeline import ViewDiagnostics
+from lffsi_jax.calib._pipeline import ViewDiagnostics, view_rows
 
 
 def _dropped_view(diag: ViewDiagnostics) -> int:
@@ -69,13 +69,18 @@ def result_json(r) -> dict:
     err = np.full(len(c.xyz), np.nan)
     if rep is not None:
         err[inl] = rep.errors()
+    k = len(r.uv)
+    view, known = view_rows(c.uv, r.uv)  # each dot's view, once (not a search per view)
+    view = np.where(known, view, k)  # k: not one of r.uv
     out_depths = []
     for d in r.depths:
         at = np.isclose(c.xyz[:, 2], d.z_mm)
         views = []
         if d.views is not None:
+            sel = at & inl
+            n = np.bincount(view[sel], minlength=k + 1)[:k]
+            e2 = np.bincount(view[sel], weights=err[sel] ** 2, minlength=k + 1)[:k]
             for i, q in enumerate(r.uv):
-                sel = at & np.all(np.isclose(c.uv, q), axis=1) & inl
                 views.append(
                     {
                         "uv": [float(q[0]), float(q[1])],
@@ -83,7 +88,7 @@ def result_json(r) -> dict:
                         "used": int(d.views.used[i]),
                         "contrast": _num(d.views.contrast[i]),
                         "reason": d.views.reason[i],
-                        "rms": _num(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() and rep else None,
+                        "rms": _num(np.sqrt(e2[i] / n[i])) if n[i] and rep else None,
                     }
                 )
         sel = at & inl
