@@ -135,7 +135,7 @@ def test_settings_driver_cli_and_file(tmp_path, capsys):
 
     from lffsi_jax.cli.main import main
     from lffsi_jax.cli.track import add_parser
-    from lffsi_jax.io.tracks import read_tracks, write_tracks
+    from lffsi_jax.io.tracks import read_tracks, tracks_dataset, write_tracks
     from lffsi_jax.pipeline._config import load_run_config, track_settings
 
     assert TrackSettings().bin_guide == "uv"
@@ -161,4 +161,6 @@ def test_settings_driver_cli_and_file(tmp_path, capsys):
     write_tracks(tmp_path / "out", tr, b, vtk=False)
     _, back = read_tracks(tmp_path / "out" / "tracks.nc")
     assert back.guided == "uv"
+    ds = tracks_dataset(tr, b)
+    assert [ds[c].attrs["guided_by_piv"] for c in "uvw"] == [1, 1, 0]
     np.testing.assert_allclose(back.velocity, b.velocity, atol=1e-6, equal_nan=True)

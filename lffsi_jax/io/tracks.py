@@ -8,7 +8,8 @@
   linear bin's fit, 0 where it fell back to its support's weighted mean, where binned so), on
   coordinates ``x``, ``y``, ``z`` (mm) and ``pair``/``frame_a`` like ``flow.nc``;
   ``n_detected (frame)``; the track statistics as attributes, and ``bin_guide``: the components
-  whose bins the PIV field guided (``"none"``, ``"uv"``, ``"uvw"``).
+  whose bins the PIV field guided (``"none"``, ``"uv"``, ``"uvw"``; also ``guided_by_piv`` 0/1
+  on ``u``, ``v``, ``w``, which ``results.nc``'s ``track_u`` … keep).
 * ``results.nc`` of ``lffsi run`` holds them too, beside the PIV field (:func:`add_tracks`).
 * ``tracks.vtp``: one VTK polyline per track through its points, with point data
   ``velocity``, ``acceleration``, ``track`` and ``frame`` (opens in ParaView).
@@ -44,7 +45,9 @@ def tracks_dataset(tracks: Tracks, bins: TrackBins, *, attrs: dict | None = None
         "count": (bdims, bins.count, {"long_name": "track points per bin"}),
     }
     for i, c in enumerate("uvw"):
-        data[c] = (bdims, bins.velocity[..., i].astype(np.float32), {"units": "mm/frame"})
+        # guided: the PIV field carried the points to the bin centres (results.nc keeps it)
+        meta = {"units": "mm/frame", "guided_by_piv": int(c in bins.guided)}
+        data[c] = (bdims, bins.velocity[..., i].astype(np.float32), meta)
         if bins.sigma is not None:
             data[f"{c}_sigma"] = (bdims, bins.sigma[..., i].astype(np.float32), _SIGMA_BIN)
     if bins.support is not None:
