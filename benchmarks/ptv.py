@@ -129,7 +129,7 @@ def main():
     )
     ap.add_argument(
         "--bin-guide",
-        choices=("none", "uv", "uvw"),
+        choices=track.GUIDES,
         default=None,
         help="the bins' components the MART + PIV field carries from each point to its centre "
         "(default: TrackSettings'); the 'tracks alone' row is printed beside it",

@@ -61,8 +61,8 @@ class Calibration(NamedTuple):
         if pos is None or views.shape != np.shape(pos):
             return None
         idx, found = view_rows(uv, views)
-        got = np.asarray(pos)[idx] if found.all() else np.full(np.shape(uv), np.nan)
-        return got.astype(np.float32) if np.isfinite(got).all() else None
+        got = np.asarray(pos)[idx]
+        return got.astype(np.float32) if found.all() and np.isfinite(got).all() else None
 
 
 def sha256(path: str | Path) -> str:

@@ -75,9 +75,9 @@ def result_json(r) -> dict:
     out_depths = []
     for d in r.depths:
         at = np.isclose(c.xyz[:, 2], d.z_mm)
+        sel = at & inl
         views = []
         if d.views is not None:
-            sel = at & inl
             n = np.bincount(view[sel], minlength=k + 1)[:k]
             e2 = np.bincount(view[sel], weights=err[sel] ** 2, minlength=k + 1)[:k]
             for i, q in enumerate(r.uv):
@@ -91,7 +91,6 @@ def result_json(r) -> dict:
                         "rms": _num(np.sqrt(e2[i] / n[i])) if n[i] and rep else None,
                     }
                 )
-        sel = at & inl
         out_depths.append(
             {
                 "file": d.file,

@@ -27,7 +27,7 @@ import argparse
 from pathlib import Path
 
 from lffsi_jax.cli.flow import particle_inputs
-from lffsi_jax.track import COVARIANCES
+from lffsi_jax.track import COVARIANCES, GUIDES
 
 # track.TrackSettings field → argument (flag --search-radius etc.)
 TRACK_FLAGS = {
@@ -167,7 +167,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument(
         "--bin-guide",
-        choices=("none", "uv", "uvw"),
+        choices=GUIDES,
         default=None,
         help="with --predictor piv: the components whose bins the PIV field carries from each "
         "track point to the bin centre (default uv; none: the tracks alone)",

@@ -5,6 +5,7 @@ views (``detect_particles``, ``refine_particles``, ``locate_particles``); tracks
 driver (``tracking_settings``, ``reconstruct_tracks``)."""
 
 from lffsi_jax.track._bin import TrackBins, bin_edges, bin_tracks
+from lffsi_jax.track._bin_guide import GUIDES
 from lffsi_jax.track._detect import detect_particles
 from lffsi_jax.track._driver import (
     TrackingSettings,
@@ -22,6 +23,7 @@ from lffsi_jax.track._velocity import extrapolate, local_fit, poly_fit
 
 __all__ = [
     "COVARIANCES",
+    "GUIDES",
     "Linker",
     "LocateSettings",
     "ParticleFit",
