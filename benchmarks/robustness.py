@@ -282,6 +282,10 @@ CAUSES = {
         "cause: the cubic DLFC does not follow the lens distortion (exact projections: model "
         "error 0.011 lenslets, order 4 0.001); calibrate --order 4 (next row)"
     ),
+    ("hexagonal", "radial distortion"): (
+        "cause: the cubic DLFC does not follow the lens distortion (exact projections: model "
+        "error 0.012 lenslets, order 4 0.001); calibrate --order 4 (next row)"
+    ),
     ("hexagonal", "card smaller than the view"): (
         "cause: the DLFC fitted to the ±2 mm card's dots extrapolates beyond it (the plate "
         "frames through the default's calibration: 0.078 / 0.073); calibrate on a card that "

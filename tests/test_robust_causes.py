@@ -14,6 +14,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -30,6 +31,7 @@ import robustness as rob
 DEFAULT_0 = [0.1123, 0.1107, 0.1099, 0.1202, 0.1518]
 PRNU_0 = [0.1658, 0.2710, 0.0792, 0.1886, 0.1222]
 DISTORTION_0 = [0.316, 0.350, 0.376]  # order-3 calibration, 3 draws (0.346 ± 0.030)
+HEX_DISTORTION_0 = [0.221, 0.227]  # the hex row, order 3, 2 draws (0.224 ± 0.003; HEX0)
 
 
 def test_plate_verdict_names_what_the_draws_do_not_resolve():
@@ -92,12 +94,12 @@ def test_random_ray_sampling_is_a_noisier_image():
     assert noise["random"] > 0.5 * sensor
 
 
-def _projections(k1=0.0, step=0.9):
-    """Dots every ``step`` mm over the 56×42 Table-1 crop's field at the matrix's 7 depths,
-    views |uv| ≤ 3 px: world ``x (n, 3)`` mm, views ``u (n, 2)`` px and their exact
+def _projections(k1=0.0, step=0.9, lattice="rectangular"):
+    """Dots every ``step`` mm over the matrix's 56×42 crop's field (``lattice``) at its 7
+    depths, views |uv| ≤ 3 px: world ``x (n, 3)`` mm, views ``u (n, 2)`` px and their exact
     ``optics.project`` ``s (n, 2)`` lenslets (finite rows only), lens distortion ``k1``."""
     condition = {"camera": {"distortion_k1": k1}} if k1 else {}
-    cam = build_camera(SynthConfig.model_validate(rob._config("rectangular", (56, 42), condition)))
+    cam = build_camera(SynthConfig.model_validate(rob._config(lattice, (56, 42), condition)))
     uv = np.asarray(view_grid(3.0))
     gx, gy = np.meshgrid(np.arange(-3.6, 3.7, step), np.arange(-2.7, 2.8, step))
     xy = np.stack([gx.ravel(), gy.ravel()], -1)
@@ -110,10 +112,10 @@ def _projections(k1=0.0, step=0.9):
     return x[ok], u[ok], s[ok]
 
 
-def _fits(k1):
+def _fits(k1, lattice="rectangular"):
     """(order-3 + z⁵, order-4) DLFC fit RMS (lenslets) to the exact projections
-    (:func:`_projections`) of a lens with distortion ``k1``."""
-    x, u, s = _projections(k1)
+    (:func:`_projections`) of a lens with distortion ``k1`` on a ``lattice`` camera."""
+    x, u, s = _projections(k1, lattice=lattice)
     out = []
     for order, z_order in ((3, 5), (4, 0)):
         model, _ = fit_dlfc(x, u, s, order=order, z_order=z_order)
@@ -122,14 +124,17 @@ def _fits(k1):
     return out
 
 
-def test_cubic_dlfc_misses_radial_distortion():
-    """The "radial distortion" cell (k1 = 2e-3 mm⁻², order-3 calibration): the cubic DLFC
-    cannot represent the distorting lens's projection, order 4 can (the README's remedy,
-    ``calibrate --order 4``); without distortion both reproduce it."""
-    cubic, quartic = _fits(2e-3)  # measured 0.0111, 0.0012 lenslets
-    plain3, plain4 = _fits(0.0)
-    print(f"k1 2e-3: order 3 {cubic:.4f}, order 4 {quartic:.4f}; k1 0: {plain3:.4f}, {plain4:.4f}")
+@pytest.mark.parametrize("lattice", ["rectangular", "hexagonal"])
+def test_cubic_dlfc_misses_radial_distortion(lattice):
+    """The "radial distortion" cells (k1 = 2e-3 mm⁻², order-3 calibration), on both lattices:
+    the cubic DLFC cannot represent the distorting lens's projection, order 4 can (the README's
+    remedy, ``calibrate --order 4``, the next row, passes); without distortion both reproduce
+    it."""
+    cubic, quartic = _fits(2e-3, lattice)  # measured rect 0.0111, 0.0012 lenslets
+    plain3, plain4 = _fits(0.0, lattice)
+    print(f"{lattice} k1 2e-3: order 3 {cubic:.4f}, order 4 {quartic:.4f}; k1 0: {plain3:.4f}")
     assert cubic > 3.0 * quartic and cubic > 3.0 * plain3
+    assert (lattice, "radial distortion") in rob.CAUSES  # the cell names this cause
 
 
 def test_surface_cell_names_its_failure(monkeypatch, tmp_path):
@@ -142,10 +147,21 @@ def test_surface_cell_names_its_failure(monkeypatch, tmp_path):
     monkeypatch.setattr(lffsi_jax.calib, "load_calibration", lambda p: None)
     monkeypatch.setattr(lffsi_jax.flow, "object_lenslet_mm", lambda c: 1.0)
     monkeypatch.setattr(rob, "_write", lambda cfg, out: out)
-    for name, zero, cause in (
-        ("radial distortion", DISTORTION_0, rob.CAUSES[("rectangular", "radial distortion")]),
-        ("PRNU 2 % + row/column pattern", PRNU_0, rob.UNRESOLVED),
-        ("default (black level 10)", DEFAULT_0, None),
+    for lattice, name, zero, cause in (
+        (
+            "rectangular",
+            "radial distortion",
+            DISTORTION_0,
+            rob.CAUSES[("rectangular", "radial distortion")],
+        ),
+        (
+            "hexagonal",
+            "radial distortion",
+            HEX_DISTORTION_0,
+            rob.CAUSES[("hexagonal", "radial distortion")],
+        ),
+        ("rectangular", "PRNU 2 % + row/column pattern", PRNU_0, rob.UNRESOLVED),
+        ("rectangular", "default (black level 10)", DEFAULT_0, None),
     ):
         draws = iter(zero + [0.15] * len(zero))  # the 30° plate passes
 
@@ -155,7 +171,7 @@ def test_surface_cell_names_its_failure(monkeypatch, tmp_path):
         monkeypatch.setattr(rob, "_plate_std", plate)
         seeds = (None, *range(1, len(zero)))
         status, worst, detail = rob.surface_stage(
-            "rectangular", (56, 42), {}, tmp_path, tmp_path, seeds=seeds, name=name
+            lattice, (56, 42), {}, tmp_path, tmp_path, seeds=seeds, name=name
         )
         assert worst == np.mean(zero) / rob.FIG4[0.0]
         assert status == ("pass" if cause is None else "FAIL")
