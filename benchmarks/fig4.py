@@ -9,15 +9,21 @@ Poisson noise (2000 counts peak) and read noise.
 
     python benchmarks/fig4.py [--small] [--lattice hexagonal --pixels-per-lenslet 11.5]
         [--methods plain] [--kernel gaussian|bilinear] [--sweep] [--keep DIR] [--tilts 15,45]
+        [--seed 2]
 
 ``--lattice hexagonal``: the Phantom-like camera (60 mm, M −0.5, hexagonal lenslets; with
 ``--pixels-per-lenslet`` that many px per microimage), views at half pitch along s, t in rows
-(``surface_settings``). ``--sweep``: the first pass starts from the slope sweep over all
-views (``BundleConfig.sweep``). ``--keep DIR``: write the data set and calibration
-(``camera.toml``, ``cal.npz``, ...) and every plate's views (``views/t{tilt}_z{z0}.npy``, with
-``views/uv.npy``) into DIR and keep them (default: a deleted temporary folder). Also prints
-the depth-scale error: the slope of the depth error against the true depth over the plates
-with |z0| ≤ 15 mm.
+(``surface_settings``). The perspectives are the surface stage's default
+(``structure.default_uv_radius``: with 11.5 px per lenslet the 49 views |uv| ≤ 4 px of the
+calibration's 69). The default crop (96×64) is the one to quote on the hexagonal camera:
+``--small``'s 40 lenslet rows hold the ±20 mm plates' 6–7 rows of disparity poorly in its
+32-row first-pass windows (RESULTS.md, "Symmetric view footprints"). ``--sweep``: the first
+pass starts from the slope sweep over all views (``BundleConfig.sweep``). ``--keep DIR``: write
+the data set and calibration (``camera.toml``, ``cal.npz``, ...) and every plate's views
+(``views/t{tilt}_z{z0}.npy``, with ``views/uv.npy``) into DIR and keep them (default: a deleted
+temporary folder). ``--seed N``: another draw of the plates' noise and rays. Also prints the
+depth-scale error: the slope of the depth error against the true depth over the plates with
+|z0| ≤ 15 mm.
 
 Prints the std of the depth error (microlenses = 0.154 mm) per tilt beside the paper's
 0.123 / 0.238 / 0.270 / 0.347 (over all points of all depths, bias included, and the mean of the
@@ -220,6 +226,12 @@ def main(argv=None):
     )
     ap.add_argument("--tilts", default="0,15,30,45", help="plate tilts, degrees")
     ap.add_argument(
+        "--seed",
+        type=int,
+        default=1,
+        help="the plates' noise and ray draw (1: the runs in RESULTS.md; the speckle stays)",
+    )
+    ap.add_argument(
         "--white",
         action="store_true",
         help="flat-field the plate views with the data set's white (as lffsi surface --white)",
@@ -231,7 +243,7 @@ def main(argv=None):
         help="lffsi calibrate --view-kernel (default bilinear, its default)",
     )
     args = ap.parse_args(argv)
-    from lffsi_jax.calib import load_calibration, view_grid
+    from lffsi_jax.calib import load_calibration
     from lffsi_jax.io.camera_file import load_camera
 
     crop = (56, 40) if args.small else (96, 64)
@@ -271,13 +283,13 @@ def main(argv=None):
             f"reprojection RMS {float(cal.report['rms']):.4f} lenslets"
         )
     ml = float(cam.object_pitch)
-    uv = view_grid(
-        5 if not hexagonal else float(np.max(np.hypot(*np.asarray(cal.report["views"]).T)))
-    )
+    from lffsi_jax.structure import surface_settings
+
+    uv = surface_settings(cal, view_kernel=args.kernel).uv  # the surface stage's own views
     if keep is not None:
         (keep / "views").mkdir(exist_ok=True)
         np.save(keep / "views" / "uv.npy", np.asarray(uv))
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(args.seed)
     rows = []
     for tilt in tilts:
         errs = {m: [] for m in methods}
@@ -292,7 +304,7 @@ def main(argv=None):
                 uv,
                 z0,
                 tilt,
-                jax.random.key(1000 * round(tilt / 15) + di),
+                jax.random.key(1000 * round(tilt / 15) + di + 10000 * (args.seed - 1)),
                 rng,
                 kernel=args.kernel,
                 white=white,

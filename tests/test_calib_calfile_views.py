@@ -37,6 +37,34 @@ def test_view_keys_round_trip_and_old_files_read_as_bilinear(tmp_path):
     assert not cal.view_positions  # old files: none measured (the surface models them)
 
 
+def test_files_of_the_earlier_gaussian_window_drop_its_measured_positions(tmp_path):
+    """Files without ``views/window`` were written with the one-sided Gaussian window: their
+    measured Gaussian positions (0.98 of nominal at the edge on the Table-1 crop) describe a
+    kernel the decoder no longer has, so they are dropped and the footprint model of today's
+    window places the views; a file calibrated on Gaussian views themselves says so."""
+    from lffsi_jax.calib import view_grid
+    from lffsi_jax.structure import bundle_uv
+
+    views = np.asarray(load_calibration(_save(tmp_path / "v.npz")).report["views"])
+    new = _save(tmp_path / "new.npz", view_positions={"gaussian": views * 0.97})
+    assert str(np.load(new)["views/window"]) == "symmetric"
+    assert "gaussian" in load_calibration(new).view_positions
+    old = dict(np.load(new))
+    del old["views/window"]
+    np.savez(tmp_path / "old.npz", **old)
+    cal = load_calibration(tmp_path / "old.npz")
+    assert "gaussian" not in cal.view_positions
+    uv = view_grid(3)
+    np.testing.assert_allclose(
+        bundle_uv(cal, uv, "gaussian", "measured"), bundle_uv(cal, uv, "gaussian", "model")
+    )
+    old = dict(np.load(_save(tmp_path / "g.npz", view_kernel="gaussian")))
+    del old["views/window"]
+    np.savez(tmp_path / "old_gaussian.npz", **old)
+    with pytest.warns(UserWarning, match="one-sided Gaussian window.*Rerun `lffsi calibrate`"):
+        load_calibration(tmp_path / "old_gaussian.npz")
+
+
 def test_measured_view_positions_round_trip_and_place_the_surface_views(tmp_path):
     from lffsi_jax.calib import view_grid
     from lffsi_jax.structure import bundle_uv

@@ -142,8 +142,11 @@ def _check(res, cam, min_points: int):
 def _check_view_positions(res):
     """Where the Gaussian views look from, measured on the dots (``_view_positions``), against
     the independent footprint model of the white's disk (``lightfield.footprint_uv``): the
-    outer views' radial shrink agrees to 1 % of their radius; both are ≥ 2 % (so nominal
-    positions, the trivial answer, fail)."""
+    outer views' radial shrink agrees to 1.5 % of their radius, and both stay within 1.5 % of
+    nominal: the kernel's window is symmetric about each sample, so the views look from where
+    they are sampled (measured −0.4 … +0.4 %, model −0.5 … +1.2 %; the one-sided window before it
+    shrank them 2–6 %: RESULTS.md, "Symmetric view footprints"). That the measurement finds a
+    shrink where there is one: ``tests/test_calib_view_positions.py``."""
     views = np.asarray(res.report.views)
     pos = dict(res.view_positions)["gaussian"]
     assert np.isfinite(pos).all(axis=1).mean() > 0.9
@@ -154,8 +157,8 @@ def _check_view_positions(res):
         k: 1 - np.hypot(*p[outer].T) / r[outer] for k, p in (("measured", pos), ("model", model))
     }
     print({k: np.round(v, 4).tolist() for k, v in shrink.items()})
-    assert np.abs(shrink["measured"] - shrink["model"]).max() < 0.01
-    assert shrink["model"].min() > 0.02 and shrink["measured"].min() > 0.02
+    assert np.abs(shrink["measured"] - shrink["model"]).max() < 0.015
+    assert np.abs(shrink["model"]).max() < 0.015 and np.abs(shrink["measured"]).max() < 0.015
 
 
 @pytest.mark.parametrize(

@@ -88,10 +88,16 @@ def test_subpixel_views_match_scipy(rng):
     np.testing.assert_allclose(dec.views(), ref, rtol=1e-5, atol=1e-3)
 
 
+# edge views on the ramp 3x + 2y (|∇| 3.6 per px): symmetric window measured max 0.24, median
+# 0.037 (0.066 / 0.010 px); the one-sided taper it replaced 1.12 / 0.43 (0.31 / 0.12 px)
+EDGE_RAMP_TOL = (0.35, 0.1)  # max, median
+
+
 def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3, cut=np.inf):
     """Independent reference: an explicit loop over views, lenslets and the 7×7 taps (float64),
-    each tap's weight times a ramp of its pixel centre's distance r from the lenslet centre: 1
-    up to ``cut`` − 1 px, 0 from ``cut`` + ½ px on."""
+    each tap's weight times a ramp of r, the larger of its pixel centre's distance from the
+    lenslet centre and its mirror image's (about the sample position): 1 up to ``cut`` − 1 px, 0
+    from ``cut`` + ½ px on."""
     out = np.zeros((len(uv), *centers.shape[:2]))
     h, w = raw.shape
     for k, (u, v) in enumerate(uv):
@@ -103,21 +109,26 @@ def _gaussian_views_loop(raw, centers, uv, sigma=0.7, half=3, cut=np.inf):
                 for j in range(y0 - half, y0 + half + 1):
                     for i in range(x0 - half, x0 + half + 1):
                         r = np.hypot(i - centers[t, s_, 0], j - centers[t, s_, 1])
+                        r = max(
+                            r,
+                            np.hypot(2 * x - i - centers[t, s_, 0], 2 * y - j - centers[t, s_, 1]),
+                        )
                         ramp = min(max((cut + 0.5 - r) / 1.5, 0.0), 1.0)
                         wgt = ramp * np.exp(-0.5 * ((i - x) ** 2 + (j - y) ** 2) / sigma**2)
                         num += wgt * (raw[j, i] if 0 <= j < h and 0 <= i < w else 0.0)
                         den += wgt
-                out[k, t, s_] = num / den
+                out[k, t, s_] = num / den if den > 0 else 0.0  # sample beyond the disk: none
     return out
 
 
 def test_gaussian_views_match_loop_and_are_unbiased(rng):
     """``kernel="gaussian"``: the normalised σ 0.7 px Gaussian of the 7×7 pixels around centre +
-    (u, v), tapered over the last 1.5 px before half the pitch from the lenslet centre (none from
-    the neighbour), against an explicit loop; near the
-    centre, on a linear ramp it returns the ramp at the sample position
-    (truncation bias < 0.002 px here, the point of the kernel: bilinear weights change their
-    footprint with the fractional position, the Gaussian does not)."""
+    (u, v), its window tapered over the last 1.5 px before half the pitch from the lenslet
+    centre and symmetric about the sample (none from the neighbour), against an explicit loop;
+    on a linear ramp it returns the ramp at the sample position, near the centre (truncation
+    bias < 0.002 px here, the point of the kernel: bilinear weights change their footprint with
+    the fractional position, the Gaussian does not) and at the microimage's edge (the window is
+    symmetric; the one-sided taper it replaced read 0.12 px inside there, median)."""
     raw = rng.uniform(0, 100, (90, 110)).astype(np.float32)
     grid = lf.LensletGrid(
         "rectangular", raw.shape, (6.3, 5.7), [[10.1, 0.2], [-0.2, 8.7]], n_s=9, n_t=9
@@ -140,6 +151,13 @@ def test_gaussian_views_match_loop_and_are_unbiased(rng):
     np.testing.assert_allclose(
         np.asarray(views)[inner], (3.0 * pos[..., 0] + 2.0 * pos[..., 1] + 1.0)[inner], atol=0.01
     )  # 0.01 / 3 px
+    uv = np.array([[4.0, 0.0], [-3.0, 2.5], [2.8, -2.8], [0.0, -3.6]], np.float32)  # edge taps
+    views, _ = lf.perspective_views(ramp, grid, uv, kernel="gaussian")
+    pos = np.asarray(grid.centers)[None] + uv[:, None, None, :]
+    inner = np.all((pos >= 4) & (pos <= np.array([110, 90]) - 5), -1)
+    off = np.abs(np.asarray(views) - (3.0 * pos[..., 0] + 2.0 * pos[..., 1] + 1.0))[inner]
+    print(f"ramp at the edge views: max |error| {off.max():.4f} (value units, 3 per px along x)")
+    assert off.max() < EDGE_RAMP_TOL[0] and np.median(off) < EDGE_RAMP_TOL[1]
     with pytest.raises(ValueError, match="kernel"):
         lf.perspective_views(raw, grid, uv, kernel="cubic")
 

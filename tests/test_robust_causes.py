@@ -131,7 +131,7 @@ def test_cubic_dlfc_misses_radial_distortion(lattice):
     remedy, ``calibrate --order 4``, the next row, passes); without distortion both reproduce
     it."""
     cubic, quartic = _fits(2e-3, lattice)  # measured rect 0.0111, 0.0012 lenslets
-    plain3, plain4 = _fits(0.0, lattice)
+    plain3, _ = _fits(0.0, lattice)
     print(f"{lattice} k1 2e-3: order 3 {cubic:.4f}, order 4 {quartic:.4f}; k1 0: {plain3:.4f}")
     assert cubic > 3.0 * quartic and cubic > 3.0 * plain3
     assert (lattice, "radial distortion") in rob.CAUSES  # the cell names this cause

@@ -15,6 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lffsi_jax.calib import Calibration, view_grid
+from lffsi_jax.calib._pipeline import view_rows
 from lffsi_jax.correlate import piv_stack, window_grid
 from lffsi_jax.optics import project
 from lffsi_jax.structure import split_reference, surface_settings
@@ -61,14 +62,19 @@ def test_sweep_finds_far_plate_disparities(m, seed):
 
 
 def _far_plate_views(z0=-20.0):
-    """Gaussian views (69, |uv| ≤ 4.6 px) of a 0° speckle plate at ``z0`` seen by the exact
-    Phantom-like hexagonal camera (11.5 px per lenslet, 40×40 lenslets: the 40 rows of the hex
-    Fig. 4 crop), 4 rays per px, Poisson noise at 2000 counts plus 2 counts read noise; settings."""
+    """Gaussian views of a 0° speckle plate at ``z0`` seen by the exact Phantom-like hexagonal
+    camera (11.5 px per lenslet, 40×40 lenslets: the 40 rows of the small hex Fig. 4 crop), 4
+    rays per px, Poisson noise at 2000 counts plus 2 counts read noise; the surface stage's
+    settings for a calibration of 69 views (|uv| ≤ 4.6 px), which keep its 49 views |uv| ≤ 4 px
+    (``default_uv_radius``); those views."""
     cam, grid, views = hex_plate(z0, jax.random.key(3), 4, lenslets=(40, 40), seed=2)
     cal = Calibration(
         grid, None, {"views": view_grid(4.6)}, "", {}, "bilinear", 0.5 * float(grid.pitch_px)
     )
-    return cam, surface_settings(cal, uv_radius=4.6, sweep=True), views
+    s = surface_settings(cal, sweep=True)
+    idx, found = view_rows(s.uv, view_grid(4.6))
+    assert found.all() and len(s.uv) == 49
+    return cam, s, views[idx]
 
 
 def test_far_plate_predictor_hexagonal():
@@ -102,11 +108,15 @@ def test_far_plate_predictor_hexagonal():
     )
     # The sweep's slope against the truth per window: a disparity scale error, i.e. a depth
     # error (1 % at −20 mm ≈ 1.2 microlenses through the exact DLFC; RESULTS.md, "Hexagonal
-    # surfaces, third pass"). Measured: the coarse sweep alone (before the fine stage)
-    # −1.16 / −3.86 %, median |error| 0.077 px; with it +0.29 / −0.66 %, 0.019 px.
+    # surfaces, third pass"). Measured on 69 views with the one-sided Gaussian window: the
+    # coarse sweep alone (before the fine stage) −1.16 / −3.86 %, median |error| 0.077 px; with
+    # it +0.29 / −0.66 %, 0.019 px. The surface stage's 49 views with the symmetric window
+    # (RESULTS.md, "Symmetric view footprints"): +0.09 / −2.16 %, median 0.006 px (0.079 in the
+    # second window).
     p = np.moveaxis(np.asarray(sweep).reshape(k, -1, 2), 0, 1)
     scale = np.sum(p * truth, (1, 2)) / np.sum(truth * truth, (1, 2)) - 1.0
-    assert np.all(np.abs(scale) < 0.015), scale
+    print(f"sweep slope error per window {scale}, median |error| {np.median(np.abs(p - truth))}")
+    assert np.all(np.abs(scale) < 0.025) and np.abs(scale).min() < 0.005, scale
     assert np.median(np.abs(p - truth)) < 0.04
     lost = {}
     for name, first in (("zero", None), ("sweep", sweep)):

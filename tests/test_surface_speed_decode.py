@@ -32,9 +32,18 @@ def _both(raw, grid, uv, dark=None, white=None):
     return np.asarray(old), np.asarray(new)
 
 
-def _check(old, new):
+def _check(old, new, grid=None, uv=None):
+    """Equal within ``TOL``; with ``grid`` and ``uv``, where the sample position lies within 1
+    px of the image (the gather kernel clips one beyond that to the border and taps around
+    there, the products tap around the position itself: a lenslet centred off the image)."""
     scale = np.max(np.abs(old))
     assert scale > 0 and np.std(old) > 0.05 * scale  # a textured frame, not a flat one
+    if grid is not None:
+        pos = np.asarray(grid.centers)[None] + np.asarray(uv, np.float32)[:, None, None]
+        h, w = grid.image_shape
+        ok = (pos[..., 0] >= -1) & (pos[..., 0] <= w) & (pos[..., 1] >= -1) & (pos[..., 1] <= h)
+        assert ok.mean() > 0.8
+        old, new = old[ok], new[ok]
     np.testing.assert_allclose(new, old, rtol=0, atol=TOL * scale)
 
 
@@ -54,7 +63,7 @@ def test_tapered_views_equal_gather_kernel(ox, oy, pitch, rot, seed):
     basis = pitch * np.array([[np.cos(rot), np.sin(rot)], [-np.sin(rot), np.cos(rot)]])
     grid = lf.LensletGrid("rectangular", raw.shape, (ox, oy), basis, n_s=9, n_t=7)
     uv = np.concatenate([[[0.0, 0.0], [5.0, -4.0], [-6.4, 0.3]], rng.uniform(-5, 5, (4, 2))])
-    _check(*_both(raw, grid, uv))
+    _check(*_both(raw, grid, uv), grid, uv)
 
 
 @pytest.mark.parametrize("kind", ["hexagonal"])  # the rectangular grids: above

@@ -11,7 +11,10 @@ files written before it existed); ``report/depths`` (mm), ``report/rms_per_depth
 ``views/aperture_radius_px`` (radius of the lit microimage disk in the white image, px; absent
 in older files), ``views/uv/KERNEL`` (report/views' shape: where the views decoded with that
 other kernel look from in the DLFC's (u, v), px, NaN where not measured; absent in older
-files: the surface stage then models it); ``camera_toml`` (text); ``provenance/software``,
+files: the surface stage then models it), ``views/window`` (the Gaussian kernel's tap window,
+``lightfield.GAUSSIAN_WINDOW``; absent in files written with the earlier one-sided window, whose
+measured Gaussian positions no longer describe the kernel and are dropped on loading);
+``camera_toml`` (text); ``provenance/software``,
 ``provenance/created`` (ISO 8601 UTC), ``provenance/inputs`` (JSON: file name → SHA-256).
 Written atomically; no pickles.
 """
@@ -21,6 +24,7 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
+import warnings
 import zipfile
 import zlib
 from pathlib import Path
@@ -90,7 +94,7 @@ def save_calibration(
     microimage disk's radius (``lightfield.aperture_radius``); ``view_positions``: kernel →
     (k, 2) measured view positions (``CalibrationResult.view_positions``)."""
     from lffsi_jax._version import __version__
-    from lffsi_jax.lightfield import grid_to_arrays
+    from lffsi_jax.lightfield import GAUSSIAN_WINDOW, grid_to_arrays
 
     arrays = {
         "format": np.array(FORMAT),
@@ -103,6 +107,7 @@ def save_calibration(
         "dlfc/z_order": np.array(dlfc.z_order),
         **report_arrays(report),
         "views/kernel": np.array(view_kernel),
+        "views/window": np.array(GAUSSIAN_WINDOW),
         **(
             {}
             if aperture_radius_px is None
@@ -164,7 +169,7 @@ def load_calibration(path: str | Path) -> Calibration:
 
 def _read(z, path: Path) -> Calibration:
     """The calibration held by an open archive ``z`` (checks name ``path`` and the key)."""
-    from lffsi_jax.lightfield import KERNELS, grid_from_arrays
+    from lffsi_jax.lightfield import GAUSSIAN_WINDOW, KERNELS, grid_from_arrays
 
     with z:
         if "format" not in z or str(z["format"]) != FORMAT:
@@ -222,6 +227,16 @@ def _read(z, path: Path) -> Calibration:
                     f"report/views row, got shape {pos.shape}; rerun `lffsi calibrate`"
                 )
             positions[name] = pos
+        window = str(z["views/window"]) if "views/window" in z else "one-sided"
+        if window != GAUSSIAN_WINDOW:  # written for the earlier Gaussian window
+            positions.pop("gaussian", None)  # the surface stage models them instead
+            if kernel == "gaussian":
+                warnings.warn(
+                    f"{path}: its target views were decoded with the earlier one-sided Gaussian "
+                    f"window (views/window = {window!r}); the views `lffsi surface` decodes now "
+                    "look from slightly further out. Rerun `lffsi calibrate` for this camera",
+                    stacklevel=2,
+                )
         return Calibration(
             grid, dlfc, report, str(z["camera_toml"]), prov, kernel, radius, positions
         )

@@ -20,9 +20,10 @@ from lffsi_jax.lightfield._grid import (
     row_shift,
     save_grid,
 )
-from lffsi_jax.lightfield._sample import bilinear, median3x3
+from lffsi_jax.lightfield._sample import GAUSSIAN_WINDOW, bilinear, median3x3
 
 __all__ = [
+    "GAUSSIAN_WINDOW",
     "KERNELS",
     "STATUS",
     "LensletGrid",

@@ -48,6 +48,24 @@ def taper_weight(r, radius):
     return jnp.clip((radius + 0.5 - r) / TAPER_PX, 0.0, 1.0)
 
 
+GAUSSIAN_WINDOW = "symmetric"  # the Gaussian's tap window (calibration files: views/window)
+
+
+def symmetric_taper(d2, m2, radius):
+    """Tap weight of a view sample's window: ``taper_weight`` at the tap's distance from the
+    microimage centre or at its mirror image's (about the sample position), whichever is
+    smaller; ``d2``, ``m2``: those distances squared, px².
+
+    A one-sided taper cut the outer views' footprint on the edge side only. That footprint is
+    skewed: its light centroid (``footprint_uv``) lies inside the nominal (u, v), its peak does
+    not, and a correlation's peak of a plate far from the focal plane (each footprint pixel a
+    different ray, the footprint a blur ∝ depth) moves from one to the other with depth: a
+    depth-scale error. Measured on the 96×64 hexagonal Fig. 4 plates: bias −0.12 … +0.23
+    microlenses from −20 to +20 mm, +0.10 % scale; with the window symmetric about the sample
+    position −0.03 … +0.09, −0.003 % (RESULTS.md, "Symmetric view footprints")."""
+    return taper_weight(jnp.sqrt(jnp.maximum(d2, m2)), radius)  # the taper does not increase
+
+
 def gaussian(
     image: Float[ArrayLike, "H W"],
     px: Float[ArrayLike, "... 2"],
@@ -62,9 +80,11 @@ def gaussian(
     Unlike bilinear weights, whose spread and skew change with the fractional part of the
     position, the footprint is the same Gaussian (centred on the position) for every sample, up
     to truncation (``half`` = 3, σ ≤ 0.85 px: the nearer tail is cut at ≥ 3σ). With ``center``
-    (same shape as ``px``) and ``radius`` (px), a tap whose pixel centre lies at distance r from
-    ``center`` is weighted by ``taper_weight(r, radius)``: none beyond ``radius`` + ½ px, so a
-    view sample near a microimage's edge takes no light from the neighbouring microimage."""
+    (same shape as ``px``) and ``radius`` (px), a tap at pixel p is weighted by the smaller of
+    ``taper_weight(r, radius)`` at its own distance r from ``center`` and at its mirror image's
+    (2·px − p): none beyond ``radius`` + ½ px, so a view sample near a microimage's edge takes
+    no light from the neighbouring microimage, and the footprint stays symmetric about ``px``
+    (:func:`symmetric_taper`)."""
     h, w = image.shape
     pad = jnp.pad(image, half + 1)
     x = jnp.clip(px[..., 0], -1.0, w)
@@ -85,10 +105,15 @@ def gaussian(
         return acc / (jnp.sum(wx, -1) * jnp.sum(wy, -1))
     dx = x0[..., None] + offs - center[..., 0, None]  # tap pixel centre − microimage centre
     dy = y0[..., None] + offs - center[..., 1, None]
+    mx = x0[..., None] + offs - (2.0 * px[..., 0, None] - center[..., 0, None])  # and from the
+    my = y0[..., None] + offs - (2.0 * px[..., 1, None] - center[..., 1, None])  # centre's mirror
     norm = jnp.zeros(x.shape, image.dtype)
     for j in range(n):
         for i in range(n):
-            wt = wx[..., i] * wy[..., j] * taper_weight(jnp.hypot(dx[..., i], dy[..., j]), radius)
+            taper = symmetric_taper(
+                dx[..., i] ** 2 + dy[..., j] ** 2, mx[..., i] ** 2 + my[..., j] ** 2, radius
+            )
+            wt = wx[..., i] * wy[..., j] * taper
             acc = acc + wt * flat[base + (j - half) * stride + (i - half)]
             norm = norm + wt
     return acc / jnp.maximum(norm, 1e-30)

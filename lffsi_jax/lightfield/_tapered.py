@@ -1,23 +1,24 @@
-"""All perspective views of a frame by the tapered Gaussian kernel, as small matrix products.
+"""All perspective views of a frame by the tapered Gaussian kernel, as block-wise array ops.
 
 The numbers of ``_sample.gaussian(image, centers + uv, sigma, center=centers, radius=radius)``
-(the same Gaussian weights and taper, summed in another order: equal within float32 rounding,
-≈ 1e-6 relative), arranged so the work vectorises:
+(the same Gaussian weights and symmetric taper, summed in another order: equal within float32
+rounding, ≈ 1e-6 relative, wherever the sample lies within 1 px of the image), arranged so the
+work vectorises:
 
-- a tap's taper weight ``taper_weight(|p − c|, radius)`` depends on the tap pixel p and the
-  lenslet centre c, not on the view, and is 0 beyond ``radius + ½`` px: every view of a lenslet
-  reads the same ``M × M`` patch around its centre (M = 2·reach + 1, reach = ⌊radius⌋ + 1 px:
-  all the pixels where the taper can be > 0), tapered once;
-- the Gaussian is separable and a view's taps are the 7 pixels of each axis nearest its
-  position, so the view's sample is ``wyᵀ (taper · patch) wx`` with ``wx``, ``wy`` the (M,)
-  Gaussian weights of the patch's columns and rows, zero beyond the 7 taps; for all k views of a
-  lenslet that is one (2M × M) @ (M × k) product (the sample and its normalisation);
-- the work is cut into blocks of ``rows`` lenslet rows, so a block's patches and weights stay
-  in cache.
+- every view of a lenslet reads the same ``M × M`` patch around its centre (M = 2·reach + 1,
+  reach = ⌊radius⌋ + 1 px: all the pixels where the taper can be > 0), gathered once;
+- a view at (u, v) taps the 7 pixels of each axis nearest c + (u, v), which lie in the 8 × 8
+  block of the patch at ⌊(u, v)⌋ − 3 from ⌊c⌉ in every lenslet (the fractional parts add at
+  most one pixel): one static-size slice per view, the same offset for all lenslets of a block;
+- there the window ``symmetric_taper`` (the smaller taper of each tap's distance from the centre
+  and from the centre's mirror image about the sample) times the separable Gaussian;
+- the work is cut into blocks of ``rows`` lenslet rows, so a block's patches stay in cache.
 
 On the Table-1 frame this replaces 81 · 49 scattered reads and ``hypot`` per lenslet by dense
-arithmetic (RESULTS.md, "Issue 15.2"). A non-finite pixel inside a microimage makes all of that
-lenslet's samples non-finite (the gather kernel: only those whose taps reach it).
+arithmetic (RESULTS.md, "Issue 15.2"); the symmetric window costs the same as the one-sided
+taper did (RESULTS.md, "Symmetric view footprints"). A non-finite pixel inside a microimage
+makes all of that lenslet's samples non-finite (the gather kernel: only those whose taps reach
+it).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._types import FloatLike
-from lffsi_jax.lightfield._sample import taper_weight
+from lffsi_jax.lightfield._sample import symmetric_taper
 
 HALF = 3  # taps reach ±3 px around the nearest pixel (``_sample.gaussian``'s default)
 _BLOCK_LENSLETS = 1024  # lenslets per block (≈ 10 MB of patches and weights for 81 views)
@@ -43,13 +44,7 @@ def patch_reach(centers: np.ndarray) -> int:
     return int(np.floor(radius)) + 1
 
 
-def _axis_weights(label, pos, sigma):
-    """(L, M, k) Gaussian weights of patch pixels ``label`` (L, M) for positions ``pos`` (L, k),
-    px, clipped like ``_sample.gaussian``: zero beyond the 7 taps around the nearest pixel."""
-    near = jnp.round(pos)
-    d = label[:, :, None] - pos[:, None, :]
-    w = jnp.exp(-0.5 * (d / sigma) ** 2)
-    return jnp.where(jnp.abs(label[:, :, None] - near[:, None, :]) <= HALF, w, 0.0)
+_SPAN = 2 * HALF + 2  # patch pixels a view can tap per axis: round(c + u) − round(c) − ⌊u⌋ ∈ {0, 1}
 
 
 def _block(pad, margin, hw, centers, uv, sigma, radius, reach):
@@ -58,12 +53,6 @@ def _block(pad, margin, hw, centers, uv, sigma, radius, reach):
     m = 2 * reach + 1
     c = centers.reshape(-1, 2)  # (L, 2) (column, row)
     start = jnp.round(c).astype(jnp.int32) - reach
-    col = (start[:, 0, None] + jnp.arange(m, dtype=jnp.int32)[None]).astype(jnp.float32)  # (L, M)
-    row = (start[:, 1, None] + jnp.arange(m, dtype=jnp.int32)[None]).astype(jnp.float32)
-    taper = taper_weight(
-        jnp.hypot(col[:, None, :] - c[:, 0, None, None], row[:, :, None] - c[:, 1, None, None]),
-        radius,
-    )  # (L, M rows, M cols)
     patch = jax.lax.gather(
         pad,
         start[:, ::-1] + margin,
@@ -73,14 +62,35 @@ def _block(pad, margin, hw, centers, uv, sigma, radius, reach):
         (m, m),
         mode="clip",
     )
-    pos = c[:, None, :] + uv[None]  # (L, k, 2)
-    wx = _axis_weights(col, jnp.clip(pos[..., 0], -1.0, w), sigma)  # (L, M, k)
-    wy = _axis_weights(row, jnp.clip(pos[..., 1], -1.0, h), sigma)
-    both = jnp.concatenate([taper * patch, taper], axis=1)  # (L, 2M, M)
-    rows_k = jnp.einsum("lab,lbk->lak", both, wx, precision=jax.lax.Precision.HIGHEST)
-    acc = jnp.sum(rows_k[:, :m] * wy, axis=1)
-    norm = jnp.sum(rows_k[:, m:] * wy, axis=1)
-    return (acc / jnp.maximum(norm, 1e-30)).T.reshape(uv.shape[0], *centers.shape[:2])
+    edge = HALF + 1  # zeros around the patch, so every view's taps index inside it
+    patch = jnp.pad(patch, ((0, 0), (edge, edge), (edge, edge)))
+    grid = jnp.arange(_SPAN, dtype=jnp.float32)
+
+    def one_view(uk):  # (L,) sample and weight of view ``uk`` (2,) in every lenslet
+        first = jnp.floor(uk).astype(jnp.int32) - HALF  # first tap − round(c), px (⌊u⌋ − 3)
+        taps = jax.lax.dynamic_slice(
+            patch, (0, reach + edge + first[1], reach + edge + first[0]), (c.shape[0], _SPAN, _SPAN)
+        )
+        col = start[:, 0, None] + reach + first[0] + grid[None]  # (L, SPAN) tap columns
+        row = start[:, 1, None] + reach + first[1] + grid[None]
+        pos = c + uk[None]
+        wx = _axis_weights(col, jnp.clip(pos[:, 0], -1.0, w), sigma)  # (L, SPAN)
+        wy = _axis_weights(row, jnp.clip(pos[:, 1], -1.0, h), sigma)
+        d2 = lambda p: (col - p[:, :1])[:, None] ** 2 + (row - p[:, 1:])[..., None] ** 2  # noqa: E731
+        # (L, SPAN rows, SPAN cols) squared distances from the centre and its mirror about pos
+        wt = symmetric_taper(d2(c), d2(2.0 * pos - c), radius) * wy[:, :, None] * wx[:, None]
+        return jnp.sum(wt * taps, (1, 2)), jnp.sum(wt, (1, 2))
+
+    acc, norm = jax.lax.map(one_view, uv)  # (k, L)
+    return (acc / jnp.maximum(norm, 1e-30)).reshape(uv.shape[0], *centers.shape[:2])
+
+
+def _axis_weights(label, pos, sigma):
+    """(L, S) Gaussian weights of tap pixels ``label`` (L, S) for positions ``pos`` (L,), px,
+    clipped like ``_sample.gaussian``: zero beyond the 7 taps around the nearest pixel."""
+    d = label - pos[:, None]
+    w = jnp.exp(-0.5 * (d / sigma) ** 2)
+    return jnp.where(jnp.abs(label - jnp.round(pos)[:, None]) <= HALF, w, 0.0)
 
 
 def tapered_views(

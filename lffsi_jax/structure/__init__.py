@@ -12,6 +12,7 @@ from lffsi_jax.structure._disparity import Disparities, measure_disparities
 from lffsi_jax.structure._frames import (
     SurfaceSettings,
     bundle_uv,
+    default_uv_radius,
     fit_surface,
     frame_key,
     frame_views,
@@ -41,6 +42,7 @@ __all__ = [
     "SurfaceSettings",
     "bundle_points",
     "bundle_uv",
+    "default_uv_radius",
     "fit_polynomial",
     "fit_smooth_surface",
     "fit_surface",

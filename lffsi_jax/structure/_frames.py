@@ -163,6 +163,30 @@ def _windows(view_shape, windows=None, overlaps=None, resample_s=1):
     return windows, overlaps
 
 
+EDGE_ROOM_SIGMAS = 2.4  # an outer view keeps this many kernel σ to the microimage edge
+
+
+def default_uv_radius(calibration: Calibration, view_kernel: str = "gaussian") -> float:
+    """The surface stage's perspectives u² + v² ≤ r², px: the calibration's own
+    (``report/views``; else 5 px), and with a Gaussian kernel no further out than half the
+    lenslet pitch less ``EDGE_ROOM_SIGMAS`` σ.
+
+    The kernel's window is symmetric about the sample (``lightfield._sample.symmetric_taper``),
+    so an outer view's footprint narrows to the room left to the microimage edge (half the pitch
+    − |uv|) and its disparities get noisier. Measured on the 96×64 Fig. 4 plates (RESULTS.md,
+    "Symmetric view footprints"): the hexagonal camera's 11.5 px lenslets with the calibration's
+    69 views to |uv| 4.47 px (room 1.28 px) 0.139 microlenses at 0°, its 49 views to 4 px (room
+    1.75 px, this rule) 0.122; the Table-1 camera's 14 px lenslets keep all 81 (room 2.0 px at 5
+    px), and its outer ring dropped changes nothing (0.103 → 0.104)."""
+    views = np.asarray(calibration.report.get("views", np.zeros((0, 2))))
+    radius = float(np.max(np.hypot(views[:, 0], views[:, 1]))) if views.size else 5.0
+    sigma = KERNELS[view_kernel]
+    if sigma > 0:
+        half_pitch = 0.5 * float(calibration.grid.pitch_px)
+        radius = min(radius, max(1.0, half_pitch - EDGE_ROOM_SIGMAS * sigma))
+    return radius
+
+
 def surface_settings(
     calibration: Calibration,
     *,
@@ -175,7 +199,8 @@ def surface_settings(
 ) -> SurfaceSettings:
     """:class:`SurfaceSettings` with the defaults that follow from the calibration.
 
-    uv_radius: default the calibration's own perspectives (``report/views``), else 5 px.
+    uv_radius: default :func:`default_uv_radius` (the calibration's own perspectives, those
+        with room to the microimage edge for the kernel).
     bundle: :class:`BundleConfig` fields; not given (or None): windows that fit the views
         (see ``_windows``), overlaps a step of half the window rows, the peak-ratio exclusion
         a quarter of the final window's rows (≥ 2 px), at most K − 1 RANSAC inliers, and for
@@ -194,8 +219,7 @@ def surface_settings(
         raise ValueError(f"unknown surface setting(s) {sorted(unknown)}")
     grid = calibration.grid
     if uv_radius is None:
-        views = np.asarray(calibration.report.get("views", np.zeros((0, 2))))
-        uv_radius = float(np.max(np.hypot(views[:, 0], views[:, 1]))) if views.size else 5.0
+        uv_radius = default_uv_radius(calibration, view_kernel)
     hexagonal = grid.kind == "hexagonal"
     resample = bundle.setdefault("resample_s", 2 if hexagonal else 1)
     bundle.setdefault("aspect", HEX_ASPECT if hexagonal else 1.0)
