@@ -295,6 +295,10 @@ CAUSES = {
         "cause: the renderer's 16 random rays per pixel carry 1.5–1.8× the Monte-Carlo noise "
         "of its quasi-random pattern, 0.7–1.1× the sensor's: a noisier image, not a camera"
     ),
+    ("hexagonal", "random ray sampling"): (
+        "cause: the renderer's 16 random rays per pixel carry 1.4× the Monte-Carlo noise of "
+        "its quasi-random pattern, 0.64× the sensor's: a noisier image, not a camera"
+    ),
 }
 
 
@@ -331,9 +335,11 @@ def surface_stage(
         pts, fit = np.asarray(runs).T
         worst = max(worst, float(pts.mean()) / FIG4[tilt])
         verdict, note = plate_verdict(pts, FIG4[tilt])
-        if verdict == "FAIL":
+        if verdict == "FAIL":  # the measured cause where one is known, also beside UNRESOLVED
             status = "FAIL"
             notes.add(note or CAUSES.get((lattice, name), "cause not named yet"))
+            if note and (lattice, name) in CAUSES:
+                notes.add(CAUSES[(lattice, name)])
         if len(runs) == 1:
             parts.append(f"{pts[0]:.3f}/{fit[0]:.3f}")
         else:

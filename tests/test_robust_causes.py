@@ -31,6 +31,7 @@ import robustness as rob
 DEFAULT_0 = [0.1123, 0.1107, 0.1099, 0.1202, 0.1518]
 PRNU_0 = [0.1658, 0.2710, 0.0792, 0.1886, 0.1222]
 DISTORTION_0 = [0.316, 0.350, 0.376]  # order-3 calibration, 3 draws (0.346 ± 0.030)
+RANDOM_0 = [0.122, 0.144, 0.166]  # random rays: the cell's 3-draw mean ± half range, 0.144 ± 0.022
 HEX_DISTORTION_0 = [0.221, 0.227]  # the hex row, order 3, 2 draws (0.224 ± 0.003; HEX0)
 
 
@@ -56,17 +57,19 @@ def test_plate_verdict_is_monotone_in_the_error(draws, shift):
     assert b >= a
 
 
-def test_random_ray_sampling_is_a_noisier_image():
+@pytest.mark.parametrize("lattice", ["rectangular", "hexagonal"])
+def test_random_ray_sampling_is_a_noisier_image(lattice):
     """The "random ray sampling" cell: 16 independent uniform rays per pixel against the
     default quasi-random pattern (the matrix's 0° plate at −8 mm, 8×6 lenslets). The
     Monte-Carlo noise of each, from two renders with independent keys (std of their difference
     / √2, no reference needed), is ≥ 1.3× larger with random rays (measured 0.0047 / 0.0031)
     and over half the sensor's noise (read 2 counts + shot, 2000 counts per unit radiance:
     0.0068): the condition is a noisier image, not a camera the pipeline mis-handles.
-    (12×10 lenslets against a 256-ray render: 0.0080 / 0.0046, sensor 0.0072.)"""
+    (12×10 lenslets against a 256-ray render: 0.0080 / 0.0046, sensor 0.0072; the hexagonal
+    lattice, 8×6: 0.0044 / 0.0031, sensor 0.0069.)"""
     cfg = SynthConfig.model_validate(
         rob._config(
-            "rectangular",
+            lattice,
             (8, 6),
             {},
             surface={"kind": "plate", "motion": "static", "z_mm": -8.0, "tilt_deg": 0.0},
@@ -89,9 +92,10 @@ def test_random_ray_sampling_is_a_noisier_image():
     }
     counts = cfg.surface.counts
     sensor = float(np.sqrt(np.mean(2.0**2 + counts * quasi_a[lit])) / counts)
-    print(f"Monte-Carlo noise {noise}; sensor noise {sensor:.4f}")
+    print(f"{lattice}: Monte-Carlo noise {noise}; sensor noise {sensor:.4f}")
     assert noise["random"] > 1.3 * noise["quasi"]
     assert noise["random"] > 0.5 * sensor
+    assert (lattice, "random ray sampling") in rob.CAUSES  # the cell names this cause
 
 
 def _projections(k1=0.0, step=0.9, lattice="rectangular"):
@@ -161,6 +165,7 @@ def test_surface_cell_names_its_failure(monkeypatch, tmp_path):
             rob.CAUSES[("hexagonal", "radial distortion")],
         ),
         ("rectangular", "PRNU 2 % + row/column pattern", PRNU_0, rob.UNRESOLVED),
+        ("rectangular", "random ray sampling", RANDOM_0, rob.UNRESOLVED),
         ("rectangular", "default (black level 10)", DEFAULT_0, None),
     ):
         draws = iter(zero + [0.15] * len(zero))  # the 30° plate passes
@@ -176,6 +181,8 @@ def test_surface_cell_names_its_failure(monkeypatch, tmp_path):
         assert worst == np.mean(zero) / rob.FIG4[0.0]
         assert status == ("pass" if cause is None else "FAIL")
         assert (cause is None and ";" not in detail) or detail.endswith(f"; {cause}")
+        if name == "random ray sampling":  # unresolved, and its measured cause beside it
+            assert rob.CAUSES[("rectangular", name)] in detail
 
 
 def _card_fits(noise=0.03, seed=0):
