@@ -75,7 +75,7 @@ def bundle_check(folder: Path, depths):
     calib = (np.asarray(g.origin, np.float64), np.asarray(g.basis, np.float64))
     to_px = lambda o, st: o[0] + st @ o[1]  # noqa: E731
     from_px = lambda o, px: np.linalg.solve(o[1].T, (px - o[0]).T).T  # noqa: E731
-    radius = float(np.max(np.hypot(*np.asarray(cal.report["views"]).T)))
+    radius = cal.uv_radius
     st = surface_settings(cal, uv_radius=radius, view_kernel="gaussian", min_inliers=8)
     cfg = st.bundle
     uv = view_grid(radius)
@@ -161,7 +161,7 @@ def main(argv=None):
         )
         cam, cal = load_camera(ds / "camera.toml"), load_calibration(ds / "cal.npz")
     ml = float(cam.object_pitch)
-    radius = float(np.max(np.hypot(*np.asarray(cal.report["views"]).T))) if hexagonal else 5.0
+    radius = cal.uv_radius if hexagonal else 5.0
     st = surface_settings(
         cal, uv_radius=radius, view_kernel=args.kernel, min_inliers=8, sweep=args.sweep
     )

@@ -337,9 +337,8 @@ def surface_stage(
         verdict, note = plate_verdict(pts, FIG4[tilt])
         if verdict == "FAIL":  # the measured cause where one is known, also beside UNRESOLVED
             status = "FAIL"
-            notes.add(note or CAUSES.get((lattice, name), "cause not named yet"))
-            if note and (lattice, name) in CAUSES:
-                notes.add(CAUSES[(lattice, name)])
+            named = [n for n in (note, CAUSES.get((lattice, name))) if n]
+            notes.update(named or ["cause not named yet"])
         if len(runs) == 1:
             parts.append(f"{pts[0]:.3f}/{fit[0]:.3f}")
         else:

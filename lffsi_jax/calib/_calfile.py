@@ -57,6 +57,13 @@ class Calibration(NamedTuple):
     aperture_radius_px: float | None = None
     view_positions: dict | None = None
 
+    @property
+    def uv_radius(self) -> float | None:
+        """Largest |(u, v)| of the calibration's own perspectives (``report["views"]``), px; None
+        where the report lists none."""
+        views = np.asarray(self.report.get("views", np.zeros((0, 2))))
+        return float(np.max(np.hypot(views[:, 0], views[:, 1]))) if views.size else None
+
     def measured_uv(self, kernel: str, uv: NumArray) -> np.ndarray | None:
         """(n, 2) float32 px: where ``kernel``'s views ``uv`` (n, 2) px look from, as measured
         (:attr:`view_positions`, in the order of ``uv``); None unless every one was measured."""

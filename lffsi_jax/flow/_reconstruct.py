@@ -194,9 +194,8 @@ def flow_settings(
         centre, box = np.zeros(3), None
     elif lines_of_sight is not None:
         lenslet = object_lenslet_mm(lines_of_sight)
-        views = np.asarray(lines_of_sight.report.get("views", np.zeros((0, 2))))
-        if views.size and "uv_radius" not in given:  # the calibration's own perspectives
-            given["uv_radius"] = float(np.max(np.hypot(views[:, 0], views[:, 1])))
+        if lines_of_sight.uv_radius is not None and "uv_radius" not in given:
+            given["uv_radius"] = lines_of_sight.uv_radius  # the calibration's own perspectives
         centre = np.asarray(lines_of_sight.dlfc.center, float)
         box = np.asarray(lines_of_sight.dlfc.half_range, float)
         half = 0.9 * box[:2]

@@ -16,9 +16,9 @@ work vectorises:
 
 On the Table-1 frame this replaces 81 · 49 scattered reads and ``hypot`` per lenslet by dense
 arithmetic (RESULTS.md, "Issue 15.2"); the symmetric window costs the same as the one-sided
-taper did (RESULTS.md, "Symmetric view footprints"). A non-finite pixel inside a microimage
-makes all of that lenslet's samples non-finite (the gather kernel: only those whose taps reach
-it).
+taper did (RESULTS.md, "Symmetric view footprints"). A non-finite pixel makes the samples
+non-finite of the views whose 8 × 8 block holds it (the gather kernel: those whose 7 × 7 taps
+reach it).
 """
 
 from __future__ import annotations

@@ -178,8 +178,7 @@ def default_uv_radius(calibration: Calibration, view_kernel: str = "gaussian") -
     69 views to |uv| 4.47 px (room 1.28 px) 0.139 microlenses at 0°, its 49 views to 4 px (room
     1.75 px, this rule) 0.122; the Table-1 camera's 14 px lenslets keep all 81 (room 2.0 px at 5
     px), and its outer ring dropped changes nothing (0.103 → 0.104)."""
-    views = np.asarray(calibration.report.get("views", np.zeros((0, 2))))
-    radius = float(np.max(np.hypot(views[:, 0], views[:, 1]))) if views.size else 5.0
+    radius = 5.0 if calibration.uv_radius is None else calibration.uv_radius
     sigma = KERNELS[view_kernel]
     if sigma > 0:
         half_pitch = 0.5 * float(calibration.grid.pitch_px)
