@@ -7,7 +7,9 @@ Scene (``synth.write_dataset``): Imperx B6620 cropped to 32×24 lenslets (450×3
 plate oscillating in depth between z = 12 and 18 mm (6.7 Hz at 100 frames/s: 4 periods in 60
 frames, so its defocus and disparity change); particles in a 5.2×4×13 mm volume swept by the
 vortex ring of benchmarks/table3.py (radius 8 mm, core 2.5 mm, Γ = 20 mm²/frame, centred at
-y = −8 mm: the window looks at its core), 100 000 counts per particle (256 rays, Gaussian
+y = −8 mm: the window looks at its core; particles that leave the box are replaced by ones
+entering where the flow comes in, ``particles.boundary = "inflow"``, so the seeding stays uniform
+over 1000 frames), 100 000 counts per particle (256 rays, Gaussian
 kernel), ``--static`` of them held still (``particles.static_fraction``); read noise 17 counts
 (0.5 % of the frame maximum) plus shot noise (4 electrons per count). Rendered data are cached
 under ``--cache`` (never in the repo).
@@ -108,7 +110,9 @@ def study(ppm, n, static, cache: Path) -> list[str]:
     x, p, s = load(folder)
     rng = float((p + s).max())
     noise = x - p - s
-    ratio = float(p.mean(0).mean() / np.sqrt(np.mean(p**2)))
+    # the particles' per-pixel temporal mean (RMS over pixels) against their RMS: small when
+    # particles cross each pixel briefly, 1 for particles that never move
+    ratio = float(np.sqrt(np.mean(p.mean(0) ** 2) / np.mean(p**2)))
     ko = oracle_k(x, p)
     rows = [("noise floor", "–", scores(p, s, p + noise, s + noise, rng), 0.0)]
     for name, st in (
@@ -123,7 +127,8 @@ def study(ppm, n, static, cache: Path) -> list[str]:
         rows.append(("paper Table 3", "–", PAPER[ppm], float("nan")))
     head = (
         f"\n{ppm:g} ppm, {n} frames of {x.shape[1]}×{x.shape[2]} px, static fraction {static:g} "
-        f"(particle temporal mean / RMS = {ratio:.2f}), noise σ / max = {noise.std() / rng:.4f}"
+        f"(particle temporal mean / RMS = {ratio:.2f} per pixel), "
+        f"noise σ / max = {noise.std() / rng:.4f}"
     )
     lines = [
         head,

@@ -194,10 +194,12 @@ def test_write_dataset(tmp_path):
     # particles advect by the analytic field between frames
     ring = synth.VortexRing(radius=0.8, core=0.3, circulation=0.3)
     p0, p1 = ds.particle_position.values[0], ds.particle_position.values[1]
-    moved = np.asarray(
-        synth.wrap_into(synth.advect(ring, jnp.asarray(p0)), cfg.particles.volume_mm)
-    )
-    np.testing.assert_allclose(p1, moved, atol=1e-5)
+    moved = np.asarray(synth.advect(ring, jnp.asarray(p0)))
+    box = np.asarray(cfg.particles.volume_mm)
+    stayed = np.all((moved >= box[:, 0]) & (moved <= box[:, 1]), axis=1)
+    assert 0 < stayed.sum() < stayed.size  # some left the box and were replaced by new ones
+    np.testing.assert_allclose(p1[stayed], moved[stayed], atol=1e-5)
+    assert np.all((p1 >= box[:, 0]) & (p1 <= box[:, 1]))
     targets = (out / "target.toml").read_text()
     assert 'file = "calib/z-10.000.tif"' in targets and "z_mm = 10.0" in targets
     ds.close()
@@ -266,3 +268,32 @@ def test_static_fraction_holds_the_first_particles_still():
     )
     np.testing.assert_array_equal(tracks[:, m:], moving[:, m:])
     assert np.abs(moving[1:, :m] - moving[:1, :m]).max() > 1e-3  # they would have moved
+
+
+def test_inflow_boundary_keeps_the_seeding_uniform():
+    """``particles.boundary = "inflow"``: particles leaving a box cut through a vortex ring are
+    replaced by ones entering through its inflow faces, so after 120 frames the 27 cells of the
+    box still hold equal shares (chi²/dof near 1); periodic wrapping (the previous behaviour)
+    lets the ring's closed orbits collect particles (chi²/dof ≈ 100), and fails the same bar."""
+    import jax
+
+    ring = synth.VortexRing((0.0, -8.0, 0.0), (1.0, 0.0, 0.0), 8.0, 2.5, 20.0)
+    box = ((-2.6, 2.6), (-2.0, 2.0), (-6.5, 6.5))
+    n = 1500
+    p0 = synth.random_particles(jax.random.key(0), n, box)
+    edges = [np.linspace(lo, hi, 4) for lo, hi in box]
+
+    def chi2(boundary):
+        def step(q, k):
+            a = synth.advect(ring, q)
+            if boundary == "wrap":
+                return synth.wrap_into(a, box), None
+            return synth.enter_through_inflow(ring, a, box, k), None
+
+        q, _ = jax.lax.scan(step, p0, jax.random.split(jax.random.key(1), 120))
+        h, _ = np.histogramdd(np.asarray(q), bins=edges)
+        e = n / h.size
+        return float(((h - e) ** 2 / e).sum() / (h.size - 1))
+
+    assert chi2("inflow") < 2.0
+    assert chi2("wrap") > 10.0

@@ -67,6 +67,10 @@ class ParticlesCfg(_Strict):
     # fraction of the particles that stay where they were seeded (stuck on a wall/window): a
     # particle image with a temporal mean that POD mode 1 absorbs; 0 (default): all advected
     static_fraction: float = Field(default=0.0, ge=0, le=1)
+    # a particle that leaves volume_mm: "inflow" (default) is replaced by one entering through the
+    # faces where the flow comes in (the seeding stays uniform); "wrap" re-enters it periodically
+    # on the opposite face (exact for a uniform flow; a vortex ring's core then collects particles)
+    boundary: Literal["inflow", "wrap"] = "inflow"
 
 
 class FlowCfg(_Strict):

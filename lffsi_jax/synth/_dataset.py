@@ -42,6 +42,7 @@ from lffsi_jax.synth._flows import (
     UniformFlow,
     VortexRing,
     advect,
+    enter_through_inflow,
     particle_count,
     random_particles,
     wrap_into,
@@ -110,14 +111,16 @@ def particle_tracks(cfg: SynthConfig, camera: Camera, key) -> np.ndarray:
     n = particle_count(p.density_ppm, camera.lattice.n_s * camera.lattice.n_t)
     pos = random_particles(key, n, p.volume_mm)
     flow = build_flow(cfg)
-    step = (
-        jax.jit(lambda q: wrap_into(advect(flow, q), p.volume_mm))
-        if flow is not None
-        else (lambda q: q)
-    )
+    if flow is None:
+        step = lambda q, _: q  # noqa: E731
+    elif p.boundary == "wrap":
+        step = jax.jit(lambda q, _: wrap_into(advect(flow, q), p.volume_mm))
+    else:
+        step = jax.jit(lambda q, k: enter_through_inflow(flow, advect(flow, q), p.volume_mm, k))
+    k_enter = jax.random.fold_in(key, 1)
     out = [np.asarray(pos)]
-    for _ in range(cfg.sequence.n_frames - 1):
-        pos = step(pos)
+    for i in range(cfg.sequence.n_frames - 1):
+        pos = step(pos, jax.random.fold_in(k_enter, i))
         out.append(np.asarray(pos))
     tracks = np.stack(out).astype(np.float32)
     n_static = int(round(p.static_fraction * n))

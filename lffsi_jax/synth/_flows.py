@@ -127,9 +127,13 @@ class UniformFlow(eqx.Module):
 
 
 def advect(
-    flow, points: Float[ArrayLike, "n 3"], dt: FloatLike = 1.0, substeps: int = 4
+    flow,
+    points: Float[ArrayLike, "n 3"],
+    dt: FloatLike | Float[ArrayLike, "n 1"] = 1.0,
+    substeps: int = 4,
 ) -> Float[ArrayLike, "n 3"]:
-    """Move ``points`` through the steady field ``flow.velocity`` over ``dt`` frames (RK4)."""
+    """Move ``points`` through the steady field ``flow.velocity`` over ``dt`` frames (RK4; one
+    ``dt`` or one per point)."""
     h = dt / substeps
 
     def step(p, _):
@@ -150,3 +154,47 @@ def wrap_into(
     vol = jnp.asarray(volume, dtype=float)
     lo, size = vol[None, :, 0], vol[None, :, 1] - vol[None, :, 0]
     return lo + jnp.mod(points - lo, size)
+
+
+def enter_through_inflow(
+    flow,
+    points: Float[ArrayLike, "n 3"],
+    volume: Float[ArrayLike, "3 2"] | Sequence[tuple[float, float]],
+    key: PRNGKeyArray,
+    candidates: int = 64,
+) -> Float[ArrayLike, "n 3"]:
+    """Replace every point of ``points`` (already advected, mm) that has left the box by a
+    particle that entered it during the frame.
+
+    The entry point is drawn on the box surface with probability ∝ the inward flux ``u·n`` there
+    (importance resampling of ``candidates`` area-uniform surface points), then advected inwards
+    by a uniform fraction of one frame. With a divergence-free ``flow`` the seeding density stays
+    uniform, and closed orbits inside the box keep their own particles. Periodic wrapping
+    (:func:`wrap_into`) instead re-enters a particle on the opposite face, where a non-periodic
+    flow may carry it onto a closed orbit it never leaves: over hundreds of frames a vortex ring's
+    core collects the seeding. Points on a surface without inflow fall back to a uniform draw in
+    the box.
+    """
+    vol = jnp.asarray(volume, dtype=jnp.result_type(float))
+    p = jnp.asarray(points, vol.dtype)
+    lo, hi = vol[None, :, 0], vol[None, :, 1]
+    size = vol[:, 1] - vol[:, 0]
+    n = p.shape[0]
+    k_face, k_pos, k_pick, k_tau, k_box = jax.random.split(key, 5)
+    area = jnp.stack([size[1] * size[2], size[0] * size[2], size[0] * size[1]])
+    face = jax.random.categorical(k_face, jnp.log(jnp.repeat(area, 2)), shape=(n, candidates))
+    axis, high = face // 2, (face % 2)[..., None]
+    c = lo[None] + jax.random.uniform(k_pos, (n, candidates, 3), vol.dtype) * size[None, None]
+    on_face = jax.nn.one_hot(axis, 3, dtype=vol.dtype)
+    c = jnp.where(on_face > 0, jnp.where(high == 1, hi[None], lo[None]), c)
+    inward = on_face * jnp.where(high == 1, -1.0, 1.0)
+    flux = jnp.maximum(jnp.sum(flow.velocity(c) * inward, axis=-1), 0.0)
+    pick = jax.random.categorical(k_pick, jnp.log(flux + 1e-30), axis=-1)
+    entry = jnp.take_along_axis(c, pick[:, None, None], axis=1)[:, 0]
+    tau = jax.random.uniform(k_tau, (n, 1), vol.dtype)
+    entered = jnp.clip(advect(flow, entry, dt=tau), lo, hi)
+    entered = jnp.where(
+        jnp.any(flux > 0, axis=-1)[:, None], entered, random_particles(k_box, n, vol)
+    )
+    left = jnp.any((p < lo) | (p > hi), axis=-1)
+    return jnp.where(left[:, None], entered, p)
