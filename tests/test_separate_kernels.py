@@ -154,51 +154,19 @@ def test_select_modes_rules(rng):
     )  # Gavish & Donoho (2014), β = 1
 
 
-def _spectrum_pod(sigma):
-    r = sigma.size
-    return POD(jnp.asarray(sigma, jnp.float32), jnp.zeros((r, r)), jnp.float32(1), 10_000, "rsvd")
-
-
-@settings(max_examples=60, deadline=None)
-@given(
-    h=st.integers(2, 10),
-    steep=st.floats(3.0, 12.0),
-    step=st.floats(0.6, 2.5),
-    alpha=st.floats(0.0, 0.3),
-    mean=st.floats(1.0, 30.0),
-)
-def test_knee_finds_the_head_for_any_number_of_modes(h, steep, step, alpha, mean):
-    """``knee``: a steep power-law head of ``h`` modes (mode 1, the mean image, at any level;
-    ``σ_i ∝ (i + 1)^-steep``) meeting a shallow power-law bulk (``σ ∝ (i + 1)^-alpha``, entered by
-    a step of e^±``step`` off the head's line) gives K = h whether 60, 300 or 1000 modes were
-    computed."""
-    head = (np.arange(h) + 1.0) ** -steep
-    head[0] *= mean
-    for n in (60, 300, 1000):
-        i = np.arange(h, n)
-        first = head[-1] * ((h + 1.0) / h) ** -steep * np.exp(step if h % 2 else -step)
-        sigma = np.r_[head, first * ((i + 1.0) / (h + 1.0)) ** -alpha]
-        assert select_modes(_spectrum_pod(sigma), "knee") == h, n
-
-
-@pytest.mark.parametrize(
-    "head, alpha, expected",
-    [
-        # benchmarks/pod_study.py, 0.053 ppm, 300 frames (σ/σ₁; plain-POD oracle K = 3)
-        ([1.0, 0.182, 0.049, 0.031, 0.028, 0.022, 0.022, 0.021, 0.020, 0.019], 0.18, 3),
-        # benchmarks/table3.py, 0.053 ppm, 500 frames (σ/median; oracle K = 8, q* at 7 within 3e-4)
-        ([739.0, 150.2, 42.0, 16.8, 8.03, 4.53, 2.83, 1.87, 1.76, 1.71, 1.65, 1.63], 0.23, 7),
-    ],
-)
-def test_knee_on_measured_spectra(head, alpha, expected):
-    """Two measured spectra (their first modes, then the bulk as the power law fitted to it): the
-    K of the scene's oracle, ±1, over any 30 … 1000 computed modes; the chord knee read 5 → 9
-    and 7 → 10 as the modes grew."""
-    head = np.asarray(head)
-    bulk = head[-1] * ((np.arange(head.size, 1000) + 1.0) / head.size) ** -alpha
-    sigma = np.r_[head, bulk]
-    ks = [select_modes(_spectrum_pod(sigma[:m]), "knee") for m in (30, 60, 100, 300, 1000)]
-    assert ks == [expected] * 5
+@pytest.mark.parametrize("n", [5, 8, 12, 30, 60, 300])
+def test_knee_static_surface_is_one_mode(n):
+    """A static plate behind moving particles: the mean image, then a flat, noisy particle bulk
+    (σ ≈ 0.1 σ₁ ± 1 %). ``knee`` keeps the one surface mode at any frame count. (A two-power-law
+    split tried in its place took 3–54 modes here: a two-point head fits any noise.)"""
+    rng = np.random.default_rng(n)
+    for _ in range(5):
+        bulk = np.sort(0.1 * (1 + 0.01 * rng.standard_normal(n - 1)))[::-1]
+        sigma = np.r_[1.0, bulk]
+        pod = POD(
+            jnp.asarray(sigma, jnp.float32), jnp.zeros((n, n)), jnp.float32(1), 10_000, "rsvd"
+        )
+        assert select_modes(pod, "knee") == 1
 
 
 def test_pod_dispatch_and_errors(rng, key):

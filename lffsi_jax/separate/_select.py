@@ -12,26 +12,20 @@ Three rules; ``select_modes(pod, rule)`` dispatches.
   with a truncated spectrum (randomized SVD) it is the root-mean bulk eigenvalue estimated from the
   energy left outside the computed modes, ``√((‖X‖² − Σσ²)/(n − r))``. This is our formalisation of
   Mendez et al.'s criterion, not a transcription of their code.
-* ``"knee"`` (default): where the surface's steep head meets the particles' shallow bulk, both
-  power laws. The split ``k`` minimises the squared misfit of two lines to ``log σ_i`` against
-  ``log i``: one over modes 2 … k (mode 1, the mean image, is surface at any level and is not
-  fitted), one over the bulk, its points weighted by ``log((i + 2)/(i + 1))`` so that each decade
-  of modes counts once. The answer does not depend on how many modes were computed. The chord
-  knee it replaces (the mode farthest below the line from the first to the last point of
-  ``log σ`` against ``i``) moved with the frame count: K = 5 at 60 frames and 9 at 300 on the
-  same scene (benchmarks/pod_study.py), 7 → 10 over 100 → 500 modes of Table 3.
+* ``"knee"`` (default): the knee of the log singular-value curve: the mode farthest below the
+  chord from the first to the last (normalised) point of ``log σ_i`` against ``i``.
 * ``"energy"``: the fewest modes whose cumulative energy fraction reaches ``energy`` (e.g. 0.99).
 
 Which rule for surface/particle separation (benchmarks/table3.py, the paper's Section 5.2 scene):
-the surface's modes form a steep high-energy head (σ falling ×0.2 at first, ×0.6 by mode 7)
-that meets the particle bulk after 7–8 modes. The particle bulk is *not* a Marchenko–Pastur
-bulk: particle images are spatially correlated (3×3-px blobs repeated under many microlenses)
-and advected by a smooth flow, so the bulk decays slowly (σ_10/median ≈ 2 → σ_40/median ≈ 1.3)
-and ``"mendez"`` (τ ≈ 1.44·median at β ≈ 0.003) keeps 20–41 bulk modes, absorbing particles
-into the surface (particle q* 0.97–0.98). ``"knee"`` finds the end of the head (K = 7–8, the
-K that maximises particle q* against the truth or one fewer at the same q*; particle q*
-0.99–1.00). Use ``"knee"`` for particle images; ``"mendez"`` suits white-noise-like residuals
-(its Gavish–Donoho threshold is MSE-optimal for a low-rank matrix in white noise).
+the surface's modes form a geometric high-energy head (σ falling ≈ ×0.3–0.5 per mode) that meets
+the particle bulk after ≈ 6–10 modes. The particle bulk is *not* a Marchenko–Pastur bulk: particle
+images are spatially correlated (3×3-px blobs repeated under many microlenses) and advected by a
+smooth flow, so the bulk decays slowly (σ_10/median ≈ 2 → σ_40/median ≈ 1.3) and ``"mendez"``
+(τ ≈ 1.44·median at β ≈ 0.003) keeps 20–40 bulk modes, absorbing particles into the surface
+(particle q* 0.94–0.96). ``"knee"`` finds the end of the head (K ≈ 9–10, within 3 modes of the
+K that maximises particle q* against truth; particle q* 0.984–0.988). Use ``"knee"`` for particle
+images; ``"mendez"`` suits white-noise-like residuals (its Gavish–Donoho threshold is MSE-optimal
+for a low-rank matrix in white noise).
 
 Mode 1 (≈ the mean image, which contains the mean particle glow too) always counts as surface.
 """
@@ -69,34 +63,15 @@ def _mendez(pod: POD) -> int:
     return int(np.sum(np.asarray(pod.sigma) > tau))
 
 
-def _line_misfit(x, y, w):
-    """Weighted least-squares misfit of the best line ``y ≈ a + b x`` over every prefix
-    ``[:k]`` of the points (``k = 1 … len``)."""
-    x = x - np.average(x, weights=w)
-    y = y - np.average(y, weights=w)
-    s0, sx, sy = np.cumsum(w), np.cumsum(w * x), np.cumsum(w * y)
-    sxx, sxy, syy = np.cumsum(w * x * x), np.cumsum(w * x * y), np.cumsum(w * y * y)
-    vx = sxx - sx**2 / s0
-    cov = sxy - sx * sy / s0
-    slope = np.divide(cov**2, vx, out=np.zeros_like(vx), where=vx > 1e-12 * sxx.max())
-    return np.maximum(syy - sy**2 / s0 - slope, 0.0)
-
-
 def _knee(pod: POD) -> int:
     s = np.asarray(pod.sigma, np.float64)
     s = s[s > 0]
-    if s.size < 4:
+    if s.size < 3:
         return 1
-    y, i = np.log(s), np.arange(s.size, dtype=np.float64)
-    x = np.log(i + 1.0)
-    # mode 1 (the mean image, its level set by the mean brightness) is surface and not fitted
-    head = np.r_[0.0, _line_misfit(x[1:], y[1:], np.ones_like(x[1:]))]  # [k - 1]: modes 1 … k − 1
-    w = np.log((i + 2.0) / (i + 1.0))
-    bulk = _line_misfit(x[::-1], y[::-1], w[::-1])[::-1]  # bulk[k]: modes k …
-    k = np.arange(1, s.size - 1)  # at least two bulk modes
-    cost = head[k - 1] + bulk[k]
-    # exact ties (a two-mode head fits any two points): the shorter head
-    return int(k[np.flatnonzero(cost <= cost.min() + 1e-9 * np.var(y))[0]])
+    y = np.log(s)
+    y = (y - y[-1]) / max(y[0] - y[-1], np.finfo(float).tiny)
+    x = np.arange(s.size) / (s.size - 1)
+    return int(np.argmax(1.0 - x - y))  # index of the first bulk mode = number of modes before it
 
 
 def _energy(pod: POD, energy: FloatLike) -> int:
