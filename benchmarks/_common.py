@@ -20,6 +20,11 @@ import time
 import jax
 import numpy as np
 
+from lffsi_jax import use_host_cores
+
+# as `lffsi` runs: JAX's CPU split into one device per core (JAX_NUM_CPU_DEVICES=1: one device)
+use_host_cores()
+
 
 def machine() -> str:
     """One line: CPU model, cores, load, JAX version and backend (device name on a GPU)."""
@@ -36,7 +41,9 @@ def machine() -> str:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     dev = jax.devices()[0]
     backend = (
-        jax.default_backend() if dev.platform == "cpu" else f"{dev.platform}: {dev.device_kind}"
+        f"cpu, {jax.device_count()} devices"
+        if dev.platform == "cpu"
+        else f"{dev.platform}: {dev.device_kind}"
     )
     return (
         f"{model}, {os.cpu_count()} cores, load {load:.1f}, Python {platform.python_version()}, "

@@ -25,6 +25,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Bool, Float
 
+from lffsi_jax._devices import device_map
 from lffsi_jax.correlate._deform import deform_padded, interp_matrix, padded_source, resample
 from lffsi_jax.correlate._fft import correlate_raw, pair_overlap
 from lffsi_jax.correlate._gridcorr import grid_peaks
@@ -101,7 +102,7 @@ def _peaks_on_grid(
     if window_batch >= grid.n_windows:
         return peaks_of(extract_windows(a, grid), extract_windows(b, grid))
     origins = jnp.asarray(grid.origins())
-    res = lax.map(
+    res = device_map(  # the chunks split over the devices (_devices)
         lambda o: peaks_of(
             lax.dynamic_slice(a, tuple(o), grid.window), lax.dynamic_slice(b, tuple(o), grid.window)
         ),

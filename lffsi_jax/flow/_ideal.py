@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Float
 
 from lffsi_jax._types import FloatLike
 from lffsi_jax.flow._volume import VolumeGrid
 
-_OFFS = jnp.stack(jnp.meshgrid(*(jnp.arange(-1, 2),) * 3, indexing="ij"), -1).reshape(-1, 3)
+_OFFS = np.stack(np.meshgrid(*(np.arange(-1.0, 2.0, dtype=np.float32),) * 3, indexing="ij"), -1)
+_OFFS = _OFFS.reshape(-1, 3)
 
 
 def particle_volume(

@@ -96,7 +96,9 @@ _HARMONICS = {
 }
 
 _FUNDAMENTAL = {
-    k: jnp.asarray([1.0 if i < (2 if k == "rectangular" else 3) else 0.0 for i in range(len(v))])
+    k: np.asarray(
+        [1.0 if i < (2 if k == "rectangular" else 3) else 0.0 for i in range(len(v))], np.float32
+    )
     for k, v in _HARMONICS.items()
 }
 

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import ArrayLike, Float, PRNGKeyArray
 
-_GOLDEN_ANGLE = jnp.pi * (3.0 - jnp.sqrt(5.0))
+_GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
 
 def disc_samples(

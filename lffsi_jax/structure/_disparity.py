@@ -62,6 +62,7 @@ import numpy as np
 from jax import lax
 from jaxtyping import ArrayLike, Bool, Float
 
+from lffsi_jax._devices import device_map
 from lffsi_jax._types import FloatLike
 from lffsi_jax.correlate import (
     batch_invariant,
@@ -389,7 +390,7 @@ def measure_disparities(
         return d_new, snr, strength, valid
 
     firsts = jnp.zeros((k,), jnp.float32) if first is None else first
-    disp, snr, strength, valid = lax.map(
+    disp, snr, strength, valid = device_map(  # the views split over the devices (_devices)
         lambda xs: one_view(*xs, *consts),
         (stack, firsts),
         batch_size=k if batch_size is None else batch_size,
