@@ -25,10 +25,17 @@ def _log(quiet: bool, msg: str) -> None:
         print(f"[lffsi run] {msg}", flush=True)
 
 
+def _share_cores(client, quiet: bool) -> None:
+    from lffsi_jax.pipeline._worker_cores import share_cores
+
+    _log(quiet, f"CPU devices per worker: {share_cores(client)}")
+
+
 @contextlib.contextmanager
 def client_for(scheduler: str, workers: int | None, quiet: bool):
     """A ``dask.distributed.Client``: an embedded LocalCluster of ``workers`` single-threaded
-    processes (default: the number of cores), or the cluster at the address ``scheduler``."""
+    processes (default: the number of cores), or the cluster at the address ``scheduler``;
+    each worker's CPU split into its share of its host's cores (``_share_cores``)."""
     from distributed import Client, LocalCluster
 
     if scheduler == "local":
@@ -39,7 +46,9 @@ def client_for(scheduler: str, workers: int | None, quiet: bool):
             ) as cluster,
             Client(cluster) as client,
         ):
+            client.wait_for_workers(n)
             _log(quiet, f"Dask LocalCluster: {n} workers; dashboard {client.dashboard_link}")
+            _share_cores(client, quiet)
             yield client
     else:
         with Client(scheduler, timeout="30s") as client:
@@ -48,6 +57,7 @@ def client_for(scheduler: str, workers: int | None, quiet: bool):
                 f"Dask cluster {scheduler}: {len(client.scheduler_info()['workers'])} workers; "
                 f"dashboard {client.dashboard_link}",
             )
+            _share_cores(client, quiet)
             yield client
 
 
