@@ -15,13 +15,32 @@ over 2 CPU devices costs milliseconds (the particle splat of a 899×674 frame to
 
 from __future__ import annotations
 
+import math
 import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.sharding import Mesh, PartitionSpec
+
+
+def _quota_cores(cpu_max: str) -> int | None:
+    """Cores a cgroup-v2 ``cpu.max`` line allows (``"200000 100000"``: 2; ``"max …"``: None)."""
+    quota, period = [*cpu_max.split(), "100000"][:2]
+    return None if quota == "max" else max(1, math.ceil(int(quota) / int(period)))
+
+
+def usable_cores() -> int:
+    """Cores this process may use: its CPU affinity, capped by a cgroup CPU quota (a container
+    given ``--cpus 2`` on a 64-core host sees 64 cores in its affinity)."""
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    try:
+        quota = _quota_cores(Path("/sys/fs/cgroup/cpu.max").read_text())
+    except (OSError, ValueError):
+        quota = None
+    return max(1, min(n or 1, quota or n or 1))
 
 
 def use_host_cores(n: int | None = None) -> int:
@@ -35,7 +54,7 @@ def use_host_cores(n: int | None = None) -> int:
             "XLA_FLAGS", ""
         ):
             return len(jax.devices("cpu"))
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        n = usable_cores()
     try:
         jax.config.update("jax_num_cpu_devices", max(1, int(n or 1)))
     except RuntimeError:  # the backend is up already: keep what it has

@@ -22,7 +22,7 @@ import pytest
 from jax import lax
 from scipy import ndimage
 
-from lffsi_jax._devices import device_map, n_devices, use_host_cores
+from lffsi_jax._devices import _quota_cores, device_map, n_devices, usable_cores, use_host_cores
 from lffsi_jax.correlate import piv3d
 from lffsi_jax.structure import measure_disparities
 
@@ -165,3 +165,12 @@ def test_import_leaves_the_cpu_split_open(env, call, want):
     proc = subprocess.run([sys.executable, "-c", code], env=env_, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split()[-1] == str(want)
+
+
+def test_cgroup_quota_caps_the_cores():
+    """A container's CPU quota caps the split (its affinity lists the host's cores)."""
+    assert _quota_cores("200000 100000\n") == 2
+    assert _quota_cores("150000 100000") == 2  # 1.5 cores: both are used in part
+    assert _quota_cores("50000 100000") == 1
+    assert _quota_cores("max 100000") is None
+    assert 1 <= usable_cores() <= (os.cpu_count() or 1)

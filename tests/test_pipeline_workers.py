@@ -7,12 +7,13 @@ import pytest
 
 distributed = pytest.importorskip("distributed")
 
-from lffsi_jax.pipeline._worker_cores import host_cores, share_cores, worker_devices  # noqa: E402
+from lffsi_jax._devices import usable_cores  # noqa: E402
+from lffsi_jax.pipeline._worker_cores import share_cores, worker_devices  # noqa: E402
 
 
 @pytest.mark.parametrize("n_workers", [1, 2])
 def test_workers_split_their_share_of_the_cores(n_workers):
-    cores = host_cores()
+    cores = usable_cores()
     with (
         distributed.LocalCluster(
             n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None

@@ -5,18 +5,10 @@ one worker on a 16-core node gets 16 CPU devices, a LocalCluster of one worker p
 
 from __future__ import annotations
 
-import os
-
 from distributed import WorkerPlugin
 from distributed.comm import get_address_host
 
-from lffsi_jax._devices import use_host_cores
-
-
-def host_cores() -> int:
-    """Cores this process may use."""
-    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, n or 1)
+from lffsi_jax._devices import usable_cores, use_host_cores
 
 
 class ShareCores(WorkerPlugin):
@@ -29,7 +21,7 @@ class ShareCores(WorkerPlugin):
 
     def setup(self, worker) -> None:
         n = self.hosts.get(get_address_host(worker.address), 1)
-        worker.lffsi_cpu_devices = use_host_cores(max(1, host_cores() // max(1, n)))
+        worker.lffsi_cpu_devices = use_host_cores(max(1, usable_cores() // max(1, n)))
 
 
 def worker_devices(dask_worker) -> int:
