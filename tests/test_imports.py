@@ -18,7 +18,16 @@ PACKAGE = Path(__file__).resolve().parents[1] / "lffsi_jax"
 LAYERS = [
     (
         0,
-        ("_version", "_notice", "_types", "io._atomic", "io._validation", "io.tiff", "io.stacks"),
+        (
+            "_version",
+            "_notice",
+            "_types",
+            "_devices",
+            "io._atomic",
+            "io._validation",
+            "io.tiff",
+            "io.stacks",
+        ),
     ),  # no lffsi imports
     (1, ("optics",)),
     (2, ("io.camera_file", "lightfield")),
