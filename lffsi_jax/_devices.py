@@ -35,12 +35,12 @@ def _quota_cores(cpu_max: str) -> int | None:
 def usable_cores() -> int:
     """Cores this process may use: its CPU affinity, capped by a cgroup CPU quota (a container
     given ``--cpus 2`` on a 64-core host sees 64 cores in its affinity)."""
-    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    n = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()) or 1
     try:
         quota = _quota_cores(Path("/sys/fs/cgroup/cpu.max").read_text())
     except (OSError, ValueError):
         quota = None
-    return max(1, min(n or 1, quota or n or 1))
+    return max(1, min(n, quota or n))
 
 
 def use_host_cores(n: int | None = None) -> int:
@@ -60,11 +60,6 @@ def use_host_cores(n: int | None = None) -> int:
     except RuntimeError:  # the backend is up already: keep what it has
         pass
     return len(jax.devices("cpu"))
-
-
-def n_devices() -> int:
-    """Devices ``device_map`` splits over (the default backend's local devices)."""
-    return jax.local_device_count()
 
 
 def device_map(fn, xs, *, batch_size: int | None = None):

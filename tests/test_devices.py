@@ -22,7 +22,7 @@ import pytest
 from jax import lax
 from scipy import ndimage
 
-from lffsi_jax._devices import _quota_cores, device_map, n_devices, usable_cores, use_host_cores
+from lffsi_jax._devices import _quota_cores, device_map, usable_cores, use_host_cores
 from lffsi_jax.correlate import piv3d
 from lffsi_jax.structure import measure_disparities
 
@@ -58,11 +58,11 @@ _CHILD = (
     import sys
     import jax, jax.numpy as jnp
     from jax import lax
-    from lffsi_jax._devices import device_map, n_devices
+    from lffsi_jax._devices import device_map
     from lffsi_jax.correlate import piv3d
     from lffsi_jax.structure import measure_disparities
 
-    out = {"n_devices": n_devices()}
+    out = {"n_devices": jax.local_device_count()}
     x = jnp.arange(7 * 3, dtype=jnp.float32).reshape(7, 3)
     c = jnp.asarray([1.0, -2.0, 0.5])
     fn = lambda r: {"dot": jnp.dot(r, c), "exp": jnp.exp(r / 20) * c}  # closes over c
@@ -114,7 +114,7 @@ def test_device_map_on_one_device_is_lax_map():
     x = jnp.linspace(-1.0, 1.0, 12).reshape(4, 3)
     got = jax.jit(lambda x: device_map(lambda r: jnp.sin(r) * 2, x, batch_size=3))(x)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(lax.map(lambda r: jnp.sin(r) * 2, x)))
-    assert n_devices() == 1
+    assert jax.local_device_count() == 1
     assert use_host_cores(2) == 1  # the backend is up: nothing changes, and it says so
 
 

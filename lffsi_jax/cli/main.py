@@ -77,22 +77,18 @@ def report_error(command: str, err: BaseException) -> str:
     )
 
 
-def _split_cpu() -> None:
-    """JAX's CPU as one device per core (``lffsi_jax._devices``: the views of a frame and the
-    windows of a PIV pass then run on every core) unless ``JAX_NUM_CPU_DEVICES`` chose; no
-    effect where JAX's backend is up already (``main`` called from a Python session)."""
-    from lffsi_jax._devices import use_host_cores
-
-    use_host_cores()
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 2
-    _split_cpu()
+    # JAX's CPU as one device per core (lffsi_jax._devices: the views of a frame and the windows
+    # of a PIV pass then run on every core); JAX_NUM_CPU_DEVICES wins; no effect where JAX's
+    # backend is up already (main called from a Python session)
+    from lffsi_jax._devices import use_host_cores
+
+    use_host_cores()
     module = importlib.import_module(f"lffsi_jax.cli.{COMMANDS[args.command]}")
     try:
         return int(module.run(args) or 0)

@@ -5,6 +5,8 @@ one worker on a 16-core node gets 16 CPU devices, a LocalCluster of one worker p
 
 from __future__ import annotations
 
+from collections import Counter
+
 from distributed import WorkerPlugin
 from distributed.comm import get_address_host
 
@@ -31,8 +33,6 @@ def worker_devices(dask_worker) -> int:
 
 def share_cores(client) -> list[int]:
     """Register :class:`ShareCores` for the client's workers; returns their device counts."""
-    hosts: dict[str, int] = {}
-    for info in client.scheduler_info()["workers"].values():
-        hosts[info["host"]] = hosts.get(info["host"], 0) + 1
+    hosts = Counter(info["host"] for info in client.scheduler_info()["workers"].values())
     client.register_plugin(ShareCores(hosts))
     return sorted(client.run(worker_devices).values())
