@@ -9,7 +9,7 @@ peak RSS (``ru_maxrss``) is measured fairly; "RSS over data" subtracts the RSS a
 Accuracy: max relative error of the top-k singular values against a float64 method-of-snapshots
 truth. Every method, ours and the peers, is timed by ``_common.measure`` (the first call, then
 the median of 3 warm calls); sklearn's randomized_svd gets our oversampling (10) and power
-iterations (2, or 4 for the ``_q4`` rows).
+iterations (1, or N for the ``_qN`` rows).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-OVERSAMPLE, POWER_ITERS = 10, 2
+OVERSAMPLE, POWER_ITERS = 5, 1  # the library's defaults (3 passes of block Krylov)
 
 
 def make_data(n: int, h: int, w: int, seed: int = 0, frames: slice | None = None) -> np.ndarray:
@@ -128,9 +128,8 @@ def child(method: str, path: str, k: int) -> dict:
     out: dict = {"method": method}
     if method.startswith("ours"):
         import jax
-        import jax.numpy as jnp
 
-        from lffsi_jax.separate import rsvd, snapshots
+        from lffsi_jax.separate import pod
 
         q = int(method.split("_q")[1]) if "_q" in method else POWER_ITERS
         if method.startswith("ours_stream"):  # host blocks through the out-of-core passes
@@ -139,14 +138,11 @@ def child(method: str, path: str, k: int) -> dict:
             stack = x.reshape(x.shape[0], 1, -1)  # (frames, 1, pixels): no device copy of X
             kw = dict(rank=k, method="rsvd", oversample=OVERSAMPLE, power_iters=q, progress=False)
             f = lambda: pod_stream(stack, key=jax.random.key(0), **kw).sigma  # noqa: E731
-        elif method.startswith("ours_rsvd"):
-            xj = jnp.asarray(x)  # a device copy of X (JAX on CPU copies the host array)
-            del x
-            f = lambda: rsvd(xj, k, jax.random.key(0), oversample=OVERSAMPLE, power_iters=q).sigma  # noqa: E731
+        elif method.startswith("ours_rsvd"):  # the public entry point: X used in place
+            kw = dict(rank=k, method="rsvd", oversample=OVERSAMPLE, power_iters=q)
+            f = lambda: pod(x, key=jax.random.key(0), **kw).sigma  # noqa: E731
         else:
-            xj = jnp.asarray(x)
-            del x
-            f = lambda: snapshots(xj, block_size=8192).sigma  # noqa: E731
+            f = lambda: pod(x, method="snapshots", block_size=8192).sigma  # noqa: E731
     elif method == "numpy_svd":
         f = lambda: np.linalg.svd(x, full_matrices=False, compute_uv=True)[1]  # noqa: E731
     elif method.startswith("sklearn_randomized"):
@@ -225,12 +221,13 @@ def bench_size(n, h, w, k, methods, tmp, bw, gflops) -> list[str]:
         )
     os.unlink(path)
     p, width = h * w, min(k + OVERSAMPLE, n)
-    passes = POWER_ITERS + 2
-    flops = (POWER_ITERS + 1) * 4 * n * p * width + 2 * n * p * width + 2 * p * width**2
+    passes, big = POWER_ITERS + 2, min((POWER_ITERS + 2) * width, n)  # last pass: all of K
+    flops = (POWER_ITERS + 1) * 4 * n * p * width + 2 * n * p * big + 2 * p * big**2
     t_bw, t_fl = passes * n * p * 4 / (bw * 1e9), flops / (gflops * 1e9)
     bound = passes * max(n * p * 4 / (bw * 1e9), flops / passes / (gflops * 1e9))
     print(
-        f"bound for ours_rsvd: {passes} passes × {n * p * 4 / 1e9:.2f} GB at {bw:.1f} "
+        f"bound for ours_rsvd (q = {POWER_ITERS}, l = {width}, last pass {big} columns): "
+        f"{passes} passes × {n * p * 4 / 1e9:.2f} GB at {bw:.1f} "
         f"GB/s = {t_bw:.3f} s; {flops / 1e9:.1f} GFLOP at {gflops:.0f} GFLOP/s = "
         f"{t_fl:.3f} s → bound {bound:.3f} s",
         flush=True,
@@ -366,9 +363,9 @@ def main() -> None:
     sizes = ["200x256x256"] if a.small else a.sizes
     methods = [
         "ours_rsvd",
-        "ours_rsvd_q4",
+        "ours_rsvd_q2",
         "ours_snapshots",
-        "ours_stream_q4",
+        "ours_stream",
         "numpy_snapshots",
         "sklearn_randomized",
         "sklearn_randomized_q4",

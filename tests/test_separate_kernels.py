@@ -77,6 +77,41 @@ def test_rsvd_small_sigma_survive_a_bright_mean(key, rng):
     np.testing.assert_allclose(np.asarray(res.sigma), s_ref, rtol=1e-5)
 
 
+def test_rsvd_default_three_passes_reach_float32_over_a_small_gap(key, rng):
+    # a bright mean + 6 modes over a flat noise bulk (the 7th σ ≈ 2.2× the bulk's top): the
+    # default 3 passes (q = 1, oversample 5) of block Krylov reach 4.9e-6 on the 7th σ; HMT's
+    # subspace iteration with the same passes (the previous kernel) missed it by 3.8e-3
+    n, p, k = 120, 6000, 6
+    u = np.linalg.qr(rng.standard_normal((n, k)))[0]
+    v = np.linalg.qr(rng.standard_normal((p, k)))[0]
+    s = np.geomspace(400.0, 40.0, k)
+    noise = rng.standard_normal((n, p))
+    noise *= 20.0 / np.linalg.norm(noise, 2)  # bulk top σ = 20 = σ₆ / 2
+    x = ((u * s) @ v.T + noise + 50.0).astype(np.float32)
+    ref = np.linalg.svd(x.astype(np.float64), compute_uv=False)[: k + 1]
+    res = rsvd(x, k + 1, key)
+    np.testing.assert_allclose(np.asarray(res.sigma)[:k], ref[:k], rtol=2e-6)
+    np.testing.assert_allclose(np.asarray(res.sigma)[k], ref[k], rtol=2e-5)
+    ref_u = np.linalg.svd(x.astype(np.float64), full_matrices=False)[0][:, : k + 1]
+    assert max_angle(res.temporal[:, :k], ref_u[:, :k]) < 1e-3  # the 7th: ~√(its σ error)
+    assert max_angle(res.temporal, ref_u) < 1e-2
+
+
+@settings(max_examples=6, deadline=None)
+@given(seed=st.integers(0, 10_000), q=st.integers(0, 2), oversample=st.integers(0, 6))
+def test_rsvd_ritz_values_are_lower_bounds_with_orthonormal_modes(seed, q, oversample):
+    # Rayleigh–Ritz over any subspace: σ_i(Ritz) ≤ σ_i(X) (Cauchy interlacing) and U orthonormal
+    rng = np.random.default_rng(seed)
+    x, _, _ = low_rank_plus_noise(rng, noise=0.5)
+    ref = np.linalg.svd(x.astype(np.float64), compute_uv=False)
+    res = rsvd(x, K + 1, jax.random.key(seed), oversample=oversample, power_iters=q)
+    sig = np.asarray(res.sigma, np.float64)
+    assert np.all(sig <= ref[: K + 1] * (1 + 2e-6))
+    assert np.all(np.diff(sig) <= 0)
+    um = np.asarray(res.temporal, np.float64)
+    np.testing.assert_allclose(um.T @ um, np.eye(K + 1), atol=1e-5)
+
+
 def test_rsvd_full_rank_is_exact(key, rng):
     x = rng.standard_normal((12, 300)).astype(np.float32)
     res = rsvd(x, 12, key, oversample=0, power_iters=0)

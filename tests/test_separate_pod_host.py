@@ -1,5 +1,5 @@
-"""``separate.pod`` on a large NumPy stack streams it in pixel blocks instead of copying it to
-the device: the same modes as the in-memory passes."""
+"""``separate.pod`` does not copy a NumPy stack to the device: an aligned float32 one is used in
+place, a large other one streams in pixel blocks; the same modes as the in-memory passes."""
 
 from __future__ import annotations
 
@@ -21,9 +21,18 @@ def _stack():
     return (amp @ modes + 0.1 * rng.standard_normal((n, h * w))).reshape(n, h, w).astype(np.float32)
 
 
+def _aligned(x: np.ndarray, offset: int = 0) -> np.ndarray:
+    """A float32 copy of ``x`` whose buffer starts ``offset`` bytes past a 64-byte boundary."""
+    buf = np.empty(x.size + 32, np.float32)
+    start = ((-buf.ctypes.data % 64) + offset) // 4
+    out = buf[start : start + x.size].reshape(x.shape)
+    out[...] = x
+    return out
+
+
 @pytest.mark.parametrize("method", ["snapshots", "rsvd"])
 def test_large_numpy_stack_streams_with_the_in_memory_modes(monkeypatch, method):
-    x = _stack()
+    x = _aligned(_stack(), offset=16)  # not used in place (an aligned one would be)
     key = jax.random.key(0)
     kw = {"method": method, "rank": 4, "key": key, "power_iters": 4}
     ref = pod(jnp.asarray(x), **kw)  # a device array: the in-memory passes
@@ -39,3 +48,34 @@ def test_large_numpy_stack_streams_with_the_in_memory_modes(monkeypatch, method)
     # against the dense SVD of the centred-free matrix (POD of the raw frames)
     sv = np.linalg.svd(x.reshape(len(x), -1).astype(np.float64), compute_uv=False)
     np.testing.assert_allclose(np.asarray(got.sigma)[:3], sv[:3], rtol=1e-4)
+
+
+def test_aligned_numpy_stack_is_used_in_place(monkeypatch):
+    x = _stack()
+    key = jax.random.key(0)
+    kw = {"method": "rsvd", "rank": 4, "key": key}
+    ref = pod(jnp.asarray(x), **kw)
+    a, b = _aligned(x), _aligned(x, offset=16)
+    # the premise: JAX's CPU client aliases the aligned buffer and copies the other one
+    assert jax.device_put(a).unsafe_buffer_pointer() == a.ctypes.data
+    assert jax.device_put(b).unsafe_buffer_pointer() != b.ctypes.data
+    assert pod_module._aliased(a) and not pod_module._aliased(b)
+    monkeypatch.setattr(pod_module, "HOST_STREAM_BYTES", 0)  # b streams, a does not
+    streamed = []
+    real = pod_module.pod_stream
+    monkeypatch.setattr(
+        pod_module, "pod_stream", lambda *a_, **k: streamed.append(1) or real(*a_, **k)
+    )
+    got = pod(a, **kw)
+    assert streamed == []
+    np.testing.assert_allclose(np.asarray(got.sigma), np.asarray(ref.sigma), rtol=1e-6)
+    pod(b, **kw)
+    assert streamed == [1]
+    bad = _aligned(x)
+    bad[3, 2, 1] = np.nan
+    bad[5] = 0.0
+    with pytest.raises(ValueError, match=r"frames \[3\] hold NaN"):
+        pod(bad, **kw)
+    bad[3] = 1.0
+    with pytest.raises(ValueError, match=r"frames \[5\] are all zero"):
+        pod(bad, **kw)

@@ -46,7 +46,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--seed", type=int, default=0, help="PRNG seed of the randomized SVD (default 0)"
     )
-    p.add_argument("--power-iters", type=int, default=2, help="rSVD power iterations (default 2)")
+    p.add_argument(
+        "--power-iters", type=int, default=1, help="rSVD power iterations (default 1: 3 passes)"
+    )
     p.add_argument(
         "--float32", action="store_true", help="write float32 stacks instead of the input dtype"
     )

@@ -78,7 +78,7 @@ class SeparationCfg(_Strict):
     modes: int | Literal["auto"] = "auto"
     rule: Literal["mendez", "knee", "energy"] = "knee"
     method: Literal["auto", "snapshots", "rsvd"] = "auto"
-    power_iters: int = Field(default=2, ge=0)
+    power_iters: int = Field(default=1, ge=0)  # rSVD: power_iters + 2 passes (block Krylov)
     # robust: surface modes from particle-free frames, particle mean restored, soft threshold
     algorithm: Literal["robust", "pod"] = "robust"
     iterations: int = Field(default=3, ge=0)  # robust re-estimations of the modes (1 pass each)

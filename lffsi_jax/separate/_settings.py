@@ -49,8 +49,8 @@ class SeparateSettings(eqx.Module):
     method: str = eqx.field(static=True, default="auto")
     iterations: int = eqx.field(static=True, default=3)
     threshold: float = 1.0
-    power_iters: int = eqx.field(static=True, default=2)
-    oversample: int = eqx.field(static=True, default=10)
+    power_iters: int = eqx.field(static=True, default=1)
+    oversample: int = eqx.field(static=True, default=5)
     seed: int = eqx.field(static=True, default=0)
     block_size: int | None = eqx.field(static=True, default=None)
     out_dtype: str = eqx.field(static=True, default="same")

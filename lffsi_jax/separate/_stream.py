@@ -18,14 +18,12 @@ from lffsi_jax.io.stacks import Stack, open_stack
 from lffsi_jax.separate._methods import DEFAULT_MAX_MODES, METHODS, choose_method
 from lffsi_jax.separate._result import POD
 from lffsi_jax.separate._rsvd import (
-    orthonormalise,
+    Krylov,
     power_init,
     power_update,
     project_init,
     project_update,
-    ritz,
     sketch_width,
-    start_basis,
 )
 from lffsi_jax.separate._snapshots import gram_init, gram_matrix, gram_update, pod_from_gram
 
@@ -76,14 +74,16 @@ def _check_stack(stack: Stack, rank: int | None) -> None:
         )
 
 
-def _frame_energy_check(stack: Stack, energy: NumArray) -> None:
+def frame_energy_check(name: str, energy: NumArray) -> None:
+    """Raise, naming ``name``, for frames whose energy ``Σ x²`` ``(n_frames,)`` is NaN/inf (a NaN
+    or inf value) or 0 (an all-zero frame)."""
     bad = np.flatnonzero(~np.isfinite(energy))
     if bad.size:
-        raise ValueError(f"{stack.name}: frames {bad[:10].tolist()} hold NaN or inf values")
+        raise ValueError(f"{name}: frames {bad[:10].tolist()} hold NaN or inf values")
     zero = np.flatnonzero(energy == 0)
     if zero.size:
         raise ValueError(
-            f"{stack.name}: frames {zero[:10].tolist()} are all zero (no signal to decompose)"
+            f"{name}: frames {zero[:10].tolist()} are all zero (no signal to decompose)"
         )
 
 
@@ -113,7 +113,7 @@ def _pod_passes(
 
     def done_first():
         if check:
-            _frame_energy_check(stack, energy)
+            frame_energy_check(stack.name, energy)
 
     tag = "" if transform is None else " (cleaned)"
     if method == "snapshots":
@@ -123,19 +123,20 @@ def _pod_passes(
         done_first()
         return pod_from_gram(gram_matrix(acc), stack.n_pixels, rank)
     width = sketch_width(rank, oversample, n)
-    q = start_basis(key, n, width)
+    krylov = Krylov(key, n, width)
     for it in range(power_iters + 1):
-        acc = power_init(n, width)
+        acc, q = power_init(n, width), krylov.basis()
         for _, _, xb in passes.run(f"power {it + 1}" + tag):
             acc = _step(power_update, acc, first(xb) if it == 0 else tf(xb), q)
         if it == 0:
             done_first()
-        q = orthonormalise(acc[0])
-    acc = project_init(width)
+        krylov.add(acc)
+    k, u = krylov.full(), krylov.dominant()
+    acc = project_init(k.shape[1])
     for _, _, xb in passes.run("ritz" + tag):
-        acc = _step(project_update, acc, tf(xb), q)
+        acc = _step(project_update, acc, tf(xb), k, u)
     t, e = acc
-    return ritz(q, t, e, stack.n_pixels, rank)
+    return krylov.ritz(t, e, u, stack.n_pixels, rank)
 
 
 def _resolve(stack: Stack, method: str, rank: int | None, key, oversample: int, power_iters: int):
@@ -156,8 +157,8 @@ def pod_stream(
     rank: int | None = None,
     method: str = "auto",
     key: jax.Array | None = None,
-    oversample: int = 10,
-    power_iters: int = 2,
+    oversample: int = 5,
+    power_iters: int = 1,
     block_size: int | None = None,
     progress: bool = True,
 ) -> POD:
