@@ -50,7 +50,7 @@ def test_large_numpy_stack_streams_with_the_in_memory_modes(monkeypatch, method)
     np.testing.assert_allclose(np.asarray(got.sigma)[:3], sv[:3], rtol=1e-4)
 
 
-def test_aligned_numpy_stack_is_used_in_place(monkeypatch):
+def test_aligned_numpy_stack_is_used_in_place(monkeypatch, tmp_path):
     x = _stack()
     key = jax.random.key(0)
     kw = {"method": "rsvd", "rank": 4, "key": key}
@@ -60,6 +60,8 @@ def test_aligned_numpy_stack_is_used_in_place(monkeypatch):
     assert jax.device_put(a).unsafe_buffer_pointer() == a.ctypes.data
     assert jax.device_put(b).unsafe_buffer_pointer() != b.ctypes.data
     assert pod_module._aliased(a) and not pod_module._aliased(b)
+    np.save(tmp_path / "x.npy", x)  # .npy pads its header to 64 bytes: a memory map aliases
+    assert pod_module._aliased(np.load(tmp_path / "x.npy", mmap_mode="r"))
     monkeypatch.setattr(pod_module, "HOST_STREAM_BYTES", 0)  # b streams, a does not
     streamed = []
     real = pod_module.pod_stream
