@@ -101,6 +101,28 @@ def test_streamed_equals_dense_reference(block, iterations, threshold):
     np.testing.assert_allclose(res.particles.reshape(24, -1), p_ref, atol=tol)
 
 
+@pytest.mark.parametrize("method", ["snapshots", "rsvd"])
+def test_chain_medians_are_computed_once_per_block_and_mode_set(monkeypatch, method):
+    """The chain's medians are kept between passes: per block, one per mode set plus the noise
+    level's, whatever the number of passes."""
+    import lffsi_jax.separate._robust as robust
+
+    calls = []
+    real = robust._median
+    monkeypatch.setattr(robust, "_median", lambda a: calls.append(a.shape) or real(a))
+    x = X[:, :20, :30]
+    cfg = SeparateSettings(
+        modes=3, iterations=3, method=method, block_size=250, out_dtype="float32"
+    )
+    res = separate_stack(x, cfg, progress=False)
+    blocks = -(-600 // 250)
+    assert len(calls) == blocks * (3 + 1 + 1)  # before: 11 (snapshots), 23 (rSVD)
+    if method == "snapshots":  # the dense reference's modes (rSVD's are its own)
+        _, p_ref = reference(x, 3, 3, 1.0)
+        tol = 1e-4 * float(np.ptp(x))
+        np.testing.assert_allclose(res.particles.reshape(len(x), -1), p_ref, atol=tol)
+
+
 def _scores(p_est, s_est, data_range):
     j = np.asarray
     return (

@@ -1,5 +1,6 @@
 """``separate_stack``: the one road from frames to surface and particle stacks (``lffsi separate``,
-``lffsi run``, notebooks), streamed over pixel blocks so memory is bounded by a block.
+``lffsi run``, notebooks), streamed over pixel blocks so memory is bounded by a block (plus, with
+``algorithm="robust"``, the robust chain's per-pixel medians: one float per pixel and mode set).
 
 Passes over the stack (each reads every block once): the input's POD (snapshots 1, rSVD
 ``q + 2``); with ``algorithm="robust"`` one more POD per ``iterations`` (of the particle-free
@@ -123,6 +124,7 @@ def separate_stack(
         pod = _pod_passes(stack, passes, method, rank, key, s.oversample, s.power_iters)
         k = select_modes(pod, s.rule) if k_fixed is None else k_fixed
         us, pod_clean = [jnp.asarray(pod.temporal[:, :k])], pod
+        medians: dict[int, list] = {}  # the robust chain's medians by block start, kept
         for j in range(iters):
             prev = jnp.stack(us)
             pod_clean = _pod_passes(
@@ -133,30 +135,30 @@ def separate_stack(
                 jax.random.fold_in(key, j + 1),
                 s.oversample,
                 s.power_iters,
-                lambda xb, prev=prev: clean_block(xb, prev),
+                lambda p0, xb, prev=prev: clean_block(xb, prev, medians.setdefault(p0, [])),
                 False,
             )
             us.append(jnp.asarray(pod_clean.temporal[:, :k]))
         modes = jnp.stack(us)
         thr = float(s.threshold)
 
-        def split(xb):
+        def split(p0, xb):
             if s.algorithm == "pod":
                 return split_block(xb, modes[0])
-            return robust_split_block(xb, modes, thr)
+            return robust_split_block(xb, modes, thr, medians.setdefault(p0, []))
 
         scale = 1.0
         if s.renormalise:
             x_max = p_max = 0.0
-            for _, _, xb in passes.run("particle range"):
-                _, pb = split(xb)
+            for p0, _, xb in passes.run("particle range"):
+                _, pb = split(p0, xb)
                 x_max, p_max = max(x_max, float(np.max(xb))), max(p_max, float(jnp.max(pb)))
             scale = float(renormalise_scale(x_max, p_max))
         dtype = stack.dtype if s.out_dtype == "same" else np.dtype(s.out_dtype)
         ws, wp = _writers(out_dir, stack.shape, dtype, names)
         with ws, wp:
             for p0, _, xb in passes.run("separation"):
-                sb, pb = split(xb)
+                sb, pb = split(p0, xb)
                 ws.write_pixels(p0, _to_dtype(np.asarray(sb), dtype))
                 wp.write_pixels(p0, _to_dtype(np.asarray(pb) * scale, dtype))
     finally:

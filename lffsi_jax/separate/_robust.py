@@ -11,7 +11,9 @@ Plain POD (``surface = U_k U_kᵀ X``) fails in two ways when particles are brig
    Alternating passes fix this: the particle estimate ``P = max(R − med_t R, 0)`` is taken out
    of the frames, ``Y = X − P``, and the surface modes are recomputed from ``Y``'s correlation
    (``U⁽ʲ⁾`` from ``Y⁽ʲ⁾``; ``Y⁽⁰⁾ = X``). Each pass recomputes the chain ``Y⁽ʲ⁾`` of a pixel block
-   from the previous modes (cheap ``n×k`` products), so nothing but the modes is stored.
+   from the previous modes (cheap ``n×k`` products); the chain's per-pixel medians, the costly
+   part, are computed once and kept (``medians``: one ``(b,)`` vector per mode set and block, i.e.
+   one float per pixel and mode set, not a stack).
 
 Output with the last modes ``U``: ``L = U Uᵀ Y``, ``R = X − L``, ``D = R − med_t R``,
 ``surface = L + med_t R``, ``particles = max(D − c·σ, 0)`` with ``σ = 1.4826·med_t|D|`` the
@@ -42,33 +44,45 @@ def _median(a: NumArray) -> np.ndarray:
     return np.median(a, axis=0)
 
 
-def _residual(xb, u, yb):
-    """(L, R, med_t R) for surface modes ``u`` fitted to the particle-free frames ``yb``."""
+def _residual(xb, u, yb, medians: list | None = None, i: int = 0):
+    """(L, R, med_t R) for surface modes ``u`` fitted to the particle-free frames ``yb``; the
+    median is ``medians[i]`` when the block's list holds it, else computed (and appended)."""
     low = np.asarray(_project(u, yb))
     r = xb - low
-    return low, r, _median(r)
+    if medians is None:
+        return low, r, _median(r)
+    if len(medians) <= i:
+        medians.append(_median(r))
+    return low, r, medians[i]
 
 
-def clean_block(xb: Float[ArrayLike, "n b"], us: Float[ArrayLike, "j n k"]) -> np.ndarray:
+def clean_block(
+    xb: Float[ArrayLike, "n b"], us: Float[ArrayLike, "j n k"], medians: list | None = None
+) -> np.ndarray:
     """Particle-free frames ``Y⁽ʲ⁾`` ``(n, b)`` of a pixel block ``X_b`` given the mode sets
-    ``U⁽⁰⁾…U⁽ʲ⁻¹⁾`` stacked as ``(j, n, k)`` (``j = 0``: ``X_b`` itself)."""
+    ``U⁽⁰⁾…U⁽ʲ⁻¹⁾`` stacked as ``(j, n, k)`` (``j = 0``: ``X_b`` itself). ``medians``: this
+    block's list of the chain's medians, filled on first use and read after (None: computed)."""
     xb = np.asarray(xb, np.float32)
     yb = xb
-    for u in jnp.asarray(us, jnp.float32):
-        _, r, med = _residual(xb, u, yb)
+    for i, u in enumerate(jnp.asarray(us, jnp.float32)):
+        _, r, med = _residual(xb, u, yb, medians, i)
         yb = xb - np.maximum(r - med[None, :], 0.0)
     return yb
 
 
 def robust_split_block(
-    xb: Real[ArrayLike, "n b"], us: Float[ArrayLike, "j n k"], threshold: FloatLike
+    xb: Real[ArrayLike, "n b"],
+    us: Float[ArrayLike, "j n k"],
+    threshold: FloatLike,
+    medians: list | None = None,
 ):
     """Streaming step: ``(surface_b, particles_b)`` of a pixel block ``(n, b)`` from the mode sets
     ``(j + 1, n, k)`` (the last one separates) and ``threshold`` (units of the per-pixel noise σ);
-    see the module docstring."""
+    ``medians`` as in :func:`clean_block`; see the module docstring."""
     xb = np.asarray(xb, np.float32)
     us = jnp.asarray(us, jnp.float32)
-    low, r, med = _residual(xb, us[-1], clean_block(xb, us[:-1]))
+    yb = clean_block(xb, us[:-1], medians)
+    low, r, med = _residual(xb, us[-1], yb, medians, us.shape[0] - 1)
     d = r - med[None, :]
     sigma = MAD_TO_SIGMA * _median(np.abs(d))
     return low + med[None, :], np.maximum(d - np.float32(threshold) * sigma[None, :], 0.0)

@@ -99,17 +99,18 @@ def _step(update, acc, *args):
 def _pod_passes(
     stack, passes, method, rank, key, oversample, power_iters, transform=None, check=True
 ) -> POD:
-    """POD of the stack's blocks (of ``transform(block)`` when given) in 1 or ``q + 2`` passes;
-    with ``check`` the first pass also checks the frames (NaN/inf, all-zero)."""
+    """POD of the stack's blocks (of ``transform(p0, block)`` when given, ``p0`` the block's first
+    pixel) in 1 or ``q + 2`` passes; with ``check`` the first pass also checks the frames
+    (NaN/inf, all-zero)."""
     n = stack.n_frames
     energy = np.zeros(n, np.float64)
-    tf = transform or (lambda xb: xb)
+    tf = transform or (lambda p0, xb: xb)
 
-    def first(xb):  # value checks ride on the first pass (NaN/inf and all-zero frames)
+    def first(p0, xb):  # value checks ride on the first pass (NaN/inf and all-zero frames)
         xf = np.asarray(xb, np.float32)
         if check:
             energy[:] += np.einsum("ij,ij->i", xf, xf, dtype=np.float64)
-        return tf(xf)
+        return tf(p0, xf)
 
     def done_first():
         if check:
@@ -118,23 +119,23 @@ def _pod_passes(
     tag = "" if transform is None else " (cleaned)"
     if method == "snapshots":
         acc = gram_init(n)
-        for _, _, xb in passes.run("correlation" + tag):
-            acc = _step(gram_update, acc, first(xb))
+        for p0, _, xb in passes.run("correlation" + tag):
+            acc = _step(gram_update, acc, first(p0, xb))
         done_first()
         return pod_from_gram(gram_matrix(acc), stack.n_pixels, rank)
     width = sketch_width(rank, oversample, n)
     krylov = Krylov(key, n, width)
     for it in range(power_iters + 1):
         acc, q = power_init(n, width), krylov.basis()
-        for _, _, xb in passes.run(f"power {it + 1}" + tag):
-            acc = _step(power_update, acc, first(xb) if it == 0 else tf(xb), q)
+        for p0, _, xb in passes.run(f"power {it + 1}" + tag):
+            acc = _step(power_update, acc, first(p0, xb) if it == 0 else tf(p0, xb), q)
         if it == 0:
             done_first()
         krylov.add(acc)
     k, u = krylov.full(), krylov.dominant()
     acc = project_init(k.shape[1])
-    for _, _, xb in passes.run("ritz" + tag):
-        acc = _step(project_update, acc, tf(xb), k, u)
+    for p0, _, xb in passes.run("ritz" + tag):
+        acc = _step(project_update, acc, tf(p0, xb), k, u)
     t, e = acc
     return krylov.ritz(t, e, u, stack.n_pixels, rank)
 
