@@ -8,7 +8,7 @@ DEFAULT_MAX_MODES = 40  # modes computed by rSVD when the mode count is chosen a
 
 
 def choose_method(
-    n_frames: int, rank: int | None, *, oversample: int = 5, power_iters: int = 2
+    n_frames: int, rank: int | None, *, oversample: int = 5, power_iters: int = 1
 ) -> str:
     """``"snapshots"`` or ``"rsvd"``, whichever makes fewer FLOPs.
 
