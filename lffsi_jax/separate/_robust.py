@@ -44,13 +44,11 @@ def _median(a: NumArray) -> np.ndarray:
     return np.median(a, axis=0)
 
 
-def _residual(xb, u, yb, medians: list | None = None, i: int = 0):
+def _residual(xb, u, yb, medians: list, i: int):
     """(L, R, med_t R) for surface modes ``u`` fitted to the particle-free frames ``yb``; the
-    median is ``medians[i]`` when the block's list holds it, else computed (and appended)."""
+    median is ``medians[i]`` when the block's list holds it, else computed and appended."""
     low = np.asarray(_project(u, yb))
     r = xb - low
-    if medians is None:
-        return low, r, _median(r)
     if len(medians) <= i:
         medians.append(_median(r))
     return low, r, medians[i]
@@ -63,6 +61,7 @@ def clean_block(
     ``U⁽⁰⁾…U⁽ʲ⁻¹⁾`` stacked as ``(j, n, k)`` (``j = 0``: ``X_b`` itself). ``medians``: this
     block's list of the chain's medians, filled on first use and read after (None: computed)."""
     xb = np.asarray(xb, np.float32)
+    medians = [] if medians is None else medians
     yb = xb
     for i, u in enumerate(jnp.asarray(us, jnp.float32)):
         _, r, med = _residual(xb, u, yb, medians, i)
@@ -81,6 +80,7 @@ def robust_split_block(
     ``medians`` as in :func:`clean_block`; see the module docstring."""
     xb = np.asarray(xb, np.float32)
     us = jnp.asarray(us, jnp.float32)
+    medians = [] if medians is None else medians
     yb = clean_block(xb, us[:-1], medians)
     low, r, med = _residual(xb, us[-1], yb, medians, us.shape[0] - 1)
     d = r - med[None, :]

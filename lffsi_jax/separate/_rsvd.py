@@ -201,6 +201,20 @@ def sketch_width(rank: int, oversample: int, n: int) -> int:
     return min(rank + oversample, n)
 
 
+def krylov_pod(
+    power_pass, project_pass, key, n: int, width: int, power_iters: int, n_pixels: int, rank: int
+) -> POD:
+    """The passes of :func:`rsvd` over any source of blocks: ``power_pass(it, Q)`` returns the
+    :func:`power_update` sums of pass ``it`` for the block ``Q``, ``project_pass(K, u)`` the
+    :func:`project_update` sums and ``‖X‖²`` (in memory: :func:`rsvd`; streamed: ``pod_stream``)."""
+    krylov = Krylov(key, n, width)
+    for it in range(power_iters + 1):
+        krylov.add(power_pass(it, krylov.basis()))
+    u = krylov.dominant()
+    t, energy = project_pass(krylov.full(), u)
+    return krylov.ritz(t, energy, u, n_pixels, rank)
+
+
 @eqx.filter_jit
 def _power_pass(x, q, block_size: int | None):
     """``(Z, compensation)``, ``Z = X Xᵀ Q``, over column blocks of ``x``."""
@@ -232,10 +246,14 @@ def rsvd(
     check_matrix(x)
     if power_iters < 0:
         raise ValueError(f"power_iters must be ≥ 0, got {power_iters}")
-    width = sketch_width(rank, oversample, x.shape[0])
-    krylov = Krylov(key, x.shape[0], width)
-    for _ in range(power_iters + 1):
-        krylov.add(_power_pass(x, krylov.basis(), block_size))
-    u = krylov.dominant()
-    t, energy = _project_pass(x, krylov.full(), u, block_size)
-    return krylov.ritz(t, energy, u, x.shape[1], rank)
+    n, p = x.shape
+    return krylov_pod(
+        lambda it, q: _power_pass(x, q, block_size),
+        lambda k, u: _project_pass(x, k, u, block_size),
+        key,
+        n,
+        sketch_width(rank, oversample, n),
+        power_iters,
+        p,
+        rank,
+    )

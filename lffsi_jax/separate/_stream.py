@@ -18,7 +18,7 @@ from lffsi_jax.io.stacks import Stack, open_stack
 from lffsi_jax.separate._methods import DEFAULT_MAX_MODES, METHODS, choose_method
 from lffsi_jax.separate._result import POD
 from lffsi_jax.separate._rsvd import (
-    Krylov,
+    krylov_pod,
     power_init,
     power_update,
     project_init,
@@ -124,20 +124,22 @@ def _pod_passes(
         done_first()
         return pod_from_gram(gram_matrix(acc), stack.n_pixels, rank)
     width = sketch_width(rank, oversample, n)
-    krylov = Krylov(key, n, width)
-    for it in range(power_iters + 1):
-        acc, q = power_init(n, width), krylov.basis()
+
+    def power_pass(it, q):
+        acc = power_init(n, width)
         for p0, _, xb in passes.run(f"power {it + 1}" + tag):
             acc = _step(power_update, acc, first(p0, xb) if it == 0 else tf(p0, xb), q)
         if it == 0:
             done_first()
-        krylov.add(acc)
-    k, u = krylov.full(), krylov.dominant()
-    acc = project_init(k.shape[1])
-    for p0, _, xb in passes.run("ritz" + tag):
-        acc = _step(project_update, acc, tf(p0, xb), k, u)
-    t, e = acc
-    return krylov.ritz(t, e, u, stack.n_pixels, rank)
+        return acc
+
+    def project_pass(k, u):
+        acc = project_init(k.shape[1])
+        for p0, _, xb in passes.run("ritz" + tag):
+            acc = _step(project_update, acc, tf(p0, xb), k, u)
+        return acc
+
+    return krylov_pod(power_pass, project_pass, key, n, width, power_iters, stack.n_pixels, rank)
 
 
 def _resolve(stack: Stack, method: str, rank: int | None, key, oversample: int, power_iters: int):
